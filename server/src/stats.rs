@@ -1,0 +1,288 @@
+//! Deadline tracking and statistics: inter-arrival EWMA and jitter, data rate, bounded sample
+//! windows with percentiles, and the serialisable per-stream snapshot the handle returns.
+//!
+//! Times here are plain `f64` seconds on whatever clock the caller uses (`Instant` differences in
+//! the server, a virtual clock in tests), so all of it is testable without sleeping.
+
+use std::collections::{BTreeMap, VecDeque};
+
+use serde::{Deserialize, Serialize};
+
+use crate::controller::Decision;
+use crate::params::{Settings, StreamScene};
+
+/// Exponentially weighted moving average; the first sample initialises it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Ewma {
+    alpha: f64,
+    value: Option<f64>,
+}
+
+impl Ewma {
+    pub fn new(alpha: f64) -> Self {
+        Ewma {
+            alpha: alpha.clamp(1e-3, 1.0),
+            value: None,
+        }
+    }
+
+    pub fn push(&mut self, x: f64) -> f64 {
+        let v = match self.value {
+            None => x,
+            Some(v) => v + self.alpha * (x - v),
+        };
+        self.value = Some(v);
+        v
+    }
+
+    pub fn get(&self) -> Option<f64> {
+        self.value
+    }
+}
+
+/// p50 / p95 / p99 / max of a window of samples.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct Percentiles {
+    pub count: usize,
+    pub p50: f64,
+    pub p95: f64,
+    pub p99: f64,
+    pub max: f64,
+}
+
+/// The last `cap` samples, for percentiles. Bounded: one push never grows it past `cap`.
+#[derive(Debug, Clone)]
+pub struct Window {
+    buf: VecDeque<f64>,
+    cap: usize,
+}
+
+impl Window {
+    pub fn new(cap: usize) -> Self {
+        let cap = cap.max(1);
+        Window {
+            buf: VecDeque::with_capacity(cap.min(4096)),
+            cap,
+        }
+    }
+
+    pub fn push(&mut self, x: f64) {
+        if !x.is_finite() {
+            return;
+        }
+        if self.buf.len() == self.cap {
+            self.buf.pop_front();
+        }
+        self.buf.push_back(x);
+    }
+
+    pub fn len(&self) -> usize {
+        self.buf.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.buf.is_empty()
+    }
+
+    /// Nearest-rank percentiles.
+    pub fn percentiles(&self) -> Percentiles {
+        if self.buf.is_empty() {
+            return Percentiles::default();
+        }
+        let mut v: Vec<f64> = self.buf.iter().copied().collect();
+        v.sort_by(f64::total_cmp);
+        let rank = |q: f64| {
+            let r = (q * v.len() as f64).ceil() as usize;
+            v[r.clamp(1, v.len()) - 1]
+        };
+        Percentiles {
+            count: v.len(),
+            p50: rank(0.50),
+            p95: rank(0.95),
+            p99: rank(0.99),
+            max: v[v.len() - 1],
+        }
+    }
+}
+
+/// Inter-arrival tracking of one stream: period (EWMA), jitter (EWMA of the absolute deviation
+/// from the period, as RFC 3550 does for RTP), byte rate, and the resulting deadline.
+#[derive(Debug, Clone)]
+pub struct ArrivalTracker {
+    last_s: Option<f64>,
+    period: Ewma,
+    jitter: Ewma,
+    bytes_per_volume: Ewma,
+}
+
+/// A stream whose volumes arrive further apart than this is treated as having no rate (a pause,
+/// a single snapshot): its deadline is the latency budget alone.
+pub const MAX_TRACKED_PERIOD_S: f64 = 10.0;
+
+impl ArrivalTracker {
+    /// `alpha` is the EWMA weight of the newest inter-arrival time: 0.5 follows a rate step in
+    /// about four volumes while averaging ±10 % jitter down to about ±3 %.
+    pub fn new(alpha: f64) -> Self {
+        ArrivalTracker {
+            last_s: None,
+            period: Ewma::new(alpha),
+            jitter: Ewma::new(alpha.min(0.25)),
+            bytes_per_volume: Ewma::new(alpha),
+        }
+    }
+
+    /// Records an arrival at time `t_s` of a volume of `bytes` payload bytes.
+    pub fn arrive(&mut self, t_s: f64, bytes: usize) {
+        self.bytes_per_volume.push(bytes as f64);
+        if let Some(last) = self.last_s {
+            let dt = (t_s - last).max(0.0);
+            if dt <= MAX_TRACKED_PERIOD_S {
+                let before = self.period.get().unwrap_or(dt);
+                self.period.push(dt);
+                self.jitter.push((dt - before).abs());
+            }
+        }
+        self.last_s = Some(t_s);
+    }
+
+    /// EWMA of the inter-arrival time, once two volumes arrived.
+    pub fn period_s(&self) -> Option<f64> {
+        self.period.get().filter(|p| *p > 0.0)
+    }
+
+    pub fn jitter_s(&self) -> f64 {
+        self.jitter.get().unwrap_or(0.0)
+    }
+
+    pub fn volumes_per_s(&self) -> f64 {
+        self.period_s().map_or(0.0, |p| 1.0 / p)
+    }
+
+    pub fn mb_per_s(&self) -> f64 {
+        self.bytes_per_volume.get().unwrap_or(0.0) * self.volumes_per_s() * 1e-6
+    }
+
+    /// `D = min(inter-arrival period, latency budget)`.
+    pub fn deadline_s(&self, latency_budget_s: f64) -> f64 {
+        self.period_s()
+            .map_or(latency_budget_s, |p| p.min(latency_budget_s))
+    }
+}
+
+/// The per-stream numbers the statistics API serves (JSON for the dashboard).
+///
+/// Accounting identity: `received = rendered + skipped_stale + rejected + pending + in_flight`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StreamStats {
+    pub stream: String,
+    /// Wire format of the last volume ("native" or "igtl").
+    pub format: String,
+    pub peer: String,
+    pub received: u64,
+    pub rendered: u64,
+    pub skipped_stale: u64,
+    pub rejected: u64,
+    pub rejected_by_reason: BTreeMap<String, u64>,
+    /// 1 when a volume waits in the latest-wins slot.
+    pub pending: u64,
+    /// 1 while the render thread renders a volume of this stream.
+    pub in_flight: u64,
+    pub bytes: u64,
+    /// Non-finite f32 voxels replaced by 0 at ingest.
+    pub non_finite_voxels: u64,
+    pub last_sequence: Option<u64>,
+    pub dims: Option<[u32; 3]>,
+    pub scalar_type: Option<String>,
+    pub volumes_per_s: f64,
+    pub mb_per_s: f64,
+    pub inter_arrival_s: Option<f64>,
+    pub jitter_s: f64,
+    pub deadline_s: f64,
+    /// Render-thread time per frame (upload, render, encode).
+    pub frame_time_s: Percentiles,
+    /// Arrival to frame ready.
+    pub latency_s: Percentiles,
+    pub deadline_misses: u64,
+    pub current: Option<Settings>,
+    pub predicted_s: Option<f64>,
+    pub measured_s: Option<f64>,
+    pub estimated_error_mad: Option<f64>,
+    pub settings_changes: u64,
+    pub last_decision: Option<Decision>,
+    pub recording: bool,
+    pub recorded: u64,
+    pub scene: StreamScene,
+}
+
+/// Whole-server numbers.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ServerStatus {
+    pub version: String,
+    pub uptime_s: f64,
+    pub listen: String,
+    pub backend: String,
+    pub connections_open: usize,
+    pub connections_total: u64,
+    pub connections_refused: u64,
+    /// Decode errors on connections that never named a stream.
+    pub unattributed_rejects: BTreeMap<String, u64>,
+    pub streams: usize,
+    pub frames_published: u64,
+    pub frontier_source: String,
+    pub shutting_down: bool,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn percentiles_nearest_rank() {
+        let mut w = Window::new(100);
+        for i in 1..=100 {
+            w.push(f64::from(i));
+        }
+        let p = w.percentiles();
+        assert_eq!(
+            (p.count, p.p50, p.p95, p.p99, p.max),
+            (100, 50.0, 95.0, 99.0, 100.0)
+        );
+        // Bounded: pushing more keeps only the last 100.
+        for i in 101..=150 {
+            w.push(f64::from(i));
+        }
+        assert_eq!(w.len(), 100);
+        assert_eq!(w.percentiles().p50, 100.0);
+        w.push(f64::NAN);
+        assert_eq!(w.len(), 100);
+        assert_eq!(Window::new(0).percentiles(), Percentiles::default());
+    }
+
+    #[test]
+    fn arrival_tracker_follows_a_rate_step() {
+        let mut a = ArrivalTracker::new(0.5);
+        assert_eq!(a.deadline_s(0.1), 0.1);
+        let mut t = 0.0;
+        for _ in 0..20 {
+            t += 0.05;
+            a.arrive(t, 1_000_000);
+        }
+        assert!((a.period_s().unwrap() - 0.05).abs() < 1e-9);
+        assert!((a.volumes_per_s() - 20.0).abs() < 1e-6);
+        assert!((a.mb_per_s() - 20.0).abs() < 1e-6);
+        assert!(a.jitter_s() < 1e-9);
+        assert!((a.deadline_s(0.1) - 0.05).abs() < 1e-9);
+        assert_eq!(a.deadline_s(0.03), 0.03);
+        for _ in 0..5 {
+            t += 0.025;
+            a.arrive(t, 1_000_000);
+        }
+        // Within 5 volumes the period is within 5 % of the new one.
+        let p = a.period_s().unwrap();
+        assert!((p - 0.025).abs() / 0.025 < 0.05, "period {p}");
+        assert!(a.jitter_s() > 0.0);
+        // A long pause is not a rate.
+        a.arrive(t + 60.0, 10);
+        assert!((a.period_s().unwrap() - p).abs() < 1e-12);
+    }
+}
