@@ -7,7 +7,21 @@
 //! for the settings, renders, and publishes the frame ([`publish`]); [`handle::ServerHandle`] is
 //! the Rust API over all of it (statistics, scene changes, snapshots, frame subscription).
 
+pub mod backend;
 pub mod config;
 pub mod controller;
+pub mod handle;
+pub mod ingest;
+pub mod nrrd;
 pub mod params;
+pub mod publish;
+pub mod record;
+pub mod render;
+pub mod render_loop;
+pub mod server;
 pub mod stats;
+pub mod streams;
+
+pub use config::ServerConfig;
+pub use handle::ServerHandle;
+pub use server::{Server, ServerError, run};

@@ -198,6 +198,21 @@ mod double_option {
 }
 
 impl StreamScene {
+    /// Checks every field's range (the same rules as an update).
+    pub fn validate(&self) -> Result<(), SceneError> {
+        let all = SceneUpdate {
+            preset: None,
+            method: Some(self.method),
+            light_dir: Some(self.light_dir),
+            camera_azimuth_deg: Some(self.camera_azimuth_deg),
+            camera_elevation_deg: Some(self.camera_elevation_deg),
+            viewport: Some(self.viewport),
+            latency_budget_s: Some(self.latency_budget_s),
+            max_error_mad: Some(self.max_error_mad),
+        };
+        self.updated(&all, |_| true).map(|_| ())
+    }
+
     /// Applies `update` to a copy and returns it, or the first reason it is invalid.
     /// `known_preset` answers whether a preset name exists (the renderer's list).
     pub fn updated(

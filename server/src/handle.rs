@@ -1,0 +1,145 @@
+//! [`ServerHandle`]: the Rust API over a running server — statistics, scene changes, live frame
+//! subscription, snapshots, the controller's decisions, shutdown. Cheap to clone; everything it
+//! returns is serialisable so the dashboard can serve it as JSON unchanged.
+
+use std::sync::Arc;
+
+use thiserror::Error;
+use tokio::sync::broadcast;
+use tokio_util::sync::CancellationToken;
+
+use crate::config::{ImageFormat, ServerConfig};
+use crate::controller::{Decision, FrontierPoint};
+use crate::params::{SceneError, SceneUpdate, StreamScene};
+use crate::publish::{self, PublishedFrame};
+use crate::stats::{ServerStatus, StreamStats};
+use crate::streams::Registry;
+
+/// Why a snapshot is not available.
+#[derive(Debug, Error)]
+pub enum SnapshotError {
+    #[error("unknown stream {0:?}")]
+    UnknownStream(String),
+    #[error("stream {0:?} has no rendered frame yet")]
+    NoFrame(String),
+    #[error(transparent)]
+    Encode(#[from] publish::EncodeError),
+}
+
+/// Handle on a running server.
+#[derive(Debug, Clone)]
+pub struct ServerHandle {
+    pub(crate) registry: Arc<Registry>,
+    pub(crate) frames: broadcast::Sender<Arc<PublishedFrame>>,
+    pub(crate) cancel: CancellationToken,
+}
+
+impl ServerHandle {
+    pub fn config(&self) -> &ServerConfig {
+        self.registry.config()
+    }
+
+    /// Per-stream statistics, in stream-name order.
+    pub fn streams(&self) -> Vec<StreamStats> {
+        self.registry.streams()
+    }
+
+    pub fn stream(&self, name: &str) -> Option<StreamStats> {
+        self.registry.stream(name)
+    }
+
+    /// The first stream's name (a default selection for a UI).
+    pub fn first_stream(&self) -> Option<String> {
+        self.registry.first_stream()
+    }
+
+    pub fn status(&self) -> ServerStatus {
+        self.registry.status()
+    }
+
+    pub fn scene(&self, stream: &str) -> Option<StreamScene> {
+        self.registry.scene(stream)
+    }
+
+    /// Changes a stream's scene (validated; on error nothing changes). Takes effect at the
+    /// stream's next frame.
+    pub fn set_scene(&self, stream: &str, update: SceneUpdate) -> Result<StreamScene, SceneError> {
+        self.registry.set_scene(stream, &update)
+    }
+
+    /// Live frames of every stream. A receiver that falls more than `broadcast_capacity` frames
+    /// behind gets `RecvError::Lagged(n)` and skips them; it never slows the render loop.
+    pub fn subscribe_frames(&self) -> broadcast::Receiver<Arc<PublishedFrame>> {
+        self.frames.subscribe()
+    }
+
+    /// The last published frame of a stream (encoded as configured for live frames).
+    pub fn latest_frame(&self, stream: &str) -> Option<Arc<PublishedFrame>> {
+        self.registry.latest(stream).map(|l| l.published)
+    }
+
+    /// The latest frame of `stream` as an sRGB PNG.
+    pub fn snapshot_png(&self, stream: &str) -> Result<Vec<u8>, SnapshotError> {
+        let l = self.latest_or_err(stream)?;
+        let m = &l.published.meta;
+        if m.format == ImageFormat::Png {
+            return Ok(l.published.image.to_vec());
+        }
+        Ok(publish::encode(
+            m.width,
+            m.height,
+            &l.linear,
+            ImageFormat::Png,
+            100,
+        )?)
+    }
+
+    /// The latest frame of `stream` as a linear f32 OpenEXR file.
+    pub fn snapshot_exr(&self, stream: &str) -> Result<Vec<u8>, SnapshotError> {
+        let l = self.latest_or_err(stream)?;
+        let m = &l.published.meta;
+        Ok(publish::encode_exr(m.width, m.height, &l.linear)?)
+    }
+
+    /// The latest frame's linear RGBA f32 pixels with its size (for comparisons).
+    pub fn latest_linear(&self, stream: &str) -> Option<(u32, u32, Arc<Vec<f32>>)> {
+        self.registry
+            .latest(stream)
+            .map(|l| (l.published.meta.width, l.published.meta.height, l.linear))
+    }
+
+    fn latest_or_err(&self, stream: &str) -> Result<crate::streams::LatestFrame, SnapshotError> {
+        if self.registry.scene(stream).is_none() {
+            return Err(SnapshotError::UnknownStream(stream.to_owned()));
+        }
+        self.registry
+            .latest(stream)
+            .ok_or_else(|| SnapshotError::NoFrame(stream.to_owned()))
+    }
+
+    /// The controller's recent decisions for a stream, oldest first.
+    pub fn decisions(&self, stream: &str) -> Option<Vec<Decision>> {
+        self.registry.decisions(stream)
+    }
+
+    /// The frontier points the stream's controller chooses from, most accurate first.
+    pub fn frontier(&self, stream: &str) -> Option<Vec<FrontierPoint>> {
+        self.registry.frontier_points(stream)
+    }
+
+    /// Hands a volume to the server as if it had arrived on a connection (in-process sources).
+    pub fn offer_volume(&self, volume: protocol::Volume, source: &str) -> bool {
+        self.registry.offer(volume, source, "in-process")
+    }
+
+    /// Asks the server to shut down (as Ctrl-C does).
+    pub fn shutdown(&self) {
+        self.cancel.cancel();
+    }
+
+    /// Fires when the server begins shutting down; tasks beside the server (the dashboard,
+    /// `connect` clients) stop on it.
+    pub fn shutdown_token(&self) -> CancellationToken {
+        self.cancel.clone()
+    }
+}

@@ -1,0 +1,203 @@
+//! Start-up, the accept loop and shutdown.
+//!
+//! [`Server::start`] loads the frontier, builds the registry and starts the render thread;
+//! [`Server::run`] takes a bound listener (tests bind `127.0.0.1:0`) and a shutdown future,
+//! accepts connections under a semaphore, and on shutdown stops accepting, closes the
+//! connections, lets the render thread finish the frame in flight and flushes the recordings.
+
+use std::future::Future;
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+use thiserror::Error;
+use tokio::net::TcpListener;
+use tokio::sync::{Semaphore, broadcast};
+use tokio::task::JoinSet;
+use tokio_util::sync::CancellationToken;
+
+use crate::config::{ConfigError, ServerConfig};
+use crate::controller::{Frontier, FrontierError};
+use crate::handle::ServerHandle;
+use crate::ingest;
+use crate::render::RenderFailure;
+use crate::render_loop::{self, RendererFactory};
+use crate::streams::Registry;
+
+/// Why the server could not start or run.
+#[derive(Debug, Error)]
+pub enum ServerError {
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    #[error(transparent)]
+    Frontier(#[from] FrontierError),
+    #[error("renderer: {0}")]
+    Renderer(#[from] RenderFailure),
+    #[error("I/O: {0}")]
+    Io(#[from] std::io::Error),
+    #[error("render thread ended before reporting its backend")]
+    RenderThread,
+}
+
+/// A started server: the render thread runs, the listener is not yet served.
+#[derive(Debug)]
+pub struct Server {
+    handle: ServerHandle,
+    render_thread: Option<JoinHandle<()>>,
+}
+
+/// Loads the configured frontier file, or the built-in one.
+pub fn load_frontiers(config: &ServerConfig) -> Result<(Vec<Frontier>, String), FrontierError> {
+    match &config.frontier {
+        Some(path) => {
+            let all = Frontier::load_all(path)?;
+            Ok((all, format!("file {}", path.display())))
+        }
+        None => {
+            let all = Frontier::builtin();
+            let src = all
+                .first()
+                .map(|f| format!("built-in ({})", f.source))
+                .unwrap_or_else(|| "built-in".into());
+            Ok((all, src))
+        }
+    }
+}
+
+impl Server {
+    /// Starts the render thread with the renderer the config names.
+    pub fn start(config: ServerConfig) -> Result<Server, ServerError> {
+        let factory = crate::backend::factory(config.backend);
+        Server::start_with_renderer(config, factory)
+    }
+
+    /// Starts the render thread with a caller-supplied renderer (tests, benchmarks).
+    pub fn start_with_renderer(
+        config: ServerConfig,
+        factory: RendererFactory,
+    ) -> Result<Server, ServerError> {
+        config.validate()?;
+        let (frontiers, source) = load_frontiers(&config)?;
+        let (frames, _) = broadcast::channel(config.broadcast_capacity);
+        let registry = Arc::new(Registry::new(config, frontiers, source));
+        let (tx, rx) = std::sync::mpsc::channel();
+        let thread = render_loop::spawn(registry.clone(), factory, frames.clone(), tx)?;
+        match rx.recv() {
+            Ok(Ok(desc)) => tracing::info!(backend = %desc, "renderer ready"),
+            Ok(Err(e)) => {
+                let _ = thread.join();
+                return Err(e.into());
+            }
+            Err(_) => {
+                let _ = thread.join();
+                return Err(ServerError::RenderThread);
+            }
+        }
+        Ok(Server {
+            handle: ServerHandle {
+                registry,
+                frames,
+                cancel: CancellationToken::new(),
+            },
+            render_thread: Some(thread),
+        })
+    }
+
+    pub fn handle(&self) -> ServerHandle {
+        self.handle.clone()
+    }
+
+    /// Serves `listener` until `shutdown` completes or [`ServerHandle::shutdown`] is called.
+    pub async fn run(
+        mut self,
+        listener: TcpListener,
+        shutdown: impl Future<Output = ()>,
+    ) -> Result<(), ServerError> {
+        let registry = self.handle.registry.clone();
+        let cfg = registry.config().clone();
+        if let Ok(a) = listener.local_addr() {
+            registry.set_listen(a.to_string());
+            tracing::info!(addr = %a, "listening (native + OpenIGTLink)");
+        }
+        let cancel = self.handle.cancel.clone();
+        let permits = Arc::new(Semaphore::new(cfg.max_connections));
+        let mut tasks = JoinSet::new();
+        tokio::pin!(shutdown);
+        loop {
+            tokio::select! {
+                _ = &mut shutdown => break,
+                _ = cancel.cancelled() => break,
+                // Reap finished connection tasks so the set stays small.
+                Some(_) = tasks.join_next(), if !tasks.is_empty() => {}
+                accepted = listener.accept() => {
+                    let (socket, peer) = match accepted {
+                        Ok(x) => x,
+                        Err(e) => {
+                            // Out of file descriptors and the like: back off briefly.
+                            tracing::warn!(error = %e, "accept failed");
+                            tokio::time::sleep(Duration::from_millis(50)).await;
+                            continue;
+                        }
+                    };
+                    let Ok(permit) = permits.clone().try_acquire_owned() else {
+                        registry.connection_refused();
+                        tracing::warn!(%peer, max = cfg.max_connections, "connection refused: at the connection limit");
+                        drop(socket);
+                        continue;
+                    };
+                    let _ = socket.set_nodelay(true);
+                    let reg = registry.clone();
+                    let child = cancel.child_token();
+                    registry.connection_opened();
+                    tasks.spawn(async move {
+                        let r = ingest::serve_connection(socket, peer, reg.clone(), child).await;
+                        if let Err(e) = r {
+                            tracing::info!(%peer, error = %e, "connection closed");
+                        }
+                        reg.connection_closed();
+                        drop(permit);
+                    });
+                }
+            }
+        }
+        tracing::info!("shutting down");
+        cancel.cancel();
+        drop(listener);
+        let grace = Duration::from_secs_f64(cfg.shutdown_grace_s);
+        let _ =
+            tokio::time::timeout(grace, async { while tasks.join_next().await.is_some() {} }).await;
+        tasks.abort_all();
+        self.stop_render_thread().await;
+        let reg = registry.clone();
+        let _ = tokio::task::spawn_blocking(move || reg.flush_recordings()).await;
+        Ok(())
+    }
+
+    async fn stop_render_thread(&mut self) {
+        self.handle.registry.begin_shutdown();
+        if let Some(t) = self.render_thread.take() {
+            // Finishing the frame in flight may block for a frame time: not on the runtime.
+            let _ = tokio::task::spawn_blocking(move || t.join()).await;
+        }
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        // A server dropped without `run` (a failed test, an early return) still stops its
+        // render thread.
+        self.handle.registry.begin_shutdown();
+        if let Some(t) = self.render_thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+/// Starts the configured server on `listener` and runs it until `shutdown`.
+pub async fn run(
+    listener: TcpListener,
+    config: ServerConfig,
+    shutdown: impl Future<Output = ()>,
+) -> Result<(), ServerError> {
+    Server::start(config)?.run(listener, shutdown).await
+}

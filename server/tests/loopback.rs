@@ -1,0 +1,255 @@
+//! The server's own logic over loopback with the synthetic renderer: accounting, isolation of a
+//! bad stream, both wire formats, the connection cap, the read timeout, shutdown.
+//! (Cross-crate end-to-end tests with the real renderer live in `tests/tests/server_e2e.rs`.)
+
+use std::net::SocketAddr;
+use std::time::{Duration, Instant};
+
+use bytes::BytesMut;
+use protocol::igtl::{self, HeaderVersion, Message};
+use protocol::native::{self, NativeMessage};
+use protocol::{Volume, Voxels};
+use server::render::SyntheticRenderer;
+use server::stats::StreamStats;
+use server::{Server, ServerConfig, ServerHandle};
+use tokio::io::AsyncWriteExt;
+use tokio::net::{TcpListener, TcpStream};
+
+fn volume(stream: &str, seq: u64, n: u32) -> Volume {
+    let voxels = (0..n * n * n)
+        .map(|i| ((i as u64 * 7 + seq) % 251) as u8)
+        .collect();
+    let mut v = Volume::new([n, n, n], Voxels::U8(voxels)).unwrap();
+    v.stream = stream.to_owned();
+    v.sequence = seq;
+    v
+}
+
+fn native_bytes(v: &Volume) -> BytesMut {
+    let mut b = BytesMut::new();
+    native::encode(&NativeMessage::Volume(v.clone()), &mut b).unwrap();
+    b
+}
+
+fn igtl_bytes(v: &Volume) -> BytesMut {
+    let mut b = BytesMut::new();
+    igtl::encode(
+        &Message::Image(v.clone()),
+        &v.stream,
+        v.timestamp_us,
+        HeaderVersion::V1,
+        &mut b,
+    )
+    .unwrap();
+    b
+}
+
+fn small_config() -> ServerConfig {
+    let mut c = ServerConfig::default();
+    c.default_scene.viewport = [32, 32];
+    c.read_timeout_s = 5.0;
+    c
+}
+
+async fn start(
+    cfg: ServerConfig,
+    cost: [f64; 3],
+) -> (ServerHandle, SocketAddr, tokio::task::JoinHandle<()>) {
+    let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let server = Server::start_with_renderer(
+        cfg,
+        Box::new(move || Ok(Box::new(SyntheticRenderer::new(cost)) as _)),
+    )
+    .unwrap();
+    let handle = server.handle();
+    let task = tokio::spawn(async move {
+        server
+            .run(listener, std::future::pending::<()>())
+            .await
+            .unwrap();
+    });
+    (handle, addr, task)
+}
+
+/// Waits (bounded) until the stream has settled: everything received is accounted for.
+async fn settled(h: &ServerHandle, stream: &str, received: u64) -> StreamStats {
+    let t0 = Instant::now();
+    loop {
+        if let Some(s) = h.stream(stream)
+            && s.received >= received
+            && s.pending == 0
+            && s.in_flight == 0
+        {
+            return s;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "stream {stream} did not settle: {:?}",
+            h.stream(stream)
+        );
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+}
+
+fn accounted(s: &StreamStats) {
+    assert_eq!(
+        s.received,
+        s.rendered + s.skipped_stale + s.rejected + s.pending + s.in_flight,
+        "{s:?}"
+    );
+}
+
+#[tokio::test]
+async fn native_and_igtl_volumes_are_all_accounted_for() {
+    let (h, addr, task) = start(small_config(), [0.004, 0.0, 0.0]).await;
+    let mut a = TcpStream::connect(addr).await.unwrap();
+    let mut b = TcpStream::connect(addr).await.unwrap();
+    for seq in 0..30 {
+        a.write_all(&native_bytes(&volume("nat", seq, 12)))
+            .await
+            .unwrap();
+        b.write_all(&igtl_bytes(&volume("igt", seq, 12)))
+            .await
+            .unwrap();
+    }
+    let sa = settled(&h, "nat", 30).await;
+    let sb = settled(&h, "igt", 30).await;
+    for s in [&sa, &sb] {
+        accounted(s);
+        assert_eq!(s.received, 30);
+        assert_eq!(s.rejected, 0);
+        assert!(s.rendered >= 1);
+        assert_eq!(s.last_sequence, Some(29));
+    }
+    assert_eq!(sa.format, "native");
+    assert_eq!(sb.format, "igtl");
+    // The newest volume is always rendered last (latest wins, never a stale one after it).
+    let f = h.latest_frame("nat").unwrap();
+    assert_eq!(f.meta.sequence, 29);
+    assert!(!h.snapshot_png("nat").unwrap().is_empty());
+    assert!(!h.snapshot_exr("igt").unwrap().is_empty());
+    assert!(!h.decisions("nat").unwrap().is_empty());
+    h.shutdown();
+    tokio::time::timeout(Duration::from_secs(10), task)
+        .await
+        .unwrap()
+        .unwrap();
+}
+
+#[tokio::test]
+async fn a_bad_stream_does_not_disturb_a_good_one() {
+    let (h, addr, task) = start(small_config(), [0.001, 0.0, 0.0]).await;
+    let mut good = TcpStream::connect(addr).await.unwrap();
+    let mut bad = TcpStream::connect(addr).await.unwrap();
+    for seq in 0..10 {
+        good.write_all(&native_bytes(&volume("good", seq, 10)))
+            .await
+            .unwrap();
+        // The bad sender: a good volume, a frame with a corrupted payload, garbage, a good one.
+        let mut frame = native_bytes(&volume("bad", 2 * seq, 10));
+        bad.write_all(&frame).await.unwrap();
+        let n = frame.len();
+        frame[n - 1] ^= 0xFF;
+        bad.write_all(&frame).await.unwrap();
+        bad.write_all(b"garbage garbage garbage").await.unwrap();
+        bad.write_all(&native_bytes(&volume("bad", 2 * seq + 1, 10)))
+            .await
+            .unwrap();
+        // NaN voxels in an f32 volume are sanitised and counted, not rejected.
+        let mut f = Volume::new([4, 4, 4], Voxels::F32(vec![f32::NAN; 64])).unwrap();
+        f.stream = "good".into();
+        f.sequence = 1000 + seq;
+        good.write_all(&native_bytes(&f)).await.unwrap();
+    }
+    let g = settled(&h, "good", 20).await;
+    let b = settled(&h, "bad", 40).await;
+    accounted(&g);
+    accounted(&b);
+    assert_eq!(g.received, 20);
+    assert_eq!(g.rejected, 0);
+    assert_eq!(g.non_finite_voxels, 640);
+    assert_eq!(b.received, 40, "{b:?}");
+    assert_eq!(b.rejected, 20, "{b:?}");
+    assert_eq!(b.rejected_by_reason.get("checksum"), Some(&10));
+    assert_eq!(b.rejected_by_reason.get("invalid"), Some(&10));
+    h.shutdown();
+    tokio::time::timeout(Duration::from_secs(10), task)
+        .await
+        .unwrap()
+        .unwrap();
+}
+
+#[tokio::test]
+async fn connection_cap_and_read_timeout() {
+    let mut cfg = small_config();
+    cfg.max_connections = 1;
+    cfg.read_timeout_s = 0.3;
+    let (h, addr, task) = start(cfg, [0.0; 3]).await;
+    let _first = TcpStream::connect(addr).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(50)).await;
+    let mut second = TcpStream::connect(addr).await.unwrap();
+    // The second is closed at once: reading gives end of stream.
+    let mut buf = [0u8; 1];
+    let n = tokio::time::timeout(
+        Duration::from_secs(5),
+        tokio::io::AsyncReadExt::read(&mut second, &mut buf),
+    )
+    .await
+    .unwrap()
+    .unwrap_or(0);
+    assert_eq!(n, 0);
+    assert_eq!(h.status().connections_refused, 1);
+    // The silent first one is closed by the read timeout.
+    let t0 = Instant::now();
+    while h.status().connections_open > 0 {
+        assert!(
+            t0.elapsed() < Duration::from_secs(5),
+            "read timeout did not close"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    assert!(t0.elapsed() < Duration::from_secs(2));
+    // Unknown protocols are refused and counted.
+    let mut http = TcpStream::connect(addr).await.unwrap();
+    http.write_all(b"GET / HTTP/1.1\r\n\r\n").await.unwrap();
+    let t0 = Instant::now();
+    while h
+        .status()
+        .unattributed_rejects
+        .get("unknown_format")
+        .is_none()
+    {
+        assert!(t0.elapsed() < Duration::from_secs(5));
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    h.shutdown();
+    tokio::time::timeout(Duration::from_secs(10), task)
+        .await
+        .unwrap()
+        .unwrap();
+}
+
+#[tokio::test]
+async fn slow_renderer_skips_stale_volumes_and_adapts() {
+    // 30 ms per frame at any setting above a floor: the controller cannot fit 10 ms; the
+    // slot must drop stale volumes instead of queueing them.
+    let (h, addr, task) = start(small_config(), [0.030, 0.0, 0.0]).await;
+    let mut a = TcpStream::connect(addr).await.unwrap();
+    for seq in 0..40 {
+        a.write_all(&native_bytes(&volume("s", seq, 8)))
+            .await
+            .unwrap();
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    let s = settled(&h, "s", 40).await;
+    accounted(&s);
+    assert!(s.skipped_stale > 10, "{s:?}");
+    assert!(s.rendered < 30, "{s:?}");
+    assert_eq!(h.latest_frame("s").unwrap().meta.sequence, 39);
+    h.shutdown();
+    tokio::time::timeout(Duration::from_secs(10), task)
+        .await
+        .unwrap()
+        .unwrap();
+}
