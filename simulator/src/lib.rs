@@ -1,2 +1,16 @@
 //! The synthetic 4D echo source: phantoms (pure functions of time, seed and parameters),
-//! acoustic geometry and scan conversion, speckle, and the streamer.
+//! acoustic geometry and scan conversion, speckle, NRRD files, and (feature `stream`) the paced,
+//! fault-injecting streamer.
+//!
+//! Without the `stream` feature this crate has no async runtime in its dependency tree: the
+//! renderer uses the phantoms that way.
+
+pub mod acoustic;
+pub mod echo;
+pub mod noise;
+pub mod nrrd;
+pub mod phantom;
+
+pub use acoustic::{Layout, SectorParams};
+pub use echo::EchoParams;
+pub use phantom::{Generator, HeartParams, PhantomKind, PhantomSpec, generate};
