@@ -1,0 +1,111 @@
+//! Decode throughput, CRC included, for 128³ and 256³ u8 volumes in both wire formats, and the
+//! checksums alone (one-table vs slice-by-16) to show why `Table<16>` is used.
+//!
+//! `cargo bench -p protocol --bench decode`; criterion prints `thrpt` in GB/s (decimal: 10⁹
+//! bytes of encoded frame per second). Each iteration decodes from a fresh copy of the encoded
+//! bytes and drops the decoded volume afterwards, as a server does; only the decode is timed.
+
+use std::time::{Duration, Instant};
+
+use bytes::BytesMut;
+use crc::{CRC_32_ISCSI, CRC_64_ECMA_182, Crc, Table};
+use criterion::{Criterion, Throughput};
+use protocol::{Limits, Volume, Voxels, igtl, native};
+
+fn volume(n: u32) -> Volume {
+    let count = (n as usize).pow(3);
+    let voxels = (0..count).map(|i| (i.wrapping_mul(2_654_435_761) >> 13) as u8);
+    let mut v = Volume::new([n; 3], Voxels::U8(voxels.collect())).expect("valid volume");
+    v.stream = "bench".into();
+    v.spacing = [0.3, 0.3, 0.25];
+    v
+}
+
+/// Times `decode` alone over `iters` fresh copies of `bytes`.
+fn timed<T>(bytes: &BytesMut, iters: u64, decode: impl Fn(&mut BytesMut) -> T) -> Duration {
+    let mut total = Duration::ZERO;
+    for _ in 0..iters {
+        let mut buf = bytes.clone();
+        let start = Instant::now();
+        let out = decode(&mut buf);
+        total += start.elapsed();
+        drop(std::hint::black_box(out));
+    }
+    total
+}
+
+fn bench(c: &mut Criterion) {
+    let limits = Limits::default();
+    let mut group = c.benchmark_group("decode");
+    group.sample_size(20);
+    for n in [128u32, 256] {
+        let v = volume(n);
+
+        let mut frame = BytesMut::new();
+        native::encode(&native::NativeMessage::Volume(v.clone()), &mut frame).expect("encode");
+        group.throughput(Throughput::BytesDecimal(frame.len() as u64));
+        group.bench_function(format!("native {n}^3 u8"), |b| {
+            b.iter_custom(|iters| {
+                timed(&frame, iters, |buf| {
+                    native::decode(buf, &limits)
+                        .expect("decode")
+                        .expect("frame")
+                })
+            })
+        });
+
+        let mut msg = BytesMut::new();
+        igtl::encode(
+            &igtl::Message::Image(v.clone()),
+            "bench",
+            0,
+            igtl::HeaderVersion::V1,
+            &mut msg,
+        )
+        .expect("encode");
+        group.throughput(Throughput::BytesDecimal(msg.len() as u64));
+        group.bench_function(format!("openigtlink {n}^3 u8"), |b| {
+            b.iter_custom(|iters| {
+                timed(&msg, iters, |buf| {
+                    igtl::decode(buf, &limits)
+                        .expect("decode")
+                        .expect("message")
+                })
+            })
+        });
+    }
+    group.finish();
+
+    let data: Vec<u8> = volume(128).voxels_u8();
+    let mut group = c.benchmark_group("checksum");
+    group.sample_size(20);
+    group.throughput(Throughput::BytesDecimal(data.len() as u64));
+    let c32_1 = Crc::<u32, Table<1>>::new(&CRC_32_ISCSI);
+    let c32_16 = Crc::<u32, Table<16>>::new(&CRC_32_ISCSI);
+    let c64_1 = Crc::<u64, Table<1>>::new(&CRC_64_ECMA_182);
+    let c64_16 = Crc::<u64, Table<16>>::new(&CRC_64_ECMA_182);
+    group.bench_function("crc32c table1", |b| b.iter(|| c32_1.checksum(&data)));
+    group.bench_function("crc32c table16", |b| b.iter(|| c32_16.checksum(&data)));
+    group.bench_function("crc64 table1", |b| b.iter(|| c64_1.checksum(&data)));
+    group.bench_function("crc64 table16", |b| b.iter(|| c64_16.checksum(&data)));
+    group.finish();
+}
+
+trait VoxelsU8 {
+    fn voxels_u8(self) -> Vec<u8>;
+}
+
+impl VoxelsU8 for Volume {
+    fn voxels_u8(self) -> Vec<u8> {
+        match self.voxels {
+            Voxels::U8(v) => v,
+            _ => unreachable!("bench volumes are u8"),
+        }
+    }
+}
+
+fn main() {
+    let mut c = Criterion::default().configure_from_args();
+    bench(&mut c);
+    c.final_summary();
+}

@@ -1,0 +1,66 @@
+//! Errors by cause: what the decoders, encoders and codecs report.
+
+use thiserror::Error;
+
+/// Why bytes from the wire were rejected. "Not enough bytes yet" is not an error: decoders
+/// return `Ok(None)` for it.
+#[derive(Debug, Error, Clone, PartialEq, Eq)]
+pub enum DecodeError {
+    /// The bytes break the format (a field out of its range, sizes that do not add up).
+    #[error("invalid message: {0}")]
+    Invalid(String),
+    /// Well-formed, but a feature this implementation does not handle (another format version,
+    /// vector images, an unknown scalar type).
+    #[error("unsupported: {0}")]
+    Unsupported(String),
+    /// A size from the wire is larger than the configured [`crate::Limits`] allow.
+    #[error("{what} is {value}, over the limit of {limit}")]
+    LimitExceeded {
+        what: &'static str,
+        value: u64,
+        limit: u64,
+    },
+    /// The checksum carried by the message does not match its bytes.
+    #[error("checksum mismatch: the message carries {expected:#x}, its bytes give {actual:#x}")]
+    Checksum { expected: u64, actual: u64 },
+}
+
+/// Why a message could not be encoded (a value the wire format cannot carry).
+#[derive(Debug, Error, Clone, PartialEq, Eq)]
+pub enum EncodeError {
+    #[error("cannot encode: {0}")]
+    Invalid(String),
+}
+
+/// What the tokio-util codecs report. The split between [`CodecError::Frame`] and
+/// [`CodecError::Fatal`] tells a connection handler whether to keep reading.
+#[derive(Debug, Error)]
+pub enum CodecError {
+    #[error("I/O error: {0}")]
+    Io(#[from] std::io::Error),
+    /// One bad message was skipped; the decoder is (or is getting back) in step with the stream
+    /// and the next good message will decode. Log it, count it, keep reading.
+    #[error("bad message skipped: {0}")]
+    Frame(DecodeError),
+    /// The stream cannot be decoded further (OpenIGTLink has no way to find the next message
+    /// after a bad header; the native codec gave up resynchronising). Close the connection.
+    #[error("stream abandoned: {0}")]
+    Fatal(DecodeError),
+    #[error(transparent)]
+    Encode(#[from] EncodeError),
+}
+
+impl CodecError {
+    /// Whether the connection can keep being read after this error.
+    pub fn is_recoverable(&self) -> bool {
+        matches!(self, CodecError::Frame(_))
+    }
+
+    /// The decode error inside, if it is one.
+    pub fn decode_error(&self) -> Option<&DecodeError> {
+        match self {
+            CodecError::Frame(e) | CodecError::Fatal(e) => Some(e),
+            _ => None,
+        }
+    }
+}
