@@ -1,9 +1,11 @@
 //! Decode throughput, CRC included, for 128³ and 256³ u8 volumes in both wire formats, and the
-//! checksums alone (one-table vs slice-by-16) to show why `Table<16>` is used.
+//! checksums alone over 16 MiB (`crc` one-table, `crc` slice-by-16, `crc-fast` SIMD) to show why
+//! the codecs use `crc-fast`.
 //!
 //! `cargo bench -p protocol --bench decode`; criterion prints `thrpt` in GB/s (decimal: 10⁹
-//! bytes of encoded frame per second). Each iteration decodes from a fresh copy of the encoded
-//! bytes and drops the decoded volume afterwards, as a server does; only the decode is timed.
+//! bytes of encoded frame per second). As in a server, the receive buffer lives on (it is
+//! refilled with the encoded bytes before each iteration, untimed) and each decoded volume is
+//! dropped after use, so the allocator can hand the same memory back; only the decode is timed.
 
 use std::time::{Duration, Instant};
 
@@ -21,8 +23,25 @@ fn volume(n: u32) -> Volume {
     v
 }
 
-/// Times `decode` alone over `iters` fresh copies of `bytes`.
+/// Times `decode` alone over `iters` refills of one long-lived buffer with `bytes`.
 fn timed<T>(bytes: &BytesMut, iters: u64, decode: impl Fn(&mut BytesMut) -> T) -> Duration {
+    let mut total = Duration::ZERO;
+    let mut buf = BytesMut::with_capacity(bytes.len());
+    for _ in 0..iters {
+        buf.clear();
+        buf.extend_from_slice(bytes);
+        let start = Instant::now();
+        let out = decode(&mut buf);
+        total += start.elapsed();
+        drop(std::hint::black_box(out));
+    }
+    total
+}
+
+/// Like [`timed`], but with a fresh receive buffer per iteration and the decoded volume kept
+/// until the buffer is freed: the allocator trims and maps new pages, and the first touch of
+/// every 4 KiB page of the new voxel vector is a page fault — the cold case.
+fn timed_fresh<T>(bytes: &BytesMut, iters: u64, decode: impl Fn(&mut BytesMut) -> T) -> Duration {
     let mut total = Duration::ZERO;
     for _ in 0..iters {
         let mut buf = bytes.clone();
@@ -74,9 +93,23 @@ fn bench(c: &mut Criterion) {
             })
         });
     }
+    // The cold case, 256³ only.
+    let v = volume(256);
+    let mut frame = BytesMut::new();
+    native::encode(&native::NativeMessage::Volume(v.clone()), &mut frame).expect("encode");
+    group.throughput(Throughput::BytesDecimal(frame.len() as u64));
+    group.bench_function("native 256^3 u8, fresh pages", |b| {
+        b.iter_custom(|iters| {
+            timed_fresh(&frame, iters, |buf| {
+                native::decode(buf, &limits)
+                    .expect("decode")
+                    .expect("frame")
+            })
+        })
+    });
     group.finish();
 
-    let data: Vec<u8> = volume(128).voxels_u8();
+    let data: Vec<u8> = volume(256).voxels_u8();
     let mut group = c.benchmark_group("checksum");
     group.sample_size(20);
     group.throughput(Throughput::BytesDecimal(data.len() as u64));
@@ -88,6 +121,12 @@ fn bench(c: &mut Criterion) {
     group.bench_function("crc32c table16", |b| b.iter(|| c32_16.checksum(&data)));
     group.bench_function("crc64 table1", |b| b.iter(|| c64_1.checksum(&data)));
     group.bench_function("crc64 table16", |b| b.iter(|| c64_16.checksum(&data)));
+    group.bench_function("crc32c crc-fast", |b| {
+        b.iter(|| protocol::checksum::crc32c(&data))
+    });
+    group.bench_function("crc64 crc-fast", |b| {
+        b.iter(|| protocol::checksum::crc64_igtl(&data))
+    });
     group.finish();
 }
 

@@ -20,10 +20,10 @@
 #![allow(clippy::needless_range_loop)]
 
 use bytes::{Buf, BufMut, BytesMut};
-use crc::{Digest, Table};
+use crc_fast::Digest;
 use tokio_util::codec::{Decoder, Encoder};
 
-use crate::checksum::{CRC64_ECMA, FUSED_CHUNK, crc64_igtl};
+use crate::checksum::{FUSED_CHUNK, crc64_digest, crc64_igtl};
 use crate::wire::{Reader, text};
 use crate::{
     CodecError, CoordinateFrame, DecodeError, EncodeError, Limits, ScalarType, Volume, Voxels,
@@ -505,7 +505,7 @@ fn image_geometry(h: &ImageHeader) -> Result<([f32; 3], [[f32; 4]; 4]), DecodeEr
     Ok((spacing.map(|s| s as f32), t))
 }
 
-type Crc64Digest = Digest<'static, u64, Table<16>>;
+type Crc64Digest = Digest;
 
 /// Converts voxel bytes to the in-memory type, checksumming them in the same pass.
 fn convert_voxels(
@@ -644,7 +644,7 @@ fn decode_body(header: &mut Header, body: &[u8], limits: &Limits) -> Result<Mess
         };
         let voxel_start = env.content.start + IMAGE_HEADER_LEN;
         let voxel_end = env.content.end;
-        let mut digest = verify.then(|| CRC64_ECMA.digest());
+        let mut digest = verify.then(crc64_digest);
         if let Some(d) = digest.as_mut() {
             d.update(&body[..voxel_start]);
         }

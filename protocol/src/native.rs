@@ -21,7 +21,7 @@
 use bytes::{Buf, BufMut, BytesMut};
 use tokio_util::codec::{Decoder, Encoder};
 
-use crate::checksum::{CRC32C, FUSED_CHUNK, crc32c};
+use crate::checksum::{FUSED_CHUNK, crc32c, crc32c_digest};
 use crate::wire::{Reader, text};
 use crate::{
     AcousticGeometry, CodecError, CoordinateFrame, DecodeError, EncodeError, Limits, ScalarType,
@@ -468,7 +468,7 @@ fn parse_volume_header(
 /// Copies little-endian voxel bytes into a new voxel vector and checksums them in the same
 /// pass (chunk by chunk, while each chunk is in cache). Returns the voxels and the CRC-32C.
 fn copy_voxels_le(payload: &[u8], scalar: ScalarType) -> (Voxels, u32) {
-    let mut digest = CRC32C.digest();
+    let mut digest = crc32c_digest();
     let n = payload.len() / scalar.size();
     let mut fill = |dst: &mut [u8]| {
         for (s, d) in payload.chunks(FUSED_CHUNK).zip(dst.chunks_mut(FUSED_CHUNK)) {
@@ -504,7 +504,7 @@ fn copy_voxels_le(payload: &[u8], scalar: ScalarType) -> (Voxels, u32) {
             Voxels::F32(v)
         }
     };
-    (voxels, digest.finalize())
+    (voxels, digest.finalize() as u32)
 }
 
 fn parse_control(kind: u8, p: &[u8], limits: &Limits) -> Result<NativeMessage, DecodeError> {
