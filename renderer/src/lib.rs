@@ -1,2 +1,258 @@
-//! Convolution-based volumetric illumination (ICS, SCS, PI-ICS, PI-SCS) on wgpu, with a CPU
-//! reference path, image metrics and PNG/EXR output.
+//! Convolution-based volumetric illumination (ICS, SCS, PI-ICS, PI-SCS, plus ray-casting
+//! baselines) on wgpu, with a CPU reference path, image metrics and PNG/EXR output.
+//!
+//! The model is `shared/design/ILLUMINATION.md`. [`plan::FramePlan`] holds everything about a
+//! frame that is independent of the backend; [`cpu`] and [`gpu`] execute it stage by stage with
+//! the same stage names. [`Renderer`] owns one backend and the caches (pre-integration table,
+//! GPU pipelines and buffers) and is what the server and the CLI use.
+
+pub mod cpu;
+pub mod gpu;
+pub mod metrics;
+pub mod output;
+pub mod plan;
+pub mod preintegration;
+pub mod scene;
+pub mod tf_table;
+
+pub use scene::{
+    Camera, ControlPoint, CropBox, Fidelity, Light, Method, Phong, Projection, Scene, SceneError,
+    TransferFunction, Viewport,
+};
+
+use plan::FramePlan;
+use preintegration::PreintegrationCache;
+use protocol::{Volume, Voxels};
+use std::time::Instant;
+use tf_table::TfTable;
+
+/// Which backend a [`Renderer`] uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum BackendKind {
+    Gpu,
+    Cpu,
+}
+
+impl std::str::FromStr for BackendKind {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "gpu" => Ok(BackendKind::Gpu),
+            "cpu" => Ok(BackendKind::Cpu),
+            _ => Err(format!("unknown backend {s:?}; allowed: gpu, cpu")),
+        }
+    }
+}
+
+/// Why a frame could not be rendered.
+#[derive(Debug, thiserror::Error)]
+pub enum RenderError {
+    #[error("invalid scene field `{field}`: {message}")]
+    InvalidScene { field: String, message: String },
+    #[error("invalid volume: {0}")]
+    InvalidVolume(String),
+    #[error("device limit exceeded: {what} = {value}, limit {limit}")]
+    DeviceLimit {
+        what: String,
+        value: u64,
+        limit: u64,
+    },
+    #[error("no wgpu adapter available: {0}")]
+    NoAdapter(String),
+    #[error("GPU error: {0}")]
+    Gpu(String),
+    #[error("I/O: {0}")]
+    Io(#[from] std::io::Error),
+    #[error("output: {0}")]
+    Output(#[from] output::OutputError),
+}
+
+impl From<SceneError> for RenderError {
+    fn from(e: SceneError) -> Self {
+        match e {
+            SceneError::Invalid { field, message } => RenderError::InvalidScene { field, message },
+            other => RenderError::InvalidScene {
+                field: "scene".into(),
+                message: other.to_string(),
+            },
+        }
+    }
+}
+
+/// What a frame cost and what the renderer decided.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct FrameStats {
+    /// Light slices (steps) processed.
+    pub slices: u32,
+    /// Slabs of the lattice skipped as empty (leading, trailing and merged interior runs).
+    pub slices_skipped: u32,
+    /// Volume conversion and upload (s).
+    pub upload_s: f64,
+    /// Everything else up to the readback (s).
+    pub render_s: f64,
+    pub light_clamped: bool,
+    /// Light angle from the view axis after the clamp (degrees; 0 without light).
+    pub clamp_angle_deg: f32,
+    pub preintegration_rebuilt: bool,
+    pub preintegration_build_s: f64,
+    /// f32 voxels that were NaN/Inf and were replaced by 0.
+    pub non_finite_voxels: u64,
+    /// Light buffer cells (0 without light).
+    pub light_cells: u64,
+    pub front_to_back: bool,
+}
+
+/// One rendered frame: linear RGBA with the background composited, top row first;
+/// alpha is the coverage `1 − T`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Frame {
+    pub width: u32,
+    pub height: u32,
+    pub rgba: Vec<f32>,
+    pub stats: FrameStats,
+}
+
+/// The normalised, sanitised scalars of a volume (f32 volumes: NaN/Inf → 0, clamped to [0, 1]).
+pub fn normalized_voxels(volume: &Volume) -> (Vec<f32>, u64) {
+    match &volume.voxels {
+        Voxels::F32(v) => {
+            let mut bad = 0u64;
+            let out = v
+                .iter()
+                .map(|&x| {
+                    if x.is_finite() {
+                        x.clamp(0.0, 1.0)
+                    } else {
+                        bad += 1;
+                        0.0
+                    }
+                })
+                .collect();
+            (out, bad)
+        }
+        _ => (volume.to_normalized_f32(), 0),
+    }
+}
+
+/// Owns one backend and the per-scene caches.
+#[derive(Debug)]
+pub struct Renderer {
+    backend: Backend,
+    pi_cache: PreintegrationCache,
+    tf_cache: Option<(u64, TfTable)>,
+}
+
+#[derive(Debug)]
+enum Backend {
+    Cpu,
+    Gpu(Box<gpu::GpuBackend>),
+}
+
+impl Renderer {
+    pub fn new(kind: BackendKind) -> Result<Renderer, RenderError> {
+        let backend = match kind {
+            BackendKind::Cpu => Backend::Cpu,
+            BackendKind::Gpu => Backend::Gpu(Box::new(gpu::GpuBackend::new()?)),
+        };
+        Ok(Renderer {
+            backend,
+            pi_cache: PreintegrationCache::default(),
+            tf_cache: None,
+        })
+    }
+
+    /// GPU if an adapter exists, else CPU; logs which.
+    pub fn new_auto() -> Result<Renderer, RenderError> {
+        match Renderer::new(BackendKind::Gpu) {
+            Ok(r) => {
+                tracing::info!("renderer backend: {}", r.backend_description());
+                Ok(r)
+            }
+            Err(e) => {
+                tracing::warn!("no GPU backend ({e}); falling back to the CPU path");
+                let r = Renderer::new(BackendKind::Cpu)?;
+                tracing::info!("renderer backend: {}", r.backend_description());
+                Ok(r)
+            }
+        }
+    }
+
+    pub fn kind(&self) -> BackendKind {
+        match self.backend {
+            Backend::Cpu => BackendKind::Cpu,
+            Backend::Gpu(_) => BackendKind::Gpu,
+        }
+    }
+
+    pub fn backend_description(&self) -> String {
+        match &self.backend {
+            Backend::Cpu => format!("cpu: {} threads", rayon::current_num_threads()),
+            Backend::Gpu(g) => format!("gpu: {}", g.description()),
+        }
+    }
+
+    /// The adapter's largest 2-D texture edge (viewport limit), or the scene limit on the CPU.
+    pub fn max_viewport(&self) -> u32 {
+        match &self.backend {
+            Backend::Cpu => scene::MAX_VIEWPORT,
+            Backend::Gpu(g) => g.max_texture_2d().min(scene::MAX_VIEWPORT),
+        }
+    }
+
+    /// Renders one frame of `volume` with `scene`.
+    pub fn render(&mut self, volume: &Volume, scene: &Scene) -> Result<Frame, RenderError> {
+        scene.validate()?;
+        let t0 = Instant::now();
+        let version = scene.transfer_function.version();
+        if self.tf_cache.as_ref().is_none_or(|(v, _)| *v != version) {
+            self.tf_cache = Some((version, TfTable::new(&scene.transfer_function)));
+        }
+        let Some((_, tf)) = &self.tf_cache else {
+            return Err(RenderError::Gpu("TF cache empty".into()));
+        };
+        let plan = FramePlan::new(volume, scene, tf)?;
+        let mut stats = FrameStats {
+            slices: plan.steps.len() as u32,
+            slices_skipped: plan.n_slabs.saturating_sub(plan.occupied_steps()),
+            light_clamped: plan.light.as_ref().is_some_and(|l| l.clamped),
+            clamp_angle_deg: plan.light.as_ref().map_or(0.0, |l| l.angle_deg as f32),
+            light_cells: if plan.light.is_some() {
+                plan.grid.cells() as u64
+            } else {
+                0
+            },
+            front_to_back: plan.front_to_back,
+            ..FrameStats::default()
+        };
+        let pi = if plan.method.is_preintegrated() {
+            let delta = plan.d / f64::from(plan.n_sub + 1);
+            let (t, rebuilt, secs) = self.pi_cache.get(tf, version, delta);
+            stats.preintegration_rebuilt = rebuilt;
+            stats.preintegration_build_s = secs;
+            Some(t)
+        } else {
+            None
+        };
+        let rgba = match &mut self.backend {
+            Backend::Cpu => {
+                let tu = Instant::now();
+                let (data, bad) = normalized_voxels(volume);
+                stats.non_finite_voxels = bad;
+                stats.upload_s = tu.elapsed().as_secs_f64();
+                let vol = cpu::CpuVolume {
+                    dims: volume.dims,
+                    data: &data,
+                };
+                cpu::render(&plan, &vol, tf, pi)
+            }
+            Backend::Gpu(g) => g.render(&plan, volume, tf, version, pi, &mut stats)?,
+        };
+        stats.render_s = t0.elapsed().as_secs_f64() - stats.upload_s;
+        Ok(Frame {
+            width: plan.width,
+            height: plan.height,
+            rgba,
+            stats,
+        })
+    }
+}

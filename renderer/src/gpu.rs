@@ -1,0 +1,869 @@
+//! The wgpu path: executes a [`FramePlan`] with compute shaders (`renderer/shaders/`).
+//!
+//! Stages (one WGSL file each, compiled after `common.wgsl`): `slice_step.wgsl` (one dispatch
+//! per light slice: `light_propagate.wgsl` for the grid cells, `eye_composite.wgsl` for the
+//! pixels of the slab whose light is complete) and `raycast.wgsl`. All dispatches of a frame are
+//! recorded in one command encoder and one submission; per-dispatch parameters live in one
+//! uniform buffer bound with dynamic offsets. The volume is uploaded each frame to a 3-D texture
+//! (u8 → R8Unorm, u16 → R16Unorm when the adapter has it, else R32Float, f32 → R32Float after
+//! sanitising) and sampled with `textureLoad` + manual trilinear, so the result is independent of
+//! the adapter's filtering precision and of format filterability. Pipelines are cached per scene
+//! shape (override constants: subsamples, PI, paper, order, light, Phong).
+
+use crate::plan::FramePlan;
+use crate::preintegration::PreintegrationTable;
+use crate::scene::{Fidelity, Method};
+use crate::tf_table::TfTable;
+use crate::{FrameStats, RenderError};
+use bytemuck::{Pod, Zeroable};
+use protocol::{Volume, Voxels};
+use std::collections::HashMap;
+use std::time::Instant;
+
+/// The shader sources, embedded at build time.
+pub const COMMON_WGSL: &str = include_str!("../shaders/common.wgsl");
+pub const LIGHT_PROPAGATE_WGSL: &str = include_str!("../shaders/light_propagate.wgsl");
+pub const EYE_COMPOSITE_WGSL: &str = include_str!("../shaders/eye_composite.wgsl");
+pub const SLICE_STEP_WGSL: &str = include_str!("../shaders/slice_step.wgsl");
+pub const RAYCAST_WGSL: &str = include_str!("../shaders/raycast.wgsl");
+
+/// Full source of the slice-step pipeline.
+pub fn slice_step_source() -> String {
+    [
+        COMMON_WGSL,
+        LIGHT_PROPAGATE_WGSL,
+        EYE_COMPOSITE_WGSL,
+        SLICE_STEP_WGSL,
+    ]
+    .join("\n")
+}
+/// Full source of the ray-casting pipeline.
+pub fn raycast_source() -> String {
+    [COMMON_WGSL, RAYCAST_WGSL].join("\n")
+}
+
+/// Alignment of per-dispatch parameters in the step buffer (WebGPU's minimum uniform offset
+/// alignment is at most 256 on every adapter).
+const STEP_STRIDE: u64 = 256;
+/// Largest number of 1-2-1 passes one dispatch applies (5×5 taps); more go to extra dispatches.
+pub const MAX_PASSES_PER_DISPATCH: u32 = 2;
+/// Poll timeout for a frame (lavapipe can be slow on large frames).
+const FRAME_TIMEOUT_S: u64 = 600;
+
+// Flags, keep in sync with FLAG_* in shaders/common.wgsl.
+const FLAG_LIGHT: i32 = 1;
+const FLAG_PROPAGATE: i32 = 2;
+const FLAG_ATTENUATE: i32 = 4;
+const FLAG_EYE: i32 = 8;
+const FLAG_EYE_NEXT: i32 = 16;
+const FLAG_BLUR_ONLY: i32 = 32;
+
+/// Keep in sync with `FrameU` in shaders/common.wgsl.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Pod, Zeroable)]
+pub struct FrameGpu {
+    pub idx_o: [f32; 4],
+    pub idx_ax: [f32; 4],
+    pub idx_ay: [f32; 4],
+    pub idx_az: [f32; 4],
+    pub box_lo: [f32; 4],
+    pub box_hi: [f32; 4],
+    pub idx_per_world: [f32; 4],
+    pub basis_u: [f32; 4],
+    pub basis_w: [f32; 4],
+    pub basis_v: [f32; 4],
+    pub light_dir: [f32; 4],
+    pub radiance: [f32; 4],
+    pub background: [f32; 4],
+    pub delta: [f32; 4],
+    pub cam: [f32; 4],
+    pub phong: [f32; 4],
+    pub dims: [u32; 4],
+    pub view: [u32; 4],
+    pub grid0: [i32; 4],
+    pub misc: [f32; 4],
+}
+const _: () = assert!(std::mem::size_of::<FrameGpu>() == 320);
+
+/// Keep in sync with `StepU` in shaders/common.wgsl.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Pod, Zeroable)]
+pub struct StepGpu {
+    pub z: [f32; 4],
+    pub frac: [f32; 4],
+    pub frac_next: [f32; 4],
+    pub off: [i32; 4],
+    pub buf: [u32; 4],
+    pub buf2: [u32; 4],
+}
+const _: () = assert!(std::mem::size_of::<StepGpu>() == 96);
+const _: () = assert!(std::mem::size_of::<StepGpu>() as u64 <= STEP_STRIDE);
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+struct PipelineKey {
+    raycast: bool,
+    n_sub: u32,
+    pi: bool,
+    paper: bool,
+    ftb: bool,
+    light: bool,
+    phong: bool,
+}
+
+#[derive(Debug)]
+struct VolumeTex {
+    dims: [u32; 3],
+    format: wgpu::TextureFormat,
+    view: wgpu::TextureView,
+    texture: wgpu::Texture,
+}
+
+#[derive(Debug)]
+struct Buffers {
+    light_cells: u64,
+    pixels: u64,
+    steps: u64,
+    light: wgpu::Buffer,
+    acc: wgpu::Buffer,
+    staging: wgpu::Buffer,
+    step: wgpu::Buffer,
+}
+
+/// One adapter, its device and the caches of a renderer.
+#[derive(Debug)]
+pub struct GpuBackend {
+    device: wgpu::Device,
+    queue: wgpu::Queue,
+    info: wgpu::AdapterInfo,
+    limits: wgpu::Limits,
+    norm16: bool,
+    layout: wgpu::BindGroupLayout,
+    pipeline_layout: wgpu::PipelineLayout,
+    step_module: wgpu::ShaderModule,
+    raycast_module: wgpu::ShaderModule,
+    pipelines: HashMap<PipelineKey, wgpu::ComputePipeline>,
+    frame_buf: wgpu::Buffer,
+    volume: Option<VolumeTex>,
+    tf_tex: Option<(u64, wgpu::Texture, wgpu::TextureView)>,
+    pi_tex: Option<((u64, u64), wgpu::Texture, wgpu::TextureView)>,
+    dummy_pi: (wgpu::Texture, wgpu::TextureView),
+    buffers: Option<Buffers>,
+}
+
+fn gpu_err(e: impl std::fmt::Display) -> RenderError {
+    RenderError::Gpu(e.to_string())
+}
+
+impl GpuBackend {
+    /// Opens the first adapter (validation layers off: Debian's old layers misreport SPIR-V).
+    pub fn new() -> Result<GpuBackend, RenderError> {
+        let mut desc = wgpu::InstanceDescriptor::new_without_display_handle();
+        desc.backends = wgpu::Backends::all();
+        desc.flags = wgpu::InstanceFlags::empty();
+        let instance = wgpu::Instance::new(desc);
+        let adapter = pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
+            power_preference: wgpu::PowerPreference::HighPerformance,
+            force_fallback_adapter: false,
+            compatible_surface: None,
+            apply_limit_buckets: false,
+        }))
+        .map_err(|e| RenderError::NoAdapter(e.to_string()))?;
+        let info = adapter.get_info();
+        let features = adapter.features();
+        let norm16 = features.contains(wgpu::Features::TEXTURE_FORMAT_16BIT_NORM);
+        let required_features = if norm16 {
+            wgpu::Features::TEXTURE_FORMAT_16BIT_NORM
+        } else {
+            wgpu::Features::empty()
+        };
+        let limits = adapter.limits();
+        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("renderer"),
+            required_features,
+            required_limits: limits.clone(),
+            ..Default::default()
+        }))
+        .map_err(gpu_err)?;
+
+        let tex_entry =
+            |binding: u32, dim: wgpu::TextureViewDimension| wgpu::BindGroupLayoutEntry {
+                binding,
+                visibility: wgpu::ShaderStages::COMPUTE,
+                ty: wgpu::BindingType::Texture {
+                    sample_type: wgpu::TextureSampleType::Float { filterable: false },
+                    view_dimension: dim,
+                    multisampled: false,
+                },
+                count: None,
+            };
+        let buf_entry = |binding: u32, ty: wgpu::BufferBindingType, dynamic: bool, size: u64| {
+            wgpu::BindGroupLayoutEntry {
+                binding,
+                visibility: wgpu::ShaderStages::COMPUTE,
+                ty: wgpu::BindingType::Buffer {
+                    ty,
+                    has_dynamic_offset: dynamic,
+                    min_binding_size: std::num::NonZeroU64::new(size),
+                },
+                count: None,
+            }
+        };
+        let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: Some("renderer"),
+            entries: &[
+                buf_entry(0, wgpu::BufferBindingType::Uniform, false, 320),
+                buf_entry(1, wgpu::BufferBindingType::Uniform, true, 96),
+                tex_entry(2, wgpu::TextureViewDimension::D3),
+                tex_entry(3, wgpu::TextureViewDimension::D2),
+                tex_entry(4, wgpu::TextureViewDimension::D2),
+                buf_entry(
+                    5,
+                    wgpu::BufferBindingType::Storage { read_only: false },
+                    false,
+                    4,
+                ),
+                buf_entry(
+                    6,
+                    wgpu::BufferBindingType::Storage { read_only: false },
+                    false,
+                    16,
+                ),
+            ],
+        });
+        let pipeline_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: Some("renderer"),
+            bind_group_layouts: &[Some(&layout)],
+            immediate_size: 0,
+        });
+        let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let step_module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some("slice_step"),
+            source: wgpu::ShaderSource::Wgsl(slice_step_source().into()),
+        });
+        let raycast_module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some("raycast"),
+            source: wgpu::ShaderSource::Wgsl(raycast_source().into()),
+        });
+        if let Some(e) = pollster::block_on(scope.pop()) {
+            return Err(RenderError::Gpu(format!("shader compilation: {e}")));
+        }
+        let frame_buf = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("frame uniforms"),
+            size: std::mem::size_of::<FrameGpu>() as u64,
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let dummy_pi = Self::make_tex2d(&device, 2, 2, "dummy pi");
+        Ok(GpuBackend {
+            device,
+            queue,
+            info,
+            limits,
+            norm16,
+            layout,
+            pipeline_layout,
+            step_module,
+            raycast_module,
+            pipelines: HashMap::new(),
+            frame_buf,
+            volume: None,
+            tf_tex: None,
+            pi_tex: None,
+            dummy_pi,
+            buffers: None,
+        })
+    }
+
+    /// e.g. "llvmpipe (LLVM 15.0.6, 256 bits) (Cpu, Vulkan)".
+    pub fn description(&self) -> String {
+        format!(
+            "{} ({:?}, {:?})",
+            self.info.name, self.info.device_type, self.info.backend
+        )
+    }
+
+    pub fn max_texture_2d(&self) -> u32 {
+        self.limits.max_texture_dimension_2d
+    }
+
+    fn make_tex2d(
+        device: &wgpu::Device,
+        w: u32,
+        h: u32,
+        label: &str,
+    ) -> (wgpu::Texture, wgpu::TextureView) {
+        let t = device.create_texture(&wgpu::TextureDescriptor {
+            label: Some(label),
+            size: wgpu::Extent3d {
+                width: w,
+                height: h,
+                depth_or_array_layers: 1,
+            },
+            mip_level_count: 1,
+            sample_count: 1,
+            dimension: wgpu::TextureDimension::D2,
+            format: wgpu::TextureFormat::Rgba32Float,
+            usage: wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
+            view_formats: &[],
+        });
+        let v = t.create_view(&wgpu::TextureViewDescriptor::default());
+        (t, v)
+    }
+
+    fn write_tex2d(&self, tex: &wgpu::Texture, w: u32, h: u32, data: &[[f32; 4]]) {
+        self.queue.write_texture(
+            wgpu::TexelCopyTextureInfo {
+                texture: tex,
+                mip_level: 0,
+                origin: wgpu::Origin3d::ZERO,
+                aspect: wgpu::TextureAspect::All,
+            },
+            bytemuck::cast_slice(data),
+            wgpu::TexelCopyBufferLayout {
+                offset: 0,
+                bytes_per_row: Some(w * 16),
+                rows_per_image: Some(h),
+            },
+            wgpu::Extent3d {
+                width: w,
+                height: h,
+                depth_or_array_layers: 1,
+            },
+        );
+    }
+
+    fn pipeline(&mut self, key: PipelineKey) -> Result<wgpu::ComputePipeline, RenderError> {
+        if let Some(p) = self.pipelines.get(&key) {
+            return Ok(p.clone());
+        }
+        let b = |v: bool| if v { 1.0 } else { 0.0 };
+        let mut constants: Vec<(&str, f64)> = vec![
+            ("USE_PI", b(key.pi)),
+            ("FTB", b(key.ftb)),
+            ("HAS_LIGHT", b(key.light)),
+        ];
+        let module = if key.raycast {
+            constants.push(("PHONG", b(key.phong)));
+            &self.raycast_module
+        } else {
+            constants.push(("N_SUB", f64::from(key.n_sub)));
+            constants.push(("PAPER", b(key.paper)));
+            &self.step_module
+        };
+        // Only the overrides a module uses may be given: raycast.wgsl does not use N_SUB/PAPER,
+        // slice_step does not use PHONG; naga drops unused overrides, so pass only used ones.
+        let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let p = self
+            .device
+            .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                label: Some(if key.raycast { "raycast" } else { "slice_step" }),
+                layout: Some(&self.pipeline_layout),
+                module,
+                entry_point: Some("main"),
+                compilation_options: wgpu::PipelineCompilationOptions {
+                    constants: &constants,
+                    zero_initialize_workgroup_memory: false,
+                },
+                cache: None,
+            });
+        if let Some(e) = pollster::block_on(scope.pop()) {
+            return Err(RenderError::Gpu(format!("pipeline {key:?}: {e}")));
+        }
+        self.pipelines.insert(key, p.clone());
+        Ok(p)
+    }
+
+    fn upload_volume(
+        &mut self,
+        volume: &Volume,
+        stats: &mut FrameStats,
+    ) -> Result<(), RenderError> {
+        let dims = volume.dims;
+        let max3 = self.limits.max_texture_dimension_3d;
+        if let Some(&v) = dims.iter().find(|&&v| v > max3) {
+            return Err(RenderError::DeviceLimit {
+                what: "volume dimension (3-D texture size)".into(),
+                value: u64::from(v),
+                limit: u64::from(max3),
+            });
+        }
+        let (format, bytes): (wgpu::TextureFormat, std::borrow::Cow<'_, [u8]>) =
+            match &volume.voxels {
+                Voxels::U8(v) => (wgpu::TextureFormat::R8Unorm, v.as_slice().into()),
+                Voxels::U16(v) if self.norm16 => (
+                    wgpu::TextureFormat::R16Unorm,
+                    bytemuck::cast_slice::<u16, u8>(v).to_vec().into(),
+                ),
+                Voxels::U16(_) | Voxels::F32(_) => {
+                    let (data, bad) = crate::normalized_voxels(volume);
+                    stats.non_finite_voxels = bad;
+                    (
+                        wgpu::TextureFormat::R32Float,
+                        bytemuck::cast_slice::<f32, u8>(&data).to_vec().into(),
+                    )
+                }
+            };
+        let fresh = self
+            .volume
+            .as_ref()
+            .is_some_and(|t| t.dims == dims && t.format == format);
+        if !fresh {
+            let texture = self.device.create_texture(&wgpu::TextureDescriptor {
+                label: Some("volume"),
+                size: wgpu::Extent3d {
+                    width: dims[0],
+                    height: dims[1],
+                    depth_or_array_layers: dims[2],
+                },
+                mip_level_count: 1,
+                sample_count: 1,
+                dimension: wgpu::TextureDimension::D3,
+                format,
+                usage: wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
+                view_formats: &[],
+            });
+            let view = texture.create_view(&wgpu::TextureViewDescriptor::default());
+            self.volume = Some(VolumeTex {
+                dims,
+                format,
+                view,
+                texture,
+            });
+        }
+        let Some(vt) = &self.volume else {
+            return Err(RenderError::Gpu("volume texture missing".into()));
+        };
+        let bpp = match format {
+            wgpu::TextureFormat::R8Unorm => 1,
+            wgpu::TextureFormat::R16Unorm => 2,
+            _ => 4,
+        };
+        self.queue.write_texture(
+            wgpu::TexelCopyTextureInfo {
+                texture: &vt.texture,
+                mip_level: 0,
+                origin: wgpu::Origin3d::ZERO,
+                aspect: wgpu::TextureAspect::All,
+            },
+            &bytes,
+            wgpu::TexelCopyBufferLayout {
+                offset: 0,
+                bytes_per_row: Some(dims[0] * bpp),
+                rows_per_image: Some(dims[1]),
+            },
+            wgpu::Extent3d {
+                width: dims[0],
+                height: dims[1],
+                depth_or_array_layers: dims[2],
+            },
+        );
+        Ok(())
+    }
+
+    fn ensure_buffers(
+        &mut self,
+        light_cells: u64,
+        pixels: u64,
+        steps: u64,
+    ) -> Result<(), RenderError> {
+        let max_bind = self.limits.max_storage_buffer_binding_size;
+        let max_buf = self.limits.max_buffer_size;
+        let light_bytes = 5 * light_cells * 4;
+        let acc_bytes = pixels * 16;
+        for (what, v) in [
+            ("light buffer bytes", light_bytes),
+            ("accumulator bytes", acc_bytes),
+        ] {
+            if v > max_bind.min(max_buf) {
+                return Err(RenderError::DeviceLimit {
+                    what: what.into(),
+                    value: v,
+                    limit: max_bind.min(max_buf),
+                });
+            }
+        }
+        if steps * STEP_STRIDE > max_buf {
+            return Err(RenderError::DeviceLimit {
+                what: "step parameter bytes".into(),
+                value: steps * STEP_STRIDE,
+                limit: max_buf,
+            });
+        }
+        let fits = self.buffers.as_ref().is_some_and(|b| {
+            b.light_cells >= light_cells && b.pixels == pixels && b.steps >= steps
+        });
+        if fits {
+            return Ok(());
+        }
+        let mk = |label: &str, size: u64, usage: wgpu::BufferUsages| {
+            self.device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some(label),
+                size,
+                usage,
+                mapped_at_creation: false,
+            })
+        };
+        use wgpu::BufferUsages as U;
+        let steps = steps.next_power_of_two().max(64);
+        self.buffers = Some(Buffers {
+            light_cells,
+            pixels,
+            steps,
+            light: mk("light", light_bytes.max(16), U::STORAGE),
+            acc: mk(
+                "accumulator",
+                acc_bytes,
+                U::STORAGE | U::COPY_SRC | U::COPY_DST,
+            ),
+            staging: mk("readback", acc_bytes, U::MAP_READ | U::COPY_DST),
+            step: mk("steps", steps * STEP_STRIDE, U::UNIFORM | U::COPY_DST),
+        });
+        Ok(())
+    }
+
+    /// Renders `plan`; returns linear RGBA (finalised with [`crate::cpu::finalize`]).
+    pub fn render(
+        &mut self,
+        plan: &FramePlan,
+        volume: &Volume,
+        tf: &TfTable,
+        tf_version: u64,
+        pi: Option<&PreintegrationTable>,
+        stats: &mut FrameStats,
+    ) -> Result<Vec<f32>, RenderError> {
+        let max2 = self.limits.max_texture_dimension_2d;
+        for v in [plan.width, plan.height] {
+            if v > max2 {
+                return Err(RenderError::DeviceLimit {
+                    what: "viewport edge (2-D texture size)".into(),
+                    value: u64::from(v),
+                    limit: u64::from(max2),
+                });
+            }
+        }
+        let tu = Instant::now();
+        self.upload_volume(volume, stats)?;
+        stats.upload_s = tu.elapsed().as_secs_f64();
+
+        // Tables.
+        let k = tf.entries.len() as u32;
+        if self
+            .tf_tex
+            .as_ref()
+            .is_none_or(|(v, _, _)| *v != tf_version)
+        {
+            let (t, v) = Self::make_tex2d(&self.device, k, 1, "tf");
+            self.write_tex2d(&t, k, 1, &tf.to_f32());
+            self.tf_tex = Some((tf_version, t, v));
+        }
+        if let Some(p) = pi {
+            let key = (p.tf_version, p.delta.to_bits());
+            if self.pi_tex.as_ref().is_none_or(|(kk, _, _)| *kk != key) {
+                let n = p.size as u32;
+                let (t, v) = Self::make_tex2d(&self.device, n, n, "preintegration");
+                self.write_tex2d(&t, n, n, &p.data);
+                self.pi_tex = Some((key, t, v));
+            }
+        }
+
+        let light = plan.light.as_ref();
+        let has_light = light.is_some() && plan.method != Method::Raycast;
+        let paper = plan.fidelity == Fidelity::Paper;
+        let need_next =
+            paper && matches!(plan.method, Method::Scs | Method::PiScs) && plan.light.is_some();
+        let f = |v: f64| v as f32;
+        let v3 = |a: [f64; 3], w: f64| [f(a[0]), f(a[1]), f(a[2]), f(w)];
+        let cells = if plan.method.is_slice_based() && plan.light.is_some() {
+            plan.grid.cells() as u64
+        } else {
+            1
+        };
+        let frame = FrameGpu {
+            idx_o: v3(plan.idx_o, 0.0),
+            idx_ax: v3(plan.idx_ax, 0.0),
+            idx_ay: v3(plan.idx_ay, 0.0),
+            idx_az: v3(plan.idx_az, 0.0),
+            box_lo: v3(plan.box_lo, 0.0),
+            box_hi: v3(plan.box_hi, 0.0),
+            idx_per_world: v3(plan.idx_per_world, 0.0),
+            basis_u: v3(plan.basis[0], 0.0),
+            basis_w: v3(plan.basis[1], 0.0),
+            basis_v: v3(plan.basis[2], 0.0),
+            light_dir: v3(
+                light.map_or([0.0; 3], |l| l.dir),
+                light.map_or(1.0, |l| l.path_scale),
+            ),
+            radiance: v3(light.map_or([0.0; 3], |l| l.radiance), plan.ambient),
+            background: v3(plan.background, plan.eps_t),
+            delta: {
+                let dl = light.map_or([0.0; 2], |l| l.delta);
+                [
+                    f(dl[0]),
+                    f(dl[1]),
+                    f(plan.d),
+                    f(plan.d / f64::from(plan.n_sub + 1)),
+                ]
+            },
+            cam: [
+                f(plan.cam_dist),
+                if plan.perspective { 1.0 } else { 0.0 },
+                f(f64::from(plan.width) * 0.5),
+                f(f64::from(plan.height) * 0.5),
+            ],
+            phong: v3(plan.phong, 0.0),
+            dims: [plan.dims[0], plan.dims[1], plan.dims[2], k],
+            view: [plan.width, plan.height, plan.grid.nx, plan.grid.ny],
+            grid0: [plan.grid.x0, plan.grid.y0, 0, 0],
+            misc: [f(plan.travel_sign()), 0.0, 0.0, 0.0],
+        };
+
+        // Dispatch list.
+        let mut steps: Vec<StepGpu> = Vec::new();
+        let raycast = !plan.method.is_slice_based();
+        let l_slot = |s: usize| (s % 3) as u32 * cells as u32;
+        let p_slot = |i: u32| (3 + i) * cells as u32;
+        let frac = |q: u32| light.map_or([0.0; 2], |l| l.frac(q)).map(|v| v as f32);
+        if raycast {
+            if let (Some(a), Some(b)) = (plan.steps.first(), plan.steps.last()) {
+                steps.push(StepGpu {
+                    z: [f(plan.z_front), 0.0, 0.0, 0.0],
+                    frac: [0.0; 4],
+                    frac_next: [0.0; 4],
+                    off: [0; 4],
+                    buf: [0; 4],
+                    buf2: [0, a.q, b.q, 0],
+                });
+            }
+        } else if !has_light {
+            for s in plan.steps.iter().filter(|s| s.occupied) {
+                steps.push(StepGpu {
+                    z: [0.0, f(plan.plane_z(s.q)), 0.0, 0.0],
+                    frac: [0.0; 4],
+                    frac_next: [0.0; 4],
+                    off: [0, 0, 0, FLAG_EYE],
+                    buf: [0; 4],
+                    buf2: [0; 4],
+                });
+            }
+        } else {
+            let lag = if need_next { 2 } else { 1 };
+            let mut pc = 0u32; // current L' slot (0 or 1)
+            let eye_fields = |s: usize, st: &mut StepGpu| {
+                // Eye of step s (if it holds tissue), whose L is in slot s.
+                let e = &plan.steps[s];
+                if !e.occupied {
+                    return;
+                }
+                let fq = frac(e.q);
+                st.z[1] = f(plan.plane_z(e.q));
+                st.frac[2] = fq[0];
+                st.frac[3] = fq[1];
+                st.buf[3] = l_slot(s);
+                st.off[3] |= FLAG_EYE;
+                if need_next && s + 1 < plan.steps.len() {
+                    let fnx = frac(plan.steps[s + 1].q);
+                    st.frac_next = [fnx[0], fnx[1], 0.0, 0.0];
+                    st.buf2[0] = l_slot(s + 1);
+                    st.off[3] |= FLAG_EYE_NEXT;
+                }
+            };
+            for (s, step) in plan.steps.iter().enumerate() {
+                let mut remaining = step.passes;
+                let mut src = pc;
+                if !step.first {
+                    while remaining > MAX_PASSES_PER_DISPATCH {
+                        steps.push(StepGpu {
+                            z: [0.0; 4],
+                            frac: [0.0; 4],
+                            frac_next: [0.0; 4],
+                            off: [
+                                0,
+                                0,
+                                MAX_PASSES_PER_DISPATCH as i32,
+                                FLAG_LIGHT | FLAG_PROPAGATE | FLAG_BLUR_ONLY,
+                            ],
+                            buf: [p_slot(src), 0, p_slot(1 - src), 0],
+                            buf2: [0; 4],
+                        });
+                        src = 1 - src;
+                        remaining -= MAX_PASSES_PER_DISPATCH;
+                    }
+                }
+                let fq = frac(step.q);
+                let mut flags = FLAG_LIGHT;
+                if !step.first {
+                    flags |= FLAG_PROPAGATE;
+                }
+                if step.occupied {
+                    flags |= FLAG_ATTENUATE;
+                }
+                let mut st = StepGpu {
+                    z: [f(plan.plane_z(step.q)), 0.0, 0.0, 0.0],
+                    frac: [fq[0], fq[1], 0.0, 0.0],
+                    frac_next: [0.0; 4],
+                    off: [step.offset[0], step.offset[1], remaining as i32, flags],
+                    buf: [p_slot(src), l_slot(s), p_slot(1 - src), 0],
+                    buf2: [0; 4],
+                };
+                if s >= lag {
+                    eye_fields(s - lag, &mut st);
+                }
+                steps.push(st);
+                pc = 1 - src;
+            }
+            // Trailing eye dispatches for the last `lag` steps.
+            let n = plan.steps.len();
+            for s in n.saturating_sub(lag)..n {
+                if need_next && s + 1 >= n {
+                    continue; // the extra step after the last slab holds no tissue
+                }
+                let mut st = StepGpu {
+                    z: [0.0; 4],
+                    frac: [0.0; 4],
+                    frac_next: [0.0; 4],
+                    off: [0; 4],
+                    buf: [0; 4],
+                    buf2: [0; 4],
+                };
+                eye_fields(s, &mut st);
+                if st.off[3] != 0 {
+                    steps.push(st);
+                }
+            }
+        }
+
+        let pixels = u64::from(plan.width) * u64::from(plan.height);
+        self.ensure_buffers(cells, pixels, steps.len().max(1) as u64)?;
+        let key = PipelineKey {
+            raycast,
+            n_sub: plan.n_sub,
+            pi: pi.is_some(),
+            paper,
+            ftb: plan.front_to_back,
+            light: has_light,
+            phong: plan.method == Method::RaycastPhong,
+        };
+        let pipeline = self.pipeline(key)?;
+        let Some(bufs) = &self.buffers else {
+            return Err(RenderError::Gpu("buffers missing".into()));
+        };
+        let (Some(vt), Some((_, _, tf_view))) = (&self.volume, &self.tf_tex) else {
+            return Err(RenderError::Gpu("textures missing".into()));
+        };
+        let pi_view = match (&self.pi_tex, pi) {
+            (Some((_, _, v)), Some(_)) => v,
+            _ => &self.dummy_pi.1,
+        };
+
+        // Uploads: frame uniforms, all step parameters, the initial accumulator.
+        self.queue
+            .write_buffer(&self.frame_buf, 0, bytemuck::bytes_of(&frame));
+        let mut step_bytes = vec![0u8; steps.len() * STEP_STRIDE as usize];
+        for (i, s) in steps.iter().enumerate() {
+            let o = i * STEP_STRIDE as usize;
+            step_bytes[o..o + 96].copy_from_slice(bytemuck::bytes_of(s));
+        }
+        if !step_bytes.is_empty() {
+            self.queue.write_buffer(&bufs.step, 0, &step_bytes);
+        }
+        let init: Vec<[f32; 4]> = vec![[0.0, 0.0, 0.0, 1.0]; pixels as usize];
+        self.queue
+            .write_buffer(&bufs.acc, 0, bytemuck::cast_slice(&init));
+
+        let bind = self.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("renderer"),
+            layout: &self.layout,
+            entries: &[
+                wgpu::BindGroupEntry {
+                    binding: 0,
+                    resource: self.frame_buf.as_entire_binding(),
+                },
+                wgpu::BindGroupEntry {
+                    binding: 1,
+                    resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                        buffer: &bufs.step,
+                        offset: 0,
+                        size: std::num::NonZeroU64::new(96),
+                    }),
+                },
+                wgpu::BindGroupEntry {
+                    binding: 2,
+                    resource: wgpu::BindingResource::TextureView(&vt.view),
+                },
+                wgpu::BindGroupEntry {
+                    binding: 3,
+                    resource: wgpu::BindingResource::TextureView(tf_view),
+                },
+                wgpu::BindGroupEntry {
+                    binding: 4,
+                    resource: wgpu::BindingResource::TextureView(pi_view),
+                },
+                wgpu::BindGroupEntry {
+                    binding: 5,
+                    resource: bufs.light.as_entire_binding(),
+                },
+                wgpu::BindGroupEntry {
+                    binding: 6,
+                    resource: bufs.acc.as_entire_binding(),
+                },
+            ],
+        });
+        let gx = plan
+            .width
+            .max(if has_light { plan.grid.nx } else { 0 })
+            .div_ceil(8);
+        let gy = plan
+            .height
+            .max(if has_light { plan.grid.ny } else { 0 })
+            .div_ceil(8);
+        let mut enc = self
+            .device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                label: Some("frame"),
+            });
+        {
+            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: Some("slices"),
+                timestamp_writes: None,
+            });
+            pass.set_pipeline(&pipeline);
+            for (i, s) in steps.iter().enumerate() {
+                let o = (i as u64 * STEP_STRIDE) as u32;
+                pass.set_bind_group(0, &bind, &[o]);
+                // Eye-only dispatches need the viewport only.
+                let light_part = s.off[3] & FLAG_LIGHT != 0;
+                let (x, y) = if light_part {
+                    (gx, gy)
+                } else {
+                    (plan.width.div_ceil(8), plan.height.div_ceil(8))
+                };
+                pass.dispatch_workgroups(x, y, 1);
+            }
+        }
+        enc.copy_buffer_to_buffer(&bufs.acc, 0, &bufs.staging, 0, pixels * 16);
+        let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        self.queue.submit([enc.finish()]);
+        if let Some(e) = pollster::block_on(scope.pop()) {
+            return Err(RenderError::Gpu(format!("frame submission: {e}")));
+        }
+        let slice = bufs.staging.slice(..);
+        let (tx, rx) = std::sync::mpsc::channel();
+        slice.map_async(wgpu::MapMode::Read, move |r| {
+            let _ = tx.send(r);
+        });
+        self.device
+            .poll(wgpu::PollType::Wait {
+                submission_index: None,
+                timeout: Some(std::time::Duration::from_secs(FRAME_TIMEOUT_S)),
+            })
+            .map_err(gpu_err)?;
+        rx.recv().map_err(gpu_err)?.map_err(gpu_err)?;
+        let acc: Vec<[f64; 4]> = {
+            let view = slice.get_mapped_range().map_err(gpu_err)?;
+            let data: &[[f32; 4]] = bytemuck::cast_slice(&view);
+            data.iter().map(|p| p.map(f64::from)).collect()
+        };
+        bufs.staging.unmap();
+        Ok(crate::cpu::finalize(plan, &acc))
+    }
+}

@@ -1,0 +1,165 @@
+//! `renderer render`: renders one volume (an NRRD file or a simulator phantom) to PNG / EXR.
+
+use anyhow::{Context, Result, bail};
+use clap::{Parser, Subcommand};
+use renderer::{BackendKind, Fidelity, Method, Renderer, Scene};
+use std::path::PathBuf;
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "renderer",
+    about = "Convolution-based volume illumination renderer"
+)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand, Debug)]
+enum Cmd {
+    /// Render one frame.
+    Render(RenderArgs),
+}
+
+#[derive(Parser, Debug)]
+struct RenderArgs {
+    /// NRRD volume file.
+    #[arg(long, conflicts_with = "phantom")]
+    volume: Option<PathBuf>,
+    /// Simulator phantom: heart, shell, sphere-plane, marschner-lobb.
+    #[arg(long)]
+    phantom: Option<String>,
+    /// Phantom edge length in voxels.
+    #[arg(long, default_value_t = 128)]
+    phantom_size: u32,
+    /// Clean phantom (no sector, no speckle) instead of the realistic echo.
+    #[arg(long)]
+    clean: bool,
+    /// Phantom time (s).
+    #[arg(long, default_value_t = 0.0)]
+    time: f64,
+    /// Scene TOML; default: the built-in scene for the phantom (or `heart`).
+    #[arg(long)]
+    scene: Option<PathBuf>,
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long)]
+    exr: Option<PathBuf>,
+    /// gpu or cpu (default: gpu if an adapter exists).
+    #[arg(long)]
+    backend: Option<BackendKind>,
+    #[arg(long)]
+    method: Option<Method>,
+    #[arg(long)]
+    slice_distance: Option<f32>,
+    #[arg(long)]
+    subsamples: Option<u32>,
+    #[arg(long)]
+    fidelity: Option<Fidelity>,
+    /// Transfer function preset: tissue, myocardium, sharp, soft.
+    #[arg(long)]
+    tf: Option<String>,
+    #[arg(long)]
+    width: Option<u32>,
+    #[arg(long)]
+    height: Option<u32>,
+    /// Print the effective scene as TOML.
+    #[arg(long)]
+    print_scene: bool,
+}
+
+fn main() -> Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let Cmd::Render(a) = Cli::parse().cmd;
+    let (mut volume, default_scene) = match (&a.volume, &a.phantom) {
+        (Some(p), None) => (
+            simulator::nrrd::read_volume(p).with_context(|| format!("reading {}", p.display()))?,
+            "heart".to_string(),
+        ),
+        (None, Some(name)) => {
+            let kind: simulator::phantom::PhantomKind = name
+                .parse()
+                .map_err(|e| anyhow::anyhow!("--phantom {name}: {e}"))?;
+            let dims = [a.phantom_size; 3];
+            let spec = if a.clean {
+                simulator::phantom::PhantomSpec::clean(kind, dims)
+            } else {
+                simulator::phantom::PhantomSpec::new(kind, dims)
+            };
+            (simulator::phantom::generate(&spec, a.time, 1), name.clone())
+        }
+        _ => bail!("give exactly one of --volume or --phantom"),
+    };
+    let bad = volume.sanitize_non_finite();
+    if bad > 0 {
+        tracing::warn!("{bad} non-finite voxels replaced by 0");
+    }
+    let mut scene = match &a.scene {
+        Some(p) => Scene::load(p)?,
+        None => Scene::builtin(&default_scene).unwrap_or_default(),
+    };
+    if let Some(m) = a.method {
+        scene.method = m;
+    }
+    if let Some(d) = a.slice_distance {
+        scene.slice_distance = d;
+    }
+    if let Some(n) = a.subsamples {
+        scene.subsamples = n;
+    }
+    if let Some(f) = a.fidelity {
+        scene.fidelity = f;
+    }
+    if let Some(t) = &a.tf {
+        scene.transfer_function = renderer::TransferFunction::preset(t).with_context(|| {
+            format!(
+                "unknown --tf {t}; allowed: {:?}",
+                renderer::TransferFunction::PRESETS
+            )
+        })?;
+    }
+    if let Some(w) = a.width {
+        scene.viewport.width = w;
+    }
+    if let Some(h) = a.height {
+        scene.viewport.height = h;
+    }
+    scene.validate()?;
+    if a.print_scene {
+        println!("{}", scene.to_toml_string());
+    }
+    let mut r = match a.backend {
+        Some(k) => Renderer::new(k)?,
+        None => Renderer::new_auto()?,
+    };
+    let frame = r.render(&volume, &scene)?;
+    renderer::output::write_png(&frame, &a.out)?;
+    if let Some(e) = &a.exr {
+        renderer::output::write_exr(&frame, e)?;
+    }
+    let s = &frame.stats;
+    eprintln!(
+        "{}: {} {}x{} d={} n={} slices={} skipped={} upload={:.1} ms render={:.1} ms clamp={} ({:.1}°) pi_rebuilt={} ({:.1} ms)",
+        r.backend_description(),
+        scene.method,
+        frame.width,
+        frame.height,
+        scene.slice_distance,
+        scene.subsamples,
+        s.slices,
+        s.slices_skipped,
+        s.upload_s * 1e3,
+        s.render_s * 1e3,
+        s.light_clamped,
+        s.clamp_angle_deg,
+        s.preintegration_rebuilt,
+        s.preintegration_build_s * 1e3
+    );
+    Ok(())
+}

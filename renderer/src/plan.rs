@@ -1,0 +1,528 @@
+//! The frame plan: everything about a frame that does not depend on the backend — camera and
+//! volume mapping, the slice lattice and slicing order, the light (clamp, shear, kernel passes),
+//! the light-buffer grid with its margin, and the list of slab steps after empty-space skipping.
+//! Both paths execute the same plan, so they differ only in arithmetic (f64 vs f32).
+//!
+//! Coordinates:
+//! - *index space*: voxel `i` at `i` (cell-centred); the volume spans `[−0.5, n − 0.5]`.
+//! - *world*: voxel units (smallest spacing = 1) centred on the volume.
+//! - *view*: `x` right, `y` up, `z` towards the viewer; slices are planes `z = const`.
+//! - *plane pixel space* `pp`: pixel `(i, j)` of the viewport has its centre at `(i + ½, j + ½)`
+//!   on the focal plane, `y` down; on another plane a perspective ray is at `W/2 + (pp − W/2)·scale(z)`.
+
+use crate::RenderError;
+use crate::scene::{Fidelity, Method, Projection, Scene};
+use crate::tf_table::TfTable;
+use protocol::Volume;
+
+/// Edge of an occupancy brick in voxels.
+pub const BRICK: u32 = 8;
+/// Largest light grid (cells) a frame may allocate.
+pub const MAX_LIGHT_GRID_CELLS: u64 = 1 << 26;
+/// Largest number of light slices a frame may walk.
+pub const MAX_SLICES: u32 = 1 << 17;
+/// Per-axis variance of one 1-2-1 binomial pass (px²).
+pub const PASS_VARIANCE: f64 = 0.5;
+
+/// The light as the frame uses it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LightPlan {
+    /// Unit direction towards the light in view space after the θ_max clamp.
+    pub dir: [f64; 3],
+    pub clamped: bool,
+    /// Angle between the light and the view axis after the clamp (degrees).
+    pub angle_deg: f64,
+    /// Light colour × intensity × phase factor.
+    pub radiance: [f64; 3],
+    /// Shift per slab in plane pixels (`d·(l_x, −l_y)/|l_z|/pixel`).
+    pub delta: [f64; 2],
+    /// Multiplier of the slab path length for light attenuation: `1/|l_z|` (default) or 1 (paper).
+    pub path_scale: f64,
+    /// Kernel variance per slab (px², per axis): `d·σ₁²`.
+    pub var_per_slab: f64,
+}
+
+impl LightPlan {
+    /// Cumulative integer shear at travel plane `q`.
+    pub fn shift(&self, q: u32) -> [i32; 2] {
+        [
+            (f64::from(q) * self.delta[0]).round() as i32,
+            (f64::from(q) * self.delta[1]).round() as i32,
+        ]
+    }
+    /// `q·δ − round(q·δ)`: the fractional shear applied only when reading `L_q`.
+    pub fn frac(&self, q: u32) -> [f64; 2] {
+        let s = self.shift(q);
+        [
+            f64::from(q) * self.delta[0] - f64::from(s[0]),
+            f64::from(q) * self.delta[1] - f64::from(s[1]),
+        ]
+    }
+    /// Cumulative 1-2-1 passes after `q` slabs: `round(q·d·σ₁²/0.5)` (error diffusion: the
+    /// accumulated variance stays within 0.25 px² of `q·d·σ₁²`).
+    pub fn passes(&self, q: u32) -> u32 {
+        (f64::from(q) * self.var_per_slab / PASS_VARIANCE + 0.5).floor() as u32
+    }
+}
+
+/// The light buffer grid in plane pixel space: cell `m` has centre `x0 + m + ½ − frac_q`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Grid {
+    pub x0: i32,
+    pub y0: i32,
+    pub nx: u32,
+    pub ny: u32,
+}
+
+impl Grid {
+    pub fn cells(&self) -> usize {
+        self.nx as usize * self.ny as usize
+    }
+}
+
+/// One step of the slab loop, in light-travel order.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Step {
+    /// Travel index of the slab (light plane `q` is where the light enters it).
+    pub q: u32,
+    /// Whether the slab holds tissue (eye samples are taken only then).
+    pub occupied: bool,
+    /// Integer gather offset from the previous step's outgoing light to this step's `L_q`.
+    pub offset: [i32; 2],
+    /// 1-2-1 passes from the previous step's outgoing light to `L_q`.
+    pub passes: u32,
+    /// Whether `L_q` is the initial all-ones buffer (first step).
+    pub first: bool,
+}
+
+/// Everything both backends need to render a frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FramePlan {
+    pub method: Method,
+    pub fidelity: Fidelity,
+    pub width: u32,
+    pub height: u32,
+    pub perspective: bool,
+    /// Perspective: camera distance from the focal plane (voxel units).
+    pub cam_dist: f64,
+    /// Pixel size on the focal plane (voxel units).
+    pub pixel: f64,
+    /// Index-space position `o + ppx·ax + ppy·ay + z·az` of a focal-plane point.
+    pub idx_o: [f64; 3],
+    pub idx_ax: [f64; 3],
+    pub idx_ay: [f64; 3],
+    pub idx_az: [f64; 3],
+    /// Cropped box in index space.
+    pub box_lo: [f64; 3],
+    pub box_hi: [f64; 3],
+    /// Index-space step per world unit along each axis (for gradients).
+    pub idx_per_world: [f64; 3],
+    /// World-space view basis (right, up, towards viewer).
+    pub basis: [[f64; 3]; 3],
+    pub dims: [u32; 3],
+    pub z_front: f64,
+    pub d: f64,
+    /// Light slabs over the whole cropped box.
+    pub n_slabs: u32,
+    /// Tissue subsamples per slab (0 for ICS / PI-ICS / ray casting).
+    pub n_sub: u32,
+    /// Front to back (light on the viewer's side or no light) or back to front.
+    pub front_to_back: bool,
+    pub light: Option<LightPlan>,
+    pub grid: Grid,
+    pub steps: Vec<Step>,
+    pub ambient: f64,
+    pub eps_t: f64,
+    pub background: [f64; 3],
+    /// Blinn–Phong (raycast-phong): diffuse, specular, shininess.
+    pub phong: [f64; 3],
+}
+
+fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
+}
+fn normalize(a: [f64; 3]) -> [f64; 3] {
+    let l = dot(a, a).sqrt();
+    [a[0] / l, a[1] / l, a[2] / l]
+}
+
+impl FramePlan {
+    /// Depth of light plane `q` (travel order) in view space.
+    pub fn plane_z(&self, q: u32) -> f64 {
+        let k = if self.front_to_back {
+            f64::from(q)
+        } else {
+            f64::from(self.n_slabs) - f64::from(q)
+        };
+        self.z_front - k * self.d
+    }
+    /// `−1` front to back (deeper along the travel), `+1` back to front.
+    pub fn travel_sign(&self) -> f64 {
+        if self.front_to_back { -1.0 } else { 1.0 }
+    }
+    /// Perspective scale of plane pixel coordinates at depth `z` (1 orthographic).
+    pub fn scale(&self, z: f64) -> f64 {
+        if self.perspective {
+            (self.cam_dist - z) / self.cam_dist
+        } else {
+            1.0
+        }
+    }
+    /// Index-space position of plane-pixel point `(ppx, ppy)` on plane `z`.
+    #[inline]
+    pub fn index_pos(&self, ppx: f64, ppy: f64, z: f64) -> [f64; 3] {
+        std::array::from_fn(|a| {
+            self.idx_o[a] + ppx * self.idx_ax[a] + ppy * self.idx_ay[a] + z * self.idx_az[a]
+        })
+    }
+    /// Where the ray of pixel centre `(px + ½, py + ½)` meets plane `z`, in plane pixels.
+    #[inline]
+    pub fn ray_pp(&self, px: u32, py: u32, z: f64) -> [f64; 2] {
+        let s = self.scale(z);
+        let (hw, hh) = (f64::from(self.width) * 0.5, f64::from(self.height) * 0.5);
+        [
+            hw + (f64::from(px) + 0.5 - hw) * s,
+            hh + (f64::from(py) + 0.5 - hh) * s,
+        ]
+    }
+    /// Steps that take eye samples.
+    pub fn occupied_steps(&self) -> u32 {
+        self.steps.iter().filter(|s| s.occupied).count() as u32
+    }
+
+    /// Builds the plan for one volume and scene.
+    pub fn new(volume: &Volume, scene: &Scene, tf: &TfTable) -> Result<FramePlan, RenderError> {
+        scene.validate()?;
+        volume
+            .validate()
+            .map_err(|e| RenderError::InvalidVolume(e.to_string()))?;
+        let dims = volume.dims;
+        let sp = volume.spacing.map(f64::from);
+        let smin = sp[0].min(sp[1]).min(sp[2]);
+        let n = dims.map(f64::from);
+        // world = (idx − (n−1)/2)·s/smin
+        let world_per_idx: [f64; 3] = std::array::from_fn(|a| sp[a] / smin);
+        let idx_per_world: [f64; 3] = std::array::from_fn(|a| smin / sp[a]);
+        let half: [f64; 3] = std::array::from_fn(|a| 0.5 * n[a] * world_per_idx[a]);
+        let radius = dot(half, half).sqrt();
+
+        let cam = &scene.camera;
+        let (az, el) = (
+            f64::from(cam.azimuth_deg).to_radians(),
+            f64::from(cam.elevation_deg).to_radians(),
+        );
+        let v = [az.sin() * el.cos(), el.sin(), az.cos() * el.cos()];
+        let u = normalize(cross([0.0, 1.0, 0.0], v));
+        let w = cross(v, u);
+        let (wd, ht) = (scene.viewport.width, scene.viewport.height);
+        let short = f64::from(wd.min(ht));
+        let perspective = cam.projection == Projection::Perspective;
+        let cam_dist = f64::from(cam.distance) * radius;
+        let pixel = if perspective {
+            2.0 * cam_dist * (f64::from(cam.fov_deg).to_radians() * 0.5).tan()
+                / (short * f64::from(cam.zoom))
+        } else {
+            2.0 * radius / (short * f64::from(cam.zoom))
+        };
+        // Focal-plane point (ppx, ppy) → world: ((ppx − W/2)·u − (ppy − H/2)·w)·pixel + z·v.
+        let (hw, hh) = (f64::from(wd) * 0.5, f64::from(ht) * 0.5);
+        let to_idx =
+            |world: [f64; 3]| -> [f64; 3] { std::array::from_fn(|a| world[a] * idx_per_world[a]) };
+        let ax = to_idx(u.map(|c| c * pixel));
+        let ay = to_idx(w.map(|c| -c * pixel));
+        let azv = to_idx(v);
+        let o0 = to_idx(std::array::from_fn(|a| (-hw * u[a] + hh * w[a]) * pixel));
+        let idx_o: [f64; 3] = std::array::from_fn(|a| o0[a] + 0.5 * (n[a] - 1.0));
+
+        let box_lo: [f64; 3] = std::array::from_fn(|a| -0.5 + f64::from(scene.crop.min[a]) * n[a]);
+        let box_hi: [f64; 3] = std::array::from_fn(|a| -0.5 + f64::from(scene.crop.max[a]) * n[a]);
+        let idx_to_world = |p: [f64; 3]| -> [f64; 3] {
+            std::array::from_fn(|a| (p[a] - 0.5 * (n[a] - 1.0)) * world_per_idx[a])
+        };
+        let corners = |lo: [f64; 3], hi: [f64; 3]| -> [[f64; 3]; 8] {
+            std::array::from_fn(|c| {
+                idx_to_world([
+                    if c & 1 == 0 { lo[0] } else { hi[0] },
+                    if c & 2 == 0 { lo[1] } else { hi[1] },
+                    if c & 4 == 0 { lo[2] } else { hi[2] },
+                ])
+            })
+        };
+        let box_c = corners(box_lo, box_hi);
+        let zs = box_c.map(|c| dot(c, v));
+        let z_front = zs.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+        let z_back = zs.iter().cloned().fold(f64::INFINITY, f64::min);
+        let d = f64::from(scene.slice_distance);
+        let n_slabs_f = ((z_front - z_back) / d).ceil().max(1.0);
+        if n_slabs_f > f64::from(MAX_SLICES) {
+            return Err(RenderError::InvalidScene {
+                field: "slice_distance".into(),
+                message: format!(
+                    "{n_slabs_f} slices exceed the limit of {MAX_SLICES} for this volume; use a larger slice distance"
+                ),
+            });
+        }
+        let n_slabs = n_slabs_f as u32;
+
+        let method = scene.method;
+        let n_sub = method.effective_subsamples(scene.subsamples);
+        let paper = scene.fidelity == Fidelity::Paper;
+
+        // Light: clamp to θ_max, choose the slicing order.
+        let light = match (&scene.light, method) {
+            (Some(l), m) if m != Method::Raycast => {
+                let dir = normalize(l.direction.map(f64::from));
+                let cos_max = f64::from(l.max_angle_deg).to_radians().cos();
+                let (mut dir, mut clamped) = (dir, false);
+                if dir[2].abs() < cos_max {
+                    clamped = true;
+                    let sign = if dir[2] < 0.0 { -1.0 } else { 1.0 };
+                    let lxy = (dir[0] * dir[0] + dir[1] * dir[1]).sqrt();
+                    let s = (1.0 - cos_max * cos_max).sqrt();
+                    dir = if lxy > 0.0 {
+                        [dir[0] / lxy * s, dir[1] / lxy * s, sign * cos_max]
+                    } else {
+                        [0.0, 0.0, sign]
+                    };
+                }
+                let lz = dir[2].abs();
+                let g = f64::from(l.phase_g);
+                // Henyey–Greenstein normalised so that g = 0 gives 1; scattering from −l to v.
+                let cos_t = -dir[2];
+                let phase = (1.0 - g * g) / (1.0 + g * g - 2.0 * g * cos_t).powf(1.5);
+                let rad = l
+                    .color
+                    .map(|c| f64::from(c) * f64::from(l.intensity) * phase);
+                let sigma1 = (f64::from(l.softness_deg).to_radians()).tan() * 0.5 / pixel;
+                Some(LightPlan {
+                    dir,
+                    clamped,
+                    angle_deg: lz.acos().to_degrees(),
+                    radiance: rad,
+                    delta: [d * dir[0] / lz / pixel, -d * dir[1] / lz / pixel],
+                    path_scale: if paper { 1.0 } else { 1.0 / lz },
+                    var_per_slab: d * sigma1 * sigma1,
+                })
+            }
+            _ => None,
+        };
+        let front_to_back =
+            !method.is_slice_based() || light.as_ref().is_none_or(|l| l.dir[2] >= 0.0);
+
+        // Occupancy: bricks with τ > 0 somewhere → occupied depth intervals.
+        let mut intervals =
+            occupied_intervals(volume, tf, box_lo, box_hi, |p| dot(idx_to_world(p), v));
+        intervals.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let mut occupied = vec![false; n_slabs as usize];
+        for (a, b) in intervals {
+            // slab k spans [z_front − (k+1)d, z_front − k d]
+            let k0 = ((z_front - b) / d - 1e-9).floor().max(0.0) as i64;
+            let k1 = (((z_front - a) / d + 1e-9).floor() as i64).min(i64::from(n_slabs) - 1);
+            for k in k0.max(0)..=k1 {
+                occupied[k as usize] = true;
+            }
+        }
+        let slab_of = |q: u32| -> usize {
+            if front_to_back {
+                q as usize
+            } else {
+                (n_slabs - 1 - q) as usize
+            }
+        };
+
+        // Steps in travel order: occupied slabs; paper SCS also needs L_{q+1} after each.
+        let need_next = paper && matches!(method, Method::Scs | Method::PiScs) && light.is_some();
+        let mut steps: Vec<Step> = Vec::new();
+        let mut prev_q: Option<u32> = None;
+        let occ_q = |q: u32| q < n_slabs && occupied[slab_of(q)];
+        let last_q = if need_next { n_slabs } else { n_slabs - 1 };
+        for q in 0..=last_q {
+            let occ = occ_q(q);
+            if !(occ || (need_next && q > 0 && occ_q(q - 1))) {
+                continue;
+            }
+            let (offset, passes, first) = match (&light, prev_q) {
+                (Some(l), Some(p)) => {
+                    let (a, b) = (l.shift(q), l.shift(p));
+                    ([a[0] - b[0], a[1] - b[1]], l.passes(q) - l.passes(p), false)
+                }
+                (_, p) => ([0, 0], 0, p.is_none()),
+            };
+            steps.push(Step {
+                q,
+                occupied: occ,
+                offset,
+                passes,
+                first,
+            });
+            prev_q = Some(q);
+        }
+
+        // Light grid: the eye region, extended along the accumulated shear and by the blur tail,
+        // clipped to the box's projection (tissue outside it casts nothing).
+        let (wf, hf) = (f64::from(wd), f64::from(ht));
+        let smax = if perspective {
+            (cam_dist - z_back) / cam_dist
+        } else {
+            1.0
+        };
+        let mut ex = [hw - hw * smax, hw + hw * smax];
+        let mut ey = [hh - hh * smax, hh + hh * smax];
+        if !perspective {
+            ex = [0.0, wf];
+            ey = [0.0, hf];
+        }
+        let grid = match &light {
+            None => Grid {
+                x0: 0,
+                y0: 0,
+                nx: 1,
+                ny: 1,
+            },
+            Some(l) => {
+                let depth = f64::from(n_slabs);
+                let blur = 3.0 * (depth * l.var_per_slab).sqrt() + 3.0;
+                let sx = depth * l.delta[0];
+                let sy = depth * l.delta[1];
+                // Box projection in plane pixels.
+                let (mut bx, mut by) = (
+                    [f64::INFINITY, f64::NEG_INFINITY],
+                    [f64::INFINITY, f64::NEG_INFINITY],
+                );
+                for c in &box_c {
+                    let px = dot(*c, u) / pixel + hw;
+                    let py = hh - dot(*c, w) / pixel;
+                    bx = [bx[0].min(px), bx[1].max(px)];
+                    by = [by[0].min(py), by[1].max(py)];
+                }
+                let x_lo = (ex[0] + sx.min(0.0) - blur).max(bx[0] - blur).floor();
+                let x_hi = (ex[1] + sx.max(0.0) + blur).min(bx[1] + blur).ceil();
+                let y_lo = (ey[0] + sy.min(0.0) - blur).max(by[0] - blur).floor();
+                let y_hi = (ey[1] + sy.max(0.0) + blur).min(by[1] + blur).ceil();
+                let nx = (x_hi - x_lo).max(1.0);
+                let ny = (y_hi - y_lo).max(1.0);
+                if nx * ny > MAX_LIGHT_GRID_CELLS as f64 {
+                    return Err(RenderError::DeviceLimit {
+                        what: "light grid cells".into(),
+                        value: (nx * ny) as u64,
+                        limit: MAX_LIGHT_GRID_CELLS,
+                    });
+                }
+                Grid {
+                    x0: x_lo as i32,
+                    y0: y_lo as i32,
+                    nx: nx as u32,
+                    ny: ny as u32,
+                }
+            }
+        };
+
+        Ok(FramePlan {
+            method,
+            fidelity: scene.fidelity,
+            width: wd,
+            height: ht,
+            perspective,
+            cam_dist,
+            pixel,
+            idx_o,
+            idx_ax: ax,
+            idx_ay: ay,
+            idx_az: azv,
+            box_lo,
+            box_hi,
+            idx_per_world,
+            basis: [u, w, v],
+            dims,
+            z_front,
+            d,
+            n_slabs,
+            n_sub,
+            front_to_back,
+            light,
+            grid,
+            steps,
+            ambient: f64::from(scene.ambient),
+            eps_t: f64::from(scene.early_termination),
+            background: scene.background.map(f64::from),
+            phong: [
+                f64::from(scene.phong.diffuse),
+                f64::from(scene.phong.specular),
+                f64::from(scene.phong.shininess),
+            ],
+        })
+    }
+}
+
+/// Depth intervals `[z_min, z_max]` (view space) of the bricks whose scalar range has τ > 0.
+fn occupied_intervals(
+    volume: &Volume,
+    tf: &TfTable,
+    box_lo: [f64; 3],
+    box_hi: [f64; 3],
+    depth: impl Fn([f64; 3]) -> f64,
+) -> Vec<(f64, f64)> {
+    let dims = volume.dims;
+    let nb = dims.map(|d| d.div_ceil(BRICK));
+    let mut out = Vec::new();
+    for bz in 0..nb[2] {
+        for by in 0..nb[1] {
+            for bx in 0..nb[0] {
+                let b = [bx, by, bz];
+                let lo: [f64; 3] = std::array::from_fn(|a| {
+                    if b[a] == 0 {
+                        -0.5
+                    } else {
+                        f64::from(b[a] * BRICK)
+                    }
+                });
+                let hi: [f64; 3] = std::array::from_fn(|a| {
+                    if b[a] + 1 == nb[a] {
+                        f64::from(dims[a]) - 0.5
+                    } else {
+                        f64::from((b[a] + 1) * BRICK)
+                    }
+                });
+                let clo: [f64; 3] = std::array::from_fn(|a| lo[a].max(box_lo[a]));
+                let chi: [f64; 3] = std::array::from_fn(|a| hi[a].min(box_hi[a]));
+                if (0..3).any(|a| clo[a] > chi[a]) {
+                    continue;
+                }
+                let (mut mn, mut mx) = (f32::INFINITY, f32::NEG_INFINITY);
+                for z in b[2] * BRICK..=((b[2] + 1) * BRICK).min(dims[2] - 1) {
+                    for y in b[1] * BRICK..=((b[1] + 1) * BRICK).min(dims[1] - 1) {
+                        let row = volume.index(0, y, z);
+                        for x in b[0] * BRICK..=((b[0] + 1) * BRICK).min(dims[0] - 1) {
+                            let s = volume.voxels.normalized(row + x as usize);
+                            mn = mn.min(s);
+                            mx = mx.max(s);
+                        }
+                    }
+                }
+                if !tf.any_opaque(f64::from(mn), f64::from(mx)) {
+                    continue;
+                }
+                let (mut zmin, mut zmax) = (f64::INFINITY, f64::NEG_INFINITY);
+                for c in 0..8 {
+                    let p = [
+                        if c & 1 == 0 { clo[0] } else { chi[0] },
+                        if c & 2 == 0 { clo[1] } else { chi[1] },
+                        if c & 4 == 0 { clo[2] } else { chi[2] },
+                    ];
+                    let z = depth(p);
+                    zmin = zmin.min(z);
+                    zmax = zmax.max(z);
+                }
+                out.push((zmin, zmax));
+            }
+        }
+    }
+    out
+}

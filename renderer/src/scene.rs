@@ -1,0 +1,749 @@
+//! The scene description: what is rendered and how (method, slicing, transfer function, camera,
+//! light, crop box, background). It is plain data (serde + TOML) so that the server, the CLI and
+//! the trade study share one format; [`Scene::validate`] is the single place that decides which
+//! values are allowed, and its error names the field and the allowed range.
+
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+use std::str::FromStr;
+use thiserror::Error;
+
+/// Largest viewport edge accepted by scene validation (pixels). The GPU path additionally checks
+/// the adapter's maximum 2-D texture size (a [`crate::RenderError::DeviceLimit`]).
+pub const MAX_VIEWPORT: u32 = 16384;
+/// Smallest slice distance in voxel units (0.01 gives ~15,000 slices on a 128³ diagonal).
+pub const MIN_SLICE_DISTANCE: f32 = 0.01;
+/// Largest slice distance in voxel units.
+pub const MAX_SLICE_DISTANCE: f32 = 8.0;
+/// Largest number of SCS / PI-SCS subsamples per slab.
+pub const MAX_SUBSAMPLES: u32 = 16;
+/// Largest number of TF control points.
+pub const MAX_TF_POINTS: usize = 256;
+
+/// Why a scene is not acceptable. `field` is the TOML path of the offending value.
+#[derive(Debug, Error, Clone, PartialEq)]
+pub enum SceneError {
+    #[error("scene field `{field}`: {message}")]
+    Invalid { field: String, message: String },
+    #[error("scene TOML: {0}")]
+    Parse(String),
+    #[error("scene file {path}: {message}")]
+    Io { path: String, message: String },
+}
+
+impl SceneError {
+    fn invalid(field: &str, message: impl Into<String>) -> Self {
+        SceneError::Invalid {
+            field: field.to_string(),
+            message: message.into(),
+        }
+    }
+}
+
+/// Rendering method (ILLUMINATION.md).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum Method {
+    /// Front-to-back ray marching at step `d`, TF colour only.
+    Raycast,
+    /// Ray marching with central-difference gradients and Blinn–Phong.
+    RaycastPhong,
+    /// Instant convolution shadows: one sample per slab.
+    #[default]
+    Ics,
+    /// Supersampled convolution shadows: `n` tissue subsamples per slab.
+    Scs,
+    /// Pre-integrated ICS: one pre-integrated segment per slab.
+    PiIcs,
+    /// Pre-integrated SCS: `n + 1` pre-integrated segments per slab.
+    PiScs,
+}
+
+impl Method {
+    pub const ALL: [Method; 6] = [
+        Method::Raycast,
+        Method::RaycastPhong,
+        Method::Ics,
+        Method::Scs,
+        Method::PiIcs,
+        Method::PiScs,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::Raycast => "raycast",
+            Method::RaycastPhong => "raycast-phong",
+            Method::Ics => "ics",
+            Method::Scs => "scs",
+            Method::PiIcs => "pi-ics",
+            Method::PiScs => "pi-scs",
+        }
+    }
+
+    /// Whether the method propagates light through slices (the ICS family).
+    pub fn is_slice_based(self) -> bool {
+        !matches!(self, Method::Raycast | Method::RaycastPhong)
+    }
+
+    pub fn is_preintegrated(self) -> bool {
+        matches!(self, Method::PiIcs | Method::PiScs)
+    }
+
+    /// Subsamples actually used: ICS and PI-ICS ignore `n`.
+    pub fn effective_subsamples(self, n: u32) -> u32 {
+        match self {
+            Method::Scs | Method::PiScs => n,
+            _ => 0,
+        }
+    }
+}
+
+impl std::fmt::Display for Method {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for Method {
+    type Err = SceneError;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Method::ALL
+            .into_iter()
+            .find(|m| m.name() == s)
+            .ok_or_else(|| {
+                SceneError::invalid(
+                    "method",
+                    format!(
+                        "unknown method {s:?}; allowed: raycast, raycast-phong, ics, scs, pi-ics, pi-scs"
+                    ),
+                )
+            })
+    }
+}
+
+/// Fidelity mode: the model of ILLUMINATION.md, or the paper's exact formulas.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum Fidelity {
+    /// Self-attenuation in the slab, oblique light path `d/|l_z|`, "local" SCS light.
+    #[default]
+    Default,
+    /// The paper: light at the slab front, light path `d`, SCS light lerped between buffers.
+    Paper,
+}
+
+impl FromStr for Fidelity {
+    type Err = SceneError;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "default" => Ok(Fidelity::Default),
+            "paper" => Ok(Fidelity::Paper),
+            _ => Err(SceneError::invalid(
+                "fidelity",
+                format!("unknown fidelity {s:?}; allowed: default, paper"),
+            )),
+        }
+    }
+}
+
+/// One TF control point: scalar `s` in [0, 1], linear RGB colour, opacity of a 1-voxel segment.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ControlPoint {
+    pub s: f32,
+    pub color: [f32; 3],
+    pub alpha: f32,
+}
+
+/// Piecewise-linear transfer function over the normalised scalar.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(try_from = "TfToml", into = "TfToml")]
+pub struct TransferFunction {
+    /// Preset name, or "custom".
+    pub name: String,
+    /// Control points sorted by `s`; two points with the same `s` make a step.
+    pub points: Vec<ControlPoint>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct TfToml {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    preset: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    points: Option<Vec<ControlPoint>>,
+}
+
+impl TryFrom<TfToml> for TransferFunction {
+    type Error = String;
+    fn try_from(t: TfToml) -> Result<Self, String> {
+        match (t.preset, t.points) {
+            (name, Some(points)) => Ok(TransferFunction {
+                name: name.unwrap_or_else(|| "custom".into()),
+                points,
+            }),
+            (Some(name), None) => TransferFunction::preset(&name).ok_or_else(|| {
+                format!(
+                    "unknown transfer_function.preset {name:?}; allowed: {}",
+                    TransferFunction::PRESETS.join(", ")
+                )
+            }),
+            (None, None) => Err("transfer_function needs `preset` or `points`".into()),
+        }
+    }
+}
+
+impl From<TransferFunction> for TfToml {
+    fn from(t: TransferFunction) -> Self {
+        TfToml {
+            preset: Some(t.name),
+            points: Some(t.points),
+        }
+    }
+}
+
+fn cp(s: f32, color: [f32; 3], alpha: f32) -> ControlPoint {
+    ControlPoint { s, color, alpha }
+}
+
+impl TransferFunction {
+    /// Names accepted by [`TransferFunction::preset`].
+    pub const PRESETS: [&'static str; 4] = ["tissue", "myocardium", "sharp", "soft"];
+
+    /// Presets for normalised echo intensities (speckled tissue is bright, blood pool dark).
+    pub fn preset(name: &str) -> Option<TransferFunction> {
+        let points = match name {
+            // Broad tissue ramp, skin-like colour.
+            "tissue" => vec![
+                cp(0.0, [0.0, 0.0, 0.0], 0.0),
+                cp(0.18, [0.55, 0.25, 0.18], 0.0),
+                cp(0.45, [0.9, 0.6, 0.45], 0.45),
+                cp(1.0, [1.0, 0.9, 0.8], 0.8),
+            ],
+            // Myocardium: a red band of medium-high intensity.
+            "myocardium" => vec![
+                cp(0.0, [0.0, 0.0, 0.0], 0.0),
+                cp(0.3, [0.6, 0.1, 0.08], 0.0),
+                cp(0.55, [0.85, 0.3, 0.22], 0.6),
+                cp(1.0, [1.0, 0.75, 0.6], 0.9),
+            ],
+            // A near step at 0.5: surfaces with hard edges (the aliasing-prone case).
+            "sharp" => vec![
+                cp(0.0, [0.0, 0.0, 0.0], 0.0),
+                cp(0.48, [0.9, 0.8, 0.7], 0.0),
+                cp(0.52, [0.9, 0.8, 0.7], 0.95),
+                cp(1.0, [1.0, 0.95, 0.9], 0.95),
+            ],
+            // Wide, translucent ramp.
+            "soft" => vec![
+                cp(0.0, [0.0, 0.0, 0.0], 0.0),
+                cp(0.1, [0.7, 0.45, 0.35], 0.0),
+                cp(0.9, [1.0, 0.85, 0.75], 0.3),
+                cp(1.0, [1.0, 0.9, 0.8], 0.3),
+            ],
+            _ => return None,
+        };
+        Some(TransferFunction {
+            name: name.to_string(),
+            points,
+        })
+    }
+
+    /// A TF with one colour and opacity for every scalar (tests, the "constant" scene).
+    pub fn constant(color: [f32; 3], alpha: f32) -> TransferFunction {
+        TransferFunction {
+            name: "custom".into(),
+            points: vec![cp(0.0, color, alpha), cp(1.0, color, alpha)],
+        }
+    }
+
+    /// Version key for caches: a hash of the control points' bits.
+    pub fn version(&self) -> u64 {
+        // FNV-1a over the f32 bits: stable across runs (unlike RandomState).
+        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+        let mut eat = |x: f32| {
+            for b in x.to_bits().to_le_bytes() {
+                h ^= u64::from(b);
+                h = h.wrapping_mul(0x0000_0100_0000_01b3);
+            }
+        };
+        for p in &self.points {
+            eat(p.s);
+            p.color.iter().for_each(|&c| eat(c));
+            eat(p.alpha);
+        }
+        h
+    }
+
+    /// Colour and α_ref at `s` (piecewise linear between control points, clamped at the ends).
+    pub fn eval(&self, s: f32) -> ([f32; 3], f32) {
+        let pts = &self.points;
+        let Some(first) = pts.first() else {
+            return ([0.0; 3], 0.0);
+        };
+        if s <= first.s {
+            return (first.color, first.alpha);
+        }
+        for w in pts.windows(2) {
+            let (a, b) = (w[0], w[1]);
+            if s <= b.s {
+                let span = b.s - a.s;
+                let t = if span > 0.0 { (s - a.s) / span } else { 1.0 };
+                let c = std::array::from_fn(|i| a.color[i] + t * (b.color[i] - a.color[i]));
+                return (c, a.alpha + t * (b.alpha - a.alpha));
+            }
+        }
+        let last = pts[pts.len() - 1];
+        (last.color, last.alpha)
+    }
+
+    fn validate(&self) -> Result<(), SceneError> {
+        let f = "transfer_function.points";
+        if self.points.len() < 2 || self.points.len() > MAX_TF_POINTS {
+            return Err(SceneError::invalid(
+                f,
+                format!(
+                    "needs 2..={MAX_TF_POINTS} control points, got {}",
+                    self.points.len()
+                ),
+            ));
+        }
+        let mut prev = f32::NEG_INFINITY;
+        for (i, p) in self.points.iter().enumerate() {
+            let in01 = |x: f32| x.is_finite() && (0.0..=1.0).contains(&x);
+            if !in01(p.s) || p.s < prev {
+                return Err(SceneError::invalid(
+                    &format!("{f}[{i}].s"),
+                    format!(
+                        "must be in [0, 1] and non-decreasing, got {} after {prev}",
+                        p.s
+                    ),
+                ));
+            }
+            if !p.color.iter().all(|&c| in01(c)) {
+                return Err(SceneError::invalid(
+                    &format!("{f}[{i}].color"),
+                    format!("components must be in [0, 1], got {:?}", p.color),
+                ));
+            }
+            if !in01(p.alpha) {
+                return Err(SceneError::invalid(
+                    &format!("{f}[{i}].alpha"),
+                    format!("must be in [0, 1], got {}", p.alpha),
+                ));
+            }
+            prev = p.s;
+        }
+        Ok(())
+    }
+}
+
+impl Default for TransferFunction {
+    fn default() -> Self {
+        TransferFunction::preset("tissue")
+            .unwrap_or_else(|| TransferFunction::constant([1.0; 3], 0.0))
+    }
+}
+
+/// Orthographic (default) or perspective projection.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum Projection {
+    #[default]
+    Orthographic,
+    Perspective,
+}
+
+/// Orbit camera around the centre of the (cropped) volume.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct Camera {
+    /// Rotation about the volume's +y axis (degrees).
+    pub azimuth_deg: f32,
+    /// Rotation above the x–z plane (degrees, −89..89).
+    pub elevation_deg: f32,
+    pub projection: Projection,
+    /// Magnification: 1 fits the bounding sphere of the volume into the shorter viewport edge.
+    pub zoom: f32,
+    /// Perspective only: vertical field of view (degrees).
+    pub fov_deg: f32,
+    /// Perspective only: camera distance in bounding-sphere radii (> 1: outside the volume).
+    pub distance: f32,
+}
+
+impl Default for Camera {
+    fn default() -> Self {
+        Camera {
+            azimuth_deg: 30.0,
+            elevation_deg: 20.0,
+            projection: Projection::Orthographic,
+            zoom: 1.0,
+            fov_deg: 30.0,
+            distance: 3.0,
+        }
+    }
+}
+
+/// One directional light. Direction is in view space (x right, y up, z towards the viewer),
+/// pointing from the scene towards the light, so it stays put when the camera orbits.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct Light {
+    pub direction: [f32; 3],
+    /// Linear RGB colour; white light keeps a scalar light buffer.
+    pub color: [f32; 3],
+    pub intensity: f32,
+    /// Cone softness angle φ (degrees): per-voxel blur σ₁ = tan(φ)/2 voxel.
+    pub softness_deg: f32,
+    /// θ_max: a light further than this from the view axis is clamped to it (degrees).
+    pub max_angle_deg: f32,
+    /// Henyey–Greenstein asymmetry g (0: isotropic, factor 1).
+    pub phase_g: f32,
+}
+
+impl Default for Light {
+    fn default() -> Self {
+        Light {
+            direction: [-0.4, 0.5, 0.77],
+            color: [1.0; 3],
+            intensity: 1.0,
+            softness_deg: 20.0,
+            max_angle_deg: 80.0,
+            phase_g: 0.0,
+        }
+    }
+}
+
+/// Crop box as fractions of the volume's extent on each axis.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct CropBox {
+    pub min: [f32; 3],
+    pub max: [f32; 3],
+}
+
+impl Default for CropBox {
+    fn default() -> Self {
+        CropBox {
+            min: [0.0; 3],
+            max: [1.0; 3],
+        }
+    }
+}
+
+/// Output image size in pixels.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Viewport {
+    pub width: u32,
+    pub height: u32,
+}
+
+impl Default for Viewport {
+    fn default() -> Self {
+        Viewport {
+            width: 256,
+            height: 256,
+        }
+    }
+}
+
+/// Blinn–Phong parameters for `raycast-phong`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct Phong {
+    pub diffuse: f32,
+    pub specular: f32,
+    pub shininess: f32,
+}
+
+impl Default for Phong {
+    fn default() -> Self {
+        Phong {
+            diffuse: 0.8,
+            specular: 0.3,
+            shininess: 32.0,
+        }
+    }
+}
+
+/// Everything a frame needs besides the volume.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct Scene {
+    pub method: Method,
+    /// Slice distance `d` in voxel units (smallest spacing = 1).
+    pub slice_distance: f32,
+    /// SCS / PI-SCS tissue subsamples `n` per slab.
+    pub subsamples: u32,
+    pub fidelity: Fidelity,
+    /// ε_T: eye samples of a pixel stop once its transmittance falls below this.
+    pub early_termination: f32,
+    /// Ambient term k_a.
+    pub ambient: f32,
+    /// Linear RGB background composited behind the volume.
+    pub background: [f32; 3],
+    pub viewport: Viewport,
+    pub camera: Camera,
+    pub transfer_function: TransferFunction,
+    /// No light: ambient only, no light propagation.
+    pub light: Option<Light>,
+    pub crop: CropBox,
+    pub phong: Phong,
+}
+
+impl Default for Scene {
+    fn default() -> Self {
+        Scene {
+            method: Method::Ics,
+            slice_distance: 1.0,
+            subsamples: 2,
+            fidelity: Fidelity::Default,
+            early_termination: 1.0 / 512.0,
+            ambient: 0.2,
+            background: [0.0; 3],
+            viewport: Viewport::default(),
+            camera: Camera::default(),
+            transfer_function: TransferFunction::default(),
+            light: Some(Light::default()),
+            crop: CropBox::default(),
+            phong: Phong::default(),
+        }
+    }
+}
+
+impl Scene {
+    /// Names accepted by [`Scene::builtin`].
+    pub const BUILTINS: [&'static str; 4] = ["heart", "sphere-plane", "marschner-lobb", "shell"];
+
+    pub fn from_toml_str(s: &str) -> Result<Scene, SceneError> {
+        let scene: Scene = toml::from_str(s).map_err(|e| SceneError::Parse(e.to_string()))?;
+        scene.validate()?;
+        Ok(scene)
+    }
+
+    pub fn load(path: &Path) -> Result<Scene, SceneError> {
+        let text = std::fs::read_to_string(path).map_err(|e| SceneError::Io {
+            path: path.display().to_string(),
+            message: e.to_string(),
+        })?;
+        Scene::from_toml_str(&text)
+    }
+
+    pub fn to_toml_string(&self) -> String {
+        // Serialising plain data to TOML cannot fail for this type (no maps with non-string keys).
+        toml::to_string_pretty(self).unwrap_or_default()
+    }
+
+    /// A sensible scene for each phantom / test volume.
+    pub fn builtin(name: &str) -> Option<Scene> {
+        let base = Scene::default();
+        let scene = match name {
+            "heart" => Scene {
+                transfer_function: TransferFunction::preset("myocardium")?,
+                // Echo volumes have the transducer at z = 0: look from the probe side.
+                camera: Camera {
+                    azimuth_deg: 215.0,
+                    elevation_deg: 15.0,
+                    ..Camera::default()
+                },
+                ..base
+            },
+            "sphere-plane" => Scene {
+                transfer_function: TransferFunction::preset("sharp")?,
+                // The phantom's plate lies behind the sphere along +z (beam depth): look from −z.
+                camera: Camera {
+                    azimuth_deg: 195.0,
+                    elevation_deg: 25.0,
+                    ..Camera::default()
+                },
+                light: Some(Light {
+                    direction: [-0.6, 0.5, 0.62],
+                    ..Light::default()
+                }),
+                ..base
+            },
+            "marschner-lobb" => Scene {
+                transfer_function: TransferFunction {
+                    name: "custom".into(),
+                    points: vec![
+                        cp(0.0, [0.0; 3], 0.0),
+                        cp(0.45, [0.95, 0.85, 0.6], 0.0),
+                        cp(0.55, [0.95, 0.85, 0.6], 0.9),
+                        cp(1.0, [0.95, 0.85, 0.6], 0.9),
+                    ],
+                },
+                camera: Camera {
+                    azimuth_deg: 25.0,
+                    elevation_deg: 30.0,
+                    ..Camera::default()
+                },
+                ..base
+            },
+            "shell" => Scene {
+                transfer_function: TransferFunction::preset("soft")?,
+                ..base
+            },
+            _ => return None,
+        };
+        Some(scene)
+    }
+
+    /// Checks every field against its allowed range.
+    pub fn validate(&self) -> Result<(), SceneError> {
+        let finite_in = |field: &str, v: f32, lo: f32, hi: f32| {
+            if v.is_finite() && v >= lo && v <= hi {
+                Ok(())
+            } else {
+                Err(SceneError::invalid(
+                    field,
+                    format!("must be in [{lo}, {hi}], got {v}"),
+                ))
+            }
+        };
+        finite_in(
+            "slice_distance",
+            self.slice_distance,
+            MIN_SLICE_DISTANCE,
+            MAX_SLICE_DISTANCE,
+        )?;
+        if self.subsamples > MAX_SUBSAMPLES {
+            return Err(SceneError::invalid(
+                "subsamples",
+                format!("must be in [0, {MAX_SUBSAMPLES}], got {}", self.subsamples),
+            ));
+        }
+        finite_in("early_termination", self.early_termination, 0.0, 0.5)?;
+        finite_in("ambient", self.ambient, 0.0, 1.0)?;
+        for (i, &b) in self.background.iter().enumerate() {
+            finite_in(&format!("background[{i}]"), b, 0.0, 1.0)?;
+        }
+        for (f, v) in [
+            ("viewport.width", self.viewport.width),
+            ("viewport.height", self.viewport.height),
+        ] {
+            if v == 0 || v > MAX_VIEWPORT {
+                return Err(SceneError::invalid(
+                    f,
+                    format!("must be in [1, {MAX_VIEWPORT}], got {v}"),
+                ));
+            }
+        }
+        let c = &self.camera;
+        finite_in("camera.azimuth_deg", c.azimuth_deg, -3600.0, 3600.0)?;
+        finite_in("camera.elevation_deg", c.elevation_deg, -89.0, 89.0)?;
+        finite_in("camera.zoom", c.zoom, 0.01, 100.0)?;
+        finite_in("camera.fov_deg", c.fov_deg, 1.0, 120.0)?;
+        finite_in("camera.distance", c.distance, 1.01, 100.0)?;
+        self.transfer_function.validate()?;
+        if let Some(l) = &self.light {
+            for (i, &v) in l.direction.iter().enumerate() {
+                finite_in(&format!("light.direction[{i}]"), v, -1e3, 1e3)?;
+            }
+            let n2: f32 = l.direction.iter().map(|v| v * v).sum();
+            if n2 < 1e-12 {
+                return Err(SceneError::invalid(
+                    "light.direction",
+                    "must be a non-zero vector",
+                ));
+            }
+            for (i, &v) in l.color.iter().enumerate() {
+                finite_in(&format!("light.color[{i}]"), v, 0.0, 1.0)?;
+            }
+            finite_in("light.intensity", l.intensity, 0.0, 100.0)?;
+            finite_in("light.softness_deg", l.softness_deg, 0.0, 60.0)?;
+            finite_in("light.max_angle_deg", l.max_angle_deg, 0.0, 89.0)?;
+            finite_in("light.phase_g", l.phase_g, -0.95, 0.95)?;
+        }
+        for a in 0..3 {
+            finite_in(&format!("crop.min[{a}]"), self.crop.min[a], 0.0, 1.0)?;
+            finite_in(&format!("crop.max[{a}]"), self.crop.max[a], 0.0, 1.0)?;
+            if self.crop.max[a] <= self.crop.min[a] {
+                return Err(SceneError::invalid(
+                    &format!("crop.max[{a}]"),
+                    format!("must be greater than crop.min[{a}] = {}", self.crop.min[a]),
+                ));
+            }
+        }
+        finite_in("phong.diffuse", self.phong.diffuse, 0.0, 1.0)?;
+        finite_in("phong.specular", self.phong.specular, 0.0, 1.0)?;
+        finite_in("phong.shininess", self.phong.shininess, 1.0, 1024.0)?;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn toml_round_trip_and_builtins() {
+        for name in Scene::BUILTINS {
+            let s = Scene::builtin(name).unwrap();
+            s.validate().unwrap();
+            let t = s.to_toml_string();
+            let back = Scene::from_toml_str(&t).unwrap();
+            assert_eq!(back, s, "{name}");
+        }
+        assert!(Scene::builtin("nope").is_none());
+    }
+
+    #[test]
+    fn presets_parse_by_name() {
+        let s = Scene::from_toml_str(
+            "method = \"pi-scs\"\nslice_distance = 2.0\n[transfer_function]\npreset = \"sharp\"\n",
+        )
+        .unwrap();
+        assert_eq!(s.method, Method::PiScs);
+        assert_eq!(
+            s.transfer_function,
+            TransferFunction::preset("sharp").unwrap()
+        );
+        for p in TransferFunction::PRESETS {
+            TransferFunction::preset(p).unwrap().validate().unwrap();
+        }
+    }
+
+    #[test]
+    fn errors_name_field_and_range() {
+        let e = Scene::from_toml_str("slice_distance = 20.0").unwrap_err();
+        let msg = e.to_string();
+        assert!(
+            msg.contains("slice_distance") && msg.contains("[0.01, 8]"),
+            "{msg}"
+        );
+        let e = Scene::from_toml_str("[viewport]\nwidth = 0\nheight = 4").unwrap_err();
+        assert!(e.to_string().contains("viewport.width"), "{e}");
+        let e = Scene::from_toml_str("[light]\ndirection = [0.0, 0.0, 0.0]").unwrap_err();
+        assert!(e.to_string().contains("light.direction"), "{e}");
+        let e = Scene::from_toml_str("[transfer_function]\npreset = \"x\"").unwrap_err();
+        assert!(e.to_string().contains("tissue"), "{e}");
+        let e = "bogus".parse::<Method>().unwrap_err();
+        assert!(e.to_string().contains("pi-scs"));
+    }
+
+    #[test]
+    fn no_light_table_means_none() {
+        let s = Scene {
+            light: None,
+            ..Scene::default()
+        };
+        let back = Scene::from_toml_str(&s.to_toml_string()).unwrap();
+        assert_eq!(back.light, None);
+    }
+
+    #[test]
+    fn tf_eval_steps_and_version() {
+        let tf = TransferFunction {
+            name: "custom".into(),
+            points: vec![
+                cp(0.0, [0.0; 3], 0.0),
+                cp(0.5, [0.0; 3], 0.0),
+                cp(0.5, [1.0; 3], 1.0),
+                cp(1.0, [1.0; 3], 1.0),
+            ],
+        };
+        assert_eq!(tf.eval(0.49).1, 0.0);
+        assert_eq!(tf.eval(0.51).1, 1.0);
+        assert_ne!(
+            tf.version(),
+            TransferFunction::constant([1.0; 3], 0.5).version()
+        );
+    }
+}

@@ -1,0 +1,118 @@
+//! Helpers shared by the renderer's integration tests: tiny analytic volumes (independent of the
+//! simulator's phantoms), scenes, and the GPU availability rule (skip with a printed reason when
+//! no adapter exists, fail when `CI=true`).
+#![allow(dead_code)]
+
+use protocol::{Volume, Voxels};
+use renderer::{BackendKind, Frame, Renderer, Scene};
+use std::path::PathBuf;
+
+/// Sphere of radius `r` (fraction of the edge) centred above a slab ("plane") near the bottom.
+pub fn sphere_plane(n: u32) -> Volume {
+    let nf = n as f32;
+    let mut v = Vec::with_capacity((n * n * n) as usize);
+    for z in 0..n {
+        for y in 0..n {
+            for x in 0..n {
+                let p = [
+                    x as f32 / (nf - 1.0),
+                    y as f32 / (nf - 1.0),
+                    z as f32 / (nf - 1.0),
+                ];
+                let d = ((p[0] - 0.5).powi(2) + (p[1] - 0.6).powi(2) + (p[2] - 0.5).powi(2)).sqrt();
+                let sphere =
+                    (1.0 - (d - 0.22) * 8.0).clamp(0.0, 1.0) * 0.5 + 0.25 * (d < 0.22) as u8 as f32;
+                let plane = if (0.12..0.22).contains(&p[1]) {
+                    0.9
+                } else {
+                    0.0
+                };
+                let s = sphere.max(plane).min(1.0);
+                v.push((s * 255.0).round() as u8);
+            }
+        }
+    }
+    Volume::new([n, n, n], Voxels::U8(v)).unwrap()
+}
+
+/// Spherical shell with a smooth profile.
+pub fn shell(n: u32) -> Volume {
+    let nf = n as f32;
+    let mut v = Vec::with_capacity((n * n * n) as usize);
+    for z in 0..n {
+        for y in 0..n {
+            for x in 0..n {
+                let p = [
+                    x as f32 / (nf - 1.0) - 0.5,
+                    y as f32 / (nf - 1.0) - 0.5,
+                    z as f32 / (nf - 1.0) - 0.5,
+                ];
+                let r = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
+                let s = (1.0 - ((r - 0.32) / 0.06).powi(2)).max(0.0);
+                v.push((s * 255.0).round() as u8);
+            }
+        }
+    }
+    Volume::new([n, n, n], Voxels::U8(v)).unwrap()
+}
+
+/// Every voxel the same value.
+pub fn constant(dims: [u32; 3], value: u8) -> Volume {
+    let n = (dims[0] * dims[1] * dims[2]) as usize;
+    Volume::new(dims, Voxels::U8(vec![value; n])).unwrap()
+}
+
+/// A small scene over `tf` preset with a viewport of `w × w`.
+pub fn scene(method: renderer::Method, preset: &str, w: u32) -> Scene {
+    let mut s = Scene::builtin("sphere-plane").unwrap();
+    s.method = method;
+    s.transfer_function = renderer::TransferFunction::preset(preset).unwrap();
+    s.viewport = renderer::Viewport {
+        width: w,
+        height: w,
+    };
+    s
+}
+
+pub fn cpu() -> Renderer {
+    Renderer::new(BackendKind::Cpu).unwrap()
+}
+
+/// The GPU renderer, or `None` (printing why) when no adapter exists. Panics under `CI=true`.
+pub fn gpu() -> Option<Renderer> {
+    match Renderer::new(BackendKind::Gpu) {
+        Ok(r) => Some(r),
+        Err(e) => {
+            if std::env::var("CI").is_ok_and(|v| v == "true") {
+                panic!("CI=true but no GPU adapter: {e}");
+            }
+            eprintln!("SKIPPED: no wgpu adapter ({e})");
+            None
+        }
+    }
+}
+
+pub fn render(r: &mut Renderer, v: &Volume, s: &Scene) -> Frame {
+    r.render(v, s).unwrap()
+}
+
+pub fn artifacts_dir() -> PathBuf {
+    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../target/test-artifacts");
+    std::fs::create_dir_all(&p).unwrap();
+    p
+}
+
+/// Asserts finite values in [0, 1] on every channel.
+pub fn assert_valid(f: &Frame, what: &str) {
+    for (i, &v) in f.rgba.iter().enumerate() {
+        assert!(
+            v.is_finite() && (0.0..=1.0 + 1e-6).contains(&v),
+            "{what}: value {v} at {i}"
+        );
+    }
+}
+
+pub fn luminance_at(f: &Frame, x: u32, y: u32) -> f32 {
+    let i = ((y * f.width + x) * 4) as usize;
+    0.2126 * f.rgba[i] + 0.7152 * f.rgba[i + 1] + 0.0722 * f.rgba[i + 2]
+}
