@@ -1,0 +1,608 @@
+//! `tradeoff`: the speed–accuracy trade study (issue 5). For each scene, method and grid point it
+//! renders several viewpoints, times each frame and measures its error against the converged
+//! reference of the same view and against the paper's reference; then it writes the CSVs, the
+//! Markdown report with the analogues of the paper's Table 1 and Figures 5–6, PNG plots with the
+//! Pareto fronts, image strips, the "model only what a scene requires" savings, the stability
+//! table, and the frontier file the server's controller loads.
+//!
+//! `cargo run --release -p renderer --bin tradeoff -- --help`
+
+#[path = "tradeoff/analysis.rs"]
+mod analysis;
+#[path = "tradeoff/frontier.rs"]
+mod frontier;
+#[path = "tradeoff/grid.rs"]
+mod grid;
+#[path = "tradeoff/images.rs"]
+mod images;
+#[path = "tradeoff/measure.rs"]
+mod measure;
+#[path = "tradeoff/plots.rs"]
+mod plots;
+#[path = "tradeoff/report.rs"]
+mod report;
+#[path = "tradeoff/run.rs"]
+mod run;
+#[path = "tradeoff/savings.rs"]
+mod savings;
+#[path = "tradeoff/scenes.rs"]
+mod scenes;
+#[path = "tradeoff/stability.rs"]
+mod stability;
+
+use analysis::{ErrorMetric, cheapest_under};
+use anyhow::{Context, Result, bail};
+use clap::Parser;
+use grid::{GridPreset, GridSpec, Setting};
+use indicatif::{ProgressBar, ProgressStyle};
+use measure::{Measurement, csv, frame_header, frame_row, measurement_header, measurement_row};
+use renderer::{BackendKind, Fidelity, Frame, Method, Renderer};
+use report::{RefCheck, ReportInput, Strip};
+use run::{RefKind, RunConfig, cost_units, frame_error, frame_scene, render_timed};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// Largest volume edge the study accepts (voxels): the CPU path at 256³ already takes seconds
+/// per frame.
+const MAX_VOLUME: u32 = 256;
+/// Largest viewport edge the study accepts (pixels).
+const MAX_VIEWPORT: u32 = 2048;
+/// Largest number of viewpoints per setting.
+const MAX_VIEWS: u32 = 100;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum BackendArg {
+    Gpu,
+    Cpu,
+    /// GPU if an adapter exists, else CPU.
+    Auto,
+}
+
+#[derive(Debug, Parser)]
+#[command(about = "Speed–accuracy trade study of the illumination methods (issue 5)")]
+struct Args {
+    /// Scene names (file stems in --scene-dir) or paths; default: every scene file there.
+    #[arg(long, value_delimiter = ',')]
+    scenes: Vec<String>,
+    /// Directory of the study's scene files.
+    #[arg(long, default_value = concat!(env!("CARGO_MANIFEST_DIR"), "/scenes/tradeoff"))]
+    scene_dir: PathBuf,
+    /// Methods (raycast, raycast-phong, ics, scs, pi-ics, pi-scs); default: the grid's.
+    #[arg(long, value_delimiter = ',')]
+    methods: Vec<String>,
+    /// Grid preset.
+    #[arg(long, value_enum, default_value_t = GridPreset::Standard)]
+    grid: GridPreset,
+    /// Slice distances (voxels), replacing the preset's.
+    #[arg(long, value_delimiter = ',')]
+    d_values: Vec<f32>,
+    /// Subsample counts n (SCS family), replacing the preset's.
+    #[arg(long, value_delimiter = ',')]
+    n_values: Vec<u32>,
+    /// Fidelity modes (default, paper), replacing the preset's.
+    #[arg(long, value_delimiter = ',')]
+    fidelity: Vec<String>,
+    /// Viewpoints per setting (the paper used 100).
+    #[arg(long, default_value_t = 8)]
+    viewpoints: u32,
+    #[arg(long, value_enum, default_value_t = BackendArg::Auto)]
+    backend: BackendArg,
+    /// Viewport edge (pixels, square).
+    #[arg(long, default_value_t = 128)]
+    viewport: u32,
+    /// Volume edge (voxels, cubic phantoms).
+    #[arg(long, default_value_t = 64)]
+    volume: u32,
+    /// Slice distance of the converged reference (ILLUMINATION.md: 1/16).
+    #[arg(long, default_value_t = 0.0625)]
+    reference_d: f32,
+    /// Also render view 0 at this finer d and report the reference's own error against it.
+    #[arg(long)]
+    check_reference_d: Option<f32>,
+    /// Error measure of the threshold and the Pareto fronts.
+    #[arg(long, value_enum, default_value_t = ErrorMetric::MadCovered)]
+    metric: ErrorMetric,
+    /// "Aliasing-free" error threshold against the converged reference.
+    #[arg(long, default_value_t = 0.02)]
+    threshold: f64,
+    /// Output directory: tradeoff.md, frontier.json and tradeoff/ go here.
+    #[arg(long, default_value = "docs")]
+    out: PathBuf,
+    /// The CI configuration: one scene, three settings, two viewpoints, small sizes.
+    #[arg(long)]
+    tiny: bool,
+    #[arg(long)]
+    no_stability: bool,
+    #[arg(long)]
+    no_savings: bool,
+    #[arg(long)]
+    no_plots: bool,
+    /// Scenes for the savings measurement (default: the first two scenes).
+    #[arg(long, value_delimiter = ',')]
+    savings_scenes: Vec<String>,
+    /// Volume edge of the stability runs (voxels).
+    #[arg(long, default_value_t = 32)]
+    stability_volume: u32,
+    /// Viewport edge of the stability runs (pixels).
+    #[arg(long, default_value_t = 64)]
+    stability_viewport: u32,
+    /// Time ICS d = 1 on the first scene on both backends (where a GPU adapter exists).
+    #[arg(long)]
+    compare_backends: bool,
+    /// Print a 20-bin histogram of each scene's normalised voxel values (for TF design) and exit.
+    #[arg(long)]
+    describe_volumes: bool,
+    /// Hide the progress bar.
+    #[arg(long)]
+    quiet: bool,
+}
+
+fn parse_list<T: std::str::FromStr>(v: &[String]) -> Result<Vec<T>>
+where
+    T::Err: std::fmt::Display,
+{
+    v.iter()
+        .map(|s| s.parse::<T>().map_err(|e| anyhow::anyhow!("{e}")))
+        .collect()
+}
+
+fn machine() -> String {
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|t| {
+            t.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split(':').nth(1))
+                .map(|s| s.trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown CPU".into());
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let os = std::fs::read_to_string("/etc/os-release")
+        .ok()
+        .and_then(|t| {
+            t.lines().find(|l| l.starts_with("PRETTY_NAME=")).map(|l| {
+                l.trim_start_matches("PRETTY_NAME=")
+                    .trim_matches('"')
+                    .to_string()
+            })
+        })
+        .unwrap_or_default();
+    format!("{cores}-core {os} VM ({cpu}), no GPU")
+}
+
+/// `YYYY-MM-DD HH:MM UTC` of now.
+fn utc_now() -> String {
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs()) as i64;
+    let (days, rem) = (secs.div_euclid(86400), secs.rem_euclid(86400));
+    // Civil from days (Howard Hinnant's algorithm).
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + i64::from(m <= 2);
+    format!(
+        "{y:04}-{m:02}-{d:02} {:02}:{:02} UTC",
+        rem / 3600,
+        (rem % 3600) / 60
+    )
+}
+
+fn main() -> Result<()> {
+    let mut args = Args::parse();
+    let started = utc_now();
+    let t_start = Instant::now();
+    let command = std::iter::once("tradeoff".to_string())
+        .chain(std::env::args().skip(1))
+        .collect::<Vec<_>>()
+        .join(" ");
+    if args.tiny {
+        if args.scenes.is_empty() {
+            args.scenes = vec!["sphere-plane".into()];
+        }
+        args.grid = GridPreset::Tiny;
+        args.viewpoints = 2;
+        args.viewport = 32;
+        args.volume = 24;
+        args.reference_d = 0.25;
+        args.stability_volume = 8;
+        args.stability_viewport = 16;
+        if args.backend == BackendArg::Auto {
+            args.backend = BackendArg::Cpu;
+        }
+    }
+    if !(2..=MAX_VOLUME).contains(&args.volume) {
+        bail!("--volume must be in [2, {MAX_VOLUME}], got {}", args.volume);
+    }
+    if !(1..=MAX_VIEWPORT).contains(&args.viewport) {
+        bail!(
+            "--viewport must be in [1, {MAX_VIEWPORT}], got {}",
+            args.viewport
+        );
+    }
+    if !(1..=MAX_VIEWS).contains(&args.viewpoints) {
+        bail!(
+            "--viewpoints must be in [1, {MAX_VIEWS}], got {}",
+            args.viewpoints
+        );
+    }
+    let mut spec: GridSpec = args.grid.spec();
+    if !args.methods.is_empty() {
+        spec.methods = parse_list::<Method>(&args.methods)?;
+    }
+    if !args.d_values.is_empty() {
+        spec.d_values = args.d_values.clone();
+    }
+    if !args.n_values.is_empty() {
+        spec.n_values = args.n_values.clone();
+    }
+    if !args.fidelity.is_empty() {
+        spec.fidelities = parse_list::<Fidelity>(&args.fidelity)?;
+    }
+    let reference_d = args.reference_d;
+    let settings: Vec<Setting> = spec
+        .settings()
+        .into_iter()
+        .filter(|s| {
+            !((s.d - reference_d).abs() < 1e-6 && s.n == 0 && s.fidelity == Fidelity::Default)
+        })
+        .collect();
+    let scenes = scenes::load_scenes(&args.scene_dir, &args.scenes)?;
+    if args.describe_volumes {
+        for sc in &scenes {
+            let vol = sc.volume(args.volume)?;
+            let (v, _) = renderer::normalized_voxels(&vol);
+            let mut h = [0usize; 20];
+            for x in &v {
+                h[((x * 20.0) as usize).min(19)] += 1;
+            }
+            println!("{} ({}³, {:?}):", sc.name, args.volume, vol.scalar_type());
+            for (i, c) in h.iter().enumerate() {
+                println!(
+                    "  [{:.2}, {:.2}) {:>8} {:.4}",
+                    i as f32 / 20.0,
+                    (i + 1) as f32 / 20.0,
+                    c,
+                    *c as f64 / v.len() as f64
+                );
+            }
+        }
+        return Ok(());
+    }
+    let mut renderer = match args.backend {
+        BackendArg::Gpu => Renderer::new(BackendKind::Gpu)?,
+        BackendArg::Cpu => Renderer::new(BackendKind::Cpu)?,
+        BackendArg::Auto => Renderer::new_auto()?,
+    };
+    let backend = renderer.backend_description();
+    let cfg = RunConfig {
+        viewport: args.viewport,
+        reference_d,
+    };
+    let kinds: Vec<RefKind> = {
+        let mut k = Vec::new();
+        for s in &settings {
+            let rk = RefKind::of(s.method);
+            if !k.contains(&rk) {
+                k.push(rk);
+            }
+        }
+        k
+    };
+    let excluded = move |s: &Setting| grid::is_reference(s, reference_d);
+
+    let out = args.out.clone();
+    let sub = out.join("tradeoff");
+    std::fs::create_dir_all(&sub).with_context(|| format!("create {}", sub.display()))?;
+
+    // Progress in relative work units, so the ETA accounts for cheap and expensive settings.
+    let per_view: u64 = settings.iter().map(cost_units).sum::<u64>()
+        + run::reference_settings(&cfg, &kinds)
+            .iter()
+            .map(cost_units)
+            .sum::<u64>()
+        + cost_units(&grid::paper_reference());
+    let total = per_view * u64::from(args.viewpoints) * scenes.len() as u64;
+    let pb = if args.quiet {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(total)
+    };
+    pb.set_style(
+        ProgressStyle::with_template(
+            "{elapsed_precise} [{bar:40}] {percent:>3}% ETA {eta_precise} {msg}",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar())
+        .progress_chars("=> "),
+    );
+
+    let mut all: Vec<Measurement> = Vec::new();
+    let mut frames_csv: Vec<String> = Vec::new();
+    let mut ref_checks: Vec<RefCheck> = Vec::new();
+    let mut strips: Vec<Strip> = Vec::new();
+    let mut view0_by_scene: Vec<(String, Vec<Frame>, Vec<(RefKind, Frame)>, usize)> = Vec::new();
+    let mut volumes = Vec::new();
+    for sc in &scenes {
+        let vol = sc.volume(args.volume)?;
+        let cams = grid::viewpoints(&sc.scene.camera, args.viewpoints);
+        let refs = run::render_references(&mut renderer, sc, &vol, &cams, &cfg, &kinds, &pb)?;
+        // The references' own error (view 0).
+        if let Some(conv) = refs.conv(RefKind::Illuminated) {
+            let r0 = &conv[0];
+            let e = frame_error(&refs.paper[0], r0)?;
+            ref_checks.push(RefCheck {
+                scene: sc.name.clone(),
+                what: format!(
+                    "paper's reference (ICS d = 0.25, paper) vs converged (d = {reference_d})"
+                ),
+                mad: e.mean_abs,
+                mad_covered: e.mean_abs_covered,
+                max: e.max_abs,
+            });
+            let pi = Setting::new(Method::PiIcs, reference_d, 0, Fidelity::Default);
+            let (f, _) = render_timed(
+                &mut renderer,
+                &vol,
+                &frame_scene(&sc.scene, &pi, &cams[0], cfg.viewport),
+            )?;
+            let e = frame_error(&f, r0)?;
+            ref_checks.push(RefCheck {
+                scene: sc.name.clone(),
+                what: format!("PI-ICS vs ICS, both at d = {reference_d} (shared reference)"),
+                mad: e.mean_abs,
+                mad_covered: e.mean_abs_covered,
+                max: e.max_abs,
+            });
+            if let Some(dc) = args.check_reference_d {
+                let fine = Setting::new(Method::Ics, dc, 0, Fidelity::Default);
+                let (f, _) = render_timed(
+                    &mut renderer,
+                    &vol,
+                    &frame_scene(&sc.scene, &fine, &cams[0], cfg.viewport),
+                )?;
+                let e = frame_error(r0, &f)?;
+                ref_checks.push(RefCheck {
+                    scene: sc.name.clone(),
+                    what: format!("converged reference (ICS d = {reference_d}) vs ICS d = {dc}"),
+                    mad: e.mean_abs,
+                    mad_covered: e.mean_abs_covered,
+                    max: e.max_abs,
+                });
+            }
+        }
+        let res = run::run_scene(&mut renderer, sc, &vol, &cams, &cfg, &settings, &refs, &pb)?;
+        frames_csv.extend(res.frames.iter().map(frame_row));
+        let start = all.len();
+        all.extend(res.measurements);
+        view0_by_scene.push((sc.name.clone(), res.view0, res.view0_refs, start));
+        volumes.push(vol);
+    }
+    pb.finish_and_clear();
+
+    // CSVs.
+    std::fs::write(
+        sub.join("measurements.csv"),
+        csv(&measurement_header(), all.iter().map(measurement_row)),
+    )?;
+    std::fs::write(sub.join("frames.csv"), csv(&frame_header(), frames_csv))?;
+
+    // Image strips: an ICS d sweep, and each method at its aliasing-free setting.
+    for (name, view0, refs0, start) in &view0_by_scene {
+        let Some((_, reference)) = refs0.iter().find(|(k, _)| *k == RefKind::Illuminated) else {
+            continue;
+        };
+        let n_meas = view0.len();
+        let mine = &all[*start..*start + n_meas];
+        let frame_of = |m: &Measurement| -> Option<&Frame> {
+            mine.iter()
+                .position(|x| x.setting.same(&m.setting))
+                .map(|i| &view0[i])
+        };
+        let mut sweep: Vec<&Measurement> = mine
+            .iter()
+            .filter(|m| m.setting.method == Method::Ics && m.setting.fidelity == Fidelity::Default)
+            .collect();
+        sweep.sort_by(|a, b| a.setting.d.total_cmp(&b.setting.d));
+        if !sweep.is_empty() {
+            let frames: Vec<&Frame> = sweep.iter().filter_map(|m| frame_of(m)).collect();
+            let file = format!("strip-{name}-ics-sweep.png");
+            images::write_strip(&sub.join(&file), &frames, reference)?;
+            strips.push(Strip {
+                scene: name.clone(),
+                file,
+                caption: format!(
+                    "ICS, default mode, left to right d = {} (errors {} = {})",
+                    sweep
+                        .iter()
+                        .map(|m| m.setting.d.to_string())
+                        .collect::<Vec<_>>()
+                        .join(", "),
+                    args.metric.label(),
+                    sweep
+                        .iter()
+                        .map(|m| format!("{:.4}", args.metric.of(m)))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                ),
+            });
+        }
+        let chosen: Vec<&Measurement> = [Method::Ics, Method::Scs, Method::PiIcs, Method::PiScs]
+            .iter()
+            .filter_map(|&m| {
+                cheapest_under(
+                    mine,
+                    m,
+                    Fidelity::Default,
+                    args.metric,
+                    args.threshold,
+                    &excluded,
+                )
+            })
+            .collect();
+        if !chosen.is_empty() {
+            let frames: Vec<&Frame> = chosen.iter().filter_map(|m| frame_of(m)).collect();
+            let file = format!("strip-{name}-chosen.png");
+            images::write_strip(&sub.join(&file), &frames, reference)?;
+            strips.push(Strip {
+                scene: name.clone(),
+                file,
+                caption: format!(
+                    "each method at its setting under the threshold: {}",
+                    chosen
+                        .iter()
+                        .map(|m| format!(
+                            "{} d={} n={} ({:.4})",
+                            m.setting.method,
+                            m.setting.d,
+                            m.setting.n,
+                            args.metric.of(m)
+                        ))
+                        .collect::<Vec<_>>()
+                        .join("; ")
+                ),
+            });
+        }
+    }
+
+    // Plots.
+    let mut plot_files = Vec::new();
+    if !args.no_plots {
+        for sc in &scenes {
+            let file = format!("error-vs-time-{}.png", sc.name);
+            plots::error_vs_time(&sub.join(&file), &sc.name, &all, args.metric, &excluded)?;
+            plot_files.push((sc.name.clone(), file));
+        }
+    }
+
+    // Savings.
+    let mut savings_rows = Vec::new();
+    if !args.no_savings {
+        let names: Vec<String> = if args.savings_scenes.is_empty() {
+            scenes.iter().take(2).map(|s| s.name.clone()).collect()
+        } else {
+            args.savings_scenes.clone()
+        };
+        let s = Setting::new(Method::Ics, 1.0, 0, Fidelity::Default);
+        for (sc, vol) in scenes.iter().zip(&volumes) {
+            if !names.contains(&sc.name) {
+                continue;
+            }
+            let cams = grid::viewpoints(&sc.scene.camera, args.viewpoints);
+            savings_rows.extend(savings::run(
+                &mut renderer,
+                sc,
+                vol,
+                &cams,
+                cfg.viewport,
+                &s,
+            )?);
+        }
+    }
+
+    // Backend comparison.
+    let mut backend_timings = Vec::new();
+    if args.compare_backends {
+        if let (Some(sc), Some(vol)) = (scenes.first(), volumes.first()) {
+            let s = Setting::new(Method::Ics, 1.0, 0, Fidelity::Default);
+            let cams = grid::viewpoints(&sc.scene.camera, args.viewpoints);
+            for kind in [BackendKind::Cpu, BackendKind::Gpu] {
+                match Renderer::new(kind) {
+                    Ok(mut r) => {
+                        let mut times = Vec::new();
+                        for cam in &cams {
+                            let (_, t) = render_timed(
+                                &mut r,
+                                vol,
+                                &frame_scene(&sc.scene, &s, cam, cfg.viewport),
+                            )?;
+                            times.push(t);
+                        }
+                        backend_timings
+                            .push((r.backend_description(), measure::quantile(&times, 0.5)));
+                    }
+                    Err(e) => eprintln!("backend {kind:?} unavailable: {e}"),
+                }
+            }
+        }
+    }
+
+    // Stability.
+    let mut stability_rows = Vec::new();
+    if !args.no_stability {
+        let sp = scenes::StudyScene::from_toml_str(
+            "name = \"stability\"\nscene_class = \"sphere-plane\"\nphantom = \"sphere-plane\"\n[scene]\n",
+        )?;
+        let vol = sp.volume(args.stability_volume)?;
+        let scfg = stability::StabilityConfig {
+            volume: args.stability_volume,
+            viewport: args.stability_viewport,
+            reference_d: reference_d.max(0.0625),
+        };
+        stability_rows = stability::run(&mut renderer, &vol, &scfg)?;
+    }
+
+    // Frontier.
+    let classes: Vec<(String, String)> = scenes
+        .iter()
+        .map(|s| (s.name.clone(), s.scene_class.clone()))
+        .collect();
+    let source = format!(
+        "tradeoff study {started}, {}; {backend}; volume {}^3, viewport {}^2, {} views; \
+         relative_cost vs ICS d=1 default mode; error_mad = mean abs. difference (all pixels) vs \
+         converged reference d={reference_d} on 8-bit sRGB/255; subsamples = n+1 tissue samples per slab",
+        machine(),
+        args.volume,
+        args.viewport,
+        args.viewpoints
+    );
+    let fr = frontier::build(&all, &classes, &source, &excluded);
+    if let Err(e) = frontier::validate(&fr) {
+        bail!("frontier does not satisfy the server's schema: {e}");
+    }
+    std::fs::write(
+        out.join("frontier.json"),
+        serde_json::to_string_pretty(&fr)? + "\n",
+    )?;
+
+    // Report.
+    let inp = ReportInput {
+        command,
+        machine: machine(),
+        backend: backend.clone(),
+        started,
+        elapsed_s: t_start.elapsed().as_secs_f64(),
+        volume: args.volume,
+        viewport: args.viewport,
+        reference_d,
+        scenes: scenes
+            .iter()
+            .map(|s| (s.name.clone(), s.scene_class.clone(), s.description.clone()))
+            .collect(),
+        ms: &all,
+        metric: args.metric,
+        threshold: args.threshold,
+        ref_checks: &ref_checks,
+        savings: &savings_rows,
+        stability: &stability_rows,
+        strips: &strips,
+        plots: &plot_files,
+        backend_timings: &backend_timings,
+        frontier_classes: fr
+            .iter()
+            .map(|f| (f.scene_class.clone(), f.points.len()))
+            .collect(),
+    };
+    std::fs::write(out.join("tradeoff.md"), report::render(&inp))?;
+    eprintln!(
+        "tradeoff: {} measurements in {:.0} s → {}",
+        all.len(),
+        t_start.elapsed().as_secs_f64(),
+        Path::new(&out).join("tradeoff.md").display()
+    );
+    Ok(())
+}

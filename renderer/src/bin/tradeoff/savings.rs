@@ -1,0 +1,162 @@
+//! What each "model only what a scene requires" choice saves (ILLUMINATION.md), measured as the
+//! median frame time over the viewpoints with the choice and without it, same scene and views.
+//!
+//! The renderer's scene exposes: the light colour (white keeps a scalar light buffer, a
+//! coloured light is what would need RGB), `light = none`, and the TF (occupancy skipping is
+//! driven by τ > 0 per brick, so a TF whose opacity floor is a tiny positive value marks every
+//! brick occupied: that is how skipping is switched off here, at an image change we measure).
+//! The pre-integration table cache is measured through the frame statistics (build time of a
+//! new table vs a cached one).
+
+use crate::measure::quantile;
+use crate::run::{frame_error, frame_scene, render_timed};
+use crate::scenes::StudyScene;
+use anyhow::Result;
+use protocol::Volume;
+use renderer::{Camera, Frame, Method, Renderer, Scene};
+
+use crate::grid::Setting;
+
+/// Opacity floor (α_ref per voxel at every scalar) that defeats occupancy skipping.
+pub const OCCUPANCY_DEFEAT_ALPHA: f32 = 1e-5;
+
+/// One comparison.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SavingRow {
+    pub scene: String,
+    pub choice: String,
+    /// Median frame time with the cheaper model (s).
+    pub with_s: f64,
+    /// Median frame time with the general model (s).
+    pub without_s: f64,
+    /// Mean absolute difference between the two images (view-averaged, all pixels).
+    pub image_diff: f64,
+    pub note: String,
+}
+
+impl SavingRow {
+    /// Fraction of the general model's time saved.
+    pub fn saved(&self) -> f64 {
+        if self.without_s > 0.0 {
+            1.0 - self.with_s / self.without_s
+        } else {
+            0.0
+        }
+    }
+}
+
+fn median_over(
+    r: &mut Renderer,
+    vol: &Volume,
+    base: &Scene,
+    s: &Setting,
+    cams: &[Camera],
+    viewport: u32,
+    edit: &dyn Fn(&mut Scene),
+) -> Result<(f64, Vec<Frame>)> {
+    let mut times = Vec::new();
+    let mut frames = Vec::new();
+    for cam in cams {
+        let mut sc = frame_scene(base, s, cam, viewport);
+        edit(&mut sc);
+        let (f, t) = render_timed(r, vol, &sc)?;
+        times.push(t);
+        frames.push(f);
+    }
+    Ok((quantile(&times, 0.5), frames))
+}
+
+fn mean_diff(a: &[Frame], b: &[Frame]) -> Result<f64> {
+    let mut sum = 0.0;
+    for (x, y) in a.iter().zip(b) {
+        sum += frame_error(x, y)?.mean_abs;
+    }
+    Ok(sum / a.len().max(1) as f64)
+}
+
+/// Measures every choice on one scene at `setting` (ICS family).
+pub fn run(
+    r: &mut Renderer,
+    scene: &StudyScene,
+    vol: &Volume,
+    cams: &[Camera],
+    viewport: u32,
+    setting: &Setting,
+) -> Result<Vec<SavingRow>> {
+    let base = &scene.scene;
+    let mut rows = Vec::new();
+    let white = |s: &mut Scene| {
+        if let Some(l) = s.light.as_mut() {
+            l.color = [1.0; 3];
+        }
+    };
+    let (t_white, f_white) = median_over(r, vol, base, setting, cams, viewport, &white)?;
+    let (t_col, f_col) = median_over(r, vol, base, setting, cams, viewport, &|s: &mut Scene| {
+        if let Some(l) = s.light.as_mut() {
+            l.color = [1.0, 0.75, 0.5];
+        }
+    })?;
+    rows.push(SavingRow {
+        scene: scene.name.clone(),
+        choice: "scalar light buffer (white light) vs coloured light".into(),
+        with_s: t_white,
+        without_s: t_col,
+        image_diff: mean_diff(&f_white, &f_col)?,
+        note: "the renderer keeps a scalar light buffer for coloured light too (the TF's \
+               absorption is achromatic; colour only scales the radiance), so there is no RGB \
+               buffer to switch on: the two cost the same by construction"
+            .into(),
+    });
+    let (t_none, f_none) = median_over(r, vol, base, setting, cams, viewport, &|s: &mut Scene| {
+        s.light = None;
+    })?;
+    rows.push(SavingRow {
+        scene: scene.name.clone(),
+        choice: "no light (ambient only) vs one white light".into(),
+        with_s: t_none,
+        without_s: t_white,
+        image_diff: mean_diff(&f_none, &f_white)?,
+        note: "no light buffer, no propagation or attenuation passes".into(),
+    });
+    let floor = |s: &mut Scene| {
+        white(s);
+        for p in &mut s.transfer_function.points {
+            p.alpha = p.alpha.max(OCCUPANCY_DEFEAT_ALPHA);
+        }
+    };
+    let (t_all, f_all) = median_over(r, vol, base, setting, cams, viewport, &floor)?;
+    rows.push(SavingRow {
+        scene: scene.name.clone(),
+        choice: "occupancy-based slice skipping vs every slab occupied".into(),
+        with_s: t_white,
+        without_s: t_all,
+        image_diff: mean_diff(&f_white, &f_all)?,
+        note: format!(
+            "skipping switched off by an opacity floor α_ref ≥ {OCCUPANCY_DEFEAT_ALPHA}; \
+             slabs skipped with it: {} of {}",
+            f_white.first().map_or(0, |f| f.stats.slices_skipped),
+            f_white
+                .first()
+                .map_or(0, |f| f.stats.slices + f.stats.slices_skipped)
+        ),
+    });
+    // Pre-integration table: a new Δ forces a rebuild; the same Δ is cached.
+    let pi = Setting::new(Method::PiIcs, setting.d * 1.01, 0, setting.fidelity);
+    let cam = cams.first().copied().unwrap_or_default();
+    let (f_new, t_new) = render_timed(r, vol, &frame_scene(base, &pi, &cam, viewport))?;
+    let (f_cached, t_cached) = render_timed(r, vol, &frame_scene(base, &pi, &cam, viewport))?;
+    rows.push(SavingRow {
+        scene: scene.name.clone(),
+        choice: "pre-integration table cached vs rebuilt every frame".into(),
+        with_s: t_cached,
+        without_s: t_new,
+        image_diff: frame_error(&f_new, &f_cached)?.mean_abs,
+        note: format!(
+            "build {:.1} ms (rebuilt: {}), cached frame rebuilt: {}; one view",
+            f_new.stats.preintegration_build_s * 1e3,
+            f_new.stats.preintegration_rebuilt,
+            f_cached.stats.preintegration_rebuilt
+        ),
+    });
+    Ok(rows)
+}
