@@ -10,6 +10,8 @@ pub mod echo;
 pub mod noise;
 pub mod nrrd;
 pub mod phantom;
+#[cfg(feature = "stream")]
+pub mod stream;
 
 pub use acoustic::{Layout, SectorParams};
 pub use echo::EchoParams;

@@ -3,9 +3,14 @@
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand, ValueEnum};
-use protocol::ScalarType;
+use protocol::{ScalarType, WireFormat};
 use simulator::phantom::{Generator, PhantomKind, PhantomSpec};
+use simulator::stream::{
+    CineLimits, CineMode, Fault, FaultPlan, Schedule, Segment, StreamConfig, run_client,
+    run_igtl_server,
+};
 use std::path::PathBuf;
+use std::time::Duration;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -45,6 +50,244 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Stream paced volumes to HOST:PORT (e.g. the server's ingest) as a client.
+    Stream {
+        /// Receiver address, HOST:PORT.
+        #[arg(long)]
+        to: String,
+        /// Wire format.
+        #[arg(long, value_enum, default_value_t = Format::Native)]
+        format: Format,
+        #[command(flatten)]
+        pacing: PacingArgs,
+        #[command(flatten)]
+        phantom: PhantomArgs,
+        /// Do not reconnect after a disconnect (injected or not): stop instead.
+        #[arg(long)]
+        no_reconnect: bool,
+        /// Most reconnections before giving up.
+        #[arg(long, default_value_t = simulator::stream::DEFAULT_MAX_RECONNECTS)]
+        max_reconnects: u32,
+        /// Connect timeout, seconds.
+        #[arg(long, default_value_t = 5.0)]
+        connect_timeout_s: f64,
+    },
+    /// Listen as an OpenIGTLink server and answer GET_IMAGE / STT_IMAGE / STP_IMAGE like PLUS.
+    Serve {
+        /// Address to listen on.
+        #[arg(long, default_value = "127.0.0.1:18944")]
+        listen: String,
+        /// Most simultaneous connections; further ones are closed at once.
+        #[arg(long, default_value_t = simulator::stream::DEFAULT_MAX_CONNECTIONS)]
+        max_connections: usize,
+        #[command(flatten)]
+        pacing: PacingArgs,
+        #[command(flatten)]
+        phantom: PhantomArgs,
+    },
+}
+
+/// Wire format of a client stream.
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum Format {
+    /// The native frame format (protocol/README.md).
+    Native,
+    /// OpenIGTLink IMAGE messages (header version 1).
+    Igtl,
+}
+
+/// When volumes go out, what faults to inject, when to stop.
+#[derive(Debug, Clone, Args)]
+struct PacingArgs {
+    /// Volumes per second.
+    #[arg(long, default_value_t = 25.0)]
+    rate: f64,
+    /// Largest deviation of a send time from its schedule, milliseconds (uniform, seeded).
+    #[arg(long, default_value_t = 0.0)]
+    jitter_ms: f64,
+    /// Every this many seconds of steady rate, send a burst (needs --burst-size).
+    #[arg(long)]
+    burst_every: Option<f64>,
+    /// Volumes per burst.
+    #[arg(long, default_value_t = 10)]
+    burst_size: u32,
+    /// Rate inside a burst, volumes per second.
+    #[arg(long, default_value_t = 200.0)]
+    burst_rate: f64,
+    /// Every this many seconds of steady rate, pause (needs --pause-for).
+    #[arg(long)]
+    pause_every: Option<f64>,
+    /// Length of each pause, seconds.
+    #[arg(long, default_value_t = 1.0)]
+    pause_for: f64,
+    /// Ramp the rate from --rate to this value ...
+    #[arg(long)]
+    ramp_to: Option<f64>,
+    /// ... over this many seconds, then stay there.
+    #[arg(long, default_value_t = 10.0)]
+    ramp_over: f64,
+    /// TOML schedule file (segments steady / ramp / burst / pause; see simulator/README.md).
+    /// Overrides the rate, burst, pause and ramp flags.
+    #[arg(long)]
+    schedule: Option<PathBuf>,
+    /// Probability per volume of a random fault (0–1).
+    #[arg(long, default_value_t = 0.0)]
+    fault_rate: f64,
+    /// Fault kinds drawn at --fault-rate (comma separated; default all): wrong-crc, truncated,
+    /// oversized-header, garbage, disconnect-mid-frame.
+    #[arg(long, value_delimiter = ',')]
+    fault_kinds: Vec<Fault>,
+    /// Faults at given sequence numbers, e.g. 10=wrong-crc,20=garbage.
+    #[arg(long, value_delimiter = ',', value_parser = parse_fault_at)]
+    fault_at: Vec<(u64, Fault)>,
+    /// Stop after this many volumes.
+    #[arg(long)]
+    count: Option<u64>,
+    /// Stop after this many seconds.
+    #[arg(long)]
+    duration_s: Option<f64>,
+    /// Cine loop: auto (when generation is slower than the rate), always or never.
+    #[arg(long, value_enum, default_value_t = Cine::Auto)]
+    cine: Cine,
+    /// Most phases in a cine loop.
+    #[arg(long, default_value_t = simulator::stream::source::DEFAULT_MAX_CINE_FRAMES)]
+    max_cine_frames: usize,
+    /// Most memory for a cine loop, MiB.
+    #[arg(long, default_value_t = simulator::stream::source::DEFAULT_MAX_CINE_BYTES >> 20)]
+    max_cine_mib: u64,
+    /// Timestamp of the first volume in µs since the epoch (default: the wall clock); set it
+    /// for a byte-identical stream.
+    #[arg(long)]
+    timestamp_base_us: Option<u64>,
+    /// Stream / OpenIGTLink device name (≤ 20 bytes for OpenIGTLink).
+    #[arg(long, default_value = "simulator")]
+    device: String,
+    /// Volumes generated ahead of their send time.
+    #[arg(long, default_value_t = simulator::stream::DEFAULT_PREFETCH)]
+    prefetch: usize,
+    /// Write timeout per frame, seconds (a receiver that stops reading ends the stream).
+    #[arg(long, default_value_t = 10.0)]
+    write_timeout_s: f64,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum Cine {
+    Auto,
+    Always,
+    Never,
+}
+
+fn parse_fault_at(s: &str) -> Result<(u64, Fault), String> {
+    let (seq, f) = s
+        .split_once('=')
+        .ok_or_else(|| format!("{s:?}: expected SEQUENCE=FAULT"))?;
+    let seq = seq.trim().parse().map_err(|e| format!("{seq:?}: {e}"))?;
+    Ok((seq, f.parse()?))
+}
+
+fn secs(s: f64, what: &str) -> Result<Duration> {
+    if !(s.is_finite() && s >= 0.0) {
+        bail!("{what} must be a non-negative number of seconds");
+    }
+    Ok(Duration::from_secs_f64(s))
+}
+
+impl PacingArgs {
+    fn schedule(&self) -> Result<Schedule> {
+        if let Some(path) = &self.schedule {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading {}", path.display()))?;
+            return Ok(Schedule::from_toml(&text)?);
+        }
+        let s = match (self.ramp_to, self.burst_every, self.pause_every) {
+            (Some(to), None, None) => Schedule {
+                segments: vec![
+                    Segment::Ramp {
+                        from_hz: self.rate,
+                        to_hz: to,
+                        duration_s: self.ramp_over,
+                    },
+                    Segment::Steady {
+                        rate_hz: to,
+                        duration_s: None,
+                    },
+                ],
+                repeat: false,
+            },
+            (Some(_), _, _) => {
+                bail!("--ramp-to cannot be combined with bursts or pauses: use --schedule")
+            }
+            (None, None, None) => Schedule::steady(self.rate),
+            (None, burst, pause) => {
+                let period = burst.or(pause).unwrap_or(1.0);
+                let mut segments = vec![Segment::Steady {
+                    rate_hz: self.rate,
+                    duration_s: Some(period),
+                }];
+                if burst.is_some() {
+                    segments.push(Segment::Burst {
+                        count: self.burst_size,
+                        rate_hz: self.burst_rate,
+                    });
+                }
+                if pause.is_some() {
+                    segments.push(Segment::Pause {
+                        duration_s: self.pause_for,
+                    });
+                }
+                Schedule {
+                    segments,
+                    repeat: true,
+                }
+            }
+        };
+        s.validate()?;
+        Ok(s)
+    }
+
+    fn config(
+        &self,
+        target: String,
+        format: WireFormat,
+        phantom: &PhantomArgs,
+    ) -> Result<StreamConfig> {
+        let mut c = StreamConfig::new(target, format, self.rate);
+        c.schedule = self.schedule()?;
+        c.jitter = secs(self.jitter_ms / 1e3, "--jitter-ms")?;
+        c.faults = FaultPlan {
+            at: self.fault_at.iter().copied().collect(),
+            rate: self.fault_rate,
+            kinds: self.fault_kinds.clone(),
+        };
+        c.spec = phantom.spec()?;
+        c.seed = phantom.seed;
+        c.count = self.count;
+        c.duration = self
+            .duration_s
+            .map(|d| secs(d, "--duration-s"))
+            .transpose()?;
+        c.cine = match self.cine {
+            Cine::Auto => CineMode::Auto,
+            Cine::Always => CineMode::Always,
+            Cine::Never => CineMode::Never,
+        };
+        c.cine_limits = CineLimits {
+            max_frames: self.max_cine_frames.max(1),
+            max_bytes: self.max_cine_mib.saturating_mul(1 << 20),
+        };
+        c.timestamp_base_us = self.timestamp_base_us;
+        c.device.clone_from(&self.device);
+        c.prefetch = self.prefetch;
+        c.write_timeout = secs(self.write_timeout_s, "--write-timeout-s")?;
+        c.validate()?;
+        Ok(c)
+    }
+}
+
+async fn ctrl_c() {
+    if tokio::signal::ctrl_c().await.is_err() {
+        std::future::pending::<()>().await;
+    }
 }
 
 /// Scalar type of the voxels.
@@ -178,6 +421,59 @@ fn main() -> Result<()> {
             simulator::nrrd::write_sequence(&out, &vols)
                 .with_context(|| format!("writing {}", out.display()))?;
             eprintln!("wrote {} ({} frames)", out.display(), vols.len());
+        }
+        Command::Stream {
+            to,
+            format,
+            pacing,
+            phantom,
+            no_reconnect,
+            max_reconnects,
+            connect_timeout_s,
+        } => {
+            let format = match format {
+                Format::Native => WireFormat::Native,
+                Format::Igtl => WireFormat::OpenIgtLink,
+            };
+            let mut config = pacing.config(to, format, &phantom)?;
+            config.reconnect = !no_reconnect;
+            config.max_reconnects = max_reconnects;
+            config.connect_timeout = secs(connect_timeout_s, "--connect-timeout-s")?;
+            let rt = tokio::runtime::Runtime::new()?;
+            let report = rt.block_on(run_client(config, ctrl_c()))?;
+            eprintln!(
+                "sent {} volumes ({} bytes) over {} connection(s) at {:.2} volumes/s; {} late (max {:.1} ms); faults {:?}; stopped: {:?}",
+                report.frames,
+                report.bytes,
+                report.connections,
+                report.mean_rate_hz(),
+                report.late_frames,
+                report.max_lateness.as_secs_f64() * 1e3,
+                report.faults,
+                report.stopped
+            );
+            if let Some(c) = &report.cine {
+                eprintln!("cine loop: {}", c.reason);
+            }
+        }
+        Command::Serve {
+            listen,
+            max_connections,
+            pacing,
+            phantom,
+        } => {
+            let mut config = pacing.config(listen.clone(), WireFormat::OpenIgtLink, &phantom)?;
+            config.max_connections = max_connections;
+            config.validate()?;
+            let rt = tokio::runtime::Runtime::new()?;
+            let report = rt.block_on(async {
+                let listener = tokio::net::TcpListener::bind(&listen)
+                    .await
+                    .with_context(|| format!("listening on {listen}"))?;
+                eprintln!("OpenIGTLink server on {}", listener.local_addr()?);
+                Ok::<_, anyhow::Error>(run_igtl_server(listener, config, ctrl_c()).await?)
+            })?;
+            eprintln!("{report:?}");
         }
     }
     Ok(())

@@ -1,0 +1,358 @@
+//! Client mode: connect to a receiver and send paced volumes (native frames or OpenIGTLink
+//! IMAGE messages), with faults injected as planned, reconnecting after disconnects.
+
+use super::fault::{self, Fault, Wire};
+use super::source::{Producer, VolumeSource, wall_clock_us};
+use super::{CineInfo, LATE_THRESHOLD, MAX_RECORDED_SENDS, StreamConfig, StreamError};
+use bytes::BytesMut;
+use protocol::igtl::{self, HeaderVersion, Message};
+use protocol::native::{self, Hello, NativeMessage};
+use protocol::{Volume, WireFormat};
+use std::collections::BTreeMap;
+use std::future::Future;
+use std::time::Duration;
+use tokio::io::{AsyncWrite, AsyncWriteExt};
+use tokio::net::TcpStream;
+use tokio::sync::mpsc;
+use tokio::time::Instant;
+
+/// Why a stream ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StopReason {
+    /// The schedule, count or duration ran out.
+    Finished,
+    /// The shutdown future completed.
+    Shutdown,
+    /// Disconnected and not allowed (or no longer able) to reconnect.
+    Disconnected,
+}
+
+/// One frame as it went out.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SendRecord {
+    pub sequence: u64,
+    /// Scheduled send time from the start.
+    pub scheduled: Duration,
+    /// Actual send time from the start (tokio's clock).
+    pub sent: Duration,
+    pub fault: Option<Fault>,
+}
+
+/// What a stream did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StreamReport {
+    /// Frames written (faulted ones included).
+    pub frames: u64,
+    pub bytes: u64,
+    pub connections: u32,
+    pub disconnects: u32,
+    pub faults: BTreeMap<Fault, u64>,
+    /// Frames sent more than [`LATE_THRESHOLD`] after their schedule.
+    pub late_frames: u64,
+    pub max_lateness: Duration,
+    /// Set when volumes were replayed from a cine loop (and why).
+    pub cine: Option<CineInfo>,
+    /// From the first send to the end.
+    pub elapsed: Duration,
+    /// The first [`MAX_RECORDED_SENDS`] frames.
+    pub sends: Vec<SendRecord>,
+    pub stopped: StopReason,
+}
+
+impl StreamReport {
+    /// Mean rate over the recorded sends (frames − 1 intervals between first and last).
+    pub fn mean_rate_hz(&self) -> f64 {
+        match (self.sends.first(), self.sends.last()) {
+            (Some(a), Some(b)) if self.sends.len() > 1 && b.sent > a.sent => {
+                (self.sends.len() - 1) as f64 / (b.sent - a.sent).as_secs_f64()
+            }
+            _ => 0.0,
+        }
+    }
+}
+
+/// A frame ready to go.
+#[derive(Debug)]
+struct Outbound {
+    wire: Wire,
+    scheduled: Duration,
+    sequence: u64,
+    fault: Option<Fault>,
+}
+
+#[derive(Debug)]
+enum FromProducer {
+    Ready(Option<CineInfo>),
+    Frame(Outbound),
+}
+
+/// Encodes one volume in `format` (OpenIGTLink: IMAGE, header version 1).
+pub fn encode_volume(
+    format: WireFormat,
+    device: &str,
+    volume: &Volume,
+) -> Result<Vec<u8>, protocol::EncodeError> {
+    let mut buf = BytesMut::with_capacity(volume.byte_len() + 512);
+    match format {
+        WireFormat::Native => {
+            // The native encoder takes the message by reference; the clone is of the header
+            // fields and the voxel vector, the price of the shared message type.
+            native::encode(&NativeMessage::Volume(volume.clone()), &mut buf)?;
+        }
+        WireFormat::OpenIgtLink => igtl::encode(
+            &Message::Image(volume.clone()),
+            device,
+            volume.timestamp_us,
+            HeaderVersion::V1,
+            &mut buf,
+        )?,
+    }
+    Ok(buf.to_vec())
+}
+
+fn spawn_producer(config: &StreamConfig) -> mpsc::Receiver<Result<FromProducer, StreamError>> {
+    let (tx, rx) = mpsc::channel(config.prefetch);
+    let cfg = config.clone();
+    std::thread::Builder::new()
+        .name("simulator-producer".into())
+        .spawn(move || {
+            let producer = Producer::new(
+                &cfg.spec,
+                cfg.seed,
+                cfg.schedule.peak_rate_hz(),
+                cfg.cine,
+                cfg.cine_limits,
+            );
+            if tx
+                .blocking_send(Ok(FromProducer::Ready(producer.cine().cloned())))
+                .is_err()
+            {
+                return;
+            }
+            let base = cfg.timestamp_base_us.unwrap_or_else(wall_clock_us);
+            let source = VolumeSource::new(
+                producer,
+                cfg.schedule.clone(),
+                cfg.jitter,
+                cfg.seed,
+                cfg.count,
+                cfg.duration,
+                base,
+                cfg.first_sequence,
+                cfg.device.clone(),
+            );
+            for s in source {
+                let seq = s.volume.sequence;
+                let item = encode_volume(cfg.format, &cfg.device, &s.volume).map(|bytes| {
+                    let f = cfg.faults.fault_for(cfg.seed, seq);
+                    FromProducer::Frame(Outbound {
+                        wire: fault::apply(f, cfg.format, bytes, cfg.seed, seq),
+                        scheduled: s.tick.send,
+                        sequence: seq,
+                        fault: f,
+                    })
+                });
+                let failed = item.is_err();
+                if tx.blocking_send(item.map_err(StreamError::from)).is_err() || failed {
+                    return;
+                }
+            }
+        })
+        .map_err(|e| tracing::error!("cannot start the producer thread: {e}"))
+        .ok();
+    rx
+}
+
+fn control_bytes(msg: &NativeMessage) -> Vec<u8> {
+    let mut b = BytesMut::new();
+    // Hello and Bye with short ASCII strings always encode.
+    if native::encode(msg, &mut b).is_err() {
+        return Vec::new();
+    }
+    b.to_vec()
+}
+
+fn hello() -> NativeMessage {
+    NativeMessage::Hello(Hello {
+        protocol_version: native::PROTOCOL_VERSION,
+        client: format!("simulator {}", env!("CARGO_PKG_VERSION")),
+        capabilities: vec!["volume".into()],
+    })
+}
+
+/// Streams to `config.target` over TCP until the schedule ends or `shutdown` completes.
+pub async fn run_client(
+    config: StreamConfig,
+    shutdown: impl Future<Output = ()>,
+) -> Result<StreamReport, StreamError> {
+    let target = config.target.clone();
+    let timeout = config.connect_timeout;
+    run_with(
+        config,
+        move || {
+            let t = target.clone();
+            async move {
+                let s = tokio::time::timeout(timeout, TcpStream::connect(&t))
+                    .await
+                    .map_err(|_| {
+                        std::io::Error::new(std::io::ErrorKind::TimedOut, "connect timed out")
+                    })??;
+                s.set_nodelay(true)?;
+                Ok(s)
+            }
+        },
+        shutdown,
+    )
+    .await
+}
+
+/// Streams over connections made by `connect` (TCP in [`run_client`]; an in-memory pipe in
+/// tests). A new connection is made after each disconnect while reconnects are allowed.
+pub async fn run_with<C, F, W>(
+    config: StreamConfig,
+    mut connect: C,
+    shutdown: impl Future<Output = ()>,
+) -> Result<StreamReport, StreamError>
+where
+    C: FnMut() -> F,
+    F: Future<Output = std::io::Result<W>>,
+    W: AsyncWrite + Unpin,
+{
+    config.validate()?;
+    let native_hello = config.format == WireFormat::Native && config.hello;
+    let mut report = StreamReport {
+        frames: 0,
+        bytes: 0,
+        connections: 0,
+        disconnects: 0,
+        faults: BTreeMap::new(),
+        late_frames: 0,
+        max_lateness: Duration::ZERO,
+        cine: None,
+        elapsed: Duration::ZERO,
+        sends: Vec::new(),
+        stopped: StopReason::Finished,
+    };
+    tokio::pin!(shutdown);
+    let mut rx = spawn_producer(&config);
+    // Wait for the generator (and a cine loop) before connecting and starting the clock.
+    let ready = tokio::select! {
+        biased;
+        _ = &mut shutdown => { report.stopped = StopReason::Shutdown; return Ok(report); }
+        r = rx.recv() => r,
+    };
+    match ready {
+        Some(Ok(FromProducer::Ready(info))) => report.cine = info,
+        Some(Err(e)) => return Err(e),
+        _ => return Err(StreamError::Producer),
+    }
+    let open = |connect: &mut C| connect();
+    let mut conn = Some(
+        open(&mut connect)
+            .await
+            .map_err(|source| StreamError::Connect {
+                target: config.target.clone(),
+                source,
+            })?,
+    );
+    report.connections = 1;
+    if native_hello && let Some(w) = conn.as_mut() {
+        w.write_all(&control_bytes(&hello())).await?;
+    }
+    let mut start: Option<Instant> = None;
+    let mut failed_reconnects = 0u32;
+    loop {
+        let item = tokio::select! {
+            biased;
+            _ = &mut shutdown => { report.stopped = StopReason::Shutdown; break; }
+            r = rx.recv() => r,
+        };
+        let out = match item {
+            None => break,
+            Some(Err(e)) => return Err(e),
+            Some(Ok(FromProducer::Frame(o))) => o,
+            Some(Ok(FromProducer::Ready(_))) => continue,
+        };
+        let t0 = *start.get_or_insert_with(|| Instant::now() - out.scheduled);
+        tokio::select! {
+            biased;
+            _ = &mut shutdown => { report.stopped = StopReason::Shutdown; break; }
+            _ = tokio::time::sleep_until(t0 + out.scheduled) => {}
+        }
+        if conn.is_none() {
+            // Reconnect (after an injected or real disconnect).
+            if !config.reconnect || report.connections + failed_reconnects > config.max_reconnects {
+                report.stopped = StopReason::Disconnected;
+                break;
+            }
+            tokio::time::sleep(config.reconnect_delay).await;
+            match open(&mut connect).await {
+                Ok(mut w) => {
+                    report.connections += 1;
+                    if native_hello {
+                        w.write_all(&control_bytes(&hello())).await?;
+                    }
+                    conn = Some(w);
+                }
+                Err(e) => {
+                    tracing::warn!("reconnecting to {}: {e}", config.target);
+                    failed_reconnects += 1;
+                    continue;
+                }
+            }
+        }
+        let Some(w) = conn.as_mut() else { continue };
+        let sent_at = Instant::now() - t0;
+        let write = tokio::time::timeout(config.write_timeout, w.write_all(&out.wire.bytes)).await;
+        match write {
+            Err(_) => return Err(StreamError::WriteTimeout(config.write_timeout)),
+            Ok(Err(e)) => {
+                tracing::warn!("write to {} failed: {e}", config.target);
+                report.disconnects += 1;
+                conn = None;
+                continue;
+            }
+            Ok(Ok(())) => {}
+        }
+        report.frames += 1;
+        report.bytes += out.wire.bytes.len() as u64;
+        if let Some(f) = out.fault {
+            *report.faults.entry(f).or_default() += 1;
+        }
+        let late = sent_at.saturating_sub(out.scheduled);
+        report.max_lateness = report.max_lateness.max(late);
+        if late > LATE_THRESHOLD {
+            report.late_frames += 1;
+        }
+        if report.sends.len() < MAX_RECORDED_SENDS {
+            report.sends.push(SendRecord {
+                sequence: out.sequence,
+                scheduled: out.scheduled,
+                sent: sent_at,
+                fault: out.fault,
+            });
+        }
+        report.elapsed = sent_at;
+        if out.wire.disconnect {
+            if let Some(mut w) = conn.take() {
+                let _ = w.flush().await;
+                let _ = w.shutdown().await;
+            }
+            report.disconnects += 1;
+        }
+    }
+    if let Some(mut w) = conn.take() {
+        if native_hello {
+            let bye = NativeMessage::Bye {
+                reason: match report.stopped {
+                    StopReason::Shutdown => "shutdown".into(),
+                    _ => "finished".into(),
+                },
+            };
+            let _ = w.write_all(&control_bytes(&bye)).await;
+        }
+        let _ = w.flush().await;
+        let _ = w.shutdown().await;
+    }
+    Ok(report)
+}
