@@ -38,9 +38,9 @@ fn timed<T>(bytes: &BytesMut, iters: u64, decode: impl Fn(&mut BytesMut) -> T) -
     total
 }
 
-/// Like [`timed`], but with a fresh receive buffer per iteration and the decoded volume kept
-/// until the buffer is freed: the allocator trims and maps new pages, and the first touch of
-/// every 4 KiB page of the new voxel vector is a page fault — the cold case.
+/// Like [`timed`], but with a fresh receive buffer per iteration: the allocation pattern of a
+/// decoder whose buffers come and go. Whether the allocator then hands back warm memory or maps
+/// fresh pages (a page fault per 4 KiB on first touch) varies; this case shows the spread.
 fn timed_fresh<T>(bytes: &BytesMut, iters: u64, decode: impl Fn(&mut BytesMut) -> T) -> Duration {
     let mut total = Duration::ZERO;
     for _ in 0..iters {
@@ -93,12 +93,12 @@ fn bench(c: &mut Criterion) {
             })
         });
     }
-    // The cold case, 256³ only.
+    // Fresh buffers per iteration, 256³ only.
     let v = volume(256);
     let mut frame = BytesMut::new();
     native::encode(&native::NativeMessage::Volume(v.clone()), &mut frame).expect("encode");
     group.throughput(Throughput::BytesDecimal(frame.len() as u64));
-    group.bench_function("native 256^3 u8, fresh pages", |b| {
+    group.bench_function("native 256^3 u8, fresh buffers", |b| {
         b.iter_custom(|iters| {
             timed_fresh(&frame, iters, |buf| {
                 native::decode(buf, &limits)

@@ -814,6 +814,55 @@ proptest! {
     }
 
     #[test]
+    fn scalar_conversion_rule(
+        code in prop::sample::select(vec![2u8, 3, 4, 5, 6, 7, 10, 11]),
+        big in any::<bool>(),
+        raw in prop::collection::vec(any::<u64>(), 1..6),
+    ) {
+        // Wire values from random bits (floats kept finite), and the documented rule.
+        let mut bytes = Vec::new();
+        let mut expect = Vec::new();
+        for r in &raw {
+            macro_rules! put {
+                ($v:expr) => {{
+                    let v = $v;
+                    bytes.extend_from_slice(&if big { v.to_be_bytes() } else { v.to_le_bytes() });
+                }};
+            }
+            match code {
+                2 => { let v = *r as i8; put!(v); expect.push(f64::from(i16::from(v) + 128)); }
+                3 => { let v = *r as u8; put!(v); expect.push(f64::from(v)); }
+                4 => { let v = *r as i16; put!(v); expect.push(f64::from(i32::from(v) + 32768)); }
+                5 => { let v = *r as u16; put!(v); expect.push(f64::from(v)); }
+                6 => { let v = *r as i32; put!(v); expect.push((f64::from(v) + 2f64.powi(31)) / f64::from(u32::MAX)); }
+                7 => { let v = *r as u32; put!(v); expect.push(f64::from(v) / f64::from(u32::MAX)); }
+                10 => { let v = (*r as u32 >> 9) as f32 / 1000.0 - 4000.0; put!(v); expect.push(f64::from(v)); }
+                _ => { let v = (*r >> 11) as f64 / 1e9 - 4e6; put!(v); expect.push(f64::from(v as f32)); }
+            }
+        }
+        let n = raw.len() as u16;
+        let img = RawImage {
+            scalar: code,
+            endian: if big { 1 } else { 2 },
+            size: [n, 1, 1],
+            sub_size: [n, 1, 1],
+            voxels: bytes,
+            ..RawImage::small()
+        };
+        let v = image(&img.v1());
+        let got: Vec<f64> = match &v.voxels {
+            Voxels::U8(x) => x.iter().map(|&x| f64::from(x)).collect(),
+            Voxels::U16(x) => x.iter().map(|&x| f64::from(x)).collect(),
+            Voxels::F32(x) => x.iter().map(|&x| f64::from(x)).collect(),
+        };
+        let target = match code { 2 | 3 => protocol::ScalarType::U8, 4 | 5 => protocol::ScalarType::U16, _ => protocol::ScalarType::F32 };
+        prop_assert_eq!(v.scalar_type(), target);
+        for (g, e) in got.iter().zip(&expect) {
+            prop_assert!((g - e).abs() <= 1e-6 * (1.0 + e.abs()), "type {}: {} vs {}", code, g, e);
+        }
+    }
+
+    #[test]
     fn timestamp_round_trip(us in 0u64..(u64::from(u32::MAX) * 1_000_000)) {
         prop_assert_eq!(igtl::timestamp_to_us(igtl::timestamp_from_us(us)), us);
     }
