@@ -1,0 +1,120 @@
+//! The short (CI) version of the load scenarios of the stress harness: steady rates at 1×, 2×
+//! and 4× the measured full-accuracy rate, ramps, bursts, jitter, pause and resume, 8 streams,
+//! slow and many live-frame subscribers. Each asserts the harness's checks (server up, nothing
+//! panics, every volume accounted for, control stream unaffected, memory bound, deadlines met).
+//!
+//! Renderer: the server's synthetic cost-model renderer (32³ volumes, 64² frames), so the
+//! figures measure the server, not the CPU. Scenarios run one at a time (they time things).
+
+use protocol::{Volume, Voxels};
+use server::params::{Method, Settings, StreamScene};
+use server::render::{RenderParams, SyntheticRenderer};
+use tests::stress::{Calibration, Scenario, StressConfig, calibrate, run_scenario};
+use tokio::sync::{Mutex, OnceCell};
+
+static ONE_AT_A_TIME: Mutex<()> = Mutex::const_new(());
+static CALIBRATION: OnceCell<Calibration> = OnceCell::const_new();
+
+async fn calibration(cfg: &StressConfig) -> &'static Calibration {
+    CALIBRATION
+        .get_or_init(|| async { calibrate(cfg).await.expect("calibration ran") })
+        .await
+}
+
+async fn run(s: Scenario) {
+    let _one = ONE_AT_A_TIME.lock().await;
+    let cfg = StressConfig::short();
+    let cal = calibration(&cfg).await;
+    let r = run_scenario(s, &cfg, cal).await.expect("scenario ran");
+    println!("{}", r.text());
+    assert!(r.passed(), "{} failed:\n{}", s.name(), r.text());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn calibration_matches_the_cost_model() {
+    let _one = ONE_AT_A_TIME.lock().await;
+    let cfg = StressConfig::short();
+    let cal = calibration(&cfg).await;
+    // The most accurate built-in point is PI-SCS d = 0.25 n = 2.
+    let v = Volume::new(cfg.dims, Voxels::U8(vec![0; cfg.volume_bytes() as usize])).unwrap();
+    let params = RenderParams {
+        settings: Settings {
+            method: Method::PiScs,
+            slice_distance: 0.25,
+            subsamples: 2,
+        },
+        scene: StreamScene {
+            viewport: cfg.viewport,
+            ..StreamScene::default()
+        },
+    };
+    let modelled = SyntheticRenderer::new(cfg.cost).modelled_time(&v, &params);
+    let expected_hz = 1.0 / modelled;
+    println!(
+        "sustained {:.1}/s (frame {:.1} ms), cost model says {:.1}/s",
+        cal.sustained_hz,
+        cal.frame_time_s * 1e3,
+        expected_hz
+    );
+    // Rendering takes the modelled time plus encoding and hand-off: a little slower, never faster.
+    assert!(
+        cal.sustained_hz <= expected_hz * 1.02 && cal.sustained_hz >= expected_hz * 0.7,
+        "sustained {:.1}/s vs modelled {expected_hz:.1}/s",
+        cal.sustained_hz
+    );
+    assert!(
+        (cal.frame_time_s - modelled).abs() <= 0.25 * modelled,
+        "{cal:?}"
+    );
+    assert!(cal.frames >= 20, "{cal:?}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn steady_1x() {
+    run(Scenario::Steady1x).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn steady_2x() {
+    run(Scenario::Steady2x).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn steady_4x() {
+    run(Scenario::Steady4x).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn ramp() {
+    run(Scenario::Ramp).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bursts() {
+    run(Scenario::Bursts).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn jitter() {
+    run(Scenario::Jitter).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn pause_resume() {
+    run(Scenario::PauseResume).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn eight_streams() {
+    run(Scenario::EightStreams).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn slow_subscribers() {
+    run(Scenario::SlowSubscribers).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn many_subscribers() {
+    run(Scenario::ManySubscribers).await;
+}
