@@ -1,0 +1,449 @@
+//! `/metrics`: the server's numbers in the Prometheus text exposition format (version 0.0.4).
+//!
+//! Hand-written (a few dozen lines) rather than a metrics registry: every number already lives
+//! in [`StreamStats`] / [`ServerStatus`], so the exposition is a pure function of a snapshot.
+//! One `# HELP` / `# TYPE` pair per family, then one sample per stream (label `stream`).
+
+use std::fmt::Write;
+
+use super::HttpStatus;
+use crate::stats::{Percentiles, ServerStatus, StreamStats};
+
+pub const CONTENT_TYPE: &str = "text/plain; version=0.0.4; charset=utf-8";
+
+/// Escapes a label value (backslash, double quote, newline), as the format requires.
+pub fn escape_label(v: &str) -> String {
+    let mut s = String::with_capacity(v.len());
+    for c in v.chars() {
+        match c {
+            '\\' => s.push_str("\\\\"),
+            '"' => s.push_str("\\\""),
+            '\n' => s.push_str("\\n"),
+            c => s.push(c),
+        }
+    }
+    s
+}
+
+/// A sample value as the format spells it (`NaN`, `+Inf`, `-Inf`).
+pub fn format_value(v: f64) -> String {
+    if v.is_nan() {
+        "NaN".into()
+    } else if v == f64::INFINITY {
+        "+Inf".into()
+    } else if v == f64::NEG_INFINITY {
+        "-Inf".into()
+    } else {
+        format!("{v}")
+    }
+}
+
+#[derive(Debug, Default)]
+struct Out {
+    text: String,
+}
+
+impl Out {
+    fn family(&mut self, name: &str, kind: &str, help: &str) {
+        let _ = writeln!(self.text, "# HELP {name} {help}");
+        let _ = writeln!(self.text, "# TYPE {name} {kind}");
+    }
+
+    fn sample(&mut self, name: &str, labels: &[(&str, &str)], v: f64) {
+        self.text.push_str(name);
+        if !labels.is_empty() {
+            self.text.push('{');
+            for (i, (k, val)) in labels.iter().enumerate() {
+                if i > 0 {
+                    self.text.push(',');
+                }
+                let _ = write!(self.text, "{k}=\"{}\"", escape_label(val));
+            }
+            self.text.push('}');
+        }
+        let _ = writeln!(self.text, " {}", format_value(v));
+    }
+
+    /// A family with one sample per stream.
+    fn per_stream(
+        &mut self,
+        streams: &[StreamStats],
+        name: &str,
+        kind: &str,
+        help: &str,
+        f: impl Fn(&StreamStats) -> Option<f64>,
+    ) {
+        self.family(name, kind, help);
+        for s in streams {
+            if let Some(v) = f(s) {
+                self.sample(name, &[("stream", &s.stream)], v);
+            }
+        }
+    }
+
+    fn quantiles(
+        &mut self,
+        streams: &[StreamStats],
+        name: &str,
+        help: &str,
+        f: impl Fn(&StreamStats) -> Percentiles,
+    ) {
+        self.family(name, "gauge", help);
+        for s in streams {
+            let p = f(s);
+            if p.count == 0 {
+                continue;
+            }
+            for (q, v) in [
+                ("0.5", p.p50),
+                ("0.95", p.p95),
+                ("0.99", p.p99),
+                ("1", p.max),
+            ] {
+                self.sample(name, &[("stream", &s.stream), ("quantile", q)], v);
+            }
+        }
+    }
+}
+
+/// The whole exposition.
+pub fn render(status: &ServerStatus, streams: &[StreamStats], http: &HttpStatus) -> String {
+    let mut o = Out::default();
+    let n = |x: u64| Some(x as f64);
+
+    o.family(
+        "echo4d_build_info",
+        "gauge",
+        "Server version and renderer backend (value 1).",
+    );
+    o.sample(
+        "echo4d_build_info",
+        &[("version", &status.version), ("backend", &status.backend)],
+        1.0,
+    );
+    o.family(
+        "echo4d_uptime_seconds",
+        "gauge",
+        "Seconds since the server started.",
+    );
+    o.sample("echo4d_uptime_seconds", &[], status.uptime_s);
+    o.family(
+        "echo4d_connections_open",
+        "gauge",
+        "Ingest connections open now.",
+    );
+    o.sample(
+        "echo4d_connections_open",
+        &[],
+        status.connections_open as f64,
+    );
+    o.family(
+        "echo4d_connections_total",
+        "counter",
+        "Ingest connections accepted.",
+    );
+    o.sample(
+        "echo4d_connections_total",
+        &[],
+        status.connections_total as f64,
+    );
+    o.family(
+        "echo4d_connections_refused_total",
+        "counter",
+        "Ingest connections refused at the connection limit.",
+    );
+    o.sample(
+        "echo4d_connections_refused_total",
+        &[],
+        status.connections_refused as f64,
+    );
+    o.family("echo4d_streams", "gauge", "Streams known to the server.");
+    o.sample("echo4d_streams", &[], status.streams as f64);
+    o.family(
+        "echo4d_frames_published_total",
+        "counter",
+        "Frames rendered and published, all streams.",
+    );
+    o.sample(
+        "echo4d_frames_published_total",
+        &[],
+        status.frames_published as f64,
+    );
+    o.family(
+        "echo4d_unattributed_rejects_total",
+        "counter",
+        "Messages rejected before a stream was known, by reason.",
+    );
+    for (reason, v) in &status.unattributed_rejects {
+        o.sample(
+            "echo4d_unattributed_rejects_total",
+            &[("reason", reason)],
+            *v as f64,
+        );
+    }
+
+    o.per_stream(
+        streams,
+        "echo4d_volumes_received_total",
+        "counter",
+        "Volumes received (= rendered + skipped stale + rejected + pending + in flight).",
+        |s| n(s.received),
+    );
+    o.per_stream(
+        streams,
+        "echo4d_volumes_rendered_total",
+        "counter",
+        "Volumes rendered.",
+        |s| n(s.rendered),
+    );
+    o.per_stream(
+        streams,
+        "echo4d_volumes_skipped_stale_total",
+        "counter",
+        "Volumes replaced by a newer one before they were rendered (latest wins).",
+        |s| n(s.skipped_stale),
+    );
+    o.family(
+        "echo4d_volumes_rejected_total",
+        "counter",
+        "Volumes rejected, by reason.",
+    );
+    for s in streams {
+        for (reason, v) in &s.rejected_by_reason {
+            o.sample(
+                "echo4d_volumes_rejected_total",
+                &[("stream", &s.stream), ("reason", reason)],
+                *v as f64,
+            );
+        }
+    }
+    o.per_stream(
+        streams,
+        "echo4d_volumes_pending",
+        "gauge",
+        "1 when a volume waits in the stream's latest-wins slot.",
+        |s| n(s.pending),
+    );
+    o.per_stream(
+        streams,
+        "echo4d_volumes_in_flight",
+        "gauge",
+        "1 while the render thread renders a volume of the stream.",
+        |s| n(s.in_flight),
+    );
+    o.per_stream(
+        streams,
+        "echo4d_received_bytes_total",
+        "counter",
+        "Voxel payload bytes received.",
+        |s| n(s.bytes),
+    );
+    o.per_stream(
+        streams,
+        "echo4d_non_finite_voxels_total",
+        "counter",
+        "Non-finite float voxels replaced by 0 at ingest.",
+        |s| n(s.non_finite_voxels),
+    );
+    o.per_stream(
+        streams,
+        "echo4d_volumes_per_second",
+        "gauge",
+        "Arrival rate (EWMA of the inter-arrival time).",
+        |s| Some(s.volumes_per_s),
+    );
+    o.per_stream(
+        streams,
+        "echo4d_data_rate_bytes_per_second",
+        "gauge",
+        "Arrival data rate.",
+        |s| Some(s.mb_per_s * 1e6),
+    );
+    o.per_stream(
+        streams,
+        "echo4d_inter_arrival_seconds",
+        "gauge",
+        "EWMA of the time between volumes.",
+        |s| s.inter_arrival_s,
+    );
+    o.per_stream(
+        streams,
+        "echo4d_jitter_seconds",
+        "gauge",
+        "EWMA of the inter-arrival deviation.",
+        |s| Some(s.jitter_s),
+    );
+    o.per_stream(
+        streams,
+        "echo4d_deadline_seconds",
+        "gauge",
+        "Current deadline D = min(inter-arrival period, latency budget).",
+        |s| Some(s.deadline_s),
+    );
+    o.per_stream(
+        streams,
+        "echo4d_latency_budget_seconds",
+        "gauge",
+        "The stream's latency budget.",
+        |s| Some(s.scene.latency_budget_s),
+    );
+    o.per_stream(
+        streams,
+        "echo4d_deadline_misses_total",
+        "counter",
+        "Frames whose frame time exceeded the deadline.",
+        |s| n(s.deadline_misses),
+    );
+    o.quantiles(
+        streams,
+        "echo4d_frame_time_seconds",
+        "Render-thread time per frame over the statistics window (quantile 1 = max).",
+        |s| s.frame_time_s,
+    );
+    o.quantiles(
+        streams,
+        "echo4d_latency_seconds",
+        "Arrival to frame ready over the statistics window (quantile 1 = max).",
+        |s| s.latency_s,
+    );
+    o.per_stream(
+        streams,
+        "echo4d_slice_distance_voxels",
+        "gauge",
+        "Slice distance d chosen for the last frame.",
+        |s| s.current.map(|c| f64::from(c.slice_distance)),
+    );
+    o.per_stream(
+        streams,
+        "echo4d_subsamples",
+        "gauge",
+        "SCS sub-samples n chosen for the last frame.",
+        |s| s.current.map(|c| f64::from(c.subsamples)),
+    );
+    o.family(
+        "echo4d_method",
+        "gauge",
+        "Method of the last frame (value 1 on its label).",
+    );
+    for s in streams {
+        if let Some(c) = s.current {
+            o.sample(
+                "echo4d_method",
+                &[("stream", &s.stream), ("method", c.method.name())],
+                1.0,
+            );
+        }
+    }
+    o.per_stream(
+        streams,
+        "echo4d_predicted_frame_seconds",
+        "gauge",
+        "The controller's predicted frame time for the last frame.",
+        |s| s.predicted_s,
+    );
+    o.per_stream(
+        streams,
+        "echo4d_measured_frame_seconds",
+        "gauge",
+        "The measured frame time of the last frame.",
+        |s| s.measured_s,
+    );
+    o.per_stream(
+        streams,
+        "echo4d_estimated_error_mad",
+        "gauge",
+        "Frontier error (mean absolute difference to the reference) of the chosen settings.",
+        |s| s.estimated_error_mad,
+    );
+    o.per_stream(
+        streams,
+        "echo4d_settings_changes_total",
+        "counter",
+        "Times the controller changed the settings.",
+        |s| n(s.settings_changes),
+    );
+    o.per_stream(
+        streams,
+        "echo4d_volumes_recorded_total",
+        "counter",
+        "Volumes written to the recording.",
+        |s| n(s.recorded),
+    );
+
+    let h = http;
+    for (name, kind, help, v) in [
+        (
+            "echo4d_http_ws_clients",
+            "gauge",
+            "Dashboard WebSocket clients connected.",
+            h.ws_clients as u64,
+        ),
+        (
+            "echo4d_http_ws_connections_total",
+            "counter",
+            "Dashboard WebSocket connections accepted.",
+            h.ws_connections_total,
+        ),
+        (
+            "echo4d_http_ws_refused_total",
+            "counter",
+            "WebSocket upgrades refused at the client limit.",
+            h.ws_refused_total,
+        ),
+        (
+            "echo4d_http_ws_frames_sent_total",
+            "counter",
+            "Frames sent to WebSocket clients.",
+            h.ws_frames_sent_total,
+        ),
+        (
+            "echo4d_http_ws_frames_skipped_total",
+            "counter",
+            "Frames WebSocket clients skipped because they lagged.",
+            h.ws_frames_skipped_total,
+        ),
+        (
+            "echo4d_http_ws_send_timeouts_total",
+            "counter",
+            "WebSocket clients dropped for a send timeout.",
+            h.ws_send_timeouts_total,
+        ),
+        (
+            "echo4d_http_unauthorized_total",
+            "counter",
+            "Write requests refused for a missing or wrong token.",
+            h.unauthorized_total,
+        ),
+        (
+            "echo4d_http_scene_updates_total",
+            "counter",
+            "Scene updates applied.",
+            h.scene_updates_total,
+        ),
+        (
+            "echo4d_http_scene_updates_refused_total",
+            "counter",
+            "Scene updates refused (bad input).",
+            h.scene_updates_refused_total,
+        ),
+    ] {
+        o.family(name, kind, help);
+        o.sample(name, &[], v as f64);
+    }
+    o.text
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn escaping_and_values() {
+        assert_eq!(escape_label("a\"b\\c\nd"), "a\\\"b\\\\c\\nd");
+        assert_eq!(format_value(f64::NAN), "NaN");
+        assert_eq!(format_value(f64::INFINITY), "+Inf");
+        assert_eq!(format_value(-f64::INFINITY), "-Inf");
+        assert_eq!(format_value(2.5), "2.5");
+        assert_eq!(format_value(3.0), "3");
+    }
+}
