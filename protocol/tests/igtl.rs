@@ -174,6 +174,71 @@ fn encoder_writes_the_hand_built_bytes() {
     assert_eq!(b.to_vec(), RawImage::small().v1());
 }
 
+/// Messages packed by pyigtl 0.3.4 (an independent implementation; `tests/fixtures/make_pyigtl.py`).
+#[test]
+fn decodes_messages_packed_by_pyigtl() {
+    let (h, m) = one(include_bytes!("fixtures/pyigtl_image_i16_v3.bin"))
+        .unwrap()
+        .unwrap();
+    assert_eq!(h.version, HeaderVersion::V2);
+    assert_eq!(h.device, "pyigtl-probe");
+    assert_eq!(h.message_id, 42);
+    assert_eq!(
+        h.metadata,
+        vec![
+            ("Unit".to_string(), "mm".to_string()),
+            ("Probe".into(), "C5-2".into())
+        ]
+    );
+    let Message::Image(v) = m else {
+        panic!("not an image")
+    };
+    assert_eq!(v.timestamp_us, 1_700_000_000_250_000);
+    assert_eq!(v.sequence, 42);
+    assert_eq!(v.dims, [4, 3, 2]);
+    assert_eq!(v.frame, CoordinateFrame::Ras);
+    // int16 → u16 by +32768; pyigtl's (k, j, i) array is stored i fastest, like ours.
+    let expect: Vec<u16> = (0..24).map(|i| (i * 1000 - 12000 + 32768) as u16).collect();
+    assert_eq!(v.voxels, Voxels::U16(expect));
+    let (c, s) = (0.3f32.cos(), 0.3f32.sin());
+    let want = [
+        [c, -s, 0.0, 10.0],
+        [s, c, 0.0, -20.0],
+        [0.0, 0.0, 1.0, 30.0],
+    ];
+    for r in 0..3 {
+        for k in 0..4 {
+            assert!(
+                (v.transform[r][k] - want[r][k]).abs() < 1e-4,
+                "{:?}",
+                v.transform
+            );
+        }
+    }
+    for (a, b) in v.spacing.iter().zip([0.5, 0.75, 2.0]) {
+        assert!((a - b).abs() < 1e-6, "{:?}", v.spacing);
+    }
+
+    // uint8, header version 1: decoded, and our encoder writes pyigtl's bytes exactly.
+    let bytes = include_bytes!("fixtures/pyigtl_image_u8_v1.bin");
+    let v = image(bytes);
+    assert_eq!(v.dims, [3, 2, 1]);
+    assert_eq!(v.voxels, Voxels::U8(vec![0, 40, 80, 120, 160, 200]));
+    assert_eq!(v.frame, CoordinateFrame::Lps);
+    assert_eq!(v.transform, protocol::IDENTITY_TRANSFORM);
+    assert_eq!(v.timestamp_us, 12_500_000);
+    let mut b = BytesMut::new();
+    igtl::encode(
+        &Message::Image(v),
+        "u8",
+        12_500_000,
+        HeaderVersion::V1,
+        &mut b,
+    )
+    .unwrap();
+    assert_eq!(&b[..], &bytes[..]);
+}
+
 #[test]
 fn rotated_axes_centre_is_the_middle_voxel() {
     // i along +y (0.3 mm), j along −x (0.6 mm), k along +z (1.5 mm), size 5 × 4 × 3.
