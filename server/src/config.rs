@@ -113,8 +113,11 @@ pub struct ServerConfig {
     pub broadcast_capacity: usize,
     /// Samples kept per stream for the percentile statistics.
     pub stats_window: usize,
-    /// EWMA weight of the newest inter-arrival time (0–1).
+    /// EWMA weight of the newest inter-arrival gap (0–1], for the reported gap EWMA, jitter
+    /// and byte rate.
     pub rate_ewma_alpha: f64,
+    /// Arrivals the period (and so the deadline) is averaged over (2–1000).
+    pub rate_window: usize,
     /// A stream counts as active (shares the render thread) if a volume arrived this recently
     /// (seconds).
     pub stream_active_s: f64,
@@ -150,6 +153,7 @@ impl Default for ServerConfig {
             broadcast_capacity: 8,
             stats_window: 512,
             rate_ewma_alpha: 0.5,
+            rate_window: crate::stats::DEFAULT_RATE_WINDOW,
             stream_active_s: 1.0,
             frontier: None,
             controller: ControllerConfig::default(),
@@ -254,6 +258,10 @@ impl ServerConfig {
                 "rate_ewma_alpha = {} must be in (0, 1]",
                 self.rate_ewma_alpha
             ),
+        )?;
+        range(
+            (2..=1000).contains(&self.rate_window),
+            format!("rate_window = {} must be in [2, 1000]", self.rate_window),
         )?;
         range(
             (1..=4096).contains(&self.record_queue),

@@ -36,11 +36,12 @@ pub const FRONTIER_SCHEMA_VERSION: u32 = 1;
 /// Largest accepted frontier file: a frontier is a few dozen points, not megabytes.
 pub const MAX_FRONTIER_FILE_BYTES: u64 = 1 << 20;
 
-/// Largest slice distance the controller will ever choose, in voxels.
-pub const MAX_SLICE_DISTANCE: f32 = 16.0;
+/// Largest slice distance the controller will ever choose, in voxels (the renderer's bound).
+pub const MAX_SLICE_DISTANCE: f32 = 8.0;
 
-/// Largest SCS sub-sample count accepted from a frontier file.
-pub const MAX_SUBSAMPLES: u32 = 64;
+/// Largest `subsamples` accepted from a frontier file: tissue samples per slab, the renderer's
+/// `n ≤ 16` extra samples plus the slab's own.
+pub const MAX_SUBSAMPLES: u32 = 17;
 
 /// One measured point of the speed/accuracy trade.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -49,7 +50,8 @@ pub struct FrontierPoint {
     pub method: Method,
     /// Slice distance in voxel units.
     pub slice_distance: f32,
-    /// SCS sub-samples (1 for methods without sub-samples).
+    /// Tissue samples per slab: `n + 1` for SCS / PI-SCS (renderer `Scene::subsamples = n`),
+    /// 1 for the other methods.
     pub subsamples: u32,
     /// Frame time relative to the study's reference configuration (dimensionless).
     pub relative_cost: f64,
@@ -775,7 +777,7 @@ mod tests {
         cost_noise: f64,
     ) -> Vec<FrameLog> {
         let mut log = Vec::new();
-        let mut tracker = ArrivalTracker::new(0.5);
+        let mut tracker = ArrivalTracker::new(0.5, crate::stats::DEFAULT_RATE_WINDOW);
         let mut busy_until = 0.0f64;
         let mut pending = false;
         let mut i = 0;

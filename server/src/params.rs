@@ -71,7 +71,8 @@ pub struct Settings {
     /// Distance between slices (or ray samples) in voxel units, as the renderer's
     /// `Scene::slice_distance`.
     pub slice_distance: f32,
-    /// SCS light sub-samples per slice (1 for the other methods).
+    /// Tissue samples per slab: `n + 1` for SCS / PI-SCS, whose renderer `Scene::subsamples`
+    /// is `n`; 1 for the other methods (the frontier file's convention).
     pub subsamples: u32,
 }
 
@@ -110,18 +111,21 @@ pub const MAX_VIEWPORT_SIDE: u32 = 4096;
 pub const MAX_LATENCY_BUDGET_S: f64 = 10.0;
 
 /// The user-editable scene of one stream. Every field has a sensible default so a stream that
-/// nobody configured renders the beating heart preset.
+/// nobody configured renders the beating heart preset; `None` fields take the preset's value.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct StreamScene {
-    /// Name of a renderer scene preset (`Scene::builtin`), which brings its transfer function.
+    /// Name of a renderer scene preset (`renderer::Scene::builtin`): TF, camera and light.
     pub preset: String,
+    /// Transfer-function preset name (`renderer::TransferFunction::preset`) replacing the
+    /// scene preset's.
+    pub transfer_function: Option<String>,
     pub method: MethodChoice,
-    /// Light direction (world, towards the light); normalised on update.
-    pub light_dir: [f32; 3],
+    /// Light direction in view space (towards the light); normalised on update.
+    pub light_dir: Option<[f32; 3]>,
     /// Camera orbit around the volume centre, degrees.
-    pub camera_azimuth_deg: f32,
-    pub camera_elevation_deg: f32,
+    pub camera_azimuth_deg: Option<f32>,
+    pub camera_elevation_deg: Option<f32>,
     /// Output image size in pixels.
     pub viewport: [u32; 2],
     /// The longest acceptable time from arrival to frame ready; the deadline is
@@ -136,14 +140,28 @@ impl Default for StreamScene {
     fn default() -> Self {
         StreamScene {
             preset: "heart".to_owned(),
+            transfer_function: None,
             method: MethodChoice::Auto,
-            light_dir: [0.4, 0.6, 0.7],
-            camera_azimuth_deg: 30.0,
-            camera_elevation_deg: 20.0,
+            light_dir: None,
+            camera_azimuth_deg: None,
+            camera_elevation_deg: None,
             viewport: [256, 256],
             latency_budget_s: 0.1,
             max_error_mad: None,
         }
+    }
+}
+
+/// The preset names a renderer knows (`None`: accept any name, as the synthetic renderer does).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Presets {
+    pub scenes: Option<Vec<String>>,
+    pub transfer_functions: Option<Vec<String>>,
+}
+
+impl Presets {
+    fn knows(list: &Option<Vec<String>>, name: &str) -> bool {
+        list.as_ref().is_none_or(|l| l.iter().any(|x| x == name))
     }
 }
 
@@ -152,6 +170,8 @@ impl Default for StreamScene {
 pub enum SceneError {
     #[error("unknown scene preset {0:?}")]
     UnknownPreset(String),
+    #[error("unknown transfer-function preset {0:?}")]
+    UnknownTransferFunction(String),
     #[error("light direction {0:?} must be finite and not zero")]
     LightDirection([f32; 3]),
     #[error("camera angle {0} must be finite")]
@@ -171,6 +191,7 @@ pub enum SceneError {
 #[serde(default, deny_unknown_fields)]
 pub struct SceneUpdate {
     pub preset: Option<String>,
+    pub transfer_function: Option<String>,
     pub method: Option<MethodChoice>,
     pub light_dir: Option<[f32; 3]>,
     pub camera_azimuth_deg: Option<f32>,
@@ -202,30 +223,37 @@ impl StreamScene {
     pub fn validate(&self) -> Result<(), SceneError> {
         let all = SceneUpdate {
             preset: None,
+            transfer_function: None,
             method: Some(self.method),
-            light_dir: Some(self.light_dir),
-            camera_azimuth_deg: Some(self.camera_azimuth_deg),
-            camera_elevation_deg: Some(self.camera_elevation_deg),
+            light_dir: self.light_dir,
+            camera_azimuth_deg: self.camera_azimuth_deg,
+            camera_elevation_deg: self.camera_elevation_deg,
             viewport: Some(self.viewport),
             latency_budget_s: Some(self.latency_budget_s),
             max_error_mad: Some(self.max_error_mad),
         };
-        self.updated(&all, |_| true).map(|_| ())
+        self.updated(&all, &Presets::default()).map(|_| ())
     }
 
     /// Applies `update` to a copy and returns it, or the first reason it is invalid.
-    /// `known_preset` answers whether a preset name exists (the renderer's list).
+    /// `presets` are the names the renderer knows.
     pub fn updated(
         &self,
         update: &SceneUpdate,
-        known_preset: impl Fn(&str) -> bool,
+        presets: &Presets,
     ) -> Result<StreamScene, SceneError> {
         let mut s = self.clone();
         if let Some(p) = &update.preset {
-            if !known_preset(p) {
+            if !Presets::knows(&presets.scenes, p) {
                 return Err(SceneError::UnknownPreset(p.clone()));
             }
             s.preset = p.clone();
+        }
+        if let Some(t) = &update.transfer_function {
+            if !Presets::knows(&presets.transfer_functions, t) {
+                return Err(SceneError::UnknownTransferFunction(t.clone()));
+            }
+            s.transfer_function = Some(t.clone());
         }
         if let Some(m) = update.method {
             s.method = m;
@@ -235,19 +263,19 @@ impl StreamScene {
             if !n.is_finite() || n < 1e-6 {
                 return Err(SceneError::LightDirection(l));
             }
-            s.light_dir = [l[0] / n, l[1] / n, l[2] / n];
+            s.light_dir = Some([l[0] / n, l[1] / n, l[2] / n]);
         }
         if let Some(a) = update.camera_azimuth_deg {
             if !a.is_finite() {
                 return Err(SceneError::CameraAngle(a));
             }
-            s.camera_azimuth_deg = a.rem_euclid(360.0);
+            s.camera_azimuth_deg = Some(a.rem_euclid(360.0));
         }
         if let Some(e) = update.camera_elevation_deg {
             if !e.is_finite() {
                 return Err(SceneError::CameraAngle(e));
             }
-            s.camera_elevation_deg = e.clamp(-89.0, 89.0);
+            s.camera_elevation_deg = Some(e.clamp(-89.0, 89.0));
         }
         if let Some(v) = update.viewport {
             if v.iter().any(|&x| x == 0 || x > MAX_VIEWPORT_SIDE) {
@@ -290,14 +318,25 @@ mod tests {
     #[test]
     fn bad_updates_leave_scene_unchanged() {
         let s = StreamScene::default();
-        let known = |p: &str| p == "heart";
+        let known = &Presets {
+            scenes: Some(vec!["heart".into()]),
+            transfer_functions: Some(vec!["tissue".into()]),
+        };
         let bad = [
             SceneUpdate {
                 preset: Some("nope".into()),
                 ..Default::default()
             },
             SceneUpdate {
+                transfer_function: Some("rainbow".into()),
+                ..Default::default()
+            },
+            SceneUpdate {
                 light_dir: Some([0.0; 3]),
+                ..Default::default()
+            },
+            SceneUpdate {
+                camera_azimuth_deg: Some(f32::INFINITY),
                 ..Default::default()
             },
             SceneUpdate {
@@ -335,7 +374,7 @@ mod tests {
                 known,
             )
             .unwrap();
-        assert_eq!(ok.light_dir, [0.0, 0.0, 1.0]);
+        assert_eq!(ok.light_dir, Some([0.0, 0.0, 1.0]));
         assert_eq!(ok.viewport, [64, 48]);
         assert_eq!(ok.max_error_mad, Some(0.01));
     }

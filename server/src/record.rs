@@ -28,9 +28,12 @@ pub fn safe_name(stream: &str) -> String {
     if s.is_empty() { "stream".to_owned() } else { s }
 }
 
-/// Writes one volume as NRRD.
+/// Writes one volume as NRRD with the simulator's writer (the format the simulator reads back
+/// and replays), through a temporary name so a reader never sees half a file.
 fn write_volume(path: &Path, v: &Volume) -> std::io::Result<()> {
-    crate::nrrd::write(path, v)
+    let tmp = path.with_extension("nrrd.part");
+    simulator::nrrd::write_volume(&tmp, v).map_err(|e| std::io::Error::other(e.to_string()))?;
+    std::fs::rename(&tmp, path)
 }
 
 /// The recorder of one stream.

@@ -12,7 +12,7 @@ use protocol::Volume;
 use thiserror::Error;
 
 use crate::controller::{WorkloadShape, cost_features};
-use crate::params::{Settings, StreamScene};
+use crate::params::{Presets, Settings, StreamScene};
 
 /// Everything a frame is rendered with: the controller's settings and the stream's scene.
 #[derive(Debug, Clone, PartialEq)]
@@ -48,8 +48,8 @@ pub enum RenderFailure {
 pub trait FrameRenderer {
     /// Backend in words, for the status page ("wgpu Vulkan llvmpipe", "CPU", "synthetic").
     fn describe(&self) -> String;
-    /// The scene presets this renderer knows (`None`: any name is accepted).
-    fn presets(&self) -> Option<Vec<String>>;
+    /// The scene and transfer-function presets this renderer knows.
+    fn presets(&self) -> Presets;
     fn render(
         &mut self,
         volume: &Volume,
@@ -112,8 +112,8 @@ impl FrameRenderer for SyntheticRenderer {
         format!("synthetic (MIP, cost model {:?})", self.cost)
     }
 
-    fn presets(&self) -> Option<Vec<String>> {
-        None
+    fn presets(&self) -> Presets {
+        Presets::default()
     }
 
     fn render(

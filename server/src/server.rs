@@ -109,13 +109,30 @@ impl Server {
 
     /// Serves `listener` until `shutdown` completes or [`ServerHandle::shutdown`] is called.
     pub async fn run(
-        mut self,
+        self,
         listener: TcpListener,
+        shutdown: impl Future<Output = ()>,
+    ) -> Result<(), ServerError> {
+        self.serve(Some(listener), shutdown).await
+    }
+
+    /// Runs without accepting connections (volumes come from `connect` clients or
+    /// [`ServerHandle::offer_volume`]) until `shutdown`, then shuts down as [`Server::run`] does.
+    pub async fn run_without_listener(
+        self,
+        shutdown: impl Future<Output = ()>,
+    ) -> Result<(), ServerError> {
+        self.serve(None, shutdown).await
+    }
+
+    async fn serve(
+        mut self,
+        listener: Option<TcpListener>,
         shutdown: impl Future<Output = ()>,
     ) -> Result<(), ServerError> {
         let registry = self.handle.registry.clone();
         let cfg = registry.config().clone();
-        if let Ok(a) = listener.local_addr() {
+        if let Some(a) = listener.as_ref().and_then(|l| l.local_addr().ok()) {
             registry.set_listen(a.to_string());
             tracing::info!(addr = %a, "listening (native + OpenIGTLink)");
         }
@@ -129,7 +146,7 @@ impl Server {
                 _ = cancel.cancelled() => break,
                 // Reap finished connection tasks so the set stays small.
                 Some(_) = tasks.join_next(), if !tasks.is_empty() => {}
-                accepted = listener.accept() => {
+                accepted = accept(listener.as_ref()) => {
                     let (socket, peer) = match accepted {
                         Ok(x) => x,
                         Err(e) => {
@@ -190,6 +207,16 @@ impl Drop for Server {
         if let Some(t) = self.render_thread.take() {
             let _ = t.join();
         }
+    }
+}
+
+/// Accepts on `listener`, or never completes without one.
+async fn accept(
+    listener: Option<&TcpListener>,
+) -> std::io::Result<(tokio::net::TcpStream, std::net::SocketAddr)> {
+    match listener {
+        Some(l) => l.accept().await,
+        None => std::future::pending().await,
     }
 }
 

@@ -105,27 +105,38 @@ impl Window {
     }
 }
 
-/// Inter-arrival tracking of one stream: period (EWMA), jitter (EWMA of the absolute deviation
-/// from the period, as RFC 3550 does for RTP), byte rate, and the resulting deadline.
+/// Inter-arrival tracking of one stream.
+///
+/// The period that sets the deadline is the mean inter-arrival time over the last `window`
+/// arrivals: it ignores how arrivals are bunched (a sender or a loaded host delivering two
+/// volumes back to back and then none), which would pull an EWMA of single gaps far below
+/// the real period. The EWMA of single gaps and the jitter (EWMA of the absolute deviation
+/// of a gap from the period, as RFC 3550 does for RTP) are reported alongside.
 #[derive(Debug, Clone)]
 pub struct ArrivalTracker {
-    last_s: Option<f64>,
-    period: Ewma,
+    times: VecDeque<f64>,
+    window: usize,
+    gap: Ewma,
     jitter: Ewma,
     bytes_per_volume: Ewma,
 }
 
 /// A stream whose volumes arrive further apart than this is treated as having no rate (a pause,
-/// a single snapshot): its deadline is the latency budget alone.
+/// a single snapshot): its deadline is the latency budget alone, until volumes flow again.
 pub const MAX_TRACKED_PERIOD_S: f64 = 10.0;
 
+/// Default number of arrivals the period is averaged over.
+pub const DEFAULT_RATE_WINDOW: usize = 6;
+
 impl ArrivalTracker {
-    /// `alpha` is the EWMA weight of the newest inter-arrival time: 0.5 follows a rate step in
-    /// about four volumes while averaging ±10 % jitter down to about ±3 %.
-    pub fn new(alpha: f64) -> Self {
+    /// `alpha` is the EWMA weight of the newest gap; `window` (≥ 2) the arrivals the period is
+    /// averaged over: 6 follows a rate step within 5 volumes.
+    pub fn new(alpha: f64, window: usize) -> Self {
+        let window = window.max(2);
         ArrivalTracker {
-            last_s: None,
-            period: Ewma::new(alpha),
+            times: VecDeque::with_capacity(window),
+            window,
+            gap: Ewma::new(alpha),
             jitter: Ewma::new(alpha.min(0.25)),
             bytes_per_volume: Ewma::new(alpha),
         }
@@ -134,20 +145,32 @@ impl ArrivalTracker {
     /// Records an arrival at time `t_s` of a volume of `bytes` payload bytes.
     pub fn arrive(&mut self, t_s: f64, bytes: usize) {
         self.bytes_per_volume.push(bytes as f64);
-        if let Some(last) = self.last_s {
+        if let Some(&last) = self.times.back() {
             let dt = (t_s - last).max(0.0);
-            if dt <= MAX_TRACKED_PERIOD_S {
-                let before = self.period.get().unwrap_or(dt);
-                self.period.push(dt);
+            if dt > MAX_TRACKED_PERIOD_S {
+                self.times.clear();
+            } else {
+                let before = self.period_s().unwrap_or(dt);
+                self.gap.push(dt);
                 self.jitter.push((dt - before).abs());
             }
         }
-        self.last_s = Some(t_s);
+        if self.times.len() == self.window {
+            self.times.pop_front();
+        }
+        self.times.push_back(t_s);
     }
 
-    /// EWMA of the inter-arrival time, once two volumes arrived.
+    /// Mean inter-arrival time over the window, once two volumes arrived.
     pub fn period_s(&self) -> Option<f64> {
-        self.period.get().filter(|p| *p > 0.0)
+        let (first, last) = (self.times.front()?, self.times.back()?);
+        let n = self.times.len();
+        (n >= 2 && last > first).then(|| (last - first) / (n - 1) as f64)
+    }
+
+    /// EWMA of single inter-arrival gaps.
+    pub fn gap_ewma_s(&self) -> Option<f64> {
+        self.gap.get()
     }
 
     pub fn jitter_s(&self) -> f64 {
@@ -195,7 +218,10 @@ pub struct StreamStats {
     pub scalar_type: Option<String>,
     pub volumes_per_s: f64,
     pub mb_per_s: f64,
+    /// Mean inter-arrival time over the rate window (what the deadline uses).
     pub inter_arrival_s: Option<f64>,
+    /// EWMA of single inter-arrival gaps.
+    pub inter_arrival_ewma_s: Option<f64>,
     pub jitter_s: f64,
     pub deadline_s: f64,
     /// Render-thread time per frame (upload, render, encode).
@@ -260,7 +286,7 @@ mod tests {
 
     #[test]
     fn arrival_tracker_follows_a_rate_step() {
-        let mut a = ArrivalTracker::new(0.5);
+        let mut a = ArrivalTracker::new(0.5, DEFAULT_RATE_WINDOW);
         assert_eq!(a.deadline_s(0.1), 0.1);
         let mut t = 0.0;
         for _ in 0..20 {
@@ -277,12 +303,22 @@ mod tests {
             t += 0.025;
             a.arrive(t, 1_000_000);
         }
-        // Within 5 volumes the period is within 5 % of the new one.
+        // After a full window the period is the new one.
         let p = a.period_s().unwrap();
-        assert!((p - 0.025).abs() / 0.025 < 0.05, "period {p}");
+        assert!((p - 0.025).abs() < 1e-9, "period {p}");
         assert!(a.jitter_s() > 0.0);
-        // A long pause is not a rate.
+        // Bunched arrivals (pairs 1 ms apart every 100 ms) give about the mean period, 50 ms
+        // (within one gap over the window: 40–60 ms), where single gaps say 1 ms or 99 ms.
+        let mut b = ArrivalTracker::new(0.5, DEFAULT_RATE_WINDOW);
+        for k in 0..20 {
+            b.arrive(f64::from(k) * 0.1, 1);
+            b.arrive(f64::from(k) * 0.1 + 0.001, 1);
+        }
+        let pb = b.period_s().unwrap();
+        assert!((0.039..=0.061).contains(&pb), "bunched period {pb}");
+        // A long pause is not a rate: the deadline falls back to the budget.
         a.arrive(t + 60.0, 10);
-        assert!((a.period_s().unwrap() - p).abs() < 1e-12);
+        assert_eq!(a.period_s(), None);
+        assert_eq!(a.deadline_s(0.1), 0.1);
     }
 }

@@ -16,7 +16,7 @@ use protocol::{DecodeError, Volume};
 
 use crate::config::ServerConfig;
 use crate::controller::{Controller, Decision, FrameRequest, Frontier, WorkloadShape};
-use crate::params::{SceneError, SceneUpdate, StreamScene};
+use crate::params::{Presets, SceneError, SceneUpdate, StreamScene};
 use crate::publish::PublishedFrame;
 use crate::record::Recorder;
 use crate::stats::{ArrivalTracker, ServerStatus, StreamStats, Window};
@@ -100,6 +100,7 @@ impl StreamState {
             volumes_per_s: self.tracker.volumes_per_s(),
             mb_per_s: self.tracker.mb_per_s(),
             inter_arrival_s: self.tracker.period_s(),
+            inter_arrival_ewma_s: self.tracker.gap_ewma_s(),
             jitter_s: self.tracker.jitter_s(),
             deadline_s: self.tracker.deadline_s(self.scene.latency_budget_s),
             frame_time_s: self.frame_time.percentiles(),
@@ -158,7 +159,7 @@ struct Inner {
     shutting_down: bool,
     frames_published: u64,
     backend: String,
-    presets: Option<Vec<String>>,
+    presets: Presets,
     connections_open: usize,
     connections_total: u64,
     connections_refused: u64,
@@ -237,7 +238,7 @@ impl Registry {
             last_sequence: None,
             dims: None,
             scalar: None,
-            tracker: ArrivalTracker::new(self.config.rate_ewma_alpha),
+            tracker: ArrivalTracker::new(self.config.rate_ewma_alpha, self.config.rate_window),
             last_arrival: None,
             frame_time: Window::new(self.config.stats_window),
             latency: Window::new(self.config.stats_window),
@@ -439,7 +440,7 @@ impl Registry {
         }
     }
 
-    pub fn set_backend(&self, description: String, presets: Option<Vec<String>>) {
+    pub fn set_backend(&self, description: String, presets: Presets) {
         let mut g = self.lock();
         g.backend = description;
         g.presets = presets;
@@ -506,12 +507,11 @@ impl Registry {
     pub fn set_scene(&self, stream: &str, update: &SceneUpdate) -> Result<StreamScene, SceneError> {
         let mut g = self.lock();
         let presets = g.presets.clone();
-        let known = |p: &str| presets.as_ref().is_none_or(|l| l.iter().any(|x| x == p));
         let st = g
             .streams
             .get_mut(stream)
             .ok_or_else(|| SceneError::UnknownStream(stream.to_owned()))?;
-        let new = st.scene.updated(update, known)?;
+        let new = st.scene.updated(update, &presets)?;
         if new.preset != st.scene.preset
             && let Some(f) = Frontier::select(&self.frontiers, &new.preset)
         {

@@ -1,0 +1,544 @@
+//! `server`: the streaming 4D-ultrasound render server.
+//!
+//! `serve` listens for volumes (native format and OpenIGTLink on one port), `connect` pulls
+//! them from an OpenIGTLink image server (as PLUS serves them), `demo` serves and feeds itself a
+//! simulated beating heart. Every limit and knob is a config-file key (`--config FILE`, see
+//! `server print-config`) and a flag; flags win over the file.
+
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use server::config::{BackendChoice, ImageFormat, ServerConfig};
+use server::connect::{ConnectOptions, RequestMode};
+use server::params::{Method, MethodChoice};
+use server::{Server, ServerHandle};
+use tokio::net::TcpListener;
+use tokio_util::sync::CancellationToken;
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "server",
+    version,
+    about = "Live 4D-ultrasound volume rendering server: ingest (native + OpenIGTLink), a render loop that adapts slice distance and method to the data rate, snapshots, statistics.",
+    long_about = "Live 4D-ultrasound volume rendering server.\n\n\
+        Volumes arrive over TCP (the native frame format and OpenIGTLink share one port, told apart by their first bytes) \
+        or are pulled from an OpenIGTLink image server (`connect`). Every stream keeps only its newest volume (stale ones are \
+        skipped and counted, never queued); one render thread renders each stream's newest volume with the method, slice \
+        distance d and SCS sub-samples n that a controller picks per frame so the predicted frame time fits the deadline \
+        D = min(inter-arrival period, latency budget) with a headroom, at the best accuracy the trade-off frontier allows.\n\n\
+        Configuration: defaults < --config FILE (TOML, see `server print-config`) < flags."
+)]
+struct Cli {
+    /// Log filter (tracing-subscriber syntax, e.g. `info`, `server=debug`); RUST_LOG also works.
+    #[arg(long, global = true, default_value = "info", env = "SERVER_LOG")]
+    log: String,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Listen for volumes (native + OpenIGTLink) and render them.
+    Serve {
+        #[command(flatten)]
+        knobs: Knobs,
+    },
+    /// Connect to an OpenIGTLink image server (e.g. PLUS) and render its images.
+    Connect {
+        /// HOST:PORT of the OpenIGTLink server.
+        addr: String,
+        /// Device name to request (PLUS selects the channel by it); empty asks for any.
+        #[arg(long, default_value = "")]
+        device: String,
+        /// Poll with GET_IMAGE every this many seconds instead of STT_IMAGE streaming.
+        #[arg(long, value_name = "SECONDS")]
+        poll_interval: Option<f64>,
+        /// First reconnect delay (seconds); doubled per failure.
+        #[arg(long, default_value_t = 0.5)]
+        backoff_min: f64,
+        /// Longest reconnect delay (seconds).
+        #[arg(long, default_value_t = 10.0)]
+        backoff_max: f64,
+        /// Also listen for pushed volumes as `serve` does.
+        #[arg(long)]
+        also_listen: bool,
+        #[command(flatten)]
+        knobs: Knobs,
+    },
+    /// Serve and stream a simulated beating heart into it (the main job: no GPU or config needed).
+    Demo {
+        /// Volumes per second the simulator sends (live 4D echo: 20–30).
+        #[arg(long, default_value_t = 20.0)]
+        rate: f64,
+        /// Volume edge length in voxels.
+        #[arg(long, default_value_t = 96)]
+        size: u32,
+        /// Send over OpenIGTLink instead of the native format.
+        #[arg(long)]
+        igtl: bool,
+        /// Stop after this many seconds (default: run until Ctrl-C).
+        #[arg(long, value_name = "SECONDS")]
+        duration: Option<f64>,
+        /// Write a PNG snapshot of the live frame into this folder every `--snapshot-every` s.
+        #[arg(long)]
+        snapshot_dir: Option<PathBuf>,
+        /// Snapshot period (seconds).
+        #[arg(long, default_value_t = 5.0)]
+        snapshot_every: f64,
+        /// Print the stream statistics every this many seconds (0: never).
+        #[arg(long, default_value_t = 5.0)]
+        report_every: f64,
+        #[command(flatten)]
+        knobs: Knobs,
+    },
+    /// Print the effective configuration (defaults < --config < flags) as TOML.
+    PrintConfig {
+        #[command(flatten)]
+        knobs: Knobs,
+    },
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum BackendArg {
+    Auto,
+    Gpu,
+    Cpu,
+    Synthetic,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum FormatArg {
+    Jpeg,
+    Png,
+}
+
+/// Every limit and knob. Unset flags keep the config file's (or the default) value.
+#[derive(Debug, Clone, Args)]
+struct Knobs {
+    /// TOML config file (every key: `server print-config`).
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// Ingest address, native + OpenIGTLink [default: 127.0.0.1:18944].
+    #[arg(long, value_name = "ADDR")]
+    listen: Option<std::net::SocketAddr>,
+    /// Dashboard HTTP address, reserved for the dashboard [default: 127.0.0.1:8080].
+    #[arg(long, value_name = "ADDR")]
+    http_listen: Option<std::net::SocketAddr>,
+    /// Most connections at once; more are closed at accept [default: 32].
+    #[arg(long)]
+    max_connections: Option<usize>,
+    /// Most distinct streams; volumes of further streams are rejected [default: 16].
+    #[arg(long)]
+    max_streams: Option<usize>,
+    /// Close a connection silent for this long (seconds) [default: 10].
+    #[arg(long, value_name = "SECONDS")]
+    read_timeout: Option<f64>,
+    /// Close a connection whose message is incomplete this long after its first byte
+    /// (seconds; stops trickling senders) [default: 30].
+    #[arg(long, value_name = "SECONDS")]
+    message_timeout: Option<f64>,
+    /// Largest accepted volume axis (voxels) [default: 1024].
+    #[arg(long)]
+    max_axis: Option<u32>,
+    /// Largest accepted voxel count per volume [default: 512³].
+    #[arg(long)]
+    max_voxels: Option<u64>,
+    /// Largest accepted message body (bytes) [default: 512³·4 + 1 MiB].
+    #[arg(long)]
+    max_body_bytes: Option<u64>,
+    /// Accept OpenIGTLink messages whose CRC does not match (some senders write 0).
+    #[arg(long)]
+    no_igtl_crc: bool,
+    /// Renderer backend: auto (GPU if one initialises, else CPU), gpu, cpu, or synthetic
+    /// (a cost-model stand-in for tests) [default: auto].
+    #[arg(long, value_enum)]
+    backend: Option<BackendArg>,
+    /// Output image size WIDTHxHEIGHT [default: 256x256].
+    #[arg(long, value_name = "WxH", value_parser = parse_viewport)]
+    viewport: Option<[u32; 2]>,
+    /// Scene preset of new streams (heart, sphere-plane, marschner-lobb, shell) [default: heart].
+    #[arg(long)]
+    preset: Option<String>,
+    /// Latency budget (seconds): the deadline is min(inter-arrival period, this) [default: 0.1].
+    #[arg(long, value_name = "SECONDS")]
+    latency_budget: Option<f64>,
+    /// Minimum accuracy: the largest acceptable frontier error (MAD); bounds d from above.
+    #[arg(long, value_name = "MAD")]
+    max_error: Option<f64>,
+    /// Fix the method (raycast, raycast_phong, ics, scs, pi_ics, pi_scs) or `auto` [default: auto].
+    #[arg(long)]
+    method: Option<String>,
+    /// Live frame encoding [default: jpeg].
+    #[arg(long, value_enum)]
+    publish_format: Option<FormatArg>,
+    /// JPEG quality 1–100 [default: 85].
+    #[arg(long)]
+    jpeg_quality: Option<u8>,
+    /// Frames buffered per live subscriber before a slow one skips [default: 8].
+    #[arg(long)]
+    broadcast_capacity: Option<usize>,
+    /// Samples per stream kept for percentiles [default: 512].
+    #[arg(long)]
+    stats_window: Option<usize>,
+    /// EWMA weight of the newest inter-arrival time (0–1] [default: 0.5].
+    #[arg(long)]
+    rate_alpha: Option<f64>,
+    /// Trade-study frontier file (JSON, schema in server/README.md) [default: built-in].
+    #[arg(long, value_name = "FILE")]
+    frontier: Option<PathBuf>,
+    /// Controller: fraction of the deadline kept free [default: 0.15].
+    #[arg(long)]
+    headroom: Option<f64>,
+    /// Controller: extra fraction a better point must fit by before moving up [default: 0.1].
+    #[arg(long)]
+    upgrade_margin: Option<f64>,
+    /// Controller: frames a better point must fit before moving up [default: 3].
+    #[arg(long)]
+    upgrade_patience: Option<u32>,
+    /// Controller: RLS forgetting factor of the cost model [0.5, 1] [default: 0.85].
+    #[arg(long)]
+    forgetting: Option<f64>,
+    /// Controller: smallest slice distance (voxels) [default: 0.1].
+    #[arg(long)]
+    min_slice_distance: Option<f32>,
+    /// Controller: largest slice distance (voxels) [default: 8].
+    #[arg(long)]
+    max_slice_distance: Option<f32>,
+    /// Record every incoming volume as NRRD under this folder.
+    #[arg(long, value_name = "DIR")]
+    record_dir: Option<PathBuf>,
+    /// Most volumes recorded per stream (0: no bound) [default: 10000].
+    #[arg(long)]
+    record_max_volumes: Option<u64>,
+    /// Seconds to wait on shutdown for the frame in flight and the recorders [default: 5].
+    #[arg(long, value_name = "SECONDS")]
+    shutdown_grace: Option<f64>,
+    /// Dashboard HTTP server: write token, body limit, WebSocket limits.
+    #[command(flatten)]
+    http: server::http::HttpArgs,
+}
+
+fn parse_viewport(s: &str) -> Result<[u32; 2], String> {
+    let (w, h) = s
+        .split_once(['x', 'X'])
+        .ok_or_else(|| format!("expected WIDTHxHEIGHT, got {s:?}"))?;
+    let p = |v: &str| v.trim().parse::<u32>().map_err(|e| format!("{v:?}: {e}"));
+    Ok([p(w)?, p(h)?])
+}
+
+impl Knobs {
+    fn resolve(&self) -> Result<ServerConfig> {
+        let mut c = match &self.config {
+            Some(p) => ServerConfig::load(p).with_context(|| format!("config {}", p.display()))?,
+            None => ServerConfig::default(),
+        };
+        macro_rules! set {
+            ($field:expr, $flag:expr) => {
+                if let Some(v) = $flag.clone() {
+                    $field = v;
+                }
+            };
+        }
+        set!(c.listen, self.listen);
+        set!(c.http_listen, self.http_listen);
+        set!(c.max_connections, self.max_connections);
+        set!(c.max_streams, self.max_streams);
+        set!(c.read_timeout_s, self.read_timeout);
+        set!(c.message_timeout_s, self.message_timeout);
+        set!(c.limits.max_axis, self.max_axis);
+        set!(c.limits.max_voxels, self.max_voxels);
+        set!(c.limits.max_body_bytes, self.max_body_bytes);
+        if let Some(b) = self.max_body_bytes {
+            c.limits.max_resync_bytes = b.saturating_mul(2);
+        }
+        if self.no_igtl_crc {
+            c.limits.verify_igtl_crc = false;
+        }
+        if let Some(b) = self.backend {
+            c.backend = match b {
+                BackendArg::Auto => BackendChoice::Auto,
+                BackendArg::Gpu => BackendChoice::Gpu,
+                BackendArg::Cpu => BackendChoice::Cpu,
+                BackendArg::Synthetic => BackendChoice::Synthetic,
+            };
+        }
+        set!(c.default_scene.viewport, self.viewport);
+        set!(c.default_scene.preset, self.preset);
+        set!(c.default_scene.latency_budget_s, self.latency_budget);
+        if let Some(e) = self.max_error {
+            c.default_scene.max_error_mad = Some(e);
+        }
+        if let Some(m) = &self.method {
+            c.default_scene.method = if m == "auto" {
+                MethodChoice::Auto
+            } else {
+                MethodChoice::Fixed(Method::parse(m).with_context(|| {
+                    format!("unknown method {m:?}: raycast, raycast_phong, ics, scs, pi_ics, pi_scs or auto")
+                })?)
+            };
+        }
+        if let Some(f) = self.publish_format {
+            c.publish_format = match f {
+                FormatArg::Jpeg => ImageFormat::Jpeg,
+                FormatArg::Png => ImageFormat::Png,
+            };
+        }
+        set!(c.jpeg_quality, self.jpeg_quality);
+        set!(c.broadcast_capacity, self.broadcast_capacity);
+        set!(c.stats_window, self.stats_window);
+        set!(c.rate_ewma_alpha, self.rate_alpha);
+        if self.frontier.is_some() {
+            c.frontier = self.frontier.clone();
+        }
+        set!(c.controller.headroom, self.headroom);
+        set!(c.controller.upgrade_margin, self.upgrade_margin);
+        set!(c.controller.upgrade_patience, self.upgrade_patience);
+        set!(c.controller.forgetting, self.forgetting);
+        set!(c.controller.min_slice_distance, self.min_slice_distance);
+        set!(c.controller.max_slice_distance, self.max_slice_distance);
+        if self.record_dir.is_some() {
+            c.record_dir = self.record_dir.clone();
+        }
+        set!(c.record_max_volumes, self.record_max_volumes);
+        set!(c.shutdown_grace_s, self.shutdown_grace);
+        c.validate()?;
+        Ok(c)
+    }
+}
+
+/// Completes on Ctrl-C or SIGTERM.
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        if tokio::signal::ctrl_c().await.is_err() {
+            std::future::pending::<()>().await;
+        }
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => tracing::info!("Ctrl-C"),
+        _ = term => tracing::info!("SIGTERM"),
+    }
+}
+
+fn init_logging(filter: &str) {
+    let env = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(filter));
+    let _ = tracing_subscriber::fmt().with_env_filter(env).try_init();
+}
+
+fn main() -> Result<()> {
+    let cli = Cli::parse();
+    init_logging(&cli.log);
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("tokio runtime")?;
+    rt.block_on(run(cli.command))
+}
+
+async fn start(knobs: &Knobs) -> Result<(Server, TcpListener)> {
+    let cfg = knobs.resolve()?;
+    let listener = TcpListener::bind(cfg.listen)
+        .await
+        .with_context(|| format!("cannot listen on {}", cfg.listen))?;
+    // Building the renderer (a GPU device, shader compilation) blocks: not on a runtime thread.
+    let server = tokio::task::spawn_blocking(move || Server::start(cfg))
+        .await
+        .context("start-up task")??;
+    server::http::start(server.handle(), &knobs.http)
+        .await
+        .context("dashboard HTTP server")?;
+    Ok((server, listener))
+}
+
+async fn run(command: Command) -> Result<()> {
+    match command {
+        Command::PrintConfig { knobs } => {
+            let c = knobs.resolve()?;
+            print!("{}", toml::to_string_pretty(&c).context("config to TOML")?);
+            Ok(())
+        }
+        Command::Serve { knobs } => {
+            let (server, listener) = start(&knobs).await?;
+            server.run(listener, shutdown_signal()).await?;
+            Ok(())
+        }
+        Command::Connect {
+            addr,
+            device,
+            poll_interval,
+            backoff_min,
+            backoff_max,
+            also_listen,
+            knobs,
+        } => {
+            let opts = ConnectOptions {
+                addr,
+                device,
+                mode: match poll_interval {
+                    Some(interval_s) => RequestMode::Poll { interval_s },
+                    None => RequestMode::Stream,
+                },
+                backoff_min_s: backoff_min,
+                backoff_max_s: backoff_max,
+                ..ConnectOptions::default()
+            };
+            if let Err(e) = server::connect::validate(&opts) {
+                bail!("{e}");
+            }
+            let cfg = knobs.resolve()?;
+            let server = tokio::task::spawn_blocking(move || Server::start(cfg))
+                .await
+                .context("start-up task")??;
+            let handle = server.handle();
+            server::http::start(handle.clone(), &knobs.http)
+                .await
+                .context("dashboard HTTP server")?;
+            let client = tokio::spawn(server::connect::run_client(
+                handle.clone(),
+                opts,
+                handle.shutdown_token(),
+            ));
+            if also_listen {
+                let a = handle.config().listen;
+                let l = TcpListener::bind(a)
+                    .await
+                    .with_context(|| format!("cannot listen on {a}"))?;
+                server.run(l, shutdown_signal()).await?;
+            } else {
+                server.run_without_listener(shutdown_signal()).await?;
+            }
+            let _ = client.await;
+            Ok(())
+        }
+        Command::Demo {
+            rate,
+            size,
+            igtl,
+            duration,
+            snapshot_dir,
+            snapshot_every,
+            report_every,
+            knobs,
+        } => {
+            if !(rate.is_finite() && rate > 0.0 && rate <= 1000.0) {
+                bail!("--rate must be in (0, 1000] volumes/s");
+            }
+            if !(8..=512).contains(&size) {
+                bail!("--size must be in [8, 512]");
+            }
+            let (server, listener) = start(&knobs).await?;
+            let handle = server.handle();
+            let addr = listener.local_addr()?;
+            let stop = CancellationToken::new();
+            let demo = server::demo::DemoSource {
+                rate,
+                size,
+                igtl,
+                addr,
+            };
+            println!(
+                "demo: {size}³ heart at {rate} volumes/s over {} to {addr}; backend: {}",
+                if igtl { "OpenIGTLink" } else { "native" },
+                handle.status().backend
+            );
+            let feeder = tokio::spawn(demo.run(stop.clone()));
+            let side = tokio::spawn(side_tasks(
+                handle.clone(),
+                snapshot_dir,
+                snapshot_every,
+                report_every,
+            ));
+            let h2 = handle.clone();
+            let end = async move {
+                match duration {
+                    Some(d) => {
+                        tokio::select! {
+                            _ = tokio::time::sleep(Duration::from_secs_f64(d)) => {}
+                            _ = shutdown_signal() => {}
+                        }
+                    }
+                    None => shutdown_signal().await,
+                }
+                stop.cancel();
+            };
+            server.run(listener, end).await?;
+            side.abort();
+            let _ = feeder.await;
+            report(&h2);
+            Ok(())
+        }
+    }
+}
+
+/// Periodic snapshots and statistics lines of the demo.
+async fn side_tasks(
+    handle: ServerHandle,
+    snapshot_dir: Option<PathBuf>,
+    snapshot_every: f64,
+    report_every: f64,
+) {
+    let t0 = Instant::now();
+    let mut next_snap = snapshot_every.max(0.5);
+    let mut next_report = report_every;
+    let mut n = 0u32;
+    loop {
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        let t = t0.elapsed().as_secs_f64();
+        if let Some(dir) = &snapshot_dir
+            && t >= next_snap
+        {
+            next_snap += snapshot_every.max(0.5);
+            if let Some(stream) = handle.first_stream()
+                && let Ok(png) = handle.snapshot_png(&stream)
+            {
+                let _ = std::fs::create_dir_all(dir);
+                let path = dir.join(format!("demo-{n:03}.png"));
+                match std::fs::write(&path, png) {
+                    Ok(()) => tracing::info!(path = %path.display(), "snapshot"),
+                    Err(e) => tracing::warn!(error = %e, "snapshot failed"),
+                }
+                n += 1;
+            }
+        }
+        if report_every > 0.0 && t >= next_report {
+            next_report += report_every;
+            report(&handle);
+        }
+    }
+}
+
+fn report(handle: &ServerHandle) {
+    for s in handle.streams() {
+        let cur = s.current.map_or_else(|| "-".to_owned(), |c| c.to_string());
+        println!(
+            "{}: {:.1} vol/s {:.1} MB/s | recv {} rend {} stale {} rej {} | frame p50 {:.1} ms p99 {:.1} ms | latency p50 {:.1} ms | D {:.1} ms misses {} | {} err {:.4}",
+            s.stream,
+            s.volumes_per_s,
+            s.mb_per_s,
+            s.received,
+            s.rendered,
+            s.skipped_stale,
+            s.rejected,
+            s.frame_time_s.p50 * 1e3,
+            s.frame_time_s.p99 * 1e3,
+            s.latency_s.p50 * 1e3,
+            s.deadline_s * 1e3,
+            s.deadline_misses,
+            cur,
+            s.estimated_error_mad.unwrap_or(f64::NAN),
+        );
+    }
+}
