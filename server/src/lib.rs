@@ -9,10 +9,12 @@
 
 pub mod backend;
 pub mod config;
+pub mod connect;
 pub mod controller;
+pub mod demo;
 pub mod handle;
+pub mod http;
 pub mod ingest;
-pub mod nrrd;
 pub mod params;
 pub mod publish;
 pub mod record;
