@@ -110,18 +110,24 @@ pub enum NativeMessage {
     },
 }
 
-/// The numeric stream id written for a stream name: the name itself when it is a canonical
-/// decimal `u32` ("7"; then the name field stays empty), otherwise the CRC-32C of its UTF-8.
+/// The numeric stream id written for a stream name: 0 for the empty name, the name itself when
+/// it is a canonical decimal in 1..=u32::MAX ("7"; the name field then stays empty), otherwise
+/// the CRC-32C of its UTF-8. Every name round-trips: the decoder takes the name field when it is
+/// not empty, "" for id 0, and the id in decimal otherwise.
 pub fn stream_id(name: &str) -> u32 {
+    if name.is_empty() {
+        return 0;
+    }
     match canonical_u32(name) {
         Some(id) => id,
         None => crc32c(name.as_bytes()),
     }
 }
 
+/// `s` as a canonical decimal in 1..=u32::MAX (no sign, no leading zeros).
 fn canonical_u32(s: &str) -> Option<u32> {
     let n: u32 = s.parse().ok()?;
-    (n.to_string() == s).then_some(n)
+    (n != 0 && n.to_string() == s).then_some(n)
 }
 
 /// Appends one encoded frame to `dst`.
@@ -193,9 +199,11 @@ fn encode_control(kind: u8, payload: &[u8], dst: &mut BytesMut) {
 fn encode_volume(v: &Volume, dst: &mut BytesMut) -> Result<(), EncodeError> {
     v.validate()
         .map_err(|e| EncodeError::Invalid(format!("volume is not well formed: {e}")))?;
-    let (id, name) = match canonical_u32(&v.stream) {
-        Some(id) => (id, ""),
-        None => (crc32c(v.stream.as_bytes()), v.stream.as_str()),
+    let id = stream_id(&v.stream);
+    let name = if canonical_u32(&v.stream).is_some() {
+        ""
+    } else {
+        v.stream.as_str()
     };
     if name.len() > MAX_STREAM_NAME_LEN {
         return Err(EncodeError::Invalid(format!(
@@ -449,10 +457,10 @@ fn parse_volume_header(
         )));
     }
     Ok(VolumeHeader {
-        stream: if name.is_empty() {
-            id.to_string()
-        } else {
-            name
+        stream: match (name.is_empty(), id) {
+            (false, _) => name,
+            (true, 0) => String::new(),
+            (true, id) => id.to_string(),
         },
         sequence,
         timestamp_us,

@@ -191,6 +191,16 @@ fn encoder_writes_exactly_the_hand_built_bytes() {
     assert_eq!(encoded(&v), expect);
     assert_eq!(native::stream_id("17"), 17);
     assert_eq!(native::stream_id("017"), CRC32C.checksum(b"017"));
+    assert_eq!(native::stream_id("0"), CRC32C.checksum(b"0"));
+    assert_eq!(native::stream_id(""), 0);
+    // Every name comes back as it was sent.
+    for name in ["", "0", "17", "017", "4294967295", "4294967296", "probe"] {
+        v.stream = name.into();
+        let Some(NativeMessage::Volume(got)) = one(&encoded(&v)).unwrap() else {
+            panic!("no volume")
+        };
+        assert_eq!(got.stream, name);
+    }
 }
 
 #[test]
@@ -721,11 +731,7 @@ proptest! {
         let mut b = buf(&bytes);
         let got = native::decode(&mut b, &Limits::default()).unwrap();
         prop_assert!(b.is_empty());
-        let mut expect = v.clone();
-        if expect.stream.is_empty() {
-            expect.stream = native::stream_id("").to_string();
-        }
-        prop_assert_eq!(got, Some(NativeMessage::Volume(expect)));
+        prop_assert_eq!(got, Some(NativeMessage::Volume(v)));
     }
 
     #[test]
