@@ -325,7 +325,9 @@ fn main() -> Result<()> {
     let mut frames_csv: Vec<String> = Vec::new();
     let mut ref_checks: Vec<RefCheck> = Vec::new();
     let mut strips: Vec<Strip> = Vec::new();
-    let mut view0_by_scene: Vec<(String, Vec<Frame>, Vec<(RefKind, Frame)>, usize)> = Vec::new();
+    // Per scene: name, view-0 frames (in measurement order), view-0 references, first index.
+    type View0 = (String, Vec<Frame>, Vec<(RefKind, Frame)>, usize);
+    let mut view0_by_scene: Vec<View0> = Vec::new();
     let mut volumes = Vec::new();
     for sc in &scenes {
         let vol = sc.volume(args.volume)?;
@@ -506,8 +508,10 @@ fn main() -> Result<()> {
 
     // Backend comparison.
     let mut backend_timings = Vec::new();
-    if args.compare_backends {
-        if let (Some(sc), Some(vol)) = (scenes.first(), volumes.first()) {
+    if args.compare_backends
+        && let (Some(sc), Some(vol)) = (scenes.first(), volumes.first())
+    {
+        {
             let s = Setting::new(Method::Ics, 1.0, 0, Fidelity::Default);
             let cams = grid::viewpoints(&sc.scene.camera, args.viewpoints);
             for kind in [BackendKind::Cpu, BackendKind::Gpu] {
@@ -578,6 +582,7 @@ fn main() -> Result<()> {
         elapsed_s: t_start.elapsed().as_secs_f64(),
         volume: args.volume,
         viewport: args.viewport,
+        views: args.viewpoints,
         reference_d,
         scenes: scenes
             .iter()

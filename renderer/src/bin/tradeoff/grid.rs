@@ -74,6 +74,14 @@ pub struct GridSpec {
     pub d_values: Vec<f32>,
     pub n_values: Vec<u32>,
     pub fidelities: Vec<Fidelity>,
+    /// Smallest d measured with subsamples (SCS, PI-SCS): below it the tissue step
+    /// d/(n+1) is already finer than the converged reference needs, and the cost is highest.
+    pub subsample_min_d: f32,
+    /// Largest n of SCS measured in `paper` mode (the paper's Table 1 went to n = 3).
+    pub paper_n_max: u32,
+    /// Largest n of PI-SCS measured in `paper` mode (the most expensive family: the mode
+    /// comparison needs only its first subsample).
+    pub paper_pi_n_max: u32,
 }
 
 impl GridSpec {
@@ -90,7 +98,15 @@ impl GridSpec {
                 for &d in &self.d_values {
                     match m {
                         Method::Scs | Method::PiScs => {
-                            for &n in self.n_values.iter().filter(|&&n| n > 0) {
+                            if d < self.subsample_min_d {
+                                continue;
+                            }
+                            let n_max = match (f, m) {
+                                (Fidelity::Paper, Method::PiScs) => self.paper_pi_n_max,
+                                (Fidelity::Paper, _) => self.paper_n_max,
+                                (Fidelity::Default, _) => u32::MAX,
+                            };
+                            for &n in self.n_values.iter().filter(|&&n| n > 0 && n <= n_max) {
                                 push(Setting::new(m, d, n, f));
                             }
                         }
@@ -109,8 +125,9 @@ impl GridSpec {
 pub enum GridPreset {
     /// CI: three ICS settings.
     Tiny,
-    /// The committed run: the Figure-4 grid with d ∈ {0.25 … 3} in steps of 0.25 for the ICS
-    /// family and a diagonal-preserving subset of d for the SCS family.
+    /// The committed run (sized for a 2-core CPU): d ∈ {0.25, 0.5, 0.75, 1, 1.5, 2, 3},
+    /// n ∈ {1, 2, 3, 5} with d ≥ 0.5 (diagonals d/(n+1) = 0.25 and 0.5 are each met by
+    /// several (d, n)), `paper` mode up to n = 3 (SCS) and n = 1 (PI-SCS).
     Standard,
     /// Every d in steps of 0.25 for every method and n = 0..5.
     Full,
@@ -130,19 +147,28 @@ impl GridPreset {
                 d_values: vec![0.5, 1.0, 2.0],
                 n_values: vec![0],
                 fidelities: vec![Fidelity::Default],
+                subsample_min_d: 0.0,
+                paper_n_max: 5,
+                paper_pi_n_max: 5,
             },
             GridPreset::Standard => GridSpec {
                 methods: Method::ALL.to_vec(),
                 // Every diagonal d/(n+1) ∈ {0.25, 0.5, 0.75, 1} meets several d here.
-                d_values: vec![0.25, 0.5, 0.75, 1.0, 1.5, 2.0, 2.5, 3.0],
-                n_values: (0..=5).collect(),
+                d_values: vec![0.25, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0],
+                n_values: vec![0, 1, 2, 3, 5],
                 fidelities: all_f,
+                subsample_min_d: 0.5,
+                paper_n_max: 3,
+                paper_pi_n_max: 1,
             },
             GridPreset::Full => GridSpec {
                 methods: Method::ALL.to_vec(),
                 d_values: d_steps_quarter(),
                 n_values: (0..=5).collect(),
                 fidelities: all_f,
+                subsample_min_d: 0.0,
+                paper_n_max: 5,
+                paper_pi_n_max: 5,
             },
         }
     }
@@ -177,22 +203,37 @@ mod tests {
     fn standard_grid_keeps_diagonals() {
         let spec = GridPreset::Standard.spec();
         let s = spec.settings();
-        // Tissue step 0.25 is reached by ICS d=0.25 and by SCS at (0.5,1), (0.75,2), (1.5,5).
+        // Tissue step 0.25: ICS d=0.25 and SCS (0.5,1), (0.75,2), (1,3), (1.5,5).
         let diag: Vec<_> = s
             .iter()
             .filter(|x| x.method == Method::Scs && x.fidelity == Fidelity::Default)
             .filter(|x| (x.tissue_step() - 0.25).abs() < 1e-6)
             .map(|x| (x.d, x.n))
             .collect();
-        assert_eq!(diag, vec![(0.5, 1), (0.75, 2), (1.5, 5)]);
+        assert_eq!(diag, vec![(0.5, 1), (0.75, 2), (1.0, 3), (1.5, 5)]);
+        let diag2 = s
+            .iter()
+            .filter(|x| x.method == Method::Scs && x.fidelity == Fidelity::Default)
+            .filter(|x| (x.tissue_step() - 0.5).abs() < 1e-6)
+            .count();
+        assert_eq!(diag2, 4); // (1, 1), (1.5, 2), (2, 3), (3, 5)
         // Ray casting only in default mode; SCS never with n = 0.
         assert!(
             !s.iter()
                 .any(|x| !x.method.is_slice_based() && x.fidelity == Fidelity::Paper)
         );
         assert!(!s.iter().any(|x| x.method == Method::Scs && x.n == 0));
-        // 2 raycasts × 8 + 2 × (ICS, PI-ICS) × 8 + 2 × (SCS, PI-SCS) × 8 × 5.
-        assert_eq!(s.len(), 16 + 32 + 160);
+        // 2 raycasts × 7 d + 2 fidelities × (ICS, PI-ICS) × 7 d + (SCS, PI-SCS) × 6 d
+        // (d ≥ 0.5) × 4 n default + SCS 3 n paper + PI-SCS 1 n paper.
+        assert_eq!(s.len(), 14 + 28 + 6 * (2 * 4 + 3 + 1));
+        assert!(!s.iter().any(|x| x.fidelity == Fidelity::Paper && x.n > 3));
+        assert!(
+            !s.iter()
+                .any(|x| x.fidelity == Fidelity::Paper && x.method == Method::PiScs && x.n > 1)
+        );
+        assert!(!s.iter().any(|x| x.n > 0 && x.d < 0.5));
+        let full = GridPreset::Full.spec().settings();
+        assert_eq!(full.len(), 2 * 12 + 2 * 2 * 12 + 2 * 2 * 12 * 5);
         assert!(s.iter().any(|x| x.same(&paper_reference())));
     }
 

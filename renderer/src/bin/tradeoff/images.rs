@@ -10,6 +10,8 @@ use std::path::Path;
 
 /// Gap between tiles (pixels).
 const GAP: u32 = 2;
+/// Tiles are enlarged (nearest neighbour) to at least this edge so the artefacts can be seen.
+pub const MIN_TILE: u32 = 192;
 /// Amplification of the difference row.
 pub const DIFF_GAIN: f32 = 10.0;
 
@@ -36,19 +38,21 @@ pub fn write_strip(path: &Path, frames: &[&Frame], reference: &Frame) -> Result<
     {
         bail!("strip frames differ in size");
     }
+    let z = MIN_TILE.div_ceil(w.min(h).max(1)).max(1);
+    let (tw, th) = (w * z, h * z);
     let n = frames.len() as u32;
-    let mut img = RgbImage::from_pixel(n * (w + GAP) - GAP, 2 * h + GAP, Rgb([128, 128, 128]));
+    let mut img = RgbImage::from_pixel(n * (tw + GAP) - GAP, 2 * th + GAP, Rgb([128, 128, 128]));
     for (k, f) in frames.iter().enumerate() {
-        let ox = k as u32 * (w + GAP);
-        for y in 0..h {
-            for x in 0..w {
-                let a = srgb(f, x, y);
-                let b = srgb(reference, x, y);
+        let ox = k as u32 * (tw + GAP);
+        for y in 0..th {
+            for x in 0..tw {
+                let a = srgb(f, x / z, y / z);
+                let b = srgb(reference, x / z, y / z);
                 img.put_pixel(ox + x, y, Rgb(a));
                 let d = std::array::from_fn(|c| {
                     ((f32::from(a[c]) - f32::from(b[c])).abs() * DIFF_GAIN).min(255.0) as u8
                 });
-                img.put_pixel(ox + x, h + GAP + y, Rgb(d));
+                img.put_pixel(ox + x, th + GAP + y, Rgb(d));
             }
         }
     }

@@ -375,8 +375,7 @@ pub fn render(inp: &ReportInput<'_>) -> String {
     );
     let _ = writeln!(
         o,
-        "| scene | method | d | n | frame time | {} | PSNR (dB) | SSIM | max | vs ICS |",
-        "error"
+        "| scene | method | d | n | frame time | error | PSNR (dB) | SSIM | max | vs ICS |"
     );
     let _ = writeln!(o, "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|");
     let mut per_method_sp: Vec<(Method, Vec<f64>)> = [Method::Scs, Method::PiIcs, Method::PiScs]
@@ -390,10 +389,10 @@ pub fn render(inp: &ReportInput<'_>) -> String {
             match cheapest_under(&sm, m, Fidelity::Default, metric, th, excl) {
                 Some(x) => {
                     let sp = ics.map_or(f64::NAN, |i| speedup(i.time_median_s, x.time_median_s));
-                    if let Some(v) = per_method_sp.iter_mut().find(|v| v.0 == m) {
-                        if sp.is_finite() {
-                            v.1.push(sp + 1.0);
-                        }
+                    if let Some(v) = per_method_sp.iter_mut().find(|v| v.0 == m)
+                        && sp.is_finite()
+                    {
+                        v.1.push(sp + 1.0);
                     }
                     let _ = writeln!(
                         o,

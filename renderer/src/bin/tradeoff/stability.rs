@@ -358,10 +358,10 @@ pub fn run(r: &mut Renderer, sphere: &Volume, cfg: &StabilityConfig) -> Result<V
     for (p, v, vol) in &shapes {
         let rs = with(&base, |s| s.slice_distance = cfg.reference_d);
         let f = c.row(p, v, vol, &base, Some((&refname, &rs)), "")?;
-        if let (Some(f), Some(row)) = (f, c.rows.last_mut()) {
-            if f.stats.non_finite_voxels > 0 {
-                row.note = format!("{} non-finite voxels sanitised", f.stats.non_finite_voxels);
-            }
+        if let (Some(f), Some(row)) = (f, c.rows.last_mut())
+            && f.stats.non_finite_voxels > 0
+        {
+            row.note = format!("{} non-finite voxels sanitised", f.stats.non_finite_voxels);
         }
     }
     // Viewports.
