@@ -206,13 +206,9 @@ fn decodes_messages_packed_by_pyigtl() {
         [s, c, 0.0, -20.0],
         [0.0, 0.0, 1.0, 30.0],
     ];
-    for r in 0..3 {
-        for k in 0..4 {
-            assert!(
-                (v.transform[r][k] - want[r][k]).abs() < 1e-4,
-                "{:?}",
-                v.transform
-            );
+    for (got, want) in v.transform.iter().zip(&want) {
+        for (g, w) in got.iter().zip(want) {
+            assert!((g - w).abs() < 1e-4, "{:?}", v.transform);
         }
     }
     for (a, b) in v.spacing.iter().zip([0.5, 0.75, 2.0]) {
