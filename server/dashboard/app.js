@@ -279,6 +279,10 @@
 
   // ---------- charts ----------
   const axis = { stroke: '#8a96a3', grid: { stroke: '#2c333d', width: 1 }, ticks: { stroke: '#2c333d' } };
+  // The x axis: seconds before now (the charts always show the last minute).
+  const xAxis = Object.assign({}, axis, {
+    values: (u, splits) => splits.map((v) => Math.round(v - Date.now() / 1000) + ' s'),
+  });
   const fmt = (digits) => (u, v) => (v == null ? '–' : v.toFixed(digits));
   const charts = [];
 
@@ -286,10 +290,10 @@
     const el = $(id);
     const opts = {
       width: Math.max(200, el.clientWidth || 400),
-      height: 140,
+      height: 130,
       scales: Object.assign({ x: { time: true } }, scales || {}),
-      series: [{}].concat(seriesDefs),
-      axes: [axis].concat(axes || [Object.assign({ size: 50 }, axis)]),
+      series: [{ label: 'time', value: (u, v) => (v == null ? '–' : new Date(v * 1000).toLocaleTimeString()) }].concat(seriesDefs),
+      axes: [xAxis].concat(axes || [Object.assign({ size: 50 }, axis)]),
       legend: { show: true },
       cursor: { drag: { x: false, y: false } },
     };
@@ -325,7 +329,7 @@
       { label: 'budget', stroke: '#f85149', width: 1.5, dash: [6, 4], value: fmt(0) },
     ], () => [f.t, f.lat, f.budget]);
     window.addEventListener('resize', () => {
-      for (const c of charts) c.u.setSize({ width: Math.max(200, c.el.clientWidth), height: 140 });
+      for (const c of charts) c.u.setSize({ width: Math.max(200, c.el.clientWidth), height: 130 });
     });
   }
 

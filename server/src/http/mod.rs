@@ -330,6 +330,18 @@ pub async fn spawn(
     Ok((local, tokio::spawn(serve(handle, listener, cfg))))
 }
 
+/// Starts the dashboard of a running server on its configured `http_listen` address with the
+/// binary's flags. Fails (and the binary with it) when the address is not loopback and no
+/// token is set, or the port cannot be bound.
+pub async fn start(
+    handle: ServerHandle,
+    args: &HttpArgs,
+) -> Result<(SocketAddr, tokio::task::JoinHandle<Result<(), HttpError>>), HttpError> {
+    let cfg = args.to_config()?;
+    let addr = handle.config().http_listen;
+    spawn(handle, addr, cfg).await
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -1,0 +1,385 @@
+//! The dashboard in real headless Chromium (Debian's `chromium` + `chromium-driver`), driven
+//! over WebDriver: the live image changes, the charts fill, the light sliders and a drag on the
+//! image change the server's scene, the connection badge recovers when the server restarts.
+//! A screenshot is kept in `target/test-artifacts/dashboard.png`.
+//!
+//! Without Chromium or chromedriver the test prints why and passes, except under `CI=true`,
+//! where it fails. Set `ECHO4D_DOCS_SCREENSHOT=PATH` to also write the screenshot to PATH (how
+//! `server/docs/dashboard.png` is made).
+
+#[path = "../browser/support.rs"]
+mod support;
+
+use std::net::{SocketAddr, TcpListener as StdListener};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use fantoccini::{Client, ClientBuilder};
+use serde_json::{Value, json};
+use server::config::BackendChoice;
+use support::{DemoOptions, Renderer, WAIT, start_demo};
+
+/// The Chromium flags of a reproducible headless run (no first-run UI, no background traffic).
+const CHROMIUM_ARGS: &[&str] = &[
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+    "--disable-dev-shm-usage",
+    "--window-size=1500,1100",
+];
+
+fn which(names: &[&str]) -> Option<PathBuf> {
+    let path = std::env::var_os("PATH")?;
+    for dir in std::env::split_paths(&path) {
+        for n in names {
+            let p = dir.join(n);
+            if p.is_file() {
+                return Some(p);
+            }
+        }
+    }
+    None
+}
+
+/// chromedriver, killed when dropped; its profile directory removed.
+struct Driver {
+    child: Child,
+    port: u16,
+    profile: PathBuf,
+}
+
+impl Drop for Driver {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+        let _ = std::fs::remove_dir_all(&self.profile);
+    }
+}
+
+fn free_port() -> u16 {
+    StdListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .map(|a| a.port())
+        .expect("a free port")
+}
+
+async fn start_driver(chromedriver: &Path) -> Driver {
+    let port = free_port();
+    let profile = std::env::temp_dir().join(format!(
+        "echo4d-chromium-{}-{}",
+        std::process::id(),
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos())
+    ));
+    std::fs::create_dir_all(&profile).expect("profile dir");
+    let child = Command::new(chromedriver)
+        .arg(format!("--port={port}"))
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("chromedriver starts");
+    let driver = Driver {
+        child,
+        port,
+        profile,
+    };
+    let t0 = Instant::now();
+    while tokio::net::TcpStream::connect(("127.0.0.1", port))
+        .await
+        .is_err()
+    {
+        assert!(
+            t0.elapsed() < WAIT,
+            "chromedriver did not listen within {WAIT:?}"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    driver
+}
+
+async fn session(driver: &Driver, chromium: &Path) -> Client {
+    let mut args: Vec<String> = CHROMIUM_ARGS.iter().map(|s| s.to_string()).collect();
+    args.push(format!("--user-data-dir={}", driver.profile.display()));
+    let mut caps = serde_json::Map::new();
+    caps.insert(
+        "goog:chromeOptions".into(),
+        json!({ "binary": chromium.display().to_string(), "args": args }),
+    );
+    let connector = hyper_util::client::legacy::connect::HttpConnector::new();
+    tokio::time::timeout(
+        WAIT,
+        ClientBuilder::new(connector)
+            .capabilities(caps)
+            .connect(&format!("http://127.0.0.1:{}", driver.port)),
+    )
+    .await
+    .expect("WebDriver session in time")
+    .expect("WebDriver session")
+}
+
+async fn js(c: &Client, script: &str) -> Value {
+    c.execute(script, vec![]).await.expect("script runs")
+}
+
+/// Polls a script until `ok` accepts its value (bounded by [`WAIT`]).
+async fn wait_js(c: &Client, what: &str, script: &str, ok: impl Fn(&Value) -> bool) -> Value {
+    let t0 = Instant::now();
+    loop {
+        let v = js(c, script).await;
+        if ok(&v) {
+            return v;
+        }
+        assert!(
+            t0.elapsed() < WAIT,
+            "timed out waiting for {what}; last value {v}"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+const FRAMES: &str = "return Number(document.getElementById('frames-count').textContent)";
+const CONN: &str = "return document.getElementById('conn').dataset.state";
+/// A hash of the displayed image's pixels (null until one is decoded).
+const IMAGE_HASH: &str = r#"
+const img = document.getElementById('frame');
+if (!img.complete || !img.naturalWidth) return null;
+const c = document.createElement('canvas');
+c.width = img.naturalWidth; c.height = img.naturalHeight;
+const g = c.getContext('2d');
+g.drawImage(img, 0, 0);
+const d = g.getImageData(0, 0, c.width, c.height).data;
+let h = 2166136261;
+for (let i = 0; i < d.length; i++) { h ^= d[i]; h = Math.imul(h, 16777619) >>> 0; }
+return h;
+"#;
+
+fn points(id: &str) -> String {
+    format!("return Number(document.getElementById('{id}').dataset.points)")
+}
+
+/// The page's light-direction convention (azimuth about +y from +z towards +x, elevation
+/// towards +y).
+fn light_dir(az_deg: f32, el_deg: f32) -> [f32; 3] {
+    let (a, e) = (az_deg.to_radians(), el_deg.to_radians());
+    [e.cos() * a.sin(), e.sin(), e.cos() * a.cos()]
+}
+
+fn artifacts_dir() -> PathBuf {
+    let target = std::env::var_os("CARGO_TARGET_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../target"));
+    target.join("test-artifacts")
+}
+
+fn demo_options(http_listen: SocketAddr) -> DemoOptions {
+    DemoOptions {
+        // `server demo`'s own renderer choice: the real picture where the renderer runs.
+        renderer: Renderer::Configured(BackendChoice::Auto),
+        dims: [64, 64, 64],
+        viewport: [192, 192],
+        rate_hz: 20.0,
+        http_listen,
+        ..DemoOptions::default()
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn dashboard_in_headless_chromium() {
+    let ci = std::env::var("CI").is_ok_and(|v| v == "true");
+    let chromium = which(&["chromium", "chromium-browser", "google-chrome"]);
+    let chromedriver = which(&["chromedriver"]);
+    let (Some(chromium), Some(chromedriver)) = (chromium.clone(), chromedriver.clone()) else {
+        let msg = format!(
+            "browser test skipped: chromium {:?}, chromedriver {:?} (apt-get install chromium chromium-driver)",
+            chromium, chromedriver
+        );
+        assert!(!ci, "{msg} — required under CI=true");
+        println!("{msg}");
+        return;
+    };
+
+    let demo = start_demo(demo_options(SocketAddr::from(([127, 0, 0, 1], 0)))).await;
+    let http = demo.http;
+    let driver = start_driver(&chromedriver).await;
+    let c = session(&driver, &chromium).await;
+    c.goto(&format!("http://{http}/"))
+        .await
+        .expect("page loads");
+
+    // Connected, frames arriving, the image changes (the heart beats).
+    wait_js(&c, "the live badge", CONN, |v| v == "live").await;
+    wait_js(&c, "two frames", FRAMES, |v| v.as_f64() >= Some(2.0)).await;
+    let first = wait_js(&c, "a decoded image", IMAGE_HASH, |v| v.is_u64()).await;
+    let n0 = js(&c, FRAMES).await.as_f64().unwrap_or(0.0);
+    let changed = wait_js(&c, "a different image", IMAGE_HASH, |v| {
+        v.is_u64() && *v != first
+    })
+    .await;
+    assert_ne!(changed, first);
+    let n1 = js(&c, FRAMES).await.as_f64().unwrap_or(0.0);
+    assert!(n1 > n0, "frame counter did not advance ({n0} → {n1})");
+
+    // The charts fill.
+    let p0 = wait_js(
+        &c,
+        "frame-time chart points",
+        &points("chart-frametime"),
+        |v| v.as_f64() > Some(0.0),
+    )
+    .await;
+    let r0 = wait_js(&c, "rate chart points", &points("chart-rate"), |v| {
+        v.as_f64() > Some(0.0)
+    })
+    .await;
+    wait_js(
+        &c,
+        "more frame-time chart points",
+        &points("chart-frametime"),
+        |v| v.as_f64() > p0.as_f64(),
+    )
+    .await;
+    wait_js(&c, "more rate chart points", &points("chart-rate"), |v| {
+        v.as_f64() > r0.as_f64()
+    })
+    .await;
+    let decisions = wait_js(
+        &c,
+        "decision rows",
+        "return document.querySelectorAll('#decisions tr').length",
+        |v| v.as_f64() > Some(0.0),
+    )
+    .await;
+    println!("decision rows shown: {decisions}");
+
+    // The light direction through the sliders.
+    js(
+        &c,
+        r#"
+        const set = (id, v) => {
+            const el = document.getElementById(id);
+            el.value = String(v);
+            el.dispatchEvent(new Event('input', { bubbles: true }));
+            el.dispatchEvent(new Event('change', { bubbles: true }));
+        };
+        set('light-az', 120);
+        set('light-el', -20);
+        return true;
+    "#,
+    )
+    .await;
+    let want = light_dir(120.0, -20.0);
+    let t0 = Instant::now();
+    loop {
+        let got = demo
+            .handle
+            .scene(&demo.stream)
+            .expect("stream")
+            .light_dir
+            .unwrap_or_default();
+        if got.iter().zip(want).all(|(g, w)| (g - w).abs() < 1e-3) {
+            break;
+        }
+        assert!(
+            t0.elapsed() < WAIT,
+            "light direction never reached the server: {got:?} vs {want:?}"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let api = support::get(http, "/api/scene").await.json();
+    let api_dir: Vec<f64> = api["light_dir"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(Value::as_f64)
+        .collect();
+    assert!(
+        api_dir
+            .iter()
+            .zip(want)
+            .all(|(g, w)| (*g as f32 - w).abs() < 1e-3),
+        "{api_dir:?}"
+    );
+
+    // Orbit by dragging on the image: 60 px to the left is +30° of azimuth.
+    // The page shows the preset's azimuth while the stream leaves it unset.
+    let az0 = js(&c, "return Number(document.getElementById('cam-az').value)")
+        .await
+        .as_f64()
+        .unwrap_or(0.0) as f32;
+    js(
+        &c,
+        r#"
+        const el = document.getElementById('image-wrap');
+        const r = el.getBoundingClientRect();
+        const x = r.left + r.width / 2, y = r.top + r.height / 2;
+        const ev = (type, dx) => el.dispatchEvent(new PointerEvent(type,
+            { bubbles: true, pointerId: 1, clientX: x + dx, clientY: y, isPrimary: true }));
+        ev('pointerdown', 0); ev('pointermove', -30); ev('pointermove', -60); ev('pointerup', -60);
+        return true;
+    "#,
+    )
+    .await;
+    let want_az = (az0 + 30.0).rem_euclid(360.0).round();
+    let t0 = Instant::now();
+    loop {
+        let az = demo
+            .handle
+            .scene(&demo.stream)
+            .unwrap()
+            .camera_azimuth_deg
+            .unwrap_or(f32::NAN);
+        if (az - want_az).abs() < 1.01 {
+            break;
+        }
+        assert!(
+            t0.elapsed() < WAIT,
+            "drag did not orbit the camera: {az} (from {az0}, want {want_az})"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+
+    // Let the charts run a few more seconds (longer for the README's picture), then keep a
+    // screenshot.
+    let docs = std::env::var_os("ECHO4D_DOCS_SCREENSHOT");
+    tokio::time::sleep(Duration::from_secs(if docs.is_some() { 25 } else { 3 })).await;
+    let png = c.screenshot().await.expect("screenshot");
+    let img = image::load_from_memory(&png).expect("screenshot is an image");
+    assert!(
+        img.width() >= 800 && img.height() >= 600,
+        "{}x{}",
+        img.width(),
+        img.height()
+    );
+    let dir = artifacts_dir();
+    std::fs::create_dir_all(&dir).expect("artifacts dir");
+    std::fs::write(dir.join("dashboard.png"), &png).expect("write screenshot");
+    println!("screenshot: {}", dir.join("dashboard.png").display());
+    if let Some(p) = docs {
+        std::fs::write(&p, &png).expect("write docs screenshot");
+    }
+
+    // The server restarts on the same port: the badge goes down, then live again, and frames
+    // come again.
+    drop(demo);
+    wait_js(&c, "the badge leaving live", CONN, |v| v != "live").await;
+    let before = js(&c, FRAMES).await.as_f64().unwrap_or(0.0);
+    let demo = start_demo(demo_options(http)).await;
+    wait_js(&c, "the live badge after the restart", CONN, |v| {
+        v == "live"
+    })
+    .await;
+    wait_js(&c, "frames after the restart", FRAMES, |v| {
+        v.as_f64() > Some(before + 2.0)
+    })
+    .await;
+    drop(demo);
+
+    c.close().await.expect("session closes");
+    drop(driver);
+}
