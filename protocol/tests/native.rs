@@ -440,6 +440,47 @@ fn huge_payload_claim_is_refused_without_allocating() {
 }
 
 #[test]
+fn codec_reserves_a_payload_only_after_the_header_checks() {
+    // 512³ u8 = max_voxels: a legal claim, but no payload follows yet.
+    let raw = Raw {
+        dims: [512, 512, 512],
+        payload: vec![],
+        payload_len: Some(512 * 512 * 512),
+        ..Raw::small()
+    };
+    let header = raw.bytes();
+    let mut codec = NativeCodec::default();
+    let mut b = buf(&header);
+    assert!(matches!(codec.decode(&mut b), Ok(None)));
+    assert!(
+        b.capacity() >= 512 * 512 * 512,
+        "verified frame: payload reserved"
+    );
+
+    // The same header with one flipped bit: a checksum error, nothing reserved.
+    let mut bad = header.clone();
+    bad[native::OFFSET_DIMS + 1] ^= 4;
+    let mut codec = NativeCodec::default();
+    let mut b = buf(&bad);
+    let cap = b.capacity();
+    assert!(matches!(
+        codec.decode(&mut b),
+        Err(CodecError::Frame(DecodeError::Checksum { .. }))
+    ));
+    assert!(matches!(codec.decode(&mut b), Ok(None)));
+    assert!(b.capacity() <= cap.max(native::MAX_HEADER_LEN));
+
+    // A header length claim is waited for only up to MAX_HEADER_LEN.
+    let mut long = header.clone();
+    long[native::OFFSET_HEADER_LEN..native::OFFSET_HEADER_LEN + 4]
+        .copy_from_slice(&(native::MAX_HEADER_LEN as u32).to_le_bytes());
+    let mut codec = NativeCodec::default();
+    let mut b = buf(&long);
+    assert!(matches!(codec.decode(&mut b), Ok(None)));
+    assert!(b.capacity() <= native::MAX_HEADER_LEN * 2);
+}
+
+#[test]
 fn unsupported_version_kind_and_flags() {
     let e = one(&Raw {
         version: 2,
