@@ -294,7 +294,7 @@
       scales: Object.assign({ x: { time: true } }, scales || {}),
       series: [{ label: 'time', value: (u, v) => (v == null ? '–' : new Date(v * 1000).toLocaleTimeString()) }].concat(seriesDefs),
       axes: [xAxis].concat(axes || [Object.assign({ size: 50 }, axis)]),
-      legend: { show: true },
+      legend: { show: true, live: false },
       cursor: { drag: { x: false, y: false } },
     };
     const u = new uPlot(opts, data(), el);

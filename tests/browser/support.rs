@@ -24,6 +24,17 @@ pub const WAIT: Duration = Duration::from_secs(30);
 /// Largest response a test reads (a snapshot of a small viewport is far below).
 pub const MAX_RESPONSE_BYTES: usize = 64 << 20;
 
+/// Where the demo's volumes come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Feed {
+    /// Precomputed heart phases handed to the server in-process (`offer_volume`): cheap and
+    /// exactly paced, for rate measurements.
+    InProcess,
+    /// `server demo`'s own source: the simulator's streamer sending the heart over loopback in
+    /// the native format (`server::demo::DemoSource`); the volume is `dims[0]`³.
+    Simulator,
+}
+
 /// How the demo renders.
 #[derive(Debug, Clone, Copy)]
 pub enum Renderer {
@@ -36,6 +47,7 @@ pub enum Renderer {
 #[derive(Debug, Clone)]
 pub struct DemoOptions {
     pub renderer: Renderer,
+    pub feed: Feed,
     pub dims: [u32; 3],
     pub viewport: [u32; 2],
     pub rate_hz: f64,
@@ -52,6 +64,7 @@ impl Default for DemoOptions {
     fn default() -> Self {
         DemoOptions {
             renderer: Renderer::Synthetic([0.0; 3]),
+            feed: Feed::InProcess,
             dims: [48, 48, 48],
             viewport: [96, 96],
             rate_hz: 20.0,
@@ -131,26 +144,45 @@ pub async fn start_demo(opts: DemoOptions) -> Demo {
         server::http::spawn(handle.clone(), opts.http_listen, opts.http.clone())
             .await
             .expect("HTTP server starts");
-    let volumes = Arc::new(heart_phases(opts.dims, opts.phases, &opts.stream));
-    let feeder = {
-        let handle = handle.clone();
-        let cancel = handle.shutdown_token();
-        let period = Duration::from_secs_f64(1.0 / opts.rate_hz);
-        tokio::spawn(async move {
-            let mut tick = tokio::time::interval(period);
-            tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
-            let t0 = Instant::now();
-            for seq in 0u64.. {
-                tokio::select! {
-                    _ = cancel.cancelled() => return,
-                    _ = tick.tick() => {}
+    let feeder = match opts.feed {
+        Feed::InProcess => {
+            let volumes = Arc::new(heart_phases(opts.dims, opts.phases, &opts.stream));
+            let handle = handle.clone();
+            let cancel = handle.shutdown_token();
+            let period = Duration::from_secs_f64(1.0 / opts.rate_hz);
+            tokio::spawn(async move {
+                let mut tick = tokio::time::interval(period);
+                tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+                let t0 = Instant::now();
+                for seq in 0u64.. {
+                    tokio::select! {
+                        _ = cancel.cancelled() => return,
+                        _ = tick.tick() => {}
+                    }
+                    let mut v = volumes[seq as usize % volumes.len()].clone();
+                    v.sequence = seq;
+                    v.timestamp_us = t0.elapsed().as_micros() as u64;
+                    handle.offer_volume(v, "demo-test");
                 }
-                let mut v = volumes[seq as usize % volumes.len()].clone();
-                v.sequence = seq;
-                v.timestamp_us = t0.elapsed().as_micros() as u64;
-                handle.offer_volume(v, "demo-test");
-            }
-        })
+            })
+        }
+        Feed::Simulator => {
+            assert_eq!(
+                opts.stream,
+                server::demo::DEMO_STREAM,
+                "the simulator feed names its stream"
+            );
+            let source = server::demo::DemoSource {
+                rate: opts.rate_hz,
+                size: opts.dims[0],
+                igtl: false,
+                addr: ingest,
+            };
+            let stop = handle.shutdown_token();
+            tokio::spawn(async move {
+                let _ = source.run(stop).await;
+            })
+        }
     };
     let demo = Demo {
         handle,

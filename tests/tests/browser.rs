@@ -18,7 +18,7 @@ use std::time::{Duration, Instant};
 use fantoccini::{Client, ClientBuilder};
 use serde_json::{Value, json};
 use server::config::BackendChoice;
-use support::{DemoOptions, Renderer, WAIT, start_demo};
+use support::{DemoOptions, Feed, Renderer, WAIT, start_demo};
 
 /// The Chromium flags of a reproducible headless run (no first-run UI, no background traffic).
 const CHROMIUM_ARGS: &[&str] = &[
@@ -181,6 +181,7 @@ fn demo_options(http_listen: SocketAddr) -> DemoOptions {
     DemoOptions {
         // `server demo`'s own renderer choice: the real picture where the renderer runs.
         renderer: Renderer::Configured(BackendChoice::Auto),
+        feed: Feed::Simulator,
         dims: [64, 64, 64],
         viewport: [192, 192],
         rate_hz: 20.0,
