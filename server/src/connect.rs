@@ -186,8 +186,12 @@ async fn read_loop(
     let mut buf = BytesMut::with_capacity(64 * 1024);
     let mut partial = None;
     loop {
+        let before = buf.len();
         if let Err(e) = st.drain(&mut buf, &registry) {
             return Err((st.images, e));
+        }
+        if buf.len() < before {
+            partial = None;
         }
         let poll_at =
             next_poll.unwrap_or_else(|| tokio::time::Instant::now() + Duration::from_secs(3600));

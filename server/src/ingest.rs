@@ -69,6 +69,8 @@ pub(crate) async fn read_some<R: AsyncRead + Unpin>(
     cfg: &ServerConfig,
     partial_since: &mut Option<Instant>,
 ) -> Result<bool, IngestError> {
+    // `partial_since` marks when the bytes now waiting in `buf` started to wait; callers reset
+    // it whenever decoding consumed bytes, so only a message that stays incomplete times out.
     let now = Instant::now();
     if buf.is_empty() {
         *partial_since = None;
@@ -257,7 +259,12 @@ pub async fn serve_connection<S: AsyncRead + Unpin>(
         WireFormat::Native => {
             let mut st = NativeIngest::new(limits, peer_s);
             loop {
+                let before = buf.len();
                 st.drain(&mut buf, &registry)?;
+                if buf.len() < before {
+                    // A message (or a skipped bad one) completed: the message timer restarts.
+                    partial = None;
+                }
                 if st.bye {
                     return Ok(());
                 }
@@ -273,7 +280,11 @@ pub async fn serve_connection<S: AsyncRead + Unpin>(
         WireFormat::OpenIgtLink => {
             let mut st = IgtlIngest::new(limits, peer_s);
             loop {
+                let before = buf.len();
                 st.drain(&mut buf, &registry)?;
+                if buf.len() < before {
+                    partial = None;
+                }
                 let more = tokio::select! {
                     r = read_some(&mut socket, &mut buf, &cfg, &mut partial) => r?,
                     _ = cancel.cancelled() => return Ok(()),

@@ -253,3 +253,61 @@ async fn slow_renderer_skips_stale_volumes_and_adapts() {
         .unwrap()
         .unwrap();
 }
+
+#[tokio::test]
+async fn message_timeout_stops_tricklers_but_not_busy_senders() {
+    let mut cfg = small_config();
+    cfg.message_timeout_s = 0.3;
+    let (h, addr, task) = start(cfg, [0.0; 3]).await;
+    // A busy sender whose buffer is never empty between reads (each write ends mid-frame)
+    // for three times the message timeout: it stays connected.
+    let mut busy = TcpStream::connect(addr).await.unwrap();
+    let frames: Vec<BytesMut> = (0..30)
+        .map(|s| native_bytes(&volume("busy", s, 8)))
+        .collect();
+    let mut stream = Vec::new();
+    for f in &frames {
+        stream.extend_from_slice(f);
+    }
+    let chunk = frames[0].len() * 2 / 3;
+    for part in stream.chunks(chunk) {
+        busy.write_all(part).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let s = settled(&h, "busy", 30).await;
+    assert_eq!(s.received, 30);
+    accounted(&s);
+    // A trickler that starts a frame and never finishes it is closed after the timeout.
+    let mut slow = TcpStream::connect(addr).await.unwrap();
+    let f = native_bytes(&volume("slow", 0, 8));
+    slow.write_all(&f[..100]).await.unwrap();
+    let t0 = Instant::now();
+    let mut one = [0u8; 1];
+    // Keep trickling single bytes, each well within the read timeout.
+    let mut i = 100;
+    let closed = loop {
+        if slow.write_all(&f[i..i + 1]).await.is_err() {
+            break true;
+        }
+        i += 1;
+        match tokio::time::timeout(
+            Duration::from_millis(50),
+            tokio::io::AsyncReadExt::read(&mut slow, &mut one),
+        )
+        .await
+        {
+            Ok(Ok(0)) | Ok(Err(_)) => break true,
+            _ => {}
+        }
+        if t0.elapsed() > Duration::from_secs(5) {
+            break false;
+        }
+    };
+    assert!(closed, "trickler not closed");
+    assert!(t0.elapsed() < Duration::from_secs(2), "{:?}", t0.elapsed());
+    h.shutdown();
+    tokio::time::timeout(Duration::from_secs(10), task)
+        .await
+        .unwrap()
+        .unwrap();
+}
