@@ -857,25 +857,24 @@ fn encode_parts(
         if metadata.len() > usize::from(u16::MAX) {
             return Err(EncodeError::Invalid("over 65535 metadata entries".into()));
         }
-        if !metadata.is_empty() {
-            meta_index.put_u16(metadata.len() as u16);
-            for (k, v) in metadata {
-                let key_len = u16::try_from(k.len()).map_err(|_| {
-                    EncodeError::Invalid(format!("metadata key of {} bytes", k.len()))
-                })?;
-                let value_len = u32::try_from(v.len()).map_err(|_| {
-                    EncodeError::Invalid(format!("metadata value of {} bytes", v.len()))
-                })?;
-                meta_index.put_u16(key_len);
-                meta_index.put_u16(if v.is_ascii() {
-                    ENCODING_US_ASCII
-                } else {
-                    ENCODING_UTF8
-                });
-                meta_index.put_u32(value_len);
-                meta_data.put_slice(k.as_bytes());
-                meta_data.put_slice(v.as_bytes());
-            }
+        // The index count is written even with no metadata (header size 2), as the
+        // OpenIGTLink library and pyigtl write it.
+        meta_index.put_u16(metadata.len() as u16);
+        for (k, v) in metadata {
+            let key_len = u16::try_from(k.len())
+                .map_err(|_| EncodeError::Invalid(format!("metadata key of {} bytes", k.len())))?;
+            let value_len = u32::try_from(v.len()).map_err(|_| {
+                EncodeError::Invalid(format!("metadata value of {} bytes", v.len()))
+            })?;
+            meta_index.put_u16(key_len);
+            meta_index.put_u16(if v.is_ascii() {
+                ENCODING_US_ASCII
+            } else {
+                ENCODING_UTF8
+            });
+            meta_index.put_u32(value_len);
+            meta_data.put_slice(k.as_bytes());
+            meta_data.put_slice(v.as_bytes());
         }
         let index_len = u16::try_from(meta_index.len())
             .map_err(|_| EncodeError::Invalid("metadata header over 65535 bytes".into()))?;

@@ -460,6 +460,16 @@ fn control_messages_round_trip_in_both_header_versions() {
         }
         assert!(b.is_empty());
     }
+    // A v3 message without metadata still carries the metadata index count (header size 2).
+    let mut b = BytesMut::new();
+    igtl::encode(&Message::GetImage, "S", 0, HeaderVersion::V2, &mut b).unwrap();
+    assert_eq!(b.len(), 58 + 12 + 2);
+    assert_eq!(&b[58..70], &[0, 12, 0, 2, 0, 0, 0, 0, 0, 0, 0, 0]);
+    assert_eq!(&b[70..72], &[0, 0]);
+    // Both forms of "no metadata" decode.
+    let bytes = message(2, b"GET_IMAGE", b"", 0, &v3_body(&[], 0, &[]));
+    assert_eq!(one(&bytes).unwrap().unwrap().1, Message::GetImage);
+
     // GET_IMAGE with an empty body, as the spec has it.
     let bytes = message(1, b"GET_IMAGE", b"", 0, &[]);
     assert_eq!(one(&bytes).unwrap().unwrap().1, Message::GetImage);
