@@ -620,19 +620,18 @@ fn convert_voxels(
 fn decode_body(header: &mut Header, body: &[u8], limits: &Limits) -> Result<Message, DecodeError> {
     let verify = limits.verify_igtl_crc;
     let expected = header.crc;
-    let check_whole = |e: Option<DecodeError>| -> Result<(), DecodeError> {
-        if verify {
-            let actual = crc64_igtl(body);
-            if actual != expected {
-                return Err(DecodeError::Checksum { expected, actual });
-            }
+    let crc_error = || {
+        if !verify {
+            return None;
         }
-        e.map_or(Ok(()), Err)
+        let actual = crc64_igtl(body);
+        (actual != expected).then_some(DecodeError::Checksum { expected, actual })
     };
-    // A checksum mismatch explains any structural error, so it is reported first.
+    // A checksum mismatch explains any structural error, so it is reported instead.
+    let explain = |e: DecodeError| crc_error().unwrap_or(e);
     let env = match parse_envelope(header.version, body, limits) {
         Ok(env) => env,
-        Err(e) => return check_whole(Some(e)).map(|_| unreachable_message()),
+        Err(e) => return Err(explain(e)),
     };
     header.message_id = env.message_id;
     header.metadata = env.metadata;
@@ -640,7 +639,7 @@ fn decode_body(header: &mut Header, body: &[u8], limits: &Limits) -> Result<Mess
     if header.type_name == "IMAGE" {
         let ih = match parse_image_header(content, limits) {
             Ok(h) => h,
-            Err(e) => return check_whole(Some(e)).map(|_| unreachable_message()),
+            Err(e) => return Err(explain(e)),
         };
         let voxel_start = env.content.start + IMAGE_HEADER_LEN;
         let voxel_end = env.content.end;
@@ -677,7 +676,9 @@ fn decode_body(header: &mut Header, body: &[u8], limits: &Limits) -> Result<Mess
             .map_err(|e| DecodeError::Invalid(format!("IMAGE: {e}")))?;
         return Ok(Message::Image(v));
     }
-    check_whole(None)?;
+    if let Some(e) = crc_error() {
+        return Err(e);
+    }
     let mut r = Reader::new(content, "message content");
     Ok(match header.type_name.as_str() {
         "STATUS" => {
@@ -709,11 +710,6 @@ impl From<Status> for Message {
     fn from(s: Status) -> Self {
         Message::Status(s)
     }
-}
-
-/// Placeholder for the `Ok` arm of `check_whole(Some(e))`, which always returns `Err`.
-fn unreachable_message() -> Message {
-    Message::StopImage
 }
 
 /// Decodes one message from the front of `src`, stateless; the whole body is awaited, also for
