@@ -47,7 +47,9 @@ const FLAG_BLUR_ONLY: i32 = 32; // extra kernel passes: write only destination L
 const MAX_LATTICE: u32 = 18u;   // MAX_SUBSAMPLES + 2
 
 @group(0) @binding(0) var<uniform> fr: FrameU;
-@group(0) @binding(1) var<uniform> st: StepU;
+// A storage buffer, not a uniform: lavapipe specialises (recompiles) shaders on the values of
+// uniforms that steer loops, which made every dispatch with new step values compile anew.
+@group(0) @binding(1) var<storage, read> st: StepU;
 @group(0) @binding(2) var vol: texture_3d<f32>;
 @group(0) @binding(3) var tf_tex: texture_2d<f32>;
 @group(0) @binding(4) var pi_tex: texture_2d<f32>;

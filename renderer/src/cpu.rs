@@ -402,11 +402,21 @@ pub fn render(
     tf: &TfTable,
     pi: Option<&PreintegrationTable>,
 ) -> Vec<f32> {
+    render_with_light(plan, vol, tf, pi).0
+}
+
+/// [`render`], also returning the last light buffer `L_q` (None without light).
+pub fn render_with_light(
+    plan: &FramePlan,
+    vol: &CpuVolume<'_>,
+    tf: &TfTable,
+    pi: Option<&PreintegrationTable>,
+) -> (Vec<f32>, Option<Vec<f64>>) {
     let pixels = plan.width as usize * plan.height as usize;
     let mut acc = vec![[0.0, 0.0, 0.0, 1.0]; pixels];
     if !plan.method.is_slice_based() {
         raycast(plan, vol, tf, &mut acc);
-        return finalize(plan, &acc);
+        return (finalize(plan, &acc), None);
     }
     let need_next = plan.fidelity == Fidelity::Paper
         && matches!(plan.method, Method::Scs | Method::PiScs)
@@ -440,5 +450,5 @@ pub fn render(
         });
         prev_l = Some((step.q, step.occupied, l_q));
     }
-    finalize(plan, &acc)
+    (finalize(plan, &acc), prev_l.map(|(_, _, l)| l))
 }

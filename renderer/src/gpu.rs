@@ -212,7 +212,12 @@ impl GpuBackend {
             label: Some("renderer"),
             entries: &[
                 buf_entry(0, wgpu::BufferBindingType::Uniform, false, 320),
-                buf_entry(1, wgpu::BufferBindingType::Uniform, true, 96),
+                buf_entry(
+                    1,
+                    wgpu::BufferBindingType::Storage { read_only: true },
+                    true,
+                    96,
+                ),
                 tex_entry(2, wgpu::TextureViewDimension::D3),
                 tex_entry(3, wgpu::TextureViewDimension::D2),
                 tex_entry(4, wgpu::TextureViewDimension::D2),
@@ -509,19 +514,21 @@ impl GpuBackend {
             light_cells,
             pixels,
             steps,
-            light: mk("light", light_bytes.max(16), U::STORAGE),
+            light: mk("light", light_bytes.max(16), U::STORAGE | U::COPY_SRC),
             acc: mk(
                 "accumulator",
                 acc_bytes,
                 U::STORAGE | U::COPY_SRC | U::COPY_DST,
             ),
             staging: mk("readback", acc_bytes, U::MAP_READ | U::COPY_DST),
-            step: mk("steps", steps * STEP_STRIDE, U::UNIFORM | U::COPY_DST),
+            step: mk("steps", steps * STEP_STRIDE, U::STORAGE | U::COPY_DST),
         });
         Ok(())
     }
 
-    /// Renders `plan`; returns linear RGBA (finalised with [`crate::cpu::finalize`]).
+    /// Renders `plan`; returns linear RGBA (finalised with [`crate::cpu::finalize`]) and, when
+    /// `light_readback`, the last light buffer.
+    #[allow(clippy::too_many_arguments)]
     pub fn render(
         &mut self,
         plan: &FramePlan,
@@ -529,8 +536,9 @@ impl GpuBackend {
         tf: &TfTable,
         tf_version: u64,
         pi: Option<&PreintegrationTable>,
+        light_readback: bool,
         stats: &mut FrameStats,
-    ) -> Result<Vec<f32>, RenderError> {
+    ) -> Result<(Vec<f32>, Option<Vec<f32>>), RenderError> {
         let max2 = self.limits.max_texture_dimension_2d;
         for v in [plan.width, plan.height] {
             if v > max2 {
@@ -816,6 +824,7 @@ impl GpuBackend {
             .height
             .max(if has_light { plan.grid.ny } else { 0 })
             .div_ceil(8);
+        let t_enc = Instant::now();
         let mut enc = self
             .device
             .create_command_encoder(&wgpu::CommandEncoderDescriptor {
@@ -841,11 +850,27 @@ impl GpuBackend {
             }
         }
         enc.copy_buffer_to_buffer(&bufs.acc, 0, &bufs.staging, 0, pixels * 16);
+        // Optional readback of the last light buffer (slot of the last step).
+        let light_staging = match (light_readback && has_light && !raycast, plan.steps.len()) {
+            (true, n) if n > 0 => {
+                let bytes = cells * 4;
+                let b = self.device.create_buffer(&wgpu::BufferDescriptor {
+                    label: Some("light readback"),
+                    size: bytes,
+                    usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+                    mapped_at_creation: false,
+                });
+                enc.copy_buffer_to_buffer(&bufs.light, u64::from(l_slot(n - 1)) * 4, &b, 0, bytes);
+                Some(b)
+            }
+            _ => None,
+        };
         let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
         self.queue.submit([enc.finish()]);
         if let Some(e) = pollster::block_on(scope.pop()) {
             return Err(RenderError::Gpu(format!("frame submission: {e}")));
         }
+        let t_wait = Instant::now();
         let slice = bufs.staging.slice(..);
         let (tx, rx) = std::sync::mpsc::channel();
         slice.map_async(wgpu::MapMode::Read, move |r| {
@@ -858,12 +883,34 @@ impl GpuBackend {
             })
             .map_err(gpu_err)?;
         rx.recv().map_err(gpu_err)?.map_err(gpu_err)?;
+        tracing::debug!(
+            dispatches = steps.len(),
+            encode_s = t_wait.duration_since(t_enc).as_secs_f64(),
+            execute_s = t_wait.elapsed().as_secs_f64(),
+            "gpu frame"
+        );
         let acc: Vec<[f64; 4]> = {
             let view = slice.get_mapped_range().map_err(gpu_err)?;
             let data: &[[f32; 4]] = bytemuck::cast_slice(&view);
             data.iter().map(|p| p.map(f64::from)).collect()
         };
         bufs.staging.unmap();
-        Ok(crate::cpu::finalize(plan, &acc))
+        let light_out = match light_staging {
+            None => None,
+            Some(b) => {
+                let slice = b.slice(..);
+                let (tx, rx) = std::sync::mpsc::channel();
+                slice.map_async(wgpu::MapMode::Read, move |r| {
+                    let _ = tx.send(r);
+                });
+                self.device
+                    .poll(wgpu::PollType::wait_indefinitely())
+                    .map_err(gpu_err)?;
+                rx.recv().map_err(gpu_err)?.map_err(gpu_err)?;
+                let view = slice.get_mapped_range().map_err(gpu_err)?;
+                Some(bytemuck::cast_slice::<u8, f32>(&view).to_vec())
+            }
+        };
+        Ok((crate::cpu::finalize(plan, &acc), light_out))
     }
 }

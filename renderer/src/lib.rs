@@ -140,6 +140,8 @@ pub struct Renderer {
     backend: Backend,
     pi_cache: PreintegrationCache,
     tf_cache: Option<(u64, TfTable)>,
+    light_readback: bool,
+    last_light: Option<Vec<f32>>,
 }
 
 #[derive(Debug)]
@@ -158,6 +160,8 @@ impl Renderer {
             backend,
             pi_cache: PreintegrationCache::default(),
             tf_cache: None,
+            light_readback: false,
+            last_light: None,
         })
     }
 
@@ -197,6 +201,17 @@ impl Renderer {
             Backend::Cpu => scene::MAX_VIEWPORT,
             Backend::Gpu(g) => g.max_texture_2d().min(scene::MAX_VIEWPORT),
         }
+    }
+
+    /// Keep a copy of the last light buffer of each frame (tests and diagnostics; costs a
+    /// readback on the GPU).
+    pub fn set_light_readback(&mut self, on: bool) {
+        self.light_readback = on;
+    }
+
+    /// The last light buffer `L_q` of the previous frame (grid cells, row-major), if enabled.
+    pub fn last_light_buffer(&self) -> Option<&[f32]> {
+        self.last_light.as_deref()
     }
 
     /// Renders one frame of `volume` with `scene`.
@@ -243,9 +258,25 @@ impl Renderer {
                     dims: volume.dims,
                     data: &data,
                 };
-                cpu::render(&plan, &vol, tf, pi)
+                let (rgba, light) = cpu::render_with_light(&plan, &vol, tf, pi);
+                self.last_light = light
+                    .filter(|_| self.light_readback)
+                    .map(|l| l.iter().map(|&v| v as f32).collect());
+                rgba
             }
-            Backend::Gpu(g) => g.render(&plan, volume, tf, version, pi, &mut stats)?,
+            Backend::Gpu(g) => {
+                let (rgba, light) = g.render(
+                    &plan,
+                    volume,
+                    tf,
+                    version,
+                    pi,
+                    self.light_readback,
+                    &mut stats,
+                )?;
+                self.last_light = light;
+                rgba
+            }
         };
         stats.render_s = t0.elapsed().as_secs_f64() - stats.upload_s;
         Ok(Frame {

@@ -320,7 +320,7 @@ impl FramePlan {
         let mut intervals =
             occupied_intervals(volume, tf, box_lo, box_hi, |p| dot(idx_to_world(p), v));
         intervals.sort_by(|a, b| a.0.total_cmp(&b.0));
-        let mut occupied = vec![false; n_slabs as usize];
+        let mut occupied = vec![!scene.empty_space_skipping; n_slabs as usize];
         for (a, b) in intervals {
             // slab k spans [z_front − (k+1)d, z_front − k d]
             let k0 = ((z_front - b) / d - 1e-9).floor().max(0.0) as i64;

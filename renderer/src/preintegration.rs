@@ -19,7 +19,7 @@ use std::time::Instant;
 const SUBSTEP_OD: f64 = 0.02;
 /// Bounds on the sub-steps per elementary segment (bounds the build time).
 const MIN_SUBSTEPS: usize = 4;
-const MAX_SUBSTEPS: usize = 64;
+const MAX_SUBSTEPS: usize = 128;
 /// Once a segment's optical depth exceeds this its remaining colour is below 1e-20.
 const OD_SATURATED: f64 = 46.0;
 
@@ -58,14 +58,19 @@ fn elementary(tf: &TfTable, a: usize, b: usize, h: f64) -> Seg {
             (k + 1) as f64 / m as f64,
         );
         let (p0, pm, p1) = (lerp(u0), lerp(um), lerp(u1));
-        // Exact optical depth of linear τ; colour weighted by the emission density c·τ (Simpson).
-        let od_s = 0.5 * (h / m as f64) * (p0[3] + p1[3]);
-        let wsum = p0[3] + 4.0 * pm[3] + p1[3];
+        // Exact optical depth of linear τ; colour weighted (Simpson) by the emission density c·τ
+        // times the transmittance inside the sub-step, so a sub-step that is itself nearly
+        // opaque takes the colour of its front.
+        let hs = h / m as f64;
+        let od_s = 0.5 * hs * (p0[3] + p1[3]);
+        let od_half = 0.25 * hs * (p0[3] + pm[3]);
+        let w = [p0[3], 4.0 * pm[3] * (-od_half).exp(), p1[3] * (-od_s).exp()];
+        let wsum = w[0] + w[1] + w[2];
         let t = (-od).exp();
         let a_s = opacity(od_s);
         for i in 0..3 {
             let col = if wsum > 0.0 {
-                (p0[i] * p0[3] + 4.0 * pm[i] * pm[3] + p1[i] * p1[3]) / wsum
+                (p0[i] * w[0] + pm[i] * w[1] + p1[i] * w[2]) / wsum
             } else {
                 pm[i]
             };

@@ -486,6 +486,8 @@ pub struct Scene {
     pub light: Option<Light>,
     pub crop: CropBox,
     pub phong: Phong,
+    /// Skip empty slabs found by the occupancy grid (exact; off only to measure what it saves).
+    pub empty_space_skipping: bool,
 }
 
 impl Default for Scene {
@@ -504,6 +506,7 @@ impl Default for Scene {
             light: Some(Light::default()),
             crop: CropBox::default(),
             phong: Phong::default(),
+            empty_space_skipping: true,
         }
     }
 }
