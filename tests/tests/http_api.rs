@@ -221,18 +221,38 @@ async fn scene_updates_and_bad_input_change_nothing() {
     let before = scene_now(a).await;
     assert_eq!(before["preset"], "heart");
 
+    // Fix a method the stream's frontier offers, other than the one running now.
+    let running = demo
+        .handle
+        .latest_frame("heart")
+        .unwrap()
+        .meta
+        .settings
+        .method
+        .name();
+    let frontier = get(a, "/api/frontier?stream=heart").await.json();
+    let fixed = frontier
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|p| p["method"].as_str())
+        .find(|m| *m != running)
+        .unwrap_or(running)
+        .to_owned();
     // A good update: every knob at once.
-    let good = r#"{"preset":"shell","light_dir":[0,0,2],"camera_azimuth_deg":90,
-        "camera_elevation_deg":-30,"transfer_function":"soft","method":{"mode":"fixed","method":"pi_scs"},
-        "latency_budget_s":0.25,"max_error_mad":0.5}"#;
-    let r = put_json(a, "/api/scene?stream=heart", good, None).await;
+    let good = format!(
+        r#"{{"preset":"shell","light_dir":[0,0,2],"camera_azimuth_deg":90,
+        "camera_elevation_deg":-30,"transfer_function":"soft","method":{{"mode":"fixed","method":"{fixed}"}},
+        "latency_budget_s":0.25,"max_error_mad":0.5}}"#
+    );
+    let r = put_json(a, "/api/scene?stream=heart", &good, None).await;
     assert_eq!(r.status, 200, "{}", r.text());
     let s = r.json();
     assert_eq!(s["light_dir"], serde_json::json!([0.0, 0.0, 1.0]));
     assert_eq!(s["preset"], "shell");
     assert_eq!(
         s["method"],
-        serde_json::json!({"mode":"fixed","method":"pi_scs"})
+        serde_json::json!({"mode":"fixed","method":fixed})
     );
     let now = scene_now(a).await;
     assert_eq!(now, s);
@@ -243,10 +263,10 @@ async fn scene_updates_and_bad_input_change_nothing() {
     assert_eq!(h.latency_budget_s, 0.25);
     assert_eq!(h.max_error_mad, Some(0.5));
     // The render loop picks the fixed method up.
-    wait_for("a frame rendered with pi_scs", || {
+    wait_for("a frame rendered with the fixed method", || {
         demo.handle
             .latest_frame("heart")
-            .filter(|f| f.meta.settings.method.name() == "pi_scs")
+            .filter(|f| f.meta.settings.method.name() == fixed)
     })
     .await;
     // Back to automatic and no accuracy bound.
@@ -867,4 +887,57 @@ async fn slow_websocket_clients_do_not_slow_the_render_loop() {
     for t in slow {
         t.abort();
     }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn stalled_client_is_dropped_after_the_send_timeout_and_big_messages_close() {
+    let _g = SERIAL.lock().await;
+    let demo = start_demo(DemoOptions {
+        viewport: [256, 256],
+        rate_hz: 100.0,
+        publish_format: ImageFormat::Png,
+        http: HttpConfig {
+            ws_send_timeout: Duration::from_secs(1),
+            ..HttpConfig::default()
+        },
+        ..DemoOptions::default()
+    })
+    .await;
+    let a = demo.http;
+
+    // A client message over the incoming limit (4 KiB) closes that connection.
+    let (mut ws, _) = tokio_tungstenite::connect_async(format!("ws://{a}/ws"))
+        .await
+        .expect("ws connects");
+    let big = format!(r#"{{"select":"{}"}}"#, "x".repeat(8 * 1024));
+    ws.send(Message::Text(big.into())).await.expect("send");
+    let closed = tokio::time::timeout(support::WAIT, async {
+        loop {
+            match ws.next().await {
+                None | Some(Err(_)) | Some(Ok(Message::Close(_))) => return true,
+                Some(Ok(_)) => {}
+            }
+        }
+    })
+    .await
+    .expect("closed in time");
+    assert!(closed);
+
+    // A client that stops reading is dropped once one send blocks for longer than 1 s.
+    let stalled = support::slow_ws_client(a, "/ws").await;
+    let status = |v: serde_json::Value, k: &str| v["http"][k].as_u64().unwrap_or(0);
+    let t0 = Instant::now();
+    loop {
+        let st = get(a, "/api/status").await.json();
+        if status(st.clone(), "ws_send_timeouts_total") >= 1 && status(st, "ws_clients") == 0 {
+            break;
+        }
+        assert!(t0.elapsed() < support::WAIT, "stalled client never dropped");
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+    println!(
+        "stalled client dropped after {:.1} s",
+        t0.elapsed().as_secs_f64()
+    );
+    drop(stalled);
 }
