@@ -312,13 +312,21 @@
     ], () => [f.t, f.ft, f.dl, f.pred]);
     makeChart('chart-rate', [
       { label: 'volumes/s', stroke: '#3fb950', width: 1.5, scale: 'vps', value: fmt(1) },
-      { label: 'MB/s', stroke: '#a371f7', width: 1.5, scale: 'mbps', value: fmt(1) },
-    ], () => [tk.t, tk.vps, tk.mbps], {},
+      { label: 'MB/s', stroke: '#a371f7', width: 1.5, dash: [5, 3], scale: 'mbps', value: fmt(1) },
+    ], () => [tk.t, tk.vps, tk.mbps], {
+      // Different headroom on the two scales, so two steady lines do not draw on top of each
+      // other (uPlot centres a flat series).
+      vps: { range: (u, min, max) => [0, Math.max(1, max * 1.25)] },
+      mbps: { range: (u, min, max) => [0, Math.max(1, max * 1.6)] },
+    },
     [Object.assign({ scale: 'vps', size: 50 }, axis), Object.assign({ scale: 'mbps', side: 1, size: 50 }, axis, { grid: { show: false } })]);
     makeChart('chart-quality', [
       { label: 'd (voxels)', stroke: '#58a6ff', width: 1.5, scale: 'd', value: fmt(2) },
-      { label: 'n', stroke: '#d29922', width: 1.5, scale: 'n', value: fmt(0) },
-    ], () => [f.t, f.d, f.n], { n: { range: (u, min, max) => [0, Math.max(2, max + 1)] } },
+      { label: 'n', stroke: '#d29922', width: 1.5, dash: [5, 3], scale: 'n', value: fmt(0) },
+    ], () => [f.t, f.d, f.n], {
+      d: { range: (u, min, max) => [0, Math.max(1, max * 1.25)] },
+      n: { range: (u, min, max) => [0, Math.max(2, max * 2)] },
+    },
     [Object.assign({ scale: 'd', size: 50 }, axis), Object.assign({ scale: 'n', side: 1, size: 40 }, axis, { grid: { show: false } })]);
     makeChart('chart-drops', [
       { label: 'skipped stale/s', stroke: '#d29922', width: 1.5, value: fmt(1) },
