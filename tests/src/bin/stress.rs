@@ -12,14 +12,18 @@ use std::fmt::Write as _;
 use std::time::Instant;
 
 use anyhow::{Context, bail};
+use server::config::BackendChoice;
 use tests::stress::{
     Scenario, ScenarioReport, StressConfig, calibrate, memory_bound_reason, run_scenario,
 };
 
-const USAGE: &str = "usage: stress [--short] [--scenario NAME]... [--report FILE] [--list]
+const USAGE: &str =
+    "usage: stress [--short] [--cpu|--gpu] [--scenario NAME]... [--report FILE] [--list]
 
   --short          the CI configuration (32³ volumes, 64² frames, ~2.5 s per scenario);
                    default: the long run (64³ volumes, 128² frames, 20 s per scenario)
+  --cpu / --gpu    render with the real renderer (CPU path / GPU) instead of the synthetic
+                   cost-model renderer
   --scenario NAME  run only this scenario (repeatable; names from --list)
   --report FILE    write the results as Markdown to FILE
   --list           list the scenarios and exit";
@@ -28,6 +32,7 @@ struct Args {
     short: bool,
     scenarios: Vec<Scenario>,
     report: Option<String>,
+    backend: Option<BackendChoice>,
 }
 
 fn parse() -> anyhow::Result<Option<Args>> {
@@ -35,11 +40,14 @@ fn parse() -> anyhow::Result<Option<Args>> {
         short: false,
         scenarios: Vec::new(),
         report: None,
+        backend: None,
     };
     let mut it = std::env::args().skip(1);
     while let Some(arg) = it.next() {
         match arg.as_str() {
             "--short" => a.short = true,
+            "--cpu" => a.backend = Some(BackendChoice::Cpu),
+            "--gpu" => a.backend = Some(BackendChoice::Gpu),
             "--scenario" => {
                 let n = it.next().context("--scenario needs a name")?;
                 for part in n.split(',') {
@@ -81,8 +89,8 @@ fn markdown(
     let _ = writeln!(s, "Command: `{cmd}`  ");
     let _ = writeln!(
         s,
-        "Machine: 2-core Debian VM, no GPU; synthetic cost-model renderer (`server::render::SyntheticRenderer`, cost {:?}).  ",
-        cfg.cost
+        "Machine: 2-core Debian VM, no GPU; renderer: {}.  ",
+        cfg.renderer_name()
     );
     let _ = writeln!(
         s,
@@ -133,11 +141,12 @@ fn main() -> anyhow::Result<()> {
             std::process::exit(2);
         }
     };
-    let cfg = if args.short {
+    let mut cfg = if args.short {
         StressConfig::short()
     } else {
         StressConfig::long()
     };
+    cfg.backend = args.backend;
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()?;

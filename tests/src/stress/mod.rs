@@ -16,10 +16,12 @@ pub mod observe;
 pub mod report;
 pub mod scenarios;
 pub mod sender;
+pub mod ws;
 
 use std::time::Duration;
 
 use server::ServerConfig;
+use server::config::BackendChoice;
 use thiserror::Error;
 
 pub use report::{Check, ScenarioReport};
@@ -65,6 +67,9 @@ pub struct StressConfig {
     pub viewport: [u32; 2],
     /// Synthetic renderer cost model.
     pub cost: [f64; 3],
+    /// A real renderer backend instead of the synthetic one (`--cpu`, `--gpu`); `None`: the
+    /// synthetic cost-model renderer.
+    pub backend: Option<BackendChoice>,
     /// How long each scenario's load runs.
     pub load: Duration,
     /// The first part of the load during which the controller settles; deadline-met ratios and
@@ -91,6 +96,10 @@ pub struct StressConfig {
     /// Slow subscribers in the "slow subscribers" scenario, and how long each sleeps per frame.
     pub slow_subscribers: usize,
     pub slow_subscriber_delay: Duration,
+    /// Dashboard WebSocket clients (`/ws`) reading everything in "many subscribers", and
+    /// stalled ones (never reading) in "slow subscribers". Below the dashboard's client cap.
+    pub ws_clients: usize,
+    pub stalled_ws_clients: usize,
     /// The longest accepted time from the end of a fault to the next good frame of the
     /// faulted stream.
     pub max_recovery: Duration,
@@ -125,6 +134,7 @@ impl StressConfig {
             dims: [32; 3],
             viewport: [64, 64],
             cost: SHORT_COST,
+            backend: None,
             load: Duration::from_millis(2500),
             settle: Duration::from_millis(1000),
             calibrate: Duration::from_millis(1500),
@@ -138,6 +148,8 @@ impl StressConfig {
             many_subscribers: 64,
             slow_subscribers: 8,
             slow_subscriber_delay: Duration::from_millis(200),
+            ws_clients: 32,
+            stalled_ws_clients: 8,
             max_recovery: Duration::from_millis(1500),
             max_rss_growth: 64 << 20,
             drain_timeout: Duration::from_secs(10),
@@ -151,6 +163,7 @@ impl StressConfig {
             dims: [64; 3],
             viewport: [128, 128],
             cost: LONG_COST,
+            backend: None,
             load: Duration::from_secs(20),
             settle: Duration::from_secs(3),
             calibrate: Duration::from_secs(5),
@@ -164,6 +177,8 @@ impl StressConfig {
             many_subscribers: 256,
             slow_subscribers: 16,
             slow_subscriber_delay: Duration::from_millis(200),
+            ws_clients: 48,
+            stalled_ws_clients: 16,
             max_recovery: Duration::from_millis(1500),
             max_rss_growth: 128 << 20,
             drain_timeout: Duration::from_secs(20),
@@ -178,7 +193,26 @@ impl StressConfig {
         c.message_timeout_s = self.message_timeout_s;
         c.max_connections = self.max_connections;
         c.shutdown_grace_s = 2.0;
+        if let Some(b) = self.backend {
+            c.backend = b;
+        }
         c
+    }
+
+    /// The synthetic renderer's cost model, unless a real backend was asked for.
+    pub fn synthetic_cost(&self) -> Option<[f64; 3]> {
+        self.backend.is_none().then_some(self.cost)
+    }
+
+    /// The renderer in words, for reports.
+    pub fn renderer_name(&self) -> String {
+        match self.backend {
+            None => format!(
+                "synthetic cost-model renderer (`server::render::SyntheticRenderer`, cost {:?})",
+                self.cost
+            ),
+            Some(b) => format!("the real renderer, backend {b:?}"),
+        }
     }
 
     /// Bytes of one u8 volume.

@@ -8,6 +8,7 @@
 //! the scenario's own.
 
 use std::collections::{BTreeMap, BTreeSet};
+use std::net::SocketAddr;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -25,6 +26,7 @@ use super::observe::{
 };
 use super::report::ScenarioReport;
 use super::sender::{self, SendLog, SenderSpec};
+use super::ws::{self, WsTally};
 use super::{StressConfig, StressError};
 use crate::TestServer;
 
@@ -219,7 +221,7 @@ pub async fn calibrate(cfg: &StressConfig) -> Result<Calibration, StressError> {
     let err = full_accuracy_error();
     let mut sc = cfg.server_config();
     sc.default_scene.max_error_mad = Some(err * 1.0001 + 1e-12);
-    let srv = TestServer::synthetic(sc, cfg.cost).await?;
+    let srv = TestServer::start(sc, cfg.synthetic_cost()).await?;
     let producer = build_producer(cfg, ScalarType::U8).await?;
     let log = FrameLog::start(&srv.handle);
     // Far above what full accuracy renders: the slot always holds a fresh volume.
@@ -266,6 +268,8 @@ struct Plan {
     subjects: Vec<SenderSpec>,
     scalar: ScalarType,
     extra_subscribers: Option<(usize, Duration)>,
+    /// Dashboard WebSocket clients: how many, and whether they stall.
+    ws_clients: Option<(usize, bool)>,
     attack: Attack,
 }
 
@@ -282,6 +286,8 @@ struct Outcome {
     frames: Vec<FrameRecord>,
     log_lagged: u64,
     subscribers: SubscriberTally,
+    ws: Vec<WsTally>,
+    ws_started: bool,
     rss_start: u64,
     rss_peak: u64,
     panics: u64,
@@ -318,6 +324,7 @@ fn plan(s: Scenario, cfg: &StressConfig, cal: &Calibration) -> Plan {
         subjects: Vec::new(),
         scalar: ScalarType::U8,
         extra_subscribers: None,
+        ws_clients: None,
         attack: Attack::None,
     };
     let secs = load.as_secs_f64();
@@ -406,10 +413,12 @@ fn plan(s: Scenario, cfg: &StressConfig, cal: &Calibration) -> Plan {
         Scenario::SlowSubscribers => {
             p.subjects.push(steady("subject", WireFormat::Native, 1.0));
             p.extra_subscribers = Some((cfg.slow_subscribers, cfg.slow_subscriber_delay));
+            p.ws_clients = Some((cfg.stalled_ws_clients, true));
         }
         Scenario::ManySubscribers => {
             p.subjects.push(steady("subject", WireFormat::Native, 1.0));
             p.extra_subscribers = Some((cfg.many_subscribers, Duration::ZERO));
+            p.ws_clients = Some((cfg.ws_clients, false));
         }
         Scenario::WrongCrc
         | Scenario::Truncated
@@ -492,7 +501,7 @@ async fn execute(cfg: &StressConfig, plan: &Plan) -> Result<Outcome, StressError
         ..Outcome::default()
     };
     let sampler = MemorySampler::start();
-    let srv = TestServer::synthetic(cfg.server_config(), cfg.cost).await?;
+    let srv = TestServer::start(cfg.server_config(), cfg.synthetic_cost()).await?;
     let h = srv.handle.clone();
     let producer = build_producer(cfg, plan.scalar).await?;
     let u8_producer = if plan.scalar == ScalarType::U8 {
@@ -505,6 +514,31 @@ async fn execute(cfg: &StressConfig, plan: &Plan) -> Result<Outcome, StressError
         .extra_subscribers
         .map(|(n, d)| Subscribers::start(&h, n, d));
     let cancel = CancellationToken::new();
+    let mut ws_tasks = Vec::new();
+    if let Some((n, stall)) = plan.ws_clients {
+        let http = server::http::spawn(
+            h.clone(),
+            SocketAddr::from(([127, 0, 0, 1], 0)),
+            server::http::HttpConfig::default(),
+        )
+        .await;
+        if let Ok((http_addr, _task)) = http {
+            out.ws_started = true;
+            let stream = plan
+                .subjects
+                .first()
+                .map_or("subject".to_owned(), |s| s.stream.clone());
+            for _ in 0..n {
+                ws_tasks.push(tokio::spawn(ws::client(
+                    http_addr,
+                    stream.clone(),
+                    stall,
+                    cancel.clone(),
+                    cfg.load + Duration::from_secs(15),
+                )));
+            }
+        }
+    }
 
     // The control stream, then the scenario's streams and attacks, all at once.
     let control = SenderSpec::steady(
@@ -600,6 +634,11 @@ async fn execute(cfg: &StressConfig, plan: &Plan) -> Result<Outcome, StressError
         out.control = Some(l);
     }
     cancel.cancel();
+    for t in ws_tasks {
+        if let Ok(Ok(w)) = tokio::time::timeout(Duration::from_secs(5), t).await {
+            out.ws.push(w);
+        }
+    }
     let _ = crate::drain(&h, Duration::from_millis(100), cfg.drain_timeout).await;
 
     // The probe: a fresh stream on a fresh connection must still render.
@@ -987,6 +1026,26 @@ pub async fn run_scenario(
                 // Fast ones get (nearly) every frame.
                 complete && slowest as f64 >= 0.9 * out.frames.len() as f64
             };
+            let subject_frames = out.frames.iter().filter(|f| f.stream == "subject").count() as u64;
+            let (want, stall) = plan.ws_clients.unwrap_or((0, false));
+            let upgraded = out.ws.iter().filter(|w| w.upgraded).count();
+            let ws_min = out.ws.iter().map(|w| w.frames).min().unwrap_or(0);
+            let ws_max = out.ws.iter().map(|w| w.frames).max().unwrap_or(0);
+            r.notes.push(format!(
+                "{upgraded} of {want} dashboard WebSocket clients upgraded ({}), frames received min {ws_min} max {ws_max} of {subject_frames} rendered for the stream",
+                if stall { "stalled: never reading" } else { "reading everything" }
+            ));
+            let ws_ok = out.ws_started
+                && upgraded == want
+                && (stall || ws_min as f64 >= 0.9 * subject_frames as f64);
+            r.check(
+                "dashboard WebSocket clients served",
+                ws_ok,
+                format!(
+                    "{upgraded} of {want} upgraded; {} (≥ 90 % of {subject_frames} frames needed for reading clients)",
+                    if stall { "stalled clients are not read from".to_owned() } else { format!("each got ≥ {ws_min}") }
+                ),
+            );
             r.check(
                 "subscribers never slow the render loop",
                 ok,
