@@ -17,8 +17,9 @@ pub const MAX_BEAMS: u32 = 384;
 /// Largest number of range samples per beam.
 pub const MAX_SAMPLES_PER_BEAM: u32 = 1024;
 /// Beams per lateral axis relative to the Cartesian voxel count along that axis when not given:
-/// real 3D probes have fewer lines than the display grid has columns.
-pub const DEFAULT_BEAM_FRACTION: f32 = 0.75;
+/// real 3D probes have fewer lines than the display grid has columns (a 128³ volume gets
+/// 64 × 64 beams, about the line density of live 3D echo: 1.2° per line over 75°).
+pub const DEFAULT_BEAM_FRACTION: f32 = 0.5;
 
 /// Sector angles, depth range and beam-grid resolution.
 #[derive(Debug, Clone, PartialEq)]
@@ -154,7 +155,12 @@ impl Layout {
     }
 }
 
-/// The beam grid: `n_az × n_el` beams of `n_r` range samples; range is the fastest axis.
+/// The beam grid: `n_az × n_el` beams of `n_r` range samples.
+///
+/// Storage order is azimuth fastest, then elevation, then range ([`BeamGrid::index`]): one
+/// range sample of all beams is a contiguous plane. Scan conversion walks Cartesian rows whose
+/// neighbours are neighbouring beams at nearly the same range, so this order keeps its reads
+/// within a few planes instead of striding across every beam.
 #[derive(Debug, Clone, PartialEq)]
 pub struct BeamGrid {
     pub n_r: usize,
@@ -203,6 +209,12 @@ impl BeamGrid {
 
     pub fn beams(&self) -> usize {
         self.n_az * self.n_el
+    }
+
+    /// Linear index of range sample `k` of beam `(i, j)`.
+    #[inline]
+    pub fn index(&self, k: usize, i: usize, j: usize) -> usize {
+        i + self.n_az * (j + self.n_el * k)
     }
 
     /// Range step between samples, mm.
@@ -332,8 +344,8 @@ impl ScanConverter {
         );
         let inv_dr = 1.0 / g.dr();
         let (n_r, n_az) = (g.n_r, g.n_az);
-        let stride_i = n_r;
-        let stride_j = n_r * n_az;
+        let stride_j = n_az;
+        let stride_k = n_az * g.n_el;
         out.par_chunks_mut(nx * ny)
             .enumerate()
             .for_each(|(z, slice)| {
@@ -368,14 +380,15 @@ impl ScanConverter {
                         let wk = fk - k0 as f32;
                         let i0 = (fi as usize).min(n_az - 2);
                         let wi = fi - i0 as f32;
-                        let b = k0 + stride_i * i0 + stride_j * j0;
+                        let b = i0 + stride_j * j0 + stride_k * k0;
                         let lerp = |a: f32, c: f32, w: f32| a + (c - a) * w;
-                        let at = |o: usize| lerp(beams[b + o], beams[b + o + 1], wk);
+                        // Interpolate along azimuth first: those neighbours are adjacent.
+                        let at = |o: usize| lerp(beams[b + o], beams[b + o + 1], wi);
                         let v00 = at(0);
-                        let v10 = at(stride_i);
-                        let v01 = at(stride_j);
-                        let v11 = at(stride_i + stride_j);
-                        let v = lerp(lerp(v00, v10, wi), lerp(v01, v11, wi), wj);
+                        let v10 = at(stride_j);
+                        let v01 = at(stride_k);
+                        let v11 = at(stride_j + stride_k);
+                        let v = lerp(lerp(v00, v10, wj), lerp(v01, v11, wj), wk);
                         *o = T::from_unit(v);
                     }
                 }
@@ -405,13 +418,13 @@ mod tests {
         let s = SectorParams::default();
         let l = Layout::new([32, 32, 32], &s);
         let g = BeamGrid::new(&l, &s);
-        assert_eq!((g.n_az, g.n_el, g.n_r), (24, 24, 32));
+        assert_eq!((g.n_az, g.n_el, g.n_r), (16, 16, 32));
         let shrink = |p: [f32; 3]| -> [f32; 3] {
             // nudge inwards by a hair so rounding at the very edge does not matter
             let a = g.apex_mm;
             std::array::from_fn(|c| a[c] + (p[c] - a[c]) * 0.999)
         };
-        for &(k, i, j) in &[(1, 1, 1), (30, 22, 22), (16, 12, 5)] {
+        for &(k, i, j) in &[(1, 1, 1), (30, 14, 14), (16, 12, 5)] {
             let p = g.sample_mm(k, i, j);
             assert!(l.geometry.contains(shrink(p)), "{k} {i} {j} {p:?}");
         }

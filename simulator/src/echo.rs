@@ -9,9 +9,17 @@
 //! also depends on the time. The mixing weight is the tissue's coherence (1 for still tissue, 0
 //! for blood), and since both fields are independent with unit variance, every mix is again a
 //! unit-variance circular Gaussian: the Rayleigh statistics hold whatever the coherence.
+//!
+//! The frame field is the static field read at a time-dependent periodic offset
+//! ([`FrameShift`]). The field is periodic (filtered with wrap-around) and its autocorrelation
+//! is zero beyond the kernel's support (±4 beams, ±2 samples), so a copy shifted by at least
+//! three range samples is an independent realisation with the same statistics, and two frames
+//! are independent unless their random shifts land within the support of each other
+//! (probability ≈ 405 / grid size). This costs a shifted read per sample instead of hashing
+//! and filtering a fresh field every frame, which took a third of the generation time.
 
 use crate::acoustic::BeamGrid;
-use crate::noise::{complex_normal, hash3};
+use crate::noise::{complex_normal, hash3, mix64};
 use rayon::prelude::*;
 
 /// Mean of a Rayleigh envelope with unit-variance real and imaginary parts: `sqrt(π/2)`.
@@ -103,6 +111,24 @@ impl EchoParams {
             * (std::f32::consts::LN_10 / 20.0)
     }
 
+    /// Maps a squared echo amplitude (power) to a displayed value in `[0, 1]`: the same as
+    /// [`EchoParams::compress`] of its square root.
+    #[inline]
+    pub fn compress_power(&self, power: f32, gain_lin: f32) -> f32 {
+        match self.dynamic_range_db {
+            Some(dr) => {
+                // Also catches NaN: a non-finite power displays as black.
+                if power.is_nan() || power <= f32::MIN_POSITIVE {
+                    return 0.0;
+                }
+                // 10·log10(p) = 4.3429448·ln(p)
+                let db = 4.342_944_8 * fast_ln(power) + self.gain_db;
+                (1.0 + db / dr).clamp(0.0, 1.0)
+            }
+            None => (power.max(0.0).sqrt() * gain_lin).clamp(0.0, 1.0),
+        }
+    }
+
     /// Maps an echo amplitude to a displayed value in `[0, 1]`.
     #[inline]
     pub fn compress(&self, amplitude: f32, gain_lin: f32) -> f32 {
@@ -132,58 +158,53 @@ pub const STATIC_KEY: u64 = 0x5741_7449_4353_0000;
 impl SpeckleField {
     /// The field for `(seed, key)`: white complex noise, hashed per sample, filtered laterally
     /// and axially with periodic boundaries (so the variance is the same everywhere), scaled
-    /// to unit variance per component.
+    /// to unit variance per component. Layout: [`BeamGrid::index`], interleaved re/im.
     pub fn new(grid: &BeamGrid, seed: u64, key: u64) -> SpeckleField {
         let (n_r, n_az, n_el) = (grid.n_r, grid.n_az, grid.n_el);
-        let row = 2 * n_r; // floats per beam
-        let plane = row * n_az;
+        let row = 2 * n_az; // floats per (j, k) row of azimuth samples
+        let plane = row * n_el; // floats per range sample
+        let base = hash3(seed, key, 0x5BEC_4E1E);
         let mut a = vec![0.0f32; 2 * grid.len()];
-        a.par_chunks_mut(row).enumerate().for_each(|(beam, out)| {
-            let base = (beam * n_r) as u64;
-            for k in 0..n_r {
-                let [re, im] = complex_normal(hash3(seed, base + k as u64, key));
-                out[2 * k] = re;
-                out[2 * k + 1] = im;
+        a.par_chunks_mut(plane).enumerate().for_each(|(k, out)| {
+            let first = (k * n_az * n_el) as u64;
+            for (n, c) in out.chunks_exact_mut(2).enumerate() {
+                let [re, im] = complex_normal(mix64(base ^ (first + n as u64)));
+                c[0] = re;
+                c[1] = im;
             }
         });
         let mut b = vec![0.0f32; a.len()];
-        // Azimuth pass: beams i−2..i+2 in the same elevation plane.
-        b.par_chunks_mut(row).enumerate().for_each(|(beam, out)| {
-            let (i, j) = (beam % n_az, beam / n_az);
-            out.fill(0.0);
-            for (t, w) in LATERAL_KERNEL.iter().enumerate() {
-                let ii = (i + n_az + t - 2) % n_az;
-                let src = &a[j * plane + ii * row..j * plane + (ii + 1) * row];
-                out.iter_mut().zip(src).for_each(|(o, s)| *o += w * s);
-            }
-        });
-        // Elevation pass: planes j−2..j+2.
-        a.par_chunks_mut(row).enumerate().for_each(|(beam, out)| {
-            let (i, j) = (beam % n_az, beam / n_az);
-            out.fill(0.0);
-            for (t, w) in LATERAL_KERNEL.iter().enumerate() {
-                let jj = (j + n_el + t - 2) % n_el;
-                let src = &b[jj * plane + i * row..jj * plane + (i + 1) * row];
-                out.iter_mut().zip(src).for_each(|(o, s)| *o += w * s);
-            }
-        });
-        // Axial pass and normalisation to unit variance.
-        let sum_sq = |k: &[f32]| k.iter().map(|w| w * w).sum::<f32>();
-        let scale = 1.0 / (sum_sq(&LATERAL_KERNEL).powi(2) * sum_sq(&AXIAL_KERNEL)).sqrt();
+        // Azimuth pass: within each row, periodic.
         b.par_chunks_mut(row)
             .zip(a.par_chunks(row))
             .for_each(|(out, src)| {
-                for k in 0..n_r {
-                    let km = (k + n_r - 1) % n_r;
-                    let kp = (k + 1) % n_r;
-                    for c in 0..2 {
-                        out[2 * k + c] = scale
-                            * (AXIAL_KERNEL[0] * src[2 * km + c]
-                                + AXIAL_KERNEL[1] * src[2 * k + c]
-                                + AXIAL_KERNEL[2] * src[2 * kp + c]);
+                out.fill(0.0);
+                for (t, &w) in LATERAL_KERNEL.iter().enumerate() {
+                    add_rotated(out, src, w, 2 * ((t + n_az - 2) % n_az));
+                }
+            });
+        // Elevation pass: rows j−2..j+2 of the same range plane.
+        a.par_chunks_mut(plane)
+            .zip(b.par_chunks(plane))
+            .for_each(|(out, src)| {
+                for (j, o) in out.chunks_exact_mut(row).enumerate() {
+                    o.fill(0.0);
+                    for (t, &w) in LATERAL_KERNEL.iter().enumerate() {
+                        let jj = (j + n_el + t - 2) % n_el;
+                        axpy(o, &src[jj * row..(jj + 1) * row], w);
                     }
                 }
             });
+        // Axial pass (planes k−1..k+1) and normalisation to unit variance.
+        let sum_sq = |k: &[f32]| k.iter().map(|w| w * w).sum::<f32>();
+        let scale = 1.0 / (sum_sq(&LATERAL_KERNEL).powi(2) * sum_sq(&AXIAL_KERNEL)).sqrt();
+        b.par_chunks_mut(plane).enumerate().for_each(|(k, out)| {
+            out.fill(0.0);
+            for (t, &w) in AXIAL_KERNEL.iter().enumerate() {
+                let kk = (k + n_r + t - 1) % n_r;
+                axpy(out, &a[kk * plane..(kk + 1) * plane], w * scale);
+            }
+        });
         SpeckleField { data: b }
     }
 
@@ -194,20 +215,96 @@ impl SpeckleField {
     }
 }
 
+/// Random periodic offset of the frame speckle field for one time (see the module docs).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FrameShift {
+    pub di: usize,
+    pub dj: usize,
+    pub dk: usize,
+}
+
+impl FrameShift {
+    /// The offset for time `t`: hashed from `frame_key(t)`; the range offset is in
+    /// `[3, n_r − 3]`, beyond the axial support, so the frame field is independent of the
+    /// static one (grids of fewer than 7 samples per beam use `n_r / 2`).
+    pub fn for_time(grid: &BeamGrid, seed: u64, t_seconds: f64) -> FrameShift {
+        let h = hash3(seed, frame_key(t_seconds), 0x5417);
+        let dk = if grid.n_r >= 7 {
+            3 + ((h >> 40) as usize) % (grid.n_r - 5)
+        } else {
+            grid.n_r / 2
+        };
+        FrameShift {
+            di: (h as usize & 0xFFFF) % grid.n_az,
+            dj: ((h >> 16) as usize & 0xFFFF) % grid.n_el,
+            dk,
+        }
+    }
+
+    /// Index of the frame-field sample that pairs with sample `(k, i, j)`.
+    #[inline]
+    pub fn index(&self, grid: &BeamGrid, k: usize, i: usize, j: usize) -> usize {
+        grid.index(
+            (k + self.dk) % grid.n_r,
+            (i + self.di) % grid.n_az,
+            (j + self.dj) % grid.n_el,
+        )
+    }
+}
+
+/// `out += w · src` (vectorises).
+#[inline]
+fn axpy(out: &mut [f32], src: &[f32], w: f32) {
+    out.iter_mut().zip(src).for_each(|(o, s)| *o += w * s);
+}
+
+/// `out[n] += w · src[(n + shift) mod len]`, as two contiguous runs.
+#[inline]
+fn add_rotated(out: &mut [f32], src: &[f32], w: f32, shift: usize) {
+    let len = out.len();
+    let (head, tail) = out.split_at_mut(len - shift);
+    axpy(head, &src[shift..], w);
+    axpy(tail, &src[..shift], w);
+}
+
 /// Key of the frame speckle field for time `t`: a hash of the time's bits, so equal times give
 /// equal speckle and any two distinct times give independent frame fields.
 pub fn frame_key(t_seconds: f64) -> u64 {
     crate::noise::mix64(t_seconds.to_bits() ^ 0x0F0F_F0F0_1234_5678)
 }
 
-/// Speckle envelope (mean 1) mixed from the static and frame fields with coherence `c`.
+/// Squared speckle envelope (mean of the envelope 1) mixing static sample `idx` and frame
+/// sample `fidx` with coherence `c`. Squared, so log compression needs no square root.
 #[inline]
-pub fn mixed_envelope(stat: &[f32], frame: &[f32], idx: usize, c: f32) -> f32 {
+pub fn mixed_envelope_sq(stat: &[f32], frame: &[f32], idx: usize, fidx: usize, c: f32) -> f32 {
     let c = c.clamp(0.0, 1.0);
     let s = (1.0 - c * c).sqrt();
-    let re = c * stat[2 * idx] + s * frame[2 * idx];
-    let im = c * stat[2 * idx + 1] + s * frame[2 * idx + 1];
-    (re * re + im * im).sqrt() * (1.0 / RAYLEIGH_MEAN)
+    let re = c * stat[2 * idx] + s * frame[2 * fidx];
+    let im = c * stat[2 * idx + 1] + s * frame[2 * fidx + 1];
+    (re * re + im * im) * (1.0 / (RAYLEIGH_MEAN * RAYLEIGH_MEAN))
+}
+
+/// Speckle envelope (mean 1) mixing static sample `idx` and frame sample `fidx`.
+#[inline]
+pub fn mixed_envelope(stat: &[f32], frame: &[f32], idx: usize, fidx: usize, c: f32) -> f32 {
+    mixed_envelope_sq(stat, frame, idx, fidx, c).sqrt()
+}
+
+/// Natural logarithm to about 1e-6 absolute, without a libm call: exponent from the bits,
+/// then `ln m = 2·atanh((m − 1)/(m + 1))` for the mantissa `m ∈ [√½, √2)`.
+#[inline]
+pub fn fast_ln(x: f32) -> f32 {
+    let bits = x.to_bits();
+    let mut e = ((bits >> 23) & 0xFF) as i32 - 127;
+    let mut m = f32::from_bits((bits & 0x007F_FFFF) | 0x3F80_0000);
+    if m > std::f32::consts::SQRT_2 {
+        m *= 0.5;
+        e += 1;
+    }
+    let t = (m - 1.0) / (m + 1.0);
+    let t2 = t * t;
+    let series = t * (2.0 + t2 * (2.0 / 3.0 + t2 * (2.0 / 5.0 + t2 * (2.0 / 7.0))));
+    e as f32 * std::f32::consts::LN_2 + series
 }
 
 #[cfg(test)]
@@ -231,6 +328,25 @@ mod tests {
     }
 
     #[test]
+    fn fast_ln_matches_ln_and_compress_power_matches_compress() {
+        let mut x = 1e-12f32;
+        while x < 1e6 {
+            assert!(
+                (fast_ln(x) - x.ln()).abs() < 2e-6 * x.ln().abs().max(1.0),
+                "{x}"
+            );
+            x *= 1.37;
+        }
+        let e = EchoParams::default();
+        for a in [1e-4f32, 0.003, 0.05, 0.3, 1.0, 2.5] {
+            assert!((e.compress_power(a * a, 1.0) - e.compress(a, 1.0)).abs() < 1e-5);
+            let n = EchoParams::none();
+            assert!((n.compress_power(a * a, 1.0) - n.compress(a, 1.0)).abs() < 1e-6);
+        }
+        assert_eq!(e.compress_power(0.0, 1.0), 0.0);
+    }
+
+    #[test]
     fn attenuation_is_in_nepers_per_mm() {
         let e = EchoParams::default();
         // 0.5 dB/cm/MHz × 2.5 MHz = 1.25 dB/cm = 0.125 dB/mm = 0.01439 Np/mm
@@ -240,28 +356,45 @@ mod tests {
     #[test]
     fn coherent_field_is_static_and_incoherent_field_changes() {
         let s = SectorParams::default();
-        let l = Layout::new([24, 24, 24], &s);
+        let l = Layout::new([32, 32, 32], &s);
         let g = BeamGrid::new(&l, &s);
         let st = SpeckleField::new(&g, 3, STATIC_KEY);
-        let f1 = SpeckleField::new(&g, 3, frame_key(0.0));
-        let f2 = SpeckleField::new(&g, 3, frame_key(0.04));
-        let corr = |c: f32| {
-            let a: Vec<f32> = (0..g.len())
-                .map(|i| mixed_envelope(&st.data, &f1.data, i, c))
-                .collect();
-            let b: Vec<f32> = (0..g.len())
-                .map(|i| mixed_envelope(&st.data, &f2.data, i, c))
-                .collect();
-            pearson(&a, &b)
+        let env = |t: f64, c: f32| -> Vec<f32> {
+            let sh = FrameShift::for_time(&g, 3, t);
+            let mut v = Vec::with_capacity(g.len());
+            for k in 0..g.n_r {
+                for j in 0..g.n_el {
+                    for i in 0..g.n_az {
+                        let idx = g.index(k, i, j);
+                        v.push(mixed_envelope(
+                            &st.data,
+                            &st.data,
+                            idx,
+                            sh.index(&g, k, i, j),
+                            c,
+                        ));
+                    }
+                }
+            }
+            v
         };
+        let corr = |c: f32| pearson(&env(0.0, c), &env(0.04, c));
         assert!((corr(1.0) - 1.0).abs() < 1e-6);
         assert!(
             corr(0.0).abs() < 0.05,
             "blood speckle must decorrelate: {}",
             corr(0.0)
         );
+        // The frame field is independent of the static one too.
+        assert!(pearson(&env(0.0, 1.0), &env(0.0, 0.0)).abs() < 0.05);
         let mid = corr(0.8);
         assert!(mid > 0.2 && mid < 0.8, "partial coherence {mid}");
+        // And it is Rayleigh on its own.
+        let f = env(0.3, 0.0);
+        let n = f.len() as f64;
+        let m = f.iter().map(|&x| f64::from(x)).sum::<f64>() / n;
+        let sd = (f.iter().map(|&x| (f64::from(x) - m).powi(2)).sum::<f64>() / n).sqrt();
+        assert!((sd / m / RAYLEIGH_STD_OVER_MEAN - 1.0).abs() < 0.05);
     }
 
     pub(crate) fn pearson(a: &[f32], b: &[f32]) -> f64 {

@@ -10,7 +10,7 @@
 //! whatever the number of rayon threads.
 
 use crate::acoustic::{BeamGrid, Layout, Quantize, ScanConverter, SectorParams};
-use crate::echo::{EchoParams, STATIC_KEY, SpeckleField, frame_key, mixed_envelope};
+use crate::echo::{EchoParams, FrameShift, STATIC_KEY, SpeckleField, mixed_envelope_sq};
 use protocol::{CoordinateFrame, ScalarType, Volume, Voxels};
 use rayon::prelude::*;
 use std::f64::consts::PI;
@@ -355,38 +355,68 @@ impl Generator {
         let grid = conv.grid();
         let scene = Scene::at(&self.spec, &self.layout, t);
         let echo = &self.spec.echo;
-        let frame = match (&self.static_speckle, scene.is_static()) {
-            (Some(_), false) => Some(SpeckleField::new(grid, self.seed, frame_key(t))),
-            _ => None,
-        };
         let stat = self.static_speckle.as_ref().map(|s| s.data.as_slice());
-        // A static scene mixes with coherence 1: the frame field is never read.
-        let frame_data = frame.as_ref().map(|f| f.data.as_slice()).or(stat);
+        // The frame field: the static one at a time-dependent offset (see `echo`). A static
+        // scene mixes with coherence 1 and never reads it.
+        let shift = FrameShift::for_time(grid, self.seed, t);
         let gain_lin = 10f32.powf(echo.gain_db / 20.0);
-        let dr = grid.dr();
+        let (n_r, n_az, n_el) = (grid.n_r, grid.n_az, grid.n_el);
+        let (r_min, dr) = (grid.r_min, grid.dr());
         // Round-trip attenuation left after TGC, per range step.
         let base_np = echo.attenuation_np_per_mm() * (1.0 - echo.tgc);
+        // One elevation row of beams per task, marched along range (all beams of the row step
+        // together, so the speckle reads are contiguous) into a (k, i) tile, then scattered
+        // into the grid order.
+        let tiles: Vec<Vec<f32>> = (0..n_el)
+            .into_par_iter()
+            .map(|j| {
+                let mut tile = vec![0.0f32; n_r * n_az];
+                let dirs: Vec<[f32; 3]> = (0..n_az).map(|i| grid.direction(i, j)).collect();
+                // Power (amplitude²) transmission per beam; the step factor is recomputed only
+                // when the material changes.
+                let mut transmit = vec![1.0f32; n_az];
+                let mut last_refl = vec![f32::NAN; n_az];
+                let mut step = vec![1.0f32; n_az];
+                for k in 0..n_r {
+                    let r = r_min + k as f32 * dr;
+                    let row0 = grid.index(k, 0, j);
+                    let frow0 = grid.index((k + shift.dk) % n_r, 0, (j + shift.dj) % n_el);
+                    let out = &mut tile[k * n_az..(k + 1) * n_az];
+                    for i in 0..n_az {
+                        let d = dirs[i];
+                        let p = std::array::from_fn(|a| grid.apex_mm[a] + r * d[a]);
+                        let (refl, coherence) = scene.eval(&self.layout, p);
+                        let env_sq = match stat {
+                            Some(s) => {
+                                let mut fi = i + shift.di;
+                                if fi >= n_az {
+                                    fi -= n_az;
+                                }
+                                mixed_envelope_sq(s, s, row0 + i, frow0 + fi, coherence)
+                            }
+                            None => 1.0,
+                        };
+                        out[i] = echo.compress_power(refl * refl * env_sq * transmit[i], gain_lin);
+                        if refl != last_refl[i] {
+                            last_refl[i] = refl;
+                            let mu = base_np + echo.shadowing_per_mm * refl;
+                            // Amplitude round trip exp(−2µ·dr), squared for power.
+                            step[i] = (-4.0 * mu * dr).exp();
+                        }
+                        transmit[i] *= step[i];
+                    }
+                }
+                tile
+            })
+            .collect();
         let mut beams = vec![0.0f32; grid.len()];
         beams
-            .par_chunks_mut(grid.n_r)
+            .par_chunks_mut(n_az * n_el)
             .enumerate()
-            .for_each(|(beam, out)| {
-                let (i, j) = (beam % grid.n_az, beam / grid.n_az);
-                let d = grid.direction(i, j);
-                let mut transmit = 1.0f32;
-                for (k, o) in out.iter_mut().enumerate() {
-                    let r = grid.range(k);
-                    let p = std::array::from_fn(|a| grid.apex_mm[a] + r * d[a]);
-                    let (refl, coherence) = scene.eval(&self.layout, p);
-                    let env = match (stat, frame_data) {
-                        (Some(s), Some(f)) => mixed_envelope(s, f, beam * grid.n_r + k, coherence),
-                        _ => 1.0,
-                    };
-                    *o = echo.compress(refl * env * transmit, gain_lin);
-                    let mu = base_np + echo.shadowing_per_mm * refl;
-                    if mu > 0.0 {
-                        transmit *= (-2.0 * mu * dr).exp();
-                    }
+            .for_each(|(k, plane)| {
+                for (j, tile) in tiles.iter().enumerate() {
+                    plane[j * n_az..(j + 1) * n_az]
+                        .copy_from_slice(&tile[k * n_az..(k + 1) * n_az]);
                 }
             });
         Some(beams)
@@ -489,6 +519,13 @@ struct HeartState {
     la_center: f32,
     wall_coherence: f32,
     valve_coherence: f32,
+    /// sin and cos of `beta`, and inverse squared semi-axes: evaluated per sample.
+    sin_beta: f32,
+    cos_beta: f32,
+    inv_a2: f32,
+    inv_b2: f32,
+    inv_ao2: f32,
+    inv_bo2: f32,
 }
 
 impl HeartState {
@@ -528,6 +565,12 @@ impl HeartState {
             la_center: (z_base + 0.72 * f64::from(h.atrium_radius_mm)) as f32,
             wall_coherence: 1.0,
             valve_coherence: 1.0,
+            sin_beta: beta.to_radians().sin() as f32,
+            cos_beta: beta.to_radians().cos() as f32,
+            inv_a2: (1.0 / (a * a)) as f32,
+            inv_b2: (1.0 / (b * b)) as f32,
+            inv_ao2: (1.0 / (a_o * a_o)) as f32,
+            inv_bo2: (1.0 / (b_o * b_o)) as f32,
         }
     }
 
@@ -552,7 +595,7 @@ impl HeartState {
 
     /// Whether `p` (relative to the probe apex) is on one of the two leaflets.
     fn on_leaflet(&self, h: &HeartParams, p: [f32; 3]) -> bool {
-        let (sb, cb) = self.beta.sin_cos();
+        let (sb, cb) = (self.sin_beta, self.cos_beta);
         let half_t = 0.5 * h.leaflet_thickness_mm;
         // side −1: anterior (longer), +1: posterior.
         for (side, len) in [(-1.0f32, 1.15 * self.r_ann), (1.0, 0.95 * self.r_ann)] {
@@ -584,26 +627,34 @@ impl HeartState {
         let [x, y, z] = p;
         let rho2 = x * x + y * y;
         // Mitral leaflets and annulus first: they lie across the cavity and atrium.
-        let ring = (rho2.sqrt() - (self.r_ann + 1.0)).hypot(z - (self.z_base + 0.5));
-        if ring < 2.5 {
-            return (r.annulus, self.wall_coherence);
+        let dz_ring = z - (self.z_base + 0.5);
+        if dz_ring.abs() < 2.5 {
+            let dr_ring = rho2.sqrt() - (self.r_ann + 1.0);
+            if dr_ring * dr_ring + dz_ring * dz_ring < 2.5 * 2.5 {
+                return (r.annulus, self.wall_coherence);
+            }
         }
         if (z - self.z_base).abs() < 1.2 * self.r_ann && self.on_leaflet(h, p) {
             return (r.valve, self.valve_coherence);
         }
         if z <= self.z_base {
             let dz = z - self.zc;
-            let q_in = rho2 / (self.b * self.b) + dz * dz / (self.a * self.a);
+            let dz2 = dz * dz;
+            let q_in = rho2 * self.inv_b2 + dz2 * self.inv_a2;
             if q_in < 1.0 {
                 return (r.blood, 0.0);
             }
-            let (bo2, ao2) = (self.b_o * self.b_o, self.a_o * self.a_o);
-            let q_out = rho2 / bo2 + dz * dz / ao2;
+            let q_out = rho2 * self.inv_bo2 + dz2 * self.inv_ao2;
             if q_out < 1.0 {
                 return (r.myocardium, self.wall_coherence);
             }
+            // Quick reject well outside the pericardium (q grows with the square of distance).
+            if q_out > 2.0 {
+                return (r.tissue, 1.0);
+            }
             // First-order distance to the epicardium: f / |∇f|.
-            let grad = 2.0 * (rho2 / (bo2 * bo2) + dz * dz / (ao2 * ao2)).sqrt();
+            let (ib, ia) = (self.inv_bo2, self.inv_ao2);
+            let grad = 2.0 * (rho2 * ib * ib + dz2 * ia * ia).sqrt();
             let dist = (q_out - 1.0) / grad.max(1e-6);
             let gap = h.pericardium_gap_mm;
             if dist > gap && dist < gap + h.pericardium_thickness_mm {
@@ -664,11 +715,6 @@ impl Scene {
             PhantomKind::SpherePlane => Scene::SpherePlane,
             PhantomKind::MarschnerLobb => Scene::MarschnerLobb,
         }
-    }
-
-    /// Whether nothing moves (then speckle is fully coherent and the frame field is skipped).
-    fn is_static(&self) -> bool {
-        !matches!(self, Scene::Heart(..))
     }
 
     /// Reflectivity in `[0, 1]` and speckle coherence at `p` (volume coordinates, mm).

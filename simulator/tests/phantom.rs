@@ -98,7 +98,7 @@ fn scan_error(beams: u32, samples: u32) -> (f32, f32) {
     for j in 0..grid.n_el {
         for i in 0..grid.n_az {
             for k in 0..grid.n_r {
-                data[k + grid.n_r * (i + grid.n_az * j)] = analytic(grid.sample_mm(k, i, j));
+                data[grid.index(k, i, j)] = analytic(grid.sample_mm(k, i, j));
             }
         }
     }
@@ -179,16 +179,20 @@ fn speckle_envelope_is_rayleigh_before_log_compression() {
             speckle: true,
             ..EchoParams::none()
         },
+        sector: SectorParams {
+            beams_azimuth: Some(48),
+            beams_elevation: Some(48),
+            ..SectorParams::default()
+        },
         ..PhantomSpec::new(PhantomKind::Heart, [64, 64, 64])
     };
+    let grid = BeamGrid::new(&spec.layout(), &spec.sector);
     let generator = Generator::new(&spec, 9);
     let beams = generator.beam_data(0.2).unwrap();
     let mut near = Vec::new();
-    for b in 0..grid.beams() {
-        for k in 0..grid.n_r {
-            if grid.range(k) < 18.0 {
-                near.push(beams[b * grid.n_r + k]);
-            }
+    for k in 0..grid.n_r {
+        if grid.range(k) < 18.0 {
+            near.extend_from_slice(&beams[grid.index(k, 0, 0)..grid.index(k + 1, 0, 0)]);
         }
     }
     assert!(near.len() > 10_000);
@@ -204,9 +208,7 @@ fn speckle_envelope_is_rayleigh_before_log_compression() {
 /// samples around 75 mm depth.
 fn correlation_length(field: &SpeckleField, grid: &BeamGrid, lateral: bool) -> f64 {
     let k_mid = ((75.0 - grid.r_min) / grid.dr()) as usize;
-    let env = |k: usize, i: usize, j: usize| {
-        f64::from(field.envelope(k + grid.n_r * (i + grid.n_az * j)))
-    };
+    let env = |k: usize, i: usize, j: usize| f64::from(field.envelope(grid.index(k, i, j)));
     let corr = |lag: usize| {
         let (mut a, mut b) = (Vec::new(), Vec::new());
         for j in 2..grid.n_el - 2 {
