@@ -287,3 +287,9 @@ impl Renderer {
         })
     }
 }
+
+// The server moves a renderer into its render thread.
+const _: fn() = || {
+    fn assert_send<T: Send>() {}
+    assert_send::<Renderer>();
+};

@@ -688,6 +688,27 @@ mod tests {
     }
 
     #[test]
+    fn example_scenes_parse() {
+        for (name, text) in [
+            ("heart-soft", include_str!("../scenes/heart-soft.toml")),
+            ("heart-sharp", include_str!("../scenes/heart-sharp.toml")),
+            (
+                "marschner-lobb",
+                include_str!("../scenes/marschner-lobb.toml"),
+            ),
+            ("sphere-plane", include_str!("../scenes/sphere-plane.toml")),
+            ("shell", include_str!("../scenes/shell.toml")),
+        ] {
+            let s = Scene::from_toml_str(text).unwrap_or_else(|e| panic!("{name}: {e}"));
+            assert_eq!(
+                Scene::from_toml_str(&s.to_toml_string()).unwrap(),
+                s,
+                "{name}"
+            );
+        }
+    }
+
+    #[test]
     fn presets_parse_by_name() {
         let s = Scene::from_toml_str(
             "method = \"pi-scs\"\nslice_distance = 2.0\n[transfer_function]\npreset = \"sharp\"\n",
