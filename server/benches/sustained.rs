@@ -72,8 +72,10 @@ async fn run(size: u32, rate: f64, viewport: u32, seconds: f64, backend: Backend
     .expect("phantom generation");
     let gen_s = t_gen.elapsed().as_secs_f64();
 
-    let mut cfg = ServerConfig::default();
-    cfg.backend = backend;
+    let mut cfg = ServerConfig {
+        backend,
+        ..ServerConfig::default()
+    };
     cfg.default_scene.viewport = [viewport, viewport];
     cfg.default_scene.latency_budget_s = 0.5;
     let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");

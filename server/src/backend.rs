@@ -110,6 +110,33 @@ impl FrameRenderer for RendererBackend {
     }
 }
 
+/// Whether a wgpu adapter description names a software rasteriser (lavapipe / llvmpipe report
+/// wgpu's `DeviceType::Cpu`, which the renderer's description prints as `(Cpu, …)`).
+pub fn is_software_adapter(description: &str) -> bool {
+    description.contains("(Cpu,") || description.contains("llvmpipe")
+}
+
+/// `auto`: a hardware GPU when there is one; otherwise the renderer's CPU path, which measured
+/// about 4× faster than lavapipe on the 2-core CI VM (server/README.md, "Backends"), and
+/// lavapipe only if the CPU path cannot start.
+pub fn auto_renderer() -> Result<Renderer, renderer::RenderError> {
+    match Renderer::new(BackendKind::Gpu) {
+        Ok(r) if !is_software_adapter(&r.backend_description()) => Ok(r),
+        Ok(soft) => {
+            tracing::info!(
+                adapter = %soft.backend_description(),
+                "software GPU adapter: using the renderer's CPU path instead (faster here)"
+            );
+            drop(soft);
+            Renderer::new(BackendKind::Cpu)
+        }
+        Err(e) => {
+            tracing::info!(error = %e, "no GPU adapter: using the renderer's CPU path");
+            Renderer::new(BackendKind::Cpu)
+        }
+    }
+}
+
 /// A factory for the configured backend, run on the render thread.
 pub fn factory(choice: BackendChoice) -> RendererFactory {
     Box::new(move || {
@@ -119,9 +146,24 @@ pub fn factory(choice: BackendChoice) -> RendererFactory {
         };
         match choice {
             BackendChoice::Synthetic => Ok(Box::new(SyntheticRenderer::new(SYNTHETIC_COST)) as _),
-            BackendChoice::Auto => init(Renderer::new_auto()),
+            BackendChoice::Auto => init(auto_renderer()),
             BackendChoice::Gpu => init(Renderer::new(BackendKind::Gpu)),
             BackendChoice::Cpu => init(Renderer::new(BackendKind::Cpu)),
         }
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn software_adapters_are_recognised() {
+        assert!(is_software_adapter(
+            "gpu: llvmpipe (LLVM 15.0.6, 256 bits) (Cpu, Vulkan)"
+        ));
+        assert!(!is_software_adapter(
+            "gpu: NVIDIA H100 80GB HBM3 (DiscreteGpu, Vulkan)"
+        ));
+    }
 }

@@ -81,7 +81,7 @@ pub fn validate(opts: &ConnectOptions) -> Result<(), String> {
         return Err("connect timeout must be in (0, 3600] s".into());
     }
     if let RequestMode::Poll { interval_s } = opts.mode
-        && !(interval_s.is_finite() && interval_s >= 0.001 && interval_s <= 3600.0)
+        && !(interval_s.is_finite() && (0.001..=3600.0).contains(&interval_s))
     {
         return Err("poll interval must be in [0.001, 3600] s".into());
     }

@@ -319,13 +319,13 @@ impl CostModel {
         }
         let k: [f64; 3] = std::array::from_fn(|i| p_phi[i] / denom);
         let err = y - (0..3).map(|i| self.theta[i] * phi[i]).sum::<f64>();
-        for i in 0..3 {
-            self.theta[i] += k[i] * err;
+        for (t, ki) in self.theta.iter_mut().zip(&k) {
+            *t += ki * err;
         }
         // P = (P − k·(Pφ)ᵀ) / λ   (P symmetric, so φᵀP = (Pφ)ᵀ)
-        for i in 0..3 {
-            for j in 0..3 {
-                self.p[i][j] = (self.p[i][j] - k[i] * p_phi[j]) / self.lambda;
+        for (row, ki) in self.p.iter_mut().zip(&k) {
+            for (pij, pj) in row.iter_mut().zip(&p_phi) {
+                *pij = (*pij - ki * pj) / self.lambda;
             }
         }
         let tr = self.p[0][0] + self.p[1][1] + self.p[2][2];
@@ -377,10 +377,11 @@ impl Default for ControllerConfig {
     }
 }
 
-/// Cost-model prior `[a, b, c]`, measured with the renderer's CPU path on the 2-core CI VM
-/// (see `server/README.md`, "Built-in defaults"). The model re-fits itself within a few frames,
-/// so a machine that differs only moves the first frames.
-pub const DEFAULT_COST_PRIOR: [f64; 3] = [0.004, 0.010, 0.010];
+/// Cost-model prior `[a, b, c]`, from the renderer's CPU path on the 2-core CI VM: ICS at
+/// d = 6 took 60 ms for 96³ at 128² (0.46 M slice-pixels) and 342 ms for 128³ at 256²
+/// (2.4 M), i.e. b + c ≈ 0.13 s per million slice-pixels (see `server/README.md`). The model
+/// re-fits itself within a few frames, so another machine only changes the first frames.
+pub const DEFAULT_COST_PRIOR: [f64; 3] = [0.004, 0.065, 0.065];
 
 /// What the render loop knows before a frame.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -1037,8 +1038,13 @@ mod tests {
     #[test]
     fn share_halves_the_budget() {
         let f = test_frontier();
-        let mut a = Controller::new(ControllerConfig::default(), &f);
-        let mut b = Controller::new(ControllerConfig::default(), &f);
+        // A prior equal to the synthetic machine, so the first decision is already informed.
+        let cfg = ControllerConfig {
+            cost_prior: [0.004, 0.0016, 0.0012],
+            ..Default::default()
+        };
+        let mut a = Controller::new(cfg.clone(), &f);
+        let mut b = Controller::new(cfg, &f);
         let req = FrameRequest {
             deadline_s: 0.04,
             share: 1.0,

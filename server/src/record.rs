@@ -161,6 +161,10 @@ mod tests {
         let files = std::fs::read_dir(&dir).unwrap().count();
         assert_eq!(files, 3);
         assert_eq!(dropped, 2);
+        // The simulator reads the recording back voxel for voxel.
+        let back = simulator::nrrd::read_volume(dir.join("s_1_000000.nrrd")).unwrap();
+        assert_eq!(back.dims, v.dims);
+        assert_eq!(back.voxels, v.voxels);
         let _ = std::fs::remove_dir_all(&root);
     }
 }

@@ -29,10 +29,12 @@ use tokio::net::{TcpListener, TcpStream};
 const WAIT: Duration = Duration::from_secs(60);
 
 fn config() -> ServerConfig {
-    let mut c = ServerConfig::default();
-    c.backend = BackendChoice::Cpu;
+    let mut c = ServerConfig {
+        backend: BackendChoice::Cpu,
+        read_timeout_s: 10.0,
+        ..ServerConfig::default()
+    };
     c.default_scene.viewport = [64, 64];
-    c.read_timeout_s = 10.0;
     c
 }
 
