@@ -7,8 +7,9 @@
 //! figures measure the server, not the CPU. Scenarios run one at a time (they time things).
 
 use protocol::{Volume, Voxels};
-use server::params::{Method, Settings, StreamScene};
+use server::params::StreamScene;
 use server::render::{RenderParams, SyntheticRenderer};
+use tests::stress::scenarios::full_accuracy_point;
 use tests::stress::{Calibration, Scenario, StressConfig, calibrate, run_scenario};
 use tokio::sync::{Mutex, OnceCell};
 
@@ -35,14 +36,12 @@ async fn calibration_matches_the_cost_model() {
     let _one = ONE_AT_A_TIME.lock().await;
     let cfg = StressConfig::short();
     let cal = calibration(&cfg).await;
-    // The most accurate built-in point is PI-SCS d = 0.25 n = 2.
+    // The most accurate point of the built-in frontier, as the calibration restricts it to.
+    let point = full_accuracy_point().expect("a built-in frontier");
+    assert_eq!(point.error_mad, cal.full_accuracy_error);
     let v = Volume::new(cfg.dims, Voxels::U8(vec![0; cfg.volume_bytes() as usize])).unwrap();
     let params = RenderParams {
-        settings: Settings {
-            method: Method::PiScs,
-            slice_distance: 0.25,
-            subsamples: 2,
-        },
+        settings: point.settings(),
         scene: StreamScene {
             viewport: cfg.viewport,
             ..StreamScene::default()

@@ -77,6 +77,36 @@ fn parse() -> anyhow::Result<Option<Args>> {
     Ok(Some(a))
 }
 
+/// The part of `docs/stress.md` that does not change between runs.
+const HOW_TO_READ: &str = "## How to read this
+
+Each scenario starts a fresh server in-process on `127.0.0.1` (OS-chosen port), subscribes a frame
+log to its live frames, samples the process's resident memory (`/proc/self/status`, every 20 ms),
+runs a clean **control stream** (native, 5 volumes/s) beside the scenario's own streams, drains the
+server afterwards, then sends a **probe** stream on a fresh connection that must render. Rates are
+multiples of the sustained full-accuracy rate measured first (one stream flooding the server with
+the accuracy bound set to the most accurate frontier point).
+
+- *deadline met*: frames of the scenario's streams, rendered after the settling time, whose
+  render-thread time fitted the deadline `D = min(inter-arrival period, latency budget)`
+  (the server's own `deadline_misses` counter).
+- *latency*: arrival of the volume to frame ready, over the frames after settling.
+- *rendered / skipped / rejected*: the server's per-stream counters of the scenario's streams
+  (rejected includes rejects on connections that never named a stream).
+- *recovery*: from the end of a fault (its last byte written, or the disconnect) to the first
+  published frame of a later volume of the faulted stream; for pause-resume, the first frame
+  after the pause, arrival to frame.
+- *checks* (all scenarios): the server stays up (probe renders, clean shutdown); nothing panics
+  (a panic hook counts every panic, also ones caught by the render thread); every volume
+  accounted for (`received = rendered + skipped stale + rejected` per stream after draining, and
+  from the senders' side: clean streams received exactly what was sent, faulted streams never
+  more than was sent intact); the control stream is unaffected (0 rejects, all received, ≥ 90 %
+  rendered, p99 latency ≤ 500 ms); resident memory grows by less than the bound above. Plus each
+  scenario's own (deadlines ≥ 90 % met under adaptable load; every fault counted and recovered
+  from; slowloris cut by the message timeout and idle connections by the read timeout; the storm
+  bounded with every connection served or refused; NaN/Inf replaced and counted, frames finite;
+  subscribers and dashboard WebSocket clients never slow the render loop).";
+
 fn markdown(
     cfg: &StressConfig,
     cal: &tests::stress::Calibration,
@@ -124,6 +154,11 @@ fn markdown(
     let _ = writeln!(s, "{}", ScenarioReport::markdown_header());
     for r in reports {
         let _ = writeln!(s, "{}", r.markdown_row());
+    }
+    let _ = writeln!(s, "\n{HOW_TO_READ}");
+    let _ = writeln!(s, "\n## Scenarios\n");
+    for sc in Scenario::ALL {
+        let _ = writeln!(s, "- `{}`: {}", sc.name(), sc.description());
     }
     let _ = writeln!(s, "\n## Per scenario\n");
     for r in reports {

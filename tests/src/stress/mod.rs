@@ -55,6 +55,17 @@ pub const SHORT_COST: [f64; 3] = [0.002, 0.020, 0.010];
 /// the server moves and checks 8× the bytes per volume.
 pub const LONG_COST: [f64; 3] = [0.002, 0.0025, 0.00125];
 
+/// Bound on the growth of resident memory during one short scenario: the server holds at most
+/// 2 volumes per stream (latest-wins slot + the one rendering), one message per connection and
+/// `broadcast_capacity` frames per subscriber — a few MiB at 32³ — so 64 MiB leaves room for
+/// allocator slack, thread stacks and the senders' cine loops, and still fails at once if a
+/// 1 TiB length claim were honoured or volumes were queued (≈ 25 volumes/s × 32 KiB per second
+/// of backlog per stream, for minutes).
+pub const SHORT_MAX_RSS_GROWTH: u64 = 64 << 20;
+/// The same bound for the long run's 64³ volumes (8× the bytes per volume, 2 MiB per stream at
+/// most held by the server).
+pub const LONG_MAX_RSS_GROWTH: u64 = 128 << 20;
+
 /// Everything a stress run is sized by. Every bound on time or memory is a field here, with the
 /// value `short` and `long` give it.
 #[derive(Debug, Clone, PartialEq)]
@@ -151,7 +162,7 @@ impl StressConfig {
             ws_clients: 32,
             stalled_ws_clients: 8,
             max_recovery: Duration::from_millis(1500),
-            max_rss_growth: 64 << 20,
+            max_rss_growth: SHORT_MAX_RSS_GROWTH,
             drain_timeout: Duration::from_secs(10),
         }
     }
@@ -180,7 +191,7 @@ impl StressConfig {
             ws_clients: 48,
             stalled_ws_clients: 16,
             max_recovery: Duration::from_millis(1500),
-            max_rss_growth: 128 << 20,
+            max_rss_growth: LONG_MAX_RSS_GROWTH,
             drain_timeout: Duration::from_secs(20),
         }
     }

@@ -46,6 +46,8 @@ pub struct ScenarioReport {
     /// Resident memory at the start and the peak during the scenario (bytes).
     pub rss_start: u64,
     pub rss_peak: u64,
+    /// The process's peak resident set size so far (`VmHWM`) at the end of the scenario.
+    pub rss_hwm: u64,
     /// Recovery: end of a fault to the next good rendered frame of the faulted stream.
     pub faults: u64,
     pub recovery_max_s: Option<f64>,
@@ -113,10 +115,11 @@ impl ScenarioReport {
         );
         let _ = writeln!(
             s,
-            "   memory: RSS {:.1} MiB at start, peak {:.1} MiB (+{:.1} MiB)  panics {}",
+            "   memory: RSS {:.1} MiB at start, peak {:.1} MiB (+{:.1} MiB), process VmHWM {:.1} MiB  panics {}",
             mib(self.rss_start),
             mib(self.rss_peak),
             mib(self.rss_peak.saturating_sub(self.rss_start)),
+            mib(self.rss_hwm),
             self.panics
         );
         if self.faults > 0 || self.recovery_max_s.is_some() {

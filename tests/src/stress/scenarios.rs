@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 
 use protocol::{ScalarType, WireFormat};
 use server::ServerHandle;
-use server::controller::Frontier;
+use server::controller::{Frontier, FrontierPoint};
 use server::stats::{ServerStatus, StreamStats};
 use simulator::stream::fault::{Fault, FaultPlan};
 use simulator::stream::{Producer, Schedule, Segment};
@@ -192,19 +192,19 @@ pub struct Calibration {
     pub frames: usize,
 }
 
-/// Error (MAD) of the most accurate point of the built-in frontier for the stream preset.
-pub fn full_accuracy_error() -> f64 {
+/// The most accurate point of the built-in frontier for the default stream preset.
+pub fn full_accuracy_point() -> Option<FrontierPoint> {
     let all = Frontier::builtin();
     let preset = server::params::StreamScene::default().preset;
-    Frontier::select(&all, &preset)
-        .map(|f| {
-            f.pareto()
-                .iter()
-                .map(|p| p.error_mad)
-                .fold(f64::INFINITY, f64::min)
-        })
-        .filter(|e| e.is_finite())
-        .unwrap_or(0.0)
+    Frontier::select(&all, &preset)?
+        .pareto()
+        .into_iter()
+        .min_by(|a, b| a.error_mad.total_cmp(&b.error_mad))
+}
+
+/// Error (MAD) of [`full_accuracy_point`] (0 when there is no frontier).
+pub fn full_accuracy_error() -> f64 {
+    full_accuracy_point().map_or(0.0, |p| p.error_mad)
 }
 
 async fn build_producer(cfg: &StressConfig, scalar: ScalarType) -> Result<Producer, StressError> {
@@ -699,6 +699,7 @@ pub async fn run_scenario(
         dims: cfg.dims,
         rss_start: out.rss_start,
         rss_peak: out.rss_peak,
+        rss_hwm: crate::memory().map_or(0, |m| m.hwm),
         panics: out.panics,
         ..ScenarioReport::default()
     };
