@@ -193,8 +193,16 @@ fn utc_now() -> String {
     )
 }
 
+/// The first three fields of `/proc/loadavg`.
+fn loadavg() -> String {
+    std::fs::read_to_string("/proc/loadavg")
+        .map(|t| t.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
+        .unwrap_or_else(|_| "unknown".into())
+}
+
 fn main() -> Result<()> {
     let mut args = Args::parse();
+    let load_start = loadavg();
     let started = utc_now();
     let t_start = Instant::now();
     let command = std::iter::once("tradeoff".to_string())
@@ -597,6 +605,7 @@ fn main() -> Result<()> {
         strips: &strips,
         plots: &plot_files,
         backend_timings: &backend_timings,
+        load: (load_start, loadavg()),
         frontier_classes: fr
             .iter()
             .map(|f| (f.scene_class.clone(), f.points.len()))

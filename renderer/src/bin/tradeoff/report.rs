@@ -55,6 +55,8 @@ pub struct ReportInput<'a> {
     pub strips: &'a [Strip],
     pub plots: &'a [(String, String)],
     pub backend_timings: &'a [(String, f64)],
+    /// `/proc/loadavg` at the start and the end of the run (the machine is shared).
+    pub load: (String, String),
     pub frontier_classes: Vec<(String, usize)>,
 }
 
@@ -73,6 +75,21 @@ fn pct(x: f64) -> String {
         format!("{:+.0} %", x * 100.0)
     } else {
         "—".into()
+    }
+}
+
+/// `t_ref / t − 1` in words: "+37 % faster" or "−26 % (35 % slower)".
+fn faster(x: f64) -> String {
+    if !x.is_finite() {
+        "—".into()
+    } else if x >= 0.0 {
+        format!("{} faster", pct(x))
+    } else {
+        format!(
+            "{} ({:.0} % slower)",
+            pct(x),
+            (1.0 / (1.0 + x) - 1.0) * 100.0
+        )
     }
 }
 
@@ -95,9 +112,15 @@ fn find<'a>(
 
 /// The (d, n) grid of the SCS family in a scene: d values and n values present.
 fn scs_axes(ms: &[Measurement], scene: &str, family: Method) -> (Vec<f32>, Vec<u32>) {
+    let base = if family == Method::PiScs {
+        Method::PiIcs
+    } else {
+        Method::Ics
+    };
     let mut ds: Vec<f32> = ms
         .iter()
-        .filter(|m| m.scene == scene && (m.setting.method == family))
+        .filter(|m| m.scene == scene && (m.setting.method == family || m.setting.method == base))
+        .filter(|m| m.setting.d >= crate::grid::PAPER_REFERENCE_D)
         .map(|m| m.setting.d)
         .collect();
     ds.sort_by(f32::total_cmp);
@@ -178,6 +201,12 @@ pub fn render(inp: &ReportInput<'_>) -> String {
     );
     let _ = writeln!(
         o,
+        "- **Load average** (1, 5, 15 min; the machine is shared with other work, which \
+         inflates and spreads the times): start {}, end {}",
+        inp.load.0, inp.load.1
+    );
+    let _ = writeln!(
+        o,
         "- **Sizes:** volumes {v}³ voxels, viewport {p}×{p}, {n} viewpoints per setting \
          (azimuth in equal steps over 360°, elevation ±25°); time = median wall time of \
          `Renderer::render` over the viewpoints, spread = interquartile range",
@@ -242,11 +271,11 @@ pub fn render(inp: &ReportInput<'_>) -> String {
     if g.is_finite() {
         let _ = writeln!(
             o,
-            "- **SCS over ICS at equal error** ({} ≤ {th}, default mode): SCS is **{}** faster \
-             on the geometric mean of {} scenes (per scene: {}). The paper: +137 % on average, \
-             +90 % worst, over +200 % with sharp TFs.",
+            "- **SCS over ICS at equal error** ({} ≤ {th}, default mode): SCS is **{}** \
+             on the geometric mean of {} scenes (per scene, t_ICS / t_SCS − 1: {}). The paper: \
+             +137 % on average, +90 % worst, over +200 % with sharp TFs.",
             metric.label(),
-            pct(g - 1.0),
+            faster(g - 1.0),
             scs_sp.len(),
             scs_sp
                 .iter()
@@ -388,6 +417,18 @@ pub fn render(inp: &ReportInput<'_>) -> String {
         for m in Method::ALL {
             match cheapest_under(&sm, m, Fidelity::Default, metric, th, excl) {
                 Some(x) => {
+                    let d_max = sm
+                        .iter()
+                        .filter(|y| {
+                            y.setting.method == m && y.setting.fidelity == Fidelity::Default
+                        })
+                        .map(|y| y.setting.d)
+                        .fold(0.0f32, f32::max);
+                    let limit = if x.setting.d >= d_max {
+                        " (grid limit)"
+                    } else {
+                        ""
+                    };
                     let sp = ics.map_or(f64::NAN, |i| speedup(i.time_median_s, x.time_median_s));
                     if let Some(v) = per_method_sp.iter_mut().find(|v| v.0 == m)
                         && sp.is_finite()
@@ -396,7 +437,7 @@ pub fn render(inp: &ReportInput<'_>) -> String {
                     }
                     let _ = writeln!(
                         o,
-                        "| {s} | {m} | {} | {} | {} | {:.4} | {:.1} | {:.4} | {:.3} | {} |",
+                        "| {s} | {m} | {}{limit} | {} | {} | {:.4} | {:.1} | {:.4} | {:.3} | {} |",
                         x.setting.d,
                         x.setting.n,
                         ms_fmt(x.time_median_s),
@@ -437,6 +478,45 @@ pub fn render(inp: &ReportInput<'_>) -> String {
             "| {m} | {} | {} | {paper} |",
             pct(geomean(v) - 1.0),
             v.len()
+        );
+    }
+    let _ = writeln!(o);
+
+    let _ = writeln!(
+        o,
+        "How the threshold sits in each scene (ICS, default mode): the coarsest d under it and \
+         the next coarser d measured, which is over it. Compare with the ICS strips below: the \
+         first is where the ×10 difference row turns from faint noise into visible structure \
+         (rings on Marschner–Lobb, blotches on the sharp heart, moiré on the plate).\n"
+    );
+    for s in &scene_names {
+        let mut ics: Vec<&Measurement> = ms
+            .iter()
+            .filter(|m| {
+                m.scene == *s
+                    && m.setting.method == Method::Ics
+                    && m.setting.fidelity == Fidelity::Default
+                    && !excl(&m.setting)
+            })
+            .collect();
+        ics.sort_by(|a, b| a.setting.d.total_cmp(&b.setting.d));
+        let pass = ics.iter().rev().find(|m| metric.of(m) <= th);
+        let fail = pass.and_then(|p| ics.iter().find(|m| m.setting.d > p.setting.d));
+        let _ = writeln!(
+            o,
+            "- {s}: {}; {}",
+            pass.map_or("no d passes".into(), |p| format!(
+                "d = {} passes ({:.4}, max {:.3})",
+                p.setting.d,
+                metric.of(p),
+                p.err_conv.max_abs
+            )),
+            fail.map_or("no coarser d measured (grid limit)".into(), |f| format!(
+                "d = {} fails ({:.4}, max {:.3})",
+                f.setting.d,
+                metric.of(f),
+                f.err_conv.max_abs
+            ))
         );
     }
     let _ = writeln!(o);
@@ -656,7 +736,7 @@ pub fn render(inp: &ReportInput<'_>) -> String {
     if g.is_finite() {
         let line = format!(
             "SCS over ICS at equal error: {} here (geometric mean) vs +137 % in the paper.",
-            pct(g - 1.0)
+            faster(g - 1.0)
         );
         if g - 1.0 > 0.5 {
             agree.push(format!(
@@ -683,13 +763,17 @@ pub fn render(inp: &ReportInput<'_>) -> String {
                 inp.backend
             ));
         }
-        if p3 > s3 {
+        if p3 > 1.1 * s3 {
             agree.push(
                 "Pre-integrated subsamples cost more than plain ones (the paper's Figure 6)."
                     .into(),
             );
         } else {
-            differ.push("Pre-integrated subsamples are not costlier than plain ones here (paper: much costlier): a table lookup on the CPU is about as cheap as a TF lookup.".into());
+            differ.push(format!(
+                "Pre-integrated subsamples cost about the same as plain ones here ({p3:.2}× vs \
+                 {s3:.2}× at n = 3; paper: much costlier): on the CPU a 2-D table lookup is about \
+                 as cheap as the 1-D TF lookup, while a GPU pays for the extra texture fetch."
+            ));
         }
     }
     let best_pi = best_rows
