@@ -58,6 +58,7 @@ fn main() {
     );
     let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
     let mut live_128 = 0.0;
+    let mut cpu_128 = None;
     for n in [64u32, 128, 256] {
         for th in [1, threads] {
             if th == threads && th == 1 && n != 64 {
@@ -66,6 +67,7 @@ fn main() {
             let (r, cpu, setup) = rate(n, th);
             if n == 128 && th == 1 {
                 live_128 = r;
+                cpu_128 = cpu;
             }
             // CPU time is per process: only meaningful for the one-thread runs.
             let cpu = match cpu {
@@ -82,12 +84,20 @@ fn main() {
     println!(
         "(volumes/CPU-s divides by this process's CPU time: with other jobs on the machine it"
     );
-    println!(" is the rate one free core would give; the verdict below uses the wall-clock rate)");
+    println!(" is the rate one free core would give)");
     if live_128 >= LIVE_RATE {
-        println!("128³ u8 on one thread: {live_128:.1} volumes/s ≥ {LIVE_RATE}: live");
+        println!("128³ u8, one thread, wall clock: {live_128:.1} volumes/s ≥ {LIVE_RATE}: live");
     } else {
         println!(
-            "128³ u8 on one thread: {live_128:.1} volumes/s < {LIVE_RATE}: the streamer replays a precomputed cine loop"
+            "128³ u8, one thread, wall clock: {live_128:.1} volumes/s < {LIVE_RATE}: the streamer's auto mode replays a precomputed cine loop"
         );
+    }
+    if let Some(c) = cpu_128 {
+        let verdict = if c >= LIVE_RATE {
+            "live on a free core"
+        } else {
+            "cine loop even on a free core"
+        };
+        println!("128³ u8, one thread, per CPU-second: {c:.1} volumes/s: {verdict}");
     }
 }
