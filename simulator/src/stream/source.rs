@@ -14,12 +14,17 @@ use std::time::{Duration, Instant};
 pub const DEFAULT_MAX_CINE_FRAMES: usize = 256;
 /// Default cap on the memory of a cine loop: 2 GiB.
 pub const DEFAULT_MAX_CINE_BYTES: u64 = 2 << 30;
+/// Auto mode goes live only when the slowest of [`CINE_PROBE_VOLUMES`] timed generations
+/// fits this fraction of the interval: the rest absorbs other load on the machine.
+pub const CINE_HEADROOM: f64 = 0.7;
+/// Generations timed by auto mode before it decides.
+pub const CINE_PROBE_VOLUMES: u32 = 3;
 
 /// When to replay a precomputed cine loop instead of generating every volume.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum CineMode {
-    /// Measure one generation; use the cine loop when it is slower than the schedule's peak
-    /// rate allows.
+    /// Time a few generations; use the cine loop when the slowest takes more than
+    /// [`CINE_HEADROOM`] of the interval the schedule's peak rate allows.
     #[default]
     Auto,
     Always,
@@ -127,17 +132,23 @@ impl Producer {
                     (Some(build(cycle_frames, period)), Some(info))
                 }
                 CineMode::Auto => {
-                    let t0 = Instant::now();
-                    std::hint::black_box(generator.generate(0.0));
-                    let took = t0.elapsed();
-                    if took > budget {
+                    let took = (0..CINE_PROBE_VOLUMES)
+                        .map(|i| {
+                            let t0 = Instant::now();
+                            std::hint::black_box(generator.generate(0.1 * f64::from(i)));
+                            t0.elapsed()
+                        })
+                        .max()
+                        .unwrap_or_default();
+                    if took.as_secs_f64() > CINE_HEADROOM * budget.as_secs_f64() {
                         let info = CineInfo {
                             frames: cycle_frames,
                             generation_time: took,
                             budget,
                             reason: format!(
-                                "generating one volume takes {:.1} ms, over the {:.1} ms the rate allows: replaying a precomputed cine loop of {cycle_frames} phases",
+                                "generating one volume takes up to {:.1} ms, over {:.0} % of the {:.1} ms the rate allows: replaying a precomputed cine loop of {cycle_frames} phases",
                                 took.as_secs_f64() * 1e3,
+                                CINE_HEADROOM * 100.0,
                                 budget.as_secs_f64() * 1e3
                             ),
                         };
