@@ -53,6 +53,7 @@ pub struct DemoOptions {
     pub rate_hz: f64,
     pub stream: String,
     pub publish_format: ImageFormat,
+    pub jpeg_quality: u8,
     pub http: HttpConfig,
     /// HTTP address (port 0 picks one).
     pub http_listen: SocketAddr,
@@ -70,6 +71,7 @@ impl Default for DemoOptions {
             rate_hz: 20.0,
             stream: "heart".into(),
             publish_format: ImageFormat::Jpeg,
+            jpeg_quality: 85,
             http: HttpConfig::default(),
             http_listen: SocketAddr::from(([127, 0, 0, 1], 0)),
             phases: 12,
@@ -119,6 +121,7 @@ pub async fn start_demo(opts: DemoOptions) -> Demo {
     let mut config = ServerConfig {
         listen: SocketAddr::from(([127, 0, 0, 1], 0)),
         publish_format: opts.publish_format,
+        jpeg_quality: opts.jpeg_quality,
         ..ServerConfig::default()
     };
     config.default_scene.viewport = opts.viewport;

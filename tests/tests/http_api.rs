@@ -727,6 +727,40 @@ async fn websocket_feed_carries_frames_and_statistics() {
     assert!(stats_after >= 1);
     // A frame already in flight when the command arrived may still come.
     assert!(images_after <= 1, "{images_after} images after deselecting");
+
+    // A second stream appears; selecting it brings its frames.
+    let second = support::heart_phases([32, 32, 32], 2, "second");
+    let handle = demo.handle.clone();
+    let offer = tokio::spawn(async move {
+        for seq in 0..200u64 {
+            let mut v = second[seq as usize % second.len()].clone();
+            v.sequence = seq;
+            handle.offer_volume(v, "test");
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    });
+    wait_for("the second stream", || demo.handle.scene("second")).await;
+    ws.send(Message::Text(r#"{"select":"second"}"#.into()))
+        .await
+        .unwrap();
+    let got = tokio::time::timeout(support::WAIT, async {
+        loop {
+            if let Some(Ok(Message::Text(t))) = ws.next().await
+                && t.as_str().contains("\"type\":\"frame\"")
+            {
+                let v: serde_json::Value = serde_json::from_str(t.as_str()).unwrap();
+                if v["meta"]["stream"] == "second" {
+                    return v;
+                }
+            }
+        }
+    })
+    .await
+    .expect("a frame of the selected stream");
+    assert_eq!(got["meta"]["width"], 96);
+    let streams = get(a, "/api/streams").await.json();
+    assert_eq!(streams.as_array().unwrap().len(), 2);
+    offer.abort();
     drop(ws);
 
     // The client limit: with max 1 client, a second upgrade gets 503.
@@ -769,14 +803,17 @@ async fn render_rate(demo: &support::Demo, window: Duration) -> f64 {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn slow_websocket_clients_do_not_slow_the_render_loop() {
     let _g = SERIAL.lock().await;
-    // A saturated render loop (volumes arrive at 200/s, a frame takes ≥ 12 ms), large PNG frames
-    // so a client that does not read fills its socket buffers quickly; a send timeout longer
-    // than the test so the slow clients stay connected throughout.
+    // A saturated render loop: volumes arrive at 200/s and a frame takes ≥ 25 ms (mostly the
+    // synthetic renderer's modelled time, so other load on the machine moves the rate little).
+    // Large frames (JPEG at quality 100) so a client that does not read fills its socket
+    // buffers within seconds; a send timeout longer than the test so the slow clients stay
+    // connected throughout.
     let demo = start_demo(DemoOptions {
-        renderer: Renderer::Synthetic([0.012, 0.0, 0.0]),
+        renderer: Renderer::Synthetic([0.025, 0.0, 0.0]),
         viewport: [256, 256],
         rate_hz: 200.0,
-        publish_format: ImageFormat::Png,
+        publish_format: ImageFormat::Jpeg,
+        jpeg_quality: 100,
         http: HttpConfig {
             ws_send_timeout: Duration::from_secs(120),
             ..HttpConfig::default()
@@ -787,10 +824,11 @@ async fn slow_websocket_clients_do_not_slow_the_render_loop() {
     let a = demo.http;
     tokio::time::sleep(Duration::from_millis(500)).await;
     let window = Duration::from_secs(2);
-    let without = render_rate(&demo, window).await;
+    let alone_before = render_rate(&demo, window).await;
 
     // Slow clients: they read nothing at first (their socket buffers fill and their server-side
-    // sends block), then, when told, trickle 32 KiB every 100 ms (about half the frames' rate).
+    // sends block), then, when told, trickle 32 KiB every 100 ms (a fraction of the frames'
+    // byte rate, so they fall behind and skip).
     const SLOW_CLIENTS: usize = 4;
     let (trickle_tx, trickle_rx) = tokio::sync::watch::channel(false);
     let mut slow = Vec::new();
@@ -827,14 +865,18 @@ async fn slow_websocket_clients_do_not_slow_the_render_loop() {
             "slow clients' buffers never filled"
         );
     }
+    let frame_bytes = demo
+        .handle
+        .latest_frame("heart")
+        .map_or(0, |f| f.image.len());
     println!(
-        "slow clients stalled after {:.1} s, {last} frames buffered for them",
+        "slow clients stalled after {:.1} s, {last} frames of ~{frame_bytes} bytes buffered for them",
         t0.elapsed().as_secs_f64()
     );
     // Measured while the slow clients read nothing (their sends are blocked).
     let sent0 = sent(get(a, "/api/status").await.json());
     let rendered0 = demo.handle.stream("heart").map_or(0, |s| s.rendered);
-    let with_stalled = render_rate(&demo, window).await;
+    let stalled = render_rate(&demo, window).await;
     let sent_stalled = sent(get(a, "/api/status").await.json()) - sent0;
     let rendered_stalled = demo.handle.stream("heart").map_or(0, |s| s.rendered) - rendered0;
     // Proof that they were stalled: they did not get the frames rendered meanwhile.
@@ -842,8 +884,8 @@ async fn slow_websocket_clients_do_not_slow_the_render_loop() {
         sent_stalled < rendered_stalled,
         "clients were not stalled: {sent_stalled} frames sent to them, {rendered_stalled} rendered"
     );
-    trickle_tx.send_replace(true);
     // Then while they trickle: their receivers lag and skip frames.
+    trickle_tx.send_replace(true);
     let t0 = Instant::now();
     loop {
         let s = skipped(a).await;
@@ -856,19 +898,33 @@ async fn slow_websocket_clients_do_not_slow_the_render_loop() {
         );
         tokio::time::sleep(Duration::from_millis(200)).await;
     }
-    let with_trickling = render_rate(&demo, window).await;
+    let trickling = render_rate(&demo, window).await;
     let skipped_total = skipped(a).await;
-    let r1 = with_stalled / without;
-    let r2 = with_trickling / without;
+    // The slow clients were connected all along (not simply dropped).
+    let st = get(a, "/api/status").await.json();
+    assert_eq!(
+        st["http"]["ws_clients"].as_u64().unwrap(),
+        SLOW_CLIENTS as u64
+    );
+    for t in slow {
+        t.abort();
+    }
+    // The baseline is measured before and after, so a change of the machine's load during the
+    // test does not read as an effect of the clients.
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let alone_after = render_rate(&demo, window).await;
+    let alone = (alone_before + alone_after) / 2.0;
+    let r1 = stalled / alone;
+    let r2 = trickling / alone;
     println!(
-        "render rate: {without:.1}/s alone; {with_stalled:.1}/s with {SLOW_CLIENTS} stalled \
-         WebSocket clients (ratio {r1:.2}; {sent_stalled} frames reached them of \
-         {rendered_stalled} rendered); {with_trickling:.1}/s while they trickle (ratio \
+        "render rate: {alone_before:.1}/s and {alone_after:.1}/s alone; {stalled:.1}/s with \
+         {SLOW_CLIENTS} stalled WebSocket clients (ratio {r1:.2}; {sent_stalled} frames reached \
+         them of {rendered_stalled} rendered); {trickling:.1}/s while they trickle (ratio \
          {r2:.2}); frames the slow clients skipped: {skipped_total}"
     );
     assert!(
-        without > 20.0,
-        "render loop too slow to measure: {without:.1}/s"
+        alone > 10.0,
+        "render loop too slow to measure: {alone:.1}/s"
     );
     assert!(
         r1 >= 0.8,
@@ -878,15 +934,6 @@ async fn slow_websocket_clients_do_not_slow_the_render_loop() {
         r2 >= 0.8,
         "slow clients slowed the render loop: ratio {r2:.2}"
     );
-    // The slow clients are still connected (not simply dropped).
-    let st = get(a, "/api/status").await.json();
-    assert_eq!(
-        st["http"]["ws_clients"].as_u64().unwrap(),
-        SLOW_CLIENTS as u64
-    );
-    for t in slow {
-        t.abort();
-    }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
