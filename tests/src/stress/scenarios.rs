@@ -57,6 +57,11 @@ pub const FAULT_SPACING: u64 = 10;
 /// Subject-stream rate in the fault scenarios, as a fraction of the sustained rate.
 pub const FAULT_LOAD: f64 = 0.5;
 
+/// Inter-arrival periods added to [`StressConfig::max_recovery`]: a stream can only recover
+/// with its next intact volume (two periods when the fault also cost the following frame, as a
+/// truncated frame does).
+pub const RECOVERY_PERIODS: f64 = 2.0;
+
 /// The pause-and-resume scenario's pause as a fraction of the server's read timeout.
 pub const PAUSE_OF_READ_TIMEOUT: f64 = 0.75;
 /// A reconnect storm starts this long after the streams, so that they are connected: a
@@ -925,6 +930,16 @@ pub async fn run_scenario(
 
     // The scenario's own checks.
     let met = r.deadline_met.unwrap_or(0.0);
+    // Recovery waits for the next volume at least: the bound is the configured time plus
+    // RECOVERY_PERIODS inter-arrival periods of the slowest faulted stream.
+    let slowest_period = out
+        .logs
+        .iter()
+        .map(|l| l.rate_hz())
+        .filter(|r| *r > 0.0)
+        .map(|r| 1.0 / r)
+        .fold(0.0, f64::max);
+    let recovery_bound = cfg.max_recovery.as_secs_f64() + RECOVERY_PERIODS * slowest_period;
     match s {
         Scenario::Steady1x
         | Scenario::Steady2x
@@ -976,8 +991,7 @@ pub async fn run_scenario(
         Scenario::PauseResume => {
             r.check(
                 "rendering resumes after the pause",
-                r.recovery_max_s
-                    .is_some_and(|x| x <= cfg.max_recovery.as_secs_f64()),
+                r.recovery_max_s.is_some_and(|x| x <= recovery_bound),
                 format!(
                     "first frame after the pause {} ms after its volume arrived",
                     r.recovery_max_s
@@ -1076,16 +1090,14 @@ pub async fn run_scenario(
             );
             r.check(
                 "faulted streams recover",
-                unrecovered == 0
-                    && r.recovery_max_s
-                        .is_some_and(|x| x <= cfg.max_recovery.as_secs_f64()),
+                unrecovered == 0 && r.recovery_max_s.is_some_and(|x| x <= recovery_bound),
                 format!(
                     "{} of {} faults followed by a good frame; recovery max {} ms (≤ {} ms)",
                     r.faults - unrecovered,
                     r.faults,
                     r.recovery_max_s
                         .map_or("—".into(), |x| format!("{:.0}", x * 1e3)),
-                    cfg.max_recovery.as_millis()
+                    (recovery_bound * 1e3) as u64
                 ),
             );
         }
