@@ -185,6 +185,21 @@ struct Knobs {
     /// EWMA weight of the newest inter-arrival time (0–1] [default: 0.5].
     #[arg(long)]
     rate_alpha: Option<f64>,
+    /// Arrivals the inter-arrival period (and so the deadline) is averaged over [default: 6].
+    #[arg(long)]
+    rate_window: Option<usize>,
+    /// A stream shares the render thread if a volume arrived this recently (seconds) [default: 1].
+    #[arg(long, value_name = "SECONDS")]
+    stream_active: Option<f64>,
+    /// Controller: decisions kept per stream for the statistics API [default: 256].
+    #[arg(long)]
+    decisions_kept: Option<usize>,
+    /// Controller: longest upgrade patience after failed upgrades (frames) [default: 48].
+    #[arg(long)]
+    max_upgrade_patience: Option<u32>,
+    /// Volumes queued per stream for the recorder before further ones are dropped [default: 32].
+    #[arg(long)]
+    record_queue: Option<usize>,
     /// Trade-study frontier file (JSON, schema in server/README.md) [default: built-in].
     #[arg(long, value_name = "FILE")]
     frontier: Option<PathBuf>,
@@ -289,6 +304,11 @@ impl Knobs {
         set!(c.broadcast_capacity, self.broadcast_capacity);
         set!(c.stats_window, self.stats_window);
         set!(c.rate_ewma_alpha, self.rate_alpha);
+        set!(c.rate_window, self.rate_window);
+        set!(c.stream_active_s, self.stream_active);
+        set!(c.controller.decisions_kept, self.decisions_kept);
+        set!(c.controller.max_upgrade_patience, self.max_upgrade_patience);
+        set!(c.record_queue, self.record_queue);
         if self.frontier.is_some() {
             c.frontier = self.frontier.clone();
         }
