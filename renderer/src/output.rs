@@ -132,6 +132,7 @@ mod tests {
         assert_eq!(linear_to_srgb8(0.0), 0);
         assert_eq!(linear_to_srgb8(1.0), 255);
         assert_eq!(linear_to_srgb8(f32::NAN), 0);
-        assert_eq!(linear_to_srgb8(0.2140), 128); // sRGB mid-grey
+        assert_eq!(linear_to_srgb8(0.2159), 128); // sRGB mid-grey
+        assert_eq!(linear_to_srgb8(0.2140), 127);
     }
 }

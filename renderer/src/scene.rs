@@ -482,12 +482,18 @@ pub struct Scene {
     pub viewport: Viewport,
     pub camera: Camera,
     pub transfer_function: TransferFunction,
-    /// No light: ambient only, no light propagation.
+    /// No light: ambient only, no light propagation. A TOML file without `[light]` has none
+    /// (`Scene::default()` and the built-ins have one).
+    #[serde(default = "no_light", skip_serializing_if = "Option::is_none")]
     pub light: Option<Light>,
     pub crop: CropBox,
     pub phong: Phong,
     /// Skip empty slabs found by the occupancy grid (exact; off only to measure what it saves).
     pub empty_space_skipping: bool,
+}
+
+fn no_light() -> Option<Light> {
+    None
 }
 
 impl Default for Scene {

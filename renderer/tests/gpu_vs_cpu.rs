@@ -78,3 +78,35 @@ fn pi_scs() {
     check(Method::PiScs, Fidelity::Default, false, "sharp", 2.0);
     check(Method::PiScs, Fidelity::Paper, false, "soft", 2.0);
 }
+
+/// Perspective camera and a crop box, with the light from behind: same agreement.
+#[test]
+fn perspective_and_crop() {
+    let Some(mut g) = gpu() else { return };
+    let mut c = cpu();
+    let vol = sphere_plane(40);
+    for method in [Method::Ics, Method::PiScs, Method::RaycastPhong] {
+        let mut s = scene(method, "tissue", 48);
+        s.camera.projection = renderer::Projection::Perspective;
+        s.camera.distance = 2.5;
+        s.crop = renderer::CropBox {
+            min: [0.1, 0.0, 0.2],
+            max: [0.8, 1.0, 0.9],
+        };
+        let fg = render(&mut g, &vol, &s);
+        let fc = render(&mut c, &vol, &s);
+        assert_valid(&fc, "cpu perspective");
+        let d = compare(48, 48, &fg.rgba, &fc.rgba).unwrap();
+        eprintln!(
+            "{method} perspective+crop: mean {:.3}/255 max {:.1}/255 covered {:.2}",
+            d.mean_abs * 255.0,
+            d.max_abs * 255.0,
+            d.covered_fraction
+        );
+        assert!(d.covered_fraction > 0.1);
+        assert!(
+            d.mean_abs <= 0.5 / 255.0 && d.max_abs <= 4.0 / 255.0,
+            "{method}: {d:?}"
+        );
+    }
+}
