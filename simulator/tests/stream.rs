@@ -526,3 +526,122 @@ async fn igtl_server_answers_get_start_and_stop_like_plus() {
     assert!(report.images_sent >= 11);
     assert_eq!(report.connections, 1);
 }
+
+/// Reads native volumes from `s` until `stop_after` of them (or the end), then drops it.
+async fn read_volumes(s: tokio::net::TcpStream, stop_after: Option<u64>) -> u64 {
+    let mut frames = FramedRead::new(s, NativeCodec::default());
+    let mut n = 0;
+    while let Some(Ok(m)) = frames.next().await {
+        if matches!(m, NativeMessage::Volume(_)) {
+            n += 1;
+            if Some(n) == stop_after {
+                break;
+            }
+        }
+    }
+    n
+}
+
+/// 3 volumes at 20/s, a 0.3 s pause (the receiver closes then), 3 more.
+fn pausing_schedule() -> Schedule {
+    Schedule {
+        segments: vec![
+            Segment::Steady {
+                rate_hz: 20.0,
+                duration_s: Some(0.15),
+            },
+            Segment::Pause { duration_s: 0.3 },
+            Segment::Steady {
+                rate_hz: 20.0,
+                duration_s: Some(0.15),
+            },
+        ],
+        repeat: false,
+    }
+}
+
+#[tokio::test]
+async fn a_receiver_closing_during_a_pause_costs_no_volume() {
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let rx = tokio::spawn(async move {
+        // The first connection is closed by the receiver after 3 volumes (an idle close).
+        let (s, _) = listener.accept().await.unwrap();
+        let first = read_volumes(s, Some(3)).await;
+        let (s, _) = listener.accept().await.unwrap();
+        (first, read_volumes(s, None).await)
+    });
+    let mut c = small_config(WireFormat::Native, 20.0);
+    c.target = addr.to_string();
+    c.schedule = pausing_schedule();
+    c.reconnect_delay = Duration::from_millis(10);
+    let report = run_client(c, std::future::pending()).await.unwrap();
+    let (first, second) = rx.await.unwrap();
+    assert_eq!((first, second), (3, 3));
+    assert_eq!(report.frames, 6, "{report:?}");
+    assert_eq!(report.peer_closes, 1);
+    assert_eq!(report.connections, 2);
+    assert_eq!(report.unconfirmed, 0);
+}
+
+#[tokio::test]
+async fn a_receiver_that_never_confirms_the_end_leaves_the_last_volume_uncounted() {
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let (done_tx, done_rx) = tokio::sync::oneshot::channel::<()>();
+    let rx = tokio::spawn(async move {
+        // Accepts and holds the socket open without reading until the client is done.
+        let (s, _) = listener.accept().await.unwrap();
+        let _ = done_rx.await;
+        drop(s);
+    });
+    let mut c = small_config(WireFormat::OpenIgtLink, 100.0);
+    c.target = addr.to_string();
+    c.count = Some(4);
+    c.write_timeout = Duration::from_millis(300);
+    let t0 = std::time::Instant::now();
+    let report = run_client(c, std::future::pending()).await.unwrap();
+    let took = t0.elapsed();
+    done_tx.send(()).unwrap();
+    rx.await.unwrap();
+    assert_eq!(report.frames, 3, "{report:?}");
+    assert_eq!(report.unconfirmed, 1);
+    // The wait for the close is bounded by the write timeout.
+    assert!(
+        took >= Duration::from_millis(300) && took < Duration::from_secs(3),
+        "{took:?}"
+    );
+}
+
+#[tokio::test]
+async fn status_messages_from_an_igtl_receiver_are_read_not_taken_for_a_close() {
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let rx = tokio::spawn(async move {
+        use tokio::io::AsyncWriteExt;
+        let (s, _) = listener.accept().await.unwrap();
+        let (rd, mut wr) = s.into_split();
+        let mut b = BytesMut::new();
+        let st = Message::Status(igtl::Status::ok("ready"));
+        igtl::encode(&st, "receiver", 0, HeaderVersion::V1, &mut b).unwrap();
+        wr.write_all(&b).await.unwrap();
+        let mut msgs = FramedRead::new(rd, IgtlCodec::default());
+        let mut n = 0u64;
+        while let Some(Ok((h, _))) = msgs.next().await {
+            if h.type_name == "IMAGE" {
+                n += 1;
+            }
+        }
+        (n, b.len() as u64)
+    });
+    let mut c = small_config(WireFormat::OpenIgtLink, 50.0);
+    c.target = addr.to_string();
+    c.count = Some(5);
+    let report = run_client(c, std::future::pending()).await.unwrap();
+    let (n, status_len) = rx.await.unwrap();
+    assert_eq!(n, 5);
+    assert_eq!(report.frames, 5, "{report:?}");
+    assert_eq!(report.connections, 1);
+    assert_eq!(report.peer_closes, 0);
+    assert_eq!(report.received_bytes, status_len);
+}

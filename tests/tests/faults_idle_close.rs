@@ -3,8 +3,8 @@
 //! volume depends on the sender noticing the close.
 //!
 //! - The harness's sender checks for the close before writing and reconnects: nothing is lost.
-//! - `simulator::stream::run_client` writes into the closed socket: the write succeeds locally,
-//!   the volume is lost, and the client's report counts it as sent (see the ignored test).
+//! - `simulator::stream::run_client` does the same (it used to write into the closed socket: the
+//!   write succeeded locally, the volume was lost and the report counted it as sent).
 
 use std::time::Duration;
 
@@ -79,12 +79,6 @@ async fn harness_sender_reconnects_after_an_idle_close_and_loses_nothing() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-#[ignore = "bug: simulator::stream::run_with (simulator/src/stream/client.rs:306) writes the \
-            first volume after a server-side idle close into the closed socket: the write \
-            succeeds locally, the volume is lost, and StreamReport::frames counts it as sent \
-            (the next write fails with EPIPE and reconnects). Fix: before each write, \
-            try_read on the socket (the server never sends on ingest connections) and \
-            reconnect on end of stream, as tests/src/stress/sender.rs does"]
 async fn simulator_client_loses_nothing_after_an_idle_close() {
     let srv = TestServer::synthetic(config(), [0.001, 0.0, 0.0])
         .await

@@ -1,17 +1,29 @@
 //! Client mode: connect to a receiver and send paced volumes (native frames or OpenIGTLink
 //! IMAGE messages), with faults injected as planned, reconnecting after disconnects.
+//!
+//! A receiver may close an idle connection (the server does, after its read timeout). A write
+//! into such a socket still succeeds locally and the volume is lost, so before each write the
+//! client looks at the socket's read side without waiting: end of stream (or an error) means
+//! the receiver has gone, and the client reconnects first. Bytes the receiver sends are read
+//! there too (the server sends none on ingest connections; an OpenIGTLink receiver may send
+//! STATUS and the like): they are decoded and logged, not taken for a close. At the end of a
+//! stream the client shuts its write side and waits, at most `write_timeout`, for the receiver
+//! to close in turn, which confirms that the receiver read everything; when it does not, the
+//! connection's last frame is not counted as sent.
 
 use super::fault::{self, Fault, Wire};
 use super::source::{Producer, VolumeSource, wall_clock_us};
 use super::{CineInfo, LATE_THRESHOLD, MAX_RECORDED_SENDS, StreamConfig, StreamError};
 use bytes::BytesMut;
-use protocol::igtl::{self, HeaderVersion, Message};
+use protocol::igtl::{self, HeaderVersion, IgtlCodec, Message};
 use protocol::native::{self, Hello, NativeMessage};
 use protocol::{Volume, WireFormat};
 use std::collections::BTreeMap;
 use std::future::Future;
+use std::pin::Pin;
+use std::task::Poll;
 use std::time::Duration;
-use tokio::io::{AsyncWrite, AsyncWriteExt};
+use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt, ReadBuf};
 use tokio::net::TcpStream;
 use tokio::sync::mpsc;
 use tokio::time::Instant;
@@ -41,11 +53,20 @@ pub struct SendRecord {
 /// What a stream did.
 #[derive(Debug, Clone, PartialEq)]
 pub struct StreamReport {
-    /// Frames written (faulted ones included).
+    /// Frames written (faulted ones included), less the last frame of each connection whose
+    /// receiver did not confirm the end of stream (see `unconfirmed`).
     pub frames: u64,
     pub bytes: u64,
     pub connections: u32,
     pub disconnects: u32,
+    /// Connections found closed by the receiver before a write (counted in `disconnects`
+    /// too); the client reconnected before writing.
+    pub peer_closes: u32,
+    /// Frames not counted in `frames` because the receiver neither closed after our end of
+    /// stream within `write_timeout` nor read it cleanly (a reset): they may have been lost.
+    pub unconfirmed: u64,
+    /// Bytes the receiver sent us (decoded and logged for OpenIGTLink, else dropped).
+    pub received_bytes: u64,
     pub faults: BTreeMap<Fault, u64>,
     /// Frames sent more than [`LATE_THRESHOLD`] after their schedule.
     pub late_frames: u64,
@@ -163,6 +184,129 @@ fn spawn_producer(config: &StreamConfig) -> mpsc::Receiver<Result<FromProducer, 
     rx
 }
 
+/// Chunk read per look at the receiving side.
+const INBOX_CHUNK: usize = 4096;
+/// Most chunks read per look before writing anyway (bounds the time a chatty receiver can
+/// hold a send).
+const INBOX_MAX_READS: usize = 16;
+
+/// What the receiver sent us: counted, and for OpenIGTLink decoded and logged.
+#[derive(Debug)]
+struct Inbox {
+    igtl: Option<(IgtlCodec, BytesMut)>,
+    bytes: u64,
+}
+
+impl Inbox {
+    fn new(format: WireFormat) -> Self {
+        Inbox {
+            igtl: (format == WireFormat::OpenIgtLink)
+                .then(|| (IgtlCodec::default(), BytesMut::new())),
+            bytes: 0,
+        }
+    }
+
+    /// A new connection starts a new message stream.
+    fn reset(&mut self) {
+        if let Some((codec, buf)) = self.igtl.as_mut() {
+            *codec = IgtlCodec::default();
+            buf.clear();
+        }
+    }
+
+    fn take(&mut self, bytes: &[u8]) {
+        use tokio_util::codec::Decoder;
+        self.bytes += bytes.len() as u64;
+        let Some((codec, buf)) = self.igtl.as_mut() else {
+            tracing::debug!("receiver sent {} bytes (ignored)", bytes.len());
+            return;
+        };
+        buf.extend_from_slice(bytes);
+        loop {
+            match codec.decode(buf) {
+                Ok(None) => break,
+                Ok(Some((header, Message::Status(st)))) => tracing::info!(
+                    device = %header.device,
+                    code = st.code,
+                    message = %st.message,
+                    "receiver sent STATUS"
+                ),
+                Ok(Some((header, _))) => tracing::info!(
+                    device = %header.device,
+                    type_name = %header.type_name,
+                    "receiver sent a message (ignored)"
+                ),
+                Err(e) => {
+                    tracing::warn!("cannot decode what the receiver sent: {e}");
+                    if !e.is_recoverable() {
+                        buf.clear();
+                        *codec = IgtlCodec::default();
+                        break;
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// One read that does not wait: `None` when nothing is ready.
+async fn read_now<R: AsyncRead + Unpin>(
+    r: &mut R,
+    chunk: &mut [u8],
+) -> Option<std::io::Result<usize>> {
+    std::future::poll_fn(|cx| {
+        let mut rb = ReadBuf::new(chunk);
+        match Pin::new(&mut *r).poll_read(cx, &mut rb) {
+            Poll::Pending => Poll::Ready(None),
+            Poll::Ready(Ok(())) => Poll::Ready(Some(Ok(rb.filled().len()))),
+            Poll::Ready(Err(e)) => Poll::Ready(Some(Err(e))),
+        }
+    })
+    .await
+}
+
+/// Whether the receiver has closed the connection (end of stream or an error is readable).
+/// Reads, without waiting, what the receiver sent into `inbox`.
+async fn peer_closed<R: AsyncRead + Unpin>(r: &mut R, inbox: &mut Inbox) -> bool {
+    let mut chunk = [0u8; INBOX_CHUNK];
+    for _ in 0..INBOX_MAX_READS {
+        match read_now(r, &mut chunk).await {
+            None => return false,
+            Some(Ok(0)) => return true,
+            Some(Ok(n)) => inbox.take(&chunk[..n]),
+            Some(Err(e)) => {
+                tracing::debug!("receiving side of the connection: {e}");
+                return true;
+            }
+        }
+    }
+    false
+}
+
+/// Ends a connection: flush, shut the write side, then wait at most `wait` for the receiver
+/// to close in turn. `true` when it did (it read everything we sent).
+async fn close_confirmed<W: AsyncRead + AsyncWrite + Unpin>(
+    w: &mut W,
+    inbox: &mut Inbox,
+    wait: Duration,
+) -> bool {
+    if w.flush().await.is_err() || w.shutdown().await.is_err() {
+        return false;
+    }
+    let drain = async {
+        let mut chunk = [0u8; INBOX_CHUNK];
+        loop {
+            match w.read(&mut chunk).await {
+                Ok(0) => return true,
+                Ok(n) => inbox.take(&chunk[..n]),
+                // A reset: the receiver closed without reading everything.
+                Err(_) => return false,
+            }
+        }
+    };
+    tokio::time::timeout(wait, drain).await.unwrap_or(false)
+}
+
 fn control_bytes(msg: &NativeMessage) -> Vec<u8> {
     let mut b = BytesMut::new();
     // Hello and Bye with short ASCII strings always encode.
@@ -207,7 +351,8 @@ pub async fn run_client(
 }
 
 /// Streams over connections made by `connect` (TCP in [`run_client`]; an in-memory pipe in
-/// tests). A new connection is made after each disconnect while reconnects are allowed.
+/// tests). A new connection is made after each disconnect while reconnects are allowed, and
+/// before a write when the receiver has closed the connection.
 pub async fn run_with<C, F, W>(
     config: StreamConfig,
     mut connect: C,
@@ -216,7 +361,7 @@ pub async fn run_with<C, F, W>(
 where
     C: FnMut() -> F,
     F: Future<Output = std::io::Result<W>>,
-    W: AsyncWrite + Unpin,
+    W: AsyncRead + AsyncWrite + Unpin,
 {
     config.validate()?;
     let native_hello = config.format == WireFormat::Native && config.hello;
@@ -225,6 +370,9 @@ where
         bytes: 0,
         connections: 0,
         disconnects: 0,
+        peer_closes: 0,
+        unconfirmed: 0,
+        received_bytes: 0,
         faults: BTreeMap::new(),
         late_frames: 0,
         max_lateness: Duration::ZERO,
@@ -259,6 +407,10 @@ where
     if native_hello && let Some(w) = conn.as_mut() {
         w.write_all(&control_bytes(&hello())).await?;
     }
+    let mut inbox = Inbox::new(config.format);
+    // Whether a frame was counted on the current connection (its delivery is confirmed at
+    // the end of the stream).
+    let mut counted_on_conn = false;
     let mut start: Option<Instant> = None;
     let mut failed_reconnects = 0u32;
     loop {
@@ -279,6 +431,14 @@ where
             _ = &mut shutdown => { report.stopped = StopReason::Shutdown; break; }
             _ = tokio::time::sleep_until(t0 + out.scheduled) => {}
         }
+        if let Some(w) = conn.as_mut()
+            && peer_closed(w, &mut inbox).await
+        {
+            tracing::info!("{} closed the connection: reconnecting", config.target);
+            report.peer_closes += 1;
+            report.disconnects += 1;
+            conn = None;
+        }
         if conn.is_none() {
             // Reconnect (after an injected or real disconnect).
             if !config.reconnect || report.connections + failed_reconnects > config.max_reconnects {
@@ -289,6 +449,8 @@ where
             match open(&mut connect).await {
                 Ok(mut w) => {
                     report.connections += 1;
+                    inbox.reset();
+                    counted_on_conn = false;
                     if native_hello {
                         w.write_all(&control_bytes(&hello())).await?;
                     }
@@ -315,6 +477,7 @@ where
             Ok(Ok(())) => {}
         }
         report.frames += 1;
+        counted_on_conn = true;
         report.bytes += out.wire.bytes.len() as u64;
         if let Some(f) = out.fault {
             *report.faults.entry(f).or_default() += 1;
@@ -351,8 +514,16 @@ where
             };
             let _ = w.write_all(&control_bytes(&bye)).await;
         }
-        let _ = w.flush().await;
-        let _ = w.shutdown().await;
+        if !close_confirmed(&mut w, &mut inbox, config.write_timeout).await && counted_on_conn {
+            tracing::warn!(
+                "{} did not confirm the end of the stream within {:?}: its last frame may be lost",
+                config.target,
+                config.write_timeout
+            );
+            report.frames -= 1;
+            report.unconfirmed += 1;
+        }
     }
+    report.received_bytes = inbox.bytes;
     Ok(report)
 }
