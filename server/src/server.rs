@@ -13,7 +13,7 @@ use std::time::Duration;
 use thiserror::Error;
 use tokio::net::TcpListener;
 use tokio::sync::{Semaphore, broadcast};
-use tokio::task::JoinSet;
+use tokio::task::{JoinError, JoinSet};
 use tokio_util::sync::CancellationToken;
 
 use crate::config::{ConfigError, ServerConfig};
@@ -145,7 +145,7 @@ impl Server {
                 _ = &mut shutdown => break,
                 _ = cancel.cancelled() => break,
                 // Reap finished connection tasks so the set stays small.
-                Some(_) = tasks.join_next(), if !tasks.is_empty() => {}
+                Some(r) = tasks.join_next(), if !tasks.is_empty() => reap(&registry, r),
                 accepted = accept(listener.as_ref()) => {
                     let (socket, peer) = match accepted {
                         Ok(x) => x,
@@ -167,12 +167,13 @@ impl Server {
                     let child = cancel.child_token();
                     registry.connection_opened();
                     tasks.spawn(async move {
+                        // Dropped on return and on a panic's unwinding alike, so a panicking
+                        // task still gives back its slot and its count.
+                        let _open = OpenConnection { registry: reg.clone(), _permit: permit };
                         let r = ingest::serve_connection(socket, peer, reg.clone(), child).await;
                         if let Err(e) = r {
                             tracing::info!(%peer, error = %e, "connection closed");
                         }
-                        reg.connection_closed();
-                        drop(permit);
                     });
                 }
             }
@@ -181,8 +182,12 @@ impl Server {
         cancel.cancel();
         drop(listener);
         let grace = Duration::from_secs_f64(cfg.shutdown_grace_s);
-        let _ =
-            tokio::time::timeout(grace, async { while tasks.join_next().await.is_some() {} }).await;
+        let _ = tokio::time::timeout(grace, async {
+            while let Some(r) = tasks.join_next().await {
+                reap(&registry, r);
+            }
+        })
+        .await;
         tasks.abort_all();
         self.stop_render_thread().await;
         let reg = registry.clone();
@@ -210,6 +215,37 @@ impl Drop for Server {
     }
 }
 
+/// An open ingest connection: counted open and holding a connection slot until dropped.
+#[derive(Debug)]
+struct OpenConnection {
+    registry: Arc<Registry>,
+    _permit: tokio::sync::OwnedSemaphorePermit,
+}
+
+impl Drop for OpenConnection {
+    fn drop(&mut self) {
+        self.registry.connection_closed();
+    }
+}
+
+/// Looks at a finished connection task: a panic is logged with its message and counted
+/// (`ServerStatus::connection_task_panics`); it must not vanish in the reaping.
+fn reap(registry: &Registry, r: Result<(), JoinError>) {
+    let Err(e) = r else { return };
+    if e.is_panic() {
+        let payload = e.into_panic();
+        let msg = payload
+            .downcast_ref::<&str>()
+            .map(|s| (*s).to_owned())
+            .or_else(|| payload.downcast_ref::<String>().cloned())
+            .unwrap_or_else(|| "(no message)".to_owned());
+        tracing::error!(panic = %msg, "connection task panicked");
+        registry.connection_task_panicked();
+    } else {
+        tracing::debug!(error = %e, "connection task cancelled");
+    }
+}
+
 /// Accepts on `listener`, or never completes without one.
 async fn accept(
     listener: Option<&TcpListener>,
@@ -227,4 +263,38 @@ pub async fn run(
     shutdown: impl Future<Output = ()>,
 ) -> Result<(), ServerError> {
     Server::start(config)?.run(listener, shutdown).await
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[tokio::test]
+    async fn a_panicking_connection_task_is_counted_and_gives_back_its_slot() {
+        let registry = Arc::new(Registry::new(
+            ServerConfig::default(),
+            Frontier::builtin(),
+            "test".into(),
+        ));
+        let permits = Arc::new(Semaphore::new(1));
+        let mut tasks = JoinSet::new();
+        let reg = registry.clone();
+        let permit = permits.clone().try_acquire_owned().unwrap();
+        registry.connection_opened();
+        tasks.spawn(async move {
+            let _open = OpenConnection {
+                registry: reg,
+                _permit: permit,
+            };
+            panic!("decoder bug");
+        });
+        tasks.spawn(async {});
+        while let Some(r) = tasks.join_next().await {
+            reap(&registry, r);
+        }
+        let st = registry.status();
+        assert_eq!(st.connection_task_panics, 1);
+        assert_eq!(st.connections_open, 0);
+        assert_eq!(permits.available_permits(), 1);
+    }
 }

@@ -250,6 +250,10 @@ pub struct ServerStatus {
     pub connections_open: usize,
     pub connections_total: u64,
     pub connections_refused: u64,
+    /// Connection tasks that panicked (each is logged with its message; a panic is a bug,
+    /// never a reaction to input).
+    #[serde(default)]
+    pub connection_task_panics: u64,
     /// Decode errors on connections that never named a stream.
     pub unattributed_rejects: BTreeMap<String, u64>,
     pub streams: usize,

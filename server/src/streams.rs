@@ -163,6 +163,7 @@ struct Inner {
     connections_open: usize,
     connections_total: u64,
     connections_refused: u64,
+    connection_task_panics: u64,
     listen: String,
 }
 
@@ -465,6 +466,11 @@ impl Registry {
         self.lock().connections_refused += 1;
     }
 
+    /// A connection task panicked (its connection was closed by the unwinding).
+    pub fn connection_task_panicked(&self) {
+        self.lock().connection_task_panics += 1;
+    }
+
     pub fn streams(&self) -> Vec<StreamStats> {
         let now = Instant::now();
         self.lock()
@@ -491,6 +497,7 @@ impl Registry {
             connections_open: g.connections_open,
             connections_total: g.connections_total,
             connections_refused: g.connections_refused,
+            connection_task_panics: g.connection_task_panics,
             unattributed_rejects: g.unattributed.clone(),
             streams: g.streams.len(),
             frames_published: g.frames_published,
