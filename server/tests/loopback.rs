@@ -214,11 +214,10 @@ async fn connection_cap_and_read_timeout() {
     let mut http = TcpStream::connect(addr).await.unwrap();
     http.write_all(b"GET / HTTP/1.1\r\n\r\n").await.unwrap();
     let t0 = Instant::now();
-    while h
+    while !h
         .status()
         .unattributed_rejects
-        .get("unknown_format")
-        .is_none()
+        .contains_key("unknown_format")
     {
         assert!(t0.elapsed() < Duration::from_secs(5));
         tokio::time::sleep(Duration::from_millis(20)).await;
