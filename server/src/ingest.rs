@@ -24,7 +24,39 @@ use tokio_util::codec::Decoder;
 use tokio_util::sync::CancellationToken;
 
 use crate::config::{LimitsConfig, ServerConfig};
+use crate::stats::CloseReason;
 use crate::streams::{Registry, reason_key};
+
+/// How a connection ended without an error.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Ended {
+    /// End of stream or a native Bye.
+    PeerClosed,
+    /// The server's shutdown (the cancellation token).
+    Shutdown,
+}
+
+impl From<Ended> for CloseReason {
+    fn from(e: Ended) -> Self {
+        match e {
+            Ended::PeerClosed => CloseReason::PeerClosed,
+            Ended::Shutdown => CloseReason::Shutdown,
+        }
+    }
+}
+
+impl IngestError {
+    /// The close counter this error goes to.
+    pub fn close_reason(&self) -> CloseReason {
+        match self {
+            IngestError::Io(_) => CloseReason::Io,
+            IngestError::ReadTimeout(_) => CloseReason::ReadTimeout,
+            IngestError::MessageTimeout(_) => CloseReason::MessageTimeout,
+            IngestError::UnknownFormat(_) => CloseReason::UnknownFormat,
+            IngestError::Fatal(_) => CloseReason::FatalDecode,
+        }
+    }
+}
 
 /// Why a connection ended (besides a clean end of stream).
 #[derive(Debug, Error)]
@@ -228,7 +260,7 @@ pub async fn serve_connection<S: AsyncRead + Unpin>(
     peer: SocketAddr,
     registry: Arc<Registry>,
     cancel: CancellationToken,
-) -> Result<(), IngestError> {
+) -> Result<Ended, IngestError> {
     let cfg = registry.config().clone();
     let limits = protocol_limits(&cfg.limits);
     let mut buf = BytesMut::with_capacity(64 * 1024);
@@ -247,10 +279,10 @@ pub async fn serve_connection<S: AsyncRead + Unpin>(
         }
         let more = tokio::select! {
             r = read_some(&mut socket, &mut buf, &cfg, &mut partial) => r?,
-            _ = cancel.cancelled() => return Ok(()),
+            _ = cancel.cancelled() => return Ok(Ended::Shutdown),
         };
         if !more {
-            return Ok(());
+            return Ok(Ended::PeerClosed);
         }
     };
     tracing::debug!(%peer, format = format_name(format), "connection");
@@ -266,11 +298,11 @@ pub async fn serve_connection<S: AsyncRead + Unpin>(
                     partial = None;
                 }
                 if st.bye {
-                    return Ok(());
+                    return Ok(Ended::PeerClosed);
                 }
                 let more = tokio::select! {
                     r = read_some(&mut socket, &mut buf, &cfg, &mut partial) => r?,
-                    _ = cancel.cancelled() => return Ok(()),
+                    _ = cancel.cancelled() => return Ok(Ended::Shutdown),
                 };
                 if !more {
                     return end_of_stream(&buf, st.stream.as_deref(), &registry);
@@ -287,7 +319,7 @@ pub async fn serve_connection<S: AsyncRead + Unpin>(
                 }
                 let more = tokio::select! {
                     r = read_some(&mut socket, &mut buf, &cfg, &mut partial) => r?,
-                    _ = cancel.cancelled() => return Ok(()),
+                    _ = cancel.cancelled() => return Ok(Ended::Shutdown),
                 };
                 if !more {
                     return end_of_stream(&buf, st.stream.as_deref(), &registry);
@@ -302,9 +334,9 @@ fn end_of_stream(
     buf: &BytesMut,
     stream: Option<&str>,
     registry: &Registry,
-) -> Result<(), IngestError> {
+) -> Result<Ended, IngestError> {
     if !buf.is_empty() {
         registry.reject(stream, "truncated");
     }
-    Ok(())
+    Ok(Ended::PeerClosed)
 }

@@ -171,9 +171,14 @@ impl Server {
                         // task still gives back its slot and its count.
                         let _open = OpenConnection { registry: reg.clone(), _permit: permit };
                         let r = ingest::serve_connection(socket, peer, reg.clone(), child).await;
-                        if let Err(e) = r {
-                            tracing::info!(%peer, error = %e, "connection closed");
-                        }
+                        let reason = match &r {
+                            Ok(ended) => (*ended).into(),
+                            Err(e) => {
+                                tracing::info!(%peer, error = %e, "connection closed");
+                                e.close_reason()
+                            }
+                        };
+                        reg.connection_ended(reason);
                     });
                 }
             }

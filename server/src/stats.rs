@@ -240,6 +240,80 @@ pub struct StreamStats {
     pub scene: StreamScene,
 }
 
+/// Why an ingest connection ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum CloseReason {
+    /// End of stream or a native Bye from the sender.
+    PeerClosed,
+    /// Nothing received for `read_timeout_s` (an idle sender).
+    ReadTimeout,
+    /// A message still incomplete `message_timeout_s` after its first byte (a trickler).
+    MessageTimeout,
+    /// The decoder could not resynchronise.
+    FatalDecode,
+    /// The first bytes were neither format (an HTTP client on the ingest port, say).
+    UnknownFormat,
+    /// A socket error.
+    Io,
+    /// Refused at once: the connection cap was reached.
+    RefusedAtCap,
+    /// Closed by the server's shutdown.
+    Shutdown,
+    /// The connection task panicked.
+    Panicked,
+}
+
+/// Ingest connections closed, by reason (serialised as one counter per reason).
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct ConnectionCloses {
+    pub peer_closed: u64,
+    pub read_timeout: u64,
+    pub message_timeout: u64,
+    pub fatal_decode: u64,
+    pub unknown_format: u64,
+    pub io_error: u64,
+    pub refused_at_cap: u64,
+    pub shutdown: u64,
+    pub panicked: u64,
+}
+
+impl ConnectionCloses {
+    pub fn count(&mut self, reason: CloseReason) {
+        let c = match reason {
+            CloseReason::PeerClosed => &mut self.peer_closed,
+            CloseReason::ReadTimeout => &mut self.read_timeout,
+            CloseReason::MessageTimeout => &mut self.message_timeout,
+            CloseReason::FatalDecode => &mut self.fatal_decode,
+            CloseReason::UnknownFormat => &mut self.unknown_format,
+            CloseReason::Io => &mut self.io_error,
+            CloseReason::RefusedAtCap => &mut self.refused_at_cap,
+            CloseReason::Shutdown => &mut self.shutdown,
+            CloseReason::Panicked => &mut self.panicked,
+        };
+        *c += 1;
+    }
+
+    /// `(reason, count)` pairs with the serialised names (for `/metrics`).
+    pub fn by_reason(&self) -> [(&'static str, u64); 9] {
+        [
+            ("peer_closed", self.peer_closed),
+            ("read_timeout", self.read_timeout),
+            ("message_timeout", self.message_timeout),
+            ("fatal_decode", self.fatal_decode),
+            ("unknown_format", self.unknown_format),
+            ("io_error", self.io_error),
+            ("refused_at_cap", self.refused_at_cap),
+            ("shutdown", self.shutdown),
+            ("panicked", self.panicked),
+        ]
+    }
+
+    pub fn total(&self) -> u64 {
+        self.by_reason().iter().map(|(_, n)| n).sum()
+    }
+}
+
 /// Whole-server numbers.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ServerStatus {
@@ -254,6 +328,9 @@ pub struct ServerStatus {
     /// never a reaction to input).
     #[serde(default)]
     pub connection_task_panics: u64,
+    /// Ingest connections closed (or refused), by why.
+    #[serde(default)]
+    pub connections_closed: ConnectionCloses,
     /// Decode errors on connections that never named a stream.
     pub unattributed_rejects: BTreeMap<String, u64>,
     pub streams: usize,

@@ -19,7 +19,9 @@ use crate::controller::{Controller, Decision, FrameRequest, Frontier, WorkloadSh
 use crate::params::{Presets, SceneError, SceneUpdate, StreamScene};
 use crate::publish::PublishedFrame;
 use crate::record::Recorder;
-use crate::stats::{ArrivalTracker, ServerStatus, StreamStats, Window};
+use crate::stats::{
+    ArrivalTracker, CloseReason, ConnectionCloses, ServerStatus, StreamStats, Window,
+};
 
 /// Name given to volumes that arrive without a stream / device name.
 pub const DEFAULT_STREAM: &str = "default";
@@ -164,6 +166,7 @@ struct Inner {
     connections_total: u64,
     connections_refused: u64,
     connection_task_panics: u64,
+    closes: ConnectionCloses,
     listen: String,
 }
 
@@ -463,12 +466,22 @@ impl Registry {
     }
 
     pub fn connection_refused(&self) {
-        self.lock().connections_refused += 1;
+        let mut g = self.lock();
+        g.connections_refused += 1;
+        g.closes.count(CloseReason::RefusedAtCap);
+    }
+
+    /// An ingest connection ended for `reason` (the open count drops separately, on the
+    /// connection's drop guard).
+    pub fn connection_ended(&self, reason: CloseReason) {
+        self.lock().closes.count(reason);
     }
 
     /// A connection task panicked (its connection was closed by the unwinding).
     pub fn connection_task_panicked(&self) {
-        self.lock().connection_task_panics += 1;
+        let mut g = self.lock();
+        g.connection_task_panics += 1;
+        g.closes.count(CloseReason::Panicked);
     }
 
     pub fn streams(&self) -> Vec<StreamStats> {
@@ -498,6 +511,7 @@ impl Registry {
             connections_total: g.connections_total,
             connections_refused: g.connections_refused,
             connection_task_panics: g.connection_task_panics,
+            connections_closed: g.closes.clone(),
             unattributed_rejects: g.unattributed.clone(),
             streams: g.streams.len(),
             frames_published: g.frames_published,

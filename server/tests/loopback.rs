@@ -210,6 +210,10 @@ async fn connection_cap_and_read_timeout() {
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
     assert!(t0.elapsed() < Duration::from_secs(2));
+    let closes = h.status().connections_closed;
+    assert_eq!(closes.refused_at_cap, 1, "{closes:?}");
+    assert_eq!(closes.read_timeout, 1, "{closes:?}");
+    assert_eq!(closes.total(), 2, "{closes:?}");
     // Unknown protocols are refused and counted.
     let mut http = TcpStream::connect(addr).await.unwrap();
     http.write_all(b"GET / HTTP/1.1\r\n\r\n").await.unwrap();
@@ -222,6 +226,13 @@ async fn connection_cap_and_read_timeout() {
         assert!(t0.elapsed() < Duration::from_secs(5));
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
+    // The reject is counted before the connection task ends.
+    let t0 = Instant::now();
+    while h.status().connections_closed.unknown_format == 0 {
+        assert!(t0.elapsed() < Duration::from_secs(5));
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    assert_eq!(h.status().connections_closed.total(), 3);
     h.shutdown();
     tokio::time::timeout(Duration::from_secs(10), task)
         .await
@@ -304,9 +315,40 @@ async fn message_timeout_stops_tricklers_but_not_busy_senders() {
     };
     assert!(closed, "trickler not closed");
     assert!(t0.elapsed() < Duration::from_secs(2), "{:?}", t0.elapsed());
+    let t0 = Instant::now();
+    while h.status().connections_closed.message_timeout == 0 {
+        assert!(t0.elapsed() < Duration::from_secs(5));
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    // A sender that says nothing more and closes its end is a peer close.
+    let quiet = TcpStream::connect(addr).await.unwrap();
+    let mut last = TcpStream::connect(addr).await.unwrap();
+    last.write_all(&native_bytes(&volume("last", 0, 8)))
+        .await
+        .unwrap();
+    drop(last);
+    let t0 = Instant::now();
+    while h.status().connections_closed.peer_closed == 0 {
+        assert!(t0.elapsed() < Duration::from_secs(5));
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
     h.shutdown();
     tokio::time::timeout(Duration::from_secs(10), task)
         .await
         .unwrap()
         .unwrap();
+    // `busy` and `quiet` were still open: closed by the shutdown.
+    let closes = h.status().connections_closed;
+    assert_eq!(
+        (
+            closes.message_timeout,
+            closes.peer_closed,
+            closes.shutdown,
+            closes.read_timeout
+        ),
+        (1, 1, 2, 0),
+        "{closes:?}"
+    );
+    assert_eq!(closes.total(), 4, "{closes:?}");
+    drop((busy, quiet));
 }

@@ -157,6 +157,28 @@ pub fn render(status: &ServerStatus, streams: &[StreamStats], http: &HttpStatus)
         &[],
         status.connections_refused as f64,
     );
+    o.family(
+        "echo4d_connections_closed_total",
+        "counter",
+        "Ingest connections closed or refused, by reason.",
+    );
+    for (reason, v) in status.connections_closed.by_reason() {
+        o.sample(
+            "echo4d_connections_closed_total",
+            &[("reason", reason)],
+            v as f64,
+        );
+    }
+    o.family(
+        "echo4d_connection_task_panics_total",
+        "counter",
+        "Connection tasks that panicked (a bug; each is logged).",
+    );
+    o.sample(
+        "echo4d_connection_task_panics_total",
+        &[],
+        status.connection_task_panics as f64,
+    );
     o.family("echo4d_streams", "gauge", "Streams known to the server.");
     o.sample("echo4d_streams", &[], status.streams as f64);
     o.family(
