@@ -546,11 +546,18 @@ impl Scene {
         let scene = match name {
             "heart" => Scene {
                 transfer_function: TransferFunction::preset("myocardium")?,
-                // Echo volumes have the transducer at z = 0: look from the probe side.
+                // From outside, the speckled tissue of the sector hides the ventricle: cut the
+                // volume along the LV's long axis (x = 0.5) and look at the cut face, the way
+                // 4D echo workstations show a long-axis view. The probe apex is at z = 0.
                 camera: Camera {
-                    azimuth_deg: 215.0,
-                    elevation_deg: 15.0,
+                    azimuth_deg: 90.0,
+                    elevation_deg: 20.0,
+                    zoom: 1.35,
                     ..Camera::default()
+                },
+                crop: CropBox {
+                    min: [0.0, 0.0, 0.0],
+                    max: [0.5, 1.0, 1.0],
                 },
                 ..base
             },
