@@ -333,6 +333,28 @@ mod tests {
     use super::*;
 
     #[test]
+    fn config_file_takes_the_renderers_method_names_and_the_old_ones() {
+        use crate::params::{Method, MethodChoice};
+        for (name, want) in [
+            ("pi-ics", Method::PiIcs),
+            ("raycast-phong", Method::RaycastPhong),
+            ("pi_scs", Method::PiScs),
+        ] {
+            let c = ServerConfig::from_toml_str(&format!(
+                "[default_scene.method]\nmode = \"fixed\"\nmethod = \"{name}\"\n"
+            ))
+            .unwrap();
+            assert_eq!(c.default_scene.method, MethodChoice::Fixed(want), "{name}");
+        }
+        assert!(
+            ServerConfig::from_toml_str(
+                "[default_scene.method]\nmode = \"fixed\"\nmethod = \"pi ics\"\n"
+            )
+            .is_err()
+        );
+    }
+
+    #[test]
     fn defaults_validate_and_round_trip() {
         let c = ServerConfig::default();
         c.validate().unwrap();

@@ -167,7 +167,8 @@ struct Knobs {
     /// Minimum accuracy: the largest acceptable frontier error (MAD); bounds d from above.
     #[arg(long, value_name = "MAD")]
     max_error: Option<f64>,
-    /// Fix the method (raycast, raycast_phong, ics, scs, pi_ics, pi_scs) or `auto` [default: auto].
+    /// Fix the method (raycast, raycast-phong, ics, scs, pi-ics, pi-scs; the renderer's names,
+    /// `pi_ics`-style spellings also accepted) or `auto` [default: auto].
     #[arg(long)]
     method: Option<String>,
     /// Live frame encoding [default: jpeg].
@@ -290,7 +291,7 @@ impl Knobs {
                 MethodChoice::Auto
             } else {
                 MethodChoice::Fixed(Method::parse(m).with_context(|| {
-                    format!("unknown method {m:?}: raycast, raycast_phong, ics, scs, pi_ics, pi_scs or auto")
+                    format!("unknown method {m:?}: raycast, raycast-phong, ics, scs, pi-ics, pi-scs or auto")
                 })?)
             };
         }
@@ -560,5 +561,49 @@ fn report(handle: &ServerHandle) {
             cur,
             s.estimated_error_mad.unwrap_or(f64::NAN),
         );
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::CommandFactory;
+    use server::params::{Method, MethodChoice};
+
+    fn method_of(args: &[&str]) -> Result<MethodChoice> {
+        let cli = Cli::try_parse_from(args)?;
+        let Command::Serve { knobs } = cli.command else {
+            anyhow::bail!("not serve");
+        };
+        Ok(knobs.resolve()?.default_scene.method)
+    }
+
+    #[test]
+    fn method_flag_takes_the_renderers_names_and_the_old_ones() {
+        for (arg, want) in [
+            ("pi-ics", Method::PiIcs),
+            ("raycast-phong", Method::RaycastPhong),
+            ("pi_scs", Method::PiScs),
+            ("raycast_phong", Method::RaycastPhong),
+        ] {
+            let got = method_of(&["server", "serve", "--method", arg]).unwrap();
+            assert_eq!(got, MethodChoice::Fixed(want), "{arg}");
+        }
+        assert_eq!(
+            method_of(&["server", "serve", "--method", "auto"]).unwrap(),
+            MethodChoice::Auto
+        );
+        let err = method_of(&["server", "serve", "--method", "phong"]).unwrap_err();
+        assert!(format!("{err:#}").contains("raycast-phong"), "{err:#}");
+    }
+
+    #[test]
+    fn help_lists_the_kebab_case_method_names() {
+        let mut cmd = Cli::command();
+        let serve = cmd.find_subcommand_mut("serve").unwrap();
+        let help = serve.render_help().to_string();
+        for name in ["raycast-phong", "pi-ics", "pi-scs"] {
+            assert!(help.contains(name), "{name} not in --help:\n{help}");
+        }
     }
 }

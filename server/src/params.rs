@@ -11,14 +11,21 @@ use thiserror::Error;
 ///
 /// `PiIcs` and `PiScs` are the pre-integrated variants: "pre-integration on" is a method choice,
 /// so the controller's candidate list covers it without a separate switch.
+///
+/// Two spellings: the renderer's scene files and the CLI use kebab-case ([`Method::cli_name`],
+/// `pi-ics`); the JSON API, `/metrics` and the frontier file keep snake_case ([`Method::name`],
+/// `pi_ics`) so existing clients and files stay valid. Parsing and deserialising accept both.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Method {
     Raycast,
+    #[serde(alias = "raycast-phong")]
     RaycastPhong,
     Ics,
     Scs,
+    #[serde(alias = "pi-ics")]
     PiIcs,
+    #[serde(alias = "pi-scs")]
     PiScs,
 }
 
@@ -43,8 +50,23 @@ impl Method {
         }
     }
 
+    /// The renderer's (kebab-case) name, as the CLI and scene files spell it.
+    pub const fn cli_name(self) -> &'static str {
+        match self {
+            Method::Raycast => "raycast",
+            Method::RaycastPhong => "raycast-phong",
+            Method::Ics => "ics",
+            Method::Scs => "scs",
+            Method::PiIcs => "pi-ics",
+            Method::PiScs => "pi-scs",
+        }
+    }
+
+    /// Either spelling: `pi-ics` (the renderer's) or `pi_ics` (the JSON API's).
     pub fn parse(s: &str) -> Option<Method> {
-        Method::ALL.into_iter().find(|m| m.name() == s)
+        Method::ALL
+            .into_iter()
+            .find(|m| m.cli_name() == s || m.name() == s)
     }
 
     /// Whether the method uses pre-integrated transfer-function tables.
@@ -313,6 +335,27 @@ mod tests {
             assert_eq!(json, format!("\"{}\"", m.name()));
         }
         assert_eq!(Method::parse("phong"), None);
+    }
+
+    #[test]
+    fn kebab_and_snake_spellings_both_parse_and_deserialise() {
+        let pairs = [
+            ("raycast-phong", "raycast_phong", Method::RaycastPhong),
+            ("pi-ics", "pi_ics", Method::PiIcs),
+            ("pi-scs", "pi_scs", Method::PiScs),
+            ("ics", "ics", Method::Ics),
+        ];
+        for (kebab, snake, m) in pairs {
+            assert_eq!(m.cli_name(), kebab);
+            assert_eq!(Method::parse(kebab), Some(m));
+            assert_eq!(Method::parse(snake), Some(m));
+            for s in [kebab, snake] {
+                let back: Method = serde_json::from_str(&format!("\"{s}\"")).unwrap();
+                assert_eq!(back, m);
+            }
+        }
+        assert_eq!(Method::parse("pi-ICS"), None);
+        assert_eq!(Method::parse("raycast phong"), None);
     }
 
     #[test]
