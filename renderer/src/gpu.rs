@@ -154,13 +154,34 @@ fn gpu_err(e: impl std::fmt::Display) -> RenderError {
     RenderError::Gpu(e.to_string())
 }
 
+/// The instance every probe and backend uses (validation layers off: Debian's old layers
+/// misreport SPIR-V).
+fn instance() -> wgpu::Instance {
+    let mut desc = wgpu::InstanceDescriptor::new_without_display_handle();
+    desc.backends = wgpu::Backends::all();
+    desc.flags = wgpu::InstanceFlags::empty();
+    wgpu::Instance::new(desc)
+}
+
+/// The name of the first hardware GPU adapter (integrated, discrete or virtual), if any.
+/// Software rasterisers (`DeviceType::Cpu`, e.g. lavapipe) and unknown types do not count.
+pub fn hardware_adapter() -> Option<String> {
+    let adapters = pollster::block_on(instance().enumerate_adapters(wgpu::Backends::all()));
+    adapters.iter().map(|a| a.get_info()).find_map(|info| {
+        matches!(
+            info.device_type,
+            wgpu::DeviceType::DiscreteGpu
+                | wgpu::DeviceType::IntegratedGpu
+                | wgpu::DeviceType::VirtualGpu
+        )
+        .then_some(info.name)
+    })
+}
+
 impl GpuBackend {
     /// Opens the first adapter (validation layers off: Debian's old layers misreport SPIR-V).
     pub fn new() -> Result<GpuBackend, RenderError> {
-        let mut desc = wgpu::InstanceDescriptor::new_without_display_handle();
-        desc.backends = wgpu::Backends::all();
-        desc.flags = wgpu::InstanceFlags::empty();
-        let instance = wgpu::Instance::new(desc);
+        let instance = instance();
         let adapter = pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
             power_preference: wgpu::PowerPreference::HighPerformance,
             force_fallback_adapter: false,
@@ -285,6 +306,11 @@ impl GpuBackend {
             "{} ({:?}, {:?})",
             self.info.name, self.info.device_type, self.info.backend
         )
+    }
+
+    /// Whether the adapter is a software rasteriser (lavapipe / llvmpipe).
+    pub fn is_software(&self) -> bool {
+        self.info.device_type == wgpu::DeviceType::Cpu
     }
 
     pub fn max_texture_2d(&self) -> u32 {

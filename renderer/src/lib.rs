@@ -29,18 +29,39 @@ use tf_table::TfTable;
 /// Which backend a [`Renderer`] uses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum BackendKind {
+    /// wgpu compute shaders on the first adapter (hardware GPU, or lavapipe when asked for).
     Gpu,
+    /// The production CPU path (f32), what machines without a hardware GPU run.
     Cpu,
+    /// The f64 reference path: obviously right, slow; for tests and studies, never for users.
+    Reference,
+}
+
+impl BackendKind {
+    pub const ALL: [BackendKind; 3] = [BackendKind::Gpu, BackendKind::Cpu, BackendKind::Reference];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            BackendKind::Gpu => "gpu",
+            BackendKind::Cpu => "cpu",
+            BackendKind::Reference => "reference",
+        }
+    }
+}
+
+impl std::fmt::Display for BackendKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
 }
 
 impl std::str::FromStr for BackendKind {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "gpu" => Ok(BackendKind::Gpu),
-            "cpu" => Ok(BackendKind::Cpu),
-            _ => Err(format!("unknown backend {s:?}; allowed: gpu, cpu")),
-        }
+        BackendKind::ALL
+            .into_iter()
+            .find(|k| k.name() == s)
+            .ok_or_else(|| format!("unknown backend {s:?}; allowed: gpu, cpu, reference"))
     }
 }
 
@@ -147,6 +168,7 @@ pub struct Renderer {
 #[derive(Debug)]
 enum Backend {
     Cpu,
+    Reference,
     Gpu(Box<gpu::GpuBackend>),
 }
 
@@ -154,6 +176,7 @@ impl Renderer {
     pub fn new(kind: BackendKind) -> Result<Renderer, RenderError> {
         let backend = match kind {
             BackendKind::Cpu => Backend::Cpu,
+            BackendKind::Reference => Backend::Reference,
             BackendKind::Gpu => Backend::Gpu(Box::new(gpu::GpuBackend::new()?)),
         };
         Ok(Renderer {
@@ -165,25 +188,33 @@ impl Renderer {
         })
     }
 
-    /// GPU if an adapter exists, else CPU; logs which.
+    /// A hardware GPU when the machine has one, else the CPU path; logs which and why.
+    ///
+    /// A software Vulkan adapter (Mesa lavapipe, wgpu's `DeviceType::Cpu`) is never chosen here:
+    /// the CPU path is faster on the same cores. Adapters are only enumerated, so a machine
+    /// without a GPU never opens a software device just to find that out.
     pub fn new_auto() -> Result<Renderer, RenderError> {
-        match Renderer::new(BackendKind::Gpu) {
-            Ok(r) => {
-                tracing::info!("renderer backend: {}", r.backend_description());
-                Ok(r)
+        let r = match gpu::hardware_adapter() {
+            Some(name) => match Renderer::new(BackendKind::Gpu) {
+                Ok(r) => r,
+                Err(e) => {
+                    tracing::warn!("GPU {name} could not be opened ({e}); using the CPU path");
+                    Renderer::new(BackendKind::Cpu)?
+                }
+            },
+            None => {
+                tracing::info!("no hardware GPU adapter: using the CPU path");
+                Renderer::new(BackendKind::Cpu)?
             }
-            Err(e) => {
-                tracing::warn!("no GPU backend ({e}); falling back to the CPU path");
-                let r = Renderer::new(BackendKind::Cpu)?;
-                tracing::info!("renderer backend: {}", r.backend_description());
-                Ok(r)
-            }
-        }
+        };
+        tracing::info!("renderer backend: {}", r.backend_description());
+        Ok(r)
     }
 
     pub fn kind(&self) -> BackendKind {
         match self.backend {
             Backend::Cpu => BackendKind::Cpu,
+            Backend::Reference => BackendKind::Reference,
             Backend::Gpu(_) => BackendKind::Gpu,
         }
     }
@@ -191,6 +222,9 @@ impl Renderer {
     pub fn backend_description(&self) -> String {
         match &self.backend {
             Backend::Cpu => format!("cpu: {} threads", rayon::current_num_threads()),
+            Backend::Reference => {
+                format!("reference (f64): {} threads", rayon::current_num_threads())
+            }
             Backend::Gpu(g) => format!("gpu: {}", g.description()),
         }
     }
@@ -198,7 +232,7 @@ impl Renderer {
     /// The adapter's largest 2-D texture edge (viewport limit), or the scene limit on the CPU.
     pub fn max_viewport(&self) -> u32 {
         match &self.backend {
-            Backend::Cpu => scene::MAX_VIEWPORT,
+            Backend::Cpu | Backend::Reference => scene::MAX_VIEWPORT,
             Backend::Gpu(g) => g.max_texture_2d().min(scene::MAX_VIEWPORT),
         }
     }
@@ -249,7 +283,7 @@ impl Renderer {
             None
         };
         let rgba = match &mut self.backend {
-            Backend::Cpu => {
+            Backend::Cpu | Backend::Reference => {
                 let tu = Instant::now();
                 let (data, bad) = normalized_voxels(volume);
                 stats.non_finite_voxels = bad;
