@@ -1,13 +1,24 @@
-//! Frame-time benchmark: per method, frame time at 256² and 512² for 128³ and 256³ volumes
-//! (the simulator's heart phantom), slices per frame, ns per pixel-slice, upload time
-//! separately, GPU and CPU side by side; then what "model only what a scene requires" saves.
+//! Frame-time benchmark of the renderer's backends, side by side in one run.
+//!
+//! For each volume size, viewport and method: frame time, ns per viewport pixel × slice, the
+//! CPU path's stage shares (gather, attenuate, eye composite), slices stepped and skipped, and
+//! the same frame on the f64 reference and on the GPU path (lavapipe here) with the ratio to the
+//! CPU path. Then: what a sub-sample costs against a slice step, the live target (128³ heart at
+//! 256²), the peer rows (VTK's shadowed GPU ray caster and its CPU fixed-point ray caster, when
+//! `vtk` is installed for python3: `benches/vtk_peer.py`), what "model only what a scene requires"
+//! saves, and the pre-integration rebuild.
 //!
 //! `cargo bench -p renderer --bench render -- [--quick] [--sizes 128,256] [--viewports 256,512]
-//!  [--methods ics,scs] [--backends gpu,cpu] [--frames N] [--d 1.0] [--no-savings]`
-//! `--quick` = 128³, 256², one timed frame, both backends, all methods.
+//!  [--methods ics,scs] [--backends cpu,reference,gpu] [--slow 128x256] [--frames N] [--d 1.0]
+//!  [--no-extras]`
+//!
+//! The reference and lavapipe take seconds per frame, so they run only on the `--slow`
+//! configurations (default `128x256`; `all` for every one). `--quick`: 128³ at 256² only.
 
 use protocol::Volume;
-use renderer::{BackendKind, Method, Renderer, Scene, Viewport};
+use renderer::{BackendKind, FrameStats, Method, Renderer, Scene, Viewport};
+use std::path::Path;
+use std::process::Command;
 use std::time::Instant;
 
 struct Args {
@@ -15,9 +26,11 @@ struct Args {
     viewports: Vec<u32>,
     methods: Vec<Method>,
     backends: Vec<BackendKind>,
+    /// (volume edge, viewport edge) pairs where the slow backends run; empty = all.
+    slow: Option<Vec<(u32, u32)>>,
     frames: u32,
     d: f32,
-    savings: bool,
+    extras: bool,
 }
 
 fn parse() -> Args {
@@ -25,10 +38,11 @@ fn parse() -> Args {
         sizes: vec![128, 256],
         viewports: vec![256, 512],
         methods: Method::ALL.to_vec(),
-        backends: vec![BackendKind::Gpu, BackendKind::Cpu],
-        frames: 3,
+        backends: vec![BackendKind::Cpu, BackendKind::Reference, BackendKind::Gpu],
+        slow: Some(vec![(128, 256)]),
+        frames: 5,
         d: 1.0,
-        savings: true,
+        extras: true,
     };
     let argv: Vec<String> = std::env::args().skip(1).collect();
     let list = |s: &str| -> Vec<String> { s.split(',').map(|x| x.trim().to_string()).collect() };
@@ -39,12 +53,12 @@ fn parse() -> Args {
             "--quick" => {
                 a.sizes = vec![128];
                 a.viewports = vec![256];
-                a.frames = 1;
+                a.frames = 3;
                 i += 1;
                 continue;
             }
-            "--no-savings" => {
-                a.savings = false;
+            "--no-extras" => {
+                a.extras = false;
                 i += 1;
                 continue;
             }
@@ -54,6 +68,17 @@ fn parse() -> Args {
             }
             "--methods" => a.methods = list(&val).iter().filter_map(|v| v.parse().ok()).collect(),
             "--backends" => a.backends = list(&val).iter().filter_map(|v| v.parse().ok()).collect(),
+            "--slow" => {
+                a.slow = (val != "all").then(|| {
+                    list(&val)
+                        .iter()
+                        .filter_map(|c| {
+                            let (v, w) = c.split_once('x')?;
+                            Some((v.parse().ok()?, w.parse().ok()?))
+                        })
+                        .collect()
+                })
+            }
             "--frames" => a.frames = val.parse().unwrap_or(1).max(1),
             "--d" => a.d = val.parse().unwrap_or(1.0),
             // cargo bench passes --bench; ignore unknown flags.
@@ -72,97 +97,322 @@ fn phantom(n: u32) -> Volume {
     simulator::phantom::generate(&spec, 0.1, 7)
 }
 
-/// Median render time, upload time, slices of `frames` timed frames after one warm-up.
-fn time(r: &mut Renderer, vol: &Volume, s: &Scene, frames: u32) -> (f64, f64, u32, f64) {
-    let warm = r.render(vol, s).expect("render");
-    let pi_build = warm.stats.preintegration_build_s;
+fn heart(method: Method, d: f32, w: u32) -> Scene {
+    let mut s = Scene::builtin("heart").expect("builtin");
+    s.method = method;
+    s.slice_distance = d;
+    s.subsamples = 2;
+    s.viewport = Viewport {
+        width: w,
+        height: w,
+    };
+    s
+}
+
+/// One measurement: median frame time (render, without the volume upload), median upload,
+/// and the stats of the last frame.
+struct Timing {
+    render_s: f64,
+    upload_s: f64,
+    stats: FrameStats,
+}
+
+/// Median of `frames` timed frames after one warm-up (the warm-up builds tables and buffers).
+fn time(r: &mut Renderer, vol: &Volume, s: &Scene, frames: u32) -> Timing {
+    r.render(vol, s).expect("render");
     let mut t = Vec::new();
     let mut up = Vec::new();
-    let mut slices = 0;
+    let mut stats = FrameStats::default();
     for _ in 0..frames {
         let t0 = Instant::now();
         let f = r.render(vol, s).expect("render");
         let total = t0.elapsed().as_secs_f64();
         t.push(total - f.stats.upload_s);
         up.push(f.stats.upload_s);
-        slices = f.stats.slices;
+        stats = f.stats;
     }
     t.sort_by(f64::total_cmp);
     up.sort_by(f64::total_cmp);
-    (t[t.len() / 2], up[up.len() / 2], slices, pi_build)
+    Timing {
+        render_s: t[t.len() / 2],
+        upload_s: up[up.len() / 2],
+        stats,
+    }
+}
+
+fn ns_per_pixel_slice(t: f64, w: u32, slices: u32) -> f64 {
+    t * 1e9 / (f64::from(w) * f64::from(w) * f64::from(slices.max(1)))
 }
 
 fn main() {
     let a = parse();
+    let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
+    println!(
+        "load average at start: {}",
+        load.split_whitespace()
+            .take(3)
+            .collect::<Vec<_>>()
+            .join(" ")
+    );
     let mut renderers: Vec<(BackendKind, Renderer)> = Vec::new();
     for &k in &a.backends {
         match Renderer::new(k) {
-            Ok(r) => {
-                println!("backend {k:?}: {}", r.backend_description());
+            Ok(mut r) => {
+                println!("backend {k}: {}", r.backend_description());
+                r.set_stage_timing(k == BackendKind::Cpu);
                 renderers.push((k, r));
             }
-            Err(e) => println!("backend {k:?}: unavailable ({e})"),
+            Err(e) => println!("backend {k}: unavailable ({e})"),
         }
     }
+    let others: Vec<BackendKind> = renderers
+        .iter()
+        .map(|(k, _)| *k)
+        .filter(|k| *k != BackendKind::Cpu)
+        .collect();
     println!(
-        "\n| volume | viewport | method | slices | {} |",
-        renderers
+        "\nheart phantom, built-in heart scene (long-axis cut), d = {}, SCS/PI-SCS n = 2; times are \
+         medians of {} frames; stage shares are CPU-seconds of the CPU path's stages\n",
+        a.d, a.frames
+    );
+    println!(
+        "| volume | viewport | method | slices (skipped) | cpu ms | cpu ns/px·slice | gather | attenuate | eye | {} |",
+        others
             .iter()
-            .map(|(k, _)| format!("{k:?} ms | {k:?} ns/px·slice | {k:?} upload ms"))
+            .map(|k| format!("{k} ms | {k} ÷ cpu"))
             .collect::<Vec<_>>()
             .join(" | ")
     );
-    println!("|---|---|---|---|{}", "---|".repeat(3 * renderers.len()));
+    println!(
+        "|---|---|---|---|---|---|---|---|---|{}",
+        "---|".repeat(2 * others.len())
+    );
     for &n in &a.sizes {
         let vol = phantom(n);
         for &w in &a.viewports {
+            let slow = a.slow.as_ref().is_none_or(|l| l.contains(&(n, w)));
             for &m in &a.methods {
-                let mut s = Scene::builtin("heart").expect("builtin");
-                s.method = m;
-                s.slice_distance = a.d;
-                s.subsamples = 2;
-                s.viewport = Viewport {
-                    width: w,
-                    height: w,
-                };
+                let s = heart(m, a.d, w);
+                let mut cpu: Option<Timing> = None;
                 let mut cols = Vec::new();
-                let mut sl = 0;
-                for (_, r) in &mut renderers {
-                    let (t, up, slices, _) = time(r, &vol, &s, a.frames);
-                    sl = slices;
-                    let ns = t * 1e9 / (f64::from(w) * f64::from(w) * f64::from(slices.max(1)));
-                    cols.push(format!("{:.1} | {:.1} | {:.2}", t * 1e3, ns, up * 1e3));
+                for (k, r) in &mut renderers {
+                    if *k == BackendKind::Cpu {
+                        cpu = Some(time(r, &vol, &s, a.frames));
+                        continue;
+                    }
+                    if !slow {
+                        cols.push("— | —".to_string());
+                        continue;
+                    }
+                    let t = time(r, &vol, &s, 1);
+                    let ratio = cpu.as_ref().map_or(f64::NAN, |c| t.render_s / c.render_s);
+                    cols.push(format!("{:.0} | {ratio:.0}×", t.render_s * 1e3));
                 }
-                println!("| {n}³ | {w}² | {m} | {sl} | {} |", cols.join(" | "));
+                let Some(c) = cpu else { continue };
+                let st = c.stats.stage_s;
+                let tot = st.total().max(1e-12);
+                let share = |x: f64| format!("{:.0} %", 100.0 * x / tot);
+                let (g, at, e) = if m.is_slice_based() {
+                    (share(st.gather), share(st.attenuate), share(st.eye))
+                } else {
+                    ("—".into(), "—".into(), "ray cast".into())
+                };
+                println!(
+                    "| {n}³ | {w}² | {m} | {} ({}) | {:.1} | {:.2} | {g} | {at} | {e} | {} |",
+                    c.stats.slices,
+                    c.stats.slices_skipped,
+                    c.render_s * 1e3,
+                    ns_per_pixel_slice(c.render_s, w, c.stats.slices),
+                    cols.join(" | ")
+                );
+                let _ = c.upload_s;
             }
         }
     }
-    if !a.savings {
+    if !a.extras {
         return;
     }
-    // What "model only what a scene requires" saves (first size and viewport, ICS / PI-ICS).
+    let Some((_, cpu)) = renderers.iter_mut().find(|(k, _)| *k == BackendKind::Cpu) else {
+        return;
+    };
     let n = a.sizes[0];
-    let w = a.viewports[0];
     let vol = phantom(n);
+    subsample_cost(cpu, &vol, n, a.frames);
+    live_target(cpu, a.frames);
+    peers(cpu, a.frames);
+    savings(cpu, &vol, n, a.viewports[0], a.d, a.frames);
+    let tf = renderer::tf_table::TfTable::new(&heart(Method::Ics, 1.0, 8).transfer_function);
+    let t0 = Instant::now();
+    let reps = 5;
+    for i in 0..reps {
+        let _ =
+            renderer::preintegration::PreintegrationTable::build(&tf, 0, 1.0 + f64::from(i) * 0.01);
+    }
     println!(
-        "\n| saving ({n}³, {w}²) | variant | {} |",
-        renderers
-            .iter()
-            .map(|(k, _)| format!("{k:?} ms"))
-            .collect::<Vec<_>>()
-            .join(" | ")
+        "\npre-integration table rebuild (256², f64): {:.1} ms (mean of {reps})",
+        t0.elapsed().as_secs_f64() * 1e3 / f64::from(reps)
     );
-    println!("|---|---|{}", "---|".repeat(renderers.len()));
-    let base = {
-        let mut s = Scene::builtin("heart").expect("builtin");
-        s.method = Method::Ics;
-        s.slice_distance = a.d;
-        s.viewport = Viewport {
-            width: w,
-            height: w,
+}
+
+/// What a tissue sub-sample costs against a slice step (the paper's argument for SCS): SCS at
+/// slice distance `d` with `n` sub-samples against ICS at `d/(n + 1)`, which takes the same eye
+/// samples but also `n + 1` times the light steps.
+fn subsample_cost(r: &mut Renderer, vol: &Volume, n: u32, frames: u32) {
+    let w = 512;
+    println!("\nsub-sample vs slice step ({n}³, {w}², d = 1, CPU path)\n");
+    println!("| setting | slices | ms | gather | attenuate | eye |");
+    println!("|---|---|---|---|---|---|");
+    let row = |label: String, t: &Timing| {
+        let st = t.stats.stage_s;
+        println!(
+            "| {label} | {} | {:.1} | {:.1} | {:.1} | {:.1} |",
+            t.stats.slices,
+            t.render_s * 1e3,
+            st.gather * 1e3,
+            st.attenuate * 1e3,
+            st.eye * 1e3
+        );
+    };
+    let ics = time(r, vol, &heart(Method::Ics, 1.0, w), frames);
+    row("ICS d = 1".into(), &ics);
+    let mut per_sub = Vec::new();
+    for sub in [1u32, 3] {
+        let mut s = heart(Method::Scs, 1.0, w);
+        s.subsamples = sub;
+        let scs = time(r, vol, &s, frames);
+        row(format!("SCS d = 1, n = {sub}"), &scs);
+        let fine = time(
+            r,
+            vol,
+            &heart(Method::Ics, 1.0 / (sub + 1) as f32, w),
+            frames,
+        );
+        row(format!("ICS d = 1/{}", sub + 1), &fine);
+        // Per extra eye-and-light sample: SCS adds n sub-samples per slab, fine ICS adds n
+        // slice steps per slab (each with its gather, attenuation and eye sample).
+        let sub_cost = (scs.render_s - ics.render_s) / f64::from(sub);
+        let step_cost = (fine.render_s - ics.render_s) / f64::from(sub);
+        per_sub.push(sub_cost / step_cost);
+    }
+    println!(
+        "\na sub-sample costs {} of a slice step (n = 1, n = 3)",
+        per_sub
+            .iter()
+            .map(|f| format!("{:.0} %", f * 100.0))
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+}
+
+/// The live target: the demo's 128³ heart at 256², ICS d = 1 and the controller's range.
+fn live_target(r: &mut Renderer, frames: u32) {
+    let vol = phantom(128);
+    println!("\nlive: 128³ heart at 256² (CPU path)\n");
+    println!("| setting | ms | frames/s |");
+    println!("|---|---|---|");
+    for (m, d) in [
+        (Method::Ics, 1.0),
+        (Method::Ics, 1.5),
+        (Method::Ics, 0.5),
+        (Method::Scs, 1.5),
+    ] {
+        let t = time(r, &vol, &heart(m, d, 256), frames);
+        let label = if m == Method::Scs {
+            format!("{m} d = {d}, n = 2")
+        } else {
+            format!("{m} d = {d}")
         };
+        println!(
+            "| {label} | {:.1} | {:.0} |",
+            t.render_s * 1e3,
+            1.0 / t.render_s
+        );
+    }
+}
+
+/// The peer rows: the same 128³ volume, whole (no crop), 512², sample distance 0.5 voxel,
+/// rendered by VTK when python3 has `vtk`; ours beside it.
+fn peers(r: &mut Renderer, frames: u32) {
+    let (n, w, d) = (128u32, 512u32, 0.5f32);
+    let vol = phantom(n);
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("benches/vtk_peer.py");
+    let raw = std::env::temp_dir().join(format!("echo4d-peer-{}.raw", std::process::id()));
+    let protocol::Voxels::U8(data) = &vol.voxels else {
+        return;
+    };
+    if std::fs::write(&raw, data).is_err() {
+        return;
+    }
+    let whole = |m: Method| {
+        let mut s = heart(m, d, w);
+        s.crop = renderer::CropBox::default();
         s
     };
+    let ics = time(r, &vol, &whole(Method::Ics), frames);
+    let ray = time(r, &vol, &whole(Method::Raycast), frames);
+    println!("\npeer: {n}³ heart, whole volume, {w}², sample distance {d} voxel\n");
+    println!("| renderer | ms | ours ÷ peer |");
+    println!("|---|---|---|");
+    println!(
+        "| ours: ICS (shadows), CPU path | {:.1} | |",
+        ics.render_s * 1e3
+    );
+    println!(
+        "| ours: raycast (unshaded), CPU path | {:.1} | |",
+        ray.render_s * 1e3
+    );
+    let out = Command::new("python3")
+        .arg(&script)
+        .args(["--raw", &raw.display().to_string()])
+        .args(["--dims", &format!("{n},{n},{n}")])
+        .args([
+            "--size",
+            &w.to_string(),
+            "--sample-distance",
+            &d.to_string(),
+        ])
+        .args(["--threads", &rayon::current_num_threads().to_string()])
+        .output();
+    let _ = std::fs::remove_file(&raw);
+    let text = match out {
+        Ok(o) if o.status.success() => String::from_utf8_lossy(&o.stdout).to_string(),
+        Ok(o) => {
+            println!(
+                "| VTK | not run: {} | |",
+                String::from_utf8_lossy(&o.stderr)
+                    .lines()
+                    .last()
+                    .unwrap_or("failed")
+            );
+            return;
+        }
+        Err(e) => {
+            println!("| VTK | not run: python3: {e} | |");
+            return;
+        }
+    };
+    // Lines "name<TAB>seconds" from the script.
+    for line in text.lines() {
+        let Some((name, secs)) = line.split_once('\t') else {
+            continue;
+        };
+        let Ok(secs) = secs.trim().parse::<f64>() else {
+            continue;
+        };
+        let ours = if name.contains("shadow") { &ics } else { &ray };
+        println!(
+            "| {name} | {:.1} | {:.2} |",
+            secs * 1e3,
+            ours.render_s / secs
+        );
+    }
+}
+
+/// What "model only what a scene requires" saves on the CPU path.
+fn savings(r: &mut Renderer, vol: &Volume, n: u32, w: u32, d: f32, frames: u32) {
+    println!("\n| saving ({n}³, {w}², CPU path) | variant | ms | slices |");
+    println!("|---|---|---|---|");
+    let base = heart(Method::Ics, d, w);
     let variants: Vec<(&str, &str, Scene)> = vec![
         ("empty-space skipping", "on", base.clone()),
         (
@@ -182,27 +432,22 @@ fn main() {
                 ..base.clone()
             },
         ),
+        ("early termination", "on (ε = 1/512)", base.clone()),
+        (
+            "early termination",
+            "off",
+            Scene {
+                early_termination: 0.0,
+                ..base.clone()
+            },
+        ),
     ];
     for (what, variant, s) in variants {
-        let cols: Vec<String> = renderers
-            .iter_mut()
-            .map(|(_, r)| {
-                let (t, _, slices, _) = time(r, &vol, &s, a.frames);
-                format!("{:.1} ({slices} slices)", t * 1e3)
-            })
-            .collect();
-        println!("| {what} | {variant} | {} |", cols.join(" | "));
+        let t = time(r, vol, &s, frames);
+        println!(
+            "| {what} | {variant} | {:.1} | {} |",
+            t.render_s * 1e3,
+            t.stats.slices
+        );
     }
-    // Pre-integration table rebuild (only for PI methods, only when TF or Δ change).
-    let tf = renderer::tf_table::TfTable::new(&base.transfer_function);
-    let t0 = Instant::now();
-    let reps = 5;
-    for i in 0..reps {
-        let _ =
-            renderer::preintegration::PreintegrationTable::build(&tf, 0, 1.0 + f64::from(i) * 0.01);
-    }
-    println!(
-        "\npre-integration table rebuild (256², f64): {:.1} ms (mean of {reps})",
-        t0.elapsed().as_secs_f64() * 1e3 / f64::from(reps)
-    );
 }

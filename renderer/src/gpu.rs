@@ -552,7 +552,7 @@ impl GpuBackend {
         Ok(())
     }
 
-    /// Renders `plan`; returns linear RGBA (finalised with [`crate::cpu::finalize`]) and, when
+    /// Renders `plan`; returns linear RGBA (finalised with [`FramePlan::finalize_pixel`]) and, when
     /// `light_readback`, the last light buffer.
     #[allow(clippy::too_many_arguments)]
     pub fn render(
@@ -915,10 +915,15 @@ impl GpuBackend {
             execute_s = t_wait.elapsed().as_secs_f64(),
             "gpu frame"
         );
-        let acc: Vec<[f64; 4]> = {
+        let rgba: Vec<f32> = {
             let view = slice.get_mapped_range().map_err(gpu_err)?;
             let data: &[[f32; 4]] = bytemuck::cast_slice(&view);
-            data.iter().map(|p| p.map(f64::from)).collect()
+            data.iter()
+                .flat_map(|p| {
+                    let p = p.map(f64::from);
+                    plan.finalize_pixel([p[0], p[1], p[2]], p[3])
+                })
+                .collect()
         };
         bufs.staging.unmap();
         let light_out = match light_staging {
@@ -937,6 +942,6 @@ impl GpuBackend {
                 Some(bytemuck::cast_slice::<u8, f32>(&view).to_vec())
             }
         };
-        Ok((crate::cpu::finalize(plan, &acc), light_out))
+        Ok((rgba, light_out))
     }
 }

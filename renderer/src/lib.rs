@@ -2,7 +2,7 @@
 //! baselines) on wgpu, with a CPU reference path, image metrics and PNG/EXR output.
 //!
 //! The model is `shared/design/ILLUMINATION.md`. [`plan::FramePlan`] holds everything about a
-//! frame that is independent of the backend; [`cpu`] and [`gpu`] execute it stage by stage with
+//! frame that is independent of the backend; [`cpu`], [`gpu`] and [`reference`] execute it stage by stage with
 //! the same stage names. [`Renderer`] owns one backend and the caches (pre-integration table,
 //! GPU pipelines and buffers) and is what the server and the CLI use.
 
@@ -12,6 +12,7 @@ pub mod metrics;
 pub mod output;
 pub mod plan;
 pub mod preintegration;
+pub mod reference;
 pub mod scene;
 pub mod tf_table;
 
@@ -121,6 +122,34 @@ pub struct FrameStats {
     /// Light buffer cells (0 without light).
     pub light_cells: u64,
     pub front_to_back: bool,
+    /// CPU path with stage timing on ([`Renderer::set_stage_timing`]): where the time went.
+    pub stage_s: StageSeconds,
+}
+
+/// CPU-seconds per stage of the CPU path, summed over its threads (zero unless measured).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct StageSeconds {
+    /// `light_propagate`: the separable gather of the light buffer.
+    pub gather: f64,
+    /// `light_attenuate`: the slab's light transmittance.
+    pub attenuate: f64,
+    /// `eye_composite`: eye samples, shading, compositing.
+    pub eye: f64,
+    /// `raycast`: the ray-casting baselines.
+    pub raycast: f64,
+}
+
+impl StageSeconds {
+    pub fn add(&mut self, o: &StageSeconds) {
+        self.gather += o.gather;
+        self.attenuate += o.attenuate;
+        self.eye += o.eye;
+        self.raycast += o.raycast;
+    }
+
+    pub fn total(&self) -> f64 {
+        self.gather + self.attenuate + self.eye + self.raycast
+    }
 }
 
 /// One rendered frame: linear RGBA with the background composited, top row first;
@@ -167,7 +196,7 @@ pub struct Renderer {
 
 #[derive(Debug)]
 enum Backend {
-    Cpu,
+    Cpu(Box<cpu::CpuBackend>),
     Reference,
     Gpu(Box<gpu::GpuBackend>),
 }
@@ -175,7 +204,7 @@ enum Backend {
 impl Renderer {
     pub fn new(kind: BackendKind) -> Result<Renderer, RenderError> {
         let backend = match kind {
-            BackendKind::Cpu => Backend::Cpu,
+            BackendKind::Cpu => Backend::Cpu(Box::default()),
             BackendKind::Reference => Backend::Reference,
             BackendKind::Gpu => Backend::Gpu(Box::new(gpu::GpuBackend::new()?)),
         };
@@ -213,7 +242,7 @@ impl Renderer {
 
     pub fn kind(&self) -> BackendKind {
         match self.backend {
-            Backend::Cpu => BackendKind::Cpu,
+            Backend::Cpu(_) => BackendKind::Cpu,
             Backend::Reference => BackendKind::Reference,
             Backend::Gpu(_) => BackendKind::Gpu,
         }
@@ -221,7 +250,7 @@ impl Renderer {
 
     pub fn backend_description(&self) -> String {
         match &self.backend {
-            Backend::Cpu => format!("cpu: {} threads", rayon::current_num_threads()),
+            Backend::Cpu(_) => format!("cpu: {} threads", rayon::current_num_threads()),
             Backend::Reference => {
                 format!("reference (f64): {} threads", rayon::current_num_threads())
             }
@@ -232,8 +261,15 @@ impl Renderer {
     /// The adapter's largest 2-D texture edge (viewport limit), or the scene limit on the CPU.
     pub fn max_viewport(&self) -> u32 {
         match &self.backend {
-            Backend::Cpu | Backend::Reference => scene::MAX_VIEWPORT,
+            Backend::Cpu(_) | Backend::Reference => scene::MAX_VIEWPORT,
             Backend::Gpu(g) => g.max_texture_2d().min(scene::MAX_VIEWPORT),
+        }
+    }
+
+    /// Measure the CPU path's stages ([`FrameStats::stage_s`]; a clock read per band and stage).
+    pub fn set_stage_timing(&mut self, on: bool) {
+        if let Backend::Cpu(c) = &mut self.backend {
+            c.set_stage_timing(on);
         }
     }
 
@@ -283,16 +319,24 @@ impl Renderer {
             None
         };
         let rgba = match &mut self.backend {
-            Backend::Cpu | Backend::Reference => {
+            Backend::Cpu(c) => {
+                let f = c.render(&plan, volume, tf, version, pi, self.light_readback)?;
+                stats.non_finite_voxels = f.non_finite_voxels;
+                stats.upload_s = f.upload_s;
+                stats.stage_s = f.stage_s;
+                self.last_light = f.light;
+                f.rgba
+            }
+            Backend::Reference => {
                 let tu = Instant::now();
                 let (data, bad) = normalized_voxels(volume);
                 stats.non_finite_voxels = bad;
                 stats.upload_s = tu.elapsed().as_secs_f64();
-                let vol = cpu::CpuVolume {
+                let vol = reference::CpuVolume {
                     dims: volume.dims,
                     data: &data,
                 };
-                let (rgba, light) = cpu::render_with_light(&plan, &vol, tf, pi);
+                let (rgba, light) = reference::render_with_light(&plan, &vol, tf, pi);
                 self.last_light = light
                     .filter(|_| self.light_readback)
                     .map(|l| l.iter().map(|&v| v as f32).collect());

@@ -13,7 +13,7 @@
 use crate::RenderError;
 use crate::scene::{Fidelity, Method, Projection, Scene};
 use crate::tf_table::TfTable;
-use protocol::Volume;
+use protocol::{Volume, Voxels};
 
 /// Edge of an occupancy brick in voxels.
 pub const BRICK: u32 = 8;
@@ -23,6 +23,11 @@ pub const MAX_LIGHT_GRID_CELLS: u64 = 1 << 26;
 pub const MAX_SLICES: u32 = 1 << 17;
 /// Per-axis variance of one 1-2-1 binomial pass (px²).
 pub const PASS_VARIANCE: f64 = 0.5;
+/// How far (index units) outside the cropped box a sample still counts as inside. In an
+/// axis-aligned view whole rows of samples lie exactly on a box face (the first light plane
+/// passes through the front face); without a tolerance the rounding of each path's position
+/// arithmetic, not the geometry, decides which of them are in.
+pub const BOX_TOLERANCE: f64 = 1e-3;
 
 /// The light as the frame uses it.
 #[derive(Debug, Clone, PartialEq)]
@@ -112,7 +117,8 @@ pub struct FramePlan {
     pub idx_ax: [f64; 3],
     pub idx_ay: [f64; 3],
     pub idx_az: [f64; 3],
-    /// Cropped box in index space.
+    /// Cropped box in index space, widened by [`BOX_TOLERANCE`]: a sample at `p` is inside
+    /// when `box_lo ≤ p ≤ box_hi` on every axis ([`FramePlan::inside`]).
     pub box_lo: [f64; 3],
     pub box_hi: [f64; 3],
     /// Index-space step per world unit along each axis (for gradients).
@@ -131,6 +137,8 @@ pub struct FramePlan {
     pub light: Option<LightPlan>,
     pub grid: Grid,
     pub steps: Vec<Step>,
+    /// Per-brick occupancy under the TF (the CPU path skips samples in empty bricks).
+    pub occupancy: Occupancy,
     pub ambient: f64,
     pub eps_t: f64,
     pub background: [f64; 3],
@@ -191,6 +199,22 @@ impl FramePlan {
             hw + (f64::from(px) + 0.5 - hw) * s,
             hh + (f64::from(py) + 0.5 - hh) * s,
         ]
+    }
+    /// The output pixel of accumulator `[C, T]`: `C + T·background`, alpha = 1 − T.
+    #[inline]
+    pub fn finalize_pixel(&self, c: [f64; 3], t: f64) -> [f32; 4] {
+        let bg = self.background;
+        [
+            (c[0] + t * bg[0]) as f32,
+            (c[1] + t * bg[1]) as f32,
+            (c[2] + t * bg[2]) as f32,
+            (1.0 - t) as f32,
+        ]
+    }
+    /// Whether a sample at index-space `p` is inside the cropped box (opacity 0 outside).
+    #[inline]
+    pub fn inside(&self, p: [f64; 3]) -> bool {
+        (0..3).all(|a| p[a] >= self.box_lo[a] && p[a] <= self.box_hi[a])
     }
     /// Steps that take eye samples.
     pub fn occupied_steps(&self) -> u32 {
@@ -317,8 +341,11 @@ impl FramePlan {
             !method.is_slice_based() || light.as_ref().is_none_or(|l| l.dir[2] >= 0.0);
 
         // Occupancy: bricks with τ > 0 somewhere → occupied depth intervals.
-        let mut intervals =
-            occupied_intervals(volume, tf, box_lo, box_hi, |p| dot(idx_to_world(p), v));
+        let (mut occ, mut intervals) =
+            occupancy(volume, tf, box_lo, box_hi, |p| dot(idx_to_world(p), v));
+        if !scene.empty_space_skipping {
+            occ.occupied.fill(true);
+        }
         intervals.sort_by(|a, b| a.0.total_cmp(&b.0));
         let mut occupied = vec![!scene.empty_space_skipping; n_slabs as usize];
         for (a, b) in intervals {
@@ -436,8 +463,8 @@ impl FramePlan {
             idx_ax: ax,
             idx_ay: ay,
             idx_az: azv,
-            box_lo,
-            box_hi,
+            box_lo: box_lo.map(|v| v - BOX_TOLERANCE),
+            box_hi: box_hi.map(|v| v + BOX_TOLERANCE),
             idx_per_world,
             basis: [u, w, v],
             dims,
@@ -449,6 +476,7 @@ impl FramePlan {
             light,
             grid,
             steps,
+            occupancy: occ,
             ambient: f64::from(scene.ambient),
             eps_t: f64::from(scene.early_termination),
             background: scene.background.map(f64::from),
@@ -461,21 +489,156 @@ impl FramePlan {
     }
 }
 
-/// Depth intervals `[z_min, z_max]` (view space) of the bricks whose scalar range has τ > 0.
-fn occupied_intervals(
+/// Which samples may be visible under the TF, per brick of [`BRICK`]³ voxels: brick `b` stands
+/// for the samples whose trilinear base voxel lies in it, so its scalar range covers its voxels
+/// and the next one on each axis. A sample in an empty brick has τ = 0 exactly (the range is
+/// conservative), so a backend may skip it without changing the image.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Occupancy {
+    /// Bricks per axis.
+    pub bricks: [u32; 3],
+    /// `bricks[0]·bricks[1]·bricks[2]` flags, x fastest.
+    pub occupied: Vec<bool>,
+}
+
+impl Occupancy {
+    /// Whether samples with base voxel `(x, y, z)` may have τ > 0.
+    #[inline(always)]
+    pub fn at_voxel(&self, x: u32, y: u32, z: u32) -> bool {
+        let (bx, by, bz) = (x / BRICK, y / BRICK, z / BRICK);
+        let i = bx as usize
+            + self.bricks[0] as usize * (by as usize + self.bricks[1] as usize * bz as usize);
+        self.occupied.get(i).copied().unwrap_or(true)
+    }
+}
+
+/// A voxel type whose brick ranges are scanned in its own representation (integer min/max
+/// vectorises; the range is normalised once per brick).
+trait Scan: Copy {
+    const EMPTY: (Self, Self);
+    fn min_max(row: &[Self], acc: (Self, Self)) -> (Self, Self);
+    fn merge(a: (Self, Self), b: (Self, Self)) -> (Self, Self);
+    fn norm(self) -> f32;
+}
+
+macro_rules! scan_int {
+    ($t:ty) => {
+        impl Scan for $t {
+            const EMPTY: (Self, Self) = (<$t>::MAX, <$t>::MIN);
+            #[inline]
+            fn min_max(row: &[Self], acc: (Self, Self)) -> (Self, Self) {
+                let lo = row.iter().fold(acc.0, |m, &v| m.min(v));
+                let hi = row.iter().fold(acc.1, |m, &v| m.max(v));
+                (lo, hi)
+            }
+            #[inline]
+            fn merge(a: (Self, Self), b: (Self, Self)) -> (Self, Self) {
+                (a.0.min(b.0), a.1.max(b.1))
+            }
+            #[inline]
+            fn norm(self) -> f32 {
+                f32::from(self) * (1.0 / <$t>::MAX as f32)
+            }
+        }
+    };
+}
+scan_int!(u8);
+scan_int!(u16);
+
+impl Scan for f32 {
+    const EMPTY: (Self, Self) = (f32::INFINITY, f32::NEG_INFINITY);
+    #[inline]
+    fn min_max(row: &[Self], acc: (Self, Self)) -> (Self, Self) {
+        // NaN counts as 0 (what sanitising makes of it); `min`/`max` would drop it.
+        row.iter().fold(acc, |(lo, hi), &v| {
+            let v = if v.is_nan() { 0.0 } else { v };
+            (lo.min(v), hi.max(v))
+        })
+    }
+    #[inline]
+    fn merge(a: (Self, Self), b: (Self, Self)) -> (Self, Self) {
+        (a.0.min(b.0), a.1.max(b.1))
+    }
+    #[inline]
+    fn norm(self) -> f32 {
+        self.clamp(0.0, 1.0)
+    }
+}
+
+/// Normalised scalar range `[min, max]` per brick (brick voxels plus the next one on each axis),
+/// read straight from the volume's storage; f32: NaN counts as 0, values clamp to [0, 1].
+fn brick_ranges(volume: &Volume) -> ([u32; 3], Vec<[f32; 2]>) {
+    fn scan<T: Scan>(dims: [u32; 3], data: &[T]) -> ([u32; 3], Vec<[f32; 2]>) {
+        let nb = dims.map(|d| d.div_ceil(BRICK));
+        let count: usize = nb.iter().map(|&n| n as usize).product();
+        let mut acc = vec![T::EMPTY; count];
+        let mut row_mm = vec![T::EMPTY; nb[0] as usize];
+        let (nx, ny) = (dims[0] as usize, dims[1] as usize);
+        let b = BRICK as usize;
+        for z in 0..dims[2] {
+            for y in 0..dims[1] {
+                let row = &data[(z as usize * ny + y as usize) * nx..][..nx];
+                for (bx, mm) in row_mm.iter_mut().enumerate() {
+                    let x0 = bx * b;
+                    let x1 = (x0 + b).min(nx - 1);
+                    *mm = T::min_max(&row[x0..=x1], T::EMPTY);
+                }
+                // A voxel on a brick boundary also belongs to the brick below (its border).
+                let bys = [
+                    Some(y / BRICK),
+                    (y % BRICK == 0 && y > 0).then(|| y / BRICK - 1),
+                ];
+                let bzs = [
+                    Some(z / BRICK),
+                    (z % BRICK == 0 && z > 0).then(|| z / BRICK - 1),
+                ];
+                for bz in bzs.into_iter().flatten().filter(|&v| v < nb[2]) {
+                    for by in bys.into_iter().flatten().filter(|&v| v < nb[1]) {
+                        let base = (bz as usize * nb[1] as usize + by as usize) * nb[0] as usize;
+                        for (o, &mm) in acc[base..base + nb[0] as usize].iter_mut().zip(&row_mm) {
+                            *o = T::merge(*o, mm);
+                        }
+                    }
+                }
+            }
+        }
+        let ranges = acc
+            .into_iter()
+            .map(|(lo, hi)| [lo.norm(), hi.norm()])
+            .collect();
+        (nb, ranges)
+    }
+    match &volume.voxels {
+        Voxels::U8(v) => scan(volume.dims, v),
+        Voxels::U16(v) => scan(volume.dims, v),
+        Voxels::F32(v) => scan(volume.dims, v),
+    }
+}
+
+/// The per-brick occupancy under `tf`, and the depth intervals `[z_min, z_max]` (view space)
+/// of the occupied bricks clipped to the box.
+fn occupancy(
     volume: &Volume,
     tf: &TfTable,
     box_lo: [f64; 3],
     box_hi: [f64; 3],
     depth: impl Fn([f64; 3]) -> f64,
-) -> Vec<(f64, f64)> {
+) -> (Occupancy, Vec<(f64, f64)>) {
     let dims = volume.dims;
-    let nb = dims.map(|d| d.div_ceil(BRICK));
+    let (nb, ranges) = brick_ranges(volume);
+    let occupied: Vec<bool> = ranges
+        .iter()
+        .map(|r| tf.any_opaque(f64::from(r[0]), f64::from(r[1])))
+        .collect();
     let mut out = Vec::new();
     for bz in 0..nb[2] {
         for by in 0..nb[1] {
             for bx in 0..nb[0] {
                 let b = [bx, by, bz];
+                let i = bx as usize + nb[0] as usize * (by as usize + nb[1] as usize * bz as usize);
+                if !occupied[i] {
+                    continue;
+                }
                 let lo: [f64; 3] = std::array::from_fn(|a| {
                     if b[a] == 0 {
                         -0.5
@@ -495,20 +658,6 @@ fn occupied_intervals(
                 if (0..3).any(|a| clo[a] > chi[a]) {
                     continue;
                 }
-                let (mut mn, mut mx) = (f32::INFINITY, f32::NEG_INFINITY);
-                for z in b[2] * BRICK..=((b[2] + 1) * BRICK).min(dims[2] - 1) {
-                    for y in b[1] * BRICK..=((b[1] + 1) * BRICK).min(dims[1] - 1) {
-                        let row = volume.index(0, y, z);
-                        for x in b[0] * BRICK..=((b[0] + 1) * BRICK).min(dims[0] - 1) {
-                            let s = volume.voxels.normalized(row + x as usize);
-                            mn = mn.min(s);
-                            mx = mx.max(s);
-                        }
-                    }
-                }
-                if !tf.any_opaque(f64::from(mn), f64::from(mx)) {
-                    continue;
-                }
                 let (mut zmin, mut zmax) = (f64::INFINITY, f64::NEG_INFINITY);
                 for c in 0..8 {
                     let p = [
@@ -524,5 +673,11 @@ fn occupied_intervals(
             }
         }
     }
-    out
+    (
+        Occupancy {
+            bricks: nb,
+            occupied,
+        },
+        out,
+    )
 }

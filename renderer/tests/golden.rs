@@ -2,7 +2,7 @@
 //! scene. Tolerance: mean absolute difference ≤ 0.5/255 and maximum ≤ 4/255 on 8-bit sRGB (the
 //! GPU-vs-CPU tolerance), for the CPU and the GPU path. On failure the actual image and a ×8
 //! difference image are written to target/test-artifacts/. `RENDERER_UPDATE_GOLDEN=1`
-//! rewrites the goldens from the CPU path.
+//! rewrites the goldens from the reference path.
 
 mod common;
 use common::*;
@@ -33,7 +33,7 @@ fn check(r: &mut Renderer, name: &str, frame: &Frame) {
     let path = golden_path(name);
     let actual = renderer::output::to_srgb8(frame);
     if std::env::var("RENDERER_UPDATE_GOLDEN").is_ok_and(|v| v == "1")
-        && r.kind() == renderer::BackendKind::Cpu
+        && r.kind() == renderer::BackendKind::Reference
     {
         std::fs::create_dir_all(path.parent().unwrap()).unwrap();
         renderer::output::write_png(frame, &path).unwrap();
@@ -87,7 +87,7 @@ fn check(r: &mut Renderer, name: &str, frame: &Frame) {
 #[test]
 fn golden_images() {
     let vol = sphere_plane(40);
-    let mut backends = vec![cpu()];
+    let mut backends = vec![reference(), cpu()];
     backends.extend(gpu());
     for r in &mut backends {
         for (name, s) in cases() {

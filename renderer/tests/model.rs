@@ -19,7 +19,7 @@ fn max_linear_diff(a: &[f32], b: &[f32]) -> f32 {
 #[test]
 fn scs_with_zero_subsamples_equals_ics() {
     let vol = sphere_plane(32);
-    let mut backends = vec![cpu()];
+    let mut backends = vec![reference(), cpu()];
     backends.extend(gpu());
     for r in &mut backends {
         let mut s = scene(Method::Ics, "sharp", 32);
@@ -59,7 +59,7 @@ fn transparent_scene_keeps_light_at_one_through_10000_slices() {
         empty_space_skipping: false,
         ..Scene::default()
     };
-    let mut backends = vec![cpu()];
+    let mut backends = vec![reference(), cpu()];
     backends.extend(gpu());
     for r in &mut backends {
         r.set_light_readback(true);
@@ -84,7 +84,7 @@ fn transparent_scene_keeps_light_at_one_through_10000_slices() {
 #[test]
 fn empty_space_skipping_is_exact_and_cheaper() {
     let vol = sphere_plane(40);
-    let mut backends = vec![cpu()];
+    let mut backends = vec![reference(), cpu()];
     backends.extend(gpu());
     for r in &mut backends {
         for method in [Method::Ics, Method::PiScs] {

@@ -74,8 +74,61 @@ pub fn scene(method: renderer::Method, preset: &str, w: u32) -> Scene {
     s
 }
 
+/// The production CPU path.
 pub fn cpu() -> Renderer {
     Renderer::new(BackendKind::Cpu).unwrap()
+}
+
+/// The f64 reference path every other path is held to.
+pub fn reference() -> Renderer {
+    Renderer::new(BackendKind::Reference).unwrap()
+}
+
+/// Renders `s` with both renderers and asserts the agreement every path owes the reference:
+/// mean absolute difference ≤ 0.5/255 and maximum ≤ 4/255 on 8-bit sRGB display values, on a
+/// scene that covers at least `min_covered` of the frame. On failure both images are written
+/// to target/test-artifacts/.
+pub fn assert_agree(
+    test: &mut Renderer,
+    reference: &mut Renderer,
+    vol: &Volume,
+    s: &Scene,
+    name: &str,
+    min_covered: f64,
+) {
+    let ft = render(test, vol, s);
+    let fr = render(reference, vol, s);
+    assert_valid(&ft, &format!("{name} ({})", test.kind()));
+    assert_valid(&fr, &format!("{name} ({})", reference.kind()));
+    let d = renderer::metrics::compare(ft.width, ft.height, &ft.rgba, &fr.rgba).unwrap();
+    let linear_max = ft
+        .rgba
+        .iter()
+        .zip(&fr.rgba)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    eprintln!(
+        "{name}: mean {:.3}/255 max {:.2}/255 (linear max {linear_max:.1e}) covered {:.2}",
+        d.mean_abs * 255.0,
+        d.max_abs * 255.0,
+        d.covered_fraction
+    );
+    assert!(
+        d.covered_fraction >= min_covered,
+        "{name}: scene too empty ({})",
+        d.covered_fraction
+    );
+    if d.mean_abs > 0.5 / 255.0 || d.max_abs > 4.0 / 255.0 {
+        let dir = artifacts_dir();
+        let file = |who: &str| dir.join(format!("{name}-{who}.png"));
+        renderer::output::write_png(&ft, &file(test.kind().name())).unwrap();
+        renderer::output::write_png(&fr, &file("reference")).unwrap();
+        panic!(
+            "{name}: mean {} max {} (×255)",
+            d.mean_abs * 255.0,
+            d.max_abs * 255.0
+        );
+    }
 }
 
 /// The GPU renderer, or `None` (printing why) when no adapter exists. Panics under `CI=true`.

@@ -1,8 +1,9 @@
-//! The CPU reference path: the model of ILLUMINATION.md in f64, one function per GPU stage with
-//! the same name (`light_propagate` ↔ `shaders/light_propagate.wgsl`, `light_attenuate`,
-//! `eye_composite` ↔ `shaders/eye_composite.wgsl`, `raycast` ↔ `shaders/raycast.wgsl`,
-//! `finalize` ↔ `shaders/finalize.wgsl`), rayon across rows. It executes the same
-//! [`FramePlan`] as the GPU path, so the two differ only in arithmetic precision.
+//! The reference path: the model of ILLUMINATION.md in f64, written to be obviously right, not
+//! fast. One function per GPU stage with the same name (`light_propagate` and `light_attenuate` ↔
+//! `shaders/light_propagate.wgsl`, `eye_composite` ↔ `shaders/eye_composite.wgsl`, `raycast` ↔
+//! `shaders/raycast.wgsl`), rayon across rows. It executes the same [`FramePlan`] as the GPU path
+//! and the production CPU path ([`crate::cpu`]); both are held to it in the tests. Users never run
+//! it: it is [`crate::BackendKind::Reference`], for tests and studies.
 
 use crate::plan::{FramePlan, Grid};
 use crate::preintegration::PreintegrationTable;
@@ -48,8 +49,7 @@ impl CpuVolume<'_> {
 /// Scalar at index-space `p`, or `None` outside the cropped box (opacity 0 there).
 #[inline]
 fn sample(plan: &FramePlan, vol: &CpuVolume<'_>, p: [f64; 3]) -> Option<f64> {
-    let inside = (0..3).all(|a| p[a] >= plan.box_lo[a] && p[a] <= plan.box_hi[a]);
-    inside.then(|| vol.trilinear(p))
+    plan.inside(p).then(|| vol.trilinear(p))
 }
 
 /// Light buffer read at continuous cell coordinate `(gx, gy)` (cell centres at integers),
@@ -382,17 +382,12 @@ pub fn raycast(plan: &FramePlan, vol: &CpuVolume<'_>, tf: &TfTable, acc: &mut [[
     });
 }
 
-/// `C + T·background`, alpha = 1 − T, f32 RGBA.
+/// `C + T·background`, alpha = 1 − T, f32 RGBA (the GPU's read-back accumulator goes through
+/// this too).
 pub fn finalize(plan: &FramePlan, acc: &[[f64; 4]]) -> Vec<f32> {
-    let bg = plan.background;
-    let mut out = Vec::with_capacity(acc.len() * 4);
-    for a in acc {
-        for c in 0..3 {
-            out.push((a[c] + a[3] * bg[c]) as f32);
-        }
-        out.push((1.0 - a[3]) as f32);
-    }
-    out
+    acc.iter()
+        .flat_map(|a| plan.finalize_pixel([a[0], a[1], a[2]], a[3]))
+        .collect()
 }
 
 /// Renders a whole frame on the CPU; returns linear RGBA.

@@ -1,14 +1,13 @@
-//! The GPU path and the CPU path agree: mean absolute difference ≤ 0.5/255 and maximum
-//! ≤ 4/255 on 8-bit sRGB display values, for every method, on small scenes.
+//! The GPU path agrees with the f64 reference: mean absolute difference ≤ 0.5/255 and maximum
+//! ≤ 4/255 on 8-bit sRGB display values, for every method, on small scenes (lavapipe in CI).
 
 mod common;
 use common::*;
-use renderer::metrics::compare;
 use renderer::{Fidelity, Method};
 
 fn check(method: Method, fidelity: Fidelity, light_back: bool, preset: &str, d: f32) {
     let Some(mut g) = gpu() else { return };
-    let mut c = cpu();
+    let mut r = reference();
     let vol = sphere_plane(40);
     let mut s = scene(method, preset, 48);
     s.slice_distance = d;
@@ -17,36 +16,11 @@ fn check(method: Method, fidelity: Fidelity, light_back: bool, preset: &str, d: 
     if let (true, Some(l)) = (light_back, &mut s.light) {
         l.direction = [0.3, 0.4, -0.8];
     }
-    let fg = render(&mut g, &vol, &s);
-    let fc = render(&mut c, &vol, &s);
-    assert_valid(&fg, "gpu");
-    assert_valid(&fc, "cpu");
-    let diff = compare(fg.width, fg.height, &fg.rgba, &fc.rgba).unwrap();
     let name = format!(
-        "{method}-{fidelity:?}-{}",
+        "gpu-{method}-{fidelity:?}-{}",
         if light_back { "back" } else { "front" }
     );
-    eprintln!(
-        "{name}: mean {:.3}/255 max {:.1}/255 covered {:.2}",
-        diff.mean_abs * 255.0,
-        diff.max_abs * 255.0,
-        diff.covered_fraction
-    );
-    assert!(
-        diff.covered_fraction > 0.1,
-        "{name}: scene too empty ({})",
-        diff.covered_fraction
-    );
-    if diff.mean_abs > 0.5 / 255.0 || diff.max_abs > 4.0 / 255.0 {
-        let dir = artifacts_dir();
-        renderer::output::write_png(&fg, &dir.join(format!("gpu_vs_cpu-{name}-gpu.png"))).unwrap();
-        renderer::output::write_png(&fc, &dir.join(format!("gpu_vs_cpu-{name}-cpu.png"))).unwrap();
-        panic!(
-            "{name}: mean {} max {} (×255)",
-            diff.mean_abs * 255.0,
-            diff.max_abs * 255.0
-        );
-    }
+    assert_agree(&mut g, &mut r, &vol, &s, &name, 0.1);
 }
 
 #[test]
@@ -83,7 +57,7 @@ fn pi_scs() {
 #[test]
 fn perspective_and_crop() {
     let Some(mut g) = gpu() else { return };
-    let mut c = cpu();
+    let mut r = reference();
     let vol = sphere_plane(40);
     for method in [Method::Ics, Method::PiScs, Method::RaycastPhong] {
         let mut s = scene(method, "tissue", 48);
@@ -93,20 +67,13 @@ fn perspective_and_crop() {
             min: [0.1, 0.0, 0.2],
             max: [0.8, 1.0, 0.9],
         };
-        let fg = render(&mut g, &vol, &s);
-        let fc = render(&mut c, &vol, &s);
-        assert_valid(&fc, "cpu perspective");
-        let d = compare(48, 48, &fg.rgba, &fc.rgba).unwrap();
-        eprintln!(
-            "{method} perspective+crop: mean {:.3}/255 max {:.1}/255 covered {:.2}",
-            d.mean_abs * 255.0,
-            d.max_abs * 255.0,
-            d.covered_fraction
-        );
-        assert!(d.covered_fraction > 0.1);
-        assert!(
-            d.mean_abs <= 0.5 / 255.0 && d.max_abs <= 4.0 / 255.0,
-            "{method}: {d:?}"
+        assert_agree(
+            &mut g,
+            &mut r,
+            &vol,
+            &s,
+            &format!("gpu-{method}-perspective-crop"),
+            0.1,
         );
     }
 }

@@ -1,0 +1,176 @@
+//! The light stages (ILLUMINATION.md, "Light propagation"; `shaders/light_propagate.wgsl`):
+//! `light_propagate`, the gather of `L_q` from where the light came from, and
+//! `light_attenuate`, the slab's transmittance along the oblique light path.
+
+use super::sampler::{Voxel, span};
+use super::tables::{exp_neg, preintegrated};
+use super::{Ctx, LightRows, MAX_LATTICE, RowBuf, Slab};
+use crate::plan::Step;
+
+/// `L_q[m] = Σ_j w_j · L'[m + offset + o_j]` for grid rows `rows` (inclusive; rows outside the
+/// grid are ones) into `lq`: a pass along x into `tmp`, then along y. The outgoing light `L'`
+/// of the previous step is read from the bands' rows through `row_loc`; its rows are padded
+/// with ones wider than any shift plus kernel, so the integer shear is a shifted row read.
+pub(super) fn light_propagate<T>(
+    ctx: &Ctx<'_, T>,
+    step: &Step,
+    prev: &[LightRows],
+    row_loc: &[(u32, u32)],
+    lq: &mut RowBuf,
+    rows: (i32, i32),
+    tmp: &mut Vec<f32>,
+) {
+    let (nx, ny) = (ctx.nx, ctx.ny as i32);
+    let width = nx + 3;
+    let n_rows = (rows.1 - rows.0 + 1) as usize;
+    lq.r0 = rows.0;
+    lq.rows = n_rows;
+    lq.width = width;
+    lq.nx = nx;
+    lq.ny = ctx.ny;
+    lq.data.clear();
+    lq.data.resize(n_rows * width, 1.0);
+    // Rows of the grid among the requested ones; everything else stays 1.
+    let (g_lo, g_hi) = (rows.0.max(0), rows.1.min(ny - 1));
+    if step.first || g_lo > g_hi {
+        return;
+    }
+    let stride = ctx.stride();
+    let pad = ctx.pad as i64;
+    let prev_row = |y: i32| -> Option<&[f32]> {
+        if y < 0 || y >= ny {
+            return None;
+        }
+        let (b, r) = row_loc[y as usize];
+        let rows = &prev[b as usize];
+        let i = r as usize * stride;
+        Some(&rows.data[i..i + stride])
+    };
+    let [ox, oy] = step.offset;
+    let p = step.passes as i32;
+    let w = &ctx.weights[step.passes as usize];
+    if p == 0 {
+        for y in g_lo..=g_hi {
+            if let Some(src) = prev_row(y + oy) {
+                let s0 = (pad + i64::from(ox)) as usize;
+                let d0 = (y - rows.0) as usize * width + 1;
+                lq.data[d0..d0 + nx].copy_from_slice(&src[s0..s0 + nx]);
+            }
+        }
+        return;
+    }
+    // Pass along x: tmp rows for source rows [g_lo + oy − p, g_hi + oy + p].
+    let t0 = g_lo + oy - p;
+    let t_rows = (g_hi - g_lo + 2 * p + 1) as usize;
+    tmp.clear();
+    tmp.resize(t_rows * nx, 1.0);
+    for (tr, dst) in tmp.chunks_exact_mut(nx).enumerate() {
+        let Some(src) = prev_row(t0 + tr as i32) else {
+            continue;
+        };
+        let s0 = (pad + i64::from(ox) - i64::from(p)) as usize;
+        let first = &src[s0..s0 + nx];
+        for (d, &s) in dst.iter_mut().zip(first) {
+            *d = w[0] * s;
+        }
+        for (j, &wj) in w.iter().enumerate().skip(1) {
+            let s = &src[s0 + j..s0 + j + nx];
+            for (d, &v) in dst.iter_mut().zip(s) {
+                *d += wj * v;
+            }
+        }
+    }
+    // Pass along y into L_q.
+    for y in g_lo..=g_hi {
+        let d0 = (y - rows.0) as usize * width + 1;
+        let dst = &mut lq.data[d0..d0 + nx];
+        let r0 = (y + oy - p - t0) as usize;
+        let first = &tmp[r0 * nx..(r0 + 1) * nx];
+        for (d, &s) in dst.iter_mut().zip(first) {
+            *d = w[0] * s;
+        }
+        for (j, &wj) in w.iter().enumerate().skip(1) {
+            let s = &tmp[(r0 + j) * nx..(r0 + j + 1) * nx];
+            for (d, &v) in dst.iter_mut().zip(s) {
+                *d += wj * v;
+            }
+        }
+    }
+}
+
+/// `L'_q = L_q · t_q` on grid row `my`: `cells` holds `L_q` on entry and `L'_q` on return. Only
+/// the cells whose light path in the slab meets the box are touched (`t = 1` elsewhere).
+pub(super) fn light_attenuate<T: Voxel>(ctx: &Ctx<'_, T>, sl: &Slab, my: u32, cells: &mut [f32]) {
+    let plan = ctx.plan;
+    let Some(l) = &plan.light else {
+        return;
+    };
+    let n1 = f64::from(plan.n_sub + 1);
+    let count = ctx.count;
+    let nx = ctx.nx as u32;
+    let (x0, y0) = (f64::from(plan.grid.x0), f64::from(plan.grid.y0));
+    let f = sl.frac;
+    let cy = y0 + f64::from(my) + 0.5 - f[1];
+    let mut a32 = [[0f32; 3]; MAX_LATTICE];
+    let mut sp = [(0u32, 0u32); MAX_LATTICE];
+    let b32 = plan.idx_ax.map(|v| v as f32);
+    let (mut lo, mut hi) = (u32::MAX, 0u32);
+    for i in 0..count {
+        let u = i as f64 / n1;
+        let z = sl.z[i];
+        let (dx, dy) = (l.delta[0] * u, l.delta[1] * u);
+        let a = plan.index_pos(x0 + 0.5 - f[0] - dx, cy - dy, z);
+        sp[i] = span(a, plan.idx_ax, &plan.box_lo, &plan.box_hi, nx, |mx| {
+            let cx = x0 + f64::from(mx) + 0.5 - f[0];
+            plan.inside(plan.index_pos(cx - dx, cy - dy, z))
+        });
+        a32[i] = a.map(|v| v as f32);
+        if i <= plan.n_sub as usize && sp[i].0 < sp[i].1 {
+            lo = lo.min(sp[i].0);
+            hi = hi.max(sp[i].1);
+        }
+    }
+    if lo >= hi {
+        return;
+    }
+    let vol = &ctx.vol;
+    let at = |i: usize, mxf: f32| -> [f32; 3] {
+        let a = a32[i];
+        [
+            a[0] + mxf * b32[0],
+            a[1] + mxf * b32[1],
+            a[2] + mxf * b32[2],
+        ]
+    };
+    match ctx.pi {
+        None => {
+            let to_table = ctx.to_table;
+            for (i, &(s, e)) in sp.iter().enumerate().take(plan.n_sub as usize + 1) {
+                for mx in s..e {
+                    if let Some(v) = vol.sample(at(i, mx as f32)) {
+                        cells[mx as usize] *= ctx.tables.light(v * to_table);
+                    }
+                }
+            }
+        }
+        Some(pt) => {
+            let (to_pi, ps) = (ctx.to_pi, ctx.path_scale);
+            let within = |i: usize, mx: u32| mx >= sp[i].0 && mx < sp[i].1;
+            for mx in lo..hi {
+                let mxf = mx as f32;
+                let mut od = 0.0f32;
+                let mut cur = within(0, mx).then(|| vol.trilinear(at(0, mxf)));
+                for i in 0..=plan.n_sub as usize {
+                    let nxt = within(i + 1, mx).then(|| vol.trilinear(at(i + 1, mxf)));
+                    if let Some(a) = cur {
+                        let b = nxt.unwrap_or(a);
+                        let (sf, sb) = if ctx.ftb { (a, b) } else { (b, a) };
+                        od += preintegrated(pt, sf * to_pi, sb * to_pi)[3];
+                    }
+                    cur = nxt;
+                }
+                cells[mx as usize] *= exp_neg(od * ps);
+            }
+        }
+    }
+}

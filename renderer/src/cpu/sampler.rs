@@ -1,0 +1,278 @@
+//! Reading the volume from its own storage: a trilinear sample without per-tap clamps, and the
+//! exact span of a row of samples that lies inside the cropped box.
+
+use crate::plan::{BRICK, Occupancy};
+
+/// A voxel type the CPU path samples directly (no per-frame conversion for u8 and u16).
+pub trait Voxel: Copy + Send + Sync + 'static {
+    fn value(self) -> f32;
+}
+
+impl Voxel for u8 {
+    #[inline(always)]
+    fn value(self) -> f32 {
+        f32::from(self)
+    }
+}
+
+impl Voxel for u16 {
+    #[inline(always)]
+    fn value(self) -> f32 {
+        f32::from(self)
+    }
+}
+
+impl Voxel for f32 {
+    #[inline(always)]
+    fn value(self) -> f32 {
+        self
+    }
+}
+
+/// Cell-centred trilinear sampling in raw voxel units, skipping samples that the occupancy
+/// proves transparent.
+#[derive(Debug, Clone, Copy)]
+pub struct Sampler<'a, T> {
+    data: &'a [T],
+    /// Per-brick occupancy ([`crate::plan::Occupancy`]), x fastest.
+    occupied: &'a [bool],
+    brick_row: usize,
+    brick_plane: usize,
+    /// `n − 1` per axis: positions are clamped to `[0, n − 1]`.
+    hi: [f32; 3],
+    /// `max(n − 2, 0)`: the largest base index, so `base + 1` is always a voxel.
+    base_max: [u32; 3],
+    /// Offset of the upper tap per axis (0 on an axis of one voxel).
+    tap: [usize; 3],
+    row: usize,
+    plane: usize,
+}
+
+impl<'a, T: Voxel> Sampler<'a, T> {
+    /// `data.len()` must be `dims[0]·dims[1]·dims[2]` (the volume was validated).
+    pub fn new(dims: [u32; 3], data: &'a [T], occupancy: &'a Occupancy) -> Sampler<'a, T> {
+        let row = dims[0] as usize;
+        let plane = row * dims[1] as usize;
+        let stride = [1, row, plane];
+        let nb = occupancy.bricks.map(|b| b as usize);
+        Sampler {
+            data,
+            occupied: &occupancy.occupied,
+            brick_row: nb[0],
+            brick_plane: nb[0] * nb[1],
+            hi: dims.map(|n| n.saturating_sub(1) as f32),
+            base_max: dims.map(|n| n.saturating_sub(2)),
+            tap: std::array::from_fn(|a| if dims[a] > 1 { stride[a] } else { 0 }),
+            row,
+            plane,
+        }
+    }
+
+    /// The sample at index-space `p`, as a texture with clamp-to-edge gives it. Clamping the
+    /// position once to `[0, n − 1]` gives the same value as clamping each of the 8 taps (below
+    /// 0 and above `n − 1` every tap is the edge voxel), so the taps need no checks of their own.
+    #[inline(always)]
+    pub fn trilinear(&self, p: [f32; 3]) -> f32 {
+        let (base, f) = self.base(p);
+        self.interpolate(base, f)
+    }
+
+    /// [`Sampler::trilinear`], or `None` where the sample lies in a brick the occupancy proves
+    /// transparent under the TF (its τ is 0, so it neither emits nor absorbs).
+    #[inline(always)]
+    pub fn sample(&self, p: [f32; 3]) -> Option<f32> {
+        let (base, f) = self.base(p);
+        let b = (base[0] / BRICK) as usize
+            + (base[1] / BRICK) as usize * self.brick_row
+            + (base[2] / BRICK) as usize * self.brick_plane;
+        if !self.occupied.get(b).copied().unwrap_or(true) {
+            return None;
+        }
+        Some(self.interpolate(base, f))
+    }
+
+    /// Base voxel and fractions of the sample at `p`.
+    #[inline(always)]
+    fn base(&self, p: [f32; 3]) -> ([u32; 3], [f32; 3]) {
+        // `max` first: a NaN position becomes 0, never an out-of-range index.
+        let x = p[0].max(0.0).min(self.hi[0]);
+        let y = p[1].max(0.0).min(self.hi[1]);
+        let z = p[2].max(0.0).min(self.hi[2]);
+        // Non-negative and below 2^31: the conversion truncates, which is the floor.
+        let ix = (x as i32 as u32).min(self.base_max[0]);
+        let iy = (y as i32 as u32).min(self.base_max[1]);
+        let iz = (z as i32 as u32).min(self.base_max[2]);
+        ([ix, iy, iz], [x - ix as f32, y - iy as f32, z - iz as f32])
+    }
+
+    #[inline(always)]
+    fn interpolate(&self, [ix, iy, iz]: [u32; 3], [fx, fy, fz]: [f32; 3]) -> f32 {
+        let i = ix as usize + iy as usize * self.row + iz as usize * self.plane;
+        let [tx, ty, tz] = self.tap;
+        let w = &self.data[i..=i + tx + ty + tz];
+        let v = |k: usize| w[k].value();
+        let c00 = lerp(v(0), v(tx), fx);
+        let c10 = lerp(v(ty), v(tx + ty), fx);
+        let c01 = lerp(v(tz), v(tx + tz), fx);
+        let c11 = lerp(v(ty + tz), v(tx + ty + tz), fx);
+        lerp(lerp(c00, c10, fy), lerp(c01, c11, fy), fz)
+    }
+}
+
+#[inline(always)]
+pub fn lerp(a: f32, b: f32, t: f32) -> f32 {
+    a + t * (b - a)
+}
+
+/// The half-open range of `k ∈ [0, n)` for which `a + k·b` lies inside `[lo, hi]` on every axis.
+///
+/// The range is solved in f64 and its ends are then settled with `inside(k)`, the caller's own
+/// per-sample test (the one the reference evaluates), so a sample exactly on the box face is in
+/// or out as it is there. The box is convex and the positions affine in `k`, so the samples
+/// inside form one run.
+pub fn span(
+    a: [f64; 3],
+    b: [f64; 3],
+    lo: &[f64; 3],
+    hi: &[f64; 3],
+    n: u32,
+    inside: impl Fn(u32) -> bool,
+) -> (u32, u32) {
+    if n == 0 {
+        return (0, 0);
+    }
+    let (mut k0, mut k1) = (0.0f64, f64::from(n - 1));
+    for ax in 0..3 {
+        if b[ax] == 0.0 {
+            if !(a[ax] >= lo[ax] && a[ax] <= hi[ax]) {
+                return (0, 0);
+            }
+            continue;
+        }
+        let t0 = (lo[ax] - a[ax]) / b[ax];
+        let t1 = (hi[ax] - a[ax]) / b[ax];
+        let (t0, t1) = if b[ax] > 0.0 { (t0, t1) } else { (t1, t0) };
+        k0 = k0.max(t0);
+        k1 = k1.min(t1);
+    }
+    if k0 - 2.0 > k1 || k0.is_nan() || k1.is_nan() {
+        return (0, 0);
+    }
+    let last = n - 1;
+    let mut s = k0.ceil().clamp(0.0, f64::from(last)) as u32;
+    let mut e = (k1.floor().clamp(-1.0, f64::from(last)) + 1.0) as u32;
+    if s >= e {
+        // Empty or one sample on a face: look at the neighbours of the solved bound.
+        match [s, s.saturating_sub(1), (s + 1).min(last)]
+            .into_iter()
+            .find(|&k| inside(k))
+        {
+            Some(k) => (s, e) = (k, k + 1),
+            None => return (0, 0),
+        }
+    }
+    while s < e && !inside(s) {
+        s += 1;
+    }
+    while e > s && !inside(e - 1) {
+        e -= 1;
+    }
+    if s == e {
+        return (0, 0);
+    }
+    while s > 0 && inside(s - 1) {
+        s -= 1;
+    }
+    while e < n && inside(e) {
+        e += 1;
+    }
+    (s, e)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn reference_trilinear(dims: [u32; 3], data: &[f32], p: [f64; 3]) -> f64 {
+        let d = dims.map(i64::from);
+        let at = |x: i64, y: i64, z: i64| {
+            let (x, y, z) = (
+                x.clamp(0, d[0] - 1),
+                y.clamp(0, d[1] - 1),
+                z.clamp(0, d[2] - 1),
+            );
+            f64::from(data[(x + d[0] * (y + d[1] * z)) as usize])
+        };
+        let f0 = p.map(f64::floor);
+        let (x, y, z) = (f0[0] as i64, f0[1] as i64, f0[2] as i64);
+        let (fx, fy, fz) = (p[0] - f0[0], p[1] - f0[1], p[2] - f0[2]);
+        let l = |a: f64, b: f64, t: f64| a + t * (b - a);
+        let c00 = l(at(x, y, z), at(x + 1, y, z), fx);
+        let c10 = l(at(x, y + 1, z), at(x + 1, y + 1, z), fx);
+        let c01 = l(at(x, y, z + 1), at(x + 1, y, z + 1), fx);
+        let c11 = l(at(x, y + 1, z + 1), at(x + 1, y + 1, z + 1), fx);
+        l(l(c00, c10, fy), l(c01, c11, fy), fz)
+    }
+
+    #[test]
+    fn clamped_position_equals_clamped_taps() {
+        for dims in [[1u32, 1, 1], [2, 3, 1], [5, 4, 3], [1, 6, 2]] {
+            let n = (dims[0] * dims[1] * dims[2]) as usize;
+            let data: Vec<f32> = (0..n).map(|i| ((i * 37) % 11) as f32).collect();
+            let occ = Occupancy {
+                bricks: dims.map(|d| d.div_ceil(BRICK)),
+                occupied: vec![true; dims.iter().map(|&d| d.div_ceil(BRICK) as usize).product()],
+            };
+            let s = Sampler::new(dims, &data, &occ);
+            for k in 0..2000 {
+                let t = k as f64 * 0.618_034;
+                let p: [f64; 3] = std::array::from_fn(|a| {
+                    (t * (a as f64 + 1.3)).sin() * f64::from(dims[a]) * 0.8
+                        + f64::from(dims[a]) * 0.5
+                        - 0.5
+                });
+                let want = reference_trilinear(dims, &data, p);
+                let got = s.trilinear(p.map(|v| v as f32));
+                assert!(
+                    (f64::from(got) - want).abs() < 1e-4,
+                    "{dims:?} {p:?}: {got} vs {want}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn span_matches_the_per_sample_test() {
+        let lo = [-0.5, -0.5, -0.5];
+        let hi = [31.5, 15.5, 63.5];
+        for case in 0..500u32 {
+            let t = f64::from(case);
+            let a = [
+                (t * 0.37).sin() * 50.0,
+                (t * 0.71).cos() * 30.0,
+                20.0 + t.sin() * 40.0,
+            ];
+            let b = [
+                (t * 0.13).cos() * 0.7,
+                (t * 0.29).sin() * 0.3,
+                if case % 7 == 0 { 0.0 } else { 0.2 },
+            ];
+            let inside = |k: u32| {
+                let k = f64::from(k);
+                (0..3).all(|ax| {
+                    let p = a[ax] + k * b[ax];
+                    p >= lo[ax] && p <= hi[ax]
+                })
+            };
+            let n = 200;
+            let (s, e) = span(a, b, &lo, &hi, n, inside);
+            for k in 0..n {
+                assert_eq!(
+                    inside(k),
+                    k >= s && k < e,
+                    "case {case} k {k}: span {s}..{e}"
+                );
+            }
+        }
+    }
+}

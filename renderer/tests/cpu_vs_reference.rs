@@ -1,0 +1,210 @@
+//! The production CPU path agrees with the f64 reference: mean absolute difference ≤ 0.5/255
+//! and maximum ≤ 4/255 on 8-bit sRGB display values, for every method, fidelity mode, light
+//! side, projection, crop, voxel type and the awkward geometry (a crop face exactly on voxel
+//! centres seen along an axis, anisotropic spacing, non-square viewports).
+
+mod common;
+use common::*;
+use protocol::{Volume, Voxels};
+use renderer::{CropBox, Fidelity, Method, Projection};
+
+const METHODS: [Method; 6] = Method::ALL;
+
+fn light_back(s: &mut renderer::Scene) {
+    if let Some(l) = &mut s.light {
+        l.direction = [0.3, 0.4, -0.8];
+    }
+}
+
+#[test]
+fn every_method_fidelity_and_light_side() {
+    let (mut c, mut r) = (cpu(), reference());
+    let vol = sphere_plane(40);
+    for method in METHODS {
+        for fidelity in [Fidelity::Default, Fidelity::Paper] {
+            for back in [false, true] {
+                let preset = if back { "soft" } else { "sharp" };
+                let mut s = scene(method, preset, 48);
+                s.slice_distance = if method.is_slice_based() { 1.5 } else { 1.0 };
+                s.subsamples = 2;
+                s.fidelity = fidelity;
+                if back {
+                    light_back(&mut s);
+                }
+                let name = format!(
+                    "{method}-{fidelity:?}-{}",
+                    if back { "back" } else { "front" }
+                );
+                assert_agree(&mut c, &mut r, &vol, &s, &name, 0.1);
+            }
+        }
+    }
+}
+
+#[test]
+fn perspective_and_crop_front_and_back() {
+    let (mut c, mut r) = (cpu(), reference());
+    let vol = sphere_plane(40);
+    for method in METHODS {
+        for back in [false, true] {
+            let mut s = scene(method, "tissue", 48);
+            s.camera.projection = Projection::Perspective;
+            s.camera.distance = 2.5;
+            s.crop = CropBox {
+                min: [0.1, 0.0, 0.2],
+                max: [0.8, 1.0, 0.9],
+            };
+            s.subsamples = 3;
+            if back {
+                light_back(&mut s);
+            }
+            let name = format!(
+                "{method}-perspective-crop-{}",
+                if back { "back" } else { "front" }
+            );
+            assert_agree(&mut c, &mut r, &vol, &s, &name, 0.1);
+        }
+    }
+}
+
+/// The heart scene's crop face (x = 0.5 of a 40-voxel edge: exactly between voxel centres 19
+/// and 20) seen head-on and along the axes, where sample positions fall on the face.
+#[test]
+fn crop_face_on_the_lattice_and_axis_aligned_views() {
+    let (mut c, mut r) = (cpu(), reference());
+    let vol = sphere_plane(40);
+    for (az, el) in [(90.0, 0.0), (0.0, 0.0), (90.0, 20.0), (180.0, 0.0)] {
+        for method in [Method::Ics, Method::Scs, Method::PiIcs, Method::Raycast] {
+            let mut s = scene(method, "sharp", 40);
+            s.crop = CropBox {
+                min: [0.0, 0.0, 0.0],
+                max: [0.5, 1.0, 1.0],
+            };
+            s.camera.azimuth_deg = az;
+            s.camera.elevation_deg = el;
+            s.slice_distance = 1.0;
+            assert_agree(
+                &mut c,
+                &mut r,
+                &vol,
+                &s,
+                &format!("{method}-axis-{az}-{el}"),
+                0.02,
+            );
+        }
+    }
+}
+
+fn to_u16(v: &Volume) -> Volume {
+    let Voxels::U8(d) = &v.voxels else {
+        unreachable!()
+    };
+    Volume::new(
+        v.dims,
+        Voxels::U16(d.iter().map(|&x| u16::from(x) * 257).collect()),
+    )
+    .unwrap()
+}
+
+fn to_f32_with_non_finite(v: &Volume) -> Volume {
+    let Voxels::U8(d) = &v.voxels else {
+        unreachable!()
+    };
+    let mut f: Vec<f32> = d.iter().map(|&x| f32::from(x) / 255.0).collect();
+    for (i, x) in f.iter_mut().enumerate() {
+        match i % 997 {
+            0 => *x = f32::NAN,
+            1 => *x = f32::INFINITY,
+            2 => *x = 1.5,
+            3 => *x = -0.25,
+            _ => {}
+        }
+    }
+    Volume::new(v.dims, Voxels::F32(f)).unwrap()
+}
+
+#[test]
+fn u16_and_f32_volumes() {
+    let (mut c, mut r) = (cpu(), reference());
+    let base = sphere_plane(32);
+    for (kind, vol) in [
+        ("u16", to_u16(&base)),
+        ("f32", to_f32_with_non_finite(&base)),
+    ] {
+        for method in [Method::Ics, Method::PiScs, Method::RaycastPhong] {
+            let mut s = scene(method, "sharp", 40);
+            s.slice_distance = 1.25;
+            assert_agree(&mut c, &mut r, &vol, &s, &format!("{method}-{kind}"), 0.1);
+        }
+    }
+    let f = render(
+        &mut c,
+        &to_f32_with_non_finite(&base),
+        &scene(Method::Ics, "sharp", 16),
+    );
+    assert!(f.stats.non_finite_voxels > 0);
+}
+
+#[test]
+fn no_light_anisotropic_spacing_and_odd_viewports() {
+    let (mut c, mut r) = (cpu(), reference());
+    let mut vol = sphere_plane(32);
+    vol.spacing = [0.5, 1.0, 2.0];
+    for method in [Method::Ics, Method::Scs, Method::PiScs] {
+        for (w, h) in [(61, 37), (23, 70)] {
+            let mut s = scene(method, "tissue", 48);
+            s.viewport = renderer::Viewport {
+                width: w,
+                height: h,
+            };
+            s.slice_distance = 0.75;
+            assert_agree(
+                &mut c,
+                &mut r,
+                &vol,
+                &s,
+                &format!("{method}-aniso-{w}x{h}"),
+                0.02,
+            );
+            s.light = None;
+            assert_agree(
+                &mut c,
+                &mut r,
+                &vol,
+                &s,
+                &format!("{method}-nolight-{w}x{h}"),
+                0.02,
+            );
+        }
+    }
+}
+
+/// The light buffer itself, not only the image: the last `L_q` agrees cell by cell.
+#[test]
+fn last_light_buffer_agrees() {
+    let (mut c, mut r) = (cpu(), reference());
+    c.set_light_readback(true);
+    r.set_light_readback(true);
+    let vol = sphere_plane(32);
+    for method in [Method::Ics, Method::Scs, Method::PiIcs] {
+        let mut s = scene(method, "sharp", 40);
+        s.slice_distance = 0.8;
+        render(&mut c, &vol, &s);
+        render(&mut r, &vol, &s);
+        let (lc, lr) = (
+            c.last_light_buffer().unwrap(),
+            r.last_light_buffer().unwrap(),
+        );
+        assert_eq!(lc.len(), lr.len());
+        let worst = lc
+            .iter()
+            .zip(lr)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        assert!(worst < 2e-3, "{method}: light buffers differ by {worst}");
+        assert!(
+            lr.iter().any(|&v| v < 0.5),
+            "{method}: no shadow in the buffer"
+        );
+    }
+}
