@@ -13,7 +13,9 @@
 use crate::RenderError;
 use crate::scene::{Fidelity, Method, Projection, Scene};
 use crate::tf_table::TfTable;
+use multiversion::multiversion;
 use protocol::{Volume, Voxels};
+use rayon::prelude::*;
 
 /// Edge of an occupancy brick in voxels.
 pub const BRICK: u32 = 8;
@@ -512,28 +514,34 @@ impl Occupancy {
     }
 }
 
-/// A voxel type whose brick ranges are scanned in its own representation (integer min/max
-/// vectorises; the range is normalised once per brick).
-trait Scan: Copy {
-    const EMPTY: (Self, Self);
-    fn min_max(row: &[Self], acc: (Self, Self)) -> (Self, Self);
-    fn merge(a: (Self, Self), b: (Self, Self)) -> (Self, Self);
+/// A voxel type whose brick ranges are scanned in its own representation: rows are folded
+/// element-wise (a loop the compiler vectorises), the range is normalised once per brick.
+trait Scan: Copy + Send + Sync {
+    const LO: Self;
+    const HI: Self;
+    /// The value as the range counts it (f32: NaN is 0, what sanitising makes of it).
+    fn clean(self) -> Self;
+    fn min(a: Self, b: Self) -> Self;
+    fn max(a: Self, b: Self) -> Self;
     fn norm(self) -> f32;
 }
 
 macro_rules! scan_int {
     ($t:ty) => {
         impl Scan for $t {
-            const EMPTY: (Self, Self) = (<$t>::MAX, <$t>::MIN);
-            #[inline]
-            fn min_max(row: &[Self], acc: (Self, Self)) -> (Self, Self) {
-                let lo = row.iter().fold(acc.0, |m, &v| m.min(v));
-                let hi = row.iter().fold(acc.1, |m, &v| m.max(v));
-                (lo, hi)
+            const LO: Self = <$t>::MAX;
+            const HI: Self = <$t>::MIN;
+            #[inline(always)]
+            fn clean(self) -> Self {
+                self
             }
-            #[inline]
-            fn merge(a: (Self, Self), b: (Self, Self)) -> (Self, Self) {
-                (a.0.min(b.0), a.1.max(b.1))
+            #[inline(always)]
+            fn min(a: Self, b: Self) -> Self {
+                a.min(b)
+            }
+            #[inline(always)]
+            fn max(a: Self, b: Self) -> Self {
+                a.max(b)
             }
             #[inline]
             fn norm(self) -> f32 {
@@ -546,18 +554,19 @@ scan_int!(u8);
 scan_int!(u16);
 
 impl Scan for f32 {
-    const EMPTY: (Self, Self) = (f32::INFINITY, f32::NEG_INFINITY);
-    #[inline]
-    fn min_max(row: &[Self], acc: (Self, Self)) -> (Self, Self) {
-        // NaN counts as 0 (what sanitising makes of it); `min`/`max` would drop it.
-        row.iter().fold(acc, |(lo, hi), &v| {
-            let v = if v.is_nan() { 0.0 } else { v };
-            (lo.min(v), hi.max(v))
-        })
+    const LO: Self = f32::INFINITY;
+    const HI: Self = f32::NEG_INFINITY;
+    #[inline(always)]
+    fn clean(self) -> Self {
+        if self.is_nan() { 0.0 } else { self }
     }
-    #[inline]
-    fn merge(a: (Self, Self), b: (Self, Self)) -> (Self, Self) {
-        (a.0.min(b.0), a.1.max(b.1))
+    #[inline(always)]
+    fn min(a: Self, b: Self) -> Self {
+        a.min(b)
+    }
+    #[inline(always)]
+    fn max(a: Self, b: Self) -> Self {
+        a.max(b)
     }
     #[inline]
     fn norm(self) -> f32 {
@@ -565,48 +574,49 @@ impl Scan for f32 {
     }
 }
 
+/// `lo[x] = min(lo[x], row[x])`, `hi[x] = max(hi[x], row[x])`.
+#[multiversion(targets("x86_64+avx2+fma"))]
+fn fold_row<T: Scan>(row: &[T], lo: &mut [T], hi: &mut [T]) {
+    for ((l, h), &v) in lo.iter_mut().zip(hi.iter_mut()).zip(row) {
+        let v = v.clean();
+        *l = T::min(*l, v);
+        *h = T::max(*h, v);
+    }
+}
+
 /// Normalised scalar range `[min, max]` per brick (brick voxels plus the next one on each axis),
-/// read straight from the volume's storage; f32: NaN counts as 0, values clamp to [0, 1].
+/// read straight from the volume's storage; f32: NaN counts as 0, values clamp to [0, 1]. Each
+/// row of bricks folds its `(B + 1)²` voxel rows element-wise, then reduces along x; rows of
+/// bricks run in parallel.
 fn brick_ranges(volume: &Volume) -> ([u32; 3], Vec<[f32; 2]>) {
     fn scan<T: Scan>(dims: [u32; 3], data: &[T]) -> ([u32; 3], Vec<[f32; 2]>) {
         let nb = dims.map(|d| d.div_ceil(BRICK));
-        let count: usize = nb.iter().map(|&n| n as usize).product();
-        let mut acc = vec![T::EMPTY; count];
-        let mut row_mm = vec![T::EMPTY; nb[0] as usize];
-        let (nx, ny) = (dims[0] as usize, dims[1] as usize);
+        let (nx, ny, nz) = (dims[0] as usize, dims[1] as usize, dims[2] as usize);
         let b = BRICK as usize;
-        for z in 0..dims[2] {
-            for y in 0..dims[1] {
-                let row = &data[(z as usize * ny + y as usize) * nx..][..nx];
-                for (bx, mm) in row_mm.iter_mut().enumerate() {
-                    let x0 = bx * b;
-                    let x1 = (x0 + b).min(nx - 1);
-                    *mm = T::min_max(&row[x0..=x1], T::EMPTY);
-                }
-                // A voxel on a brick boundary also belongs to the brick below (its border).
-                let bys = [
-                    Some(y / BRICK),
-                    (y % BRICK == 0 && y > 0).then(|| y / BRICK - 1),
-                ];
-                let bzs = [
-                    Some(z / BRICK),
-                    (z % BRICK == 0 && z > 0).then(|| z / BRICK - 1),
-                ];
-                for bz in bzs.into_iter().flatten().filter(|&v| v < nb[2]) {
-                    for by in bys.into_iter().flatten().filter(|&v| v < nb[1]) {
-                        let base = (bz as usize * nb[1] as usize + by as usize) * nb[0] as usize;
-                        for (o, &mm) in acc[base..base + nb[0] as usize].iter_mut().zip(&row_mm) {
-                            *o = T::merge(*o, mm);
+        let mut out = vec![[0f32; 2]; nb.iter().map(|&n| n as usize).product()];
+        out.par_chunks_mut(nb[0] as usize)
+            .enumerate()
+            .for_each_init(
+                || (vec![T::LO; nx], vec![T::HI; nx]),
+                |(lo, hi), (row_index, bricks)| {
+                    let (by, bz) = (row_index % nb[1] as usize, row_index / nb[1] as usize);
+                    lo.fill(T::LO);
+                    hi.fill(T::HI);
+                    for z in bz * b..=(bz * b + b).min(nz - 1) {
+                        for y in by * b..=(by * b + b).min(ny - 1) {
+                            let row = &data[(z * ny + y) * nx..][..nx];
+                            fold_row(row, lo, hi);
                         }
                     }
-                }
-            }
-        }
-        let ranges = acc
-            .into_iter()
-            .map(|(lo, hi)| [lo.norm(), hi.norm()])
-            .collect();
-        (nb, ranges)
+                    for (bx, o) in bricks.iter_mut().enumerate() {
+                        let (x0, x1) = (bx * b, (bx * b + b).min(nx - 1));
+                        let l = lo[x0..=x1].iter().fold(T::LO, |m, &v| T::min(m, v));
+                        let h = hi[x0..=x1].iter().fold(T::HI, |m, &v| T::max(m, v));
+                        *o = [l.norm(), h.norm()];
+                    }
+                },
+            );
+        (nb, out)
     }
     match &volume.voxels {
         Voxels::U8(v) => scan(volume.dims, v),
@@ -680,4 +690,45 @@ fn occupancy(
         },
         out,
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn brick_ranges_cover_each_brick_and_its_far_neighbours() {
+        let dims = [19u32, 9, 17];
+        let n = (dims[0] * dims[1] * dims[2]) as usize;
+        let data: Vec<u8> = (0..n).map(|i| ((i * 7919) % 251) as u8).collect();
+        let vol = Volume::new(dims, Voxels::U8(data.clone())).unwrap();
+        let (nb, ranges) = brick_ranges(&vol);
+        assert_eq!(nb, [3, 2, 3]);
+        for bz in 0..nb[2] {
+            for by in 0..nb[1] {
+                for bx in 0..nb[0] {
+                    let b = [bx, by, bz];
+                    let (mut lo, mut hi) = (255u8, 0u8);
+                    for z in b[2] * BRICK..=((b[2] + 1) * BRICK).min(dims[2] - 1) {
+                        for y in b[1] * BRICK..=((b[1] + 1) * BRICK).min(dims[1] - 1) {
+                            for x in b[0] * BRICK..=((b[0] + 1) * BRICK).min(dims[0] - 1) {
+                                let v = data[vol.index(x, y, z)];
+                                lo = lo.min(v);
+                                hi = hi.max(v);
+                            }
+                        }
+                    }
+                    let i = (bx + nb[0] * (by + nb[1] * bz)) as usize;
+                    let norm = |v: u8| f32::from(v) * (1.0 / 255.0);
+                    assert_eq!(ranges[i], [norm(lo), norm(hi)], "{b:?}");
+                }
+            }
+        }
+        let f = Volume::new(
+            [2, 2, 2],
+            Voxels::F32(vec![f32::NAN, 0.5, 2.0, 0.25, 0.3, 0.3, 0.3, 0.3]),
+        )
+        .unwrap();
+        assert_eq!(brick_ranges(&f).1, vec![[0.0, 1.0]]);
+    }
 }

@@ -1,9 +1,11 @@
 //! `eye_composite`: shading and compositing the eye samples of one slab into `[C, T]`, one pixel
 //! row at a time (ILLUMINATION.md, "Compositing" and "Shading"; `shaders/eye_composite.wgsl`).
 
+use super::classify::{CHUNK, Line};
+use super::composite::{Lighting, RowAcc, composite};
 use super::sampler::{Voxel, span};
 use super::tables::{exp_neg, preintegrated};
-use super::{Acc, Ctx, MAX_LATTICE, RowBuf, Shade, Slab};
+use super::{Acc, Ctx, MAX_LATTICE, RowBuf, Scratch, Shade, Slab};
 
 /// The light rows (inclusive, with a row of margin) that the bilinear light reads of pixel rows
 /// `[p0, p1)` touch on slab `sl` when the buffer's fractional shear is `frac_y`.
@@ -40,6 +42,7 @@ pub(super) fn eye_composite<T: Voxel>(
     py: u32,
     p0: u32,
     acc: &mut Acc,
+    scratch: &mut Scratch,
     light: Option<&RowBuf>,
     next: Option<&RowBuf>,
 ) {
@@ -47,7 +50,7 @@ pub(super) fn eye_composite<T: Voxel>(
     let persp = ctx.plan.perspective;
     macro_rules! go {
         ($pi:literal, $ftb:literal, $persp:literal) => {
-            row::<T, $pi, $ftb, $persp>(ctx, sl, shade, py, p0, acc, light, next)
+            row::<T, $pi, $ftb, $persp>(ctx, sl, shade, py, p0, acc, scratch, light, next)
         };
     }
     match (pi, ctx.ftb, persp) {
@@ -70,6 +73,7 @@ fn row<T: Voxel, const PI: bool, const FTB: bool, const PERSP: bool>(
     py: u32,
     p0: u32,
     acc: &mut Acc,
+    scratch: &mut Scratch,
     light: Option<&RowBuf>,
     next: Option<&RowBuf>,
 ) {
@@ -83,10 +87,10 @@ fn row<T: Voxel, const PI: bool, const FTB: bool, const PERSP: bool>(
 
     let Acc { c, t, live } = acc;
     let live = &mut live[r];
-    let [c0, c1, c2] = c;
-    let c0 = &mut c0[base..base + w as usize];
-    let c1 = &mut c1[base..base + w as usize];
-    let c2 = &mut c2[base..base + w as usize];
+    let [c0p, c1p, c2p] = c;
+    let c0p = &mut c0p[base..base + w as usize];
+    let c1p = &mut c1p[base..base + w as usize];
+    let c2p = &mut c2p[base..base + w as usize];
     let tt = &mut t[base..base + w as usize];
     if FTB {
         while live.0 < live.1 && tt[live.0 as usize] < eps {
@@ -147,100 +151,146 @@ fn row<T: Voxel, const PI: bool, const FTB: bool, const PERSP: bool>(
         gyn[i] = (gyb + frac_next[1]) as f32;
         gs[i] = s as f32;
     }
+    let within = |i: usize, px: u32| px >= sp[i].0 && px < sp[i].1;
     let inv_n1 = 1.0 / (n + 1) as f32;
     let (ka, rad) = (ctx.ka, ctx.rad);
     let kd = 1.0 - ka;
-    let (to_table, to_pi) = (ctx.to_table, ctx.to_pi);
-    let vol = &ctx.vol;
-    let at = |i: usize, pxf: f32| -> [f32; 3] {
-        let (a, b) = (a32[i], b32[i]);
-        [a[0] + pxf * b[0], a[1] + pxf * b[1], a[2] + pxf * b[2]]
+    let to_pi = ctx.to_pi;
+    let cls = &ctx.cls;
+    let lines: [Line; MAX_LATTICE] = std::array::from_fn(|i| Line {
+        a: a32[i],
+        b: b32[i],
+    });
+    let Scratch {
+        eye: chunks,
+        values,
+        lk: lk_run,
+        ..
+    } = scratch;
+    let vector = !PI && !PERSP && shade != Shade::Lerp;
+    let lighting = Lighting {
+        ka,
+        rad,
+        eps: if FTB { eps } else { f32::NEG_INFINITY },
     };
-    let within = |i: usize, px: u32| px >= sp[i].0 && px < sp[i].1;
 
-    for px in lo..hi {
-        let k = px as usize;
-        let mut tr = tt[k];
-        if FTB && tr < eps {
+    for c0 in (lo..hi).step_by(CHUNK) {
+        let c1 = (c0 + CHUNK as u32).min(hi);
+        let len = (c1 - c0) as usize;
+        // Classify every lattice point's run over this chunk; outside its span a lattice point
+        // is transparent (eye) or absent (PI).
+        for i in 0..count {
+            let (s, e) = (sp[i].0.clamp(c0, c1), sp[i].1.clamp(c0, c1));
+            let (s_off, e_off) = ((s - c0) as usize, (e - c0) as usize);
+            if PI {
+                if s < e {
+                    cls.values(lines[i], s, e_off - s_off, s_off, &mut values[i]);
+                }
+            } else if i <= n {
+                let ch = &mut chunks[i];
+                if s < e {
+                    cls.eye(lines[i], s, e_off - s_off, s_off, ch);
+                }
+                ch.clear(0..s_off);
+                ch.clear(e_off..len);
+            }
+        }
+        if vector {
+            if let (Some(lb), true) = (light, shade != Shade::Ambient) {
+                lb.read_run(gx0[0] + c0 as f32, gy[0], &mut lk_run[..len]);
+            }
+            let (a, b) = (c0 as usize, c1 as usize);
+            composite(
+                FTB,
+                if light.is_some() {
+                    shade
+                } else {
+                    Shade::Ambient
+                },
+                n,
+                chunks,
+                lk_run,
+                lighting,
+                RowAcc {
+                    c: [&mut c0p[a..b], &mut c1p[a..b], &mut c2p[a..b]],
+                    t: &mut tt[a..b],
+                },
+            );
             continue;
         }
-        let mut col_acc = [c0[k], c1[k], c2[k]];
-        let pxf = px as f32;
-        let mut tl = 1.0f32;
-        let mut cur = if PI && within(0, px) {
-            Some(vol.trilinear(at(0, pxf)))
-        } else {
-            None
-        };
-        let mut lk_ortho = f32::NAN;
-        for i in 0..=n {
-            let (col, alpha) = if let Some(pt) = ctx.pi.filter(|_| PI) {
-                // A segment's ends in empty bricks do not make the segment empty (the ramp
-                // between them may cross an opaque range): PI samples are never skipped.
-                let nxt = within(i + 1, px).then(|| vol.trilinear(at(i + 1, pxf)));
-                let Some(a) = cur else {
-                    cur = nxt;
-                    continue;
-                };
-                let b = nxt.unwrap_or(a);
-                cur = nxt;
-                let (sf, sb) = if FTB { (a, b) } else { (b, a) };
-                let e = preintegrated(pt, sf * to_pi, sb * to_pi);
-                ([e[0], e[1], e[2]], 1.0 - exp_neg(e[3]))
-            } else {
-                if !within(i, px) {
-                    continue;
-                }
-                let Some(v) = vol.sample(at(i, pxf)) else {
-                    continue;
-                };
-                let e = ctx.tables.eye(v * to_table);
-                ([e[0], e[1], e[2]], e[3])
-            };
-            if alpha <= 0.0 {
+        for px in c0..c1 {
+            let k = px as usize;
+            let j = (px - c0) as usize;
+            let mut tr = tt[k];
+            if FTB && tr < eps {
                 continue;
             }
-            let sh = match (shade, light) {
-                (Shade::Ambient, _) | (_, None) => [ka; 3],
-                (_, Some(lb)) => {
-                    let lk = if PERSP {
-                        lb.read(gx0[i] + pxf * gs[i], gy[i])
-                    } else {
-                        if lk_ortho.is_nan() {
-                            lk_ortho = lb.read(gx0[0] + pxf, gy[0]);
-                        }
-                        lk_ortho
+            let mut col_acc = [c0p[k], c1p[k], c2p[k]];
+            let pxf = px as f32;
+            let mut tl = 1.0f32;
+            let mut cur = (PI && within(0, px)).then(|| values[0][j]);
+            let mut lk_ortho = f32::NAN;
+            for i in 0..=n {
+                let (col, alpha) = if let Some(pt) = ctx.pi.filter(|_| PI) {
+                    let nxt = within(i + 1, px).then(|| values[i + 1][j]);
+                    let Some(a) = cur else {
+                        cur = nxt;
+                        continue;
                     };
-                    let lseg = match (shade, next) {
-                        (Shade::Lerp, Some(nb)) => {
-                            let l1 = nb.read(gx0n[i] + pxf * gs[i], gyn[i]);
-                            lk + i as f32 * inv_n1 * (l1 - lk)
-                        }
-                        (Shade::Local, _) => lk * tl * (1.0 - 0.5 * alpha),
-                        _ => lk,
-                    };
-                    [
-                        ka + kd * lseg * rad[0],
-                        ka + kd * lseg * rad[1],
-                        ka + kd * lseg * rad[2],
-                    ]
+                    let b = nxt.unwrap_or(a);
+                    cur = nxt;
+                    let (sf, sb) = if FTB { (a, b) } else { (b, a) };
+                    let e = preintegrated(pt, sf * to_pi, sb * to_pi);
+                    ([e[0], e[1], e[2]], 1.0 - exp_neg(e[3]))
+                } else {
+                    let ch = &chunks[i];
+                    ([ch.c[0][j], ch.c[1][j], ch.c[2][j]], ch.a[j])
+                };
+                if alpha <= 0.0 {
+                    continue;
                 }
-            };
-            if FTB {
-                for ch in 0..3 {
-                    col_acc[ch] += tr * col[ch] * sh[ch];
+                let sh = match (shade, light) {
+                    (Shade::Ambient, _) | (_, None) => [ka; 3],
+                    (_, Some(lb)) => {
+                        let lk = if PERSP {
+                            lb.read(gx0[i] + pxf * gs[i], gy[i])
+                        } else {
+                            if lk_ortho.is_nan() {
+                                lk_ortho = lb.read(gx0[0] + pxf, gy[0]);
+                            }
+                            lk_ortho
+                        };
+                        let lseg = match (shade, next) {
+                            (Shade::Lerp, Some(nb)) => {
+                                let l1 = nb.read(gx0n[i] + pxf * gs[i], gyn[i]);
+                                lk + i as f32 * inv_n1 * (l1 - lk)
+                            }
+                            (Shade::Local, _) => lk * tl * (1.0 - 0.5 * alpha),
+                            _ => lk,
+                        };
+                        [
+                            ka + kd * lseg * rad[0],
+                            ka + kd * lseg * rad[1],
+                            ka + kd * lseg * rad[2],
+                        ]
+                    }
+                };
+                if FTB {
+                    for ch in 0..3 {
+                        col_acc[ch] += tr * col[ch] * sh[ch];
+                    }
+                } else {
+                    for ch in 0..3 {
+                        col_acc[ch] = col[ch] * sh[ch] + (1.0 - alpha) * col_acc[ch];
+                    }
                 }
-            } else {
-                for ch in 0..3 {
-                    col_acc[ch] = col[ch] * sh[ch] + (1.0 - alpha) * col_acc[ch];
-                }
+                tr *= 1.0 - alpha;
+                tl *= 1.0 - alpha;
             }
-            tr *= 1.0 - alpha;
-            tl *= 1.0 - alpha;
+            c0p[k] = col_acc[0];
+            c1p[k] = col_acc[1];
+            c2p[k] = col_acc[2];
+            tt[k] = tr;
         }
-        c0[k] = col_acc[0];
-        c1[k] = col_acc[1];
-        c2[k] = col_acc[2];
-        tt[k] = tr;
     }
 }

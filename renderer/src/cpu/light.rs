@@ -2,10 +2,12 @@
 //! `light_propagate`, the gather of `L_q` from where the light came from, and
 //! `light_attenuate`, the slab's transmittance along the oblique light path.
 
+use super::classify::{CHUNK, Line};
 use super::sampler::{Voxel, span};
 use super::tables::{exp_neg, preintegrated};
-use super::{Ctx, LightRows, MAX_LATTICE, RowBuf, Slab};
+use super::{Ctx, LightRows, MAX_LATTICE, RowBuf, Scratch, Slab};
 use crate::plan::Step;
+use multiversion::multiversion;
 
 /// `L_q[m] = Σ_j w_j · L'[m + offset + o_j]` for grid rows `rows` (inclusive; rows outside the
 /// grid are ones) into `lq`: a pass along x into `tmp`, then along y. The outgoing light `L'`
@@ -69,51 +71,65 @@ pub(super) fn light_propagate<T>(
             continue;
         };
         let s0 = (pad + i64::from(ox) - i64::from(p)) as usize;
-        let first = &src[s0..s0 + nx];
-        for (d, &s) in dst.iter_mut().zip(first) {
-            *d = w[0] * s;
-        }
-        for (j, &wj) in w.iter().enumerate().skip(1) {
-            let s = &src[s0 + j..s0 + j + nx];
-            for (d, &v) in dst.iter_mut().zip(s) {
-                *d += wj * v;
-            }
-        }
+        weighted_sum(dst, w, |j| &src[s0 + j..s0 + j + nx]);
     }
     // Pass along y into L_q.
     for y in g_lo..=g_hi {
         let d0 = (y - rows.0) as usize * width + 1;
         let dst = &mut lq.data[d0..d0 + nx];
         let r0 = (y + oy - p - t0) as usize;
-        let first = &tmp[r0 * nx..(r0 + 1) * nx];
-        for (d, &s) in dst.iter_mut().zip(first) {
-            *d = w[0] * s;
-        }
-        for (j, &wj) in w.iter().enumerate().skip(1) {
-            let s = &tmp[(r0 + j) * nx..(r0 + j + 1) * nx];
-            for (d, &v) in dst.iter_mut().zip(s) {
-                *d += wj * v;
-            }
-        }
+        weighted_sum(dst, w, |j| &tmp[(r0 + j) * nx..(r0 + j + 1) * nx]);
+    }
+}
+
+/// `dst = Σ_j w_j · src(j)`, tap by tap over whole rows (each `src(j)` is `dst.len()` long).
+fn weighted_sum<'a>(dst: &mut [f32], w: &[f32], src: impl Fn(usize) -> &'a [f32]) {
+    scale(dst, src(0), w[0]);
+    for (j, &wj) in w.iter().enumerate().skip(1) {
+        axpy(dst, src(j), wj);
+    }
+}
+
+#[multiversion(targets("x86_64+avx2+fma"))]
+fn scale(dst: &mut [f32], src: &[f32], w: f32) {
+    for (d, &s) in dst.iter_mut().zip(src) {
+        *d = w * s;
+    }
+}
+
+#[multiversion(targets("x86_64+avx2+fma"))]
+fn axpy(dst: &mut [f32], src: &[f32], w: f32) {
+    for (d, &s) in dst.iter_mut().zip(src) {
+        *d += w * s;
     }
 }
 
 /// `L'_q = L_q · t_q` on grid row `my`: `cells` holds `L_q` on entry and `L'_q` on return. Only
 /// the cells whose light path in the slab meets the box are touched (`t = 1` elsewhere).
-pub(super) fn light_attenuate<T: Voxel>(ctx: &Ctx<'_, T>, sl: &Slab, my: u32, cells: &mut [f32]) {
+pub(super) fn light_attenuate<T: Voxel>(
+    ctx: &Ctx<'_, T>,
+    sl: &Slab,
+    my: u32,
+    cells: &mut [f32],
+    scratch: &mut Scratch,
+) {
     let plan = ctx.plan;
     let Some(l) = &plan.light else {
         return;
     };
+    let n = plan.n_sub as usize;
     let n1 = f64::from(plan.n_sub + 1);
     let count = ctx.count;
     let nx = ctx.nx as u32;
     let (x0, y0) = (f64::from(plan.grid.x0), f64::from(plan.grid.y0));
     let f = sl.frac;
     let cy = y0 + f64::from(my) + 0.5 - f[1];
-    let mut a32 = [[0f32; 3]; MAX_LATTICE];
-    let mut sp = [(0u32, 0u32); MAX_LATTICE];
     let b32 = plan.idx_ax.map(|v| v as f32);
+    let mut lines = [Line {
+        a: [0.0; 3],
+        b: b32,
+    }; MAX_LATTICE];
+    let mut sp = [(0u32, 0u32); MAX_LATTICE];
     let (mut lo, mut hi) = (u32::MAX, 0u32);
     for i in 0..count {
         let u = i as f64 / n1;
@@ -124,8 +140,8 @@ pub(super) fn light_attenuate<T: Voxel>(ctx: &Ctx<'_, T>, sl: &Slab, my: u32, ce
             let cx = x0 + f64::from(mx) + 0.5 - f[0];
             plan.inside(plan.index_pos(cx - dx, cy - dy, z))
         });
-        a32[i] = a.map(|v| v as f32);
-        if i <= plan.n_sub as usize && sp[i].0 < sp[i].1 {
+        lines[i].a = a.map(|v| v as f32);
+        if i <= n && sp[i].0 < sp[i].1 {
             lo = lo.min(sp[i].0);
             hi = hi.max(sp[i].1);
         }
@@ -133,22 +149,18 @@ pub(super) fn light_attenuate<T: Voxel>(ctx: &Ctx<'_, T>, sl: &Slab, my: u32, ce
     if lo >= hi {
         return;
     }
-    let vol = &ctx.vol;
-    let at = |i: usize, mxf: f32| -> [f32; 3] {
-        let a = a32[i];
-        [
-            a[0] + mxf * b32[0],
-            a[1] + mxf * b32[1],
-            a[2] + mxf * b32[2],
-        ]
-    };
+    let cls = &ctx.cls;
     match ctx.pi {
         None => {
-            let to_table = ctx.to_table;
-            for (i, &(s, e)) in sp.iter().enumerate().take(plan.n_sub as usize + 1) {
-                for mx in s..e {
-                    if let Some(v) = vol.sample(at(i, mx as f32)) {
-                        cells[mx as usize] *= ctx.tables.light(v * to_table);
+            let t = &mut scratch.light;
+            for i in 0..=n {
+                let (s, e) = sp[i];
+                for c0 in (s..e).step_by(CHUNK) {
+                    let len = (e - c0).min(CHUNK as u32) as usize;
+                    cls.light(lines[i], c0, len, t);
+                    let run = &mut cells[c0 as usize..c0 as usize + len];
+                    for (c, &tr) in run.iter_mut().zip(t.iter()) {
+                        *c *= tr;
                     }
                 }
             }
@@ -156,20 +168,36 @@ pub(super) fn light_attenuate<T: Voxel>(ctx: &Ctx<'_, T>, sl: &Slab, my: u32, ce
         Some(pt) => {
             let (to_pi, ps) = (ctx.to_pi, ctx.path_scale);
             let within = |i: usize, mx: u32| mx >= sp[i].0 && mx < sp[i].1;
-            for mx in lo..hi {
-                let mxf = mx as f32;
-                let mut od = 0.0f32;
-                let mut cur = within(0, mx).then(|| vol.trilinear(at(0, mxf)));
-                for i in 0..=plan.n_sub as usize {
-                    let nxt = within(i + 1, mx).then(|| vol.trilinear(at(i + 1, mxf)));
-                    if let Some(a) = cur {
-                        let b = nxt.unwrap_or(a);
-                        let (sf, sb) = if ctx.ftb { (a, b) } else { (b, a) };
-                        od += preintegrated(pt, sf * to_pi, sb * to_pi)[3];
+            let values = &mut scratch.values;
+            for c0 in (lo..hi).step_by(CHUNK) {
+                let c1 = (c0 + CHUNK as u32).min(hi);
+                for i in 0..count {
+                    let (s, e) = (sp[i].0.clamp(c0, c1), sp[i].1.clamp(c0, c1));
+                    if s < e {
+                        cls.values(
+                            lines[i],
+                            s,
+                            (e - s) as usize,
+                            (s - c0) as usize,
+                            &mut values[i],
+                        );
                     }
-                    cur = nxt;
                 }
-                cells[mx as usize] *= exp_neg(od * ps);
+                for mx in c0..c1 {
+                    let j = (mx - c0) as usize;
+                    let mut od = 0.0f32;
+                    let mut cur = within(0, mx).then(|| values[0][j]);
+                    for i in 0..=n {
+                        let nxt = within(i + 1, mx).then(|| values[i + 1][j]);
+                        if let Some(a) = cur {
+                            let b = nxt.unwrap_or(a);
+                            let (sf, sb) = if ctx.ftb { (a, b) } else { (b, a) };
+                            od += preintegrated(pt, sf * to_pi, sb * to_pi)[3];
+                        }
+                        cur = nxt;
+                    }
+                    cells[mx as usize] *= exp_neg(od * ps);
+                }
             }
         }
     }

@@ -20,13 +20,16 @@
 //! - early ray termination trims each row's live span;
 //! - every buffer lives in [`CpuBackend`] and is reused: a warm frame allocates nothing per slice.
 
+mod classify;
+mod composite;
 mod eye;
 mod light;
 mod raycast;
 mod sampler;
 mod tables;
 
-pub use sampler::{Sampler, Voxel, span};
+pub use classify::{CHUNK, Classifier, EyeChunk, Isa, Line};
+pub use sampler::{Sampler, Voxel, occupancy_mask, span};
 pub use tables::{SEGMENT_TABLE_SIZE, SegmentTables, exp_neg, preintegrated};
 
 use crate::plan::{FramePlan, Step};
@@ -35,6 +38,7 @@ use crate::reference::binomial;
 use crate::scene::{Fidelity, MAX_SUBSAMPLES, Method};
 use crate::tf_table::TfTable;
 use crate::{RenderError, StageSeconds};
+use multiversion::multiversion;
 use protocol::{Volume, Voxels};
 use rayon::prelude::*;
 use std::time::Instant;
@@ -82,6 +86,44 @@ impl RowBuf {
         let bot = b[0] + fx * (b[1] - b[0]);
         top + fy * (bot - top)
     }
+
+    /// [`RowBuf::read`] at `(gx0 + j, gy)` for `j < out.len()`: one row pair and one set of
+    /// weights when no read is clamped (contiguous, vectorisable), else read by read.
+    fn read_run(&self, gx0: f32, gy: f32, out: &mut [f32]) {
+        let n = out.len();
+        let y = gy.max(-1.0).min(self.ny as f32);
+        let yi = (y + 1.0) as i32 - 1;
+        let row = yi - self.r0;
+        let last = gx0 + n as f32 - 1.0;
+        if n == 0 || gx0 < -1.0 || last >= self.nx as f32 || row < 0 || row as usize + 2 > self.rows
+        {
+            for (j, o) in out.iter_mut().enumerate() {
+                *o = self.read(gx0 + j as f32, gy);
+            }
+            return;
+        }
+        let fy = y - yi as f32;
+        let xi = (gx0 + 1.0) as i32 - 1;
+        let fx = gx0 - xi as f32;
+        let col = (xi + 1) as usize;
+        let w = self.width;
+        let r = row as usize;
+        let a = &self.data[r * w + col..r * w + col + n + 1];
+        let b = &self.data[(r + 1) * w + col..(r + 1) * w + col + n + 1];
+        bilinear_run(a, b, fx, fy, out);
+    }
+}
+
+/// `out[j]` = bilinear of rows `a`, `b` (each `out.len() + 1` long) at `(j + fx, fy)`.
+#[multiversion(targets("x86_64+avx2+fma"))]
+fn bilinear_run(a: &[f32], b: &[f32], fx: f32, fy: f32, out: &mut [f32]) {
+    let n = out.len();
+    let (a0, a1, b0, b1) = (&a[..n], &a[1..=n], &b[..n], &b[1..=n]);
+    for j in 0..n {
+        let top = a0[j] + fx * (a1[j] - a0[j]);
+        let bot = b0[j] + fx * (b1[j] - b0[j]);
+        out[j] = top + fy * (bot - top);
+    }
 }
 
 /// The outgoing light `L'` of one band's grid rows `[g0, g0 + rows)`, each row `pad + nx + pad`
@@ -103,6 +145,27 @@ struct Acc {
     live: Vec<(u32, u32)>,
 }
 
+/// A band's classified chunks: eye samples and raw values per lattice point (ray casting uses
+/// six value runs for the gradient), light transmittances, the light along a row.
+#[derive(Debug)]
+struct Scratch {
+    eye: Vec<EyeChunk>,
+    values: Vec<[f32; classify::CHUNK_LEN]>,
+    light: [f32; classify::CHUNK_LEN],
+    lk: [f32; CHUNK],
+}
+
+impl Default for Scratch {
+    fn default() -> Self {
+        Scratch {
+            eye: vec![EyeChunk::default(); MAX_LATTICE],
+            values: vec![[0.0; classify::CHUNK_LEN]; MAX_LATTICE.max(6)],
+            light: [0.0; classify::CHUNK_LEN],
+            lk: [0.0; CHUNK],
+        }
+    }
+}
+
 /// One row band: its pixel rows, its light rows, its scratch and its stage times.
 #[derive(Debug, Default)]
 struct Band {
@@ -114,11 +177,12 @@ struct Band {
     /// `L_q` rows for the current step and (paper SCS) the previous one.
     lq: [RowBuf; 2],
     tmp: Vec<f32>,
+    scratch: Scratch,
     times: StageSeconds,
 }
 
 /// The production CPU renderer and every buffer it reuses across frames.
-#[derive(Debug, Default)]
+#[derive(Debug)]
 pub struct CpuBackend {
     bands: Vec<Band>,
     /// `L'` ping-pong: one `LightRows` per band in each.
@@ -130,6 +194,9 @@ pub struct CpuBackend {
     sanitized: Vec<f32>,
     /// Binomial weights of `p` 1-2-1 passes, index `p`.
     weights: Vec<Vec<f32>>,
+    /// The frame's occupancy as the mask the samplers read.
+    occupancy: Vec<i32>,
+    isa: Isa,
     stage_timing: bool,
 }
 
@@ -188,14 +255,11 @@ struct StepWork {
 /// Everything a band reads and nobody writes during a frame.
 struct Ctx<'a, T> {
     plan: &'a FramePlan,
-    vol: Sampler<'a, T>,
-    /// Raw voxel value → segment-table coordinate.
-    to_table: f32,
+    cls: Classifier<'a, T>,
     /// Raw voxel value → pre-integration table coordinate.
     to_pi: f32,
     /// Raw voxel value → normalised scalar in [0, 1].
     to_unit: f32,
-    tables: &'a SegmentTables,
     pi: Option<&'a PreintegrationTable>,
     weights: &'a [Vec<f32>],
     nx: usize,
@@ -218,9 +282,36 @@ impl<T> Ctx<'_, T> {
     }
 }
 
+impl Default for CpuBackend {
+    fn default() -> Self {
+        CpuBackend {
+            bands: Vec::new(),
+            outs: Default::default(),
+            row_loc: Vec::new(),
+            tables: None,
+            sanitized: Vec::new(),
+            weights: Vec::new(),
+            occupancy: Vec::new(),
+            isa: Isa::detect(),
+            stage_timing: false,
+        }
+    }
+}
+
 impl CpuBackend {
     pub fn new() -> CpuBackend {
         CpuBackend::default()
+    }
+
+    /// The instruction set the kernels use (AVX2 + FMA where the CPU has them).
+    pub fn isa(&self) -> Isa {
+        self.isa
+    }
+
+    /// Forces the scalar kernels (tests compare the two; `Isa::Avx2` is ignored on a CPU
+    /// without it).
+    pub fn set_isa(&mut self, isa: Isa) {
+        self.isa = if isa == Isa::Avx2 { Isa::detect() } else { isa };
     }
 
     /// Measure the time of each stage (a clock read per band and stage; the benchmark turns it
@@ -258,10 +349,13 @@ impl CpuBackend {
         }
         let t_up = Instant::now();
         let mut non_finite = 0;
+        let mut occ = std::mem::take(&mut self.occupancy);
+        occupancy_mask(&plan.occupancy, &mut occ);
+        let bricks = plan.occupancy.bricks;
         let out = match &volume.voxels {
             Voxels::U8(v) => self.run(
                 plan,
-                Sampler::new(volume.dims, v, &plan.occupancy),
+                Sampler::new(volume.dims, v, bricks, &occ),
                 k / 255.0,
                 kp / 255.0,
                 pi,
@@ -269,7 +363,7 @@ impl CpuBackend {
             ),
             Voxels::U16(v) => self.run(
                 plan,
-                Sampler::new(volume.dims, v, &plan.occupancy),
+                Sampler::new(volume.dims, v, bricks, &occ),
                 k / 65535.0,
                 kp / 65535.0,
                 pi,
@@ -289,7 +383,7 @@ impl CpuBackend {
                 let upload_s = t_up.elapsed().as_secs_f64();
                 let r = self.run(
                     plan,
-                    Sampler::new(volume.dims, &buf, &plan.occupancy),
+                    Sampler::new(volume.dims, &buf, bricks, &occ),
                     k,
                     kp,
                     pi,
@@ -302,6 +396,7 @@ impl CpuBackend {
                 })
             }
         };
+        self.occupancy = occ;
         out.map(|mut f| {
             f.non_finite_voxels = non_finite;
             f
@@ -348,11 +443,14 @@ impl CpuBackend {
         let light = plan.light.as_ref();
         let ctx = Ctx {
             plan,
-            vol,
-            to_table,
+            cls: Classifier {
+                vol,
+                tables,
+                to_table,
+                isa: self.isa,
+            },
             to_pi,
             to_unit: to_table / (SEGMENT_TABLE_SIZE - 1) as f32,
-            tables,
             pi,
             weights: &self.weights,
             nx,
@@ -377,10 +475,25 @@ impl CpuBackend {
                 self.bands.par_iter_mut().for_each(|b| {
                     let t0 = ctx.timing.then(Instant::now);
                     let Band {
-                        acc, p0, p1, times, ..
+                        acc,
+                        p0,
+                        p1,
+                        times,
+                        scratch,
+                        ..
                     } = b;
                     for py in *p0..*p1 {
-                        eye::eye_composite(&ctx, &slab, Shade::Ambient, py, *p0, acc, None, None);
+                        eye::eye_composite(
+                            &ctx,
+                            &slab,
+                            Shade::Ambient,
+                            py,
+                            *p0,
+                            acc,
+                            scratch,
+                            None,
+                            None,
+                        );
                     }
                     if let Some(t0) = t0 {
                         times.eye += t0.elapsed().as_secs_f64();
@@ -574,14 +687,21 @@ fn run_step<T: Voxel>(
     }
     let t1 = ctx.timing.then(Instant::now);
     if let Some((es, shade)) = &work.eye {
-        let (front, next): (&RowBuf, Option<&RowBuf>) = match shade {
-            Shade::Lerp => (&band.lq[1 - cur], Some(&band.lq[cur])),
-            _ => (&band.lq[cur], None),
-        };
         // The eye reads the light through shared references while it writes the accumulator.
-        let Band { acc, p0, p1, .. } = band;
+        let Band {
+            acc,
+            p0,
+            p1,
+            lq,
+            scratch,
+            ..
+        } = band;
+        let (front, next): (&RowBuf, Option<&RowBuf>) = match shade {
+            Shade::Lerp => (&lq[1 - cur], Some(&lq[cur])),
+            _ => (&lq[cur], None),
+        };
         for py in *p0..*p1 {
-            eye::eye_composite(ctx, es, *shade, py, *p0, acc, Some(front), next);
+            eye::eye_composite(ctx, es, *shade, py, *p0, acc, scratch, Some(front), next);
         }
     }
     let t2 = ctx.timing.then(Instant::now);
@@ -591,7 +711,7 @@ fn run_step<T: Voxel>(
         let src = &band.lq[cur].row(my as i32)[1..=ctx.nx];
         dst.copy_from_slice(src);
         if work.step.occupied && !work.write_lq {
-            light::light_attenuate(ctx, &work.slab, my, dst);
+            light::light_attenuate(ctx, &work.slab, my, dst, &mut band.scratch);
         }
     }
     if let (Some(t0), Some(t1), Some(t2)) = (t0, t1, t2) {

@@ -2,11 +2,18 @@
 //! ray per pixel at step `d` over the occupied slab range, marching only where the ray is inside
 //! the box and stopping at early termination.
 
+use super::classify::Line;
 use super::sampler::{Voxel, span};
-use super::{Band, Ctx};
+use super::{Band, Ctx, Scratch};
+
+/// Samples a ray classifies at a time: early termination is checked between chunks too, so a
+/// terminated ray wastes at most this many.
+const RAY_CHUNK: u32 = 16;
 use crate::scene::Method;
 use std::time::Instant;
 
+// `q` indexes seven parallel chunk arrays.
+#[allow(clippy::needless_range_loop)]
 pub(super) fn raycast<T: Voxel>(ctx: &Ctx<'_, T>, band: &mut Band) {
     let plan = ctx.plan;
     let (Some(first), Some(last)) = (plan.steps.first(), plan.steps.last()) else {
@@ -20,8 +27,7 @@ pub(super) fn raycast<T: Voxel>(ctx: &Ctx<'_, T>, band: &mut Band) {
     let [kd, ks, shin] = plan.phong.map(|v| v as f32);
     let [u, wv, v] = plan.basis.map(|b| b.map(|c| c as f32));
     let ipw = plan.idx_per_world.map(|c| c as f32);
-    let (ka, eps, to_table) = (ctx.ka, ctx.eps, ctx.to_table);
-    let vol = &ctx.vol;
+    let (ka, eps) = (ctx.ka, ctx.eps);
     let pos = |px: u32, py: u32, k: u32| {
         let z = plan.plane_z(k);
         let pp = plan.ray_pp(px, py, z);
@@ -31,7 +37,11 @@ pub(super) fn raycast<T: Voxel>(ctx: &Ctx<'_, T>, band: &mut Band) {
         .light
         .as_ref()
         .map(|l| (l.dir.map(|c| c as f32), l.radiance.map(|c| c as f32)));
-    let acc = &mut band.acc;
+    let cls = &ctx.cls;
+    let Band { acc, scratch, .. } = band;
+    let Scratch { eye, values, .. } = scratch;
+    let ch = &mut eye[0];
+    let unit = ctx.to_unit;
     for py in band.p0..band.p1 {
         let r = (py - band.p0) as usize;
         for px in 0..plan.width {
@@ -50,62 +60,68 @@ pub(super) fn raycast<T: Voxel>(ctx: &Ctx<'_, T>, band: &mut Band) {
             let i = r * w + px as usize;
             let mut c = [acc.c[0][i], acc.c[1][i], acc.c[2][i]];
             let mut t = acc.t[i];
-            let (a32, b32) = (a.map(|x| x as f32), b.map(|x| x as f32));
-            for j in s..e {
-                if t < eps {
-                    break;
-                }
-                let jf = j as f32;
-                let p = [
-                    a32[0] + jf * b32[0],
-                    a32[1] + jf * b32[1],
-                    a32[2] + jf * b32[2],
-                ];
-                let Some(sv) = vol.sample(p) else {
-                    continue;
-                };
-                let ent = ctx.tables.eye(sv * to_table);
-                let alpha = ent[3];
-                if alpha <= 0.0 {
-                    continue;
-                }
-                let mut col = [ent[0], ent[1], ent[2]];
-                if phong {
-                    match &light {
-                        None => col = col.map(|x| x * ka),
-                        Some((ld, radiance)) => {
-                            // Central differences in index space → world gradient → view space.
-                            let g: [f32; 3] = std::array::from_fn(|ax| {
-                                let (mut hi, mut lo) = (p, p);
-                                hi[ax] += 1.0;
-                                lo[ax] -= 1.0;
-                                0.5 * (vol.trilinear(hi) - vol.trilinear(lo)) * ipw[ax]
-                            });
-                            let dot =
-                                |x: [f32; 3], y: [f32; 3]| x[0] * y[0] + x[1] * y[1] + x[2] * y[2];
-                            // Raw units: the threshold scales with the normalisation.
-                            let gv = [dot(g, u), dot(g, wv), dot(g, v)];
-                            let gl = dot(gv, gv).sqrt() * ctx.to_unit;
-                            let (diff, spec) = if gl < 1e-6 {
-                                (1.0, 0.0)
-                            } else {
-                                let nrm = gv.map(|x| -x * ctx.to_unit / gl);
-                                let h = [ld[0], ld[1], ld[2] + 1.0];
-                                let hl = dot(h, h).sqrt().max(1e-12);
-                                let ndh = (dot(nrm, h) / hl).abs();
-                                (dot(nrm, *ld).abs(), ks * ndh.powf(shin))
-                            };
-                            for (cc, &r) in col.iter_mut().zip(radiance) {
-                                let shade = ka + (1.0 - ka) * kd * diff * r;
-                                *cc = *cc * shade + alpha * spec * r;
-                            }
+            let line = Line {
+                a: a.map(|x| x as f32),
+                b: b.map(|x| x as f32),
+            };
+            let mut j0 = s;
+            'ray: while j0 < e && t >= eps {
+                let len = (e - j0).min(RAY_CHUNK) as usize;
+                cls.eye(line, j0, len, 0, ch);
+                if phong && light.is_some() {
+                    // Central differences of the raw scalar along each index axis.
+                    for ax in 0..3 {
+                        for (o, sign) in [(0usize, 1.0f32), (1, -1.0)] {
+                            let mut l = line;
+                            l.a[ax] += sign;
+                            cls.values(l, j0, len, 0, &mut values[2 * ax + o]);
                         }
                     }
                 }
-                for ch in 0..3 {
-                    c[ch] += t * col[ch];
+                for q in 0..len {
+                    if t < eps {
+                        break 'ray;
+                    }
+                    let alpha = ch.a[q];
+                    if alpha <= 0.0 {
+                        continue;
+                    }
+                    let mut col = [ch.c[0][q], ch.c[1][q], ch.c[2][q]];
+                    if phong {
+                        match &light {
+                            None => col = col.map(|x| x * ka),
+                            Some((ld, radiance)) => {
+                                let g: [f32; 3] = std::array::from_fn(|ax| {
+                                    0.5 * (values[2 * ax][q] - values[2 * ax + 1][q]) * ipw[ax]
+                                });
+                                let dot = |x: [f32; 3], y: [f32; 3]| {
+                                    x[0] * y[0] + x[1] * y[1] + x[2] * y[2]
+                                };
+                                // The gradient is in raw units: the threshold scales with them.
+                                let gv = [dot(g, u), dot(g, wv), dot(g, v)];
+                                let gl = dot(gv, gv).sqrt() * unit;
+                                let (diff, spec) = if gl < 1e-6 {
+                                    (1.0, 0.0)
+                                } else {
+                                    let nrm = gv.map(|x| -x * unit / gl);
+                                    let h = [ld[0], ld[1], ld[2] + 1.0];
+                                    let hl = dot(h, h).sqrt().max(1e-12);
+                                    let ndh = (dot(nrm, h) / hl).abs();
+                                    (dot(nrm, *ld).abs(), ks * ndh.powf(shin))
+                                };
+                                for (cc, &rr) in col.iter_mut().zip(radiance) {
+                                    let shade = ka + (1.0 - ka) * kd * diff * rr;
+                                    *cc = *cc * shade + alpha * spec * rr;
+                                }
+                            }
+                        }
+                    }
+                    for chn in 0..3 {
+                        c[chn] += t * col[chn];
+                    }
+                    t *= 1.0 - alpha;
                 }
-                t *= 1.0 - alpha;
+                j0 += len as u32;
             }
             acc.c[0][i] = c[0];
             acc.c[1][i] = c[1];

@@ -3,12 +3,28 @@
 
 use crate::plan::{BRICK, Occupancy};
 
+/// The occupancy as the mask [`Sampler`] reads (−1 visible, 0 transparent), into `out`.
+pub fn occupancy_mask(occ: &Occupancy, out: &mut Vec<i32>) {
+    out.clear();
+    out.extend(occ.occupied.iter().map(|&o| if o { -1 } else { 0 }));
+}
+
+/// The storage types the SIMD kernels gather from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum VoxelKind {
+    U8,
+    U16,
+    F32,
+}
+
 /// A voxel type the CPU path samples directly (no per-frame conversion for u8 and u16).
 pub trait Voxel: Copy + Send + Sync + 'static {
+    const KIND: VoxelKind;
     fn value(self) -> f32;
 }
 
 impl Voxel for u8 {
+    const KIND: VoxelKind = VoxelKind::U8;
     #[inline(always)]
     fn value(self) -> f32 {
         f32::from(self)
@@ -16,6 +32,7 @@ impl Voxel for u8 {
 }
 
 impl Voxel for u16 {
+    const KIND: VoxelKind = VoxelKind::U16;
     #[inline(always)]
     fn value(self) -> f32 {
         f32::from(self)
@@ -23,6 +40,7 @@ impl Voxel for u16 {
 }
 
 impl Voxel for f32 {
+    const KIND: VoxelKind = VoxelKind::F32;
     #[inline(always)]
     fn value(self) -> f32 {
         self
@@ -34,30 +52,37 @@ impl Voxel for f32 {
 #[derive(Debug, Clone, Copy)]
 pub struct Sampler<'a, T> {
     data: &'a [T],
-    /// Per-brick occupancy ([`crate::plan::Occupancy`]), x fastest.
-    occupied: &'a [bool],
-    brick_row: usize,
-    brick_plane: usize,
+    /// Per brick ([`crate::plan::Occupancy`], x fastest): −1 where samples may be visible, 0
+    /// where the brick is transparent (a mask the SIMD kernels gather).
+    occupied: &'a [i32],
+    pub(super) brick_row: usize,
+    pub(super) brick_plane: usize,
     /// `n − 1` per axis: positions are clamped to `[0, n − 1]`.
-    hi: [f32; 3],
+    pub(super) hi: [f32; 3],
     /// `max(n − 2, 0)`: the largest base index, so `base + 1` is always a voxel.
-    base_max: [u32; 3],
+    pub(super) base_max: [u32; 3],
     /// Offset of the upper tap per axis (0 on an axis of one voxel).
-    tap: [usize; 3],
-    row: usize,
-    plane: usize,
+    pub(super) tap: [usize; 3],
+    pub(super) row: usize,
+    pub(super) plane: usize,
 }
 
 impl<'a, T: Voxel> Sampler<'a, T> {
-    /// `data.len()` must be `dims[0]·dims[1]·dims[2]` (the volume was validated).
-    pub fn new(dims: [u32; 3], data: &'a [T], occupancy: &'a Occupancy) -> Sampler<'a, T> {
+    /// `data.len()` must be `dims[0]·dims[1]·dims[2]` (the volume was validated);
+    /// `occupied` is [`occupancy_mask`] of the frame's occupancy.
+    pub fn new(
+        dims: [u32; 3],
+        data: &'a [T],
+        bricks: [u32; 3],
+        occupied: &'a [i32],
+    ) -> Sampler<'a, T> {
         let row = dims[0] as usize;
         let plane = row * dims[1] as usize;
         let stride = [1, row, plane];
-        let nb = occupancy.bricks.map(|b| b as usize);
+        let nb = bricks.map(|b| b as usize);
         Sampler {
             data,
-            occupied: &occupancy.occupied,
+            occupied,
             brick_row: nb[0],
             brick_plane: nb[0] * nb[1],
             hi: dims.map(|n| n.saturating_sub(1) as f32),
@@ -85,10 +110,29 @@ impl<'a, T: Voxel> Sampler<'a, T> {
         let b = (base[0] / BRICK) as usize
             + (base[1] / BRICK) as usize * self.brick_row
             + (base[2] / BRICK) as usize * self.brick_plane;
-        if !self.occupied.get(b).copied().unwrap_or(true) {
+        if self.occupied.get(b).copied().unwrap_or(-1) == 0 {
             return None;
         }
         Some(self.interpolate(base, f))
+    }
+
+    /// Whether the SIMD kernels may gather from this volume: its indices fit in i32 and it is
+    /// at least one 4-byte read long.
+    pub(super) fn simd_ready(&self) -> bool {
+        let bytes = std::mem::size_of_val(self.data);
+        bytes >= 4 && self.data.len() < i32::MAX as usize / 4
+    }
+
+    pub(super) fn data_ptr(&self) -> *const T {
+        self.data.as_ptr()
+    }
+
+    pub(super) fn data_len(&self) -> usize {
+        self.data.len()
+    }
+
+    pub(super) fn occupied_mask(&self) -> &[i32] {
+        self.occupied
     }
 
     /// Base voxel and fractions of the sample at `p`.
@@ -219,11 +263,9 @@ mod tests {
         for dims in [[1u32, 1, 1], [2, 3, 1], [5, 4, 3], [1, 6, 2]] {
             let n = (dims[0] * dims[1] * dims[2]) as usize;
             let data: Vec<f32> = (0..n).map(|i| ((i * 37) % 11) as f32).collect();
-            let occ = Occupancy {
-                bricks: dims.map(|d| d.div_ceil(BRICK)),
-                occupied: vec![true; dims.iter().map(|&d| d.div_ceil(BRICK) as usize).product()],
-            };
-            let s = Sampler::new(dims, &data, &occ);
+            let bricks = dims.map(|d| d.div_ceil(BRICK));
+            let occ = vec![-1; bricks.iter().map(|&b| b as usize).product()];
+            let s = Sampler::new(dims, &data, bricks, &occ);
             for k in 0..2000 {
                 let t = k as f64 * 0.618_034;
                 let p: [f64; 3] = std::array::from_fn(|a| {

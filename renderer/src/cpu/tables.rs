@@ -59,6 +59,16 @@ impl SegmentTables {
         self.key == Self::key(tf_version, delta, path_scale)
     }
 
+    /// The eye rows, `K + 1` of them (the SIMD kernels gather from it).
+    pub fn eye_table(&self) -> &[[f32; 4]] {
+        &self.eye
+    }
+
+    /// The light transmittances, `K + 1` of them.
+    pub fn light_table(&self) -> &[f32] {
+        &self.light
+    }
+
     /// `[c·α, α]` at table coordinate `x = s·(K − 1)`, `x ≥ 0`.
     #[inline(always)]
     pub fn eye(&self, x: f32) -> [f32; 4] {

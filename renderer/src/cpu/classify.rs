@@ -1,0 +1,574 @@
+//! Classifying runs of samples: the inner loop of every CPU stage. A run is `n` samples at
+//! index-space positions `a + (k0 + j)·b`, `j < n` (a pixel row at one depth, a light-grid row,
+//! a ray); for each the trilinear scalar is classified through the segment tables (eye:
+//! premultiplied colour and opacity; light: transmittance) or returned raw (pre-integration,
+//! gradients). Samples in bricks the occupancy proves transparent are not interpolated.
+//!
+//! Two implementations with one contract: AVX2 + FMA, 8 lanes with hardware gathers, chosen at
+//! run time when the CPU has it (no `target-cpu` needed for the released binary); and a scalar
+//! one, the twin the tests hold it to (and what other CPUs run).
+
+use super::sampler::{Sampler, Voxel};
+use super::tables::SegmentTables;
+
+/// Samples per run chunk (a multiple of every SIMD width used).
+pub const CHUNK: usize = 64;
+/// Chunk arrays are this much longer, so a run written at an offset may end in a whole vector.
+pub const CHUNK_PAD: usize = 8;
+/// Length of a chunk array.
+pub const CHUNK_LEN: usize = CHUNK + CHUNK_PAD;
+
+/// Positions `a + k·b` (index space).
+#[derive(Debug, Clone, Copy)]
+pub struct Line {
+    pub a: [f32; 3],
+    pub b: [f32; 3],
+}
+
+impl Line {
+    #[inline(always)]
+    pub fn at(&self, k: f32) -> [f32; 3] {
+        [
+            self.a[0] + k * self.b[0],
+            self.a[1] + k * self.b[1],
+            self.a[2] + k * self.b[2],
+        ]
+    }
+}
+
+/// Classified eye samples of one chunk, structure of arrays.
+#[derive(Debug, Clone)]
+pub struct EyeChunk {
+    /// Premultiplied colour `c·α`.
+    pub c: [[f32; CHUNK_LEN]; 3],
+    pub a: [f32; CHUNK_LEN],
+}
+
+impl Default for EyeChunk {
+    fn default() -> Self {
+        EyeChunk {
+            c: [[0.0; CHUNK_LEN]; 3],
+            a: [0.0; CHUNK_LEN],
+        }
+    }
+}
+
+impl EyeChunk {
+    /// Transparent samples at `range` (entries a run did not classify).
+    pub fn clear(&mut self, range: std::ops::Range<usize>) {
+        for c in &mut self.c {
+            c[range.clone()].fill(0.0);
+        }
+        self.a[range].fill(0.0);
+    }
+}
+
+/// The instruction set the kernels run with, found once per renderer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Isa {
+    Scalar,
+    /// AVX2 and FMA are present (checked with `is_x86_feature_detected!`).
+    Avx2,
+}
+
+impl Isa {
+    pub fn detect() -> Isa {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+                return Isa::Avx2;
+            }
+        }
+        Isa::Scalar
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Isa::Scalar => "scalar",
+            Isa::Avx2 => "avx2+fma",
+        }
+    }
+}
+
+/// Everything a run needs: the sampler, the tables, and the SIMD view of the same data.
+#[derive(Debug, Clone, Copy)]
+pub struct Classifier<'a, T> {
+    pub vol: Sampler<'a, T>,
+    pub tables: &'a SegmentTables,
+    /// Raw voxel value → segment-table coordinate.
+    pub to_table: f32,
+    pub isa: Isa,
+}
+
+impl<T: Voxel> Classifier<'_, T> {
+    /// Eye classification of samples `k0 .. k0 + n` into `out[off .. off + n]` (α = 0, c = 0
+    /// where empty); `off + n ≤ CHUNK`. Entries up to the next multiple of 8 may be written.
+    #[inline]
+    pub fn eye(&self, line: Line, k0: u32, n: usize, off: usize, out: &mut EyeChunk) {
+        assert!(off + n <= CHUNK);
+        #[cfg(target_arch = "x86_64")]
+        if self.isa == Isa::Avx2 && self.vol.simd_ready() {
+            // SAFETY: `Isa::Avx2` is only constructed after detecting AVX2 and FMA.
+            #[allow(unsafe_code)]
+            unsafe {
+                avx2::eye(self, line, k0, n, off, out)
+            };
+            return;
+        }
+        for j in 0..n {
+            let e = match self.vol.sample(line.at((k0 + j as u32) as f32)) {
+                Some(v) => self.tables.eye(v * self.to_table),
+                None => [0.0; 4],
+            };
+            out.c[0][off + j] = e[0];
+            out.c[1][off + j] = e[1];
+            out.c[2][off + j] = e[2];
+            out.a[off + j] = e[3];
+        }
+    }
+
+    /// Light transmittance of samples `k0 .. k0 + n` into `out[..n]` (1 where empty);
+    /// `n ≤ CHUNK`.
+    #[inline]
+    pub fn light(&self, line: Line, k0: u32, n: usize, out: &mut [f32; CHUNK_LEN]) {
+        assert!(n <= CHUNK);
+        #[cfg(target_arch = "x86_64")]
+        if self.isa == Isa::Avx2 && self.vol.simd_ready() {
+            // SAFETY: as in `eye`.
+            #[allow(unsafe_code)]
+            unsafe {
+                avx2::light(self, line, k0, n, out)
+            };
+            return;
+        }
+        for (j, o) in out.iter_mut().enumerate().take(n) {
+            *o = match self.vol.sample(line.at((k0 + j as u32) as f32)) {
+                Some(v) => self.tables.light(v * self.to_table),
+                None => 1.0,
+            };
+        }
+    }
+
+    /// Raw trilinear values (no occupancy, no table) of samples `k0 .. k0 + n` into
+    /// `out[off .. off + n]`; `off + n ≤ CHUNK`.
+    #[inline]
+    pub fn values(&self, line: Line, k0: u32, n: usize, off: usize, out: &mut [f32; CHUNK_LEN]) {
+        assert!(off + n <= CHUNK);
+        #[cfg(target_arch = "x86_64")]
+        if self.isa == Isa::Avx2 && self.vol.simd_ready() {
+            // SAFETY: as in `eye`.
+            #[allow(unsafe_code)]
+            unsafe {
+                avx2::values(self, line, k0, n, off, out)
+            };
+            return;
+        }
+        for j in 0..n {
+            out[off + j] = self.vol.trilinear(line.at((k0 + j as u32) as f32));
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[allow(unsafe_code)]
+mod avx2 {
+    //! The AVX2 + FMA kernels. Every gather reads inside its slice: voxel indices come from
+    //! positions clamped to `[0, n − 1]` and bases clamped to `n − 2` per axis (so the upper
+    //! taps are voxels); the 4-byte reads of u8 and u16 pairs have their address held inside
+    //! the slice and the difference shifted out; table indices are clamped to `K − 1` of a
+    //! `K + 1` table; brick indices come from clamped voxels.
+
+    use super::{Classifier, EyeChunk, Line};
+    use crate::cpu::sampler::{Voxel, VoxelKind};
+    use crate::cpu::tables::SEGMENT_TABLE_SIZE;
+    use std::arch::x86_64::*;
+
+    /// The per-lane state after positions: base index, fractions, occupancy mask.
+    struct Lanes {
+        idx: __m256i,
+        fx: __m256,
+        fy: __m256,
+        fz: __m256,
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn positions<T: Voxel>(
+        c: &Classifier<'_, T>,
+        line: Line,
+        k0: u32,
+        j: usize,
+    ) -> (Lanes, __m256i) {
+        let s = &c.vol;
+        let k = _mm256_add_ps(
+            _mm256_set1_ps((k0 + j as u32) as f32),
+            _mm256_setr_ps(0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0),
+        );
+        let axis = |a: usize| {
+            let p = _mm256_fmadd_ps(k, _mm256_set1_ps(line.b[a]), _mm256_set1_ps(line.a[a]));
+            // max first: NaN → 0.
+            let x = _mm256_min_ps(
+                _mm256_max_ps(p, _mm256_setzero_ps()),
+                _mm256_set1_ps(s.hi[a]),
+            );
+            let i = _mm256_min_epi32(
+                _mm256_cvttps_epi32(x),
+                _mm256_set1_epi32(s.base_max[a] as i32),
+            );
+            (i, _mm256_sub_ps(x, _mm256_cvtepi32_ps(i)))
+        };
+        let (ix, fx) = axis(0);
+        let (iy, fy) = axis(1);
+        let (iz, fz) = axis(2);
+        let idx = _mm256_add_epi32(
+            ix,
+            _mm256_add_epi32(
+                _mm256_mullo_epi32(iy, _mm256_set1_epi32(s.row as i32)),
+                _mm256_mullo_epi32(iz, _mm256_set1_epi32(s.plane as i32)),
+            ),
+        );
+        let brick = _mm256_add_epi32(
+            _mm256_srli_epi32::<3>(ix),
+            _mm256_add_epi32(
+                _mm256_mullo_epi32(
+                    _mm256_srli_epi32::<3>(iy),
+                    _mm256_set1_epi32(s.brick_row as i32),
+                ),
+                _mm256_mullo_epi32(
+                    _mm256_srli_epi32::<3>(iz),
+                    _mm256_set1_epi32(s.brick_plane as i32),
+                ),
+            ),
+        );
+        (Lanes { idx, fx, fy, fz }, brick)
+    }
+
+    /// Occupancy of the lanes' bricks as an all-ones / zero mask.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn occupied<T: Voxel>(c: &Classifier<'_, T>, brick: __m256i) -> __m256 {
+        let occ = c.vol.occupied_mask();
+        // SAFETY: brick indices come from clamped voxels, so they index `occ` (module docs).
+        let m = unsafe { _mm256_i32gather_epi32::<4>(occ.as_ptr(), brick) };
+        _mm256_castsi256_ps(m)
+    }
+
+    /// The two x-neighbours `(v(i), v(i + tap))` of 8 voxel indices, as f32.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn pair<T: Voxel>(c: &Classifier<'_, T>, idx: __m256i) -> (__m256, __m256) {
+        let s = &c.vol;
+        let two = s.tap[0] != 0;
+        match T::KIND {
+            VoxelKind::U8 => {
+                // 4 bytes from each voxel index, the address held 4 bytes before the end and
+                // the difference shifted out, so nothing past the volume is read.
+                let last = _mm256_set1_epi32(s.data_len() as i32 - 4);
+                let addr = _mm256_min_epi32(idx, last);
+                let sh = _mm256_slli_epi32::<3>(_mm256_sub_epi32(idx, addr));
+                // SAFETY: addr + 3 < len (`simd_ready` checks len ≥ 4).
+                let g = unsafe { _mm256_i32gather_epi32::<1>(s.data_ptr() as *const i32, addr) };
+                let g = _mm256_srlv_epi32(g, sh);
+                let m = _mm256_set1_epi32(0xFF);
+                let lo = _mm256_and_si256(g, m);
+                let hi = if two {
+                    _mm256_and_si256(_mm256_srli_epi32::<8>(g), m)
+                } else {
+                    lo
+                };
+                (_mm256_cvtepi32_ps(lo), _mm256_cvtepi32_ps(hi))
+            }
+            VoxelKind::U16 => {
+                let last = _mm256_set1_epi32(s.data_len() as i32 - 2);
+                let addr = _mm256_min_epi32(idx, last);
+                let sh = _mm256_slli_epi32::<4>(_mm256_sub_epi32(idx, addr));
+                // SAFETY: 2·addr + 3 < 2·len (`simd_ready` checks len ≥ 2).
+                let g = unsafe { _mm256_i32gather_epi32::<2>(s.data_ptr() as *const i32, addr) };
+                let g = _mm256_srlv_epi32(g, sh);
+                let lo = _mm256_and_si256(g, _mm256_set1_epi32(0xFFFF));
+                let hi = if two { _mm256_srli_epi32::<16>(g) } else { lo };
+                (_mm256_cvtepi32_ps(lo), _mm256_cvtepi32_ps(hi))
+            }
+            VoxelKind::F32 => {
+                let p = s.data_ptr() as *const f32;
+                // SAFETY: `i` and `i + tap` are voxel indices.
+                unsafe {
+                    let lo = _mm256_i32gather_ps::<4>(p, idx);
+                    let hi = if two {
+                        _mm256_i32gather_ps::<4>(p, _mm256_add_epi32(idx, _mm256_set1_epi32(1)))
+                    } else {
+                        lo
+                    };
+                    (lo, hi)
+                }
+            }
+        }
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn lerp(a: __m256, b: __m256, t: __m256) -> __m256 {
+        _mm256_fmadd_ps(t, _mm256_sub_ps(b, a), a)
+    }
+
+    /// The trilinear scalar of the lanes (raw units).
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn trilinear<T: Voxel>(c: &Classifier<'_, T>, l: &Lanes) -> __m256 {
+        let s = &c.vol;
+        let ty = _mm256_set1_epi32(s.tap[1] as i32);
+        let tz = _mm256_set1_epi32(s.tap[2] as i32);
+        let i01 = _mm256_add_epi32(l.idx, ty);
+        let i10 = _mm256_add_epi32(l.idx, tz);
+        let i11 = _mm256_add_epi32(i01, tz);
+        let (a, b) = pair(c, l.idx);
+        let c00 = lerp(a, b, l.fx);
+        let (a, b) = pair(c, i01);
+        let c10 = lerp(a, b, l.fx);
+        let (a, b) = pair(c, i10);
+        let c01 = lerp(a, b, l.fx);
+        let (a, b) = pair(c, i11);
+        let c11 = lerp(a, b, l.fx);
+        lerp(lerp(c00, c10, l.fy), lerp(c01, c11, l.fy), l.fz)
+    }
+
+    /// Table coordinate → (entry index × 4 for `[f32; 4]` rows, fraction).
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn table_coord<T: Voxel>(c: &Classifier<'_, T>, v: __m256) -> (__m256i, __m256) {
+        let x = _mm256_mul_ps(v, _mm256_set1_ps(c.to_table));
+        let x = _mm256_max_ps(x, _mm256_setzero_ps());
+        let i = _mm256_min_epi32(
+            _mm256_cvttps_epi32(x),
+            _mm256_set1_epi32((SEGMENT_TABLE_SIZE - 1) as i32),
+        );
+        (i, _mm256_sub_ps(x, _mm256_cvtepi32_ps(i)))
+    }
+
+    /// Lanes `j..j + 8` valid below `n`.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn valid(j: usize, n: usize) -> __m256 {
+        let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+        let left = _mm256_set1_epi32((n - j) as i32);
+        _mm256_castsi256_ps(_mm256_cmpgt_epi32(left, lane))
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) fn eye<T: Voxel>(
+        c: &Classifier<'_, T>,
+        line: Line,
+        k0: u32,
+        n: usize,
+        off: usize,
+        out: &mut EyeChunk,
+    ) {
+        let tab = c.tables.eye_table().as_ptr() as *const f32;
+        let mut j = 0;
+        while j < n {
+            let (l, brick) = positions(c, line, k0, j);
+            let m = _mm256_and_ps(valid(j, n), occupied(c, brick));
+            let (r, g, b, a) = if _mm256_movemask_ps(m) == 0 {
+                let z = _mm256_setzero_ps();
+                (z, z, z, z)
+            } else {
+                let v = trilinear(c, &l);
+                let (i, f) = table_coord(c, v);
+                let i4 = _mm256_slli_epi32::<2>(i);
+                let i4n = _mm256_add_epi32(i4, _mm256_set1_epi32(4));
+                let ch = |o: usize| {
+                    // SAFETY: rows i and i + 1 ≤ K of a K + 1 row table; `o < 4`.
+                    let (lo, hi) = unsafe {
+                        (
+                            _mm256_i32gather_ps::<4>(tab.add(o), i4),
+                            _mm256_i32gather_ps::<4>(tab.add(o), i4n),
+                        )
+                    };
+                    _mm256_and_ps(lerp(lo, hi, f), m)
+                };
+                (ch(0), ch(1), ch(2), ch(3))
+            };
+            // SAFETY: off + j + 8 ≤ off + n + 7 < CHUNK + CHUNK_PAD (the caller asserted
+            // off + n ≤ CHUNK).
+            unsafe {
+                _mm256_storeu_ps(out.c[0].as_mut_ptr().add(off + j), r);
+                _mm256_storeu_ps(out.c[1].as_mut_ptr().add(off + j), g);
+                _mm256_storeu_ps(out.c[2].as_mut_ptr().add(off + j), b);
+                _mm256_storeu_ps(out.a.as_mut_ptr().add(off + j), a);
+            }
+            j += 8;
+        }
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) fn light<T: Voxel>(
+        c: &Classifier<'_, T>,
+        line: Line,
+        k0: u32,
+        n: usize,
+        out: &mut [f32; super::CHUNK_LEN],
+    ) {
+        let tab = c.tables.light_table().as_ptr();
+        let one = _mm256_set1_ps(1.0);
+        let mut j = 0;
+        while j < n {
+            let (l, brick) = positions(c, line, k0, j);
+            let m = _mm256_and_ps(valid(j, n), occupied(c, brick));
+            let t = if _mm256_movemask_ps(m) == 0 {
+                one
+            } else {
+                let v = trilinear(c, &l);
+                let (i, f) = table_coord(c, v);
+                // SAFETY: entries i and i + 1 ≤ K of a K + 1 table.
+                let (lo, hi) = unsafe {
+                    (
+                        _mm256_i32gather_ps::<4>(tab, i),
+                        _mm256_i32gather_ps::<4>(tab.add(1), i),
+                    )
+                };
+                _mm256_blendv_ps(one, lerp(lo, hi, f), m)
+            };
+            // SAFETY: j + 8 ≤ n + 7 < CHUNK_LEN.
+            unsafe { _mm256_storeu_ps(out.as_mut_ptr().add(j), t) };
+            j += 8;
+        }
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) fn values<T: Voxel>(
+        c: &Classifier<'_, T>,
+        line: Line,
+        k0: u32,
+        n: usize,
+        off: usize,
+        out: &mut [f32; super::CHUNK_LEN],
+    ) {
+        let mut j = 0;
+        while j < n {
+            let (l, _) = positions(c, line, k0, j);
+            let v = trilinear(c, &l);
+            // SAFETY: off + j + 8 < CHUNK_LEN as in `eye`.
+            unsafe { _mm256_storeu_ps(out.as_mut_ptr().add(off + j), v) };
+            j += 8;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::cpu::sampler::Sampler;
+    use crate::cpu::tables::SEGMENT_TABLE_SIZE;
+    use crate::plan::BRICK;
+    use crate::scene::TransferFunction;
+    use crate::tf_table::TfTable;
+
+    /// The AVX2 kernels equal the scalar twin on odd shapes, lines leaving the volume, empty
+    /// bricks and every voxel type: within 1e-4 in opacity, colour and transmittance and 2e-6
+    /// of the voxel range in raw values (the SIMD lerps are fused multiply-adds).
+    #[test]
+    fn simd_kernels_equal_the_scalar_twin() {
+        if Isa::detect() != Isa::Avx2 {
+            eprintln!("SKIPPED: this CPU has no AVX2 + FMA; only the scalar kernels run here");
+            return;
+        }
+        let tf = TfTable::new(&TransferFunction::preset("sharp").unwrap());
+        let tables = SegmentTables::build(&tf, 1, 0.7, 1.2);
+        for dims in [
+            [1u32, 1, 1],
+            [2, 1, 3],
+            [17, 9, 1],
+            [23, 19, 21],
+            [1, 30, 7],
+        ] {
+            let n = (dims[0] * dims[1] * dims[2]) as usize;
+            let bricks = dims.map(|d| d.div_ceil(BRICK));
+            let nb: usize = bricks.iter().map(|&b| b as usize).product();
+            let occ: Vec<i32> = (0..nb).map(|i| if i % 3 == 1 { 0 } else { -1 }).collect();
+            let u8s: Vec<u8> = (0..n).map(|i| ((i * 7919) % 256) as u8).collect();
+            let u16s: Vec<u16> = (0..n).map(|i| ((i * 104_729) % 65_536) as u16).collect();
+            let f32s: Vec<f32> = (0..n).map(|i| ((i * 31) % 97) as f32 / 96.0).collect();
+            fn check<T: Voxel>(s: Sampler<'_, T>, tables: &SegmentTables, vmax: f32, what: &str) {
+                let to_table = (SEGMENT_TABLE_SIZE - 1) as f32 / vmax;
+                let scalar = Classifier {
+                    vol: s,
+                    tables,
+                    to_table,
+                    isa: Isa::Scalar,
+                };
+                let simd = Classifier {
+                    isa: Isa::Avx2,
+                    ..scalar
+                };
+                for case in 0..40 {
+                    let t = case as f32;
+                    let line = Line {
+                        a: [
+                            (t * 0.7).sin() * 30.0,
+                            (t * 1.3).cos() * 20.0,
+                            t * 0.5 - 5.0,
+                        ],
+                        b: [(t * 0.3).cos() * 0.9, (t * 0.9).sin() * 0.6, 0.35],
+                    };
+                    let (k0, n, off) = (case % 5, 1 + (case as usize * 7) % CHUNK, 0);
+                    let n = n.min(CHUNK - off);
+                    let (mut e1, mut e2) = (EyeChunk::default(), EyeChunk::default());
+                    scalar.eye(line, k0, n, off, &mut e1);
+                    simd.eye(line, k0, n, off, &mut e2);
+                    let (mut l1, mut l2) = ([0.0; CHUNK_LEN], [0.0; CHUNK_LEN]);
+                    scalar.light(line, k0, n, &mut l1);
+                    simd.light(line, k0, n, &mut l2);
+                    let (mut v1, mut v2) = ([0.0; CHUNK_LEN], [0.0; CHUNK_LEN]);
+                    scalar.values(line, k0, n, off, &mut v1);
+                    simd.values(line, k0, n, off, &mut v2);
+                    for j in 0..n {
+                        let close =
+                            |a: f32, b: f32, scale: f32| (a - b).abs() <= 1e-4 * scale.max(1.0);
+                        assert!(
+                            close(e1.a[j], e2.a[j], 1.0),
+                            "{what} case {case} j {j}: α {} vs {}",
+                            e1.a[j],
+                            e2.a[j]
+                        );
+                        for c in 0..3 {
+                            assert!(
+                                close(e1.c[c][j], e2.c[c][j], 1.0),
+                                "{what} case {case} j {j} colour"
+                            );
+                        }
+                        assert!(
+                            close(l1[j], l2[j], 1.0),
+                            "{what} case {case} j {j}: t {} vs {}",
+                            l1[j],
+                            l2[j]
+                        );
+                        assert!(
+                            (v1[j] - v2[j]).abs() <= 2e-6 * vmax,
+                            "{what} case {case} j {j}: v {} vs {}",
+                            v1[j],
+                            v2[j]
+                        );
+                    }
+                }
+            }
+            check(
+                Sampler::new(dims, &u8s, bricks, &occ),
+                &tables,
+                255.0,
+                &format!("u8 {dims:?}"),
+            );
+            check(
+                Sampler::new(dims, &u16s, bricks, &occ),
+                &tables,
+                65535.0,
+                &format!("u16 {dims:?}"),
+            );
+            check(
+                Sampler::new(dims, &f32s, bricks, &occ),
+                &tables,
+                1.0,
+                &format!("f32 {dims:?}"),
+            );
+        }
+    }
+}
