@@ -13,7 +13,8 @@
 //!  [--no-extras]`
 //!
 //! The reference and lavapipe take seconds per frame, so they run only on the `--slow`
-//! configurations (default `128x256`; `all` for every one). `--quick`: 128³ at 256² only.
+//! configurations (default `128x256`; `all` for every one); a hardware GPU runs everywhere.
+//! `--quick`: 128³ at 256² only.
 
 use protocol::Volume;
 use renderer::{BackendKind, FrameStats, Method, Renderer, Scene, Viewport};
@@ -165,7 +166,7 @@ fn main() {
             Err(e) => println!("backend {k}: unavailable ({e})"),
         }
     }
-    let others: Vec<BackendKind> = renderers
+    let other_kinds: Vec<BackendKind> = renderers
         .iter()
         .map(|(k, _)| *k)
         .filter(|k| *k != BackendKind::Cpu)
@@ -177,7 +178,7 @@ fn main() {
     );
     println!(
         "| volume | viewport | method | slices (skipped) | cpu ms | cpu ns/px·slice | gather | attenuate | eye | {} |",
-        others
+        other_kinds
             .iter()
             .map(|k| format!("{k} ms | {k} ÷ cpu"))
             .collect::<Vec<_>>()
@@ -185,7 +186,7 @@ fn main() {
     );
     println!(
         "|---|---|---|---|---|---|---|---|---|{}",
-        "---|".repeat(2 * others.len())
+        "---|".repeat(2 * other_kinds.len())
     );
     for &n in &a.sizes {
         let vol = phantom(n);
@@ -194,20 +195,34 @@ fn main() {
             for &m in &a.methods {
                 let s = heart(m, a.d, w);
                 let mut cpu: Option<Timing> = None;
-                let mut cols = Vec::new();
+                let mut others: Vec<Option<Timing>> = Vec::new();
                 for (k, r) in &mut renderers {
                     if *k == BackendKind::Cpu {
                         cpu = Some(time(r, &vol, &s, a.frames));
                         continue;
                     }
-                    if !slow {
-                        cols.push("— | —".to_string());
-                        continue;
-                    }
-                    let t = time(r, &vol, &s, 1);
-                    let ratio = cpu.as_ref().map_or(f64::NAN, |c| t.render_s / c.render_s);
-                    cols.push(format!("{:.0} | {ratio:.0}×", t.render_s * 1e3));
+                    let is_slow = *k == BackendKind::Reference || r.is_software_gpu();
+                    others.push(
+                        (!is_slow || slow)
+                            .then(|| time(r, &vol, &s, if is_slow { 1 } else { a.frames })),
+                    );
                 }
+                let cols: Vec<String> = others
+                    .iter()
+                    .map(|t| match (t, &cpu) {
+                        (Some(t), Some(c)) => {
+                            let ratio = t.render_s / c.render_s;
+                            let ratio = if ratio >= 10.0 {
+                                format!("{ratio:.0}×")
+                            } else {
+                                format!("{ratio:.2}×")
+                            };
+                            format!("{:.1} | {ratio}", t.render_s * 1e3)
+                        }
+                        (Some(t), None) => format!("{:.1} | —", t.render_s * 1e3),
+                        (None, _) => "— | —".to_string(),
+                    })
+                    .collect();
                 let Some(c) = cpu else { continue };
                 let st = c.stats.stage_s;
                 let tot = st.total().max(1e-12);

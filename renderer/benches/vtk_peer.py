@@ -29,6 +29,8 @@ def main():
     except ImportError as e:
         sys.exit(f"vtk/numpy not installed ({e}): pip install vtk numpy")
 
+    vtk.vtkObject.GlobalWarningDisplayOff()
+    vtk.vtkLogger.SetStderrVerbosity(vtk.vtkLogger.VERBOSITY_OFF)
     nx, ny, nz = (int(v) for v in a.dims.split(","))
     data = np.fromfile(a.raw, dtype=np.uint8)
     if data.size != nx * ny * nz:

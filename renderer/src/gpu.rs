@@ -10,7 +10,7 @@
 //! the adapter's filtering precision and of format filterability. Pipelines are cached per scene
 //! shape (override constants: subsamples, PI, paper, order, light, Phong).
 
-use crate::plan::FramePlan;
+use crate::plan::{EyeJob, FramePlan};
 use crate::preintegration::PreintegrationTable;
 use crate::scene::{Fidelity, Method};
 use crate::tf_table::TfTable;
@@ -165,7 +165,15 @@ fn instance() -> wgpu::Instance {
 
 /// The name of the first hardware GPU adapter (integrated, discrete or virtual), if any.
 /// Software rasterisers (`DeviceType::Cpu`, e.g. lavapipe) and unknown types do not count.
+///
+/// On Linux a hardware Vulkan driver needs a DRM render node (`/dev/dri/renderD*`, Mesa's
+/// drivers) or an NVIDIA device node (`/dev/nvidia*`); without either the Vulkan loader is not
+/// even asked, so a machine without a GPU neither pays for loading lavapipe nor prints its
+/// start-up noise.
 pub fn hardware_adapter() -> Option<String> {
+    if !gpu_device_nodes_present() {
+        return None;
+    }
     let adapters = pollster::block_on(instance().enumerate_adapters(wgpu::Backends::all()));
     adapters.iter().map(|a| a.get_info()).find_map(|info| {
         matches!(
@@ -176,6 +184,22 @@ pub fn hardware_adapter() -> Option<String> {
         )
         .then_some(info.name)
     })
+}
+
+/// Whether the machine has a device node a hardware GPU driver could use (always true off
+/// Linux, where the loader is asked directly).
+fn gpu_device_nodes_present() -> bool {
+    if !cfg!(target_os = "linux") {
+        return true;
+    }
+    let has = |dir: &str, prefix: &str| {
+        std::fs::read_dir(dir).is_ok_and(|entries| {
+            entries
+                .filter_map(Result::ok)
+                .any(|e| e.file_name().to_string_lossy().starts_with(prefix))
+        })
+    };
+    has("/dev/dri", "renderD") || has("/dev", "nvidia")
 }
 
 impl GpuBackend {
@@ -578,8 +602,37 @@ impl GpuBackend {
         let tu = Instant::now();
         self.upload_volume(volume, stats)?;
         stats.upload_s = tu.elapsed().as_secs_f64();
+        self.upload_tables(tf, tf_version, pi);
 
-        // Tables.
+        let frame = frame_uniforms(plan, tf.entries.len() as u32);
+        let steps = dispatches(plan);
+        let cells = light_cells(plan);
+        let pixels = u64::from(plan.width) * u64::from(plan.height);
+        self.ensure_buffers(cells, pixels, steps.len().max(1) as u64)?;
+        let pipeline = self.pipeline(PipelineKey {
+            raycast: !plan.method.is_slice_based(),
+            n_sub: plan.n_sub,
+            pi: pi.is_some(),
+            paper: plan.fidelity == Fidelity::Paper,
+            ftb: plan.front_to_back,
+            // Phong ray casting is lit by the scene light too (without propagating it).
+            light: plan.light.is_some() && plan.method != Method::Raycast,
+            phong: plan.method == Method::RaycastPhong,
+        })?;
+        self.upload_frame(&frame, &steps, pixels)?;
+        let bind = self.bind_group(pi.is_some())?;
+        let light_slot = (light_readback && has_light(plan))
+            .then(|| plan.steps.len().checked_sub(1))
+            .flatten()
+            .map(|last| light_slot(last, cells));
+        let submitted =
+            self.encode_and_submit(plan, &pipeline, &bind, &steps, pixels, cells, light_slot)?;
+        self.read_back(plan, submitted)
+    }
+
+    /// The TF table, and the pre-integration table when the method uses it, each uploaded only
+    /// when its key changed.
+    fn upload_tables(&mut self, tf: &TfTable, tf_version: u64, pi: Option<&PreintegrationTable>) {
         let k = tf.entries.len() as u32;
         if self
             .tf_tex
@@ -599,203 +652,26 @@ impl GpuBackend {
                 self.pi_tex = Some((key, t, v));
             }
         }
+    }
 
-        let light = plan.light.as_ref();
-        let has_light = light.is_some() && plan.method != Method::Raycast;
-        let paper = plan.fidelity == Fidelity::Paper;
-        let need_next =
-            paper && matches!(plan.method, Method::Scs | Method::PiScs) && plan.light.is_some();
-        let f = |v: f64| v as f32;
-        let v3 = |a: [f64; 3], w: f64| [f(a[0]), f(a[1]), f(a[2]), f(w)];
-        let cells = if plan.method.is_slice_based() && plan.light.is_some() {
-            plan.grid.cells() as u64
-        } else {
-            1
-        };
-        let frame = FrameGpu {
-            idx_o: v3(plan.idx_o, 0.0),
-            idx_ax: v3(plan.idx_ax, 0.0),
-            idx_ay: v3(plan.idx_ay, 0.0),
-            idx_az: v3(plan.idx_az, 0.0),
-            box_lo: v3(plan.box_lo, 0.0),
-            box_hi: v3(plan.box_hi, 0.0),
-            idx_per_world: v3(plan.idx_per_world, 0.0),
-            basis_u: v3(plan.basis[0], 0.0),
-            basis_w: v3(plan.basis[1], 0.0),
-            basis_v: v3(plan.basis[2], 0.0),
-            light_dir: v3(
-                light.map_or([0.0; 3], |l| l.dir),
-                light.map_or(1.0, |l| l.path_scale),
-            ),
-            radiance: v3(light.map_or([0.0; 3], |l| l.radiance), plan.ambient),
-            background: v3(plan.background, plan.eps_t),
-            delta: {
-                let dl = light.map_or([0.0; 2], |l| l.delta);
-                [
-                    f(dl[0]),
-                    f(dl[1]),
-                    f(plan.d),
-                    f(plan.d / f64::from(plan.n_sub + 1)),
-                ]
-            },
-            cam: [
-                f(plan.cam_dist),
-                if plan.perspective { 1.0 } else { 0.0 },
-                f(f64::from(plan.width) * 0.5),
-                f(f64::from(plan.height) * 0.5),
-            ],
-            phong: v3(plan.phong, 0.0),
-            dims: [plan.dims[0], plan.dims[1], plan.dims[2], k],
-            view: [plan.width, plan.height, plan.grid.nx, plan.grid.ny],
-            grid0: [plan.grid.x0, plan.grid.y0, 0, 0],
-            misc: [f(plan.travel_sign()), 0.0, 0.0, 0.0],
-        };
-
-        // Dispatch list.
-        let mut steps: Vec<StepGpu> = Vec::new();
-        let raycast = !plan.method.is_slice_based();
-        let l_slot = |s: usize| (s % 3) as u32 * cells as u32;
-        let p_slot = |i: u32| (3 + i) * cells as u32;
-        let frac = |q: u32| light.map_or([0.0; 2], |l| l.frac(q)).map(|v| v as f32);
-        if raycast {
-            if let (Some(a), Some(b)) = (plan.steps.first(), plan.steps.last()) {
-                steps.push(StepGpu {
-                    z: [f(plan.z_front), 0.0, 0.0, 0.0],
-                    frac: [0.0; 4],
-                    frac_next: [0.0; 4],
-                    off: [0; 4],
-                    buf: [0; 4],
-                    buf2: [0, a.q, b.q, 0],
-                });
-            }
-        } else if !has_light {
-            for s in plan.steps.iter().filter(|s| s.occupied) {
-                steps.push(StepGpu {
-                    z: [0.0, f(plan.plane_z(s.q)), 0.0, 0.0],
-                    frac: [0.0; 4],
-                    frac_next: [0.0; 4],
-                    off: [0, 0, 0, FLAG_EYE],
-                    buf: [0; 4],
-                    buf2: [0; 4],
-                });
-            }
-        } else {
-            let lag = if need_next { 2 } else { 1 };
-            let mut pc = 0u32; // current L' slot (0 or 1)
-            let eye_fields = |s: usize, st: &mut StepGpu| {
-                // Eye of step s (if it holds tissue), whose L is in slot s.
-                let e = &plan.steps[s];
-                if !e.occupied {
-                    return;
-                }
-                let fq = frac(e.q);
-                st.z[1] = f(plan.plane_z(e.q));
-                st.frac[2] = fq[0];
-                st.frac[3] = fq[1];
-                st.buf[3] = l_slot(s);
-                st.off[3] |= FLAG_EYE;
-                if need_next && s + 1 < plan.steps.len() {
-                    let fnx = frac(plan.steps[s + 1].q);
-                    st.frac_next = [fnx[0], fnx[1], 0.0, 0.0];
-                    st.buf2[0] = l_slot(s + 1);
-                    st.off[3] |= FLAG_EYE_NEXT;
-                }
-            };
-            for (s, step) in plan.steps.iter().enumerate() {
-                let mut remaining = step.passes;
-                let mut src = pc;
-                if !step.first {
-                    while remaining > MAX_PASSES_PER_DISPATCH {
-                        steps.push(StepGpu {
-                            z: [0.0; 4],
-                            frac: [0.0; 4],
-                            frac_next: [0.0; 4],
-                            off: [
-                                0,
-                                0,
-                                MAX_PASSES_PER_DISPATCH as i32,
-                                FLAG_LIGHT | FLAG_PROPAGATE | FLAG_BLUR_ONLY,
-                            ],
-                            buf: [p_slot(src), 0, p_slot(1 - src), 0],
-                            buf2: [0; 4],
-                        });
-                        src = 1 - src;
-                        remaining -= MAX_PASSES_PER_DISPATCH;
-                    }
-                }
-                let fq = frac(step.q);
-                let mut flags = FLAG_LIGHT;
-                if !step.first {
-                    flags |= FLAG_PROPAGATE;
-                }
-                if step.occupied {
-                    flags |= FLAG_ATTENUATE;
-                }
-                let mut st = StepGpu {
-                    z: [f(plan.plane_z(step.q)), 0.0, 0.0, 0.0],
-                    frac: [fq[0], fq[1], 0.0, 0.0],
-                    frac_next: [0.0; 4],
-                    off: [step.offset[0], step.offset[1], remaining as i32, flags],
-                    buf: [p_slot(src), l_slot(s), p_slot(1 - src), 0],
-                    buf2: [0; 4],
-                };
-                if s >= lag {
-                    eye_fields(s - lag, &mut st);
-                }
-                steps.push(st);
-                pc = 1 - src;
-            }
-            // Trailing eye dispatches for the last `lag` steps.
-            let n = plan.steps.len();
-            for s in n.saturating_sub(lag)..n {
-                if need_next && s + 1 >= n {
-                    continue; // the extra step after the last slab holds no tissue
-                }
-                let mut st = StepGpu {
-                    z: [0.0; 4],
-                    frac: [0.0; 4],
-                    frac_next: [0.0; 4],
-                    off: [0; 4],
-                    buf: [0; 4],
-                    buf2: [0; 4],
-                };
-                eye_fields(s, &mut st);
-                if st.off[3] != 0 {
-                    steps.push(st);
-                }
-            }
-        }
-
-        let pixels = u64::from(plan.width) * u64::from(plan.height);
-        self.ensure_buffers(cells, pixels, steps.len().max(1) as u64)?;
-        let key = PipelineKey {
-            raycast,
-            n_sub: plan.n_sub,
-            pi: pi.is_some(),
-            paper,
-            ftb: plan.front_to_back,
-            light: has_light,
-            phong: plan.method == Method::RaycastPhong,
-        };
-        let pipeline = self.pipeline(key)?;
+    /// The frame uniforms, every dispatch's parameters at their dynamic offsets, and the initial
+    /// accumulator `[C = 0, T = 1]`.
+    fn upload_frame(
+        &self,
+        frame: &FrameGpu,
+        steps: &[StepGpu],
+        pixels: u64,
+    ) -> Result<(), RenderError> {
         let Some(bufs) = &self.buffers else {
             return Err(RenderError::Gpu("buffers missing".into()));
         };
-        let (Some(vt), Some((_, _, tf_view))) = (&self.volume, &self.tf_tex) else {
-            return Err(RenderError::Gpu("textures missing".into()));
-        };
-        let pi_view = match (&self.pi_tex, pi) {
-            (Some((_, _, v)), Some(_)) => v,
-            _ => &self.dummy_pi.1,
-        };
-
-        // Uploads: frame uniforms, all step parameters, the initial accumulator.
         self.queue
-            .write_buffer(&self.frame_buf, 0, bytemuck::bytes_of(&frame));
+            .write_buffer(&self.frame_buf, 0, bytemuck::bytes_of(frame));
         let mut step_bytes = vec![0u8; steps.len() * STEP_STRIDE as usize];
         for (i, s) in steps.iter().enumerate() {
             let o = i * STEP_STRIDE as usize;
-            step_bytes[o..o + 96].copy_from_slice(bytemuck::bytes_of(s));
+            step_bytes[o..o + std::mem::size_of::<StepGpu>()]
+                .copy_from_slice(bytemuck::bytes_of(s));
         }
         if !step_bytes.is_empty() {
             self.queue.write_buffer(&bufs.step, 0, &step_bytes);
@@ -803,8 +679,27 @@ impl GpuBackend {
         let init: Vec<[f32; 4]> = vec![[0.0, 0.0, 0.0, 1.0]; pixels as usize];
         self.queue
             .write_buffer(&bufs.acc, 0, bytemuck::cast_slice(&init));
+        Ok(())
+    }
 
-        let bind = self.device.create_bind_group(&wgpu::BindGroupDescriptor {
+    fn bind_group(&self, preintegrated: bool) -> Result<wgpu::BindGroup, RenderError> {
+        let Some(bufs) = &self.buffers else {
+            return Err(RenderError::Gpu("buffers missing".into()));
+        };
+        let (Some(vt), Some((_, _, tf_view))) = (&self.volume, &self.tf_tex) else {
+            return Err(RenderError::Gpu("textures missing".into()));
+        };
+        let pi_view = match (&self.pi_tex, preintegrated) {
+            (Some((_, _, v)), true) => v,
+            _ => &self.dummy_pi.1,
+        };
+        fn texture(binding: u32, view: &wgpu::TextureView) -> wgpu::BindGroupEntry<'_> {
+            wgpu::BindGroupEntry {
+                binding,
+                resource: wgpu::BindingResource::TextureView(view),
+            }
+        }
+        Ok(self.device.create_bind_group(&wgpu::BindGroupDescriptor {
             label: Some("renderer"),
             layout: &self.layout,
             entries: &[
@@ -817,21 +712,12 @@ impl GpuBackend {
                     resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
                         buffer: &bufs.step,
                         offset: 0,
-                        size: std::num::NonZeroU64::new(96),
+                        size: std::num::NonZeroU64::new(std::mem::size_of::<StepGpu>() as u64),
                     }),
                 },
-                wgpu::BindGroupEntry {
-                    binding: 2,
-                    resource: wgpu::BindingResource::TextureView(&vt.view),
-                },
-                wgpu::BindGroupEntry {
-                    binding: 3,
-                    resource: wgpu::BindingResource::TextureView(tf_view),
-                },
-                wgpu::BindGroupEntry {
-                    binding: 4,
-                    resource: wgpu::BindingResource::TextureView(pi_view),
-                },
+                texture(2, &vt.view),
+                texture(3, tf_view),
+                texture(4, pi_view),
                 wgpu::BindGroupEntry {
                     binding: 5,
                     resource: bufs.light.as_entire_binding(),
@@ -841,15 +727,31 @@ impl GpuBackend {
                     resource: bufs.acc.as_entire_binding(),
                 },
             ],
-        });
-        let gx = plan
-            .width
-            .max(if has_light { plan.grid.nx } else { 0 })
-            .div_ceil(8);
-        let gy = plan
-            .height
-            .max(if has_light { plan.grid.ny } else { 0 })
-            .div_ceil(8);
+        }))
+    }
+
+    /// Records every dispatch of the frame in one compute pass, the copies to the read-back
+    /// buffers, and submits.
+    #[allow(clippy::too_many_arguments)]
+    fn encode_and_submit(
+        &self,
+        plan: &FramePlan,
+        pipeline: &wgpu::ComputePipeline,
+        bind: &wgpu::BindGroup,
+        steps: &[StepGpu],
+        pixels: u64,
+        cells: u64,
+        light_slot: Option<u64>,
+    ) -> Result<Submitted, RenderError> {
+        let Some(bufs) = &self.buffers else {
+            return Err(RenderError::Gpu("buffers missing".into()));
+        };
+        let lit = has_light(plan);
+        let groups = |a: u32, b: u32| a.max(if lit { b } else { 0 }).div_ceil(8);
+        let (gx, gy) = (
+            groups(plan.width, plan.grid.nx),
+            groups(plan.height, plan.grid.ny),
+        );
         let t_enc = Instant::now();
         let mut enc = self
             .device
@@ -861,13 +763,12 @@ impl GpuBackend {
                 label: Some("slices"),
                 timestamp_writes: None,
             });
-            pass.set_pipeline(&pipeline);
+            pass.set_pipeline(pipeline);
             for (i, s) in steps.iter().enumerate() {
                 let o = (i as u64 * STEP_STRIDE) as u32;
-                pass.set_bind_group(0, &bind, &[o]);
+                pass.set_bind_group(0, bind, &[o]);
                 // Eye-only dispatches need the viewport only.
-                let light_part = s.off[3] & FLAG_LIGHT != 0;
-                let (x, y) = if light_part {
+                let (x, y) = if s.off[3] & FLAG_LIGHT != 0 {
                     (gx, gy)
                 } else {
                     (plan.width.div_ceil(8), plan.height.div_ceil(8))
@@ -876,28 +777,66 @@ impl GpuBackend {
             }
         }
         enc.copy_buffer_to_buffer(&bufs.acc, 0, &bufs.staging, 0, pixels * 16);
-        // Optional readback of the last light buffer (slot of the last step).
-        let light_staging = match (light_readback && has_light && !raycast, plan.steps.len()) {
-            (true, n) if n > 0 => {
-                let bytes = cells * 4;
-                let b = self.device.create_buffer(&wgpu::BufferDescriptor {
-                    label: Some("light readback"),
-                    size: bytes,
-                    usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-                    mapped_at_creation: false,
-                });
-                enc.copy_buffer_to_buffer(&bufs.light, u64::from(l_slot(n - 1)) * 4, &b, 0, bytes);
-                Some(b)
-            }
-            _ => None,
-        };
+        let light = light_slot.map(|slot| {
+            let bytes = cells * 4;
+            let b = self.device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("light readback"),
+                size: bytes,
+                usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            });
+            enc.copy_buffer_to_buffer(&bufs.light, slot * 4, &b, 0, bytes);
+            b
+        });
         let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
         self.queue.submit([enc.finish()]);
         if let Some(e) = pollster::block_on(scope.pop()) {
             return Err(RenderError::Gpu(format!("frame submission: {e}")));
         }
+        tracing::debug!(
+            dispatches = steps.len(),
+            encode_s = t_enc.elapsed().as_secs_f64(),
+            "gpu frame submitted"
+        );
+        Ok(Submitted { light })
+    }
+
+    /// Waits for the frame and reads back the finalised image and, if asked for, the light.
+    fn read_back(
+        &self,
+        plan: &FramePlan,
+        submitted: Submitted,
+    ) -> Result<(Vec<f32>, Option<Vec<f32>>), RenderError> {
+        let Some(bufs) = &self.buffers else {
+            return Err(RenderError::Gpu("buffers missing".into()));
+        };
         let t_wait = Instant::now();
-        let slice = bufs.staging.slice(..);
+        let rgba: Vec<f32> = self.map_read(&bufs.staging, |bytes| {
+            let data: &[[f32; 4]] = bytemuck::cast_slice(bytes);
+            data.iter()
+                .flat_map(|p| {
+                    let p = p.map(f64::from);
+                    plan.finalize_pixel([p[0], p[1], p[2]], p[3])
+                })
+                .collect()
+        })?;
+        tracing::debug!(execute_s = t_wait.elapsed().as_secs_f64(), "gpu frame done");
+        let light = match submitted.light {
+            None => None,
+            Some(b) => {
+                Some(self.map_read(&b, |bytes| bytemuck::cast_slice::<u8, f32>(bytes).to_vec())?)
+            }
+        };
+        Ok((rgba, light))
+    }
+
+    /// Maps `buffer` (after the submission that fills it), hands its bytes to `read`, unmaps.
+    fn map_read<R>(
+        &self,
+        buffer: &wgpu::Buffer,
+        read: impl FnOnce(&[u8]) -> R,
+    ) -> Result<R, RenderError> {
+        let slice = buffer.slice(..);
         let (tx, rx) = std::sync::mpsc::channel();
         slice.map_async(wgpu::MapMode::Read, move |r| {
             let _ = tx.send(r);
@@ -909,39 +848,299 @@ impl GpuBackend {
             })
             .map_err(gpu_err)?;
         rx.recv().map_err(gpu_err)?.map_err(gpu_err)?;
-        tracing::debug!(
-            dispatches = steps.len(),
-            encode_s = t_wait.duration_since(t_enc).as_secs_f64(),
-            execute_s = t_wait.elapsed().as_secs_f64(),
-            "gpu frame"
-        );
-        let rgba: Vec<f32> = {
+        let out = {
             let view = slice.get_mapped_range().map_err(gpu_err)?;
-            let data: &[[f32; 4]] = bytemuck::cast_slice(&view);
-            data.iter()
-                .flat_map(|p| {
-                    let p = p.map(f64::from);
-                    plan.finalize_pixel([p[0], p[1], p[2]], p[3])
-                })
-                .collect()
+            read(&view)
         };
-        bufs.staging.unmap();
-        let light_out = match light_staging {
-            None => None,
-            Some(b) => {
-                let slice = b.slice(..);
-                let (tx, rx) = std::sync::mpsc::channel();
-                slice.map_async(wgpu::MapMode::Read, move |r| {
-                    let _ = tx.send(r);
+        buffer.unmap();
+        Ok(out)
+    }
+}
+
+/// The read-back buffers of a submitted frame beyond the accumulator.
+struct Submitted {
+    light: Option<wgpu::Buffer>,
+}
+
+/// Whether the frame propagates light through the slices.
+fn has_light(plan: &FramePlan) -> bool {
+    plan.method.is_slice_based() && plan.light.is_some()
+}
+
+/// Cells of one light buffer slot (1 when the frame has no light).
+fn light_cells(plan: &FramePlan) -> u64 {
+    if has_light(plan) {
+        plan.grid.cells() as u64
+    } else {
+        1
+    }
+}
+
+/// Slots of the light buffer: `L_q` of step `s` lives in slot `s mod 3` (an eye job reads the
+/// light of at most the two steps before the dispatch that runs it), the outgoing light `L'`
+/// ping-pongs between slots 3 and 4.
+const L_SLOTS: usize = 3;
+
+/// Offset (cells) of step `s`'s `L_q`.
+fn light_slot(s: usize, cells: u64) -> u64 {
+    (s % L_SLOTS) as u64 * cells
+}
+
+/// Offset (cells) of `L'` ping-pong slot `i`.
+fn out_slot(i: u32, cells: u64) -> u64 {
+    (L_SLOTS as u64 + u64::from(i)) * cells
+}
+
+/// The frame uniforms (keep in sync with `FrameU` in shaders/common.wgsl).
+pub fn frame_uniforms(plan: &FramePlan, tf_entries: u32) -> FrameGpu {
+    let light = plan.light.as_ref();
+    let f = |v: f64| v as f32;
+    let v3 = |a: [f64; 3], w: f64| [f(a[0]), f(a[1]), f(a[2]), f(w)];
+    let dl = light.map_or([0.0; 2], |l| l.delta);
+    FrameGpu {
+        idx_o: v3(plan.idx_o, 0.0),
+        idx_ax: v3(plan.idx_ax, 0.0),
+        idx_ay: v3(plan.idx_ay, 0.0),
+        idx_az: v3(plan.idx_az, 0.0),
+        box_lo: v3(plan.box_lo, 0.0),
+        box_hi: v3(plan.box_hi, 0.0),
+        idx_per_world: v3(plan.idx_per_world, 0.0),
+        basis_u: v3(plan.basis[0], 0.0),
+        basis_w: v3(plan.basis[1], 0.0),
+        basis_v: v3(plan.basis[2], 0.0),
+        light_dir: v3(
+            light.map_or([0.0; 3], |l| l.dir),
+            light.map_or(1.0, |l| l.path_scale),
+        ),
+        radiance: v3(light.map_or([0.0; 3], |l| l.radiance), plan.ambient),
+        background: v3(plan.background, plan.eps_t),
+        delta: [
+            f(dl[0]),
+            f(dl[1]),
+            f(plan.d),
+            f(plan.d / f64::from(plan.n_sub + 1)),
+        ],
+        cam: [
+            f(plan.cam_dist),
+            if plan.perspective { 1.0 } else { 0.0 },
+            f(f64::from(plan.width) * 0.5),
+            f(f64::from(plan.height) * 0.5),
+        ],
+        phong: v3(plan.phong, 0.0),
+        dims: [plan.dims[0], plan.dims[1], plan.dims[2], tf_entries],
+        view: [plan.width, plan.height, plan.grid.nx, plan.grid.ny],
+        grid0: [plan.grid.x0, plan.grid.y0, 0, 0],
+        misc: [f(plan.travel_sign()), 0.0, 0.0, 0.0],
+    }
+}
+
+/// The dispatches of a frame, in order. The light part of step `s` gathers `L_q` into slot
+/// `s mod 3` (after extra blur-only dispatches where a step needs more than
+/// [`MAX_PASSES_PER_DISPATCH`] kernel passes) and attenuates it into the `L'` ping-pong; each of
+/// the plan's eye jobs runs in the dispatch after the one that completes its light (so no
+/// dispatch reads what it writes, and one dispatch per slice needs no barrier); jobs still
+/// waiting at the end get eye-only dispatches. Pure data: tested without a GPU.
+pub fn dispatches(plan: &FramePlan) -> Vec<StepGpu> {
+    let f = |v: f64| v as f32;
+    let cells = light_cells(plan);
+    let frac = |q: u32| {
+        plan.light
+            .as_ref()
+            .map_or([0.0; 2], |l| l.frac(q))
+            .map(|v| v as f32)
+    };
+    let empty = StepGpu {
+        z: [0.0; 4],
+        frac: [0.0; 4],
+        frac_next: [0.0; 4],
+        off: [0; 4],
+        buf: [0; 4],
+        buf2: [0; 4],
+    };
+    let mut out: Vec<StepGpu> = Vec::new();
+    if !plan.method.is_slice_based() {
+        if let (Some(a), Some(b)) = (plan.steps.first(), plan.steps.last()) {
+            out.push(StepGpu {
+                z: [f(plan.z_front), 0.0, 0.0, 0.0],
+                buf2: [0, a.q, b.q, 0],
+                ..empty
+            });
+        }
+        return out;
+    }
+    if !has_light(plan) {
+        for job in &plan.eye_jobs {
+            out.push(StepGpu {
+                z: [0.0, f(plan.plane_z(job.q)), 0.0, 0.0],
+                off: [0, 0, 0, FLAG_EYE],
+                ..empty
+            });
+        }
+        return out;
+    }
+    let eye = |job: &EyeJob, st: &mut StepGpu| {
+        let fq = frac(job.q);
+        st.z[1] = f(plan.plane_z(job.q));
+        st.frac[2] = fq[0];
+        st.frac[3] = fq[1];
+        st.buf[3] = light_slot(job.light, cells) as u32;
+        st.off[3] |= FLAG_EYE;
+        if let Some(n) = job.next {
+            let fnx = frac(plan.steps[n].q);
+            st.frac_next = [fnx[0], fnx[1], 0.0, 0.0];
+            st.buf2[0] = light_slot(n, cells) as u32;
+            st.off[3] |= FLAG_EYE_NEXT;
+        }
+    };
+    let mut jobs = plan.eye_jobs.iter().peekable();
+    let mut pc = 0u32; // the L' slot the next step reads
+    for (s, step) in plan.steps.iter().enumerate() {
+        let mut remaining = step.passes;
+        let mut src = pc;
+        if !step.first {
+            while remaining > MAX_PASSES_PER_DISPATCH {
+                out.push(StepGpu {
+                    off: [
+                        0,
+                        0,
+                        MAX_PASSES_PER_DISPATCH as i32,
+                        FLAG_LIGHT | FLAG_PROPAGATE | FLAG_BLUR_ONLY,
+                    ],
+                    buf: [
+                        out_slot(src, cells) as u32,
+                        0,
+                        out_slot(1 - src, cells) as u32,
+                        0,
+                    ],
+                    ..empty
                 });
-                self.device
-                    .poll(wgpu::PollType::wait_indefinitely())
-                    .map_err(gpu_err)?;
-                rx.recv().map_err(gpu_err)?.map_err(gpu_err)?;
-                let view = slice.get_mapped_range().map_err(gpu_err)?;
-                Some(bytemuck::cast_slice::<u8, f32>(&view).to_vec())
+                src = 1 - src;
+                remaining -= MAX_PASSES_PER_DISPATCH;
             }
+        }
+        let fq = frac(step.q);
+        let mut flags = FLAG_LIGHT;
+        if !step.first {
+            flags |= FLAG_PROPAGATE;
+        }
+        if step.occupied {
+            flags |= FLAG_ATTENUATE;
+        }
+        let mut st = StepGpu {
+            z: [f(plan.plane_z(step.q)), 0.0, 0.0, 0.0],
+            frac: [fq[0], fq[1], 0.0, 0.0],
+            off: [step.offset[0], step.offset[1], remaining as i32, flags],
+            buf: [
+                out_slot(src, cells) as u32,
+                light_slot(s, cells) as u32,
+                out_slot(1 - src, cells) as u32,
+                0,
+            ],
+            ..empty
         };
-        Ok((rgba, light_out))
+        if let Some(job) = jobs.next_if(|j| j.ready + 1 == s) {
+            eye(job, &mut st);
+        }
+        out.push(st);
+        pc = 1 - src;
+    }
+    for job in jobs {
+        let mut st = empty;
+        eye(job, &mut st);
+        out.push(st);
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::scene::{Fidelity, Method, Scene};
+    use protocol::{Volume, Voxels};
+
+    /// Replays the dispatch list on the slot ring: every eye job runs exactly once, after the
+    /// dispatch that wrote its light and before that slot is written again, and never in the
+    /// dispatch that writes it.
+    #[test]
+    fn eye_jobs_read_complete_light_that_is_still_there() {
+        let n = 24u32;
+        let mut data = vec![0u8; (n * n * n) as usize];
+        // Two slabs of tissue with empty space between: skipped runs with many passes.
+        for (i, v) in data.iter_mut().enumerate() {
+            let z = i as u32 / (n * n);
+            if (3..6).contains(&z) || (17..19).contains(&z) {
+                *v = 200;
+            }
+        }
+        let vol = Volume::new([n; 3], Voxels::U8(data)).unwrap();
+        let mut blur_only = false;
+        for method in [Method::Ics, Method::Scs, Method::PiScs] {
+            for fidelity in [Fidelity::Default, Fidelity::Paper] {
+                for light in [true, false] {
+                    let mut s = Scene::builtin("sphere-plane").unwrap();
+                    s.method = method;
+                    s.fidelity = fidelity;
+                    s.slice_distance = 0.5;
+                    s.camera.azimuth_deg = 0.0;
+                    s.camera.elevation_deg = 0.0;
+                    if let Some(l) = &mut s.light {
+                        l.softness_deg = 60.0;
+                    }
+                    if !light {
+                        s.light = None;
+                    }
+                    let tf = TfTable::new(&s.transfer_function);
+                    let plan = FramePlan::new(&vol, &s, &tf).unwrap();
+                    let list = dispatches(&plan);
+                    // Which step's light each slot holds, as the dispatches run.
+                    let mut holds: HashMap<u32, usize> = HashMap::new();
+                    let mut step = 0usize;
+                    let mut seen = Vec::new();
+                    for d in &list {
+                        if d.off[3] & FLAG_EYE != 0 {
+                            let z = d.z[1];
+                            let job = plan
+                                .eye_jobs
+                                .iter()
+                                .find(|j| (plan.plane_z(j.q) as f32 - z).abs() < 1e-4)
+                                .expect("an eye dispatch of a job");
+                            seen.push(job.q);
+                            if has_light(&plan) {
+                                assert_eq!(
+                                    holds.get(&d.buf[3]),
+                                    Some(&job.light),
+                                    "{method} {fidelity:?}"
+                                );
+                                if let Some(nx) = job.next {
+                                    assert_ne!(d.off[3] & FLAG_EYE_NEXT, 0);
+                                    assert_eq!(holds.get(&d.buf2[0]), Some(&nx));
+                                }
+                            }
+                        }
+                        let main_light =
+                            d.off[3] & FLAG_LIGHT != 0 && d.off[3] & FLAG_BLUR_ONLY == 0;
+                        if main_light {
+                            // Written after this dispatch's eye reads (which use older slots).
+                            if d.off[3] & FLAG_EYE != 0 {
+                                assert_ne!(
+                                    d.buf[1], d.buf[3],
+                                    "an eye reads the slot its dispatch writes"
+                                );
+                            }
+                            holds.insert(d.buf[1], step);
+                            step += 1;
+                        }
+                    }
+                    let want: Vec<u32> = plan.eye_jobs.iter().map(|j| j.q).collect();
+                    assert_eq!(seen, want, "{method} {fidelity:?} light={light}");
+                    assert!(!want.is_empty());
+                    blur_only |= list.iter().any(|d| d.off[3] & FLAG_BLUR_ONLY != 0);
+                }
+            }
+        }
+        assert!(
+            blur_only,
+            "no step needed more passes than one dispatch applies"
+        );
     }
 }

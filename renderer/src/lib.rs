@@ -258,6 +258,11 @@ impl Renderer {
         }
     }
 
+    /// Whether frames are rendered by a software rasteriser posing as a GPU (lavapipe).
+    pub fn is_software_gpu(&self) -> bool {
+        matches!(&self.backend, Backend::Gpu(g) if g.is_software())
+    }
+
     /// The adapter's largest 2-D texture edge (viewport limit), or the scene limit on the CPU.
     pub fn max_viewport(&self) -> u32 {
         match &self.backend {

@@ -102,7 +102,19 @@ pub struct Step {
     pub first: bool,
 }
 
-/// Everything both backends need to render a frame.
+/// One eye composite: the eye samples of slab `q`, lit by the light buffer `L_q` that step
+/// `light` produces and, in paper-mode SCS, by `L_{q+1}` from step `next`. Every backend runs
+/// the jobs in order, each once the light part of step `ready` is done (the GPU one dispatch
+/// later, so that no dispatch reads what it writes).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct EyeJob {
+    pub q: u32,
+    pub light: usize,
+    pub next: Option<usize>,
+    pub ready: usize,
+}
+
+/// Everything every backend needs to render a frame.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FramePlan {
     pub method: Method,
@@ -139,6 +151,12 @@ pub struct FramePlan {
     pub light: Option<LightPlan>,
     pub grid: Grid,
     pub steps: Vec<Step>,
+    /// Paper-mode SCS: each sub-sample's light is lerped between `L_q` and `L_{q+1}`, so the
+    /// eye of slab `q` waits for the next light step, and the slab after each occupied one is
+    /// stepped too.
+    pub need_next: bool,
+    /// The eye composites of the slice-based methods, in travel order (none for ray casting).
+    pub eye_jobs: Vec<EyeJob>,
     /// Per-brick occupancy under the TF (the CPU path skips samples in empty bricks).
     pub occupancy: Occupancy,
     pub ambient: f64,
@@ -368,7 +386,7 @@ impl FramePlan {
 
         // Steps in travel order: occupied slabs; paper SCS also needs L_{q+1} after each.
         let need_next = paper && matches!(method, Method::Scs | Method::PiScs) && light.is_some();
-        let mut steps: Vec<Step> = Vec::new();
+        let mut steps: Vec<Step> = Vec::with_capacity(n_slabs as usize + 1);
         let mut prev_q: Option<u32> = None;
         let occ_q = |q: u32| q < n_slabs && occupied[slab_of(q)];
         let last_q = if need_next { n_slabs } else { n_slabs - 1 };
@@ -393,6 +411,22 @@ impl FramePlan {
             });
             prev_q = Some(q);
         }
+
+        let eye_jobs: Vec<EyeJob> = if !method.is_slice_based() {
+            Vec::new()
+        } else {
+            steps
+                .iter()
+                .enumerate()
+                .filter(|(i, st)| st.occupied && (!need_next || i + 1 < steps.len()))
+                .map(|(i, st)| EyeJob {
+                    q: st.q,
+                    light: i,
+                    next: need_next.then_some(i + 1),
+                    ready: if need_next { i + 1 } else { i },
+                })
+                .collect()
+        };
 
         // Light grid: the eye region, extended along the accumulated shear and by the blur tail,
         // clipped to the box's projection (tissue outside it casts nothing).
@@ -478,6 +512,8 @@ impl FramePlan {
             light,
             grid,
             steps,
+            need_next,
+            eye_jobs,
             occupancy: occ,
             ambient: f64::from(scene.ambient),
             eps_t: f64::from(scene.early_termination),
@@ -640,7 +676,7 @@ fn occupancy(
         .iter()
         .map(|r| tf.any_opaque(f64::from(r[0]), f64::from(r[1])))
         .collect();
-    let mut out = Vec::new();
+    let mut out = Vec::with_capacity(occupied.iter().filter(|&&o| o).count());
     for bz in 0..nb[2] {
         for by in 0..nb[1] {
             for bx in 0..nb[0] {

@@ -413,16 +413,14 @@ pub fn render_with_light(
         raycast(plan, vol, tf, &mut acc);
         return (finalize(plan, &acc), None);
     }
-    let need_next = plan.fidelity == Fidelity::Paper
-        && matches!(plan.method, Method::Scs | Method::PiScs)
-        && plan.light.is_some();
     let cells = plan.grid.cells();
+    let mut jobs = plan.eye_jobs.iter().peekable();
     let mut prev_out: Option<Vec<f64>> = None; // L'_{previous step}
-    let mut prev_l: Option<(u32, bool, Vec<f64>)> = None; // (q, occupied, L_q) awaiting eye
-    for step in &plan.steps {
+    let mut prev_l: Option<Vec<f64>> = None; // L_q of the previous step
+    for (s, step) in plan.steps.iter().enumerate() {
         if plan.light.is_none() {
-            if step.occupied {
-                eye_composite(plan, vol, tf, pi, step.q, None, None, &mut acc);
+            while let Some(job) = jobs.next_if(|j| j.ready == s) {
+                eye_composite(plan, vol, tf, pi, job.q, None, None, &mut acc);
             }
             continue;
         }
@@ -430,12 +428,17 @@ pub fn render_with_light(
             (Some(src), false) => light_propagate(&plan.grid, src, step.offset, step.passes),
             _ => vec![1.0; cells],
         };
-        if need_next {
-            if let Some((pq, true, pl)) = &prev_l {
-                eye_composite(plan, vol, tf, pi, *pq, Some(pl), Some(&l_q), &mut acc);
-            }
-        } else if step.occupied {
-            eye_composite(plan, vol, tf, pi, step.q, Some(&l_q), None, &mut acc);
+        // The light buffers of this step and the one before are at hand.
+        while let Some(job) = jobs.next_if(|j| j.ready == s) {
+            let buffer = |i: usize| {
+                if i == s {
+                    Some(&l_q[..])
+                } else {
+                    prev_l.as_deref()
+                }
+            };
+            let next = job.next.and_then(buffer);
+            eye_composite(plan, vol, tf, pi, job.q, buffer(job.light), next, &mut acc);
         }
         // An unoccupied slab has τ = 0 everywhere (conservative occupancy): t = 1 exactly.
         prev_out = Some(if step.occupied {
@@ -443,7 +446,7 @@ pub fn render_with_light(
         } else {
             l_q.clone()
         });
-        prev_l = Some((step.q, step.occupied, l_q));
+        prev_l = Some(l_q);
     }
-    (finalize(plan, &acc), prev_l.map(|(_, _, l)| l))
+    (finalize(plan, &acc), prev_l)
 }

@@ -208,3 +208,37 @@ fn last_light_buffer_agrees() {
         );
     }
 }
+
+/// A TF with an α_ref step (τ from 0 to 1e4 within one table entry) at a small slice distance:
+/// the classification is the reference's (optical depth interpolated, then `1 − e^(−τΔ)`).
+#[test]
+fn opacity_step_at_small_slice_distance() {
+    let (mut c, mut r) = (cpu(), reference());
+    let vol = sphere_plane(24);
+    let point = |s, alpha| renderer::ControlPoint {
+        s,
+        color: [0.9, 0.8, 0.7],
+        alpha,
+    };
+    for method in [Method::Ics, Method::Scs, Method::Raycast] {
+        let mut s = scene(method, "sharp", 32);
+        s.transfer_function = renderer::TransferFunction {
+            name: "custom".into(),
+            points: vec![
+                point(0.0, 0.0),
+                point(0.5, 0.0),
+                point(0.5, 1.0),
+                point(1.0, 1.0),
+            ],
+        };
+        s.slice_distance = 0.05;
+        assert_agree(
+            &mut c,
+            &mut r,
+            &vol,
+            &s,
+            &format!("{method}-alpha-step"),
+            0.05,
+        );
+    }
+}

@@ -345,6 +345,36 @@ mod avx2 {
         (i, _mm256_sub_ps(x, _mm256_cvtepi32_ps(i)))
     }
 
+    /// [`crate::cpu::tables::exp_neg`] on 8 lanes, the same operations in the same order (with
+    /// fused multiply-adds in the polynomial).
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn exp_neg(x: __m256) -> __m256 {
+        let y = _mm256_max_ps(
+            _mm256_mul_ps(x, _mm256_set1_ps(-std::f32::consts::LOG2_E)),
+            _mm256_set1_ps(-126.0),
+        );
+        let n = _mm256_floor_ps(_mm256_add_ps(y, _mm256_set1_ps(0.5)));
+        let f = _mm256_sub_ps(y, n);
+        let c = |v: f32| _mm256_set1_ps(v);
+        let mut p = c(0.000_154_035_3);
+        for k in [
+            0.001_333_355,
+            0.009_618_129,
+            0.055_504_11,
+            0.240_226_5,
+            std::f32::consts::LN_2,
+            1.0,
+        ] {
+            p = _mm256_fmadd_ps(p, f, c(k));
+        }
+        let e = _mm256_slli_epi32::<23>(_mm256_add_epi32(
+            _mm256_cvtps_epi32(n),
+            _mm256_set1_epi32(127),
+        ));
+        _mm256_mul_ps(_mm256_castsi256_ps(e), p)
+    }
+
     /// Lanes `j..j + 8` valid below `n`.
     #[inline]
     #[target_feature(enable = "avx2,fma")]
@@ -384,9 +414,15 @@ mod avx2 {
                             _mm256_i32gather_ps::<4>(tab.add(o), i4n),
                         )
                     };
-                    _mm256_and_ps(lerp(lo, hi, f), m)
+                    lerp(lo, hi, f)
                 };
-                (ch(0), ch(1), ch(2), ch(3))
+                let alpha = _mm256_and_ps(_mm256_sub_ps(_mm256_set1_ps(1.0), exp_neg(ch(3))), m);
+                (
+                    _mm256_mul_ps(ch(0), alpha),
+                    _mm256_mul_ps(ch(1), alpha),
+                    _mm256_mul_ps(ch(2), alpha),
+                    alpha,
+                )
             };
             // SAFETY: off + j + 8 ≤ off + n + 7 < CHUNK + CHUNK_PAD (the caller asserted
             // off + n ≤ CHUNK).
@@ -426,7 +462,7 @@ mod avx2 {
                         _mm256_i32gather_ps::<4>(tab.add(1), i),
                     )
                 };
-                _mm256_blendv_ps(one, lerp(lo, hi, f), m)
+                _mm256_blendv_ps(one, exp_neg(lerp(lo, hi, f)), m)
             };
             // SAFETY: j + 8 ≤ n + 7 < CHUNK_LEN.
             unsafe { _mm256_storeu_ps(out.as_mut_ptr().add(j), t) };

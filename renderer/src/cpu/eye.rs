@@ -239,6 +239,13 @@ fn row<T: Voxel, const PI: bool, const FTB: bool, const PERSP: bool>(
                     };
                     let b = nxt.unwrap_or(a);
                     cur = nxt;
+                    // A segment whose scalar range is transparent under the TF integrates to 0.
+                    if !ctx.tf.any_opaque(
+                        f64::from(a.min(b) * ctx.to_unit),
+                        f64::from(a.max(b) * ctx.to_unit),
+                    ) {
+                        continue;
+                    }
                     let (sf, sb) = if FTB { (a, b) } else { (b, a) };
                     let e = preintegrated(pt, sf * to_pi, sb * to_pi);
                     ([e[0], e[1], e[2]], 1.0 - exp_neg(e[3]))

@@ -191,8 +191,12 @@ pub(super) fn light_attenuate<T: Voxel>(
                         let nxt = within(i + 1, mx).then(|| values[i + 1][j]);
                         if let Some(a) = cur {
                             let b = nxt.unwrap_or(a);
-                            let (sf, sb) = if ctx.ftb { (a, b) } else { (b, a) };
-                            od += preintegrated(pt, sf * to_pi, sb * to_pi)[3];
+                            let (lo, hi) = (a.min(b) * ctx.to_unit, a.max(b) * ctx.to_unit);
+                            // Transparent scalar range: the segment's optical depth is 0.
+                            if ctx.tf.any_opaque(f64::from(lo), f64::from(hi)) {
+                                let (sf, sb) = if ctx.ftb { (a, b) } else { (b, a) };
+                                od += preintegrated(pt, sf * to_pi, sb * to_pi)[3];
+                            }
                         }
                         cur = nxt;
                     }

@@ -35,7 +35,7 @@ pub use tables::{SEGMENT_TABLE_SIZE, SegmentTables, exp_neg, preintegrated};
 use crate::plan::{FramePlan, Step};
 use crate::preintegration::PreintegrationTable;
 use crate::reference::binomial;
-use crate::scene::{Fidelity, MAX_SUBSAMPLES, Method};
+use crate::scene::{Fidelity, MAX_SUBSAMPLES};
 use crate::tf_table::TfTable;
 use crate::{RenderError, StageSeconds};
 use multiversion::multiversion;
@@ -255,6 +255,7 @@ struct StepWork {
 /// Everything a band reads and nobody writes during a frame.
 struct Ctx<'a, T> {
     plan: &'a FramePlan,
+    tf: &'a TfTable,
     cls: Classifier<'a, T>,
     /// Raw voxel value → pre-integration table coordinate.
     to_pi: f32,
@@ -332,8 +333,6 @@ impl CpuBackend {
         pi: Option<&PreintegrationTable>,
         light_readback: bool,
     ) -> Result<CpuFrame, RenderError> {
-        let k = (SEGMENT_TABLE_SIZE - 1) as f32;
-        let kp = pi.map_or(0.0, |t| (t.size - 1) as f32);
         let delta = if plan.method.is_slice_based() {
             plan.d / f64::from(plan.n_sub + 1)
         } else {
@@ -355,17 +354,17 @@ impl CpuBackend {
         let out = match &volume.voxels {
             Voxels::U8(v) => self.run(
                 plan,
+                tf,
                 Sampler::new(volume.dims, v, bricks, &occ),
-                k / 255.0,
-                kp / 255.0,
+                255.0,
                 pi,
                 light_readback,
             ),
             Voxels::U16(v) => self.run(
                 plan,
+                tf,
                 Sampler::new(volume.dims, v, bricks, &occ),
-                k / 65535.0,
-                kp / 65535.0,
+                65535.0,
                 pi,
                 light_readback,
             ),
@@ -383,9 +382,9 @@ impl CpuBackend {
                 let upload_s = t_up.elapsed().as_secs_f64();
                 let r = self.run(
                     plan,
+                    tf,
                     Sampler::new(volume.dims, &buf, bricks, &occ),
-                    k,
-                    kp,
+                    1.0,
                     pi,
                     light_readback,
                 );
@@ -403,15 +402,18 @@ impl CpuBackend {
         })
     }
 
+    /// The frame on voxels of type `T`, whose largest raw value is `raw_max` (normalised 1).
     fn run<T: Voxel>(
         &mut self,
         plan: &FramePlan,
+        tf: &TfTable,
         vol: Sampler<'_, T>,
-        to_table: f32,
-        to_pi: f32,
+        raw_max: f32,
         pi: Option<&PreintegrationTable>,
         light_readback: bool,
     ) -> Result<CpuFrame, RenderError> {
+        let to_table = (SEGMENT_TABLE_SIZE - 1) as f32 / raw_max;
+        let to_pi = pi.map_or(0.0, |t| (t.size - 1) as f32) / raw_max;
         let has_light = plan.method.is_slice_based() && plan.light.is_some();
         let (nx, ny) = if has_light {
             (plan.grid.nx as usize, plan.grid.ny as usize)
@@ -443,6 +445,7 @@ impl CpuBackend {
         let light = plan.light.as_ref();
         let ctx = Ctx {
             plan,
+            tf,
             cls: Classifier {
                 vol,
                 tables,
@@ -450,7 +453,7 @@ impl CpuBackend {
                 isa: self.isa,
             },
             to_pi,
-            to_unit: to_table / (SEGMENT_TABLE_SIZE - 1) as f32,
+            to_unit: 1.0 / raw_max,
             pi,
             weights: &self.weights,
             nx,
@@ -470,8 +473,8 @@ impl CpuBackend {
                 .par_iter_mut()
                 .for_each(|b| raycast::raycast(&ctx, b));
         } else if !has_light {
-            for step in plan.steps.iter().filter(|s| s.occupied) {
-                let slab = Slab::new(plan, step.q);
+            for job in &plan.eye_jobs {
+                let slab = Slab::new(plan, job.q);
                 self.bands.par_iter_mut().for_each(|b| {
                     let t0 = ctx.timing.then(Instant::now);
                     let Band {
@@ -501,24 +504,26 @@ impl CpuBackend {
                 });
             }
         } else {
-            let paper = plan.fidelity == Fidelity::Paper;
-            let need_next = paper && matches!(plan.method, Method::Scs | Method::PiScs);
-            let shade = if paper { Shade::Front } else { Shade::Local };
-            let mut prev: Option<(Step, Slab)> = None;
+            let shade = if plan.fidelity == Fidelity::Paper {
+                Shade::Front
+            } else {
+                Shade::Local
+            };
+            let mut jobs = plan.eye_jobs.iter().peekable();
             let last = plan.steps.len().saturating_sub(1);
             for (si, step) in plan.steps.iter().enumerate() {
                 let slab = Slab::new(plan, step.q);
-                let eye = if need_next {
-                    prev.filter(|(p, _)| p.occupied)
-                        .map(|(_, s)| (s, Shade::Lerp))
-                } else {
-                    step.occupied.then_some((slab, shade))
-                };
+                // A band keeps this step's L_q and the previous one's: the jobs read those.
+                let eye = jobs.next_if(|j| j.ready == si).map(|j| {
+                    debug_assert!(j.light + 1 >= si && j.next.is_none_or(|n| n == si));
+                    let shade = if j.next.is_some() { Shade::Lerp } else { shade };
+                    (Slab::new(plan, j.q), shade)
+                });
                 let work = StepWork {
                     step: *step,
                     slab,
                     eye,
-                    keep_for_next: need_next && step.occupied,
+                    keep_for_next: plan.need_next && step.occupied,
                     write_lq: light_readback && si == last,
                 };
                 let parity = si % 2;
@@ -531,7 +536,6 @@ impl CpuBackend {
                     .for_each(|(band, out)| {
                         run_step(&ctx, &work, parity, band, read, row_loc, out);
                     });
-                prev = Some((*step, slab));
             }
             if light_readback && !plan.steps.is_empty() {
                 let written = &self.outs[((plan.steps.len() - 1) % 2) ^ 1];

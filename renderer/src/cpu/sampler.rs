@@ -170,10 +170,10 @@ pub fn lerp(a: f32, b: f32, t: f32) -> f32 {
 
 /// The half-open range of `k ∈ [0, n)` for which `a + k·b` lies inside `[lo, hi]` on every axis.
 ///
-/// The range is solved in f64 and its ends are then settled with `inside(k)`, the caller's own
-/// per-sample test (the one the reference evaluates), so a sample exactly on the box face is in
-/// or out as it is there. The box is convex and the positions affine in `k`, so the samples
-/// inside form one run.
+/// The range is solved in f64. Where a sample lies so close to a face that rounding could
+/// decide it, the ends are settled with `inside(k)`, the caller's own per-sample test (the one
+/// the reference evaluates), so that sample is in or out exactly as it is there. The box is
+/// convex and the positions affine in `k`, so the samples inside form one run.
 pub fn span(
     a: [f64; 3],
     b: [f64; 3],
@@ -185,26 +185,47 @@ pub fn span(
     if n == 0 {
         return (0, 0);
     }
-    let (mut k0, mut k1) = (0.0f64, f64::from(n - 1));
+    // Solve per axis; remember the slope of the axis that binds each end.
+    let (mut k0, mut k1) = (f64::NEG_INFINITY, f64::INFINITY);
+    let (mut b0, mut b1) = (f64::INFINITY, f64::INFINITY);
+    let mut sure = true;
     for ax in 0..3 {
         if b[ax] == 0.0 {
-            if !(a[ax] >= lo[ax] && a[ax] <= hi[ax]) {
+            let margin = (a[ax] - lo[ax]).min(hi[ax] - a[ax]);
+            if margin < -SPAN_MARGIN {
                 return (0, 0);
             }
+            sure &= margin > SPAN_MARGIN;
             continue;
         }
         let t0 = (lo[ax] - a[ax]) / b[ax];
         let t1 = (hi[ax] - a[ax]) / b[ax];
         let (t0, t1) = if b[ax] > 0.0 { (t0, t1) } else { (t1, t0) };
-        k0 = k0.max(t0);
-        k1 = k1.min(t1);
+        if t0 > k0 {
+            (k0, b0) = (t0, b[ax].abs());
+        }
+        if t1 < k1 {
+            (k1, b1) = (t1, b[ax].abs());
+        }
     }
-    if k0 - 2.0 > k1 || k0.is_nan() || k1.is_nan() {
+    if k0.is_nan() || k1.is_nan() || k0 - 2.0 > k1 {
         return (0, 0);
     }
     let last = n - 1;
     let mut s = k0.ceil().clamp(0.0, f64::from(last)) as u32;
     let mut e = (k1.floor().clamp(-1.0, f64::from(last)) + 1.0) as u32;
+    // Each end is settled by the solution alone when the samples either side of it are further
+    // from the face than any rounding of the position arithmetic (index units).
+    let clear = |k: f64, t: f64, slope: f64| ((k - t) * slope).abs() > SPAN_MARGIN;
+    if sure {
+        let start_ok = k0 == f64::NEG_INFINITY
+            || (clear(f64::from(s), k0, b0) && (s == 0 || clear(f64::from(s - 1), k0, b0)));
+        let end_ok = k1 == f64::INFINITY
+            || (clear(f64::from(e) - 1.0, k1, b1) && (e == n || clear(f64::from(e), k1, b1)));
+        if start_ok && end_ok {
+            return if s < e { (s, e) } else { (0, 0) };
+        }
+    }
     if s >= e {
         // Empty or one sample on a face: look at the neighbours of the solved bound.
         match [s, s.saturating_sub(1), (s + 1).min(last)]
@@ -232,6 +253,10 @@ pub fn span(
     }
     (s, e)
 }
+
+/// Distance (index units) from a box face beyond which the rounding of any path's position
+/// arithmetic cannot move a sample across it (f64 positions of magnitude ≤ 10⁵ err by 1e-11).
+const SPAN_MARGIN: f64 = 1e-9;
 
 #[cfg(test)]
 mod tests {

@@ -1,47 +1,44 @@
-//! The tables the CPU path classifies with, so that no sample calls `exp`: the transfer
-//! function resampled for the current segment length Δ (eye opacity and premultiplied colour,
-//! light transmittance along the oblique path), rebuilt only when the TF, Δ or the light path
-//! changes; and a fast `e^−x` for the pre-integrated methods, whose table gives optical depths.
+//! The tables the CPU path classifies with: the TF's colour and optical depth per segment of
+//! the current length Δ (and the light path's), rebuilt only when the TF, Δ or the light path
+//! changes, and an inlined `e^−x` that turns optical depth into opacity and transmittance.
+//!
+//! The tables hold optical depth, not opacity: the reference interpolates τ linearly between
+//! TF entries and then takes `1 − e^(−τΔ)`, and so does this path (exact to f32 rounding). A
+//! table of `1 − e^(−τΔ)` interpolated linearly is not: next to a steep TF (an α_ref step, τ
+//! from 0 to 1e4 in one entry) its error reaches 0.47 in α at d = 0.01, however fine the table.
 
 use crate::preintegration::PreintegrationTable;
-use crate::tf_table::{TF_TABLE_SIZE, TfTable, opacity};
+use crate::tf_table::{TF_TABLE_SIZE, TfTable};
 
-/// Segment-table entries per TF-table interval. The TF's extinction is piecewise linear between
-/// the TF table's entries, so its kinks lie on the segment table's entries; between them,
-/// linear interpolation of `1 − e^(−τΔ)` is off by at most `(Δτ·Δ)²/8` for the τ step `Δτ`
-/// of one segment entry: below 3e-4 on every preset and Δ (tested), under a tenth of an 8-bit
-/// step.
-pub const SEGMENT_SUBDIVISION: usize = 16;
-/// Entries of a segment table.
-pub const SEGMENT_TABLE_SIZE: usize = SEGMENT_SUBDIVISION * (TF_TABLE_SIZE - 1) + 1;
+/// Entries of a segment table: one per TF-table entry (τ is linear between them, so
+/// interpolating the table is exactly the reference's interpolation).
+pub const SEGMENT_TABLE_SIZE: usize = TF_TABLE_SIZE;
 
-/// The TF classified for one segment length: entry `j` is the scalar `s = j/(K − 1)`.
+/// The TF for one segment length: entry `j` is the scalar `s = j/(K − 1)`.
 #[derive(Debug, Clone)]
 pub struct SegmentTables {
     key: (u64, u64, u64),
-    /// `[c·α (r, g, b), α]` with `α = 1 − e^(−τ(s)·Δ)`; `K + 1` entries (the last repeated) so
-    /// the upper neighbour of any entry needs no clamp.
+    /// `[c (r, g, b), τ·Δ]`; `K + 1` entries (the last repeated) so the upper neighbour of any
+    /// entry needs no clamp.
     eye: Vec<[f32; 4]>,
-    /// `e^(−τ(s)·Δ·path_scale)`: the light transmittance of the segment; `K + 1` entries.
+    /// `τ·Δ·path_scale`: the optical depth of the segment along the light; `K + 1` entries.
     light: Vec<f32>,
 }
 
 impl SegmentTables {
     pub fn build(tf: &TfTable, tf_version: u64, delta: f64, path_scale: f64) -> SegmentTables {
         let k = SEGMENT_TABLE_SIZE;
-        let mut eye = Vec::with_capacity(k + 1);
-        let mut light = Vec::with_capacity(k + 1);
-        for j in 0..k {
-            let e = tf.sample(j as f64 / (k - 1) as f64);
-            let a = opacity(e[3] * delta);
-            eye.push([
-                (e[0] * a) as f32,
-                (e[1] * a) as f32,
-                (e[2] * a) as f32,
-                a as f32,
-            ]);
-            light.push((-e[3] * delta * path_scale).exp() as f32);
-        }
+        let mut eye: Vec<[f32; 4]> = tf
+            .entries
+            .iter()
+            .map(|e| [e[0] as f32, e[1] as f32, e[2] as f32, (e[3] * delta) as f32])
+            .collect();
+        let mut light: Vec<f32> = tf
+            .entries
+            .iter()
+            .map(|e| (e[3] * delta * path_scale) as f32)
+            .collect();
+        debug_assert_eq!(eye.len(), k);
         eye.push(eye[k - 1]);
         light.push(light[k - 1]);
         SegmentTables {
@@ -64,32 +61,33 @@ impl SegmentTables {
         &self.eye
     }
 
-    /// The light transmittances, `K + 1` of them.
+    /// The light optical depths, `K + 1` of them.
     pub fn light_table(&self) -> &[f32] {
         &self.light
     }
 
-    /// `[c·α, α]` at table coordinate `x = s·(K − 1)`, `x ≥ 0`.
+    /// `[c·α, α]` with `α = 1 − e^(−τΔ)` at table coordinate `x = s·(K − 1)`, `x ≥ 0`.
     #[inline(always)]
     pub fn eye(&self, x: f32) -> [f32; 4] {
         let i = (x as usize).min(SEGMENT_TABLE_SIZE - 1);
         let f = x - i as f32;
         let (a, b) = (self.eye[i], self.eye[i + 1]);
+        let alpha = 1.0 - exp_neg(a[3] + f * (b[3] - a[3]));
         [
-            a[0] + f * (b[0] - a[0]),
-            a[1] + f * (b[1] - a[1]),
-            a[2] + f * (b[2] - a[2]),
-            a[3] + f * (b[3] - a[3]),
+            (a[0] + f * (b[0] - a[0])) * alpha,
+            (a[1] + f * (b[1] - a[1])) * alpha,
+            (a[2] + f * (b[2] - a[2])) * alpha,
+            alpha,
         ]
     }
 
-    /// Segment light transmittance at table coordinate `x`.
+    /// Segment light transmittance `e^(−τΔ·path_scale)` at table coordinate `x`.
     #[inline(always)]
     pub fn light(&self, x: f32) -> f32 {
         let i = (x as usize).min(SEGMENT_TABLE_SIZE - 1);
         let f = x - i as f32;
         let (a, b) = (self.light[i], self.light[i + 1]);
-        a + f * (b - a)
+        exp_neg(a + f * (b - a))
     }
 }
 
@@ -99,7 +97,8 @@ impl SegmentTables {
 #[inline(always)]
 pub fn exp_neg(x: f32) -> f32 {
     let y = (-x * std::f32::consts::LOG2_E).max(-126.0);
-    let n = (y + 0.5).floor();
+    // y + 128.5 > 0: truncation is the floor (no call to libm's floorf).
+    let n = ((y + 128.5) as i32 - 128) as f32;
     let f = y - n;
     // Taylor coefficients of 2^f = e^(f ln 2), Horner form (remainder < 1.2e-7 on [−½, ½]).
     let p = 1.0
@@ -133,6 +132,7 @@ pub fn preintegrated(t: &PreintegrationTable, xf: f32, xb: f32) -> [f32; 4] {
 mod tests {
     use super::*;
     use crate::scene::TransferFunction;
+    use crate::tf_table::opacity;
 
     #[test]
     fn exp_neg_is_accurate() {
@@ -155,8 +155,39 @@ mod tests {
 
     #[test]
     fn segment_tables_follow_the_exact_classification() {
-        for preset in TransferFunction::PRESETS {
-            let tf = TfTable::new(&TransferFunction::preset(preset).unwrap());
+        // The presets and an α_ref step (τ from 0 to 1e4 within one entry).
+        let step = TransferFunction {
+            name: "custom".into(),
+            points: vec![
+                crate::scene::ControlPoint {
+                    s: 0.0,
+                    color: [0.9, 0.8, 0.7],
+                    alpha: 0.0,
+                },
+                crate::scene::ControlPoint {
+                    s: 0.5,
+                    color: [0.9, 0.8, 0.7],
+                    alpha: 0.0,
+                },
+                crate::scene::ControlPoint {
+                    s: 0.5,
+                    color: [0.9, 0.8, 0.7],
+                    alpha: 1.0,
+                },
+                crate::scene::ControlPoint {
+                    s: 1.0,
+                    color: [0.9, 0.8, 0.7],
+                    alpha: 1.0,
+                },
+            ],
+        };
+        let tfs = TransferFunction::PRESETS
+            .iter()
+            .map(|p| TransferFunction::preset(p).unwrap())
+            .chain([step]);
+        for tf in tfs {
+            let preset = tf.name.clone();
+            let tf = TfTable::new(&tf);
             for delta in [0.01, 0.25, 1.0, 2.0, 8.0] {
                 let t = SegmentTables::build(&tf, 1, delta, 1.3);
                 let mut worst = 0.0f64;
@@ -170,7 +201,10 @@ mod tests {
                     let l = t.light((s * (SEGMENT_TABLE_SIZE - 1) as f64) as f32);
                     worst = worst.max((f64::from(l) - (-e[3] * delta * 1.3).exp()).abs());
                 }
-                assert!(worst < 3.5e-4, "{preset} Δ={delta}: {worst}");
+                // On the step, τΔ rises by 2.5e4 per unit of s at Δ = 0.01: the f32 rounding of
+                // the table coordinate alone moves α by up to 1e-3 there.
+                let bound = if preset == "custom" { 1e-3 } else { 1e-5 };
+                assert!(worst < bound, "{preset} Δ={delta}: {worst}");
             }
         }
     }

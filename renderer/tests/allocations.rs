@@ -1,0 +1,78 @@
+//! A warm frame of the CPU path allocates nothing per slice: the allocation count of a frame
+//! does not grow with the number of slices (d = 1 against d = 0.25, four times the slices), for
+//! every method, and stays small (the plan and its occupancy, the output image). One test in this binary, so no
+//! other test allocates while it counts.
+#![allow(unsafe_code)] // the counting global allocator below
+
+mod common;
+use common::*;
+use renderer::{Fidelity, Method};
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicU64, Ordering};
+
+static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
+
+struct Counting;
+
+// SAFETY: forwards every call to the system allocator unchanged; it only counts.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        // SAFETY: the caller upholds `GlobalAlloc::alloc`'s contract, which `System` shares.
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        // SAFETY: `ptr` was allocated by `System` through `alloc` above.
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        // SAFETY: as for `dealloc`.
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static COUNTING: Counting = Counting;
+
+#[test]
+fn warm_frames_allocate_nothing_per_slice() {
+    let vol = sphere_plane(40);
+    let mut r = cpu();
+    let cases = [
+        (Method::Ics, Fidelity::Default),
+        (Method::Scs, Fidelity::Default),
+        (Method::Scs, Fidelity::Paper),
+        (Method::PiIcs, Fidelity::Default),
+        (Method::PiScs, Fidelity::Default),
+        (Method::Raycast, Fidelity::Default),
+        (Method::RaycastPhong, Fidelity::Default),
+    ];
+    for (method, fidelity) in cases {
+        let count = |d: f32, r: &mut renderer::Renderer| {
+            let mut s = scene(method, "sharp", 64);
+            s.slice_distance = d;
+            s.fidelity = fidelity;
+            r.render(&vol, &s).unwrap(); // warm: tables for this d, buffers
+            let before = ALLOCATIONS.load(Ordering::Relaxed);
+            let f = r.render(&vol, &s).unwrap();
+            (ALLOCATIONS.load(Ordering::Relaxed) - before, f.stats.slices)
+        };
+        let (coarse, few) = count(1.0, &mut r);
+        let (fine, many) = count(0.25, &mut r);
+        eprintln!(
+            "{method} {fidelity:?}: {coarse} allocations at {few} slices, {fine} at {many} slices"
+        );
+        assert!(many >= 3 * few, "{method}: {many} vs {few} slices");
+        // Work stealing splits the per-frame brick scan differently from frame to frame (a
+        // scratch row per split): a few allocations of slack; one per slice would be 150 more.
+        assert!(
+            fine <= coarse + 8,
+            "{method} {fidelity:?}: {fine} allocations at {many} slices vs {coarse} at {few}"
+        );
+        assert!(
+            coarse <= 128,
+            "{method} {fidelity:?}: {coarse} allocations per frame"
+        );
+    }
+}
