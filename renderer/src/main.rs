@@ -45,9 +45,10 @@ struct RenderArgs {
     out: PathBuf,
     #[arg(long)]
     exr: Option<PathBuf>,
-    /// gpu or cpu (default: gpu if an adapter exists).
+    /// gpu, cpu or reference (the f64 path); default: a hardware GPU if there is one, else cpu.
     #[arg(long)]
     backend: Option<BackendKind>,
+    /// raycast, raycast-phong, ics, scs, pi-ics or pi-scs (`pi_ics`-style spellings also work).
     #[arg(long)]
     method: Option<Method>,
     #[arg(long)]
@@ -68,14 +69,19 @@ struct RenderArgs {
     print_scene: bool,
 }
 
-fn main() -> Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
+/// Log lines go to stderr (stdout carries `--print-scene`); `RUST_LOG` overrides the `info` level.
+fn init_logging() {
+    let filter = tracing_subscriber::EnvFilter::builder()
+        .with_default_directive(tracing::Level::INFO.into())
+        .from_env_lossy();
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
         .with_writer(std::io::stderr)
-        .init();
+        .try_init();
+}
+
+fn main() -> Result<()> {
+    init_logging();
     let Cmd::Render(a) = Cli::parse().cmd;
     let (mut volume, default_scene) = match (&a.volume, &a.phantom) {
         (Some(p), None) => (

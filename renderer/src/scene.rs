@@ -8,9 +8,17 @@ use std::path::Path;
 use std::str::FromStr;
 use thiserror::Error;
 
-/// Largest viewport edge accepted by scene validation (pixels). The GPU path additionally checks
-/// the adapter's maximum 2-D texture size (a [`crate::RenderError::DeviceLimit`]).
-pub const MAX_VIEWPORT: u32 = 16384;
+/// Largest viewport edge accepted by scene validation (pixels): a 4096² frame is 256 MiB of linear
+/// RGBA f32, the most one scene (a file, or a live update from the server's API) may make the
+/// renderer allocate. The GPU path additionally checks the adapter's maximum 2-D texture size (a
+/// [`crate::RenderError::DeviceLimit`]).
+pub const MAX_VIEWPORT: u32 = 4096;
+/// Largest camera elevation, either way (degrees): the pole itself is degenerate for an orbit
+/// camera (the view's up vector is undefined there).
+pub const MAX_ELEVATION_DEG: f32 = 89.0;
+/// Largest camera azimuth, either way (degrees): ten turns, far beyond what a user means, so a
+/// runaway value is an error rather than a silently wrapped angle.
+pub const MAX_AZIMUTH_DEG: f32 = 3600.0;
 /// Smallest slice distance in voxel units (0.01 gives ~15,000 slices on a 128³ diagonal).
 pub const MIN_SLICE_DISTANCE: f32 = 0.01;
 /// Largest slice distance in voxel units.
@@ -41,12 +49,19 @@ impl SceneError {
 }
 
 /// Rendering method (ILLUMINATION.md).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
+///
+/// Spelled kebab-case ([`Method::name`], `pi-ics`) in scene files and on command lines; the
+/// snake_case spelling (`pi_ics`) of the server's JSON API and older frontier files is accepted
+/// wherever a method is read, by [`FromStr`] and by serde.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize, Default,
+)]
 #[serde(rename_all = "kebab-case")]
 pub enum Method {
     /// Front-to-back ray marching at step `d`, TF colour only.
     Raycast,
     /// Ray marching with central-difference gradients and Blinn–Phong.
+    #[serde(alias = "raycast_phong")]
     RaycastPhong,
     /// Instant convolution shadows: one sample per slab.
     #[default]
@@ -54,8 +69,10 @@ pub enum Method {
     /// Supersampled convolution shadows: `n` tissue subsamples per slab.
     Scs,
     /// Pre-integrated ICS: one pre-integrated segment per slab.
+    #[serde(alias = "pi_ics")]
     PiIcs,
     /// Pre-integrated SCS: `n + 1` pre-integrated segments per slab.
+    #[serde(alias = "pi_scs")]
     PiScs,
 }
 
@@ -109,7 +126,7 @@ impl FromStr for Method {
     fn from_str(s: &str) -> Result<Self, Self::Err> {
         Method::ALL
             .into_iter()
-            .find(|m| m.name() == s)
+            .find(|m| m.name() == s || m.name().replace('-', "_") == s)
             .ok_or_else(|| {
                 SceneError::invalid(
                     "method",
@@ -642,8 +659,18 @@ impl Scene {
             }
         }
         let c = &self.camera;
-        finite_in("camera.azimuth_deg", c.azimuth_deg, -3600.0, 3600.0)?;
-        finite_in("camera.elevation_deg", c.elevation_deg, -89.0, 89.0)?;
+        finite_in(
+            "camera.azimuth_deg",
+            c.azimuth_deg,
+            -MAX_AZIMUTH_DEG,
+            MAX_AZIMUTH_DEG,
+        )?;
+        finite_in(
+            "camera.elevation_deg",
+            c.elevation_deg,
+            -MAX_ELEVATION_DEG,
+            MAX_ELEVATION_DEG,
+        )?;
         finite_in("camera.zoom", c.zoom, 0.01, 100.0)?;
         finite_in("camera.fov_deg", c.fov_deg, 1.0, 120.0)?;
         finite_in("camera.distance", c.distance, 1.01, 100.0)?;
@@ -753,6 +780,30 @@ mod tests {
         assert!(e.to_string().contains("tissue"), "{e}");
         let e = "bogus".parse::<Method>().unwrap_err();
         assert!(e.to_string().contains("pi-scs"));
+    }
+
+    #[test]
+    fn methods_read_in_both_spellings() {
+        for m in Method::ALL {
+            let snake = m.name().replace('-', "_");
+            for s in [m.name(), snake.as_str()] {
+                assert_eq!(s.parse::<Method>().unwrap(), m, "{s}");
+                let toml = format!("method = \"{s}\"");
+                assert_eq!(Scene::from_toml_str(&toml).unwrap().method, m, "{s}");
+            }
+            // Written in the scene files' spelling.
+            assert!(
+                Scene {
+                    method: m,
+                    ..Scene::default()
+                }
+                .to_toml_string()
+                .contains(&format!("method = \"{}\"", m.name()))
+            );
+        }
+        for bad in ["pi-ICS", "raycast phong", "pi_scs_", ""] {
+            assert!(bad.parse::<Method>().is_err(), "{bad}");
+        }
     }
 
     #[test]

@@ -100,7 +100,7 @@ fn tiny_study_end_to_end() {
         serde_json::from_str(&std::fs::read_to_string(dir.join("frontier.json")).unwrap()).unwrap();
     let arr = fr.as_array().unwrap();
     assert_eq!(arr.len(), 1);
-    assert_eq!(arr[0]["schema_version"], 1);
+    assert_eq!(arr[0]["schema_version"], 2);
     assert_eq!(arr[0]["scene_class"], "sphere-plane");
     let pts = arr[0]["points"].as_array().unwrap();
     assert!(!pts.is_empty());
@@ -109,7 +109,7 @@ fn tiny_study_end_to_end() {
     for p in pts {
         assert_eq!(p.as_object().unwrap().len(), 5, "{p}");
         assert_eq!(p["method"], "ics");
-        assert_eq!(p["subsamples"], 1);
+        assert_eq!(p["subsamples"], 0);
         let (c, er) = (
             p["relative_cost"].as_f64().unwrap(),
             p["error_mad"].as_f64().unwrap(),

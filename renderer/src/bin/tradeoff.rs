@@ -1,4 +1,4 @@
-//! `tradeoff`: the speed–accuracy trade study (issue 5). For each scene, method and grid point it
+//! `tradeoff`: the speed–accuracy trade study. For each scene, method and grid point it
 //! renders several viewpoints, times each frame and measures its error against the converged
 //! reference of the same view and against the paper's reference; then it writes the CSVs, the
 //! Markdown report with the analogues of the paper's Table 1 and Figures 5–6, PNG plots with the
@@ -45,21 +45,22 @@ use std::time::Instant;
 /// Largest volume edge the study accepts (voxels): the CPU path at 256³ already takes seconds
 /// per frame.
 const MAX_VOLUME: u32 = 256;
-/// Largest viewport edge the study accepts (pixels).
-const MAX_VIEWPORT: u32 = 2048;
 /// Largest number of viewpoints per setting.
 const MAX_VIEWS: u32 = 100;
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-enum BackendArg {
-    Gpu,
-    Cpu,
-    /// GPU if an adapter exists, else CPU.
-    Auto,
+/// `--backend`: a renderer backend, or `None` for `auto` ([`Renderer::new_auto`]'s choice).
+type BackendOrAuto = Option<BackendKind>;
+
+fn parse_backend(s: &str) -> Result<BackendOrAuto, String> {
+    if s == "auto" {
+        Ok(None)
+    } else {
+        s.parse().map(Some)
+    }
 }
 
 #[derive(Debug, Parser)]
-#[command(about = "Speed–accuracy trade study of the illumination methods (issue 5)")]
+#[command(about = "Speed–accuracy trade study of the illumination methods")]
 struct Args {
     /// Scene names (file stems in --scene-dir) or paths; default: every scene file there.
     #[arg(long, value_delimiter = ',')]
@@ -85,8 +86,9 @@ struct Args {
     /// Viewpoints per setting (the paper used 100).
     #[arg(long, default_value_t = 8)]
     viewpoints: u32,
-    #[arg(long, value_enum, default_value_t = BackendArg::Auto)]
-    backend: BackendArg,
+    /// gpu, cpu, reference, or auto (a hardware GPU if there is one, else cpu).
+    #[arg(long, value_parser = parse_backend, default_value = "auto")]
+    backend: BackendOrAuto,
     /// Viewport edge (pixels, square).
     #[arg(long, default_value_t = 128)]
     viewport: u32,
@@ -220,16 +222,17 @@ fn main() -> Result<()> {
         args.reference_d = 0.25;
         args.stability_volume = 8;
         args.stability_viewport = 16;
-        if args.backend == BackendArg::Auto {
-            args.backend = BackendArg::Cpu;
+        if args.backend.is_none() {
+            args.backend = Some(BackendKind::Cpu);
         }
     }
     if !(2..=MAX_VOLUME).contains(&args.volume) {
         bail!("--volume must be in [2, {MAX_VOLUME}], got {}", args.volume);
     }
-    if !(1..=MAX_VIEWPORT).contains(&args.viewport) {
+    let max_viewport = renderer::scene::MAX_VIEWPORT;
+    if !(1..=max_viewport).contains(&args.viewport) {
         bail!(
-            "--viewport must be in [1, {MAX_VIEWPORT}], got {}",
+            "--viewport must be in [1, {max_viewport}], got {}",
             args.viewport
         );
     }
@@ -283,9 +286,8 @@ fn main() -> Result<()> {
         return Ok(());
     }
     let mut renderer = match args.backend {
-        BackendArg::Gpu => Renderer::new(BackendKind::Gpu)?,
-        BackendArg::Cpu => Renderer::new(BackendKind::Cpu)?,
-        BackendArg::Auto => Renderer::new_auto()?,
+        Some(kind) => Renderer::new(kind)?,
+        None => Renderer::new_auto()?,
     };
     let backend = renderer.backend_description();
     let cfg = RunConfig {
@@ -566,16 +568,13 @@ fn main() -> Result<()> {
     let source = format!(
         "tradeoff study {started}, {}; {backend}; volume {}^3, viewport {}^2, {} views; \
          relative_cost vs ICS d=1 default mode; error_mad = mean abs. difference (all pixels) vs \
-         converged reference d={reference_d} on 8-bit sRGB/255; subsamples = n+1 tissue samples per slab",
+         converged reference d={reference_d} on 8-bit sRGB/255; subsamples = n (renderer)",
         machine(),
         args.volume,
         args.viewport,
         args.viewpoints
     );
     let fr = frontier::build(&all, &classes, &source, &excluded);
-    if let Err(e) = frontier::validate(&fr) {
-        bail!("frontier does not satisfy the server's schema: {e}");
-    }
     std::fs::write(
         out.join("frontier.json"),
         serde_json::to_string_pretty(&fr)? + "\n",

@@ -1,15 +1,13 @@
 //! The frontier file the server's controller loads (`docs/frontier.json`).
 //!
-//! The schema is the server's (`server::controller::Frontier`, schema version 1): a JSON array
-//! with one object per scene class, each with the Pareto-optimal `(method, slice_distance,
-//! subsamples)` points, their `relative_cost` and measured `error_mad`. The renderer crate cannot
-//! depend on the server (the server depends on the renderer), so the types are mirrored here;
-//! a test parses the output back with exactly the field names and ranges the server checks.
+//! The schema is the server's (`server::frontier`, schema version 2): a JSON array with one
+//! object per scene class, each with the Pareto-optimal `(method, slice_distance, subsamples)`
+//! points, their `relative_cost` and measured `error_mad`, in the renderer's vocabulary. The
+//! renderer crate cannot depend on the server (the server depends on the renderer), so the two
+//! structs are written here again; the server's tests load the study's committed output.
 //!
-//! Mapping onto the server's vocabulary:
-//! - `method`: snake_case (`pi_scs`), the server's `params::Method`.
-//! - `subsamples`: tissue samples per slab, `n + 1` (the server counts ICS as 1 and requires
-//!   ≥ 1); the renderer's `Scene::subsamples` is `n` (extra samples).
+//! - `method`: the renderer's [`Method`] (kebab-case, `pi-scs`).
+//! - `subsamples`: the renderer's `Scene::subsamples`, `n` (0 for the methods that ignore it).
 //! - `relative_cost`: median frame time over the viewpoints divided by that of ICS at `d = 1`,
 //!   default mode, same scene.
 //! - `error_mad`: mean absolute difference over all pixels and RGB channels against the
@@ -25,42 +23,30 @@ use crate::measure::Measurement;
 use renderer::{Fidelity, Method};
 use serde::{Deserialize, Serialize};
 
-/// The server's frontier schema version.
-pub const FRONTIER_SCHEMA_VERSION: u32 = 1;
+/// The server's frontier schema version this study writes.
+pub const FRONTIER_SCHEMA_VERSION: u32 = 2;
 
 /// The reference configuration of `relative_cost`: ICS at this d, default mode.
 pub const COST_REFERENCE_D: f32 = 1.0;
 
-/// One point, field for field the server's `FrontierPoint`.
+/// One measured point.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct FrontierPoint {
-    pub method: String,
+    pub method: Method,
     pub slice_distance: f32,
     pub subsamples: u32,
     pub relative_cost: f64,
     pub error_mad: f64,
 }
 
-/// One scene class, field for field the server's `Frontier`.
+/// The points of one scene class.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Frontier {
     pub schema_version: u32,
     pub scene_class: String,
     pub source: String,
     pub points: Vec<FrontierPoint>,
-}
-
-/// The server's name of a method.
-pub fn server_method_name(m: Method) -> &'static str {
-    match m {
-        Method::Raycast => "raycast",
-        Method::RaycastPhong => "raycast_phong",
-        Method::Ics => "ics",
-        Method::Scs => "scs",
-        Method::PiIcs => "pi_ics",
-        Method::PiScs => "pi_scs",
-    }
 }
 
 /// Builds the frontier of each scene class. `classes` maps scene name → class; `excluded`
@@ -123,9 +109,9 @@ pub fn build(
             .map(|i| {
                 let (s, rel, err, _) = merged[i];
                 FrontierPoint {
-                    method: server_method_name(s.method).to_string(),
+                    method: s.method,
                     slice_distance: s.d,
-                    subsamples: s.n + 1,
+                    subsamples: s.method.effective_subsamples(s.n),
                     relative_cost: (rel * 1e4).round() / 1e4,
                     error_mad: (err * 1e6).round() / 1e6,
                 }
@@ -144,41 +130,6 @@ pub fn build(
         });
     }
     out
-}
-
-/// The checks the server applies when it loads a frontier (`Frontier::validate`), so a file that
-/// passes here also loads there.
-pub fn validate(all: &[Frontier]) -> Result<(), String> {
-    if all.is_empty() {
-        return Err("no frontier".into());
-    }
-    for f in all {
-        if f.schema_version != FRONTIER_SCHEMA_VERSION {
-            return Err(format!(
-                "{}: schema_version {}",
-                f.scene_class, f.schema_version
-            ));
-        }
-        if f.points.is_empty() {
-            return Err(format!("{}: no points", f.scene_class));
-        }
-        for (i, p) in f.points.iter().enumerate() {
-            let ok = p.slice_distance.is_finite()
-                && p.slice_distance > 0.0
-                && p.slice_distance <= 16.0
-                && (1..=64).contains(&p.subsamples)
-                && p.relative_cost.is_finite()
-                && p.relative_cost > 0.0
-                && p.error_mad.is_finite()
-                && p.error_mad >= 0.0
-                && ["raycast", "raycast_phong", "ics", "scs", "pi_ics", "pi_scs"]
-                    .contains(&p.method.as_str());
-            if !ok {
-                return Err(format!("{} point {i} out of range: {p:?}", f.scene_class));
-            }
-        }
-    }
-    Ok(())
 }
 
 #[cfg(test)]
@@ -214,15 +165,15 @@ mod tests {
         // Merged (max over scenes): ics1 (1.0, 0.03), ics.5 (2.0, 0.01), scs1/1 (1.1, 0.008),
         // scs2/3 (1.0, 0.012). Front: scs2/3 (1.0, 0.012) → scs1/1 (1.1, 0.008); ICS d=1 ties
         // on cost with worse error, ICS 0.5 is dominated.
-        let got: Vec<(&str, f32, u32)> = f0
+        let got: Vec<(Method, f32, u32)> = f0
             .points
             .iter()
-            .map(|p| (p.method.as_str(), p.slice_distance, p.subsamples))
+            .map(|p| (p.method, p.slice_distance, p.subsamples))
             .collect();
-        assert_eq!(got, vec![("scs", 1.0, 2), ("scs", 2.0, 4)]);
+        assert_eq!(got, vec![(Method::Scs, 1.0, 1), (Method::Scs, 2.0, 3)]);
         assert_eq!(f0.points[1].relative_cost, 1.0);
         assert!((f0.points[0].relative_cost - 1.1).abs() < 1e-9);
-        validate(&f).unwrap();
+        assert_eq!(f0.schema_version, FRONTIER_SCHEMA_VERSION);
         // Round trip through JSON with the server's field names.
         let json = serde_json::to_string_pretty(&f).unwrap();
         for key in [
@@ -240,32 +191,5 @@ mod tests {
         }
         let back: Vec<Frontier> = serde_json::from_str(&json).unwrap();
         assert_eq!(back, f);
-    }
-
-    #[test]
-    fn validate_rejects_what_the_server_rejects() {
-        let good = Frontier {
-            schema_version: 1,
-            scene_class: "x".into(),
-            source: String::new(),
-            points: vec![FrontierPoint {
-                method: "ics".into(),
-                slice_distance: 1.0,
-                subsamples: 1,
-                relative_cost: 1.0,
-                error_mad: 0.0,
-            }],
-        };
-        validate(std::slice::from_ref(&good)).unwrap();
-        let mut bad = good.clone();
-        bad.points[0].subsamples = 0;
-        assert!(validate(&[bad]).is_err());
-        let mut bad = good.clone();
-        bad.points[0].method = "pi-scs".into();
-        assert!(validate(&[bad]).is_err());
-        let mut bad = good;
-        bad.schema_version = 2;
-        assert!(validate(&[bad]).is_err());
-        assert!(validate(&[]).is_err());
     }
 }

@@ -616,8 +616,8 @@ pub fn render(inp: &ReportInput<'_>) -> String {
     if !inp.frontier_classes.is_empty() {
         let _ = writeln!(
             o,
-            "The frontier file `docs/frontier.json` (server schema version 1) holds: {}. \
-             `subsamples` there is n + 1 (tissue samples per slab, the server's convention), \
+            "The frontier file `docs/frontier.json` (server schema version 2) holds: {}. \
+             `method` and `subsamples` there are the renderer's (`subsamples` = n), \
              `relative_cost` is relative to ICS d = 1 default mode of the same scene, \
              `error_mad` is the all-pixel mean absolute difference to the converged reference \
              on 8-bit sRGB values; scenes of one class are merged by the largest error and cost.\n",
