@@ -8,7 +8,8 @@
 //! - `SUSTAINED_SECONDS` (default 20): measuring time per configuration;
 //! - `SUSTAINED_SIZES` (default `128,256`): volume edge lengths;
 //! - `SUSTAINED_RATE` (default 25): volumes per second sent;
-//! - `SUSTAINED_BACKEND` (default `auto`): auto, gpu, cpu;
+//! - `SUSTAINED_BACKEND` (default `auto`): a `--backend` value (auto, gpu, cpu, reference,
+//!   synthetic);
 //! - `SUSTAINED_VIEWPORT` (default 256): square viewport edge.
 
 use std::collections::BTreeMap;
@@ -43,11 +44,7 @@ fn main() {
         .split(',')
         .filter_map(|s| s.trim().parse().ok())
         .collect();
-    let backend = match std::env::var("SUSTAINED_BACKEND").as_deref() {
-        Ok("gpu") => BackendChoice::Gpu,
-        Ok("cpu") => BackendChoice::Cpu,
-        _ => BackendChoice::Auto,
-    };
+    let backend: BackendChoice = env("SUSTAINED_BACKEND", BackendChoice::Auto);
     let rt = tokio::runtime::Runtime::new().expect("tokio runtime");
     println!(
         "sustained: {rate} volumes/s sent, viewport {viewport}², {seconds} s per size after {WARMUP_S} s warm-up"

@@ -5,13 +5,16 @@
 
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
+use std::str::FromStr;
 use std::time::Duration;
 
-use serde::{Deserialize, Serialize};
+use renderer::BackendKind;
+use renderer::scene::{MAX_SLICE_DISTANCE, MIN_SLICE_DISTANCE};
+use serde::{Deserialize, Deserializer, Serialize, Serializer};
 use thiserror::Error;
 
 use crate::controller::ControllerConfig;
-use crate::params::StreamScene;
+use crate::scene::SceneRequest;
 
 /// Default TCP port for volume ingest (the OpenIGTLink port; the native format shares it).
 pub const DEFAULT_PORT: u16 = 18944;
@@ -30,18 +33,93 @@ pub enum ImageFormat {
     Png,
 }
 
-/// Which renderer backend to ask for.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "snake_case")]
+/// Which renderer the render thread runs: one of the renderer's backends, the renderer's own
+/// choice, or the server's synthetic stand-in. Spelt `auto`, `gpu`, `cpu`, `reference`,
+/// `synthetic` in the config file and on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
 pub enum BackendChoice {
-    /// The GPU (hardware or lavapipe) when one initialises, the CPU path otherwise.
+    /// `renderer::Renderer::new_auto`: a hardware GPU when the machine has one, else the CPU
+    /// path (a software Vulkan device is never chosen: the CPU path is faster on the same cores).
     #[default]
     Auto,
-    Gpu,
-    Cpu,
-    /// A cost-model stand-in that draws a projection: for tests and machines where the renderer
-    /// cannot run at all. Not for clinical pictures.
+    /// This backend of the renderer, or the start fails.
+    Renderer(BackendKind),
+    /// A cost-model stand-in that draws a projection ([`crate::render::SyntheticRenderer`]):
+    /// for tests and machines where the renderer cannot run at all. Not for clinical pictures.
     Synthetic,
+}
+
+impl BackendChoice {
+    pub const ALL: [BackendChoice; 5] = [
+        BackendChoice::Auto,
+        BackendChoice::Renderer(BackendKind::Gpu),
+        BackendChoice::Renderer(BackendKind::Cpu),
+        BackendChoice::Renderer(BackendKind::Reference),
+        BackendChoice::Synthetic,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            BackendChoice::Auto => "auto",
+            BackendChoice::Renderer(kind) => kind.name(),
+            BackendChoice::Synthetic => "synthetic",
+        }
+    }
+
+    /// What each choice means, for `--help`.
+    fn help(self) -> &'static str {
+        match self {
+            BackendChoice::Auto => "a hardware GPU if there is one, else the CPU path",
+            BackendChoice::Renderer(BackendKind::Gpu) => "wgpu on the first adapter",
+            BackendChoice::Renderer(BackendKind::Cpu) => "the renderer's CPU path",
+            BackendChoice::Renderer(BackendKind::Reference) => {
+                "the renderer's f64 reference path (slow; for comparisons)"
+            }
+            BackendChoice::Synthetic => "a cost-model stand-in for tests, no real picture",
+        }
+    }
+}
+
+impl std::fmt::Display for BackendChoice {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for BackendChoice {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        BackendChoice::ALL
+            .into_iter()
+            .find(|c| c.name() == s)
+            .ok_or_else(|| {
+                let names: Vec<&str> = BackendChoice::ALL.iter().map(|c| c.name()).collect();
+                format!("unknown backend {s:?}; allowed: {}", names.join(", "))
+            })
+    }
+}
+
+impl Serialize for BackendChoice {
+    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(self.name())
+    }
+}
+
+impl<'de> Deserialize<'de> for BackendChoice {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let s = String::deserialize(d)?;
+        s.parse().map_err(serde::de::Error::custom)
+    }
+}
+
+impl clap::ValueEnum for BackendChoice {
+    fn value_variants<'a>() -> &'a [Self] {
+        &BackendChoice::ALL
+    }
+
+    fn to_possible_value(&self) -> Option<clap::builder::PossibleValue> {
+        Some(clap::builder::PossibleValue::new(self.name()).help(self.help()))
+    }
 }
 
 /// Decoder bounds (mirrors `protocol::Limits`; every size from the wire is checked before
@@ -102,7 +180,7 @@ pub struct ServerConfig {
     /// Decoder bounds.
     pub limits: LimitsConfig,
     /// The scene every new stream starts with.
-    pub default_scene: StreamScene,
+    pub default_scene: SceneRequest,
     /// Renderer backend.
     pub backend: BackendChoice,
     /// Encoding of live frames.
@@ -146,7 +224,7 @@ impl Default for ServerConfig {
             read_timeout_s: 10.0,
             message_timeout_s: 30.0,
             limits: LimitsConfig::default(),
-            default_scene: StreamScene::default(),
+            default_scene: SceneRequest::default(),
             backend: BackendChoice::Auto,
             publish_format: ImageFormat::Jpeg,
             jpeg_quality: 85,
@@ -299,9 +377,16 @@ impl ServerConfig {
             c.cost_prior.iter().all(|v| v.is_finite() && *v >= 0.0),
             "controller.cost_prior must be finite and non-negative".into(),
         )?;
+        let (lo, hi) = (MIN_SLICE_DISTANCE, MAX_SLICE_DISTANCE);
         range(
-            c.min_slice_distance > 0.0 && c.min_slice_distance <= c.max_slice_distance,
-            "controller.min_slice_distance must be positive and ≤ max_slice_distance".into(),
+            lo <= c.min_slice_distance
+                && c.min_slice_distance <= c.max_slice_distance
+                && c.max_slice_distance <= hi,
+            format!(
+                "controller.min_slice_distance = {} and max_slice_distance = {} must satisfy \
+                 {lo} ≤ min ≤ max ≤ {hi} (the renderer's range)",
+                c.min_slice_distance, c.max_slice_distance
+            ),
         )?;
         range(
             (1..=100_000).contains(&c.decisions_kept),
@@ -334,7 +419,8 @@ mod tests {
 
     #[test]
     fn config_file_takes_the_renderers_method_names_and_the_old_ones() {
-        use crate::params::{Method, MethodChoice};
+        use crate::scene::MethodChoice;
+        use renderer::Method;
         for (name, want) in [
             ("pi-ics", Method::PiIcs),
             ("raycast-phong", Method::RaycastPhong),
@@ -351,6 +437,29 @@ mod tests {
                 "[default_scene.method]\nmode = \"fixed\"\nmethod = \"pi ics\"\n"
             )
             .is_err()
+        );
+    }
+
+    #[test]
+    fn backend_names_round_trip() {
+        for c in BackendChoice::ALL {
+            assert_eq!(c.name().parse::<BackendChoice>(), Ok(c));
+            let cfg = ServerConfig::from_toml_str(&format!("backend = \"{c}\"")).unwrap();
+            assert_eq!(cfg.backend, c);
+            assert!(
+                ServerConfig {
+                    backend: c,
+                    ..ServerConfig::default()
+                }
+                .validate()
+                .is_ok()
+            );
+        }
+        let e = ServerConfig::from_toml_str("backend = \"lavapipe\"").unwrap_err();
+        assert!(
+            e.to_string()
+                .contains("auto, gpu, cpu, reference, synthetic"),
+            "{e}"
         );
     }
 
@@ -380,6 +489,8 @@ mod tests {
             "[controller]\nforgetting = 0.1",
             "unknown_key = 1",
             "[default_scene]\nviewport = [0, 10]",
+            "[default_scene]\npreset = \"no-such-preset\"",
+            "[controller]\nmax_slice_distance = 100.0",
         ] {
             assert!(ServerConfig::from_toml_str(bad).is_err(), "{bad} accepted");
         }

@@ -14,6 +14,7 @@ use tokio_util::sync::CancellationToken;
 
 use crate::handle::ServerHandle;
 use crate::ingest::{IgtlIngest, IngestError, protocol_limits, read_some};
+use crate::state::Shared;
 
 /// How to ask the image server for images.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -139,8 +140,7 @@ async fn session(
     opts: &ConnectOptions,
     cancel: &CancellationToken,
 ) -> Result<u64, (u64, IngestError)> {
-    let registry = handle.registry.clone();
-    let cfg = registry.config().clone();
+    let shared = handle.shared.clone();
     let connect = tokio::time::timeout(
         Duration::from_secs_f64(opts.connect_timeout_s),
         TcpStream::connect(&opts.addr),
@@ -156,20 +156,19 @@ async fn session(
     };
     let _ = socket.set_nodelay(true);
     tracing::info!(addr = %opts.addr, mode = ?opts.mode, "connected to image server");
-    registry.connection_opened();
-    let r = read_loop(&mut socket, handle, opts, cancel, &cfg).await;
-    registry.connection_closed();
+    shared.connections.opened();
+    let r = read_loop(&mut socket, &shared, opts, cancel).await;
+    shared.connections.closed();
     r
 }
 
 async fn read_loop(
     socket: &mut TcpStream,
-    handle: &ServerHandle,
+    shared: &Shared,
     opts: &ConnectOptions,
     cancel: &CancellationToken,
-    cfg: &crate::config::ServerConfig,
 ) -> Result<u64, (u64, IngestError)> {
-    let registry = handle.registry.clone();
+    let cfg = &shared.config;
     let mut st = IgtlIngest::new(protocol_limits(&cfg.limits), opts.addr.clone());
     let first = match opts.mode {
         RequestMode::Stream => Message::StartImage,
@@ -187,7 +186,7 @@ async fn read_loop(
     let mut partial = None;
     loop {
         let before = buf.len();
-        if let Err(e) = st.drain(&mut buf, &registry) {
+        if let Err(e) = st.drain(&mut buf, shared) {
             return Err((st.images, e));
         }
         if buf.len() < before {

@@ -1,18 +1,18 @@
-//! The slice-distance controller: the measured speed/accuracy trade (the *frontier*), the online
-//! cost model, and the per-frame choice of method, slice distance and sub-samples.
+//! The slice-distance controller: the per-frame choice of method, slice distance and
+//! sub-samples from the [frontier](crate::frontier), with the [cost model](crate::cost_model)'s
+//! prediction of what each choice costs.
 //!
-//! Pure logic: no clock, no I/O besides loading a frontier file, no renderer. The render loop
-//! tells it the deadline and the workload shape before a frame ([`Controller::decide`]) and the
-//! time the frame really took afterwards ([`Controller::observe`]); tests drive it on a virtual
-//! clock with a synthetic cost model.
+//! Pure logic: no clock, no I/O, no renderer. The render thread owns one controller per stream
+//! and, for every frame, asks it for the settings ([`Controller::decide`]), renders, and tells it
+//! what the frame really took and how many slices it rendered ([`Controller::observe`]); tests
+//! drive it on a virtual clock with a synthetic machine.
 //!
 //! How a decision is made:
 //! 1. Candidates are the frontier's Pareto points that satisfy the user's constraints (method
 //!    fixed or automatic, minimum accuracy = largest acceptable error, which bounds `d`).
-//! 2. The cost model predicts each candidate's frame time: `t ≈ a + b·S·P + c·S·P·k`, where `S`
-//!    is the number of slices (volume diagonal / d), `P` the pixel count and `k` the method's
-//!    light-sample factor (SCS: n sub-samples; ICS: 1; ray casting: 0). `a, b, c` are fitted by
-//!    recursive least squares with forgetting on every frame actually rendered.
+//! 2. The cost model predicts each candidate's frame time. Its slice count is the depth the
+//!    stream's frames really rendered (slices × d of the frames so far; the volume diagonal
+//!    before the first) over the candidate's `d`.
 //! 3. The budget is `D · (1 − headroom) · share`, `D = min(inter-arrival period, latency budget)`
 //!    and `share` the stream's fair share of the render thread.
 //! 4. Hysteresis: the current point is kept while it is predicted to fit; a cheaper point is
@@ -20,322 +20,16 @@
 //!    point only after it has been predicted to fit with an extra margin for `upgrade_patience`
 //!    consecutive frames. An upgrade that has to be undone soon doubles that patience.
 //!
-//! Every decision is kept (a bounded ring) with the reason in words.
-
-use std::collections::VecDeque;
-use std::path::Path;
+//! Every decision carries its reason in words.
 
 use serde::{Deserialize, Serialize};
-use thiserror::Error;
 
-use crate::params::{Method, MethodChoice, Settings};
+use crate::cost_model::{CostModel, DEFAULT_COST_PRIOR, cost_features, diagonal_slices};
+use crate::frontier::FrontierPoint;
+use crate::scene::{MethodChoice, Settings};
 
-/// Version of the frontier file schema this server reads (documented in `server/README.md`).
-pub const FRONTIER_SCHEMA_VERSION: u32 = 1;
-
-/// Largest accepted frontier file: a frontier is a few dozen points, not megabytes.
-pub const MAX_FRONTIER_FILE_BYTES: u64 = 1 << 20;
-
-/// Largest slice distance the controller will ever choose, in voxels (the renderer's bound).
-pub const MAX_SLICE_DISTANCE: f32 = 8.0;
-
-/// Largest `subsamples` accepted from a frontier file: tissue samples per slab, the renderer's
-/// `n ≤ 16` extra samples plus the slab's own.
-pub const MAX_SUBSAMPLES: u32 = 17;
-
-/// One measured point of the speed/accuracy trade.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct FrontierPoint {
-    pub method: Method,
-    /// Slice distance in voxel units.
-    pub slice_distance: f32,
-    /// Tissue samples per slab: `n + 1` for SCS / PI-SCS (renderer `Scene::subsamples = n`),
-    /// 1 for the other methods.
-    pub subsamples: u32,
-    /// Frame time relative to the study's reference configuration (dimensionless).
-    pub relative_cost: f64,
-    /// Mean absolute difference to the reference render (linear RGB, 0..1).
-    pub error_mad: f64,
-}
-
-impl FrontierPoint {
-    pub fn settings(&self) -> Settings {
-        Settings {
-            method: self.method,
-            slice_distance: self.slice_distance,
-            subsamples: self.subsamples,
-        }
-    }
-}
-
-/// The Pareto-optimal points of one scene class, as the trade study writes them.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Frontier {
-    pub schema_version: u32,
-    /// The scene preset the points were measured on (matched against the stream's preset).
-    pub scene_class: String,
-    /// Where the numbers come from (machine, command, date); free text.
-    #[serde(default)]
-    pub source: String,
-    pub points: Vec<FrontierPoint>,
-}
-
-/// Why a frontier file was not accepted.
-#[derive(Debug, Error)]
-pub enum FrontierError {
-    #[error("cannot read frontier file {path}: {source}")]
-    Io {
-        path: String,
-        source: std::io::Error,
-    },
-    #[error("frontier file is {0} bytes, more than the {MAX_FRONTIER_FILE_BYTES} accepted")]
-    TooLarge(u64),
-    #[error("frontier JSON is invalid: {0}")]
-    Json(#[from] serde_json::Error),
-    #[error(
-        "frontier schema_version {0} is not supported (this server reads {FRONTIER_SCHEMA_VERSION})"
-    )]
-    SchemaVersion(u32),
-    #[error("frontier for {0:?} has no points")]
-    Empty(String),
-    #[error("frontier point {index} of {scene_class:?} is invalid: {reason}")]
-    BadPoint {
-        scene_class: String,
-        index: usize,
-        reason: String,
-    },
-    #[error("frontier file has no frontier")]
-    NoFrontier,
-}
-
-#[derive(Deserialize)]
-#[serde(untagged)]
-enum FrontierFile {
-    One(Frontier),
-    Many(Vec<Frontier>),
-}
-
-/// The built-in frontier, measured on this project's CI-class machine (see `server/README.md`).
-const BUILTIN_FRONTIER_JSON: &str = include_str!("../config/frontier-default.json");
-
-impl Frontier {
-    /// Parses a frontier file: one frontier object, or an array of them (one per scene class).
-    pub fn parse_all(json: &str) -> Result<Vec<Frontier>, FrontierError> {
-        let all = match serde_json::from_str::<FrontierFile>(json)? {
-            FrontierFile::One(f) => vec![f],
-            FrontierFile::Many(v) => v,
-        };
-        if all.is_empty() {
-            return Err(FrontierError::NoFrontier);
-        }
-        for f in &all {
-            f.validate()?;
-        }
-        Ok(all)
-    }
-
-    /// Loads a frontier file from disk, bounded in size.
-    pub fn load_all(path: &Path) -> Result<Vec<Frontier>, FrontierError> {
-        let io = |source| FrontierError::Io {
-            path: path.display().to_string(),
-            source,
-        };
-        let len = std::fs::metadata(path).map_err(io)?.len();
-        if len > MAX_FRONTIER_FILE_BYTES {
-            return Err(FrontierError::TooLarge(len));
-        }
-        let text = std::fs::read_to_string(path).map_err(io)?;
-        Frontier::parse_all(&text)
-    }
-
-    /// The built-in measured defaults.
-    pub fn builtin() -> Vec<Frontier> {
-        // The built-in file is part of the source and checked by a unit test; failing here
-        // would be a build defect, not an input error.
-        Frontier::parse_all(BUILTIN_FRONTIER_JSON).unwrap_or_default()
-    }
-
-    /// The frontier for `scene_class` from `all`, else the first one.
-    pub fn select<'a>(all: &'a [Frontier], scene_class: &str) -> Option<&'a Frontier> {
-        all.iter()
-            .find(|f| f.scene_class == scene_class)
-            .or_else(|| all.first())
-    }
-
-    pub fn validate(&self) -> Result<(), FrontierError> {
-        if self.schema_version != FRONTIER_SCHEMA_VERSION {
-            return Err(FrontierError::SchemaVersion(self.schema_version));
-        }
-        if self.points.is_empty() {
-            return Err(FrontierError::Empty(self.scene_class.clone()));
-        }
-        for (index, p) in self.points.iter().enumerate() {
-            let reason = if !(p.slice_distance.is_finite()
-                && p.slice_distance > 0.0
-                && p.slice_distance <= MAX_SLICE_DISTANCE)
-            {
-                Some(format!(
-                    "slice_distance {} not in (0, {MAX_SLICE_DISTANCE}]",
-                    p.slice_distance
-                ))
-            } else if p.subsamples == 0 || p.subsamples > MAX_SUBSAMPLES {
-                Some(format!(
-                    "subsamples {} not in [1, {MAX_SUBSAMPLES}]",
-                    p.subsamples
-                ))
-            } else if !(p.relative_cost.is_finite() && p.relative_cost > 0.0) {
-                Some(format!("relative_cost {} not positive", p.relative_cost))
-            } else if !(p.error_mad.is_finite() && p.error_mad >= 0.0) {
-                Some(format!("error_mad {} not non-negative", p.error_mad))
-            } else {
-                None
-            };
-            if let Some(reason) = reason {
-                return Err(FrontierError::BadPoint {
-                    scene_class: self.scene_class.clone(),
-                    index,
-                    reason,
-                });
-            }
-        }
-        Ok(())
-    }
-
-    /// The Pareto-optimal subset, most accurate first (and so most expensive first): a point is
-    /// dropped when another is both cheaper-or-equal and at least as accurate.
-    pub fn pareto(&self) -> Vec<FrontierPoint> {
-        let mut pts = self.points.clone();
-        pts.sort_by(|a, b| {
-            a.relative_cost
-                .total_cmp(&b.relative_cost)
-                .then(a.error_mad.total_cmp(&b.error_mad))
-        });
-        let mut kept: Vec<FrontierPoint> = Vec::new();
-        for p in pts {
-            if kept.last().is_none_or(|k| p.error_mad < k.error_mad) {
-                kept.push(p);
-            }
-        }
-        kept.reverse();
-        kept
-    }
-}
-
-/// What a frame costs besides its settings: the volume's size and the image's size.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct WorkloadShape {
-    pub dims: [u32; 3],
-    pub pixels: u64,
-}
-
-/// Light-sample work factor of a method per slice and pixel (see the module comment).
-fn light_factor(s: &Settings) -> f64 {
-    let base = match s.method {
-        Method::Raycast | Method::RaycastPhong => 0.0,
-        Method::Ics | Method::PiIcs => 1.0,
-        Method::Scs | Method::PiScs => f64::from(s.subsamples.max(1)),
-    };
-    // Pre-integration adds a table lookup per sample and light sample.
-    if s.method.pre_integrated() {
-        base + 0.25
-    } else {
-        base
-    }
-}
-
-/// Number of slices a frame with slice distance `d` takes through a volume (its diagonal).
-pub fn slice_count(dims: [u32; 3], d: f32) -> f64 {
-    let diag = dims
-        .iter()
-        .map(|&x| f64::from(x) * f64::from(x))
-        .sum::<f64>()
-        .sqrt();
-    (diag / f64::from(d.max(1e-3))).ceil().max(1.0)
-}
-
-/// The cost model's regressors `[1, S·P, S·P·k]`, slice-pixels in millions.
-pub fn cost_features(s: &Settings, shape: &WorkloadShape) -> [f64; 3] {
-    let sp = slice_count(shape.dims, s.slice_distance) * shape.pixels as f64 * 1e-6;
-    [1.0, sp, sp * light_factor(s)]
-}
-
-/// Typical frame-time noise (scheduling, caches) the cost model assumes: 1 ms.
-pub const COST_NOISE_S: f64 = 1e-3;
-
-/// Online linear cost model fitted by recursive least squares with exponential forgetting.
-///
-/// The covariance is capped at its prior size so that a long run at one operating point (no
-/// excitation in the other directions) cannot wind it up.
-#[derive(Debug, Clone, Serialize)]
-pub struct CostModel {
-    /// `[a (s), b (s per million slice-pixels), c (s per million light samples)]`. Not
-    /// constrained to be positive (that would bias the least-squares fit); predictions are.
-    pub theta: [f64; 3],
-    p: [[f64; 3]; 3],
-    p_trace_cap: f64,
-    lambda: f64,
-    pub updates: u64,
-}
-
-impl CostModel {
-    /// `prior` is the starting guess; its standard deviation is twice its own size, in units
-    /// of [`COST_NOISE_S`] (RLS's covariance is relative to the measurement noise), so a few
-    /// frames outweigh it.
-    pub fn new(prior: [f64; 3], forgetting: f64) -> Self {
-        let mut p = [[0.0; 3]; 3];
-        for (i, row) in p.iter_mut().enumerate() {
-            let s = (2.0 * prior[i]).abs().max(1e-4) / COST_NOISE_S;
-            row[i] = s * s;
-        }
-        let p_trace_cap = p[0][0] + p[1][1] + p[2][2];
-        CostModel {
-            theta: prior,
-            p,
-            p_trace_cap,
-            lambda: forgetting.clamp(0.5, 1.0),
-            updates: 0,
-        }
-    }
-
-    pub fn predict_features(&self, phi: &[f64; 3]) -> f64 {
-        let t: f64 = (0..3).map(|i| self.theta[i] * phi[i]).sum();
-        t.max(1e-6)
-    }
-
-    pub fn predict(&self, s: &Settings, shape: &WorkloadShape) -> f64 {
-        self.predict_features(&cost_features(s, shape))
-    }
-
-    /// One RLS step with the measured frame time `y` (seconds).
-    pub fn update(&mut self, phi: &[f64; 3], y: f64) {
-        if !(y.is_finite() && y >= 0.0) {
-            return;
-        }
-        let p_phi: [f64; 3] = std::array::from_fn(|i| (0..3).map(|j| self.p[i][j] * phi[j]).sum());
-        let denom = self.lambda + (0..3).map(|i| phi[i] * p_phi[i]).sum::<f64>();
-        if !(denom.is_finite() && denom > 0.0) {
-            return;
-        }
-        let k: [f64; 3] = std::array::from_fn(|i| p_phi[i] / denom);
-        let err = y - (0..3).map(|i| self.theta[i] * phi[i]).sum::<f64>();
-        for (t, ki) in self.theta.iter_mut().zip(&k) {
-            *t += ki * err;
-        }
-        // P = (P − k·(Pφ)ᵀ) / λ   (P symmetric, so φᵀP = (Pφ)ᵀ)
-        for (row, ki) in self.p.iter_mut().zip(&k) {
-            for (pij, pj) in row.iter_mut().zip(&p_phi) {
-                *pij = (*pij - ki * pj) / self.lambda;
-            }
-        }
-        let tr = self.p[0][0] + self.p[1][1] + self.p[2][2];
-        if tr > self.p_trace_cap {
-            let s = self.p_trace_cap / tr;
-            self.p.iter_mut().flatten().for_each(|v| *v *= s);
-        }
-        self.updates += 1;
-    }
-}
+/// Weight of the newest frame in the stream's rendered depth (slices × d).
+const DEPTH_WEIGHT: f64 = 0.5;
 
 /// Tuning of the controller. Every field is a config-file key and a flag of `server serve`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -357,7 +51,7 @@ pub struct ControllerConfig {
     pub min_slice_distance: f32,
     /// Largest slice distance the controller may choose (voxels).
     pub max_slice_distance: f32,
-    /// Decisions kept per stream for the statistics API.
+    /// Decisions kept per stream for the statistics API (the render thread's board keeps them).
     pub decisions_kept: usize,
 }
 
@@ -371,17 +65,11 @@ impl Default for ControllerConfig {
             forgetting: 0.85,
             cost_prior: DEFAULT_COST_PRIOR,
             min_slice_distance: 0.1,
-            max_slice_distance: MAX_SLICE_DISTANCE,
+            max_slice_distance: renderer::scene::MAX_SLICE_DISTANCE,
             decisions_kept: 256,
         }
     }
 }
-
-/// Cost-model prior `[a, b, c]`, from the renderer's CPU path on the 2-core CI VM: ICS at
-/// d = 6 took 60 ms for 96³ at 128² (0.46 M slice-pixels) and 342 ms for 128³ at 256²
-/// (2.4 M), i.e. b + c ≈ 0.13 s per million slice-pixels (see `server/README.md`). The model
-/// re-fits itself within a few frames, so another machine only changes the first frames.
-pub const DEFAULT_COST_PRIOR: [f64; 3] = [0.004, 0.065, 0.065];
 
 /// What the render loop knows before a frame.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -390,9 +78,38 @@ pub struct FrameRequest {
     pub deadline_s: f64,
     /// This stream's share of the render thread, in (0, 1] (1 / active streams).
     pub share: f64,
-    pub shape: WorkloadShape,
+    /// The volume's size (voxels per axis).
+    pub dims: [u32; 3],
+    /// The image's pixel count.
+    pub pixels: u64,
     pub method: MethodChoice,
     pub max_error_mad: Option<f64>,
+}
+
+/// What the render loop measured after a frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Observation {
+    pub settings: Settings,
+    /// Slices the renderer processed (`renderer::FrameStats::slices`).
+    pub slices: u32,
+    pub pixels: u64,
+    /// Render-thread time of the frame (seconds).
+    pub measured_s: f64,
+    /// The deadline the frame had; a measured time over it counts as a miss.
+    pub deadline_s: f64,
+}
+
+/// The depth (slices × d, voxels) a stream's frames really render, per volume size.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct RenderedDepth {
+    dims: [u32; 3],
+    voxels: f64,
+}
+
+impl RenderedDepth {
+    fn slices(&self, d: f32) -> f64 {
+        (self.voxels / f64::from(d.max(1e-3))).ceil().max(1.0)
+    }
 }
 
 /// One decision, as shown on the dashboard.
@@ -417,6 +134,7 @@ pub struct Controller {
     /// Pareto points, most accurate first.
     points: Vec<FrontierPoint>,
     pub model: CostModel,
+    depth: Option<RenderedDepth>,
     current: Option<usize>,
     upgrade_streak: u32,
     patience: u32,
@@ -424,8 +142,6 @@ pub struct Controller {
     last_upgrade_frame: Option<u64>,
     stable_since: u64,
     consecutive_misses: u32,
-    decisions: VecDeque<Decision>,
-    changes: u64,
 }
 
 fn ms(s: f64) -> String {
@@ -433,12 +149,15 @@ fn ms(s: f64) -> String {
 }
 
 impl Controller {
-    pub fn new(cfg: ControllerConfig, frontier: &Frontier) -> Self {
+    /// `points` are the frontier's Pareto points, most accurate first
+    /// ([`crate::frontier::Frontier::pareto`]).
+    pub fn new(cfg: ControllerConfig, points: Vec<FrontierPoint>) -> Self {
         let model = CostModel::new(cfg.cost_prior, cfg.forgetting);
         let patience = cfg.upgrade_patience.max(1);
         Controller {
-            points: frontier.pareto(),
+            points,
             model,
+            depth: None,
             current: None,
             upgrade_streak: 0,
             patience,
@@ -446,8 +165,6 @@ impl Controller {
             last_upgrade_frame: None,
             stable_since: 0,
             consecutive_misses: 0,
-            decisions: VecDeque::new(),
-            changes: 0,
             cfg,
         }
     }
@@ -461,10 +178,10 @@ impl Controller {
         &self.points
     }
 
-    /// Replaces the frontier (a new file, or another scene class); the cost model is kept.
-    pub fn set_frontier(&mut self, frontier: &Frontier) {
+    /// Replaces the frontier's points (another scene class); the cost model is kept.
+    pub fn set_points(&mut self, points: Vec<FrontierPoint>) {
         let cur = self.current.map(|i| self.points[i]);
-        self.points = frontier.pareto();
+        self.points = points;
         self.current = cur.and_then(|c| self.points.iter().position(|p| *p == c));
     }
 
@@ -472,13 +189,14 @@ impl Controller {
         self.current.map(|i| self.points[i])
     }
 
-    /// How many times the settings changed since the start.
-    pub fn changes(&self) -> u64 {
-        self.changes
-    }
-
-    pub fn decisions(&self) -> impl Iterator<Item = &Decision> {
-        self.decisions.iter()
+    /// Predicted frame time of `settings` for a frame of `req`'s shape (seconds).
+    pub fn predict(&self, settings: &Settings, req: &FrameRequest) -> f64 {
+        let slices = match self.depth {
+            Some(depth) if depth.dims == req.dims => depth.slices(settings.slice_distance),
+            _ => diagonal_slices(req.dims, settings.slice_distance),
+        };
+        self.model
+            .predict(&cost_features(settings, slices, req.pixels))
     }
 
     fn allowed(&self, req: &FrameRequest, p: &FrontierPoint) -> bool {
@@ -528,7 +246,12 @@ impl Controller {
             allowed = (0..self.points.len()).collect();
             note = "; no frontier point for this method, using all methods".into();
         }
-        let pred = |i: usize| self.model.predict(&self.points[i].settings(), &req.shape);
+        let predicted: Vec<f64> = self
+            .points
+            .iter()
+            .map(|p| self.predict(&p.settings(), req))
+            .collect();
+        let pred = |i: usize| predicted[i];
         // `allowed` is most accurate first; the first that fits is the best choice.
         let best_fit = allowed.iter().copied().find(|&i| pred(i) <= budget);
         let best_upgrade = allowed.iter().copied().find(|&i| pred(i) <= upgrade_budget);
@@ -645,7 +368,6 @@ impl Controller {
 
         let changed = prev.is_some_and(|p| p != choice);
         if changed {
-            self.changes += 1;
             self.upgrade_streak = 0;
             self.consecutive_misses = 0;
             let is_upgrade = prev.is_some_and(|p| choice < p);
@@ -677,25 +399,30 @@ impl Controller {
         if changed || prev.is_none() {
             tracing::debug!(frame = self.frame, reason = %decision.reason, "controller");
         }
-        if self.decisions.len() >= self.cfg.decisions_kept.max(1) {
-            self.decisions.pop_front();
+        if self.depth.is_some_and(|d| d.dims != req.dims) {
+            // Another volume size: what the old one rendered says nothing about this one.
+            self.depth = None;
         }
-        self.decisions.push_back(decision.clone());
+        if self.depth.is_none() {
+            self.depth = Some(RenderedDepth {
+                dims: req.dims,
+                voxels: diagonal_slices(req.dims, 1.0),
+            });
+        }
         decision
     }
 
-    /// Feeds the measured time of a frame rendered with `settings` back into the cost model.
-    /// `deadline_s` is the deadline the frame had; a measured time over it counts as a miss.
-    pub fn observe(
-        &mut self,
-        settings: &Settings,
-        shape: &WorkloadShape,
-        measured_s: f64,
-        deadline_s: f64,
-    ) {
+    /// Feeds what a frame really took back: its time into the cost model, with the slices the
+    /// renderer processed, and those slices into the stream's rendered depth.
+    pub fn observe(&mut self, o: &Observation) {
+        let slices = f64::from(o.slices.max(1));
         self.model
-            .update(&cost_features(settings, shape), measured_s);
-        if measured_s > deadline_s {
+            .update(&cost_features(&o.settings, slices, o.pixels), o.measured_s);
+        if let Some(depth) = &mut self.depth {
+            let seen = slices * f64::from(o.settings.slice_distance);
+            depth.voxels += DEPTH_WEIGHT * (seen - depth.voxels);
+        }
+        if o.measured_s > o.deadline_s {
             self.consecutive_misses += 1;
         } else {
             self.consecutive_misses = 0;
@@ -706,7 +433,9 @@ impl Controller {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::frontier::{FRONTIER_SCHEMA_VERSION, Frontier};
     use crate::stats::ArrivalTracker;
+    use renderer::Method;
 
     /// A synthetic frontier shaped like the measured one: for each method a ladder of d.
     fn test_frontier() -> Frontier {
@@ -718,30 +447,54 @@ mod tests {
             points.push(FrontierPoint {
                 method: Method::PiScs,
                 slice_distance: d,
-                subsamples: 2,
+                subsamples: 1,
                 relative_cost: 3.25 / f64::from(d),
                 error_mad: 0.002 * f64::from(d) + 0.0001 * k as f64,
             });
             points.push(FrontierPoint {
                 method: Method::Ics,
                 slice_distance: d,
-                subsamples: 1,
+                subsamples: 0,
                 relative_cost: 2.0 / f64::from(d),
                 error_mad: 0.004 * f64::from(d) + 0.0001 * k as f64,
             });
         }
         Frontier {
-            schema_version: 1,
+            schema_version: FRONTIER_SCHEMA_VERSION,
             scene_class: "heart".into(),
             source: "test".into(),
             points,
         }
     }
 
+    fn controller(cfg: ControllerConfig) -> Controller {
+        Controller::new(cfg, test_frontier().pareto())
+    }
+
+    const DIMS: [u32; 3] = [64, 64, 64];
+    const PIXELS: u64 = 128 * 128;
+
+    /// Slices the synthetic renderer takes at `d`: through the whole volume unless told
+    /// otherwise.
+    fn slices(s: &Settings, depth_fraction: f64) -> u32 {
+        (diagonal_slices(DIMS, s.slice_distance) * depth_fraction).ceil() as u32
+    }
+
     /// Ground truth of the synthetic machine: same structure as the model, other constants.
-    fn true_cost(s: &Settings, shape: &WorkloadShape, scale: f64) -> f64 {
-        let phi = cost_features(s, shape);
-        scale * (0.004 * phi[0] + 0.0016 * phi[1] + 0.0012 * phi[2])
+    fn true_cost(s: &Settings, slices: u32) -> f64 {
+        let phi = cost_features(s, f64::from(slices), PIXELS);
+        0.004 * phi[0] + 0.0016 * phi[1] + 0.0012 * phi[2]
+    }
+
+    fn request(deadline_s: f64, share: f64, method: MethodChoice) -> FrameRequest {
+        FrameRequest {
+            deadline_s,
+            share,
+            dims: DIMS,
+            pixels: PIXELS,
+            method,
+            max_error_mad: None,
+        }
     }
 
     /// Deterministic pseudo-random numbers in [-1, 1) (xorshift), so tests need no rand crate.
@@ -754,11 +507,6 @@ mod tests {
             (self.0 >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
         }
     }
-
-    const SHAPE: WorkloadShape = WorkloadShape {
-        dims: [64, 64, 64],
-        pixels: 128 * 128,
-    };
 
     struct FrameLog {
         start: f64,
@@ -800,15 +548,16 @@ mod tests {
             };
             pending = false;
             let deadline = tracker.deadline_s(1.0);
-            let d = ctl.decide(&FrameRequest {
+            let d = ctl.decide(&request(deadline, 1.0, MethodChoice::Auto));
+            let n = slices(&d.chosen, 1.0);
+            let t = true_cost(&d.chosen, n) * (1.0 + cost_noise * noise.next());
+            ctl.observe(&Observation {
+                settings: d.chosen,
+                slices: n,
+                pixels: PIXELS,
+                measured_s: t,
                 deadline_s: deadline,
-                share: 1.0,
-                shape: SHAPE,
-                method: MethodChoice::Auto,
-                max_error_mad: None,
             });
-            let t = true_cost(&d.chosen, &SHAPE, 1.0) * (1.0 + cost_noise * noise.next());
-            ctl.observe(&d.chosen, &SHAPE, t, deadline);
             busy_until = now + t;
             log.push(FrameLog {
                 start: now,
@@ -844,89 +593,9 @@ mod tests {
     }
 
     #[test]
-    fn builtin_frontier_parses_and_is_valid() {
-        let all = Frontier::builtin();
-        assert!(!all.is_empty(), "built-in frontier failed to parse");
-        for f in &all {
-            f.validate().unwrap();
-            assert!(
-                f.pareto().len() >= 4,
-                "{} has too few points",
-                f.scene_class
-            );
-        }
-    }
-
-    #[test]
-    fn frontier_rejects_bad_files() {
-        assert!(matches!(
-            Frontier::parse_all(r#"{"schema_version":2,"scene_class":"x","points":[]}"#),
-            Err(FrontierError::SchemaVersion(2))
-        ));
-        assert!(matches!(
-            Frontier::parse_all(r#"{"schema_version":1,"scene_class":"x","points":[]}"#),
-            Err(FrontierError::Empty(_))
-        ));
-        let bad_d = r#"{"schema_version":1,"scene_class":"x","points":[
-            {"method":"scs","slice_distance":-1,"subsamples":2,"relative_cost":1,"error_mad":0.1}]}"#;
-        assert!(matches!(
-            Frontier::parse_all(bad_d),
-            Err(FrontierError::BadPoint { index: 0, .. })
-        ));
-        assert!(Frontier::parse_all("[]").is_err());
-        assert!(Frontier::parse_all("not json").is_err());
-        let two = r#"[{"schema_version":1,"scene_class":"a","points":[
-            {"method":"ics","slice_distance":1,"subsamples":1,"relative_cost":1,"error_mad":0.1}]},
-            {"schema_version":1,"scene_class":"b","points":[
-            {"method":"scs","slice_distance":1,"subsamples":2,"relative_cost":1,"error_mad":0.1}]}]"#;
-        let all = Frontier::parse_all(two).unwrap();
-        assert_eq!(Frontier::select(&all, "b").unwrap().scene_class, "b");
-        assert_eq!(Frontier::select(&all, "zzz").unwrap().scene_class, "a");
-    }
-
-    #[test]
-    fn pareto_drops_dominated_points() {
-        let mut f = test_frontier();
-        // Dearer and less accurate than many others.
-        f.points.push(FrontierPoint {
-            method: Method::Raycast,
-            slice_distance: 0.5,
-            subsamples: 1,
-            relative_cost: 100.0,
-            error_mad: 0.5,
-        });
-        let p = f.pareto();
-        // Every kept point is strictly cheaper and strictly less accurate than the one before.
-        for w in p.windows(2) {
-            assert!(w[1].relative_cost > 0.0);
-            assert!(w[1].relative_cost <= w[0].relative_cost);
-            assert!(w[1].error_mad > w[0].error_mad);
-        }
-        assert!(p.len() < f.points.len());
-    }
-
-    #[test]
-    fn rls_learns_the_true_constants() {
-        let mut m = CostModel::new([0.01, 0.01, 0.01], 0.95);
-        let f = test_frontier();
-        let mut noise = Noise(7);
-        for k in 0..200 {
-            let s = f.points[k % f.points.len()].settings();
-            let y = true_cost(&s, &SHAPE, 1.0) * (1.0 + 0.02 * noise.next());
-            m.update(&cost_features(&s, &SHAPE), y);
-        }
-        for p in &f.points {
-            let s = p.settings();
-            let t = true_cost(&s, &SHAPE, 1.0);
-            let e = (m.predict(&s, &SHAPE) - t).abs() / t;
-            assert!(e < 0.05, "{s}: relative prediction error {e}");
-        }
-    }
-
-    #[test]
     fn steady_rate_meets_deadlines_and_holds_settings() {
         let mut noise = Noise(42);
-        let mut ctl = Controller::new(ControllerConfig::default(), &test_frontier());
+        let mut ctl = controller(ControllerConfig::default());
         // 25 volumes/s with ±10 % jitter, 600 volumes.
         let arr = arrivals(&[(600, 0.040)], 0.10, &mut noise);
         let log = simulate(&mut ctl, &arr, &mut noise, 0.05);
@@ -948,7 +617,7 @@ mod tests {
     #[test]
     fn rate_steps_settle_quickly_and_accuracy_returns() {
         let mut noise = Noise(3);
-        let mut ctl = Controller::new(ControllerConfig::default(), &test_frontier());
+        let mut ctl = controller(ControllerConfig::default());
         // 10/s → 40/s → 10/s, with ±5 % jitter.
         let arr = arrivals(
             &[(150, 0.100), (600, 0.025), (150, 0.100)],
@@ -986,7 +655,7 @@ mod tests {
     #[test]
     fn bursts_do_not_thrash_settings() {
         let mut noise = Noise(11);
-        let mut ctl = Controller::new(ControllerConfig::default(), &test_frontier());
+        let mut ctl = controller(ControllerConfig::default());
         // Bursts of 4 volumes 5 ms apart every 160 ms: 25 volumes/s on average.
         let mut periods = Vec::new();
         for _ in 0..150 {
@@ -1004,22 +673,21 @@ mod tests {
 
     #[test]
     fn minimum_accuracy_bounds_d_and_fixed_method_is_respected() {
-        let f = test_frontier();
-        let mut ctl = Controller::new(ControllerConfig::default(), &f);
+        let mut ctl = controller(ControllerConfig::default());
         let req = FrameRequest {
-            deadline_s: 0.001, // impossible
-            share: 1.0,
-            shape: SHAPE,
-            method: MethodChoice::Fixed(Method::Ics),
             max_error_mad: Some(0.0045),
+            // An impossible deadline.
+            ..request(0.001, 1.0, MethodChoice::Fixed(Method::Ics))
         };
+        let mut last = None;
         for _ in 0..5 {
             let d = ctl.decide(&req);
             assert_eq!(d.chosen.method, Method::Ics);
             assert!(d.error_mad <= 0.0045, "{}", d.error_mad);
             assert!(d.chosen.slice_distance <= 1.0);
+            last = Some(d);
         }
-        let last = ctl.decisions().last().unwrap();
+        let last = last.unwrap();
         assert!(last.reason.contains("cannot be met"), "{}", last.reason);
         // Easing the deadline lets it choose the most accurate ICS point eventually.
         let easy = FrameRequest {
@@ -1037,46 +705,64 @@ mod tests {
 
     #[test]
     fn share_halves_the_budget() {
-        let f = test_frontier();
         // A prior equal to the synthetic machine, so the first decision is already informed.
         let cfg = ControllerConfig {
             cost_prior: [0.004, 0.0016, 0.0012],
             ..Default::default()
         };
-        let mut a = Controller::new(cfg.clone(), &f);
-        let mut b = Controller::new(cfg, &f);
-        let req = FrameRequest {
-            deadline_s: 0.04,
-            share: 1.0,
-            shape: SHAPE,
-            method: MethodChoice::Auto,
-            max_error_mad: None,
-        };
-        let da = a.decide(&req);
-        let db = b.decide(&FrameRequest { share: 0.5, ..req });
+        let mut a = controller(cfg.clone());
+        let mut b = controller(cfg);
+        let da = a.decide(&request(0.04, 1.0, MethodChoice::Auto));
+        let db = b.decide(&request(0.04, 0.5, MethodChoice::Auto));
         assert!((db.budget_s - da.budget_s / 2.0).abs() < 1e-12);
         assert!(db.predicted_s <= db.budget_s);
         assert!(db.error_mad >= da.error_mad);
     }
 
     #[test]
-    fn decisions_ring_is_bounded() {
+    fn predictions_follow_the_slices_the_renderer_reports() {
+        // A renderer that skips two thirds of every frame's slices (empty space, a crop box):
+        // a model that counted the diagonal would think every point three times dearer.
         let cfg = ControllerConfig {
-            decisions_kept: 16,
+            cost_prior: [0.004, 0.0016, 0.0012],
             ..Default::default()
         };
-        let mut ctl = Controller::new(cfg, &test_frontier());
-        let req = FrameRequest {
-            deadline_s: 0.04,
-            share: 1.0,
-            shape: SHAPE,
-            method: MethodChoice::Auto,
-            max_error_mad: None,
-        };
-        for _ in 0..100 {
-            ctl.decide(&req);
+        let mut ctl = controller(cfg.clone());
+        let req = request(0.04, 1.0, MethodChoice::Auto);
+        let mut last = None;
+        for _ in 0..60 {
+            let d = ctl.decide(&req);
+            let n = slices(&d.chosen, 1.0 / 3.0);
+            let t = true_cost(&d.chosen, n);
+            ctl.observe(&Observation {
+                settings: d.chosen,
+                slices: n,
+                pixels: PIXELS,
+                measured_s: t,
+                deadline_s: req.deadline_s,
+            });
+            last = Some((d, t));
         }
-        assert_eq!(ctl.decisions().count(), 16);
-        assert_eq!(ctl.decisions().last().unwrap().frame, 100);
+        let (d, t) = last.unwrap();
+        assert!(
+            (d.predicted_s - t).abs() <= 0.05 * t,
+            "predicted {} vs took {t}",
+            d.predicted_s
+        );
+        // It spends the budget the skipped slices leave on accuracy.
+        let full = controller(cfg).decide(&req);
+        assert!(d.error_mad < full.error_mad, "{d:?} vs {full:?}");
+        // Another volume size starts again from its diagonal.
+        let other = FrameRequest {
+            dims: [32, 32, 32],
+            ..req
+        };
+        let s = d.chosen;
+        let expected = ctl.model.predict(&cost_features(
+            &s,
+            diagonal_slices(other.dims, s.slice_distance),
+            PIXELS,
+        ));
+        assert_eq!(ctl.predict(&s, &other), expected);
     }
 }

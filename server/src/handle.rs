@@ -8,12 +8,14 @@ use thiserror::Error;
 use tokio::sync::broadcast;
 use tokio_util::sync::CancellationToken;
 
+use crate::board::LatestFrame;
 use crate::config::{ImageFormat, ServerConfig};
-use crate::controller::{Decision, FrontierPoint};
-use crate::params::{SceneError, SceneUpdate, StreamScene};
+use crate::controller::Decision;
+use crate::frontier::FrontierPoint;
 use crate::publish::{self, PublishedFrame};
+use crate::scene::{SceneRequest, SceneUpdate, SceneUpdateError};
+use crate::state::Shared;
 use crate::stats::{ServerStatus, StreamStats};
-use crate::streams::Registry;
 
 /// Why a snapshot is not available.
 #[derive(Debug, Error)]
@@ -29,42 +31,53 @@ pub enum SnapshotError {
 /// Handle on a running server.
 #[derive(Debug, Clone)]
 pub struct ServerHandle {
-    pub(crate) registry: Arc<Registry>,
+    pub(crate) shared: Arc<Shared>,
     pub(crate) frames: broadcast::Sender<Arc<PublishedFrame>>,
     pub(crate) cancel: CancellationToken,
 }
 
 impl ServerHandle {
     pub fn config(&self) -> &ServerConfig {
-        self.registry.config()
+        &self.shared.config
     }
 
     /// Per-stream statistics, in stream-name order.
     pub fn streams(&self) -> Vec<StreamStats> {
-        self.registry.streams()
+        self.shared.all_stream_stats()
     }
 
     pub fn stream(&self, name: &str) -> Option<StreamStats> {
-        self.registry.stream(name)
+        self.shared.stream_stats(name)
     }
 
     /// The first stream's name (a default selection for a UI).
     pub fn first_stream(&self) -> Option<String> {
-        self.registry.first_stream()
+        self.shared.registry.first_stream()
     }
 
     pub fn status(&self) -> ServerStatus {
-        self.registry.status()
+        self.shared.status()
     }
 
-    pub fn scene(&self, stream: &str) -> Option<StreamScene> {
-        self.registry.scene(stream)
+    /// The stream's scene request (`None`: no such stream).
+    pub fn scene(&self, stream: &str) -> Option<SceneRequest> {
+        self.shared
+            .registry
+            .contains(stream)
+            .then(|| self.shared.scenes.get(stream))
     }
 
     /// Changes a stream's scene (validated; on error nothing changes). Takes effect at the
     /// stream's next frame.
-    pub fn set_scene(&self, stream: &str, update: SceneUpdate) -> Result<StreamScene, SceneError> {
-        self.registry.set_scene(stream, &update)
+    pub fn set_scene(
+        &self,
+        stream: &str,
+        update: SceneUpdate,
+    ) -> Result<SceneRequest, SceneUpdateError> {
+        if !self.shared.registry.contains(stream) {
+            return Err(SceneUpdateError::UnknownStream(stream.to_owned()));
+        }
+        self.shared.scenes.update(stream, &update)
     }
 
     /// Live frames of every stream. A receiver that falls more than `broadcast_capacity` frames
@@ -75,7 +88,7 @@ impl ServerHandle {
 
     /// The last published frame of a stream (encoded as configured for live frames).
     pub fn latest_frame(&self, stream: &str) -> Option<Arc<PublishedFrame>> {
-        self.registry.latest(stream).map(|l| l.published)
+        self.shared.board.latest(stream).map(|l| l.published)
     }
 
     /// The latest frame of `stream` as an sRGB PNG.
@@ -103,33 +116,40 @@ impl ServerHandle {
 
     /// The latest frame's linear RGBA f32 pixels with its size (for comparisons).
     pub fn latest_linear(&self, stream: &str) -> Option<(u32, u32, Arc<Vec<f32>>)> {
-        self.registry
+        self.shared
+            .board
             .latest(stream)
             .map(|l| (l.published.meta.width, l.published.meta.height, l.linear))
     }
 
-    fn latest_or_err(&self, stream: &str) -> Result<crate::streams::LatestFrame, SnapshotError> {
-        if self.registry.scene(stream).is_none() {
+    fn latest_or_err(&self, stream: &str) -> Result<LatestFrame, SnapshotError> {
+        if !self.shared.registry.contains(stream) {
             return Err(SnapshotError::UnknownStream(stream.to_owned()));
         }
-        self.registry
+        self.shared
+            .board
             .latest(stream)
             .ok_or_else(|| SnapshotError::NoFrame(stream.to_owned()))
     }
 
     /// The controller's recent decisions for a stream, oldest first.
     pub fn decisions(&self, stream: &str) -> Option<Vec<Decision>> {
-        self.registry.decisions(stream)
+        self.shared
+            .registry
+            .contains(stream)
+            .then(|| self.shared.board.decisions(stream))
     }
 
-    /// The frontier points the stream's controller chooses from, most accurate first.
+    /// The frontier points the stream's controller chooses from (those of the stream's preset),
+    /// most accurate first.
     pub fn frontier(&self, stream: &str) -> Option<Vec<FrontierPoint>> {
-        self.registry.frontier_points(stream)
+        let scene = self.scene(stream)?;
+        Some(self.shared.frontiers.points_for(&scene.preset))
     }
 
     /// Hands a volume to the server as if it had arrived on a connection (in-process sources).
     pub fn offer_volume(&self, volume: protocol::Volume, source: &str) -> bool {
-        self.registry.offer(volume, source, "in-process")
+        crate::ingest::offer(&self.shared, volume, source, "in-process")
     }
 
     /// Asks the server to shut down (as Ctrl-C does).

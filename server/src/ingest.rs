@@ -1,6 +1,9 @@
 //! Ingest: one task per connection. It tells the wire format from the first bytes (native and
 //! OpenIGTLink share the port), decodes with the protocol crate's codecs, hands volumes to the
-//! registry's latest-wins slots, and counts every rejected message by reason.
+//! registry's latest-wins slots ([`offer`]), and counts every rejected message by reason.
+//!
+//! [`offer`] does a volume's O(volume) work (replacing non-finite voxels, the recorder's copy)
+//! before the registry's lock is taken, so ingest never holds up the render thread's hand-off.
 //!
 //! Bounds: the connection cap is a semaphore in `server.rs`; here a connection that sends
 //! nothing for `read_timeout_s` is closed, and so is one whose current message is not complete
@@ -10,22 +13,133 @@
 //! A bad message is counted against the connection's stream (the last stream it named) and
 //! skipped when the decoder can resynchronise; the connection is closed when it cannot.
 
+use std::collections::BTreeMap;
 use std::net::SocketAddr;
-use std::sync::Arc;
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use bytes::BytesMut;
 use protocol::igtl::{IgtlCodec, Message};
 use protocol::native::{NativeCodec, NativeMessage};
-use protocol::{Limits, WireFormat, sniff};
+use protocol::{DecodeError, Limits, Volume, WireFormat, sniff};
 use thiserror::Error;
 use tokio::io::{AsyncRead, AsyncReadExt};
 use tokio_util::codec::Decoder;
 use tokio_util::sync::CancellationToken;
 
 use crate::config::{LimitsConfig, ServerConfig};
-use crate::stats::CloseReason;
-use crate::streams::{Registry, reason_key};
+use crate::record::Recorder;
+use crate::state::Shared;
+use crate::stats::{CloseReason, StreamStats};
+use crate::streams::Arrival;
+
+/// Name given to volumes that arrive without a stream / device name.
+pub const DEFAULT_STREAM: &str = "default";
+
+/// Short, stable key of a decode error for the per-reason counters.
+pub fn reason_key(e: &DecodeError) -> &'static str {
+    match e {
+        DecodeError::Invalid(_) => "invalid",
+        DecodeError::Unsupported(_) => "unsupported",
+        DecodeError::LimitExceeded { .. } => "limit_exceeded",
+        DecodeError::Checksum { .. } => "checksum",
+    }
+}
+
+/// Hands a decoded volume to its stream's latest-wins slot. `false` when it was refused
+/// (counted: an invalid volume against its stream, a stream over `max_streams` server-wide).
+pub fn offer(shared: &Shared, mut volume: Volume, format: &str, peer: &str) -> bool {
+    if volume.stream.is_empty() {
+        volume.stream = DEFAULT_STREAM.to_owned();
+    }
+    if !shared.registry.admit(&volume.stream, format, peer) {
+        return false;
+    }
+    let bytes = volume.byte_len();
+    if let Err(e) = volume.validate() {
+        tracing::debug!(stream = %volume.stream, error = %e, "volume rejected");
+        shared
+            .registry
+            .reject_volume(&volume.stream, bytes, "invalid_volume");
+        return false;
+    }
+    // O(volume), outside every lock: the renderer never sees NaN / Inf (counted), and the
+    // recorder takes its own copy.
+    let non_finite = volume.sanitize_non_finite() as u64;
+    shared.recorders.offer(&volume);
+    let arrival = Arrival {
+        format,
+        peer,
+        bytes,
+        non_finite,
+    };
+    shared.registry.offer(volume, arrival)
+}
+
+/// One recorder per admitted stream when recording is configured (`record_dir`).
+#[derive(Debug)]
+pub struct Recorders {
+    dir: Option<PathBuf>,
+    queue: usize,
+    max_volumes: u64,
+    by_stream: Mutex<BTreeMap<String, Arc<Recorder>>>,
+}
+
+impl Recorders {
+    pub fn new(config: &ServerConfig) -> Self {
+        Recorders {
+            dir: config.record_dir.clone(),
+            queue: config.record_queue,
+            max_volumes: config.record_max_volumes,
+            by_stream: Mutex::new(BTreeMap::new()),
+        }
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, BTreeMap<String, Arc<Recorder>>> {
+        // The map only gains whole entries: a panic elsewhere cannot corrupt it.
+        self.by_stream.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Queues a copy of `volume` for its stream's recorder (started on the stream's first
+    /// volume). The copy is made after this map's lock is released.
+    fn offer(&self, volume: &Volume) {
+        let Some(dir) = &self.dir else { return };
+        let recorder = self
+            .lock()
+            .entry(volume.stream.clone())
+            .or_insert_with(|| {
+                Arc::new(Recorder::start(
+                    dir,
+                    &volume.stream,
+                    self.queue,
+                    self.max_volumes,
+                ))
+            })
+            .clone();
+        recorder.offer(volume);
+    }
+
+    /// Writes whether the stream is recorded and how many volumes are on disk.
+    pub fn fill(&self, stream: &str, stats: &mut StreamStats) {
+        if let Some(r) = self.lock().get(stream) {
+            stats.recording = true;
+            stats.recorded = r.written();
+        }
+    }
+
+    /// Stops every recorder and waits for their files to be written.
+    pub fn finish(&self) {
+        let all = std::mem::take(&mut *self.lock());
+        for r in all.into_values() {
+            // After shutdown nobody else holds one; were one still held, its drop would wait
+            // for the files in the same way.
+            if let Ok(r) = Arc::try_unwrap(r) {
+                r.finish();
+            }
+        }
+    }
+}
 
 /// How a connection ended without an error.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -151,7 +265,7 @@ impl IgtlIngest {
     }
 
     /// Decodes every complete message in `buf`; `Err` when the connection must close.
-    pub fn drain(&mut self, buf: &mut BytesMut, registry: &Registry) -> Result<(), IngestError> {
+    pub fn drain(&mut self, buf: &mut BytesMut, shared: &Shared) -> Result<(), IngestError> {
         loop {
             match self.codec.decode(buf) {
                 Ok(None) => return Ok(()),
@@ -161,7 +275,7 @@ impl IgtlIngest {
                             v.stream = header.device.clone();
                         }
                         self.stream = Some(if v.stream.is_empty() {
-                            crate::streams::DEFAULT_STREAM.to_owned()
+                            DEFAULT_STREAM.to_owned()
                         } else {
                             v.stream.clone()
                         });
@@ -171,7 +285,7 @@ impl IgtlIngest {
                             v.sequence = self.images;
                         }
                         self.images += 1;
-                        registry.offer(v, "igtl", &self.peer);
+                        offer(shared, v, "igtl", &self.peer);
                     }
                     Message::Status(s) => {
                         tracing::debug!(peer = %self.peer, code = s.code, message = %s.message, "STATUS");
@@ -189,7 +303,7 @@ impl IgtlIngest {
                 },
                 Err(e) => {
                     let key = e.decode_error().map_or("io", reason_key);
-                    registry.reject(self.stream.as_deref(), key);
+                    shared.registry.reject(self.stream.as_deref(), key);
                     if !e.is_recoverable() {
                         return Err(IngestError::Fatal(e.to_string()));
                     }
@@ -220,17 +334,17 @@ impl NativeIngest {
         }
     }
 
-    pub fn drain(&mut self, buf: &mut BytesMut, registry: &Registry) -> Result<(), IngestError> {
+    pub fn drain(&mut self, buf: &mut BytesMut, shared: &Shared) -> Result<(), IngestError> {
         loop {
             match self.codec.decode(buf) {
                 Ok(None) => return Ok(()),
                 Ok(Some(NativeMessage::Volume(v))) => {
                     self.stream = Some(if v.stream.is_empty() {
-                        crate::streams::DEFAULT_STREAM.to_owned()
+                        DEFAULT_STREAM.to_owned()
                     } else {
                         v.stream.clone()
                     });
-                    registry.offer(v, "native", &self.peer);
+                    offer(shared, v, "native", &self.peer);
                 }
                 Ok(Some(NativeMessage::Hello(h))) => {
                     tracing::info!(peer = %self.peer, client = %h.client, "native hello");
@@ -243,7 +357,7 @@ impl NativeIngest {
                 }
                 Err(e) => {
                     let key = e.decode_error().map_or("io", reason_key);
-                    registry.reject(self.stream.as_deref(), key);
+                    shared.registry.reject(self.stream.as_deref(), key);
                     if !e.is_recoverable() {
                         return Err(IngestError::Fatal(e.to_string()));
                     }
@@ -258,10 +372,10 @@ impl NativeIngest {
 pub async fn serve_connection<S: AsyncRead + Unpin>(
     mut socket: S,
     peer: SocketAddr,
-    registry: Arc<Registry>,
+    shared: Arc<Shared>,
     cancel: CancellationToken,
 ) -> Result<Ended, IngestError> {
-    let cfg = registry.config().clone();
+    let cfg = &shared.config;
     let limits = protocol_limits(&cfg.limits);
     let mut buf = BytesMut::with_capacity(64 * 1024);
     let mut partial = None;
@@ -271,14 +385,14 @@ pub async fn serve_connection<S: AsyncRead + Unpin>(
             match sniff(&buf) {
                 Some(f) => break f,
                 None => {
-                    registry.reject(None, "unknown_format");
+                    shared.registry.reject(None, "unknown_format");
                     let head = buf[..buf.len().min(8)].to_vec();
                     return Err(IngestError::UnknownFormat(head));
                 }
             }
         }
         let more = tokio::select! {
-            r = read_some(&mut socket, &mut buf, &cfg, &mut partial) => r?,
+            r = read_some(&mut socket, &mut buf, cfg, &mut partial) => r?,
             _ = cancel.cancelled() => return Ok(Ended::Shutdown),
         };
         if !more {
@@ -292,7 +406,7 @@ pub async fn serve_connection<S: AsyncRead + Unpin>(
             let mut st = NativeIngest::new(limits, peer_s);
             loop {
                 let before = buf.len();
-                st.drain(&mut buf, &registry)?;
+                st.drain(&mut buf, &shared)?;
                 if buf.len() < before {
                     // A message (or a skipped bad one) completed: the message timer restarts.
                     partial = None;
@@ -301,11 +415,11 @@ pub async fn serve_connection<S: AsyncRead + Unpin>(
                     return Ok(Ended::PeerClosed);
                 }
                 let more = tokio::select! {
-                    r = read_some(&mut socket, &mut buf, &cfg, &mut partial) => r?,
+                    r = read_some(&mut socket, &mut buf, cfg, &mut partial) => r?,
                     _ = cancel.cancelled() => return Ok(Ended::Shutdown),
                 };
                 if !more {
-                    return end_of_stream(&buf, st.stream.as_deref(), &registry);
+                    return end_of_stream(&buf, st.stream.as_deref(), &shared);
                 }
             }
         }
@@ -313,16 +427,16 @@ pub async fn serve_connection<S: AsyncRead + Unpin>(
             let mut st = IgtlIngest::new(limits, peer_s);
             loop {
                 let before = buf.len();
-                st.drain(&mut buf, &registry)?;
+                st.drain(&mut buf, &shared)?;
                 if buf.len() < before {
                     partial = None;
                 }
                 let more = tokio::select! {
-                    r = read_some(&mut socket, &mut buf, &cfg, &mut partial) => r?,
+                    r = read_some(&mut socket, &mut buf, cfg, &mut partial) => r?,
                     _ = cancel.cancelled() => return Ok(Ended::Shutdown),
                 };
                 if !more {
-                    return end_of_stream(&buf, st.stream.as_deref(), &registry);
+                    return end_of_stream(&buf, st.stream.as_deref(), &shared);
                 }
             }
         }
@@ -333,10 +447,10 @@ pub async fn serve_connection<S: AsyncRead + Unpin>(
 fn end_of_stream(
     buf: &BytesMut,
     stream: Option<&str>,
-    registry: &Registry,
+    shared: &Shared,
 ) -> Result<Ended, IngestError> {
     if !buf.is_empty() {
-        registry.reject(stream, "truncated");
+        shared.registry.reject(stream, "truncated");
     }
     Ok(Ended::PeerClosed)
 }

@@ -1,26 +1,32 @@
-//! The streaming server: ingest, latest-wins hand-off, render loop, deadline tracking,
-//! the slice-distance controller and publish.
+//! The streaming server: ingest, latest-wins hand-off, render thread with the slice-distance
+//! controller, publish.
 //!
-//! Stages (see `shared/design/ARCHITECTURE.md`): [`ingest`] tasks decode volumes from TCP
+//! The flow (see `shared/design/ARCHITECTURE.md`): [`ingest`] tasks decode volumes from TCP
 //! connections into per-stream latest-wins slots ([`streams`]); one render thread
-//! ([`render_loop`]) takes the newest volume of each stream, asks the stream's [`controller`]
-//! for the settings, renders, and publishes the frame ([`publish`]); [`handle::ServerHandle`] is
-//! the Rust API over all of it (statistics, scene changes, snapshots, frame subscription).
+//! ([`render_loop`]) takes the volume that has waited longest, has the stream's [`controller`]
+//! decide the settings from the [`frontier`] and the [`cost_model`], renders it, tells the
+//! controller what the frame took, and publishes the frame ([`publish`], [`board`]).
+//! [`handle::ServerHandle`] is the Rust API over all of it (statistics, scene changes,
+//! snapshots, frame subscription); [`state::Shared`] is what the stages share.
 
 pub mod backend;
+pub mod board;
 pub mod config;
 pub mod connect;
 pub mod controller;
+pub mod cost_model;
 pub mod demo;
+pub mod frontier;
 pub mod handle;
 pub mod http;
 pub mod ingest;
-pub mod params;
 pub mod publish;
 pub mod record;
 pub mod render;
 pub mod render_loop;
+pub mod scene;
 pub mod server;
+pub mod state;
 pub mod stats;
 pub mod streams;
 

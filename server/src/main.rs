@@ -10,9 +10,10 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand, ValueEnum};
+use renderer::Method;
 use server::config::{BackendChoice, ImageFormat, ServerConfig};
 use server::connect::{ConnectOptions, RequestMode};
-use server::params::{Method, MethodChoice};
+use server::scene::MethodChoice;
 use server::{Server, ServerHandle};
 use tokio::net::TcpListener;
 use tokio_util::sync::CancellationToken;
@@ -101,14 +102,6 @@ enum Command {
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
-enum BackendArg {
-    Auto,
-    Gpu,
-    Cpu,
-    Synthetic,
-}
-
-#[derive(Debug, Clone, Copy, ValueEnum)]
 enum FormatArg {
     Jpeg,
     Png,
@@ -151,10 +144,9 @@ struct Knobs {
     /// Accept OpenIGTLink messages whose CRC does not match (some senders write 0).
     #[arg(long)]
     no_igtl_crc: bool,
-    /// Renderer backend: auto (GPU if one initialises, else CPU), gpu, cpu, or synthetic
-    /// (a cost-model stand-in for tests) [default: auto].
+    /// Renderer backend [default: auto].
     #[arg(long, value_enum)]
-    backend: Option<BackendArg>,
+    backend: Option<BackendChoice>,
     /// Output image size WIDTHxHEIGHT [default: 256x256].
     #[arg(long, value_name = "WxH", value_parser = parse_viewport)]
     viewport: Option<[u32; 2]>,
@@ -272,14 +264,7 @@ impl Knobs {
         if self.no_igtl_crc {
             c.limits.verify_igtl_crc = false;
         }
-        if let Some(b) = self.backend {
-            c.backend = match b {
-                BackendArg::Auto => BackendChoice::Auto,
-                BackendArg::Gpu => BackendChoice::Gpu,
-                BackendArg::Cpu => BackendChoice::Cpu,
-                BackendArg::Synthetic => BackendChoice::Synthetic,
-            };
-        }
+        set!(c.backend, self.backend);
         set!(c.default_scene.viewport, self.viewport);
         set!(c.default_scene.preset, self.preset);
         set!(c.default_scene.latency_budget_s, self.latency_budget);
@@ -290,9 +275,7 @@ impl Knobs {
             c.default_scene.method = if m == "auto" {
                 MethodChoice::Auto
             } else {
-                MethodChoice::Fixed(Method::parse(m).with_context(|| {
-                    format!("unknown method {m:?}: raycast, raycast-phong, ics, scs, pi-ics, pi-scs or auto")
-                })?)
+                MethodChoice::Fixed(m.parse::<Method>().context("--method (or auto)")?)
             };
         }
         if let Some(f) = self.publish_format {
@@ -568,7 +551,6 @@ fn report(handle: &ServerHandle) {
 mod tests {
     use super::*;
     use clap::CommandFactory;
-    use server::params::{Method, MethodChoice};
 
     fn method_of(args: &[&str]) -> Result<MethodChoice> {
         let cli = Cli::try_parse_from(args)?;
@@ -595,6 +577,30 @@ mod tests {
         );
         let err = method_of(&["server", "serve", "--method", "phong"]).unwrap_err();
         assert!(format!("{err:#}").contains("raycast-phong"), "{err:#}");
+    }
+
+    #[test]
+    fn backend_flag_takes_every_choice() {
+        let backend = |arg: &str| -> Result<BackendChoice> {
+            let cli = Cli::try_parse_from(["server", "serve", "--backend", arg])?;
+            let Command::Serve { knobs } = cli.command else {
+                anyhow::bail!("not serve");
+            };
+            Ok(knobs.resolve()?.backend)
+        };
+        for c in BackendChoice::ALL {
+            assert_eq!(backend(c.name()).unwrap(), c);
+        }
+        assert!(backend("lavapipe").is_err());
+        let mut cmd = Cli::command();
+        let help = cmd
+            .find_subcommand_mut("serve")
+            .unwrap()
+            .render_long_help()
+            .to_string();
+        for c in BackendChoice::ALL {
+            assert!(help.contains(c.name()), "{c} not in --help:\n{help}");
+        }
     }
 
     #[test]

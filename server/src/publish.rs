@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use crate::config::ImageFormat;
-use crate::params::Settings;
+use crate::scene::Settings;
 
 /// The numbers that travel with a published frame (the dashboard's per-frame JSON).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -31,6 +31,9 @@ pub struct FrameMeta {
     pub frame_time_s: f64,
     pub upload_s: f64,
     pub render_s: f64,
+    /// Slices the renderer processed (`renderer::FrameStats::slices`).
+    #[serde(default)]
+    pub slices: u32,
     /// Arrival of the volume to frame ready.
     pub latency_s: f64,
     pub deadline_s: f64,

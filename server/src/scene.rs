@@ -1,106 +1,75 @@
-//! The render knobs the controller turns and the per-stream scene the user edits.
+//! What the operator asks of each stream's picture, and the settings the controller turns.
 //!
-//! The server keeps its own small, serialisable vocabulary here ([`Method`], [`Settings`],
-//! [`StreamScene`], [`SceneUpdate`]) so that the controller, the statistics and the dashboard's
-//! JSON do not depend on the renderer's internal types; `render.rs` maps them onto the renderer.
+//! [`SceneRequest`] is a renderer scene preset with overrides (transfer function, light, camera,
+//! viewport) plus the constraints the controller must meet (method, latency budget, minimum
+//! accuracy); [`SceneUpdate`] changes part of it. [`SceneRequest::resolve`] turns a request and
+//! the controller's [`Settings`] into the renderer's [`Scene`]: every range a scene has is the
+//! renderer's ([`Scene::validate`]); only the stream's own knobs (latency budget, accuracy bound)
+//! are checked here. [`Scenes`] holds the request of every stream.
+//!
+//! Methods are the renderer's [`Method`]. The JSON API, `/metrics` and the config file spell them
+//! in snake_case (`pi_ics`, [`method_json_name`]) as they always have; every reader accepts the
+//! renderer's kebab-case too.
 
+use std::collections::BTreeMap;
+use std::sync::Mutex;
+
+use renderer::{Light, Method, Scene, TransferFunction, Viewport};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-/// Illumination / compositing method, as the renderer offers them.
-///
-/// `PiIcs` and `PiScs` are the pre-integrated variants: "pre-integration on" is a method choice,
-/// so the controller's candidate list covers it without a separate switch.
-///
-/// Two spellings: the renderer's scene files and the CLI use kebab-case ([`Method::cli_name`],
-/// `pi-ics`); the JSON API, `/metrics` and the frontier file keep snake_case ([`Method::name`],
-/// `pi_ics`) so existing clients and files stay valid. Parsing and deserialising accept both.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Method {
-    Raycast,
-    #[serde(alias = "raycast-phong")]
-    RaycastPhong,
-    Ics,
-    Scs,
-    #[serde(alias = "pi-ics")]
-    PiIcs,
-    #[serde(alias = "pi-scs")]
-    PiScs,
+/// Longest accepted latency budget: beyond ten seconds a "live" view is not live.
+pub const MAX_LATENCY_BUDGET_S: f64 = 10.0;
+
+/// Largest accepted minimum-accuracy bound (mean absolute difference of linear RGB in 0..1).
+pub const MAX_ERROR_MAD: f64 = 1.0;
+
+/// The server's JSON spelling of a method: the renderer's name with `_` for `-` (`pi_ics`).
+pub fn method_json_name(m: Method) -> String {
+    m.name().replace('-', "_")
 }
 
-impl Method {
-    pub const ALL: [Method; 6] = [
-        Method::Raycast,
-        Method::RaycastPhong,
-        Method::Ics,
-        Method::Scs,
-        Method::PiIcs,
-        Method::PiScs,
-    ];
+/// Serde adapter for a [`Method`] field of the server's JSON: written as [`method_json_name`],
+/// read in either spelling.
+pub mod method_json {
+    use renderer::Method;
+    use serde::{Deserialize, Deserializer, Serializer};
 
-    pub const fn name(self) -> &'static str {
-        match self {
-            Method::Raycast => "raycast",
-            Method::RaycastPhong => "raycast_phong",
-            Method::Ics => "ics",
-            Method::Scs => "scs",
-            Method::PiIcs => "pi_ics",
-            Method::PiScs => "pi_scs",
-        }
+    pub fn serialize<S: Serializer>(m: &Method, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(&super::method_json_name(*m))
     }
 
-    /// The renderer's (kebab-case) name, as the CLI and scene files spell it.
-    pub const fn cli_name(self) -> &'static str {
-        match self {
-            Method::Raycast => "raycast",
-            Method::RaycastPhong => "raycast-phong",
-            Method::Ics => "ics",
-            Method::Scs => "scs",
-            Method::PiIcs => "pi-ics",
-            Method::PiScs => "pi-scs",
-        }
-    }
-
-    /// Either spelling: `pi-ics` (the renderer's) or `pi_ics` (the JSON API's).
-    pub fn parse(s: &str) -> Option<Method> {
-        Method::ALL
-            .into_iter()
-            .find(|m| m.cli_name() == s || m.name() == s)
-    }
-
-    /// Whether the method uses pre-integrated transfer-function tables.
-    pub const fn pre_integrated(self) -> bool {
-        matches!(self, Method::PiIcs | Method::PiScs)
-    }
-
-    /// Whether the method's light propagation takes `subsamples` into account (SCS family).
-    pub const fn uses_subsamples(self) -> bool {
-        matches!(self, Method::Scs | Method::PiScs)
-    }
-}
-
-impl std::fmt::Display for Method {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.name())
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Method, D::Error> {
+        Method::deserialize(d)
     }
 }
 
 /// The quality knobs of one frame: what the controller decides.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Settings {
+    #[serde(with = "method_json")]
     pub method: Method,
-    /// Distance between slices (or ray samples) in voxel units, as the renderer's
-    /// `Scene::slice_distance`.
+    /// The renderer's `Scene::slice_distance` (voxels).
     pub slice_distance: f32,
-    /// Tissue samples per slab: `n + 1` for SCS / PI-SCS, whose renderer `Scene::subsamples`
-    /// is `n`; 1 for the other methods (the frontier file's convention).
+    /// The renderer's `Scene::subsamples`, `n` (0 for the methods that ignore it).
     pub subsamples: u32,
 }
 
 impl Settings {
-    pub fn pre_integration(&self) -> bool {
-        self.method.pre_integrated()
+    /// The settings a renderer scene carries.
+    pub fn of(scene: &Scene) -> Settings {
+        Settings {
+            method: scene.method,
+            slice_distance: scene.slice_distance,
+            subsamples: scene.method.effective_subsamples(scene.subsamples),
+        }
+    }
+
+    /// Writes the settings into a renderer scene.
+    pub fn apply(&self, scene: &mut Scene) {
+        scene.method = self.method;
+        scene.slice_distance = self.slice_distance;
+        scene.subsamples = self.subsamples;
     }
 }
 
@@ -109,7 +78,9 @@ impl std::fmt::Display for Settings {
         write!(
             f,
             "{} d={:.3} n={}",
-            self.method, self.slice_distance, self.subsamples
+            method_json_name(self.method),
+            self.slice_distance,
+            self.subsamples
         )
     }
 }
@@ -122,21 +93,14 @@ pub enum MethodChoice {
     #[default]
     Auto,
     /// Only points of this method are candidates; the controller still picks `d` and `n`.
-    Fixed(Method),
+    Fixed(#[serde(with = "method_json")] Method),
 }
 
-/// Upper bound on the viewport side, so a scene update cannot ask for a frame that exhausts
-/// memory (4096² RGBA f32 is 256 MiB).
-pub const MAX_VIEWPORT_SIDE: u32 = 4096;
-
-/// Longest accepted latency budget: beyond ten seconds a "live" view is not live.
-pub const MAX_LATENCY_BUDGET_S: f64 = 10.0;
-
-/// The user-editable scene of one stream. Every field has a sensible default so a stream that
+/// What the operator asks of one stream. Every field has a sensible default so a stream that
 /// nobody configured renders the beating heart preset; `None` fields take the preset's value.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
-pub struct StreamScene {
+pub struct SceneRequest {
     /// Name of a renderer scene preset (`renderer::Scene::builtin`): TF, camera and light.
     pub preset: String,
     /// Transfer-function preset name (`renderer::TransferFunction::preset`) replacing the
@@ -145,7 +109,7 @@ pub struct StreamScene {
     pub method: MethodChoice,
     /// Light direction in view space (towards the light); normalised on update.
     pub light_dir: Option<[f32; 3]>,
-    /// Camera orbit around the volume centre, degrees.
+    /// Camera orbit around the volume centre, degrees; the azimuth is kept in [0, 360).
     pub camera_azimuth_deg: Option<f32>,
     pub camera_elevation_deg: Option<f32>,
     /// Output image size in pixels.
@@ -158,9 +122,9 @@ pub struct StreamScene {
     pub max_error_mad: Option<f64>,
 }
 
-impl Default for StreamScene {
+impl Default for SceneRequest {
     fn default() -> Self {
-        StreamScene {
+        SceneRequest {
             preset: "heart".to_owned(),
             transfer_function: None,
             method: MethodChoice::Auto,
@@ -174,38 +138,53 @@ impl Default for StreamScene {
     }
 }
 
-/// The preset names a renderer knows (`None`: accept any name, as the synthetic renderer does).
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-pub struct Presets {
-    pub scenes: Option<Vec<String>>,
-    pub transfer_functions: Option<Vec<String>>,
-}
-
-impl Presets {
-    fn knows(list: &Option<Vec<String>>, name: &str) -> bool {
-        list.as_ref().is_none_or(|l| l.iter().any(|x| x == name))
-    }
-}
-
-/// Why a scene update was refused. The running scene is left unchanged on every error.
+/// Why a scene request or update was refused. The running scene is left unchanged on every
+/// error.
 #[derive(Debug, Error, Clone, PartialEq)]
-pub enum SceneError {
-    #[error("unknown scene preset {0:?}")]
+pub enum SceneUpdateError {
+    #[error("unknown scene preset {0:?}; known: {known}", known = Scene::BUILTINS.join(", "))]
     UnknownPreset(String),
-    #[error("unknown transfer-function preset {0:?}")]
+    #[error(
+        "unknown transfer-function preset {0:?}; known: {known}",
+        known = TransferFunction::PRESETS.join(", ")
+    )]
     UnknownTransferFunction(String),
-    #[error("light direction {0:?} must be finite and not zero")]
-    LightDirection([f32; 3]),
-    #[error("camera angle {0} must be finite")]
-    CameraAngle(f32),
-    #[error("viewport {0:?} must be between 1 and {MAX_VIEWPORT_SIDE} pixels per side")]
-    Viewport([u32; 2]),
+    /// The renderer refused the scene; `field` is the request's field it came from.
+    #[error("{field}: {source}")]
+    Scene {
+        field: &'static str,
+        source: renderer::SceneError,
+    },
     #[error("latency budget {0} s must be in (0, {MAX_LATENCY_BUDGET_S}]")]
     LatencyBudget(f64),
-    #[error("minimum accuracy (max error) {0} must be finite and positive")]
+    #[error("max_error_mad {0} must be in (0, {MAX_ERROR_MAD}] or null")]
     MaxError(f64),
     #[error("unknown stream {0:?}")]
     UnknownStream(String),
+}
+
+impl SceneUpdateError {
+    /// Names the request field a renderer scene error comes from.
+    fn from_scene(source: renderer::SceneError) -> Self {
+        let path = match &source {
+            renderer::SceneError::Invalid { field, .. } => field.as_str(),
+            _ => "",
+        };
+        let field = [
+            ("camera.azimuth_deg", "camera_azimuth_deg"),
+            ("camera.elevation_deg", "camera_elevation_deg"),
+            ("light.direction", "light_dir"),
+            ("viewport.", "viewport"),
+            ("transfer_function", "transfer_function"),
+            ("method", "method"),
+            ("slice_distance", "slice_distance"),
+            ("subsamples", "subsamples"),
+        ]
+        .into_iter()
+        .find(|(prefix, _)| path.starts_with(prefix))
+        .map_or("preset", |(_, f)| f);
+        SceneUpdateError::Scene { field, source }
+    }
 }
 
 /// A partial scene change: every `Some` field replaces the current value.
@@ -240,86 +219,127 @@ mod double_option {
     }
 }
 
-impl StreamScene {
-    /// Checks every field's range (the same rules as an update).
-    pub fn validate(&self) -> Result<(), SceneError> {
-        let all = SceneUpdate {
-            preset: None,
-            transfer_function: None,
-            method: Some(self.method),
-            light_dir: self.light_dir,
-            camera_azimuth_deg: self.camera_azimuth_deg,
-            camera_elevation_deg: self.camera_elevation_deg,
-            viewport: Some(self.viewport),
-            latency_budget_s: Some(self.latency_budget_s),
-            max_error_mad: Some(self.max_error_mad),
+impl SceneRequest {
+    /// The preset with this request's overrides; the method, `d` and `n` are the preset's.
+    fn preset_scene(&self) -> Result<Scene, SceneUpdateError> {
+        let mut scene = Scene::builtin(&self.preset)
+            .ok_or_else(|| SceneUpdateError::UnknownPreset(self.preset.clone()))?;
+        if let Some(tf) = &self.transfer_function {
+            scene.transfer_function = TransferFunction::preset(tf)
+                .ok_or_else(|| SceneUpdateError::UnknownTransferFunction(tf.clone()))?;
+        }
+        scene.viewport = Viewport {
+            width: self.viewport[0],
+            height: self.viewport[1],
         };
-        self.updated(&all, &Presets::default()).map(|_| ())
+        if let Some(a) = self.camera_azimuth_deg {
+            scene.camera.azimuth_deg = a;
+        }
+        if let Some(e) = self.camera_elevation_deg {
+            scene.camera.elevation_deg = e;
+        }
+        if let (Some(d), Some(light)) = (self.light_dir, scene.light.as_mut()) {
+            light.direction = d;
+        }
+        Ok(scene)
     }
 
-    /// Applies `update` to a copy and returns it, or the first reason it is invalid.
-    /// `presets` are the names the renderer knows.
-    pub fn updated(
-        &self,
-        update: &SceneUpdate,
-        presets: &Presets,
-    ) -> Result<StreamScene, SceneError> {
+    /// The renderer's scene of a frame rendered with the controller's `settings`.
+    pub fn resolve(&self, settings: &Settings) -> Result<Scene, SceneUpdateError> {
+        let mut scene = self.preset_scene()?;
+        settings.apply(&mut scene);
+        scene.validate().map_err(SceneUpdateError::from_scene)?;
+        Ok(scene)
+    }
+
+    /// Checks the whole request: the stream's own knobs here, everything about the picture by
+    /// the renderer's [`Scene::validate`].
+    pub fn validate(&self) -> Result<(), SceneUpdateError> {
+        let b = self.latency_budget_s;
+        if !(b.is_finite() && b > 0.0 && b <= MAX_LATENCY_BUDGET_S) {
+            return Err(SceneUpdateError::LatencyBudget(b));
+        }
+        if let Some(e) = self.max_error_mad
+            && !(e.is_finite() && e > 0.0 && e <= MAX_ERROR_MAD)
+        {
+            return Err(SceneUpdateError::MaxError(e));
+        }
+        let mut scene = self.preset_scene()?;
+        // A light direction is checked even where the preset has no light to aim.
+        if let (Some(d), None) = (self.light_dir, &scene.light) {
+            scene.light = Some(Light {
+                direction: d,
+                ..Light::default()
+            });
+        }
+        scene.validate().map_err(SceneUpdateError::from_scene)
+    }
+
+    /// Applies `update` to a copy, checks it, and returns it normalised (unit light direction,
+    /// azimuth in [0, 360)); or the first reason it is invalid.
+    pub fn updated(&self, update: &SceneUpdate) -> Result<SceneRequest, SceneUpdateError> {
         let mut s = self.clone();
-        if let Some(p) = &update.preset {
-            if !Presets::knows(&presets.scenes, p) {
-                return Err(SceneError::UnknownPreset(p.clone()));
-            }
-            s.preset = p.clone();
+        let u = update.clone();
+        s.preset = u.preset.unwrap_or(s.preset);
+        s.transfer_function = u.transfer_function.or(s.transfer_function);
+        s.method = u.method.unwrap_or(s.method);
+        s.light_dir = u.light_dir.or(s.light_dir);
+        s.camera_azimuth_deg = u.camera_azimuth_deg.or(s.camera_azimuth_deg);
+        s.camera_elevation_deg = u.camera_elevation_deg.or(s.camera_elevation_deg);
+        s.viewport = u.viewport.unwrap_or(s.viewport);
+        s.latency_budget_s = u.latency_budget_s.unwrap_or(s.latency_budget_s);
+        s.max_error_mad = u.max_error_mad.unwrap_or(s.max_error_mad);
+        s.validate()?;
+        if let Some(l) = &mut s.light_dir {
+            let n = l.iter().map(|c| c * c).sum::<f32>().sqrt();
+            l.iter_mut().for_each(|c| *c /= n);
         }
-        if let Some(t) = &update.transfer_function {
-            if !Presets::knows(&presets.transfer_functions, t) {
-                return Err(SceneError::UnknownTransferFunction(t.clone()));
-            }
-            s.transfer_function = Some(t.clone());
-        }
-        if let Some(m) = update.method {
-            s.method = m;
-        }
-        if let Some(l) = update.light_dir {
-            let n = (l[0] * l[0] + l[1] * l[1] + l[2] * l[2]).sqrt();
-            if !n.is_finite() || n < 1e-6 {
-                return Err(SceneError::LightDirection(l));
-            }
-            s.light_dir = Some([l[0] / n, l[1] / n, l[2] / n]);
-        }
-        if let Some(a) = update.camera_azimuth_deg {
-            if !a.is_finite() {
-                return Err(SceneError::CameraAngle(a));
-            }
-            s.camera_azimuth_deg = Some(a.rem_euclid(360.0));
-        }
-        if let Some(e) = update.camera_elevation_deg {
-            if !e.is_finite() {
-                return Err(SceneError::CameraAngle(e));
-            }
-            s.camera_elevation_deg = Some(e.clamp(-89.0, 89.0));
-        }
-        if let Some(v) = update.viewport {
-            if v.iter().any(|&x| x == 0 || x > MAX_VIEWPORT_SIDE) {
-                return Err(SceneError::Viewport(v));
-            }
-            s.viewport = v;
-        }
-        if let Some(b) = update.latency_budget_s {
-            if !(b.is_finite() && b > 0.0 && b <= MAX_LATENCY_BUDGET_S) {
-                return Err(SceneError::LatencyBudget(b));
-            }
-            s.latency_budget_s = b;
-        }
-        if let Some(e) = update.max_error_mad {
-            if let Some(x) = e
-                && !(x.is_finite() && x > 0.0)
-            {
-                return Err(SceneError::MaxError(x));
-            }
-            s.max_error_mad = e;
+        if let Some(a) = &mut s.camera_azimuth_deg {
+            *a = a.rem_euclid(360.0);
         }
         Ok(s)
+    }
+}
+
+/// The [`SceneRequest`] of every stream: the configured default until the operator changes it.
+#[derive(Debug)]
+pub struct Scenes {
+    default: SceneRequest,
+    changed: Mutex<BTreeMap<String, SceneRequest>>,
+}
+
+impl Scenes {
+    pub fn new(default: SceneRequest) -> Self {
+        Scenes {
+            default,
+            changed: Mutex::new(BTreeMap::new()),
+        }
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, BTreeMap<String, SceneRequest>> {
+        // Every write replaces a whole, validated request: a panic elsewhere cannot leave one
+        // half-written.
+        self.changed.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    pub fn get(&self, stream: &str) -> SceneRequest {
+        self.lock()
+            .get(stream)
+            .cloned()
+            .unwrap_or_else(|| self.default.clone())
+    }
+
+    /// Applies `update` to the stream's request; on error nothing changes.
+    pub fn update(
+        &self,
+        stream: &str,
+        update: &SceneUpdate,
+    ) -> Result<SceneRequest, SceneUpdateError> {
+        let mut g = self.lock();
+        let current = g.get(stream).unwrap_or(&self.default);
+        let new = current.updated(update)?;
+        g.insert(stream.to_owned(), new.clone());
+        Ok(new)
     }
 }
 
@@ -328,98 +348,194 @@ mod tests {
     use super::*;
 
     #[test]
-    fn method_names_round_trip() {
+    fn json_spells_methods_in_snake_case_and_reads_both() {
         for m in Method::ALL {
-            assert_eq!(Method::parse(m.name()), Some(m));
-            let json = serde_json::to_string(&m).unwrap();
-            assert_eq!(json, format!("\"{}\"", m.name()));
-        }
-        assert_eq!(Method::parse("phong"), None);
-    }
-
-    #[test]
-    fn kebab_and_snake_spellings_both_parse_and_deserialise() {
-        let pairs = [
-            ("raycast-phong", "raycast_phong", Method::RaycastPhong),
-            ("pi-ics", "pi_ics", Method::PiIcs),
-            ("pi-scs", "pi_scs", Method::PiScs),
-            ("ics", "ics", Method::Ics),
-        ];
-        for (kebab, snake, m) in pairs {
-            assert_eq!(m.cli_name(), kebab);
-            assert_eq!(Method::parse(kebab), Some(m));
-            assert_eq!(Method::parse(snake), Some(m));
-            for s in [kebab, snake] {
-                let back: Method = serde_json::from_str(&format!("\"{s}\"")).unwrap();
-                assert_eq!(back, m);
+            let s = Settings {
+                method: m,
+                slice_distance: 1.0,
+                subsamples: 0,
+            };
+            let json = serde_json::to_value(s).unwrap();
+            assert_eq!(json["method"], method_json_name(m));
+            assert!(!json["method"].as_str().unwrap().contains('-'));
+            for spelling in [m.name().to_owned(), method_json_name(m)] {
+                let back: MethodChoice = serde_json::from_value(
+                    serde_json::json!({"mode": "fixed", "method": spelling}),
+                )
+                .unwrap();
+                assert_eq!(back, MethodChoice::Fixed(m), "{spelling}");
             }
         }
-        assert_eq!(Method::parse("pi-ICS"), None);
-        assert_eq!(Method::parse("raycast phong"), None);
+        assert!(
+            serde_json::from_str::<MethodChoice>(r#"{"mode":"fixed","method":"phong"}"#).is_err()
+        );
     }
 
     #[test]
-    fn bad_updates_leave_scene_unchanged() {
-        let s = StreamScene::default();
-        let known = &Presets {
-            scenes: Some(vec!["heart".into()]),
-            transfer_functions: Some(vec!["tissue".into()]),
+    fn resolve_applies_overrides_and_settings() {
+        let r = SceneRequest {
+            preset: "shell".into(),
+            transfer_function: Some("sharp".into()),
+            camera_azimuth_deg: Some(45.0),
+            viewport: [64, 48],
+            ..SceneRequest::default()
         };
-        let bad = [
-            SceneUpdate {
-                preset: Some("nope".into()),
-                ..Default::default()
-            },
-            SceneUpdate {
-                transfer_function: Some("rainbow".into()),
-                ..Default::default()
-            },
-            SceneUpdate {
-                light_dir: Some([0.0; 3]),
-                ..Default::default()
-            },
-            SceneUpdate {
-                camera_azimuth_deg: Some(f32::INFINITY),
-                ..Default::default()
-            },
-            SceneUpdate {
-                viewport: Some([0, 10]),
-                ..Default::default()
-            },
-            SceneUpdate {
-                viewport: Some([10, MAX_VIEWPORT_SIDE + 1]),
-                ..Default::default()
-            },
-            SceneUpdate {
-                latency_budget_s: Some(-1.0),
-                ..Default::default()
-            },
-            SceneUpdate {
-                latency_budget_s: Some(f64::NAN),
-                ..Default::default()
-            },
-            SceneUpdate {
-                max_error_mad: Some(Some(0.0)),
-                ..Default::default()
-            },
+        let s = Settings {
+            method: Method::PiScs,
+            slice_distance: 0.5,
+            subsamples: 3,
+        };
+        let scene = r.resolve(&s).unwrap();
+        assert_eq!(Settings::of(&scene), s);
+        assert_eq!(scene.camera.azimuth_deg, 45.0);
+        assert_eq!((scene.viewport.width, scene.viewport.height), (64, 48));
+        assert_eq!(scene.transfer_function.name, "sharp");
+        // The controller's settings are checked by the renderer's ranges too.
+        let bad = Settings {
+            subsamples: renderer::scene::MAX_SUBSAMPLES + 1,
+            ..s
+        };
+        assert!(matches!(
+            r.resolve(&bad),
+            Err(SceneUpdateError::Scene {
+                field: "subsamples",
+                ..
+            })
+        ));
+    }
+
+    #[test]
+    fn bad_updates_leave_scene_unchanged_and_name_the_field() {
+        let scenes = Scenes::new(SceneRequest::default());
+        let before = scenes.get("s");
+        let max_view = renderer::scene::MAX_VIEWPORT;
+        let max_el = renderer::scene::MAX_ELEVATION_DEG;
+        let bad: Vec<(SceneUpdate, &str)> = vec![
+            (
+                SceneUpdate {
+                    preset: Some("nope".into()),
+                    ..Default::default()
+                },
+                "unknown scene preset",
+            ),
+            (
+                SceneUpdate {
+                    transfer_function: Some("rainbow".into()),
+                    ..Default::default()
+                },
+                "unknown transfer-function preset",
+            ),
+            (
+                SceneUpdate {
+                    light_dir: Some([0.0; 3]),
+                    ..Default::default()
+                },
+                "light_dir",
+            ),
+            (
+                SceneUpdate {
+                    light_dir: Some([f32::INFINITY, 0.0, 0.0]),
+                    ..Default::default()
+                },
+                "light_dir",
+            ),
+            (
+                SceneUpdate {
+                    camera_azimuth_deg: Some(f32::NAN),
+                    ..Default::default()
+                },
+                "camera_azimuth_deg",
+            ),
+            (
+                SceneUpdate {
+                    camera_azimuth_deg: Some(1e6),
+                    ..Default::default()
+                },
+                "camera_azimuth_deg",
+            ),
+            (
+                SceneUpdate {
+                    camera_elevation_deg: Some(max_el + 1.0),
+                    ..Default::default()
+                },
+                "camera_elevation_deg",
+            ),
+            (
+                SceneUpdate {
+                    viewport: Some([0, 10]),
+                    ..Default::default()
+                },
+                "viewport",
+            ),
+            (
+                SceneUpdate {
+                    viewport: Some([10, max_view + 1]),
+                    ..Default::default()
+                },
+                "viewport",
+            ),
+            (
+                SceneUpdate {
+                    latency_budget_s: Some(-1.0),
+                    ..Default::default()
+                },
+                "latency budget",
+            ),
+            (
+                SceneUpdate {
+                    latency_budget_s: Some(f64::NAN),
+                    ..Default::default()
+                },
+                "latency budget",
+            ),
+            (
+                SceneUpdate {
+                    max_error_mad: Some(Some(0.0)),
+                    ..Default::default()
+                },
+                "max_error_mad",
+            ),
+            (
+                SceneUpdate {
+                    max_error_mad: Some(Some(MAX_ERROR_MAD * 2.0)),
+                    ..Default::default()
+                },
+                "max_error_mad",
+            ),
+            // A valid field beside an invalid one: nothing of it is applied.
+            (
+                SceneUpdate {
+                    light_dir: Some([1.0, 0.0, 0.0]),
+                    preset: Some("nope".into()),
+                    ..Default::default()
+                },
+                "unknown scene preset",
+            ),
         ];
-        for u in &bad {
-            assert!(s.updated(u, known).is_err(), "{u:?} accepted");
+        for (u, what) in &bad {
+            let e = scenes.update("s", u).unwrap_err();
+            assert!(e.to_string().contains(what), "{u:?}: {e}");
+            assert_eq!(scenes.get("s"), before, "{u:?} changed the scene");
         }
-        let ok = s
-            .updated(
+        let ok = scenes
+            .update(
+                "s",
                 &SceneUpdate {
                     light_dir: Some([0.0, 0.0, 2.0]),
                     viewport: Some([64, 48]),
+                    camera_azimuth_deg: Some(-90.0),
+                    camera_elevation_deg: Some(max_el),
                     max_error_mad: Some(Some(0.01)),
                     ..Default::default()
                 },
-                known,
             )
             .unwrap();
         assert_eq!(ok.light_dir, Some([0.0, 0.0, 1.0]));
         assert_eq!(ok.viewport, [64, 48]);
+        assert_eq!(ok.camera_azimuth_deg, Some(270.0));
         assert_eq!(ok.max_error_mad, Some(0.01));
+        assert_eq!(scenes.get("s"), ok);
+        assert_eq!(scenes.get("other"), SceneRequest::default());
     }
 
     #[test]

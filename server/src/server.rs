@@ -1,6 +1,6 @@
 //! Start-up, the accept loop and shutdown.
 //!
-//! [`Server::start`] loads the frontier, builds the registry and starts the render thread;
+//! [`Server::start`] loads the frontier, builds the shared state and starts the render thread;
 //! [`Server::run`] takes a bound listener (tests bind `127.0.0.1:0`) and a shutdown future,
 //! accepts connections under a semaphore, and on shutdown stops accepting, closes the
 //! connections, lets the render thread finish the frame in flight and flushes the recordings.
@@ -17,12 +17,13 @@ use tokio::task::{JoinError, JoinSet};
 use tokio_util::sync::CancellationToken;
 
 use crate::config::{ConfigError, ServerConfig};
-use crate::controller::{Frontier, FrontierError};
+use crate::frontier::{FrontierError, Frontiers};
 use crate::handle::ServerHandle;
 use crate::ingest;
 use crate::render::RenderFailure;
 use crate::render_loop::{self, RendererFactory};
-use crate::streams::Registry;
+use crate::state::Shared;
+use crate::stats::Connections;
 
 /// Why the server could not start or run.
 #[derive(Debug, Error)]
@@ -46,24 +47,6 @@ pub struct Server {
     render_thread: Option<JoinHandle<()>>,
 }
 
-/// Loads the configured frontier file, or the built-in one.
-pub fn load_frontiers(config: &ServerConfig) -> Result<(Vec<Frontier>, String), FrontierError> {
-    match &config.frontier {
-        Some(path) => {
-            let all = Frontier::load_all(path)?;
-            Ok((all, format!("file {}", path.display())))
-        }
-        None => {
-            let all = Frontier::builtin();
-            let src = all
-                .first()
-                .map(|f| format!("built-in ({})", f.source))
-                .unwrap_or_else(|| "built-in".into());
-            Ok((all, src))
-        }
-    }
-}
-
 impl Server {
     /// Starts the render thread with the renderer the config names.
     pub fn start(config: ServerConfig) -> Result<Server, ServerError> {
@@ -77,11 +60,11 @@ impl Server {
         factory: RendererFactory,
     ) -> Result<Server, ServerError> {
         config.validate()?;
-        let (frontiers, source) = load_frontiers(&config)?;
+        let frontiers = Frontiers::load(config.frontier.as_deref())?;
         let (frames, _) = broadcast::channel(config.broadcast_capacity);
-        let registry = Arc::new(Registry::new(config, frontiers, source));
+        let shared = Arc::new(Shared::new(config, frontiers));
         let (tx, rx) = std::sync::mpsc::channel();
-        let thread = render_loop::spawn(registry.clone(), factory, frames.clone(), tx)?;
+        let thread = render_loop::spawn(shared.clone(), factory, frames.clone(), tx)?;
         match rx.recv() {
             Ok(Ok(desc)) => tracing::info!(backend = %desc, "renderer ready"),
             Ok(Err(e)) => {
@@ -95,7 +78,7 @@ impl Server {
         }
         Ok(Server {
             handle: ServerHandle {
-                registry,
+                shared,
                 frames,
                 cancel: CancellationToken::new(),
             },
@@ -130,10 +113,10 @@ impl Server {
         listener: Option<TcpListener>,
         shutdown: impl Future<Output = ()>,
     ) -> Result<(), ServerError> {
-        let registry = self.handle.registry.clone();
-        let cfg = registry.config().clone();
+        let shared = self.handle.shared.clone();
+        let cfg = &shared.config;
         if let Some(a) = listener.as_ref().and_then(|l| l.local_addr().ok()) {
-            registry.set_listen(a.to_string());
+            let _ = shared.listen.set(a.to_string());
             tracing::info!(addr = %a, "listening (native + OpenIGTLink)");
         }
         let cancel = self.handle.cancel.clone();
@@ -145,7 +128,7 @@ impl Server {
                 _ = &mut shutdown => break,
                 _ = cancel.cancelled() => break,
                 // Reap finished connection tasks so the set stays small.
-                Some(r) = tasks.join_next(), if !tasks.is_empty() => reap(&registry, r),
+                Some(r) = tasks.join_next(), if !tasks.is_empty() => reap(&shared.connections, r),
                 accepted = accept(listener.as_ref()) => {
                     let (socket, peer) = match accepted {
                         Ok(x) => x,
@@ -157,20 +140,20 @@ impl Server {
                         }
                     };
                     let Ok(permit) = permits.clone().try_acquire_owned() else {
-                        registry.connection_refused();
+                        shared.connections.refused();
                         tracing::warn!(%peer, max = cfg.max_connections, "connection refused: at the connection limit");
                         drop(socket);
                         continue;
                     };
                     let _ = socket.set_nodelay(true);
-                    let reg = registry.clone();
+                    let sh = shared.clone();
                     let child = cancel.child_token();
-                    registry.connection_opened();
+                    shared.connections.opened();
                     tasks.spawn(async move {
                         // Dropped on return and on a panic's unwinding alike, so a panicking
                         // task still gives back its slot and its count.
-                        let _open = OpenConnection { registry: reg.clone(), _permit: permit };
-                        let r = ingest::serve_connection(socket, peer, reg.clone(), child).await;
+                        let _open = OpenConnection { shared: sh.clone(), _permit: permit };
+                        let r = ingest::serve_connection(socket, peer, sh.clone(), child).await;
                         let reason = match &r {
                             Ok(ended) => (*ended).into(),
                             Err(e) => {
@@ -178,7 +161,7 @@ impl Server {
                                 e.close_reason()
                             }
                         };
-                        reg.connection_ended(reason);
+                        sh.connections.ended(reason);
                     });
                 }
             }
@@ -189,19 +172,19 @@ impl Server {
         let grace = Duration::from_secs_f64(cfg.shutdown_grace_s);
         let _ = tokio::time::timeout(grace, async {
             while let Some(r) = tasks.join_next().await {
-                reap(&registry, r);
+                reap(&shared.connections, r);
             }
         })
         .await;
         tasks.abort_all();
         self.stop_render_thread().await;
-        let reg = registry.clone();
-        let _ = tokio::task::spawn_blocking(move || reg.flush_recordings()).await;
+        let sh = shared.clone();
+        let _ = tokio::task::spawn_blocking(move || sh.recorders.finish()).await;
         Ok(())
     }
 
     async fn stop_render_thread(&mut self) {
-        self.handle.registry.begin_shutdown();
+        self.handle.shared.registry.begin_shutdown();
         if let Some(t) = self.render_thread.take() {
             // Finishing the frame in flight may block for a frame time: not on the runtime.
             let _ = tokio::task::spawn_blocking(move || t.join()).await;
@@ -213,7 +196,7 @@ impl Drop for Server {
     fn drop(&mut self) {
         // A server dropped without `run` (a failed test, an early return) still stops its
         // render thread.
-        self.handle.registry.begin_shutdown();
+        self.handle.shared.registry.begin_shutdown();
         if let Some(t) = self.render_thread.take() {
             let _ = t.join();
         }
@@ -223,19 +206,19 @@ impl Drop for Server {
 /// An open ingest connection: counted open and holding a connection slot until dropped.
 #[derive(Debug)]
 struct OpenConnection {
-    registry: Arc<Registry>,
+    shared: Arc<Shared>,
     _permit: tokio::sync::OwnedSemaphorePermit,
 }
 
 impl Drop for OpenConnection {
     fn drop(&mut self) {
-        self.registry.connection_closed();
+        self.shared.connections.closed();
     }
 }
 
 /// Looks at a finished connection task: a panic is logged with its message and counted
 /// (`ServerStatus::connection_task_panics`); it must not vanish in the reaping.
-fn reap(registry: &Registry, r: Result<(), JoinError>) {
+fn reap(connections: &Connections, r: Result<(), JoinError>) {
     let Err(e) = r else { return };
     if e.is_panic() {
         let payload = e.into_panic();
@@ -245,7 +228,7 @@ fn reap(registry: &Registry, r: Result<(), JoinError>) {
             .or_else(|| payload.downcast_ref::<String>().cloned())
             .unwrap_or_else(|| "(no message)".to_owned());
         tracing::error!(panic = %msg, "connection task panicked");
-        registry.connection_task_panicked();
+        connections.task_panicked();
     } else {
         tracing::debug!(error = %e, "connection task cancelled");
     }
@@ -276,28 +259,27 @@ mod tests {
 
     #[tokio::test]
     async fn a_panicking_connection_task_is_counted_and_gives_back_its_slot() {
-        let registry = Arc::new(Registry::new(
+        let shared = Arc::new(Shared::new(
             ServerConfig::default(),
-            Frontier::builtin(),
-            "test".into(),
+            Frontiers::load(None).unwrap(),
         ));
         let permits = Arc::new(Semaphore::new(1));
         let mut tasks = JoinSet::new();
-        let reg = registry.clone();
+        let sh = shared.clone();
         let permit = permits.clone().try_acquire_owned().unwrap();
-        registry.connection_opened();
+        shared.connections.opened();
         tasks.spawn(async move {
             let _open = OpenConnection {
-                registry: reg,
+                shared: sh,
                 _permit: permit,
             };
             panic!("decoder bug");
         });
         tasks.spawn(async {});
         while let Some(r) = tasks.join_next().await {
-            reap(&registry, r);
+            reap(&shared.connections, r);
         }
-        let st = registry.status();
+        let st = shared.status();
         assert_eq!(st.connection_task_panics, 1);
         assert_eq!(st.connections_open, 0);
         assert_eq!(permits.available_permits(), 1);

@@ -5,11 +5,12 @@
 //! the server, a virtual clock in tests), so all of it is testable without sleeping.
 
 use std::collections::{BTreeMap, VecDeque};
+use std::sync::Mutex;
 
 use serde::{Deserialize, Serialize};
 
 use crate::controller::Decision;
-use crate::params::{Settings, StreamScene};
+use crate::scene::{SceneRequest, Settings};
 
 /// Exponentially weighted moving average; the first sample initialises it.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -187,15 +188,20 @@ impl ArrivalTracker {
 
     /// `D = min(inter-arrival period, latency budget)`.
     pub fn deadline_s(&self, latency_budget_s: f64) -> f64 {
-        self.period_s()
-            .map_or(latency_budget_s, |p| p.min(latency_budget_s))
+        deadline_s(self.period_s(), latency_budget_s)
     }
+}
+
+/// A frame's deadline `D = min(inter-arrival period, latency budget)`; the budget alone while
+/// the stream has no rate.
+pub fn deadline_s(period_s: Option<f64>, latency_budget_s: f64) -> f64 {
+    period_s.map_or(latency_budget_s, |p| p.min(latency_budget_s))
 }
 
 /// The per-stream numbers the statistics API serves (JSON for the dashboard).
 ///
 /// Accounting identity: `received = rendered + skipped_stale + rejected + pending + in_flight`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct StreamStats {
     pub stream: String,
     /// Wire format of the last volume ("native" or "igtl").
@@ -237,7 +243,7 @@ pub struct StreamStats {
     pub last_decision: Option<Decision>,
     pub recording: bool,
     pub recorded: u64,
-    pub scene: StreamScene,
+    pub scene: SceneRequest,
 }
 
 /// Why an ingest connection ended.
@@ -315,7 +321,7 @@ impl ConnectionCloses {
 }
 
 /// Whole-server numbers.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct ServerStatus {
     pub version: String,
     pub uptime_s: f64,
@@ -337,6 +343,68 @@ pub struct ServerStatus {
     pub frames_published: u64,
     pub frontier_source: String,
     pub shutting_down: bool,
+}
+
+#[derive(Debug, Default)]
+struct ConnectionTally {
+    open: usize,
+    total: u64,
+    refused: u64,
+    task_panics: u64,
+    closes: ConnectionCloses,
+}
+
+/// The ingest connections' counters (listener and `connect` clients alike).
+#[derive(Debug, Default)]
+pub struct Connections {
+    tally: Mutex<ConnectionTally>,
+}
+
+impl Connections {
+    fn lock(&self) -> std::sync::MutexGuard<'_, ConnectionTally> {
+        // Counters only: a panic elsewhere cannot leave them inconsistent enough to matter.
+        self.tally.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    pub fn opened(&self) {
+        let mut t = self.lock();
+        t.open += 1;
+        t.total += 1;
+    }
+
+    pub fn closed(&self) {
+        let mut t = self.lock();
+        t.open = t.open.saturating_sub(1);
+    }
+
+    pub fn refused(&self) {
+        let mut t = self.lock();
+        t.refused += 1;
+        t.closes.count(CloseReason::RefusedAtCap);
+    }
+
+    /// A connection ended for `reason` (the open count drops separately, on the connection's
+    /// drop guard).
+    pub fn ended(&self, reason: CloseReason) {
+        self.lock().closes.count(reason);
+    }
+
+    /// A connection task panicked (its connection was closed by the unwinding).
+    pub fn task_panicked(&self) {
+        let mut t = self.lock();
+        t.task_panics += 1;
+        t.closes.count(CloseReason::Panicked);
+    }
+
+    /// Writes the connection counters into `status`.
+    pub fn fill(&self, status: &mut ServerStatus) {
+        let t = self.lock();
+        status.connections_open = t.open;
+        status.connections_total = t.total;
+        status.connections_refused = t.refused;
+        status.connection_task_panics = t.task_panics;
+        status.connections_closed = t.closes.clone();
+    }
 }
 
 #[cfg(test)]

@@ -9,7 +9,7 @@ use bytes::BytesMut;
 use protocol::igtl::{self, HeaderVersion, Message};
 use protocol::native::{self, NativeMessage};
 use protocol::{Volume, Voxels};
-use server::render::SyntheticRenderer;
+use server::render::{FrameRenderer, RenderFailure, SyntheticRenderer};
 use server::stats::StreamStats;
 use server::{Server, ServerConfig, ServerHandle};
 use tokio::io::AsyncWriteExt;
@@ -55,13 +55,17 @@ async fn start(
     cfg: ServerConfig,
     cost: [f64; 3],
 ) -> (ServerHandle, SocketAddr, tokio::task::JoinHandle<()>) {
+    start_with(cfg, SyntheticRenderer::new(cost)).await
+}
+
+async fn start_with(
+    cfg: ServerConfig,
+    renderer: impl FrameRenderer + Send + 'static,
+) -> (ServerHandle, SocketAddr, tokio::task::JoinHandle<()>) {
     let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
     let addr = listener.local_addr().unwrap();
-    let server = Server::start_with_renderer(
-        cfg,
-        Box::new(move || Ok(Box::new(SyntheticRenderer::new(cost)) as _)),
-    )
-    .unwrap();
+    let server =
+        Server::start_with_renderer(cfg, Box::new(move || Ok(Box::new(renderer) as _))).unwrap();
     let handle = server.handle();
     let task = tokio::spawn(async move {
         server
@@ -186,6 +190,7 @@ async fn connection_cap_and_read_timeout() {
     cfg.max_connections = 1;
     cfg.read_timeout_s = 0.3;
     let (h, addr, task) = start(cfg, [0.0; 3]).await;
+    let opened = Instant::now();
     let _first = TcpStream::connect(addr).await.unwrap();
     tokio::time::sleep(Duration::from_millis(50)).await;
     let mut second = TcpStream::connect(addr).await.unwrap();
@@ -200,16 +205,16 @@ async fn connection_cap_and_read_timeout() {
     .unwrap_or(0);
     assert_eq!(n, 0);
     assert_eq!(h.status().connections_refused, 1);
-    // The silent first one is closed by the read timeout.
+    // The silent first one is closed by the read timeout, not before it.
     let t0 = Instant::now();
     while h.status().connections_open > 0 {
         assert!(
-            t0.elapsed() < Duration::from_secs(5),
+            t0.elapsed() < Duration::from_secs(20),
             "read timeout did not close"
         );
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
-    assert!(t0.elapsed() < Duration::from_secs(2));
+    assert!(opened.elapsed() >= Duration::from_millis(300));
     let closes = h.status().connections_closed;
     assert_eq!(closes.refused_at_cap, 1, "{closes:?}");
     assert_eq!(closes.read_timeout, 1, "{closes:?}");
@@ -240,23 +245,75 @@ async fn connection_cap_and_read_timeout() {
         .unwrap();
 }
 
+/// A renderer that holds each frame until the test lets it go: what arrives meanwhile is up to
+/// the test, not to how fast the machine is.
+struct GatedRenderer {
+    started: std::sync::mpsc::Sender<u64>,
+    go: std::sync::mpsc::Receiver<()>,
+}
+
+impl FrameRenderer for GatedRenderer {
+    fn describe(&self) -> String {
+        "gated".into()
+    }
+
+    fn render(
+        &mut self,
+        volume: &Volume,
+        scene: &renderer::Scene,
+    ) -> Result<renderer::Frame, RenderFailure> {
+        let _ = self.started.send(volume.sequence);
+        self.go
+            .recv()
+            .map_err(|_| RenderFailure::Render("test ended".into()))?;
+        SyntheticRenderer::new([0.0; 3]).render(volume, scene)
+    }
+}
+
 #[tokio::test]
-async fn slow_renderer_skips_stale_volumes_and_adapts() {
-    // 30 ms per frame at any setting above a floor: the controller cannot fit 10 ms; the
-    // slot must drop stale volumes instead of queueing them.
-    let (h, addr, task) = start(small_config(), [0.030, 0.0, 0.0]).await;
+async fn volumes_arriving_during_a_frame_are_skipped_stale_and_the_newest_wins() {
+    let (started_tx, started) = std::sync::mpsc::channel();
+    let (go, go_rx) = std::sync::mpsc::channel();
+    let gated = GatedRenderer {
+        started: started_tx,
+        go: go_rx,
+    };
+    let (h, addr, task) = start_with(small_config(), gated).await;
     let mut a = TcpStream::connect(addr).await.unwrap();
-    for seq in 0..40 {
+    a.write_all(&native_bytes(&volume("s", 0, 8)))
+        .await
+        .unwrap();
+    // The render thread holds volume 0 while 1..39 arrive: one slot, so 38 of them are
+    // replaced by a newer one before it is free again.
+    let first = tokio::task::spawn_blocking(move || {
+        let seq = started.recv_timeout(Duration::from_secs(60));
+        (seq, started)
+    });
+    let (seq, started) = first.await.unwrap();
+    assert_eq!(seq, Ok(0));
+    for seq in 1..40 {
         a.write_all(&native_bytes(&volume("s", seq, 8)))
             .await
             .unwrap();
-        tokio::time::sleep(Duration::from_millis(5)).await;
     }
+    let t0 = Instant::now();
+    while h.stream("s").is_none_or(|s| s.received < 40) {
+        assert!(
+            t0.elapsed() < Duration::from_secs(60),
+            "{:?}",
+            h.stream("s")
+        );
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    go.send(()).unwrap();
+    let second = tokio::task::spawn_blocking(move || started.recv_timeout(Duration::from_secs(60)));
+    assert_eq!(second.await.unwrap(), Ok(39));
+    go.send(()).unwrap();
     let s = settled(&h, "s", 40).await;
     accounted(&s);
-    assert!(s.skipped_stale > 10, "{s:?}");
-    assert!(s.rendered < 30, "{s:?}");
+    assert_eq!((s.rendered, s.skipped_stale), (2, 38), "{s:?}");
     assert_eq!(h.latest_frame("s").unwrap().meta.sequence, 39);
+    drop(go);
     h.shutdown();
     tokio::time::timeout(Duration::from_secs(10), task)
         .await
@@ -266,11 +323,13 @@ async fn slow_renderer_skips_stale_volumes_and_adapts() {
 
 #[tokio::test]
 async fn message_timeout_stops_tricklers_but_not_busy_senders() {
+    // Long against the busy sender's 20 ms between writes, so a loaded machine's late wake-ups
+    // cannot make its messages look stuck.
     let mut cfg = small_config();
-    cfg.message_timeout_s = 0.3;
+    cfg.message_timeout_s = 1.0;
     let (h, addr, task) = start(cfg, [0.0; 3]).await;
-    // A busy sender whose buffer is never empty between reads (each write ends mid-frame)
-    // for three times the message timeout: it stays connected.
+    // A busy sender whose buffer is never empty between reads (each write ends mid-frame): it
+    // stays connected.
     let mut busy = TcpStream::connect(addr).await.unwrap();
     let frames: Vec<BytesMut> = (0..30)
         .map(|s| native_bytes(&volume("busy", s, 8)))
@@ -290,8 +349,8 @@ async fn message_timeout_stops_tricklers_but_not_busy_senders() {
     // A trickler that starts a frame and never finishes it is closed after the timeout.
     let mut slow = TcpStream::connect(addr).await.unwrap();
     let f = native_bytes(&volume("slow", 0, 8));
-    slow.write_all(&f[..100]).await.unwrap();
     let t0 = Instant::now();
+    slow.write_all(&f[..100]).await.unwrap();
     let mut one = [0u8; 1];
     // Keep trickling single bytes, each well within the read timeout.
     let mut i = 100;
@@ -309,12 +368,14 @@ async fn message_timeout_stops_tricklers_but_not_busy_senders() {
             Ok(Ok(0)) | Ok(Err(_)) => break true,
             _ => {}
         }
-        if t0.elapsed() > Duration::from_secs(5) {
+        // Never the whole frame: it must stay incomplete.
+        if t0.elapsed() > Duration::from_secs(30) || i + 1 >= f.len() {
             break false;
         }
     };
     assert!(closed, "trickler not closed");
-    assert!(t0.elapsed() < Duration::from_secs(2), "{:?}", t0.elapsed());
+    // Closed by the message timeout, not before it.
+    assert!(t0.elapsed() >= Duration::from_secs(1), "{:?}", t0.elapsed());
     let t0 = Instant::now();
     while h.status().connections_closed.message_timeout == 0 {
         assert!(t0.elapsed() < Duration::from_secs(5));

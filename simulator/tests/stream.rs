@@ -498,8 +498,9 @@ async fn igtl_server_answers_get_start_and_stop_like_plus() {
     // OpenIGTLink v1 carries no sequence number; the timestamps step by the 20 ms schedule.
     let steps: Vec<u64> = stamps.windows(2).map(|w| w[1] - w[0]).collect();
     assert_eq!(steps, vec![20_000; 9]);
-    // 10 images at 50/s: the 10th is due 0.18 s after the first (plus scheduling slack).
-    assert!(took > 0.15 && took < 2.0, "{took}");
+    // 10 images at 50/s: the 10th is not sent before it is due, 0.18 s after the first (a
+    // loaded machine only makes it later).
+    assert!(took > 0.15, "{took}");
 
     wr.write_all(&send(Message::StopImage)).await.unwrap();
     // Images already in flight may precede the RTS.

@@ -345,10 +345,15 @@ async fn dashboard_in_headless_chromium() {
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
 
-    // Let the charts run a few more seconds (longer for the README's picture), then keep a
+    // Let the charts fill with more frames (many more for the README's picture), then keep a
     // screenshot.
     let docs = std::env::var_os("ECHO4D_DOCS_SCREENSHOT");
-    tokio::time::sleep(Duration::from_secs(if docs.is_some() { 25 } else { 3 })).await;
+    let more = if docs.is_some() { 120.0 } else { 10.0 };
+    let shown = js(&c, FRAMES).await.as_f64().unwrap_or(0.0);
+    wait_js(&c, "more frames on the page", FRAMES, |v| {
+        v.as_f64() >= Some(shown + more)
+    })
+    .await;
     let png = c.screenshot().await.expect("screenshot");
     let img = image::load_from_memory(&png).expect("screenshot is an image");
     assert!(

@@ -17,7 +17,6 @@ use protocol::{Volume, WireFormat};
 use renderer::{BackendKind, Renderer};
 use server::config::BackendChoice;
 use server::connect::{ConnectOptions, RequestMode};
-use server::render::RenderParams;
 use server::stats::StreamStats;
 use server::{Server, ServerConfig, ServerHandle};
 use simulator::phantom::{PhantomKind, PhantomSpec};
@@ -30,7 +29,7 @@ const WAIT: Duration = Duration::from_secs(60);
 
 fn config() -> ServerConfig {
     let mut c = ServerConfig {
-        backend: BackendChoice::Cpu,
+        backend: BackendChoice::Renderer(BackendKind::Cpu),
         read_timeout_s: 10.0,
         ..ServerConfig::default()
     };
@@ -124,11 +123,11 @@ async fn check_frame_matches_direct_render(h: &ServerHandle, addr: &str, stream:
     };
     let (w, hgt, served) = h.latest_linear(stream).unwrap();
     assert_eq!((w, hgt), (64, 64));
-    let params = RenderParams {
-        settings: frame.meta.settings,
-        scene: h.scene(stream).unwrap(),
-    };
-    let scene = server::backend::renderer_scene(&params).unwrap();
+    let scene = h
+        .scene(stream)
+        .unwrap()
+        .resolve(&frame.meta.settings)
+        .unwrap();
     let direct = tokio::task::spawn_blocking(move || {
         let mut r = Renderer::new(BackendKind::Cpu).unwrap();
         r.render(&v, &scene).unwrap()

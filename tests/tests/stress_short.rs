@@ -7,8 +7,8 @@
 //! figures measure the server, not the CPU. Scenarios run one at a time (they time things).
 
 use protocol::{Volume, Voxels};
-use server::params::StreamScene;
-use server::render::{RenderParams, SyntheticRenderer};
+use server::render::SyntheticRenderer;
+use server::scene::SceneRequest;
 use tests::stress::scenarios::full_accuracy_point;
 use tests::stress::{Calibration, Scenario, StressConfig, calibrate, run_scenario};
 use tokio::sync::{Mutex, OnceCell};
@@ -40,14 +40,13 @@ async fn calibration_matches_the_cost_model() {
     let point = full_accuracy_point().expect("a built-in frontier");
     assert_eq!(point.error_mad, cal.full_accuracy_error);
     let v = Volume::new(cfg.dims, Voxels::U8(vec![0; cfg.volume_bytes() as usize])).unwrap();
-    let params = RenderParams {
-        settings: point.settings(),
-        scene: StreamScene {
-            viewport: cfg.viewport,
-            ..StreamScene::default()
-        },
-    };
-    let modelled = SyntheticRenderer::new(cfg.cost).modelled_time(&v, &params);
+    let scene = SceneRequest {
+        viewport: cfg.viewport,
+        ..SceneRequest::default()
+    }
+    .resolve(&point.settings())
+    .unwrap();
+    let modelled = SyntheticRenderer::new(cfg.cost).modelled_time(&v, &scene);
     let expected_hz = 1.0 / modelled;
     println!(
         "sustained {:.1}/s (frame {:.1} ms), cost model says {:.1}/s",

@@ -3,7 +3,7 @@
 //!
 //! Reads (the page, GET endpoints, the WebSocket) stay open: they show pictures and numbers.
 //! Writes change what the operator sees, so off loopback they need the token, which the server
-//! refuses to start without ([`super::HttpConfig::check_bind`]).
+//! refuses to start without ([`super::config::HttpConfig::check_bind`]).
 
 use std::sync::atomic::Ordering;
 
@@ -12,8 +12,8 @@ use axum::http::{HeaderMap, Method, StatusCode, header};
 use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
 
-use super::AppState;
-use super::routes::ApiError;
+use super::error::ApiError;
+use super::state::AppState;
 
 /// Whether a request method changes state.
 fn is_write(m: &Method) -> bool {

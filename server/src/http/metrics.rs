@@ -6,7 +6,8 @@
 
 use std::fmt::Write;
 
-use super::HttpStatus;
+use super::state::HttpStatus;
+use crate::scene::method_json_name;
 use crate::stats::{Percentiles, ServerStatus, StreamStats};
 
 pub const CONTENT_TYPE: &str = "text/plain; version=0.0.4; charset=utf-8";
@@ -351,7 +352,10 @@ pub fn render(status: &ServerStatus, streams: &[StreamStats], http: &HttpStatus)
         if let Some(c) = s.current {
             o.sample(
                 "echo4d_method",
-                &[("stream", &s.stream), ("method", c.method.name())],
+                &[
+                    ("stream", &s.stream),
+                    ("method", &method_json_name(c.method)),
+                ],
                 1.0,
             );
         }

@@ -1,9 +1,11 @@
 //! The dashboard's HTTP server: the page, its live WebSocket, the JSON API, `/metrics`.
 //!
 //! This module owns everything a browser or a scraper sees on the HTTP port: the embedded
-//! dashboard files ([`assets`]), the REST API over [`ServerHandle`] ([`routes`]), the live
-//! frame and statistics feed ([`ws`]), the Prometheus text exposition ([`metrics`]) and the
-//! write protection ([`auth`]: bearer token, Host check against DNS rebinding).
+//! dashboard files ([`assets`]), the REST API over [`ServerHandle`] ([`routes`], its JSON bodies
+//! in [`bodies`], its errors in [`error`]), the live frame and statistics feed ([`ws`]), the
+//! Prometheus text exposition ([`metrics`]) and the write protection ([`auth`]: bearer token,
+//! Host check against DNS rebinding); [`config`] holds its limits, [`state`] what the handlers
+//! share.
 //!
 //! It is a pure consumer of the handle: it never touches the render thread. Each WebSocket
 //! client has its own task reading its own broadcast receiver, so a slow or stalled client
@@ -11,280 +13,26 @@
 
 pub mod assets;
 pub mod auth;
+pub mod bodies;
+pub mod config;
+pub mod error;
 pub mod metrics;
 pub mod routes;
+pub mod state;
 pub mod ws;
 
 use std::net::SocketAddr;
-use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
-use std::time::Duration;
 
-use serde::Serialize;
-use thiserror::Error;
 use tokio::net::TcpListener;
 
+pub use config::{
+    DEFAULT_BODY_LIMIT_BYTES, DEFAULT_DECISIONS_SENT, DEFAULT_MAX_WS_CLIENTS,
+    DEFAULT_WS_MAX_INCOMING_BYTES, DEFAULT_WS_SEND_TIMEOUT_S, DEFAULT_WS_STATS_INTERVAL_MS,
+    HttpArgs, HttpConfig, HttpError, MIN_TOKEN_LEN, TOKEN_ENV,
+};
+pub use state::{AppState, HttpCounters, HttpStatus};
+
 use crate::handle::ServerHandle;
-
-/// Environment variable that supplies the write token when `--token` is not given.
-pub const TOKEN_ENV: &str = "ECHO4D_TOKEN";
-
-/// Largest accepted request body (a scene update is a few hundred bytes; 64 KiB leaves room
-/// without letting a client make the server buffer megabytes).
-pub const DEFAULT_BODY_LIMIT_BYTES: usize = 64 * 1024;
-
-/// Most WebSocket clients served at once; further upgrades get 503. Each client costs one task
-/// and one broadcast receiver (which holds at most `broadcast_capacity` frame references).
-pub const DEFAULT_MAX_WS_CLIENTS: usize = 64;
-
-/// How often a WebSocket client receives the statistics message (milliseconds).
-pub const DEFAULT_WS_STATS_INTERVAL_MS: u64 = 500;
-
-/// A WebSocket send that does not complete in this long drops the client (seconds): a client
-/// that stopped reading must not keep a task and its socket buffers forever.
-pub const DEFAULT_WS_SEND_TIMEOUT_S: f64 = 10.0;
-
-/// Largest message a client may send on the WebSocket (it only sends small JSON commands).
-pub const DEFAULT_WS_MAX_INCOMING_BYTES: usize = 4096;
-
-/// Controller decisions sent per statistics message (the newest ones).
-pub const DEFAULT_DECISIONS_SENT: usize = 20;
-
-/// Shortest accepted write token: a guessable token protects nothing.
-pub const MIN_TOKEN_LEN: usize = 8;
-
-/// Why the HTTP server could not start.
-#[derive(Debug, Error)]
-pub enum HttpError {
-    #[error(
-        "refusing to serve HTTP on non-loopback address {0} without a write token \
-         (pass --token or set {TOKEN_ENV})"
-    )]
-    TokenRequired(SocketAddr),
-    #[error("the write token must be at least {MIN_TOKEN_LEN} characters")]
-    TokenTooShort,
-    #[error("HTTP limit out of range: {0}")]
-    Range(String),
-    #[error("HTTP I/O on {addr}: {source}")]
-    Io {
-        addr: SocketAddr,
-        source: std::io::Error,
-    },
-}
-
-/// Everything the HTTP server is configured with; see the `DEFAULT_*` constants for why each
-/// default is what it is.
-#[derive(Clone)]
-pub struct HttpConfig {
-    /// Bearer token that every write request (PUT/POST/DELETE) must carry. Required when the
-    /// listener is not on a loopback address; enforced whenever it is set.
-    pub token: Option<String>,
-    pub body_limit_bytes: usize,
-    pub max_ws_clients: usize,
-    pub ws_stats_interval: Duration,
-    pub ws_send_timeout: Duration,
-    pub ws_max_incoming_bytes: usize,
-    pub decisions_sent: usize,
-}
-
-impl std::fmt::Debug for HttpConfig {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        // Never print the token.
-        f.debug_struct("HttpConfig")
-            .field("token", &self.token.as_ref().map(|_| "<set>"))
-            .field("body_limit_bytes", &self.body_limit_bytes)
-            .field("max_ws_clients", &self.max_ws_clients)
-            .field("ws_stats_interval", &self.ws_stats_interval)
-            .field("ws_send_timeout", &self.ws_send_timeout)
-            .field("ws_max_incoming_bytes", &self.ws_max_incoming_bytes)
-            .field("decisions_sent", &self.decisions_sent)
-            .finish()
-    }
-}
-
-impl Default for HttpConfig {
-    fn default() -> Self {
-        HttpConfig {
-            token: None,
-            body_limit_bytes: DEFAULT_BODY_LIMIT_BYTES,
-            max_ws_clients: DEFAULT_MAX_WS_CLIENTS,
-            ws_stats_interval: Duration::from_millis(DEFAULT_WS_STATS_INTERVAL_MS),
-            ws_send_timeout: Duration::from_secs_f64(DEFAULT_WS_SEND_TIMEOUT_S),
-            ws_max_incoming_bytes: DEFAULT_WS_MAX_INCOMING_BYTES,
-            decisions_sent: DEFAULT_DECISIONS_SENT,
-        }
-    }
-}
-
-/// Command-line flags of the HTTP server, for `#[command(flatten)]` in the server binary.
-/// (The address itself is the server's `http_listen` setting.)
-#[derive(Debug, Clone, clap::Args)]
-pub struct HttpArgs {
-    /// Bearer token required by every write endpoint (PUT /api/scene). Mandatory when the HTTP
-    /// address is not loopback; when set it is enforced on loopback too.
-    #[arg(long, env = TOKEN_ENV, hide_env_values = true)]
-    pub token: Option<String>,
-    /// Largest accepted HTTP request body in bytes (larger requests get 413).
-    #[arg(long, default_value_t = DEFAULT_BODY_LIMIT_BYTES)]
-    pub http_body_limit: usize,
-    /// Most dashboard WebSocket clients at once (further ones get 503).
-    #[arg(long, default_value_t = DEFAULT_MAX_WS_CLIENTS)]
-    pub ws_max_clients: usize,
-    /// Interval of the statistics messages on the WebSocket, milliseconds.
-    #[arg(long, default_value_t = DEFAULT_WS_STATS_INTERVAL_MS)]
-    pub ws_stats_interval_ms: u64,
-    /// Seconds a WebSocket send may take before the client is dropped.
-    #[arg(long, default_value_t = DEFAULT_WS_SEND_TIMEOUT_S)]
-    pub ws_send_timeout_s: f64,
-}
-
-impl HttpArgs {
-    pub fn to_config(&self) -> Result<HttpConfig, HttpError> {
-        let cfg = HttpConfig {
-            token: self.token.clone().filter(|t| !t.is_empty()),
-            body_limit_bytes: self.http_body_limit,
-            max_ws_clients: self.ws_max_clients,
-            ws_stats_interval: Duration::from_millis(self.ws_stats_interval_ms),
-            ws_send_timeout: if self.ws_send_timeout_s.is_finite() && self.ws_send_timeout_s > 0.0 {
-                Duration::from_secs_f64(self.ws_send_timeout_s.min(3600.0))
-            } else {
-                return Err(HttpError::Range(format!(
-                    "--ws-send-timeout-s = {} must be positive",
-                    self.ws_send_timeout_s
-                )));
-            },
-            ..HttpConfig::default()
-        };
-        cfg.validate()?;
-        Ok(cfg)
-    }
-}
-
-impl HttpConfig {
-    /// Checks every limit's range.
-    pub fn validate(&self) -> Result<(), HttpError> {
-        let range = |ok: bool, what: String| {
-            if ok {
-                Ok(())
-            } else {
-                Err(HttpError::Range(what))
-            }
-        };
-        range(
-            (256..=64 << 20).contains(&self.body_limit_bytes),
-            format!(
-                "body limit {} must be in [256, 64 MiB]",
-                self.body_limit_bytes
-            ),
-        )?;
-        range(
-            (1..=10_000).contains(&self.max_ws_clients),
-            format!("ws clients {} must be in [1, 10000]", self.max_ws_clients),
-        )?;
-        range(
-            (Duration::from_millis(50)..=Duration::from_secs(60)).contains(&self.ws_stats_interval),
-            "ws stats interval must be in [50 ms, 60 s]".into(),
-        )?;
-        range(
-            !self.ws_send_timeout.is_zero(),
-            "ws send timeout must be positive".into(),
-        )?;
-        range(
-            (64..=1 << 20).contains(&self.ws_max_incoming_bytes),
-            "ws incoming message limit must be in [64, 1 MiB]".into(),
-        )?;
-        if let Some(t) = &self.token
-            && t.chars().count() < MIN_TOKEN_LEN
-        {
-            return Err(HttpError::TokenTooShort);
-        }
-        Ok(())
-    }
-
-    /// Refuses a non-loopback address without a token.
-    pub fn check_bind(&self, addr: SocketAddr) -> Result<(), HttpError> {
-        self.validate()?;
-        if !addr.ip().is_loopback() && self.token.is_none() {
-            return Err(HttpError::TokenRequired(addr));
-        }
-        Ok(())
-    }
-}
-
-/// Counters of the HTTP side, served in `/api/status` and `/metrics`.
-#[derive(Debug, Default)]
-pub struct HttpCounters {
-    pub ws_clients: AtomicUsize,
-    pub ws_connections_total: AtomicU64,
-    pub ws_refused_total: AtomicU64,
-    pub ws_frames_sent_total: AtomicU64,
-    /// Frames a client's receiver skipped because it lagged (slow client).
-    pub ws_frames_skipped_total: AtomicU64,
-    /// Clients dropped because a send took longer than the send timeout.
-    pub ws_send_timeouts_total: AtomicU64,
-    pub unauthorized_total: AtomicU64,
-    pub scene_updates_total: AtomicU64,
-    pub scene_updates_refused_total: AtomicU64,
-}
-
-/// A copy of [`HttpCounters`] for JSON.
-#[derive(Debug, Clone, Serialize, PartialEq, Eq)]
-pub struct HttpStatus {
-    pub ws_clients: usize,
-    pub ws_connections_total: u64,
-    pub ws_refused_total: u64,
-    pub ws_frames_sent_total: u64,
-    pub ws_frames_skipped_total: u64,
-    pub ws_send_timeouts_total: u64,
-    pub unauthorized_total: u64,
-    pub scene_updates_total: u64,
-    pub scene_updates_refused_total: u64,
-    /// Whether write requests need the bearer token.
-    pub token_required: bool,
-}
-
-impl HttpCounters {
-    pub fn snapshot(&self, token_required: bool) -> HttpStatus {
-        let g = |a: &AtomicU64| a.load(Ordering::Relaxed);
-        HttpStatus {
-            ws_clients: self.ws_clients.load(Ordering::Relaxed),
-            ws_connections_total: g(&self.ws_connections_total),
-            ws_refused_total: g(&self.ws_refused_total),
-            ws_frames_sent_total: g(&self.ws_frames_sent_total),
-            ws_frames_skipped_total: g(&self.ws_frames_skipped_total),
-            ws_send_timeouts_total: g(&self.ws_send_timeouts_total),
-            unauthorized_total: g(&self.unauthorized_total),
-            scene_updates_total: g(&self.scene_updates_total),
-            scene_updates_refused_total: g(&self.scene_updates_refused_total),
-            token_required,
-        }
-    }
-}
-
-/// What every request handler shares.
-#[derive(Debug, Clone)]
-pub struct AppState {
-    pub handle: ServerHandle,
-    pub cfg: Arc<HttpConfig>,
-    pub counters: Arc<HttpCounters>,
-    /// Whether the listener is on a loopback address (the Host check applies then).
-    pub loopback: bool,
-}
-
-impl AppState {
-    pub fn new(handle: ServerHandle, cfg: HttpConfig, loopback: bool) -> Self {
-        AppState {
-            handle,
-            cfg: Arc::new(cfg),
-            counters: Arc::new(HttpCounters::default()),
-            loopback,
-        }
-    }
-
-    pub fn http_status(&self) -> HttpStatus {
-        self.counters.snapshot(self.cfg.token.is_some())
-    }
-}
 
 /// Binds the HTTP listener after checking that the address is allowed with this config.
 pub async fn bind(addr: SocketAddr, cfg: &HttpConfig) -> Result<TcpListener, HttpError> {
@@ -340,59 +88,4 @@ pub async fn start(
     let cfg = args.to_config()?;
     let addr = handle.config().http_listen;
     spawn(handle, addr, cfg).await
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn non_loopback_needs_a_token() {
-        let open: SocketAddr = "0.0.0.0:8080".parse().unwrap();
-        let lo: SocketAddr = "127.0.0.1:8080".parse().unwrap();
-        let lo6: SocketAddr = "[::1]:8080".parse().unwrap();
-        let cfg = HttpConfig::default();
-        assert!(matches!(
-            cfg.check_bind(open),
-            Err(HttpError::TokenRequired(_))
-        ));
-        cfg.check_bind(lo).unwrap();
-        cfg.check_bind(lo6).unwrap();
-        let with = HttpConfig {
-            token: Some("0123456789abcdef".into()),
-            ..HttpConfig::default()
-        };
-        with.check_bind(open).unwrap();
-        let short = HttpConfig {
-            token: Some("abc".into()),
-            ..HttpConfig::default()
-        };
-        assert!(matches!(
-            short.check_bind(lo),
-            Err(HttpError::TokenTooShort)
-        ));
-        assert!(!format!("{with:?}").contains("0123456789abcdef"));
-    }
-
-    #[test]
-    fn limits_are_range_checked() {
-        let bad = [
-            HttpConfig {
-                body_limit_bytes: 10,
-                ..HttpConfig::default()
-            },
-            HttpConfig {
-                max_ws_clients: 0,
-                ..HttpConfig::default()
-            },
-            HttpConfig {
-                ws_stats_interval: Duration::from_millis(1),
-                ..HttpConfig::default()
-            },
-        ];
-        for c in &bad {
-            assert!(c.validate().is_err(), "{c:?}");
-        }
-        HttpConfig::default().validate().unwrap();
-    }
 }

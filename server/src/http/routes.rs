@@ -2,8 +2,9 @@
 //!
 //! Every error is a JSON object `{"error": "..."}` with a 4xx/5xx status, including the
 //! extractor rejections axum would otherwise answer in plain text (bad query, body too large),
-//! unknown paths and wrong methods. Scene updates are validated completely before anything is
-//! applied, so a refused update leaves the running scene exactly as it was.
+//! unknown paths and wrong methods. Scene updates are validated completely (by
+//! `SceneRequest::updated`) before anything is applied, so a refused update leaves the running
+//! scene exactly as it was.
 
 use std::sync::atomic::Ordering;
 
@@ -16,93 +17,18 @@ use axum::middleware;
 use axum::response::{IntoResponse, Response};
 use axum::routing::get;
 use axum::{Json, http::Uri};
+use protocol::native::MAX_STREAM_NAME_LEN;
 use serde::{Deserialize, Serialize};
 
-use super::{AppState, HttpStatus, assets, auth, metrics, ws};
+use super::bodies::{StreamQuery, options_value, status_body};
+use super::error::ApiError;
+use super::state::AppState;
+use super::{assets, auth, metrics, ws};
 use crate::handle::SnapshotError;
-use crate::params::{MAX_LATENCY_BUDGET_S, MAX_VIEWPORT_SIDE, Method, SceneError, SceneUpdate};
-use crate::stats::ServerStatus;
-
-/// Longest accepted stream name in a query (stream names come from senders; this bounds what a
-/// request can make the server compare and echo back).
-pub const MAX_STREAM_NAME_LEN: usize = 256;
+use crate::scene::{SceneUpdate, SceneUpdateError};
 
 /// Most decisions `GET /api/decisions` returns.
 pub const MAX_DECISIONS_LIMIT: usize = 1000;
-
-/// Camera elevation accepted from the API, degrees (the pole itself is degenerate for an
-/// orbit camera; the server clamps to ±89).
-pub const MAX_CAMERA_ELEVATION_DEG: f32 = 90.0;
-
-/// Camera azimuth accepted from the API, degrees (the page sends it wrapped to [0, 360)).
-pub const MAX_CAMERA_AZIMUTH_DEG: f32 = 360.0;
-
-/// Largest accepted minimum-accuracy bound (mean absolute difference of linear RGB in 0..1).
-pub const MAX_ERROR_MAD: f64 = 1.0;
-
-/// An API error: a status and a message, sent as `{"error": message}`.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct ApiError {
-    pub status: StatusCode,
-    pub message: String,
-}
-
-impl ApiError {
-    pub fn new(status: StatusCode, message: impl Into<String>) -> Self {
-        ApiError {
-            status,
-            message: message.into(),
-        }
-    }
-
-    fn bad_request(message: impl Into<String>) -> Self {
-        ApiError::new(StatusCode::BAD_REQUEST, message)
-    }
-
-    fn unprocessable(message: impl Into<String>) -> Self {
-        ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, message)
-    }
-}
-
-#[derive(Serialize)]
-struct ErrorBody<'a> {
-    error: &'a str,
-}
-
-impl IntoResponse for ApiError {
-    fn into_response(self) -> Response {
-        let mut r = (
-            self.status,
-            Json(ErrorBody {
-                error: &self.message,
-            }),
-        )
-            .into_response();
-        r.headers_mut()
-            .insert(header::CACHE_CONTROL, HeaderValue::from_static("no-store"));
-        r
-    }
-}
-
-impl From<QueryRejection> for ApiError {
-    fn from(r: QueryRejection) -> Self {
-        ApiError::bad_request(format!("bad query string: {}", r.body_text()))
-    }
-}
-
-impl From<BytesRejection> for ApiError {
-    fn from(r: BytesRejection) -> Self {
-        let status = r.status();
-        if status == StatusCode::PAYLOAD_TOO_LARGE {
-            ApiError::new(status, "request body is larger than the server's limit")
-        } else {
-            ApiError::new(
-                status,
-                format!("cannot read request body: {}", r.body_text()),
-            )
-        }
-    }
-}
 
 type ApiResult<T> = Result<T, ApiError>;
 
@@ -150,13 +76,6 @@ async fn method_not_allowed() -> ApiError {
     )
 }
 
-/// `?stream=NAME`; absent means the first stream.
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct StreamQuery {
-    pub stream: Option<String>,
-}
-
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DecisionsQuery {
@@ -191,77 +110,8 @@ async fn streams(State(state): State<AppState>) -> Response {
     json(&state.handle.streams())
 }
 
-/// `GET /api/status`: the server's status with the HTTP side's counters.
-#[derive(Debug, Serialize)]
-pub struct StatusBody {
-    #[serde(flatten)]
-    pub server: ServerStatus,
-    pub http: HttpStatus,
-}
-
 async fn status(State(state): State<AppState>) -> Response {
-    json(&StatusBody {
-        server: state.handle.status(),
-        http: state.http_status(),
-    })
-}
-
-/// What a scene preset brings for the fields a stream leaves unset (`null` in its scene).
-#[derive(Debug, Clone, Serialize)]
-pub struct PresetDefaults {
-    pub transfer_function: String,
-    /// `null`: the preset renders without a light (ambient only).
-    pub light_dir: Option<[f32; 3]>,
-    pub camera_azimuth_deg: f32,
-    pub camera_elevation_deg: f32,
-}
-
-/// `GET /api/options`: what the controls may be set to.
-#[derive(Debug, Serialize)]
-pub struct Options {
-    /// Scene presets (`renderer::Scene::builtin`).
-    pub presets: Vec<&'static str>,
-    /// Transfer-function presets (`renderer::TransferFunction::preset`).
-    pub transfer_functions: Vec<&'static str>,
-    pub preset_defaults: std::collections::BTreeMap<&'static str, PresetDefaults>,
-    pub methods: Vec<&'static str>,
-    pub max_latency_budget_s: f64,
-    pub max_viewport_side: u32,
-    pub max_camera_elevation_deg: f32,
-    pub max_camera_azimuth_deg: f32,
-    pub max_error_mad: f64,
-    pub body_limit_bytes: usize,
-    pub token_required: bool,
-}
-
-pub fn options_value(state: &AppState) -> Options {
-    Options {
-        presets: renderer::Scene::BUILTINS.to_vec(),
-        transfer_functions: renderer::TransferFunction::PRESETS.to_vec(),
-        preset_defaults: renderer::Scene::BUILTINS
-            .iter()
-            .filter_map(|&name| {
-                let s = renderer::Scene::builtin(name)?;
-                Some((
-                    name,
-                    PresetDefaults {
-                        transfer_function: s.transfer_function.name.clone(),
-                        light_dir: s.light.map(|l| l.direction),
-                        camera_azimuth_deg: s.camera.azimuth_deg,
-                        camera_elevation_deg: s.camera.elevation_deg,
-                    },
-                ))
-            })
-            .collect(),
-        methods: Method::ALL.iter().map(|m| m.name()).collect(),
-        max_latency_budget_s: MAX_LATENCY_BUDGET_S,
-        max_viewport_side: MAX_VIEWPORT_SIDE,
-        max_camera_elevation_deg: MAX_CAMERA_ELEVATION_DEG,
-        max_camera_azimuth_deg: MAX_CAMERA_AZIMUTH_DEG,
-        max_error_mad: MAX_ERROR_MAD,
-        body_limit_bytes: state.cfg.body_limit_bytes,
-        token_required: state.cfg.token.is_some(),
-    }
+    json(&status_body(&state))
 }
 
 async fn options(State(state): State<AppState>) -> Response {
@@ -388,60 +238,9 @@ async fn get_scene(
     Ok(json(&scene))
 }
 
-/// Checks the parts of an update the server's own validation leaves lenient (it wraps and
-/// clamps angles; the API refuses values outside the documented ranges instead, so a client
-/// bug shows up as an error rather than as a silently different picture).
-pub fn validate_update(u: &SceneUpdate) -> Result<(), ApiError> {
-    if let Some(p) = &u.preset
-        && renderer::Scene::builtin(p).is_none()
-    {
-        return Err(ApiError::unprocessable(format!(
-            "unknown scene preset {p:?}; known: {}",
-            renderer::Scene::BUILTINS.join(", ")
-        )));
-    }
-    if let Some(t) = &u.transfer_function
-        && renderer::TransferFunction::preset(t).is_none()
-    {
-        return Err(ApiError::unprocessable(format!(
-            "unknown transfer-function preset {t:?}; known: {}",
-            renderer::TransferFunction::PRESETS.join(", ")
-        )));
-    }
-    if let Some(a) = u.camera_azimuth_deg
-        && !(a.is_finite() && a.abs() <= MAX_CAMERA_AZIMUTH_DEG)
-    {
-        return Err(ApiError::unprocessable(format!(
-            "camera_azimuth_deg {a} must be in [-{MAX_CAMERA_AZIMUTH_DEG}, {MAX_CAMERA_AZIMUTH_DEG}]"
-        )));
-    }
-    if let Some(e) = u.camera_elevation_deg
-        && !(e.is_finite() && e.abs() <= MAX_CAMERA_ELEVATION_DEG)
-    {
-        return Err(ApiError::unprocessable(format!(
-            "camera_elevation_deg {e} must be in [-{MAX_CAMERA_ELEVATION_DEG}, {MAX_CAMERA_ELEVATION_DEG}]"
-        )));
-    }
-    if let Some(l) = u.light_dir
-        && l.iter().any(|c| !c.is_finite())
-    {
-        return Err(ApiError::unprocessable(format!(
-            "light_dir {l:?} must be finite"
-        )));
-    }
-    if let Some(Some(e)) = u.max_error_mad
-        && !(e.is_finite() && e > 0.0 && e <= MAX_ERROR_MAD)
-    {
-        return Err(ApiError::unprocessable(format!(
-            "max_error_mad {e} must be in (0, {MAX_ERROR_MAD}] or null"
-        )));
-    }
-    Ok(())
-}
-
-fn scene_error(e: SceneError) -> ApiError {
+fn scene_error(e: SceneUpdateError) -> ApiError {
     match e {
-        SceneError::UnknownStream(s) => {
+        SceneUpdateError::UnknownStream(s) => {
             ApiError::new(StatusCode::NOT_FOUND, format!("unknown stream {s:?}"))
         }
         other => ApiError::unprocessable(other.to_string()),
@@ -480,7 +279,6 @@ async fn put_scene(
     }
     let update: SceneUpdate = serde_json::from_slice(&body)
         .map_err(|e| refused(ApiError::bad_request(format!("invalid scene update: {e}"))))?;
-    validate_update(&update).map_err(refused)?;
     let scene = state
         .handle
         .set_scene(&stream, update)
@@ -504,52 +302,4 @@ async fn metrics_text(State(state): State<AppState>) -> Response {
         HeaderValue::from_static(metrics::CONTENT_TYPE),
     );
     r
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn update_checks() {
-        let ok = SceneUpdate {
-            preset: Some("heart".into()),
-            transfer_function: Some("sharp".into()),
-            camera_azimuth_deg: Some(359.0),
-            camera_elevation_deg: Some(-45.0),
-            max_error_mad: Some(None),
-            ..Default::default()
-        };
-        validate_update(&ok).unwrap();
-        let bad = [
-            SceneUpdate {
-                preset: Some("nope".into()),
-                ..Default::default()
-            },
-            SceneUpdate {
-                transfer_function: Some("rainbow".into()),
-                ..Default::default()
-            },
-            SceneUpdate {
-                camera_elevation_deg: Some(91.0),
-                ..Default::default()
-            },
-            SceneUpdate {
-                camera_azimuth_deg: Some(1e6),
-                ..Default::default()
-            },
-            SceneUpdate {
-                max_error_mad: Some(Some(2.0)),
-                ..Default::default()
-            },
-            SceneUpdate {
-                light_dir: Some([f32::INFINITY, 0.0, 0.0]),
-                ..Default::default()
-            },
-        ];
-        for u in &bad {
-            let e = validate_update(u).unwrap_err();
-            assert_eq!(e.status, StatusCode::UNPROCESSABLE_ENTITY, "{u:?}");
-        }
-    }
 }

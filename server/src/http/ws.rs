@@ -29,10 +29,11 @@ use axum::response::{IntoResponse, Response};
 use serde::{Deserialize, Serialize};
 use tokio::sync::broadcast::error::RecvError;
 
-use super::AppState;
-use super::routes::{
-    ApiError, MAX_STREAM_NAME_LEN, Options, StatusBody, StreamQuery, options_value,
-};
+use protocol::native::MAX_STREAM_NAME_LEN;
+
+use super::bodies::{Options, StatusBody, StreamQuery, options_value, status_body};
+use super::error::ApiError;
+use super::state::{AppState, HttpCounters};
 use crate::config::ImageFormat;
 use crate::controller::Decision;
 use crate::publish::{FrameMeta, PublishedFrame};
@@ -40,7 +41,7 @@ use crate::stats::StreamStats;
 
 /// Decrements the client count when the client's task ends, however it ends.
 #[derive(Debug)]
-struct ClientSlot(Arc<super::HttpCounters>);
+struct ClientSlot(Arc<HttpCounters>);
 
 impl Drop for ClientSlot {
     fn drop(&mut self) {
@@ -163,13 +164,6 @@ async fn send_json(state: &AppState, socket: &mut WebSocket, v: &Outgoing<'_>) -
     // Serialising these plain structs cannot fail; an empty object keeps the protocol intact.
     let text = serde_json::to_string(v).unwrap_or_else(|_| "{}".to_owned());
     send(state, socket, Message::Text(text.into())).await
-}
-
-fn status_body(state: &AppState) -> StatusBody {
-    StatusBody {
-        server: state.handle.status(),
-        http: state.http_status(),
-    }
 }
 
 fn stats_message<'a>(

@@ -12,6 +12,7 @@ use std::fmt::Write as _;
 use std::time::Instant;
 
 use anyhow::{Context, bail};
+use renderer::BackendKind;
 use server::config::BackendChoice;
 use tests::stress::{
     Scenario, ScenarioReport, StressConfig, calibrate, memory_bound_reason, run_scenario,
@@ -46,8 +47,8 @@ fn parse() -> anyhow::Result<Option<Args>> {
     while let Some(arg) = it.next() {
         match arg.as_str() {
             "--short" => a.short = true,
-            "--cpu" => a.backend = Some(BackendChoice::Cpu),
-            "--gpu" => a.backend = Some(BackendChoice::Gpu),
+            "--cpu" => a.backend = Some(BackendChoice::Renderer(BackendKind::Cpu)),
+            "--gpu" => a.backend = Some(BackendChoice::Renderer(BackendKind::Gpu)),
             "--scenario" => {
                 let n = it.next().context("--scenario needs a name")?;
                 for part in n.split(',') {

@@ -1,4 +1,4 @@
-//! The deadline stress harness (issue 8): scenarios that drive an in-process server on loopback
+//! The deadline stress harness: scenarios that drive an in-process server on loopback
 //! with simulator streams, under load and faults, and check what it must hold — it stays up,
 //! other streams are unaffected, every volume is accounted for, memory stays under a bound,
 //! nothing panics.

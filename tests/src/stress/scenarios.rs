@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 
 use protocol::{ScalarType, WireFormat};
 use server::ServerHandle;
-use server::controller::{Frontier, FrontierPoint};
+use server::frontier::{Frontier, FrontierPoint};
 use server::stats::{ServerStatus, StreamStats};
 use simulator::stream::fault::{Fault, FaultPlan};
 use simulator::stream::{Producer, Schedule, Segment};
@@ -200,7 +200,7 @@ pub struct Calibration {
 /// The most accurate point of the built-in frontier for the default stream preset.
 pub fn full_accuracy_point() -> Option<FrontierPoint> {
     let all = Frontier::builtin();
-    let preset = server::params::StreamScene::default().preset;
+    let preset = server::scene::SceneRequest::default().preset;
     Frontier::select(&all, &preset)?
         .pareto()
         .into_iter()

@@ -1,0 +1,85 @@
+//! What every request handler shares: the server handle, the HTTP configuration and the HTTP
+//! side's counters.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+
+use serde::Serialize;
+
+use super::config::HttpConfig;
+use crate::handle::ServerHandle;
+
+/// Counters of the HTTP side, served in `/api/status` and `/metrics`.
+#[derive(Debug, Default)]
+pub struct HttpCounters {
+    pub ws_clients: AtomicUsize,
+    pub ws_connections_total: AtomicU64,
+    pub ws_refused_total: AtomicU64,
+    pub ws_frames_sent_total: AtomicU64,
+    /// Frames a client's receiver skipped because it lagged (slow client).
+    pub ws_frames_skipped_total: AtomicU64,
+    /// Clients dropped because a send took longer than the send timeout.
+    pub ws_send_timeouts_total: AtomicU64,
+    pub unauthorized_total: AtomicU64,
+    pub scene_updates_total: AtomicU64,
+    pub scene_updates_refused_total: AtomicU64,
+}
+
+/// A copy of [`HttpCounters`] for JSON.
+#[derive(Debug, Clone, Serialize, PartialEq, Eq)]
+pub struct HttpStatus {
+    pub ws_clients: usize,
+    pub ws_connections_total: u64,
+    pub ws_refused_total: u64,
+    pub ws_frames_sent_total: u64,
+    pub ws_frames_skipped_total: u64,
+    pub ws_send_timeouts_total: u64,
+    pub unauthorized_total: u64,
+    pub scene_updates_total: u64,
+    pub scene_updates_refused_total: u64,
+    /// Whether write requests need the bearer token.
+    pub token_required: bool,
+}
+
+impl HttpCounters {
+    pub fn snapshot(&self, token_required: bool) -> HttpStatus {
+        let g = |a: &AtomicU64| a.load(Ordering::Relaxed);
+        HttpStatus {
+            ws_clients: self.ws_clients.load(Ordering::Relaxed),
+            ws_connections_total: g(&self.ws_connections_total),
+            ws_refused_total: g(&self.ws_refused_total),
+            ws_frames_sent_total: g(&self.ws_frames_sent_total),
+            ws_frames_skipped_total: g(&self.ws_frames_skipped_total),
+            ws_send_timeouts_total: g(&self.ws_send_timeouts_total),
+            unauthorized_total: g(&self.unauthorized_total),
+            scene_updates_total: g(&self.scene_updates_total),
+            scene_updates_refused_total: g(&self.scene_updates_refused_total),
+            token_required,
+        }
+    }
+}
+
+/// What every request handler shares.
+#[derive(Debug, Clone)]
+pub struct AppState {
+    pub handle: ServerHandle,
+    pub cfg: Arc<HttpConfig>,
+    pub counters: Arc<HttpCounters>,
+    /// Whether the listener is on a loopback address (the Host check applies then).
+    pub loopback: bool,
+}
+
+impl AppState {
+    pub fn new(handle: ServerHandle, cfg: HttpConfig, loopback: bool) -> Self {
+        AppState {
+            handle,
+            cfg: Arc::new(cfg),
+            counters: Arc::new(HttpCounters::default()),
+            loopback,
+        }
+    }
+
+    pub fn http_status(&self) -> HttpStatus {
+        self.counters.snapshot(self.cfg.token.is_some())
+    }
+}
