@@ -5,6 +5,8 @@
 use std::collections::{BTreeMap, VecDeque};
 use std::sync::{Arc, Mutex, MutexGuard};
 
+use renderer::Frame;
+
 use crate::controller::Decision;
 use crate::publish::PublishedFrame;
 use crate::stats::{StreamStats, Window};
@@ -13,8 +15,8 @@ use crate::stats::{StreamStats, Window};
 #[derive(Debug, Clone)]
 pub struct LatestFrame {
     pub published: Arc<PublishedFrame>,
-    /// Linear RGBA f32 of the frame, for EXR snapshots.
-    pub linear: Arc<Vec<f32>>,
+    /// The frame as rendered (linear RGBA f32), for PNG and EXR snapshots.
+    pub rendered: Arc<Frame>,
 }
 
 /// What the render thread measured of a rendered frame.

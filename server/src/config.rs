@@ -243,16 +243,40 @@ impl Default for ServerConfig {
     }
 }
 
-/// Why a configuration was refused.
+/// Why a file the server reads at start-up (config, frontier) could not be read.
 #[derive(Debug, Error)]
-pub enum ConfigError {
-    #[error("cannot read config file {path}: {source}")]
+pub enum FileError {
+    #[error("cannot read {path}: {source}")]
     Io {
         path: String,
         source: std::io::Error,
     },
-    #[error("config file is {0} bytes, more than the {MAX_CONFIG_FILE_BYTES} accepted")]
-    TooLarge(u64),
+    #[error("{path} is {len} bytes, more than the {max} accepted")]
+    TooLarge { path: String, len: u64, max: u64 },
+}
+
+/// Reads a text file of at most `max` bytes; a larger one is refused before it is read.
+pub fn read_bounded(path: &Path, max: u64) -> Result<String, FileError> {
+    let io = |source| FileError::Io {
+        path: path.display().to_string(),
+        source,
+    };
+    let len = std::fs::metadata(path).map_err(io)?.len();
+    if len > max {
+        return Err(FileError::TooLarge {
+            path: path.display().to_string(),
+            len,
+            max,
+        });
+    }
+    std::fs::read_to_string(path).map_err(io)
+}
+
+/// Why a configuration was refused.
+#[derive(Debug, Error)]
+pub enum ConfigError {
+    #[error("config file: {0}")]
+    File(#[from] FileError),
     #[error("config file is not valid TOML for this server: {0}")]
     Toml(#[from] toml::de::Error),
     #[error("config value out of range: {0}")]
@@ -277,15 +301,7 @@ impl ServerConfig {
     }
 
     pub fn load(path: &Path) -> Result<ServerConfig, ConfigError> {
-        let io = |source| ConfigError::Io {
-            path: path.display().to_string(),
-            source,
-        };
-        let len = std::fs::metadata(path).map_err(io)?.len();
-        if len > MAX_CONFIG_FILE_BYTES {
-            return Err(ConfigError::TooLarge(len));
-        }
-        ServerConfig::from_toml_str(&std::fs::read_to_string(path).map_err(io)?)
+        ServerConfig::from_toml_str(&read_bounded(path, MAX_CONFIG_FILE_BYTES)?)
     }
 
     /// Checks every knob's range, so a bad file fails at start-up with the field's name.

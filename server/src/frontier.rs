@@ -13,6 +13,7 @@ use renderer::scene::{MAX_SLICE_DISTANCE, MAX_SUBSAMPLES, MIN_SLICE_DISTANCE};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
+use crate::config::{FileError, read_bounded};
 use crate::scene::{Settings, method_json};
 
 /// Version of the frontier file schema this server writes and reads natively.
@@ -65,13 +66,8 @@ pub struct Frontier {
 /// Why a frontier file was not accepted.
 #[derive(Debug, Error)]
 pub enum FrontierError {
-    #[error("cannot read frontier file {path}: {source}")]
-    Io {
-        path: String,
-        source: std::io::Error,
-    },
-    #[error("frontier file is {0} bytes, more than the {MAX_FRONTIER_FILE_BYTES} accepted")]
-    TooLarge(u64),
+    #[error("frontier file: {0}")]
+    File(#[from] FileError),
     #[error("frontier JSON is invalid: {0}")]
     Json(#[from] serde_json::Error),
     #[error(
@@ -121,16 +117,7 @@ impl Frontier {
 
     /// Loads a frontier file from disk, bounded in size.
     pub fn load_all(path: &Path) -> Result<Vec<Frontier>, FrontierError> {
-        let io = |source| FrontierError::Io {
-            path: path.display().to_string(),
-            source,
-        };
-        let len = std::fs::metadata(path).map_err(io)?.len();
-        if len > MAX_FRONTIER_FILE_BYTES {
-            return Err(FrontierError::TooLarge(len));
-        }
-        let text = std::fs::read_to_string(path).map_err(io)?;
-        Frontier::parse_all(&text)
+        Frontier::parse_all(&read_bounded(path, MAX_FRONTIER_FILE_BYTES)?)
     }
 
     /// The built-in measured defaults.

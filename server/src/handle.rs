@@ -4,6 +4,7 @@
 
 use std::sync::Arc;
 
+use renderer::Frame;
 use thiserror::Error;
 use tokio::sync::broadcast;
 use tokio_util::sync::CancellationToken;
@@ -94,32 +95,21 @@ impl ServerHandle {
     /// The latest frame of `stream` as an sRGB PNG.
     pub fn snapshot_png(&self, stream: &str) -> Result<Vec<u8>, SnapshotError> {
         let l = self.latest_or_err(stream)?;
-        let m = &l.published.meta;
-        if m.format == ImageFormat::Png {
+        if l.published.meta.format == ImageFormat::Png {
             return Ok(l.published.image.to_vec());
         }
-        Ok(publish::encode(
-            m.width,
-            m.height,
-            &l.linear,
-            ImageFormat::Png,
-            100,
-        )?)
+        Ok(publish::encode(&l.rendered, ImageFormat::Png, 100)?)
     }
 
     /// The latest frame of `stream` as a linear f32 OpenEXR file.
     pub fn snapshot_exr(&self, stream: &str) -> Result<Vec<u8>, SnapshotError> {
         let l = self.latest_or_err(stream)?;
-        let m = &l.published.meta;
-        Ok(publish::encode_exr(m.width, m.height, &l.linear)?)
+        Ok(publish::encode_exr(&l.rendered)?)
     }
 
-    /// The latest frame's linear RGBA f32 pixels with its size (for comparisons).
-    pub fn latest_linear(&self, stream: &str) -> Option<(u32, u32, Arc<Vec<f32>>)> {
-        self.shared
-            .board
-            .latest(stream)
-            .map(|l| (l.published.meta.width, l.published.meta.height, l.linear))
+    /// The latest frame as the renderer returned it: linear RGBA f32 and its `FrameStats`.
+    pub fn latest_rendered(&self, stream: &str) -> Option<Arc<Frame>> {
+        self.shared.board.latest(stream).map(|l| l.rendered)
     }
 
     fn latest_or_err(&self, stream: &str) -> Result<LatestFrame, SnapshotError> {

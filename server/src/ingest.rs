@@ -47,11 +47,38 @@ pub fn reason_key(e: &DecodeError) -> &'static str {
     }
 }
 
+/// The stream a volume belongs to: its own name, or [`DEFAULT_STREAM`].
+fn stream_name(v: &Volume) -> String {
+    if v.stream.is_empty() {
+        DEFAULT_STREAM.to_owned()
+    } else {
+        v.stream.clone()
+    }
+}
+
+/// Counts a message the decoder refused against the connection's stream; `Err` when the
+/// decoder cannot find the next message (the connection must close).
+fn skip_bad_message(
+    e: &protocol::CodecError,
+    stream: Option<&str>,
+    shared: &Shared,
+    peer: &str,
+) -> Result<(), IngestError> {
+    shared
+        .registry
+        .reject(stream, e.decode_error().map_or("io", reason_key));
+    if !e.is_recoverable() {
+        return Err(IngestError::Fatal(e.to_string()));
+    }
+    tracing::debug!(%peer, error = %e, "bad message skipped");
+    Ok(())
+}
+
 /// Hands a decoded volume to its stream's latest-wins slot. `false` when it was refused
 /// (counted: an invalid volume against its stream, a stream over `max_streams` server-wide).
 pub fn offer(shared: &Shared, mut volume: Volume, format: &str, peer: &str) -> bool {
     if volume.stream.is_empty() {
-        volume.stream = DEFAULT_STREAM.to_owned();
+        volume.stream = stream_name(&volume);
     }
     if !shared.registry.admit(&volume.stream, format, peer) {
         return false;
@@ -274,11 +301,7 @@ impl IgtlIngest {
                         if v.stream.is_empty() {
                             v.stream = header.device.clone();
                         }
-                        self.stream = Some(if v.stream.is_empty() {
-                            DEFAULT_STREAM.to_owned()
-                        } else {
-                            v.stream.clone()
-                        });
+                        self.stream = Some(stream_name(&v));
                         // OpenIGTLink IMAGE has no sequence number: number the images of
                         // the connection so frames can be matched to volumes.
                         if v.sequence == 0 {
@@ -301,14 +324,7 @@ impl IgtlIngest {
                         tracing::debug!(peer = %self.peer, %type_name, "unknown message skipped");
                     }
                 },
-                Err(e) => {
-                    let key = e.decode_error().map_or("io", reason_key);
-                    shared.registry.reject(self.stream.as_deref(), key);
-                    if !e.is_recoverable() {
-                        return Err(IngestError::Fatal(e.to_string()));
-                    }
-                    tracing::debug!(peer = %self.peer, error = %e, "bad OpenIGTLink message skipped");
-                }
+                Err(e) => skip_bad_message(&e, self.stream.as_deref(), shared, &self.peer)?,
             }
         }
     }
@@ -339,11 +355,7 @@ impl NativeIngest {
             match self.codec.decode(buf) {
                 Ok(None) => return Ok(()),
                 Ok(Some(NativeMessage::Volume(v))) => {
-                    self.stream = Some(if v.stream.is_empty() {
-                        DEFAULT_STREAM.to_owned()
-                    } else {
-                        v.stream.clone()
-                    });
+                    self.stream = Some(stream_name(&v));
                     offer(shared, v, "native", &self.peer);
                 }
                 Ok(Some(NativeMessage::Hello(h))) => {
@@ -355,14 +367,7 @@ impl NativeIngest {
                     self.bye = true;
                     return Ok(());
                 }
-                Err(e) => {
-                    let key = e.decode_error().map_or("io", reason_key);
-                    shared.registry.reject(self.stream.as_deref(), key);
-                    if !e.is_recoverable() {
-                        return Err(IngestError::Fatal(e.to_string()));
-                    }
-                    tracing::debug!(peer = %self.peer, error = %e, "bad native frame skipped");
-                }
+                Err(e) => skip_bad_message(&e, self.stream.as_deref(), shared, &self.peer)?,
             }
         }
     }
@@ -400,44 +405,83 @@ pub async fn serve_connection<S: AsyncRead + Unpin>(
         }
     };
     tracing::debug!(%peer, format = format_name(format), "connection");
-    let peer_s = peer.to_string();
+    let peer = peer.to_string();
+    let mut conn = Connection {
+        socket,
+        buf,
+        partial,
+        shared: &shared,
+        cancel: &cancel,
+    };
     match format {
-        WireFormat::Native => {
-            let mut st = NativeIngest::new(limits, peer_s);
-            loop {
-                let before = buf.len();
-                st.drain(&mut buf, &shared)?;
-                if buf.len() < before {
-                    // A message (or a skipped bad one) completed: the message timer restarts.
-                    partial = None;
-                }
-                if st.bye {
-                    return Ok(Ended::PeerClosed);
-                }
-                let more = tokio::select! {
-                    r = read_some(&mut socket, &mut buf, cfg, &mut partial) => r?,
-                    _ = cancel.cancelled() => return Ok(Ended::Shutdown),
-                };
-                if !more {
-                    return end_of_stream(&buf, st.stream.as_deref(), &shared);
-                }
+        WireFormat::Native => conn.pump(NativeIngest::new(limits, peer)).await,
+        WireFormat::OpenIgtLink => conn.pump(IgtlIngest::new(limits, peer)).await,
+    }
+}
+
+/// A connection's decoding state, one per wire format.
+trait Decoding {
+    /// Decodes every complete message in `buf`; `Err` when the connection must close.
+    fn drain(&mut self, buf: &mut BytesMut, shared: &Shared) -> Result<(), IngestError>;
+    /// The stream of the connection's last volume, to charge errors to.
+    fn stream(&self) -> Option<&str>;
+    /// The sender said it is done.
+    fn said_bye(&self) -> bool {
+        false
+    }
+}
+
+impl Decoding for NativeIngest {
+    fn drain(&mut self, buf: &mut BytesMut, shared: &Shared) -> Result<(), IngestError> {
+        NativeIngest::drain(self, buf, shared)
+    }
+    fn stream(&self) -> Option<&str> {
+        self.stream.as_deref()
+    }
+    fn said_bye(&self) -> bool {
+        self.bye
+    }
+}
+
+impl Decoding for IgtlIngest {
+    fn drain(&mut self, buf: &mut BytesMut, shared: &Shared) -> Result<(), IngestError> {
+        IgtlIngest::drain(self, buf, shared)
+    }
+    fn stream(&self) -> Option<&str> {
+        self.stream.as_deref()
+    }
+}
+
+/// An accepted connection past its first bytes.
+struct Connection<'a, S> {
+    socket: S,
+    buf: BytesMut,
+    /// Since when the bytes in `buf` have waited to become a message (the message timeout).
+    partial: Option<Instant>,
+    shared: &'a Shared,
+    cancel: &'a CancellationToken,
+}
+
+impl<S: AsyncRead + Unpin> Connection<'_, S> {
+    /// Reads and decodes until the sender is done, the connection fails, or shutdown.
+    async fn pump(&mut self, mut decoding: impl Decoding) -> Result<Ended, IngestError> {
+        loop {
+            let before = self.buf.len();
+            decoding.drain(&mut self.buf, self.shared)?;
+            if self.buf.len() < before {
+                // A message (or a skipped bad one) completed: the message timer restarts.
+                self.partial = None;
             }
-        }
-        WireFormat::OpenIgtLink => {
-            let mut st = IgtlIngest::new(limits, peer_s);
-            loop {
-                let before = buf.len();
-                st.drain(&mut buf, &shared)?;
-                if buf.len() < before {
-                    partial = None;
-                }
-                let more = tokio::select! {
-                    r = read_some(&mut socket, &mut buf, cfg, &mut partial) => r?,
-                    _ = cancel.cancelled() => return Ok(Ended::Shutdown),
-                };
-                if !more {
-                    return end_of_stream(&buf, st.stream.as_deref(), &shared);
-                }
+            if decoding.said_bye() {
+                return Ok(Ended::PeerClosed);
+            }
+            let cfg = &self.shared.config;
+            let more = tokio::select! {
+                r = read_some(&mut self.socket, &mut self.buf, cfg, &mut self.partial) => r?,
+                _ = self.cancel.cancelled() => return Ok(Ended::Shutdown),
+            };
+            if !more {
+                return end_of_stream(&self.buf, decoding.stream(), self.shared);
             }
         }
     }

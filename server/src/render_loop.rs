@@ -172,14 +172,7 @@ impl RenderThread<'_> {
             }
         };
         let cfg = &self.shared.config;
-        let image = publish::encode(
-            frame.width,
-            frame.height,
-            &frame.rgba,
-            cfg.publish_format,
-            cfg.jpeg_quality,
-        )
-        .map_err(|e| {
+        let image = publish::encode(&frame, cfg.publish_format, cfg.jpeg_quality).map_err(|e| {
             tracing::warn!(stream = %job.stream, error = %e, "encode failed");
             "encode_error".to_owned()
         })?;
@@ -218,7 +211,7 @@ impl RenderThread<'_> {
             Rendered {
                 latest: LatestFrame {
                     published: published.clone(),
-                    linear: Arc::new(frame.rgba),
+                    rendered: Arc::new(frame),
                 },
                 frame_s,
                 latency_s,

@@ -121,7 +121,8 @@ async fn check_frame_matches_direct_render(h: &ServerHandle, addr: &str, stream:
         assert!(t0.elapsed() < WAIT, "known volume never rendered");
         tokio::time::sleep(Duration::from_millis(20)).await;
     };
-    let (w, hgt, served) = h.latest_linear(stream).unwrap();
+    let rendered = h.latest_rendered(stream).unwrap();
+    let (w, hgt, served) = (rendered.width, rendered.height, &rendered.rgba);
     assert_eq!((w, hgt), (64, 64));
     let scene = h
         .scene(stream)
@@ -134,7 +135,7 @@ async fn check_frame_matches_direct_render(h: &ServerHandle, addr: &str, stream:
     })
     .await
     .unwrap();
-    let diff = renderer::metrics::compare(w, hgt, &served, &direct.rgba).unwrap();
+    let diff = renderer::metrics::compare(w, hgt, served, &direct.rgba).unwrap();
     let max_abs = served
         .iter()
         .zip(&direct.rgba)

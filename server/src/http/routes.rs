@@ -11,7 +11,8 @@ use std::sync::atomic::Ordering;
 use axum::Router;
 use axum::body::Bytes;
 use axum::extract::rejection::{BytesRejection, QueryRejection};
-use axum::extract::{DefaultBodyLimit, Query, State};
+use axum::extract::{DefaultBodyLimit, FromRequestParts, Query, State};
+use axum::http::request::Parts;
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::middleware;
 use axum::response::{IntoResponse, Response};
@@ -83,6 +84,19 @@ pub struct DecisionsQuery {
     pub limit: Option<usize>,
 }
 
+/// The stream a request is about: `?stream=NAME` resolved to an existing stream, or the first
+/// stream when the query names none.
+struct Selected(String);
+
+impl FromRequestParts<AppState> for Selected {
+    type Rejection = ApiError;
+
+    async fn from_request_parts(parts: &mut Parts, state: &AppState) -> ApiResult<Self> {
+        let Query(q) = Query::<StreamQuery>::from_request_parts(parts, state).await?;
+        resolve(state, q.stream.as_deref()).map(Selected)
+    }
+}
+
 /// Resolves a requested stream name to an existing stream.
 fn resolve(state: &AppState, stream: Option<&str>) -> ApiResult<String> {
     match stream {
@@ -135,13 +149,8 @@ async fn decisions(
     Ok(json(&all.get(start..).unwrap_or_default()))
 }
 
-async fn frontier(
-    State(state): State<AppState>,
-    q: Result<Query<StreamQuery>, QueryRejection>,
-) -> ApiResult<Response> {
-    let Query(q) = q?;
-    let stream = resolve(&state, q.stream.as_deref())?;
-    Ok(json(&state.handle.frontier(&stream).unwrap_or_default()))
+async fn frontier(State(state): State<AppState>, Selected(stream): Selected) -> Response {
+    json(&state.handle.frontier(&stream).unwrap_or_default())
 }
 
 fn snapshot_error(e: SnapshotError) -> ApiError {
@@ -166,13 +175,7 @@ enum SnapshotKind {
     Exr,
 }
 
-async fn snapshot(
-    state: AppState,
-    q: Result<Query<StreamQuery>, QueryRejection>,
-    kind: SnapshotKind,
-) -> ApiResult<Response> {
-    let Query(q) = q?;
-    let stream = resolve(&state, q.stream.as_deref())?;
+async fn snapshot(state: AppState, stream: String, kind: SnapshotKind) -> ApiResult<Response> {
     let handle = state.handle.clone();
     let name = stream.clone();
     // Encoding a large frame takes milliseconds: off the async workers.
@@ -192,16 +195,7 @@ async fn snapshot(
         SnapshotKind::Png => ("image/png", "png"),
         SnapshotKind::Exr => ("image/x-exr", "exr"),
     };
-    let safe: String = stream
-        .chars()
-        .map(|c| {
-            if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
-                c
-            } else {
-                '_'
-            }
-        })
-        .collect();
+    let safe = crate::record::safe_name(&stream);
     let mut r = (StatusCode::OK, bytes).into_response();
     let h = r.headers_mut();
     h.insert(header::CONTENT_TYPE, HeaderValue::from_static(ctype));
@@ -212,26 +206,18 @@ async fn snapshot(
     Ok(r)
 }
 
-async fn snapshot_png(
-    State(state): State<AppState>,
-    q: Result<Query<StreamQuery>, QueryRejection>,
-) -> ApiResult<Response> {
-    snapshot(state, q, SnapshotKind::Png).await
+async fn snapshot_png(State(state): State<AppState>, Selected(s): Selected) -> ApiResult<Response> {
+    snapshot(state, s, SnapshotKind::Png).await
 }
 
-async fn snapshot_exr(
-    State(state): State<AppState>,
-    q: Result<Query<StreamQuery>, QueryRejection>,
-) -> ApiResult<Response> {
-    snapshot(state, q, SnapshotKind::Exr).await
+async fn snapshot_exr(State(state): State<AppState>, Selected(s): Selected) -> ApiResult<Response> {
+    snapshot(state, s, SnapshotKind::Exr).await
 }
 
 async fn get_scene(
     State(state): State<AppState>,
-    q: Result<Query<StreamQuery>, QueryRejection>,
+    Selected(stream): Selected,
 ) -> ApiResult<Response> {
-    let Query(q) = q?;
-    let stream = resolve(&state, q.stream.as_deref())?;
     let scene = state.handle.scene(&stream).ok_or_else(|| {
         ApiError::new(StatusCode::NOT_FOUND, format!("unknown stream {stream:?}"))
     })?;
@@ -257,7 +243,7 @@ fn is_json(headers: &HeaderMap) -> bool {
 
 async fn put_scene(
     State(state): State<AppState>,
-    q: Result<Query<StreamQuery>, QueryRejection>,
+    selected: Result<Selected, ApiError>,
     headers: HeaderMap,
     body: Result<Bytes, BytesRejection>,
 ) -> ApiResult<Response> {
@@ -269,8 +255,7 @@ async fn put_scene(
         e
     };
     let body = body.map_err(|e| refused(e.into()))?;
-    let Query(q) = q.map_err(|e| refused(e.into()))?;
-    let stream = resolve(&state, q.stream.as_deref()).map_err(refused)?;
+    let Selected(stream) = selected.map_err(refused)?;
     if !is_json(&headers) {
         return Err(refused(ApiError::new(
             StatusCode::UNSUPPORTED_MEDIA_TYPE,

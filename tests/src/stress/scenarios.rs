@@ -665,8 +665,8 @@ async fn execute(cfg: &StressConfig, plan: &Plan) -> Result<Outcome, StressError
     out.status = Some(h.status());
     for s in &plan.subjects {
         let finite = h
-            .latest_linear(&s.stream)
-            .map(|(_, _, px)| px.iter().all(|x| x.is_finite()));
+            .latest_rendered(&s.stream)
+            .map(|f| f.rgba.iter().all(|x| x.is_finite()));
         if let Some(f) = finite {
             out.finite_frames.insert(s.stream.clone(), f);
         }
