@@ -25,7 +25,7 @@ pub const DEFAULT_HTTP_PORT: u16 = 8080;
 pub const MAX_CONFIG_FILE_BYTES: u64 = 1 << 20;
 
 /// Image encoding of the frames published to live subscribers.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
 pub enum ImageFormat {
     #[default]
@@ -80,22 +80,18 @@ impl BackendChoice {
     }
 }
 
-impl std::fmt::Display for BackendChoice {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.name())
-    }
-}
-
 impl FromStr for BackendChoice {
     type Err = String;
+    /// The server's own choices, else one of the renderer's backends by its name.
     fn from_str(s: &str) -> Result<Self, String> {
-        BackendChoice::ALL
-            .into_iter()
-            .find(|c| c.name() == s)
-            .ok_or_else(|| {
+        match s {
+            "auto" => Ok(BackendChoice::Auto),
+            "synthetic" => Ok(BackendChoice::Synthetic),
+            kind => kind.parse().map(BackendChoice::Renderer).map_err(|_| {
                 let names: Vec<&str> = BackendChoice::ALL.iter().map(|c| c.name()).collect();
                 format!("unknown backend {s:?}; allowed: {}", names.join(", "))
-            })
+            }),
+        }
     }
 }
 
@@ -109,6 +105,12 @@ impl<'de> Deserialize<'de> for BackendChoice {
     fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
         let s = String::deserialize(d)?;
         s.parse().map_err(serde::de::Error::custom)
+    }
+}
+
+impl std::fmt::Display for BackendChoice {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
     }
 }
 
@@ -283,13 +285,35 @@ pub enum ConfigError {
     Range(String),
 }
 
-fn positive_secs(name: &str, v: f64, max: f64) -> Result<(), ConfigError> {
-    if v.is_finite() && v > 0.0 && v <= max {
+/// `Ok` when `lo ≤ v ≤ hi`, else the message naming the key, its value and its range.
+pub fn in_range<T: PartialOrd + std::fmt::Display>(
+    key: &str,
+    v: T,
+    lo: T,
+    hi: T,
+) -> Result<(), String> {
+    if lo <= v && v <= hi {
         Ok(())
     } else {
-        Err(ConfigError::Range(format!(
-            "{name} = {v} must be in (0, {max}]"
-        )))
+        Err(format!("{key} = {v} must be in [{lo}, {hi}]"))
+    }
+}
+
+/// `Ok` for a duration in seconds in `(0, max]`.
+fn positive_secs(key: &str, v: f64, max: f64) -> Result<(), String> {
+    if v > 0.0 && v <= max {
+        Ok(())
+    } else {
+        Err(format!("{key} = {v} must be in (0, {max}] seconds"))
+    }
+}
+
+/// `Ok` for a fraction in `[0, 0.9)`: more would leave nothing of the deadline.
+fn fraction(key: &str, v: f64) -> Result<(), String> {
+    if (0.0..0.9).contains(&v) {
+        Ok(())
+    } else {
+        Err(format!("{key} = {v} must be in [0, 0.9)"))
     }
 }
 
@@ -306,108 +330,74 @@ impl ServerConfig {
 
     /// Checks every knob's range, so a bad file fails at start-up with the field's name.
     pub fn validate(&self) -> Result<(), ConfigError> {
-        let range = |ok: bool, what: String| {
-            if ok {
-                Ok(())
-            } else {
-                Err(ConfigError::Range(what))
-            }
-        };
-        range(
-            (1..=100_000).contains(&self.max_connections),
-            format!(
-                "max_connections = {} must be in [1, 100000]",
-                self.max_connections
-            ),
-        )?;
-        range(
-            (1..=10_000).contains(&self.max_streams),
-            format!("max_streams = {} must be in [1, 10000]", self.max_streams),
-        )?;
-        positive_secs("read_timeout_s", self.read_timeout_s, 86_400.0)?;
-        positive_secs("message_timeout_s", self.message_timeout_s, 86_400.0)?;
-        positive_secs("stream_active_s", self.stream_active_s, 3_600.0)?;
-        positive_secs("shutdown_grace_s", self.shutdown_grace_s, 3_600.0)?;
-        range(
-            (1..=100).contains(&self.jpeg_quality),
-            format!("jpeg_quality = {} must be in [1, 100]", self.jpeg_quality),
-        )?;
-        range(
-            (1..=1024).contains(&self.broadcast_capacity),
-            format!(
-                "broadcast_capacity = {} must be in [1, 1024]",
-                self.broadcast_capacity
-            ),
-        )?;
-        range(
-            (1..=1_000_000).contains(&self.stats_window),
-            format!(
-                "stats_window = {} must be in [1, 1000000]",
-                self.stats_window
-            ),
-        )?;
-        range(
-            self.rate_ewma_alpha > 0.0 && self.rate_ewma_alpha <= 1.0,
-            format!(
-                "rate_ewma_alpha = {} must be in (0, 1]",
-                self.rate_ewma_alpha
-            ),
-        )?;
-        range(
-            (2..=1000).contains(&self.rate_window),
-            format!("rate_window = {} must be in [2, 1000]", self.rate_window),
-        )?;
-        range(
-            (1..=4096).contains(&self.record_queue),
-            format!("record_queue = {} must be in [1, 4096]", self.record_queue),
-        )?;
-        let l = &self.limits;
-        range(
-            l.max_axis >= 1 && l.max_voxels >= 1 && l.max_body_bytes >= 64,
-            "limits must be positive (max_axis, max_voxels ≥ 1; max_body_bytes ≥ 64)".into(),
-        )?;
-        let c = &self.controller;
-        range(
-            (0.0..0.9).contains(&c.headroom),
-            format!("controller.headroom = {} must be in [0, 0.9)", c.headroom),
-        )?;
-        range(
-            (0.0..0.9).contains(&c.upgrade_margin),
-            format!(
-                "controller.upgrade_margin = {} must be in [0, 0.9)",
-                c.upgrade_margin
-            ),
-        )?;
-        range(
-            c.upgrade_patience >= 1 && c.max_upgrade_patience >= c.upgrade_patience,
-            "controller.upgrade_patience must be ≥ 1 and ≤ max_upgrade_patience".into(),
-        )?;
-        range(
-            (0.5..=1.0).contains(&c.forgetting),
-            format!(
-                "controller.forgetting = {} must be in [0.5, 1]",
-                c.forgetting
-            ),
-        )?;
-        range(
-            c.cost_prior.iter().all(|v| v.is_finite() && *v >= 0.0),
-            "controller.cost_prior must be finite and non-negative".into(),
-        )?;
+        let (l, c) = (&self.limits, &self.controller);
         let (lo, hi) = (MIN_SLICE_DISTANCE, MAX_SLICE_DISTANCE);
-        range(
-            lo <= c.min_slice_distance
-                && c.min_slice_distance <= c.max_slice_distance
-                && c.max_slice_distance <= hi,
-            format!(
-                "controller.min_slice_distance = {} and max_slice_distance = {} must satisfy \
-                 {lo} ≤ min ≤ max ≤ {hi} (the renderer's range)",
-                c.min_slice_distance, c.max_slice_distance
+        let slice_range = if c.min_slice_distance <= c.max_slice_distance {
+            in_range(
+                "controller.min_slice_distance",
+                c.min_slice_distance,
+                lo,
+                hi,
+            )
+            .and(in_range(
+                "controller.max_slice_distance",
+                c.max_slice_distance,
+                lo,
+                hi,
+            ))
+        } else {
+            Err("controller.min_slice_distance must be ≤ max_slice_distance".into())
+        };
+        let patience = if c.max_upgrade_patience >= c.upgrade_patience {
+            in_range(
+                "controller.upgrade_patience",
+                c.upgrade_patience,
+                1,
+                u32::MAX,
+            )
+        } else {
+            Err("controller.upgrade_patience must be ≤ max_upgrade_patience".into())
+        };
+        let prior = if c.cost_prior.iter().all(|v| v.is_finite() && *v >= 0.0) {
+            Ok(())
+        } else {
+            Err(format!(
+                "controller.cost_prior = {:?} must be finite and non-negative",
+                c.cost_prior
+            ))
+        };
+        [
+            in_range("max_connections", self.max_connections, 1, 100_000),
+            in_range("max_streams", self.max_streams, 1, 10_000),
+            positive_secs("read_timeout_s", self.read_timeout_s, 86_400.0),
+            positive_secs("message_timeout_s", self.message_timeout_s, 86_400.0),
+            in_range("limits.max_axis", l.max_axis, 1, u32::MAX),
+            in_range("limits.max_voxels", l.max_voxels, 1, u64::MAX),
+            in_range("limits.max_body_bytes", l.max_body_bytes, 64, u64::MAX),
+            in_range("jpeg_quality", self.jpeg_quality, 1, 100),
+            positive_secs("stream_active_s", self.stream_active_s, 3_600.0),
+            in_range("broadcast_capacity", self.broadcast_capacity, 1, 1024),
+            in_range("stats_window", self.stats_window, 1, 1_000_000),
+            positive_secs("shutdown_grace_s", self.shutdown_grace_s, 3_600.0),
+            in_range(
+                "rate_ewma_alpha",
+                self.rate_ewma_alpha,
+                f64::MIN_POSITIVE,
+                1.0,
             ),
-        )?;
-        range(
-            (1..=100_000).contains(&c.decisions_kept),
-            "controller.decisions_kept must be in [1, 100000]".into(),
-        )?;
+            in_range("rate_window", self.rate_window, 2, 1000),
+            in_range("record_queue", self.record_queue, 1, 4096),
+            fraction("controller.headroom", c.headroom),
+            fraction("controller.upgrade_margin", c.upgrade_margin),
+            patience,
+            in_range("controller.forgetting", c.forgetting, 0.5, 1.0),
+            prior,
+            slice_range,
+            in_range("controller.decisions_kept", c.decisions_kept, 1, 100_000),
+        ]
+        .into_iter()
+        .collect::<Result<(), String>>()
+        .map_err(ConfigError::Range)?;
         self.default_scene
             .validate()
             .map_err(|e| ConfigError::Range(format!("default_scene: {e}")))?;

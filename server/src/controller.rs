@@ -471,6 +471,14 @@ mod tests {
         Controller::new(cfg, test_frontier().pareto())
     }
 
+    /// A prior equal to the synthetic machine, so the first decision is already informed.
+    fn informed() -> ControllerConfig {
+        ControllerConfig {
+            cost_prior: [0.004, 0.0016, 0.0012],
+            ..Default::default()
+        }
+    }
+
     const DIMS: [u32; 3] = [64, 64, 64];
     const PIXELS: u64 = 128 * 128;
 
@@ -705,13 +713,8 @@ mod tests {
 
     #[test]
     fn share_halves_the_budget() {
-        // A prior equal to the synthetic machine, so the first decision is already informed.
-        let cfg = ControllerConfig {
-            cost_prior: [0.004, 0.0016, 0.0012],
-            ..Default::default()
-        };
-        let mut a = controller(cfg.clone());
-        let mut b = controller(cfg);
+        let mut a = controller(informed());
+        let mut b = controller(informed());
         let da = a.decide(&request(0.04, 1.0, MethodChoice::Auto));
         let db = b.decide(&request(0.04, 0.5, MethodChoice::Auto));
         assert!((db.budget_s - da.budget_s / 2.0).abs() < 1e-12);
@@ -723,11 +726,7 @@ mod tests {
     fn predictions_follow_the_slices_the_renderer_reports() {
         // A renderer that skips two thirds of every frame's slices (empty space, a crop box):
         // a model that counted the diagonal would think every point three times dearer.
-        let cfg = ControllerConfig {
-            cost_prior: [0.004, 0.0016, 0.0012],
-            ..Default::default()
-        };
-        let mut ctl = controller(cfg.clone());
+        let mut ctl = controller(informed());
         let req = request(0.04, 1.0, MethodChoice::Auto);
         let mut last = None;
         for _ in 0..60 {
@@ -750,7 +749,7 @@ mod tests {
             d.predicted_s
         );
         // It spends the budget the skipped slices leave on accuracy.
-        let full = controller(cfg).decide(&req);
+        let full = controller(informed()).decide(&req);
         assert!(d.error_mad < full.error_mad, "{d:?} vs {full:?}");
         // Another volume size starts again from its diagonal.
         let other = FrameRequest {

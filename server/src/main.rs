@@ -9,7 +9,7 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
-use clap::{Args, Parser, Subcommand, ValueEnum};
+use clap::{Args, Parser, Subcommand};
 use renderer::Method;
 use server::config::{BackendChoice, ImageFormat, ServerConfig};
 use server::connect::{ConnectOptions, RequestMode};
@@ -101,12 +101,6 @@ enum Command {
     },
 }
 
-#[derive(Debug, Clone, Copy, ValueEnum)]
-enum FormatArg {
-    Jpeg,
-    Png,
-}
-
 /// Every limit and knob. Unset flags keep the config file's (or the default) value.
 #[derive(Debug, Clone, Args)]
 struct Knobs {
@@ -165,7 +159,7 @@ struct Knobs {
     method: Option<String>,
     /// Live frame encoding [default: jpeg].
     #[arg(long, value_enum)]
-    publish_format: Option<FormatArg>,
+    publish_format: Option<ImageFormat>,
     /// JPEG quality 1–100 [default: 85].
     #[arg(long)]
     jpeg_quality: Option<u8>,
@@ -268,9 +262,7 @@ impl Knobs {
         set!(c.default_scene.viewport, self.viewport);
         set!(c.default_scene.preset, self.preset);
         set!(c.default_scene.latency_budget_s, self.latency_budget);
-        if let Some(e) = self.max_error {
-            c.default_scene.max_error_mad = Some(e);
-        }
+        set!(c.default_scene.max_error_mad, self.max_error.map(Some));
         if let Some(m) = &self.method {
             c.default_scene.method = if m == "auto" {
                 MethodChoice::Auto
@@ -278,12 +270,7 @@ impl Knobs {
                 MethodChoice::Fixed(m.parse::<Method>().context("--method (or auto)")?)
             };
         }
-        if let Some(f) = self.publish_format {
-            c.publish_format = match f {
-                FormatArg::Jpeg => ImageFormat::Jpeg,
-                FormatArg::Png => ImageFormat::Png,
-            };
-        }
+        set!(c.publish_format, self.publish_format);
         set!(c.jpeg_quality, self.jpeg_quality);
         set!(c.broadcast_capacity, self.broadcast_capacity);
         set!(c.stats_window, self.stats_window);
@@ -293,18 +280,14 @@ impl Knobs {
         set!(c.controller.decisions_kept, self.decisions_kept);
         set!(c.controller.max_upgrade_patience, self.max_upgrade_patience);
         set!(c.record_queue, self.record_queue);
-        if self.frontier.is_some() {
-            c.frontier = self.frontier.clone();
-        }
+        set!(c.frontier, self.frontier.clone().map(Some));
         set!(c.controller.headroom, self.headroom);
         set!(c.controller.upgrade_margin, self.upgrade_margin);
         set!(c.controller.upgrade_patience, self.upgrade_patience);
         set!(c.controller.forgetting, self.forgetting);
         set!(c.controller.min_slice_distance, self.min_slice_distance);
         set!(c.controller.max_slice_distance, self.max_slice_distance);
-        if self.record_dir.is_some() {
-            c.record_dir = self.record_dir.clone();
-        }
+        set!(c.record_dir, self.record_dir.clone().map(Some));
         set!(c.record_max_volumes, self.record_max_volumes);
         set!(c.shutdown_grace_s, self.shutdown_grace);
         c.validate()?;

@@ -408,110 +408,59 @@ mod tests {
     fn bad_updates_leave_scene_unchanged_and_name_the_field() {
         let scenes = Scenes::new(SceneRequest::default());
         let before = scenes.get("s");
-        let max_view = renderer::scene::MAX_VIEWPORT;
-        let max_el = renderer::scene::MAX_ELEVATION_DEG;
-        let bad: Vec<(SceneUpdate, &str)> = vec![
+        let parse = |json: &str| serde_json::from_str::<SceneUpdate>(json).unwrap();
+        let mut bad: Vec<(SceneUpdate, &str)> = [
+            (r#"{"preset":"nope"}"#, "unknown scene preset"),
             (
-                SceneUpdate {
-                    preset: Some("nope".into()),
-                    ..Default::default()
-                },
-                "unknown scene preset",
-            ),
-            (
-                SceneUpdate {
-                    transfer_function: Some("rainbow".into()),
-                    ..Default::default()
-                },
+                r#"{"transfer_function":"rainbow"}"#,
                 "unknown transfer-function preset",
             ),
+            (r#"{"light_dir":[0,0,0]}"#, "light_dir"),
+            (r#"{"camera_azimuth_deg":1e6}"#, "camera_azimuth_deg"),
+            (r#"{"viewport":[0,10]}"#, "viewport"),
+            (r#"{"latency_budget_s":-1}"#, "latency budget"),
+            (r#"{"max_error_mad":0}"#, "max_error_mad"),
+            // A valid field beside an invalid one: nothing of it is applied.
             (
-                SceneUpdate {
-                    light_dir: Some([0.0; 3]),
-                    ..Default::default()
-                },
-                "light_dir",
+                r#"{"light_dir":[1,0,0],"preset":"nope"}"#,
+                "unknown scene preset",
             ),
+        ]
+        .into_iter()
+        .map(|(json, what)| (parse(json), what))
+        .collect();
+        // Just beyond each limit, and what JSON cannot carry.
+        let one = |set: fn(&mut SceneUpdate)| {
+            let mut u = SceneUpdate::default();
+            set(&mut u);
+            u
+        };
+        bad.extend([
             (
-                SceneUpdate {
-                    light_dir: Some([f32::INFINITY, 0.0, 0.0]),
-                    ..Default::default()
-                },
-                "light_dir",
-            ),
-            (
-                SceneUpdate {
-                    camera_azimuth_deg: Some(f32::NAN),
-                    ..Default::default()
-                },
-                "camera_azimuth_deg",
-            ),
-            (
-                SceneUpdate {
-                    camera_azimuth_deg: Some(1e6),
-                    ..Default::default()
-                },
-                "camera_azimuth_deg",
-            ),
-            (
-                SceneUpdate {
-                    camera_elevation_deg: Some(max_el + 1.0),
-                    ..Default::default()
-                },
+                one(|u| u.camera_elevation_deg = Some(renderer::scene::MAX_ELEVATION_DEG + 1.0)),
                 "camera_elevation_deg",
             ),
             (
-                SceneUpdate {
-                    viewport: Some([0, 10]),
-                    ..Default::default()
-                },
+                one(|u| u.viewport = Some([10, renderer::scene::MAX_VIEWPORT + 1])),
                 "viewport",
             ),
             (
-                SceneUpdate {
-                    viewport: Some([10, max_view + 1]),
-                    ..Default::default()
-                },
-                "viewport",
-            ),
-            (
-                SceneUpdate {
-                    latency_budget_s: Some(-1.0),
-                    ..Default::default()
-                },
-                "latency budget",
-            ),
-            (
-                SceneUpdate {
-                    latency_budget_s: Some(f64::NAN),
-                    ..Default::default()
-                },
-                "latency budget",
-            ),
-            (
-                SceneUpdate {
-                    max_error_mad: Some(Some(0.0)),
-                    ..Default::default()
-                },
+                one(|u| u.max_error_mad = Some(Some(MAX_ERROR_MAD * 2.0))),
                 "max_error_mad",
             ),
             (
-                SceneUpdate {
-                    max_error_mad: Some(Some(MAX_ERROR_MAD * 2.0)),
-                    ..Default::default()
-                },
-                "max_error_mad",
+                one(|u| u.latency_budget_s = Some(f64::NAN)),
+                "latency budget",
             ),
-            // A valid field beside an invalid one: nothing of it is applied.
             (
-                SceneUpdate {
-                    light_dir: Some([1.0, 0.0, 0.0]),
-                    preset: Some("nope".into()),
-                    ..Default::default()
-                },
-                "unknown scene preset",
+                one(|u| u.light_dir = Some([f32::INFINITY, 0.0, 0.0])),
+                "light_dir",
             ),
-        ];
+            (
+                one(|u| u.camera_azimuth_deg = Some(f32::NAN)),
+                "camera_azimuth_deg",
+            ),
+        ]);
         for (u, what) in &bad {
             let e = scenes.update("s", u).unwrap_err();
             assert!(e.to_string().contains(what), "{u:?}: {e}");
@@ -524,7 +473,7 @@ mod tests {
                     light_dir: Some([0.0, 0.0, 2.0]),
                     viewport: Some([64, 48]),
                     camera_azimuth_deg: Some(-90.0),
-                    camera_elevation_deg: Some(max_el),
+                    camera_elevation_deg: Some(renderer::scene::MAX_ELEVATION_DEG),
                     max_error_mad: Some(Some(0.01)),
                     ..Default::default()
                 },

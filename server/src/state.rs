@@ -25,17 +25,17 @@ use crate::streams::Registry;
 #[derive(Debug)]
 pub struct Shared {
     pub config: ServerConfig,
-    pub registry: Registry,
-    pub scenes: Scenes,
-    pub board: Board,
-    pub recorders: Recorders,
-    pub connections: Connections,
-    pub frontiers: Frontiers,
     /// The renderer in words, once the render thread has built it.
     pub backend: OnceLock<String>,
     /// The ingest address, once the listener is served.
     pub listen: OnceLock<String>,
     started: Instant,
+    pub frontiers: Frontiers,
+    pub registry: Registry,
+    pub scenes: Scenes,
+    pub board: Board,
+    pub recorders: Recorders,
+    pub connections: Connections,
 }
 
 impl Shared {

@@ -76,32 +76,35 @@ async fn start_with(
     (handle, addr, task)
 }
 
-/// Waits (bounded) until the stream has settled: everything received is accounted for.
+/// Waits (bounded) until the stream has settled, then checks that everything received is
+/// accounted for: `received = rendered + skipped_stale + rejected` with nothing pending.
 async fn settled(h: &ServerHandle, stream: &str, received: u64) -> StreamStats {
     let t0 = Instant::now();
-    loop {
-        if let Some(s) = h.stream(stream)
-            && s.received >= received
-            && s.pending == 0
-            && s.in_flight == 0
-        {
-            return s;
+    let s = loop {
+        match h.stream(stream) {
+            Some(s) if s.received >= received && s.pending + s.in_flight == 0 => break s,
+            other => assert!(
+                t0.elapsed() < Duration::from_secs(20),
+                "stream {stream} did not settle: {other:?}"
+            ),
         }
-        assert!(
-            t0.elapsed() < Duration::from_secs(20),
-            "stream {stream} did not settle: {:?}",
-            h.stream(stream)
-        );
         tokio::time::sleep(Duration::from_millis(10)).await;
-    }
-}
-
-fn accounted(s: &StreamStats) {
+    };
     assert_eq!(
         s.received,
-        s.rendered + s.skipped_stale + s.rejected + s.pending + s.in_flight,
+        s.rendered + s.skipped_stale + s.rejected,
         "{s:?}"
     );
+    s
+}
+
+/// Shuts the server down and waits (bounded) for it.
+async fn stop(h: &ServerHandle, task: tokio::task::JoinHandle<()>) {
+    h.shutdown();
+    tokio::time::timeout(Duration::from_secs(10), task)
+        .await
+        .expect("server stops in time")
+        .expect("server task");
 }
 
 #[tokio::test]
@@ -120,7 +123,6 @@ async fn native_and_igtl_volumes_are_all_accounted_for() {
     let sa = settled(&h, "nat", 30).await;
     let sb = settled(&h, "igt", 30).await;
     for s in [&sa, &sb] {
-        accounted(s);
         assert_eq!(s.received, 30);
         assert_eq!(s.rejected, 0);
         assert!(s.rendered >= 1);
@@ -134,11 +136,7 @@ async fn native_and_igtl_volumes_are_all_accounted_for() {
     assert!(!h.snapshot_png("nat").unwrap().is_empty());
     assert!(!h.snapshot_exr("igt").unwrap().is_empty());
     assert!(!h.decisions("nat").unwrap().is_empty());
-    h.shutdown();
-    tokio::time::timeout(Duration::from_secs(10), task)
-        .await
-        .unwrap()
-        .unwrap();
+    stop(&h, task).await;
 }
 
 #[tokio::test]
@@ -168,8 +166,6 @@ async fn a_bad_stream_does_not_disturb_a_good_one() {
     }
     let g = settled(&h, "good", 20).await;
     let b = settled(&h, "bad", 40).await;
-    accounted(&g);
-    accounted(&b);
     assert_eq!(g.received, 20);
     assert_eq!(g.rejected, 0);
     assert_eq!(g.non_finite_voxels, 640);
@@ -177,11 +173,7 @@ async fn a_bad_stream_does_not_disturb_a_good_one() {
     assert_eq!(b.rejected, 20, "{b:?}");
     assert_eq!(b.rejected_by_reason.get("checksum"), Some(&10));
     assert_eq!(b.rejected_by_reason.get("invalid"), Some(&10));
-    h.shutdown();
-    tokio::time::timeout(Duration::from_secs(10), task)
-        .await
-        .unwrap()
-        .unwrap();
+    stop(&h, task).await;
 }
 
 #[tokio::test]
@@ -238,11 +230,7 @@ async fn connection_cap_and_read_timeout() {
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
     assert_eq!(h.status().connections_closed.total(), 3);
-    h.shutdown();
-    tokio::time::timeout(Duration::from_secs(10), task)
-        .await
-        .unwrap()
-        .unwrap();
+    stop(&h, task).await;
 }
 
 /// A renderer that holds each frame until the test lets it go: what arrives meanwhile is up to
@@ -310,15 +298,10 @@ async fn volumes_arriving_during_a_frame_are_skipped_stale_and_the_newest_wins()
     assert_eq!(second.await.unwrap(), Ok(39));
     go.send(()).unwrap();
     let s = settled(&h, "s", 40).await;
-    accounted(&s);
     assert_eq!((s.rendered, s.skipped_stale), (2, 38), "{s:?}");
     assert_eq!(h.latest_frame("s").unwrap().meta.sequence, 39);
     drop(go);
-    h.shutdown();
-    tokio::time::timeout(Duration::from_secs(10), task)
-        .await
-        .unwrap()
-        .unwrap();
+    stop(&h, task).await;
 }
 
 #[tokio::test]
@@ -345,7 +328,6 @@ async fn message_timeout_stops_tricklers_but_not_busy_senders() {
     }
     let s = settled(&h, "busy", 30).await;
     assert_eq!(s.received, 30);
-    accounted(&s);
     // A trickler that starts a frame and never finishes it is closed after the timeout.
     let mut slow = TcpStream::connect(addr).await.unwrap();
     let f = native_bytes(&volume("slow", 0, 8));
@@ -393,11 +375,7 @@ async fn message_timeout_stops_tricklers_but_not_busy_senders() {
         assert!(t0.elapsed() < Duration::from_secs(5));
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
-    h.shutdown();
-    tokio::time::timeout(Duration::from_secs(10), task)
-        .await
-        .unwrap()
-        .unwrap();
+    stop(&h, task).await;
     // `busy` and `quiet` were still open: closed by the shutdown.
     let closes = h.status().connections_closed;
     assert_eq!(

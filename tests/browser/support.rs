@@ -87,7 +87,7 @@ pub struct Demo {
     pub ingest: SocketAddr,
     pub stream: String,
     server_task: Option<JoinHandle<()>>,
-    http_task: Option<JoinHandle<Result<(), server::http::HttpError>>>,
+    http_task: Option<server::http::HttpTask>,
     feeder: Option<JoinHandle<()>>,
 }
 
@@ -388,13 +388,6 @@ pub async fn slow_ws_client(addr: SocketAddr, path: &str) -> TcpStream {
 }
 
 /// Polls `f` until it returns `Some`, at most [`WAIT`].
-pub async fn wait_for<T>(what: &str, mut f: impl FnMut() -> Option<T>) -> T {
-    let t0 = Instant::now();
-    loop {
-        if let Some(v) = f() {
-            return v;
-        }
-        assert!(t0.elapsed() < WAIT, "timed out waiting for {what}");
-        tokio::time::sleep(Duration::from_millis(25)).await;
-    }
+pub async fn wait_for<T>(what: &str, f: impl FnMut() -> Option<T>) -> T {
+    tests::wait_for(what, WAIT, f).await
 }

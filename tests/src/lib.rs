@@ -120,6 +120,41 @@ pub async fn drain(
     }
 }
 
+/// Polls `f` until it returns `Some` (every 25 ms, at most `timeout`); panics naming `what`
+/// otherwise. The condition is the value, never the time taken.
+pub async fn wait_for<T>(what: &str, timeout: Duration, mut f: impl FnMut() -> Option<T>) -> T {
+    let t0 = Instant::now();
+    loop {
+        if let Some(v) = f() {
+            return v;
+        }
+        assert!(
+            t0.elapsed() < timeout,
+            "timed out after {timeout:?} waiting for {what}"
+        );
+        tokio::time::sleep(Duration::from_millis(25)).await;
+    }
+}
+
+/// Waits (at most `timeout`) until `stream` has received at least `received` volumes and has
+/// none waiting or in flight; checks the accounting identity then.
+pub async fn settled(
+    handle: &ServerHandle,
+    stream: &str,
+    received: u64,
+    timeout: Duration,
+) -> StreamStats {
+    let what = format!("stream {stream} to settle at {received} volumes");
+    let s = wait_for(&what, timeout, || {
+        handle
+            .stream(stream)
+            .filter(|s| s.received >= received && s.pending == 0 && s.in_flight == 0)
+    })
+    .await;
+    assert!(identity_holds(&s), "accounting broken: {s:?}");
+    s
+}
+
 /// One reading of the process's memory, bytes (from `/proc/self/status`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct Memory {

@@ -21,6 +21,7 @@ use server::stats::StreamStats;
 use server::{Server, ServerConfig, ServerHandle};
 use simulator::phantom::{PhantomKind, PhantomSpec};
 use simulator::stream::{Fault, FaultPlan, StreamConfig, run_client, run_igtl_server};
+use tests::TestServer;
 use tokio::io::AsyncWriteExt;
 use tokio::net::{TcpListener, TcpStream};
 
@@ -37,26 +38,10 @@ fn config() -> ServerConfig {
     c
 }
 
-async fn start() -> (ServerHandle, String, tokio::task::JoinHandle<()>) {
-    let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let addr = listener.local_addr().unwrap().to_string();
-    let server = tokio::task::spawn_blocking(|| Server::start(config()))
+async fn start() -> TestServer {
+    TestServer::start(config(), None)
         .await
-        .unwrap()
-        .unwrap();
-    let handle = server.handle();
-    let task = tokio::spawn(async move {
-        server
-            .run(listener, std::future::pending::<()>())
-            .await
-            .unwrap();
-    });
-    (handle, addr, task)
-}
-
-async fn stop(h: ServerHandle, task: tokio::task::JoinHandle<()>) {
-    h.shutdown();
-    tokio::time::timeout(WAIT, task).await.unwrap().unwrap();
+        .expect("server starts")
 }
 
 fn spec(stream: &str, n: u32) -> PhantomSpec {
@@ -74,32 +59,10 @@ fn stream_config(addr: &str, format: WireFormat, stream: &str, count: u64) -> St
     c
 }
 
-/// Waits until the stream has taken `received` volumes and has nothing pending or in flight.
+/// Waits until the stream has taken `received` volumes and has nothing pending or in flight;
+/// every volume is accounted for then.
 async fn settled(h: &ServerHandle, stream: &str, received: u64) -> StreamStats {
-    let t0 = Instant::now();
-    loop {
-        if let Some(s) = h.stream(stream)
-            && s.received >= received
-            && s.pending == 0
-            && s.in_flight == 0
-        {
-            return s;
-        }
-        assert!(
-            t0.elapsed() < WAIT,
-            "{stream} did not settle: {:?}",
-            h.stream(stream)
-        );
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
-}
-
-fn accounted(s: &StreamStats) {
-    assert_eq!(
-        s.received,
-        s.rendered + s.skipped_stale + s.rejected + s.pending + s.in_flight,
-        "accounting broken: {s:?}"
-    );
+    tests::settled(h, stream, received, WAIT).await
 }
 
 /// Sends one known volume and checks the frame the server publishes for it against a direct
@@ -154,7 +117,8 @@ async fn check_frame_matches_direct_render(h: &ServerHandle, addr: &str, stream:
 }
 
 async fn stream_end_to_end(format: WireFormat, stream: &str) {
-    let (h, addr, task) = start().await;
+    let srv = start().await;
+    let (h, addr) = (srv.handle.clone(), srv.addr.to_string());
     let count = 40;
     let report = run_client(
         stream_config(&addr, format, stream, count),
@@ -164,7 +128,6 @@ async fn stream_end_to_end(format: WireFormat, stream: &str) {
     .unwrap();
     assert_eq!(report.frames, count);
     let s = settled(&h, stream, count).await;
-    accounted(&s);
     assert_eq!(s.received, count);
     assert_eq!(s.rejected, 0, "{s:?}");
     assert!(s.rendered >= 1);
@@ -179,9 +142,8 @@ async fn stream_end_to_end(format: WireFormat, stream: &str) {
     );
     check_frame_matches_direct_render(&h, &addr, stream).await;
     let s = settled(&h, stream, count + 1).await;
-    accounted(&s);
     assert_eq!(s.received, count + 1);
-    stop(h, task).await;
+    assert!(srv.stop().await, "server did not stop cleanly");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -196,7 +158,8 @@ async fn openigtlink_stream_end_to_end() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_faulty_stream_does_not_disturb_a_clean_one() {
-    let (h, addr, task) = start().await;
+    let srv = start().await;
+    let (h, addr) = (srv.handle.clone(), srv.addr.to_string());
     let count = 30;
     let clean = stream_config(&addr, WireFormat::Native, "clean", count);
     let mut faulty = stream_config(&addr, WireFormat::Native, "faulty", count);
@@ -219,11 +182,9 @@ async fn a_faulty_stream_does_not_disturb_a_clean_one() {
     assert_eq!(a.frames, count);
     assert_eq!(b.frames, count);
     let c = settled(&h, "clean", count).await;
-    accounted(&c);
     assert_eq!(c.received, count);
     assert_eq!(c.rejected, 0, "{c:?}");
     let f = settled(&h, "faulty", count - 5).await;
-    accounted(&f);
     assert!(f.rejected >= 5, "{f:?}");
     assert!(
         f.rejected_by_reason.get("checksum").copied().unwrap_or(0) >= 3,
@@ -231,7 +192,7 @@ async fn a_faulty_stream_does_not_disturb_a_clean_one() {
     );
     // Every good frame of the faulty stream got through.
     assert!(f.received - f.rejected >= count - 5, "{f:?}");
-    stop(h, task).await;
+    assert!(srv.stop().await, "server did not stop cleanly");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -273,7 +234,6 @@ async fn connect_mode_against_the_simulators_igtl_server() {
         let before = h.stream("plus").map_or(0, |s| s.received);
         let client = tokio::spawn(server::connect::run_client(h.clone(), opts, cancel.clone()));
         let s = settled(&h, "plus", before + stream_min).await;
-        accounted(&s);
         assert_eq!(s.rejected, 0, "{s:?}");
         assert_eq!(s.format, "igtl");
         cancel.cancel();
@@ -281,7 +241,6 @@ async fn connect_mode_against_the_simulators_igtl_server() {
         assert!(images >= stream_min, "{mode:?}: {images} images");
     }
     let s = settled(&h, "plus", 12).await;
-    accounted(&s);
     assert!(s.rendered >= 2);
     h.shutdown();
     tokio::time::timeout(WAIT, run).await.unwrap().unwrap();

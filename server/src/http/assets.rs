@@ -16,38 +16,39 @@ pub struct Asset {
     pub body: &'static [u8],
 }
 
+const HTML: &str = "text/html; charset=utf-8";
+const JS: &str = "text/javascript; charset=utf-8";
+const CSS: &str = "text/css; charset=utf-8";
+const TEXT: &str = "text/plain; charset=utf-8";
+
+const fn asset(path: &'static str, content_type: &'static str, body: &'static [u8]) -> Asset {
+    Asset {
+        path,
+        content_type,
+        body,
+    }
+}
+
 /// Every file the dashboard serves.
 pub const ASSETS: &[Asset] = &[
-    Asset {
-        path: "/",
-        content_type: "text/html; charset=utf-8",
-        body: include_bytes!("../../dashboard/index.html"),
-    },
-    Asset {
-        path: "/app.js",
-        content_type: "text/javascript; charset=utf-8",
-        body: include_bytes!("../../dashboard/app.js"),
-    },
-    Asset {
-        path: "/app.css",
-        content_type: "text/css; charset=utf-8",
-        body: include_bytes!("../../dashboard/app.css"),
-    },
-    Asset {
-        path: "/vendor/uPlot.iife.min.js",
-        content_type: "text/javascript; charset=utf-8",
-        body: include_bytes!("../../dashboard/vendor/uPlot.iife.min.js"),
-    },
-    Asset {
-        path: "/vendor/uPlot.min.css",
-        content_type: "text/css; charset=utf-8",
-        body: include_bytes!("../../dashboard/vendor/uPlot.min.css"),
-    },
-    Asset {
-        path: "/vendor/uPlot.LICENSE",
-        content_type: "text/plain; charset=utf-8",
-        body: include_bytes!("../../dashboard/vendor/uPlot.LICENSE"),
-    },
+    asset("/", HTML, include_bytes!("../../dashboard/index.html")),
+    asset("/app.js", JS, include_bytes!("../../dashboard/app.js")),
+    asset("/app.css", CSS, include_bytes!("../../dashboard/app.css")),
+    asset(
+        "/vendor/uPlot.iife.min.js",
+        JS,
+        include_bytes!("../../dashboard/vendor/uPlot.iife.min.js"),
+    ),
+    asset(
+        "/vendor/uPlot.min.css",
+        CSS,
+        include_bytes!("../../dashboard/vendor/uPlot.min.css"),
+    ),
+    asset(
+        "/vendor/uPlot.LICENSE",
+        TEXT,
+        include_bytes!("../../dashboard/vendor/uPlot.LICENSE"),
+    ),
 ];
 
 /// The page's Content-Security-Policy: everything from this origin only, frames as blob URLs,

@@ -6,6 +6,8 @@ use std::time::Duration;
 
 use thiserror::Error;
 
+use crate::config::in_range;
+
 /// Environment variable that supplies the write token when `--token` is not given.
 pub const TOKEN_ENV: &str = "ECHO4D_TOKEN";
 
@@ -143,36 +145,32 @@ impl HttpArgs {
 impl HttpConfig {
     /// Checks every limit's range.
     pub fn validate(&self) -> Result<(), HttpError> {
-        let range = |ok: bool, what: String| {
-            if ok {
-                Ok(())
-            } else {
-                Err(HttpError::Range(what))
-            }
-        };
-        range(
-            (256..=64 << 20).contains(&self.body_limit_bytes),
-            format!(
-                "body limit {} must be in [256, 64 MiB]",
-                self.body_limit_bytes
+        let ms = |d: Duration| d.as_millis();
+        [
+            in_range("--http-body-limit", self.body_limit_bytes, 256, 64 << 20),
+            in_range("--ws-max-clients", self.max_ws_clients, 1, 10_000),
+            in_range(
+                "--ws-stats-interval-ms",
+                ms(self.ws_stats_interval),
+                50,
+                60_000,
             ),
-        )?;
-        range(
-            (1..=10_000).contains(&self.max_ws_clients),
-            format!("ws clients {} must be in [1, 10000]", self.max_ws_clients),
-        )?;
-        range(
-            (Duration::from_millis(50)..=Duration::from_secs(60)).contains(&self.ws_stats_interval),
-            "ws stats interval must be in [50 ms, 60 s]".into(),
-        )?;
-        range(
-            !self.ws_send_timeout.is_zero(),
-            "ws send timeout must be positive".into(),
-        )?;
-        range(
-            (64..=1 << 20).contains(&self.ws_max_incoming_bytes),
-            "ws incoming message limit must be in [64, 1 MiB]".into(),
-        )?;
+            in_range(
+                "ws send timeout (ms)",
+                ms(self.ws_send_timeout),
+                1,
+                u128::MAX,
+            ),
+            in_range(
+                "ws incoming message limit",
+                self.ws_max_incoming_bytes,
+                64,
+                1 << 20,
+            ),
+        ]
+        .into_iter()
+        .collect::<Result<(), String>>()
+        .map_err(HttpError::Range)?;
         if let Some(t) = &self.token
             && t.chars().count() < MIN_TOKEN_LEN
         {

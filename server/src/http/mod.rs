@@ -34,12 +34,15 @@ pub use state::{AppState, HttpCounters, HttpStatus};
 
 use crate::handle::ServerHandle;
 
+/// The I/O error of the listener on `addr`.
+fn io_on(addr: SocketAddr) -> impl FnOnce(std::io::Error) -> HttpError {
+    move |source| HttpError::Io { addr, source }
+}
+
 /// Binds the HTTP listener after checking that the address is allowed with this config.
 pub async fn bind(addr: SocketAddr, cfg: &HttpConfig) -> Result<TcpListener, HttpError> {
     cfg.check_bind(addr)?;
-    TcpListener::bind(addr)
-        .await
-        .map_err(|source| HttpError::Io { addr, source })
+    TcpListener::bind(addr).await.map_err(io_on(addr))
 }
 
 /// Serves the dashboard and the API on `listener` until the server shuts down
@@ -49,20 +52,21 @@ pub async fn serve(
     listener: TcpListener,
     cfg: HttpConfig,
 ) -> Result<(), HttpError> {
-    let addr = listener.local_addr().map_err(|source| HttpError::Io {
-        addr: SocketAddr::from(([0, 0, 0, 0], 0)),
-        source,
-    })?;
+    let addr = listener
+        .local_addr()
+        .map_err(io_on(SocketAddr::from(([0, 0, 0, 0], 0))))?;
     cfg.check_bind(addr)?;
     let state = AppState::new(handle.clone(), cfg, addr.ip().is_loopback());
-    let app = routes::router(state);
     tracing::info!(%addr, "dashboard on http://{addr}/");
     let cancel = handle.shutdown_token();
-    axum::serve(listener, app)
+    axum::serve(listener, routes::router(state))
         .with_graceful_shutdown(cancel.cancelled_owned())
         .await
-        .map_err(|source| HttpError::Io { addr, source })
+        .map_err(io_on(addr))
 }
+
+/// The dashboard's task, once its listener is bound.
+pub type HttpTask = tokio::task::JoinHandle<Result<(), HttpError>>;
 
 /// Binds `addr` and spawns [`serve`] on the current runtime; returns the bound address (useful
 /// with port 0) and the task.
@@ -70,11 +74,9 @@ pub async fn spawn(
     handle: ServerHandle,
     addr: SocketAddr,
     cfg: HttpConfig,
-) -> Result<(SocketAddr, tokio::task::JoinHandle<Result<(), HttpError>>), HttpError> {
+) -> Result<(SocketAddr, HttpTask), HttpError> {
     let listener = bind(addr, &cfg).await?;
-    let local = listener
-        .local_addr()
-        .map_err(|source| HttpError::Io { addr, source })?;
+    let local = listener.local_addr().map_err(io_on(addr))?;
     Ok((local, tokio::spawn(serve(handle, listener, cfg))))
 }
 
@@ -84,7 +86,7 @@ pub async fn spawn(
 pub async fn start(
     handle: ServerHandle,
     args: &HttpArgs,
-) -> Result<(SocketAddr, tokio::task::JoinHandle<Result<(), HttpError>>), HttpError> {
+) -> Result<(SocketAddr, HttpTask), HttpError> {
     let cfg = args.to_config()?;
     let addr = handle.config().http_listen;
     spawn(handle, addr, cfg).await

@@ -48,14 +48,14 @@ pub struct ScenarioReport {
     pub rss_peak: u64,
     /// The process's peak resident set size so far (`VmHWM`) at the end of the scenario.
     pub rss_hwm: u64,
-    /// Recovery: end of a fault to the next good rendered frame of the faulted stream.
-    pub faults: u64,
-    pub recovery_max_s: Option<f64>,
-    pub recovery_mean_s: Option<f64>,
     /// Clean control stream: sent, received, rendered, rejected, latency p99.
     pub control: Option<[u64; 4]>,
     pub control_latency_p99_s: f64,
     pub panics: u64,
+    /// Recovery: end of a fault to the next good rendered frame of the faulted stream.
+    pub faults: u64,
+    pub recovery_max_s: Option<f64>,
+    pub recovery_mean_s: Option<f64>,
     /// Scenario-specific figures, in words.
     pub notes: Vec<String>,
     pub checks: Vec<Check>,

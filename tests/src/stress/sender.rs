@@ -106,6 +106,9 @@ pub struct FaultEnd {
 pub struct SendLog {
     pub stream: String,
     pub format: Option<WireFormat>,
+    /// When the first and the last frame were written.
+    pub first: Option<Instant>,
+    pub last: Option<Instant>,
     /// Intact frames written completely.
     pub clean: u64,
     /// Faulted frames written, by fault name. A garbage fault still carries its intact frame.
@@ -120,8 +123,6 @@ pub struct SendLog {
     /// Connections found closed by the server before a write (and replaced).
     pub peer_closes: u32,
     pub fault_ends: Vec<FaultEnd>,
-    pub first: Option<Instant>,
-    pub last: Option<Instant>,
     /// Non-finite voxels sent.
     pub non_finite_voxels: u64,
 }
