@@ -8,6 +8,8 @@ use protocol::igtl::{self, Header, HeaderVersion, Message, Outgoing, Status};
 use protocol::{CodecError, CoordinateFrame, DecodeError, IgtlCodec, Limits, Volume, Voxels};
 use tokio_util::codec::Decoder;
 
+mod common;
+
 const CRC64: Crc<u64> = Crc::<u64>::new(&CRC_64_ECMA_182);
 
 /// A 58-byte header, field by field (big-endian), followed by the body.
@@ -791,55 +793,29 @@ fn encoder_refuses_what_the_wire_cannot_carry() {
 
 fn arb_volume() -> impl Strategy<Value = Volume> {
     (
-        1u32..5,
-        1u32..5,
-        1u32..4,
-        0u8..3,
+        common::arb_dims(),
         "[A-Za-z0-9_]{0,20}",
         0u64..(u64::from(u32::MAX) * 1_000_000),
     )
-        .prop_flat_map(|(x, y, z, t, name, ts)| {
-            let n = (x * y * z) as usize;
-            let voxels = match t {
-                0 => prop::collection::vec(any::<u8>(), n)
-                    .prop_map(Voxels::U8)
-                    .boxed(),
-                1 => prop::collection::vec(any::<u16>(), n)
-                    .prop_map(Voxels::U16)
-                    .boxed(),
-                _ => prop::collection::vec(-1.0f32..2.0, n)
-                    .prop_map(Voxels::F32)
-                    .boxed(),
-            };
+        .prop_flat_map(|(dims, name, ts)| {
+            let n = dims.iter().product::<u32>() as usize;
             (
-                voxels,
+                common::arb_voxels(n),
                 prop::array::uniform3(0.05f32..5.0),
                 prop::array::uniform3(-300f32..300.0),
                 -3.0f32..3.0,
                 any::<bool>(),
             )
-                .prop_map(move |(voxels, spacing, origin, angle, lps)| {
-                    let (s, c) = angle.sin_cos();
-                    Volume {
-                        stream: name.clone(),
-                        sequence: 0,
-                        timestamp_us: ts,
-                        dims: [x, y, z],
-                        spacing,
-                        transform: [
-                            [c, 0.0, s, origin[0]],
-                            [0.0, 1.0, 0.0, origin[1]],
-                            [-s, 0.0, c, origin[2]],
-                            [0.0, 0.0, 0.0, 1.0],
-                        ],
-                        frame: if lps {
-                            CoordinateFrame::Lps
-                        } else {
-                            CoordinateFrame::Ras
-                        },
-                        acoustic: None,
-                        voxels,
-                    }
+                .prop_map(move |(voxels, spacing, origin, angle, lps)| Volume {
+                    stream: name.clone(),
+                    sequence: 0,
+                    timestamp_us: ts,
+                    dims,
+                    spacing,
+                    transform: common::rotation(1, angle, origin),
+                    frame: common::frame(lps),
+                    acoustic: None,
+                    voxels,
                 })
         })
 }

@@ -10,6 +10,8 @@ use protocol::{
 };
 use tokio_util::codec::Decoder;
 
+mod common;
+
 const CRC32C: Crc<u32> = Crc::<u32>::new(&CRC_32_ISCSI);
 
 /// Fields of a hand-built volume frame, written in the README's order.
@@ -704,63 +706,36 @@ fn framed_read_over_a_byte_slice() {
 }
 
 fn arb_volume() -> impl Strategy<Value = Volume> {
-    let dims = (1u32..5, 1u32..5, 1u32..4);
     (
-        dims,
-        0u8..3,
+        common::arb_dims(),
         "[a-z0-9_-]{0,12}",
-        any::<u64>(),
-        any::<u64>(),
-        any::<bool>(),
-        any::<bool>(),
+        any::<(u64, u64)>(),
+        any::<(bool, bool)>(),
     )
-        .prop_flat_map(|((x, y, z), t, name, seq, ts, lps, sector)| {
-            let n = (x * y * z) as usize;
-            let voxels = match t {
-                0 => prop::collection::vec(any::<u8>(), n)
-                    .prop_map(Voxels::U8)
-                    .boxed(),
-                1 => prop::collection::vec(any::<u16>(), n)
-                    .prop_map(Voxels::U16)
-                    .boxed(),
-                _ => prop::collection::vec(-1.0f32..2.0, n)
-                    .prop_map(Voxels::F32)
-                    .boxed(),
-            };
+        .prop_flat_map(|(dims, name, (seq, ts), (lps, sector))| {
+            let n = dims.iter().product::<u32>() as usize;
             (
-                voxels,
+                common::arb_voxels(n),
                 prop::array::uniform3(0.01f32..10.0),
                 prop::array::uniform3(-500f32..500.0),
                 -3.0f32..3.0,
             )
-                .prop_map(move |(voxels, spacing, origin, angle)| {
-                    let (s, c) = angle.sin_cos();
-                    Volume {
-                        stream: name.clone(),
-                        sequence: seq,
-                        timestamp_us: ts,
-                        dims: [x, y, z],
-                        spacing,
-                        transform: [
-                            [c, -s, 0.0, origin[0]],
-                            [s, c, 0.0, origin[1]],
-                            [0.0, 0.0, 1.0, origin[2]],
-                            [0.0, 0.0, 0.0, 1.0],
-                        ],
-                        frame: if lps {
-                            CoordinateFrame::Lps
-                        } else {
-                            CoordinateFrame::Ras
-                        },
-                        acoustic: sector.then_some(AcousticGeometry {
-                            azimuth_rad: 1.2,
-                            elevation_rad: 0.7,
-                            depth_min_mm: 3.0,
-                            depth_max_mm: 90.0,
-                            apex_mm: origin,
-                        }),
-                        voxels,
-                    }
+                .prop_map(move |(voxels, spacing, origin, angle)| Volume {
+                    stream: name.clone(),
+                    sequence: seq,
+                    timestamp_us: ts,
+                    dims,
+                    spacing,
+                    transform: common::rotation(2, angle, origin),
+                    frame: common::frame(lps),
+                    acoustic: sector.then_some(AcousticGeometry {
+                        azimuth_rad: 1.2,
+                        elevation_rad: 0.7,
+                        depth_min_mm: 3.0,
+                        depth_max_mm: 90.0,
+                        apex_mm: origin,
+                    }),
+                    voxels,
                 })
         })
 }

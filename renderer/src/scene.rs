@@ -13,12 +13,6 @@ use thiserror::Error;
 /// renderer allocate. The GPU path additionally checks the adapter's maximum 2-D texture size (a
 /// [`crate::RenderError::DeviceLimit`]).
 pub const MAX_VIEWPORT: u32 = 4096;
-/// Largest camera elevation, either way (degrees): the pole itself is degenerate for an orbit
-/// camera (the view's up vector is undefined there).
-pub const MAX_ELEVATION_DEG: f32 = 89.0;
-/// Largest camera azimuth, either way (degrees): ten turns, far beyond what a user means, so a
-/// runaway value is an error rather than a silently wrapped angle.
-pub const MAX_AZIMUTH_DEG: f32 = 3600.0;
 /// Smallest slice distance in voxel units (0.01 gives ~15,000 slices on a 128³ diagonal).
 pub const MIN_SLICE_DISTANCE: f32 = 0.01;
 /// Largest slice distance in voxel units.
@@ -369,13 +363,20 @@ pub enum Projection {
     Perspective,
 }
 
+/// Largest camera elevation, either way (degrees): the pole itself is degenerate for an orbit
+/// camera (the view's up vector is undefined there).
+pub const MAX_ELEVATION_DEG: f32 = 89.0;
+/// Largest camera azimuth, either way (degrees): ten turns, far beyond what a user means, so a
+/// runaway value is an error rather than a silently wrapped angle.
+pub const MAX_AZIMUTH_DEG: f32 = 3600.0;
+
 /// Orbit camera around the centre of the (cropped) volume.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct Camera {
     /// Rotation about the volume's +y axis (degrees).
     pub azimuth_deg: f32,
-    /// Rotation above the x–z plane (degrees, −89..89).
+    /// Rotation above the x–z plane (degrees, within ±[`MAX_ELEVATION_DEG`]).
     pub elevation_deg: f32,
     pub projection: Projection,
     /// Magnification: 1 fits the bounding sphere of the volume into the shorter viewport edge.

@@ -179,6 +179,8 @@ pub struct ServerConfig {
     /// A message that is not complete this long after its first byte closes the connection
     /// (seconds): a trickling sender cannot hold a connection slot forever.
     pub message_timeout_s: f64,
+    /// On shutdown, how long to wait for the frame in flight and the recorders (seconds).
+    pub shutdown_grace_s: f64,
     /// Decoder bounds.
     pub limits: LimitsConfig,
     /// The scene every new stream starts with.
@@ -212,8 +214,6 @@ pub struct ServerConfig {
     pub record_queue: usize,
     /// Most volumes recorded per stream (a bound on disk use); 0 = no bound.
     pub record_max_volumes: u64,
-    /// On shutdown, how long to wait for the frame in flight and the recorders (seconds).
-    pub shutdown_grace_s: f64,
 }
 
 impl Default for ServerConfig {

@@ -219,6 +219,8 @@ pub struct StreamStats {
     pub bytes: u64,
     /// Non-finite f32 voxels replaced by 0 at ingest.
     pub non_finite_voxels: u64,
+    pub recording: bool,
+    pub recorded: u64,
     pub last_sequence: Option<u64>,
     pub dims: Option<[u32; 3]>,
     pub scalar_type: Option<String>,
@@ -230,19 +232,17 @@ pub struct StreamStats {
     pub inter_arrival_ewma_s: Option<f64>,
     pub jitter_s: f64,
     pub deadline_s: f64,
+    pub deadline_misses: u64,
     /// Render-thread time per frame (upload, render, encode).
     pub frame_time_s: Percentiles,
     /// Arrival to frame ready.
     pub latency_s: Percentiles,
-    pub deadline_misses: u64,
     pub current: Option<Settings>,
     pub predicted_s: Option<f64>,
     pub measured_s: Option<f64>,
     pub estimated_error_mad: Option<f64>,
     pub settings_changes: u64,
     pub last_decision: Option<Decision>,
-    pub recording: bool,
-    pub recorded: u64,
     pub scene: SceneRequest,
 }
 

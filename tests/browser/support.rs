@@ -47,18 +47,18 @@ pub enum Renderer {
 #[derive(Debug, Clone)]
 pub struct DemoOptions {
     pub renderer: Renderer,
-    pub feed: Feed,
-    pub dims: [u32; 3],
     pub viewport: [u32; 2],
-    pub rate_hz: f64,
-    pub stream: String,
     pub publish_format: ImageFormat,
     pub jpeg_quality: u8,
+    pub feed: Feed,
+    pub stream: String,
+    pub dims: [u32; 3],
+    pub rate_hz: f64,
+    /// Phases of the heart cycle generated up front and cycled (generation off the hot path).
+    pub phases: usize,
     pub http: HttpConfig,
     /// HTTP address (port 0 picks one).
     pub http_listen: SocketAddr,
-    /// Phases of the heart cycle generated up front and cycled (generation off the hot path).
-    pub phases: usize,
 }
 
 impl Default for DemoOptions {

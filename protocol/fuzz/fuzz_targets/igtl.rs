@@ -3,19 +3,16 @@
 //! byte; the rest is the stream). Must never panic, hang or allocate past the (small) limits.
 #![no_main]
 
+mod common;
+
 use bytes::BytesMut;
 use libfuzzer_sys::fuzz_target;
-use protocol::{CodecError, IgtlCodec, Limits, igtl};
-use tokio_util::codec::Decoder;
+use protocol::{IgtlCodec, Limits, igtl};
 
 fn limits(verify_igtl_crc: bool) -> Limits {
     Limits {
-        max_axis: 64,
-        max_voxels: 64 * 64 * 64,
-        max_body_bytes: 1 << 20,
-        max_metadata_bytes: 4096,
         verify_igtl_crc,
-        ..Limits::default()
+        ..common::small_limits()
     }
 }
 
@@ -37,18 +34,6 @@ fuzz_target!(|data: &[u8]| {
             }
         }
     }
-
     // CRC off so that random bodies reach the content parsers through the codec as well.
-    let mut codec = IgtlCodec::new(limits(false));
-    let mut buf = BytesMut::new();
-    for piece in data.chunks(usize::from(chunk).max(1)) {
-        buf.extend_from_slice(piece);
-        loop {
-            match codec.decode(&mut buf) {
-                Ok(Some(_)) | Err(CodecError::Frame(_)) => {}
-                Ok(None) | Err(_) => break,
-            }
-        }
-    }
-    let _ = codec.decode_eof(&mut buf);
+    common::feed_in_chunks(IgtlCodec::new(limits(false)), data, chunk);
 });

@@ -48,10 +48,11 @@ pub struct ScenarioReport {
     pub rss_peak: u64,
     /// The process's peak resident set size so far (`VmHWM`) at the end of the scenario.
     pub rss_hwm: u64,
+    /// Panics counted during the scenario (the render thread's caught ones included).
+    pub panics: u64,
     /// Clean control stream: sent, received, rendered, rejected, latency p99.
     pub control: Option<[u64; 4]>,
     pub control_latency_p99_s: f64,
-    pub panics: u64,
     /// Recovery: end of a fault to the next good rendered frame of the faulted stream.
     pub faults: u64,
     pub recovery_max_s: Option<f64>,

@@ -58,6 +58,7 @@ pub struct SenderSpec {
     /// Stream name (native) / device name (OpenIGTLink, ≤ 20 bytes).
     pub stream: String,
     pub format: WireFormat,
+    pub seed: u64,
     pub schedule: Schedule,
     pub jitter: Duration,
     /// Hard bound on the sending time.
@@ -69,7 +70,6 @@ pub struct SenderSpec {
     pub dims_claims: BTreeSet<u64>,
     /// Replace every voxel by NaN, +Inf or −Inf (f32 volumes only).
     pub non_finite: bool,
-    pub seed: u64,
 }
 
 impl SenderSpec {

@@ -15,14 +15,14 @@ use renderer::{
 pub struct StabilityRow {
     pub parameter: String,
     pub value: String,
+    pub reference: String,
+    pub ok: bool,
     /// `None` when the frame was (correctly) refused; the message is in `note`.
     pub non_finite: Option<u64>,
     pub min: f32,
     pub max: f32,
     /// Mean absolute difference against the row's reference (all pixels).
     pub error: Option<f64>,
-    pub reference: String,
-    pub ok: bool,
     pub note: String,
 }
 
