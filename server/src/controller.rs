@@ -439,26 +439,25 @@ mod tests {
 
     /// A synthetic frontier shaped like the measured one: for each method a ladder of d.
     fn test_frontier() -> Frontier {
-        let mut points = Vec::new();
-        for (k, &d) in [0.25f32, 0.35, 0.5, 0.7, 1.0, 1.4, 2.0, 2.8, 4.0]
+        let ladder = [0.25f32, 0.35, 0.5, 0.7, 1.0, 1.4, 2.0, 2.8, 4.0];
+        // (method, n, cost × d, error / d): PI-SCS dearer and twice as accurate as ICS.
+        let methods = [
+            (Method::PiScs, 1, 3.25, 0.002),
+            (Method::Ics, 0, 2.0, 0.004),
+        ];
+        let points = ladder
             .iter()
             .enumerate()
-        {
-            points.push(FrontierPoint {
-                method: Method::PiScs,
-                slice_distance: d,
-                subsamples: 1,
-                relative_cost: 3.25 / f64::from(d),
-                error_mad: 0.002 * f64::from(d) + 0.0001 * k as f64,
-            });
-            points.push(FrontierPoint {
-                method: Method::Ics,
-                slice_distance: d,
-                subsamples: 0,
-                relative_cost: 2.0 / f64::from(d),
-                error_mad: 0.004 * f64::from(d) + 0.0001 * k as f64,
-            });
-        }
+            .flat_map(|(k, &d)| {
+                methods.map(|(method, subsamples, cost, error)| FrontierPoint {
+                    method,
+                    slice_distance: d,
+                    subsamples,
+                    relative_cost: cost / f64::from(d),
+                    error_mad: error * f64::from(d) + 0.0001 * k as f64,
+                })
+            })
+            .collect();
         Frontier {
             schema_version: FRONTIER_SCHEMA_VERSION,
             scene_class: "heart".into(),

@@ -340,14 +340,6 @@ impl Registry {
         self.lock().streams.keys().next().cloned()
     }
 
-    /// The stream's inter-arrival period now.
-    pub fn period_s(&self, stream: &str) -> Option<f64> {
-        self.lock()
-            .streams
-            .get(stream)
-            .and_then(|s| s.tracker.period_s())
-    }
-
     /// Writes the stream's counters into `stats`; `false` for an unknown stream.
     pub fn fill_stream(&self, stream: &str, stats: &mut StreamStats) -> bool {
         match self.lock().streams.get(stream) {
