@@ -223,8 +223,11 @@ async fn dashboard_in_headless_chromium() {
     })
     .await;
     assert_ne!(changed, first);
-    let n1 = js(&c, FRAMES).await.as_f64().unwrap_or(0.0);
-    assert!(n1 > n0, "frame counter did not advance ({n0} → {n1})");
+    // The image read above may be one the counter already counted: wait for the next one.
+    wait_js(&c, "the frame counter to advance", FRAMES, |v| {
+        v.as_f64() > Some(n0)
+    })
+    .await;
 
     // The charts fill.
     let p0 = wait_js(
