@@ -5,13 +5,16 @@
 
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
+use std::str::FromStr;
 use std::time::Duration;
 
-use serde::{Deserialize, Serialize};
+use renderer::BackendKind;
+use renderer::scene::{MAX_SLICE_DISTANCE, MIN_SLICE_DISTANCE};
+use serde::{Deserialize, Deserializer, Serialize, Serializer};
 use thiserror::Error;
 
 use crate::controller::ControllerConfig;
-use crate::params::StreamScene;
+use crate::scene::SceneRequest;
 
 /// Default TCP port for volume ingest (the OpenIGTLink port; the native format shares it).
 pub const DEFAULT_PORT: u16 = 18944;
@@ -22,7 +25,7 @@ pub const DEFAULT_HTTP_PORT: u16 = 8080;
 pub const MAX_CONFIG_FILE_BYTES: u64 = 1 << 20;
 
 /// Image encoding of the frames published to live subscribers.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
 pub enum ImageFormat {
     #[default]
@@ -30,18 +33,95 @@ pub enum ImageFormat {
     Png,
 }
 
-/// Which renderer backend to ask for.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "snake_case")]
+/// Which renderer the render thread runs: one of the renderer's backends, the renderer's own
+/// choice, or the server's synthetic stand-in. Spelt `auto`, `gpu`, `cpu`, `reference`,
+/// `synthetic` in the config file and on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
 pub enum BackendChoice {
-    /// The GPU (hardware or lavapipe) when one initialises, the CPU path otherwise.
+    /// `renderer::Renderer::new_auto`: a hardware GPU when the machine has one, else the CPU
+    /// path (a software Vulkan device is never chosen: the CPU path is faster on the same cores).
     #[default]
     Auto,
-    Gpu,
-    Cpu,
-    /// A cost-model stand-in that draws a projection: for tests and machines where the renderer
-    /// cannot run at all. Not for clinical pictures.
+    /// This backend of the renderer, or the start fails.
+    Renderer(BackendKind),
+    /// A cost-model stand-in that draws a projection ([`crate::render::SyntheticRenderer`]):
+    /// for tests and machines where the renderer cannot run at all. Not for clinical pictures.
     Synthetic,
+}
+
+impl BackendChoice {
+    pub const ALL: [BackendChoice; 5] = [
+        BackendChoice::Auto,
+        BackendChoice::Renderer(BackendKind::Gpu),
+        BackendChoice::Renderer(BackendKind::Cpu),
+        BackendChoice::Renderer(BackendKind::Reference),
+        BackendChoice::Synthetic,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            BackendChoice::Auto => "auto",
+            BackendChoice::Renderer(kind) => kind.name(),
+            BackendChoice::Synthetic => "synthetic",
+        }
+    }
+
+    /// What each choice means, for `--help`.
+    fn help(self) -> &'static str {
+        match self {
+            BackendChoice::Auto => "a hardware GPU if there is one, else the CPU path",
+            BackendChoice::Renderer(BackendKind::Gpu) => "wgpu on the first adapter",
+            BackendChoice::Renderer(BackendKind::Cpu) => "the renderer's CPU path",
+            BackendChoice::Renderer(BackendKind::Reference) => {
+                "the renderer's f64 reference path (slow; for comparisons)"
+            }
+            BackendChoice::Synthetic => "a cost-model stand-in for tests, no real picture",
+        }
+    }
+}
+
+impl FromStr for BackendChoice {
+    type Err = String;
+    /// The server's own choices, else one of the renderer's backends by its name.
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "auto" => Ok(BackendChoice::Auto),
+            "synthetic" => Ok(BackendChoice::Synthetic),
+            kind => kind.parse().map(BackendChoice::Renderer).map_err(|_| {
+                let names: Vec<&str> = BackendChoice::ALL.iter().map(|c| c.name()).collect();
+                format!("unknown backend {s:?}; allowed: {}", names.join(", "))
+            }),
+        }
+    }
+}
+
+impl Serialize for BackendChoice {
+    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(self.name())
+    }
+}
+
+impl<'de> Deserialize<'de> for BackendChoice {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let s = String::deserialize(d)?;
+        s.parse().map_err(serde::de::Error::custom)
+    }
+}
+
+impl std::fmt::Display for BackendChoice {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl clap::ValueEnum for BackendChoice {
+    fn value_variants<'a>() -> &'a [Self] {
+        &BackendChoice::ALL
+    }
+
+    fn to_possible_value(&self) -> Option<clap::builder::PossibleValue> {
+        Some(clap::builder::PossibleValue::new(self.name()).help(self.help()))
+    }
 }
 
 /// Decoder bounds (mirrors `protocol::Limits`; every size from the wire is checked before
@@ -99,10 +179,12 @@ pub struct ServerConfig {
     /// A message that is not complete this long after its first byte closes the connection
     /// (seconds): a trickling sender cannot hold a connection slot forever.
     pub message_timeout_s: f64,
+    /// On shutdown, how long to wait for the frame in flight and the recorders (seconds).
+    pub shutdown_grace_s: f64,
     /// Decoder bounds.
     pub limits: LimitsConfig,
     /// The scene every new stream starts with.
-    pub default_scene: StreamScene,
+    pub default_scene: SceneRequest,
     /// Renderer backend.
     pub backend: BackendChoice,
     /// Encoding of live frames.
@@ -132,8 +214,6 @@ pub struct ServerConfig {
     pub record_queue: usize,
     /// Most volumes recorded per stream (a bound on disk use); 0 = no bound.
     pub record_max_volumes: u64,
-    /// On shutdown, how long to wait for the frame in flight and the recorders (seconds).
-    pub shutdown_grace_s: f64,
 }
 
 impl Default for ServerConfig {
@@ -146,7 +226,7 @@ impl Default for ServerConfig {
             read_timeout_s: 10.0,
             message_timeout_s: 30.0,
             limits: LimitsConfig::default(),
-            default_scene: StreamScene::default(),
+            default_scene: SceneRequest::default(),
             backend: BackendChoice::Auto,
             publish_format: ImageFormat::Jpeg,
             jpeg_quality: 85,
@@ -165,29 +245,75 @@ impl Default for ServerConfig {
     }
 }
 
-/// Why a configuration was refused.
+/// Why a file the server reads at start-up (config, frontier) could not be read.
 #[derive(Debug, Error)]
-pub enum ConfigError {
-    #[error("cannot read config file {path}: {source}")]
+pub enum FileError {
+    #[error("cannot read {path}: {source}")]
     Io {
         path: String,
         source: std::io::Error,
     },
-    #[error("config file is {0} bytes, more than the {MAX_CONFIG_FILE_BYTES} accepted")]
-    TooLarge(u64),
+    #[error("{path} is {len} bytes, more than the {max} accepted")]
+    TooLarge { path: String, len: u64, max: u64 },
+}
+
+/// Reads a text file of at most `max` bytes; a larger one is refused before it is read.
+pub fn read_bounded(path: &Path, max: u64) -> Result<String, FileError> {
+    let io = |source| FileError::Io {
+        path: path.display().to_string(),
+        source,
+    };
+    let len = std::fs::metadata(path).map_err(io)?.len();
+    if len > max {
+        return Err(FileError::TooLarge {
+            path: path.display().to_string(),
+            len,
+            max,
+        });
+    }
+    std::fs::read_to_string(path).map_err(io)
+}
+
+/// Why a configuration was refused.
+#[derive(Debug, Error)]
+pub enum ConfigError {
+    #[error("config file: {0}")]
+    File(#[from] FileError),
     #[error("config file is not valid TOML for this server: {0}")]
     Toml(#[from] toml::de::Error),
     #[error("config value out of range: {0}")]
     Range(String),
 }
 
-fn positive_secs(name: &str, v: f64, max: f64) -> Result<(), ConfigError> {
-    if v.is_finite() && v > 0.0 && v <= max {
+/// `Ok` when `lo ≤ v ≤ hi`, else the message naming the key, its value and its range.
+pub fn in_range<T: PartialOrd + std::fmt::Display>(
+    key: &str,
+    v: T,
+    lo: T,
+    hi: T,
+) -> Result<(), String> {
+    if lo <= v && v <= hi {
         Ok(())
     } else {
-        Err(ConfigError::Range(format!(
-            "{name} = {v} must be in (0, {max}]"
-        )))
+        Err(format!("{key} = {v} must be in [{lo}, {hi}]"))
+    }
+}
+
+/// `Ok` for a duration in seconds in `(0, max]`.
+fn positive_secs(key: &str, v: f64, max: f64) -> Result<(), String> {
+    if v > 0.0 && v <= max {
+        Ok(())
+    } else {
+        Err(format!("{key} = {v} must be in (0, {max}] seconds"))
+    }
+}
+
+/// `Ok` for a fraction in `[0, 0.9)`: more would leave nothing of the deadline.
+fn fraction(key: &str, v: f64) -> Result<(), String> {
+    if (0.0..0.9).contains(&v) {
+        Ok(())
+    } else {
+        Err(format!("{key} = {v} must be in [0, 0.9)"))
     }
 }
 
@@ -199,114 +325,79 @@ impl ServerConfig {
     }
 
     pub fn load(path: &Path) -> Result<ServerConfig, ConfigError> {
-        let io = |source| ConfigError::Io {
-            path: path.display().to_string(),
-            source,
-        };
-        let len = std::fs::metadata(path).map_err(io)?.len();
-        if len > MAX_CONFIG_FILE_BYTES {
-            return Err(ConfigError::TooLarge(len));
-        }
-        ServerConfig::from_toml_str(&std::fs::read_to_string(path).map_err(io)?)
+        ServerConfig::from_toml_str(&read_bounded(path, MAX_CONFIG_FILE_BYTES)?)
     }
 
     /// Checks every knob's range, so a bad file fails at start-up with the field's name.
     pub fn validate(&self) -> Result<(), ConfigError> {
-        let range = |ok: bool, what: String| {
-            if ok {
-                Ok(())
-            } else {
-                Err(ConfigError::Range(what))
-            }
+        let (l, c) = (&self.limits, &self.controller);
+        let (lo, hi) = (MIN_SLICE_DISTANCE, MAX_SLICE_DISTANCE);
+        let slice_range = if c.min_slice_distance <= c.max_slice_distance {
+            in_range(
+                "controller.min_slice_distance",
+                c.min_slice_distance,
+                lo,
+                hi,
+            )
+            .and(in_range(
+                "controller.max_slice_distance",
+                c.max_slice_distance,
+                lo,
+                hi,
+            ))
+        } else {
+            Err("controller.min_slice_distance must be ≤ max_slice_distance".into())
         };
-        range(
-            (1..=100_000).contains(&self.max_connections),
-            format!(
-                "max_connections = {} must be in [1, 100000]",
-                self.max_connections
+        let patience = if c.max_upgrade_patience >= c.upgrade_patience {
+            in_range(
+                "controller.upgrade_patience",
+                c.upgrade_patience,
+                1,
+                u32::MAX,
+            )
+        } else {
+            Err("controller.upgrade_patience must be ≤ max_upgrade_patience".into())
+        };
+        let prior = if c.cost_prior.iter().all(|v| v.is_finite() && *v >= 0.0) {
+            Ok(())
+        } else {
+            Err(format!(
+                "controller.cost_prior = {:?} must be finite and non-negative",
+                c.cost_prior
+            ))
+        };
+        [
+            in_range("max_connections", self.max_connections, 1, 100_000),
+            in_range("max_streams", self.max_streams, 1, 10_000),
+            positive_secs("read_timeout_s", self.read_timeout_s, 86_400.0),
+            positive_secs("message_timeout_s", self.message_timeout_s, 86_400.0),
+            in_range("limits.max_axis", l.max_axis, 1, u32::MAX),
+            in_range("limits.max_voxels", l.max_voxels, 1, u64::MAX),
+            in_range("limits.max_body_bytes", l.max_body_bytes, 64, u64::MAX),
+            in_range("jpeg_quality", self.jpeg_quality, 1, 100),
+            positive_secs("stream_active_s", self.stream_active_s, 3_600.0),
+            in_range("broadcast_capacity", self.broadcast_capacity, 1, 1024),
+            in_range("stats_window", self.stats_window, 1, 1_000_000),
+            positive_secs("shutdown_grace_s", self.shutdown_grace_s, 3_600.0),
+            in_range(
+                "rate_ewma_alpha",
+                self.rate_ewma_alpha,
+                f64::MIN_POSITIVE,
+                1.0,
             ),
-        )?;
-        range(
-            (1..=10_000).contains(&self.max_streams),
-            format!("max_streams = {} must be in [1, 10000]", self.max_streams),
-        )?;
-        positive_secs("read_timeout_s", self.read_timeout_s, 86_400.0)?;
-        positive_secs("message_timeout_s", self.message_timeout_s, 86_400.0)?;
-        positive_secs("stream_active_s", self.stream_active_s, 3_600.0)?;
-        positive_secs("shutdown_grace_s", self.shutdown_grace_s, 3_600.0)?;
-        range(
-            (1..=100).contains(&self.jpeg_quality),
-            format!("jpeg_quality = {} must be in [1, 100]", self.jpeg_quality),
-        )?;
-        range(
-            (1..=1024).contains(&self.broadcast_capacity),
-            format!(
-                "broadcast_capacity = {} must be in [1, 1024]",
-                self.broadcast_capacity
-            ),
-        )?;
-        range(
-            (1..=1_000_000).contains(&self.stats_window),
-            format!(
-                "stats_window = {} must be in [1, 1000000]",
-                self.stats_window
-            ),
-        )?;
-        range(
-            self.rate_ewma_alpha > 0.0 && self.rate_ewma_alpha <= 1.0,
-            format!(
-                "rate_ewma_alpha = {} must be in (0, 1]",
-                self.rate_ewma_alpha
-            ),
-        )?;
-        range(
-            (2..=1000).contains(&self.rate_window),
-            format!("rate_window = {} must be in [2, 1000]", self.rate_window),
-        )?;
-        range(
-            (1..=4096).contains(&self.record_queue),
-            format!("record_queue = {} must be in [1, 4096]", self.record_queue),
-        )?;
-        let l = &self.limits;
-        range(
-            l.max_axis >= 1 && l.max_voxels >= 1 && l.max_body_bytes >= 64,
-            "limits must be positive (max_axis, max_voxels ≥ 1; max_body_bytes ≥ 64)".into(),
-        )?;
-        let c = &self.controller;
-        range(
-            (0.0..0.9).contains(&c.headroom),
-            format!("controller.headroom = {} must be in [0, 0.9)", c.headroom),
-        )?;
-        range(
-            (0.0..0.9).contains(&c.upgrade_margin),
-            format!(
-                "controller.upgrade_margin = {} must be in [0, 0.9)",
-                c.upgrade_margin
-            ),
-        )?;
-        range(
-            c.upgrade_patience >= 1 && c.max_upgrade_patience >= c.upgrade_patience,
-            "controller.upgrade_patience must be ≥ 1 and ≤ max_upgrade_patience".into(),
-        )?;
-        range(
-            (0.5..=1.0).contains(&c.forgetting),
-            format!(
-                "controller.forgetting = {} must be in [0.5, 1]",
-                c.forgetting
-            ),
-        )?;
-        range(
-            c.cost_prior.iter().all(|v| v.is_finite() && *v >= 0.0),
-            "controller.cost_prior must be finite and non-negative".into(),
-        )?;
-        range(
-            c.min_slice_distance > 0.0 && c.min_slice_distance <= c.max_slice_distance,
-            "controller.min_slice_distance must be positive and ≤ max_slice_distance".into(),
-        )?;
-        range(
-            (1..=100_000).contains(&c.decisions_kept),
-            "controller.decisions_kept must be in [1, 100000]".into(),
-        )?;
+            in_range("rate_window", self.rate_window, 2, 1000),
+            in_range("record_queue", self.record_queue, 1, 4096),
+            fraction("controller.headroom", c.headroom),
+            fraction("controller.upgrade_margin", c.upgrade_margin),
+            patience,
+            in_range("controller.forgetting", c.forgetting, 0.5, 1.0),
+            prior,
+            slice_range,
+            in_range("controller.decisions_kept", c.decisions_kept, 1, 100_000),
+        ]
+        .into_iter()
+        .collect::<Result<(), String>>()
+        .map_err(ConfigError::Range)?;
         self.default_scene
             .validate()
             .map_err(|e| ConfigError::Range(format!("default_scene: {e}")))?;
@@ -334,7 +425,8 @@ mod tests {
 
     #[test]
     fn config_file_takes_the_renderers_method_names_and_the_old_ones() {
-        use crate::params::{Method, MethodChoice};
+        use crate::scene::MethodChoice;
+        use renderer::Method;
         for (name, want) in [
             ("pi-ics", Method::PiIcs),
             ("raycast-phong", Method::RaycastPhong),
@@ -351,6 +443,29 @@ mod tests {
                 "[default_scene.method]\nmode = \"fixed\"\nmethod = \"pi ics\"\n"
             )
             .is_err()
+        );
+    }
+
+    #[test]
+    fn backend_names_round_trip() {
+        for c in BackendChoice::ALL {
+            assert_eq!(c.name().parse::<BackendChoice>(), Ok(c));
+            let cfg = ServerConfig::from_toml_str(&format!("backend = \"{c}\"")).unwrap();
+            assert_eq!(cfg.backend, c);
+            assert!(
+                ServerConfig {
+                    backend: c,
+                    ..ServerConfig::default()
+                }
+                .validate()
+                .is_ok()
+            );
+        }
+        let e = ServerConfig::from_toml_str("backend = \"lavapipe\"").unwrap_err();
+        assert!(
+            e.to_string()
+                .contains("auto, gpu, cpu, reference, synthetic"),
+            "{e}"
         );
     }
 
@@ -380,6 +495,8 @@ mod tests {
             "[controller]\nforgetting = 0.1",
             "unknown_key = 1",
             "[default_scene]\nviewport = [0, 10]",
+            "[default_scene]\npreset = \"no-such-preset\"",
+            "[controller]\nmax_slice_distance = 100.0",
         ] {
             assert!(ServerConfig::from_toml_str(bad).is_err(), "{bad} accepted");
         }

@@ -1,6 +1,9 @@
 //! Ingest: one task per connection. It tells the wire format from the first bytes (native and
 //! OpenIGTLink share the port), decodes with the protocol crate's codecs, hands volumes to the
-//! registry's latest-wins slots, and counts every rejected message by reason.
+//! registry's latest-wins slots ([`offer`]), and counts every rejected message by reason.
+//!
+//! [`offer`] does a volume's O(volume) work (replacing non-finite voxels, the recorder's copy)
+//! before the registry's lock is taken, so ingest never holds up the render thread's hand-off.
 //!
 //! Bounds: the connection cap is a semaphore in `server.rs`; here a connection that sends
 //! nothing for `read_timeout_s` is closed, and so is one whose current message is not complete
@@ -10,22 +13,160 @@
 //! A bad message is counted against the connection's stream (the last stream it named) and
 //! skipped when the decoder can resynchronise; the connection is closed when it cannot.
 
+use std::collections::BTreeMap;
 use std::net::SocketAddr;
-use std::sync::Arc;
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use bytes::BytesMut;
 use protocol::igtl::{IgtlCodec, Message};
 use protocol::native::{NativeCodec, NativeMessage};
-use protocol::{Limits, WireFormat, sniff};
+use protocol::{DecodeError, Limits, Volume, WireFormat, sniff};
 use thiserror::Error;
 use tokio::io::{AsyncRead, AsyncReadExt};
 use tokio_util::codec::Decoder;
 use tokio_util::sync::CancellationToken;
 
 use crate::config::{LimitsConfig, ServerConfig};
-use crate::stats::CloseReason;
-use crate::streams::{Registry, reason_key};
+use crate::record::Recorder;
+use crate::state::Shared;
+use crate::stats::{CloseReason, StreamStats};
+use crate::streams::Arrival;
+
+/// Name given to volumes that arrive without a stream / device name.
+pub const DEFAULT_STREAM: &str = "default";
+
+/// Short, stable key of a decode error for the per-reason counters.
+pub fn reason_key(e: &DecodeError) -> &'static str {
+    match e {
+        DecodeError::Invalid(_) => "invalid",
+        DecodeError::Unsupported(_) => "unsupported",
+        DecodeError::LimitExceeded { .. } => "limit_exceeded",
+        DecodeError::Checksum { .. } => "checksum",
+    }
+}
+
+/// The stream a volume belongs to: its own name, or [`DEFAULT_STREAM`].
+fn stream_name(v: &Volume) -> String {
+    if v.stream.is_empty() {
+        DEFAULT_STREAM.to_owned()
+    } else {
+        v.stream.clone()
+    }
+}
+
+/// Counts a message the decoder refused against the connection's stream; `Err` when the
+/// decoder cannot find the next message (the connection must close).
+fn skip_bad_message(
+    e: &protocol::CodecError,
+    stream: Option<&str>,
+    shared: &Shared,
+    peer: &str,
+) -> Result<(), IngestError> {
+    shared
+        .registry
+        .reject(stream, e.decode_error().map_or("io", reason_key));
+    if !e.is_recoverable() {
+        return Err(IngestError::Fatal(e.to_string()));
+    }
+    tracing::debug!(%peer, error = %e, "bad message skipped");
+    Ok(())
+}
+
+/// Hands a decoded volume to its stream's latest-wins slot. `false` when it was refused
+/// (counted: an invalid volume against its stream, a stream over `max_streams` server-wide).
+pub fn offer(shared: &Shared, mut volume: Volume, format: &str, peer: &str) -> bool {
+    if volume.stream.is_empty() {
+        volume.stream = stream_name(&volume);
+    }
+    if !shared.registry.admit(&volume.stream, format, peer) {
+        return false;
+    }
+    let bytes = volume.byte_len();
+    if let Err(e) = volume.validate() {
+        tracing::debug!(stream = %volume.stream, error = %e, "volume rejected");
+        shared
+            .registry
+            .reject_volume(&volume.stream, bytes, "invalid_volume");
+        return false;
+    }
+    // O(volume), outside every lock: the renderer never sees NaN / Inf (counted), and the
+    // recorder takes its own copy.
+    let non_finite = volume.sanitize_non_finite() as u64;
+    shared.recorders.offer(&volume);
+    let arrival = Arrival {
+        format,
+        peer,
+        bytes,
+        non_finite,
+    };
+    shared.registry.offer(volume, arrival)
+}
+
+/// One recorder per admitted stream when recording is configured (`record_dir`).
+#[derive(Debug)]
+pub struct Recorders {
+    dir: Option<PathBuf>,
+    queue: usize,
+    max_volumes: u64,
+    by_stream: Mutex<BTreeMap<String, Arc<Recorder>>>,
+}
+
+impl Recorders {
+    pub fn new(config: &ServerConfig) -> Self {
+        Recorders {
+            dir: config.record_dir.clone(),
+            queue: config.record_queue,
+            max_volumes: config.record_max_volumes,
+            by_stream: Mutex::new(BTreeMap::new()),
+        }
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, BTreeMap<String, Arc<Recorder>>> {
+        // The map only gains whole entries: a panic elsewhere cannot corrupt it.
+        self.by_stream.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Queues a copy of `volume` for its stream's recorder (started on the stream's first
+    /// volume). The copy is made after this map's lock is released.
+    fn offer(&self, volume: &Volume) {
+        let Some(dir) = &self.dir else { return };
+        let recorder = self
+            .lock()
+            .entry(volume.stream.clone())
+            .or_insert_with(|| {
+                Arc::new(Recorder::start(
+                    dir,
+                    &volume.stream,
+                    self.queue,
+                    self.max_volumes,
+                ))
+            })
+            .clone();
+        recorder.offer(volume);
+    }
+
+    /// Writes whether the stream is recorded and how many volumes are on disk.
+    pub fn fill(&self, stream: &str, stats: &mut StreamStats) {
+        if let Some(r) = self.lock().get(stream) {
+            stats.recording = true;
+            stats.recorded = r.written();
+        }
+    }
+
+    /// Stops every recorder and waits for their files to be written.
+    pub fn finish(&self) {
+        let all = std::mem::take(&mut *self.lock());
+        for r in all.into_values() {
+            // After shutdown nobody else holds one; were one still held, its drop would wait
+            // for the files in the same way.
+            if let Ok(r) = Arc::try_unwrap(r) {
+                r.finish();
+            }
+        }
+    }
+}
 
 /// How a connection ended without an error.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -151,7 +292,7 @@ impl IgtlIngest {
     }
 
     /// Decodes every complete message in `buf`; `Err` when the connection must close.
-    pub fn drain(&mut self, buf: &mut BytesMut, registry: &Registry) -> Result<(), IngestError> {
+    pub fn drain(&mut self, buf: &mut BytesMut, shared: &Shared) -> Result<(), IngestError> {
         loop {
             match self.codec.decode(buf) {
                 Ok(None) => return Ok(()),
@@ -160,18 +301,14 @@ impl IgtlIngest {
                         if v.stream.is_empty() {
                             v.stream = header.device.clone();
                         }
-                        self.stream = Some(if v.stream.is_empty() {
-                            crate::streams::DEFAULT_STREAM.to_owned()
-                        } else {
-                            v.stream.clone()
-                        });
+                        self.stream = Some(stream_name(&v));
                         // OpenIGTLink IMAGE has no sequence number: number the images of
                         // the connection so frames can be matched to volumes.
                         if v.sequence == 0 {
                             v.sequence = self.images;
                         }
                         self.images += 1;
-                        registry.offer(v, "igtl", &self.peer);
+                        offer(shared, v, "igtl", &self.peer);
                     }
                     Message::Status(s) => {
                         tracing::debug!(peer = %self.peer, code = s.code, message = %s.message, "STATUS");
@@ -187,14 +324,7 @@ impl IgtlIngest {
                         tracing::debug!(peer = %self.peer, %type_name, "unknown message skipped");
                     }
                 },
-                Err(e) => {
-                    let key = e.decode_error().map_or("io", reason_key);
-                    registry.reject(self.stream.as_deref(), key);
-                    if !e.is_recoverable() {
-                        return Err(IngestError::Fatal(e.to_string()));
-                    }
-                    tracing::debug!(peer = %self.peer, error = %e, "bad OpenIGTLink message skipped");
-                }
+                Err(e) => skip_bad_message(&e, self.stream.as_deref(), shared, &self.peer)?,
             }
         }
     }
@@ -220,17 +350,13 @@ impl NativeIngest {
         }
     }
 
-    pub fn drain(&mut self, buf: &mut BytesMut, registry: &Registry) -> Result<(), IngestError> {
+    pub fn drain(&mut self, buf: &mut BytesMut, shared: &Shared) -> Result<(), IngestError> {
         loop {
             match self.codec.decode(buf) {
                 Ok(None) => return Ok(()),
                 Ok(Some(NativeMessage::Volume(v))) => {
-                    self.stream = Some(if v.stream.is_empty() {
-                        crate::streams::DEFAULT_STREAM.to_owned()
-                    } else {
-                        v.stream.clone()
-                    });
-                    registry.offer(v, "native", &self.peer);
+                    self.stream = Some(stream_name(&v));
+                    offer(shared, v, "native", &self.peer);
                 }
                 Ok(Some(NativeMessage::Hello(h))) => {
                     tracing::info!(peer = %self.peer, client = %h.client, "native hello");
@@ -241,14 +367,7 @@ impl NativeIngest {
                     self.bye = true;
                     return Ok(());
                 }
-                Err(e) => {
-                    let key = e.decode_error().map_or("io", reason_key);
-                    registry.reject(self.stream.as_deref(), key);
-                    if !e.is_recoverable() {
-                        return Err(IngestError::Fatal(e.to_string()));
-                    }
-                    tracing::debug!(peer = %self.peer, error = %e, "bad native frame skipped");
-                }
+                Err(e) => skip_bad_message(&e, self.stream.as_deref(), shared, &self.peer)?,
             }
         }
     }
@@ -258,10 +377,10 @@ impl NativeIngest {
 pub async fn serve_connection<S: AsyncRead + Unpin>(
     mut socket: S,
     peer: SocketAddr,
-    registry: Arc<Registry>,
+    shared: Arc<Shared>,
     cancel: CancellationToken,
 ) -> Result<Ended, IngestError> {
-    let cfg = registry.config().clone();
+    let cfg = &shared.config;
     let limits = protocol_limits(&cfg.limits);
     let mut buf = BytesMut::with_capacity(64 * 1024);
     let mut partial = None;
@@ -271,14 +390,14 @@ pub async fn serve_connection<S: AsyncRead + Unpin>(
             match sniff(&buf) {
                 Some(f) => break f,
                 None => {
-                    registry.reject(None, "unknown_format");
+                    shared.registry.reject(None, "unknown_format");
                     let head = buf[..buf.len().min(8)].to_vec();
                     return Err(IngestError::UnknownFormat(head));
                 }
             }
         }
         let more = tokio::select! {
-            r = read_some(&mut socket, &mut buf, &cfg, &mut partial) => r?,
+            r = read_some(&mut socket, &mut buf, cfg, &mut partial) => r?,
             _ = cancel.cancelled() => return Ok(Ended::Shutdown),
         };
         if !more {
@@ -286,44 +405,83 @@ pub async fn serve_connection<S: AsyncRead + Unpin>(
         }
     };
     tracing::debug!(%peer, format = format_name(format), "connection");
-    let peer_s = peer.to_string();
+    let peer = peer.to_string();
+    let mut conn = Connection {
+        socket,
+        buf,
+        partial,
+        shared: &shared,
+        cancel: &cancel,
+    };
     match format {
-        WireFormat::Native => {
-            let mut st = NativeIngest::new(limits, peer_s);
-            loop {
-                let before = buf.len();
-                st.drain(&mut buf, &registry)?;
-                if buf.len() < before {
-                    // A message (or a skipped bad one) completed: the message timer restarts.
-                    partial = None;
-                }
-                if st.bye {
-                    return Ok(Ended::PeerClosed);
-                }
-                let more = tokio::select! {
-                    r = read_some(&mut socket, &mut buf, &cfg, &mut partial) => r?,
-                    _ = cancel.cancelled() => return Ok(Ended::Shutdown),
-                };
-                if !more {
-                    return end_of_stream(&buf, st.stream.as_deref(), &registry);
-                }
+        WireFormat::Native => conn.pump(NativeIngest::new(limits, peer)).await,
+        WireFormat::OpenIgtLink => conn.pump(IgtlIngest::new(limits, peer)).await,
+    }
+}
+
+/// A connection's decoding state, one per wire format.
+trait Decoding {
+    /// Decodes every complete message in `buf`; `Err` when the connection must close.
+    fn drain(&mut self, buf: &mut BytesMut, shared: &Shared) -> Result<(), IngestError>;
+    /// The stream of the connection's last volume, to charge errors to.
+    fn stream(&self) -> Option<&str>;
+    /// The sender said it is done.
+    fn said_bye(&self) -> bool {
+        false
+    }
+}
+
+impl Decoding for NativeIngest {
+    fn drain(&mut self, buf: &mut BytesMut, shared: &Shared) -> Result<(), IngestError> {
+        NativeIngest::drain(self, buf, shared)
+    }
+    fn stream(&self) -> Option<&str> {
+        self.stream.as_deref()
+    }
+    fn said_bye(&self) -> bool {
+        self.bye
+    }
+}
+
+impl Decoding for IgtlIngest {
+    fn drain(&mut self, buf: &mut BytesMut, shared: &Shared) -> Result<(), IngestError> {
+        IgtlIngest::drain(self, buf, shared)
+    }
+    fn stream(&self) -> Option<&str> {
+        self.stream.as_deref()
+    }
+}
+
+/// An accepted connection past its first bytes.
+struct Connection<'a, S> {
+    socket: S,
+    buf: BytesMut,
+    /// Since when the bytes in `buf` have waited to become a message (the message timeout).
+    partial: Option<Instant>,
+    shared: &'a Shared,
+    cancel: &'a CancellationToken,
+}
+
+impl<S: AsyncRead + Unpin> Connection<'_, S> {
+    /// Reads and decodes until the sender is done, the connection fails, or shutdown.
+    async fn pump(&mut self, mut decoding: impl Decoding) -> Result<Ended, IngestError> {
+        loop {
+            let before = self.buf.len();
+            decoding.drain(&mut self.buf, self.shared)?;
+            if self.buf.len() < before {
+                // A message (or a skipped bad one) completed: the message timer restarts.
+                self.partial = None;
             }
-        }
-        WireFormat::OpenIgtLink => {
-            let mut st = IgtlIngest::new(limits, peer_s);
-            loop {
-                let before = buf.len();
-                st.drain(&mut buf, &registry)?;
-                if buf.len() < before {
-                    partial = None;
-                }
-                let more = tokio::select! {
-                    r = read_some(&mut socket, &mut buf, &cfg, &mut partial) => r?,
-                    _ = cancel.cancelled() => return Ok(Ended::Shutdown),
-                };
-                if !more {
-                    return end_of_stream(&buf, st.stream.as_deref(), &registry);
-                }
+            if decoding.said_bye() {
+                return Ok(Ended::PeerClosed);
+            }
+            let cfg = &self.shared.config;
+            let more = tokio::select! {
+                r = read_some(&mut self.socket, &mut self.buf, cfg, &mut self.partial) => r?,
+                _ = self.cancel.cancelled() => return Ok(Ended::Shutdown),
+            };
+            if !more {
+                return end_of_stream(&self.buf, decoding.stream(), self.shared);
             }
         }
     }
@@ -333,10 +491,10 @@ pub async fn serve_connection<S: AsyncRead + Unpin>(
 fn end_of_stream(
     buf: &BytesMut,
     stream: Option<&str>,
-    registry: &Registry,
+    shared: &Shared,
 ) -> Result<Ended, IngestError> {
     if !buf.is_empty() {
-        registry.reject(stream, "truncated");
+        shared.registry.reject(stream, "truncated");
     }
     Ok(Ended::PeerClosed)
 }

@@ -9,10 +9,11 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
-use clap::{Args, Parser, Subcommand, ValueEnum};
+use clap::{Args, Parser, Subcommand};
+use renderer::Method;
 use server::config::{BackendChoice, ImageFormat, ServerConfig};
 use server::connect::{ConnectOptions, RequestMode};
-use server::params::{Method, MethodChoice};
+use server::scene::MethodChoice;
 use server::{Server, ServerHandle};
 use tokio::net::TcpListener;
 use tokio_util::sync::CancellationToken;
@@ -100,20 +101,6 @@ enum Command {
     },
 }
 
-#[derive(Debug, Clone, Copy, ValueEnum)]
-enum BackendArg {
-    Auto,
-    Gpu,
-    Cpu,
-    Synthetic,
-}
-
-#[derive(Debug, Clone, Copy, ValueEnum)]
-enum FormatArg {
-    Jpeg,
-    Png,
-}
-
 /// Every limit and knob. Unset flags keep the config file's (or the default) value.
 #[derive(Debug, Clone, Args)]
 struct Knobs {
@@ -151,10 +138,9 @@ struct Knobs {
     /// Accept OpenIGTLink messages whose CRC does not match (some senders write 0).
     #[arg(long)]
     no_igtl_crc: bool,
-    /// Renderer backend: auto (GPU if one initialises, else CPU), gpu, cpu, or synthetic
-    /// (a cost-model stand-in for tests) [default: auto].
+    /// Renderer backend [default: auto].
     #[arg(long, value_enum)]
-    backend: Option<BackendArg>,
+    backend: Option<BackendChoice>,
     /// Output image size WIDTHxHEIGHT [default: 256x256].
     #[arg(long, value_name = "WxH", value_parser = parse_viewport)]
     viewport: Option<[u32; 2]>,
@@ -173,7 +159,7 @@ struct Knobs {
     method: Option<String>,
     /// Live frame encoding [default: jpeg].
     #[arg(long, value_enum)]
-    publish_format: Option<FormatArg>,
+    publish_format: Option<ImageFormat>,
     /// JPEG quality 1–100 [default: 85].
     #[arg(long)]
     jpeg_quality: Option<u8>,
@@ -272,35 +258,19 @@ impl Knobs {
         if self.no_igtl_crc {
             c.limits.verify_igtl_crc = false;
         }
-        if let Some(b) = self.backend {
-            c.backend = match b {
-                BackendArg::Auto => BackendChoice::Auto,
-                BackendArg::Gpu => BackendChoice::Gpu,
-                BackendArg::Cpu => BackendChoice::Cpu,
-                BackendArg::Synthetic => BackendChoice::Synthetic,
-            };
-        }
+        set!(c.backend, self.backend);
         set!(c.default_scene.viewport, self.viewport);
         set!(c.default_scene.preset, self.preset);
         set!(c.default_scene.latency_budget_s, self.latency_budget);
-        if let Some(e) = self.max_error {
-            c.default_scene.max_error_mad = Some(e);
-        }
+        set!(c.default_scene.max_error_mad, self.max_error.map(Some));
         if let Some(m) = &self.method {
             c.default_scene.method = if m == "auto" {
                 MethodChoice::Auto
             } else {
-                MethodChoice::Fixed(Method::parse(m).with_context(|| {
-                    format!("unknown method {m:?}: raycast, raycast-phong, ics, scs, pi-ics, pi-scs or auto")
-                })?)
+                MethodChoice::Fixed(m.parse::<Method>().context("--method (or auto)")?)
             };
         }
-        if let Some(f) = self.publish_format {
-            c.publish_format = match f {
-                FormatArg::Jpeg => ImageFormat::Jpeg,
-                FormatArg::Png => ImageFormat::Png,
-            };
-        }
+        set!(c.publish_format, self.publish_format);
         set!(c.jpeg_quality, self.jpeg_quality);
         set!(c.broadcast_capacity, self.broadcast_capacity);
         set!(c.stats_window, self.stats_window);
@@ -310,18 +280,14 @@ impl Knobs {
         set!(c.controller.decisions_kept, self.decisions_kept);
         set!(c.controller.max_upgrade_patience, self.max_upgrade_patience);
         set!(c.record_queue, self.record_queue);
-        if self.frontier.is_some() {
-            c.frontier = self.frontier.clone();
-        }
+        set!(c.frontier, self.frontier.clone().map(Some));
         set!(c.controller.headroom, self.headroom);
         set!(c.controller.upgrade_margin, self.upgrade_margin);
         set!(c.controller.upgrade_patience, self.upgrade_patience);
         set!(c.controller.forgetting, self.forgetting);
         set!(c.controller.min_slice_distance, self.min_slice_distance);
         set!(c.controller.max_slice_distance, self.max_slice_distance);
-        if self.record_dir.is_some() {
-            c.record_dir = self.record_dir.clone();
-        }
+        set!(c.record_dir, self.record_dir.clone().map(Some));
         set!(c.record_max_volumes, self.record_max_volumes);
         set!(c.shutdown_grace_s, self.shutdown_grace);
         c.validate()?;
@@ -568,7 +534,6 @@ fn report(handle: &ServerHandle) {
 mod tests {
     use super::*;
     use clap::CommandFactory;
-    use server::params::{Method, MethodChoice};
 
     fn method_of(args: &[&str]) -> Result<MethodChoice> {
         let cli = Cli::try_parse_from(args)?;
@@ -595,6 +560,30 @@ mod tests {
         );
         let err = method_of(&["server", "serve", "--method", "phong"]).unwrap_err();
         assert!(format!("{err:#}").contains("raycast-phong"), "{err:#}");
+    }
+
+    #[test]
+    fn backend_flag_takes_every_choice() {
+        let backend = |arg: &str| -> Result<BackendChoice> {
+            let cli = Cli::try_parse_from(["server", "serve", "--backend", arg])?;
+            let Command::Serve { knobs } = cli.command else {
+                anyhow::bail!("not serve");
+            };
+            Ok(knobs.resolve()?.backend)
+        };
+        for c in BackendChoice::ALL {
+            assert_eq!(backend(c.name()).unwrap(), c);
+        }
+        assert!(backend("lavapipe").is_err());
+        let mut cmd = Cli::command();
+        let help = cmd
+            .find_subcommand_mut("serve")
+            .unwrap()
+            .render_long_help()
+            .to_string();
+        for c in BackendChoice::ALL {
+            assert!(help.contains(c.name()), "{c} not in --help:\n{help}");
+        }
     }
 
     #[test]

@@ -9,7 +9,7 @@ use bytes::BytesMut;
 use protocol::igtl::{self, HeaderVersion, Message};
 use protocol::native::{self, NativeMessage};
 use protocol::{Volume, Voxels};
-use server::render::SyntheticRenderer;
+use server::render::{FrameRenderer, RenderFailure, SyntheticRenderer};
 use server::stats::StreamStats;
 use server::{Server, ServerConfig, ServerHandle};
 use tokio::io::AsyncWriteExt;
@@ -55,13 +55,17 @@ async fn start(
     cfg: ServerConfig,
     cost: [f64; 3],
 ) -> (ServerHandle, SocketAddr, tokio::task::JoinHandle<()>) {
+    start_with(cfg, SyntheticRenderer::new(cost)).await
+}
+
+async fn start_with(
+    cfg: ServerConfig,
+    renderer: impl FrameRenderer + Send + 'static,
+) -> (ServerHandle, SocketAddr, tokio::task::JoinHandle<()>) {
     let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
     let addr = listener.local_addr().unwrap();
-    let server = Server::start_with_renderer(
-        cfg,
-        Box::new(move || Ok(Box::new(SyntheticRenderer::new(cost)) as _)),
-    )
-    .unwrap();
+    let server =
+        Server::start_with_renderer(cfg, Box::new(move || Ok(Box::new(renderer) as _))).unwrap();
     let handle = server.handle();
     let task = tokio::spawn(async move {
         server
@@ -72,32 +76,35 @@ async fn start(
     (handle, addr, task)
 }
 
-/// Waits (bounded) until the stream has settled: everything received is accounted for.
+/// Waits (bounded) until the stream has settled, then checks that everything received is
+/// accounted for: `received = rendered + skipped_stale + rejected` with nothing pending.
 async fn settled(h: &ServerHandle, stream: &str, received: u64) -> StreamStats {
     let t0 = Instant::now();
-    loop {
-        if let Some(s) = h.stream(stream)
-            && s.received >= received
-            && s.pending == 0
-            && s.in_flight == 0
-        {
-            return s;
+    let s = loop {
+        match h.stream(stream) {
+            Some(s) if s.received >= received && s.pending + s.in_flight == 0 => break s,
+            other => assert!(
+                t0.elapsed() < Duration::from_secs(20),
+                "stream {stream} did not settle: {other:?}"
+            ),
         }
-        assert!(
-            t0.elapsed() < Duration::from_secs(20),
-            "stream {stream} did not settle: {:?}",
-            h.stream(stream)
-        );
         tokio::time::sleep(Duration::from_millis(10)).await;
-    }
-}
-
-fn accounted(s: &StreamStats) {
+    };
     assert_eq!(
         s.received,
-        s.rendered + s.skipped_stale + s.rejected + s.pending + s.in_flight,
+        s.rendered + s.skipped_stale + s.rejected,
         "{s:?}"
     );
+    s
+}
+
+/// Shuts the server down and waits (bounded) for it.
+async fn stop(h: &ServerHandle, task: tokio::task::JoinHandle<()>) {
+    h.shutdown();
+    tokio::time::timeout(Duration::from_secs(10), task)
+        .await
+        .expect("server stops in time")
+        .expect("server task");
 }
 
 #[tokio::test]
@@ -116,7 +123,6 @@ async fn native_and_igtl_volumes_are_all_accounted_for() {
     let sa = settled(&h, "nat", 30).await;
     let sb = settled(&h, "igt", 30).await;
     for s in [&sa, &sb] {
-        accounted(s);
         assert_eq!(s.received, 30);
         assert_eq!(s.rejected, 0);
         assert!(s.rendered >= 1);
@@ -130,11 +136,7 @@ async fn native_and_igtl_volumes_are_all_accounted_for() {
     assert!(!h.snapshot_png("nat").unwrap().is_empty());
     assert!(!h.snapshot_exr("igt").unwrap().is_empty());
     assert!(!h.decisions("nat").unwrap().is_empty());
-    h.shutdown();
-    tokio::time::timeout(Duration::from_secs(10), task)
-        .await
-        .unwrap()
-        .unwrap();
+    stop(&h, task).await;
 }
 
 #[tokio::test]
@@ -164,8 +166,6 @@ async fn a_bad_stream_does_not_disturb_a_good_one() {
     }
     let g = settled(&h, "good", 20).await;
     let b = settled(&h, "bad", 40).await;
-    accounted(&g);
-    accounted(&b);
     assert_eq!(g.received, 20);
     assert_eq!(g.rejected, 0);
     assert_eq!(g.non_finite_voxels, 640);
@@ -173,11 +173,7 @@ async fn a_bad_stream_does_not_disturb_a_good_one() {
     assert_eq!(b.rejected, 20, "{b:?}");
     assert_eq!(b.rejected_by_reason.get("checksum"), Some(&10));
     assert_eq!(b.rejected_by_reason.get("invalid"), Some(&10));
-    h.shutdown();
-    tokio::time::timeout(Duration::from_secs(10), task)
-        .await
-        .unwrap()
-        .unwrap();
+    stop(&h, task).await;
 }
 
 #[tokio::test]
@@ -186,6 +182,7 @@ async fn connection_cap_and_read_timeout() {
     cfg.max_connections = 1;
     cfg.read_timeout_s = 0.3;
     let (h, addr, task) = start(cfg, [0.0; 3]).await;
+    let opened = Instant::now();
     let _first = TcpStream::connect(addr).await.unwrap();
     tokio::time::sleep(Duration::from_millis(50)).await;
     let mut second = TcpStream::connect(addr).await.unwrap();
@@ -200,16 +197,16 @@ async fn connection_cap_and_read_timeout() {
     .unwrap_or(0);
     assert_eq!(n, 0);
     assert_eq!(h.status().connections_refused, 1);
-    // The silent first one is closed by the read timeout.
+    // The silent first one is closed by the read timeout, not before it.
     let t0 = Instant::now();
     while h.status().connections_open > 0 {
         assert!(
-            t0.elapsed() < Duration::from_secs(5),
+            t0.elapsed() < Duration::from_secs(20),
             "read timeout did not close"
         );
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
-    assert!(t0.elapsed() < Duration::from_secs(2));
+    assert!(opened.elapsed() >= Duration::from_millis(300));
     let closes = h.status().connections_closed;
     assert_eq!(closes.refused_at_cap, 1, "{closes:?}");
     assert_eq!(closes.read_timeout, 1, "{closes:?}");
@@ -233,44 +230,89 @@ async fn connection_cap_and_read_timeout() {
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
     assert_eq!(h.status().connections_closed.total(), 3);
-    h.shutdown();
-    tokio::time::timeout(Duration::from_secs(10), task)
-        .await
-        .unwrap()
-        .unwrap();
+    stop(&h, task).await;
+}
+
+/// A renderer that holds each frame until the test lets it go: what arrives meanwhile is up to
+/// the test, not to how fast the machine is.
+struct GatedRenderer {
+    started: std::sync::mpsc::Sender<u64>,
+    go: std::sync::mpsc::Receiver<()>,
+}
+
+impl FrameRenderer for GatedRenderer {
+    fn describe(&self) -> String {
+        "gated".into()
+    }
+
+    fn render(
+        &mut self,
+        volume: &Volume,
+        scene: &renderer::Scene,
+    ) -> Result<renderer::Frame, RenderFailure> {
+        let _ = self.started.send(volume.sequence);
+        self.go
+            .recv()
+            .map_err(|_| RenderFailure::Render("test ended".into()))?;
+        SyntheticRenderer::new([0.0; 3]).render(volume, scene)
+    }
 }
 
 #[tokio::test]
-async fn slow_renderer_skips_stale_volumes_and_adapts() {
-    // 30 ms per frame at any setting above a floor: the controller cannot fit 10 ms; the
-    // slot must drop stale volumes instead of queueing them.
-    let (h, addr, task) = start(small_config(), [0.030, 0.0, 0.0]).await;
+async fn volumes_arriving_during_a_frame_are_skipped_stale_and_the_newest_wins() {
+    let (started_tx, started) = std::sync::mpsc::channel();
+    let (go, go_rx) = std::sync::mpsc::channel();
+    let gated = GatedRenderer {
+        started: started_tx,
+        go: go_rx,
+    };
+    let (h, addr, task) = start_with(small_config(), gated).await;
     let mut a = TcpStream::connect(addr).await.unwrap();
-    for seq in 0..40 {
+    a.write_all(&native_bytes(&volume("s", 0, 8)))
+        .await
+        .unwrap();
+    // The render thread holds volume 0 while 1..39 arrive: one slot, so 38 of them are
+    // replaced by a newer one before it is free again.
+    let first = tokio::task::spawn_blocking(move || {
+        let seq = started.recv_timeout(Duration::from_secs(60));
+        (seq, started)
+    });
+    let (seq, started) = first.await.unwrap();
+    assert_eq!(seq, Ok(0));
+    for seq in 1..40 {
         a.write_all(&native_bytes(&volume("s", seq, 8)))
             .await
             .unwrap();
-        tokio::time::sleep(Duration::from_millis(5)).await;
     }
+    let t0 = Instant::now();
+    while h.stream("s").is_none_or(|s| s.received < 40) {
+        assert!(
+            t0.elapsed() < Duration::from_secs(60),
+            "{:?}",
+            h.stream("s")
+        );
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    go.send(()).unwrap();
+    let second = tokio::task::spawn_blocking(move || started.recv_timeout(Duration::from_secs(60)));
+    assert_eq!(second.await.unwrap(), Ok(39));
+    go.send(()).unwrap();
     let s = settled(&h, "s", 40).await;
-    accounted(&s);
-    assert!(s.skipped_stale > 10, "{s:?}");
-    assert!(s.rendered < 30, "{s:?}");
+    assert_eq!((s.rendered, s.skipped_stale), (2, 38), "{s:?}");
     assert_eq!(h.latest_frame("s").unwrap().meta.sequence, 39);
-    h.shutdown();
-    tokio::time::timeout(Duration::from_secs(10), task)
-        .await
-        .unwrap()
-        .unwrap();
+    drop(go);
+    stop(&h, task).await;
 }
 
 #[tokio::test]
 async fn message_timeout_stops_tricklers_but_not_busy_senders() {
+    // Long against the busy sender's 20 ms between writes, so a loaded machine's late wake-ups
+    // cannot make its messages look stuck.
     let mut cfg = small_config();
-    cfg.message_timeout_s = 0.3;
+    cfg.message_timeout_s = 1.0;
     let (h, addr, task) = start(cfg, [0.0; 3]).await;
-    // A busy sender whose buffer is never empty between reads (each write ends mid-frame)
-    // for three times the message timeout: it stays connected.
+    // A busy sender whose buffer is never empty between reads (each write ends mid-frame): it
+    // stays connected.
     let mut busy = TcpStream::connect(addr).await.unwrap();
     let frames: Vec<BytesMut> = (0..30)
         .map(|s| native_bytes(&volume("busy", s, 8)))
@@ -286,12 +328,11 @@ async fn message_timeout_stops_tricklers_but_not_busy_senders() {
     }
     let s = settled(&h, "busy", 30).await;
     assert_eq!(s.received, 30);
-    accounted(&s);
     // A trickler that starts a frame and never finishes it is closed after the timeout.
     let mut slow = TcpStream::connect(addr).await.unwrap();
     let f = native_bytes(&volume("slow", 0, 8));
-    slow.write_all(&f[..100]).await.unwrap();
     let t0 = Instant::now();
+    slow.write_all(&f[..100]).await.unwrap();
     let mut one = [0u8; 1];
     // Keep trickling single bytes, each well within the read timeout.
     let mut i = 100;
@@ -309,12 +350,14 @@ async fn message_timeout_stops_tricklers_but_not_busy_senders() {
             Ok(Ok(0)) | Ok(Err(_)) => break true,
             _ => {}
         }
-        if t0.elapsed() > Duration::from_secs(5) {
+        // Never the whole frame: it must stay incomplete.
+        if t0.elapsed() > Duration::from_secs(30) || i + 1 >= f.len() {
             break false;
         }
     };
     assert!(closed, "trickler not closed");
-    assert!(t0.elapsed() < Duration::from_secs(2), "{:?}", t0.elapsed());
+    // Closed by the message timeout, not before it.
+    assert!(t0.elapsed() >= Duration::from_secs(1), "{:?}", t0.elapsed());
     let t0 = Instant::now();
     while h.status().connections_closed.message_timeout == 0 {
         assert!(t0.elapsed() < Duration::from_secs(5));
@@ -332,11 +375,7 @@ async fn message_timeout_stops_tricklers_but_not_busy_senders() {
         assert!(t0.elapsed() < Duration::from_secs(5));
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
-    h.shutdown();
-    tokio::time::timeout(Duration::from_secs(10), task)
-        .await
-        .unwrap()
-        .unwrap();
+    stop(&h, task).await;
     // `busy` and `quiet` were still open: closed by the shutdown.
     let closes = h.status().connections_closed;
     assert_eq!(

@@ -223,8 +223,11 @@ async fn dashboard_in_headless_chromium() {
     })
     .await;
     assert_ne!(changed, first);
-    let n1 = js(&c, FRAMES).await.as_f64().unwrap_or(0.0);
-    assert!(n1 > n0, "frame counter did not advance ({n0} → {n1})");
+    // The image read above may be one the counter already counted: wait for the next one.
+    wait_js(&c, "the frame counter to advance", FRAMES, |v| {
+        v.as_f64() > Some(n0)
+    })
+    .await;
 
     // The charts fill.
     let p0 = wait_js(
@@ -345,10 +348,15 @@ async fn dashboard_in_headless_chromium() {
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
 
-    // Let the charts run a few more seconds (longer for the README's picture), then keep a
+    // Let the charts fill with more frames (many more for the README's picture), then keep a
     // screenshot.
     let docs = std::env::var_os("ECHO4D_DOCS_SCREENSHOT");
-    tokio::time::sleep(Duration::from_secs(if docs.is_some() { 25 } else { 3 })).await;
+    let more = if docs.is_some() { 120.0 } else { 10.0 };
+    let shown = js(&c, FRAMES).await.as_f64().unwrap_or(0.0);
+    wait_js(&c, "more frames on the page", FRAMES, |v| {
+        v.as_f64() >= Some(shown + more)
+    })
+    .await;
     let png = c.screenshot().await.expect("screenshot");
     let img = image::load_from_memory(&png).expect("screenshot is an image");
     assert!(

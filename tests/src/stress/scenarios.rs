@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 
 use protocol::{ScalarType, WireFormat};
 use server::ServerHandle;
-use server::controller::{Frontier, FrontierPoint};
+use server::frontier::{Frontier, FrontierPoint};
 use server::stats::{ServerStatus, StreamStats};
 use simulator::stream::fault::{Fault, FaultPlan};
 use simulator::stream::{Producer, Schedule, Segment};
@@ -200,7 +200,7 @@ pub struct Calibration {
 /// The most accurate point of the built-in frontier for the default stream preset.
 pub fn full_accuracy_point() -> Option<FrontierPoint> {
     let all = Frontier::builtin();
-    let preset = server::params::StreamScene::default().preset;
+    let preset = server::scene::SceneRequest::default().preset;
     Frontier::select(&all, &preset)?
         .pareto()
         .into_iter()
@@ -665,8 +665,8 @@ async fn execute(cfg: &StressConfig, plan: &Plan) -> Result<Outcome, StressError
     out.status = Some(h.status());
     for s in &plan.subjects {
         let finite = h
-            .latest_linear(&s.stream)
-            .map(|(_, _, px)| px.iter().all(|x| x.is_finite()));
+            .latest_rendered(&s.stream)
+            .map(|f| f.rgba.iter().all(|x| x.is_finite()));
         if let Some(f) = finite {
             out.finite_frames.insert(s.stream.clone(), f);
         }

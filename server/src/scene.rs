@@ -1,0 +1,501 @@
+//! What the operator asks of each stream's picture, and the settings the controller turns.
+//!
+//! [`SceneRequest`] is a renderer scene preset with overrides (transfer function, light, camera,
+//! viewport) plus the constraints the controller must meet (method, latency budget, minimum
+//! accuracy); [`SceneUpdate`] changes part of it. [`SceneRequest::resolve`] turns a request and
+//! the controller's [`Settings`] into the renderer's [`Scene`]: every range a scene has is the
+//! renderer's ([`Scene::validate`]); only the stream's own knobs (latency budget, accuracy bound)
+//! are checked here. [`Scenes`] holds the request of every stream.
+//!
+//! Methods are the renderer's [`Method`]. The JSON API, `/metrics` and the config file spell them
+//! in snake_case (`pi_ics`, [`method_json_name`]) as they always have; every reader accepts the
+//! renderer's kebab-case too.
+
+use std::collections::BTreeMap;
+use std::sync::Mutex;
+
+use renderer::{Light, Method, Scene, TransferFunction, Viewport};
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+/// Longest accepted latency budget: beyond ten seconds a "live" view is not live.
+pub const MAX_LATENCY_BUDGET_S: f64 = 10.0;
+
+/// Largest accepted minimum-accuracy bound (mean absolute difference of linear RGB in 0..1).
+pub const MAX_ERROR_MAD: f64 = 1.0;
+
+/// The server's JSON spelling of a method: the renderer's name with `_` for `-` (`pi_ics`).
+pub fn method_json_name(m: Method) -> String {
+    m.name().replace('-', "_")
+}
+
+/// Serde adapter for a [`Method`] field of the server's JSON: written as [`method_json_name`],
+/// read in either spelling.
+pub mod method_json {
+    use renderer::Method;
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(m: &Method, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(&super::method_json_name(*m))
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Method, D::Error> {
+        Method::deserialize(d)
+    }
+}
+
+/// The quality knobs of one frame: what the controller decides.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Settings {
+    #[serde(with = "method_json")]
+    pub method: Method,
+    /// The renderer's `Scene::slice_distance` (voxels).
+    pub slice_distance: f32,
+    /// The renderer's `Scene::subsamples`, `n` (0 for the methods that ignore it).
+    pub subsamples: u32,
+}
+
+impl Settings {
+    /// The settings a renderer scene carries.
+    pub fn of(scene: &Scene) -> Settings {
+        Settings {
+            method: scene.method,
+            slice_distance: scene.slice_distance,
+            subsamples: scene.method.effective_subsamples(scene.subsamples),
+        }
+    }
+
+    /// Writes the settings into a renderer scene.
+    pub fn apply(&self, scene: &mut Scene) {
+        scene.method = self.method;
+        scene.slice_distance = self.slice_distance;
+        scene.subsamples = self.subsamples;
+    }
+}
+
+impl std::fmt::Display for Settings {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{} d={:.3} n={}",
+            method_json_name(self.method),
+            self.slice_distance,
+            self.subsamples
+        )
+    }
+}
+
+/// Whether the controller may pick the method or the user fixed it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case", tag = "mode", content = "method")]
+pub enum MethodChoice {
+    /// The controller picks among every method on the frontier.
+    #[default]
+    Auto,
+    /// Only points of this method are candidates; the controller still picks `d` and `n`.
+    Fixed(#[serde(with = "method_json")] Method),
+}
+
+/// What the operator asks of one stream. Every field has a sensible default so a stream that
+/// nobody configured renders the beating heart preset; `None` fields take the preset's value.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SceneRequest {
+    /// Name of a renderer scene preset (`renderer::Scene::builtin`): TF, camera and light.
+    pub preset: String,
+    /// Transfer-function preset name (`renderer::TransferFunction::preset`) replacing the
+    /// scene preset's.
+    pub transfer_function: Option<String>,
+    pub method: MethodChoice,
+    /// Light direction in view space (towards the light); normalised on update.
+    pub light_dir: Option<[f32; 3]>,
+    /// Camera orbit around the volume centre, degrees; the azimuth is kept in [0, 360).
+    pub camera_azimuth_deg: Option<f32>,
+    pub camera_elevation_deg: Option<f32>,
+    /// Output image size in pixels.
+    pub viewport: [u32; 2],
+    /// The longest acceptable time from arrival to frame ready; the deadline is
+    /// `min(inter-arrival period, latency_budget_s)`.
+    pub latency_budget_s: f64,
+    /// Minimum accuracy as the largest acceptable frontier error (mean absolute difference to
+    /// the reference render); `None` accepts every point. This bounds `d` from above.
+    pub max_error_mad: Option<f64>,
+}
+
+impl Default for SceneRequest {
+    fn default() -> Self {
+        SceneRequest {
+            preset: "heart".to_owned(),
+            transfer_function: None,
+            method: MethodChoice::Auto,
+            light_dir: None,
+            camera_azimuth_deg: None,
+            camera_elevation_deg: None,
+            viewport: [256, 256],
+            latency_budget_s: 0.1,
+            max_error_mad: None,
+        }
+    }
+}
+
+/// Why a scene request or update was refused. The running scene is left unchanged on every
+/// error.
+#[derive(Debug, Error, Clone, PartialEq)]
+pub enum SceneUpdateError {
+    #[error("unknown scene preset {0:?}; known: {known}", known = Scene::BUILTINS.join(", "))]
+    UnknownPreset(String),
+    #[error(
+        "unknown transfer-function preset {0:?}; known: {known}",
+        known = TransferFunction::PRESETS.join(", ")
+    )]
+    UnknownTransferFunction(String),
+    /// The renderer refused the scene; `field` is the request's field it came from.
+    #[error("{field}: {source}")]
+    Scene {
+        field: &'static str,
+        source: renderer::SceneError,
+    },
+    #[error("latency budget {0} s must be in (0, {MAX_LATENCY_BUDGET_S}]")]
+    LatencyBudget(f64),
+    #[error("max_error_mad {0} must be in (0, {MAX_ERROR_MAD}] or null")]
+    MaxError(f64),
+    #[error("unknown stream {0:?}")]
+    UnknownStream(String),
+}
+
+impl SceneUpdateError {
+    /// Names the request field a renderer scene error comes from.
+    fn from_scene(source: renderer::SceneError) -> Self {
+        let path = match &source {
+            renderer::SceneError::Invalid { field, .. } => field.as_str(),
+            _ => "",
+        };
+        let field = [
+            ("camera.azimuth_deg", "camera_azimuth_deg"),
+            ("camera.elevation_deg", "camera_elevation_deg"),
+            ("light.direction", "light_dir"),
+            ("viewport.", "viewport"),
+            ("transfer_function", "transfer_function"),
+            ("method", "method"),
+            ("slice_distance", "slice_distance"),
+            ("subsamples", "subsamples"),
+        ]
+        .into_iter()
+        .find(|(prefix, _)| path.starts_with(prefix))
+        .map_or("preset", |(_, f)| f);
+        SceneUpdateError::Scene { field, source }
+    }
+}
+
+/// A partial scene change: every `Some` field replaces the current value.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SceneUpdate {
+    pub preset: Option<String>,
+    pub transfer_function: Option<String>,
+    pub method: Option<MethodChoice>,
+    pub light_dir: Option<[f32; 3]>,
+    pub camera_azimuth_deg: Option<f32>,
+    pub camera_elevation_deg: Option<f32>,
+    pub viewport: Option<[u32; 2]>,
+    pub latency_budget_s: Option<f64>,
+    /// `Some(None)` clears the bound (JSON `null`), `Some(Some(x))` sets it.
+    #[serde(default, with = "double_option")]
+    pub max_error_mad: Option<Option<f64>>,
+}
+
+mod double_option {
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+    pub fn serialize<S: Serializer>(v: &Option<Option<f64>>, s: S) -> Result<S::Ok, S::Error> {
+        match v {
+            None => s.serialize_none(),
+            Some(inner) => inner.serialize(s),
+        }
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Option<Option<f64>>, D::Error> {
+        Option::<f64>::deserialize(d).map(Some)
+    }
+}
+
+impl SceneRequest {
+    /// The preset with this request's overrides; the method, `d` and `n` are the preset's.
+    fn preset_scene(&self) -> Result<Scene, SceneUpdateError> {
+        let mut scene = Scene::builtin(&self.preset)
+            .ok_or_else(|| SceneUpdateError::UnknownPreset(self.preset.clone()))?;
+        if let Some(tf) = &self.transfer_function {
+            scene.transfer_function = TransferFunction::preset(tf)
+                .ok_or_else(|| SceneUpdateError::UnknownTransferFunction(tf.clone()))?;
+        }
+        scene.viewport = Viewport {
+            width: self.viewport[0],
+            height: self.viewport[1],
+        };
+        if let Some(a) = self.camera_azimuth_deg {
+            scene.camera.azimuth_deg = a;
+        }
+        if let Some(e) = self.camera_elevation_deg {
+            scene.camera.elevation_deg = e;
+        }
+        if let (Some(d), Some(light)) = (self.light_dir, scene.light.as_mut()) {
+            light.direction = d;
+        }
+        Ok(scene)
+    }
+
+    /// The renderer's scene of a frame rendered with the controller's `settings`.
+    pub fn resolve(&self, settings: &Settings) -> Result<Scene, SceneUpdateError> {
+        let mut scene = self.preset_scene()?;
+        settings.apply(&mut scene);
+        scene.validate().map_err(SceneUpdateError::from_scene)?;
+        Ok(scene)
+    }
+
+    /// Checks the whole request: the stream's own knobs here, everything about the picture by
+    /// the renderer's [`Scene::validate`].
+    pub fn validate(&self) -> Result<(), SceneUpdateError> {
+        let b = self.latency_budget_s;
+        if !(b.is_finite() && b > 0.0 && b <= MAX_LATENCY_BUDGET_S) {
+            return Err(SceneUpdateError::LatencyBudget(b));
+        }
+        if let Some(e) = self.max_error_mad
+            && !(e.is_finite() && e > 0.0 && e <= MAX_ERROR_MAD)
+        {
+            return Err(SceneUpdateError::MaxError(e));
+        }
+        let mut scene = self.preset_scene()?;
+        // A light direction is checked even where the preset has no light to aim.
+        if let (Some(d), None) = (self.light_dir, &scene.light) {
+            scene.light = Some(Light {
+                direction: d,
+                ..Light::default()
+            });
+        }
+        scene.validate().map_err(SceneUpdateError::from_scene)
+    }
+
+    /// Applies `update` to a copy, checks it, and returns it normalised (unit light direction,
+    /// azimuth in [0, 360)); or the first reason it is invalid.
+    pub fn updated(&self, update: &SceneUpdate) -> Result<SceneRequest, SceneUpdateError> {
+        let mut s = self.clone();
+        let u = update.clone();
+        s.preset = u.preset.unwrap_or(s.preset);
+        s.transfer_function = u.transfer_function.or(s.transfer_function);
+        s.method = u.method.unwrap_or(s.method);
+        s.light_dir = u.light_dir.or(s.light_dir);
+        s.camera_azimuth_deg = u.camera_azimuth_deg.or(s.camera_azimuth_deg);
+        s.camera_elevation_deg = u.camera_elevation_deg.or(s.camera_elevation_deg);
+        s.viewport = u.viewport.unwrap_or(s.viewport);
+        s.latency_budget_s = u.latency_budget_s.unwrap_or(s.latency_budget_s);
+        s.max_error_mad = u.max_error_mad.unwrap_or(s.max_error_mad);
+        s.validate()?;
+        if let Some(l) = &mut s.light_dir {
+            let n = l.iter().map(|c| c * c).sum::<f32>().sqrt();
+            l.iter_mut().for_each(|c| *c /= n);
+        }
+        if let Some(a) = &mut s.camera_azimuth_deg {
+            *a = a.rem_euclid(360.0);
+        }
+        Ok(s)
+    }
+}
+
+/// The [`SceneRequest`] of every stream: the configured default until the operator changes it.
+#[derive(Debug)]
+pub struct Scenes {
+    default: SceneRequest,
+    changed: Mutex<BTreeMap<String, SceneRequest>>,
+}
+
+impl Scenes {
+    pub fn new(default: SceneRequest) -> Self {
+        Scenes {
+            default,
+            changed: Mutex::new(BTreeMap::new()),
+        }
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, BTreeMap<String, SceneRequest>> {
+        // Every write replaces a whole, validated request: a panic elsewhere cannot leave one
+        // half-written.
+        self.changed.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    pub fn get(&self, stream: &str) -> SceneRequest {
+        self.lock()
+            .get(stream)
+            .cloned()
+            .unwrap_or_else(|| self.default.clone())
+    }
+
+    /// Applies `update` to the stream's request; on error nothing changes.
+    pub fn update(
+        &self,
+        stream: &str,
+        update: &SceneUpdate,
+    ) -> Result<SceneRequest, SceneUpdateError> {
+        let mut g = self.lock();
+        let current = g.get(stream).unwrap_or(&self.default);
+        let new = current.updated(update)?;
+        g.insert(stream.to_owned(), new.clone());
+        Ok(new)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn json_spells_methods_in_snake_case_and_reads_both() {
+        for m in Method::ALL {
+            let s = Settings {
+                method: m,
+                slice_distance: 1.0,
+                subsamples: 0,
+            };
+            let json = serde_json::to_value(s).unwrap();
+            assert_eq!(json["method"], method_json_name(m));
+            assert!(!json["method"].as_str().unwrap().contains('-'));
+            for spelling in [m.name().to_owned(), method_json_name(m)] {
+                let back: MethodChoice = serde_json::from_value(
+                    serde_json::json!({"mode": "fixed", "method": spelling}),
+                )
+                .unwrap();
+                assert_eq!(back, MethodChoice::Fixed(m), "{spelling}");
+            }
+        }
+        assert!(
+            serde_json::from_str::<MethodChoice>(r#"{"mode":"fixed","method":"phong"}"#).is_err()
+        );
+    }
+
+    #[test]
+    fn resolve_applies_overrides_and_settings() {
+        let r = SceneRequest {
+            preset: "shell".into(),
+            transfer_function: Some("sharp".into()),
+            camera_azimuth_deg: Some(45.0),
+            viewport: [64, 48],
+            ..SceneRequest::default()
+        };
+        let s = Settings {
+            method: Method::PiScs,
+            slice_distance: 0.5,
+            subsamples: 3,
+        };
+        let scene = r.resolve(&s).unwrap();
+        assert_eq!(Settings::of(&scene), s);
+        assert_eq!(scene.camera.azimuth_deg, 45.0);
+        assert_eq!((scene.viewport.width, scene.viewport.height), (64, 48));
+        assert_eq!(scene.transfer_function.name, "sharp");
+        // The controller's settings are checked by the renderer's ranges too.
+        let bad = Settings {
+            subsamples: renderer::scene::MAX_SUBSAMPLES + 1,
+            ..s
+        };
+        assert!(matches!(
+            r.resolve(&bad),
+            Err(SceneUpdateError::Scene {
+                field: "subsamples",
+                ..
+            })
+        ));
+    }
+
+    #[test]
+    fn bad_updates_leave_scene_unchanged_and_name_the_field() {
+        let scenes = Scenes::new(SceneRequest::default());
+        let before = scenes.get("s");
+        let parse = |json: &str| serde_json::from_str::<SceneUpdate>(json).unwrap();
+        let mut bad: Vec<(SceneUpdate, &str)> = [
+            (r#"{"preset":"nope"}"#, "unknown scene preset"),
+            (
+                r#"{"transfer_function":"rainbow"}"#,
+                "unknown transfer-function preset",
+            ),
+            (r#"{"light_dir":[0,0,0]}"#, "light_dir"),
+            (r#"{"camera_azimuth_deg":1e6}"#, "camera_azimuth_deg"),
+            (r#"{"viewport":[0,10]}"#, "viewport"),
+            (r#"{"latency_budget_s":-1}"#, "latency budget"),
+            (r#"{"max_error_mad":0}"#, "max_error_mad"),
+            // A valid field beside an invalid one: nothing of it is applied.
+            (
+                r#"{"light_dir":[1,0,0],"preset":"nope"}"#,
+                "unknown scene preset",
+            ),
+        ]
+        .into_iter()
+        .map(|(json, what)| (parse(json), what))
+        .collect();
+        // Just beyond each limit, and what JSON cannot carry.
+        let one = |set: fn(&mut SceneUpdate)| {
+            let mut u = SceneUpdate::default();
+            set(&mut u);
+            u
+        };
+        bad.extend([
+            (
+                one(|u| u.camera_elevation_deg = Some(renderer::scene::MAX_ELEVATION_DEG + 1.0)),
+                "camera_elevation_deg",
+            ),
+            (
+                one(|u| u.viewport = Some([10, renderer::scene::MAX_VIEWPORT + 1])),
+                "viewport",
+            ),
+            (
+                one(|u| u.max_error_mad = Some(Some(MAX_ERROR_MAD * 2.0))),
+                "max_error_mad",
+            ),
+            (
+                one(|u| u.latency_budget_s = Some(f64::NAN)),
+                "latency budget",
+            ),
+            (
+                one(|u| u.light_dir = Some([f32::INFINITY, 0.0, 0.0])),
+                "light_dir",
+            ),
+            (
+                one(|u| u.camera_azimuth_deg = Some(f32::NAN)),
+                "camera_azimuth_deg",
+            ),
+        ]);
+        for (u, what) in &bad {
+            let e = scenes.update("s", u).unwrap_err();
+            assert!(e.to_string().contains(what), "{u:?}: {e}");
+            assert_eq!(scenes.get("s"), before, "{u:?} changed the scene");
+        }
+        let ok = scenes
+            .update(
+                "s",
+                &SceneUpdate {
+                    light_dir: Some([0.0, 0.0, 2.0]),
+                    viewport: Some([64, 48]),
+                    camera_azimuth_deg: Some(-90.0),
+                    camera_elevation_deg: Some(renderer::scene::MAX_ELEVATION_DEG),
+                    max_error_mad: Some(Some(0.01)),
+                    ..Default::default()
+                },
+            )
+            .unwrap();
+        assert_eq!(ok.light_dir, Some([0.0, 0.0, 1.0]));
+        assert_eq!(ok.viewport, [64, 48]);
+        assert_eq!(ok.camera_azimuth_deg, Some(270.0));
+        assert_eq!(ok.max_error_mad, Some(0.01));
+        assert_eq!(scenes.get("s"), ok);
+        assert_eq!(scenes.get("other"), SceneRequest::default());
+    }
+
+    #[test]
+    fn scene_update_json_null_clears_bound() {
+        let u: SceneUpdate = serde_json::from_str(r#"{"max_error_mad": null}"#).unwrap();
+        assert_eq!(u.max_error_mad, Some(None));
+        let u: SceneUpdate = serde_json::from_str(r#"{}"#).unwrap();
+        assert_eq!(u.max_error_mad, None);
+        let u: SceneUpdate =
+            serde_json::from_str(r#"{"method": {"mode": "fixed", "method": "scs"}}"#).unwrap();
+        assert_eq!(u.method, Some(MethodChoice::Fixed(Method::Scs)));
+        assert!(serde_json::from_str::<SceneUpdate>(r#"{"bogus": 1}"#).is_err());
+    }
+}
