@@ -7,10 +7,13 @@
 //! - [`native`]: our framing (volumes, hello, stats, bye) with CRC-32C and resynchronisation;
 //! - [`igtl`]: OpenIGTLink v1/v2/v3 (IMAGE, STATUS, GET/STT/STP/RTS_IMAGE) with CRC-64;
 //! - [`sniff`]: which of the two a connection speaks;
-//! - [`Limits`], [`DecodeError`], [`EncodeError`], [`CodecError`]: shared by both.
+//! - [`Limits`], [`DecodeError`], [`EncodeError`], [`CodecError`]: shared by both;
+//! - [`file`]: volume files (NRRD, MetaImage), read and written, with their own bounds
+//!   ([`file::FileLimits`]) and errors ([`file::FileError`]).
 
 pub mod checksum;
 mod error;
+pub mod file;
 pub mod igtl;
 mod limits;
 pub mod native;

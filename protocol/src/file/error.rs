@@ -1,0 +1,89 @@
+//! Why a volume file could not be read or written: always the file, then what in it.
+
+use std::path::{Path, PathBuf};
+
+use thiserror::Error;
+
+/// A failure on one file. `file` is the file the problem is in: the header, or the detached
+/// data file the header points to.
+#[derive(Debug, Error)]
+#[error("{}: {kind}", file.display())]
+pub struct FileError {
+    pub file: PathBuf,
+    pub kind: FileErrorKind,
+}
+
+impl FileError {
+    pub fn new(file: impl Into<PathBuf>, kind: FileErrorKind) -> FileError {
+        FileError {
+            file: file.into(),
+            kind,
+        }
+    }
+
+    pub(crate) fn io(file: &Path, e: std::io::Error) -> FileError {
+        FileError::new(file, FileErrorKind::Io(e))
+    }
+}
+
+/// What is wrong, by cause. Messages name the field and, for a value out of its set, the
+/// allowed values.
+#[derive(Debug, Error)]
+pub enum FileErrorKind {
+    #[error("{0}")]
+    Io(#[source] std::io::Error),
+    /// Neither a NRRD magic nor a MetaImage header.
+    #[error(
+        "not a NRRD or MetaImage file (starts with {start:?}; NRRD starts with \"NRRD000\", MetaImage with `Key = Value` lines such as `ObjectType = Image` or `NDims = 3`); allowed extensions: .nrrd, .nhdr, .mha, .mhd"
+    )]
+    UnknownFormat { start: String },
+    /// The header's structure is broken (no blank line, not text, a line that is no field).
+    #[error("header: {0}")]
+    Header(String),
+    /// A field that must be there is not.
+    #[error("field `{field}` is missing: {why}")]
+    Missing { field: &'static str, why: String },
+    /// A field's value is out of its range or set.
+    #[error("field `{field}`: {problem}")]
+    Field { field: String, problem: String },
+    /// A declared size is over the configured [`crate::file::FileLimits`].
+    #[error("{what} is {value}, over the limit of {limit} ({flag})")]
+    Limit {
+        what: &'static str,
+        value: u64,
+        limit: u64,
+        /// Which setting raises the limit.
+        flag: &'static str,
+    },
+    /// Fewer data bytes than the header declares.
+    #[error("the data ends after {got} of the {expected} bytes the header declares")]
+    Truncated { expected: u64, got: u64 },
+    /// The data does not decode in its encoding (a broken gzip stream, a bad ASCII number).
+    #[error("{encoding} data: {problem}")]
+    Decode {
+        encoding: &'static str,
+        problem: String,
+    },
+    #[error("the volume is not well formed: {0}")]
+    Volume(#[from] crate::VolumeError),
+    /// Frames of one sequence file must share their grid and type.
+    #[error(
+        "frame {index} differs from frame 0 in its {what}: one sequence file holds one grid, one geometry and one scalar type"
+    )]
+    MixedFrames { index: usize, what: &'static str },
+    #[error("a sequence needs at least one frame")]
+    EmptySequence,
+    #[error("frame {index} was asked for, the file holds {frames} frame(s) (0 to {})", frames.saturating_sub(1))]
+    NoSuchFrame { index: u64, frames: u64 },
+    /// Writing: a file name this module does not know how to write.
+    #[error("cannot write {0}")]
+    Unwritable(String),
+}
+
+/// Shorthand for the common "field out of range" error.
+pub(crate) fn field(name: &str, problem: impl Into<String>) -> FileErrorKind {
+    FileErrorKind::Field {
+        field: name.to_owned(),
+        problem: problem.into(),
+    }
+}

@@ -1,0 +1,77 @@
+//! Helpers shared by the file tests: deterministic volumes and a scratch folder per test.
+#![allow(dead_code)]
+
+use std::path::PathBuf;
+
+use protocol::{CoordinateFrame, ScalarType, Volume, Voxels};
+
+/// A volume whose voxels are a hash of their index (all three types), with a rotated LPS
+/// transform, a sector and metadata.
+pub fn volume(dims: [u32; 3], scalar: ScalarType, seed: u64) -> Volume {
+    let n = dims.iter().map(|&d| d as usize).product::<usize>();
+    let h = |i: usize| {
+        let mut x = (i as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ seed;
+        x ^= x >> 29;
+        x = x.wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        x ^ (x >> 32)
+    };
+    let voxels = match scalar {
+        ScalarType::U8 => Voxels::U8((0..n).map(|i| h(i) as u8).collect()),
+        ScalarType::U16 => Voxels::U16((0..n).map(|i| h(i) as u16).collect()),
+        ScalarType::F32 => Voxels::F32((0..n).map(|i| (h(i) % 1000) as f32 / 999.0).collect()),
+    };
+    let mut v = Volume::new(dims, voxels).expect("valid volume");
+    v.spacing = [0.5, 0.75, 1.25];
+    v.frame = CoordinateFrame::Lps;
+    // 90° about z, then a translation.
+    v.transform = [
+        [0.0, -1.0, 0.0, 10.5],
+        [1.0, 0.0, 0.0, -3.25],
+        [0.0, 0.0, 1.0, 7.0],
+        [0.0, 0.0, 0.0, 1.0],
+    ];
+    v.stream = "probe 1".into();
+    v.sequence = seed;
+    v.timestamp_us = 1_700_000_000_123_456 + seed * 40_000;
+    v
+}
+
+/// A frame of a sequence: same grid as `volume(dims, scalar, 0)`, its own voxels and time.
+pub fn frame(dims: [u32; 3], scalar: ScalarType, k: u64) -> Volume {
+    let mut v = volume(dims, scalar, 0);
+    v.voxels = volume(dims, scalar, k + 100).voxels;
+    v.sequence = 100 + k;
+    v.timestamp_us = 1_700_000_000_000_000 + k * 40_000;
+    v
+}
+
+/// A fresh folder under the system temp dir, removed when dropped.
+pub struct Scratch(pub PathBuf);
+
+impl Scratch {
+    pub fn new(name: &str) -> Scratch {
+        let p = std::env::temp_dir().join(format!("protocol-file-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&p);
+        std::fs::create_dir_all(&p).expect("scratch dir");
+        Scratch(p)
+    }
+
+    pub fn path(&self, name: &str) -> PathBuf {
+        self.0.join(name)
+    }
+}
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+/// The header text of an attached NRRD (up to the blank line).
+pub fn nrrd_header(bytes: &[u8]) -> String {
+    let end = bytes
+        .windows(2)
+        .position(|w| w == b"\n\n")
+        .expect("blank line");
+    String::from_utf8(bytes[..end].to_vec()).expect("text header")
+}
