@@ -1,4 +1,5 @@
-//! `renderer render`: renders one volume (an NRRD file or a simulator phantom) to PNG / EXR.
+//! `renderer render`: renders one volume (a NRRD or MetaImage file, or a simulator phantom) to
+//! PNG / EXR.
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
@@ -23,9 +24,16 @@ enum Cmd {
 
 #[derive(Parser, Debug)]
 struct RenderArgs {
-    /// NRRD volume file.
+    /// Volume file: NRRD (.nrrd, .nhdr) or MetaImage (.mha, .mhd), 3D or 4D.
     #[arg(long, conflicts_with = "phantom")]
     volume: Option<PathBuf>,
+    /// Frame of a 4D --volume to render (0-based).
+    #[arg(long, requires = "volume", default_value_t = 0)]
+    frame: u64,
+    /// Intensity window LO,HI of --volume mapped onto the voxel range, whatever the stored type
+    /// (default: u8/u16 as stored, others through the file's or the stored range).
+    #[arg(long, value_name = "LO,HI", requires = "volume")]
+    window: Option<protocol::file::Window>,
     /// Simulator phantom: heart, shell, sphere-plane, marschner-lobb.
     #[arg(long)]
     phantom: Option<String>,
@@ -68,6 +76,32 @@ struct RenderArgs {
     print_scene: bool,
 }
 
+/// Frame `frame` of a volume file, through `protocol::file` (logs how its samples were mapped).
+fn load_volume(
+    path: &std::path::Path,
+    frame: u64,
+    window: Option<protocol::file::Window>,
+) -> Result<protocol::Volume> {
+    let opts = protocol::file::ReadOptions {
+        window,
+        frames: protocol::file::FrameSelect::One(frame),
+        ..Default::default()
+    };
+    let f = protocol::file::read(path, &opts)?;
+    tracing::info!(
+        "{}: {} {}, frame {frame} of {}, {}",
+        path.display(),
+        f.format,
+        if f.is_sequence { "sequence" } else { "volume" },
+        f.frame_count,
+        f.mapping
+    );
+    f.frames
+        .into_iter()
+        .next()
+        .with_context(|| format!("{}: no frame {frame}", path.display()))
+}
+
 fn main() -> Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(
@@ -78,10 +112,7 @@ fn main() -> Result<()> {
         .init();
     let Cmd::Render(a) = Cli::parse().cmd;
     let (mut volume, default_scene) = match (&a.volume, &a.phantom) {
-        (Some(p), None) => (
-            simulator::nrrd::read_volume(p).with_context(|| format!("reading {}", p.display()))?,
-            "heart".to_string(),
-        ),
+        (Some(p), None) => (load_volume(p, a.frame, a.window)?, "heart".to_string()),
         (None, Some(name)) => {
             let kind: simulator::phantom::PhantomKind = name
                 .parse()

@@ -126,12 +126,20 @@ pub struct ServerConfig {
     pub frontier: Option<PathBuf>,
     /// The controller's tuning.
     pub controller: ControllerConfig,
-    /// Record every incoming volume to NRRD files under this folder (one sub-folder per stream).
+    /// Record every incoming volume under this folder: one sub-folder per stream, holding
+    /// `.seq.nrrd` sequences (3D Slicer opens them; `simulator stream --file` replays them).
     pub record_dir: Option<PathBuf>,
     /// Volumes queued per stream for the recorder before further ones are dropped (counted).
     pub record_queue: usize,
     /// Most volumes recorded per stream (a bound on disk use); 0 = no bound.
     pub record_max_volumes: u64,
+    /// A new `.seq.nrrd` segment after this many frames (1 to 20000).
+    pub record_segment_frames: u64,
+    /// A new segment before its data passes this many MiB (1 to 1048576).
+    pub record_segment_mib: u64,
+    /// Flush every recorded frame and header to disk before counting it (survives a power
+    /// cut, not only a crash).
+    pub record_fsync: bool,
     /// On shutdown, how long to wait for the frame in flight and the recorders (seconds).
     pub shutdown_grace_s: f64,
 }
@@ -160,6 +168,9 @@ impl Default for ServerConfig {
             record_dir: None,
             record_queue: 32,
             record_max_volumes: 10_000,
+            record_segment_frames: crate::record::DEFAULT_SEGMENT_FRAMES,
+            record_segment_mib: crate::record::DEFAULT_SEGMENT_BYTES >> 20,
+            record_fsync: true,
             shutdown_grace_s: 5.0,
         }
     }
@@ -266,6 +277,21 @@ impl ServerConfig {
         range(
             (1..=4096).contains(&self.record_queue),
             format!("record_queue = {} must be in [1, 4096]", self.record_queue),
+        )?;
+        range(
+            (1..=crate::record::MAX_SEGMENT_FRAMES).contains(&self.record_segment_frames),
+            format!(
+                "record_segment_frames = {} must be in [1, {}]",
+                self.record_segment_frames,
+                crate::record::MAX_SEGMENT_FRAMES
+            ),
+        )?;
+        range(
+            (1..=1 << 20).contains(&self.record_segment_mib),
+            format!(
+                "record_segment_mib = {} must be in [1, 1048576]",
+                self.record_segment_mib
+            ),
         )?;
         let l = &self.limits;
         range(
@@ -380,6 +406,9 @@ mod tests {
             "[controller]\nforgetting = 0.1",
             "unknown_key = 1",
             "[default_scene]\nviewport = [0, 10]",
+            "record_segment_frames = 0",
+            "record_segment_frames = 20001",
+            "record_segment_mib = 0",
         ] {
             assert!(ServerConfig::from_toml_str(bad).is_err(), "{bad} accepted");
         }

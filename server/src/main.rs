@@ -222,12 +222,23 @@ struct Knobs {
     /// Controller: largest slice distance (voxels) [default: 8].
     #[arg(long)]
     max_slice_distance: Option<f32>,
-    /// Record every incoming volume as NRRD under this folder.
+    /// Record every incoming volume under this folder, one .seq.nrrd sequence per stream
+    /// segment (3D Slicer opens it; `simulator stream --file` replays it).
     #[arg(long, value_name = "DIR")]
     record_dir: Option<PathBuf>,
     /// Most volumes recorded per stream (0: no bound) [default: 10000].
     #[arg(long)]
     record_max_volumes: Option<u64>,
+    /// Start a new recording segment after this many frames (1–20000) [default: 1000].
+    #[arg(long)]
+    record_segment_frames: Option<u64>,
+    /// Start a new recording segment before its data passes this many MiB [default: 1024].
+    #[arg(long)]
+    record_segment_mib: Option<u64>,
+    /// Do not flush each recorded frame to disk (a crash still loses at most the frame being
+    /// written; a power cut may lose what the OS had not written yet).
+    #[arg(long)]
+    no_record_fsync: bool,
     /// Seconds to wait on shutdown for the frame in flight and the recorders [default: 5].
     #[arg(long, value_name = "SECONDS")]
     shutdown_grace: Option<f64>,
@@ -323,6 +334,11 @@ impl Knobs {
             c.record_dir = self.record_dir.clone();
         }
         set!(c.record_max_volumes, self.record_max_volumes);
+        set!(c.record_segment_frames, self.record_segment_frames);
+        set!(c.record_segment_mib, self.record_segment_mib);
+        if self.no_record_fsync {
+            c.record_fsync = false;
+        }
         set!(c.shutdown_grace_s, self.shutdown_grace);
         c.validate()?;
         Ok(c)

@@ -18,7 +18,7 @@ use crate::config::ServerConfig;
 use crate::controller::{Controller, Decision, FrameRequest, Frontier, WorkloadShape};
 use crate::params::{Presets, SceneError, SceneUpdate, StreamScene};
 use crate::publish::PublishedFrame;
-use crate::record::Recorder;
+use crate::record::{RecordSettings, Recorder};
 use crate::stats::{
     ArrivalTracker, CloseReason, ConnectionCloses, ServerStatus, StreamStats, Window,
 };
@@ -218,14 +218,10 @@ impl Registry {
                 },
             ),
         };
-        let recorder = self.config.record_dir.as_ref().map(|dir| {
-            Recorder::start(
-                dir,
-                name,
-                self.config.record_queue,
-                self.config.record_max_volumes,
-            )
-        });
+        let recorder =
+            self.config.record_dir.as_ref().map(|dir| {
+                Recorder::start_with(dir, name, &RecordSettings::from_config(&self.config))
+            });
         StreamState {
             format: format.to_owned(),
             peer: peer.to_owned(),

@@ -1,16 +1,23 @@
 //! `simulator`: generate phantom volumes, record sequences, stream them (native or
-//! OpenIGTLink), or serve them as an OpenIGTLink server the way PLUS does.
+//! OpenIGTLink), or serve them as an OpenIGTLink server the way PLUS does; stream and serve
+//! also replay recorded files (`--file`).
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand, ValueEnum};
+use protocol::file::{Encoding, FileLimits, Window, WriteOptions};
 use protocol::{ScalarType, WireFormat};
 use simulator::phantom::{Generator, PhantomKind, PhantomSpec};
+use simulator::stream::replay::DEFAULT_MAX_REPLAY_BYTES;
 use simulator::stream::{
-    CineLimits, CineMode, Fault, FaultPlan, Schedule, Segment, StreamConfig, run_client,
-    run_igtl_server,
+    CineLimits, CineMode, Fault, FaultPlan, Replay, ReplayOptions, Schedule, Segment, StreamConfig,
+    run_client, run_igtl_server,
 };
 use std::path::PathBuf;
+use std::sync::Arc;
 use std::time::Duration;
+
+/// Volumes per second when no rate or schedule is given.
+const DEFAULT_RATE_HZ: f64 = 25.0;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -25,18 +32,21 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
-    /// Write one phantom volume as a 3D NRRD file.
+    /// Write one phantom volume as a 3D file (NRRD or MetaImage, by the extension).
     Generate {
         #[command(flatten)]
         phantom: PhantomArgs,
         /// Time in the cardiac cycle, seconds (0 = end-diastole).
         #[arg(long, default_value_t = 0.0)]
         time: f64,
-        /// Output file (.nrrd).
+        /// Output file: .nrrd, .nhdr (+ data file), .mha or .mhd (+ data file).
         #[arg(long)]
         out: PathBuf,
+        /// Data encoding: raw, or gzip (NRRD gzip, MetaImage CompressedData).
+        #[arg(long, default_value = "raw")]
+        encoding: Encoding,
     },
-    /// Write a 4D sequence (3D Slicer's .seq.nrrd) of consecutive volumes.
+    /// Write a 4D sequence (3D Slicer's .seq.nrrd, or a 4D .mha) of consecutive volumes.
     Record {
         #[command(flatten)]
         phantom: PhantomArgs,
@@ -46,9 +56,12 @@ enum Command {
         /// Volumes per second of phantom time (the timestamps step by 1/rate).
         #[arg(long, default_value_t = 25.0)]
         rate: f64,
-        /// Output file (.seq.nrrd).
+        /// Output file: .seq.nrrd (what Slicer opens as a sequence), .nhdr, .mha or .mhd.
         #[arg(long)]
         out: PathBuf,
+        /// Data encoding: raw, or gzip (NRRD gzip, MetaImage CompressedData).
+        #[arg(long, default_value = "raw")]
+        encoding: Encoding,
     },
     /// Stream paced volumes to HOST:PORT (e.g. the server's ingest) as a client.
     Stream {
@@ -62,6 +75,8 @@ enum Command {
         pacing: PacingArgs,
         #[command(flatten)]
         phantom: PhantomArgs,
+        #[command(flatten)]
+        file: FileArgs,
         /// Do not reconnect after a disconnect (injected or not): stop instead.
         #[arg(long)]
         no_reconnect: bool,
@@ -72,7 +87,8 @@ enum Command {
         #[arg(long, default_value_t = 5.0)]
         connect_timeout_s: f64,
     },
-    /// Listen as an OpenIGTLink server and answer GET_IMAGE / STT_IMAGE / STP_IMAGE like PLUS.
+    /// Listen as an OpenIGTLink server like PlusServer: push IMAGE to every client, answer
+    /// GET_IMAGE / STT_IMAGE / STP_IMAGE.
     Serve {
         /// Address to listen on.
         #[arg(long, default_value = "127.0.0.1:18944")]
@@ -80,10 +96,16 @@ enum Command {
         /// Most simultaneous connections; further ones are closed at once.
         #[arg(long, default_value_t = simulator::stream::DEFAULT_MAX_CONNECTIONS)]
         max_connections: usize,
+        /// Send images only on request (GET_IMAGE, STT_IMAGE) instead of pushing them to every
+        /// client from its connection on.
+        #[arg(long)]
+        no_push: bool,
         #[command(flatten)]
         pacing: PacingArgs,
         #[command(flatten)]
         phantom: PhantomArgs,
+        #[command(flatten)]
+        file: FileArgs,
     },
 }
 
@@ -96,12 +118,67 @@ enum Format {
     Igtl,
 }
 
+/// Recorded volumes to replay instead of the phantom.
+#[derive(Debug, Clone, Args)]
+struct FileArgs {
+    /// Replay this file instead of the phantom: a 3D volume, a 4D sequence (.seq.nrrd, 4D
+    /// .mha) or a folder of 3D files (NRRD, MetaImage). Sent at the file's own frame times
+    /// unless --rate, --schedule, --ramp-to, --burst-every or --pause-every is given.
+    #[arg(
+        long,
+        value_name = "PATH",
+        conflicts_with_all = ["phantom", "size", "dims", "scalar", "clean", "no_speckle",
+            "dynamic_range_db", "azimuth_deg", "elevation_deg", "depth_mm", "heart_rate",
+            "ejection_fraction"]
+    )]
+    file: Option<PathBuf>,
+    /// Replay: start again after the last frame (default: stop there).
+    #[arg(long = "loop", requires = "file")]
+    looped: bool,
+    /// Replay: map this intensity window LO,HI onto the voxel range, whatever the stored type
+    /// (default: u8/u16 as stored, others through the file's or the stored range; see
+    /// protocol/README.md).
+    #[arg(long, value_name = "LO,HI", requires = "file")]
+    window: Option<Window>,
+    /// Replay: most memory for the decoded frames, MiB.
+    #[arg(long, default_value_t = DEFAULT_MAX_REPLAY_BYTES >> 20)]
+    max_file_mib: u64,
+    /// Replay: most frames (of a 4D file, or files of a folder).
+    #[arg(long, default_value_t = protocol::file::DEFAULT_MAX_FRAMES)]
+    max_file_frames: u64,
+}
+
+impl FileArgs {
+    /// The replay, loaded (and logged), when --file is given.
+    fn load(&self) -> Result<Option<Arc<Replay>>> {
+        let Some(path) = &self.file else {
+            return Ok(None);
+        };
+        if self.max_file_mib == 0 || self.max_file_frames == 0 {
+            bail!("--max-file-mib and --max-file-frames must be at least 1");
+        }
+        let bytes = self.max_file_mib.saturating_mul(1 << 20);
+        let opts = ReplayOptions {
+            limits: FileLimits {
+                max_data_bytes: bytes,
+                max_frames: self.max_file_frames,
+                ..FileLimits::default()
+            },
+            window: self.window,
+            max_bytes: bytes,
+        };
+        let r = Replay::load(path, &opts)?;
+        eprintln!("replaying {}", r.description());
+        Ok(Some(Arc::new(r)))
+    }
+}
+
 /// When volumes go out, what faults to inject, when to stop.
 #[derive(Debug, Clone, Args)]
 struct PacingArgs {
-    /// Volumes per second.
-    #[arg(long, default_value_t = 25.0)]
-    rate: f64,
+    /// Volumes per second [default: 25; a replay: the file's own frame times].
+    #[arg(long)]
+    rate: Option<f64>,
     /// Largest deviation of a send time from its schedule, milliseconds (uniform, seeded).
     #[arg(long, default_value_t = 0.0)]
     jitter_ms: f64,
@@ -193,6 +270,19 @@ fn secs(s: f64, what: &str) -> Result<Duration> {
 }
 
 impl PacingArgs {
+    /// Whether a flag sets the pacing (else a replay keeps the file's own times).
+    fn explicit(&self) -> bool {
+        self.rate.is_some()
+            || self.schedule.is_some()
+            || self.ramp_to.is_some()
+            || self.burst_every.is_some()
+            || self.pause_every.is_some()
+    }
+
+    fn rate(&self) -> f64 {
+        self.rate.unwrap_or(DEFAULT_RATE_HZ)
+    }
+
     fn schedule(&self) -> Result<Schedule> {
         if let Some(path) = &self.schedule {
             let text = std::fs::read_to_string(path)
@@ -203,7 +293,7 @@ impl PacingArgs {
             (Some(to), None, None) => Schedule {
                 segments: vec![
                     Segment::Ramp {
-                        from_hz: self.rate,
+                        from_hz: self.rate(),
                         to_hz: to,
                         duration_s: self.ramp_over,
                     },
@@ -217,11 +307,11 @@ impl PacingArgs {
             (Some(_), _, _) => {
                 bail!("--ramp-to cannot be combined with bursts or pauses: use --schedule")
             }
-            (None, None, None) => Schedule::steady(self.rate),
+            (None, None, None) => Schedule::steady(self.rate()),
             (None, burst, pause) => {
                 let period = burst.or(pause).unwrap_or(1.0);
                 let mut segments = vec![Segment::Steady {
-                    rate_hz: self.rate,
+                    rate_hz: self.rate(),
                     duration_s: Some(period),
                 }];
                 if burst.is_some() {
@@ -250,8 +340,9 @@ impl PacingArgs {
         target: String,
         format: WireFormat,
         phantom: &PhantomArgs,
+        file: &FileArgs,
     ) -> Result<StreamConfig> {
-        let mut c = StreamConfig::new(target, format, self.rate);
+        let mut c = StreamConfig::new(target, format, self.rate());
         c.schedule = self.schedule()?;
         c.jitter = secs(self.jitter_ms / 1e3, "--jitter-ms")?;
         c.faults = FaultPlan {
@@ -279,6 +370,15 @@ impl PacingArgs {
         c.device.clone_from(&self.device);
         c.prefetch = self.prefetch;
         c.write_timeout = secs(self.write_timeout_s, "--write-timeout-s")?;
+        if let Some(r) = file.load()? {
+            if !self.explicit() && r.offsets().is_none() {
+                eprintln!(
+                    "the file has no frame times: replaying at {DEFAULT_RATE_HZ} volumes/s (--rate to change)"
+                );
+            }
+            let schedule = self.explicit().then(|| c.schedule.clone());
+            c = c.with_replay(r, file.looped, schedule);
+        }
         c.validate()?;
         Ok(c)
     }
@@ -384,11 +484,15 @@ fn main() -> Result<()> {
         .init();
     let cli = Cli::parse();
     match cli.command {
-        Command::Generate { phantom, time, out } => {
+        Command::Generate {
+            phantom,
+            time,
+            out,
+            encoding,
+        } => {
             let spec = phantom.spec()?;
             let v = Generator::new(&spec, phantom.seed).generate(time);
-            simulator::nrrd::write_volume(&out, &v)
-                .with_context(|| format!("writing {}", out.display()))?;
+            protocol::file::write_volume(&out, &v, &WriteOptions { encoding })?;
             eprintln!(
                 "wrote {} ({} {:?} {}, {:.2}×{:.2}×{:.2} mm voxels)",
                 out.display(),
@@ -405,6 +509,7 @@ fn main() -> Result<()> {
             frames,
             rate,
             out,
+            encoding,
         } => {
             if !(rate.is_finite() && rate > 0.0) {
                 bail!("--rate must be positive");
@@ -418,8 +523,7 @@ fn main() -> Result<()> {
                     v
                 })
                 .collect();
-            simulator::nrrd::write_sequence(&out, &vols)
-                .with_context(|| format!("writing {}", out.display()))?;
+            protocol::file::write_sequence(&out, &vols, &WriteOptions { encoding })?;
             eprintln!("wrote {} ({} frames)", out.display(), vols.len());
         }
         Command::Stream {
@@ -427,6 +531,7 @@ fn main() -> Result<()> {
             format,
             pacing,
             phantom,
+            file,
             no_reconnect,
             max_reconnects,
             connect_timeout_s,
@@ -435,7 +540,7 @@ fn main() -> Result<()> {
                 Format::Native => WireFormat::Native,
                 Format::Igtl => WireFormat::OpenIgtLink,
             };
-            let mut config = pacing.config(to, format, &phantom)?;
+            let mut config = pacing.config(to, format, &phantom, &file)?;
             config.reconnect = !no_reconnect;
             config.max_reconnects = max_reconnects;
             config.connect_timeout = secs(connect_timeout_s, "--connect-timeout-s")?;
@@ -459,11 +564,15 @@ fn main() -> Result<()> {
         Command::Serve {
             listen,
             max_connections,
+            no_push,
             pacing,
             phantom,
+            file,
         } => {
-            let mut config = pacing.config(listen.clone(), WireFormat::OpenIgtLink, &phantom)?;
+            let mut config =
+                pacing.config(listen.clone(), WireFormat::OpenIgtLink, &phantom, &file)?;
             config.max_connections = max_connections;
+            config.push = !no_push;
             config.validate()?;
             let rt = tokio::runtime::Runtime::new()?;
             let report = rt.block_on(async {

@@ -455,6 +455,8 @@ async fn igtl_server_answers_get_start_and_stop_like_plus() {
     let addr = listener.local_addr().unwrap();
     let mut c = small_config(WireFormat::OpenIgtLink, 50.0);
     c.device = "Image_Reference".into();
+    // Request-only: what each request sends, without the push of new connections.
+    c.push = false;
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
     let server = tokio::spawn(run_igtl_server(listener, c, async {
         let _ = stop_rx.await;

@@ -1,9 +1,12 @@
 //! Writes seed corpora (valid messages of every kind) to `corpus/native` and `corpus/igtl`, so
-//! the fuzzers start past the CRC checks: `cargo run --example seeds` in `protocol/fuzz`.
+//! the fuzzers start past the CRC checks, and volume files (ours in every encoding, the
+//! third-party fixtures and the damaged corpus) to `corpus/nrrd` and `corpus/metaimage`:
+//! `cargo run --example seeds` in `protocol/fuzz`.
 
 use std::fs;
 
 use bytes::BytesMut;
+use protocol::file::{self, Encoding, WriteOptions};
 use protocol::igtl::{self, HeaderVersion, Message, Outgoing, Status};
 use protocol::native::{self, Hello, NativeMessage, Stats};
 use protocol::{AcousticGeometry, Volume, Voxels};
@@ -72,5 +75,48 @@ fn main() -> std::io::Result<()> {
             fs::write(format!("corpus/igtl/seed-{i}-v{}", version as u16), &b)?;
         }
     }
+    file_seeds()?;
+    Ok(())
+}
+
+/// Volume files: ours (3D and 4D, raw and gzip, attached) and the committed fixtures.
+fn file_seeds() -> std::io::Result<()> {
+    fs::create_dir_all("corpus/nrrd")?;
+    fs::create_dir_all("corpus/metaimage")?;
+    let tmp = std::env::temp_dir().join(format!("fuzz-seeds-{}", std::process::id()));
+    fs::create_dir_all(&tmp)?;
+    let mut n = 0;
+    for (i, v) in volumes().into_iter().enumerate() {
+        for (j, encoding) in [Encoding::Raw, Encoding::Gzip].into_iter().enumerate() {
+            let o = WriteOptions { encoding };
+            for (ext, dir) in [("nrrd", "corpus/nrrd"), ("mha", "corpus/metaimage")] {
+                let p = tmp.join(format!("v.{ext}"));
+                file::write_volume(&p, &v, &o).map_err(std::io::Error::other)?;
+                fs::copy(&p, format!("{dir}/ours-3d-{i}-{j}.{ext}"))?;
+                let q = tmp.join(format!("s.{ext}"));
+                file::write_sequence(&q, &[v.clone(), v.clone()], &o)
+                    .map_err(std::io::Error::other)?;
+                fs::copy(&q, format!("{dir}/ours-4d-{i}-{j}.{ext}"))?;
+                n += 2;
+            }
+        }
+    }
+    for dir in ["../tests/fixtures/files", "../tests/fixtures/files/damaged"] {
+        for e in fs::read_dir(dir)? {
+            let p = e?.path();
+            let name = p.file_name().and_then(|s| s.to_str()).unwrap_or("").to_owned();
+            let to = if name.ends_with(".nrrd") || name.ends_with(".nhdr") {
+                "corpus/nrrd"
+            } else if name.ends_with(".mha") || name.ends_with(".mhd") {
+                "corpus/metaimage"
+            } else {
+                continue;
+            };
+            fs::copy(&p, format!("{to}/fixture-{name}"))?;
+            n += 1;
+        }
+    }
+    let _ = fs::remove_dir_all(&tmp);
+    println!("{n} volume-file seeds");
     Ok(())
 }

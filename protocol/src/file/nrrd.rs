@@ -1118,7 +1118,11 @@ impl SequenceAppender {
             sync,
             broken: false,
         };
-        a.append(first)?;
+        if let Err(e) = a.append(first) {
+            // Nothing was described: leave no empty data file behind.
+            let _ = std::fs::remove_file(&a.data_path);
+            return Err(e);
+        }
         Ok(a)
     }
 

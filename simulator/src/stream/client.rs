@@ -137,13 +137,7 @@ fn spawn_producer(config: &StreamConfig) -> mpsc::Receiver<Result<FromProducer, 
     std::thread::Builder::new()
         .name("simulator-producer".into())
         .spawn(move || {
-            let producer = Producer::new(
-                &cfg.spec,
-                cfg.seed,
-                cfg.schedule.peak_rate_hz(),
-                cfg.cine,
-                cfg.cine_limits,
-            );
+            let producer = Producer::for_config(&cfg);
             if tx
                 .blocking_send(Ok(FromProducer::Ready(producer.cine().cloned())))
                 .is_err()

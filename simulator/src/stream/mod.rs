@@ -1,6 +1,8 @@
 //! The streamer (feature `stream`): paced, optionally faulty volume streams over TCP, as a
 //! client in the native format or OpenIGTLink ([`run_client`]) and as an OpenIGTLink server
-//! that answers GET_IMAGE / STT_IMAGE / STP_IMAGE like PLUS ([`run_igtl_server`]).
+//! that pushes IMAGE to every client and answers GET_IMAGE / STT_IMAGE / STP_IMAGE like PLUS
+//! ([`run_igtl_server`]); the volumes come from the phantom or from recorded files
+//! ([`Replay`]).
 //!
 //! Pacing runs on tokio's clock (`tokio::time::Instant`, `sleep_until`), so tests can pause
 //! and auto-advance time and check the schedule exactly; generation runs on a blocking thread
@@ -8,18 +10,21 @@
 
 pub mod client;
 pub mod fault;
+pub mod replay;
 pub mod schedule;
 pub mod server;
 pub mod source;
 
 pub use client::{StopReason, StreamReport, run_client, run_with};
 pub use fault::{Fault, FaultPlan, Wire};
+pub use replay::{Replay, ReplayError, ReplayOptions};
 pub use schedule::{Pacer, Schedule, ScheduleError, Segment, Tick};
 pub use server::{ServeReport, run_igtl_server};
 pub use source::{CineInfo, CineLimits, CineMode, Producer, Scheduled, VolumeSource};
 
 use crate::phantom::PhantomSpec;
 use protocol::WireFormat;
+use std::sync::Arc;
 use std::time::Duration;
 
 /// Volumes generated ahead of their send time (bounds the memory of the prefetch queue).
@@ -51,7 +56,12 @@ pub struct StreamConfig {
     /// Largest deviation of a send time from its schedule (uniform, seeded).
     pub jitter: Duration,
     pub faults: FaultPlan,
+    /// The phantom (unused when `replay` is set).
     pub spec: PhantomSpec,
+    /// Recorded frames to send instead of the phantom.
+    pub replay: Option<Arc<Replay>>,
+    /// Replay: start again after the last frame (else the stream ends there).
+    pub replay_loop: bool,
     pub seed: u64,
     /// Stop after this many volumes.
     pub count: Option<u64>,
@@ -78,6 +88,10 @@ pub struct StreamConfig {
     pub hello: bool,
     /// OpenIGTLink server only: connection cap.
     pub max_connections: usize,
+    /// OpenIGTLink server only: push IMAGE to every client from its connection on, as
+    /// PlusServer does with its default client info (STP_IMAGE stops it, STT_IMAGE restarts
+    /// it). Off: images only on GET_IMAGE / STT_IMAGE.
+    pub push: bool,
 }
 
 impl StreamConfig {
@@ -90,6 +104,8 @@ impl StreamConfig {
             jitter: Duration::ZERO,
             faults: FaultPlan::default(),
             spec: PhantomSpec::default(),
+            replay: None,
+            replay_loop: false,
             seed: 1,
             count: None,
             duration: None,
@@ -106,7 +122,31 @@ impl StreamConfig {
             prefetch: DEFAULT_PREFETCH,
             hello: true,
             max_connections: DEFAULT_MAX_CONNECTIONS,
+            push: true,
         }
+    }
+
+    /// Replays `replay` (once, or looping): at its own frame times unless `schedule` is given,
+    /// and for one pass (`count` frames at most) unless looping.
+    pub fn with_replay(
+        mut self,
+        replay: Arc<Replay>,
+        looped: bool,
+        schedule: Option<Schedule>,
+    ) -> Self {
+        let own = replay.timeline(looped);
+        self.schedule = match (schedule, own) {
+            (Some(s), _) => s,
+            (None, Some(t)) => t,
+            (None, None) => self.schedule,
+        };
+        if !looped {
+            let n = replay.len() as u64;
+            self.count = Some(self.count.map_or(n, |c| c.min(n)));
+        }
+        self.replay = Some(replay);
+        self.replay_loop = looped;
+        self
     }
 
     /// Checks the parts that can be wrong: schedule, device name, fault rate, prefetch.

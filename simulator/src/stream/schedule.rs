@@ -1,4 +1,5 @@
-//! When each volume is sent: a schedule of segments (steady rate, ramp, burst, pause), a pure
+//! When each volume is sent: a schedule of segments (steady rate, ramp, burst, pause, frames at
+//! given times), a pure
 //! [`Pacer`] that turns it into send offsets from the start, and deterministic jitter.
 //!
 //! The pacer is pure arithmetic on offsets, so it is exact and testable without a clock; the
@@ -30,6 +31,12 @@ pub enum Segment {
     Burst { count: u32, rate_hz: f64 },
     /// Nothing sent for `duration_s`.
     Pause { duration_s: f64 },
+    /// Frames at given offsets from the segment start (seconds, never decreasing, each below
+    /// `duration_s`): a recording's own frame times.
+    Frames {
+        offsets_s: Vec<f64>,
+        duration_s: f64,
+    },
 }
 
 /// Why a schedule is unusable.
@@ -88,6 +95,10 @@ impl Schedule {
     /// from_hz = 10
     /// to_hz = 40
     /// duration_s = 3
+    /// [[segment]]
+    /// kind = "frames"
+    /// offsets_s = [0, 0.03, 0.08]
+    /// duration_s = 0.12
     /// ```
     pub fn from_toml(text: &str) -> Result<Schedule, ScheduleError> {
         let s: Schedule = toml::from_str(text).map_err(|e| ScheduleError::Parse(e.to_string()))?;
@@ -151,6 +162,24 @@ impl Schedule {
                         return bad("duration must be positive");
                     }
                 }
+                Segment::Frames {
+                    ref offsets_s,
+                    duration_s,
+                } => {
+                    if !dur_ok(duration_s) {
+                        return bad("duration must be positive");
+                    }
+                    if offsets_s.is_empty() {
+                        return bad("frames need at least one offset");
+                    }
+                    let ordered = offsets_s.windows(2).all(|w| w[1] >= w[0]);
+                    let inside = offsets_s
+                        .iter()
+                        .all(|&t| t.is_finite() && t >= 0.0 && t < duration_s);
+                    if !(ordered && inside) {
+                        return bad("frame offsets must never decrease and lie in [0, duration)");
+                    }
+                }
             }
         }
         if self.repeat {
@@ -173,6 +202,24 @@ impl Schedule {
                 Segment::Steady { rate_hz, .. } | Segment::Burst { rate_hz, .. } => rate_hz,
                 Segment::Ramp { from_hz, to_hz, .. } => from_hz.max(to_hz),
                 Segment::Pause { .. } => 0.0,
+                Segment::Frames {
+                    ref offsets_s,
+                    duration_s,
+                } => {
+                    // The shortest positive gap (back-to-back frames count at the cap).
+                    let gap = offsets_s
+                        .windows(2)
+                        .map(|w| w[1] - w[0])
+                        .chain(std::iter::once(
+                            duration_s - offsets_s.last().copied().unwrap_or(0.0),
+                        ))
+                        .fold(f64::INFINITY, f64::min);
+                    if gap > 0.0 {
+                        (1.0 / gap).min(MAX_RATE_HZ)
+                    } else {
+                        MAX_RATE_HZ
+                    }
+                }
             })
             .fold(0.0, f64::max)
     }
@@ -209,13 +256,18 @@ fn segment_frame(seg: &Segment, k: u64) -> Option<f64> {
         }
         Segment::Burst { count, rate_hz } => (k < u64::from(count)).then(|| kf / rate_hz),
         Segment::Pause { .. } => None,
+        Segment::Frames { ref offsets_s, .. } => usize::try_from(k)
+            .ok()
+            .and_then(|i| offsets_s.get(i).copied()),
     }
 }
 
 fn segment_length(seg: &Segment) -> f64 {
     match *seg {
         Segment::Steady { duration_s, .. } => duration_s.unwrap_or(f64::INFINITY),
-        Segment::Ramp { duration_s, .. } | Segment::Pause { duration_s } => duration_s,
+        Segment::Ramp { duration_s, .. }
+        | Segment::Pause { duration_s }
+        | Segment::Frames { duration_s, .. } => duration_s,
         Segment::Burst { count, rate_hz } => f64::from(count) / rate_hz,
     }
 }

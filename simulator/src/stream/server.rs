@@ -1,12 +1,14 @@
-//! Server mode: an OpenIGTLink server in the manner of the PLUS toolkit's PlusServer. A
-//! client sends GET_IMAGE for one image, STT_IMAGE to start a stream (answered by RTS_IMAGE
-//! with status 0, then IMAGE messages at the configured schedule), STP_IMAGE to stop it
-//! (answered by RTS_IMAGE). Other messages are read and ignored. Faults apply to the IMAGE
-//! messages as in client mode.
+//! Server mode: an OpenIGTLink server in the manner of the PLUS toolkit's PlusServer. Every
+//! client gets IMAGE messages at the configured schedule from its connection on, as PlusServer
+//! pushes its default messages (`StreamConfig::push`; a client that sends nothing — 3D
+//! Slicer's OpenIGTLinkIF, a plain pyigtl client — still receives images). A client sends
+//! GET_IMAGE for one image, STT_IMAGE to (re)start a stream (answered by RTS_IMAGE with status
+//! 0, then IMAGE messages at the schedule), STP_IMAGE to stop it (answered by RTS_IMAGE).
+//! Other messages are read and ignored. Faults apply to the IMAGE messages as in client mode.
 
 use super::client::encode_volume;
 use super::fault;
-use super::schedule::{Pacer, Tick};
+use super::schedule::{Pacer, Schedule, Tick};
 use super::source::{Producer, wall_clock_us};
 use super::{StreamConfig, StreamError};
 use futures::StreamExt;
@@ -37,6 +39,8 @@ pub struct ServeReport {
     pub get_requests: u64,
     pub start_requests: u64,
     pub stop_requests: u64,
+    /// Connections that got images pushed without asking.
+    pub pushed: u64,
     pub images_sent: u64,
     /// Set when images come from a cine loop.
     pub cine: bool,
@@ -47,6 +51,7 @@ struct Counters {
     get: AtomicU64,
     start: AtomicU64,
     stop: AtomicU64,
+    pushed: AtomicU64,
     images: AtomicU64,
 }
 
@@ -62,17 +67,9 @@ pub async fn run_igtl_server(
     };
     config.validate()?;
     let cfg = config.clone();
-    let producer = tokio::task::spawn_blocking(move || {
-        Producer::new(
-            &cfg.spec,
-            cfg.seed,
-            cfg.schedule.peak_rate_hz(),
-            cfg.cine,
-            cfg.cine_limits,
-        )
-    })
-    .await
-    .map_err(|_| StreamError::Producer)?;
+    let producer = tokio::task::spawn_blocking(move || Producer::for_config(&cfg))
+        .await
+        .map_err(|_| StreamError::Producer)?;
     let mut report = ServeReport {
         cine: producer.cine().is_some(),
         ..ServeReport::default()
@@ -125,6 +122,7 @@ pub async fn run_igtl_server(
     report.get_requests = counters.get.load(Ordering::Relaxed);
     report.start_requests = counters.start.load(Ordering::Relaxed);
     report.stop_requests = counters.stop.load(Ordering::Relaxed);
+    report.pushed = counters.pushed.load(Ordering::Relaxed);
     report.images_sent = counters.images.load(Ordering::Relaxed);
     Ok(report)
 }
@@ -161,20 +159,35 @@ async fn reply(
     write(w, &b, cfg.write_timeout).await
 }
 
-/// Generates (off the runtime) and sends the image for phantom time `t`. Returns false when a
-/// fault closed the connection.
+/// Which image to send.
+#[derive(Debug, Clone, Copy)]
+enum Pick {
+    /// Frame of a stream session (the phantom at its time, or replayed frame `tick.frame`).
+    Tick(Tick),
+    /// What GET_IMAGE asks for: the image of stream time `t` (a replay without frame times:
+    /// its frame `n`, the number of images this connection asked for before).
+    Now(u64),
+}
+
+/// Generates (off the runtime) and sends an image whose timestamp is `base_us + t`. Returns
+/// false when a fault closed the connection.
+#[allow(clippy::too_many_arguments)]
 async fn send_image(
     w: &mut OwnedWriteHalf,
     producer: &Arc<Producer>,
     cfg: &StreamConfig,
+    pick: Pick,
     t: Duration,
     sequence: u64,
     base_us: u64,
 ) -> Result<bool, StreamError> {
     let p = producer.clone();
-    let mut v = tokio::task::spawn_blocking(move || p.volume_at(t))
-        .await
-        .map_err(|_| StreamError::Producer)?;
+    let mut v = tokio::task::spawn_blocking(move || match pick {
+        Pick::Tick(tick) => p.volume_for(&tick),
+        Pick::Now(n) => p.volume_at_or(t, n),
+    })
+    .await
+    .map_err(|_| StreamError::Producer)?;
     v.sequence = sequence;
     v.timestamp_us = base_us + t.as_micros() as u64;
     v.stream.clone_from(&cfg.device);
@@ -205,7 +218,21 @@ async fn serve_connection(
     let origin = Instant::now();
     let base_us = cfg.timestamp_base_us.unwrap_or_else(wall_clock_us);
     let mut sequence = cfg.first_sequence;
+    let mut gets = 0u64;
+    let start_session = |schedule: &Schedule| {
+        let mut pacer = Pacer::new(schedule.clone(), cfg.jitter, cfg.seed);
+        pacer.next().map(|next| Session {
+            pacer,
+            start: Instant::now(),
+            next,
+            sent: 0,
+        })
+    };
     let mut session: Option<Session> = None;
+    if cfg.push {
+        counters.pushed.fetch_add(1, Ordering::Relaxed);
+        session = start_session(&cfg.schedule);
+    }
     loop {
         let deadline = session.as_ref().map(|s| s.start + s.next.send);
         let due = async {
@@ -220,7 +247,7 @@ async fn serve_connection(
             _ = due => {
                 let Some(s) = session.as_mut() else { continue };
                 let t = (s.start - origin) + s.next.nominal;
-                let open = send_image(&mut wr, &producer, &cfg, t, sequence, base_us).await?;
+                let open = send_image(&mut wr, &producer, &cfg, Pick::Tick(s.next), t, sequence, base_us).await?;
                 counters.images.fetch_add(1, Ordering::Relaxed);
                 sequence += 1;
                 s.sent += 1;
@@ -242,7 +269,8 @@ async fn serve_connection(
                 None => return Ok(()),
                 Some(Ok((_, Message::GetImage))) => {
                     counters.get.fetch_add(1, Ordering::Relaxed);
-                    let open = send_image(&mut wr, &producer, &cfg, origin.elapsed(), sequence, base_us).await?;
+                    let open = send_image(&mut wr, &producer, &cfg, Pick::Now(gets), origin.elapsed(), sequence, base_us).await?;
+                    gets += 1;
                     counters.images.fetch_add(1, Ordering::Relaxed);
                     sequence += 1;
                     if !open {
@@ -252,13 +280,7 @@ async fn serve_connection(
                 Some(Ok((_, Message::StartImage))) => {
                     counters.start.fetch_add(1, Ordering::Relaxed);
                     reply(&mut wr, &cfg, Message::RtsImage { status: 0 }).await?;
-                    let mut pacer = Pacer::new(cfg.schedule.clone(), cfg.jitter, cfg.seed);
-                    session = pacer.next().map(|next| Session {
-                        pacer,
-                        start: Instant::now(),
-                        next,
-                        sent: 0,
-                    });
+                    session = start_session(&cfg.schedule);
                 }
                 Some(Ok((_, Message::StopImage))) => {
                     counters.stop.fetch_add(1, Ordering::Relaxed);

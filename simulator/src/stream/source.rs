@@ -1,8 +1,11 @@
-//! Where streamed volumes come from: a [`Producer`] (the phantom generator, or a precomputed
-//! cine loop when generation cannot keep up with the rate) and a [`VolumeSource`] that pairs it
-//! with a [`Pacer`] and yields `(volume, schedule tick)` in order. The server's `demo` uses
-//! `VolumeSource` in-process; the network client and the OpenIGTLink server use it too.
+//! Where streamed volumes come from: a [`Producer`] (the phantom generator, a precomputed cine
+//! loop when generation cannot keep up with the rate, or a [`Replay`] of recorded files) and a
+//! [`VolumeSource`] that pairs it with a [`Pacer`] and yields `(volume, schedule tick)` in
+//! order. The server's `demo` uses `VolumeSource` in-process; the network client and the
+//! OpenIGTLink server use it too.
 
+use super::StreamConfig;
+use super::replay::Replay;
 use super::schedule::{Pacer, Schedule, Tick};
 use crate::phantom::{Generator, PhantomKind, PhantomSpec};
 use protocol::Volume;
@@ -67,12 +70,23 @@ struct CineLoop {
     period_s: f64,
 }
 
-/// Makes the volume for a given acquisition time: live, or from the cine loop.
+/// Makes the volume for a scheduled frame: generated live, from the cine loop, or replayed.
 #[derive(Debug, Clone)]
 pub struct Producer {
-    generator: Arc<Generator>,
-    cine: Option<Arc<CineLoop>>,
+    kind: Kind,
     info: Option<CineInfo>,
+}
+
+#[derive(Debug, Clone)]
+enum Kind {
+    Phantom {
+        generator: Arc<Generator>,
+        cine: Option<Arc<CineLoop>>,
+    },
+    Replay {
+        replay: Arc<Replay>,
+        looped: bool,
+    },
 }
 
 impl Producer {
@@ -163,9 +177,35 @@ impl Producer {
             tracing::warn!(frames = i.frames, "{}", i.reason);
         }
         Producer {
-            generator,
-            cine: cine.map(Arc::new),
+            kind: Kind::Phantom {
+                generator,
+                cine: cine.map(Arc::new),
+            },
             info,
+        }
+    }
+
+    /// Replays recorded frames: frame `k` of the schedule is file frame `k mod len`.
+    /// `looped` only matters for [`Producer::volume_at`] (what GET_IMAGE sends).
+    pub fn replay(replay: Arc<Replay>, looped: bool) -> Producer {
+        Producer {
+            kind: Kind::Replay { replay, looped },
+            info: None,
+        }
+    }
+
+    /// The producer a stream configuration asks for: its replay, else its phantom (timed
+    /// against the schedule's peak rate for the cine decision).
+    pub fn for_config(c: &StreamConfig) -> Producer {
+        match &c.replay {
+            Some(r) => Producer::replay(r.clone(), c.replay_loop),
+            None => Producer::new(
+                &c.spec,
+                c.seed,
+                c.schedule.peak_rate_hz(),
+                c.cine,
+                c.cine_limits,
+            ),
         }
     }
 
@@ -174,24 +214,59 @@ impl Producer {
         self.info.as_ref()
     }
 
-    pub fn spec(&self) -> &PhantomSpec {
-        self.generator.spec()
+    /// The phantom, when volumes are generated.
+    pub fn spec(&self) -> Option<&PhantomSpec> {
+        match &self.kind {
+            Kind::Phantom { generator, .. } => Some(generator.spec()),
+            Kind::Replay { .. } => None,
+        }
     }
 
-    /// The volume acquired at phantom time `t` (sequence and timestamp left for the caller).
+    /// The replay, when volumes are replayed.
+    pub fn replayed(&self) -> Option<&Replay> {
+        match &self.kind {
+            Kind::Replay { replay, .. } => Some(replay),
+            Kind::Phantom { .. } => None,
+        }
+    }
+
+    /// The volume acquired at stream time `t` (sequence and timestamp left for the caller):
+    /// the phantom at `t`, or the replayed frame shown at `t` (the file's own times; frame
+    /// `fallback` when the replay has none).
+    pub fn volume_at_or(&self, t: Duration, fallback: u64) -> Volume {
+        match &self.kind {
+            Kind::Phantom { generator, cine } => match cine {
+                Some(c) => {
+                    let n = c.phases.len();
+                    let j = if c.period_s > 0.0 {
+                        let p = t.as_secs_f64() / c.period_s * n as f64;
+                        (p.round() as usize) % n
+                    } else {
+                        0
+                    };
+                    c.phases[j].clone()
+                }
+                None => generator.generate(t.as_secs_f64()),
+            },
+            Kind::Replay { replay, looped } => replay
+                .frame_at(t, *looped)
+                .unwrap_or_else(|| replay.frame(fallback))
+                .clone(),
+        }
+    }
+
+    /// The volume acquired at stream time `t` (see [`Producer::volume_at_or`]; frame 0 of a
+    /// replay without times).
     pub fn volume_at(&self, t: Duration) -> Volume {
-        match &self.cine {
-            Some(c) => {
-                let n = c.phases.len();
-                let j = if c.period_s > 0.0 {
-                    let p = t.as_secs_f64() / c.period_s * n as f64;
-                    (p.round() as usize) % n
-                } else {
-                    0
-                };
-                c.phases[j].clone()
-            }
-            None => self.generator.generate(t.as_secs_f64()),
+        self.volume_at_or(t, 0)
+    }
+
+    /// The volume of a scheduled frame: the phantom at its nominal time, or replayed frame
+    /// `tick.frame`.
+    pub fn volume_for(&self, tick: &Tick) -> Volume {
+        match &self.kind {
+            Kind::Replay { replay, .. } => replay.frame(tick.frame).clone(),
+            Kind::Phantom { .. } => self.volume_at(tick.nominal),
         }
     }
 }
@@ -257,7 +332,7 @@ impl Iterator for VolumeSource {
         {
             return None;
         }
-        let mut volume = self.producer.volume_at(tick.nominal);
+        let mut volume = self.producer.volume_for(&tick);
         volume.sequence = self.first_sequence + tick.frame;
         volume.timestamp_us = self.timestamp_base_us + tick.nominal.as_micros() as u64;
         volume.stream.clone_from(&self.stream);
@@ -285,9 +360,12 @@ mod tests {
         assert_eq!(info.frames, 20);
         let period = Duration::from_secs_f64(60.0 / 72.0);
         assert_eq!(p.volume_at(Duration::ZERO), p.volume_at(period));
+        let Kind::Phantom { generator, .. } = &p.kind else {
+            panic!("a phantom producer")
+        };
         assert_eq!(
             p.volume_at(Duration::ZERO).voxels,
-            p.generator.generate(0.0).voxels
+            generator.generate(0.0).voxels
         );
         assert_ne!(p.volume_at(Duration::ZERO), p.volume_at(period / 2));
         // Bounded by the byte cap.
