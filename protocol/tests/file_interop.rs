@@ -72,8 +72,8 @@ fn check_ct(f: &file::VolumeFile) {
     let r = rotation();
     for (a, s) in [0.8, 0.9, 1.5].into_iter().enumerate() {
         close(v.spacing[a], s, "spacing");
-        for row in 0..3 {
-            close(v.transform[row][a], r[row][a], "direction");
+        for (t, want) in v.transform.iter().zip(&r) {
+            close(t[a], want[a], "direction");
         }
     }
     for (row, o) in [-10.0, 20.5, 33.0].into_iter().enumerate() {

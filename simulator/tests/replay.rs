@@ -144,10 +144,7 @@ async fn a_folder_of_signed_files_loops_at_a_rate_with_one_window_and_faults() {
         let vals: Vec<i16> = (0..8)
             .map(|i| (i32::from(*lo) + (i32::from(*hi) - i32::from(*lo)) * i / 7) as i16)
             .collect();
-        let mut text = format!(
-            "ObjectType = Image\nNDims = 3\nDimSize = 2 2 2\nElementType = MET_SHORT\nElementDataFile = LOCAL\n"
-        )
-        .into_bytes();
+        let mut text = b"ObjectType = Image\nNDims = 3\nDimSize = 2 2 2\nElementType = MET_SHORT\nElementDataFile = LOCAL\n".to_vec();
         for v in vals {
             text.extend_from_slice(&v.to_le_bytes());
         }
