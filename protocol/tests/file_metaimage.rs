@@ -190,6 +190,8 @@ fn bad_headers_name_the_field_and_the_allowed_values() {
         ("ObjectType = Image\nNDims = 2\nElementDataFile = LOCAL\n".into(), "allowed 3 (a volume)"),
         ("NDims = 3\nDimSize = 33 1 1\nElementType = MET_UCHAR\nElementDataFile = LOCAL\n".into(), "x axis size is 33"),
         ("NDims = 4\nDimSize = 2 2 2 5\nElementType = MET_UCHAR\nElementDataFile = LOCAL\n".into(), "frame count is 5"),
+        ("NDims = 4\nDimSize = 1 1 1 1000000000000\nElementSpacing = 1 1 1 0.1\nElementType = MET_UCHAR\nElementDataFile = LOCAL\n".into(), "frame count is 1000000000000"),
+        ("NDims = 3\nDimSize = 1 1 1\nElementType = MET_UCHAR\nElementDataFile = f%d.raw -9223372036854775808 9223372036854775807 1\n".into(), "number of data files is 18446744073709551615"),
         ("NDims = 3\nDimSize = 32 32 32\nElementType = MET_DOUBLE\nElementDataFile = LOCAL\n".into(), "declared data size"),
         ("NDims = 3\nDimSize = 2 2\nElementType = MET_UCHAR\nElementDataFile = LOCAL\n".into(), "2 sizes for NDims 3"),
         ("NDims = 3\nDimSize = 2 2 2\nElementDataFile = LOCAL\n".into(), "field `ElementType` is missing"),

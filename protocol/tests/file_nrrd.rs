@@ -496,6 +496,9 @@ fn bad_files_are_clear_errors_before_any_allocation() {
         (base("type: uchar\ndimension: 4\nsizes: 1 1 1 2\nencoding: raw\nlabels: \"\" \"\" \"\" \"time\"\naxis 3 index values:=0 1 2"), "3 values for 2 frames"),
         (format!("NRRD0004\n# {}\n\n", "x".repeat(600)).into_bytes(), "header size (bytes)"),
         (b"NRRD0004\ntype: uchar\n".to_vec(), "field `dimension` is missing"),
+        (base("type: uchar\ndimension: 3\nsizes: 4 1 1\nencoding: raw\ndata file: f%d -9223372036854775808 9223372036854775807 1"), "number of data files is 18446744073709551615"),
+        (base("type: uchar\ndimension: 3\nsizes: 4 1 1\nencoding: raw\nbyte skip: 9223372036854775807"), "byte skip is 9223372036854775807"),
+        (base("type: uchar\ndimension: 4\nsizes: 1 1 1 1000000000000\nencoding: raw\nspacings: nan nan nan 1\nlabels: \"\" \"\" \"\" \"time\""), "frame count is 1000000000000"),
         (b"NRRD0004\nthis is no field\n\n".to_vec(), "neither `field: value`"),
         (b"NRRD0004\ntype: uchar\ndimension: 3\nsizes: 4 4 4\nencoding: raw\n\n\x01\x02".to_vec(), "the data ends after 2 of the 64 bytes"),
         (b"NRRD0004\ntype: uchar\ndimension: 3\nsizes: 4 4 4\nencoding: gzip\n\n\x1f\x8b\x08\x00garbage".to_vec(), "gzip data"),
@@ -506,6 +509,10 @@ fn bad_files_are_clear_errors_before_any_allocation() {
         assert!(e.contains(want), "{want:?} not in {e:?}");
         assert!(e.starts_with("bad.nrrd: "), "{e}");
     }
+    // A line skip far past the end of the file ends at the end of the file.
+    let f = b"NRRD0004\ntype: uchar\ndimension: 3\nsizes: 4 1 1\nencoding: raw\nline skip: 9223372036854775807\n\nabcd";
+    let e = read(f);
+    assert!(e.contains("the data ends after 0 of the 4 bytes"), "{e}");
     // A declared size far over the data is an error of the data, not a 1 GiB allocation.
     let big = FileLimits {
         max_data_bytes: 8 << 30,

@@ -375,7 +375,9 @@ fn prepare<'a>(
     per_source: u64,
 ) -> Result<Box<dyn Read + 'a>, FileErrorKind> {
     for _ in 0..layout.line_skip {
-        skip_line(&mut r)?;
+        if !skip_line(&mut r)? {
+            break;
+        }
     }
     let io = FileErrorKind::Io;
     match layout.encoding {
@@ -441,16 +443,17 @@ fn skip_decoded<'a>(
     Ok(d)
 }
 
-fn skip_line(r: &mut dyn Source) -> Result<(), FileErrorKind> {
+/// Skips one line; false at the end of the file.
+fn skip_line(r: &mut dyn Source) -> Result<bool, FileErrorKind> {
     loop {
         let buf = r.fill_buf().map_err(FileErrorKind::Io)?;
         if buf.is_empty() {
-            return Ok(());
+            return Ok(false);
         }
         match buf.iter().position(|&b| b == b'\n') {
             Some(i) => {
                 r.consume(i + 1);
-                return Ok(());
+                return Ok(true);
             }
             None => {
                 let n = buf.len();

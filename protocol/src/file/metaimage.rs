@@ -26,6 +26,8 @@ use crate::{CoordinateFrame, IDENTITY_TRANSFORM, ScalarType, Volume};
 pub struct MetaHeader {
     pub fields: Vec<(String, String)>,
     pub data_file_list: Vec<String>,
+    /// Lower-case key → index of its first line in `fields`.
+    index: std::collections::HashMap<String, usize>,
 }
 
 /// Keys that identify a MetaImage header on its first line.
@@ -97,6 +99,9 @@ pub fn parse_header(bytes: &[u8], limits: &FileLimits) -> Result<MetaHeader, Fil
         {
             in_list = true;
         }
+        h.index
+            .entry(k.to_ascii_lowercase())
+            .or_insert(h.fields.len());
         h.fields.push((k.to_owned(), v.to_owned()));
         if k.eq_ignore_ascii_case("ElementDataFile") && !in_list {
             break;
@@ -127,10 +132,8 @@ fn boolean(name: &str, s: &str) -> Result<bool, FileErrorKind> {
 impl MetaHeader {
     /// The value of `key` (any case).
     pub fn get(&self, key: &str) -> Option<&str> {
-        self.fields
-            .iter()
-            .find(|(k, _)| k.eq_ignore_ascii_case(key))
-            .map(|(_, v)| v.as_str())
+        let i = *self.index.get(&key.to_ascii_lowercase())?;
+        self.fields.get(i).map(|(_, v)| v.as_str())
     }
 
     /// The first of `keys` (aliases) present, with the alias found.
@@ -195,6 +198,15 @@ impl MetaHeader {
             dims[a] = sizes[a] as u32;
         }
         let frames = if nd == 4 { sizes[3] } else { 1 };
+        if frames > limits.max_frames {
+            // Before the per-frame times are looked up.
+            return Err(FileErrorKind::Limit {
+                what: "frame count",
+                value: frames,
+                limit: limits.max_frames,
+                flag: "FileLimits::max_frames",
+            });
+        }
         let et = self
             .get("ElementType")
             .ok_or_else(|| missing("ElementType", "a MetaImage header names its voxel type"))?;
@@ -399,13 +411,12 @@ fn pattern_files(parts: &[&str], limits: &FileLimits) -> Result<Vec<String>, Fil
         })
     };
     let (min, max, step) = (p(parts[1])?, p(parts[2])?, p(parts[3])?);
-    if step == 0 || (max - min).signum() * step.signum() < 0 {
-        return Err(field(
+    let count = super::nrrd::pattern_count(min, max, step).ok_or_else(|| {
+        field(
             "ElementDataFile",
             format!("min {min}, max {max}, step {step}: the step must go from min to max"),
-        ));
-    }
-    let count = (max - min).unsigned_abs() / step.unsigned_abs() + 1;
+        )
+    })?;
     if count > limits.max_data_files {
         return Err(FileErrorKind::Limit {
             what: "number of data files",
@@ -428,9 +439,9 @@ fn pattern_files(parts: &[&str], limits: &FileLimits) -> Result<Vec<String>, Fil
     let width: usize = digits.parse().unwrap_or(0);
     let zero = digits.starts_with('0');
     let suffix = &rest[digits.len() + 1..];
-    Ok((0..count as i64)
+    Ok((0..count)
         .map(|k| {
-            let n = min + k * step;
+            let n = i128::from(min) + i128::from(k) * i128::from(step);
             let num = if zero {
                 format!("{n:0width$}")
             } else {

@@ -539,6 +539,14 @@ impl Layout {
                 ),
             ));
         }
+        if self.byte_skip > 0 && self.byte_skip as u64 > limits.max_data_bytes {
+            return Err(FileErrorKind::Limit {
+                what: "byte skip",
+                value: self.byte_skip as u64,
+                limit: limits.max_data_bytes,
+                flag: "FileLimits::max_data_bytes",
+            });
+        }
         if self.byte_skip == -1 && self.encoding != DataEncoding::Raw {
             return Err(error::field(
                 "byte skip",

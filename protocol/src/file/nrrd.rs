@@ -71,6 +71,7 @@ pub fn parse_header(bytes: &[u8], limits: &FileLimits) -> Result<NrrdHeader, Fil
         ..NrrdHeader::default()
     };
     let mut in_list = false;
+    let mut seen = std::collections::HashSet::new();
     for line in lines {
         if in_list {
             let name = line.trim();
@@ -115,7 +116,7 @@ pub fn parse_header(bytes: &[u8], limits: &FileLimits) -> Result<NrrdHeader, Fil
             .filter(|c| *c != ' ')
             .map(|c| c.to_ascii_lowercase())
             .collect();
-        if h.fields.iter().any(|(n, _)| *n == norm) {
+        if !seen.insert(norm.clone()) {
             return Err(field(name, "appears twice: each field is given once"));
         }
         if norm == "datafile" && value.split_whitespace().next() == Some("LIST") {
@@ -468,6 +469,15 @@ impl NrrdHeader {
             dims[a] = n as u32;
         }
         let frames = frame_axis.map_or(1, |a| sizes[a]);
+        if frames > limits.max_frames {
+            // Before the per-frame times are built.
+            return Err(FileErrorKind::Limit {
+                what: "frame count",
+                value: frames,
+                limit: limits.max_frames,
+                flag: "FileLimits::max_frames",
+            });
+        }
         let big_endian = match self.get("endian") {
             Some("little") => false,
             Some("big") => true,
@@ -715,13 +725,12 @@ impl NrrdHeader {
                 })
             };
             let (min, max, step) = (p(parts[1])?, p(parts[2])?, p(parts[3])?);
-            if step == 0 || (max - min).signum() * step.signum() < 0 {
-                return Err(field(
+            let count = pattern_count(min, max, step).ok_or_else(|| {
+                field(
                     "data file",
                     format!("min {min}, max {max}, step {step}: the step must go from min to max"),
-                ));
-            }
-            let count = (max - min).unsigned_abs() / step.unsigned_abs() + 1;
+                )
+            })?;
             if count > limits.max_data_files {
                 return Err(FileErrorKind::Limit {
                     what: "number of data files",
@@ -731,8 +740,8 @@ impl NrrdHeader {
                 });
             }
             let pattern = Pattern::parse(parts[0])?;
-            return Ok((0..count as i64)
-                .map(|i| pattern.render(min + i * step))
+            return Ok((0..count)
+                .map(|i| pattern.render(i128::from(min) + i128::from(i) * i128::from(step)))
                 .collect());
         }
         Ok(vec![v.to_owned()])
@@ -841,6 +850,20 @@ fn time_unit_scale(u: &str) -> Option<f64> {
     }
 }
 
+/// How many names `min, min + step, …` up to `max` gives (None: a zero step or one pointing
+/// away from `max`). Computed wide: no overflow for any i64 inputs.
+pub(crate) fn pattern_count(min: i64, max: i64, step: i64) -> Option<u64> {
+    let span = i128::from(max) - i128::from(min);
+    if step == 0 || span.signum() * i128::from(step.signum()) < 0 {
+        return None;
+    }
+    // More than u64 names saturate: the data-file limit refuses them by count.
+    Some(
+        u64::try_from(span.unsigned_abs() / i128::from(step).unsigned_abs() + 1)
+            .unwrap_or(u64::MAX),
+    )
+}
+
 /// A `data file` name pattern with one `%d` (`%i`, `%u`; optional `0` flag and width).
 #[derive(Debug)]
 struct Pattern {
@@ -888,7 +911,7 @@ impl Pattern {
         })
     }
 
-    fn render(&self, n: i64) -> String {
+    fn render(&self, n: i128) -> String {
         let num = if self.zero {
             format!("{n:0w$}", w = self.width)
         } else {

@@ -132,7 +132,7 @@ impl Replay {
         let offsets = f.times_s.as_deref().and_then(|t| match offsets_from_seconds(t) {
             Some(o) => Some(o),
             None => {
-                tracing::warn!(file = %path.display(), "frame times go back in time: replaying at the rate instead");
+                tracing::warn!(file = %path.display(), "frame times go back in time or do not move: replaying at the rate instead");
                 None
             }
         });
@@ -251,16 +251,18 @@ impl Replay {
             tracing::info!(folder = %dir.display(), "one window {union} (the union of the files' stored ranges) for every file");
         }
         let stamps: Vec<u64> = frames.iter().map(|v| v.timestamp_us).collect();
-        let offsets = if stamps.iter().all(|&t| t > 0) && stamps.windows(2).all(|w| w[1] >= w[0]) {
-            Some(
-                stamps
-                    .iter()
-                    .map(|&t| Duration::from_micros(t - stamps[0]))
-                    .collect(),
-            )
-        } else {
-            None
-        };
+        let moving = stamps.len() == 1 || stamps.last() > stamps.first();
+        let offsets =
+            if moving && stamps.iter().all(|&t| t > 0) && stamps.windows(2).all(|w| w[1] >= w[0]) {
+                Some(
+                    stamps
+                        .iter()
+                        .map(|&t| Duration::from_micros(t - stamps[0]))
+                        .collect(),
+                )
+            } else {
+                None
+            };
         let description = format!(
             "{} (folder of {} volume files of {:?}, {}{})",
             dir.display(),
@@ -345,10 +347,13 @@ impl Replay {
 
 /// Offsets from the first time, rounded to the microsecond (the resolution of timestamps;
 /// epoch seconds in a double are only good to a quarter of one), or None when the times go
-/// back.
+/// back or several frames all share one time (no timing to follow).
 fn offsets_from_seconds(t: &[f64]) -> Option<Vec<Duration>> {
     let t0 = *t.first()?;
     if t.windows(2).any(|w| w[1] < w[0]) || t.iter().any(|x| !x.is_finite()) {
+        return None;
+    }
+    if t.len() > 1 && t[t.len() - 1] == t0 {
         return None;
     }
     Some(
