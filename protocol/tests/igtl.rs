@@ -813,7 +813,7 @@ fn arb_volume() -> impl Strategy<Value = Volume> {
                     dims,
                     spacing,
                     transform: common::rotation(1, angle, origin),
-                    frame: common::frame(lps),
+                    frame: common::coordinate_frame(lps),
                     acoustic: None,
                     voxels,
                 })

@@ -727,7 +727,7 @@ fn arb_volume() -> impl Strategy<Value = Volume> {
                     dims,
                     spacing,
                     transform: common::rotation(2, angle, origin),
-                    frame: common::frame(lps),
+                    frame: common::coordinate_frame(lps),
                     acoustic: sector.then_some(AcousticGeometry {
                         azimuth_rad: 1.2,
                         elevation_rad: 0.7,

@@ -214,6 +214,13 @@ pub struct ServerConfig {
     pub record_queue: usize,
     /// Most volumes recorded per stream (a bound on disk use); 0 = no bound.
     pub record_max_volumes: u64,
+    /// A new `.seq.nrrd` segment after this many frames (1 to 20000).
+    pub record_segment_frames: u64,
+    /// A new segment before its data passes this many MiB (1 to 1048576).
+    pub record_segment_mib: u64,
+    /// Flush every recorded frame and header to disk before counting it (survives a power
+    /// cut, not only a crash).
+    pub record_fsync: bool,
 }
 
 impl Default for ServerConfig {
@@ -240,6 +247,9 @@ impl Default for ServerConfig {
             record_dir: None,
             record_queue: 32,
             record_max_volumes: 10_000,
+            record_segment_frames: crate::record::DEFAULT_SEGMENT_FRAMES,
+            record_segment_mib: crate::record::DEFAULT_SEGMENT_BYTES >> 20,
+            record_fsync: true,
             shutdown_grace_s: 5.0,
         }
     }
@@ -387,6 +397,13 @@ impl ServerConfig {
             ),
             in_range("rate_window", self.rate_window, 2, 1000),
             in_range("record_queue", self.record_queue, 1, 4096),
+            in_range(
+                "record_segment_frames",
+                self.record_segment_frames,
+                1,
+                crate::record::MAX_SEGMENT_FRAMES,
+            ),
+            in_range("record_segment_mib", self.record_segment_mib, 1, 1 << 20),
             fraction("controller.headroom", c.headroom),
             fraction("controller.upgrade_margin", c.upgrade_margin),
             patience,
@@ -495,6 +512,9 @@ mod tests {
             "[controller]\nforgetting = 0.1",
             "unknown_key = 1",
             "[default_scene]\nviewport = [0, 10]",
+            "record_segment_frames = 0",
+            "record_segment_frames = 20001",
+            "record_segment_mib = 0",
             "[default_scene]\npreset = \"no-such-preset\"",
             "[controller]\nmax_slice_distance = 100.0",
         ] {

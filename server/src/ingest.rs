@@ -29,7 +29,7 @@ use tokio_util::codec::Decoder;
 use tokio_util::sync::CancellationToken;
 
 use crate::config::{LimitsConfig, ServerConfig};
-use crate::record::Recorder;
+use crate::record::{RecordSettings, Recorder};
 use crate::state::Shared;
 use crate::stats::{CloseReason, StreamStats};
 use crate::streams::Arrival;
@@ -108,8 +108,7 @@ pub fn offer(shared: &Shared, mut volume: Volume, format: &str, peer: &str) -> b
 #[derive(Debug)]
 pub struct Recorders {
     dir: Option<PathBuf>,
-    queue: usize,
-    max_volumes: u64,
+    settings: RecordSettings,
     by_stream: Mutex<BTreeMap<String, Arc<Recorder>>>,
 }
 
@@ -117,8 +116,7 @@ impl Recorders {
     pub fn new(config: &ServerConfig) -> Self {
         Recorders {
             dir: config.record_dir.clone(),
-            queue: config.record_queue,
-            max_volumes: config.record_max_volumes,
+            settings: RecordSettings::from_config(config),
             by_stream: Mutex::new(BTreeMap::new()),
         }
     }
@@ -135,14 +133,7 @@ impl Recorders {
         let recorder = self
             .lock()
             .entry(volume.stream.clone())
-            .or_insert_with(|| {
-                Arc::new(Recorder::start(
-                    dir,
-                    &volume.stream,
-                    self.queue,
-                    self.max_volumes,
-                ))
-            })
+            .or_insert_with(|| Arc::new(Recorder::start_with(dir, &volume.stream, &self.settings)))
             .clone();
         recorder.offer(volume);
     }
