@@ -14,11 +14,12 @@ use crate::scene::Settings;
 /// Typical frame-time noise (scheduling, caches) the cost model assumes: 1 ms.
 pub const COST_NOISE_S: f64 = 1e-3;
 
-/// Cost-model prior `[a, b, c]`, from the renderer's CPU path on the 2-core CI VM: ICS at
-/// d = 6 took 60 ms for 96³ at 128² (0.46 M slice-pixels) and 342 ms for 128³ at 256²
-/// (2.4 M), i.e. b + c ≈ 0.13 s per million slice-pixels (see `server/README.md`). The model
-/// re-fits itself within a few frames, so another machine only changes the first frames.
-pub const DEFAULT_COST_PRIOR: [f64; 3] = [0.004, 0.065, 0.065];
+/// Cost-model prior `[a, b, c]`, from the renderer's CPU path on the 2-core CI VM (`cargo bench
+/// -p renderer --bench render`, 128³ heart at 256², 123 slices, 8.1 M slice-pixels): the unshaded
+/// ray caster took 10.8 ms (b ≈ 1.3 ms per million slice-pixels), ICS at d = 1 40 ms and SCS with
+/// n = 2 93 ms (c ≈ 3.7 ms per million light samples). The model re-fits itself within a few
+/// frames, so another machine only changes the first frames.
+pub const DEFAULT_COST_PRIOR: [f64; 3] = [0.001, 0.0013, 0.0037];
 
 /// Light-sample work factor of a method per slice and pixel (see the module comment).
 fn light_factor(s: &Settings) -> f64 {

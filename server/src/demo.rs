@@ -1,7 +1,8 @@
 //! The demo's volume source: the simulator's streamer sending its beating heart to the server
 //! over loopback (native format or OpenIGTLink) at a live-echo rate — the same path a real
-//! acquisition takes. The simulator replays a precomputed cine loop (one heart cycle) when live
-//! generation is slower than the rate, so the demo keeps its rate on a 2-core machine.
+//! acquisition takes. The simulator replays a precomputed cine loop (one heart cycle): it runs in
+//! the server's own process, and generating every volume live would take CPU time from the
+//! renderer that a real scanner's acquisition does not (on a 2-core machine, a whole core).
 
 use std::net::SocketAddr;
 
@@ -39,7 +40,7 @@ impl DemoSource {
         spec.stream = DEMO_STREAM.to_owned();
         c.spec = spec;
         c.device = DEMO_STREAM.to_owned();
-        c.cine = CineMode::Auto;
+        c.cine = CineMode::Always;
         c
     }
 

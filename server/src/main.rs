@@ -74,7 +74,7 @@ enum Command {
         #[arg(long, default_value_t = 20.0)]
         rate: f64,
         /// Volume edge length in voxels.
-        #[arg(long, default_value_t = 96)]
+        #[arg(long, default_value_t = 128)]
         size: u32,
         /// Send over OpenIGTLink instead of the native format.
         #[arg(long)]
@@ -138,7 +138,9 @@ struct Knobs {
     /// Accept OpenIGTLink messages whose CRC does not match (some senders write 0).
     #[arg(long)]
     no_igtl_crc: bool,
-    /// Renderer backend [default: auto].
+    /// Renderer backend [default: auto]: auto takes a hardware GPU if there is one, else the
+    /// fast CPU path; reference is the f64 proving path (slow, for checks); synthetic renders
+    /// a cheap projection in the cost model's frame time (tests, not for clinical pictures).
     #[arg(long, value_enum)]
     backend: Option<BackendChoice>,
     /// Output image size WIDTHxHEIGHT [default: 256x256].
