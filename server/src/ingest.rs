@@ -138,11 +138,15 @@ impl Recorders {
         recorder.offer(volume);
     }
 
-    /// Writes whether the stream is recorded and how many volumes are on disk.
+    /// Writes whether the stream is recorded, how many volumes are on disk, how many were not
+    /// recorded and why the recording stopped.
     pub fn fill(&self, stream: &str, stats: &mut StreamStats) {
         if let Some(r) = self.lock().get(stream) {
             stats.recording = true;
             stats.recorded = r.written();
+            stats.record_dropped = r.dropped();
+            stats.record_errors = r.write_errors();
+            stats.record_stopped = r.stopped();
         }
     }
 

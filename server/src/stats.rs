@@ -221,6 +221,13 @@ pub struct StreamStats {
     pub non_finite_voxels: u64,
     pub recording: bool,
     pub recorded: u64,
+    /// Volumes the recorder did not write: its queue was full, the volume bound was reached, or
+    /// the recording had stopped.
+    pub record_dropped: u64,
+    /// Recorder write errors (a full disk, a failing folder); the first one stops the recording.
+    pub record_errors: u64,
+    /// Why the recording stopped, when a write error stopped it.
+    pub record_stopped: Option<String>,
     pub last_sequence: Option<u64>,
     pub dims: Option<[u32; 3]>,
     pub scalar_type: Option<String>,

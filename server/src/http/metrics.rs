@@ -395,6 +395,20 @@ pub fn render(status: &ServerStatus, streams: &[StreamStats], http: &HttpStatus)
         "Volumes written to the recording.",
         |s| n(s.recorded),
     );
+    o.per_stream(
+        streams,
+        "echo4d_volumes_not_recorded_total",
+        "counter",
+        "Volumes the recorder did not write (queue full, volume bound reached, or stopped).",
+        |s| n(s.record_dropped),
+    );
+    o.per_stream(
+        streams,
+        "echo4d_record_write_errors_total",
+        "counter",
+        "Recorder write errors (a full disk, a failing folder); the first stops the recording.",
+        |s| n(s.record_errors),
+    );
 
     let h = http;
     for (name, kind, help, v) in [

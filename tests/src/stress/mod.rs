@@ -222,7 +222,7 @@ impl StressConfig {
                 "synthetic cost-model renderer (`server::render::SyntheticRenderer`, cost {:?})",
                 self.cost
             ),
-            Some(b) => format!("the real renderer, backend {b:?}"),
+            Some(b) => format!("the real renderer, backend `{}`", b.name()),
         }
     }
 
