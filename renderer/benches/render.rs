@@ -443,7 +443,7 @@ fn savings(r: &mut Renderer, vol: &Volume, n: u32, w: u32, d: f32, frames: u32) 
             "light propagation",
             "no light (ambient only)",
             Scene {
-                light: None,
+                lights: Vec::new(),
                 ..base.clone()
             },
         ),

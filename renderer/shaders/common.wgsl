@@ -1,9 +1,17 @@
 // Shared declarations of every renderer pipeline: the frame and step uniforms, the bindings,
-// and the sampling functions (volume, transfer function, pre-integration table, light buffer).
+// and the sampling functions (volume, transfer function, pre-integration table).
 // Each stage file is compiled as `common.wgsl` + the stage's own file(s); see gpu.rs.
-// The formulas mirror renderer/src/cpu.rs function by function.
+// The formulas mirror renderer/src/reference.rs function by function.
 
-// Keep in sync with `FrameGpu` in renderer/src/gpu.rs (20 × vec4 = 320 bytes).
+// One light of the pass. Keep in sync with `LightGpu` in renderer/src/gpu.rs (4 × vec4 = 64 bytes).
+struct LightU {
+    dir: vec4<f32>,       // xyz view-space direction to the light, w = path scale (1/|l_z| or 1)
+    radiance: vec4<f32>,  // rgb light colour × intensity × phase, w unused
+    delta: vec4<f32>,     // xy = light shift per slab (plane pixels), zw unused
+    grid: vec4<i32>,      // light grid origin x0, y0 (plane pixels), size nx, ny
+}
+
+// Keep in sync with `FrameGpu` in renderer/src/gpu.rs (16 × vec4 + 4 lights = 512 bytes).
 struct FrameU {
     idx_o: vec4<f32>,          // index-space position of focal-plane pixel coordinate (0, 0)
     idx_ax: vec4<f32>,         // index-space step per plane pixel in x
@@ -15,26 +23,24 @@ struct FrameU {
     basis_u: vec4<f32>,        // world-space right
     basis_w: vec4<f32>,        // world-space up
     basis_v: vec4<f32>,        // world-space towards the viewer
-    light_dir: vec4<f32>,      // xyz view-space direction to the light, w = path scale (1/|l_z| or 1)
-    radiance: vec4<f32>,       // rgb light colour × intensity × phase, w = ambient k_a
-    background: vec4<f32>,     // rgb, w = ε_T
-    delta: vec4<f32>,          // xy = light shift per slab (plane pixels), z = d, w = Δ (tissue step)
+    shade: vec4<f32>,          // x = ambient term of this pass (k_a, or 0 in a second pass), y = 1 − k_a, z = ε_T, w = travel sign (−1 front to back)
+    lattice: vec4<f32>,        // x = d, y = Δ (tissue step), zw unused
     cam: vec4<f32>,            // x = camera distance, y = 1 perspective / 0 orthographic, zw = W/2, H/2
     phong: vec4<f32>,          // diffuse, specular, shininess, unused
     dims: vec4<u32>,           // volume dims xyz, w = TF table size
-    view: vec4<u32>,           // viewport width, height, light grid nx, ny
-    grid0: vec4<i32>,          // light grid origin x0, y0 (plane pixels), unused, unused
-    misc: vec4<f32>,           // x = travel sign (−1 front to back, +1 back to front), yzw unused
+    view: vec4<u32>,           // viewport width, height, lights of this pass, first accumulator entry of this pass
+    lights: array<LightU, 4>,  // MAX_LIGHTS
 }
 
-// Keep in sync with `StepGpu` in renderer/src/gpu.rs (6 × vec4 = 96 bytes, bound at 256-byte offsets).
+// Keep in sync with `StepGpu` in renderer/src/gpu.rs (13 × vec4 = 208 bytes, bound at 256-byte offsets).
 struct StepU {
-    z: vec4<f32>,          // x = light plane z, y = eye plane z
-    frac: vec4<f32>,       // xy = fractional shear of the light plane, zw = of the eye plane
-    frac_next: vec4<f32>,  // xy = fractional shear of the plane after the eye plane (paper SCS)
-    off: vec4<i32>,        // xy = gather offset, z = 1-2-1 passes (≤ 2), w = flags
-    buf: vec4<u32>,        // offsets (cells) of: source L', destination L, destination L', eye L
-    buf2: vec4<u32>,       // x = eye L of the next plane (paper SCS); yz = raycast slab range
+    z: vec4<f32>,                   // x = light plane z, y = eye plane z
+    frac: vec4<f32>,                // xy = fractional shear of the light plane (this dispatch's light)
+    off: vec4<i32>,                 // xy = gather offset, z = 1-2-1 passes (≤ 2), w = flags
+    buf: vec4<u32>,                 // offsets (values) of: source L', destination L, destination L'; w = this dispatch's light
+    eye_frac: array<vec4<f32>, 4>,  // per light: xy = fractional shear of the eye plane, zw = of the plane after it (paper SCS)
+    eye_buf: array<vec4<u32>, 4>,   // per light: x = offset of the eye plane's L, y = of the next plane's (paper SCS)
+    range: vec4<u32>,               // yz = raycast slab range
 }
 
 const FLAG_LIGHT: i32 = 1;      // run the light part for the grid cells
@@ -61,7 +67,9 @@ override N_SUB: u32 = 0u;
 override USE_PI: bool = false;
 override PAPER: bool = false;
 override FTB: bool = true;
-override HAS_LIGHT: bool = true;
+override N_LIGHTS: u32 = 1u;    // lights of the pass (0: ambient only)
+override CH: u32 = 1u;          // values per light-buffer cell: 1 scalar, 3 RGB
+override OWN_EXT: bool = false; // the light's extinction is the TF's own (TF row 1, PI rows K..2K)
 override PHONG: bool = false;
 
 fn vox(p: vec3<i32>) -> f32 {
@@ -69,7 +77,7 @@ fn vox(p: vec3<i32>) -> f32 {
     return textureLoad(vol, clamp(p, vec3<i32>(0), d - vec3<i32>(1)), 0).r;
 }
 
-// Cell-centred trilinear sample, clamped to the edge (cpu::CpuVolume::trilinear).
+// Cell-centred trilinear sample, clamped to the edge (reference::CpuVolume::trilinear).
 fn trilinear(p: vec3<f32>) -> f32 {
     let f0 = floor(p);
     let i = vec3<i32>(f0);
@@ -89,19 +97,25 @@ fn sample_scalar(p: vec3<f32>) -> f32 {
     return trilinear(p);
 }
 
-// [r, g, b, τ] at s, linear between the K entries (TfTable::sample).
-fn tf_sample(s: f32) -> vec4<f32> {
+// Row `row` of the TF texture at s, linear between the K entries (TfTable::sample: row 0 is
+// [r, g, b, τ]; row 1 the light's [τ_r, τ_g, τ_b, 0], TfTable::sample_light).
+fn tf_row(s: f32, row: i32) -> vec4<f32> {
     let k = fr.dims.w;
     let x = clamp(s, 0.0, 1.0) * f32(k - 1u);
     let i = min(u32(floor(x)), k - 2u);
     let f = x - f32(i);
-    let a = textureLoad(tf_tex, vec2<i32>(i32(i), 0), 0);
-    let b = textureLoad(tf_tex, vec2<i32>(i32(i) + 1, 0), 0);
+    let a = textureLoad(tf_tex, vec2<i32>(i32(i), row), 0);
+    let b = textureLoad(tf_tex, vec2<i32>(i32(i) + 1, row), 0);
     return a + f * (b - a);
 }
 
-// Bilinear pre-integration lookup [r, g, b, ∫τ] (PreintegrationTable::lookup).
-fn pi_lookup(sf: f32, sb: f32) -> vec4<f32> {
+fn tf_sample(s: f32) -> vec4<f32> {
+    return tf_row(s, 0);
+}
+
+// Bilinear pre-integration lookup (PreintegrationTable::lookup): rows 0..K hold [r, g, b, ∫τ],
+// rows K..2K (chromatic extinction) the light's [∫τ_r, ∫τ_g, ∫τ_b, 0]; `row0` picks the plane.
+fn pi_plane(sf: f32, sb: f32, row0: i32) -> vec4<f32> {
     let k = fr.dims.w;
     let x = clamp(sf, 0.0, 1.0) * f32(k - 1u);
     let y = clamp(sb, 0.0, 1.0) * f32(k - 1u);
@@ -109,13 +123,17 @@ fn pi_lookup(sf: f32, sb: f32) -> vec4<f32> {
     let j = i32(min(u32(floor(y)), k - 2u));
     let fx = x - f32(i);
     let fy = y - f32(j);
-    let a = textureLoad(pi_tex, vec2<i32>(i, j), 0);
-    let b = textureLoad(pi_tex, vec2<i32>(i + 1, j), 0);
-    let c = textureLoad(pi_tex, vec2<i32>(i, j + 1), 0);
-    let d = textureLoad(pi_tex, vec2<i32>(i + 1, j + 1), 0);
+    let a = textureLoad(pi_tex, vec2<i32>(i, row0 + j), 0);
+    let b = textureLoad(pi_tex, vec2<i32>(i + 1, row0 + j), 0);
+    let c = textureLoad(pi_tex, vec2<i32>(i, row0 + j + 1), 0);
+    let d = textureLoad(pi_tex, vec2<i32>(i + 1, row0 + j + 1), 0);
     let top = a + fx * (b - a);
     let bot = c + fx * (d - c);
     return top + fy * (bot - top);
+}
+
+fn pi_lookup(sf: f32, sb: f32) -> vec4<f32> {
+    return pi_plane(sf, sb, 0);
 }
 
 // α = 1 − e^(−od) without cancellation for small od; never pow(1 − α, Δ).
@@ -140,54 +158,34 @@ fn ray_pp(px: u32, py: u32, z: f32) -> vec2<f32> {
     return h + (vec2<f32>(f32(px), f32(py)) + vec2<f32>(0.5) - h) * s;
 }
 
-fn light_at(base: u32, x: i32, y: i32) -> f32 {
-    let nx = i32(fr.view.z);
-    let ny = i32(fr.view.w);
-    if (x < 0 || y < 0 || x >= nx || y >= ny) {
-        return 1.0;
-    }
-    return light[base + u32(y * nx + x)];
-}
-
-// Bilinear light read at continuous cell coordinate g, 1 outside the buffer (cpu::light_read).
-fn light_read(base: u32, g: vec2<f32>) -> f32 {
-    let g0 = floor(g);
-    let f = g - g0;
-    let x = i32(g0.x);
-    let y = i32(g0.y);
-    let a = light_at(base, x, y);
-    let b = light_at(base, x + 1, y);
-    let c = light_at(base, x, y + 1);
-    let d = light_at(base, x + 1, y + 1);
-    let top = a + f.x * (b - a);
-    let bot = c + f.x * (d - c);
-    return top + f.y * (bot - top);
-}
-
-// Continuous cell coordinate of plane-pixel point pp on a plane with fractional shear `frac`.
-fn grid_coord(pp: vec2<f32>, frac: vec2<f32>) -> vec2<f32> {
-    return pp - vec2<f32>(f32(fr.grid0.x), f32(fr.grid0.y)) - vec2<f32>(0.5) + frac;
-}
-
-// Premultiplied colour and optical depth of segment i from the lattice scalars (cpu::segment).
-fn segment(s: ptr<function, array<f32, MAX_LATTICE>>, i: u32) -> vec4<f32> {
+// The scalars of segment i as the tables take them: (s_f, s_b), s_f the end nearer the viewer
+// (s_b = s_f without pre-integration); x < 0 outside the box.
+fn segment_ends(s: ptr<function, array<f32, MAX_LATTICE>>, i: u32) -> vec2<f32> {
     let a = (*s)[i];
-    if (a < 0.0) {
-        return vec4<f32>(0.0);
-    }
+    var b = a;
     if (USE_PI) {
-        var b = (*s)[i + 1u];
+        b = (*s)[i + 1u];
         if (b < 0.0) {
             b = a;
         }
-        // The table's s_f is the end nearer the viewer.
-        if (FTB) {
-            return pi_lookup(a, b);
-        }
-        return pi_lookup(b, a);
     }
-    let e = tf_sample(a);
-    let od = e.w * fr.delta.w;
+    if (FTB || !USE_PI) {
+        return vec2<f32>(a, b);
+    }
+    return vec2<f32>(b, a);
+}
+
+// Premultiplied colour and optical depth of segment i from the lattice scalars (reference::segment).
+fn segment(s: ptr<function, array<f32, MAX_LATTICE>>, i: u32) -> vec4<f32> {
+    if ((*s)[i] < 0.0) {
+        return vec4<f32>(0.0);
+    }
+    let e = segment_ends(s, i);
+    if (USE_PI) {
+        return pi_lookup(e.x, e.y);
+    }
+    let t = tf_sample(e.x);
+    let od = t.w * fr.lattice.y;
     let al = opacity(od);
-    return vec4<f32>(e.rgb * al, od);
+    return vec4<f32>(t.rgb * al, od);
 }

@@ -1,16 +1,16 @@
 // Eye compositing of one slab (ILLUMINATION.md, "Compositing" and "Shading"): shade every
-// tissue sample with the light it receives and composite it into the pixel's [C.rgb, T].
-// Mirrors cpu::eye_composite.
+// tissue sample with the light it receives from each light of the pass and composite it into
+// the pixel's [C.rgb, T]. Mirrors reference::eye_composite.
 
 fn eye_composite(px: u32, py: u32) {
-    let idx = py * fr.view.x + px;
+    let idx = fr.view.w + py * fr.view.x + px;
     var a = acc[idx];
-    if (FTB && a.w < fr.background.w) {
+    if (FTB && a.w < fr.shade.z) {
         return;
     }
     let n1 = f32(N_SUB + 1u);
     let z0 = st.z.y;
-    let dz = fr.misc.x * fr.delta.w;
+    let dz = fr.shade.w * fr.lattice.y;
     var s: array<f32, MAX_LATTICE>;
     var count = N_SUB + 1u;
     if (USE_PI) {
@@ -20,24 +20,30 @@ fn eye_composite(px: u32, py: u32) {
         let z = z0 + dz * f32(i);
         s[i] = sample_scalar(index_pos(ray_pp(px, py, z), z));
     }
-    let ka = fr.radiance.w;
+    let ka = fr.shade.x;
+    let kd = fr.shade.y;
     var t_local = 1.0;
     for (var i = 0u; i <= N_SUB; i++) {
         let seg = segment(&s, i);
         let alpha = opacity(seg.w);
         var shade = vec3<f32>(ka);
-        if (HAS_LIGHT) {
+        if (N_LIGHTS > 0u) {
             let pp = ray_pp(px, py, z0 + dz * f32(i));
-            let lk = light_read(st.buf.w, grid_coord(pp, st.frac.zw));
-            var lseg = lk * t_local * (1.0 - 0.5 * alpha);
-            if (PAPER) {
-                lseg = lk;
-                if ((st.off.w & FLAG_EYE_NEXT) != 0) {
-                    let l1 = light_read(st.buf2.x, grid_coord(pp, st.frac_next.xy));
-                    lseg = lk + (f32(i) / n1) * (l1 - lk);
+            // Σ_l I_l · L_l (the lerp of paper SCS per light).
+            var e = vec3<f32>(0.0);
+            for (var l = 0u; l < N_LIGHTS; l++) {
+                var lk = light_read(l, st.eye_buf[l].x, grid_coord(l, pp, st.eye_frac[l].xy));
+                if (PAPER && (st.off.w & FLAG_EYE_NEXT) != 0) {
+                    let l1 = light_read(l, st.eye_buf[l].y, grid_coord(l, pp, st.eye_frac[l].zw));
+                    lk = lk + (f32(i) / n1) * (l1 - lk);
                 }
+                e += lk * fr.lights[l].radiance.rgb;
             }
-            shade = vec3<f32>(ka) + (1.0 - ka) * lseg * fr.radiance.rgb;
+            var f = t_local * (1.0 - 0.5 * alpha);
+            if (PAPER) {
+                f = 1.0;
+            }
+            shade = vec3<f32>(ka) + kd * f * e;
         }
         if (FTB) {
             a = vec4<f32>(a.rgb + a.w * seg.rgb * shade, a.w);

@@ -1,6 +1,6 @@
 // Ray-casting baselines (ILLUMINATION.md, "Baselines"): front-to-back marching at step d over
 // the occupied slab range, TF colour only, or with central-difference gradients and
-// Blinn–Phong. Mirrors cpu::raycast.
+// Blinn–Phong summed over the scene's lights. Mirrors reference::raycast.
 
 @compute @workgroup_size(8, 8, 1)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
@@ -9,12 +9,12 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
     if (px >= fr.view.x || py >= fr.view.y) {
         return;
     }
-    let idx = py * fr.view.x + px;
+    let idx = fr.view.w + py * fr.view.x + px;
     var a = acc[idx];
-    let ka = fr.radiance.w;
-    let d = fr.delta.z;
-    for (var k = st.buf2.y; k <= st.buf2.z; k++) {
-        if (a.w < fr.background.w) {
+    let ka = fr.shade.x;
+    let d = fr.lattice.x;
+    for (var k = st.range.y; k <= st.range.z; k++) {
+        if (a.w < fr.shade.z) {
             break;
         }
         // Plane k of the front-to-back lattice (the same lattice as ICS).
@@ -31,7 +31,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
         }
         var col = e.rgb * alpha;
         if (PHONG) {
-            if (HAS_LIGHT) {
+            if (N_LIGHTS > 0u) {
                 let gi = vec3<f32>(
                     0.5 * (trilinear(p + vec3<f32>(1.0, 0.0, 0.0)) - trilinear(p - vec3<f32>(1.0, 0.0, 0.0))),
                     0.5 * (trilinear(p + vec3<f32>(0.0, 1.0, 0.0)) - trilinear(p - vec3<f32>(0.0, 1.0, 0.0))),
@@ -39,20 +39,26 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
                 ) * fr.idx_per_world.xyz;
                 let gv = vec3<f32>(dot(gi, fr.basis_u.xyz), dot(gi, fr.basis_w.xyz), dot(gi, fr.basis_v.xyz));
                 let gl = length(gv);
-                var diff = 1.0;
-                var spec = 0.0;
-                if (gl >= 1e-6) {
-                    let nrm = -gv / gl;
-                    let ld = fr.light_dir.xyz;
-                    let h = ld + vec3<f32>(0.0, 0.0, 1.0);
-                    let hl = max(length(h), 1e-12);
-                    let ndh = abs(dot(nrm, h) / hl);
-                    diff = abs(dot(nrm, ld));
-                    // ndh ≥ 0: exp2(shin·log2(0)) = 0 is the intended limit, never NaN here.
-                    spec = fr.phong.y * select(exp2(fr.phong.z * log2(ndh)), 0.0, ndh <= 0.0);
+                var diffuse = vec3<f32>(0.0);
+                var specular = vec3<f32>(0.0);
+                for (var l = 0u; l < N_LIGHTS; l++) {
+                    var diff = 1.0;
+                    var spec = 0.0;
+                    if (gl >= 1e-6) {
+                        let nrm = -gv / gl;
+                        let ld = fr.lights[l].dir.xyz;
+                        let h = ld + vec3<f32>(0.0, 0.0, 1.0);
+                        let hl = max(length(h), 1e-12);
+                        let ndh = abs(dot(nrm, h) / hl);
+                        diff = abs(dot(nrm, ld));
+                        // ndh ≥ 0: exp2(shin·log2(0)) = 0 is the intended limit, never NaN here.
+                        spec = fr.phong.y * select(exp2(fr.phong.z * log2(ndh)), 0.0, ndh <= 0.0);
+                    }
+                    diffuse += diff * fr.lights[l].radiance.rgb;
+                    specular += spec * fr.lights[l].radiance.rgb;
                 }
-                let shade = vec3<f32>(ka) + (1.0 - ka) * fr.phong.x * diff * fr.radiance.rgb;
-                col = col * shade + alpha * spec * fr.radiance.rgb;
+                let shade = vec3<f32>(ka) + (1.0 - ka) * fr.phong.x * diffuse;
+                col = col * shade + alpha * specular;
             } else {
                 col = col * ka;
             }

@@ -1,16 +1,19 @@
 //! The wgpu path: executes a [`FramePlan`] with compute shaders (`renderer/shaders/`).
 //!
 //! Stages (one WGSL file each, compiled after `common.wgsl`): `slice_step.wgsl` (one dispatch
-//! per light slice: `light_propagate.wgsl` for the grid cells, `eye_composite.wgsl` for the
-//! pixels of the slab whose light is complete) and `raycast.wgsl`. All dispatches of a frame are
+//! per light slice and light: `light_propagate.wgsl` for that light's grid cells,
+//! `eye_composite.wgsl` for the pixels of the slab whose light is complete) and `raycast.wgsl`.
+//! All dispatches of a frame (every slicing pass, each with its pipeline and frame uniforms) are
 //! recorded in one command encoder and one submission; per-dispatch parameters live in one
-//! uniform buffer bound with dynamic offsets. The volume is uploaded each frame to a 3-D texture
+//! storage buffer bound with dynamic offsets. The volume is uploaded each frame to a 3-D texture
 //! (u8 → R8Unorm, u16 → R16Unorm when the adapter has it, else R32Float, f32 → R32Float after
 //! sanitising) and sampled with `textureLoad` + manual trilinear, so the result is independent of
 //! the adapter's filtering precision and of format filterability. Pipelines are cached per scene
-//! shape (override constants: subsamples, PI, paper, order, light, Phong).
+//! shape (override constants: subsamples, PI, paper, order, lights of the pass, light-buffer
+//! channels, own light extinction, Phong).
 
-use crate::plan::{EyeJob, FramePlan};
+use crate::plan::{EyeJob, FramePlan, Pass};
+use crate::scene::MAX_LIGHTS;
 use crate::preintegration::PreintegrationTable;
 use crate::scene::{Fidelity, Method};
 use crate::tf_table::TfTable;
@@ -58,6 +61,20 @@ const FLAG_EYE: i32 = 8;
 const FLAG_EYE_NEXT: i32 = 16;
 const FLAG_BLUR_ONLY: i32 = 32;
 
+/// One light of a pass. Keep in sync with `LightU` in shaders/common.wgsl.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Pod, Zeroable)]
+pub struct LightGpu {
+    /// xyz direction to the light (view space), w = path scale.
+    pub dir: [f32; 4],
+    pub radiance: [f32; 4],
+    /// xy = shift per slab (plane pixels).
+    pub delta: [f32; 4],
+    /// x0, y0, nx, ny of the light's grid.
+    pub grid: [i32; 4],
+}
+const _: () = assert!(std::mem::size_of::<LightGpu>() == 64);
+
 /// Keep in sync with `FrameU` in shaders/common.wgsl.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Pod, Zeroable)]
@@ -72,31 +89,43 @@ pub struct FrameGpu {
     pub basis_u: [f32; 4],
     pub basis_w: [f32; 4],
     pub basis_v: [f32; 4],
-    pub light_dir: [f32; 4],
-    pub radiance: [f32; 4],
-    pub background: [f32; 4],
-    pub delta: [f32; 4],
+    /// Ambient term of the pass, `1 − k_a`, ε_T, travel sign.
+    pub shade: [f32; 4],
+    /// d, Δ.
+    pub lattice: [f32; 4],
     pub cam: [f32; 4],
     pub phong: [f32; 4],
     pub dims: [u32; 4],
+    /// Width, height, lights of the pass, first accumulator entry of the pass.
     pub view: [u32; 4],
-    pub grid0: [i32; 4],
-    pub misc: [f32; 4],
+    pub lights: [LightGpu; MAX_LIGHTS],
 }
-const _: () = assert!(std::mem::size_of::<FrameGpu>() == 320);
+const _: () = assert!(std::mem::size_of::<FrameGpu>() == 512);
+/// Distance between the passes' frame uniforms in their buffer (a multiple of 256, WebGPU's
+/// largest minimum uniform offset alignment).
+const FRAME_STRIDE: u64 = 512;
+const _: () = assert!(std::mem::size_of::<FrameGpu>() as u64 <= FRAME_STRIDE);
+/// Slicing passes a frame has at most (one per travel order).
+const MAX_PASSES: u64 = 2;
 
 /// Keep in sync with `StepU` in shaders/common.wgsl.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Pod, Zeroable)]
 pub struct StepGpu {
     pub z: [f32; 4],
+    /// xy = fractional shear of the light plane of this dispatch's light.
     pub frac: [f32; 4],
-    pub frac_next: [f32; 4],
     pub off: [i32; 4],
+    /// Source L', destination L, destination L' (value offsets), this dispatch's light.
     pub buf: [u32; 4],
-    pub buf2: [u32; 4],
+    /// Per light: eye plane's fractional shear (xy), the next plane's (zw).
+    pub eye_frac: [[f32; 4]; MAX_LIGHTS],
+    /// Per light: offsets of the eye plane's L (x) and the next plane's (y).
+    pub eye_buf: [[u32; 4]; MAX_LIGHTS],
+    /// yz = the ray casters' slab range.
+    pub range: [u32; 4],
 }
-const _: () = assert!(std::mem::size_of::<StepGpu>() == 96);
+const _: () = assert!(std::mem::size_of::<StepGpu>() == 208);
 const _: () = assert!(std::mem::size_of::<StepGpu>() as u64 <= STEP_STRIDE);
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -106,7 +135,9 @@ struct PipelineKey {
     pi: bool,
     paper: bool,
     ftb: bool,
-    light: bool,
+    lights: u32,
+    channels: u32,
+    own_extinction: bool,
     phong: bool,
 }
 
@@ -120,11 +151,13 @@ struct VolumeTex {
 
 #[derive(Debug)]
 struct Buffers {
-    light_cells: u64,
-    pixels: u64,
+    /// Light-buffer values (every light's slots).
+    light_values: u64,
+    /// Accumulator entries (pixels × passes).
+    acc: u64,
     steps: u64,
     light: wgpu::Buffer,
-    acc: wgpu::Buffer,
+    acc_buf: wgpu::Buffer,
     staging: wgpu::Buffer,
     step: wgpu::Buffer,
 }
@@ -256,12 +289,17 @@ impl GpuBackend {
         let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
             label: Some("renderer"),
             entries: &[
-                buf_entry(0, wgpu::BufferBindingType::Uniform, false, 320),
+                buf_entry(
+                    0,
+                    wgpu::BufferBindingType::Uniform,
+                    false,
+                    std::mem::size_of::<FrameGpu>() as u64,
+                ),
                 buf_entry(
                     1,
                     wgpu::BufferBindingType::Storage { read_only: true },
                     true,
-                    96,
+                    std::mem::size_of::<StepGpu>() as u64,
                 ),
                 tex_entry(2, wgpu::TextureViewDimension::D3),
                 tex_entry(3, wgpu::TextureViewDimension::D2),
@@ -299,7 +337,7 @@ impl GpuBackend {
         }
         let frame_buf = device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("frame uniforms"),
-            size: std::mem::size_of::<FrameGpu>() as u64,
+            size: FRAME_STRIDE * MAX_PASSES,
             usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
@@ -395,7 +433,7 @@ impl GpuBackend {
         let mut constants: Vec<(&str, f64)> = vec![
             ("USE_PI", b(key.pi)),
             ("FTB", b(key.ftb)),
-            ("HAS_LIGHT", b(key.light)),
+            ("N_LIGHTS", f64::from(key.lights)),
         ];
         let module = if key.raycast {
             constants.push(("PHONG", b(key.phong)));
@@ -403,10 +441,13 @@ impl GpuBackend {
         } else {
             constants.push(("N_SUB", f64::from(key.n_sub)));
             constants.push(("PAPER", b(key.paper)));
+            constants.push(("CH", f64::from(key.channels)));
+            constants.push(("OWN_EXT", b(key.own_extinction)));
             &self.step_module
         };
-        // Only the overrides a module uses may be given: raycast.wgsl does not use N_SUB/PAPER,
-        // slice_step does not use PHONG; naga drops unused overrides, so pass only used ones.
+        // Only the overrides a module uses may be given: raycast.wgsl does not use N_SUB, PAPER,
+        // CH or OWN_EXT, slice_step does not use PHONG; naga drops unused overrides, so pass
+        // only used ones.
         let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
         let p = self
             .device
@@ -515,16 +556,13 @@ impl GpuBackend {
         Ok(())
     }
 
-    fn ensure_buffers(
-        &mut self,
-        light_cells: u64,
-        pixels: u64,
-        steps: u64,
-    ) -> Result<(), RenderError> {
+    /// Buffers for `light_values` light-buffer values, `acc` accumulator entries (pixels ×
+    /// passes) and `steps` dispatches.
+    fn ensure_buffers(&mut self, light_values: u64, acc: u64, steps: u64) -> Result<(), RenderError> {
         let max_bind = self.limits.max_storage_buffer_binding_size;
         let max_buf = self.limits.max_buffer_size;
-        let light_bytes = 5 * light_cells * 4;
-        let acc_bytes = pixels * 16;
+        let light_bytes = light_values * 4;
+        let acc_bytes = acc * 16;
         for (what, v) in [
             ("light buffer bytes", light_bytes),
             ("accumulator bytes", acc_bytes),
@@ -545,7 +583,7 @@ impl GpuBackend {
             });
         }
         let fits = self.buffers.as_ref().is_some_and(|b| {
-            b.light_cells >= light_cells && b.pixels == pixels && b.steps >= steps
+            b.light_values >= light_values && b.acc == acc && b.steps >= steps
         });
         if fits {
             return Ok(());
@@ -561,11 +599,11 @@ impl GpuBackend {
         use wgpu::BufferUsages as U;
         let steps = steps.next_power_of_two().max(64);
         self.buffers = Some(Buffers {
-            light_cells,
-            pixels,
+            light_values,
+            acc,
             steps,
             light: mk("light", light_bytes.max(16), U::STORAGE | U::COPY_SRC),
-            acc: mk(
+            acc_buf: mk(
                 "accumulator",
                 acc_bytes,
                 U::STORAGE | U::COPY_SRC | U::COPY_DST,
@@ -577,7 +615,7 @@ impl GpuBackend {
     }
 
     /// Renders `plan`; returns linear RGBA (finalised with [`FramePlan::finalize_pixel`]) and, when
-    /// `light_readback`, the last light buffer.
+    /// `light_readback`, the last light buffer of every light.
     #[allow(clippy::too_many_arguments)]
     pub fn render(
         &mut self,
@@ -588,7 +626,7 @@ impl GpuBackend {
         pi: Option<&PreintegrationTable>,
         light_readback: bool,
         stats: &mut FrameStats,
-    ) -> Result<(Vec<f32>, Option<Vec<f32>>), RenderError> {
+    ) -> Result<(Vec<f32>, Vec<Vec<f32>>), RenderError> {
         let max2 = self.limits.max_texture_dimension_2d;
         for v in [plan.width, plan.height] {
             if v > max2 {
@@ -604,34 +642,65 @@ impl GpuBackend {
         stats.upload_s = tu.elapsed().as_secs_f64();
         self.upload_tables(tf, tf_version, pi);
 
-        let frame = frame_uniforms(plan, tf.entries.len() as u32);
-        let steps = dispatches(plan);
-        let cells = light_cells(plan);
+        let layout = LightLayout::of(plan);
+        let frames: Vec<FrameGpu> = (0..plan.passes.len())
+            .map(|p| frame_uniforms(plan, p, tf.entries.len() as u32))
+            .collect();
+        let passes = dispatches(plan);
         let pixels = u64::from(plan.width) * u64::from(plan.height);
-        self.ensure_buffers(cells, pixels, steps.len().max(1) as u64)?;
-        let pipeline = self.pipeline(PipelineKey {
-            raycast: !plan.method.is_slice_based(),
-            n_sub: plan.n_sub,
-            pi: pi.is_some(),
-            paper: plan.fidelity == Fidelity::Paper,
-            ftb: plan.front_to_back,
-            // Phong ray casting is lit by the scene light too (without propagating it).
-            light: plan.light.is_some() && plan.method != Method::Raycast,
-            phong: plan.method == Method::RaycastPhong,
-        })?;
-        self.upload_frame(&frame, &steps, pixels)?;
-        let bind = self.bind_group(pi.is_some())?;
-        let light_slot = (light_readback && has_light(plan))
-            .then(|| plan.steps.len().checked_sub(1))
-            .flatten()
-            .map(|last| light_slot(last, cells));
-        let submitted =
-            self.encode_and_submit(plan, &pipeline, &bind, &steps, pixels, cells, light_slot)?;
-        self.read_back(plan, submitted)
+        let total: usize = passes.iter().map(Vec::len).sum();
+        self.ensure_buffers(
+            layout.values,
+            pixels * plan.passes.len() as u64,
+            total.max(1) as u64,
+        )?;
+        let mut pipelines = Vec::with_capacity(plan.passes.len());
+        for pass in &plan.passes {
+            pipelines.push(self.pipeline(PipelineKey {
+                raycast: !plan.method.is_slice_based(),
+                n_sub: plan.n_sub,
+                pi: pi.is_some(),
+                paper: plan.fidelity == Fidelity::Paper,
+                ftb: pass.front_to_back,
+                // Phong ray casting is lit by the scene's lights too (without propagating them).
+                lights: pass.lights.len() as u32,
+                channels: plan.channels.max(1) as u32,
+                own_extinction: plan.light_extinction,
+                phong: plan.method == Method::RaycastPhong,
+            })?);
+        }
+        self.upload_frame(&frames, &passes, pixels * plan.passes.len() as u64)?;
+        let binds: Vec<wgpu::BindGroup> = (0..plan.passes.len())
+            .map(|p| self.bind_group(p, pi.is_some()))
+            .collect::<Result<_, _>>()?;
+        // The last L_q of every light: (first value, values).
+        let readback: Vec<(u64, u64)> = if light_readback {
+            plan.passes
+                .iter()
+                .enumerate()
+                .filter(|(_, pass)| pass.has_light())
+                .flat_map(|(p, pass)| {
+                    let last = pass.steps.len().checked_sub(1);
+                    let layout = &layout;
+                    (0..pass.lights.len()).filter_map(move |li| {
+                        let last = last?;
+                        let l = layout.light(p, li);
+                        Some((l.slot(last), l.values))
+                    })
+                })
+                .collect()
+        } else {
+            Vec::new()
+        };
+        let submitted = self.encode_and_submit(
+            plan, &pipelines, &binds, &passes, pixels, &layout, &readback,
+        )?;
+        self.read_back(plan, pixels, submitted)
     }
 
-    /// The TF table, and the pre-integration table when the method uses it, each uploaded only
-    /// when its key changed.
+    /// The TF table (two rows: colour and τ, the light's τ per channel), and the
+    /// pre-integration table when the method uses it (with its light plane below it when the TF
+    /// has one), each uploaded only when its key changed.
     fn upload_tables(&mut self, tf: &TfTable, tf_version: u64, pi: Option<&PreintegrationTable>) {
         let k = tf.entries.len() as u32;
         if self
@@ -639,36 +708,56 @@ impl GpuBackend {
             .as_ref()
             .is_none_or(|(v, _, _)| *v != tf_version)
         {
-            let (t, v) = Self::make_tex2d(&self.device, k, 1, "tf");
-            self.write_tex2d(&t, k, 1, &tf.to_f32());
+            let (t, v) = Self::make_tex2d(&self.device, k, 2, "tf");
+            let mut rows = tf.to_f32();
+            rows.extend(tf.light_to_f32());
+            self.write_tex2d(&t, k, 2, &rows);
             self.tf_tex = Some((tf_version, t, v));
         }
         if let Some(p) = pi {
             let key = (p.tf_version, p.delta.to_bits());
             if self.pi_tex.as_ref().is_none_or(|(kk, _, _)| *kk != key) {
                 let n = p.size as u32;
-                let (t, v) = Self::make_tex2d(&self.device, n, n, "preintegration");
-                self.write_tex2d(&t, n, n, &p.data);
+                let (t, v) = match &p.light {
+                    None => {
+                        let (t, v) = Self::make_tex2d(&self.device, n, n, "preintegration");
+                        self.write_tex2d(&t, n, n, &p.data);
+                        (t, v)
+                    }
+                    Some(light) => {
+                        let (t, v) = Self::make_tex2d(&self.device, n, 2 * n, "preintegration");
+                        let mut rows = p.data.clone();
+                        rows.extend_from_slice(light);
+                        self.write_tex2d(&t, n, 2 * n, &rows);
+                        (t, v)
+                    }
+                };
                 self.pi_tex = Some((key, t, v));
             }
         }
     }
 
-    /// The frame uniforms, every dispatch's parameters at their dynamic offsets, and the initial
-    /// accumulator `[C = 0, T = 1]`.
+    /// Every pass's frame uniforms, every dispatch's parameters at their dynamic offsets, and the
+    /// initial accumulators `[C = 0, T = 1]` (`acc` entries: pixels × passes).
     fn upload_frame(
         &self,
-        frame: &FrameGpu,
-        steps: &[StepGpu],
-        pixels: u64,
+        frames: &[FrameGpu],
+        passes: &[Vec<StepGpu>],
+        acc: u64,
     ) -> Result<(), RenderError> {
         let Some(bufs) = &self.buffers else {
             return Err(RenderError::Gpu("buffers missing".into()));
         };
-        self.queue
-            .write_buffer(&self.frame_buf, 0, bytemuck::bytes_of(frame));
-        let mut step_bytes = vec![0u8; steps.len() * STEP_STRIDE as usize];
-        for (i, s) in steps.iter().enumerate() {
+        for (p, frame) in frames.iter().enumerate() {
+            self.queue.write_buffer(
+                &self.frame_buf,
+                p as u64 * FRAME_STRIDE,
+                bytemuck::bytes_of(frame),
+            );
+        }
+        let total: usize = passes.iter().map(Vec::len).sum();
+        let mut step_bytes = vec![0u8; total * STEP_STRIDE as usize];
+        for (i, s) in passes.iter().flatten().enumerate() {
             let o = i * STEP_STRIDE as usize;
             step_bytes[o..o + std::mem::size_of::<StepGpu>()]
                 .copy_from_slice(bytemuck::bytes_of(s));
@@ -676,13 +765,14 @@ impl GpuBackend {
         if !step_bytes.is_empty() {
             self.queue.write_buffer(&bufs.step, 0, &step_bytes);
         }
-        let init: Vec<[f32; 4]> = vec![[0.0, 0.0, 0.0, 1.0]; pixels as usize];
+        let init: Vec<[f32; 4]> = vec![[0.0, 0.0, 0.0, 1.0]; acc as usize];
         self.queue
-            .write_buffer(&bufs.acc, 0, bytemuck::cast_slice(&init));
+            .write_buffer(&bufs.acc_buf, 0, bytemuck::cast_slice(&init));
         Ok(())
     }
 
-    fn bind_group(&self, preintegrated: bool) -> Result<wgpu::BindGroup, RenderError> {
+    /// The bind group of pass `pass` (its frame uniforms).
+    fn bind_group(&self, pass: usize, preintegrated: bool) -> Result<wgpu::BindGroup, RenderError> {
         let Some(bufs) = &self.buffers else {
             return Err(RenderError::Gpu("buffers missing".into()));
         };
@@ -705,7 +795,11 @@ impl GpuBackend {
             entries: &[
                 wgpu::BindGroupEntry {
                     binding: 0,
-                    resource: self.frame_buf.as_entire_binding(),
+                    resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                        buffer: &self.frame_buf,
+                        offset: pass as u64 * FRAME_STRIDE,
+                        size: std::num::NonZeroU64::new(std::mem::size_of::<FrameGpu>() as u64),
+                    }),
                 },
                 wgpu::BindGroupEntry {
                     binding: 1,
@@ -724,109 +818,126 @@ impl GpuBackend {
                 },
                 wgpu::BindGroupEntry {
                     binding: 6,
-                    resource: bufs.acc.as_entire_binding(),
+                    resource: bufs.acc_buf.as_entire_binding(),
                 },
             ],
         }))
     }
 
-    /// Records every dispatch of the frame in one compute pass, the copies to the read-back
+    /// Records every dispatch of every pass in one compute pass, the copies to the read-back
     /// buffers, and submits.
     #[allow(clippy::too_many_arguments)]
     fn encode_and_submit(
         &self,
         plan: &FramePlan,
-        pipeline: &wgpu::ComputePipeline,
-        bind: &wgpu::BindGroup,
-        steps: &[StepGpu],
+        pipelines: &[wgpu::ComputePipeline],
+        binds: &[wgpu::BindGroup],
+        passes: &[Vec<StepGpu>],
         pixels: u64,
-        cells: u64,
-        light_slot: Option<u64>,
+        layout: &LightLayout,
+        readback: &[(u64, u64)],
     ) -> Result<Submitted, RenderError> {
         let Some(bufs) = &self.buffers else {
             return Err(RenderError::Gpu("buffers missing".into()));
         };
-        let lit = has_light(plan);
-        let groups = |a: u32, b: u32| a.max(if lit { b } else { 0 }).div_ceil(8);
-        let (gx, gy) = (
-            groups(plan.width, plan.grid.nx),
-            groups(plan.height, plan.grid.ny),
-        );
         let t_enc = Instant::now();
         let mut enc = self
             .device
             .create_command_encoder(&wgpu::CommandEncoderDescriptor {
                 label: Some("frame"),
             });
+        let mut dispatched = 0usize;
         {
-            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+            let mut cp = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
                 label: Some("slices"),
                 timestamp_writes: None,
             });
-            pass.set_pipeline(pipeline);
-            for (i, s) in steps.iter().enumerate() {
-                let o = (i as u64 * STEP_STRIDE) as u32;
-                pass.set_bind_group(0, bind, &[o]);
-                // Eye-only dispatches need the viewport only.
-                let (x, y) = if s.off[3] & FLAG_LIGHT != 0 {
-                    (gx, gy)
-                } else {
-                    (plan.width.div_ceil(8), plan.height.div_ceil(8))
-                };
-                pass.dispatch_workgroups(x, y, 1);
+            for (p, steps) in passes.iter().enumerate() {
+                cp.set_pipeline(&pipelines[p]);
+                let lit = plan.passes[p].has_light();
+                for s in steps {
+                    let o = (dispatched as u64 * STEP_STRIDE) as u32;
+                    cp.set_bind_group(0, &binds[p], &[o]);
+                    // Eye-only dispatches need the viewport only, light-only ones the grid.
+                    let eye = s.off[3] & FLAG_EYE != 0 || !plan.method.is_slice_based();
+                    let (mut x, mut y) = if eye {
+                        (plan.width, plan.height)
+                    } else {
+                        (0, 0)
+                    };
+                    if lit && s.off[3] & FLAG_LIGHT != 0 {
+                        let g = layout.light(p, s.buf[3] as usize).grid;
+                        x = x.max(g.nx);
+                        y = y.max(g.ny);
+                    }
+                    cp.dispatch_workgroups(x.div_ceil(8).max(1), y.div_ceil(8).max(1), 1);
+                    dispatched += 1;
+                }
             }
         }
-        enc.copy_buffer_to_buffer(&bufs.acc, 0, &bufs.staging, 0, pixels * 16);
-        let light = light_slot.map(|slot| {
-            let bytes = cells * 4;
-            let b = self.device.create_buffer(&wgpu::BufferDescriptor {
-                label: Some("light readback"),
-                size: bytes,
-                usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-                mapped_at_creation: false,
-            });
-            enc.copy_buffer_to_buffer(&bufs.light, slot * 4, &b, 0, bytes);
-            b
-        });
+        let acc_bytes = pixels * plan.passes.len() as u64 * 16;
+        enc.copy_buffer_to_buffer(&bufs.acc_buf, 0, &bufs.staging, 0, acc_bytes);
+        let light: Vec<wgpu::Buffer> = readback
+            .iter()
+            .map(|&(first, values)| {
+                let bytes = values * 4;
+                let b = self.device.create_buffer(&wgpu::BufferDescriptor {
+                    label: Some("light readback"),
+                    size: bytes,
+                    usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+                    mapped_at_creation: false,
+                });
+                enc.copy_buffer_to_buffer(&bufs.light, first * 4, &b, 0, bytes);
+                b
+            })
+            .collect();
         let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
         self.queue.submit([enc.finish()]);
         if let Some(e) = pollster::block_on(scope.pop()) {
             return Err(RenderError::Gpu(format!("frame submission: {e}")));
         }
         tracing::debug!(
-            dispatches = steps.len(),
+            dispatches = dispatched,
             encode_s = t_enc.elapsed().as_secs_f64(),
             "gpu frame submitted"
         );
         Ok(Submitted { light })
     }
 
-    /// Waits for the frame and reads back the finalised image and, if asked for, the light.
+    /// Waits for the frame and reads back the finalised image (the passes' colours added, the
+    /// first pass's transmittance) and, if asked for, the lights.
     fn read_back(
         &self,
         plan: &FramePlan,
+        pixels: u64,
         submitted: Submitted,
-    ) -> Result<(Vec<f32>, Option<Vec<f32>>), RenderError> {
+    ) -> Result<(Vec<f32>, Vec<Vec<f32>>), RenderError> {
         let Some(bufs) = &self.buffers else {
             return Err(RenderError::Gpu("buffers missing".into()));
         };
         let t_wait = Instant::now();
+        let n = pixels as usize;
         let rgba: Vec<f32> = self.map_read(&bufs.staging, |bytes| {
             let data: &[[f32; 4]] = bytemuck::cast_slice(bytes);
-            data.iter()
-                .flat_map(|p| {
-                    let p = p.map(f64::from);
-                    plan.finalize_pixel([p[0], p[1], p[2]], p[3])
+            (0..n)
+                .flat_map(|i| {
+                    let mut c = [0.0f64; 3];
+                    for p in 0..plan.passes.len() {
+                        let a = data[p * n + i];
+                        for k in 0..3 {
+                            c[k] += f64::from(a[k]);
+                        }
+                    }
+                    plan.finalize_pixel(c, f64::from(data[i][3]))
                 })
                 .collect()
         })?;
         tracing::debug!(execute_s = t_wait.elapsed().as_secs_f64(), "gpu frame done");
-        let light = match submitted.light {
-            None => None,
-            Some(b) => {
-                Some(self.map_read(&b, |bytes| bytemuck::cast_slice::<u8, f32>(bytes).to_vec())?)
-            }
-        };
+        let light = submitted
+            .light
+            .iter()
+            .map(|b| self.map_read(b, |bytes| bytemuck::cast_slice::<u8, f32>(bytes).to_vec()))
+            .collect::<Result<_, _>>()?;
         Ok((rgba, light))
     }
 
@@ -859,44 +970,98 @@ impl GpuBackend {
 
 /// The read-back buffers of a submitted frame beyond the accumulator.
 struct Submitted {
-    light: Option<wgpu::Buffer>,
+    light: Vec<wgpu::Buffer>,
 }
 
-/// Whether the frame propagates light through the slices.
-fn has_light(plan: &FramePlan) -> bool {
-    plan.method.is_slice_based() && plan.light.is_some()
-}
-
-/// Cells of one light buffer slot (1 when the frame has no light).
-fn light_cells(plan: &FramePlan) -> u64 {
-    if has_light(plan) {
-        plan.grid.cells() as u64
-    } else {
-        1
-    }
-}
-
-/// Slots of the light buffer: `L_q` of step `s` lives in slot `s mod 3` (an eye job reads the
+/// Slots of a light's buffer: `L_q` of step `s` lives in slot `s mod 3` (an eye job reads the
 /// light of at most the two steps before the dispatch that runs it), the outgoing light `L'`
 /// ping-pongs between slots 3 and 4.
 const L_SLOTS: usize = 3;
+/// Slots per light: the `L_q` ring and the `L'` ping-pong.
+const SLOTS: u64 = L_SLOTS as u64 + 2;
 
-/// Offset (cells) of step `s`'s `L_q`.
-fn light_slot(s: usize, cells: u64) -> u64 {
-    (s % L_SLOTS) as u64 * cells
+/// Where one light's slots live in the light buffer (offsets in values).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LightSlots {
+    /// First value of the light's slot 0.
+    pub base: u64,
+    /// Values per slot: cells × channels.
+    pub values: u64,
+    pub grid: crate::plan::Grid,
 }
 
-/// Offset (cells) of `L'` ping-pong slot `i`.
-fn out_slot(i: u32, cells: u64) -> u64 {
-    (L_SLOTS as u64 + u64::from(i)) * cells
+impl LightSlots {
+    /// Offset of step `s`'s `L_q`.
+    pub fn slot(&self, s: usize) -> u64 {
+        self.base + (s % L_SLOTS) as u64 * self.values
+    }
+    /// Offset of `L'` ping-pong slot `i`.
+    pub fn out(&self, i: u32) -> u64 {
+        self.base + (L_SLOTS as u64 + u64::from(i)) * self.values
+    }
 }
 
-/// The frame uniforms (keep in sync with `FrameU` in shaders/common.wgsl).
-pub fn frame_uniforms(plan: &FramePlan, tf_entries: u32) -> FrameGpu {
-    let light = plan.light.as_ref();
+/// Every light's slots, pass by pass, one after the other in one buffer.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LightLayout {
+    /// Per pass, per light.
+    pub lights: Vec<Vec<LightSlots>>,
+    /// Values of the whole buffer (at least 1).
+    pub values: u64,
+}
+
+impl LightLayout {
+    pub fn of(plan: &FramePlan) -> LightLayout {
+        let ch = plan.channels.max(1) as u64;
+        let mut base = 0u64;
+        let lights = plan
+            .passes
+            .iter()
+            .map(|pass| {
+                if !pass.has_light() {
+                    return Vec::new();
+                }
+                pass.lights
+                    .iter()
+                    .map(|l| {
+                        let values = l.grid.cells() as u64 * ch;
+                        let s = LightSlots {
+                            base,
+                            values,
+                            grid: l.grid,
+                        };
+                        base += SLOTS * values;
+                        s
+                    })
+                    .collect()
+            })
+            .collect();
+        LightLayout {
+            lights,
+            values: base.max(1),
+        }
+    }
+
+    pub fn light(&self, pass: usize, light: usize) -> LightSlots {
+        self.lights[pass][light]
+    }
+}
+
+/// The frame uniforms of pass `p` (keep in sync with `FrameU` in shaders/common.wgsl).
+pub fn frame_uniforms(plan: &FramePlan, p: usize, tf_entries: u32) -> FrameGpu {
+    let pass = &plan.passes[p];
     let f = |v: f64| v as f32;
     let v3 = |a: [f64; 3], w: f64| [f(a[0]), f(a[1]), f(a[2]), f(w)];
-    let dl = light.map_or([0.0; 2], |l| l.delta);
+    let mut lights = [LightGpu::zeroed(); MAX_LIGHTS];
+    for (o, l) in lights.iter_mut().zip(&pass.lights) {
+        *o = LightGpu {
+            dir: v3(l.dir, l.path_scale),
+            radiance: v3(l.radiance, 0.0),
+            delta: [f(l.delta[0]), f(l.delta[1]), 0.0, 0.0],
+            grid: [l.grid.x0, l.grid.y0, l.grid.nx as i32, l.grid.ny as i32],
+        };
+    }
+    let pixels = plan.width * plan.height;
     FrameGpu {
         idx_o: v3(plan.idx_o, 0.0),
         idx_ax: v3(plan.idx_ax, 0.0),
@@ -908,18 +1073,13 @@ pub fn frame_uniforms(plan: &FramePlan, tf_entries: u32) -> FrameGpu {
         basis_u: v3(plan.basis[0], 0.0),
         basis_w: v3(plan.basis[1], 0.0),
         basis_v: v3(plan.basis[2], 0.0),
-        light_dir: v3(
-            light.map_or([0.0; 3], |l| l.dir),
-            light.map_or(1.0, |l| l.path_scale),
-        ),
-        radiance: v3(light.map_or([0.0; 3], |l| l.radiance), plan.ambient),
-        background: v3(plan.background, plan.eps_t),
-        delta: [
-            f(dl[0]),
-            f(dl[1]),
-            f(plan.d),
-            f(plan.d / f64::from(plan.n_sub + 1)),
+        shade: [
+            if pass.ambient { f(plan.ambient) } else { 0.0 },
+            f(1.0 - plan.ambient),
+            f(plan.eps_t),
+            f(pass.travel_sign()),
         ],
+        lattice: [f(plan.d), f(plan.d / f64::from(plan.n_sub + 1)), 0.0, 0.0],
         cam: [
             f(plan.cam_dist),
             if plan.perspective { 1.0 } else { 0.0 },
@@ -928,50 +1088,50 @@ pub fn frame_uniforms(plan: &FramePlan, tf_entries: u32) -> FrameGpu {
         ],
         phong: v3(plan.phong, 0.0),
         dims: [plan.dims[0], plan.dims[1], plan.dims[2], tf_entries],
-        view: [plan.width, plan.height, plan.grid.nx, plan.grid.ny],
-        grid0: [plan.grid.x0, plan.grid.y0, 0, 0],
-        misc: [f(plan.travel_sign()), 0.0, 0.0, 0.0],
+        view: [
+            plan.width,
+            plan.height,
+            pass.lights.len() as u32,
+            p as u32 * pixels,
+        ],
+        lights,
     }
 }
 
-/// The dispatches of a frame, in order. The light part of step `s` gathers `L_q` into slot
-/// `s mod 3` (after extra blur-only dispatches where a step needs more than
-/// [`MAX_PASSES_PER_DISPATCH`] kernel passes) and attenuates it into the `L'` ping-pong; each of
-/// the plan's eye jobs runs in the dispatch after the one that completes its light (so no
-/// dispatch reads what it writes, and one dispatch per slice needs no barrier); jobs still
-/// waiting at the end get eye-only dispatches. Pure data: tested without a GPU.
-pub fn dispatches(plan: &FramePlan) -> Vec<StepGpu> {
+/// The dispatches of every pass, in order. Per step, each light of the pass has its own light
+/// part: it gathers its `L_q` into its slot `s mod 3` (after extra blur-only dispatches where
+/// it needs more than [`MAX_PASSES_PER_DISPATCH`] kernel passes) and attenuates it into its `L'`
+/// ping-pong; each of the plan's eye jobs runs in the first dispatch after the one that
+/// completes its light for every light (so no dispatch reads what it writes, and one dispatch
+/// per slice and light needs no barrier); jobs still waiting at the end get eye-only
+/// dispatches. Pure data: tested without a GPU.
+pub fn dispatches(plan: &FramePlan) -> Vec<Vec<StepGpu>> {
+    let layout = LightLayout::of(plan);
+    plan.passes
+        .iter()
+        .enumerate()
+        .map(|(p, pass)| pass_dispatches(plan, pass, &layout.lights[p]))
+        .collect()
+}
+
+fn pass_dispatches(plan: &FramePlan, pass: &Pass, slots: &[LightSlots]) -> Vec<StepGpu> {
     let f = |v: f64| v as f32;
-    let cells = light_cells(plan);
-    let frac = |q: u32| {
-        plan.light
-            .as_ref()
-            .map_or([0.0; 2], |l| l.frac(q))
-            .map(|v| v as f32)
-    };
-    let empty = StepGpu {
-        z: [0.0; 4],
-        frac: [0.0; 4],
-        frac_next: [0.0; 4],
-        off: [0; 4],
-        buf: [0; 4],
-        buf2: [0; 4],
-    };
+    let empty = StepGpu::zeroed();
     let mut out: Vec<StepGpu> = Vec::new();
     if !plan.method.is_slice_based() {
-        if let (Some(a), Some(b)) = (plan.steps.first(), plan.steps.last()) {
+        if let (Some(a), Some(b)) = (pass.steps.first(), pass.steps.last()) {
             out.push(StepGpu {
                 z: [f(plan.z_front), 0.0, 0.0, 0.0],
-                buf2: [0, a.q, b.q, 0],
+                range: [0, a.q, b.q, 0],
                 ..empty
             });
         }
         return out;
     }
-    if !has_light(plan) {
-        for job in &plan.eye_jobs {
+    if !pass.has_light() {
+        for job in &pass.eye_jobs {
             out.push(StepGpu {
-                z: [0.0, f(plan.plane_z(job.q)), 0.0, 0.0],
+                z: [0.0, f(pass.plane_z(job.q)), 0.0, 0.0],
                 off: [0, 0, 0, FLAG_EYE],
                 ..empty
             });
@@ -979,70 +1139,77 @@ pub fn dispatches(plan: &FramePlan) -> Vec<StepGpu> {
         return out;
     }
     let eye = |job: &EyeJob, st: &mut StepGpu| {
-        let fq = frac(job.q);
-        st.z[1] = f(plan.plane_z(job.q));
-        st.frac[2] = fq[0];
-        st.frac[3] = fq[1];
-        st.buf[3] = light_slot(job.light, cells) as u32;
+        st.z[1] = f(pass.plane_z(job.q));
         st.off[3] |= FLAG_EYE;
-        if let Some(n) = job.next {
-            let fnx = frac(plan.steps[n].q);
-            st.frac_next = [fnx[0], fnx[1], 0.0, 0.0];
-            st.buf2[0] = light_slot(n, cells) as u32;
+        for (li, l) in pass.lights.iter().enumerate() {
+            let fq = l.frac(job.q);
+            st.eye_frac[li][0] = f(fq[0]);
+            st.eye_frac[li][1] = f(fq[1]);
+            st.eye_buf[li][0] = slots[li].slot(job.light) as u32;
+            if let Some(n) = job.next {
+                let fnx = l.frac(pass.steps[n].q);
+                st.eye_frac[li][2] = f(fnx[0]);
+                st.eye_frac[li][3] = f(fnx[1]);
+                st.eye_buf[li][1] = slots[li].slot(n) as u32;
+            }
+        }
+        if job.next.is_some() {
             st.off[3] |= FLAG_EYE_NEXT;
         }
     };
-    let mut jobs = plan.eye_jobs.iter().peekable();
-    let mut pc = 0u32; // the L' slot the next step reads
-    for (s, step) in plan.steps.iter().enumerate() {
-        let mut remaining = step.passes;
-        let mut src = pc;
-        if !step.first {
-            while remaining > MAX_PASSES_PER_DISPATCH {
-                out.push(StepGpu {
-                    off: [
-                        0,
-                        0,
-                        MAX_PASSES_PER_DISPATCH as i32,
-                        FLAG_LIGHT | FLAG_PROPAGATE | FLAG_BLUR_ONLY,
-                    ],
-                    buf: [
-                        out_slot(src, cells) as u32,
-                        0,
-                        out_slot(1 - src, cells) as u32,
-                        0,
-                    ],
-                    ..empty
-                });
-                src = 1 - src;
-                remaining -= MAX_PASSES_PER_DISPATCH;
+    let mut jobs = pass.eye_jobs.iter().peekable();
+    // Per light: the L' slot the next step reads.
+    let mut pc = [0u32; MAX_LIGHTS];
+    for (s, step) in pass.steps.iter().enumerate() {
+        for (li, l) in pass.lights.iter().enumerate() {
+            let sl = &slots[li];
+            let gather = step.gather[li];
+            let mut remaining = gather.passes;
+            let mut src = pc[li];
+            if !step.first {
+                while remaining > MAX_PASSES_PER_DISPATCH {
+                    out.push(StepGpu {
+                        off: [
+                            0,
+                            0,
+                            MAX_PASSES_PER_DISPATCH as i32,
+                            FLAG_LIGHT | FLAG_PROPAGATE | FLAG_BLUR_ONLY,
+                        ],
+                        buf: [sl.out(src) as u32, 0, sl.out(1 - src) as u32, li as u32],
+                        ..empty
+                    });
+                    src = 1 - src;
+                    remaining -= MAX_PASSES_PER_DISPATCH;
+                }
             }
+            let fq = l.frac(step.q);
+            let mut flags = FLAG_LIGHT;
+            if !step.first {
+                flags |= FLAG_PROPAGATE;
+            }
+            if step.occupied {
+                flags |= FLAG_ATTENUATE;
+            }
+            let mut st = StepGpu {
+                z: [f(pass.plane_z(step.q)), 0.0, 0.0, 0.0],
+                frac: [f(fq[0]), f(fq[1]), 0.0, 0.0],
+                off: [gather.offset[0], gather.offset[1], remaining as i32, flags],
+                buf: [
+                    sl.out(src) as u32,
+                    sl.slot(s) as u32,
+                    sl.out(1 - src) as u32,
+                    li as u32,
+                ],
+                ..empty
+            };
+            if li == 0
+                && let Some(job) = jobs.next_if(|j| j.ready + 1 == s)
+            {
+                eye(job, &mut st);
+            }
+            out.push(st);
+            pc[li] = 1 - src;
         }
-        let fq = frac(step.q);
-        let mut flags = FLAG_LIGHT;
-        if !step.first {
-            flags |= FLAG_PROPAGATE;
-        }
-        if step.occupied {
-            flags |= FLAG_ATTENUATE;
-        }
-        let mut st = StepGpu {
-            z: [f(plan.plane_z(step.q)), 0.0, 0.0, 0.0],
-            frac: [fq[0], fq[1], 0.0, 0.0],
-            off: [step.offset[0], step.offset[1], remaining as i32, flags],
-            buf: [
-                out_slot(src, cells) as u32,
-                light_slot(s, cells) as u32,
-                out_slot(1 - src, cells) as u32,
-                0,
-            ],
-            ..empty
-        };
-        if let Some(job) = jobs.next_if(|j| j.ready + 1 == s) {
-            eye(job, &mut st);
-        }
-        out.push(st);
-        pc = 1 - src;
     }
     for job in jobs {
         let mut st = empty;
@@ -1055,12 +1222,12 @@ pub fn dispatches(plan: &FramePlan) -> Vec<StepGpu> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::scene::{Fidelity, Method, Scene};
+    use crate::scene::{Fidelity, Light, Method, Scene};
     use protocol::{Volume, Voxels};
 
-    /// Replays the dispatch list on the slot ring: every eye job runs exactly once, after the
-    /// dispatch that wrote its light and before that slot is written again, and never in the
-    /// dispatch that writes it.
+    /// Replays the dispatch list on every light's slot ring: every eye job runs exactly once,
+    /// after the dispatches that wrote its light for every light of the pass and before those
+    /// slots are written again, and never in a dispatch that writes a slot it reads.
     #[test]
     fn eye_jobs_read_complete_light_that_is_still_there() {
         let n = 24u32;
@@ -1076,65 +1243,91 @@ mod tests {
         let mut blur_only = false;
         for method in [Method::Ics, Method::Scs, Method::PiScs] {
             for fidelity in [Fidelity::Default, Fidelity::Paper] {
-                for light in [true, false] {
+                for lights in [0usize, 1, 3] {
                     let mut s = Scene::builtin("sphere-plane").unwrap();
                     s.method = method;
                     s.fidelity = fidelity;
                     s.slice_distance = 0.5;
                     s.camera.azimuth_deg = 0.0;
                     s.camera.elevation_deg = 0.0;
-                    if let Some(l) = &mut s.light {
-                        l.softness_deg = 60.0;
-                    }
-                    if !light {
-                        s.light = None;
-                    }
+                    let base = s.lights[0];
+                    // One soft light from the front, a second from the front, one from behind.
+                    s.lights = [
+                        Light {
+                            softness_deg: 60.0,
+                            ..base
+                        },
+                        Light {
+                            direction: [0.5, -0.2, 0.8],
+                            softness_deg: 10.0,
+                            ..base
+                        },
+                        Light {
+                            direction: [0.2, 0.3, -0.9],
+                            ..base
+                        },
+                    ][..lights]
+                        .to_vec();
                     let tf = TfTable::new(&s.transfer_function);
                     let plan = FramePlan::new(&vol, &s, &tf).unwrap();
+                    let layout = LightLayout::of(&plan);
                     let list = dispatches(&plan);
-                    // Which step's light each slot holds, as the dispatches run.
-                    let mut holds: HashMap<u32, usize> = HashMap::new();
-                    let mut step = 0usize;
-                    let mut seen = Vec::new();
-                    for d in &list {
-                        if d.off[3] & FLAG_EYE != 0 {
-                            let z = d.z[1];
-                            let job = plan
-                                .eye_jobs
-                                .iter()
-                                .find(|j| (plan.plane_z(j.q) as f32 - z).abs() < 1e-4)
-                                .expect("an eye dispatch of a job");
-                            seen.push(job.q);
-                            if has_light(&plan) {
-                                assert_eq!(
-                                    holds.get(&d.buf[3]),
-                                    Some(&job.light),
-                                    "{method} {fidelity:?}"
-                                );
-                                if let Some(nx) = job.next {
-                                    assert_ne!(d.off[3] & FLAG_EYE_NEXT, 0);
-                                    assert_eq!(holds.get(&d.buf2[0]), Some(&nx));
+                    assert_eq!(list.len(), plan.passes.len());
+                    for (p, (pass, list)) in plan.passes.iter().zip(&list).enumerate() {
+                        let what = format!("{method} {fidelity:?} lights={lights} pass {p}");
+                        // Which step's light each slot holds, as the dispatches run.
+                        let mut holds: HashMap<u32, usize> = HashMap::new();
+                        let mut step = vec![0usize; pass.lights.len()];
+                        let mut seen = Vec::new();
+                        for d in list {
+                            if d.off[3] & FLAG_EYE != 0 {
+                                let z = d.z[1];
+                                let job = pass
+                                    .eye_jobs
+                                    .iter()
+                                    .find(|j| (pass.plane_z(j.q) as f32 - z).abs() < 1e-4)
+                                    .expect("an eye dispatch of a job");
+                                seen.push(job.q);
+                                if pass.has_light() {
+                                    for li in 0..pass.lights.len() {
+                                        assert_eq!(
+                                            holds.get(&d.eye_buf[li][0]),
+                                            Some(&job.light),
+                                            "{what} light {li}"
+                                        );
+                                        if let Some(nx) = job.next {
+                                            assert_ne!(d.off[3] & FLAG_EYE_NEXT, 0);
+                                            assert_eq!(holds.get(&d.eye_buf[li][1]), Some(&nx));
+                                        }
+                                    }
                                 }
                             }
-                        }
-                        let main_light =
-                            d.off[3] & FLAG_LIGHT != 0 && d.off[3] & FLAG_BLUR_ONLY == 0;
-                        if main_light {
-                            // Written after this dispatch's eye reads (which use older slots).
-                            if d.off[3] & FLAG_EYE != 0 {
-                                assert_ne!(
-                                    d.buf[1], d.buf[3],
-                                    "an eye reads the slot its dispatch writes"
-                                );
+                            let main_light =
+                                d.off[3] & FLAG_LIGHT != 0 && d.off[3] & FLAG_BLUR_ONLY == 0;
+                            if main_light {
+                                // Written after this dispatch's eye reads (which use older slots).
+                                if d.off[3] & FLAG_EYE != 0 {
+                                    for li in 0..pass.lights.len() {
+                                        assert_ne!(
+                                            d.buf[1], d.eye_buf[li][0],
+                                            "{what}: an eye reads the slot its dispatch writes"
+                                        );
+                                    }
+                                }
+                                let li = d.buf[3] as usize;
+                                // Slots of different lights never overlap.
+                                let sl = layout.light(p, li);
+                                assert!(d.buf[1] as u64 >= sl.base);
+                                assert!((d.buf[1] as u64) < sl.base + SLOTS * sl.values);
+                                holds.insert(d.buf[1], step[li]);
+                                step[li] += 1;
                             }
-                            holds.insert(d.buf[1], step);
-                            step += 1;
                         }
+                        let want: Vec<u32> = pass.eye_jobs.iter().map(|j| j.q).collect();
+                        assert_eq!(seen, want, "{what}");
+                        assert!(!want.is_empty());
+                        blur_only |= list.iter().any(|d| d.off[3] & FLAG_BLUR_ONLY != 0);
                     }
-                    let want: Vec<u32> = plan.eye_jobs.iter().map(|j| j.q).collect();
-                    assert_eq!(seen, want, "{method} {fidelity:?} light={light}");
-                    assert!(!want.is_empty());
-                    blur_only |= list.iter().any(|d| d.off[3] & FLAG_BLUR_ONLY != 0);
                 }
             }
         }

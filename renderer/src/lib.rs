@@ -16,6 +16,7 @@ pub mod reference;
 pub mod scene;
 pub mod tf_table;
 
+pub use plan::{LightBuffer, Pipeline};
 pub use scene::{
     Camera, ControlPoint, CropBox, Fidelity, Light, Method, Phong, Projection, Scene, SceneError,
     TransferFunction, Viewport,
@@ -104,7 +105,7 @@ impl From<SceneError> for RenderError {
 /// What a frame cost and what the renderer decided.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct FrameStats {
-    /// Light slices (steps) processed.
+    /// Light slices (steps) processed, over every slicing pass.
     pub slices: u32,
     /// Slabs of the lattice skipped as empty (leading, trailing and merged interior runs).
     pub slices_skipped: u32,
@@ -112,18 +113,23 @@ pub struct FrameStats {
     pub upload_s: f64,
     /// Everything else up to the readback (s).
     pub render_s: f64,
+    /// Whether some light was clamped to its θ_max.
     pub light_clamped: bool,
-    /// Light angle from the view axis after the clamp (degrees; 0 without light).
+    /// The largest light angle from the view axis after the clamp (degrees; 0 without light).
     pub clamp_angle_deg: f32,
     pub preintegration_rebuilt: bool,
     pub preintegration_build_s: f64,
     /// f32 voxels that were NaN/Inf and were replaced by 0.
     pub non_finite_voxels: u64,
-    /// Light buffer cells (0 without light).
+    /// Light buffer cells over every light (0 without light; an RGB buffer has three values
+    /// per cell).
     pub light_cells: u64,
+    /// The order of the first slicing pass (the only one unless lights come from both sides).
     pub front_to_back: bool,
     /// CPU path with stage timing on ([`Renderer::set_stage_timing`]): where the time went.
     pub stage_s: StageSeconds,
+    /// What the frame modelled: the parts the scene needed and nothing else.
+    pub pipeline: Pipeline,
 }
 
 /// CPU-seconds per stage of the CPU path, summed over its threads (zero unless measured).
@@ -191,7 +197,7 @@ pub struct Renderer {
     pi_cache: PreintegrationCache,
     tf_cache: Option<(u64, TfTable)>,
     light_readback: bool,
-    last_light: Option<Vec<f32>>,
+    last_light: Vec<Vec<f32>>,
 }
 
 #[derive(Debug)]
@@ -213,7 +219,7 @@ impl Renderer {
             pi_cache: PreintegrationCache::default(),
             tf_cache: None,
             light_readback: false,
-            last_light: None,
+            last_light: Vec::new(),
         })
     }
 
@@ -284,9 +290,15 @@ impl Renderer {
         self.light_readback = on;
     }
 
-    /// The last light buffer `L_q` of the previous frame (grid cells, row-major), if enabled.
+    /// The last light buffer `L_q` of the previous frame's first light (grid cells, row-major;
+    /// an RGB buffer has its three values per cell together), if enabled.
     pub fn last_light_buffer(&self) -> Option<&[f32]> {
-        self.last_light.as_deref()
+        self.last_light.first().map(Vec::as_slice)
+    }
+
+    /// [`Self::last_light_buffer`] of every light, pass by pass in the plan's order.
+    pub fn last_light_buffers(&self) -> &[Vec<f32>] {
+        &self.last_light
     }
 
     /// Renders one frame of `volume` with `scene`.
@@ -302,16 +314,17 @@ impl Renderer {
         };
         let plan = FramePlan::new(volume, scene, tf)?;
         let mut stats = FrameStats {
-            slices: plan.steps.len() as u32,
+            slices: plan.total_steps() as u32,
             slices_skipped: plan.n_slabs.saturating_sub(plan.occupied_steps()),
-            light_clamped: plan.light.as_ref().is_some_and(|l| l.clamped),
-            clamp_angle_deg: plan.light.as_ref().map_or(0.0, |l| l.angle_deg as f32),
-            light_cells: if plan.light.is_some() {
-                plan.grid.cells() as u64
+            light_clamped: plan.lights().any(|l| l.clamped),
+            clamp_angle_deg: plan.lights().map(|l| l.angle_deg as f32).fold(0.0, f32::max),
+            light_cells: if plan.has_light() {
+                plan.lights().map(|l| l.grid.cells() as u64).sum()
             } else {
                 0
             },
-            front_to_back: plan.front_to_back,
+            front_to_back: plan.first_pass().front_to_back,
+            pipeline: plan.pipeline,
             ..FrameStats::default()
         };
         let pi = if plan.method.is_preintegrated() {
@@ -342,9 +355,14 @@ impl Renderer {
                     data: &data,
                 };
                 let (rgba, light) = reference::render_with_light(&plan, &vol, tf, pi);
-                self.last_light = light
-                    .filter(|_| self.light_readback)
-                    .map(|l| l.iter().map(|&v| v as f32).collect());
+                self.last_light = if self.light_readback {
+                    light
+                        .iter()
+                        .map(|l| l.iter().map(|&v| v as f32).collect())
+                        .collect()
+                } else {
+                    Vec::new()
+                };
                 rgba
             }
             Backend::Gpu(g) => {

@@ -1,7 +1,9 @@
 //! The frame plan: everything about a frame that does not depend on the backend — camera and
-//! volume mapping, the slice lattice and slicing order, the light (clamp, shear, kernel passes),
-//! the light-buffer grid with its margin, and the list of slab steps after empty-space skipping.
-//! Both paths execute the same plan, so they differ only in arithmetic (f64 vs f32).
+//! volume mapping, the slice lattice, the lights (clamp, shear, kernel passes, each light's
+//! buffer grid with its margin), the slicing passes (one per travel order the lights need) with
+//! their slab steps after empty-space skipping and their eye jobs, and the [`Pipeline`]: which
+//! parts the scene needs this frame. Every backend executes the same plan, so they differ only
+//! in arithmetic (f64 vs f32).
 //!
 //! Coordinates:
 //! - *index space*: voxel `i` at `i` (cell-centred); the volume spans `[−0.5, n − 0.5]`.
@@ -11,11 +13,12 @@
 //!   on the focal plane, `y` down; on another plane a perspective ray is at `W/2 + (pp − W/2)·scale(z)`.
 
 use crate::RenderError;
-use crate::scene::{Fidelity, Method, Projection, Scene};
+use crate::scene::{Fidelity, MAX_LIGHTS, Method, Projection, Scene};
 use crate::tf_table::TfTable;
 use multiversion::multiversion;
 use protocol::{Volume, Voxels};
 use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
 
 /// Edge of an occupancy brick in voxels.
 pub const BRICK: u32 = 8;
@@ -47,6 +50,8 @@ pub struct LightPlan {
     pub path_scale: f64,
     /// Kernel variance per slab (px², per axis): `d·σ₁²`.
     pub var_per_slab: f64,
+    /// This light's buffer grid (its margin follows its own shear and blur).
+    pub grid: Grid,
 }
 
 impl LightPlan {
@@ -70,6 +75,14 @@ impl LightPlan {
     pub fn passes(&self, q: u32) -> u32 {
         (f64::from(q) * self.var_per_slab / PASS_VARIANCE + 0.5).floor() as u32
     }
+    /// The gather from the outgoing light after travel plane `prev` to `L_q`.
+    pub fn gather(&self, prev: u32, q: u32) -> Gather {
+        let (a, b) = (self.shift(q), self.shift(prev));
+        Gather {
+            offset: [a[0] - b[0], a[1] - b[1]],
+            passes: self.passes(q) - self.passes(prev),
+        }
+    }
 }
 
 /// The light buffer grid in plane pixel space: cell `m` has centre `x0 + m + ½ − frac_q`.
@@ -87,6 +100,15 @@ impl Grid {
     }
 }
 
+/// One light's gather from the previous step's outgoing light to this step's `L_q`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Gather {
+    /// Integer offset (the difference of the cumulative shears).
+    pub offset: [i32; 2],
+    /// 1-2-1 passes (the difference of the cumulative pass counts).
+    pub passes: u32,
+}
+
 /// One step of the slab loop, in light-travel order.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Step {
@@ -94,15 +116,13 @@ pub struct Step {
     pub q: u32,
     /// Whether the slab holds tissue (eye samples are taken only then).
     pub occupied: bool,
-    /// Integer gather offset from the previous step's outgoing light to this step's `L_q`.
-    pub offset: [i32; 2],
-    /// 1-2-1 passes from the previous step's outgoing light to `L_q`.
-    pub passes: u32,
+    /// Per light of the pass (the order of [`Pass::lights`]): the gather to `L_q`.
+    pub gather: [Gather; MAX_LIGHTS],
     /// Whether `L_q` is the initial all-ones buffer (first step).
     pub first: bool,
 }
 
-/// One eye composite: the eye samples of slab `q`, lit by the light buffer `L_q` that step
+/// One eye composite: the eye samples of slab `q`, lit by the light buffers `L_q` that step
 /// `light` produces and, in paper-mode SCS, by `L_{q+1}` from step `next`. Every backend runs
 /// the jobs in order, each once the light part of step `ready` is done (the GPU one dispatch
 /// later, so that no dispatch reads what it writes).
@@ -112,6 +132,101 @@ pub struct EyeJob {
     pub light: usize,
     pub next: Option<usize>,
     pub ready: usize,
+}
+
+/// One slicing pass: the lights that travel in one order, the slab steps and the eye jobs.
+///
+/// Light travels in the slicing order, so lights on the viewer's side (front to back) and
+/// lights behind the volume (back to front) cannot share a pass. The image is linear in the
+/// light: a frame with both is the sum of two passes, the first with the ambient term and the
+/// front lights, the second with the back lights only (`C = C₀ + C₁`, `T` of the first pass).
+/// Every other frame has one pass.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Pass {
+    /// Front to back (lights on the viewer's side, or none) or back to front.
+    pub front_to_back: bool,
+    /// The lights propagated in this pass (at most [`MAX_LIGHTS`]).
+    pub lights: Vec<LightPlan>,
+    /// Whether the pass composites the ambient term `k_a` (the first pass only).
+    pub ambient: bool,
+    pub steps: Vec<Step>,
+    /// Paper-mode SCS: each sub-sample's light is lerped between `L_q` and `L_{q+1}`, so the
+    /// eye of slab `q` waits for the next light step, and the slab after each occupied one is
+    /// stepped too.
+    pub need_next: bool,
+    /// The eye composites of the slice-based methods, in travel order (none for ray casting).
+    pub eye_jobs: Vec<EyeJob>,
+    /// Slice-based method with at least one light: the pass propagates light.
+    propagates: bool,
+    z_front: f64,
+    d: f64,
+    n_slabs: u32,
+}
+
+impl Pass {
+    /// Depth of light plane `q` (travel order) in view space.
+    pub fn plane_z(&self, q: u32) -> f64 {
+        let k = if self.front_to_back {
+            f64::from(q)
+        } else {
+            f64::from(self.n_slabs) - f64::from(q)
+        };
+        self.z_front - k * self.d
+    }
+    /// `−1` front to back (deeper along the travel), `+1` back to front.
+    pub fn travel_sign(&self) -> f64 {
+        if self.front_to_back { -1.0 } else { 1.0 }
+    }
+    /// Whether the pass propagates light (slice-based method and at least one light).
+    pub fn has_light(&self) -> bool {
+        self.propagates
+    }
+}
+
+/// The light buffer a frame keeps per light.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LightBuffer {
+    /// No light propagation (no light, or a ray caster).
+    #[default]
+    None,
+    /// One value per cell: exact for achromatic absorption, whatever the lights' colours.
+    Scalar,
+    /// Red, green and blue per cell: chromatic extinction (or asked for by the scene).
+    Rgb,
+}
+
+impl LightBuffer {
+    /// Values per light-buffer cell.
+    pub fn channels(self) -> usize {
+        match self {
+            LightBuffer::None => 0,
+            LightBuffer::Scalar => 1,
+            LightBuffer::Rgb => 3,
+        }
+    }
+}
+
+/// What a frame models, decided from the scene for this frame: every part the scene does not
+/// need is left out, and every part kept is exact for the scene (`FrameStats::pipeline`; the
+/// server reports it per stream).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct Pipeline {
+    /// Lights propagated (ray-casting Phong: lights shaded), each with its own buffers. A light
+    /// that sends nothing (intensity 0 or black) is left out.
+    pub lights: u32,
+    /// Scalar for achromatic absorption, RGB only for a chromatic TF (or `rgb_light_buffer`).
+    pub light_buffer: LightBuffer,
+    /// Slicing passes: 2 when lights come from both hemispheres (one pass per travel order).
+    pub passes: u32,
+    /// Early ray termination: only when the TF can make a ray reach ε_T within the volume.
+    pub early_termination: bool,
+    /// Occupancy skipping (slabs and per-sample bricks): only when some brick is empty.
+    pub empty_space_skipping: bool,
+    /// A crop box smaller than the volume (one box test with the volume's own bounds).
+    pub crop: bool,
+    /// The pre-integration table (PI methods only).
+    pub preintegration: bool,
 }
 
 /// Everything every backend needs to render a frame.
@@ -146,17 +261,14 @@ pub struct FramePlan {
     pub n_slabs: u32,
     /// Tissue subsamples per slab (0 for ICS / PI-ICS / ray casting).
     pub n_sub: u32,
-    /// Front to back (light on the viewer's side or no light) or back to front.
-    pub front_to_back: bool,
-    pub light: Option<LightPlan>,
-    pub grid: Grid,
-    pub steps: Vec<Step>,
-    /// Paper-mode SCS: each sub-sample's light is lerped between `L_q` and `L_{q+1}`, so the
-    /// eye of slab `q` waits for the next light step, and the slab after each occupied one is
-    /// stepped too.
-    pub need_next: bool,
-    /// The eye composites of the slice-based methods, in travel order (none for ray casting).
-    pub eye_jobs: Vec<EyeJob>,
+    /// The slicing passes, in execution order (one, or two with lights in both hemispheres);
+    /// ray casting has one front-to-back pass whose lights shade Phong.
+    pub passes: Vec<Pass>,
+    /// Values per light-buffer cell: 0 (no propagation), 1 (scalar) or 3 (RGB).
+    pub channels: usize,
+    /// Whether the light's extinction is the TF's own per channel ([`TfTable::light`]) rather
+    /// than the eye's τ.
+    pub light_extinction: bool,
     /// Per-brick occupancy under the TF (the CPU path skips samples in empty bricks).
     pub occupancy: Occupancy,
     pub ambient: f64,
@@ -164,6 +276,8 @@ pub struct FramePlan {
     pub background: [f64; 3],
     /// Blinn–Phong (raycast-phong): diffuse, specular, shininess.
     pub phong: [f64; 3],
+    /// What the frame models (reported in the frame statistics).
+    pub pipeline: Pipeline,
 }
 
 fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
@@ -182,19 +296,6 @@ fn normalize(a: [f64; 3]) -> [f64; 3] {
 }
 
 impl FramePlan {
-    /// Depth of light plane `q` (travel order) in view space.
-    pub fn plane_z(&self, q: u32) -> f64 {
-        let k = if self.front_to_back {
-            f64::from(q)
-        } else {
-            f64::from(self.n_slabs) - f64::from(q)
-        };
-        self.z_front - k * self.d
-    }
-    /// `−1` front to back (deeper along the travel), `+1` back to front.
-    pub fn travel_sign(&self) -> f64 {
-        if self.front_to_back { -1.0 } else { 1.0 }
-    }
     /// Perspective scale of plane pixel coordinates at depth `z` (1 orthographic).
     pub fn scale(&self, z: f64) -> f64 {
         if self.perspective {
@@ -236,9 +337,25 @@ impl FramePlan {
     pub fn inside(&self, p: [f64; 3]) -> bool {
         (0..3).all(|a| p[a] >= self.box_lo[a] && p[a] <= self.box_hi[a])
     }
-    /// Steps that take eye samples.
+    /// The first pass: its order is the frame's order, its transmittance the frame's.
+    pub fn first_pass(&self) -> &Pass {
+        &self.passes[0]
+    }
+    /// Steps of every pass together.
+    pub fn total_steps(&self) -> usize {
+        self.passes.iter().map(|p| p.steps.len()).sum()
+    }
+    /// Occupied slabs (those that take eye samples; the same in every pass).
     pub fn occupied_steps(&self) -> u32 {
-        self.steps.iter().filter(|s| s.occupied).count() as u32
+        self.first_pass().steps.iter().filter(|s| s.occupied).count() as u32
+    }
+    /// Every light of the frame, pass by pass.
+    pub fn lights(&self) -> impl Iterator<Item = &LightPlan> + Clone {
+        self.passes.iter().flat_map(|p| p.lights.iter())
+    }
+    /// Whether some pass propagates light through slices.
+    pub fn has_light(&self) -> bool {
+        self.passes.iter().any(Pass::has_light)
     }
 
     /// Builds the plan for one volume and scene.
@@ -319,152 +436,70 @@ impl FramePlan {
         let n_sub = method.effective_subsamples(scene.subsamples);
         let paper = scene.fidelity == Fidelity::Paper;
 
-        // Light: clamp to θ_max, choose the slicing order.
-        let light = match (&scene.light, method) {
-            (Some(l), m) if m != Method::Raycast => {
-                let dir = normalize(l.direction.map(f64::from));
-                let cos_max = f64::from(l.max_angle_deg).to_radians().cos();
-                let (mut dir, mut clamped) = (dir, false);
-                if dir[2].abs() < cos_max {
-                    clamped = true;
-                    let sign = if dir[2] < 0.0 { -1.0 } else { 1.0 };
-                    let lxy = (dir[0] * dir[0] + dir[1] * dir[1]).sqrt();
-                    let s = (1.0 - cos_max * cos_max).sqrt();
-                    dir = if lxy > 0.0 {
-                        [dir[0] / lxy * s, dir[1] / lxy * s, sign * cos_max]
-                    } else {
-                        [0.0, 0.0, sign]
-                    };
-                }
-                let lz = dir[2].abs();
-                let g = f64::from(l.phase_g);
-                // Henyey–Greenstein normalised so that g = 0 gives 1; scattering from −l to v.
-                let cos_t = -dir[2];
-                let phase = (1.0 - g * g) / (1.0 + g * g - 2.0 * g * cos_t).powf(1.5);
-                let rad = l
-                    .color
-                    .map(|c| f64::from(c) * f64::from(l.intensity) * phase);
-                let sigma1 = (f64::from(l.softness_deg).to_radians()).tan() * 0.5 / pixel;
-                Some(LightPlan {
-                    dir,
-                    clamped,
-                    angle_deg: lz.acos().to_degrees(),
-                    radiance: rad,
-                    delta: [d * dir[0] / lz / pixel, -d * dir[1] / lz / pixel],
-                    path_scale: if paper { 1.0 } else { 1.0 / lz },
-                    var_per_slab: d * sigma1 * sigma1,
-                })
-            }
-            _ => None,
-        };
-        let front_to_back =
-            !method.is_slice_based() || light.as_ref().is_none_or(|l| l.dir[2] >= 0.0);
-
-        // Occupancy: bricks with τ > 0 somewhere → occupied depth intervals.
-        let (mut occ, mut intervals) =
-            occupancy(volume, tf, box_lo, box_hi, |p| dot(idx_to_world(p), v));
-        if !scene.empty_space_skipping {
-            occ.occupied.fill(true);
-        }
-        intervals.sort_by(|a, b| a.0.total_cmp(&b.0));
-        let mut occupied = vec![!scene.empty_space_skipping; n_slabs as usize];
-        for (a, b) in intervals {
-            // slab k spans [z_front − (k+1)d, z_front − k d]
-            let k0 = ((z_front - b) / d - 1e-9).floor().max(0.0) as i64;
-            let k1 = (((z_front - a) / d + 1e-9).floor() as i64).min(i64::from(n_slabs) - 1);
-            for k in k0.max(0)..=k1 {
-                occupied[k as usize] = true;
-            }
-        }
-        let slab_of = |q: u32| -> usize {
-            if front_to_back {
-                q as usize
-            } else {
-                (n_slabs - 1 - q) as usize
-            }
-        };
-
-        // Steps in travel order: occupied slabs; paper SCS also needs L_{q+1} after each.
-        let need_next = paper && matches!(method, Method::Scs | Method::PiScs) && light.is_some();
-        let mut steps: Vec<Step> = Vec::with_capacity(n_slabs as usize + 1);
-        let mut prev_q: Option<u32> = None;
-        let occ_q = |q: u32| q < n_slabs && occupied[slab_of(q)];
-        let last_q = if need_next { n_slabs } else { n_slabs - 1 };
-        for q in 0..=last_q {
-            let occ = occ_q(q);
-            if !(occ || (need_next && q > 0 && occ_q(q - 1))) {
-                continue;
-            }
-            let (offset, passes, first) = match (&light, prev_q) {
-                (Some(l), Some(p)) => {
-                    let (a, b) = (l.shift(q), l.shift(p));
-                    ([a[0] - b[0], a[1] - b[1]], l.passes(q) - l.passes(p), false)
-                }
-                (_, p) => ([0, 0], 0, p.is_none()),
-            };
-            steps.push(Step {
-                q,
-                occupied: occ,
-                offset,
-                passes,
-                first,
-            });
-            prev_q = Some(q);
-        }
-
-        let eye_jobs: Vec<EyeJob> = if !method.is_slice_based() {
-            Vec::new()
-        } else {
-            steps
-                .iter()
-                .enumerate()
-                .filter(|(i, st)| st.occupied && (!need_next || i + 1 < steps.len()))
-                .map(|(i, st)| EyeJob {
-                    q: st.q,
-                    light: i,
-                    next: need_next.then_some(i + 1),
-                    ready: if need_next { i + 1 } else { i },
-                })
-                .collect()
-        };
-
-        // Light grid: the eye region, extended along the accumulated shear and by the blur tail,
-        // clipped to the box's projection (tissue outside it casts nothing).
+        // Lights: clamp to θ_max; a light that sends nothing is left out (it would change no
+        // pixel), and the unshaded ray caster uses none.
         let (wf, hf) = (f64::from(wd), f64::from(ht));
         let smax = if perspective {
             (cam_dist - z_back) / cam_dist
         } else {
             1.0
         };
-        let mut ex = [hw - hw * smax, hw + hw * smax];
-        let mut ey = [hh - hh * smax, hh + hh * smax];
-        if !perspective {
-            ex = [0.0, wf];
-            ey = [0.0, hf];
+        let (ex, ey) = if perspective {
+            (
+                [hw - hw * smax, hw + hw * smax],
+                [hh - hh * smax, hh + hh * smax],
+            )
+        } else {
+            ([0.0, wf], [0.0, hf])
+        };
+        // Box projection in plane pixels (tissue outside it casts nothing).
+        let (mut bx, mut by) = (
+            [f64::INFINITY, f64::NEG_INFINITY],
+            [f64::INFINITY, f64::NEG_INFINITY],
+        );
+        for c in &box_c {
+            let px = dot(*c, u) / pixel + hw;
+            let py = hh - dot(*c, w) / pixel;
+            bx = [bx[0].min(px), bx[1].max(px)];
+            by = [by[0].min(py), by[1].max(py)];
         }
-        let grid = match &light {
-            None => Grid {
-                x0: 0,
-                y0: 0,
-                nx: 1,
-                ny: 1,
-            },
-            Some(l) => {
+        let propagates = method.is_slice_based();
+        let mut lights: Vec<LightPlan> = Vec::with_capacity(scene.lights.len());
+        for l in scene.lights.iter().filter(|_| method != Method::Raycast) {
+            let dir = normalize(l.direction.map(f64::from));
+            let cos_max = f64::from(l.max_angle_deg).to_radians().cos();
+            let (mut dir, mut clamped) = (dir, false);
+            if dir[2].abs() < cos_max {
+                clamped = true;
+                let sign = if dir[2] < 0.0 { -1.0 } else { 1.0 };
+                let lxy = (dir[0] * dir[0] + dir[1] * dir[1]).sqrt();
+                let s = (1.0 - cos_max * cos_max).sqrt();
+                dir = if lxy > 0.0 {
+                    [dir[0] / lxy * s, dir[1] / lxy * s, sign * cos_max]
+                } else {
+                    [0.0, 0.0, sign]
+                };
+            }
+            let lz = dir[2].abs();
+            let g = f64::from(l.phase_g);
+            // Henyey–Greenstein normalised so that g = 0 gives 1; scattering from −l to v.
+            let cos_t = -dir[2];
+            let phase = (1.0 - g * g) / (1.0 + g * g - 2.0 * g * cos_t).powf(1.5);
+            let radiance = l
+                .color
+                .map(|c| f64::from(c) * f64::from(l.intensity) * phase);
+            if radiance.iter().all(|&r| r <= 0.0) {
+                continue;
+            }
+            let sigma1 = (f64::from(l.softness_deg).to_radians()).tan() * 0.5 / pixel;
+            let delta = [d * dir[0] / lz / pixel, -d * dir[1] / lz / pixel];
+            let var_per_slab = d * sigma1 * sigma1;
+            // The grid: the eye region, extended along the accumulated shear and by the blur
+            // tail, clipped to the box's projection.
+            let grid = if propagates {
                 let depth = f64::from(n_slabs);
-                let blur = 3.0 * (depth * l.var_per_slab).sqrt() + 3.0;
-                let sx = depth * l.delta[0];
-                let sy = depth * l.delta[1];
-                // Box projection in plane pixels.
-                let (mut bx, mut by) = (
-                    [f64::INFINITY, f64::NEG_INFINITY],
-                    [f64::INFINITY, f64::NEG_INFINITY],
-                );
-                for c in &box_c {
-                    let px = dot(*c, u) / pixel + hw;
-                    let py = hh - dot(*c, w) / pixel;
-                    bx = [bx[0].min(px), bx[1].max(px)];
-                    by = [by[0].min(py), by[1].max(py)];
-                }
+                let blur = 3.0 * (depth * var_per_slab).sqrt() + 3.0;
+                let (sx, sy) = (depth * delta[0], depth * delta[1]);
                 let x_lo = (ex[0] + sx.min(0.0) - blur).max(bx[0] - blur).floor();
                 let x_hi = (ex[1] + sx.max(0.0) + blur).min(bx[1] + blur).ceil();
                 let y_lo = (ey[0] + sy.min(0.0) - blur).max(by[0] - blur).floor();
@@ -484,7 +519,101 @@ impl FramePlan {
                     nx: nx as u32,
                     ny: ny as u32,
                 }
+            } else {
+                NO_GRID
+            };
+            lights.push(LightPlan {
+                dir,
+                clamped,
+                angle_deg: lz.acos().to_degrees(),
+                radiance,
+                delta,
+                path_scale: if paper { 1.0 } else { 1.0 / lz },
+                var_per_slab,
+                grid,
+            });
+        }
+
+        // Occupancy: bricks with τ > 0 somewhere → occupied depth intervals. Skipping is part
+        // of the frame only where some brick is empty under the TF.
+        let (mut occ, mut intervals) =
+            occupancy(volume, tf, box_lo, box_hi, |p| dot(idx_to_world(p), v));
+        let skipping = scene.empty_space_skipping && occ.occupied.iter().any(|&o| !o);
+        if !skipping {
+            occ.occupied.fill(true);
+        }
+        intervals.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let mut occupied = vec![!scene.empty_space_skipping; n_slabs as usize];
+        for (a, b) in intervals {
+            // slab k spans [z_front − (k+1)d, z_front − k d]
+            let k0 = ((z_front - b) / d - 1e-9).floor().max(0.0) as i64;
+            let k1 = (((z_front - a) / d + 1e-9).floor() as i64).min(i64::from(n_slabs) - 1);
+            for k in k0.max(0)..=k1 {
+                occupied[k as usize] = true;
             }
+        }
+
+        // Passes: lights on the viewer's side travel front to back with the eye; lights from
+        // behind back to front. The first pass carries the ambient term.
+        let (front, back): (Vec<LightPlan>, Vec<LightPlan>) = if propagates {
+            lights.into_iter().partition(|l| l.dir[2] >= 0.0)
+        } else {
+            (lights, Vec::new())
+        };
+        let mut groups: Vec<(bool, Vec<LightPlan>)> = Vec::with_capacity(2);
+        if !front.is_empty() || back.is_empty() {
+            groups.push((true, front));
+        }
+        if !back.is_empty() {
+            groups.push((false, back));
+        }
+        let passes: Vec<Pass> = groups
+            .into_iter()
+            .enumerate()
+            .map(|(i, (front_to_back, lights))| {
+                pass(
+                    PassShape {
+                        front_to_back,
+                        ambient: i == 0,
+                        slice_based: propagates,
+                        need_next: paper
+                            && matches!(method, Method::Scs | Method::PiScs)
+                            && !lights.is_empty(),
+                        z_front,
+                        d,
+                        n_slabs,
+                    },
+                    lights,
+                    &occupied,
+                )
+            })
+            .collect();
+        let n_lights: usize = passes.iter().map(|p| p.lights.len()).sum();
+        let light_extinction = propagates && n_lights > 0 && tf.light.is_some();
+        let light_buffer = match (propagates && n_lights > 0, tf.chromatic || scene.rgb_light_buffer)
+        {
+            (false, _) => LightBuffer::None,
+            (true, false) => LightBuffer::Scalar,
+            (true, true) => LightBuffer::Rgb,
+        };
+
+        // Early termination only where the TF can bring a ray below ε_T inside the box: the
+        // eye's optical depth along any ray is at most τ_max over the slabs' depth (1 % margin
+        // for the rounding of the f32 paths). Otherwise no ray terminates and the test is left
+        // out (the image is the same).
+        let eps_scene = f64::from(scene.early_termination);
+        let reach = tf.max_tau() * f64::from(n_slabs + 1) * d;
+        let early = eps_scene > 0.0 && reach >= 0.99 * (1.0 / eps_scene).ln();
+        let eps_t = if early { eps_scene } else { 0.0 };
+        let crop = (0..3).any(|a| scene.crop.min[a] > 0.0 || scene.crop.max[a] < 1.0);
+        let pipeline = Pipeline {
+            lights: n_lights as u32,
+            light_buffer,
+            passes: passes.len() as u32,
+            early_termination: early && passes.iter().any(|p| p.front_to_back),
+            empty_space_skipping: skipping,
+            crop,
+            preintegration: method.is_preintegrated(),
         };
 
         Ok(FramePlan {
@@ -508,22 +637,110 @@ impl FramePlan {
             d,
             n_slabs,
             n_sub,
-            front_to_back,
-            light,
-            grid,
-            steps,
-            need_next,
-            eye_jobs,
+            passes,
+            channels: light_buffer.channels(),
+            light_extinction,
             occupancy: occ,
             ambient: f64::from(scene.ambient),
-            eps_t: f64::from(scene.early_termination),
+            eps_t,
             background: scene.background.map(f64::from),
             phong: [
                 f64::from(scene.phong.diffuse),
                 f64::from(scene.phong.specular),
                 f64::from(scene.phong.shininess),
             ],
+            pipeline,
         })
+    }
+}
+
+/// The grid of a light that is not propagated (ray-casting Phong).
+const NO_GRID: Grid = Grid {
+    x0: 0,
+    y0: 0,
+    nx: 1,
+    ny: 1,
+};
+
+/// What a pass is, besides its lights.
+struct PassShape {
+    front_to_back: bool,
+    ambient: bool,
+    slice_based: bool,
+    need_next: bool,
+    z_front: f64,
+    d: f64,
+    n_slabs: u32,
+}
+
+/// The steps and eye jobs of one pass over the slabs marked in `occupied` (lattice order).
+fn pass(shape: PassShape, lights: Vec<LightPlan>, occupied: &[bool]) -> Pass {
+    let PassShape {
+        front_to_back,
+        ambient,
+        slice_based,
+        need_next,
+        z_front,
+        d,
+        n_slabs,
+    } = shape;
+    let slab_of = |q: u32| -> usize {
+        if front_to_back {
+            q as usize
+        } else {
+            (n_slabs - 1 - q) as usize
+        }
+    };
+    // Steps in travel order: occupied slabs; paper SCS also needs L_{q+1} after each.
+    let mut steps: Vec<Step> = Vec::with_capacity(n_slabs as usize + 1);
+    let mut prev_q: Option<u32> = None;
+    let occ_q = |q: u32| q < n_slabs && occupied[slab_of(q)];
+    let last_q = if need_next { n_slabs } else { n_slabs - 1 };
+    for q in 0..=last_q {
+        let occ = occ_q(q);
+        if !(occ || (need_next && q > 0 && occ_q(q - 1))) {
+            continue;
+        }
+        let mut gather = [Gather::default(); MAX_LIGHTS];
+        if let Some(p) = prev_q {
+            for (g, l) in gather.iter_mut().zip(&lights) {
+                *g = l.gather(p, q);
+            }
+        }
+        steps.push(Step {
+            q,
+            occupied: occ,
+            gather,
+            first: prev_q.is_none(),
+        });
+        prev_q = Some(q);
+    }
+    let eye_jobs: Vec<EyeJob> = if !slice_based {
+        Vec::new()
+    } else {
+        steps
+            .iter()
+            .enumerate()
+            .filter(|(i, st)| st.occupied && (!need_next || i + 1 < steps.len()))
+            .map(|(i, st)| EyeJob {
+                q: st.q,
+                light: i,
+                next: need_next.then_some(i + 1),
+                ready: if need_next { i + 1 } else { i },
+            })
+            .collect()
+    };
+    Pass {
+        front_to_back,
+        propagates: slice_based && !lights.is_empty(),
+        lights,
+        ambient,
+        steps,
+        need_next,
+        eye_jobs,
+        z_front,
+        d,
+        n_slabs,
     }
 }
 
@@ -731,6 +948,187 @@ fn occupancy(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::scene::{CropBox, Light, TransferFunction};
+
+    /// A ball of tissue (radius 10) in a 40³ volume: empty bricks in the corners.
+    fn ball() -> Volume {
+        let n = 40u32;
+        let data: Vec<u8> = (0..n * n * n)
+            .map(|i| {
+                let (x, y, z) = (i % n, (i / n) % n, i / (n * n));
+                let r2 = [x, y, z]
+                    .iter()
+                    .map(|&c| (c as f32 - 19.5).powi(2))
+                    .sum::<f32>();
+                if r2 < 100.0 { 220 } else { 0 }
+            })
+            .collect();
+        Volume::new([n; 3], Voxels::U8(data)).unwrap()
+    }
+
+    fn plan(vol: &Volume, s: &Scene) -> FramePlan {
+        FramePlan::new(vol, s, &TfTable::new(&s.transfer_function)).unwrap()
+    }
+
+    fn light(direction: [f32; 3]) -> Light {
+        Light {
+            direction,
+            ..Light::default()
+        }
+    }
+
+    #[test]
+    fn the_pipeline_follows_the_scene() {
+        let vol = ball();
+        let base = Scene {
+            transfer_function: TransferFunction::preset("sharp").unwrap(),
+            ..Scene::default()
+        };
+        // One white light from the viewer's side: one pass, a scalar buffer.
+        let p = plan(&vol, &base);
+        assert_eq!(p.passes.len(), 1);
+        assert!(p.passes[0].front_to_back && p.passes[0].ambient);
+        assert_eq!(
+            (p.pipeline.lights, p.pipeline.light_buffer, p.channels),
+            (1, LightBuffer::Scalar, 1)
+        );
+        assert!(p.pipeline.early_termination && p.pipeline.empty_space_skipping);
+        assert!(!p.pipeline.crop && !p.pipeline.preintegration);
+        // Coloured light keeps the scalar buffer; chromatic extinction needs RGB.
+        let mut s = base.clone();
+        s.lights[0].color = [1.0, 0.5, 0.2];
+        assert_eq!(plan(&vol, &s).pipeline.light_buffer, LightBuffer::Scalar);
+        s.transfer_function = TransferFunction::preset("skin").unwrap();
+        let p = plan(&vol, &s);
+        assert_eq!((p.pipeline.light_buffer, p.channels), (LightBuffer::Rgb, 3));
+        assert!(p.light_extinction);
+        let mut s = base.clone();
+        s.rgb_light_buffer = true;
+        assert_eq!(plan(&vol, &s).pipeline.light_buffer, LightBuffer::Rgb);
+        // No light, or only lights that send nothing: no light buffer at all.
+        for lights in [vec![], vec![Light { intensity: 0.0, ..Light::default() }]] {
+            let s = Scene {
+                lights,
+                ..base.clone()
+            };
+            let p = plan(&vol, &s);
+            assert_eq!((p.pipeline.lights, p.pipeline.light_buffer), (0, LightBuffer::None));
+            assert!(!p.has_light() && p.passes.len() == 1 && p.passes[0].front_to_back);
+        }
+        let s = Scene {
+            lights: vec![Light {
+                color: [0.0; 3],
+                ..Light::default()
+            }],
+            ..base.clone()
+        };
+        assert_eq!(plan(&vol, &s).pipeline.lights, 0);
+        // The unshaded ray caster has no light; Phong shades with every light, propagates none.
+        let s = Scene {
+            method: Method::Raycast,
+            ..base.clone()
+        };
+        assert_eq!(plan(&vol, &s).pipeline.lights, 0);
+        let s = Scene {
+            method: Method::RaycastPhong,
+            lights: vec![light([0.1, 0.2, 1.0]), light([0.2, 0.1, -1.0])],
+            ..base.clone()
+        };
+        let p = plan(&vol, &s);
+        assert_eq!((p.pipeline.lights, p.passes.len()), (2, 1));
+        assert_eq!(p.pipeline.light_buffer, LightBuffer::None);
+        assert!(!p.has_light());
+        // Pre-integration and crop are reported.
+        let s = Scene {
+            method: Method::PiScs,
+            crop: CropBox {
+                min: [0.1, 0.0, 0.0],
+                max: [1.0; 3],
+            },
+            ..base.clone()
+        };
+        let p = plan(&vol, &s);
+        assert!(p.pipeline.preintegration && p.pipeline.crop);
+    }
+
+    #[test]
+    fn lights_from_both_hemispheres_make_two_passes() {
+        let vol = ball();
+        let s = Scene {
+            transfer_function: TransferFunction::preset("sharp").unwrap(),
+            lights: vec![
+                light([0.3, 0.4, -0.8]),
+                light([-0.4, 0.5, 0.77]),
+                light([0.5, 0.0, 0.5]),
+            ],
+            ..Scene::default()
+        };
+        let p = plan(&vol, &s);
+        assert_eq!(p.passes.len(), 2);
+        let (a, b) = (&p.passes[0], &p.passes[1]);
+        // The first pass: front to back, the front lights in scene order, the ambient term.
+        assert!(a.front_to_back && a.ambient && a.lights.len() == 2);
+        assert!(a.lights.iter().all(|l| l.dir[2] > 0.0));
+        assert!(!b.front_to_back && !b.ambient && b.lights.len() == 1);
+        assert!(b.lights[0].dir[2] < 0.0);
+        assert_eq!(p.pipeline.passes, 2);
+        assert_eq!(p.pipeline.lights, 3);
+        // Both passes walk the same lattice (the same occupied slabs) in opposite orders.
+        assert_eq!(a.eye_jobs.len(), b.eye_jobs.len());
+        let za: Vec<f64> = a.eye_jobs.iter().map(|j| a.plane_z(j.q)).collect();
+        // The back-to-front plane q is the back face of its slab.
+        let mut zb: Vec<f64> = b.eye_jobs.iter().map(|j| b.plane_z(j.q) + p.d).collect();
+        zb.reverse();
+        for (x, y) in za.iter().zip(&zb) {
+            assert!((x - y).abs() < 1e-9, "{x} vs {y}");
+        }
+        // Each light has its own gather per step.
+        let st = &a.steps[3];
+        let prev = a.steps[2].q;
+        for (i, l) in a.lights.iter().enumerate() {
+            assert_eq!(st.gather[i], l.gather(prev, st.q));
+        }
+        // Only back lights: one back-to-front pass that carries the ambient term.
+        let s = Scene {
+            lights: vec![light([0.3, 0.4, -0.8])],
+            ..s
+        };
+        let p = plan(&vol, &s);
+        assert_eq!(p.passes.len(), 1);
+        assert!(!p.passes[0].front_to_back && p.passes[0].ambient);
+    }
+
+    #[test]
+    fn early_termination_and_skipping_only_where_they_can_act() {
+        let vol = ball();
+        // A faint TF: no ray through 40 voxels (70 along the diagonal) gets below ε_T = 1/512.
+        let faint = Scene {
+            transfer_function: TransferFunction::constant([1.0; 3], 0.03),
+            ..Scene::default()
+        };
+        let p = plan(&vol, &faint);
+        assert!(!p.pipeline.early_termination);
+        assert_eq!(p.eps_t, 0.0);
+        let opaque = Scene {
+            transfer_function: TransferFunction::constant([1.0; 3], 0.5),
+            ..Scene::default()
+        };
+        let p = plan(&vol, &opaque);
+        assert!(p.pipeline.early_termination && p.eps_t > 0.0);
+        // A constant TF occupies every brick: nothing to skip, no per-sample brick test.
+        assert!(!p.pipeline.empty_space_skipping);
+        assert!(p.occupancy.occupied.iter().all(|&o| o));
+        let sharp = Scene {
+            transfer_function: TransferFunction::preset("sharp").unwrap(),
+            ..Scene::default()
+        };
+        assert!(plan(&vol, &sharp).pipeline.empty_space_skipping);
+        let off = Scene {
+            empty_space_skipping: false,
+            ..sharp
+        };
+        assert!(!plan(&vol, &off).pipeline.empty_space_skipping);
+    }
 
     #[test]
     fn brick_ranges_cover_each_brick_and_its_far_neighbours() {

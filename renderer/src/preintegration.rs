@@ -10,6 +10,10 @@
 //! elementary segments; windows are composed from per-block prefix and suffix products (block
 //! size `n`), so each difference costs O(K) compositions and the table O(K²), with no division by
 //! `1 − α` (which would blow up where the light is absorbed). The diagonal uses the closed form.
+//!
+//! A TF with chromatic extinction adds a second plane: the light's optical depth per channel
+//! `∫τ_c` over the same segments (the exact integral of the piecewise-linear `τ_c`, from
+//! prefix sums in f64), which the light attenuation reads instead of `∫τ`.
 
 use crate::tf_table::{TF_TABLE_SIZE, TfTable, opacity};
 use rayon::prelude::*;
@@ -119,6 +123,34 @@ pub struct PreintegrationTable {
     pub delta: f64,
     pub tf_version: u64,
     pub data: Vec<[f32; 4]>,
+    /// `[∫τ_r, ∫τ_g, ∫τ_b, 0]` per entry (same layout as `data`), only when the TF's light
+    /// extinction differs from τ ([`TfTable::light`]).
+    pub light: Option<Vec<[f32; 4]>>,
+}
+
+/// The light's optical depth per channel over every segment `(i, j)` of length `delta`.
+fn light_plane(tf: &TfTable, delta: f64) -> Option<Vec<[f32; 4]>> {
+    let l = tf.light.as_ref()?;
+    let k = l.len();
+    // prefix[m] = ∫ τ_c from entry 0 to entry m in units of entries (trapezoids: τ_c is linear
+    // between entries).
+    let mut prefix = vec![[0.0f64; 3]; k];
+    for m in 1..k {
+        prefix[m] = std::array::from_fn(|c| prefix[m - 1][c] + 0.5 * (l[m - 1][c] + l[m][c]));
+    }
+    let mut out = vec![[0f32; 4]; k * k];
+    for j in 0..k {
+        for i in 0..k {
+            let od: [f64; 3] = if i == j {
+                l[i].map(|t| t * delta)
+            } else {
+                let n = i.abs_diff(j) as f64;
+                std::array::from_fn(|c| (prefix[i][c] - prefix[j][c]).abs() * delta / n)
+            };
+            out[j * k + i] = [od[0] as f32, od[1] as f32, od[2] as f32, 0.0];
+        }
+    }
+    Some(out)
 }
 
 impl PreintegrationTable {
@@ -169,7 +201,32 @@ impl PreintegrationTable {
             delta,
             tf_version,
             data,
+            light: light_plane(tf, delta),
         }
+    }
+
+    /// The light's optical depth per channel at `(s_f, s_b)` (bilinear, f64); `∫τ` in every
+    /// channel when the TF has no light extinction of its own.
+    #[inline]
+    pub fn lookup_light(&self, s_f: f64, s_b: f64) -> [f64; 3] {
+        let Some(plane) = &self.light else {
+            return [self.lookup(s_f, s_b)[3]; 3];
+        };
+        let k = self.size;
+        let x = s_f.clamp(0.0, 1.0) * (k - 1) as f64;
+        let y = s_b.clamp(0.0, 1.0) * (k - 1) as f64;
+        let (i, j) = (
+            (x.floor() as usize).min(k - 2),
+            (y.floor() as usize).min(k - 2),
+        );
+        let (fx, fy) = (x - i as f64, y - j as f64);
+        let at = |i: usize, j: usize| plane[j * k + i];
+        let (a, b, c, d) = (at(i, j), at(i + 1, j), at(i, j + 1), at(i + 1, j + 1));
+        std::array::from_fn(|ch| {
+            let top = f64::from(a[ch]) + fx * (f64::from(b[ch]) - f64::from(a[ch]));
+            let bot = f64::from(c[ch]) + fx * (f64::from(d[ch]) - f64::from(c[ch]));
+            top + fy * (bot - top)
+        })
     }
 
     /// Bilinear lookup (f64) at `(s_f, s_b)`: `[r, g, b, ∫τ]`.

@@ -4,8 +4,11 @@
 //! `shaders/raycast.wgsl`), rayon across rows. It executes the same [`FramePlan`] as the GPU path
 //! and the production CPU path ([`crate::cpu`]); both are held to it in the tests. Users never run
 //! it: it is [`crate::BackendKind::Reference`], for tests and studies.
+//!
+//! Light buffers hold `plan.channels` values per cell (1 scalar, 3 RGB), each light its own;
+//! a frame with lights from both hemispheres renders its two passes and adds their colour.
 
-use crate::plan::{FramePlan, Grid};
+use crate::plan::{FramePlan, Gather, Grid, LightPlan, Pass};
 use crate::preintegration::PreintegrationTable;
 use crate::scene::{Fidelity, Method};
 use crate::tf_table::{TfTable, opacity};
@@ -53,30 +56,32 @@ fn sample(plan: &FramePlan, vol: &CpuVolume<'_>, p: [f64; 3]) -> Option<f64> {
 }
 
 /// Light buffer read at continuous cell coordinate `(gx, gy)` (cell centres at integers),
-/// bilinear, 1 outside the buffer.
+/// bilinear, 1 outside the buffer; `ch` values per cell (1: scalar, replicated to RGB).
 #[inline]
-fn light_read(grid: &Grid, buf: &[f64], gx: f64, gy: f64) -> f64 {
+fn light_read(grid: &Grid, ch: usize, buf: &[f64], gx: f64, gy: f64) -> [f64; 3] {
     let (x0, y0) = (gx.floor(), gy.floor());
     let (fx, fy) = (gx - x0, gy - y0);
-    let at = |x: f64, y: f64| -> f64 {
+    let at = |x: f64, y: f64, c: usize| -> f64 {
         if x < 0.0 || y < 0.0 || x >= f64::from(grid.nx) || y >= f64::from(grid.ny) {
             1.0
         } else {
-            buf[y as usize * grid.nx as usize + x as usize]
+            buf[(y as usize * grid.nx as usize + x as usize) * ch + c.min(ch - 1)]
         }
     };
-    let top = at(x0, y0) + fx * (at(x0 + 1.0, y0) - at(x0, y0));
-    let bot = at(x0, y0 + 1.0) + fx * (at(x0 + 1.0, y0 + 1.0) - at(x0, y0 + 1.0));
-    top + fy * (bot - top)
+    std::array::from_fn(|c| {
+        let top = at(x0, y0, c) + fx * (at(x0 + 1.0, y0, c) - at(x0, y0, c));
+        let bot = at(x0, y0 + 1.0, c) + fx * (at(x0 + 1.0, y0 + 1.0, c) - at(x0, y0 + 1.0, c));
+        top + fy * (bot - top)
+    })
 }
 
-/// Continuous cell coordinate of plane-pixel point `pp` on light plane `q`.
+/// Continuous cell coordinate of plane-pixel point `pp` on light plane `q` of light `l`.
 #[inline]
-fn grid_coord(plan: &FramePlan, q: u32, pp: [f64; 2]) -> [f64; 2] {
-    let f = plan.light.as_ref().map_or([0.0; 2], |l| l.frac(q));
+fn grid_coord(l: &LightPlan, q: u32, pp: [f64; 2]) -> [f64; 2] {
+    let f = l.frac(q);
     [
-        pp[0] - f64::from(plan.grid.x0) - 0.5 + f[0],
-        pp[1] - f64::from(plan.grid.y0) - 0.5 + f[1],
+        pp[0] - f64::from(l.grid.x0) - 0.5 + f[0],
+        pp[1] - f64::from(l.grid.y0) - 0.5 + f[1],
     ]
 }
 
@@ -96,45 +101,50 @@ pub fn binomial(p: u32) -> Vec<f64> {
 }
 
 /// `L_q[m] = Σ_j w_j · L'_{prev}[m + offset + o_j]`: the gather from where the light came from,
-/// with `passes` 1-2-1 passes (separable), reads outside the buffer = 1.
-pub fn light_propagate(grid: &Grid, src: &[f64], offset: [i32; 2], passes: u32) -> Vec<f64> {
+/// with `passes` 1-2-1 passes (separable), reads outside the buffer = 1; each of the `ch`
+/// channels on its own.
+pub fn light_propagate(grid: &Grid, ch: usize, src: &[f64], gather: Gather) -> Vec<f64> {
     let (nx, ny) = (grid.nx as i64, grid.ny as i64);
-    let w = binomial(passes);
-    let p = i64::from(passes);
-    let read = |x: i64, y: i64| -> f64 {
+    let w = binomial(gather.passes);
+    let p = i64::from(gather.passes);
+    let offset = gather.offset;
+    let read = |x: i64, y: i64, c: usize| -> f64 {
         if x < 0 || y < 0 || x >= nx || y >= ny {
             1.0
         } else {
-            src[(y * nx + x) as usize]
+            src[(y * nx + x) as usize * ch + c]
         }
     };
     // Pass along x (rows shifted by offset.y are read in the second pass).
-    let mut tmp = vec![0.0; (nx * ny) as usize];
-    tmp.par_chunks_mut(nx as usize)
+    let row_len = nx as usize * ch;
+    let mut tmp = vec![0.0; row_len * ny as usize];
+    tmp.par_chunks_mut(row_len)
         .enumerate()
         .for_each(|(y, row)| {
-            for (x, out) in row.iter_mut().enumerate() {
-                let sx = x as i64 + i64::from(offset[0]);
+            for (i, out) in row.iter_mut().enumerate() {
+                let (x, c) = ((i / ch) as i64, i % ch);
+                let sx = x + i64::from(offset[0]);
                 *out = (-p..=p)
-                    .map(|j| w[(j + p) as usize] * read(sx + j, y as i64))
+                    .map(|j| w[(j + p) as usize] * read(sx + j, y as i64, c))
                     .sum();
             }
         });
-    let read_t = |x: i64, y: i64| -> f64 {
+    let read_t = |x: i64, y: i64, c: usize| -> f64 {
         if y < 0 || y >= ny {
             1.0
         } else {
-            tmp[(y * nx + x) as usize]
+            tmp[(y * nx + x) as usize * ch + c]
         }
     };
-    let mut out = vec![0.0; (nx * ny) as usize];
-    out.par_chunks_mut(nx as usize)
+    let mut out = vec![0.0; row_len * ny as usize];
+    out.par_chunks_mut(row_len)
         .enumerate()
         .for_each(|(y, row)| {
             let sy = y as i64 + i64::from(offset[1]);
-            for (x, o) in row.iter_mut().enumerate() {
+            for (i, o) in row.iter_mut().enumerate() {
+                let (x, c) = ((i / ch) as i64, i % ch);
                 *o = (-p..=p)
-                    .map(|j| w[(j + p) as usize] * read_t(x as i64, sy + j))
+                    .map(|j| w[(j + p) as usize] * read_t(x, sy + j, c))
                     .sum();
             }
         });
@@ -146,14 +156,15 @@ pub fn light_propagate(grid: &Grid, src: &[f64], offset: [i32; 2], passes: u32) 
 #[inline]
 fn slab_scalars(
     plan: &FramePlan,
+    pass: &Pass,
     vol: &CpuVolume<'_>,
     q: u32,
     count: usize,
     pp_at: impl Fn(usize, f64) -> [f64; 2],
     out: &mut [Option<f64>; 20],
 ) {
-    let z0 = plan.plane_z(q);
-    let dz = plan.travel_sign() * plan.d / f64::from(plan.n_sub + 1);
+    let z0 = pass.plane_z(q);
+    let dz = pass.travel_sign() * plan.d / f64::from(plan.n_sub + 1);
     for (i, o) in out.iter_mut().enumerate().take(count) {
         let z = z0 + dz * i as f64;
         let pp = pp_at(i, z);
@@ -161,10 +172,20 @@ fn slab_scalars(
     }
 }
 
+/// The scalars of segment `i` as the tables take them: `(s_f, s_b)` with `s_f` the end nearer
+/// the viewer (`s_b = s_f` without pre-integration), or `None` outside the box.
+#[inline]
+fn segment_ends(pass: &Pass, s: &[Option<f64>; 20], i: usize) -> Option<(f64, f64)> {
+    let a = s[i]?;
+    let b = s[i + 1].unwrap_or(a);
+    Some(if pass.front_to_back { (a, b) } else { (b, a) })
+}
+
 /// Colour (premultiplied, RGB) and optical depth of segment `i` of a slab from its lattice scalars.
 #[inline]
 fn segment(
     plan: &FramePlan,
+    pass: &Pass,
     tf: &TfTable,
     pi: Option<&PreintegrationTable>,
     s: &[Option<f64>; 20],
@@ -180,12 +201,9 @@ fn segment(
                 ([e[0] * a, e[1] * a, e[2] * a], e[3] * delta)
             }
         },
-        Some(t) => match s[i] {
+        Some(t) => match segment_ends(pass, s, i) {
             None => ([0.0; 3], 0.0),
-            Some(a) => {
-                let b = s[i + 1].unwrap_or(a);
-                // The table's s_f is the end nearer the viewer.
-                let (sf, sb) = if plan.front_to_back { (a, b) } else { (b, a) };
+            Some((sf, sb)) => {
                 let e = t.lookup(sf, sb);
                 ([e[0], e[1], e[2]], e[3])
             }
@@ -193,32 +211,56 @@ fn segment(
     }
 }
 
-/// `L'_q = L_q · t_q`: the slab's light transmittance along the oblique light path, per cell.
+/// The light's optical depth per channel over segment `i`: the eye's own unless the TF gives
+/// the light an extinction of its own (chromatic or scaled).
+#[inline]
+fn light_depth(
+    plan: &FramePlan,
+    pass: &Pass,
+    tf: &TfTable,
+    pi: Option<&PreintegrationTable>,
+    s: &[Option<f64>; 20],
+    i: usize,
+) -> [f64; 3] {
+    if !plan.light_extinction {
+        return [segment(plan, pass, tf, pi, s, i).1; 3];
+    }
+    let delta = plan.d / f64::from(plan.n_sub + 1);
+    match pi {
+        None => s[i].map_or([0.0; 3], |v| tf.sample_light(v).map(|t| t * delta)),
+        Some(t) => segment_ends(pass, s, i).map_or([0.0; 3], |(sf, sb)| t.lookup_light(sf, sb)),
+    }
+}
+
+/// `L'_q = L_q · t_q`: the slab's light transmittance along light `l`'s oblique path, per cell
+/// and channel.
+#[allow(clippy::too_many_arguments)]
 pub fn light_attenuate(
     plan: &FramePlan,
+    pass: &Pass,
+    l: &LightPlan,
     vol: &CpuVolume<'_>,
     tf: &TfTable,
     pi: Option<&PreintegrationTable>,
     q: u32,
     light_in: &[f64],
 ) -> Vec<f64> {
-    let Some(l) = &plan.light else {
-        return light_in.to_vec();
-    };
-    let g = plan.grid;
+    let g = l.grid;
+    let ch = plan.channels;
     let f = l.frac(q);
     let n1 = f64::from(plan.n_sub + 1);
     let count = plan.n_sub as usize + 1 + usize::from(pi.is_some());
-    let mut out = vec![0.0; g.cells()];
-    out.par_chunks_mut(g.nx as usize)
+    let mut out = vec![0.0; g.cells() * ch];
+    out.par_chunks_mut(g.nx as usize * ch)
         .enumerate()
         .for_each(|(my, row)| {
             let mut s = [None; 20];
-            for (mx, o) in row.iter_mut().enumerate() {
+            for (mx, o) in row.chunks_mut(ch).enumerate() {
                 let cx = f64::from(g.x0) + mx as f64 + 0.5 - f[0];
                 let cy = f64::from(g.y0) + my as f64 + 0.5 - f[1];
                 slab_scalars(
                     plan,
+                    pass,
                     vol,
                     q,
                     count,
@@ -228,42 +270,57 @@ pub fn light_attenuate(
                     },
                     &mut s,
                 );
-                let od: f64 = (0..=plan.n_sub as usize)
-                    .map(|i| segment(plan, tf, pi, &s, i).1)
-                    .sum();
-                *o = light_in[my * g.nx as usize + mx] * (-od * l.path_scale).exp();
+                let mut od = [0.0f64; 3];
+                for i in 0..=plan.n_sub as usize {
+                    let d = light_depth(plan, pass, tf, pi, &s, i);
+                    for c in 0..3 {
+                        od[c] += d[c];
+                    }
+                }
+                let cell = (my * g.nx as usize + mx) * ch;
+                for (c, v) in o.iter_mut().enumerate() {
+                    *v = light_in[cell + c] * (-od[c] * l.path_scale).exp();
+                }
             }
         });
     out
 }
 
+/// The light buffers an eye composite reads, per light of the pass: `L_q`, and `L_{q+1}` in
+/// paper-mode SCS.
+pub type EyeLight<'a> = (&'a [f64], Option<&'a [f64]>);
+
 /// Shades and composites the eye samples of slab `q` into the accumulator (`[C.rgb, T]` per
-/// pixel). `light_next` is `L_{q+1}` (paper-mode SCS only).
+/// pixel): `S = k_a + (1 − k_a)·Σ_l L_seg,l·I_l` over the pass's lights (`lights` empty: ambient
+/// only); a pass without the ambient term adds its lights' share alone.
 #[allow(clippy::too_many_arguments)]
 pub fn eye_composite(
     plan: &FramePlan,
+    pass: &Pass,
     vol: &CpuVolume<'_>,
     tf: &TfTable,
     pi: Option<&PreintegrationTable>,
     q: u32,
-    light: Option<&[f64]>,
-    light_next: Option<&[f64]>,
+    lights: &[EyeLight<'_>],
     acc: &mut [[f64; 4]],
 ) {
     let w = plan.width as usize;
     let n = plan.n_sub as usize;
+    let ch = plan.channels.max(1);
     let count = n + 1 + usize::from(pi.is_some());
     let paper = plan.fidelity == Fidelity::Paper;
-    let ka = plan.ambient;
-    let rad = plan.light.as_ref().map_or([0.0; 3], |l| l.radiance);
+    let kd = 1.0 - plan.ambient;
+    let ka = if pass.ambient { plan.ambient } else { 0.0 };
+    let ftb = pass.front_to_back;
     acc.par_chunks_mut(w).enumerate().for_each(|(py, row)| {
         let mut s = [None; 20];
         for (px, a) in row.iter_mut().enumerate() {
-            if plan.front_to_back && a[3] < plan.eps_t {
+            if ftb && a[3] < plan.eps_t {
                 continue;
             }
             slab_scalars(
                 plan,
+                pass,
                 vol,
                 q,
                 count,
@@ -271,31 +328,31 @@ pub fn eye_composite(
                 &mut s,
             );
             let mut t_local = 1.0;
-            let z0 = plan.plane_z(q);
-            let dz = plan.travel_sign() * plan.d / (n + 1) as f64;
+            let z0 = pass.plane_z(q);
+            let dz = pass.travel_sign() * plan.d / (n + 1) as f64;
             for i in 0..=n {
-                let (col, od) = segment(plan, tf, pi, &s, i);
+                let (col, od) = segment(plan, pass, tf, pi, &s, i);
                 let alpha = opacity(od);
-                let shade = match light {
-                    None => [ka; 3],
-                    Some(lbuf) => {
-                        let pp = plan.ray_pp(px as u32, py as u32, z0 + dz * i as f64);
-                        let g = grid_coord(plan, q, pp);
-                        let lk = light_read(&plan.grid, lbuf, g[0], g[1]);
-                        let lseg = match (paper, light_next) {
-                            (true, Some(next)) => {
-                                let g1 = grid_coord(plan, q + 1, pp);
-                                let l1 = light_read(&plan.grid, next, g1[0], g1[1]);
+                let mut shade = [ka; 3];
+                let pp = plan.ray_pp(px as u32, py as u32, z0 + dz * i as f64);
+                for (l, &(lbuf, next)) in pass.lights.iter().zip(lights) {
+                    let gc = grid_coord(l, q, pp);
+                    let lk = light_read(&l.grid, ch, lbuf, gc[0], gc[1]);
+                    for c in 0..3 {
+                        let lseg = match (paper, next) {
+                            (true, Some(nb)) => {
+                                let g1 = grid_coord(l, q + 1, pp);
+                                let l1 = light_read(&l.grid, ch, nb, g1[0], g1[1]);
                                 let u = i as f64 / (n + 1) as f64;
-                                lk + u * (l1 - lk)
+                                lk[c] + u * (l1[c] - lk[c])
                             }
-                            (true, None) => lk,
-                            (false, _) => lk * t_local * (1.0 - 0.5 * alpha),
+                            (true, None) => lk[c],
+                            (false, _) => lk[c] * t_local * (1.0 - 0.5 * alpha),
                         };
-                        rad.map(|r| ka + (1.0 - ka) * lseg * r)
+                        shade[c] += kd * lseg * l.radiance[c];
                     }
-                };
-                if plan.front_to_back {
+                }
+                if ftb {
                     for c in 0..3 {
                         a[c] += a[3] * col[c] * shade[c];
                     }
@@ -311,9 +368,11 @@ pub fn eye_composite(
     });
 }
 
-/// Ray casting baselines (unshaded and Blinn–Phong) over the occupied slab range, step `d`.
+/// Ray casting baselines (unshaded and Blinn–Phong with every light) over the occupied slab
+/// range, step `d`.
 pub fn raycast(plan: &FramePlan, vol: &CpuVolume<'_>, tf: &TfTable, acc: &mut [[f64; 4]]) {
-    let (Some(first), Some(last)) = (plan.steps.first(), plan.steps.last()) else {
+    let pass = plan.first_pass();
+    let (Some(first), Some(last)) = (pass.steps.first(), pass.steps.last()) else {
         return;
     };
     let (k0, k1) = (first.q, last.q);
@@ -328,7 +387,7 @@ pub fn raycast(plan: &FramePlan, vol: &CpuVolume<'_>, tf: &TfTable, acc: &mut [[
                 if a[3] < plan.eps_t {
                     break;
                 }
-                let z = plan.plane_z(k);
+                let z = pass.plane_z(k);
                 let pp = plan.ray_pp(px as u32, py as u32, z);
                 let p = plan.index_pos(pp[0], pp[1], z);
                 let Some(sv) = sample(plan, vol, p) else {
@@ -341,21 +400,23 @@ pub fn raycast(plan: &FramePlan, vol: &CpuVolume<'_>, tf: &TfTable, acc: &mut [[
                 }
                 let mut col = [e[0] * alpha, e[1] * alpha, e[2] * alpha];
                 if phong {
-                    match &plan.light {
-                        None => col = col.map(|c| c * ka),
-                        Some(l) => {
-                            // Central differences in index space → world gradient → view space.
-                            let gi: [f64; 3] = std::array::from_fn(|ax| {
-                                let (mut hi, mut lo) = (p, p);
-                                hi[ax] += 1.0;
-                                lo[ax] -= 1.0;
-                                0.5 * (vol.trilinear(hi) - vol.trilinear(lo))
-                                    * plan.idx_per_world[ax]
-                            });
-                            let dot3 =
-                                |x: [f64; 3], y: [f64; 3]| x[0] * y[0] + x[1] * y[1] + x[2] * y[2];
-                            let gv = [dot3(gi, u), dot3(gi, wv), dot3(gi, v)];
-                            let gl = dot3(gv, gv).sqrt();
+                    if pass.lights.is_empty() {
+                        col = col.map(|c| c * ka);
+                    } else {
+                        // Central differences in index space → world gradient → view space.
+                        let gi: [f64; 3] = std::array::from_fn(|ax| {
+                            let (mut hi, mut lo) = (p, p);
+                            hi[ax] += 1.0;
+                            lo[ax] -= 1.0;
+                            0.5 * (vol.trilinear(hi) - vol.trilinear(lo)) * plan.idx_per_world[ax]
+                        });
+                        let dot3 =
+                            |x: [f64; 3], y: [f64; 3]| x[0] * y[0] + x[1] * y[1] + x[2] * y[2];
+                        let gv = [dot3(gi, u), dot3(gi, wv), dot3(gi, v)];
+                        let gl = dot3(gv, gv).sqrt();
+                        let mut diffuse = [0.0f64; 3];
+                        let mut specular = [0.0f64; 3];
+                        for l in &pass.lights {
                             let (diff, spec) = if gl < 1e-6 {
                                 (1.0, 0.0)
                             } else {
@@ -366,10 +427,14 @@ pub fn raycast(plan: &FramePlan, vol: &CpuVolume<'_>, tf: &TfTable, acc: &mut [[
                                 let ndh = (dot3(nrm, h) / hl).abs();
                                 (dot3(nrm, ld).abs(), ks * ndh.powf(shin))
                             };
-                            for (cc, r) in col.iter_mut().zip(l.radiance) {
-                                let shade = ka + (1.0 - ka) * kd * diff * r;
-                                *cc = *cc * shade + alpha * spec * r;
+                            for c in 0..3 {
+                                diffuse[c] += diff * l.radiance[c];
+                                specular[c] += spec * l.radiance[c];
                             }
+                        }
+                        for c in 0..3 {
+                            let shade = ka + (1.0 - ka) * kd * diffuse[c];
+                            col[c] = col[c] * shade + alpha * specular[c];
                         }
                     }
                 }
@@ -400,53 +465,98 @@ pub fn render(
     render_with_light(plan, vol, tf, pi).0
 }
 
-/// [`render`], also returning the last light buffer `L_q` (None without light).
+/// One slicing pass into `acc`; returns the last light buffer `L_q` of each of its lights.
+fn render_pass(
+    plan: &FramePlan,
+    pass: &Pass,
+    vol: &CpuVolume<'_>,
+    tf: &TfTable,
+    pi: Option<&PreintegrationTable>,
+    acc: &mut [[f64; 4]],
+) -> Vec<Vec<f64>> {
+    let mut jobs = pass.eye_jobs.iter().peekable();
+    if !pass.has_light() {
+        for s in 0..pass.steps.len() {
+            while let Some(job) = jobs.next_if(|j| j.ready == s) {
+                eye_composite(plan, pass, vol, tf, pi, job.q, &[], acc);
+            }
+        }
+        return Vec::new();
+    }
+    let ch = plan.channels;
+    let nl = pass.lights.len();
+    let mut prev_out: Vec<Vec<f64>> = Vec::new(); // L'_{previous step}, per light
+    let mut prev_l: Vec<Vec<f64>> = Vec::new(); // L_q of the previous step, per light
+    for (s, step) in pass.steps.iter().enumerate() {
+        let l_q: Vec<Vec<f64>> = (0..nl)
+            .map(|li| {
+                let l = &pass.lights[li];
+                match (prev_out.get(li), step.first) {
+                    (Some(src), false) => light_propagate(&l.grid, ch, src, step.gather[li]),
+                    _ => vec![1.0; l.grid.cells() * ch],
+                }
+            })
+            .collect();
+        // The light buffers of this step and the one before are at hand.
+        while let Some(job) = jobs.next_if(|j| j.ready == s) {
+            let buffer = |i: usize, li: usize| -> Option<&[f64]> {
+                if i == s {
+                    Some(&l_q[li][..])
+                } else {
+                    prev_l.get(li).map(Vec::as_slice)
+                }
+            };
+            let lights: Vec<EyeLight<'_>> = (0..nl)
+                .filter_map(|li| {
+                    let front = buffer(job.light, li)?;
+                    Some((front, job.next.and_then(|n| buffer(n, li))))
+                })
+                .collect();
+            eye_composite(plan, pass, vol, tf, pi, job.q, &lights, acc);
+        }
+        // An unoccupied slab has τ = 0 everywhere (conservative occupancy): t = 1 exactly.
+        prev_out = (0..nl)
+            .map(|li| {
+                if step.occupied {
+                    light_attenuate(plan, pass, &pass.lights[li], vol, tf, pi, step.q, &l_q[li])
+                } else {
+                    l_q[li].clone()
+                }
+            })
+            .collect();
+        prev_l = l_q;
+    }
+    prev_l
+}
+
+/// [`render`], also returning the last light buffer `L_q` of every light (pass by pass; empty
+/// without light).
 pub fn render_with_light(
     plan: &FramePlan,
     vol: &CpuVolume<'_>,
     tf: &TfTable,
     pi: Option<&PreintegrationTable>,
-) -> (Vec<f32>, Option<Vec<f64>>) {
+) -> (Vec<f32>, Vec<Vec<f64>>) {
     let pixels = plan.width as usize * plan.height as usize;
     let mut acc = vec![[0.0, 0.0, 0.0, 1.0]; pixels];
     if !plan.method.is_slice_based() {
         raycast(plan, vol, tf, &mut acc);
-        return (finalize(plan, &acc), None);
+        return (finalize(plan, &acc), Vec::new());
     }
-    let cells = plan.grid.cells();
-    let mut jobs = plan.eye_jobs.iter().peekable();
-    let mut prev_out: Option<Vec<f64>> = None; // L'_{previous step}
-    let mut prev_l: Option<Vec<f64>> = None; // L_q of the previous step
-    for (s, step) in plan.steps.iter().enumerate() {
-        if plan.light.is_none() {
-            while let Some(job) = jobs.next_if(|j| j.ready == s) {
-                eye_composite(plan, vol, tf, pi, job.q, None, None, &mut acc);
-            }
+    let mut lights = Vec::new();
+    for (i, pass) in plan.passes.iter().enumerate() {
+        if i == 0 {
+            lights.extend(render_pass(plan, pass, vol, tf, pi, &mut acc));
             continue;
         }
-        let l_q = match (&prev_out, step.first) {
-            (Some(src), false) => light_propagate(&plan.grid, src, step.offset, step.passes),
-            _ => vec![1.0; cells],
-        };
-        // The light buffers of this step and the one before are at hand.
-        while let Some(job) = jobs.next_if(|j| j.ready == s) {
-            let buffer = |i: usize| {
-                if i == s {
-                    Some(&l_q[..])
-                } else {
-                    prev_l.as_deref()
-                }
-            };
-            let next = job.next.and_then(buffer);
-            eye_composite(plan, vol, tf, pi, job.q, buffer(job.light), next, &mut acc);
+        // A later pass adds its lights' colour; the transmittance is the first pass's.
+        let mut more = vec![[0.0, 0.0, 0.0, 1.0]; pixels];
+        lights.extend(render_pass(plan, pass, vol, tf, pi, &mut more));
+        for (a, m) in acc.iter_mut().zip(&more) {
+            for c in 0..3 {
+                a[c] += m[c];
+            }
         }
-        // An unoccupied slab has τ = 0 everywhere (conservative occupancy): t = 1 exactly.
-        prev_out = Some(if step.occupied {
-            light_attenuate(plan, vol, tf, pi, step.q, &l_q)
-        } else {
-            l_q.clone()
-        });
-        prev_l = Some(l_q);
     }
-    (finalize(plan, &acc), prev_l)
+    (finalize(plan, &acc), lights)
 }

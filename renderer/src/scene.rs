@@ -21,6 +21,14 @@ pub const MAX_SLICE_DISTANCE: f32 = 8.0;
 pub const MAX_SUBSAMPLES: u32 = 16;
 /// Largest number of TF control points.
 pub const MAX_TF_POINTS: usize = 256;
+/// Largest number of lights in a scene: each has its own light buffer set (two buffers per
+/// light and band on the CPU path, five slots per light on the GPU), so the limit bounds the
+/// light memory at four times one light's.
+pub const MAX_LIGHTS: usize = 4;
+/// Largest per-channel light extinction of a TF control point, relative to the extinction of
+/// its opacity (`τ_c = k_c · τ(α_ref)`): ten times is already an opaque wall for that channel
+/// wherever the tissue is visible at all.
+pub const MAX_EXTINCTION: f32 = 10.0;
 
 /// Why a scene is not acceptable. `field` is the TOML path of the offending value.
 #[derive(Debug, Error, Clone, PartialEq)]
@@ -157,12 +165,38 @@ impl FromStr for Fidelity {
     }
 }
 
-/// One TF control point: scalar `s` in [0, 1], linear RGB colour, opacity of a 1-voxel segment.
+/// One TF control point: scalar `s` in [0, 1], linear RGB colour, opacity of a 1-voxel segment,
+/// and optionally the light's extinction per channel.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct ControlPoint {
     pub s: f32,
     pub color: [f32; 3],
     pub alpha: f32,
+    /// Chromatic extinction: the extinction the *light* meets per channel (r, g, b), relative to
+    /// the extinction of `alpha` (`τ_c = k_c · τ(α)`, each `k_c` in [0, [`MAX_EXTINCTION`]]).
+    /// Absent = `[1, 1, 1]`: the light is absorbed as the eye's view is (achromatic, a scalar
+    /// light buffer). Tissue that lets red through further than blue (`[0.4, 0.8, 1.0]`) reddens
+    /// the light with depth: coloured shadows. The eye's own transmittance stays scalar.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub extinction: Option<[f32; 3]>,
+}
+
+impl ControlPoint {
+    /// A control point with achromatic extinction.
+    pub fn new(s: f32, color: [f32; 3], alpha: f32) -> ControlPoint {
+        ControlPoint {
+            s,
+            color,
+            alpha,
+            extinction: None,
+        }
+    }
+
+    /// The light's extinction per channel relative to the opacity's (1 where not given).
+    pub fn extinction_or_one(&self) -> [f32; 3] {
+        self.extinction.unwrap_or([1.0; 3])
+    }
 }
 
 /// Piecewise-linear transfer function over the normalised scalar.
@@ -212,12 +246,12 @@ impl From<TransferFunction> for TfToml {
 }
 
 fn cp(s: f32, color: [f32; 3], alpha: f32) -> ControlPoint {
-    ControlPoint { s, color, alpha }
+    ControlPoint::new(s, color, alpha)
 }
 
 impl TransferFunction {
     /// Names accepted by [`TransferFunction::preset`].
-    pub const PRESETS: [&'static str; 4] = ["tissue", "myocardium", "sharp", "soft"];
+    pub const PRESETS: [&'static str; 5] = ["tissue", "myocardium", "sharp", "soft", "skin"];
 
     /// Presets for normalised echo intensities (speckled tissue is bright, blood pool dark).
     pub fn preset(name: &str) -> Option<TransferFunction> {
@@ -250,6 +284,27 @@ impl TransferFunction {
                 cp(0.9, [1.0, 0.85, 0.75], 0.3),
                 cp(1.0, [1.0, 0.9, 0.8], 0.3),
             ],
+            // The tissue ramp with chromatic extinction: red light travels about three times as
+            // far as blue, so light that passes through tissue reddens (the skin-like look of
+            // the photo-realistic echo renderers; an RGB light buffer).
+            "skin" => {
+                let red = Some([0.35, 0.7, 1.0]);
+                vec![
+                    cp(0.0, [0.0, 0.0, 0.0], 0.0),
+                    ControlPoint {
+                        extinction: red,
+                        ..cp(0.18, [0.7, 0.45, 0.35], 0.0)
+                    },
+                    ControlPoint {
+                        extinction: red,
+                        ..cp(0.45, [0.95, 0.75, 0.6], 0.45)
+                    },
+                    ControlPoint {
+                        extinction: red,
+                        ..cp(1.0, [1.0, 0.92, 0.85], 0.8)
+                    },
+                ]
+            }
             _ => return None,
         };
         Some(TransferFunction {
@@ -280,8 +335,48 @@ impl TransferFunction {
             eat(p.s);
             p.color.iter().for_each(|&c| eat(c));
             eat(p.alpha);
+            if let Some(k) = p.extinction {
+                k.iter().for_each(|&c| eat(c));
+            }
         }
         h
+    }
+
+    /// Whether the light is absorbed differently per channel somewhere (then, and only then, the
+    /// renderer keeps an RGB light buffer).
+    pub fn is_chromatic(&self) -> bool {
+        self.points.iter().any(|p| {
+            let k = p.extinction_or_one();
+            k[0] != k[1] || k[1] != k[2]
+        })
+    }
+
+    /// Whether the light's extinction differs from the eye's anywhere (a factor other than 1).
+    pub fn has_light_extinction(&self) -> bool {
+        self.points
+            .iter()
+            .any(|p| p.extinction_or_one() != [1.0; 3])
+    }
+
+    /// The light's extinction factors `k_c` at `s`, piecewise linear like [`Self::eval`].
+    pub fn eval_extinction(&self, s: f32) -> [f32; 3] {
+        let pts = &self.points;
+        let Some(first) = pts.first() else {
+            return [1.0; 3];
+        };
+        if s <= first.s {
+            return first.extinction_or_one();
+        }
+        for w in pts.windows(2) {
+            let (a, b) = (w[0], w[1]);
+            if s <= b.s {
+                let span = b.s - a.s;
+                let t = if span > 0.0 { (s - a.s) / span } else { 1.0 };
+                let (ka, kb) = (a.extinction_or_one(), b.extinction_or_one());
+                return std::array::from_fn(|i| ka[i] + t * (kb[i] - ka[i]));
+            }
+        }
+        pts[pts.len() - 1].extinction_or_one()
     }
 
     /// Colour and α_ref at `s` (piecewise linear between control points, clamped at the ends).
@@ -339,6 +434,19 @@ impl TransferFunction {
                 return Err(SceneError::invalid(
                     &format!("{f}[{i}].alpha"),
                     format!("must be in [0, 1], got {}", p.alpha),
+                ));
+            }
+            if let Some(k) = p.extinction
+                && !k
+                    .iter()
+                    .all(|&c| c.is_finite() && (0.0..=MAX_EXTINCTION).contains(&c))
+            {
+                return Err(SceneError::invalid(
+                    &format!("{f}[{i}].extinction"),
+                    format!(
+                        "components must be in [0, {MAX_EXTINCTION}] (relative to the opacity's \
+                         extinction; negative extinction would amplify light), got {k:?}"
+                    ),
                 ));
             }
             prev = p.s;
@@ -401,12 +509,15 @@ impl Default for Camera {
 }
 
 /// One directional light. Direction is in view space (x right, y up, z towards the viewer),
-/// pointing from the scene towards the light, so it stays put when the camera orbits.
+/// pointing from the scene towards the light, so it stays put when the camera orbits. A light on
+/// the viewer's side is propagated front to back, one behind the volume back to front; a scene
+/// may mix both (each light has its own buffers).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct Light {
     pub direction: [f32; 3],
-    /// Linear RGB colour; white light keeps a scalar light buffer.
+    /// Linear RGB colour. Colour alone keeps a scalar light buffer (it scales the radiance);
+    /// only a chromatic TF needs an RGB one.
     pub color: [f32; 3],
     pub intensity: f32,
     /// Cone softness angle φ (degrees): per-voxel blur σ₁ = tan(φ)/2 voxel.
@@ -500,18 +611,42 @@ pub struct Scene {
     pub viewport: Viewport,
     pub camera: Camera,
     pub transfer_function: TransferFunction,
-    /// No light: ambient only, no light propagation. A TOML file without `[light]` has none
-    /// (`Scene::default()` and the built-ins have one).
-    #[serde(default = "no_light", skip_serializing_if = "Option::is_none")]
-    pub light: Option<Light>,
+    /// The directional lights, at most [`MAX_LIGHTS`], each with its own light buffers. None:
+    /// ambient only, no light propagation. A TOML file gives them as `[[lights]]` tables; the
+    /// single `[light]` table of older files is read as one light. A file without either has no
+    /// light (`Scene::default()` and the built-ins have one).
+    #[serde(
+        default,
+        alias = "light",
+        deserialize_with = "one_or_many_lights",
+        skip_serializing_if = "Vec::is_empty"
+    )]
+    pub lights: Vec<Light>,
     pub crop: CropBox,
     pub phong: Phong,
     /// Skip empty slabs found by the occupancy grid (exact; off only to measure what it saves).
     pub empty_space_skipping: bool,
+    /// Keep RGB light buffers even where the scalar buffer is exact (achromatic absorption):
+    /// the image is the same, only to measure what the scalar buffer saves.
+    pub rgb_light_buffer: bool,
 }
 
-fn no_light() -> Option<Light> {
-    None
+/// `lights` as an array of tables, or one table (the `[light]` of older scene files).
+fn one_or_many_lights<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Vec<Light>, D::Error> {
+    struct OneOrMany;
+    impl<'de> serde::de::Visitor<'de> for OneOrMany {
+        type Value = Vec<Light>;
+        fn expecting(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+            f.write_str("a light table or an array of light tables")
+        }
+        fn visit_seq<A: serde::de::SeqAccess<'de>>(self, seq: A) -> Result<Vec<Light>, A::Error> {
+            Vec::<Light>::deserialize(serde::de::value::SeqAccessDeserializer::new(seq))
+        }
+        fn visit_map<A: serde::de::MapAccess<'de>>(self, map: A) -> Result<Vec<Light>, A::Error> {
+            Light::deserialize(serde::de::value::MapAccessDeserializer::new(map)).map(|l| vec![l])
+        }
+    }
+    d.deserialize_any(OneOrMany)
 }
 
 impl Default for Scene {
@@ -527,10 +662,11 @@ impl Default for Scene {
             viewport: Viewport::default(),
             camera: Camera::default(),
             transfer_function: TransferFunction::default(),
-            light: Some(Light::default()),
+            lights: vec![Light::default()],
             crop: CropBox::default(),
             phong: Phong::default(),
             empty_space_skipping: true,
+            rgb_light_buffer: false,
         }
     }
 }
@@ -587,10 +723,10 @@ impl Scene {
                     elevation_deg: 25.0,
                     ..Camera::default()
                 },
-                light: Some(Light {
+                lights: vec![Light {
                     direction: [-0.6, 0.5, 0.62],
                     ..Light::default()
-                }),
+                }],
                 ..base
             },
             "marschner-lobb" => Scene {
@@ -676,24 +812,34 @@ impl Scene {
         finite_in("camera.fov_deg", c.fov_deg, 1.0, 120.0)?;
         finite_in("camera.distance", c.distance, 1.01, 100.0)?;
         self.transfer_function.validate()?;
-        if let Some(l) = &self.light {
+        if self.lights.len() > MAX_LIGHTS {
+            return Err(SceneError::invalid(
+                "lights",
+                format!(
+                    "at most {MAX_LIGHTS} lights, got {}",
+                    self.lights.len()
+                ),
+            ));
+        }
+        for (k, l) in self.lights.iter().enumerate() {
+            let f = |name: &str| format!("lights[{k}].{name}");
             for (i, &v) in l.direction.iter().enumerate() {
-                finite_in(&format!("light.direction[{i}]"), v, -1e3, 1e3)?;
+                finite_in(&f(&format!("direction[{i}]")), v, -1e3, 1e3)?;
             }
             let n2: f32 = l.direction.iter().map(|v| v * v).sum();
             if n2 < 1e-12 {
                 return Err(SceneError::invalid(
-                    "light.direction",
-                    "must be a non-zero vector",
+                    &f("direction"),
+                    format!("must be a non-zero vector, got {:?}", l.direction),
                 ));
             }
             for (i, &v) in l.color.iter().enumerate() {
-                finite_in(&format!("light.color[{i}]"), v, 0.0, 1.0)?;
+                finite_in(&f(&format!("color[{i}]")), v, 0.0, 1.0)?;
             }
-            finite_in("light.intensity", l.intensity, 0.0, 100.0)?;
-            finite_in("light.softness_deg", l.softness_deg, 0.0, 60.0)?;
-            finite_in("light.max_angle_deg", l.max_angle_deg, 0.0, 89.0)?;
-            finite_in("light.phase_g", l.phase_g, -0.95, 0.95)?;
+            finite_in(&f("intensity"), l.intensity, 0.0, 100.0)?;
+            finite_in(&f("softness_deg"), l.softness_deg, 0.0, 60.0)?;
+            finite_in(&f("max_angle_deg"), l.max_angle_deg, 0.0, 89.0)?;
+            finite_in(&f("phase_g"), l.phase_g, -0.95, 0.95)?;
         }
         for a in 0..3 {
             finite_in(&format!("crop.min[{a}]"), self.crop.min[a], 0.0, 1.0)?;
@@ -739,6 +885,7 @@ mod tests {
             ),
             ("sphere-plane", include_str!("../scenes/sphere-plane.toml")),
             ("shell", include_str!("../scenes/shell.toml")),
+            ("heart-lights", include_str!("../scenes/heart-lights.toml")),
         ] {
             let s = Scene::from_toml_str(text).unwrap_or_else(|e| panic!("{name}: {e}"));
             assert_eq!(
@@ -776,7 +923,7 @@ mod tests {
         let e = Scene::from_toml_str("[viewport]\nwidth = 0\nheight = 4").unwrap_err();
         assert!(e.to_string().contains("viewport.width"), "{e}");
         let e = Scene::from_toml_str("[light]\ndirection = [0.0, 0.0, 0.0]").unwrap_err();
-        assert!(e.to_string().contains("light.direction"), "{e}");
+        assert!(e.to_string().contains("lights[0].direction"), "{e}");
         let e = Scene::from_toml_str("[transfer_function]\npreset = \"x\"").unwrap_err();
         assert!(e.to_string().contains("tissue"), "{e}");
         let e = "bogus".parse::<Method>().unwrap_err();
@@ -810,11 +957,96 @@ mod tests {
     #[test]
     fn no_light_table_means_none() {
         let s = Scene {
-            light: None,
+            lights: Vec::new(),
             ..Scene::default()
         };
         let back = Scene::from_toml_str(&s.to_toml_string()).unwrap();
-        assert_eq!(back.light, None);
+        assert!(back.lights.is_empty());
+        assert!(Scene::from_toml_str("").unwrap().lights.is_empty());
+    }
+
+    #[test]
+    fn one_light_table_or_an_array_of_them() {
+        // The `[light]` table of older files is one light.
+        let old = Scene::from_toml_str("[light]\ndirection = [0.1, 0.2, 0.9]\nintensity = 0.5")
+            .unwrap();
+        assert_eq!(old.lights.len(), 1);
+        assert_eq!(old.lights[0].direction, [0.1, 0.2, 0.9]);
+        assert_eq!(old.lights[0].intensity, 0.5);
+        assert_eq!(old.lights[0].softness_deg, Light::default().softness_deg);
+        let two = Scene::from_toml_str(
+            "[[lights]]\ndirection = [0.1, 0.2, 0.9]\n[[lights]]\ndirection = [0.3, -0.2, -0.9]\ncolor = [0.5, 0.6, 1.0]\n",
+        )
+        .unwrap();
+        assert_eq!(two.lights.len(), 2);
+        assert_eq!(two.lights[1].color, [0.5, 0.6, 1.0]);
+        // Written as `[[lights]]`, read back the same.
+        let text = two.to_toml_string();
+        assert!(text.contains("[[lights]]"), "{text}");
+        assert_eq!(Scene::from_toml_str(&text).unwrap(), two);
+        // Both spellings at once is ambiguous.
+        assert!(
+            Scene::from_toml_str("[light]\nintensity = 1.0\n[[lights]]\nintensity = 1.0\n")
+                .is_err()
+        );
+        // A misspelt light field is an error, not ignored.
+        let e = Scene::from_toml_str("[[lights]]\nintensty = 1.0\n").unwrap_err();
+        assert!(e.to_string().contains("intensty"), "{e}");
+    }
+
+    #[test]
+    fn light_count_and_light_fields_name_the_light() {
+        let mut s = Scene::default();
+        s.lights = vec![Light::default(); MAX_LIGHTS];
+        s.validate().unwrap();
+        s.lights.push(Light::default());
+        let e = s.validate().unwrap_err();
+        assert_eq!(
+            e,
+            SceneError::Invalid {
+                field: "lights".into(),
+                message: format!("at most {MAX_LIGHTS} lights, got {}", MAX_LIGHTS + 1),
+            }
+        );
+        s.lights.truncate(2);
+        s.lights[1].direction = [0.0; 3];
+        assert!(s.validate().unwrap_err().to_string().contains("lights[1].direction"));
+        s.lights[1] = Light {
+            intensity: -1.0,
+            ..Light::default()
+        };
+        assert!(s.validate().unwrap_err().to_string().contains("lights[1].intensity"));
+    }
+
+    #[test]
+    fn chromatic_extinction_is_read_checked_and_detected() {
+        let s = Scene::from_toml_str(
+            "[transfer_function]\npoints = [\n  { s = 0.0, color = [0.0, 0.0, 0.0], alpha = 0.0 },\n  { s = 1.0, color = [1.0, 1.0, 1.0], alpha = 0.5, extinction = [0.5, 1.0, 2.0] },\n]\n",
+        )
+        .unwrap();
+        let tf = &s.transfer_function;
+        assert!(tf.is_chromatic() && tf.has_light_extinction());
+        assert_eq!(tf.eval_extinction(0.0), [1.0; 3]);
+        assert_eq!(tf.eval_extinction(0.5), [0.75, 1.0, 1.5]);
+        assert_eq!(Scene::from_toml_str(&s.to_toml_string()).unwrap(), s);
+        let grey = TransferFunction::preset("tissue").unwrap();
+        assert!(!grey.is_chromatic() && !grey.has_light_extinction());
+        let skin = TransferFunction::preset("skin").unwrap();
+        assert!(skin.is_chromatic());
+        skin.validate().unwrap();
+        // Scaled but the same in every channel: achromatic, yet not the eye's extinction.
+        let mut half = grey.clone();
+        half.points[2].extinction = Some([0.5; 3]);
+        assert!(!half.is_chromatic() && half.has_light_extinction());
+        for bad in [[-0.1, 1.0, 1.0], [1.0, f32::NAN, 1.0], [1.0, 1.0, MAX_EXTINCTION * 2.0]] {
+            let mut tf = grey.clone();
+            tf.points[1].extinction = Some(bad);
+            let e = tf.validate().unwrap_err().to_string();
+            assert!(
+                e.contains("transfer_function.points[1].extinction"),
+                "{bad:?}: {e}"
+            );
+        }
     }
 
     #[test]

@@ -11,7 +11,7 @@ use renderer::{CropBox, Fidelity, Method, Projection};
 const METHODS: [Method; 6] = Method::ALL;
 
 fn light_back(s: &mut renderer::Scene) {
-    if let Some(l) = &mut s.light {
+    if let Some(l) = s.lights.first_mut() {
         l.direction = [0.3, 0.4, -0.8];
     }
 }
@@ -166,7 +166,7 @@ fn no_light_anisotropic_spacing_and_odd_viewports() {
                 &format!("{method}-aniso-{w}x{h}"),
                 0.02,
             );
-            s.light = None;
+            s.lights.clear();
             assert_agree(
                 &mut c,
                 &mut r,
@@ -215,11 +215,7 @@ fn last_light_buffer_agrees() {
 fn opacity_step_at_small_slice_distance() {
     let (mut c, mut r) = (cpu(), reference());
     let vol = sphere_plane(24);
-    let point = |s, alpha| renderer::ControlPoint {
-        s,
-        color: [0.9, 0.8, 0.7],
-        alpha,
-    };
+    let point = |s, alpha| renderer::ControlPoint::new(s, [0.9, 0.8, 0.7], alpha);
     for method in [Method::Ics, Method::Scs, Method::Raycast] {
         let mut s = scene(method, "sharp", 32);
         s.transfer_function = renderer::TransferFunction {
@@ -240,5 +236,98 @@ fn opacity_step_at_small_slice_distance() {
             &format!("{method}-alpha-step"),
             0.05,
         );
+    }
+}
+
+/// Several lights (both hemispheres: two passes), coloured lights, chromatic extinction (RGB
+/// buffers), every method and both fidelity modes, orthographic and perspective. The lights'
+/// intensities add up to at most 1, so every value stays in [0, 1].
+#[test]
+fn several_lights_and_chromatic_extinction() {
+    let (mut c, mut r) = (cpu(), reference());
+    let vol = sphere_plane(36);
+    let light = |direction: [f32; 3], color: [f32; 3], intensity: f32, softness_deg: f32| {
+        renderer::Light {
+            direction,
+            color,
+            intensity,
+            softness_deg,
+            ..renderer::Light::default()
+        }
+    };
+    let key = light([-0.4, 0.5, 0.77], [1.0, 0.9, 0.8], 0.5, 20.0);
+    let fill = light([0.7, -0.1, 0.7], [0.6, 0.7, 1.0], 0.25, 40.0);
+    let rim = light([0.2, 0.6, -0.75], [1.0; 3], 0.25, 10.0);
+    let quarter = |l: renderer::Light| renderer::Light {
+        intensity: 0.25,
+        ..l
+    };
+    let top = light([0.1, -0.7, 0.7], [1.0; 3], 0.25, 25.0);
+    for method in METHODS {
+        for fidelity in [Fidelity::Default, Fidelity::Paper] {
+            for (what, lights, chromatic, perspective) in [
+                ("key-fill", vec![key, fill], false, false),
+                ("key-fill-rim", vec![key, fill, rim], true, false),
+                ("rim-chromatic", vec![rim], true, true),
+                (
+                    "four",
+                    vec![quarter(key), fill, quarter(rim), top],
+                    true,
+                    false,
+                ),
+            ] {
+                let mut s = scene(method, "tissue", 40);
+                s.slice_distance = if method.is_slice_based() { 1.5 } else { 1.0 };
+                s.subsamples = 2;
+                s.fidelity = fidelity;
+                s.lights = lights;
+                if chromatic {
+                    s.transfer_function = renderer::TransferFunction::preset("skin").unwrap();
+                }
+                if perspective {
+                    s.camera.projection = Projection::Perspective;
+                    s.camera.distance = 2.5;
+                }
+                let name = format!("{method}-{fidelity:?}-{what}");
+                assert_agree(&mut c, &mut r, &vol, &s, &name, 0.1);
+            }
+        }
+    }
+}
+
+/// Every light's last light buffer, RGB ones included, agrees cell by cell.
+#[test]
+fn every_light_buffer_agrees() {
+    let (mut c, mut r) = (cpu(), reference());
+    c.set_light_readback(true);
+    r.set_light_readback(true);
+    let vol = sphere_plane(32);
+    for method in [Method::Ics, Method::Scs, Method::PiIcs] {
+        let mut s = scene(method, "skin", 40);
+        s.slice_distance = 0.8;
+        s.lights.push(renderer::Light {
+            direction: [0.3, 0.4, -0.8],
+            ..renderer::Light::default()
+        });
+        s.lights.push(renderer::Light {
+            direction: [0.6, 0.1, 0.7],
+            softness_deg: 45.0,
+            ..renderer::Light::default()
+        });
+        render(&mut c, &vol, &s);
+        render(&mut r, &vol, &s);
+        let (lc, lr) = (c.last_light_buffers(), r.last_light_buffers());
+        assert_eq!(lc.len(), 3);
+        assert_eq!(lc.len(), lr.len());
+        for (i, (a, b)) in lc.iter().zip(lr).enumerate() {
+            assert_eq!(a.len(), b.len());
+            let worst = a
+                .iter()
+                .zip(b)
+                .map(|(x, y)| (x - y).abs())
+                .fold(0.0f32, f32::max);
+            assert!(worst < 2e-3, "{method} light {i}: buffers differ by {worst}");
+            assert!(b.iter().any(|&v| v < 0.5), "{method} light {i}: no shadow");
+        }
     }
 }

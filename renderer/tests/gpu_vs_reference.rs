@@ -13,7 +13,7 @@ fn check(method: Method, fidelity: Fidelity, light_back: bool, preset: &str, d: 
     s.slice_distance = d;
     s.subsamples = 2;
     s.fidelity = fidelity;
-    if let (true, Some(l)) = (light_back, &mut s.light) {
+    if let (true, Some(l)) = (light_back, s.lights.first_mut()) {
         l.direction = [0.3, 0.4, -0.8];
     }
     let name = format!(
@@ -73,6 +73,56 @@ fn perspective_and_crop() {
             &vol,
             &s,
             &format!("gpu-{method}-perspective-crop"),
+            0.1,
+        );
+    }
+}
+
+/// Several lights from both hemispheres (two passes), chromatic extinction (RGB buffers); the
+/// intensities add up to 1.
+#[test]
+fn several_lights_and_chromatic_extinction() {
+    let Some(mut g) = gpu() else { return };
+    let mut r = reference();
+    let vol = sphere_plane(40);
+    let lights = vec![
+        renderer::Light {
+            direction: [-0.4, 0.5, 0.77],
+            color: [1.0, 0.9, 0.8],
+            intensity: 0.5,
+            ..renderer::Light::default()
+        },
+        renderer::Light {
+            direction: [0.7, -0.1, 0.7],
+            color: [0.6, 0.7, 1.0],
+            intensity: 0.25,
+            softness_deg: 40.0,
+            ..renderer::Light::default()
+        },
+        renderer::Light {
+            direction: [0.2, 0.6, -0.75],
+            intensity: 0.25,
+            softness_deg: 10.0,
+            ..renderer::Light::default()
+        },
+    ];
+    for (method, fidelity) in [
+        (Method::Ics, Fidelity::Default),
+        (Method::Scs, Fidelity::Paper),
+        (Method::PiScs, Fidelity::Default),
+        (Method::RaycastPhong, Fidelity::Default),
+    ] {
+        let mut s = scene(method, "skin", 48);
+        s.slice_distance = 1.5;
+        s.subsamples = 2;
+        s.fidelity = fidelity;
+        s.lights = lights.clone();
+        assert_agree(
+            &mut g,
+            &mut r,
+            &vol,
+            &s,
+            &format!("gpu-{method}-{fidelity:?}-three-lights-chromatic"),
             0.1,
         );
     }

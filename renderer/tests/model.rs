@@ -51,11 +51,11 @@ fn transparent_scene_keeps_light_at_one_through_10000_slices() {
             ..Camera::default()
         },
         transfer_function: TransferFunction::constant([1.0; 3], 0.0),
-        light: Some(Light {
+        lights: vec![Light {
             direction: [0.3, 0.2, 1.0],
             softness_deg: 30.0,
             ..Light::default()
-        }),
+        }],
         empty_space_skipping: false,
         ..Scene::default()
     };
@@ -117,7 +117,7 @@ fn light_from_viewer_side_and_from_behind() {
     let mut s = scene(Method::Ics, "sharp", 48);
     let front = render(&mut c, &vol, &s);
     assert!(front.stats.front_to_back);
-    if let Some(l) = &mut s.light {
+    if let Some(l) = s.lights.first_mut() {
         l.direction = [0.5, 0.3, -0.8];
     }
     let back = render(&mut c, &vol, &s);
@@ -135,7 +135,7 @@ fn light_from_viewer_side_and_from_behind() {
     s.ambient = 1.0;
     s.early_termination = 0.0;
     let b2f = render(&mut c, &vol, &s);
-    if let Some(l) = &mut s.light {
+    if let Some(l) = s.lights.first_mut() {
         l.direction = [0.5, 0.3, 0.8];
     }
     let f2b = render(&mut c, &vol, &s);
@@ -155,7 +155,7 @@ fn clamp_angle_is_reported() {
     let mut s = scene(Method::Ics, "sharp", 24);
     let f = render(&mut c, &vol, &s);
     assert!(!f.stats.light_clamped);
-    if let Some(l) = &mut s.light {
+    if let Some(l) = s.lights.first_mut() {
         l.direction = [1.0, 0.0, 0.01];
     }
     let f = render(&mut c, &vol, &s);
@@ -166,7 +166,7 @@ fn clamp_angle_is_reported() {
         f.stats.clamp_angle_deg
     );
     assert_valid(&f, "clamped");
-    if let Some(l) = &mut s.light {
+    if let Some(l) = s.lights.first_mut() {
         l.direction = [1.0, 0.0, -0.01];
         l.max_angle_deg = 70.0;
     }
@@ -180,11 +180,11 @@ fn only_what_the_scene_requires() {
     let vol = sphere_plane(24);
     let mut r: Renderer = cpu();
     let mut s = scene(Method::Ics, "sharp", 24);
-    s.light = None;
+    s.lights.clear();
     let f = render(&mut r, &vol, &s);
     assert_eq!(f.stats.light_cells, 0, "no light, no light buffer");
     assert!(!f.stats.preintegration_rebuilt, "ICS builds no PI table");
-    s.light = Some(Light::default());
+    s.lights = vec![Light::default()];
     assert!(render(&mut r, &vol, &s).stats.light_cells > 0);
     s.method = Method::PiIcs;
     assert!(render(&mut r, &vol, &s).stats.preintegration_rebuilt);

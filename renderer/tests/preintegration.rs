@@ -7,11 +7,7 @@ use renderer::tf_table::{TAU_MAX, TfTable, opacity};
 use renderer::{ControlPoint, TransferFunction};
 
 fn tf_step() -> TransferFunction {
-    let cp = |s, c: f32, a| ControlPoint {
-        s,
-        color: [c, 0.5 * c, 1.0 - c],
-        alpha: a,
-    };
+    let cp = |s, c: f32, a| ControlPoint::new(s, [c, 0.5 * c, 1.0 - c], a);
     TransferFunction {
         name: "custom".into(),
         points: vec![

@@ -10,11 +10,7 @@ use renderer::{
 };
 
 fn step_tf() -> TransferFunction {
-    let cp = |s, a| ControlPoint {
-        s,
-        color: [0.9, 0.8, 0.7],
-        alpha: a,
-    };
+    let cp = |s, a| ControlPoint::new(s, [0.9, 0.8, 0.7], a);
     TransferFunction {
         name: "custom".into(),
         points: vec![cp(0.0, 0.0), cp(0.5, 0.0), cp(0.5, 1.0), cp(1.0, 1.0)],
@@ -117,7 +113,7 @@ fn light_along_view_at_clamp_and_from_behind() {
     ] {
         for method in [Method::Ics, Method::Scs, Method::PiIcs, Method::PiScs] {
             let mut s = scene(method, "tissue", 20);
-            if let Some(l) = &mut s.light {
+            if let Some(l) = s.lights.first_mut() {
                 l.direction = dir;
             }
             let fc = render(&mut c, &vol, &s);
@@ -164,10 +160,10 @@ fn shadow_edge_width(d: f32, width: u32) -> f64 {
             ..Camera::default()
         },
         transfer_function: step_tf(),
-        light: Some(Light {
+        lights: vec![Light {
             direction: [-0.5, 0.0, 0.866],
             ..Light::default()
-        }),
+        }],
         ..Scene::default()
     };
     let mut c = cpu();

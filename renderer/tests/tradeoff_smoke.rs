@@ -134,6 +134,8 @@ fn tiny_study_end_to_end() {
         "## Figure 6 analogue",
         "## Stability at the extremes",
         "## What \"model only what a scene requires\" saves",
+        "## What lights and RGB light buffers cost",
+        "each light after the first costs",
         "## Where we agree with the paper and where not",
         "tradeoff --tiny",
     ] {

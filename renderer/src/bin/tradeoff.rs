@@ -2,8 +2,9 @@
 //! renders several viewpoints, times each frame and measures its error against the converged
 //! reference of the same view and against the paper's reference; then it writes the CSVs, the
 //! Markdown report with the analogues of the paper's Table 1 and Figures 5–6, PNG plots with the
-//! Pareto fronts, image strips, the "model only what a scene requires" savings, the stability
-//! table, and the frontier file the server's controller loads.
+//! Pareto fronts, image strips, the "model only what a scene requires" savings, what lights and
+//! RGB light buffers cost, the stability table, and the frontier file the server's controller
+//! loads.
 //!
 //! `cargo run --release -p renderer --bin tradeoff -- --help`
 
@@ -15,6 +16,8 @@ mod frontier;
 mod grid;
 #[path = "tradeoff/images.rs"]
 mod images;
+#[path = "tradeoff/light_costs.rs"]
+mod light_costs;
 #[path = "tradeoff/measure.rs"]
 mod measure;
 #[path = "tradeoff/plots.rs"]
@@ -115,11 +118,12 @@ struct Args {
     tiny: bool,
     #[arg(long)]
     no_stability: bool,
+    /// Skip the savings and the light-cost measurements.
     #[arg(long)]
     no_savings: bool,
     #[arg(long)]
     no_plots: bool,
-    /// Scenes for the savings measurement (default: the first two scenes).
+    /// Scenes for the savings and light-cost measurements (default: the first two scenes).
     #[arg(long, value_delimiter = ',')]
     savings_scenes: Vec<String>,
     /// Volume edge of the stability runs (voxels).
@@ -491,8 +495,9 @@ fn main() -> Result<()> {
         }
     }
 
-    // Savings.
+    // Savings, and what lights and RGB buffers cost.
     let mut savings_rows = Vec::new();
+    let mut light_cost_rows = Vec::new();
     if !args.no_savings {
         let names: Vec<String> = if args.savings_scenes.is_empty() {
             scenes.iter().take(2).map(|s| s.name.clone()).collect()
@@ -506,6 +511,14 @@ fn main() -> Result<()> {
             }
             let cams = grid::viewpoints(&sc.scene.camera, args.viewpoints);
             savings_rows.extend(savings::run(
+                &mut renderer,
+                sc,
+                vol,
+                &cams,
+                cfg.viewport,
+                &s,
+            )?);
+            light_cost_rows.extend(light_costs::run(
                 &mut renderer,
                 sc,
                 vol,
@@ -600,6 +613,7 @@ fn main() -> Result<()> {
         threshold: args.threshold,
         ref_checks: &ref_checks,
         savings: &savings_rows,
+        light_costs: &light_cost_rows,
         stability: &stability_rows,
         strips: &strips,
         plots: &plot_files,

@@ -6,10 +6,12 @@
 //!
 //! Two implementations with one contract: AVX2 + FMA, 8 lanes with hardware gathers, chosen at
 //! run time when the CPU has it (no `target-cpu` needed for the released binary); and a scalar
-//! one, the twin the tests hold it to (and what other CPUs run).
+//! one, the twin the tests hold it to (and what other CPUs run). When no brick is empty the
+//! frame has no skipping and the AVX2 kernels leave the brick test out (a second instance of
+//! each kernel).
 
 use super::sampler::{Sampler, Voxel};
-use super::tables::SegmentTables;
+use super::tables::{SEGMENT_TABLE_SIZE, SegmentTables};
 
 /// Samples per run chunk (a multiple of every SIMD width used).
 pub const CHUNK: usize = 64;
@@ -98,6 +100,8 @@ pub struct Classifier<'a, T> {
     /// Raw voxel value → segment-table coordinate.
     pub to_table: f32,
     pub isa: Isa,
+    /// Whether some brick is empty (the per-sample brick test can skip anything).
+    pub skip: bool,
 }
 
 impl<T: Voxel> Classifier<'_, T> {
@@ -111,7 +115,11 @@ impl<T: Voxel> Classifier<'_, T> {
             // SAFETY: `Isa::Avx2` is only constructed after detecting AVX2 and FMA.
             #[allow(unsafe_code)]
             unsafe {
-                avx2::eye(self, line, k0, n, off, out)
+                if self.skip {
+                    avx2::eye::<T, true>(self, line, k0, n, off, out)
+                } else {
+                    avx2::eye::<T, false>(self, line, k0, n, off, out)
+                }
             };
             return;
         }
@@ -127,25 +135,65 @@ impl<T: Voxel> Classifier<'_, T> {
         }
     }
 
-    /// Light transmittance of samples `k0 .. k0 + n` into `out[..n]` (1 where empty);
-    /// `n ≤ CHUNK`.
+    /// Light transmittance of samples `k0 .. k0 + n` through light table `table`
+    /// ([`SegmentTables::light_table`]) into `out[..n]` (1 where empty); `n ≤ CHUNK`.
     #[inline]
-    pub fn light(&self, line: Line, k0: u32, n: usize, out: &mut [f32; CHUNK_LEN]) {
-        assert!(n <= CHUNK);
+    pub fn light(&self, table: &[f32], line: Line, k0: u32, n: usize, out: &mut [f32; CHUNK_LEN]) {
+        assert!(n <= CHUNK && table.len() > SEGMENT_TABLE_SIZE);
         #[cfg(target_arch = "x86_64")]
         if self.isa == Isa::Avx2 && self.vol.simd_ready() {
-            // SAFETY: as in `eye`.
+            // SAFETY: as in `eye`; the table has K + 1 entries (asserted).
             #[allow(unsafe_code)]
             unsafe {
-                avx2::light(self, line, k0, n, out)
+                if self.skip {
+                    avx2::light::<T, true>(self, table, line, k0, n, out)
+                } else {
+                    avx2::light::<T, false>(self, table, line, k0, n, out)
+                }
             };
             return;
         }
         for (j, o) in out.iter_mut().enumerate().take(n) {
             *o = match self.vol.sample(line.at((k0 + j as u32) as f32)) {
-                Some(v) => self.tables.light(v * self.to_table),
+                Some(v) => SegmentTables::light(table, v * self.to_table),
                 None => 1.0,
             };
+        }
+    }
+
+    /// Light transmittance per channel of samples `k0 .. k0 + n` through RGB light table
+    /// `table` ([`SegmentTables::light_table_rgb`]) into `out[c][..n]` (1 where empty).
+    #[inline]
+    pub fn light_rgb(
+        &self,
+        table: &[[f32; 4]],
+        line: Line,
+        k0: u32,
+        n: usize,
+        out: &mut [[f32; CHUNK_LEN]; 3],
+    ) {
+        assert!(n <= CHUNK && table.len() > SEGMENT_TABLE_SIZE);
+        #[cfg(target_arch = "x86_64")]
+        if self.isa == Isa::Avx2 && self.vol.simd_ready() {
+            // SAFETY: as in `light`.
+            #[allow(unsafe_code)]
+            unsafe {
+                if self.skip {
+                    avx2::light_rgb::<T, true>(self, table, line, k0, n, out)
+                } else {
+                    avx2::light_rgb::<T, false>(self, table, line, k0, n, out)
+                }
+            };
+            return;
+        }
+        for j in 0..n {
+            let t = match self.vol.sample(line.at((k0 + j as u32) as f32)) {
+                Some(v) => SegmentTables::light_rgb(table, v * self.to_table),
+                None => [1.0; 3],
+            };
+            for c in 0..3 {
+                out[c][j] = t[c];
+            }
         }
     }
 
@@ -384,8 +432,27 @@ mod avx2 {
         _mm256_castsi256_ps(_mm256_cmpgt_epi32(left, lane))
     }
 
+    /// The lanes to classify: valid below `n` and, with `SKIP`, in a brick that may be visible.
+    #[inline]
     #[target_feature(enable = "avx2,fma")]
-    pub(super) fn eye<T: Voxel>(
+    fn lanes<T: Voxel, const SKIP: bool>(
+        c: &Classifier<'_, T>,
+        line: Line,
+        k0: u32,
+        j: usize,
+        n: usize,
+    ) -> (Lanes, __m256) {
+        if SKIP {
+            let (l, brick) = positions(c, line, k0, j);
+            (l, _mm256_and_ps(valid(j, n), occupied(c, brick)))
+        } else {
+            // The brick index is dead here and compiled out.
+            (positions(c, line, k0, j).0, valid(j, n))
+        }
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) fn eye<T: Voxel, const SKIP: bool>(
         c: &Classifier<'_, T>,
         line: Line,
         k0: u32,
@@ -396,8 +463,7 @@ mod avx2 {
         let tab = c.tables.eye_table().as_ptr() as *const f32;
         let mut j = 0;
         while j < n {
-            let (l, brick) = positions(c, line, k0, j);
-            let m = _mm256_and_ps(valid(j, n), occupied(c, brick));
+            let (l, m) = lanes::<T, SKIP>(c, line, k0, j, n);
             let (r, g, b, a) = if _mm256_movemask_ps(m) == 0 {
                 let z = _mm256_setzero_ps();
                 (z, z, z, z)
@@ -437,19 +503,19 @@ mod avx2 {
     }
 
     #[target_feature(enable = "avx2,fma")]
-    pub(super) fn light<T: Voxel>(
+    pub(super) fn light<T: Voxel, const SKIP: bool>(
         c: &Classifier<'_, T>,
+        table: &[f32],
         line: Line,
         k0: u32,
         n: usize,
         out: &mut [f32; super::CHUNK_LEN],
     ) {
-        let tab = c.tables.light_table().as_ptr();
+        let tab = table.as_ptr();
         let one = _mm256_set1_ps(1.0);
         let mut j = 0;
         while j < n {
-            let (l, brick) = positions(c, line, k0, j);
-            let m = _mm256_and_ps(valid(j, n), occupied(c, brick));
+            let (l, m) = lanes::<T, SKIP>(c, line, k0, j, n);
             let t = if _mm256_movemask_ps(m) == 0 {
                 one
             } else {
@@ -466,6 +532,47 @@ mod avx2 {
             };
             // SAFETY: j + 8 ≤ n + 7 < CHUNK_LEN.
             unsafe { _mm256_storeu_ps(out.as_mut_ptr().add(j), t) };
+            j += 8;
+        }
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) fn light_rgb<T: Voxel, const SKIP: bool>(
+        c: &Classifier<'_, T>,
+        table: &[[f32; 4]],
+        line: Line,
+        k0: u32,
+        n: usize,
+        out: &mut [[f32; super::CHUNK_LEN]; 3],
+    ) {
+        let tab = table.as_ptr() as *const f32;
+        let one = _mm256_set1_ps(1.0);
+        let mut j = 0;
+        while j < n {
+            let (l, m) = lanes::<T, SKIP>(c, line, k0, j, n);
+            let t = if _mm256_movemask_ps(m) == 0 {
+                [one; 3]
+            } else {
+                let v = trilinear(c, &l);
+                let (i, f) = table_coord(c, v);
+                let i4 = _mm256_slli_epi32::<2>(i);
+                let i4n = _mm256_add_epi32(i4, _mm256_set1_epi32(4));
+                let ch = |o: usize| {
+                    // SAFETY: rows i and i + 1 ≤ K of a K + 1 row table; `o < 3`.
+                    let (lo, hi) = unsafe {
+                        (
+                            _mm256_i32gather_ps::<4>(tab.add(o), i4),
+                            _mm256_i32gather_ps::<4>(tab.add(o), i4n),
+                        )
+                    };
+                    _mm256_blendv_ps(one, exp_neg(lerp(lo, hi, f)), m)
+                };
+                [ch(0), ch(1), ch(2)]
+            };
+            for (o, tc) in out.iter_mut().zip(t) {
+                // SAFETY: j + 8 ≤ n + 7 < CHUNK_LEN.
+                unsafe { _mm256_storeu_ps(o.as_mut_ptr().add(j), tc) };
+            }
             j += 8;
         }
     }
@@ -494,22 +601,47 @@ mod avx2 {
 mod tests {
     use super::*;
     use crate::cpu::sampler::Sampler;
-    use crate::cpu::tables::SEGMENT_TABLE_SIZE;
+    use crate::cpu::tables::{LightTables, SEGMENT_TABLE_SIZE};
     use crate::plan::BRICK;
     use crate::scene::TransferFunction;
     use crate::tf_table::TfTable;
 
     /// The AVX2 kernels equal the scalar twin on odd shapes, lines leaving the volume, empty
-    /// bricks and every voxel type: within 1e-4 in opacity, colour and transmittance and 2e-6
-    /// of the voxel range in raw values (the SIMD lerps are fused multiply-adds).
+    /// bricks (and, without skipping, every brick occupied) and every voxel type: within 1e-4
+    /// in opacity, colour and transmittance (scalar and per channel) and 2e-6 of the voxel range
+    /// in raw values (the SIMD lerps are fused multiply-adds).
     #[test]
     fn simd_kernels_equal_the_scalar_twin() {
         if Isa::detect() != Isa::Avx2 {
             eprintln!("SKIPPED: this CPU has no AVX2 + FMA; only the scalar kernels run here");
             return;
         }
-        let tf = TfTable::new(&TransferFunction::preset("sharp").unwrap());
-        let tables = SegmentTables::build(&tf, 1, 0.7, 1.2);
+        // A chromatic TF with a step: the scalar tables use τ, the RGB ones τ_c.
+        let mut tf = TransferFunction::preset("sharp").unwrap();
+        for p in &mut tf.points {
+            p.extinction = Some([0.3, 0.9, 2.0]);
+        }
+        let tf = TfTable::new(&tf);
+        let tables = SegmentTables::build_for(
+            &tf,
+            1,
+            0.7,
+            LightTables {
+                path_scales: [1.2, 1.7].into_iter(),
+                channels: 1,
+                own_extinction: false,
+            },
+        );
+        let rgb = SegmentTables::build_for(
+            &tf,
+            1,
+            0.7,
+            LightTables {
+                path_scales: [1.2, 1.7].into_iter(),
+                channels: 3,
+                own_extinction: true,
+            },
+        );
         for dims in [
             [1u32, 1, 1],
             [2, 1, 3],
@@ -520,17 +652,26 @@ mod tests {
             let n = (dims[0] * dims[1] * dims[2]) as usize;
             let bricks = dims.map(|d| d.div_ceil(BRICK));
             let nb: usize = bricks.iter().map(|&b| b as usize).product();
-            let occ: Vec<i32> = (0..nb).map(|i| if i % 3 == 1 { 0 } else { -1 }).collect();
+            let some_empty: Vec<i32> = (0..nb).map(|i| if i % 3 == 1 { 0 } else { -1 }).collect();
+            let all_occupied: Vec<i32> = vec![-1; nb];
             let u8s: Vec<u8> = (0..n).map(|i| ((i * 7919) % 256) as u8).collect();
             let u16s: Vec<u16> = (0..n).map(|i| ((i * 104_729) % 65_536) as u16).collect();
             let f32s: Vec<f32> = (0..n).map(|i| ((i * 31) % 97) as f32 / 96.0).collect();
-            fn check<T: Voxel>(s: Sampler<'_, T>, tables: &SegmentTables, vmax: f32, what: &str) {
+            fn check<T: Voxel>(
+                s: Sampler<'_, T>,
+                skip: bool,
+                tables: &SegmentTables,
+                rgb: &SegmentTables,
+                vmax: f32,
+                what: &str,
+            ) {
                 let to_table = (SEGMENT_TABLE_SIZE - 1) as f32 / vmax;
                 let scalar = Classifier {
                     vol: s,
                     tables,
                     to_table,
                     isa: Isa::Scalar,
+                    skip,
                 };
                 let simd = Classifier {
                     isa: Isa::Avx2,
@@ -548,12 +689,16 @@ mod tests {
                     };
                     let (k0, n, off) = (case % 5, 1 + (case as usize * 7) % CHUNK, 0);
                     let n = n.min(CHUNK - off);
+                    let light = (case % 2) as usize;
                     let (mut e1, mut e2) = (EyeChunk::default(), EyeChunk::default());
                     scalar.eye(line, k0, n, off, &mut e1);
                     simd.eye(line, k0, n, off, &mut e2);
                     let (mut l1, mut l2) = ([0.0; CHUNK_LEN], [0.0; CHUNK_LEN]);
-                    scalar.light(line, k0, n, &mut l1);
-                    simd.light(line, k0, n, &mut l2);
+                    scalar.light(tables.light_table(light), line, k0, n, &mut l1);
+                    simd.light(tables.light_table(light), line, k0, n, &mut l2);
+                    let (mut r1, mut r2) = ([[0.0; CHUNK_LEN]; 3], [[0.0; CHUNK_LEN]; 3]);
+                    scalar.light_rgb(rgb.light_table_rgb(light), line, k0, n, &mut r1);
+                    simd.light_rgb(rgb.light_table_rgb(light), line, k0, n, &mut r2);
                     let (mut v1, mut v2) = ([0.0; CHUNK_LEN], [0.0; CHUNK_LEN]);
                     scalar.values(line, k0, n, off, &mut v1);
                     simd.values(line, k0, n, off, &mut v2);
@@ -571,6 +716,12 @@ mod tests {
                                 close(e1.c[c][j], e2.c[c][j], 1.0),
                                 "{what} case {case} j {j} colour"
                             );
+                            assert!(
+                                close(r1[c][j], r2[c][j], 1.0),
+                                "{what} case {case} j {j}: t[{c}] {} vs {}",
+                                r1[c][j],
+                                r2[c][j]
+                            );
                         }
                         assert!(
                             close(l1[j], l2[j], 1.0),
@@ -587,24 +738,32 @@ mod tests {
                     }
                 }
             }
-            check(
-                Sampler::new(dims, &u8s, bricks, &occ),
-                &tables,
-                255.0,
-                &format!("u8 {dims:?}"),
-            );
-            check(
-                Sampler::new(dims, &u16s, bricks, &occ),
-                &tables,
-                65535.0,
-                &format!("u16 {dims:?}"),
-            );
-            check(
-                Sampler::new(dims, &f32s, bricks, &occ),
-                &tables,
-                1.0,
-                &format!("f32 {dims:?}"),
-            );
+            for (occ, skip) in [(&some_empty, true), (&all_occupied, false)] {
+                check(
+                    Sampler::new(dims, &u8s, bricks, occ),
+                    skip,
+                    &tables,
+                    &rgb,
+                    255.0,
+                    &format!("u8 {dims:?} skip={skip}"),
+                );
+                check(
+                    Sampler::new(dims, &u16s, bricks, occ),
+                    skip,
+                    &tables,
+                    &rgb,
+                    65535.0,
+                    &format!("u16 {dims:?} skip={skip}"),
+                );
+                check(
+                    Sampler::new(dims, &f32s, bricks, occ),
+                    skip,
+                    &tables,
+                    &rgb,
+                    1.0,
+                    &format!("f32 {dims:?} skip={skip}"),
+                );
+            }
         }
     }
 }

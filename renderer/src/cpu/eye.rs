@@ -1,16 +1,21 @@
 //! `eye_composite`: shading and compositing the eye samples of one slab into `[C, T]`, one pixel
 //! row at a time (ILLUMINATION.md, "Compositing" and "Shading"; `shaders/eye_composite.wgsl`).
+//! One scalar light is read and shaded as it always was; several lights or an RGB buffer are
+//! summed per channel first (`Σ_l I_l,c · L_l,c`), then shaded the same way.
 
 use super::classify::{CHUNK, Line};
-use super::composite::{Lighting, RowAcc, composite};
+use super::composite::{Lighting, RowAcc, composite, composite_lights};
 use super::sampler::{Voxel, span};
 use super::tables::{exp_neg, preintegrated};
-use super::{Acc, Ctx, MAX_LATTICE, RowBuf, Scratch, Shade, Slab};
+use super::{Acc, Ctx, EyeLights, MAX_LATTICE, RowBuf, Scratch, Shade, Slab};
+use crate::scene::MAX_LIGHTS;
 
-/// The light rows (inclusive, with a row of margin) that the bilinear light reads of pixel rows
-/// `[p0, p1)` touch on slab `sl` when the buffer's fractional shear is `frac_y`.
+/// The light rows (inclusive, with a row of margin) of light `li` that the bilinear light
+/// reads of pixel rows `[p0, p1)` touch on slab `sl` when the buffer's fractional shear is
+/// `frac_y`.
 pub(super) fn eye_rows<T>(
     ctx: &Ctx<'_, T>,
+    li: usize,
     sl: &Slab,
     frac_y: f64,
     p0: u32,
@@ -18,8 +23,8 @@ pub(super) fn eye_rows<T>(
 ) -> (i32, i32) {
     let plan = ctx.plan;
     let hh = f64::from(plan.height) * 0.5;
-    let y0 = f64::from(plan.grid.y0);
-    let ny = ctx.ny as f64;
+    let y0 = f64::from(ctx.pass.lights[li].grid.y0);
+    let ny = ctx.lights[li].ny as f64;
     let (mut lo, mut hi) = (i32::MAX, i32::MIN);
     for i in 0..=plan.n_sub as usize {
         for py in [p0, p1.saturating_sub(1).max(p0)] {
@@ -33,7 +38,7 @@ pub(super) fn eye_rows<T>(
 }
 
 /// Composites the eye samples of slab `sl` for pixel row `py` of a band whose first row is
-/// `p0`. `light` is `L_q` (None without light); `next` is `L_{q+1}` for paper-mode SCS.
+/// `p0`. `lights` are the pass's light buffers (None without light).
 #[allow(clippy::too_many_arguments)]
 pub(super) fn eye_composite<T: Voxel>(
     ctx: &Ctx<'_, T>,
@@ -43,14 +48,13 @@ pub(super) fn eye_composite<T: Voxel>(
     p0: u32,
     acc: &mut Acc,
     scratch: &mut Scratch,
-    light: Option<&RowBuf>,
-    next: Option<&RowBuf>,
+    lights: Option<&EyeLights<'_>>,
 ) {
     let pi = ctx.pi.is_some();
     let persp = ctx.plan.perspective;
     macro_rules! go {
         ($pi:literal, $ftb:literal, $persp:literal) => {
-            row::<T, $pi, $ftb, $persp>(ctx, sl, shade, py, p0, acc, scratch, light, next)
+            row::<T, $pi, $ftb, $persp>(ctx, sl, shade, py, p0, acc, scratch, lights)
         };
     }
     match (pi, ctx.ftb, persp) {
@@ -65,6 +69,16 @@ pub(super) fn eye_composite<T: Voxel>(
     }
 }
 
+/// Where a light is read along a pixel row: `gx = gx0[i] + px·gs[i]`, `gy[i]`, per lattice point
+/// `i` (and for the next plane in paper SCS).
+#[derive(Debug, Clone, Copy)]
+struct RowLight {
+    gx0: [f32; MAX_LATTICE],
+    gy: [f32; MAX_LATTICE],
+    gx0n: [f32; MAX_LATTICE],
+    gyn: [f32; MAX_LATTICE],
+}
+
 #[allow(clippy::too_many_arguments)]
 fn row<T: Voxel, const PI: bool, const FTB: bool, const PERSP: bool>(
     ctx: &Ctx<'_, T>,
@@ -74,8 +88,7 @@ fn row<T: Voxel, const PI: bool, const FTB: bool, const PERSP: bool>(
     p0: u32,
     acc: &mut Acc,
     scratch: &mut Scratch,
-    light: Option<&RowBuf>,
-    next: Option<&RowBuf>,
+    lights: Option<&EyeLights<'_>>,
 ) {
     let plan = ctx.plan;
     let w = plan.width;
@@ -85,7 +98,7 @@ fn row<T: Voxel, const PI: bool, const FTB: bool, const PERSP: bool>(
     let count = ctx.count;
     let eps = ctx.eps;
 
-    let Acc { c, t, live } = acc;
+    let Acc { c, t, live, .. } = acc;
     let live = &mut live[r];
     let [c0p, c1p, c2p] = c;
     let c0p = &mut c0p[base..base + w as usize];
@@ -132,29 +145,37 @@ fn row<T: Voxel, const PI: bool, const FTB: bool, const PERSP: bool>(
         return;
     }
 
-    // Where each eye sample reads the light: `gx = gx0 + px·gs`, `gy` per row.
-    let x0 = f64::from(plan.grid.x0);
-    let y0 = f64::from(plan.grid.y0);
-    let frac_next = plan.light.as_ref().map_or([0.0; 2], |l| l.frac(sl.q + 1));
-    let mut gx0 = [0f32; MAX_LATTICE];
+    // Where each eye sample reads each light.
+    let n_lights = if lights.is_some() { ctx.n_lights } else { 0 };
+    let mut at = [RowLight {
+        gx0: [0.0; MAX_LATTICE],
+        gy: [0.0; MAX_LATTICE],
+        gx0n: [0.0; MAX_LATTICE],
+        gyn: [0.0; MAX_LATTICE],
+    }; MAX_LIGHTS];
     let mut gs = [0f32; MAX_LATTICE];
-    let mut gy = [0f32; MAX_LATTICE];
-    let mut gx0n = [0f32; MAX_LATTICE];
-    let mut gyn = [0f32; MAX_LATTICE];
     for i in 0..=n {
-        let s = sl.s[i];
-        let gxb = hw + (0.5 - hw) * s - x0 - 0.5;
-        let gyb = hh + (f64::from(py) + 0.5 - hh) * s - y0 - 0.5;
-        gx0[i] = (gxb + sl.frac[0]) as f32;
-        gy[i] = (gyb + sl.frac[1]) as f32;
-        gx0n[i] = (gxb + frac_next[0]) as f32;
-        gyn[i] = (gyb + frac_next[1]) as f32;
-        gs[i] = s as f32;
+        gs[i] = sl.s[i] as f32;
+    }
+    for (li, rl) in at.iter_mut().enumerate().take(n_lights) {
+        let l = &ctx.pass.lights[li];
+        let x0 = f64::from(l.grid.x0);
+        let y0 = f64::from(l.grid.y0);
+        let frac_next = l.frac(sl.q + 1);
+        for i in 0..=n {
+            let s = sl.s[i];
+            let gxb = hw + (0.5 - hw) * s - x0 - 0.5;
+            let gyb = hh + (f64::from(py) + 0.5 - hh) * s - y0 - 0.5;
+            rl.gx0[i] = (gxb + sl.frac[li][0]) as f32;
+            rl.gy[i] = (gyb + sl.frac[li][1]) as f32;
+            rl.gx0n[i] = (gxb + frac_next[0]) as f32;
+            rl.gyn[i] = (gyb + frac_next[1]) as f32;
+        }
     }
     let within = |i: usize, px: u32| px >= sp[i].0 && px < sp[i].1;
     let inv_n1 = 1.0 / (n + 1) as f32;
-    let (ka, rad) = (ctx.ka, ctx.rad);
-    let kd = 1.0 - ka;
+    let (ka, kd) = (ctx.ka, ctx.kd);
+    let rad = ctx.lights[0].rad;
     let to_pi = ctx.to_pi;
     let cls = &ctx.cls;
     let lines: [Line; MAX_LATTICE] = std::array::from_fn(|i| Line {
@@ -165,14 +186,21 @@ fn row<T: Voxel, const PI: bool, const FTB: bool, const PERSP: bool>(
         eye: chunks,
         values,
         lk: lk_run,
+        radiance,
         ..
     } = scratch;
     let vector = !PI && !PERSP && shade != Shade::Lerp;
     let lighting = Lighting {
         ka,
+        kd,
         rad,
         eps: if FTB { eps } else { f32::NEG_INFINITY },
     };
+    // The single-light kernels: one scalar buffer (or none).
+    let light = lights.map(|l| l.front[0]);
+    let next = lights.and_then(|l| l.next.map(|nx| nx[0]));
+    let general = ctx.general && lights.is_some() && shade != Shade::Ambient;
+    let channels = ctx.channels;
 
     for c0 in (lo..hi).step_by(CHUNK) {
         let c1 = (c0 + CHUNK as u32).min(hi);
@@ -196,10 +224,39 @@ fn row<T: Voxel, const PI: bool, const FTB: bool, const PERSP: bool>(
             }
         }
         if vector {
-            if let (Some(lb), true) = (light, shade != Shade::Ambient) {
-                lb.read_run(gx0[0] + c0 as f32, gy[0], &mut lk_run[..len]);
-            }
             let (a, b) = (c0 as usize, c1 as usize);
+            let row_acc = RowAcc {
+                c: [&mut c0p[a..b], &mut c1p[a..b], &mut c2p[a..b]],
+                t: &mut tt[a..b],
+            };
+            if let (true, Some(ls)) = (general, lights) {
+                // Σ_l I_l,c · L_l,c over the chunk.
+                for e in radiance.iter_mut() {
+                    e[..len].fill(0.0);
+                }
+                for li in 0..n_lights {
+                    let rad = ctx.lights[li].rad;
+                    for p in 0..channels {
+                        ls.front[li].read_run(
+                            p,
+                            at[li].gx0[0] + c0 as f32,
+                            at[li].gy[0],
+                            &mut lk_run[..len],
+                        );
+                        let chans = if channels == 1 { 0..3 } else { p..p + 1 };
+                        for c in chans {
+                            for (e, &l) in radiance[c][..len].iter_mut().zip(lk_run.iter()) {
+                                *e += rad[c] * l;
+                            }
+                        }
+                    }
+                }
+                composite_lights(FTB, shade, n, chunks, radiance, lighting, row_acc);
+                continue;
+            }
+            if let (Some(lb), true) = (light, shade != Shade::Ambient) {
+                lb.read_run(0, at[0].gx0[0] + c0 as f32, at[0].gy[0], &mut lk_run[..len]);
+            }
             composite(
                 FTB,
                 if light.is_some() {
@@ -211,10 +268,7 @@ fn row<T: Voxel, const PI: bool, const FTB: bool, const PERSP: bool>(
                 chunks,
                 lk_run,
                 lighting,
-                RowAcc {
-                    c: [&mut c0p[a..b], &mut c1p[a..b], &mut c2p[a..b]],
-                    t: &mut tt[a..b],
-                },
+                row_acc,
             );
             continue;
         }
@@ -230,6 +284,7 @@ fn row<T: Voxel, const PI: bool, const FTB: bool, const PERSP: bool>(
             let mut tl = 1.0f32;
             let mut cur = (PI && within(0, px)).then(|| values[0][j]);
             let mut lk_ortho = f32::NAN;
+            let mut e_ortho = [f32::NAN; 3];
             for i in 0..=n {
                 let (col, alpha) = if let Some(pt) = ctx.pi.filter(|_| PI) {
                     let nxt = within(i + 1, px).then(|| values[i + 1][j]);
@@ -256,20 +311,39 @@ fn row<T: Voxel, const PI: bool, const FTB: bool, const PERSP: bool>(
                 if alpha <= 0.0 {
                     continue;
                 }
-                let sh = match (shade, light) {
-                    (Shade::Ambient, _) | (_, None) => [ka; 3],
-                    (_, Some(lb)) => {
+                let sh = match (shade, light, lights) {
+                    (Shade::Ambient, _, _) | (_, None, _) | (_, _, None) => [ka; 3],
+                    (_, _, Some(ls)) if general => {
+                        let e = if shade == Shade::Lerp {
+                            let u = i as f32 * inv_n1;
+                            light_sum(ctx, ls, &at, channels, i, pxf, &gs, Some(u))
+                        } else if PERSP {
+                            light_sum(ctx, ls, &at, channels, i, pxf, &gs, None)
+                        } else {
+                            if e_ortho[0].is_nan() {
+                                e_ortho = light_sum(ctx, ls, &at, channels, 0, pxf, &gs, None);
+                            }
+                            e_ortho
+                        };
+                        let f = if shade == Shade::Local {
+                            kd * tl * (1.0 - 0.5 * alpha)
+                        } else {
+                            kd
+                        };
+                        [ka + f * e[0], ka + f * e[1], ka + f * e[2]]
+                    }
+                    (_, Some(lb), _) => {
                         let lk = if PERSP {
-                            lb.read(gx0[i] + pxf * gs[i], gy[i])
+                            lb.read(0, at[0].gx0[i] + pxf * gs[i], at[0].gy[i])
                         } else {
                             if lk_ortho.is_nan() {
-                                lk_ortho = lb.read(gx0[0] + pxf, gy[0]);
+                                lk_ortho = lb.read(0, at[0].gx0[0] + pxf, at[0].gy[0]);
                             }
                             lk_ortho
                         };
                         let lseg = match (shade, next) {
                             (Shade::Lerp, Some(nb)) => {
-                                let l1 = nb.read(gx0n[i] + pxf * gs[i], gyn[i]);
+                                let l1 = nb.read(0, at[0].gx0n[i] + pxf * gs[i], at[0].gyn[i]);
                                 lk + i as f32 * inv_n1 * (l1 - lk)
                             }
                             (Shade::Local, _) => lk * tl * (1.0 - 0.5 * alpha),
@@ -300,4 +374,41 @@ fn row<T: Voxel, const PI: bool, const FTB: bool, const PERSP: bool>(
             tt[k] = tr;
         }
     }
+}
+
+/// `Σ_l I_l,c · L_l,c` at lattice point `i` of pixel `px` over the pass's lights; with `lerp =
+/// Some(u)` each light is `lerp(L_q, L_{q+1}, u)` (paper SCS).
+#[allow(clippy::too_many_arguments)]
+#[inline]
+fn light_sum<T>(
+    ctx: &Ctx<'_, T>,
+    ls: &EyeLights<'_>,
+    at: &[RowLight; MAX_LIGHTS],
+    channels: usize,
+    i: usize,
+    pxf: f32,
+    gs: &[f32; MAX_LATTICE],
+    lerp: Option<f32>,
+) -> [f32; 3] {
+    let mut e = [0.0f32; 3];
+    for li in 0..ctx.n_lights {
+        let rad = ctx.lights[li].rad;
+        let rl = &at[li];
+        let read = |buf: &RowBuf, p: usize, gx0: f32, gy: f32| buf.read(p, gx0 + pxf * gs[i], gy);
+        for p in 0..channels {
+            let mut l = read(ls.front[li], p, rl.gx0[i], rl.gy[i]);
+            if let (Some(u), Some(next)) = (lerp, ls.next) {
+                let l1 = read(next[li], p, rl.gx0n[i], rl.gyn[i]);
+                l += u * (l1 - l);
+            }
+            if channels == 1 {
+                for c in 0..3 {
+                    e[c] += rad[c] * l;
+                }
+            } else {
+                e[p] += rad[p] * l;
+            }
+        }
+    }
+    e
 }

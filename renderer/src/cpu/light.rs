@@ -1,84 +1,96 @@
 //! The light stages (ILLUMINATION.md, "Light propagation"; `shaders/light_propagate.wgsl`):
 //! `light_propagate`, the gather of `L_q` from where the light came from, and
-//! `light_attenuate`, the slab's transmittance along the oblique light path.
+//! `light_attenuate`, the slab's transmittance along the oblique light path. Each light of a
+//! pass runs them on its own buffers; an RGB buffer runs the gather per channel plane and the
+//! attenuation with the light's extinction per channel.
 
 use super::classify::{CHUNK, Line};
 use super::sampler::{Voxel, span};
-use super::tables::{exp_neg, preintegrated};
-use super::{Ctx, LightRows, MAX_LATTICE, RowBuf, Scratch, Slab};
+use super::tables::{exp_neg, preintegrated, preintegrated_light};
+use super::{BandOut, Ctx, LightCtx, MAX_LATTICE, RowBuf, Scratch, Slab};
 use crate::plan::Step;
 use multiversion::multiversion;
 
-/// `L_q[m] = Σ_j w_j · L'[m + offset + o_j]` for grid rows `rows` (inclusive; rows outside the
-/// grid are ones) into `lq`: a pass along x into `tmp`, then along y. The outgoing light `L'`
-/// of the previous step is read from the bands' rows through `row_loc`; its rows are padded
-/// with ones wider than any shift plus kernel, so the integer shear is a shifted row read.
+/// `L_q[m] = Σ_j w_j · L'[m + offset + o_j]` of light `li` for grid rows `rows` (inclusive;
+/// rows outside the grid are ones) into `lq`: a pass along x into `tmp`, then along y, per
+/// channel plane. The outgoing light `L'` of the previous step is read from the bands' rows
+/// through `row_loc`; its rows are padded with ones wider than any shift plus kernel, so the
+/// integer shear is a shifted row read.
+#[allow(clippy::too_many_arguments)]
 pub(super) fn light_propagate<T>(
     ctx: &Ctx<'_, T>,
+    lc: &LightCtx,
+    li: usize,
     step: &Step,
-    prev: &[LightRows],
+    prev: &[BandOut],
     row_loc: &[(u32, u32)],
     lq: &mut RowBuf,
     rows: (i32, i32),
     tmp: &mut Vec<f32>,
 ) {
-    let (nx, ny) = (ctx.nx, ctx.ny as i32);
+    let (nx, ny) = (lc.nx, lc.ny as i32);
     let width = nx + 3;
     let n_rows = (rows.1 - rows.0 + 1) as usize;
+    let planes = ctx.channels;
     lq.r0 = rows.0;
     lq.rows = n_rows;
     lq.width = width;
     lq.nx = nx;
-    lq.ny = ctx.ny;
+    lq.ny = lc.ny;
+    lq.plane = n_rows * width;
     lq.data.clear();
-    lq.data.resize(n_rows * width, 1.0);
+    lq.data.resize(lq.plane * planes, 1.0);
     // Rows of the grid among the requested ones; everything else stays 1.
     let (g_lo, g_hi) = (rows.0.max(0), rows.1.min(ny - 1));
     if step.first || g_lo > g_hi {
         return;
     }
-    let stride = ctx.stride();
-    let pad = ctx.pad as i64;
-    let prev_row = |y: i32| -> Option<&[f32]> {
-        if y < 0 || y >= ny {
-            return None;
-        }
-        let (b, r) = row_loc[y as usize];
-        let rows = &prev[b as usize];
-        let i = r as usize * stride;
-        Some(&rows.data[i..i + stride])
-    };
-    let [ox, oy] = step.offset;
-    let p = step.passes as i32;
-    let w = &ctx.weights[step.passes as usize];
-    if p == 0 {
-        for y in g_lo..=g_hi {
-            if let Some(src) = prev_row(y + oy) {
-                let s0 = (pad + i64::from(ox)) as usize;
-                let d0 = (y - rows.0) as usize * width + 1;
-                lq.data[d0..d0 + nx].copy_from_slice(&src[s0..s0 + nx]);
+    let stride = lc.stride();
+    let pad = lc.pad as i64;
+    let gather = step.gather[li];
+    let [ox, oy] = gather.offset;
+    let p = gather.passes as i32;
+    let w = &ctx.weights[gather.passes as usize];
+    for c in 0..planes {
+        let prev_row = |y: i32| -> Option<&[f32]> {
+            if y < 0 || y >= ny {
+                return None;
             }
-        }
-        return;
-    }
-    // Pass along x: tmp rows for source rows [g_lo + oy − p, g_hi + oy + p].
-    let t0 = g_lo + oy - p;
-    let t_rows = (g_hi - g_lo + 2 * p + 1) as usize;
-    tmp.clear();
-    tmp.resize(t_rows * nx, 1.0);
-    for (tr, dst) in tmp.chunks_exact_mut(nx).enumerate() {
-        let Some(src) = prev_row(t0 + tr as i32) else {
-            continue;
+            let (b, r) = row_loc[y as usize];
+            let rows = &prev[b as usize].lights[li];
+            let i = c * rows.plane + r as usize * stride;
+            Some(&rows.data[i..i + stride])
         };
-        let s0 = (pad + i64::from(ox) - i64::from(p)) as usize;
-        weighted_sum(dst, w, |j| &src[s0 + j..s0 + j + nx]);
-    }
-    // Pass along y into L_q.
-    for y in g_lo..=g_hi {
-        let d0 = (y - rows.0) as usize * width + 1;
-        let dst = &mut lq.data[d0..d0 + nx];
-        let r0 = (y + oy - p - t0) as usize;
-        weighted_sum(dst, w, |j| &tmp[(r0 + j) * nx..(r0 + j + 1) * nx]);
+        let base = c * lq.plane;
+        if p == 0 {
+            for y in g_lo..=g_hi {
+                if let Some(src) = prev_row(y + oy) {
+                    let s0 = (pad + i64::from(ox)) as usize;
+                    let d0 = base + (y - rows.0) as usize * width + 1;
+                    lq.data[d0..d0 + nx].copy_from_slice(&src[s0..s0 + nx]);
+                }
+            }
+            continue;
+        }
+        // Pass along x: tmp rows for source rows [g_lo + oy − p, g_hi + oy + p].
+        let t0 = g_lo + oy - p;
+        let t_rows = (g_hi - g_lo + 2 * p + 1) as usize;
+        tmp.clear();
+        tmp.resize(t_rows * nx, 1.0);
+        for (tr, dst) in tmp.chunks_exact_mut(nx).enumerate() {
+            let Some(src) = prev_row(t0 + tr as i32) else {
+                continue;
+            };
+            let s0 = (pad + i64::from(ox) - i64::from(p)) as usize;
+            weighted_sum(dst, w, |j| &src[s0 + j..s0 + j + nx]);
+        }
+        // Pass along y into L_q.
+        for y in g_lo..=g_hi {
+            let d0 = base + (y - rows.0) as usize * width + 1;
+            let dst = &mut lq.data[d0..d0 + nx];
+            let r0 = (y + oy - p - t0) as usize;
+            weighted_sum(dst, w, |j| &tmp[(r0 + j) * nx..(r0 + j + 1) * nx]);
+        }
     }
 }
 
@@ -104,25 +116,28 @@ fn axpy(dst: &mut [f32], src: &[f32], w: f32) {
     }
 }
 
-/// `L'_q = L_q · t_q` on grid row `my`: `cells` holds `L_q` on entry and `L'_q` on return. Only
+/// `L'_q = L_q · t_q` of light `li` on grid row `my`: `data[c·plane + off ..][..nx]` holds the
+/// row of channel `c` of `L_q` on entry and of `L'_q` on return (`at = (off, plane)`). Only
 /// the cells whose light path in the slab meets the box are touched (`t = 1` elsewhere).
+#[allow(clippy::too_many_arguments)]
 pub(super) fn light_attenuate<T: Voxel>(
     ctx: &Ctx<'_, T>,
+    lc: &LightCtx,
+    li: usize,
     sl: &Slab,
     my: u32,
-    cells: &mut [f32],
+    data: &mut [f32],
+    at: (usize, usize),
     scratch: &mut Scratch,
 ) {
     let plan = ctx.plan;
-    let Some(l) = &plan.light else {
-        return;
-    };
+    let l = &ctx.pass.lights[li];
     let n = plan.n_sub as usize;
     let n1 = f64::from(plan.n_sub + 1);
     let count = ctx.count;
-    let nx = ctx.nx as u32;
-    let (x0, y0) = (f64::from(plan.grid.x0), f64::from(plan.grid.y0));
-    let f = sl.frac;
+    let nx = lc.nx as u32;
+    let (x0, y0) = (f64::from(l.grid.x0), f64::from(l.grid.y0));
+    let f = sl.frac[li];
     let cy = y0 + f64::from(my) + 0.5 - f[1];
     let b32 = plan.idx_ax.map(|v| v as f32);
     let mut lines = [Line {
@@ -149,15 +164,19 @@ pub(super) fn light_attenuate<T: Voxel>(
     if lo >= hi {
         return;
     }
+    let (off, plane) = at;
     let cls = &ctx.cls;
+    let rgb = ctx.channels == 3;
     match ctx.pi {
-        None => {
-            let t = &mut scratch.light;
+        None if !rgb => {
+            let cells = &mut data[off..off + lc.nx];
+            let t = &mut scratch.light[0];
+            let table = cls.tables.light_table(lc.table);
             for i in 0..=n {
                 let (s, e) = sp[i];
                 for c0 in (s..e).step_by(CHUNK) {
                     let len = (e - c0).min(CHUNK as u32) as usize;
-                    cls.light(lines[i], c0, len, t);
+                    cls.light(table, lines[i], c0, len, t);
                     let run = &mut cells[c0 as usize..c0 as usize + len];
                     for (c, &tr) in run.iter_mut().zip(t.iter()) {
                         *c *= tr;
@@ -165,8 +184,26 @@ pub(super) fn light_attenuate<T: Voxel>(
                 }
             }
         }
+        None => {
+            let t = &mut scratch.light;
+            let table = cls.tables.light_table_rgb(lc.table);
+            for i in 0..=n {
+                let (s, e) = sp[i];
+                for c0 in (s..e).step_by(CHUNK) {
+                    let len = (e - c0).min(CHUNK as u32) as usize;
+                    cls.light_rgb(table, lines[i], c0, len, t);
+                    for (c, tc) in t.iter().enumerate() {
+                        let start = c * plane + off + c0 as usize;
+                        for (v, &tr) in data[start..start + len].iter_mut().zip(tc.iter()) {
+                            *v *= tr;
+                        }
+                    }
+                }
+            }
+        }
         Some(pt) => {
-            let (to_pi, ps) = (ctx.to_pi, ctx.path_scale);
+            let (to_pi, ps) = (ctx.to_pi, lc.path_scale);
+            let own = plan.light_extinction;
             let within = |i: usize, mx: u32| mx >= sp[i].0 && mx < sp[i].1;
             let values = &mut scratch.values;
             for c0 in (lo..hi).step_by(CHUNK) {
@@ -185,7 +222,7 @@ pub(super) fn light_attenuate<T: Voxel>(
                 }
                 for mx in c0..c1 {
                     let j = (mx - c0) as usize;
-                    let mut od = 0.0f32;
+                    let mut od = [0.0f32; 3];
                     let mut cur = within(0, mx).then(|| values[0][j]);
                     for i in 0..=n {
                         let nxt = within(i + 1, mx).then(|| values[i + 1][j]);
@@ -195,12 +232,24 @@ pub(super) fn light_attenuate<T: Voxel>(
                             // Transparent scalar range: the segment's optical depth is 0.
                             if ctx.tf.any_opaque(f64::from(lo), f64::from(hi)) {
                                 let (sf, sb) = if ctx.ftb { (a, b) } else { (b, a) };
-                                od += preintegrated(pt, sf * to_pi, sb * to_pi)[3];
+                                if own {
+                                    let e = preintegrated_light(pt, sf * to_pi, sb * to_pi);
+                                    for c in 0..3 {
+                                        od[c] += e[c];
+                                    }
+                                } else {
+                                    od[0] += preintegrated(pt, sf * to_pi, sb * to_pi)[3];
+                                }
                             }
                         }
                         cur = nxt;
                     }
-                    cells[mx as usize] *= exp_neg(od * ps);
+                    if !own {
+                        od = [od[0]; 3];
+                    }
+                    for c in 0..ctx.channels {
+                        data[c * plane + off + mx as usize] *= exp_neg(od[c] * ps);
+                    }
                 }
             }
         }

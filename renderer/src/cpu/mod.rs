@@ -20,6 +20,10 @@
 //! - early ray termination trims each row's live span;
 //! - every buffer lives in [`CpuBackend`] and is reused: a warm frame allocates nothing per slice.
 
+//! - several lights, RGB buffers and a second slicing pass (lights from both hemispheres) run
+//!   the same stages per light and channel; the one-white-light case keeps its own kernels, so
+//!   it pays nothing for them.
+
 mod classify;
 mod composite;
 mod eye;
@@ -32,10 +36,10 @@ pub use classify::{CHUNK, Classifier, EyeChunk, Isa, Line};
 pub use sampler::{Sampler, Voxel, occupancy_mask, span};
 pub use tables::{SEGMENT_TABLE_SIZE, SegmentTables, exp_neg, preintegrated};
 
-use crate::plan::{FramePlan, Step};
+use crate::plan::{FramePlan, Pass, Step};
 use crate::preintegration::PreintegrationTable;
 use crate::reference::binomial;
-use crate::scene::{Fidelity, MAX_SUBSAMPLES};
+use crate::scene::{Fidelity, MAX_LIGHTS, MAX_SUBSAMPLES};
 use crate::tf_table::TfTable;
 use crate::{RenderError, StageSeconds};
 use multiversion::multiversion;
@@ -51,7 +55,8 @@ const MIN_BAND_ROWS: u32 = 8;
 const BANDS_PER_THREAD: u32 = 4;
 
 /// Light rows `[r0, r0 + rows)` of one band, `width = nx + 3` cells each: grid columns
-/// `−1 ..= nx + 1`, the outer ones held at 1 (reads outside the light buffer return 1).
+/// `−1 ..= nx + 1`, the outer ones held at 1 (reads outside the light buffer return 1). An RGB
+/// buffer holds its channels as consecutive planes of `plane` values.
 #[derive(Debug, Default)]
 struct RowBuf {
     data: Vec<f32>,
@@ -60,19 +65,21 @@ struct RowBuf {
     width: usize,
     nx: usize,
     ny: usize,
+    /// Values per channel plane (`rows · width`).
+    plane: usize,
 }
 
 impl RowBuf {
     #[inline(always)]
-    fn row(&self, r: i32) -> &[f32] {
-        let i = (r - self.r0) as usize * self.width;
+    fn row(&self, p: usize, r: i32) -> &[f32] {
+        let i = p * self.plane + (r - self.r0) as usize * self.width;
         &self.data[i..i + self.width]
     }
 
-    /// Bilinear read at continuous cell coordinate `(gx, gy)` (cell centres at integers), 1
-    /// outside the light buffer — as the reference's `light_read`.
+    /// Bilinear read of plane `p` at continuous cell coordinate `(gx, gy)` (cell centres at
+    /// integers), 1 outside the light buffer — as the reference's `light_read`.
     #[inline(always)]
-    fn read(&self, gx: f32, gy: f32) -> f32 {
+    fn read(&self, p: usize, gx: f32, gy: f32) -> f32 {
         let x = gx.max(-1.0).min(self.nx as f32);
         let y = gy.max(-1.0).min(self.ny as f32);
         // x + 1 ≥ 0: truncation is the floor (and no call to libm's floorf).
@@ -80,16 +87,18 @@ impl RowBuf {
         let (fx, fy) = (x - xi as f32, y - yi as f32);
         let col = (xi + 1) as usize;
         let row = ((yi - self.r0).max(0) as usize).min(self.rows.saturating_sub(2));
-        let a = &self.data[row * self.width + col..row * self.width + col + 2];
-        let b = &self.data[(row + 1) * self.width + col..(row + 1) * self.width + col + 2];
+        let base = p * self.plane;
+        let a = &self.data[base + row * self.width + col..base + row * self.width + col + 2];
+        let b = &self.data
+            [base + (row + 1) * self.width + col..base + (row + 1) * self.width + col + 2];
         let top = a[0] + fx * (a[1] - a[0]);
         let bot = b[0] + fx * (b[1] - b[0]);
         top + fy * (bot - top)
     }
 
-    /// [`RowBuf::read`] at `(gx0 + j, gy)` for `j < out.len()`: one row pair and one set of
-    /// weights when no read is clamped (contiguous, vectorisable), else read by read.
-    fn read_run(&self, gx0: f32, gy: f32, out: &mut [f32]) {
+    /// [`RowBuf::read`] of plane `p` at `(gx0 + j, gy)` for `j < out.len()`: one row pair and
+    /// one set of weights when no read is clamped (contiguous, vectorisable), else read by read.
+    fn read_run(&self, p: usize, gx0: f32, gy: f32, out: &mut [f32]) {
         let n = out.len();
         let y = gy.max(-1.0).min(self.ny as f32);
         let yi = (y + 1.0) as i32 - 1;
@@ -98,7 +107,7 @@ impl RowBuf {
         if n == 0 || gx0 < -1.0 || last >= self.nx as f32 || row < 0 || row as usize + 2 > self.rows
         {
             for (j, o) in out.iter_mut().enumerate() {
-                *o = self.read(gx0 + j as f32, gy);
+                *o = self.read(p, gx0 + j as f32, gy);
             }
             return;
         }
@@ -107,9 +116,9 @@ impl RowBuf {
         let fx = gx0 - xi as f32;
         let col = (xi + 1) as usize;
         let w = self.width;
-        let r = row as usize;
-        let a = &self.data[r * w + col..r * w + col + n + 1];
-        let b = &self.data[(r + 1) * w + col..(r + 1) * w + col + n + 1];
+        let r = p * self.plane + row as usize * w;
+        let a = &self.data[r + col..r + col + n + 1];
+        let b = &self.data[r + w + col..r + w + col + n + 1];
         bilinear_run(a, b, fx, fy, out);
     }
 }
@@ -126,13 +135,20 @@ fn bilinear_run(a: &[f32], b: &[f32], fx: f32, fy: f32, out: &mut [f32]) {
     }
 }
 
-/// The outgoing light `L'` of one band's grid rows `[g0, g0 + rows)`, each row `pad + nx + pad`
-/// cells with the pads held at 1.
+/// The outgoing light `L'` of one band's grid rows `[g0, g0 + rows)` of one light, each row
+/// `pad + nx + pad` cells with the pads held at 1; RGB: three planes of `plane` values.
 #[derive(Debug, Default)]
 struct LightRows {
     data: Vec<f32>,
     g0: u32,
     rows: u32,
+    plane: usize,
+}
+
+/// One band's outgoing light, every light of the pass.
+#[derive(Debug, Default)]
+struct BandOut {
+    lights: [LightRows; MAX_LIGHTS],
 }
 
 /// The premultiplied colour and transmittance `[C, T]` of one band's pixel rows.
@@ -143,16 +159,49 @@ struct Acc {
     /// Per row, the pixels that may still take samples (front to back: trimmed as rays
     /// terminate).
     live: Vec<(u32, u32)>,
+    /// The colour of the frame's earlier passes (empty in a one-pass frame).
+    carry: [Vec<f32>; 3],
+    /// The first pass's transmittance, the frame's (empty in a one-pass frame).
+    carry_t: Vec<f32>,
+}
+
+impl Acc {
+    /// Moves the finished pass into `carry` and starts the next pass from `[C = 0, T = 1]`.
+    fn next_pass(&mut self, width: u32) {
+        let pixels = self.t.len();
+        if self.carry_t.is_empty() {
+            std::mem::swap(&mut self.carry_t, &mut self.t);
+            for (c, k) in self.c.iter_mut().zip(&mut self.carry) {
+                std::mem::swap(c, k);
+            }
+        } else {
+            for (c, k) in self.c.iter().zip(&mut self.carry) {
+                for (x, y) in k.iter_mut().zip(c) {
+                    *x += y;
+                }
+            }
+        }
+        for c in &mut self.c {
+            c.clear();
+            c.resize(pixels, 0.0);
+        }
+        self.t.clear();
+        self.t.resize(pixels, 1.0);
+        self.live.fill((0, width));
+    }
 }
 
 /// A band's classified chunks: eye samples and raw values per lattice point (ray casting uses
-/// six value runs for the gradient), light transmittances, the light along a row.
+/// six value runs for the gradient), light transmittances (three for an RGB buffer), the light
+/// along a row, and the lights' summed radiance per channel.
 #[derive(Debug)]
 struct Scratch {
     eye: Vec<EyeChunk>,
     values: Vec<[f32; classify::CHUNK_LEN]>,
-    light: [f32; classify::CHUNK_LEN],
+    light: [[f32; classify::CHUNK_LEN]; 3],
     lk: [f32; CHUNK],
+    /// `Σ_l I_l,c · L_l,c` per pixel of a chunk (several lights or RGB).
+    radiance: [[f32; CHUNK]; 3],
 }
 
 impl Default for Scratch {
@@ -160,8 +209,9 @@ impl Default for Scratch {
         Scratch {
             eye: vec![EyeChunk::default(); MAX_LATTICE],
             values: vec![[0.0; classify::CHUNK_LEN]; MAX_LATTICE.max(6)],
-            light: [0.0; classify::CHUNK_LEN],
+            light: [[0.0; classify::CHUNK_LEN]; 3],
             lk: [0.0; CHUNK],
+            radiance: [[0.0; CHUNK]; 3],
         }
     }
 }
@@ -171,11 +221,11 @@ impl Default for Scratch {
 struct Band {
     p0: u32,
     p1: u32,
-    g0: u32,
-    g1: u32,
+    /// Per light of the pass: its grid rows `[g0, g1)`.
+    g: [(u32, u32); MAX_LIGHTS],
     acc: Acc,
-    /// `L_q` rows for the current step and (paper SCS) the previous one.
-    lq: [RowBuf; 2],
+    /// Per light: `L_q` rows for the current step and (paper SCS) the previous one.
+    lq: [[RowBuf; 2]; MAX_LIGHTS],
     tmp: Vec<f32>,
     scratch: Scratch,
     times: StageSeconds,
@@ -185,10 +235,10 @@ struct Band {
 #[derive(Debug)]
 pub struct CpuBackend {
     bands: Vec<Band>,
-    /// `L'` ping-pong: one `LightRows` per band in each.
-    outs: [Vec<LightRows>; 2],
-    /// Grid row → (band, row within the band's `LightRows`).
-    row_loc: Vec<(u32, u32)>,
+    /// `L'` ping-pong: one `BandOut` per band in each.
+    outs: [Vec<BandOut>; 2],
+    /// Per light: grid row → (band, row within the band's `LightRows`).
+    row_loc: [Vec<(u32, u32)>; MAX_LIGHTS],
     tables: Option<SegmentTables>,
     /// f32 volumes: the sanitised copy (NaN/Inf → 0, clamped to [0, 1]).
     sanitized: Vec<f32>,
@@ -213,27 +263,31 @@ enum Shade {
     Lerp,
 }
 
-/// The depths of one slab's lattice points and what the light grid looks like there.
+/// The depths of one slab's lattice points and what the light grids look like there.
 #[derive(Debug, Clone, Copy)]
 struct Slab {
     q: u32,
     z: [f64; MAX_LATTICE],
     /// Perspective scale of plane pixel coordinates at each lattice point (1 orthographic).
     s: [f64; MAX_LATTICE],
-    /// `frac(q·δ)`: where `L_q` is read.
-    frac: [f64; 2],
+    /// Per light of the pass, `frac(q·δ)`: where its `L_q` is read.
+    frac: [[f64; 2]; MAX_LIGHTS],
 }
 
 impl Slab {
-    fn new(plan: &FramePlan, q: u32) -> Slab {
-        let z0 = plan.plane_z(q);
-        let dz = plan.travel_sign() * plan.d / f64::from(plan.n_sub + 1);
+    fn new(plan: &FramePlan, pass: &Pass, q: u32) -> Slab {
+        let z0 = pass.plane_z(q);
+        let dz = pass.travel_sign() * plan.d / f64::from(plan.n_sub + 1);
         let z: [f64; MAX_LATTICE] = std::array::from_fn(|i| z0 + dz * i as f64);
+        let mut frac = [[0.0; 2]; MAX_LIGHTS];
+        for (f, l) in frac.iter_mut().zip(&pass.lights) {
+            *f = l.frac(q);
+        }
         Slab {
             q,
             z,
             s: z.map(|z| plan.scale(z)),
-            frac: plan.light.as_ref().map_or([0.0; 2], |l| l.frac(q)),
+            frac,
         }
     }
 }
@@ -252,9 +306,29 @@ struct StepWork {
     write_lq: bool,
 }
 
-/// Everything a band reads and nobody writes during a frame.
+/// One light of the pass as the bands see it.
+#[derive(Debug, Clone, Copy, Default)]
+struct LightCtx {
+    nx: usize,
+    ny: usize,
+    /// Padding (cells) on each side of an `L'` row.
+    pad: usize,
+    rad: [f32; 3],
+    path_scale: f32,
+    /// The light's segment tables (its index among the frame's lights).
+    table: usize,
+}
+
+impl LightCtx {
+    fn stride(&self) -> usize {
+        self.nx + 2 * self.pad
+    }
+}
+
+/// Everything a band reads and nobody writes during a pass.
 struct Ctx<'a, T> {
     plan: &'a FramePlan,
+    pass: &'a Pass,
     tf: &'a TfTable,
     cls: Classifier<'a, T>,
     /// Raw voxel value → pre-integration table coordinate.
@@ -263,24 +337,21 @@ struct Ctx<'a, T> {
     to_unit: f32,
     pi: Option<&'a PreintegrationTable>,
     weights: &'a [Vec<f32>],
-    nx: usize,
-    ny: usize,
-    /// Padding (cells) on each side of an `L'` row.
-    pad: usize,
+    /// The pass's lights (the first `n_lights`).
+    lights: [LightCtx; MAX_LIGHTS],
+    n_lights: usize,
+    /// Values per light-buffer cell (1 also without light).
+    channels: usize,
+    /// Several lights or an RGB buffer: the general shading (one scalar light keeps its own).
+    general: bool,
     /// Lattice points per slab (n + 1, or n + 2 with PI).
     count: usize,
     ftb: bool,
     eps: f32,
+    /// The ambient term of this pass (`k_a`, or 0 in a second pass) and `1 − k_a`.
     ka: f32,
-    rad: [f32; 3],
-    path_scale: f32,
+    kd: f32,
     timing: bool,
-}
-
-impl<T> Ctx<'_, T> {
-    fn stride(&self) -> usize {
-        self.nx + 2 * self.pad
-    }
 }
 
 impl Default for CpuBackend {
@@ -288,7 +359,7 @@ impl Default for CpuBackend {
         CpuBackend {
             bands: Vec::new(),
             outs: Default::default(),
-            row_loc: Vec::new(),
+            row_loc: Default::default(),
             tables: None,
             sanitized: Vec::new(),
             weights: Vec::new(),
@@ -322,8 +393,8 @@ impl CpuBackend {
     }
 
     /// Renders `plan`: linear RGBA (background composited, alpha = 1 − T), the last light
-    /// buffer `L_q` when `light_readback`, the number of non-finite f32 voxels replaced by 0,
-    /// and the stage times.
+    /// buffer `L_q` of every light when `light_readback`, the number of non-finite f32 voxels
+    /// replaced by 0, and the stage times.
     pub fn render(
         &mut self,
         plan: &FramePlan,
@@ -338,24 +409,30 @@ impl CpuBackend {
         } else {
             plan.d
         };
-        let path_scale = plan.light.as_ref().map_or(1.0, |l| l.path_scale);
+        let spec = tables::LightTables {
+            path_scales: plan.lights().map(|l| l.path_scale),
+            channels: plan.channels,
+            own_extinction: plan.light_extinction,
+        };
         if !self
             .tables
             .as_ref()
-            .is_some_and(|t| t.is_for(tf_version, delta, path_scale))
+            .is_some_and(|t| t.is_for(tf_version, delta, &spec))
         {
-            self.tables = Some(SegmentTables::build(tf, tf_version, delta, path_scale));
+            self.tables = Some(SegmentTables::build_for(tf, tf_version, delta, spec));
         }
         let t_up = Instant::now();
         let mut non_finite = 0;
         let mut occ = std::mem::take(&mut self.occupancy);
         occupancy_mask(&plan.occupancy, &mut occ);
         let bricks = plan.occupancy.bricks;
+        let skip = plan.pipeline.empty_space_skipping;
         let out = match &volume.voxels {
             Voxels::U8(v) => self.run(
                 plan,
                 tf,
                 Sampler::new(volume.dims, v, bricks, &occ),
+                skip,
                 255.0,
                 pi,
                 light_readback,
@@ -364,6 +441,7 @@ impl CpuBackend {
                 plan,
                 tf,
                 Sampler::new(volume.dims, v, bricks, &occ),
+                skip,
                 65535.0,
                 pi,
                 light_readback,
@@ -384,6 +462,7 @@ impl CpuBackend {
                     plan,
                     tf,
                     Sampler::new(volume.dims, &buf, bricks, &occ),
+                    skip,
                     1.0,
                     pi,
                     light_readback,
@@ -403,127 +482,158 @@ impl CpuBackend {
     }
 
     /// The frame on voxels of type `T`, whose largest raw value is `raw_max` (normalised 1).
+    #[allow(clippy::too_many_arguments)]
     fn run<T: Voxel>(
         &mut self,
         plan: &FramePlan,
         tf: &TfTable,
         vol: Sampler<'_, T>,
+        skip: bool,
         raw_max: f32,
         pi: Option<&PreintegrationTable>,
         light_readback: bool,
     ) -> Result<CpuFrame, RenderError> {
         let to_table = (SEGMENT_TABLE_SIZE - 1) as f32 / raw_max;
         let to_pi = pi.map_or(0.0, |t| (t.size - 1) as f32) / raw_max;
-        let has_light = plan.method.is_slice_based() && plan.light.is_some();
-        let (nx, ny) = if has_light {
-            (plan.grid.nx as usize, plan.grid.ny as usize)
-        } else {
-            (0, 0)
-        };
-        // Padding of L' rows: the largest shift plus kernel half-width of any step.
-        let pad = plan
-            .steps
+        let max_passes = plan
+            .passes
             .iter()
-            .map(|s| s.offset[0].unsigned_abs() as usize + s.passes as usize)
+            .flat_map(|p| {
+                p.steps
+                    .iter()
+                    .flat_map(move |s| s.gather[..p.lights.len()].iter().map(|g| g.passes))
+            })
             .max()
-            .unwrap_or(0)
-            + 1;
-        let max_passes = plan.steps.iter().map(|s| s.passes).max().unwrap_or(0) as usize;
+            .unwrap_or(0) as usize;
         while self.weights.len() <= max_passes {
             let p = self.weights.len() as u32;
             self.weights
                 .push(binomial(p).into_iter().map(|w| w as f32).collect());
         }
-        self.layout(plan, has_light, nx, ny, pad);
-        let tables = self
-            .tables
-            .as_ref()
-            .ok_or_else(|| RenderError::InvalidScene {
-                field: "transfer_function".into(),
-                message: "segment tables missing".into(),
-            })?;
-        let light = plan.light.as_ref();
-        let ctx = Ctx {
-            plan,
-            tf,
-            cls: Classifier {
-                vol,
-                tables,
-                to_table,
-                isa: self.isa,
-            },
-            to_pi,
-            to_unit: 1.0 / raw_max,
-            pi,
-            weights: &self.weights,
-            nx,
-            ny,
-            pad,
-            count: plan.n_sub as usize + 1 + usize::from(pi.is_some()),
-            ftb: plan.front_to_back,
-            eps: plan.eps_t as f32,
-            ka: plan.ambient as f32,
-            rad: light.map_or([0.0; 3], |l| l.radiance.map(|r| r as f32)),
-            path_scale: light.map_or(1.0, |l| l.path_scale as f32),
-            timing: self.stage_timing,
-        };
-        let mut light_out = None;
-        if !plan.method.is_slice_based() {
-            self.bands
-                .par_iter_mut()
-                .for_each(|b| raycast::raycast(&ctx, b));
-        } else if !has_light {
-            for job in &plan.eye_jobs {
-                let slab = Slab::new(plan, job.q);
-                self.bands.par_iter_mut().for_each(|b| {
-                    let t0 = ctx.timing.then(Instant::now);
-                    let Band {
-                        acc,
-                        p0,
-                        p1,
-                        times,
-                        scratch,
-                        ..
-                    } = b;
-                    for py in *p0..*p1 {
-                        eye::eye_composite(
-                            &ctx,
-                            &slab,
-                            Shade::Ambient,
-                            py,
-                            *p0,
-                            acc,
-                            scratch,
-                            None,
-                            None,
-                        );
-                    }
-                    if let Some(t0) = t0 {
-                        times.eye += t0.elapsed().as_secs_f64();
-                    }
-                });
+        self.layout_frame(plan);
+        let mut light_out = Vec::new();
+        let mut first_light = 0;
+        for (pi_index, pass) in plan.passes.iter().enumerate() {
+            if pi_index > 0 {
+                for b in &mut self.bands {
+                    b.acc.next_pass(plan.width);
+                }
             }
-        } else {
+            let propagates = pass.has_light();
+            let mut lights = [LightCtx::default(); MAX_LIGHTS];
+            for (i, (lc, l)) in lights.iter_mut().zip(&pass.lights).enumerate() {
+                // Padding of L' rows: the largest shift plus kernel half-width of any step.
+                let pad = pass
+                    .steps
+                    .iter()
+                    .map(|s| s.gather[i].offset[0].unsigned_abs() as usize + s.gather[i].passes as usize)
+                    .max()
+                    .unwrap_or(0)
+                    + 1;
+                *lc = LightCtx {
+                    nx: if propagates { l.grid.nx as usize } else { 0 },
+                    ny: if propagates { l.grid.ny as usize } else { 0 },
+                    pad,
+                    rad: l.radiance.map(|r| r as f32),
+                    path_scale: l.path_scale as f32,
+                    table: first_light + i,
+                };
+            }
+            let n_lights = pass.lights.len();
+            let channels = plan.channels.max(1);
+            self.layout_pass(plan, pass, &lights[..if propagates { n_lights } else { 0 }], channels);
+            let tables = self
+                .tables
+                .as_ref()
+                .ok_or_else(|| RenderError::InvalidScene {
+                    field: "transfer_function".into(),
+                    message: "segment tables missing".into(),
+                })?;
+            let ctx = Ctx {
+                plan,
+                pass,
+                tf,
+                cls: Classifier {
+                    vol,
+                    tables,
+                    to_table,
+                    isa: self.isa,
+                    skip,
+                },
+                to_pi,
+                to_unit: 1.0 / raw_max,
+                pi,
+                weights: &self.weights,
+                lights,
+                n_lights,
+                channels,
+                general: n_lights > 1 || channels > 1,
+                count: plan.n_sub as usize + 1 + usize::from(pi.is_some()),
+                ftb: pass.front_to_back,
+                eps: plan.eps_t as f32,
+                ka: if pass.ambient { plan.ambient as f32 } else { 0.0 },
+                kd: (1.0 - plan.ambient) as f32,
+                timing: self.stage_timing,
+            };
+            first_light += n_lights;
+            if !plan.method.is_slice_based() {
+                self.bands
+                    .par_iter_mut()
+                    .for_each(|b| raycast::raycast(&ctx, b));
+                continue;
+            }
+            if !propagates {
+                for job in &pass.eye_jobs {
+                    let slab = Slab::new(plan, pass, job.q);
+                    self.bands.par_iter_mut().for_each(|b| {
+                        let t0 = ctx.timing.then(Instant::now);
+                        let Band {
+                            acc,
+                            p0,
+                            p1,
+                            times,
+                            scratch,
+                            ..
+                        } = b;
+                        for py in *p0..*p1 {
+                            eye::eye_composite(
+                                &ctx,
+                                &slab,
+                                Shade::Ambient,
+                                py,
+                                *p0,
+                                acc,
+                                scratch,
+                                None,
+                            );
+                        }
+                        if let Some(t0) = t0 {
+                            times.eye += t0.elapsed().as_secs_f64();
+                        }
+                    });
+                }
+                continue;
+            }
             let shade = if plan.fidelity == Fidelity::Paper {
                 Shade::Front
             } else {
                 Shade::Local
             };
-            let mut jobs = plan.eye_jobs.iter().peekable();
-            let last = plan.steps.len().saturating_sub(1);
-            for (si, step) in plan.steps.iter().enumerate() {
-                let slab = Slab::new(plan, step.q);
+            let mut jobs = pass.eye_jobs.iter().peekable();
+            let last = pass.steps.len().saturating_sub(1);
+            for (si, step) in pass.steps.iter().enumerate() {
+                let slab = Slab::new(plan, pass, step.q);
                 // A band keeps this step's L_q and the previous one's: the jobs read those.
                 let eye = jobs.next_if(|j| j.ready == si).map(|j| {
                     debug_assert!(j.light + 1 >= si && j.next.is_none_or(|n| n == si));
                     let shade = if j.next.is_some() { Shade::Lerp } else { shade };
-                    (Slab::new(plan, j.q), shade)
+                    (Slab::new(plan, pass, j.q), shade)
                 });
                 let work = StepWork {
                     step: *step,
                     slab,
                     eye,
-                    keep_for_next: plan.need_next && step.occupied,
+                    keep_for_next: pass.need_next && step.occupied,
                     write_lq: light_readback && si == last,
                 };
                 let parity = si % 2;
@@ -537,16 +647,30 @@ impl CpuBackend {
                         run_step(&ctx, &work, parity, band, read, row_loc, out);
                     });
             }
-            if light_readback && !plan.steps.is_empty() {
-                let written = &self.outs[((plan.steps.len() - 1) % 2) ^ 1];
-                let mut l = Vec::with_capacity(nx * ny);
-                for rows in written {
-                    for r in 0..rows.rows as usize {
-                        let row = &rows.data[r * ctx.stride()..(r + 1) * ctx.stride()];
-                        l.extend_from_slice(&row[pad..pad + nx]);
+            if light_readback && !pass.steps.is_empty() {
+                let written = &self.outs[((pass.steps.len() - 1) % 2) ^ 1];
+                for (li, lc) in ctx.lights[..n_lights].iter().enumerate() {
+                    let stride = lc.stride();
+                    let mut l = Vec::with_capacity(lc.nx * lc.ny * channels);
+                    for out in written {
+                        let rows = &out.lights[li];
+                        for r in 0..rows.rows as usize {
+                            let row = |c: usize| {
+                                let i = c * rows.plane + r * stride + lc.pad;
+                                &rows.data[i..i + lc.nx]
+                            };
+                            if channels == 1 {
+                                l.extend_from_slice(row(0));
+                            } else {
+                                let (pr, pg, pb) = (row(0), row(1), row(2));
+                                for x in 0..lc.nx {
+                                    l.extend_from_slice(&[pr[x], pg[x], pb[x]]);
+                                }
+                            }
+                        }
                     }
+                    light_out.push(l);
                 }
-                light_out = Some(l);
             }
         }
         let rgba = self.finalize(plan);
@@ -564,39 +688,20 @@ impl CpuBackend {
         })
     }
 
-    /// Sizes the bands and buffers for this frame (no allocation when the frame is like the last).
-    fn layout(&mut self, plan: &FramePlan, has_light: bool, nx: usize, ny: usize, pad: usize) {
+    /// Sizes the bands and their accumulators for this frame (no allocation when the frame is
+    /// like the last).
+    fn layout_frame(&mut self, plan: &FramePlan) {
         let (w, h) = (plan.width, plan.height);
         let threads = rayon::current_num_threads().max(1) as u32;
         let nb = (h / MIN_BAND_ROWS).clamp(1, threads * BANDS_PER_THREAD);
         self.bands.resize_with(nb as usize, Band::default);
         for o in &mut self.outs {
-            o.resize_with(nb as usize, LightRows::default);
+            o.resize_with(nb as usize, BandOut::default);
         }
-        // Grid rows follow the pixel rows: grid row of a pixel row at mid depth.
-        let grid_row = |py: u32| -> u32 {
-            if !has_light {
-                return 0;
-            }
-            let z = plan.plane_z(plan.n_slabs / 2);
-            let s = plan.scale(z);
-            let hh = f64::from(h) * 0.5;
-            let gy = hh + (f64::from(py) + 0.5 - hh) * s - f64::from(plan.grid.y0) - 0.5;
-            gy.floor().clamp(0.0, ny as f64) as u32
-        };
-        let stride = nx + 2 * pad;
-        self.row_loc.clear();
-        self.row_loc.resize(ny, (0, 0));
         for (bi, band) in self.bands.iter_mut().enumerate() {
             let bi32 = bi as u32;
             band.p0 = h * bi32 / nb;
             band.p1 = h * (bi32 + 1) / nb;
-            band.g0 = if bi == 0 { 0 } else { grid_row(band.p0) };
-            band.g1 = if bi32 + 1 == nb {
-                ny as u32
-            } else {
-                grid_row(band.p1)
-            };
             let pixels = (band.p1 - band.p0) as usize * w as usize;
             let acc = &mut band.acc;
             for c in &mut acc.c {
@@ -607,18 +712,56 @@ impl CpuBackend {
             acc.t.resize(pixels, 1.0);
             acc.live.clear();
             acc.live.resize((band.p1 - band.p0) as usize, (0, w));
-            band.times = StageSeconds::default();
-            for y in band.g0..band.g1 {
-                self.row_loc[y as usize] = (bi32, y - band.g0);
+            for c in &mut acc.carry {
+                c.clear();
             }
+            acc.carry_t.clear();
+            band.times = StageSeconds::default();
         }
-        // Bands' grid rows are monotone, so they tile [0, ny).
-        for o in &mut self.outs {
-            for (band, rows) in self.bands.iter().zip(o.iter_mut()) {
-                rows.g0 = band.g0;
-                rows.rows = band.g1 - band.g0;
-                rows.data.clear();
-                rows.data.resize(rows.rows as usize * stride, 1.0);
+    }
+
+    /// Sizes the light rows of `pass`'s lights: each light's grid rows follow the pixel rows
+    /// (the grid row of a pixel row at mid depth), so each band owns a run of them.
+    fn layout_pass(&mut self, plan: &FramePlan, pass: &Pass, lights: &[LightCtx], channels: usize) {
+        let h = plan.height;
+        let nb = self.bands.len() as u32;
+        for (li, (lc, l)) in lights.iter().zip(&pass.lights).enumerate() {
+            let ny = lc.ny;
+            let grid_row = |py: u32| -> u32 {
+                let z = pass.plane_z(plan.n_slabs / 2);
+                let s = plan.scale(z);
+                let hh = f64::from(h) * 0.5;
+                let gy = hh + (f64::from(py) + 0.5 - hh) * s - f64::from(l.grid.y0) - 0.5;
+                gy.floor().clamp(0.0, ny as f64) as u32
+            };
+            let row_loc = &mut self.row_loc[li];
+            row_loc.clear();
+            row_loc.resize(ny, (0, 0));
+            for (bi, band) in self.bands.iter_mut().enumerate() {
+                let bi32 = bi as u32;
+                let g0 = if bi == 0 { 0 } else { grid_row(band.p0) };
+                let g1 = if bi32 + 1 == nb {
+                    ny as u32
+                } else {
+                    grid_row(band.p1)
+                };
+                band.g[li] = (g0, g1);
+                for y in g0..g1 {
+                    row_loc[y as usize] = (bi32, y - g0);
+                }
+            }
+            // Bands' grid rows are monotone, so they tile [0, ny).
+            let stride = lc.stride();
+            for o in &mut self.outs {
+                for (band, out) in self.bands.iter().zip(o.iter_mut()) {
+                    let rows = &mut out.lights[li];
+                    let (g0, g1) = band.g[li];
+                    rows.g0 = g0;
+                    rows.rows = g1 - g0;
+                    rows.plane = rows.rows as usize * stride;
+                    rows.data.clear();
+                    rows.data.resize(rows.plane * channels, 1.0);
+                }
             }
         }
     }
@@ -630,10 +773,25 @@ impl CpuBackend {
         let mut px = out.chunks_exact_mut(4);
         for b in &self.bands {
             let a = &b.acc;
-            let planes = a.c[0].iter().zip(&a.c[1]).zip(&a.c[2]).zip(&a.t);
-            // The band's planes first: when they end, the next pixel is not taken.
-            for ((((&r, &g), &bl), &t), o) in planes.zip(px.by_ref()) {
-                o.copy_from_slice(&[r + t * bg[0], g + t * bg[1], bl + t * bg[2], 1.0 - t]);
+            if a.carry_t.is_empty() {
+                let planes = a.c[0].iter().zip(&a.c[1]).zip(&a.c[2]).zip(&a.t);
+                // The band's planes first: when they end, the next pixel is not taken.
+                for ((((&r, &g), &bl), &t), o) in planes.zip(px.by_ref()) {
+                    o.copy_from_slice(&[r + t * bg[0], g + t * bg[1], bl + t * bg[2], 1.0 - t]);
+                }
+            } else {
+                // Several passes: their colours add, the transmittance is the first pass's.
+                let n = a.carry_t.len();
+                for (i, o) in (0..n).zip(px.by_ref()) {
+                    let t = a.carry_t[i];
+                    let c: [f32; 3] = std::array::from_fn(|k| a.carry[k][i] + a.c[k][i]);
+                    o.copy_from_slice(&[
+                        c[0] + t * bg[0],
+                        c[1] + t * bg[1],
+                        c[2] + t * bg[2],
+                        1.0 - t,
+                    ]);
+                }
             }
         }
         out
@@ -644,50 +802,70 @@ impl CpuBackend {
 #[derive(Debug)]
 pub struct CpuFrame {
     pub rgba: Vec<f32>,
-    pub light: Option<Vec<f32>>,
+    /// The last `L_q` of every light (cell-major, `channels` values per cell), when read back.
+    pub light: Vec<Vec<f32>>,
     pub non_finite_voxels: u64,
     pub upload_s: f64,
     pub stage_s: StageSeconds,
 }
 
-/// One band's part of one step: gather `L_q` for the rows it needs, composite the eye samples
-/// of its pixel rows, attenuate its light rows into `L'_q`.
+/// The light buffers an eye composite reads: per light of the pass, `L_q` and (paper SCS)
+/// `L_{q+1}`.
+struct EyeLights<'a> {
+    front: [&'a RowBuf; MAX_LIGHTS],
+    next: Option<[&'a RowBuf; MAX_LIGHTS]>,
+}
+
+/// One band's part of one step: gather `L_q` of every light for the rows it needs, composite
+/// the eye samples of its pixel rows, attenuate its light rows into `L'_q`.
 fn run_step<T: Voxel>(
     ctx: &Ctx<'_, T>,
     work: &StepWork,
     parity: usize,
     band: &mut Band,
-    read: &[LightRows],
-    row_loc: &[(u32, u32)],
-    out: &mut LightRows,
+    read: &[BandOut],
+    row_loc: &[Vec<(u32, u32)>; MAX_LIGHTS],
+    out: &mut BandOut,
 ) {
     let cur = parity;
-    // Rows of L_q this band needs: its own light rows, and what the bilinear light reads of
-    // its pixel rows touch (this step's eye, and with paper SCS the next step's).
-    let mut lo = band.g0 as i32;
-    let mut hi = band.g1 as i32 - 1;
-    let mut widen = |r: (i32, i32)| {
-        lo = lo.min(r.0);
-        hi = hi.max(r.1);
-    };
-    if let Some((es, _)) = &work.eye {
-        widen(eye::eye_rows(ctx, es, work.slab.frac[1], band.p0, band.p1));
-    }
-    if work.keep_for_next {
-        widen(eye::eye_rows(
-            ctx,
-            &work.slab,
-            work.slab.frac[1],
-            band.p0,
-            band.p1,
-        ));
-    }
-    let lo = lo.max(-1);
-    let hi = hi.min(ctx.ny as i32 + 1).max(lo);
     let t0 = ctx.timing.then(Instant::now);
-    {
+    for (li, lc) in ctx.lights[..ctx.n_lights].iter().enumerate() {
+        // Rows of L_q this band needs: its own light rows, and what the bilinear light reads
+        // of its pixel rows touch (this step's eye, and with paper SCS the next step's).
+        let (g0, g1) = band.g[li];
+        let mut lo = g0 as i32;
+        let mut hi = g1 as i32 - 1;
+        let mut widen = |r: (i32, i32)| {
+            lo = lo.min(r.0);
+            hi = hi.max(r.1);
+        };
+        if let Some((es, _)) = &work.eye {
+            widen(eye::eye_rows(ctx, li, es, work.slab.frac[li][1], band.p0, band.p1));
+        }
+        if work.keep_for_next {
+            widen(eye::eye_rows(
+                ctx,
+                li,
+                &work.slab,
+                work.slab.frac[li][1],
+                band.p0,
+                band.p1,
+            ));
+        }
+        let lo = lo.max(-1);
+        let hi = hi.min(lc.ny as i32 + 1).max(lo);
         let Band { lq, tmp, .. } = band;
-        light::light_propagate(ctx, &work.step, read, row_loc, &mut lq[cur], (lo, hi), tmp);
+        light::light_propagate(
+            ctx,
+            lc,
+            li,
+            &work.step,
+            read,
+            &row_loc[li],
+            &mut lq[li][cur],
+            (lo, hi),
+            tmp,
+        );
     }
     let t1 = ctx.timing.then(Instant::now);
     if let Some((es, shade)) = &work.eye {
@@ -700,22 +878,44 @@ fn run_step<T: Voxel>(
             scratch,
             ..
         } = band;
-        let (front, next): (&RowBuf, Option<&RowBuf>) = match shade {
-            Shade::Lerp => (&lq[1 - cur], Some(&lq[cur])),
-            _ => (&lq[cur], None),
+        let lights = match shade {
+            Shade::Lerp => EyeLights {
+                front: std::array::from_fn(|l| &lq[l][1 - cur]),
+                next: Some(std::array::from_fn(|l| &lq[l][cur])),
+            },
+            _ => EyeLights {
+                front: std::array::from_fn(|l| &lq[l][cur]),
+                next: None,
+            },
         };
         for py in *p0..*p1 {
-            eye::eye_composite(ctx, es, *shade, py, *p0, acc, scratch, Some(front), next);
+            eye::eye_composite(ctx, es, *shade, py, *p0, acc, scratch, Some(&lights));
         }
     }
     let t2 = ctx.timing.then(Instant::now);
-    let stride = ctx.stride();
-    for (r, my) in (band.g0..band.g1).enumerate() {
-        let dst = &mut out.data[r * stride + ctx.pad..r * stride + ctx.pad + ctx.nx];
-        let src = &band.lq[cur].row(my as i32)[1..=ctx.nx];
-        dst.copy_from_slice(src);
-        if work.step.occupied && !work.write_lq {
-            light::light_attenuate(ctx, &work.slab, my, dst, &mut band.scratch);
+    for (li, lc) in ctx.lights[..ctx.n_lights].iter().enumerate() {
+        let stride = lc.stride();
+        let (g0, g1) = band.g[li];
+        let rows = &mut out.lights[li];
+        let plane = rows.plane;
+        for (r, my) in (g0..g1).enumerate() {
+            for c in 0..ctx.channels {
+                let d0 = c * plane + r * stride + lc.pad;
+                let src = &band.lq[li][cur].row(c, my as i32)[1..=lc.nx];
+                rows.data[d0..d0 + lc.nx].copy_from_slice(src);
+            }
+            if work.step.occupied && !work.write_lq {
+                light::light_attenuate(
+                    ctx,
+                    lc,
+                    li,
+                    &work.slab,
+                    my,
+                    &mut rows.data,
+                    (r * stride + lc.pad, plane),
+                    &mut band.scratch,
+                );
+            }
         }
     }
     if let (Some(t0), Some(t1), Some(t2)) = (t0, t1, t2) {

@@ -16,7 +16,8 @@ use std::time::Instant;
 #[allow(clippy::needless_range_loop)]
 pub(super) fn raycast<T: Voxel>(ctx: &Ctx<'_, T>, band: &mut Band) {
     let plan = ctx.plan;
-    let (Some(first), Some(last)) = (plan.steps.first(), plan.steps.last()) else {
+    let pass = ctx.pass;
+    let (Some(first), Some(last)) = (pass.steps.first(), pass.steps.last()) else {
         return;
     };
     let t0 = ctx.timing.then(Instant::now);
@@ -29,14 +30,16 @@ pub(super) fn raycast<T: Voxel>(ctx: &Ctx<'_, T>, band: &mut Band) {
     let ipw = plan.idx_per_world.map(|c| c as f32);
     let (ka, eps) = (ctx.ka, ctx.eps);
     let pos = |px: u32, py: u32, k: u32| {
-        let z = plan.plane_z(k);
+        let z = pass.plane_z(k);
         let pp = plan.ray_pp(px, py, z);
         plan.index_pos(pp[0], pp[1], z)
     };
-    let light = plan
-        .light
-        .as_ref()
-        .map(|l| (l.dir.map(|c| c as f32), l.radiance.map(|c| c as f32)));
+    // Every light of the scene shades (none are propagated).
+    let mut lights = [([0f32; 3], [0f32; 3]); crate::scene::MAX_LIGHTS];
+    for (o, l) in lights.iter_mut().zip(&pass.lights) {
+        *o = (l.dir.map(|c| c as f32), l.radiance.map(|c| c as f32));
+    }
+    let lights = &lights[..pass.lights.len()];
     let cls = &ctx.cls;
     let Band { acc, scratch, .. } = band;
     let Scratch { eye, values, .. } = scratch;
@@ -68,7 +71,7 @@ pub(super) fn raycast<T: Voxel>(ctx: &Ctx<'_, T>, band: &mut Band) {
             'ray: while j0 < e && t >= eps {
                 let len = (e - j0).min(RAY_CHUNK) as usize;
                 cls.eye(line, j0, len, 0, ch);
-                if phong && light.is_some() {
+                if phong && !lights.is_empty() {
                     // Central differences of the raw scalar along each index axis.
                     for ax in 0..3 {
                         for (o, sign) in [(0usize, 1.0f32), (1, -1.0)] {
@@ -88,18 +91,20 @@ pub(super) fn raycast<T: Voxel>(ctx: &Ctx<'_, T>, band: &mut Band) {
                     }
                     let mut col = [ch.c[0][q], ch.c[1][q], ch.c[2][q]];
                     if phong {
-                        match &light {
-                            None => col = col.map(|x| x * ka),
-                            Some((ld, radiance)) => {
-                                let g: [f32; 3] = std::array::from_fn(|ax| {
-                                    0.5 * (values[2 * ax][q] - values[2 * ax + 1][q]) * ipw[ax]
-                                });
-                                let dot = |x: [f32; 3], y: [f32; 3]| {
-                                    x[0] * y[0] + x[1] * y[1] + x[2] * y[2]
-                                };
-                                // The gradient is in raw units: the threshold scales with them.
-                                let gv = [dot(g, u), dot(g, wv), dot(g, v)];
-                                let gl = dot(gv, gv).sqrt() * unit;
+                        if lights.is_empty() {
+                            col = col.map(|x| x * ka);
+                        } else {
+                            let g: [f32; 3] = std::array::from_fn(|ax| {
+                                0.5 * (values[2 * ax][q] - values[2 * ax + 1][q]) * ipw[ax]
+                            });
+                            let dot =
+                                |x: [f32; 3], y: [f32; 3]| x[0] * y[0] + x[1] * y[1] + x[2] * y[2];
+                            // The gradient is in raw units: the threshold scales with them.
+                            let gv = [dot(g, u), dot(g, wv), dot(g, v)];
+                            let gl = dot(gv, gv).sqrt() * unit;
+                            let mut diffuse = [0f32; 3];
+                            let mut specular = [0f32; 3];
+                            for (ld, radiance) in lights {
                                 let (diff, spec) = if gl < 1e-6 {
                                     (1.0, 0.0)
                                 } else {
@@ -109,10 +114,14 @@ pub(super) fn raycast<T: Voxel>(ctx: &Ctx<'_, T>, band: &mut Band) {
                                     let ndh = (dot(nrm, h) / hl).abs();
                                     (dot(nrm, *ld).abs(), ks * ndh.powf(shin))
                                 };
-                                for (cc, &rr) in col.iter_mut().zip(radiance) {
-                                    let shade = ka + (1.0 - ka) * kd * diff * rr;
-                                    *cc = *cc * shade + alpha * spec * rr;
+                                for c in 0..3 {
+                                    diffuse[c] += diff * radiance[c];
+                                    specular[c] += spec * radiance[c];
                                 }
+                            }
+                            for c in 0..3 {
+                                let shade = ka + (1.0 - ka) * kd * diffuse[c];
+                                col[c] = col[c] * shade + alpha * specular[c];
                             }
                         }
                     }

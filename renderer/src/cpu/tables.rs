@@ -14,46 +14,123 @@ use crate::tf_table::{TF_TABLE_SIZE, TfTable};
 /// interpolating the table is exactly the reference's interpolation).
 pub const SEGMENT_TABLE_SIZE: usize = TF_TABLE_SIZE;
 
+/// Which light tables a frame needs: one per light (in the plan's order), each scaled by that
+/// light's path length, scalar or RGB, from the eye's τ or the TF's own light extinction.
+#[derive(Debug, Clone)]
+pub struct LightTables<I> {
+    pub path_scales: I,
+    /// Values per light-buffer cell: 1 (or 0: no light) scalar, 3 RGB.
+    pub channels: usize,
+    /// The light's extinction is the TF's own per channel ([`TfTable::light`]).
+    pub own_extinction: bool,
+}
+
 /// The TF for one segment length: entry `j` is the scalar `s = j/(K − 1)`.
 #[derive(Debug, Clone)]
 pub struct SegmentTables {
-    key: (u64, u64, u64),
+    tf_version: u64,
+    delta: u64,
+    /// Path scales (bits) of the lights, channels, own extinction.
+    lights_key: Vec<u64>,
+    rgb: bool,
+    own: bool,
     /// `[c (r, g, b), τ·Δ]`; `K + 1` entries (the last repeated) so the upper neighbour of any
     /// entry needs no clamp.
     eye: Vec<[f32; 4]>,
-    /// `τ·Δ·path_scale`: the optical depth of the segment along the light; `K + 1` entries.
-    light: Vec<f32>,
+    /// Per light, `τ·Δ·path_scale`: the optical depth of the segment along the light; `K + 1`
+    /// entries (scalar light buffers).
+    light: Vec<Vec<f32>>,
+    /// Per light, `[τ_r, τ_g, τ_b, 0]·Δ·path_scale`, `K + 1` rows (RGB light buffers).
+    light_rgb: Vec<Vec<[f32; 4]>>,
 }
 
 impl SegmentTables {
+    /// The tables of one scalar light of path scale `path_scale` (tests and tools).
     pub fn build(tf: &TfTable, tf_version: u64, delta: f64, path_scale: f64) -> SegmentTables {
+        Self::build_for(
+            tf,
+            tf_version,
+            delta,
+            LightTables {
+                path_scales: [path_scale].into_iter(),
+                channels: 1,
+                own_extinction: false,
+            },
+        )
+    }
+
+    /// The tables of a frame's lights.
+    pub fn build_for(
+        tf: &TfTable,
+        tf_version: u64,
+        delta: f64,
+        spec: LightTables<impl Iterator<Item = f64>>,
+    ) -> SegmentTables {
         let k = SEGMENT_TABLE_SIZE;
         let mut eye: Vec<[f32; 4]> = tf
             .entries
             .iter()
             .map(|e| [e[0] as f32, e[1] as f32, e[2] as f32, (e[3] * delta) as f32])
             .collect();
-        let mut light: Vec<f32> = tf
-            .entries
-            .iter()
-            .map(|e| (e[3] * delta * path_scale) as f32)
-            .collect();
         debug_assert_eq!(eye.len(), k);
         eye.push(eye[k - 1]);
-        light.push(light[k - 1]);
+        let rgb = spec.channels == 3;
+        let own = spec.own_extinction;
+        let scales: Vec<f64> = spec.path_scales.collect();
+        // The light's τ per channel at entry i.
+        let tau = |i: usize| -> [f64; 3] {
+            if own {
+                tf.light_entry(i)
+            } else {
+                [tf.entries[i][3]; 3]
+            }
+        };
+        let (mut light, mut light_rgb) = (Vec::new(), Vec::new());
+        for &ps in &scales {
+            if rgb {
+                let mut t: Vec<[f32; 4]> = (0..k)
+                    .map(|i| {
+                        let l = tau(i);
+                        let f = |v: f64| (v * delta * ps) as f32;
+                        [f(l[0]), f(l[1]), f(l[2]), 0.0]
+                    })
+                    .collect();
+                t.push(t[k - 1]);
+                light_rgb.push(t);
+            } else {
+                let mut t: Vec<f32> = (0..k).map(|i| (tau(i)[0] * delta * ps) as f32).collect();
+                t.push(t[k - 1]);
+                light.push(t);
+            }
+        }
         SegmentTables {
-            key: Self::key(tf_version, delta, path_scale),
+            tf_version,
+            delta: delta.to_bits(),
+            lights_key: scales.iter().map(|s| s.to_bits()).collect(),
+            rgb,
+            own,
             eye,
             light,
+            light_rgb,
         }
     }
 
-    fn key(tf_version: u64, delta: f64, path_scale: f64) -> (u64, u64, u64) {
-        (tf_version, delta.to_bits(), path_scale.to_bits())
-    }
-
-    pub fn is_for(&self, tf_version: u64, delta: f64, path_scale: f64) -> bool {
-        self.key == Self::key(tf_version, delta, path_scale)
+    /// Whether these are the tables of `spec` for this TF and Δ (no allocation).
+    pub fn is_for(
+        &self,
+        tf_version: u64,
+        delta: f64,
+        spec: &LightTables<impl Iterator<Item = f64> + Clone>,
+    ) -> bool {
+        self.tf_version == tf_version
+            && self.delta == delta.to_bits()
+            && self.rgb == (spec.channels == 3)
+            && self.own == spec.own_extinction
+            && spec
+                .path_scales
+                .clone()
+                .map(f64::to_bits)
+                .eq(self.lights_key.iter().copied())
     }
 
     /// The eye rows, `K + 1` of them (the SIMD kernels gather from it).
@@ -61,9 +138,14 @@ impl SegmentTables {
         &self.eye
     }
 
-    /// The light optical depths, `K + 1` of them.
-    pub fn light_table(&self) -> &[f32] {
-        &self.light
+    /// Light `l`'s optical depths, `K + 1` of them (scalar light buffers).
+    pub fn light_table(&self, l: usize) -> &[f32] {
+        &self.light[l]
+    }
+
+    /// Light `l`'s optical depths per channel, `K + 1` rows (RGB light buffers).
+    pub fn light_table_rgb(&self, l: usize) -> &[[f32; 4]] {
+        &self.light_rgb[l]
     }
 
     /// `[c·α, α]` with `α = 1 − e^(−τΔ)` at table coordinate `x = s·(K − 1)`, `x ≥ 0`.
@@ -81,13 +163,23 @@ impl SegmentTables {
         ]
     }
 
-    /// Segment light transmittance `e^(−τΔ·path_scale)` at table coordinate `x`.
+    /// Segment light transmittance `e^(−τΔ·path_scale)` of light table `table` at table
+    /// coordinate `x`.
     #[inline(always)]
-    pub fn light(&self, x: f32) -> f32 {
+    pub fn light(table: &[f32], x: f32) -> f32 {
         let i = (x as usize).min(SEGMENT_TABLE_SIZE - 1);
         let f = x - i as f32;
-        let (a, b) = (self.light[i], self.light[i + 1]);
+        let (a, b) = (table[i], table[i + 1]);
         exp_neg(a + f * (b - a))
+    }
+
+    /// Segment light transmittance per channel of RGB light table `table` at `x`.
+    #[inline(always)]
+    pub fn light_rgb(table: &[[f32; 4]], x: f32) -> [f32; 3] {
+        let i = (x as usize).min(SEGMENT_TABLE_SIZE - 1);
+        let f = x - i as f32;
+        let (a, b) = (table[i], table[i + 1]);
+        std::array::from_fn(|c| exp_neg(a[c] + f * (b[c] - a[c])))
     }
 }
 
@@ -113,14 +205,31 @@ pub fn exp_neg(x: f32) -> f32 {
 /// `s·(K − 1)`, clamped): `[c (r, g, b), ∫τ]`, as [`PreintegrationTable::lookup`] does in f64.
 #[inline(always)]
 pub fn preintegrated(t: &PreintegrationTable, xf: f32, xb: f32) -> [f32; 4] {
-    let k = t.size;
+    bilinear(&t.data, t.size, xf, xb)
+}
+
+/// The light's optical depth per channel from the table's light plane (`[∫τ_r, ∫τ_g, ∫τ_b]`),
+/// as [`PreintegrationTable::lookup_light`]; `∫τ` in every channel without one.
+#[inline(always)]
+pub fn preintegrated_light(t: &PreintegrationTable, xf: f32, xb: f32) -> [f32; 3] {
+    match &t.light {
+        Some(plane) => {
+            let e = bilinear(plane, t.size, xf, xb);
+            [e[0], e[1], e[2]]
+        }
+        None => [preintegrated(t, xf, xb)[3]; 3],
+    }
+}
+
+#[inline(always)]
+fn bilinear(data: &[[f32; 4]], k: usize, xf: f32, xb: f32) -> [f32; 4] {
     let top = (k - 1) as f32;
     let (x, y) = (xf.max(0.0).min(top), xb.max(0.0).min(top));
     let i = (x as usize).min(k - 2);
     let j = (y as usize).min(k - 2);
     let (fx, fy) = (x - i as f32, y - j as f32);
-    let r0 = &t.data[j * k + i..j * k + i + 2];
-    let r1 = &t.data[(j + 1) * k + i..(j + 1) * k + i + 2];
+    let r0 = &data[j * k + i..j * k + i + 2];
+    let r1 = &data[(j + 1) * k + i..(j + 1) * k + i + 2];
     std::array::from_fn(|c| {
         let top = r0[0][c] + fx * (r0[1][c] - r0[0][c]);
         let bot = r1[0][c] + fx * (r1[1][c] - r1[0][c]);
@@ -159,26 +268,10 @@ mod tests {
         let step = TransferFunction {
             name: "custom".into(),
             points: vec![
-                crate::scene::ControlPoint {
-                    s: 0.0,
-                    color: [0.9, 0.8, 0.7],
-                    alpha: 0.0,
-                },
-                crate::scene::ControlPoint {
-                    s: 0.5,
-                    color: [0.9, 0.8, 0.7],
-                    alpha: 0.0,
-                },
-                crate::scene::ControlPoint {
-                    s: 0.5,
-                    color: [0.9, 0.8, 0.7],
-                    alpha: 1.0,
-                },
-                crate::scene::ControlPoint {
-                    s: 1.0,
-                    color: [0.9, 0.8, 0.7],
-                    alpha: 1.0,
-                },
+                crate::scene::ControlPoint::new(0.0, [0.9, 0.8, 0.7], 0.0),
+                crate::scene::ControlPoint::new(0.5, [0.9, 0.8, 0.7], 0.0),
+                crate::scene::ControlPoint::new(0.5, [0.9, 0.8, 0.7], 1.0),
+                crate::scene::ControlPoint::new(1.0, [0.9, 0.8, 0.7], 1.0),
             ],
         };
         let tfs = TransferFunction::PRESETS
@@ -198,7 +291,10 @@ mod tests {
                     let got = t.eye((s * (SEGMENT_TABLE_SIZE - 1) as f64) as f32);
                     worst = worst.max((f64::from(got[3]) - a).abs());
                     worst = worst.max((f64::from(got[0]) - e[0] * a).abs());
-                    let l = t.light((s * (SEGMENT_TABLE_SIZE - 1) as f64) as f32);
+                    let l = SegmentTables::light(
+                        t.light_table(0),
+                        (s * (SEGMENT_TABLE_SIZE - 1) as f64) as f32,
+                    );
                     worst = worst.max((f64::from(l) - (-e[3] * delta * 1.3).exp()).abs());
                 }
                 // On the step, τΔ rises by 2.5e4 per unit of s at Δ = 0.01: the f32 rounding of

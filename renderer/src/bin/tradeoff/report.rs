@@ -1,7 +1,8 @@
 //! The Markdown report (`docs/tradeoff.md`): the analogues of the paper's Table 1, Figure 5 and
 //! Figure 6, the aliasing-free settings under the stated threshold, the speed-ups over ICS, the
 //! Pareto fronts, default vs `paper` mode at equal cost, the "model only what a scene requires"
-//! savings, the stability table, and where the figures agree with the paper and where not.
+//! savings, what lights and RGB light buffers cost, the stability table, and where the figures
+//! agree with the paper and where not.
 //! Every number in it comes from the measurements passed in.
 
 use crate::analysis::{
@@ -9,6 +10,7 @@ use crate::analysis::{
     subsample_cost,
 };
 use crate::grid::{Setting, fidelity_name};
+use crate::light_costs::{LightCostRow, per_extra_light};
 use crate::measure::Measurement;
 use crate::savings::SavingRow;
 use crate::stability::StabilityRow;
@@ -51,6 +53,7 @@ pub struct ReportInput<'a> {
     pub threshold: f64,
     pub ref_checks: &'a [RefCheck],
     pub savings: &'a [SavingRow],
+    pub light_costs: &'a [LightCostRow],
     pub stability: &'a [StabilityRow],
     pub strips: &'a [Strip],
     pub plots: &'a [(String, String)],
@@ -686,6 +689,62 @@ pub fn render(inp: &ReportInput<'_>) -> String {
                 pct(r.saved()),
                 r.image_diff,
                 r.note
+            );
+        }
+        let _ = writeln!(o);
+    }
+
+    // Lights and light buffers.
+    if !inp.light_costs.is_empty() {
+        let _ = writeln!(o, "## What lights and RGB light buffers cost\n");
+        let _ = writeln!(
+            o,
+            "The savings' setting, median over the viewpoints, against the same frames with one \
+             white light and a scalar light buffer. \"lights\", \"buffer\" and \"passes\" are \
+             what the renderer modelled (its frame statistics).\n"
+        );
+        let _ = writeln!(
+            o,
+            "| scene | variant | lights | buffer | passes | time | × one light | image difference |\n|---|---|---:|---|---:|---:|---:|---:|"
+        );
+        for r in inp.light_costs {
+            let buffer = match r.buffer {
+                renderer::LightBuffer::None => "none",
+                renderer::LightBuffer::Scalar => "scalar",
+                renderer::LightBuffer::Rgb => "RGB",
+            };
+            let _ = writeln!(
+                o,
+                "| {} | {} | {} | {buffer} | {} | {} | {:.2}× | {} |",
+                r.scene,
+                r.variant,
+                r.lights,
+                r.passes,
+                ms_fmt(r.time_s),
+                r.relative(),
+                r.image_diff.map_or("—".into(), |d| format!("{d:.6}")),
+            );
+        }
+        let _ = writeln!(o);
+        let mut scenes: Vec<&str> = inp.light_costs.iter().map(|r| r.scene.as_str()).collect();
+        scenes.dedup();
+        for sc in scenes {
+            let rows: Vec<LightCostRow> = inp
+                .light_costs
+                .iter()
+                .filter(|r| r.scene == sc)
+                .cloned()
+                .collect();
+            let rgb = rows
+                .iter()
+                .find(|r| r.buffer == renderer::LightBuffer::Rgb && r.lights == 1)
+                .map(|r| r.relative() - 1.0);
+            let _ = writeln!(
+                o,
+                "- {sc}: RGB light buffers cost {} over the scalar buffer; each light after the first \
+                 costs {} of the one-light frame.",
+                rgb.map_or("—".into(), pct),
+                per_extra_light(&rows).map_or("—".into(), pct),
             );
         }
         let _ = writeln!(o);

@@ -1,10 +1,10 @@
 //! What each "model only what a scene requires" choice saves (ILLUMINATION.md), measured as the
 //! median frame time over the viewpoints with the choice and without it, same scene and views.
 //!
-//! The renderer's scene exposes: the light colour (white keeps a scalar light buffer, a
-//! coloured light is what would need RGB), `light = none`, and the TF (occupancy skipping is
-//! driven by τ > 0 per brick, so a TF whose opacity floor is a tiny positive value marks every
-//! brick occupied: that is how skipping is switched off here, at an image change we measure).
+//! The renderer's scene exposes: `rgb_light_buffer` (RGB light buffers where the scalar one is
+//! exact: the same image), no lights, and the TF (occupancy skipping is driven by τ > 0 per
+//! brick, so a TF whose opacity floor is a tiny positive value marks every brick occupied: that
+//! is how skipping is switched off here, at an image change we measure).
 //! The pre-integration table cache is measured through the frame statistics (build time of a
 //! new table vs a cached one).
 
@@ -86,29 +86,30 @@ pub fn run(
     let base = &scene.scene;
     let mut rows = Vec::new();
     let white = |s: &mut Scene| {
-        if let Some(l) = s.light.as_mut() {
+        if let Some(l) = s.lights.first_mut() {
             l.color = [1.0; 3];
+        }
+        for p in &mut s.transfer_function.points {
+            p.extinction = None;
         }
     };
     let (t_white, f_white) = median_over(r, vol, base, setting, cams, viewport, &white)?;
-    let (t_col, f_col) = median_over(r, vol, base, setting, cams, viewport, &|s: &mut Scene| {
-        if let Some(l) = s.light.as_mut() {
-            l.color = [1.0, 0.75, 0.5];
-        }
+    let (t_rgb, f_rgb) = median_over(r, vol, base, setting, cams, viewport, &|s: &mut Scene| {
+        white(s);
+        s.rgb_light_buffer = true;
     })?;
     rows.push(SavingRow {
         scene: scene.name.clone(),
-        choice: "scalar light buffer (white light) vs coloured light".into(),
+        choice: "scalar light buffer (achromatic absorption) vs RGB light buffer".into(),
         with_s: t_white,
-        without_s: t_col,
-        image_diff: mean_diff(&f_white, &f_col)?,
-        note: "the renderer keeps a scalar light buffer for coloured light too (the TF's \
-               absorption is achromatic; colour only scales the radiance), so there is no RGB \
-               buffer to switch on: the two cost the same by construction"
+        without_s: t_rgb,
+        image_diff: mean_diff(&f_white, &f_rgb)?,
+        note: "the same image: with achromatic extinction the RGB buffer is colour × the scalar \
+               one, so the renderer keeps the scalar buffer unless the TF is chromatic"
             .into(),
     });
     let (t_none, f_none) = median_over(r, vol, base, setting, cams, viewport, &|s: &mut Scene| {
-        s.light = None;
+        s.lights.clear();
     })?;
     rows.push(SavingRow {
         scene: scene.name.clone(),

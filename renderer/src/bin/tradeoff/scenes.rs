@@ -130,16 +130,21 @@ mod tests {
     fn committed_scenes_parse() {
         let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/tradeoff");
         let scenes = load_scenes(&dir, &[]).unwrap();
-        assert!(scenes.len() >= 5, "{}", scenes.len());
+        assert!(scenes.len() >= 7, "{}", scenes.len());
         let names: Vec<&str> = scenes.iter().map(|s| s.name.as_str()).collect();
         for want in [
             "heart-soft",
             "heart-sharp",
             "marschner-lobb",
             "sphere-plane",
+            "heart-chromatic",
+            "sphere-plane-key-fill",
         ] {
             assert!(names.contains(&want), "{names:?}");
         }
+        let by_name = |n: &str| scenes.iter().find(|s| s.name == n).unwrap();
+        assert!(by_name("heart-chromatic").scene.transfer_function.is_chromatic());
+        assert_eq!(by_name("sphere-plane-key-fill").scene.lights.len(), 2);
         for s in &scenes {
             assert!(
                 Scene::BUILTINS.contains(&s.scene_class.as_str()),

@@ -146,11 +146,7 @@ fn light_at(angle_deg: f32, back: bool) -> Light {
 }
 
 fn tf_step() -> TransferFunction {
-    let cp = |s, a| ControlPoint {
-        s,
-        color: [0.9, 0.8, 0.7],
-        alpha: a,
-    };
+    let cp = |s, a| ControlPoint::new(s, [0.9, 0.8, 0.7], a);
     TransferFunction {
         name: "custom".into(),
         points: vec![cp(0.0, 0.0), cp(0.5, 0.0), cp(0.5, 1.0), cp(1.0, 1.0)],
@@ -264,7 +260,7 @@ pub fn run(r: &mut Renderer, sphere: &Volume, cfg: &StabilityConfig) -> Result<V
         ("light from the back hemisphere", 30.0, true),
         ("light from behind, along the view", 0.0, true),
     ] {
-        let s = with(&base, |s| s.light = Some(light_at(angle, back)));
+        let s = with(&base, |s| s.lights = vec![light_at(angle, back)]);
         let rs = with(&s, |s| s.slice_distance = cfg.reference_d);
         let f = c.row(
             what,
@@ -290,11 +286,11 @@ pub fn run(r: &mut Renderer, sphere: &Volume, cfg: &StabilityConfig) -> Result<V
     // Back-to-front unshaded (k_a = 1: S = 1 whatever the light) against front-to-back (no light).
     let btf = with(&base, |s| {
         s.ambient = 1.0;
-        s.light = Some(light_at(30.0, true));
+        s.lights = vec![light_at(30.0, true)];
     });
     let ftb = with(&base, |s| {
         s.ambient = 1.0;
-        s.light = None;
+        s.lights.clear();
     });
     c.row(
         "unshaded back to front vs front to back",
