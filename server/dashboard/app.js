@@ -41,6 +41,8 @@
     prevCounts: null,
     token: sessionStorage.getItem('echo4d-token') || '',
   };
+  // Other scripts of the page (lights.js) follow the scene and the statistics through these.
+  const hooks = { scene: [], stats: [] };
 
   // ---------- connection state ----------
   function setConn(state, text) {
@@ -213,6 +215,7 @@
     $('now-counts').textContent = s.received + ' / ' + s.rendered;
     $('now-drops').textContent = s.skipped_stale + ' / ' + s.rejected;
     $('now-misses').textContent = String(s.deadline_misses);
+    for (const f of hooks.stats) f(s);
 
     const now = Date.now() / 1000;
     const tk = series.tick;
@@ -424,6 +427,7 @@
     }
     setRange('cam-az', e.camera_azimuth_deg);
     setRange('cam-el', e.camera_elevation_deg);
+    for (const f of hooks.scene) f(scene, e);
   }
 
   function effective(scene) {
@@ -431,9 +435,12 @@
     const pick = (v, dv, fallback) => (v != null ? v : dv != null ? dv : fallback);
     return {
       transfer_function: pick(scene.transfer_function, d.transfer_function, ''),
-      light_dir: pick(scene.light_dir, d.light_dir, null),
+      light_dir: pick(scene.light_dir,
+        scene.lights ? (scene.lights[0] || {}).direction : d.light_dir, null),
       camera_azimuth_deg: pick(scene.camera_azimuth_deg, d.camera_azimuth_deg, 0),
       camera_elevation_deg: pick(scene.camera_elevation_deg, d.camera_elevation_deg, 0),
+      lights: pick(scene.lights, d.lights, []),
+      extinction: scene.extinction,
     };
   }
 
@@ -564,6 +571,7 @@
   wrap.addEventListener('pointerup', endDrag);
   wrap.addEventListener('pointercancel', endDrag);
 
+  window.echo4dDashboard = { hooks, putScene, throttled, lightDir, lightAngles, setRange };
   setupCharts();
   connect();
 })();

@@ -127,6 +127,7 @@ impl Board {
         stats.estimated_error_mad = last.map(|d| d.error_mad);
         stats.settings_changes = b.changes;
         stats.last_decision = last.cloned();
+        stats.pipeline = b.latest.as_ref().map(|l| l.rendered.stats.pipeline);
     }
 }
 

@@ -1,8 +1,8 @@
 //! What the operator asks of each stream's picture, and the settings the controller turns.
 //!
-//! [`SceneRequest`] is a renderer scene preset with overrides (transfer function, light, camera,
-//! viewport) plus the constraints the controller must meet (method, latency budget, minimum
-//! accuracy); [`SceneUpdate`] changes part of it. [`SceneRequest::resolve`] turns a request and
+//! [`SceneRequest`] is a renderer scene preset with overrides (transfer function and its light
+//! extinction, lights, camera, viewport) plus the constraints the controller must meet (method,
+//! latency budget, minimum accuracy); [`SceneUpdate`] changes part of it. [`SceneRequest::resolve`] turns a request and
 //! the controller's [`Settings`] into the renderer's [`Scene`]: every range a scene has is the
 //! renderer's ([`Scene::validate`]); only the stream's own knobs (latency budget, accuracy bound)
 //! are checked here. [`Scenes`] holds the request of every stream.
@@ -107,7 +107,15 @@ pub struct SceneRequest {
     /// scene preset's.
     pub transfer_function: Option<String>,
     pub method: MethodChoice,
-    /// Light direction in view space (towards the light); normalised on update.
+    /// Chromatic extinction: the light's extinction per channel relative to the opacity's, given
+    /// to every control point of the TF (`renderer::ControlPoint::extinction`); `None` keeps the
+    /// TF's own.
+    pub extinction: Option<[f32; 3]>,
+    /// The lights (`renderer::Light`, at most `renderer::scene::MAX_LIGHTS`, each field
+    /// optional), replacing the preset's; `None` keeps the preset's, `[]` is ambient only.
+    /// Directions are normalised on update.
+    pub lights: Option<Vec<Light>>,
+    /// Light direction in view space (towards the light) of the first light; normalised on update.
     pub light_dir: Option<[f32; 3]>,
     /// Camera orbit around the volume centre, degrees; the azimuth is kept in [0, 360).
     pub camera_azimuth_deg: Option<f32>,
@@ -128,6 +136,8 @@ impl Default for SceneRequest {
             preset: "heart".to_owned(),
             transfer_function: None,
             method: MethodChoice::Auto,
+            extinction: None,
+            lights: None,
             light_dir: None,
             camera_azimuth_deg: None,
             camera_elevation_deg: None,
@@ -164,25 +174,32 @@ pub enum SceneUpdateError {
 }
 
 impl SceneUpdateError {
-    /// Names the request field a renderer scene error comes from.
-    fn from_scene(source: renderer::SceneError) -> Self {
+    /// Names the request field a renderer scene error comes from (`request` is the request
+    /// that made the scene: the first light's direction is `light_dir` where that set it).
+    fn from_scene(source: renderer::SceneError, request: &SceneRequest) -> Self {
         let path = match &source {
             renderer::SceneError::Invalid { field, .. } => field.as_str(),
             _ => "",
         };
-        let field = [
-            ("camera.azimuth_deg", "camera_azimuth_deg"),
-            ("camera.elevation_deg", "camera_elevation_deg"),
-            ("light.direction", "light_dir"),
-            ("viewport.", "viewport"),
-            ("transfer_function", "transfer_function"),
-            ("method", "method"),
-            ("slice_distance", "slice_distance"),
-            ("subsamples", "subsamples"),
-        ]
-        .into_iter()
-        .find(|(prefix, _)| path.starts_with(prefix))
-        .map_or("preset", |(_, f)| f);
+        let field = if path.starts_with("lights[0].direction") && request.light_dir.is_some() {
+            "light_dir"
+        } else if path.contains(".extinction") && request.extinction.is_some() {
+            "extinction"
+        } else {
+            [
+                ("camera.azimuth_deg", "camera_azimuth_deg"),
+                ("camera.elevation_deg", "camera_elevation_deg"),
+                ("lights", "lights"),
+                ("viewport.", "viewport"),
+                ("transfer_function", "transfer_function"),
+                ("method", "method"),
+                ("slice_distance", "slice_distance"),
+                ("subsamples", "subsamples"),
+            ]
+            .into_iter()
+            .find(|(prefix, _)| path.starts_with(prefix))
+            .map_or("preset", |(_, f)| f)
+        };
         SceneUpdateError::Scene { field, source }
     }
 }
@@ -194,6 +211,13 @@ pub struct SceneUpdate {
     pub preset: Option<String>,
     pub transfer_function: Option<String>,
     pub method: Option<MethodChoice>,
+    /// `Some(None)` (JSON `null`) goes back to the TF's own extinction.
+    #[serde(default, with = "double_option")]
+    pub extinction: Option<Option<[f32; 3]>>,
+    /// Replaces every light (and the direction `light_dir` gave, unless the update sets that
+    /// too); `Some(None)` (JSON `null`) goes back to the preset's lights.
+    #[serde(default, with = "double_option")]
+    pub lights: Option<Option<Vec<Light>>>,
     pub light_dir: Option<[f32; 3]>,
     pub camera_azimuth_deg: Option<f32>,
     pub camera_elevation_deg: Option<f32>,
@@ -204,18 +228,24 @@ pub struct SceneUpdate {
     pub max_error_mad: Option<Option<f64>>,
 }
 
+/// A field that may be absent (unchanged), `null` (cleared) or a value.
 mod double_option {
     use serde::{Deserialize, Deserializer, Serialize, Serializer};
 
-    pub fn serialize<S: Serializer>(v: &Option<Option<f64>>, s: S) -> Result<S::Ok, S::Error> {
+    pub fn serialize<S: Serializer, T: Serialize>(
+        v: &Option<Option<T>>,
+        s: S,
+    ) -> Result<S::Ok, S::Error> {
         match v {
             None => s.serialize_none(),
             Some(inner) => inner.serialize(s),
         }
     }
 
-    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Option<Option<f64>>, D::Error> {
-        Option::<f64>::deserialize(d).map(Some)
+    pub fn deserialize<'de, D: Deserializer<'de>, T: Deserialize<'de>>(
+        d: D,
+    ) -> Result<Option<Option<T>>, D::Error> {
+        Option::<T>::deserialize(d).map(Some)
     }
 }
 
@@ -238,7 +268,15 @@ impl SceneRequest {
         if let Some(e) = self.camera_elevation_deg {
             scene.camera.elevation_deg = e;
         }
-        if let (Some(d), Some(light)) = (self.light_dir, scene.light.as_mut()) {
+        if let Some(k) = self.extinction {
+            for p in &mut scene.transfer_function.points {
+                p.extinction = Some(k);
+            }
+        }
+        if let Some(lights) = &self.lights {
+            scene.lights.clone_from(lights);
+        }
+        if let (Some(d), Some(light)) = (self.light_dir, scene.lights.first_mut()) {
             light.direction = d;
         }
         Ok(scene)
@@ -248,7 +286,9 @@ impl SceneRequest {
     pub fn resolve(&self, settings: &Settings) -> Result<Scene, SceneUpdateError> {
         let mut scene = self.preset_scene()?;
         settings.apply(&mut scene);
-        scene.validate().map_err(SceneUpdateError::from_scene)?;
+        scene
+            .validate()
+            .map_err(|e| SceneUpdateError::from_scene(e, self))?;
         Ok(scene)
     }
 
@@ -265,14 +305,16 @@ impl SceneRequest {
             return Err(SceneUpdateError::MaxError(e));
         }
         let mut scene = self.preset_scene()?;
-        // A light direction is checked even where the preset has no light to aim.
-        if let (Some(d), None) = (self.light_dir, &scene.light) {
-            scene.light = Some(Light {
+        // A light direction is checked even where the scene has no light to aim.
+        if let (Some(d), true) = (self.light_dir, scene.lights.is_empty()) {
+            scene.lights.push(Light {
                 direction: d,
                 ..Light::default()
             });
         }
-        scene.validate().map_err(SceneUpdateError::from_scene)
+        scene
+            .validate()
+            .map_err(|e| SceneUpdateError::from_scene(e, self))
     }
 
     /// Applies `update` to a copy, checks it, and returns it normalised (unit light direction,
@@ -283,6 +325,12 @@ impl SceneRequest {
         s.preset = u.preset.unwrap_or(s.preset);
         s.transfer_function = u.transfer_function.or(s.transfer_function);
         s.method = u.method.unwrap_or(s.method);
+        s.extinction = u.extinction.unwrap_or(s.extinction);
+        if let Some(lights) = u.lights {
+            // New lights replace the direction the first one was given, unless set with them.
+            s.lights = lights;
+            s.light_dir = None;
+        }
         s.light_dir = u.light_dir.or(s.light_dir);
         s.camera_azimuth_deg = u.camera_azimuth_deg.or(s.camera_azimuth_deg);
         s.camera_elevation_deg = u.camera_elevation_deg.or(s.camera_elevation_deg);
@@ -290,9 +338,15 @@ impl SceneRequest {
         s.latency_budget_s = u.latency_budget_s.unwrap_or(s.latency_budget_s);
         s.max_error_mad = u.max_error_mad.unwrap_or(s.max_error_mad);
         s.validate()?;
-        if let Some(l) = &mut s.light_dir {
+        let unit = |l: &mut [f32; 3]| {
             let n = l.iter().map(|c| c * c).sum::<f32>().sqrt();
             l.iter_mut().for_each(|c| *c /= n);
+        };
+        if let Some(l) = &mut s.light_dir {
+            unit(l);
+        }
+        for l in s.lights.iter_mut().flatten() {
+            unit(&mut l.direction);
         }
         if let Some(a) = &mut s.camera_azimuth_deg {
             *a = a.rem_euclid(360.0);
@@ -420,6 +474,10 @@ mod tests {
             (r#"{"viewport":[0,10]}"#, "viewport"),
             (r#"{"latency_budget_s":-1}"#, "latency budget"),
             (r#"{"max_error_mad":0}"#, "max_error_mad"),
+            (r#"{"extinction":[-0.1,1,1]}"#, "extinction"),
+            (r#"{"lights":[{},{},{},{},{}]}"#, "lights"),
+            (r#"{"lights":[{"direction":[0,0,0]}]}"#, "lights"),
+            (r#"{"lights":[{"intensity":-1}]}"#, "lights"),
             // A valid field beside an invalid one: nothing of it is applied.
             (
                 r#"{"light_dir":[1,0,0],"preset":"nope"}"#,
@@ -485,6 +543,64 @@ mod tests {
         assert_eq!(ok.max_error_mad, Some(0.01));
         assert_eq!(scenes.get("s"), ok);
         assert_eq!(scenes.get("other"), SceneRequest::default());
+    }
+
+    #[test]
+    fn lights_and_extinction_reach_the_renderer_scene() {
+        let scenes = Scenes::new(SceneRequest::default());
+        let parse = |json: &str| serde_json::from_str::<SceneUpdate>(json).unwrap();
+        let settings = Settings::of(&Scene::default());
+        // The preset's one light, aimed by light_dir.
+        let r = scenes.update("s", &parse(r#"{"light_dir":[0,0,2]}"#)).unwrap();
+        let scene = r.resolve(&settings).unwrap();
+        assert_eq!(scene.lights.len(), 1);
+        assert_eq!(scene.lights[0].direction, [0.0, 0.0, 1.0]);
+        // Two lights replace it (and the direction light_dir gave); directions are normalised.
+        let r = scenes
+            .update(
+                "s",
+                &parse(
+                    r#"{"lights":[{"direction":[0,3,4],"color":[1,0.5,0.2]},{"direction":[0,0,-1],"intensity":0.5,"softness_deg":40}],
+                        "extinction":[0.4,0.8,1]}"#,
+                ),
+            )
+            .unwrap();
+        assert_eq!(r.light_dir, None);
+        let scene = r.resolve(&settings).unwrap();
+        assert_eq!(scene.lights.len(), 2);
+        assert_eq!(scene.lights[0].direction, [0.0, 0.6, 0.8]);
+        assert_eq!(scene.lights[0].color, [1.0, 0.5, 0.2]);
+        assert_eq!(scene.lights[1].intensity, 0.5);
+        assert_eq!(scene.lights[1].softness_deg, 40.0);
+        assert!(scene.transfer_function.is_chromatic());
+        // light_dir then aims the first of them.
+        let r = scenes.update("s", &parse(r#"{"light_dir":[1,0,0]}"#)).unwrap();
+        let scene = r.resolve(&settings).unwrap();
+        assert_eq!(scene.lights[0].direction, [1.0, 0.0, 0.0]);
+        assert_eq!(scene.lights[1].direction, [0.0, 0.0, -1.0]);
+        // A bad light names `lights`, a bad first direction from light_dir names `light_dir`.
+        let e = scenes
+            .update("s", &parse(r#"{"light_dir":[0,0,0]}"#))
+            .unwrap_err();
+        assert!(e.to_string().starts_with("light_dir"), "{e}");
+        // No lights at all: ambient only; null goes back to the preset's.
+        let r = scenes.update("s", &parse(r#"{"lights":[]}"#)).unwrap();
+        assert!(r.resolve(&settings).unwrap().lights.is_empty());
+        let r = scenes
+            .update("s", &parse(r#"{"lights":null,"extinction":null}"#))
+            .unwrap();
+        let scene = r.resolve(&settings).unwrap();
+        assert_eq!(scene.lights, Scene::builtin("heart").unwrap().lights);
+        assert!(!scene.transfer_function.is_chromatic());
+        // A misspelt light field is refused by the JSON reader.
+        assert!(serde_json::from_str::<SceneUpdate>(r#"{"lights":[{"intensty":1}]}"#).is_err());
+        // Older bodies and files (one light by direction, no new fields) read as before.
+        let old: SceneRequest = serde_json::from_str(
+            r#"{"preset":"shell","light_dir":[0,0,1],"viewport":[64,64],"latency_budget_s":0.1}"#,
+        )
+        .unwrap();
+        assert_eq!(old.lights, None);
+        assert_eq!(old.resolve(&settings).unwrap().lights.len(), 1);
     }
 
     #[test]

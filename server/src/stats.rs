@@ -243,6 +243,10 @@ pub struct StreamStats {
     pub estimated_error_mad: Option<f64>,
     pub settings_changes: u64,
     pub last_decision: Option<Decision>,
+    /// What the renderer modelled for the last frame (lights, light buffer, passes, early
+    /// termination, skipping, crop, pre-integration); `None` before the first frame.
+    #[serde(default)]
+    pub pipeline: Option<renderer::Pipeline>,
     pub scene: SceneRequest,
 }
 

@@ -310,6 +310,59 @@ async fn dashboard_in_headless_chromium() {
         "{api_dir:?}"
     );
 
+    // A fill light and the light extinction through the lights controls (lights.js); the
+    // pipeline the renderer chose is shown.
+    js(
+        &c,
+        r#"
+        const set = (id, v) => {
+            const el = document.getElementById(id);
+            el.value = String(v);
+            el.dispatchEvent(new Event('input', { bubbles: true }));
+            el.dispatchEvent(new Event('change', { bubbles: true }));
+        };
+        const fill = document.getElementById('fill-on');
+        fill.checked = true;
+        fill.dispatchEvent(new Event('change', { bubbles: true }));
+        set('fill-int', 0.6);
+        set('ext-r', 0.5);
+        return true;
+    "#,
+    )
+    .await;
+    let t0 = Instant::now();
+    loop {
+        let s = demo.handle.scene(&demo.stream).expect("stream");
+        let lights = s.lights.unwrap_or_default();
+        let fill_ok = lights.len() == 2 && (lights[1].intensity - 0.6).abs() < 1e-6;
+        if fill_ok && s.extinction == Some([0.5, 1.0, 1.0]) {
+            // The key light keeps the direction the sliders gave it.
+            assert!(
+                lights[0]
+                    .direction
+                    .iter()
+                    .zip(want)
+                    .all(|(g, w)| (g - w).abs() < 1e-3),
+                "{:?}",
+                lights[0].direction
+            );
+            break;
+        }
+        assert!(
+            t0.elapsed() < WAIT,
+            "lights never reached the server: {lights:?} {:?}",
+            s.extinction
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    wait_js(
+        &c,
+        "the pipeline shown",
+        "return document.getElementById('now-pipeline').textContent",
+        |v| v.as_str().is_some_and(|t| t != "–" && t.contains("light")),
+    )
+    .await;
+
     // Orbit by dragging on the image: 60 px to the left is +30° of azimuth.
     // The page shows the preset's azimuth while the stream leaves it unset.
     let az0 = js(&c, "return Number(document.getElementById('cam-az').value)")

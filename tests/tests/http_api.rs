@@ -41,6 +41,7 @@ async fn dashboard_files_and_path_tricks() {
     assert!(html.contains("vendor/uPlot.iife.min.js") && html.contains("app.js"));
     for (path, ctype, needle) in [
         ("/app.js", "text/javascript; charset=utf-8", "WebSocket"),
+        ("/lights.js", "text/javascript; charset=utf-8", "echo4dDashboard"),
         ("/app.css", "text/css; charset=utf-8", "#image-wrap"),
         (
             "/vendor/uPlot.iife.min.js",
@@ -292,6 +293,34 @@ async fn scene_updates_and_bad_input_change_nothing() {
     .await;
     assert_eq!(r.status, 200, "{}", r.text());
     assert_eq!(demo.handle.scene("heart").unwrap().max_error_mad, None);
+    // Several lights and chromatic extinction; the stream reports its pipeline.
+    let r = put_json(
+        a,
+        "/api/scene?stream=heart",
+        r#"{"lights":[{"direction":[0,3,4]},{"direction":[0,0,-1],"intensity":0.5}],"extinction":[0.4,0.8,1]}"#,
+        None,
+    )
+    .await;
+    assert_eq!(r.status, 200, "{}", r.text());
+    let s = r.json();
+    assert_eq!(s["lights"][0]["direction"], serde_json::json!([0.0, 0.6, 0.8]));
+    assert_eq!(s["lights"][1]["intensity"], 0.5);
+    assert_eq!(s["extinction"], serde_json::json!([0.4, 0.8, 1.0]));
+    assert_eq!(demo.handle.scene("heart").unwrap().lights.unwrap().len(), 2);
+    let streams = get(a, "/api/streams").await.json();
+    assert!(
+        streams[0].as_object().unwrap().contains_key("pipeline"),
+        "{streams}"
+    );
+    let r = put_json(
+        a,
+        "/api/scene?stream=heart",
+        r#"{"lights":null,"extinction":null}"#,
+        None,
+    )
+    .await;
+    assert_eq!(r.status, 200, "{}", r.text());
+    assert_eq!(demo.handle.scene("heart").unwrap().lights, None);
 
     let reference = scene_now(a).await;
     let cases: &[(&str, u16, &str)] = &[
@@ -317,6 +346,10 @@ async fn scene_updates_and_bad_input_change_nothing() {
         (r#"{"max_error_mad":5}"#, 422, "max_error_mad"),
         (r#"{"max_error_mad":0}"#, 422, "max_error_mad"),
         (r#"{"light_dir":[0,0,0]}"#, 422, "light_dir"),
+        (r#"{"lights":[{},{},{},{},{}]}"#, 422, "lights"),
+        (r#"{"lights":[{"direction":[0,0,0]}]}"#, 422, "lights"),
+        (r#"{"extinction":[-1,1,1]}"#, 422, "extinction"),
+        (r#"{"lights":[{"intensty":1}]}"#, 400, "invalid scene update"),
         (r#"{"viewport":[0,64]}"#, 422, "viewport"),
         (r#"{"viewport":[64,100000]}"#, 422, "viewport"),
         (

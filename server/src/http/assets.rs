@@ -33,6 +33,7 @@ const fn asset(path: &'static str, content_type: &'static str, body: &'static [u
 pub const ASSETS: &[Asset] = &[
     asset("/", HTML, include_bytes!("../../dashboard/index.html")),
     asset("/app.js", JS, include_bytes!("../../dashboard/app.js")),
+    asset("/lights.js", JS, include_bytes!("../../dashboard/lights.js")),
     asset("/app.css", CSS, include_bytes!("../../dashboard/app.css")),
     asset(
         "/vendor/uPlot.iife.min.js",

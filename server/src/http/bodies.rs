@@ -2,7 +2,7 @@
 //! and the control options.
 
 use renderer::Method;
-use renderer::scene::{MAX_AZIMUTH_DEG, MAX_ELEVATION_DEG, MAX_VIEWPORT};
+use renderer::scene::{MAX_AZIMUTH_DEG, MAX_ELEVATION_DEG, MAX_EXTINCTION, MAX_LIGHTS, MAX_VIEWPORT};
 use serde::{Deserialize, Serialize};
 
 use super::state::{AppState, HttpStatus};
@@ -37,6 +37,8 @@ pub struct PresetDefaults {
     pub transfer_function: String,
     /// `null`: the preset renders without a light (ambient only).
     pub light_dir: Option<[f32; 3]>,
+    /// Every light of the preset (`light_dir` is the first one's direction).
+    pub lights: Vec<renderer::Light>,
     pub camera_azimuth_deg: f32,
     pub camera_elevation_deg: f32,
 }
@@ -56,6 +58,10 @@ pub struct Options {
     pub max_camera_elevation_deg: f32,
     pub max_camera_azimuth_deg: f32,
     pub max_error_mad: f64,
+    /// Most lights a scene may have (`lights`).
+    pub max_lights: usize,
+    /// Largest per-channel light extinction (`extinction`), relative to the opacity's.
+    pub max_extinction: f32,
     pub body_limit_bytes: usize,
     pub token_required: bool,
 }
@@ -72,7 +78,8 @@ pub fn options_value(state: &AppState) -> Options {
                     name,
                     PresetDefaults {
                         transfer_function: s.transfer_function.name.clone(),
-                        light_dir: s.light.map(|l| l.direction),
+                        light_dir: s.lights.first().map(|l| l.direction),
+                        lights: s.lights.clone(),
                         camera_azimuth_deg: s.camera.azimuth_deg,
                         camera_elevation_deg: s.camera.elevation_deg,
                     },
@@ -85,6 +92,8 @@ pub fn options_value(state: &AppState) -> Options {
         max_camera_elevation_deg: MAX_ELEVATION_DEG,
         max_camera_azimuth_deg: MAX_AZIMUTH_DEG,
         max_error_mad: MAX_ERROR_MAD,
+        max_lights: MAX_LIGHTS,
+        max_extinction: MAX_EXTINCTION,
         body_limit_bytes: state.cfg.body_limit_bytes,
         token_required: state.cfg.token.is_some(),
     }
