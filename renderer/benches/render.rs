@@ -5,8 +5,9 @@
 //! the same frame on the f64 reference and on the GPU path (lavapipe here) with the ratio to the
 //! CPU path. Then: what a sub-sample costs against a slice step, the live target (128³ heart at
 //! 256²), the peer rows (VTK's shadowed GPU ray caster and its CPU fixed-point ray caster, when
-//! `vtk` is installed for python3: `benches/vtk_peer.py`), what "model only what a scene requires"
-//! saves, and the pre-integration rebuild.
+//! `vtk` is installed for python3: `benches/vtk_peer.py`), what each part of the pipeline a scene
+//! needs costs (skipping, light propagation, scalar vs RGB light buffers, each extra light, a
+//! second pass for a light from behind, early termination), and the pre-integration rebuild.
 //!
 //! `cargo bench -p renderer --bench render -- [--quick] [--sizes 128,256] [--viewports 256,512]
 //!  [--methods ics,scs] [--backends cpu,reference,gpu] [--slow 128x256] [--frames N] [--d 1.0]
@@ -423,44 +424,94 @@ fn peers(r: &mut Renderer, frames: u32) {
     }
 }
 
-/// What "model only what a scene requires" saves on the CPU path.
+/// What each part of the pipeline costs on the CPU path: the base frame (ICS, one white light,
+/// scalar buffer) against the same frame with one scene property changed.
 fn savings(r: &mut Renderer, vol: &Volume, n: u32, w: u32, d: f32, frames: u32) {
-    println!("\n| saving ({n}³, {w}², CPU path) | variant | ms | slices |");
-    println!("|---|---|---|---|");
+    println!("
+| pipeline part ({n}³, {w}², ICS d = {d}, CPU path) | variant | pipeline | ms | slices |");
+    println!("|---|---|---|---|---|");
     let base = heart(Method::Ics, d, w);
-    let variants: Vec<(&str, &str, Scene)> = vec![
-        ("empty-space skipping", "on", base.clone()),
+    let key = base.lights[0];
+    let light = |direction: [f32; 3]| renderer::Light { direction, ..key };
+    let front = [[0.6, -0.2, 0.77], [-0.1, -0.7, 0.7], [0.5, 0.6, 0.6]];
+    let with = |edit: &dyn Fn(&mut Scene)| {
+        let mut s = base.clone();
+        edit(&mut s);
+        s
+    };
+    let chromatic = |s: &mut Scene| {
+        for p in &mut s.transfer_function.points {
+            p.extinction = Some([0.35, 0.7, 1.0]);
+        }
+    };
+    let variants: Vec<(&str, String, Scene)> = vec![
+        ("empty-space skipping", "on".into(), base.clone()),
         (
             "empty-space skipping",
-            "off",
-            Scene {
-                empty_space_skipping: false,
-                ..base.clone()
-            },
+            "off".into(),
+            with(&|s| s.empty_space_skipping = false),
         ),
-        ("light propagation", "light", base.clone()),
+        ("light propagation", "one light".into(), base.clone()),
         (
             "light propagation",
-            "no light (ambient only)",
-            Scene {
-                lights: Vec::new(),
-                ..base.clone()
-            },
+            "no light (ambient only)".into(),
+            with(&|s| s.lights.clear()),
         ),
-        ("early termination", "on (ε = 1/512)", base.clone()),
+        (
+            "light propagation",
+            "a light of intensity 0 (left out)".into(),
+            with(&|s| s.lights[0].intensity = 0.0),
+        ),
+        ("light buffer", "scalar (white light)".into(), base.clone()),
+        (
+            "light buffer",
+            "scalar (coloured light)".into(),
+            with(&|s| s.lights[0].color = [1.0, 0.8, 0.6]),
+        ),
+        (
+            "light buffer",
+            "RGB (asked for: the same image)".into(),
+            with(&|s| s.rgb_light_buffer = true),
+        ),
+        (
+            "light buffer",
+            "RGB (chromatic extinction)".into(),
+            with(&chromatic),
+        ),
+        (
+            "lights",
+            "2, viewer's side".into(),
+            with(&|s| s.lights = vec![key, light(front[0])]),
+        ),
+        (
+            "lights",
+            "3, viewer's side".into(),
+            with(&|s| s.lights = vec![key, light(front[0]), light(front[1])]),
+        ),
+        (
+            "lights",
+            "4, viewer's side".into(),
+            with(&|s| {
+                s.lights = vec![key, light(front[0]), light(front[1]), light(front[2])]
+            }),
+        ),
+        (
+            "lights",
+            "2, one from behind (two passes)".into(),
+            with(&|s| s.lights = vec![key, light([0.3, 0.4, -0.85])]),
+        ),
+        ("early termination", "on (ε = 1/512)".into(), base.clone()),
         (
             "early termination",
-            "off",
-            Scene {
-                early_termination: 0.0,
-                ..base.clone()
-            },
+            "off".into(),
+            with(&|s| s.early_termination = 0.0),
         ),
     ];
     for (what, variant, s) in variants {
         let t = time(r, vol, &s, frames);
         println!(
-            "| {what} | {variant} | {:.1} | {} |",
+            "| {what} | {variant} | {} | {:.1} | {} |",
+            t.stats.pipeline,
             t.render_s * 1e3,
             t.stats.slices
         );

@@ -182,7 +182,7 @@ fn main() -> Result<()> {
     }
     let s = &frame.stats;
     eprintln!(
-        "{}: {} {}x{} d={} n={} slices={} skipped={} upload={:.1} ms render={:.1} ms clamp={} ({:.1}°) pi_rebuilt={} ({:.1} ms)",
+        "{}: {} {}x{} d={} n={} slices={} skipped={} upload={:.1} ms render={:.1} ms clamp={} ({:.1}°) pi_rebuilt={} ({:.1} ms) pipeline: {}",
         r.backend_description(),
         scene.method,
         frame.width,
@@ -196,7 +196,8 @@ fn main() -> Result<()> {
         s.light_clamped,
         s.clamp_angle_deg,
         s.preintegration_rebuilt,
-        s.preintegration_build_s * 1e3
+        s.preintegration_build_s * 1e3,
+        s.pipeline
     );
     Ok(())
 }

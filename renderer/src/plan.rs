@@ -229,6 +229,36 @@ pub struct Pipeline {
     pub preintegration: bool,
 }
 
+impl std::fmt::Display for Pipeline {
+    /// e.g. "2 lights, RGB buffer, 2 passes, early termination, skipping".
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self.lights {
+            0 => f.write_str("no light")?,
+            1 => f.write_str("1 light")?,
+            n => write!(f, "{n} lights")?,
+        }
+        match self.light_buffer {
+            LightBuffer::None => {}
+            LightBuffer::Scalar => f.write_str(", scalar buffer")?,
+            LightBuffer::Rgb => f.write_str(", RGB buffer")?,
+        }
+        if self.passes > 1 {
+            write!(f, ", {} passes", self.passes)?;
+        }
+        for (on, what) in [
+            (self.early_termination, "early termination"),
+            (self.empty_space_skipping, "skipping"),
+            (self.crop, "crop"),
+            (self.preintegration, "pre-integration"),
+        ] {
+            if on {
+                write!(f, ", {what}")?;
+            }
+        }
+        Ok(())
+    }
+}
+
 /// Everything every backend needs to render a frame.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FramePlan {
@@ -1049,6 +1079,10 @@ mod tests {
         };
         let p = plan(&vol, &s);
         assert!(p.pipeline.preintegration && p.pipeline.crop);
+        assert_eq!(
+            p.pipeline.to_string(),
+            "1 light, scalar buffer, early termination, skipping, crop, pre-integration"
+        );
     }
 
     #[test]

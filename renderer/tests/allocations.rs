@@ -1,7 +1,8 @@
 //! A warm frame of the CPU path allocates nothing per slice: the allocation count of a frame
 //! does not grow with the number of slices (d = 1 against d = 0.25, four times the slices), for
-//! every method, and stays small (the plan and its occupancy, the output image). One test in this binary, so no
-//! other test allocates while it counts.
+//! every method (and with three lights from both sides and RGB buffers), and stays small (the
+//! plan and its occupancy, the output image). One test in this binary, so no other test
+//! allocates while it counts.
 #![allow(unsafe_code)] // the counting global allocator below
 
 mod common;
@@ -39,20 +40,40 @@ static COUNTING: Counting = Counting;
 fn warm_frames_allocate_nothing_per_slice() {
     let vol = sphere_plane(40);
     let mut r = cpu();
-    let cases = [
-        (Method::Ics, Fidelity::Default),
-        (Method::Scs, Fidelity::Default),
-        (Method::Scs, Fidelity::Paper),
-        (Method::PiIcs, Fidelity::Default),
-        (Method::PiScs, Fidelity::Default),
-        (Method::Raycast, Fidelity::Default),
-        (Method::RaycastPhong, Fidelity::Default),
+    // Several lights from both sides (two passes) with chromatic extinction (RGB buffers).
+    let lit = |s: &mut renderer::Scene| {
+        let l = s.lights[0];
+        s.lights.push(renderer::Light {
+            direction: [0.6, -0.2, 0.77],
+            ..l
+        });
+        s.lights.push(renderer::Light {
+            direction: [0.3, 0.4, -0.85],
+            ..l
+        });
+        for p in &mut s.transfer_function.points {
+            p.extinction = Some([0.35, 0.7, 1.0]);
+        }
+    };
+    let one = |_: &mut renderer::Scene| {};
+    let cases: [(Method, Fidelity, &dyn Fn(&mut renderer::Scene)); 10] = [
+        (Method::Ics, Fidelity::Default, &one),
+        (Method::Scs, Fidelity::Default, &one),
+        (Method::Scs, Fidelity::Paper, &one),
+        (Method::PiIcs, Fidelity::Default, &one),
+        (Method::PiScs, Fidelity::Default, &one),
+        (Method::Raycast, Fidelity::Default, &one),
+        (Method::RaycastPhong, Fidelity::Default, &one),
+        (Method::Ics, Fidelity::Default, &lit),
+        (Method::Scs, Fidelity::Paper, &lit),
+        (Method::PiScs, Fidelity::Default, &lit),
     ];
-    for (method, fidelity) in cases {
+    for (method, fidelity, edit) in cases {
         let count = |d: f32, r: &mut renderer::Renderer| {
             let mut s = scene(method, "sharp", 64);
             s.slice_distance = d;
             s.fidelity = fidelity;
+            edit(&mut s);
             r.render(&vol, &s).unwrap(); // warm: tables for this d, buffers
             let before = ALLOCATIONS.load(Ordering::Relaxed);
             let f = r.render(&vol, &s).unwrap();
