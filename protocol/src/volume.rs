@@ -315,6 +315,48 @@ impl Volume {
         }
     }
 
+    /// World position (millimetres, in [`Volume::frame`]) of the continuous voxel index `idx`
+    /// (voxel `(i, j, k)` at integer `idx`): `transform · (idx · spacing)`.
+    pub fn index_to_world(&self, idx: [f64; 3]) -> [f64; 3] {
+        let t = &self.transform;
+        let mm: [f64; 3] = std::array::from_fn(|a| idx[a] * f64::from(self.spacing[a]));
+        std::array::from_fn(|r| {
+            (0..3).map(|c| f64::from(t[r][c]) * mm[c]).sum::<f64>() + f64::from(t[r][3])
+        })
+    }
+
+    /// World direction (unit length) of the volume's axis `axis` (0 = i, 1 = j, 2 = k).
+    pub fn axis_world(&self, axis: usize) -> [f64; 3] {
+        let col: [f64; 3] = std::array::from_fn(|r| f64::from(self.transform[r][axis]));
+        let n = col.iter().map(|v| v * v).sum::<f64>().sqrt();
+        if n > 0.0 { col.map(|v| v / n) } else { col }
+    }
+
+    /// The continuous voxel index of world position `w` (the inverse of
+    /// [`Volume::index_to_world`]); `None` when the transform's 3×3 part is singular (a valid
+    /// volume's is a rotation).
+    pub fn world_to_index(&self, w: [f64; 3]) -> Option<[f64; 3]> {
+        let t = &self.transform;
+        let m: [[f64; 3]; 3] = std::array::from_fn(|r| std::array::from_fn(|c| f64::from(t[r][c])));
+        let det = m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+            - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+            + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0]);
+        if !det.is_finite() || det.abs() < 1e-12 {
+            return None;
+        }
+        // Inverse by the adjugate: m⁻¹[i][j] = cofactor(j, i) / det.
+        let cof = |r: usize, c: usize| {
+            let (r0, r1) = ((r + 1) % 3, (r + 2) % 3);
+            let (c0, c1) = ((c + 1) % 3, (c + 2) % 3);
+            m[r0][c0] * m[r1][c1] - m[r0][c1] * m[r1][c0]
+        };
+        let d: [f64; 3] = std::array::from_fn(|r| w[r] - f64::from(t[r][3]));
+        Some(std::array::from_fn(|a| {
+            let mm = (0..3).map(|k| cof(k, a) * d[k]).sum::<f64>() / det;
+            mm / f64::from(self.spacing[a])
+        }))
+    }
+
     /// Physical extent in millimetres (voxel centre to voxel centre) along each axis.
     pub fn extent_mm(&self) -> [f32; 3] {
         std::array::from_fn(|a| (self.dims[a].saturating_sub(1)) as f32 * self.spacing[a])
@@ -378,6 +420,37 @@ mod tests {
         assert!(!g.contains([50.0, 50.0, 101.0]));
         assert!(!g.contains([90.0, 50.0, 40.0])); // 45° > 30° half-angle
         assert!(g.contains([65.0, 50.0, 40.0])); // ~20.6°
+    }
+
+    #[test]
+    fn index_world_round_trip_with_rotation_and_spacing() {
+        let mut v = Volume::new([4, 5, 6], Voxels::U8(vec![0; 120])).unwrap();
+        v.spacing = [0.5, 1.0, 2.0];
+        // 30° about z, then a translation.
+        let (c, s) = (30f32.to_radians().cos(), 30f32.to_radians().sin());
+        v.transform = [
+            [c, -s, 0.0, 10.0],
+            [s, c, 0.0, -4.0],
+            [0.0, 0.0, 1.0, 2.5],
+            [0.0, 0.0, 0.0, 1.0],
+        ];
+        let w = v.index_to_world([2.0, 0.0, 1.0]);
+        let (c, s) = (f64::from(c), f64::from(s));
+        let want = [10.0 + c * 1.0, -4.0 + s * 1.0, 2.5 + 2.0];
+        assert!(
+            w.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-9),
+            "{w:?}"
+        );
+        let back = v.world_to_index(w).unwrap();
+        assert!(
+            back.iter()
+                .zip([2.0, 0.0, 1.0])
+                .all(|(a, b)| (a - b).abs() < 1e-9)
+        );
+        let x = v.axis_world(0);
+        assert!((x[0] - c).abs() < 1e-6 && (x[1] - s).abs() < 1e-6 && x[2] == 0.0);
+        v.transform[0] = [0.0; 4];
+        assert_eq!(v.world_to_index(w), None);
     }
 
     #[test]

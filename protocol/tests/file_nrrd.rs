@@ -134,6 +134,18 @@ fn sequence_round_trip_in_slicer_seq_nrrd_convention() {
             "{e}"
         );
     }
+    // In memory: the same bytes as the file, read back whole.
+    let p = dir.path("mem.seq.nrrd");
+    file::write_sequence(&p, &frames, &WriteOptions::default()).unwrap();
+    let mem = file::encode_sequence(
+        &frames,
+        FileFormat::Nrrd,
+        &WriteOptions::default(),
+        "mem.seq.nrrd",
+    )
+    .unwrap();
+    assert_eq!(mem, std::fs::read(&p).unwrap());
+    assert_eq!(read_mem(&mem).unwrap().frames, frames);
     // Frames of different grids do not make one sequence.
     let mut odd = frames.clone();
     odd[2] = frame([16, 12, 9], ScalarType::U8, 2);
@@ -150,6 +162,12 @@ fn sequence_round_trip_in_slicer_seq_nrrd_convention() {
         "{e}"
     );
     assert!(!dir.path("x.seq.nrrd").exists());
+    let e =
+        file::encode_sequence(&odd, FileFormat::Nrrd, &WriteOptions::default(), "x").unwrap_err();
+    assert!(
+        matches!(e.kind, FileErrorKind::MixedFrames { index: 2, .. }),
+        "{e}"
+    );
 }
 
 #[test]

@@ -1,5 +1,6 @@
 //! Convolution-based volumetric illumination (ICS, SCS, PI-ICS, PI-SCS, plus ray-casting
-//! baselines) on wgpu, with a CPU reference path, image metrics and PNG/EXR output.
+//! baselines) on wgpu, with a CPU reference path, image metrics and PNG/EXR output, and the
+//! slice planes (MPR, [`mpr`]) shown beside the 3D view, on the same view geometry ([`view`]).
 //!
 //! The model is `shared/design/ILLUMINATION.md`. [`plan::FramePlan`] holds everything about a
 //! frame that is independent of the backend; [`cpu`], [`gpu`] and [`reference`] execute it stage by stage with
@@ -9,12 +10,14 @@
 pub mod cpu;
 pub mod gpu;
 pub mod metrics;
+pub mod mpr;
 pub mod output;
 pub mod plan;
 pub mod preintegration;
 pub mod reference;
 pub mod scene;
 pub mod tf_table;
+pub mod view;
 
 pub use scene::{
     Camera, ControlPoint, CropBox, Fidelity, Light, Method, Phong, Projection, Scene, SceneError,

@@ -11,8 +11,9 @@
 //!   on the focal plane, `y` down; on another plane a perspective ray is at `W/2 + (pp − W/2)·scale(z)`.
 
 use crate::RenderError;
-use crate::scene::{Fidelity, Method, Projection, Scene};
+use crate::scene::{Fidelity, Method, Scene};
 use crate::tf_table::TfTable;
+use crate::view::{View, dot, normalize};
 use multiversion::multiversion;
 use protocol::{Volume, Voxels};
 use rayon::prelude::*;
@@ -166,21 +167,6 @@ pub struct FramePlan {
     pub phong: [f64; 3],
 }
 
-fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
-    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-}
-fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [
-        a[1] * b[2] - a[2] * b[1],
-        a[2] * b[0] - a[0] * b[2],
-        a[0] * b[1] - a[1] * b[0],
-    ]
-}
-fn normalize(a: [f64; 3]) -> [f64; 3] {
-    let l = dot(a, a).sqrt();
-    [a[0] / l, a[1] / l, a[2] / l]
-}
-
 impl FramePlan {
     /// Depth of light plane `q` (travel order) in view space.
     pub fn plane_z(&self, q: u32) -> f64 {
@@ -248,48 +234,16 @@ impl FramePlan {
             .validate()
             .map_err(|e| RenderError::InvalidVolume(e.to_string()))?;
         let dims = volume.dims;
-        let sp = volume.spacing.map(f64::from);
-        let smin = sp[0].min(sp[1]).min(sp[2]);
-        let n = dims.map(f64::from);
-        // world = (idx − (n−1)/2)·s/smin
-        let world_per_idx: [f64; 3] = std::array::from_fn(|a| sp[a] / smin);
-        let idx_per_world: [f64; 3] = std::array::from_fn(|a| smin / sp[a]);
-        let half: [f64; 3] = std::array::from_fn(|a| 0.5 * n[a] * world_per_idx[a]);
-        let radius = dot(half, half).sqrt();
-
-        let cam = &scene.camera;
-        let (az, el) = (
-            f64::from(cam.azimuth_deg).to_radians(),
-            f64::from(cam.elevation_deg).to_radians(),
-        );
-        let v = [az.sin() * el.cos(), el.sin(), az.cos() * el.cos()];
-        let u = normalize(cross([0.0, 1.0, 0.0], v));
-        let w = cross(v, u);
-        let (wd, ht) = (scene.viewport.width, scene.viewport.height);
-        let short = f64::from(wd.min(ht));
-        let perspective = cam.projection == Projection::Perspective;
-        let cam_dist = f64::from(cam.distance) * radius;
-        let pixel = if perspective {
-            2.0 * cam_dist * (f64::from(cam.fov_deg).to_radians() * 0.5).tan()
-                / (short * f64::from(cam.zoom))
-        } else {
-            2.0 * radius / (short * f64::from(cam.zoom))
-        };
-        // Focal-plane point (ppx, ppy) → world: ((ppx − W/2)·u − (ppy − H/2)·w)·pixel + z·v.
+        let view = View::new(dims, volume.spacing, scene);
+        let idx_per_world = view.idx_per_world;
+        let [u, w, v] = view.basis;
+        let (wd, ht) = (view.width, view.height);
+        let (perspective, cam_dist, pixel) = (view.perspective, view.cam_dist, view.pixel);
         let (hw, hh) = (f64::from(wd) * 0.5, f64::from(ht) * 0.5);
-        let to_idx =
-            |world: [f64; 3]| -> [f64; 3] { std::array::from_fn(|a| world[a] * idx_per_world[a]) };
-        let ax = to_idx(u.map(|c| c * pixel));
-        let ay = to_idx(w.map(|c| -c * pixel));
-        let azv = to_idx(v);
-        let o0 = to_idx(std::array::from_fn(|a| (-hw * u[a] + hh * w[a]) * pixel));
-        let idx_o: [f64; 3] = std::array::from_fn(|a| o0[a] + 0.5 * (n[a] - 1.0));
+        let (idx_o, ax, ay, azv) = (view.idx_o, view.idx_ax, view.idx_ay, view.idx_az);
 
-        let box_lo: [f64; 3] = std::array::from_fn(|a| -0.5 + f64::from(scene.crop.min[a]) * n[a]);
-        let box_hi: [f64; 3] = std::array::from_fn(|a| -0.5 + f64::from(scene.crop.max[a]) * n[a]);
-        let idx_to_world = |p: [f64; 3]| -> [f64; 3] {
-            std::array::from_fn(|a| (p[a] - 0.5 * (n[a] - 1.0)) * world_per_idx[a])
-        };
+        let (box_lo, box_hi) = view.crop_box(&scene.crop);
+        let idx_to_world = |p: [f64; 3]| view.idx_to_world(p);
         let corners = |lo: [f64; 3], hi: [f64; 3]| -> [[f64; 3]; 8] {
             std::array::from_fn(|c| {
                 idx_to_world([
@@ -300,9 +254,7 @@ impl FramePlan {
             })
         };
         let box_c = corners(box_lo, box_hi);
-        let zs = box_c.map(|c| dot(c, v));
-        let z_front = zs.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
-        let z_back = zs.iter().cloned().fold(f64::INFINITY, f64::min);
+        let (z_front, z_back) = view.depth_range(box_lo, box_hi);
         let d = f64::from(scene.slice_distance);
         let n_slabs_f = ((z_front - z_back) / d).ceil().max(1.0);
         if n_slabs_f > f64::from(MAX_SLICES) {

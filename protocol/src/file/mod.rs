@@ -268,6 +268,45 @@ pub fn write_sequence(
     write_frames(path.as_ref(), frames, true, opts)
 }
 
+/// Encodes frames sharing one grid as an attached 4D file in memory: a `.seq.nrrd` (what
+/// Slicer opens as a sequence; `FileFormat::Nrrd`) or a 4D `.mha` (`FileFormat::MetaImage`),
+/// exactly the bytes [`write_sequence`] writes to such a path. For answers that are not files
+/// (an HTTP download). `name` labels errors.
+pub fn encode_sequence(
+    frames: &[Volume],
+    format: FileFormat,
+    opts: &WriteOptions,
+    name: &str,
+) -> Result<Vec<u8>, FileError> {
+    let path = Path::new(name);
+    check_frames(frames).map_err(|kind| FileError::new(path, kind))?;
+    let mut data = Vec::new();
+    let compressed = encode_data(frames, format, opts.encoding, &mut data)
+        .map_err(|e| FileError::io(path, e))?;
+    let header = header_text(frames, format, true, opts, compressed, None);
+    let mut out = Vec::with_capacity(header.len() + data.len());
+    out.extend_from_slice(header.as_bytes());
+    out.extend_from_slice(&data);
+    Ok(out)
+}
+
+/// The header of `frames` in `format`; `data_name` is the detached data file, if any.
+fn header_text(
+    frames: &[Volume],
+    format: FileFormat,
+    sequence: bool,
+    opts: &WriteOptions,
+    compressed: u64,
+    data_name: Option<&str>,
+) -> String {
+    match format {
+        FileFormat::Nrrd => nrrd::header_text(frames, sequence, opts.encoding, data_name),
+        FileFormat::MetaImage => {
+            metaimage::header_text(frames, sequence, opts.encoding, compressed, data_name)
+        }
+    }
+}
+
 fn write_frames(
     path: &Path,
     frames: &[Volume],
@@ -299,18 +338,14 @@ fn write_frames(
     let mut data = Vec::new();
     let compressed = encode_data(frames, format, opts.encoding, &mut data)
         .map_err(|e| FileError::io(path, e))?;
-    let header = match format {
-        FileFormat::Nrrd => {
-            nrrd::header_text(frames, sequence, opts.encoding, data_name.as_deref())
-        }
-        FileFormat::MetaImage => metaimage::header_text(
-            frames,
-            sequence,
-            opts.encoding,
-            compressed,
-            data_name.as_deref(),
-        ),
-    };
+    let header = header_text(
+        frames,
+        format,
+        sequence,
+        opts,
+        compressed,
+        data_name.as_deref(),
+    );
     match &data_name {
         Some(name) => {
             let dir = path.parent().unwrap_or(Path::new(""));
