@@ -23,6 +23,15 @@
     history.replaceState(null, '', location.pathname + location.search);
   }
 
+  // Extensions (review.js) register here; see hook().
+  const hooks = window.echo4dHooks || (window.echo4dHooks = []);
+  // Calls every extension's `name` handler; true when one of them returned true.
+  function hook(name, ...args) {
+    let claimed = false;
+    for (const h of hooks) if (typeof h[name] === 'function') claimed = h[name](...args) || claimed;
+    return claimed;
+  }
+
   const st = {
     ws: null,
     attempt: 0,
@@ -69,6 +78,7 @@
       st.attempt = 0;
       st.lastMsg = Date.now();
       setConn('live', 'live');
+      hook('open', ws);
     };
     ws.onmessage = (ev) => {
       if (st.ws !== ws) return;
@@ -112,6 +122,7 @@
 
   // ---------- messages ----------
   function onText(msg) {
+    if (hook('text', msg)) return;
     switch (msg.type) {
       case 'hello':
         if (msg.options) setOptions(msg.options);
@@ -136,13 +147,16 @@
     const m = st.pendingMeta;
     st.pendingMeta = null;
     if (!m) return;
-    const url = URL.createObjectURL(new Blob([blob], { type: m.mime }));
-    const img = $('frame');
-    const old = st.imgUrl;
-    st.imgUrl = url;
-    img.onload = () => { if (old) URL.revokeObjectURL(old); };
-    img.onerror = () => { if (old) URL.revokeObjectURL(old); };
-    img.src = url;
+    // A frozen view keeps its image; the frames are still counted.
+    if (!hook('holdImage')) {
+      const url = URL.createObjectURL(new Blob([blob], { type: m.mime }));
+      const img = $('frame');
+      const old = st.imgUrl;
+      st.imgUrl = url;
+      img.onload = () => { if (old) URL.revokeObjectURL(old); };
+      img.onerror = () => { if (old) URL.revokeObjectURL(old); };
+      img.src = url;
+    }
     $('no-frame').hidden = true;
     st.frames += 1;
     $('frames-count').textContent = String(st.frames);
@@ -531,6 +545,7 @@
     clearSeries();
     st.scene = null;
     st.editUntil = 0;
+    hook('streamChanged');
     if (st.ws && st.ws.readyState === WebSocket.OPEN) {
       st.ws.send(JSON.stringify({ select: st.stream || null }));
     }
@@ -544,25 +559,42 @@
     st.dragging = {
       x: ev.clientX, y: ev.clientY,
       az: Number($('cam-az').value), el: Number($('cam-el').value),
+      moved: 0,
     };
   });
   wrap.addEventListener('pointermove', (ev) => {
     const d = st.dragging;
     if (!d) return;
+    d.moved = Math.max(d.moved, Math.abs(ev.clientX - d.x) + Math.abs(ev.clientY - d.y));
+    if (d.moved < (window.echo4dClickSlop || 0)) return;
     const az = (((d.az - (ev.clientX - d.x) * 0.5) % 360) + 360) % 360;
     const el = Math.max(-89, Math.min(89, d.el + (ev.clientY - d.y) * 0.5));
     setRange('cam-az', az);
     setRange('cam-el', el);
     sendCamera();
   });
-  const endDrag = () => {
-    if (!st.dragging) return;
+  const endDrag = (ev) => {
+    const d = st.dragging;
+    if (!d) return;
     st.dragging = null;
     wrap.classList.remove('dragging');
+    // A press that hardly moved is a click on the image (review.js moves the planes' point).
+    if (ev && ev.type === 'pointerup' && d.moved < (window.echo4dClickSlop || 0)) {
+      const r = wrap.getBoundingClientRect();
+      hook('click3d', ev.clientX - r.left, ev.clientY - r.top);
+      return;
+    }
     sendCamera();
   };
   wrap.addEventListener('pointerup', endDrag);
   wrap.addEventListener('pointercancel', endDrag);
+
+  // What extensions may use of the page.
+  window.echo4d = {
+    shown: () => st.shown,
+    token: () => st.token,
+    message: showMessage,
+  };
 
   setupCharts();
   connect();

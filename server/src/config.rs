@@ -221,6 +221,8 @@ pub struct ServerConfig {
     /// Flush every recorded frame and header to disk before counting it (survives a power
     /// cut, not only a crash).
     pub record_fsync: bool,
+    /// Slice planes, freeze and cine review (`[review]`).
+    pub review: crate::review::ReviewConfig,
 }
 
 impl Default for ServerConfig {
@@ -250,6 +252,7 @@ impl Default for ServerConfig {
             record_segment_frames: crate::record::DEFAULT_SEGMENT_FRAMES,
             record_segment_mib: crate::record::DEFAULT_SEGMENT_BYTES >> 20,
             record_fsync: true,
+            review: crate::review::ReviewConfig::default(),
             shutdown_grace_s: 5.0,
         }
     }
@@ -411,6 +414,7 @@ impl ServerConfig {
             prior,
             slice_range,
             in_range("controller.decisions_kept", c.decisions_kept, 1, 100_000),
+            self.review.validate(),
         ]
         .into_iter()
         .collect::<Result<(), String>>()

@@ -24,6 +24,7 @@ pub mod publish;
 pub mod record;
 pub mod render;
 pub mod render_loop;
+pub mod review;
 pub mod scene;
 pub mod server;
 pub mod state;

@@ -231,6 +231,9 @@ struct Knobs {
     /// Dashboard HTTP server: write token, body limit, WebSocket limits.
     #[command(flatten)]
     http: server::http::HttpArgs,
+    /// Review: the cine ring's size, the slice planes' axes.
+    #[command(flatten)]
+    review: server::review::ReviewArgs,
 }
 
 fn parse_viewport(s: &str) -> Result<[u32; 2], String> {
@@ -306,6 +309,7 @@ impl Knobs {
             c.record_fsync = false;
         }
         set!(c.shutdown_grace_s, self.shutdown_grace);
+        self.review.apply(&mut c.review);
         c.validate()?;
         Ok(c)
     }

@@ -6,6 +6,7 @@
 //! lags and skips (its receiver reports how many), the render thread never waits for anyone.
 
 use std::io::Cursor;
+use std::sync::Arc;
 
 use bytes::Bytes;
 use renderer::Frame;
@@ -14,6 +15,7 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use crate::config::ImageFormat;
+use crate::review::PublishedPlanes;
 use crate::scene::Settings;
 
 /// The numbers that travel with a published frame (the dashboard's per-frame JSON).
@@ -42,6 +44,10 @@ pub struct FrameMeta {
     pub deadline_s: f64,
     pub error_mad: f64,
     pub reason: String,
+    /// Time of the frame's slice planes (resample, window, encode), part of `frame_time_s`;
+    /// 0 when none were computed.
+    #[serde(default)]
+    pub planes_s: f64,
 }
 
 /// One frame for live subscribers.
@@ -50,6 +56,8 @@ pub struct PublishedFrame {
     pub meta: FrameMeta,
     /// JPEG or PNG bytes (sRGB), per `meta.format`.
     pub image: Bytes,
+    /// The frame's slice planes, when someone wanted them (`crate::review`).
+    pub planes: Option<Arc<PublishedPlanes>>,
 }
 
 /// Why an image could not be encoded.

@@ -1,7 +1,9 @@
 //! The render thread: owns the renderer (a GPU device belongs to one thread and wgpu polling
 //! blocks) and one controller per stream. For the volume that has waited longest it decides the
-//! settings, renders and encodes the frame, tells the controller what that took, and publishes
-//! the frame.
+//! settings, renders and encodes the frame, computes its slice planes when someone wants them
+//! (part of the frame's time, so the controller accounts for them), tells the controller what
+//! that took, and publishes the frame (to subscribers, the board and the review's cine ring).
+//! Between frames it runs the review's refine requests (no deadline applies to them).
 //!
 //! It never waits on a subscriber (broadcast) and holds no lock while it renders. On shutdown
 //! it finishes the frame in flight and returns.
@@ -13,13 +15,14 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use bytes::Bytes;
-use renderer::Frame;
+use renderer::{Frame, Scene};
 use tokio::sync::broadcast;
 
 use crate::board::{LatestFrame, Rendered};
 use crate::controller::{Controller, Decision, FrameRequest, Observation};
 use crate::publish::{self, FrameMeta, PublishedFrame};
 use crate::render::{FrameRenderer, RenderFailure};
+use crate::review::{self, CineFrame, Held, PublishedPlanes, RefineJob, Refined};
 use crate::scene::SceneRequest;
 use crate::state::Shared;
 use crate::stats::deadline_s;
@@ -79,6 +82,10 @@ struct RenderThread<'a> {
 impl RenderThread<'_> {
     fn run(&mut self) {
         loop {
+            if let Some(job) = self.shared.review.take_refine() {
+                let result = self.refine(&job);
+                self.shared.review.refine_finished(&job.stream, result);
+            }
             let Some(job) = self.shared.registry.next_job(IDLE_POLL) else {
                 if self.shared.registry.is_shutting_down() {
                     return;
@@ -106,11 +113,12 @@ impl RenderThread<'_> {
         let decision = self.control(&job.stream, &request).decide(&frame_request);
         self.shared.board.decided(&job.stream, &decision);
 
-        let (frame, image) = match self.render(job, &request, &decision) {
+        let (scene, frame, image) = match self.render(job, &request, &decision) {
             Ok(f) => f,
             Err(reason) => return JobOutcome::Failed { reason },
         };
-        // The deadline is for the whole frame: upload, render and encoding.
+        let planes = self.planes(job, &scene, decision.frame);
+        // The deadline is for the whole frame: upload, render, encoding and planes.
         let frame_s = t0.elapsed().as_secs_f64();
         self.control(&job.stream, &request).observe(&Observation {
             settings: decision.chosen,
@@ -120,8 +128,44 @@ impl RenderThread<'_> {
             deadline_s: decision.deadline_s,
         });
 
-        self.publish(job, &decision, frame, image, frame_s);
+        self.publish(job, &decision, scene, frame, image, planes, frame_s);
         JobOutcome::Rendered
+    }
+
+    /// The frame's slice planes, from the same volume, when someone wants them.
+    fn planes(&self, job: &Job, scene: &Scene, frame: u64) -> Option<Arc<PublishedPlanes>> {
+        let review = &self.shared.review;
+        let settings = review.planes_wanted(&job.stream)?;
+        let planes = review::planes::compute(&job.stream, frame, &job.volume, scene, &settings)
+            .map_err(|e| tracing::warn!(stream = %job.stream, error = %e, "planes failed"))
+            .ok();
+        review.planes_done(&job.stream, planes.as_ref());
+        planes.map(Arc::new)
+    }
+
+    /// A refine: the frozen frame's volume at the most accurate setting, encoded as PNG.
+    fn refine(&mut self, job: &RefineJob) -> Result<Refined, String> {
+        let t0 = Instant::now();
+        let renderer = &mut *self.renderer;
+        let frame = match std::panic::catch_unwind(AssertUnwindSafe(|| {
+            renderer.render(&job.volume, &job.scene)
+        })) {
+            Ok(Ok(f)) => f,
+            Ok(Err(e)) => return Err(format!("render failed: {e}")),
+            Err(_) => return Err("the renderer panicked".into()),
+        };
+        let png = publish::encode(&frame, crate::config::ImageFormat::Png, 100)
+            .map_err(|e| format!("encoding failed: {e}"))?;
+        let render_s = t0.elapsed().as_secs_f64();
+        tracing::info!(stream = %job.stream, frame = job.frame, settings = %job.settings, render_s, "refined");
+        Ok(Refined {
+            frame: job.frame,
+            settings: job.settings,
+            scene: Arc::new(job.scene.clone()),
+            rendered: Arc::new(frame),
+            png: Bytes::from(png),
+            render_s,
+        })
     }
 
     /// The stream's controller, following the request's preset to its frontier.
@@ -152,7 +196,7 @@ impl RenderThread<'_> {
         job: &Job,
         request: &SceneRequest,
         decision: &Decision,
-    ) -> Result<(Frame, Vec<u8>), String> {
+    ) -> Result<(Scene, Frame, Vec<u8>), String> {
         let scene = request.resolve(&decision.chosen).map_err(|e| {
             tracing::warn!(stream = %job.stream, error = %e, "scene refused by the renderer");
             "render_error".to_owned()
@@ -176,11 +220,21 @@ impl RenderThread<'_> {
             tracing::warn!(stream = %job.stream, error = %e, "encode failed");
             "encode_error".to_owned()
         })?;
-        Ok((frame, image))
+        Ok((scene, frame, image))
     }
 
-    /// Hands the frame to live subscribers and the board.
-    fn publish(&self, job: &Job, decision: &Decision, frame: Frame, image: Vec<u8>, frame_s: f64) {
+    /// Hands the frame to live subscribers, the board and the review's cine ring.
+    #[allow(clippy::too_many_arguments)]
+    fn publish(
+        &self,
+        job: &Job,
+        decision: &Decision,
+        scene: Scene,
+        frame: Frame,
+        image: Vec<u8>,
+        planes: Option<Arc<PublishedPlanes>>,
+        frame_s: f64,
+    ) {
         let cfg = &self.shared.config;
         let latency_s = job.arrived.elapsed().as_secs_f64();
         let meta = FrameMeta {
@@ -201,22 +255,37 @@ impl RenderThread<'_> {
             deadline_s: decision.deadline_s,
             error_mad: decision.error_mad,
             reason: decision.reason.clone(),
+            planes_s: planes.as_ref().map_or(0.0, |p| p.compute_s),
         };
         let published = Arc::new(PublishedFrame {
             meta,
             image: Bytes::from(image),
+            planes: planes.clone(),
         });
+        let rendered = Arc::new(frame);
         self.shared.board.rendered(
             &job.stream,
             Rendered {
                 latest: LatestFrame {
                     published: published.clone(),
-                    rendered: Arc::new(frame),
+                    rendered: rendered.clone(),
                 },
                 frame_s,
                 latency_s,
                 deadline_s: decision.deadline_s,
             },
+        );
+        self.shared.review.record(
+            &job.stream,
+            CineFrame::new(
+                published.clone(),
+                Arc::new(scene),
+                planes,
+                Held {
+                    volume: job.volume.clone(),
+                    rendered,
+                },
+            ),
         );
         // No subscribers is not an error; slow ones lag on their own receivers.
         let _ = self.frames.send(published);

@@ -6,7 +6,9 @@
 //!   reads);
 //! - [`Board`]: what the render thread rendered and decided (the render thread writes, the handle
 //!   reads);
-//! - [`Recorders`], [`Connections`]: ingest's side jobs and counters.
+//! - [`Recorders`], [`Connections`]: ingest's side jobs and counters;
+//! - [`Review`]: slice planes, cine rings and freeze (the render thread records, the handle
+//!   reviews).
 //!
 //! The controllers are not here: each belongs to the render thread (`render_loop.rs`).
 
@@ -17,6 +19,7 @@ use crate::board::Board;
 use crate::config::ServerConfig;
 use crate::frontier::Frontiers;
 use crate::ingest::Recorders;
+use crate::review::Review;
 use crate::scene::Scenes;
 use crate::stats::{Connections, ServerStatus, StreamStats, deadline_s};
 use crate::streams::Registry;
@@ -36,6 +39,8 @@ pub struct Shared {
     pub board: Board,
     pub recorders: Recorders,
     pub connections: Connections,
+    /// Slice planes, cine rings, freeze (the render thread records, the handle reviews).
+    pub review: Review,
 }
 
 impl Shared {
@@ -46,6 +51,7 @@ impl Shared {
             board: Board::new(config.controller.decisions_kept, config.stats_window),
             recorders: Recorders::new(&config),
             connections: Connections::default(),
+            review: Review::new(&config.review),
             frontiers,
             backend: OnceLock::new(),
             listen: OnceLock::new(),

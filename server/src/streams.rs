@@ -9,7 +9,7 @@
 //! Accounting, per stream: `received = rendered + skipped_stale + rejected + pending + in_flight`.
 
 use std::collections::BTreeMap;
-use std::sync::{Condvar, Mutex, MutexGuard};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
 use protocol::Volume;
@@ -20,7 +20,7 @@ use crate::stats::{ArrivalTracker, ServerStatus, StreamStats};
 /// A volume waiting in a stream's slot.
 #[derive(Debug)]
 struct Pending {
-    volume: Volume,
+    volume: Arc<Volume>,
     arrived: Instant,
 }
 
@@ -95,7 +95,9 @@ impl Slot {
 #[derive(Debug)]
 pub struct Job {
     pub stream: String,
-    pub volume: Volume,
+    /// Shared, so that the review's cine ring keeps the volume the frame was rendered from
+    /// without a copy.
+    pub volume: Arc<Volume>,
     pub arrived: Instant,
     /// The stream's inter-arrival period when the job was taken (what the deadline uses).
     pub period_s: Option<f64>,
@@ -199,6 +201,7 @@ impl Registry {
     /// Puts a valid volume of an admitted stream into its slot (a volume still waiting there is
     /// skipped as stale). `false` when the stream has no slot or the server is shutting down.
     pub fn offer(&self, volume: Volume, arrival: Arrival<'_>) -> bool {
+        let volume = Arc::new(volume);
         let now = Instant::now();
         let mut g = self.lock();
         if g.shutting_down {

@@ -468,15 +468,15 @@ fn join(v: impl IntoIterator<Item = impl std::fmt::Display>) -> String {
 }
 
 /// The header of frames that [`super::check_frames`] accepted.
-pub(crate) fn header_text(
-    frames: &[Volume],
+pub(crate) fn header_text<V: std::borrow::Borrow<Volume>>(
+    frames: &[V],
     sequence: bool,
     encoding: Encoding,
     compressed_size: u64,
     data_file: Option<&str>,
 ) -> String {
     use std::fmt::Write as _;
-    let f = &frames[0];
+    let f = frames[0].borrow();
     // MetaImage is LPS: RAS x and y flip.
     let sign = match f.frame {
         CoordinateFrame::Ras => [-1.0f32, -1.0, 1.0],
@@ -497,7 +497,10 @@ pub(crate) fn header_text(
             m.extend_from_slice(&[0.0, 0.0, 0.0, 1.0]);
         }
     }
-    let times: Vec<f64> = frames.iter().map(|v| v.timestamp_us as f64 / 1e6).collect();
+    let times: Vec<f64> = frames
+        .iter()
+        .map(|v| v.borrow().timestamp_us as f64 / 1e6)
+        .collect();
     let dt = if times.len() > 1 {
         ((times[times.len() - 1] - times[0]) / (times.len() - 1) as f64).max(1e-6)
     } else {

@@ -27,6 +27,7 @@ pub mod metaimage;
 pub mod nrrd;
 pub mod sample;
 
+use std::borrow::Borrow;
 use std::fs::File;
 use std::io::{BufRead, BufReader, Cursor, Seek, Write};
 use std::path::{Path, PathBuf};
@@ -268,12 +269,13 @@ pub fn write_sequence(
     write_frames(path.as_ref(), frames, true, opts)
 }
 
-/// Encodes frames sharing one grid as an attached 4D file in memory: a `.seq.nrrd` (what
+/// Encodes frames sharing one grid (owned or shared: `&[Volume]`, `&[Arc<Volume>]`) as an
+/// attached 4D file in memory: a `.seq.nrrd` (what
 /// Slicer opens as a sequence; `FileFormat::Nrrd`) or a 4D `.mha` (`FileFormat::MetaImage`),
 /// exactly the bytes [`write_sequence`] writes to such a path. For answers that are not files
 /// (an HTTP download). `name` labels errors.
-pub fn encode_sequence(
-    frames: &[Volume],
+pub fn encode_sequence<V: Borrow<Volume>>(
+    frames: &[V],
     format: FileFormat,
     opts: &WriteOptions,
     name: &str,
@@ -291,8 +293,8 @@ pub fn encode_sequence(
 }
 
 /// The header of `frames` in `format`; `data_name` is the detached data file, if any.
-fn header_text(
-    frames: &[Volume],
+fn header_text<V: Borrow<Volume>>(
+    frames: &[V],
     format: FileFormat,
     sequence: bool,
     opts: &WriteOptions,
@@ -357,9 +359,9 @@ fn write_frames(
 }
 
 /// Every frame valid, all sharing the first frame's grid, geometry and type.
-pub(crate) fn check_frames(frames: &[Volume]) -> Result<(), FileErrorKind> {
-    let first = frames.first().ok_or(FileErrorKind::EmptySequence)?;
-    for (index, f) in frames.iter().enumerate() {
+pub(crate) fn check_frames<V: Borrow<Volume>>(frames: &[V]) -> Result<(), FileErrorKind> {
+    let first = frames.first().ok_or(FileErrorKind::EmptySequence)?.borrow();
+    for (index, f) in frames.iter().map(Borrow::borrow).enumerate() {
         f.validate()?;
         let what = if f.dims != first.dims {
             "dimensions"
@@ -379,8 +381,8 @@ pub(crate) fn check_frames(frames: &[Volume]) -> Result<(), FileErrorKind> {
 
 /// The data section of a file: frames one after the other, little-endian, raw or compressed.
 /// Returns the compressed size (MetaImage writes it into its header).
-fn encode_data(
-    frames: &[Volume],
+fn encode_data<V: Borrow<Volume>>(
+    frames: &[V],
     format: FileFormat,
     encoding: Encoding,
     out: &mut Vec<u8>,
@@ -388,7 +390,7 @@ fn encode_data(
     match encoding {
         Encoding::Raw => {
             for f in frames {
-                sample::extend_voxel_bytes(out, &f.voxels);
+                sample::extend_voxel_bytes(out, &f.borrow().voxels);
             }
         }
         Encoding::Gzip => {
@@ -399,7 +401,7 @@ fn encode_data(
                     let mut e = flate2::write::GzEncoder::new(std::mem::take(out), level);
                     for f in frames {
                         raw.clear();
-                        sample::extend_voxel_bytes(&mut raw, &f.voxels);
+                        sample::extend_voxel_bytes(&mut raw, &f.borrow().voxels);
                         e.write_all(&raw)?;
                     }
                     *out = e.finish()?;
@@ -408,7 +410,7 @@ fn encode_data(
                     let mut e = flate2::write::ZlibEncoder::new(std::mem::take(out), level);
                     for f in frames {
                         raw.clear();
-                        sample::extend_voxel_bytes(&mut raw, &f.voxels);
+                        sample::extend_voxel_bytes(&mut raw, &f.borrow().voxels);
                         e.write_all(&raw)?;
                     }
                     *out = e.finish()?;

@@ -946,15 +946,15 @@ fn space_name(f: CoordinateFrame) -> &'static str {
 }
 
 /// The header of frames that [`super::check_frames`] accepted.
-pub(crate) fn header_text(
-    frames: &[Volume],
+pub(crate) fn header_text<V: std::borrow::Borrow<Volume>>(
+    frames: &[V],
     sequence: bool,
     encoding: Encoding,
     data_file: Option<&str>,
 ) -> String {
-    let first = &frames[0];
-    let ts: Vec<u64> = frames.iter().map(|f| f.timestamp_us).collect();
-    let seq: Vec<u64> = frames.iter().map(|f| f.sequence).collect();
+    let first = frames[0].borrow();
+    let ts: Vec<u64> = frames.iter().map(|f| f.borrow().timestamp_us).collect();
+    let seq: Vec<u64> = frames.iter().map(|f| f.borrow().sequence).collect();
     render(&HeaderInfo {
         scalar: first.scalar_type(),
         dims: first.dims,

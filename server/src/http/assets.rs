@@ -35,6 +35,16 @@ pub const ASSETS: &[Asset] = &[
     asset("/app.js", JS, include_bytes!("../../dashboard/app.js")),
     asset("/app.css", CSS, include_bytes!("../../dashboard/app.css")),
     asset(
+        "/review.js",
+        JS,
+        include_bytes!("../../dashboard/review.js"),
+    ),
+    asset(
+        "/review.css",
+        CSS,
+        include_bytes!("../../dashboard/review.css"),
+    ),
+    asset(
         "/vendor/uPlot.iife.min.js",
         JS,
         include_bytes!("../../dashboard/vendor/uPlot.iife.min.js"),

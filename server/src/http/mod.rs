@@ -2,7 +2,8 @@
 //!
 //! This module owns everything a browser or a scraper sees on the HTTP port: the embedded
 //! dashboard files ([`assets`]), the REST API over [`ServerHandle`] ([`routes`], its JSON bodies
-//! in [`bodies`], its errors in [`error`]), the live frame and statistics feed ([`ws`]), the
+//! in [`bodies`], its errors in [`error`]; the review's slice planes, freeze and cine in
+//! [`review`]), the live frame and statistics feed ([`ws`]), the
 //! Prometheus text exposition ([`metrics`]) and the write protection ([`auth`]: bearer token,
 //! Host check against DNS rebinding); [`config`] holds its limits, [`state`] what the handlers
 //! share.
@@ -17,6 +18,7 @@ pub mod bodies;
 pub mod config;
 pub mod error;
 pub mod metrics;
+pub mod review;
 pub mod routes;
 pub mod state;
 pub mod ws;

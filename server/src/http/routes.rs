@@ -24,7 +24,7 @@ use serde::{Deserialize, Serialize};
 use super::bodies::{StreamQuery, options_value, status_body};
 use super::error::ApiError;
 use super::state::AppState;
-use super::{assets, auth, metrics, ws};
+use super::{assets, auth, metrics, review, ws};
 use crate::handle::SnapshotError;
 use crate::scene::{SceneUpdate, SceneUpdateError};
 
@@ -34,7 +34,7 @@ pub const MAX_DECISIONS_LIMIT: usize = 1000;
 type ApiResult<T> = Result<T, ApiError>;
 
 /// JSON with `Cache-Control: no-store` (live numbers must not be cached).
-fn json<T: Serialize + ?Sized>(v: &T) -> Response {
+pub(super) fn json<T: Serialize + ?Sized>(v: &T) -> Response {
     let mut r = Json(v).into_response();
     r.headers_mut()
         .insert(header::CACHE_CONTROL, HeaderValue::from_static("no-store"));
@@ -54,7 +54,8 @@ pub fn router(state: AppState) -> Router {
         .route("/api/snapshot.exr", get(snapshot_exr))
         .route("/api/scene", get(get_scene).put(put_scene))
         .route("/metrics", get(metrics_text))
-        .route("/ws", get(ws::upgrade));
+        .route("/ws", get(ws::upgrade))
+        .merge(review::routes());
     for a in assets::ASSETS {
         r = r.route(a.path, get(move || async move { assets::response(a) }));
     }
@@ -98,7 +99,7 @@ impl FromRequestParts<AppState> for Selected {
 }
 
 /// Resolves a requested stream name to an existing stream.
-fn resolve(state: &AppState, stream: Option<&str>) -> ApiResult<String> {
+pub(super) fn resolve(state: &AppState, stream: Option<&str>) -> ApiResult<String> {
     match stream {
         Some(s) if s.len() > MAX_STREAM_NAME_LEN => Err(ApiError::bad_request(format!(
             "stream name longer than {MAX_STREAM_NAME_LEN} bytes"
@@ -233,7 +234,7 @@ fn scene_error(e: SceneUpdateError) -> ApiError {
     }
 }
 
-fn is_json(headers: &HeaderMap) -> bool {
+pub(super) fn is_json(headers: &HeaderMap) -> bool {
     headers
         .get(header::CONTENT_TYPE)
         .and_then(|v| v.to_str().ok())

@@ -5,12 +5,16 @@
 //! - text `{"type":"frame","meta":{...},"mime":"image/jpeg","bytes":N}` immediately followed by
 //!   one binary message with the encoded image (JPEG or PNG) of that frame;
 //! - text `{"type":"stats", ...}` every stats interval: all streams' statistics, the server and
-//!   HTTP status, the selected stream's recent controller decisions, this client's counters;
+//!   HTTP status, the selected stream's recent controller decisions and review state (live or
+//!   frozen, the cine cursor, the planes' settings), this client's counters;
+//! - text `{"type":"planes","planes":{...}}` after a frame's image, when the client asked for
+//!   slice planes: the frame's three planes (one base64 PNG and their geometry);
 //! - text `{"type":"shutdown"}` and a close frame when the server stops.
 //!
 //! Client → server: text `{"select": "NAME"}` (or `null` for the first stream) switches the
-//! stream whose frames are sent. Anything else is ignored; messages over the incoming limit
-//! close the connection.
+//! stream whose frames are sent; `{"planes": true}` asks for the shown stream's slice planes
+//! (computed while at least one client asks), `false` stops them. Anything else is ignored;
+//! messages over the incoming limit close the connection.
 //!
 //! The render loop never waits here: it `send`s into the broadcast and goes on. A client whose
 //! socket is slow falls behind in its own receiver, gets `Lagged(n)`, skips those frames and
@@ -37,6 +41,7 @@ use super::state::{AppState, HttpCounters};
 use crate::config::ImageFormat;
 use crate::controller::Decision;
 use crate::publish::{FrameMeta, PublishedFrame};
+use crate::review::{PlaneSubscription, PublishedPlanes, ReviewStatus};
 use crate::stats::StreamStats;
 
 /// Decrements the client count when the client's task ends, however it ends.
@@ -119,7 +124,11 @@ enum Outgoing<'a> {
         streams: Vec<StreamStats>,
         status: StatusBody,
         decisions: Vec<Decision>,
+        review: Option<Box<ReviewStatus>>,
         client: ClientCounters,
+    },
+    Planes {
+        planes: &'a PublishedPlanes,
     },
     Shutdown,
 }
@@ -133,7 +142,31 @@ pub struct ClientCounters {
 
 #[derive(Deserialize)]
 struct Incoming {
-    select: Option<String>,
+    /// Absent: no change; `null`: the first stream.
+    #[serde(default, deserialize_with = "present")]
+    select: Option<Option<String>>,
+    planes: Option<bool>,
+}
+
+/// A field that is present, `null` or not.
+fn present<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<Option<String>>, D::Error> {
+    Option::<String>::deserialize(d).map(Some)
+}
+
+/// Keeps the client's plane subscription on the stream it is shown, while it wants planes.
+fn sync_planes(
+    state: &AppState,
+    sub: &mut Option<PlaneSubscription>,
+    want: bool,
+    shown: Option<&str>,
+) {
+    match (want, shown) {
+        (true, Some(s)) if sub.as_ref().is_none_or(|p| p.stream() != s) => {
+            *sub = Some(state.handle.subscribe_planes(s));
+        }
+        (true, Some(_)) => {}
+        _ => *sub = None,
+    }
 }
 
 /// Why a client's loop ended (for the log).
@@ -184,6 +217,7 @@ fn stats_message<'a>(
         streams: state.handle.streams(),
         status: status_body(state),
         decisions,
+        review: shown.and_then(|s| state.handle.review(s, false).ok().map(Box::new)),
         client,
     }
 }
@@ -202,6 +236,7 @@ async fn run_client(
     counters: &mut ClientCounters,
 ) -> Result<std::convert::Infallible, End> {
     let mut rx = state.handle.subscribe_frames();
+    let (mut want_planes, mut planes_sub) = (false, None);
     let cancel = state.handle.shutdown_token();
     let mut ticker = tokio::time::interval(state.cfg.ws_stats_interval);
     ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
@@ -226,8 +261,14 @@ async fn run_client(
                 None | Some(Err(_)) | Some(Ok(Message::Close(_))) => return Err(End::ClientClosed),
                 Some(Ok(Message::Text(t))) => {
                     if let Ok(cmd) = serde_json::from_str::<Incoming>(t.as_str()) {
-                        selected = cmd.select.filter(|s| s.len() <= MAX_STREAM_NAME_LEN);
+                        if let Some(p) = cmd.planes {
+                            want_planes = p;
+                        }
+                        if let Some(sel) = cmd.select {
+                            selected = sel.filter(|s| s.len() <= MAX_STREAM_NAME_LEN);
+                        }
                         let shown = selected.clone().or_else(|| state.handle.first_stream());
+                        sync_planes(state, &mut planes_sub, want_planes, shown.as_deref());
                         send_json(state, socket, &stats_message(state, shown.as_deref(), *counters)).await?;
                     }
                 }
@@ -244,6 +285,9 @@ async fn run_client(
                         send_frame(state, socket, &f).await?;
                         counters.frames_sent += 1;
                         state.counters.ws_frames_sent_total.fetch_add(1, Ordering::Relaxed);
+                        if let (true, Some(p)) = (want_planes, &f.planes) {
+                            send_json(state, socket, &Outgoing::Planes { planes: p }).await?;
+                        }
                     }
                 }
                 Err(RecvError::Lagged(n)) => {
@@ -254,6 +298,7 @@ async fn run_client(
             },
             _ = ticker.tick() => {
                 let shown = selected.clone().or_else(|| state.handle.first_stream());
+                sync_planes(state, &mut planes_sub, want_planes, shown.as_deref());
                 send_json(state, socket, &stats_message(state, shown.as_deref(), *counters)).await?;
             }
         }
