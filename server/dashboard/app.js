@@ -148,7 +148,8 @@
     st.pendingMeta = null;
     if (!m) return;
     // A frozen view keeps its image; the frames are still counted.
-    if (!hook('holdImage')) {
+    const held = hook('holdImage');
+    if (!held) {
       const url = URL.createObjectURL(new Blob([blob], { type: m.mime }));
       const img = $('frame');
       const old = st.imgUrl;
@@ -167,8 +168,10 @@
     const fps = n > 1 ? (n - 1) / ((st.arrivals[n - 1] - st.arrivals[0]) / 1000) : 0;
     $('fps').textContent = fps.toFixed(1);
     const s = m.meta.settings;
-    $('overlay').textContent = m.meta.stream + ' #' + m.meta.frame + ' · ' + fps.toFixed(1) +
-      ' fps · ' + s.method + ' d=' + s.slice_distance.toFixed(2) + ' n=' + s.subsamples;
+    if (!held) {
+      $('overlay').textContent = m.meta.stream + ' #' + m.meta.frame + ' · ' + fps.toFixed(1) +
+        ' fps · ' + s.method + ' d=' + s.slice_distance.toFixed(2) + ' n=' + s.subsamples;
+    }
   }
 
   // ---------- series ----------

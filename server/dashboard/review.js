@@ -16,6 +16,7 @@
   const REFINE_POLL_MS = 400;
   const PREFETCH = 4;               // frame images fetched at once after a freeze
   const CLICK_SLOP_PX = 4;          // a pointer that moved less than this clicked
+  const PLANE_MAX_PX = 220;         // tallest plane view
 
   const rv = {
     frozen: false,
@@ -84,9 +85,10 @@
     p.planes.forEach((pl, k) => {
       const c = $('plane-' + k);
       const [sx, sy, sw, sh] = pl.rect;
-      // Square pixels: the canvas keeps the plane's aspect at up to 240 px on its long side.
-      const scale = Math.max(1, Math.floor(240 / Math.max(sw, sh))) || 1;
-      const fit = Math.min(240 / Math.max(sw, sh), scale) || 1;
+      // Square pixels: the canvas keeps the plane's aspect, as wide as its share of the row
+      // allows (and no taller than PLANE_MAX_PX).
+      const room = Math.max(60, c.parentElement.clientWidth || PLANE_MAX_PX);
+      const fit = Math.min(room / sw, PLANE_MAX_PX / sh);
       c.width = Math.max(1, Math.round(sw * fit));
       c.height = Math.max(1, Math.round(sh * fit));
       const g = c.getContext('2d');
@@ -295,6 +297,9 @@
     $('rv-scrub').value = String(i);
     $('rv-time').textContent = 'frame ' + (i + 1) + '/' + rv.frames.length + ' · t = ' + f.t_s.toFixed(3) + ' s' +
       (f.has_volume ? '' : ' · volume dropped');
+    const s = f.settings;
+    $('overlay').textContent = 'frozen · ' + stream() + ' #' + f.frame + ' · t = ' + f.t_s.toFixed(3) + ' s · ' +
+      (rv.refinedFrame === f.frame ? 'refined' : s.method + ' d=' + s.slice_distance.toFixed(2) + ' n=' + s.subsamples);
     $('review-bar').dataset.index = String(i);
     updateExports(rv.status);
     if (sync) syncCursor();
@@ -358,16 +363,7 @@
       if (r.refine.state === 'done') {
         $('rv-refine').disabled = false;
         const f = rv.frames[rv.shown];
-        if (f && r.refine.frame === f.frame) {
-          const old = rv.images.get(rv.shown);
-          if (old) URL.revokeObjectURL(old);
-          rv.images.delete(rv.shown);
-          rv.refinedFrame = f.frame;
-          const i = rv.shown;
-          rv.shown = -1;
-          await show(i, false);
-        }
-        $('review-bar').dataset.refined = String(r.refine.frame);
+        if (f && r.refine.frame === f.frame) await showRefined(f.frame);
         api().message('refined in ' + r.refine.render_s.toFixed(2) + ' s', false);
       } else if (r.refine.state === 'failed') {
         $('rv-refine').disabled = false;
@@ -377,6 +373,19 @@
       }
     };
     setTimeout(poll, REFINE_POLL_MS);
+  }
+
+  // The frame shown was refined: fetch its image again (now the refined one) and its planes
+  // (their outlines follow the refined view).
+  async function showRefined(frame) {
+    const i = rv.shown;
+    const old = rv.images.get(i);
+    if (old) URL.revokeObjectURL(old);
+    rv.images.delete(i);
+    rv.refinedFrame = frame;
+    rv.shown = -1;
+    await show(i, false);
+    $('review-bar').dataset.refined = String(frame);
   }
 
   function updateExports(st) {
@@ -414,6 +423,12 @@
           if (frozen) loadRing();
         }
         if (!rv.frozen) showSettings(msg.review.mpr);
+        // Refined elsewhere (another page, the API): show it.
+        const r = msg.review.refine;
+        const f = rv.frozen && rv.frames[rv.shown];
+        if (f && r.state === 'done' && r.frame === f.frame && rv.refinedFrame !== f.frame) {
+          showRefined(f.frame);
+        }
       }
       return false;
     },

@@ -9,155 +9,18 @@
 
 #[path = "../browser/support.rs"]
 mod support;
+#[path = "../browser/webdriver.rs"]
+mod webdriver;
 
-use std::net::{SocketAddr, TcpListener as StdListener};
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::net::SocketAddr;
 use std::time::{Duration, Instant};
 
-use fantoccini::{Client, ClientBuilder};
-use serde_json::{Value, json};
+use serde_json::Value;
 use server::config::BackendChoice;
 use support::{DemoOptions, Feed, Renderer, WAIT, start_demo};
-
-/// The Chromium flags of a reproducible headless run (no first-run UI, no background traffic).
-const CHROMIUM_ARGS: &[&str] = &[
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-    "--disable-dev-shm-usage",
-    "--window-size=1500,1100",
-];
-
-fn which(names: &[&str]) -> Option<PathBuf> {
-    let path = std::env::var_os("PATH")?;
-    for dir in std::env::split_paths(&path) {
-        for n in names {
-            let p = dir.join(n);
-            if p.is_file() {
-                return Some(p);
-            }
-        }
-    }
-    None
-}
-
-/// chromedriver, killed when dropped; its profile directory removed.
-struct Driver {
-    child: Child,
-    port: u16,
-    profile: PathBuf,
-}
-
-impl Drop for Driver {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-        let _ = std::fs::remove_dir_all(&self.profile);
-    }
-}
-
-fn free_port() -> u16 {
-    StdListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .map(|a| a.port())
-        .expect("a free port")
-}
-
-async fn start_driver(chromedriver: &Path) -> Driver {
-    let port = free_port();
-    let profile = std::env::temp_dir().join(format!(
-        "echo4d-chromium-{}-{}",
-        std::process::id(),
-        std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map_or(0, |d| d.as_nanos())
-    ));
-    std::fs::create_dir_all(&profile).expect("profile dir");
-    let child = Command::new(chromedriver)
-        .arg(format!("--port={port}"))
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("chromedriver starts");
-    let driver = Driver {
-        child,
-        port,
-        profile,
-    };
-    let t0 = Instant::now();
-    while tokio::net::TcpStream::connect(("127.0.0.1", port))
-        .await
-        .is_err()
-    {
-        assert!(
-            t0.elapsed() < WAIT,
-            "chromedriver did not listen within {WAIT:?}"
-        );
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
-    driver
-}
-
-async fn session(driver: &Driver, chromium: &Path) -> Client {
-    let mut args: Vec<String> = CHROMIUM_ARGS.iter().map(|s| s.to_string()).collect();
-    args.push(format!("--user-data-dir={}", driver.profile.display()));
-    let mut caps = serde_json::Map::new();
-    caps.insert(
-        "goog:chromeOptions".into(),
-        json!({ "binary": chromium.display().to_string(), "args": args }),
-    );
-    let connector = hyper_util::client::legacy::connect::HttpConnector::new();
-    tokio::time::timeout(
-        WAIT,
-        ClientBuilder::new(connector)
-            .capabilities(caps)
-            .connect(&format!("http://127.0.0.1:{}", driver.port)),
-    )
-    .await
-    .expect("WebDriver session in time")
-    .expect("WebDriver session")
-}
-
-async fn js(c: &Client, script: &str) -> Value {
-    c.execute(script, vec![]).await.expect("script runs")
-}
-
-/// Polls a script until `ok` accepts its value (bounded by [`WAIT`]).
-async fn wait_js(c: &Client, what: &str, script: &str, ok: impl Fn(&Value) -> bool) -> Value {
-    let t0 = Instant::now();
-    loop {
-        let v = js(c, script).await;
-        if ok(&v) {
-            return v;
-        }
-        assert!(
-            t0.elapsed() < WAIT,
-            "timed out waiting for {what}; last value {v}"
-        );
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
-}
-
-const FRAMES: &str = "return Number(document.getElementById('frames-count').textContent)";
-const CONN: &str = "return document.getElementById('conn').dataset.state";
-/// A hash of the displayed image's pixels (null until one is decoded).
-const IMAGE_HASH: &str = r#"
-const img = document.getElementById('frame');
-if (!img.complete || !img.naturalWidth) return null;
-const c = document.createElement('canvas');
-c.width = img.naturalWidth; c.height = img.naturalHeight;
-const g = c.getContext('2d');
-g.drawImage(img, 0, 0);
-const d = g.getImageData(0, 0, c.width, c.height).data;
-let h = 2166136261;
-for (let i = 0; i < d.length; i++) { h ^= d[i]; h = Math.imul(h, 16777619) >>> 0; }
-return h;
-"#;
+use webdriver::{
+    CONN, FRAMES, IMAGE_HASH, artifacts_dir, browser_tools, js, session, start_driver, wait_js,
+};
 
 fn points(id: &str) -> String {
     format!("return Number(document.getElementById('{id}').dataset.points)")
@@ -168,13 +31,6 @@ fn points(id: &str) -> String {
 fn light_dir(az_deg: f32, el_deg: f32) -> [f32; 3] {
     let (a, e) = (az_deg.to_radians(), el_deg.to_radians());
     [e.cos() * a.sin(), e.sin(), e.cos() * a.cos()]
-}
-
-fn artifacts_dir() -> PathBuf {
-    let target = std::env::var_os("CARGO_TARGET_DIR")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../target"));
-    target.join("test-artifacts")
 }
 
 fn demo_options(http_listen: SocketAddr) -> DemoOptions {
@@ -192,16 +48,7 @@ fn demo_options(http_listen: SocketAddr) -> DemoOptions {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn dashboard_in_headless_chromium() {
-    let ci = std::env::var("CI").is_ok_and(|v| v == "true");
-    let chromium = which(&["chromium", "chromium-browser", "google-chrome"]);
-    let chromedriver = which(&["chromedriver"]);
-    let (Some(chromium), Some(chromedriver)) = (chromium.clone(), chromedriver.clone()) else {
-        let msg = format!(
-            "browser test skipped: chromium {:?}, chromedriver {:?} (apt-get install chromium chromium-driver)",
-            chromium, chromedriver
-        );
-        assert!(!ci, "{msg} — required under CI=true");
-        println!("{msg}");
+    let Some((chromium, chromedriver)) = browser_tools() else {
         return;
     };
 
