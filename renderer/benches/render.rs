@@ -427,8 +427,10 @@ fn peers(r: &mut Renderer, frames: u32) {
 /// What each part of the pipeline costs on the CPU path: the base frame (ICS, one white light,
 /// scalar buffer) against the same frame with one scene property changed.
 fn savings(r: &mut Renderer, vol: &Volume, n: u32, w: u32, d: f32, frames: u32) {
-    println!("
-| pipeline part ({n}³, {w}², ICS d = {d}, CPU path) | variant | pipeline | ms | slices |");
+    println!(
+        "
+| pipeline part ({n}³, {w}², ICS d = {d}, CPU path) | variant | pipeline | ms | slices |"
+    );
     println!("|---|---|---|---|---|");
     let base = heart(Method::Ics, d, w);
     let key = base.lights[0];
@@ -491,9 +493,7 @@ fn savings(r: &mut Renderer, vol: &Volume, n: u32, w: u32, d: f32, frames: u32) 
         (
             "lights",
             "4, viewer's side".into(),
-            with(&|s| {
-                s.lights = vec![key, light(front[0]), light(front[1]), light(front[2])]
-            }),
+            with(&|s| s.lights = vec![key, light(front[0]), light(front[1]), light(front[2])]),
         ),
         (
             "lights",

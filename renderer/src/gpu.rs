@@ -13,8 +13,8 @@
 //! channels, own light extinction, Phong).
 
 use crate::plan::{EyeJob, FramePlan, Pass};
-use crate::scene::MAX_LIGHTS;
 use crate::preintegration::PreintegrationTable;
+use crate::scene::MAX_LIGHTS;
 use crate::scene::{Fidelity, Method};
 use crate::tf_table::TfTable;
 use crate::{FrameStats, RenderError};
@@ -558,7 +558,12 @@ impl GpuBackend {
 
     /// Buffers for `light_values` light-buffer values, `acc` accumulator entries (pixels ×
     /// passes) and `steps` dispatches.
-    fn ensure_buffers(&mut self, light_values: u64, acc: u64, steps: u64) -> Result<(), RenderError> {
+    fn ensure_buffers(
+        &mut self,
+        light_values: u64,
+        acc: u64,
+        steps: u64,
+    ) -> Result<(), RenderError> {
         let max_bind = self.limits.max_storage_buffer_binding_size;
         let max_buf = self.limits.max_buffer_size;
         let light_bytes = light_values * 4;
@@ -582,9 +587,10 @@ impl GpuBackend {
                 limit: max_buf,
             });
         }
-        let fits = self.buffers.as_ref().is_some_and(|b| {
-            b.light_values >= light_values && b.acc == acc && b.steps >= steps
-        });
+        let fits = self
+            .buffers
+            .as_ref()
+            .is_some_and(|b| b.light_values >= light_values && b.acc == acc && b.steps >= steps);
         if fits {
             return Ok(());
         }

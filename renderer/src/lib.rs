@@ -1,5 +1,6 @@
 //! Convolution-based volumetric illumination (ICS, SCS, PI-ICS, PI-SCS, plus ray-casting
-//! baselines) on wgpu, with a CPU reference path, image metrics and PNG/EXR output.
+//! baselines) on wgpu, with a CPU reference path, image metrics and PNG/EXR output, and the
+//! slice planes (MPR, [`mpr`]) shown beside the 3D view, on the same view geometry ([`view`]).
 //!
 //! The model is `shared/design/ILLUMINATION.md`. [`plan::FramePlan`] holds everything about a
 //! frame that is independent of the backend; [`cpu`], [`gpu`] and [`reference`] execute it stage by stage with
@@ -9,12 +10,14 @@
 pub mod cpu;
 pub mod gpu;
 pub mod metrics;
+pub mod mpr;
 pub mod output;
 pub mod plan;
 pub mod preintegration;
 pub mod reference;
 pub mod scene;
 pub mod tf_table;
+pub mod view;
 
 pub use plan::{LightBuffer, Pipeline};
 pub use scene::{
@@ -317,7 +320,10 @@ impl Renderer {
             slices: plan.total_steps() as u32,
             slices_skipped: plan.n_slabs.saturating_sub(plan.occupied_steps()),
             light_clamped: plan.lights().any(|l| l.clamped),
-            clamp_angle_deg: plan.lights().map(|l| l.angle_deg as f32).fold(0.0, f32::max),
+            clamp_angle_deg: plan
+                .lights()
+                .map(|l| l.angle_deg as f32)
+                .fold(0.0, f32::max),
             light_cells: if plan.has_light() {
                 plan.lights().map(|l| l.grid.cells() as u64).sum()
             } else {

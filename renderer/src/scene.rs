@@ -815,10 +815,7 @@ impl Scene {
         if self.lights.len() > MAX_LIGHTS {
             return Err(SceneError::invalid(
                 "lights",
-                format!(
-                    "at most {MAX_LIGHTS} lights, got {}",
-                    self.lights.len()
-                ),
+                format!("at most {MAX_LIGHTS} lights, got {}", self.lights.len()),
             ));
         }
         for (k, l) in self.lights.iter().enumerate() {
@@ -968,8 +965,8 @@ mod tests {
     #[test]
     fn one_light_table_or_an_array_of_them() {
         // The `[light]` table of older files is one light.
-        let old = Scene::from_toml_str("[light]\ndirection = [0.1, 0.2, 0.9]\nintensity = 0.5")
-            .unwrap();
+        let old =
+            Scene::from_toml_str("[light]\ndirection = [0.1, 0.2, 0.9]\nintensity = 0.5").unwrap();
         assert_eq!(old.lights.len(), 1);
         assert_eq!(old.lights[0].direction, [0.1, 0.2, 0.9]);
         assert_eq!(old.lights[0].intensity, 0.5);
@@ -1010,12 +1007,22 @@ mod tests {
         );
         s.lights.truncate(2);
         s.lights[1].direction = [0.0; 3];
-        assert!(s.validate().unwrap_err().to_string().contains("lights[1].direction"));
+        assert!(
+            s.validate()
+                .unwrap_err()
+                .to_string()
+                .contains("lights[1].direction")
+        );
         s.lights[1] = Light {
             intensity: -1.0,
             ..Light::default()
         };
-        assert!(s.validate().unwrap_err().to_string().contains("lights[1].intensity"));
+        assert!(
+            s.validate()
+                .unwrap_err()
+                .to_string()
+                .contains("lights[1].intensity")
+        );
     }
 
     #[test]
@@ -1038,7 +1045,11 @@ mod tests {
         let mut half = grey.clone();
         half.points[2].extinction = Some([0.5; 3]);
         assert!(!half.is_chromatic() && half.has_light_extinction());
-        for bad in [[-0.1, 1.0, 1.0], [1.0, f32::NAN, 1.0], [1.0, 1.0, MAX_EXTINCTION * 2.0]] {
+        for bad in [
+            [-0.1, 1.0, 1.0],
+            [1.0, f32::NAN, 1.0],
+            [1.0, 1.0, MAX_EXTINCTION * 2.0],
+        ] {
             let mut tf = grey.clone();
             tf.points[1].extinction = Some(bad);
             let e = tf.validate().unwrap_err().to_string();

@@ -182,7 +182,10 @@ mod tests {
         assert!(skin.chromatic);
         let e = skin.sample(0.7);
         let l = skin.sample_light(0.7);
-        assert!((l[2] - e[3]).abs() < 1e-12, "blue is the opacity's extinction");
+        assert!(
+            (l[2] - e[3]).abs() < 1e-12,
+            "blue is the opacity's extinction"
+        );
         let red = f64::from(0.35f32);
         assert!((l[0] - red * e[3]).abs() < 1e-12 && l[0] < l[1] && l[1] < l[2]);
         // Where the eye sees nothing the light passes.

@@ -246,15 +246,14 @@ fn opacity_step_at_small_slice_distance() {
 fn several_lights_and_chromatic_extinction() {
     let (mut c, mut r) = (cpu(), reference());
     let vol = sphere_plane(36);
-    let light = |direction: [f32; 3], color: [f32; 3], intensity: f32, softness_deg: f32| {
-        renderer::Light {
+    let light =
+        |direction: [f32; 3], color: [f32; 3], intensity: f32, softness_deg: f32| renderer::Light {
             direction,
             color,
             intensity,
             softness_deg,
             ..renderer::Light::default()
-        }
-    };
+        };
     let key = light([-0.4, 0.5, 0.77], [1.0, 0.9, 0.8], 0.5, 20.0);
     let fill = light([0.7, -0.1, 0.7], [0.6, 0.7, 1.0], 0.25, 40.0);
     let rim = light([0.2, 0.6, -0.75], [1.0; 3], 0.25, 10.0);
@@ -326,7 +325,10 @@ fn every_light_buffer_agrees() {
                 .zip(b)
                 .map(|(x, y)| (x - y).abs())
                 .fold(0.0f32, f32::max);
-            assert!(worst < 2e-3, "{method} light {i}: buffers differ by {worst}");
+            assert!(
+                worst < 2e-3,
+                "{method} light {i}: buffers differ by {worst}"
+            );
             assert!(b.iter().any(|&v| v < 0.5), "{method} light {i}: no shadow");
         }
     }

@@ -98,9 +98,15 @@ fn two_half_lights_equal_one_light() {
             half.intensity *= 0.5;
             s.lights = vec![half, half];
             let two = render(r, &vol, &s);
-            assert_eq!((one.stats.pipeline.lights, two.stats.pipeline.lights), (1, 2));
+            assert_eq!(
+                (one.stats.pipeline.lights, two.stats.pipeline.lights),
+                (1, 2)
+            );
             let d = max_linear_diff(&one.rgba, &two.rgba);
-            eprintln!("{} {name}: two halves vs one {d:e}", r.backend_description());
+            eprintln!(
+                "{} {name}: two halves vs one {d:e}",
+                r.backend_description()
+            );
             assert!(
                 d <= 1e-6,
                 "{} {name}: two lights at half intensity differ from one by {d}",
@@ -130,7 +136,12 @@ fn a_light_of_intensity_zero_equals_no_light() {
             assert_eq!(dark.stats.light_cells, 0);
             assert_eq!(dark.rgba, none.rgba, "{} {name}", r.backend_description());
             assert_eq!(with.stats.pipeline.lights, 1);
-            assert_eq!(with.rgba, without.rgba, "{} {name}", r.backend_description());
+            assert_eq!(
+                with.rgba,
+                without.rgba,
+                "{} {name}",
+                r.backend_description()
+            );
         }
     }
 }
@@ -184,8 +195,15 @@ fn lights_from_both_hemispheres_add_up() {
                 let sum = a.rgba[i] + b.rgba[i] - none.rgba[i];
                 worst = worst.max((both.rgba[i] - sum).abs());
             }
-            eprintln!("{} {method}: both vs sum {worst:e}", r.backend_description());
-            assert!(worst <= 1e-5, "{} {method}: {worst}", r.backend_description());
+            eprintln!(
+                "{} {method}: both vs sum {worst:e}",
+                r.backend_description()
+            );
+            assert!(
+                worst <= 1e-5,
+                "{} {method}: {worst}",
+                r.backend_description()
+            );
             // And both sides are visible in the image.
             assert!(max_linear_diff(&both.rgba, &a.rgba) > 0.01);
             assert!(max_linear_diff(&both.rgba, &b.rgba) > 0.01);
@@ -210,7 +228,11 @@ fn chromatic_extinction_reddens_the_light() {
         let l = r.last_light_buffer().expect("light readback").to_vec();
         assert_eq!(l.len() as u64, 3 * f.stats.light_cells);
         let cells: Vec<&[f32]> = l.chunks(3).collect();
-        assert!(cells.iter().all(|c| c[0] >= c[1] - 1e-6 && c[1] >= c[2] - 1e-6));
+        assert!(
+            cells
+                .iter()
+                .all(|c| c[0] >= c[1] - 1e-6 && c[1] >= c[2] - 1e-6)
+        );
         assert!(
             cells.iter().any(|c| c[0] > 0.5 && c[2] < 0.2),
             "{}: no reddened shadow",

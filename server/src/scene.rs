@@ -551,7 +551,9 @@ mod tests {
         let parse = |json: &str| serde_json::from_str::<SceneUpdate>(json).unwrap();
         let settings = Settings::of(&Scene::default());
         // The preset's one light, aimed by light_dir.
-        let r = scenes.update("s", &parse(r#"{"light_dir":[0,0,2]}"#)).unwrap();
+        let r = scenes
+            .update("s", &parse(r#"{"light_dir":[0,0,2]}"#))
+            .unwrap();
         let scene = r.resolve(&settings).unwrap();
         assert_eq!(scene.lights.len(), 1);
         assert_eq!(scene.lights[0].direction, [0.0, 0.0, 1.0]);
@@ -574,7 +576,9 @@ mod tests {
         assert_eq!(scene.lights[1].softness_deg, 40.0);
         assert!(scene.transfer_function.is_chromatic());
         // light_dir then aims the first of them.
-        let r = scenes.update("s", &parse(r#"{"light_dir":[1,0,0]}"#)).unwrap();
+        let r = scenes
+            .update("s", &parse(r#"{"light_dir":[1,0,0]}"#))
+            .unwrap();
         let scene = r.resolve(&settings).unwrap();
         assert_eq!(scene.lights[0].direction, [1.0, 0.0, 0.0]);
         assert_eq!(scene.lights[1].direction, [0.0, 0.0, -1.0]);

@@ -41,7 +41,11 @@ async fn dashboard_files_and_path_tricks() {
     assert!(html.contains("vendor/uPlot.iife.min.js") && html.contains("app.js"));
     for (path, ctype, needle) in [
         ("/app.js", "text/javascript; charset=utf-8", "WebSocket"),
-        ("/lights.js", "text/javascript; charset=utf-8", "echo4dDashboard"),
+        (
+            "/lights.js",
+            "text/javascript; charset=utf-8",
+            "echo4dDashboard",
+        ),
         ("/app.css", "text/css; charset=utf-8", "#image-wrap"),
         (
             "/vendor/uPlot.iife.min.js",
@@ -303,7 +307,10 @@ async fn scene_updates_and_bad_input_change_nothing() {
     .await;
     assert_eq!(r.status, 200, "{}", r.text());
     let s = r.json();
-    assert_eq!(s["lights"][0]["direction"], serde_json::json!([0.0, 0.6, 0.8]));
+    assert_eq!(
+        s["lights"][0]["direction"],
+        serde_json::json!([0.0, 0.6, 0.8])
+    );
     assert_eq!(s["lights"][1]["intensity"], 0.5);
     assert_eq!(s["extinction"], serde_json::json!([0.4, 0.8, 1.0]));
     assert_eq!(demo.handle.scene("heart").unwrap().lights.unwrap().len(), 2);
@@ -349,7 +356,11 @@ async fn scene_updates_and_bad_input_change_nothing() {
         (r#"{"lights":[{},{},{},{},{}]}"#, 422, "lights"),
         (r#"{"lights":[{"direction":[0,0,0]}]}"#, 422, "lights"),
         (r#"{"extinction":[-1,1,1]}"#, 422, "extinction"),
-        (r#"{"lights":[{"intensty":1}]}"#, 400, "invalid scene update"),
+        (
+            r#"{"lights":[{"intensty":1}]}"#,
+            400,
+            "invalid scene update",
+        ),
         (r#"{"viewport":[0,64]}"#, 422, "viewport"),
         (r#"{"viewport":[64,100000]}"#, 422, "viewport"),
         (

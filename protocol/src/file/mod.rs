@@ -27,6 +27,7 @@ pub mod metaimage;
 pub mod nrrd;
 pub mod sample;
 
+use std::borrow::Borrow;
 use std::fs::File;
 use std::io::{BufRead, BufReader, Cursor, Seek, Write};
 use std::path::{Path, PathBuf};
@@ -268,6 +269,46 @@ pub fn write_sequence(
     write_frames(path.as_ref(), frames, true, opts)
 }
 
+/// Encodes frames sharing one grid (owned or shared: `&[Volume]`, `&[Arc<Volume>]`) as an
+/// attached 4D file in memory: a `.seq.nrrd` (what
+/// Slicer opens as a sequence; `FileFormat::Nrrd`) or a 4D `.mha` (`FileFormat::MetaImage`),
+/// exactly the bytes [`write_sequence`] writes to such a path. For answers that are not files
+/// (an HTTP download). `name` labels errors.
+pub fn encode_sequence<V: Borrow<Volume>>(
+    frames: &[V],
+    format: FileFormat,
+    opts: &WriteOptions,
+    name: &str,
+) -> Result<Vec<u8>, FileError> {
+    let path = Path::new(name);
+    check_frames(frames).map_err(|kind| FileError::new(path, kind))?;
+    let mut data = Vec::new();
+    let compressed = encode_data(frames, format, opts.encoding, &mut data)
+        .map_err(|e| FileError::io(path, e))?;
+    let header = header_text(frames, format, true, opts, compressed, None);
+    let mut out = Vec::with_capacity(header.len() + data.len());
+    out.extend_from_slice(header.as_bytes());
+    out.extend_from_slice(&data);
+    Ok(out)
+}
+
+/// The header of `frames` in `format`; `data_name` is the detached data file, if any.
+fn header_text<V: Borrow<Volume>>(
+    frames: &[V],
+    format: FileFormat,
+    sequence: bool,
+    opts: &WriteOptions,
+    compressed: u64,
+    data_name: Option<&str>,
+) -> String {
+    match format {
+        FileFormat::Nrrd => nrrd::header_text(frames, sequence, opts.encoding, data_name),
+        FileFormat::MetaImage => {
+            metaimage::header_text(frames, sequence, opts.encoding, compressed, data_name)
+        }
+    }
+}
+
 fn write_frames(
     path: &Path,
     frames: &[Volume],
@@ -299,18 +340,14 @@ fn write_frames(
     let mut data = Vec::new();
     let compressed = encode_data(frames, format, opts.encoding, &mut data)
         .map_err(|e| FileError::io(path, e))?;
-    let header = match format {
-        FileFormat::Nrrd => {
-            nrrd::header_text(frames, sequence, opts.encoding, data_name.as_deref())
-        }
-        FileFormat::MetaImage => metaimage::header_text(
-            frames,
-            sequence,
-            opts.encoding,
-            compressed,
-            data_name.as_deref(),
-        ),
-    };
+    let header = header_text(
+        frames,
+        format,
+        sequence,
+        opts,
+        compressed,
+        data_name.as_deref(),
+    );
     match &data_name {
         Some(name) => {
             let dir = path.parent().unwrap_or(Path::new(""));
@@ -322,9 +359,9 @@ fn write_frames(
 }
 
 /// Every frame valid, all sharing the first frame's grid, geometry and type.
-pub(crate) fn check_frames(frames: &[Volume]) -> Result<(), FileErrorKind> {
-    let first = frames.first().ok_or(FileErrorKind::EmptySequence)?;
-    for (index, f) in frames.iter().enumerate() {
+pub(crate) fn check_frames<V: Borrow<Volume>>(frames: &[V]) -> Result<(), FileErrorKind> {
+    let first = frames.first().ok_or(FileErrorKind::EmptySequence)?.borrow();
+    for (index, f) in frames.iter().map(Borrow::borrow).enumerate() {
         f.validate()?;
         let what = if f.dims != first.dims {
             "dimensions"
@@ -344,8 +381,8 @@ pub(crate) fn check_frames(frames: &[Volume]) -> Result<(), FileErrorKind> {
 
 /// The data section of a file: frames one after the other, little-endian, raw or compressed.
 /// Returns the compressed size (MetaImage writes it into its header).
-fn encode_data(
-    frames: &[Volume],
+fn encode_data<V: Borrow<Volume>>(
+    frames: &[V],
     format: FileFormat,
     encoding: Encoding,
     out: &mut Vec<u8>,
@@ -353,7 +390,7 @@ fn encode_data(
     match encoding {
         Encoding::Raw => {
             for f in frames {
-                sample::extend_voxel_bytes(out, &f.voxels);
+                sample::extend_voxel_bytes(out, &f.borrow().voxels);
             }
         }
         Encoding::Gzip => {
@@ -364,7 +401,7 @@ fn encode_data(
                     let mut e = flate2::write::GzEncoder::new(std::mem::take(out), level);
                     for f in frames {
                         raw.clear();
-                        sample::extend_voxel_bytes(&mut raw, &f.voxels);
+                        sample::extend_voxel_bytes(&mut raw, &f.borrow().voxels);
                         e.write_all(&raw)?;
                     }
                     *out = e.finish()?;
@@ -373,7 +410,7 @@ fn encode_data(
                     let mut e = flate2::write::ZlibEncoder::new(std::mem::take(out), level);
                     for f in frames {
                         raw.clear();
-                        sample::extend_voxel_bytes(&mut raw, &f.voxels);
+                        sample::extend_voxel_bytes(&mut raw, &f.borrow().voxels);
                         e.write_all(&raw)?;
                     }
                     *out = e.finish()?;

@@ -181,7 +181,11 @@ fn kernel_lights<const FTB: bool, const LOCAL: bool>(
         for j in 0..len {
             let m = live[j];
             let a = sa[j] * m;
-            let f = if LOCAL { kd * tl[j] * (1.0 - 0.5 * a) } else { kd };
+            let f = if LOCAL {
+                kd * tl[j] * (1.0 - 0.5 * a)
+            } else {
+                kd
+            };
             let (s_r, s_g, s_b) = (ka + f * er[j], ka + f * eg[j], ka + f * eb[j]);
             let (pr, pg, pb) = (sr[j] * m, sg[j] * m, sb[j] * m);
             if FTB {

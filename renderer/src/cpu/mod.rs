@@ -526,7 +526,9 @@ impl CpuBackend {
                 let pad = pass
                     .steps
                     .iter()
-                    .map(|s| s.gather[i].offset[0].unsigned_abs() as usize + s.gather[i].passes as usize)
+                    .map(|s| {
+                        s.gather[i].offset[0].unsigned_abs() as usize + s.gather[i].passes as usize
+                    })
                     .max()
                     .unwrap_or(0)
                     + 1;
@@ -541,7 +543,12 @@ impl CpuBackend {
             }
             let n_lights = pass.lights.len();
             let channels = plan.channels.max(1);
-            self.layout_pass(plan, pass, &lights[..if propagates { n_lights } else { 0 }], channels);
+            self.layout_pass(
+                plan,
+                pass,
+                &lights[..if propagates { n_lights } else { 0 }],
+                channels,
+            );
             let tables = self
                 .tables
                 .as_ref()
@@ -571,7 +578,11 @@ impl CpuBackend {
                 count: plan.n_sub as usize + 1 + usize::from(pi.is_some()),
                 ftb: pass.front_to_back,
                 eps: plan.eps_t as f32,
-                ka: if pass.ambient { plan.ambient as f32 } else { 0.0 },
+                ka: if pass.ambient {
+                    plan.ambient as f32
+                } else {
+                    0.0
+                },
                 kd: (1.0 - plan.ambient) as f32,
                 timing: self.stage_timing,
             };
@@ -840,7 +851,14 @@ fn run_step<T: Voxel>(
             hi = hi.max(r.1);
         };
         if let Some((es, _)) = &work.eye {
-            widen(eye::eye_rows(ctx, li, es, work.slab.frac[li][1], band.p0, band.p1));
+            widen(eye::eye_rows(
+                ctx,
+                li,
+                es,
+                work.slab.frac[li][1],
+                band.p0,
+                band.p1,
+            ));
         }
         if work.keep_for_next {
             widen(eye::eye_rows(

@@ -33,8 +33,22 @@ const fn asset(path: &'static str, content_type: &'static str, body: &'static [u
 pub const ASSETS: &[Asset] = &[
     asset("/", HTML, include_bytes!("../../dashboard/index.html")),
     asset("/app.js", JS, include_bytes!("../../dashboard/app.js")),
-    asset("/lights.js", JS, include_bytes!("../../dashboard/lights.js")),
+    asset(
+        "/lights.js",
+        JS,
+        include_bytes!("../../dashboard/lights.js"),
+    ),
     asset("/app.css", CSS, include_bytes!("../../dashboard/app.css")),
+    asset(
+        "/review.js",
+        JS,
+        include_bytes!("../../dashboard/review.js"),
+    ),
+    asset(
+        "/review.css",
+        CSS,
+        include_bytes!("../../dashboard/review.css"),
+    ),
     asset(
         "/vendor/uPlot.iife.min.js",
         JS,

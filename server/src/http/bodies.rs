@@ -2,7 +2,9 @@
 //! and the control options.
 
 use renderer::Method;
-use renderer::scene::{MAX_AZIMUTH_DEG, MAX_ELEVATION_DEG, MAX_EXTINCTION, MAX_LIGHTS, MAX_VIEWPORT};
+use renderer::scene::{
+    MAX_AZIMUTH_DEG, MAX_ELEVATION_DEG, MAX_EXTINCTION, MAX_LIGHTS, MAX_VIEWPORT,
+};
 use serde::{Deserialize, Serialize};
 
 use super::state::{AppState, HttpStatus};

@@ -99,7 +99,11 @@ pub fn run(
     };
     type Edit = Box<dyn Fn(&mut Scene)>;
     let variants: Vec<(String, Edit, bool)> = vec![
-        ("one white light, scalar buffer".into(), Box::new(|_| {}), false),
+        (
+            "one white light, scalar buffer".into(),
+            Box::new(|_| {}),
+            false,
+        ),
         (
             "one light, RGB buffer (asked for: the same image)".into(),
             Box::new(|s| s.rgb_light_buffer = true),

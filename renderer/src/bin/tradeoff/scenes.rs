@@ -143,7 +143,12 @@ mod tests {
             assert!(names.contains(&want), "{names:?}");
         }
         let by_name = |n: &str| scenes.iter().find(|s| s.name == n).unwrap();
-        assert!(by_name("heart-chromatic").scene.transfer_function.is_chromatic());
+        assert!(
+            by_name("heart-chromatic")
+                .scene
+                .transfer_function
+                .is_chromatic()
+        );
         assert_eq!(by_name("sphere-plane-key-fill").scene.lights.len(), 2);
         for s in &scenes {
             assert!(
