@@ -26,7 +26,8 @@ use tokio_util::codec::{Decoder, Encoder};
 use crate::checksum::{FUSED_CHUNK, crc64_digest, crc64_igtl};
 use crate::wire::{Reader, text};
 use crate::{
-    CodecError, CoordinateFrame, DecodeError, EncodeError, Limits, ScalarType, Volume, Voxels,
+    Announced, CodecError, CoordinateFrame, DecodeError, EncodeError, Limits, ScalarType, Volume,
+    Voxels,
 };
 
 /// OpenIGTLink's registered port.
@@ -1009,6 +1010,29 @@ impl IgtlCodec {
 
     pub fn limits(&self) -> &Limits {
         &self.limits
+    }
+
+    /// The message at the front of `src` once its header is verified and before `decode`
+    /// buffers its body: its size, the voxel bytes it can decode to (IMAGE: at most its body)
+    /// and its device name. `None` while the header is incomplete, after a fatal header error,
+    /// while a skipped body is being dropped, and for unknown types (dropped unbuffered).
+    pub fn announced(&self, src: &[u8]) -> Option<Announced> {
+        if self.poisoned.is_some() || self.discard > 0 {
+            return None;
+        }
+        let h = peek_header(src, &self.limits).ok()??;
+        if !is_known_type(&h.type_name) {
+            return None;
+        }
+        Some(Announced {
+            wire_bytes: HEADER_LEN.checked_add(usize::try_from(h.body_size).ok()?)?,
+            voxel_bytes: if h.type_name == "IMAGE" {
+                h.body_size
+            } else {
+                0
+            },
+            stream: h.device,
+        })
     }
 
     /// Messages of unknown type skipped so far.

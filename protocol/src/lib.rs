@@ -8,9 +8,12 @@
 //! - [`igtl`]: OpenIGTLink v1/v2/v3 (IMAGE, STATUS, GET/STT/STP/RTS_IMAGE) with CRC-64;
 //! - [`sniff`]: which of the two a connection speaks;
 //! - [`Limits`], [`DecodeError`], [`EncodeError`], [`CodecError`]: shared by both;
+//! - [`Announced`]: a message's size from its verified header, before its body is buffered
+//!   (`NativeCodec::announced`, `IgtlCodec::announced`);
 //! - [`file`]: volume files (NRRD, MetaImage), read and written, with their own bounds
 //!   ([`file::FileLimits`]) and errors ([`file::FileError`]).
 
+mod announce;
 pub mod checksum;
 mod error;
 pub mod file;
@@ -21,6 +24,7 @@ mod sniff;
 pub mod volume;
 mod wire;
 
+pub use announce::Announced;
 pub use error::{CodecError, DecodeError, EncodeError};
 pub use igtl::IgtlCodec;
 pub use limits::*;

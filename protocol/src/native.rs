@@ -24,8 +24,8 @@ use tokio_util::codec::{Decoder, Encoder};
 use crate::checksum::{FUSED_CHUNK, crc32c, crc32c_digest};
 use crate::wire::{Reader, text};
 use crate::{
-    AcousticGeometry, CodecError, CoordinateFrame, DecodeError, EncodeError, Limits, ScalarType,
-    Volume, Voxels,
+    AcousticGeometry, Announced, CodecError, CoordinateFrame, DecodeError, EncodeError, Limits,
+    ScalarType, Volume, Voxels,
 };
 
 /// First four bytes of every native frame. The first byte is not 0x00, so a listener can tell a
@@ -573,43 +573,56 @@ fn parse_control(kind: u8, p: &[u8], limits: &Limits) -> Result<NativeMessage, D
     Ok(msg)
 }
 
-/// One decoding step over a buffer that starts with a full magic.
-fn step(buf: &[u8], limits: &Limits) -> Step {
+/// A frame header verified by its CRC, its lengths checked against the limits: from here on
+/// the lengths are the sender's and can be trusted.
+struct Head {
+    header_len: usize,
+    /// Header and payload, bytes.
+    total: usize,
+    payload_len: u64,
+    payload_crc: u32,
+    /// The volume header of a volume frame; `None` for control frames.
+    volume: Option<VolumeHeader>,
+}
+
+/// Verifies the header of the frame at the front of `buf` (which starts with a full magic):
+/// `Err` is the step to take instead (more bytes, or a bad frame and how far to skip it).
+fn head(buf: &[u8], limits: &Limits) -> Result<Head, Step> {
     if buf.len() < PREFIX_LEN {
-        return Step::NeedMore(PREFIX_LEN);
+        return Err(Step::NeedMore(PREFIX_LEN));
     }
     let version = buf[OFFSET_VERSION];
     if version != VERSION {
-        return Step::Bad(
+        return Err(Step::Bad(
             DecodeError::Unsupported(format!(
                 "native frame version {version} (this build reads version {VERSION})"
             )),
             Skip::Scan,
-        );
+        ));
     }
     let header_len = read_u32(buf, OFFSET_HEADER_LEN) as usize;
     if !(CONTROL_HEADER_LEN..=MAX_HEADER_LEN).contains(&header_len) {
-        return Step::Bad(
+        return Err(Step::Bad(
             DecodeError::Invalid(format!(
                 "header length {header_len} outside {CONTROL_HEADER_LEN}..={MAX_HEADER_LEN}"
             )),
             Skip::Scan,
-        );
+        ));
     }
     if buf.len() < header_len {
-        return Step::NeedMore(header_len);
+        return Err(Step::NeedMore(header_len));
     }
     let crc_at = header_len - HEADER_CRC_LEN;
     let stored = read_u32(buf, crc_at);
     let actual = crc32c(&buf[..crc_at]);
     if stored != actual {
-        return Step::Bad(
+        return Err(Step::Bad(
             DecodeError::Checksum {
                 expected: u64::from(stored),
                 actual: u64::from(actual),
             },
             Skip::Scan,
-        );
+        ));
     }
     // From here on the header is the sender's: its lengths can be trusted.
     let kind = buf[OFFSET_KIND];
@@ -618,56 +631,79 @@ fn step(buf: &[u8], limits: &Limits) -> Step {
     let payload_crc = read_u32(buf, OFFSET_PAYLOAD_CRC);
     if let Err(e) = limits.check_body("native payload length", payload_len) {
         // An absurd length: skipping it exactly could mean waiting forever.
-        return Step::Bad(e, Skip::Scan);
+        return Err(Step::Bad(e, Skip::Scan));
     }
     let Some(total) = (header_len as u64)
         .checked_add(payload_len)
         .and_then(|t| usize::try_from(t).ok())
     else {
-        return Step::Bad(
+        return Err(Step::Bad(
             DecodeError::LimitExceeded {
                 what: "native frame length",
                 value: payload_len,
                 limit: usize::MAX as u64,
             },
             Skip::Scan,
-        );
+        ));
     };
     let skip = Skip::Frame(total as u64);
     let header = &buf[..header_len];
-    let volume_header = match kind {
+    let volume = match kind {
         KIND_VOLUME => match parse_volume_header(header, flags, payload_len, limits) {
             Ok(h) => Some(h),
-            Err(e) => return Step::Bad(e, skip),
+            Err(e) => return Err(Step::Bad(e, skip)),
         },
         KIND_HELLO | KIND_STATS | KIND_BYE => {
             if header_len != CONTROL_HEADER_LEN || flags != 0 {
-                return Step::Bad(
+                return Err(Step::Bad(
                     DecodeError::Invalid(format!(
                         "control frame kind {kind} with header length {header_len} and flags {flags:#x} (expected {CONTROL_HEADER_LEN} and 0)"
                     )),
                     skip,
-                );
+                ));
             }
             if payload_len > limits.max_metadata_bytes {
-                return Step::Bad(
+                return Err(Step::Bad(
                     DecodeError::LimitExceeded {
                         what: "control payload length",
                         value: payload_len,
                         limit: limits.max_metadata_bytes,
                     },
                     skip,
-                );
+                ));
             }
             None
         }
         other => {
-            return Step::Bad(
+            return Err(Step::Bad(
                 DecodeError::Unsupported(format!("native message kind {other}")),
                 skip,
-            );
+            ));
         }
     };
+    Ok(Head {
+        header_len,
+        total,
+        payload_len,
+        payload_crc,
+        volume,
+    })
+}
+
+/// One decoding step over a buffer that starts with a full magic.
+fn step(buf: &[u8], limits: &Limits) -> Step {
+    let Head {
+        header_len,
+        total,
+        payload_crc,
+        volume: volume_header,
+        ..
+    } = match head(buf, limits) {
+        Ok(h) => h,
+        Err(step) => return step,
+    };
+    let kind = buf[OFFSET_KIND];
+    let skip = Skip::Frame(total as u64);
     if buf.len() < total {
         return Step::NeedMore(total);
     }
@@ -823,6 +859,22 @@ impl NativeCodec {
 
     pub fn counters(&self) -> SkipCounters {
         self.counters
+    }
+
+    /// The frame at the front of `src` once its header is verified and before `decode`
+    /// buffers its payload: its size, the voxel bytes it can decode to and its stream.
+    /// `None` while the header is incomplete or bad, while the rest of a skipped frame is
+    /// being dropped, or when `src` does not start with a frame (garbage is dropped unbuffered).
+    pub fn announced(&self, src: &[u8]) -> Option<Announced> {
+        if self.poisoned.is_some() || self.discard > 0 || !src.starts_with(&MAGIC) {
+            return None;
+        }
+        let h = head(src, &self.limits).ok()?;
+        Some(Announced {
+            wire_bytes: h.total,
+            voxel_bytes: if h.volume.is_some() { h.payload_len } else { 0 },
+            stream: h.volume.map(|v| v.stream).unwrap_or_default(),
+        })
     }
 
     /// Accounts for scanned-over bytes; `Err` when the resync budget is spent.

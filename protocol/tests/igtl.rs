@@ -943,3 +943,25 @@ proptest! {
         let _ = one(&bytes);
     }
 }
+
+#[test]
+fn announced_gives_the_message_size_before_its_body_is_buffered() {
+    let v = Volume::new([8, 8, 8], Voxels::U8(vec![3; 512])).unwrap();
+    let mut wire = BytesMut::new();
+    igtl::encode_outgoing(&Outgoing::new(Message::Image(v), "Probe1"), &mut wire).unwrap();
+    let codec = IgtlCodec::new(Limits::default());
+    assert_eq!(codec.announced(&wire[..igtl::HEADER_LEN - 1]), None);
+    let a = codec
+        .announced(&wire[..igtl::HEADER_LEN])
+        .expect("header complete");
+    assert_eq!(a.wire_bytes, wire.len());
+    assert_eq!(a.voxel_bytes, (wire.len() - igtl::HEADER_LEN) as u64);
+    assert!(a.voxel_bytes >= 512);
+    assert_eq!(a.stream, "Probe1");
+    // Known types without voxels, and unknown types (dropped unbuffered: nothing announced).
+    let status = message(1, b"STATUS", b"dev", 0, &[0u8; 30]);
+    let a = codec.announced(&status).expect("STATUS");
+    assert_eq!((a.wire_bytes, a.voxel_bytes), (status.len(), 0));
+    let unknown = message(1, b"POINT", b"dev", 0, &[0u8; 10]);
+    assert_eq!(codec.announced(&unknown), None);
+}

@@ -775,3 +775,49 @@ proptest! {
         prop_assert!(out.iter().all(|r| r.is_err()), "{:?}", out);
     }
 }
+
+#[test]
+fn announced_gives_the_frame_size_before_its_payload_is_buffered() {
+    let mut v = Volume::new([16, 8, 4], Voxels::U16(vec![7; 16 * 8 * 4])).unwrap();
+    v.stream = "probe-a".into();
+    let mut frame = BytesMut::new();
+    native::encode(&NativeMessage::Volume(v.clone()), &mut frame).unwrap();
+    let codec = NativeCodec::new(Limits::default());
+    let header_len = frame.len() - v.byte_len();
+    // An incomplete header announces nothing; a verified one announces the whole frame.
+    assert_eq!(codec.announced(&frame[..header_len - 1]), None);
+    let a = codec
+        .announced(&frame[..header_len])
+        .expect("header complete");
+    assert_eq!(a.wire_bytes, frame.len());
+    assert_eq!(a.voxel_bytes, v.byte_len() as u64);
+    assert_eq!(a.stream, "probe-a");
+    assert_eq!(codec.announced(&frame), Some(a));
+    // A damaged header (its CRC fails) and garbage in front announce nothing.
+    let mut bad = frame.to_vec();
+    bad[native::OFFSET_SEQUENCE] ^= 1;
+    assert_eq!(codec.announced(&bad), None);
+    let mut junk = b"xx".to_vec();
+    junk.extend_from_slice(&frame);
+    assert_eq!(codec.announced(&junk), None);
+    // A control frame carries no voxels.
+    let mut hello = BytesMut::new();
+    native::encode(
+        &NativeMessage::Hello(Hello {
+            protocol_version: native::PROTOCOL_VERSION,
+            client: "t".into(),
+            capabilities: vec![],
+        }),
+        &mut hello,
+    )
+    .unwrap();
+    let a = codec.announced(&hello).expect("control header");
+    assert_eq!((a.wire_bytes, a.voxel_bytes), (hello.len(), 0));
+    // Announcing does not consume: the codec still decodes the frame.
+    let mut c = NativeCodec::new(Limits::default());
+    let mut b = frame.clone();
+    assert!(matches!(
+        c.decode(&mut b),
+        Ok(Some(NativeMessage::Volume(_)))
+    ));
+}

@@ -13,7 +13,10 @@ use renderer::scene::{MAX_SLICE_DISTANCE, MIN_SLICE_DISTANCE};
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
 use thiserror::Error;
 
+use crate::access::AccessConfig;
+use crate::budget::MemoryConfig;
 use crate::controller::ControllerConfig;
+use crate::http::TlsConfig;
 use crate::scene::SceneRequest;
 
 /// Default TCP port for volume ingest (the OpenIGTLink port; the native format shares it).
@@ -221,6 +224,12 @@ pub struct ServerConfig {
     /// Flush every recorded frame and header to disk before counting it (survives a power
     /// cut, not only a crash).
     pub record_fsync: bool,
+    /// HTTPS for the dashboard, its API and WebSocket.
+    pub tls: TlsConfig,
+    /// Who may send volumes, which origins may change state, plain HTTP off loopback.
+    pub access: AccessConfig,
+    /// The global memory budget.
+    pub memory: MemoryConfig,
 }
 
 impl Default for ServerConfig {
@@ -251,6 +260,9 @@ impl Default for ServerConfig {
             record_segment_mib: crate::record::DEFAULT_SEGMENT_BYTES >> 20,
             record_fsync: true,
             shutdown_grace_s: 5.0,
+            tls: TlsConfig::default(),
+            access: AccessConfig::default(),
+            memory: MemoryConfig::default(),
         }
     }
 }
@@ -411,6 +423,9 @@ impl ServerConfig {
             prior,
             slice_range,
             in_range("controller.decisions_kept", c.decisions_kept, 1, 100_000),
+            self.tls.validate(),
+            self.access.validate(),
+            self.memory.validate(),
         ]
         .into_iter()
         .collect::<Result<(), String>>()

@@ -13,7 +13,7 @@ use tokio::net::TcpStream;
 use tokio_util::sync::CancellationToken;
 
 use crate::handle::ServerHandle;
-use crate::ingest::{IgtlIngest, IngestError, protocol_limits, read_some};
+use crate::ingest::{Flow, IgtlIngest, Inbox, IngestError, protocol_limits};
 use crate::state::Shared;
 
 /// How to ask the image server for images.
@@ -182,20 +182,18 @@ async fn read_loop(
         RequestMode::Stream => None,
     };
     let mut next_poll = poll.map(|p| tokio::time::Instant::now() + p);
-    let mut buf = BytesMut::with_capacity(64 * 1024);
-    let mut partial = None;
+    let mut inbox = Inbox::new();
     loop {
-        let before = buf.len();
-        if let Err(e) = st.drain(&mut buf, shared) {
-            return Err((st.images, e));
-        }
-        if buf.len() < before {
-            partial = None;
+        // A shutdown while a message waited for memory ends in the select below.
+        match inbox.process(&mut st, shared, cancel).await {
+            Ok(Flow::NeedBytes | Flow::Shutdown) => {}
+            Ok(Flow::Bye) => return Ok(st.images),
+            Err(e) => return Err((st.images, e)),
         }
         let poll_at =
             next_poll.unwrap_or_else(|| tokio::time::Instant::now() + Duration::from_secs(3600));
         tokio::select! {
-            r = read_some(socket, &mut buf, cfg, &mut partial) => match r {
+            r = inbox.read(socket, cfg) => match r {
                 Ok(true) => {}
                 Ok(false) => return Ok(st.images),
                 Err(e) => return Err((st.images, e)),

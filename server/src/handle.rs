@@ -139,7 +139,7 @@ impl ServerHandle {
 
     /// Hands a volume to the server as if it had arrived on a connection (in-process sources).
     pub fn offer_volume(&self, volume: protocol::Volume, source: &str) -> bool {
-        crate::ingest::offer(&self.shared, volume, source, "in-process")
+        crate::ingest::offer(&self.shared, volume, source, "in-process", None)
     }
 
     /// Asks the server to shut down (as Ctrl-C does).

@@ -85,7 +85,7 @@ enum Command {
         /// Write a PNG snapshot of the live frame into this folder every `--snapshot-every` s.
         #[arg(long)]
         snapshot_dir: Option<PathBuf>,
-        /// Snapshot period (seconds).
+        /// Snapshot period (seconds, at least 0.5).
         #[arg(long, default_value_t = 5.0)]
         snapshot_every: f64,
         /// Print the stream statistics every this many seconds (0: never).
@@ -231,7 +231,19 @@ struct Knobs {
     /// Dashboard HTTP server: write token, body limit, WebSocket limits.
     #[command(flatten)]
     http: server::http::HttpArgs,
+    /// HTTPS: certificate, key, reloading (config `[tls]`).
+    #[command(flatten)]
+    tls: server::http::TlsArgs,
+    /// Who may send volumes and change state (config `[access]`).
+    #[command(flatten)]
+    access: server::access::AccessArgs,
+    /// The global memory budget (config `[memory]`).
+    #[command(flatten)]
+    memory: server::budget::MemoryArgs,
 }
+
+/// Shortest demo snapshot period (seconds): a PNG encode per frame would compete with rendering.
+const MIN_SNAPSHOT_EVERY_S: f64 = 0.5;
 
 fn parse_viewport(s: &str) -> Result<[u32; 2], String> {
     let (w, h) = s
@@ -306,6 +318,9 @@ impl Knobs {
             c.record_fsync = false;
         }
         set!(c.shutdown_grace_s, self.shutdown_grace);
+        self.tls.apply(&mut c.tls);
+        self.access.apply(&mut c.access);
+        self.memory.apply(&mut c.memory);
         c.validate()?;
         Ok(c)
     }
@@ -442,6 +457,21 @@ async fn run(command: Command) -> Result<()> {
             if !(8..=512).contains(&size) {
                 bail!("--size must be in [8, 512]");
             }
+            if let Some(d) = duration
+                && !(d.is_finite() && d > 0.0)
+            {
+                bail!("--duration = {d} must be a positive number of seconds");
+            }
+            if !(snapshot_every.is_finite() && snapshot_every >= MIN_SNAPSHOT_EVERY_S) {
+                bail!(
+                    "--snapshot-every = {snapshot_every} must be at least {MIN_SNAPSHOT_EVERY_S} s"
+                );
+            }
+            if !(report_every.is_finite() && report_every >= 0.0) {
+                bail!(
+                    "--report-every = {report_every} must be 0 (never) or a positive number of seconds"
+                );
+            }
             let (server, listener) = start(&knobs).await?;
             let handle = server.handle();
             let addr = listener.local_addr()?;
@@ -494,7 +524,7 @@ async fn side_tasks(
     report_every: f64,
 ) {
     let t0 = Instant::now();
-    let mut next_snap = snapshot_every.max(0.5);
+    let mut next_snap = snapshot_every;
     let mut next_report = report_every;
     let mut n = 0u32;
     loop {
@@ -503,7 +533,7 @@ async fn side_tasks(
         if let Some(dir) = &snapshot_dir
             && t >= next_snap
         {
-            next_snap += snapshot_every.max(0.5);
+            next_snap += snapshot_every;
             if let Some(stream) = handle.first_stream()
                 && let Ok(png) = handle.snapshot_png(&stream)
             {
@@ -599,6 +629,74 @@ mod tests {
             .to_string();
         for c in BackendChoice::ALL {
             assert!(help.contains(c.name()), "{c} not in --help:\n{help}");
+        }
+    }
+
+    fn resolve(args: &[&str]) -> Result<ServerConfig> {
+        let mut all = vec!["server", "serve"];
+        all.extend_from_slice(args);
+        let Command::Serve { knobs } = Cli::try_parse_from(all)?.command else {
+            anyhow::bail!("not serve");
+        };
+        knobs.resolve()
+    }
+
+    #[test]
+    fn security_flags_reach_the_config_and_bad_values_name_the_flag() {
+        use server::budget::BudgetSetting;
+        let c = resolve(&[
+            "--tls-cert",
+            "c.pem",
+            "--tls-key",
+            "k.pem",
+            "--tls-reload-poll",
+            "0",
+            "--ingest-allow",
+            "127.0.0.2/32=cart-,10.0.0.0/8",
+            "--ingest-allow",
+            "::1",
+            "--allowed-origin",
+            "https://echo.example.org",
+            "--insecure-http",
+            "--memory-budget",
+            "512MiB",
+            "--memory-wait",
+            "0.5",
+        ])
+        .unwrap();
+        assert!(c.tls.enabled());
+        assert_eq!(c.tls.reload_poll_s, 0.0);
+        let rules: Vec<String> = c
+            .access
+            .ingest_allow
+            .unwrap()
+            .iter()
+            .map(|r| r.to_string())
+            .collect();
+        assert_eq!(rules, ["127.0.0.2/32=cart-", "10.0.0.0/8", "::1/128"]);
+        assert_eq!(c.access.allowed_origins, ["https://echo.example.org"]);
+        assert!(c.access.insecure_http);
+        assert_eq!(c.memory.budget, BudgetSetting::Bytes(512 << 20));
+        assert_eq!(c.memory.wait_s, 0.5);
+        for (args, flag) in [
+            (&["--ingest-allow", "10.0.0.1/8"][..], "--ingest-allow"),
+            (&["--ingest-allow", "10.0.0.0/40"][..], "--ingest-allow"),
+            (&["--tls-cert", "c.pem"][..], "--tls-key"),
+            (&["--tls-key", "k.pem"][..], "--tls-cert"),
+            (
+                &["--tls-handshake-timeout", "0"][..],
+                "--tls-handshake-timeout",
+            ),
+            (
+                &["--allowed-origin", "evil.example"][..],
+                "--allowed-origin",
+            ),
+            (&["--memory-budget", "1MiB"][..], "--memory-budget"),
+            (&["--memory-budget", "lots"][..], "--memory-budget"),
+            (&["--memory-wait=-1"][..], "--memory-wait"),
+        ] {
+            let e = format!("{:#}", resolve(args).unwrap_err());
+            assert!(e.contains(flag), "{args:?}: {e}");
         }
     }
 

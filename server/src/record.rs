@@ -25,6 +25,8 @@ use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 
 use protocol::Volume;
+
+use crate::budget::{Charge, MemoryBudget, Use};
 use protocol::file::FileLimits;
 use protocol::file::nrrd::{SequenceAppender, trim_data_file};
 
@@ -103,10 +105,13 @@ struct Shared {
     reason: Mutex<Option<String>>,
 }
 
+/// A copy waiting for the writer thread, with its memory in the budget (`None`: not charged).
+type Queued = (Volume, Option<Charge>);
+
 /// The recorder of one stream.
 #[derive(Debug)]
 pub struct Recorder {
-    tx: Option<SyncSender<Volume>>,
+    tx: Option<SyncSender<Queued>>,
     thread: Option<JoinHandle<()>>,
     shared: Arc<Shared>,
     offered: AtomicU64,
@@ -134,7 +139,7 @@ impl Recorder {
     pub fn start_with(root: &Path, stream: &str, settings: &RecordSettings) -> Recorder {
         let name = safe_name(stream);
         let dir = root.join(&name);
-        let (tx, rx) = sync_channel::<Volume>(settings.queue.max(1));
+        let (tx, rx) = sync_channel::<Queued>(settings.queue.max(1));
         let shared = Arc::new(Shared::default());
         let s = shared.clone();
         let d = dir.clone();
@@ -155,8 +160,37 @@ impl Recorder {
     }
 
     /// Queues a copy of `v` for writing, or counts it dropped when the queue is full, the
-    /// bound is reached or the recording has stopped.
+    /// bound is reached or the recording has stopped. The copy is not charged to a memory
+    /// budget (the server uses [`Recorder::offer_charged`]).
     pub fn offer(&self, v: &Volume) {
+        self.queue(v, None);
+    }
+
+    /// As [`Recorder::offer`], with the copy's memory charged to `budget` until it is written;
+    /// when the budget has no room now the copy is not made, and counted dropped.
+    pub fn offer_charged(&self, v: &Volume, budget: &Arc<MemoryBudget>) {
+        if !self.accepts() {
+            self.queue(v, None);
+            return;
+        }
+        match budget.try_charge(v.byte_len() as u64, Use::Volumes) {
+            Ok(c) => self.queue(v, Some(c)),
+            Err(_) => {
+                self.offered.fetch_add(1, Ordering::Relaxed);
+                self.shared.dropped.fetch_add(1, Ordering::Relaxed);
+            }
+        }
+    }
+
+    /// Whether a copy would be queued now (not over `max_volumes`, not stopped, room in the
+    /// queue is tried when queueing).
+    fn accepts(&self) -> bool {
+        let n = self.offered.load(Ordering::Relaxed);
+        !((self.max_volumes > 0 && n >= self.max_volumes)
+            || self.shared.stopped.load(Ordering::Relaxed))
+    }
+
+    fn queue(&self, v: &Volume, held: Option<Charge>) {
         let n = self.offered.fetch_add(1, Ordering::Relaxed);
         if (self.max_volumes > 0 && n >= self.max_volumes)
             || self.shared.stopped.load(Ordering::Relaxed)
@@ -165,7 +199,7 @@ impl Recorder {
             return;
         }
         if let Some(tx) = &self.tx {
-            match tx.try_send(v.clone()) {
+            match tx.try_send((v.clone(), held)) {
                 Ok(()) => {}
                 Err(TrySendError::Full(_) | TrySendError::Disconnected(_)) => {
                     self.shared.dropped.fetch_add(1, Ordering::Relaxed);
@@ -260,7 +294,7 @@ fn writer(
     dir: &Path,
     name: &str,
     cfg: RecordSettings,
-    rx: &std::sync::mpsc::Receiver<Volume>,
+    rx: &std::sync::mpsc::Receiver<Queued>,
     s: &Shared,
 ) {
     let stop = |why: String| {
@@ -279,7 +313,8 @@ fn writer(
         }
     };
     let mut current: Option<SequenceAppender> = None;
-    while let Ok(v) = rx.recv() {
+    // Each copy's memory goes back to the budget when it is dropped, after its write.
+    while let Ok((v, _held)) = rx.recv() {
         if s.stopped.load(Ordering::Relaxed) {
             s.dropped.fetch_add(1, Ordering::Relaxed);
             continue;

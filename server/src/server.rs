@@ -2,8 +2,9 @@
 //!
 //! [`Server::start`] loads the frontier, builds the shared state and starts the render thread;
 //! [`Server::run`] takes a bound listener (tests bind `127.0.0.1:0`) and a shutdown future,
-//! accepts connections under a semaphore, and on shutdown stops accepting, closes the
-//! connections, lets the render thread finish the frame in flight and flushes the recordings.
+//! accepts connections from the addresses the ingest allow-list admits under a semaphore, and
+//! on shutdown stops accepting, closes the connections, lets the render thread finish the frame
+//! in flight and flushes the recordings.
 
 use std::future::Future;
 use std::sync::Arc;
@@ -16,6 +17,8 @@ use tokio::sync::{Semaphore, broadcast};
 use tokio::task::{JoinError, JoinSet};
 use tokio_util::sync::CancellationToken;
 
+use crate::access::IngestAllow;
+use crate::budget::format_bytes;
 use crate::config::{ConfigError, ServerConfig};
 use crate::frontier::{FrontierError, Frontiers};
 use crate::handle::ServerHandle;
@@ -63,6 +66,28 @@ impl Server {
         let frontiers = Frontiers::load(config.frontier.as_deref())?;
         let (frames, _) = broadcast::channel(config.broadcast_capacity);
         let shared = Arc::new(Shared::new(config, frontiers));
+        let b = &shared.budget;
+        tracing::info!(
+            budget = %format_bytes(b.limit()),
+            source = %shared.budget_source,
+            wait_s = shared.config.memory.wait_s,
+            "memory budget over message bodies and volumes held"
+        );
+        let largest = shared
+            .config
+            .limits
+            .max_body_bytes
+            .saturating_mul(2)
+            .saturating_add(crate::ingest::RECEIVE_BUFFER_BYTES as u64);
+        if largest > b.limit() {
+            tracing::warn!(
+                budget = %format_bytes(b.limit()),
+                "messages over about {} (half the memory budget: a message needs its buffer and its \
+                 voxels) will be refused; --max-body-bytes allows up to {}",
+                format_bytes(b.limit() / 2),
+                format_bytes(shared.config.limits.max_body_bytes)
+            );
+        }
         let (tx, rx) = std::sync::mpsc::channel();
         let thread = render_loop::spawn(shared.clone(), factory, frames.clone(), tx)?;
         match rx.recv() {
@@ -115,9 +140,15 @@ impl Server {
     ) -> Result<(), ServerError> {
         let shared = self.handle.shared.clone();
         let cfg = &shared.config;
+        let mut allow = IngestAllow::for_listener(cfg.access.ingest_allow.as_deref(), cfg.listen).0;
         if let Some(a) = listener.as_ref().and_then(|l| l.local_addr().ok()) {
             let _ = shared.listen.set(a.to_string());
-            tracing::info!(addr = %a, "listening (native + OpenIGTLink)");
+            let (list, narrowed) = IngestAllow::for_listener(cfg.access.ingest_allow.as_deref(), a);
+            if let Some(msg) = narrowed {
+                tracing::warn!("{msg}");
+            }
+            tracing::info!(addr = %a, admits = %list.describe(), "listening (native + OpenIGTLink)");
+            allow = list;
         }
         let cancel = self.handle.cancel.clone();
         let permits = Arc::new(Semaphore::new(cfg.max_connections));
@@ -139,6 +170,15 @@ impl Server {
                             continue;
                         }
                     };
+                    let Some(streams) = allow.check(peer.ip()) else {
+                        let n = shared.connections.not_allowed();
+                        // Logged at the 1st, 2nd, 4th, 8th… refusal: a scanner cannot flood the log.
+                        if n.is_power_of_two() {
+                            tracing::warn!(%peer, refused = n, "connection refused: address outside the ingest allow-list (--ingest-allow)");
+                        }
+                        drop(socket);
+                        continue;
+                    };
                     let Ok(permit) = permits.clone().try_acquire_owned() else {
                         shared.connections.refused();
                         tracing::warn!(%peer, max = cfg.max_connections, "connection refused: at the connection limit");
@@ -153,7 +193,7 @@ impl Server {
                         // Dropped on return and on a panic's unwinding alike, so a panicking
                         // task still gives back its slot and its count.
                         let _open = OpenConnection { shared: sh.clone(), _permit: permit };
-                        let r = ingest::serve_connection(socket, peer, sh.clone(), child).await;
+                        let r = ingest::serve_connection(socket, peer, streams, sh.clone(), child).await;
                         let reason = match &r {
                             Ok(ended) => (*ended).into(),
                             Err(e) => {

@@ -6,14 +6,16 @@
 //!   reads);
 //! - [`Board`]: what the render thread rendered and decided (the render thread writes, the handle
 //!   reads);
-//! - [`Recorders`], [`Connections`]: ingest's side jobs and counters.
+//! - [`Recorders`], [`Connections`]: ingest's side jobs and counters;
+//! - [`MemoryBudget`]: the one bound over message bodies being received and volumes held.
 //!
 //! The controllers are not here: each belongs to the render thread (`render_loop.rs`).
 
-use std::sync::OnceLock;
+use std::sync::{Arc, OnceLock};
 use std::time::Instant;
 
 use crate::board::Board;
+use crate::budget::MemoryBudget;
 use crate::config::ServerConfig;
 use crate::frontier::Frontiers;
 use crate::ingest::Recorders;
@@ -36,11 +38,17 @@ pub struct Shared {
     pub board: Board,
     pub recorders: Recorders,
     pub connections: Connections,
+    pub budget: Arc<MemoryBudget>,
+    /// Where the budget's size came from, in words (`configured`, `auto: 50 % of …`).
+    pub budget_source: String,
 }
 
 impl Shared {
     pub fn new(config: ServerConfig, frontiers: Frontiers) -> Self {
+        let (budget, budget_source) = MemoryBudget::from_config(&config.memory);
         Shared {
+            budget,
+            budget_source,
             registry: Registry::new(&config),
             scenes: Scenes::new(config.default_scene.clone()),
             board: Board::new(config.controller.decisions_kept, config.stats_window),
@@ -90,6 +98,7 @@ impl Shared {
         };
         self.registry.fill_status(&mut st);
         self.connections.fill(&mut st);
+        st.memory = self.budget.status();
         st
     }
 }

@@ -9,6 +9,7 @@ use std::sync::Mutex;
 
 use serde::{Deserialize, Serialize};
 
+use crate::budget::MemoryStatus;
 use crate::controller::Decision;
 use crate::scene::{SceneRequest, Settings};
 
@@ -263,6 +264,8 @@ pub enum CloseReason {
     Io,
     /// Refused at once: the connection cap was reached.
     RefusedAtCap,
+    /// Refused at once: the address is outside the ingest allow-list.
+    NotAllowed,
     /// Closed by the server's shutdown.
     Shutdown,
     /// The connection task panicked.
@@ -280,6 +283,7 @@ pub struct ConnectionCloses {
     pub unknown_format: u64,
     pub io_error: u64,
     pub refused_at_cap: u64,
+    pub not_allowed: u64,
     pub shutdown: u64,
     pub panicked: u64,
 }
@@ -294,6 +298,7 @@ impl ConnectionCloses {
             CloseReason::UnknownFormat => &mut self.unknown_format,
             CloseReason::Io => &mut self.io_error,
             CloseReason::RefusedAtCap => &mut self.refused_at_cap,
+            CloseReason::NotAllowed => &mut self.not_allowed,
             CloseReason::Shutdown => &mut self.shutdown,
             CloseReason::Panicked => &mut self.panicked,
         };
@@ -301,7 +306,7 @@ impl ConnectionCloses {
     }
 
     /// `(reason, count)` pairs with the serialised names (for `/metrics`).
-    pub fn by_reason(&self) -> [(&'static str, u64); 9] {
+    pub fn by_reason(&self) -> [(&'static str, u64); 10] {
         [
             ("peer_closed", self.peer_closed),
             ("read_timeout", self.read_timeout),
@@ -310,6 +315,7 @@ impl ConnectionCloses {
             ("unknown_format", self.unknown_format),
             ("io_error", self.io_error),
             ("refused_at_cap", self.refused_at_cap),
+            ("not_allowed", self.not_allowed),
             ("shutdown", self.shutdown),
             ("panicked", self.panicked),
         ]
@@ -343,6 +349,9 @@ pub struct ServerStatus {
     pub frames_published: u64,
     pub frontier_source: String,
     pub shutting_down: bool,
+    /// The memory budget: its size, what it grants now, waits and refusals.
+    #[serde(default)]
+    pub memory: MemoryStatus,
 }
 
 #[derive(Debug, Default)]
@@ -381,6 +390,14 @@ impl Connections {
         let mut t = self.lock();
         t.refused += 1;
         t.closes.count(CloseReason::RefusedAtCap);
+    }
+
+    /// A connection from outside the ingest allow-list was closed at accept; returns how many
+    /// have been so far.
+    pub fn not_allowed(&self) -> u64 {
+        let mut t = self.lock();
+        t.closes.count(CloseReason::NotAllowed);
+        t.closes.not_allowed
     }
 
     /// A connection ended for `reason` (the open count drops separately, on the connection's

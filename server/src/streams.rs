@@ -4,7 +4,8 @@
 //! counters and a slot swap; every O(volume) step happens before it is taken) and a condition
 //! variable that wakes the render thread. A new volume replaces a waiting one, which is counted
 //! as skipped-stale. Nothing is ever queued, so memory per stream is bounded by two volumes (one
-//! waiting, one being rendered).
+//! waiting, one being rendered); each holds its memory budget [`Charge`] until it is dropped
+//! (replaced, rendered or refused), so the latest-wins slots count against the global budget.
 //!
 //! Accounting, per stream: `received = rendered + skipped_stale + rejected + pending + in_flight`.
 
@@ -14,6 +15,7 @@ use std::time::{Duration, Instant};
 
 use protocol::Volume;
 
+use crate::budget::Charge;
 use crate::config::ServerConfig;
 use crate::stats::{ArrivalTracker, ServerStatus, StreamStats};
 
@@ -22,6 +24,7 @@ use crate::stats::{ArrivalTracker, ServerStatus, StreamStats};
 struct Pending {
     volume: Volume,
     arrived: Instant,
+    held: Charge,
 }
 
 /// Where a volume came from and what ingest already did to it.
@@ -101,6 +104,8 @@ pub struct Job {
     pub period_s: Option<f64>,
     /// The stream's share of the render thread, in (0, 1]: 1 / active streams.
     pub share: f64,
+    /// The volume's memory in the budget, given back when the job is dropped.
+    pub held: Charge,
 }
 
 /// What became of a job.
@@ -197,8 +202,9 @@ impl Registry {
     }
 
     /// Puts a valid volume of an admitted stream into its slot (a volume still waiting there is
-    /// skipped as stale). `false` when the stream has no slot or the server is shutting down.
-    pub fn offer(&self, volume: Volume, arrival: Arrival<'_>) -> bool {
+    /// skipped as stale, and its memory given back). `false` when the stream has no slot or the
+    /// server is shutting down.
+    pub fn offer(&self, volume: Volume, arrival: Arrival<'_>, held: Charge) -> bool {
         let now = Instant::now();
         let mut g = self.lock();
         if g.shutting_down {
@@ -221,11 +227,15 @@ impl Registry {
         let pending = Pending {
             volume,
             arrived: now,
+            held,
         };
-        if slot.pending.replace(pending).is_some() {
+        let stale = slot.pending.replace(pending);
+        if stale.is_some() {
             slot.skipped_stale += 1;
         }
         drop(g);
+        // The stale volume is freed (and its memory given back) outside the lock.
+        drop(stale);
         self.work.notify_one();
         true
     }
@@ -283,6 +293,7 @@ impl Registry {
                     arrived: pending.arrived,
                     period_s: slot.tracker.period_s(),
                     share: 1.0 / active as f64,
+                    held: pending.held,
                 });
             }
             let now = Instant::now();
@@ -380,6 +391,11 @@ mod tests {
         non_finite: 0,
     };
 
+    fn held() -> Charge {
+        let b = crate::budget::MemoryBudget::new(1 << 30, Duration::ZERO);
+        b.try_charge(8, crate::budget::Use::Volumes).unwrap()
+    }
+
     fn stats(r: &Registry, stream: &str) -> StreamStats {
         let mut s = StreamStats::default();
         assert!(r.fill_stream(stream, &mut s));
@@ -391,10 +407,10 @@ mod tests {
         let r = Registry::new(&ServerConfig::default());
         assert!(r.admit("a", "native", "test"));
         for seq in 0..5 {
-            assert!(r.offer(volume("a", seq), IN));
+            assert!(r.offer(volume("a", seq), IN, held()));
         }
         // Nothing admitted, nothing taken.
-        assert!(!r.offer(volume("b", 0), IN));
+        assert!(!r.offer(volume("b", 0), IN, held()));
         let job = r.next_job(Duration::ZERO).unwrap();
         assert_eq!(job.volume.sequence, 4);
         let s = stats(&r, "a");
@@ -403,7 +419,7 @@ mod tests {
             (5, 4, 0, 1)
         );
         r.finish(&job, &JobOutcome::Rendered);
-        r.offer(volume("a", 5), IN);
+        r.offer(volume("a", 5), IN, held());
         let job = r.next_job(Duration::ZERO).unwrap();
         r.finish(
             &job,
@@ -419,6 +435,29 @@ mod tests {
         );
         assert_eq!((s.rendered, s.rejected), (1, 2));
         assert!(r.next_job(Duration::ZERO).is_none());
+    }
+
+    #[test]
+    fn held_volumes_count_against_the_budget_until_dropped() {
+        use crate::budget::{MemoryBudget, Use};
+        let b = MemoryBudget::new(100, Duration::ZERO);
+        let r = Registry::new(&ServerConfig::default());
+        assert!(r.admit("a", "native", "test"));
+        for seq in 0..3 {
+            let c = b.try_charge(40, Use::Volumes).unwrap();
+            assert!(r.offer(volume("a", seq), IN, c));
+        }
+        // Two stale volumes were replaced and gave their memory back; one waits.
+        assert_eq!(b.status().volumes_bytes, 40);
+        let job = r.next_job(Duration::ZERO).unwrap();
+        // Rendering: still held, beside a new waiting volume.
+        assert!(r.offer(volume("a", 3), IN, b.try_charge(40, Use::Volumes).unwrap()));
+        assert_eq!(b.status().volumes_bytes, 80);
+        assert!(b.try_charge(40, Use::Volumes).is_err());
+        r.finish(&job, &JobOutcome::Rendered);
+        drop(job);
+        assert_eq!(b.status().volumes_bytes, 40);
+        r.begin_shutdown();
     }
 
     #[test]

@@ -16,7 +16,7 @@ use super::error::ApiError;
 use super::state::AppState;
 
 /// Whether a request method changes state.
-fn is_write(m: &Method) -> bool {
+pub(super) fn is_write(m: &Method) -> bool {
     !matches!(*m, Method::GET | Method::HEAD | Method::OPTIONS)
 }
 

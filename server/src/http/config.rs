@@ -1,11 +1,15 @@
 //! The HTTP server's limits and write token: their defaults, the command-line flags and the
-//! checks that refuse a dangerous combination (a non-loopback address without a token).
+//! checks that refuse a dangerous combination (a non-loopback address without a token, or with
+//! a token but neither TLS nor `--insecure-http`).
 
 use std::net::SocketAddr;
 use std::time::Duration;
 
 use thiserror::Error;
 
+use super::origin::Origin;
+use super::tls::{TlsConfig, TlsError};
+use crate::access::AccessConfig;
 use crate::config::in_range;
 
 /// Environment variable that supplies the write token when `--token` is not given.
@@ -26,6 +30,9 @@ pub const DEFAULT_WS_STATS_INTERVAL_MS: u64 = 500;
 /// that stopped reading must not keep a task and its socket buffers forever.
 pub const DEFAULT_WS_SEND_TIMEOUT_S: f64 = 10.0;
 
+/// Longest accepted WebSocket send timeout (seconds).
+pub const MAX_WS_SEND_TIMEOUT_S: f64 = 3600.0;
+
 /// Largest message a client may send on the WebSocket (it only sends small JSON commands).
 pub const DEFAULT_WS_MAX_INCOMING_BYTES: usize = 4096;
 
@@ -43,6 +50,14 @@ pub enum HttpError {
          (pass --token or set {TOKEN_ENV})"
     )]
     TokenRequired(SocketAddr),
+    #[error(
+        "refusing to serve the write token over plain HTTP on non-loopback address {0}: anyone \
+         on the network path could read it, and every frame. Give --tls-cert and --tls-key \
+         (PEM), or, behind a TLS-terminating reverse proxy on this machine, pass --insecure-http"
+    )]
+    InsecureHttp(SocketAddr),
+    #[error("TLS: {0}")]
+    Tls(#[from] TlsError),
     #[error("the write token must be at least {MIN_TOKEN_LEN} characters")]
     TokenTooShort,
     #[error("HTTP limit out of range: {0}")]
@@ -67,6 +82,12 @@ pub struct HttpConfig {
     pub ws_send_timeout: Duration,
     pub ws_max_incoming_bytes: usize,
     pub decisions_sent: usize,
+    /// HTTPS with this certificate (`[tls]`); `None`: plain HTTP.
+    pub tls: Option<TlsConfig>,
+    /// Origins besides the server's own that may change state and open the WebSocket.
+    pub allowed_origins: Vec<Origin>,
+    /// Allow a token over plain HTTP off loopback (`--insecure-http`).
+    pub insecure_http: bool,
 }
 
 impl std::fmt::Debug for HttpConfig {
@@ -80,6 +101,9 @@ impl std::fmt::Debug for HttpConfig {
             .field("ws_send_timeout", &self.ws_send_timeout)
             .field("ws_max_incoming_bytes", &self.ws_max_incoming_bytes)
             .field("decisions_sent", &self.decisions_sent)
+            .field("tls", &self.tls)
+            .field("allowed_origins", &self.allowed_origins)
+            .field("insecure_http", &self.insecure_http)
             .finish()
     }
 }
@@ -94,6 +118,9 @@ impl Default for HttpConfig {
             ws_send_timeout: Duration::from_secs_f64(DEFAULT_WS_SEND_TIMEOUT_S),
             ws_max_incoming_bytes: DEFAULT_WS_MAX_INCOMING_BYTES,
             decisions_sent: DEFAULT_DECISIONS_SENT,
+            tls: None,
+            allowed_origins: Vec::new(),
+            insecure_http: false,
         }
     }
 }
@@ -127,11 +154,13 @@ impl HttpArgs {
             body_limit_bytes: self.http_body_limit,
             max_ws_clients: self.ws_max_clients,
             ws_stats_interval: Duration::from_millis(self.ws_stats_interval_ms),
-            ws_send_timeout: if self.ws_send_timeout_s.is_finite() && self.ws_send_timeout_s > 0.0 {
-                Duration::from_secs_f64(self.ws_send_timeout_s.min(3600.0))
+            ws_send_timeout: if self.ws_send_timeout_s > 0.0
+                && self.ws_send_timeout_s <= MAX_WS_SEND_TIMEOUT_S
+            {
+                Duration::from_secs_f64(self.ws_send_timeout_s)
             } else {
                 return Err(HttpError::Range(format!(
-                    "--ws-send-timeout-s = {} must be positive",
+                    "--ws-send-timeout-s = {} must be in (0, {MAX_WS_SEND_TIMEOUT_S}] seconds",
                     self.ws_send_timeout_s
                 )));
             },
@@ -179,11 +208,38 @@ impl HttpConfig {
         Ok(())
     }
 
-    /// Refuses a non-loopback address without a token.
+    /// Takes TLS, the allowed origins and `insecure_http` from the server's config (`[tls]`,
+    /// `[access]`, or their flags).
+    pub fn with_access(
+        mut self,
+        tls: &TlsConfig,
+        access: &AccessConfig,
+    ) -> Result<Self, HttpError> {
+        tls.validate().map_err(HttpError::Range)?;
+        self.tls = tls.enabled().then(|| tls.clone());
+        self.allowed_origins = access
+            .allowed_origins
+            .iter()
+            .map(|o| {
+                Origin::parse(o).map_err(|e| HttpError::Range(format!("--allowed-origin {e}")))
+            })
+            .collect::<Result<_, _>>()?;
+        self.insecure_http = access.insecure_http;
+        Ok(self)
+    }
+
+    /// Refuses a non-loopback address without a token, and a token in clear off loopback
+    /// unless `insecure_http` says so.
     pub fn check_bind(&self, addr: SocketAddr) -> Result<(), HttpError> {
         self.validate()?;
-        if !addr.ip().is_loopback() && self.token.is_none() {
+        if addr.ip().is_loopback() {
+            return Ok(());
+        }
+        if self.token.is_none() {
             return Err(HttpError::TokenRequired(addr));
+        }
+        if self.tls.is_none() && !self.insecure_http {
+            return Err(HttpError::InsecureHttp(addr));
         }
         Ok(())
     }
@@ -209,7 +265,25 @@ mod tests {
             token: Some("0123456789abcdef".into()),
             ..HttpConfig::default()
         };
-        with.check_bind(open).unwrap();
+        // A token in clear off loopback needs TLS or an explicit --insecure-http.
+        let e = with.check_bind(open).unwrap_err();
+        assert!(matches!(e, HttpError::InsecureHttp(_)), "{e}");
+        assert!(e.to_string().contains("--insecure-http"), "{e}");
+        let insecure = HttpConfig {
+            insecure_http: true,
+            ..with.clone()
+        };
+        insecure.check_bind(open).unwrap();
+        let tls = HttpConfig {
+            tls: Some(TlsConfig {
+                cert: Some("c.pem".into()),
+                key: Some("k.pem".into()),
+                ..TlsConfig::default()
+            }),
+            ..with.clone()
+        };
+        tls.check_bind(open).unwrap();
+        with.check_bind(lo).unwrap();
         let short = HttpConfig {
             token: Some("abc".into()),
             ..HttpConfig::default()

@@ -7,6 +7,7 @@
 use std::fmt::Write;
 
 use super::state::HttpStatus;
+use crate::budget::MemoryStatus;
 use crate::scene::method_json_name;
 use crate::stats::{Percentiles, ServerStatus, StreamStats};
 
@@ -107,6 +108,63 @@ impl Out {
     }
 }
 
+/// The memory budget's families.
+fn memory(o: &mut Out, m: &MemoryStatus) {
+    o.family(
+        "echo4d_memory_budget_bytes",
+        "gauge",
+        "The memory budget over message bodies being received and volumes held.",
+    );
+    o.sample("echo4d_memory_budget_bytes", &[], m.budget_bytes as f64);
+    o.family(
+        "echo4d_memory_used_bytes",
+        "gauge",
+        "Memory the budget grants now, by use (receiving: message buffers; volumes: decoded \
+         volumes waiting, rendering or queued for the recorder).",
+    );
+    for (what, v) in [
+        ("receiving", m.receiving_bytes),
+        ("volumes", m.volumes_bytes),
+    ] {
+        o.sample("echo4d_memory_used_bytes", &[("use", what)], v as f64);
+    }
+    o.family(
+        "echo4d_memory_peak_bytes",
+        "gauge",
+        "The most the memory budget granted at once.",
+    );
+    o.sample("echo4d_memory_peak_bytes", &[], m.peak_bytes as f64);
+    o.family(
+        "echo4d_memory_waits_total",
+        "counter",
+        "Requests for memory that had to wait for other messages or volumes to release theirs.",
+    );
+    o.sample("echo4d_memory_waits_total", &[], m.waits_total as f64);
+    o.family(
+        "echo4d_memory_wait_seconds_total",
+        "counter",
+        "Seconds spent waiting for memory, all requests.",
+    );
+    o.sample(
+        "echo4d_memory_wait_seconds_total",
+        &[],
+        m.waited_seconds_total,
+    );
+    o.family(
+        "echo4d_memory_refused_total",
+        "counter",
+        "Requests for memory refused (the message dropped unbuffered, or the copy not made), by \
+         reason.",
+    );
+    for (reason, v) in &m.refused_total {
+        o.sample(
+            "echo4d_memory_refused_total",
+            &[("reason", reason)],
+            *v as f64,
+        );
+    }
+}
+
 /// The whole exposition.
 pub fn render(status: &ServerStatus, streams: &[StreamStats], http: &HttpStatus) -> String {
     let mut o = Out::default();
@@ -204,6 +262,7 @@ pub fn render(status: &ServerStatus, streams: &[StreamStats], http: &HttpStatus)
             *v as f64,
         );
     }
+    memory(&mut o, &status.memory);
 
     o.per_stream(
         streams,
@@ -451,6 +510,42 @@ pub fn render(status: &ServerStatus, streams: &[StreamStats], http: &HttpStatus)
             "counter",
             "Scene updates refused (bad input).",
             h.scene_updates_refused_total,
+        ),
+        (
+            "echo4d_http_origin_refused_total",
+            "counter",
+            "State changes and WebSocket upgrades refused for a foreign Origin.",
+            h.origin_refused_total,
+        ),
+        (
+            "echo4d_http_tls",
+            "gauge",
+            "1 when the dashboard is served over HTTPS.",
+            u64::from(h.tls),
+        ),
+        (
+            "echo4d_http_tls_handshakes_total",
+            "counter",
+            "TLS handshakes completed.",
+            h.tls_handshakes_total,
+        ),
+        (
+            "echo4d_http_tls_handshake_failures_total",
+            "counter",
+            "TLS handshakes that failed or timed out.",
+            h.tls_handshake_failures_total,
+        ),
+        (
+            "echo4d_http_tls_reloads_total",
+            "counter",
+            "Certificate reloads (SIGHUP or changed files).",
+            h.tls_reloads_total,
+        ),
+        (
+            "echo4d_http_tls_reload_failures_total",
+            "counter",
+            "Certificate reloads that failed (the previous certificate stayed in use).",
+            h.tls_reload_failures_total,
         ),
     ] {
         o.family(name, kind, help);

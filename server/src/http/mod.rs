@@ -4,8 +4,9 @@
 //! dashboard files ([`assets`]), the REST API over [`ServerHandle`] ([`routes`], its JSON bodies
 //! in [`bodies`], its errors in [`error`]), the live frame and statistics feed ([`ws`]), the
 //! Prometheus text exposition ([`metrics`]) and the write protection ([`auth`]: bearer token,
-//! Host check against DNS rebinding); [`config`] holds its limits, [`state`] what the handlers
-//! share.
+//! Host check against DNS rebinding; [`origin`]: no state changes or live feed for foreign
+//! origins); [`tls`] serves all of it over HTTPS; [`config`] holds its limits, [`state`] what the
+//! handlers share.
 //!
 //! It is a pure consumer of the handle: it never touches the render thread. Each WebSocket
 //! client has its own task reading its own broadcast receiver, so a slow or stalled client
@@ -17,8 +18,10 @@ pub mod bodies;
 pub mod config;
 pub mod error;
 pub mod metrics;
+pub mod origin;
 pub mod routes;
 pub mod state;
+pub mod tls;
 pub mod ws;
 
 use std::net::SocketAddr;
@@ -31,6 +34,7 @@ pub use config::{
     HttpArgs, HttpConfig, HttpError, MIN_TOKEN_LEN, TOKEN_ENV,
 };
 pub use state::{AppState, HttpCounters, HttpStatus};
+pub use tls::{Tls, TlsArgs, TlsConfig, TlsError};
 
 use crate::handle::ServerHandle;
 
@@ -46,48 +50,84 @@ pub async fn bind(addr: SocketAddr, cfg: &HttpConfig) -> Result<TcpListener, Htt
 }
 
 /// Serves the dashboard and the API on `listener` until the server shuts down
-/// ([`ServerHandle::shutdown_token`]). Open WebSockets are closed on shutdown.
+/// ([`ServerHandle::shutdown_token`]), over HTTPS when `cfg.tls` is set. Open WebSockets are
+/// closed on shutdown.
 pub async fn serve(
     handle: ServerHandle,
     listener: TcpListener,
     cfg: HttpConfig,
 ) -> Result<(), HttpError> {
+    let tls = cfg.tls.as_ref().map(Tls::load).transpose()?.flatten();
+    serve_with(handle, listener, cfg, tls).await
+}
+
+async fn serve_with(
+    handle: ServerHandle,
+    listener: TcpListener,
+    cfg: HttpConfig,
+    tls: Option<Tls>,
+) -> Result<(), HttpError> {
     let addr = listener
         .local_addr()
         .map_err(io_on(SocketAddr::from(([0, 0, 0, 0], 0))))?;
     cfg.check_bind(addr)?;
+    if tls.is_none() && !addr.ip().is_loopback() {
+        tracing::warn!(
+            %addr,
+            "serving the dashboard over plain HTTP (--insecure-http): the write token and every \
+             frame cross the network unencrypted; this is safe only behind a TLS-terminating \
+             reverse proxy on this machine or on a network trusted with the token"
+        );
+    }
     let state = AppState::new(handle.clone(), cfg, addr.ip().is_loopback());
-    tracing::info!(%addr, "dashboard on http://{addr}/");
     let cancel = handle.shutdown_token();
-    axum::serve(listener, routes::router(state))
-        .with_graceful_shutdown(cancel.cancelled_owned())
-        .await
-        .map_err(io_on(addr))
+    let app = routes::router(state.clone());
+    match tls {
+        None => {
+            tracing::info!(%addr, "dashboard on http://{addr}/");
+            axum::serve(listener, app)
+                .with_graceful_shutdown(cancel.cancelled_owned())
+                .await
+                .map_err(io_on(addr))
+        }
+        Some(tls) => {
+            tracing::info!(%addr, "dashboard on https://{addr}/");
+            let listener = tls.listen(listener, state.counters.clone(), cancel.clone())?;
+            axum::serve(listener, app)
+                .with_graceful_shutdown(cancel.cancelled_owned())
+                .await
+                .map_err(io_on(addr))
+        }
+    }
 }
 
 /// The dashboard's task, once its listener is bound.
 pub type HttpTask = tokio::task::JoinHandle<Result<(), HttpError>>;
 
-/// Binds `addr` and spawns [`serve`] on the current runtime; returns the bound address (useful
-/// with port 0) and the task.
+/// Binds `addr`, loads the TLS certificate when one is configured, and spawns the server on
+/// the current runtime; returns the bound address (useful with port 0) and the task. A bad
+/// certificate or key fails here, before anything is served.
 pub async fn spawn(
     handle: ServerHandle,
     addr: SocketAddr,
     cfg: HttpConfig,
 ) -> Result<(SocketAddr, HttpTask), HttpError> {
+    let tls = cfg.tls.as_ref().map(Tls::load).transpose()?.flatten();
     let listener = bind(addr, &cfg).await?;
     let local = listener.local_addr().map_err(io_on(addr))?;
-    Ok((local, tokio::spawn(serve(handle, listener, cfg))))
+    Ok((local, tokio::spawn(serve_with(handle, listener, cfg, tls))))
 }
 
 /// Starts the dashboard of a running server on its configured `http_listen` address with the
-/// binary's flags. Fails (and the binary with it) when the address is not loopback and no
-/// token is set, or the port cannot be bound.
+/// binary's flags and the server's `[tls]` and `[access]` settings. Fails (and the binary with
+/// it) when the address is not loopback and no token is set, when a token would cross the
+/// network in clear, when the certificate cannot be used, or the port cannot be bound.
 pub async fn start(
     handle: ServerHandle,
     args: &HttpArgs,
 ) -> Result<(SocketAddr, HttpTask), HttpError> {
-    let cfg = args.to_config()?;
-    let addr = handle.config().http_listen;
+    let c = handle.config();
+    let cfg = args.to_config()?.with_access(&c.tls, &c.access)?;
+    let addr = c.http_listen;
     spawn(handle, addr, cfg).await
 }

@@ -24,7 +24,7 @@ use serde::{Deserialize, Serialize};
 use super::bodies::{StreamQuery, options_value, status_body};
 use super::error::ApiError;
 use super::state::AppState;
-use super::{assets, auth, metrics, ws};
+use super::{assets, auth, metrics, origin, ws};
 use crate::handle::SnapshotError;
 use crate::scene::{SceneUpdate, SceneUpdateError};
 
@@ -62,6 +62,7 @@ pub fn router(state: AppState) -> Router {
         .method_not_allowed_fallback(method_not_allowed)
         .layer(DefaultBodyLimit::max(limit))
         .layer(middleware::from_fn_with_state(state.clone(), auth::guard))
+        .layer(middleware::from_fn_with_state(state.clone(), origin::guard))
         .with_state(state)
 }
 

@@ -23,6 +23,14 @@ pub struct HttpCounters {
     pub unauthorized_total: AtomicU64,
     pub scene_updates_total: AtomicU64,
     pub scene_updates_refused_total: AtomicU64,
+    /// State changes and WebSocket upgrades refused for a foreign `Origin`.
+    pub origin_refused_total: AtomicU64,
+    pub tls_handshakes_total: AtomicU64,
+    /// Handshakes that failed or timed out (plain HTTP to the HTTPS port, scanners, old clients).
+    pub tls_handshake_failures_total: AtomicU64,
+    pub tls_reloads_total: AtomicU64,
+    /// Reloads that failed (the previous certificate stayed in use).
+    pub tls_reload_failures_total: AtomicU64,
 }
 
 /// A copy of [`HttpCounters`] for JSON.
@@ -37,12 +45,19 @@ pub struct HttpStatus {
     pub unauthorized_total: u64,
     pub scene_updates_total: u64,
     pub scene_updates_refused_total: u64,
+    pub origin_refused_total: u64,
+    pub tls_handshakes_total: u64,
+    pub tls_handshake_failures_total: u64,
+    pub tls_reloads_total: u64,
+    pub tls_reload_failures_total: u64,
     /// Whether write requests need the bearer token.
     pub token_required: bool,
+    /// Whether the dashboard is served over HTTPS.
+    pub tls: bool,
 }
 
 impl HttpCounters {
-    pub fn snapshot(&self, token_required: bool) -> HttpStatus {
+    pub fn snapshot(&self, token_required: bool, tls: bool) -> HttpStatus {
         let g = |a: &AtomicU64| a.load(Ordering::Relaxed);
         HttpStatus {
             ws_clients: self.ws_clients.load(Ordering::Relaxed),
@@ -54,7 +69,13 @@ impl HttpCounters {
             unauthorized_total: g(&self.unauthorized_total),
             scene_updates_total: g(&self.scene_updates_total),
             scene_updates_refused_total: g(&self.scene_updates_refused_total),
+            origin_refused_total: g(&self.origin_refused_total),
+            tls_handshakes_total: g(&self.tls_handshakes_total),
+            tls_handshake_failures_total: g(&self.tls_handshake_failures_total),
+            tls_reloads_total: g(&self.tls_reloads_total),
+            tls_reload_failures_total: g(&self.tls_reload_failures_total),
             token_required,
+            tls,
         }
     }
 }
@@ -80,6 +101,7 @@ impl AppState {
     }
 
     pub fn http_status(&self) -> HttpStatus {
-        self.counters.snapshot(self.cfg.token.is_some())
+        self.counters
+            .snapshot(self.cfg.token.is_some(), self.cfg.tls.is_some())
     }
 }
