@@ -1,6 +1,8 @@
 //! The deadline stress harness: starts a server in-process on 127.0.0.1 (an OS-chosen port),
 //! measures the rate it sustains at full accuracy, runs every scenario (or the ones named) and
-//! prints a report per scenario; `--report FILE` also writes the results as Markdown.
+//! prints a report per scenario, then runs the memory-budget stress (`memory-budget`); `--report
+//! FILE` also writes the results as Markdown (with only `--scenario memory-budget`, it replaces
+//! just the memory-budget section of FILE).
 //!
 //! ```text
 //! cargo run --release -p tests --bin stress -- [--short] [--scenario NAME]... [--report docs/stress.md] [--list]
@@ -14,9 +16,15 @@ use std::time::Instant;
 use anyhow::{Context, bail};
 use renderer::BackendKind;
 use server::config::BackendChoice;
+use tests::stress::memory::{MemoryStressConfig, MemoryStressReport};
 use tests::stress::{
     Scenario, ScenarioReport, StressConfig, calibrate, memory_bound_reason, run_scenario,
 };
+
+/// The name `--scenario` takes for the memory-budget stress.
+const MEMORY_SCENARIO: &str = "memory-budget";
+/// Its section in the Markdown report.
+const MEMORY_HEADING: &str = "## Memory budget";
 
 const USAGE: &str =
     "usage: stress [--short] [--cpu|--gpu] [--scenario NAME]... [--report FILE] [--list]
@@ -25,13 +33,15 @@ const USAGE: &str =
                    default: the long run (64³ volumes, 128² frames, 20 s per scenario)
   --cpu / --gpu    render with the real renderer (CPU path / GPU) instead of the synthetic
                    cost-model renderer
-  --scenario NAME  run only this scenario (repeatable; names from --list)
+  --scenario NAME  run only this scenario (repeatable; names from --list, and memory-budget)
   --report FILE    write the results as Markdown to FILE
   --list           list the scenarios and exit";
 
 struct Args {
     short: bool,
     scenarios: Vec<Scenario>,
+    /// Run the memory-budget stress.
+    memory: bool,
     report: Option<String>,
     backend: Option<BackendChoice>,
 }
@@ -40,6 +50,7 @@ fn parse() -> anyhow::Result<Option<Args>> {
     let mut a = Args {
         short: false,
         scenarios: Vec::new(),
+        memory: false,
         report: None,
         backend: None,
     };
@@ -54,6 +65,7 @@ fn parse() -> anyhow::Result<Option<Args>> {
                 for part in n.split(',') {
                     match Scenario::parse(part.trim()) {
                         Some(s) => a.scenarios.push(s),
+                        None if part.trim() == MEMORY_SCENARIO => a.memory = true,
                         None => bail!("unknown scenario {part:?} (see --list)"),
                     }
                 }
@@ -63,6 +75,9 @@ fn parse() -> anyhow::Result<Option<Args>> {
                 for s in Scenario::ALL {
                     println!("{:22} {}", s.name(), s.description());
                 }
+                println!(
+                    "{MEMORY_SCENARIO:22} many large senders at once against the memory budget"
+                );
                 return Ok(None);
             }
             "-h" | "--help" => {
@@ -72,8 +87,9 @@ fn parse() -> anyhow::Result<Option<Args>> {
             other => bail!("unknown argument {other:?}\n{USAGE}"),
         }
     }
-    if a.scenarios.is_empty() {
+    if a.scenarios.is_empty() && !a.memory {
         a.scenarios = Scenario::ALL.to_vec();
+        a.memory = true;
     }
     Ok(Some(a))
 }
@@ -168,6 +184,53 @@ fn markdown(
     s
 }
 
+/// The memory-budget section of `docs/stress.md`.
+fn memory_markdown(cfg: &MemoryStressConfig, r: &MemoryStressReport, cmd: &str) -> String {
+    let mut s = String::new();
+    let _ = writeln!(s, "{MEMORY_HEADING}\n");
+    let _ = writeln!(s, "Command: `{cmd}`  ");
+    let _ = writeln!(
+        s,
+        "{} senders, each its own stream, push {}×{}×{} u8 OpenIGTLink images (each within \
+         `--max-body-bytes`) as fast as loopback carries them for {:.0} s, against a memory budget \
+         of {} MiB (`--memory-budget`, wait {} s); a clean native control stream of {}³ volumes at \
+         {} volumes/s runs beside them. Synthetic renderer (5 ms per frame). What they ask for at \
+         once is each message's buffer and voxels and two held volumes per stream: {} MiB. \
+         Resident memory: the process's peak (`VmHWM`, reset before the load) over its value \
+         before the load; the bound is the budget plus {} MiB of stated overhead (64 KiB base \
+         buffer per connection, the renderer's and encoder's working memory, thread stacks, the \
+         allocator keeping freed blocks for reuse).\n",
+        cfg.senders,
+        cfg.dims[0],
+        cfg.dims[1],
+        cfg.dims[2],
+        cfg.load.as_secs_f64(),
+        cfg.budget >> 20,
+        cfg.wait_s,
+        cfg.control_dims[0],
+        cfg.control_rate_hz,
+        cfg.demand() >> 20,
+        cfg.overhead >> 20,
+    );
+    let _ = writeln!(s, "{}", MemoryStressReport::markdown_header());
+    let _ = writeln!(s, "{}\n", r.markdown_row());
+    let _ = writeln!(s, "```text\n{}```", r.text());
+    s
+}
+
+/// `text` with its `heading` section (up to the next `## ` heading) replaced by `section`, or
+/// with `section` appended when it has none.
+fn replace_section(text: &str, heading: &str, section: &str) -> String {
+    let Some(start) = text.find(&format!("\n{heading}\n")).map(|i| i + 1) else {
+        return format!("{}\n\n{section}", text.trim_end());
+    };
+    let rest = &text[start + heading.len()..];
+    let end = rest
+        .find("\n## ")
+        .map_or(text.len(), |i| start + heading.len() + i + 1);
+    format!("{}{section}\n{}", &text[..start], &text[end..])
+}
+
 fn main() -> anyhow::Result<()> {
     let args = match parse() {
         Ok(Some(a)) => a,
@@ -186,40 +249,96 @@ fn main() -> anyhow::Result<()> {
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()?;
+    let mem_cfg = if args.short {
+        MemoryStressConfig::short()
+    } else {
+        MemoryStressConfig::long()
+    };
     let t0 = Instant::now();
-    let (cal, reports) = rt.block_on(async {
-        let cal = calibrate(&cfg).await?;
-        println!(
-            "sustained at full accuracy: {:.1} volumes/s (median frame {:.1} ms)",
-            cal.sustained_hz,
-            cal.frame_time_s * 1e3
-        );
+    let (cal, reports, memory) = rt.block_on(async {
+        let mut cal = None;
         let mut reports = Vec::new();
-        for s in &args.scenarios {
-            let r = run_scenario(*s, &cfg, &cal).await?;
-            print!("{}", r.text());
-            reports.push(r);
+        if !args.scenarios.is_empty() {
+            let c = calibrate(&cfg).await?;
+            println!(
+                "sustained at full accuracy: {:.1} volumes/s (median frame {:.1} ms)",
+                c.sustained_hz,
+                c.frame_time_s * 1e3
+            );
+            for s in &args.scenarios {
+                let r = run_scenario(*s, &cfg, &c).await?;
+                print!("{}", r.text());
+                reports.push(r);
+            }
+            cal = Some(c);
         }
-        anyhow::Ok((cal, reports))
+        let memory = if args.memory {
+            let r = tests::stress::memory::run(&mem_cfg).await?;
+            print!("{}", r.text());
+            Some(r)
+        } else {
+            None
+        };
+        anyhow::Ok((cal, reports, memory))
     })?;
     let wall = t0.elapsed().as_secs_f64();
-    println!("\n{}", ScenarioReport::markdown_header());
-    for r in &reports {
-        println!("{}", r.markdown_row());
+    if !reports.is_empty() {
+        println!("\n{}", ScenarioReport::markdown_header());
+        for r in &reports {
+            println!("{}", r.markdown_row());
+        }
     }
     if let Some(path) = &args.report {
         let cmd = format!(
             "cargo run --release -p tests --bin stress -- {}",
             std::env::args().skip(1).collect::<Vec<_>>().join(" ")
         );
-        std::fs::write(path, markdown(&cfg, &cal, &reports, &cmd, wall))
-            .with_context(|| format!("writing {path}"))?;
+        let mem_section = memory.as_ref().map(|r| memory_markdown(&mem_cfg, r, &cmd));
+        let text = match &cal {
+            Some(cal) => {
+                let main = markdown(&cfg, cal, &reports, &cmd, wall);
+                match &mem_section {
+                    Some(m) => format!("{}\n\n{m}", main.trim_end()),
+                    None => main,
+                }
+            }
+            // Only the memory-budget stress: replace its section, keep the rest of the file.
+            None => {
+                let old = std::fs::read_to_string(path).unwrap_or_default();
+                replace_section(&old, MEMORY_HEADING, mem_section.as_deref().unwrap_or(""))
+            }
+        };
+        std::fs::write(path, text).with_context(|| format!("writing {path}"))?;
         println!("report written to {path}");
     }
     // The runtime may hold connection tasks of a failed scenario: do not wait on them.
     rt.shutdown_timeout(std::time::Duration::from_secs(2));
-    if reports.iter().any(|r| !r.passed()) {
+    if reports.iter().any(|r| !r.passed()) || memory.as_ref().is_some_and(|r| !r.passed()) {
         std::process::exit(1);
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod report_tests {
+    use super::*;
+
+    #[test]
+    fn only_the_memory_section_is_replaced() {
+        let old = "# Title\n\n## A\na\n\n## Memory budget\nold\n\n## B\nb\n";
+        let new = replace_section(old, MEMORY_HEADING, "## Memory budget\n\nnew\n");
+        assert_eq!(
+            new,
+            "# Title\n\n## A\na\n\n## Memory budget\n\nnew\n\n## B\nb\n"
+        );
+        let last = "# T\n\n## Memory budget\nold\n";
+        assert_eq!(
+            replace_section(last, MEMORY_HEADING, "## Memory budget\n\nnew\n"),
+            "# T\n\n## Memory budget\n\nnew\n\n"
+        );
+        assert_eq!(
+            replace_section("# T\n", MEMORY_HEADING, "## Memory budget\n"),
+            "# T\n\n## Memory budget\n"
+        );
+    }
 }

@@ -7,11 +7,13 @@
 //! the measured run) and its errors; [`sender`] is the paced, fault-injecting volume sender,
 //! [`observe`] the frame log and the memory sampler, [`attacks`] the misbehaving connections
 //! (slowloris, reconnect storms, crafted headers), [`scenarios`] the scenarios themselves and
-//! [`report`] the per-scenario report and its checks.
+//! [`report`] the per-scenario report and its checks; [`memory`] is the memory-budget stress
+//! (many large senders against the server's memory budget).
 //!
 //! Everything binds `127.0.0.1` only, and every loop is bounded in count and time.
 
 pub mod attacks;
+pub mod memory;
 pub mod observe;
 pub mod report;
 pub mod scenarios;
@@ -41,6 +43,8 @@ pub enum StressError {
     UnknownScenario(String),
     #[error("a harness task failed: {0}")]
     Task(String),
+    #[error("volume: {0}")]
+    Volume(#[from] protocol::VolumeError),
 }
 
 /// Cost model `[a, b, c]` of the synthetic renderer in the short (CI) configuration: with 32³
