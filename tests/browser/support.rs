@@ -1,17 +1,21 @@
 //! Shared helpers of the HTTP API, slow-client and browser tests: an in-process demo server
 //! (server + HTTP + a paced heart-phantom feeder), a raw HTTP/1.1 client (raw, so tests can send
-//! exactly the bytes they mean: path tricks, huge bodies, missing headers) and a WebSocket
-//! client that completes the handshake and then never reads (the slow client).
+//! exactly the bytes they mean: path tricks, huge bodies, missing headers), a WebSocket
+//! client that completes the handshake and then never reads (the slow client), and a
+//! self-signed certificate in PEM files for the HTTPS tests.
 
 #![allow(dead_code)]
 
 use std::net::SocketAddr;
+use std::path::PathBuf;
 use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
+use rustls::pki_types::CertificateDer;
 use server::ServerConfig;
 use server::config::{BackendChoice, ImageFormat};
-use server::http::HttpConfig;
+use server::http::{HttpConfig, TlsConfig};
 use server::render::SyntheticRenderer;
 use server::{Server, ServerHandle};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
@@ -390,4 +394,82 @@ pub async fn slow_ws_client(addr: SocketAddr, path: &str) -> TcpStream {
 /// Polls `f` until it returns `Some`, at most [`WAIT`].
 pub async fn wait_for<T>(what: &str, f: impl FnMut() -> Option<T>) -> T {
     tests::wait_for(what, WAIT, f).await
+}
+
+/// A certificate for `localhost` and `127.0.0.1`, written as PEM files in a fresh folder.
+pub struct CertFiles {
+    pub dir: PathBuf,
+    pub cert: PathBuf,
+    pub key: PathBuf,
+    pub der: CertificateDer<'static>,
+}
+
+impl Drop for CertFiles {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
+}
+
+pub fn fresh_dir(what: &str) -> PathBuf {
+    static N: AtomicU64 = AtomicU64::new(0);
+    let dir = std::env::temp_dir().join(format!(
+        "echo4d-{what}-{}-{}",
+        std::process::id(),
+        N.fetch_add(1, Ordering::Relaxed)
+    ));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("temp dir");
+    dir
+}
+
+/// A new self-signed certificate and key (PEM strings, DER of the certificate).
+pub fn self_signed() -> (String, String, CertificateDer<'static>) {
+    let c =
+        rcgen::generate_simple_self_signed(vec!["localhost".to_owned(), "127.0.0.1".to_owned()])
+            .expect("rcgen");
+    (
+        c.cert.pem(),
+        c.signing_key.serialize_pem(),
+        c.cert.der().clone(),
+    )
+}
+
+impl CertFiles {
+    pub fn new() -> CertFiles {
+        let dir = fresh_dir("tls");
+        let (cert_pem, key_pem, der) = self_signed();
+        let f = CertFiles {
+            cert: dir.join("cert.pem"),
+            key: dir.join("key.pem"),
+            dir,
+            der,
+        };
+        f.write(&cert_pem, &key_pem);
+        f
+    }
+
+    /// Replaces both files, each by a rename (as certificate tools do).
+    pub fn write(&self, cert_pem: &str, key_pem: &str) {
+        for (path, text) in [(&self.key, key_pem), (&self.cert, cert_pem)] {
+            let tmp = path.with_extension("tmp");
+            std::fs::write(&tmp, text).expect("write PEM");
+            std::fs::rename(&tmp, path).expect("rename PEM");
+        }
+    }
+
+    /// Writes a new certificate and key; returns the new certificate's DER.
+    pub fn renew(&self) -> CertificateDer<'static> {
+        let (c, k, der) = self_signed();
+        self.write(&c, &k);
+        der
+    }
+
+    pub fn config(&self, reload_poll_s: f64) -> TlsConfig {
+        TlsConfig {
+            cert: Some(self.cert.clone()),
+            key: Some(self.key.clone()),
+            reload_poll_s,
+            ..TlsConfig::default()
+        }
+    }
 }

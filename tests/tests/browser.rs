@@ -1,7 +1,9 @@
 //! The dashboard in real headless Chromium (Debian's `chromium` + `chromium-driver`), driven
 //! over WebDriver: the live image changes, the charts fill, the light sliders and a drag on the
 //! image change the server's scene, the connection badge recovers when the server restarts.
-//! A screenshot is kept in `target/test-artifacts/dashboard.png`.
+//! A screenshot is kept in `target/test-artifacts/dashboard.png`. The same page over HTTPS (a
+//! certificate made in the test, which Chromium is told to accept): live over WSS, and its
+//! writes pass the origin check.
 //!
 //! Without Chromium or chromedriver the test prints why and passes, except under `CI=true`,
 //! where it fails. Set `ECHO4D_DOCS_SCREENSHOT=PATH` to also write the screenshot to PATH (how
@@ -103,8 +105,12 @@ async fn start_driver(chromedriver: &Path) -> Driver {
     driver
 }
 
-async fn session(driver: &Driver, chromium: &Path) -> Client {
-    let mut args: Vec<String> = CHROMIUM_ARGS.iter().map(|s| s.to_string()).collect();
+async fn session(driver: &Driver, chromium: &Path, extra: &[&str]) -> Client {
+    let mut args: Vec<String> = CHROMIUM_ARGS
+        .iter()
+        .chain(extra)
+        .map(|s| s.to_string())
+        .collect();
     args.push(format!("--user-data-dir={}", driver.profile.display()));
     let mut caps = serde_json::Map::new();
     caps.insert(
@@ -190,25 +196,35 @@ fn demo_options(http_listen: SocketAddr) -> DemoOptions {
     }
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn dashboard_in_headless_chromium() {
+/// Chromium and chromedriver, or `None` (and why, printed) when the test is to be skipped;
+/// under `CI=true` their absence fails the test.
+fn browser_tools() -> Option<(PathBuf, PathBuf)> {
     let ci = std::env::var("CI").is_ok_and(|v| v == "true");
     let chromium = which(&["chromium", "chromium-browser", "google-chrome"]);
     let chromedriver = which(&["chromedriver"]);
-    let (Some(chromium), Some(chromedriver)) = (chromium.clone(), chromedriver.clone()) else {
-        let msg = format!(
-            "browser test skipped: chromium {:?}, chromedriver {:?} (apt-get install chromium chromium-driver)",
-            chromium, chromedriver
-        );
-        assert!(!ci, "{msg} — required under CI=true");
-        println!("{msg}");
+    match (chromium, chromedriver) {
+        (Some(a), Some(b)) => Some((a, b)),
+        (chromium, chromedriver) => {
+            let msg = format!(
+                "browser test skipped: chromium {chromium:?}, chromedriver {chromedriver:?} (apt-get install chromium chromium-driver)"
+            );
+            assert!(!ci, "{msg} — required under CI=true");
+            println!("{msg}");
+            None
+        }
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn dashboard_in_headless_chromium() {
+    let Some((chromium, chromedriver)) = browser_tools() else {
         return;
     };
 
     let demo = start_demo(demo_options(SocketAddr::from(([127, 0, 0, 1], 0)))).await;
     let http = demo.http;
     let driver = start_driver(&chromedriver).await;
-    let c = session(&driver, &chromium).await;
+    let c = session(&driver, &chromium, &[]).await;
     c.goto(&format!("http://{http}/"))
         .await
         .expect("page loads");
@@ -389,6 +405,80 @@ async fn dashboard_in_headless_chromium() {
     .await;
     drop(demo);
 
+    c.close().await.expect("session closes");
+    drop(driver);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn dashboard_over_https_in_headless_chromium() {
+    let Some((chromium, chromedriver)) = browser_tools() else {
+        return;
+    };
+    let files = support::CertFiles::new();
+    let demo = start_demo(DemoOptions {
+        http: server::http::HttpConfig {
+            tls: Some(files.config(0.0)),
+            ..server::http::HttpConfig::default()
+        },
+        ..DemoOptions::default()
+    })
+    .await;
+    let https = demo.http;
+    let driver = start_driver(&chromedriver).await;
+    // The test's certificate is self-signed: Chromium is told to accept it.
+    let c = session(&driver, &chromium, &["--ignore-certificate-errors"]).await;
+    c.goto(&format!("https://{https}/"))
+        .await
+        .expect("page loads over HTTPS");
+    assert_eq!(js(&c, "return location.protocol").await, "https:");
+    // Live over WSS: the badge, frames, a decoded image.
+    wait_js(&c, "the live badge over WSS", CONN, |v| v == "live").await;
+    wait_js(&c, "two frames over WSS", FRAMES, |v| {
+        v.as_f64() >= Some(2.0)
+    })
+    .await;
+    wait_js(&c, "a decoded image", IMAGE_HASH, |v| v.is_u64()).await;
+    // A write from the page (its own https origin) passes the origin check.
+    js(
+        &c,
+        r#"
+        const el = document.getElementById('light-az');
+        el.value = '75';
+        el.dispatchEvent(new Event('input', { bubbles: true }));
+        el.dispatchEvent(new Event('change', { bubbles: true }));
+        return true;
+    "#,
+    )
+    .await;
+    let want = light_dir(
+        75.0,
+        js(
+            &c,
+            "return Number(document.getElementById('light-el').value)",
+        )
+        .await
+        .as_f64()
+        .unwrap_or(0.0) as f32,
+    );
+    let t0 = Instant::now();
+    loop {
+        let got = demo
+            .handle
+            .scene(&demo.stream)
+            .expect("stream")
+            .light_dir
+            .unwrap_or_default();
+        if got.iter().zip(want).all(|(g, w)| (g - w).abs() < 1e-3) {
+            break;
+        }
+        assert!(
+            t0.elapsed() < WAIT,
+            "the page's write over HTTPS never reached the server: {got:?} vs {want:?}"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let st = demo.handle.status();
+    assert!(st.frames_published >= 2);
     c.close().await.expect("session closes");
     drop(driver);
 }

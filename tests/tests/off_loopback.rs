@@ -12,9 +12,7 @@
 mod support;
 
 use std::net::SocketAddr;
-use std::path::PathBuf;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use futures::StreamExt;
@@ -24,7 +22,7 @@ use server::ServerConfig;
 use server::budget::BudgetSetting;
 use server::http::{HttpConfig, HttpError, TlsConfig};
 use simulator::stream::client::encode_volume;
-use support::{DemoOptions, Response, WAIT, parse_response, start_demo, wait_for};
+use support::{CertFiles, DemoOptions, Response, WAIT, parse_response, start_demo, wait_for};
 use tests::TestServer;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::{TcpSocket, TcpStream};
@@ -32,84 +30,6 @@ use tokio_rustls::TlsConnector;
 use tokio_rustls::client::TlsStream;
 use tokio_tungstenite::tungstenite::Message;
 use tokio_tungstenite::tungstenite::client::IntoClientRequest;
-
-/// A certificate for `localhost` and `127.0.0.1`, written as PEM files in a fresh folder.
-struct CertFiles {
-    dir: PathBuf,
-    cert: PathBuf,
-    key: PathBuf,
-    der: CertificateDer<'static>,
-}
-
-impl Drop for CertFiles {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.dir);
-    }
-}
-
-fn fresh_dir(what: &str) -> PathBuf {
-    static N: AtomicU64 = AtomicU64::new(0);
-    let dir = std::env::temp_dir().join(format!(
-        "echo4d-{what}-{}-{}",
-        std::process::id(),
-        N.fetch_add(1, Ordering::Relaxed)
-    ));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).expect("temp dir");
-    dir
-}
-
-/// A new self-signed certificate and key (PEM strings, DER of the certificate).
-fn self_signed() -> (String, String, CertificateDer<'static>) {
-    let c =
-        rcgen::generate_simple_self_signed(vec!["localhost".to_owned(), "127.0.0.1".to_owned()])
-            .expect("rcgen");
-    (
-        c.cert.pem(),
-        c.signing_key.serialize_pem(),
-        c.cert.der().clone(),
-    )
-}
-
-impl CertFiles {
-    fn new() -> CertFiles {
-        let dir = fresh_dir("tls");
-        let (cert_pem, key_pem, der) = self_signed();
-        let f = CertFiles {
-            cert: dir.join("cert.pem"),
-            key: dir.join("key.pem"),
-            dir,
-            der,
-        };
-        f.write(&cert_pem, &key_pem);
-        f
-    }
-
-    /// Replaces both files, each by a rename (as certificate tools do).
-    fn write(&self, cert_pem: &str, key_pem: &str) {
-        for (path, text) in [(&self.key, key_pem), (&self.cert, cert_pem)] {
-            let tmp = path.with_extension("tmp");
-            std::fs::write(&tmp, text).expect("write PEM");
-            std::fs::rename(&tmp, path).expect("rename PEM");
-        }
-    }
-
-    /// Writes a new certificate and key; returns the new certificate's DER.
-    fn renew(&self) -> CertificateDer<'static> {
-        let (c, k, der) = self_signed();
-        self.write(&c, &k);
-        der
-    }
-
-    fn config(&self, reload_poll_s: f64) -> TlsConfig {
-        TlsConfig {
-            cert: Some(self.cert.clone()),
-            key: Some(self.key.clone()),
-            reload_poll_s,
-            ..TlsConfig::default()
-        }
-    }
-}
 
 /// A TLS client that trusts exactly `trusted` (and any other certificate when `trusted` is
 /// empty, to see which certificate the server presents).

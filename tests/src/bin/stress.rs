@@ -289,8 +289,10 @@ fn main() -> anyhow::Result<()> {
         }
     }
     if let Some(path) = &args.report {
+        // The command as run: the profile it was built with, and its arguments.
+        let release = if cfg!(debug_assertions) { "" } else { "--release " };
         let cmd = format!(
-            "cargo run --release -p tests --bin stress -- {}",
+            "cargo run {release}-p tests --bin stress -- {}",
             std::env::args().skip(1).collect::<Vec<_>>().join(" ")
         );
         let mem_section = memory.as_ref().map(|r| memory_markdown(&mem_cfg, r, &cmd));
