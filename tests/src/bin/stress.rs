@@ -192,7 +192,8 @@ fn memory_markdown(cfg: &MemoryStressConfig, r: &MemoryStressReport, cmd: &str) 
     let _ = writeln!(
         s,
         "{} senders, each its own stream, push {}×{}×{} u8 OpenIGTLink images (each within \
-         `--max-body-bytes`) as fast as loopback carries them for {:.0} s, against a memory budget \
+         `--max-body-bytes`) as fast as loopback carries them for {:.0} s (2-core Debian VM, no \
+         GPU, load average {} from other work), against a memory budget \
          of {} MiB (`--memory-budget`, wait {} s); a clean native control stream of {}³ volumes at \
          {} volumes/s runs beside them. Synthetic renderer (5 ms per frame). What they ask for at \
          once is each message's buffer and voxels and two held volumes per stream: {} MiB. \
@@ -205,6 +206,7 @@ fn memory_markdown(cfg: &MemoryStressConfig, r: &MemoryStressReport, cmd: &str) 
         cfg.dims[1],
         cfg.dims[2],
         cfg.load.as_secs_f64(),
+        r.loadavg,
         cfg.budget >> 20,
         cfg.wait_s,
         cfg.control_dims[0],

@@ -122,11 +122,15 @@ pub struct MemoryStressReport {
     pub skipped_stale: u64,
     pub refused: u64,
     pub refused_by_reason: Vec<(String, u64)>,
+    /// Messages refused before their stream existed for reasons other than the budget.
+    pub other_rejects: Vec<(String, u64)>,
     pub waits: u64,
     pub waited_s: f64,
     /// Control stream: sent, received, rendered, rejected.
     pub control: [u64; 4],
     pub load_s: f64,
+    /// The machine's load average (1, 5, 15 min) when the load started, as `/proc/loadavg` says.
+    pub loadavg: String,
     pub checks: Vec<Check>,
 }
 
@@ -147,7 +151,7 @@ impl MemoryStressReport {
         let mib = |b: u64| b as f64 / f64::from(1 << 20);
         let mut s = format!(
             "== memory-budget ({}) [{}]\n   load: {} senders × {:.0} MiB images for {:.1} s, \
-             demand {:.0} MiB against a {:.0} MiB budget\n   memory: budget peak {:.1} MiB; \
+             demand {:.0} MiB against a {:.0} MiB budget (load average {})\n   memory: budget peak {:.1} MiB; \
              resident {:.1} → {:.1} MiB (+{:.1}, bound budget + {:.0} MiB; {})\n   messages: sent {} \
              counted {} rendered {} skipped-stale {} refused {} {:?}; {} waits ({:.1} s)\n   \
              control: sent {} received {} rendered {} rejected {}\n",
@@ -158,6 +162,7 @@ impl MemoryStressReport {
             self.load_s,
             mib(self.demand),
             mib(self.budget),
+            self.loadavg,
             mib(self.budget_peak),
             mib(self.rss_baseline),
             mib(self.rss_peak),
@@ -252,6 +257,7 @@ pub async fn run(cfg: &MemoryStressConfig) -> Result<MemoryStressReport, StressE
     sc.memory.budget = BudgetSetting::Bytes(cfg.budget);
     sc.memory.wait_s = cfg.wait_s;
     sc.max_connections = cfg.senders + 8;
+    sc.max_streams = cfg.senders + 8;
     sc.default_scene.viewport = [64, 64];
     // 5 ms per frame: the render loop frees held volumes quickly, so what is measured is the
     // budget, not a slow renderer.
@@ -282,6 +288,9 @@ pub async fn run(cfg: &MemoryStressConfig) -> Result<MemoryStressReport, StressE
     drop(wire);
 
     let rss_baseline = crate::memory().map_or(0, |m| m.rss);
+    let loadavg = std::fs::read_to_string("/proc/loadavg")
+        .map(|t| t.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
+        .unwrap_or_else(|_| "unknown".into());
     let hwm_reset = reset_peak_rss();
     let sampler = super::observe::MemorySampler::start();
     let stop = Arc::new(AtomicBool::new(false));
@@ -366,6 +375,7 @@ pub async fn run(cfg: &MemoryStressConfig) -> Result<MemoryStressReport, StressE
         waited_s: mem.waited_seconds_total,
         refused_by_reason: mem.refused_total.clone().into_iter().collect(),
         load_s,
+        loadavg,
         ..MemoryStressReport::default()
     };
     let mut control = [control_sent.load(Ordering::Relaxed), 0, 0, 0];
@@ -387,13 +397,21 @@ pub async fn run(cfg: &MemoryStressConfig) -> Result<MemoryStressReport, StressE
             .copied()
             .unwrap_or(0);
     }
-    let unattributed = status
+    // Refused before their stream existed: by the budget, or for any other reason (which the
+    // accounting check then shows).
+    let unattributed: u64 = status.unattributed_rejects.values().sum();
+    r.refused += status
         .unattributed_rejects
         .get("memory_budget")
         .copied()
         .unwrap_or(0);
-    r.refused += unattributed;
     r.received += unattributed;
+    r.other_rejects = status
+        .unattributed_rejects
+        .iter()
+        .filter(|(k, _)| k.as_str() != "memory_budget")
+        .map(|(k, v)| (k.clone(), *v))
+        .collect();
     r.control = control;
 
     r.check(
@@ -427,10 +445,11 @@ pub async fn run(cfg: &MemoryStressConfig) -> Result<MemoryStressReport, StressE
     );
     r.check(
         "every message accounted for",
-        r.received == sent && truncated == 0,
+        r.received == sent && truncated == 0 && r.other_rejects.is_empty(),
         format!(
-            "sent {sent}, received or refused {} ({} refused), {truncated} truncated",
-            r.received, r.refused
+            "sent {sent}, received or refused {} ({} refused by the budget), {truncated} \
+             truncated, other refusals {:?}",
+            r.received, r.refused, r.other_rejects
         ),
     );
     r.check(
