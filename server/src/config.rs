@@ -13,7 +13,10 @@ use renderer::scene::{MAX_SLICE_DISTANCE, MIN_SLICE_DISTANCE};
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
 use thiserror::Error;
 
+use crate::access::AccessConfig;
+use crate::budget::MemoryConfig;
 use crate::controller::ControllerConfig;
+use crate::http::TlsConfig;
 use crate::scene::SceneRequest;
 
 /// Default TCP port for volume ingest (the OpenIGTLink port; the native format shares it).
@@ -223,6 +226,12 @@ pub struct ServerConfig {
     pub record_fsync: bool,
     /// Slice planes, freeze and cine review (`[review]`).
     pub review: crate::review::ReviewConfig,
+    /// HTTPS for the dashboard, its API and WebSocket.
+    pub tls: TlsConfig,
+    /// Who may send volumes, which origins may change state, plain HTTP off loopback.
+    pub access: AccessConfig,
+    /// The global memory budget.
+    pub memory: MemoryConfig,
 }
 
 impl Default for ServerConfig {
@@ -254,6 +263,9 @@ impl Default for ServerConfig {
             record_fsync: true,
             review: crate::review::ReviewConfig::default(),
             shutdown_grace_s: 5.0,
+            tls: TlsConfig::default(),
+            access: AccessConfig::default(),
+            memory: MemoryConfig::default(),
         }
     }
 }
@@ -415,6 +427,9 @@ impl ServerConfig {
             slice_range,
             in_range("controller.decisions_kept", c.decisions_kept, 1, 100_000),
             self.review.validate(),
+            self.tls.validate(),
+            self.access.validate(),
+            self.memory.validate(),
         ]
         .into_iter()
         .collect::<Result<(), String>>()

@@ -9,13 +9,15 @@
 //! - [`Recorders`], [`Connections`]: ingest's side jobs and counters;
 //! - [`Review`]: slice planes, cine rings and freeze (the render thread records, the handle
 //!   reviews).
+//! - [`MemoryBudget`]: the one bound over message bodies being received and volumes held.
 //!
 //! The controllers are not here: each belongs to the render thread (`render_loop.rs`).
 
-use std::sync::OnceLock;
+use std::sync::{Arc, OnceLock};
 use std::time::Instant;
 
 use crate::board::Board;
+use crate::budget::MemoryBudget;
 use crate::config::ServerConfig;
 use crate::frontier::Frontiers;
 use crate::ingest::Recorders;
@@ -41,11 +43,17 @@ pub struct Shared {
     pub connections: Connections,
     /// Slice planes, cine rings, freeze (the render thread records, the handle reviews).
     pub review: Review,
+    pub budget: Arc<MemoryBudget>,
+    /// Where the budget's size came from, in words (`configured`, `auto: 50 % of …`).
+    pub budget_source: String,
 }
 
 impl Shared {
     pub fn new(config: ServerConfig, frontiers: Frontiers) -> Self {
+        let (budget, budget_source) = MemoryBudget::from_config(&config.memory);
         Shared {
+            budget,
+            budget_source,
             registry: Registry::new(&config),
             scenes: Scenes::new(config.default_scene.clone()),
             board: Board::new(config.controller.decisions_kept, config.stats_window),
@@ -96,6 +104,7 @@ impl Shared {
         };
         self.registry.fill_status(&mut st);
         self.connections.fill(&mut st);
+        st.memory = self.budget.status();
         st
     }
 }

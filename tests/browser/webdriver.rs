@@ -97,8 +97,13 @@ pub async fn start_driver(chromedriver: &Path) -> Driver {
     driver
 }
 
-pub async fn session(driver: &Driver, chromium: &Path) -> Client {
-    let mut args: Vec<String> = CHROMIUM_ARGS.iter().map(|s| s.to_string()).collect();
+/// A WebDriver session of Chromium with [`CHROMIUM_ARGS`] and `extra` flags.
+pub async fn session(driver: &Driver, chromium: &Path, extra: &[&str]) -> Client {
+    let mut args: Vec<String> = CHROMIUM_ARGS
+        .iter()
+        .chain(extra)
+        .map(|s| s.to_string())
+        .collect();
     args.push(format!("--user-data-dir={}", driver.profile.display()));
     let mut caps = serde_json::Map::new();
     caps.insert(

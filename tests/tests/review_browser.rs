@@ -100,7 +100,7 @@ async fn review_in_headless_chromium() {
     .await;
     let stream = demo.stream.clone();
     let driver = start_driver(&chromedriver).await;
-    let c = session(&driver, &chromium).await;
+    let c = session(&driver, &chromium, &[]).await;
     c.goto(&format!("http://{}/", demo.http))
         .await
         .expect("page loads");
