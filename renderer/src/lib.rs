@@ -22,6 +22,7 @@ pub use scene::{
 };
 
 use plan::FramePlan;
+pub use plan::Region;
 use preintegration::PreintegrationCache;
 use protocol::{Volume, Voxels};
 use std::time::Instant;
@@ -291,6 +292,19 @@ impl Renderer {
 
     /// Renders one frame of `volume` with `scene`.
     pub fn render(&mut self, volume: &Volume, scene: &Scene) -> Result<Frame, RenderError> {
+        self.render_region(volume, scene, None)
+    }
+
+    /// Renders `region` of the frame of `volume` with `scene` (the whole frame for `None`): a
+    /// `region.width × region.height` frame whose pixels are the whole frame's there
+    /// ([`FramePlan::new_region`]). The pieces of a long frame can so be rendered one at a
+    /// time, between other frames.
+    pub fn render_region(
+        &mut self,
+        volume: &Volume,
+        scene: &Scene,
+        region: Option<Region>,
+    ) -> Result<Frame, RenderError> {
         scene.validate()?;
         let t0 = Instant::now();
         let version = scene.transfer_function.version();
@@ -300,7 +314,7 @@ impl Renderer {
         let Some((_, tf)) = &self.tf_cache else {
             return Err(RenderError::Gpu("TF cache empty".into()));
         };
-        let plan = FramePlan::new(volume, scene, tf)?;
+        let plan = FramePlan::new_region(volume, scene, tf, region)?;
         let mut stats = FrameStats {
             slices: plan.steps.len() as u32,
             slices_skipped: plan.n_slabs.saturating_sub(plan.occupied_steps()),

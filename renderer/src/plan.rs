@@ -87,6 +87,66 @@ impl Grid {
     }
 }
 
+/// A rectangle of a viewport's pixels: columns `x .. x + width`, rows `y .. y + height` (row 0
+/// at the top). [`crate::Renderer::render_region`] renders one, so that a long frame (the
+/// server's audit reference) can be rendered in pieces between other frames.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct Region {
+    pub x: u32,
+    pub y: u32,
+    pub width: u32,
+    pub height: u32,
+}
+
+impl Region {
+    /// The whole `width × height` viewport.
+    pub fn whole(width: u32, height: u32) -> Region {
+        Region {
+            x: 0,
+            y: 0,
+            width,
+            height,
+        }
+    }
+
+    /// Rows `y .. y + height` of a viewport `width` wide.
+    pub fn rows(width: u32, y: u32, height: u32) -> Region {
+        Region {
+            x: 0,
+            y,
+            width,
+            height,
+        }
+    }
+
+    pub fn pixels(&self) -> u64 {
+        u64::from(self.width) * u64::from(self.height)
+    }
+
+    /// Refuses a region that is empty or leaves the `wd × ht` viewport, or that is a part of a
+    /// perspective frame.
+    fn check(&self, wd: u32, ht: u32, perspective: bool) -> Result<(), RenderError> {
+        let invalid = |message: String| RenderError::InvalidScene {
+            field: "region".into(),
+            message,
+        };
+        let fits =
+            |o: u32, len: u32, max: u32| len >= 1 && o.checked_add(len).is_some_and(|e| e <= max);
+        if !(fits(self.x, self.width, wd) && fits(self.y, self.height, ht)) {
+            return Err(invalid(format!(
+                "{}x{} at ({}, {}) is empty or leaves the {wd}x{ht} viewport",
+                self.width, self.height, self.x, self.y
+            )));
+        }
+        if perspective && *self != Region::whole(wd, ht) {
+            return Err(invalid(
+                "a part of the viewport needs an orthographic camera".into(),
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// One step of the slab loop, in light-travel order.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Step {
@@ -243,6 +303,21 @@ impl FramePlan {
 
     /// Builds the plan for one volume and scene.
     pub fn new(volume: &Volume, scene: &Scene, tf: &TfTable) -> Result<FramePlan, RenderError> {
+        FramePlan::new_region(volume, scene, tf, None)
+    }
+
+    /// The plan of `region` of the scene's viewport (the whole viewport for `None`): the same
+    /// slices, light and lattice as the whole frame, only the pixels of the region. Its light
+    /// grid covers the region plus the same margin as a whole frame's, so the region's pixels
+    /// equal the whole frame's there (tested: max ≤ 1/255 on 8-bit sRGB, measured 0 on every
+    /// method and light side; only the kernel tail beyond the margin could differ). A region smaller than the viewport needs an orthographic camera (a
+    /// perspective frame's rays fan out from the viewport's centre).
+    pub fn new_region(
+        volume: &Volume,
+        scene: &Scene,
+        tf: &TfTable,
+        region: Option<Region>,
+    ) -> Result<FramePlan, RenderError> {
         scene.validate()?;
         volume
             .validate()
@@ -283,7 +358,12 @@ impl FramePlan {
         let ay = to_idx(w.map(|c| -c * pixel));
         let azv = to_idx(v);
         let o0 = to_idx(std::array::from_fn(|a| (-hw * u[a] + hh * w[a]) * pixel));
-        let idx_o: [f64; 3] = std::array::from_fn(|a| o0[a] + 0.5 * (n[a] - 1.0));
+        let region = region.unwrap_or(Region::whole(wd, ht));
+        region.check(wd, ht, perspective)?;
+        // The region's pixel (0, 0) is the viewport's (region.x, region.y).
+        let (rx, ry) = (f64::from(region.x), f64::from(region.y));
+        let idx_o: [f64; 3] =
+            std::array::from_fn(|a| o0[a] + 0.5 * (n[a] - 1.0) + rx * ax[a] + ry * ay[a]);
 
         let box_lo: [f64; 3] = std::array::from_fn(|a| -0.5 + f64::from(scene.crop.min[a]) * n[a]);
         let box_hi: [f64; 3] = std::array::from_fn(|a| -0.5 + f64::from(scene.crop.max[a]) * n[a]);
@@ -429,8 +509,9 @@ impl FramePlan {
         };
 
         // Light grid: the eye region, extended along the accumulated shear and by the blur tail,
-        // clipped to the box's projection (tissue outside it casts nothing).
-        let (wf, hf) = (f64::from(wd), f64::from(ht));
+        // clipped to the box's projection (tissue outside it casts nothing); in the region's
+        // pixels.
+        let (wf, hf) = (f64::from(region.width), f64::from(region.height));
         let smax = if perspective {
             (cam_dist - z_back) / cam_dist
         } else {
@@ -460,8 +541,8 @@ impl FramePlan {
                     [f64::INFINITY, f64::NEG_INFINITY],
                 );
                 for c in &box_c {
-                    let px = dot(*c, u) / pixel + hw;
-                    let py = hh - dot(*c, w) / pixel;
+                    let px = dot(*c, u) / pixel + hw - rx;
+                    let py = hh - dot(*c, w) / pixel - ry;
                     bx = [bx[0].min(px), bx[1].max(px)];
                     by = [by[0].min(py), by[1].max(py)];
                 }
@@ -490,8 +571,8 @@ impl FramePlan {
         Ok(FramePlan {
             method,
             fidelity: scene.fidelity,
-            width: wd,
-            height: ht,
+            width: region.width,
+            height: region.height,
             perspective,
             cam_dist,
             pixel,

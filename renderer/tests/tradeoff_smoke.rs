@@ -46,7 +46,7 @@ fn tiny_study_end_to_end() {
         col(&h, "fidelity"),
     );
     let (conv, paper, views, t) = (
-        col(&h, "conv_mad"),
+        col(&h, "conv_mad_covered"),
         col(&h, "paper_mad"),
         col(&h, "views"),
         col(&h, "time_median_s"),
@@ -85,7 +85,7 @@ fn tiny_study_end_to_end() {
     // Every frame is in frames.csv and agrees with the aggregate.
     let (fh, frows) = read_csv(&dir.join("tradeoff/frames.csv"));
     assert_eq!(frows.len(), 10);
-    let fconv = col(&fh, "conv_mad");
+    let fconv = col(&fh, "conv_mad_covered");
     let fd = col(&fh, "d");
     let mean_d1: f64 = frows
         .iter()
@@ -95,13 +95,16 @@ fn tiny_study_end_to_end() {
         / 2.0;
     assert!((mean_d1 - e[1]).abs() < 2e-6, "{mean_d1} vs {}", e[1]);
 
-    // Frontier: the server's schema, Pareto-ordered, no reference point.
+    // Frontier: the server's schema, the product's error (covered pixels, as `conv` above),
+    // Pareto-ordered, no reference point.
     let fr: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("frontier.json")).unwrap()).unwrap();
     let arr = fr.as_array().unwrap();
     assert_eq!(arr.len(), 1);
-    assert_eq!(arr[0]["schema_version"], 2);
+    assert_eq!(arr[0]["schema_version"], 3);
     assert_eq!(arr[0]["scene_class"], "sphere-plane");
+    assert_eq!(arr[0]["error_metric"], renderer::metrics::ERROR_METRIC);
+    assert_eq!(arr[0]["reference_slice_distance"], 0.25);
     let pts = arr[0]["points"].as_array().unwrap();
     assert!(!pts.is_empty());
     let mut last_cost = f64::INFINITY;
@@ -112,7 +115,7 @@ fn tiny_study_end_to_end() {
         assert_eq!(p["subsamples"], 0);
         let (c, er) = (
             p["relative_cost"].as_f64().unwrap(),
-            p["error_mad"].as_f64().unwrap(),
+            p["error_mad_covered"].as_f64().unwrap(),
         );
         assert!(p["slice_distance"].as_f64().unwrap() > 0.25);
         // Most accurate first: cost falls, error rises.
@@ -124,7 +127,7 @@ fn tiny_study_end_to_end() {
         .find(|p| p["slice_distance"].as_f64() == Some(1.0))
         .expect("ICS d=1 is on this front");
     assert_eq!(d1["relative_cost"].as_f64(), Some(1.0));
-    assert!((d1["error_mad"].as_f64().unwrap() - e[1]).abs() < 1e-6);
+    assert!((d1["error_mad_covered"].as_f64().unwrap() - e[1]).abs() < 1e-6);
 
     // Report and plots.
     let md = std::fs::read_to_string(dir.join("tradeoff.md")).unwrap();

@@ -30,7 +30,7 @@ mod scenes;
 #[path = "tradeoff/stability.rs"]
 mod stability;
 
-use analysis::{ErrorMetric, cheapest_under};
+use analysis::{ERROR_LABEL, cheapest_under, error};
 use anyhow::{Context, Result, bail};
 use clap::Parser;
 use grid::{GridPreset, GridSpec, Setting};
@@ -96,15 +96,14 @@ struct Args {
     #[arg(long, default_value_t = 64)]
     volume: u32,
     /// Slice distance of the converged reference (ILLUMINATION.md: 1/16).
-    #[arg(long, default_value_t = 0.0625)]
+    #[arg(long, default_value_t = renderer::metrics::DEFAULT_REFERENCE_SLICE_DISTANCE)]
     reference_d: f32,
     /// Also render view 0 at this finer d and report the reference's own error against it.
     #[arg(long)]
     check_reference_d: Option<f32>,
-    /// Error measure of the threshold and the Pareto fronts.
-    #[arg(long, value_enum, default_value_t = ErrorMetric::MadCovered)]
-    metric: ErrorMetric,
-    /// "Aliasing-free" error threshold against the converged reference.
+    /// "Aliasing-free" threshold of the product's error (mean abs. difference over covered
+    /// pixels, 8-bit sRGB in [0, 1]) against the converged reference; the Pareto fronts and the
+    /// frontier file use the same error.
     #[arg(long, default_value_t = 0.02)]
     threshold: f64,
     /// Output directory: tradeoff.md, frontier.json and tradeoff/ go here.
@@ -434,10 +433,10 @@ fn main() -> Result<()> {
                         .map(|m| m.setting.d.to_string())
                         .collect::<Vec<_>>()
                         .join(", "),
-                    args.metric.label(),
+                    ERROR_LABEL,
                     sweep
                         .iter()
-                        .map(|m| format!("{:.4}", args.metric.of(m)))
+                        .map(|m| format!("{:.4}", error(m)))
                         .collect::<Vec<_>>()
                         .join(", ")
                 ),
@@ -445,16 +444,7 @@ fn main() -> Result<()> {
         }
         let chosen: Vec<&Measurement> = [Method::Ics, Method::Scs, Method::PiIcs, Method::PiScs]
             .iter()
-            .filter_map(|&m| {
-                cheapest_under(
-                    mine,
-                    m,
-                    Fidelity::Default,
-                    args.metric,
-                    args.threshold,
-                    &excluded,
-                )
-            })
+            .filter_map(|&m| cheapest_under(mine, m, Fidelity::Default, args.threshold, &excluded))
             .collect();
         if !chosen.is_empty() {
             let frames: Vec<&Frame> = chosen.iter().filter_map(|m| frame_of(m)).collect();
@@ -472,7 +462,7 @@ fn main() -> Result<()> {
                             m.setting.method,
                             m.setting.d,
                             m.setting.n,
-                            args.metric.of(m)
+                            error(m)
                         ))
                         .collect::<Vec<_>>()
                         .join("; ")
@@ -486,7 +476,7 @@ fn main() -> Result<()> {
     if !args.no_plots {
         for sc in &scenes {
             let file = format!("error-vs-time-{}.png", sc.name);
-            plots::error_vs_time(&sub.join(&file), &sc.name, &all, args.metric, &excluded)?;
+            plots::error_vs_time(&sub.join(&file), &sc.name, &all, &excluded)?;
             plot_files.push((sc.name.clone(), file));
         }
     }
@@ -567,14 +557,15 @@ fn main() -> Result<()> {
         .collect();
     let source = format!(
         "tradeoff study {started}, {}; {backend}; volume {}^3, viewport {}^2, {} views; \
-         relative_cost vs ICS d=1 default mode; error_mad = mean abs. difference (all pixels) vs \
-         converged reference d={reference_d} on 8-bit sRGB/255; subsamples = n (renderer)",
+         relative_cost vs ICS d=1 default mode; error_mad_covered = {} vs the converged \
+         reference at d={reference_d}; subsamples = n (renderer)",
         machine(),
         args.volume,
         args.viewport,
-        args.viewpoints
+        args.viewpoints,
+        renderer::metrics::ERROR_METRIC_DESCRIPTION,
     );
-    let fr = frontier::build(&all, &classes, &source, &excluded);
+    let fr = frontier::build(&all, &classes, &source, reference_d, &excluded);
     std::fs::write(
         out.join("frontier.json"),
         serde_json::to_string_pretty(&fr)? + "\n",
@@ -596,7 +587,6 @@ fn main() -> Result<()> {
             .map(|s| (s.name.clone(), s.scene_class.clone(), s.description.clone()))
             .collect(),
         ms: &all,
-        metric: args.metric,
         threshold: args.threshold,
         ref_checks: &ref_checks,
         savings: &savings_rows,

@@ -6,30 +6,15 @@ use crate::grid::Setting;
 use crate::measure::Measurement;
 use renderer::{Fidelity, Method};
 
-/// Which error a threshold or a front is taken on (against the converged reference).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum ErrorMetric {
-    /// Mean absolute difference over all pixels (the paper's).
-    Mad,
-    /// Mean absolute difference over covered pixels (independent of how much of the view the
-    /// object fills).
-    MadCovered,
+/// The product's error of a measurement against the converged reference
+/// ([`renderer::metrics::ERROR_METRIC`], mean over the viewpoints): what the threshold, the
+/// Pareto fronts and the frontier file are taken on.
+pub fn error(m: &Measurement) -> f64 {
+    m.err_conv.mean_abs_covered
 }
 
-impl ErrorMetric {
-    pub fn of(self, m: &Measurement) -> f64 {
-        match self {
-            ErrorMetric::Mad => m.err_conv.mean_abs,
-            ErrorMetric::MadCovered => m.err_conv.mean_abs_covered,
-        }
-    }
-    pub fn label(self) -> &'static str {
-        match self {
-            ErrorMetric::Mad => "mean abs. difference (all pixels)",
-            ErrorMetric::MadCovered => "mean abs. difference (covered pixels)",
-        }
-    }
-}
+/// [`error`] in words, for axes and captions.
+pub const ERROR_LABEL: &str = "mean abs. difference (covered pixels)";
 
 /// Indices of the Pareto-optimal points of `(cost, error)` pairs, cheapest first: a point is
 /// kept unless another is no more expensive and no less accurate, and better in one of them.
@@ -62,14 +47,13 @@ pub fn cheapest_under<'a>(
     ms: &'a [Measurement],
     method: Method,
     fidelity: Fidelity,
-    metric: ErrorMetric,
     threshold: f64,
     exclude: &dyn Fn(&Setting) -> bool,
 ) -> Option<&'a Measurement> {
     ms.iter()
         .filter(|m| m.setting.method == method && m.setting.fidelity == fidelity)
         .filter(|m| !exclude(&m.setting))
-        .filter(|m| metric.of(m) <= threshold)
+        .filter(|m| error(m) <= threshold)
         .min_by(|a, b| a.time_median_s.total_cmp(&b.time_median_s))
 }
 
@@ -120,21 +104,14 @@ pub fn subsample_cost(
 /// Default mode against `paper` mode at equal cost: for each point of the paper-mode front of
 /// `method` (cost, error), the smallest default-mode error of the same method at no more than
 /// that cost; returns `(paper_error / default_error)` per point where a default point exists.
-pub fn default_gain_at_equal_cost(
-    ms: &[Measurement],
-    method: Method,
-    metric: ErrorMetric,
-) -> Vec<(f64, f64, f64)> {
+pub fn default_gain_at_equal_cost(ms: &[Measurement], method: Method) -> Vec<(f64, f64, f64)> {
     let of = |f: Fidelity| -> Vec<&Measurement> {
         ms.iter()
             .filter(|m| m.setting.method == method && m.setting.fidelity == f)
             .collect()
     };
     let (paper, default) = (of(Fidelity::Paper), of(Fidelity::Default));
-    let pts: Vec<(f64, f64)> = paper
-        .iter()
-        .map(|m| (m.time_median_s, metric.of(m)))
-        .collect();
+    let pts: Vec<(f64, f64)> = paper.iter().map(|m| (m.time_median_s, error(m))).collect();
     pareto_front(&pts)
         .into_iter()
         .filter_map(|i| {
@@ -142,7 +119,7 @@ pub fn default_gain_at_equal_cost(
             default
                 .iter()
                 .filter(|m| m.time_median_s <= t * 1.05)
-                .map(|m| metric.of(m))
+                .map(|m| error(m))
                 .min_by(f64::total_cmp)
                 .map(|e_def| (t, e_paper, e_def))
         })
@@ -231,21 +208,19 @@ pub mod tests {
             synth("a", Method::Scs, 3.0, 5, d, 0.7, 0.03),
         ];
         let none = |_: &Setting| false;
-        let ics = cheapest_under(&ms, Method::Ics, d, ErrorMetric::Mad, 0.01, &none).unwrap();
+        // The error is the covered-pixel one, 3× the all-pixel figure in `synth`.
+        let ics = cheapest_under(&ms, Method::Ics, d, 0.03, &none).unwrap();
         assert_eq!(ics.setting.d, 0.5);
-        let scs = cheapest_under(&ms, Method::Scs, d, ErrorMetric::Mad, 0.01, &none).unwrap();
+        let scs = cheapest_under(&ms, Method::Scs, d, 0.03, &none).unwrap();
         assert_eq!((scs.setting.d, scs.setting.n), (2.0, 3));
         assert!((speedup(ics.time_median_s, scs.time_median_s) - 1.5).abs() < 1e-12);
-        // Covered-pixel metric is 3× here: nothing of SCS passes 0.01 but d = 0.25 ICS does.
-        let ics_c =
-            cheapest_under(&ms, Method::Ics, d, ErrorMetric::MadCovered, 0.01, &none).unwrap();
+        // A threshold of 0.01: nothing of SCS passes, ICS d = 0.25 does.
+        let ics_c = cheapest_under(&ms, Method::Ics, d, 0.01, &none).unwrap();
         assert_eq!(ics_c.setting.d, 0.25);
-        assert!(
-            cheapest_under(&ms, Method::Scs, d, ErrorMetric::MadCovered, 0.01, &none).is_none()
-        );
+        assert!(cheapest_under(&ms, Method::Scs, d, 0.01, &none).is_none());
         // Excluding a setting (the reference itself) moves the choice.
         let no_half = |s: &Setting| s.d == 0.5;
-        let ics2 = cheapest_under(&ms, Method::Ics, d, ErrorMetric::Mad, 0.01, &no_half).unwrap();
+        let ics2 = cheapest_under(&ms, Method::Ics, d, 0.03, &no_half).unwrap();
         assert_eq!(ics2.setting.d, 0.25);
     }
 
@@ -279,8 +254,15 @@ pub mod tests {
             synth("a", Method::Ics, 1.0, 0, Fidelity::Default, 1.02, 0.01),
             synth("a", Method::Ics, 0.5, 0, Fidelity::Default, 2.0, 0.005),
         ];
-        let g = default_gain_at_equal_cost(&ms, Method::Ics, ErrorMetric::Mad);
-        assert_eq!(g, vec![(1.0, 0.04, 0.01), (2.0, 0.03, 0.005)]);
+        let g = default_gain_at_equal_cost(&ms, Method::Ics);
+        // Covered-pixel errors: 3× the all-pixel ones `synth` was given.
+        assert_eq!(
+            g,
+            vec![
+                (1.0, 3.0 * 0.04, 3.0 * 0.01),
+                (2.0, 3.0 * 0.03, 3.0 * 0.005)
+            ]
+        );
         assert!((geomean(&[2.0, 8.0]) - 4.0).abs() < 1e-12);
         assert!(geomean(&[]).is_nan());
     }

@@ -1,30 +1,34 @@
 //! The frontier file the server's controller loads (`docs/frontier.json`).
 //!
-//! The schema is the server's (`server::frontier`, schema version 2): a JSON array with one
-//! object per scene class, each with the Pareto-optimal `(method, slice_distance, subsamples)`
-//! points, their `relative_cost` and measured `error_mad`, in the renderer's vocabulary. The
-//! renderer crate cannot depend on the server (the server depends on the renderer), so the two
-//! structs are written here again; the server's tests load the study's committed output.
+//! The schema is the server's (`server::frontier`, schema version 3): a JSON array with one
+//! object per scene class, each naming its error measure and reference and holding the
+//! Pareto-optimal `(method, slice_distance, subsamples)` points, their `relative_cost` and
+//! measured `error_mad_covered`, in the renderer's vocabulary. The renderer crate cannot depend
+//! on the server (the server depends on the renderer), so the two structs are written here
+//! again; the server's tests load what this module writes.
 //!
+//! - `error_metric`: [`renderer::metrics::ERROR_METRIC`], the product's one error measure.
+//! - `reference_slice_distance`: the `d` of the converged reference the errors are against (the
+//!   server's audit renders its references at this `d`).
 //! - `method`: the renderer's [`Method`] (kebab-case, `pi-scs`).
 //! - `subsamples`: the renderer's `Scene::subsamples`, `n` (0 for the methods that ignore it).
 //! - `relative_cost`: median frame time over the viewpoints divided by that of ICS at `d = 1`,
 //!   default mode, same scene.
-//! - `error_mad`: mean absolute difference over all pixels and RGB channels against the
-//!   converged reference, on 8-bit sRGB values scaled to [0, 1] (the paper's measure).
+//! - `error_mad_covered`: [`renderer::metrics::ERROR_METRIC`] against the converged reference,
+//!   mean over the viewpoints.
 //! - Only default-mode points of the ICS family: the server renders default mode, and the ray
 //!   casters are measured against their own (unshadowed) references, which is not the same image.
 //! - Scenes of the same class are merged conservatively: per setting the largest error and the
 //!   largest relative cost over the scenes.
 
-use crate::analysis::pareto_front;
+use crate::analysis::{error, pareto_front};
 use crate::grid::Setting;
 use crate::measure::Measurement;
 use renderer::{Fidelity, Method};
 use serde::{Deserialize, Serialize};
 
 /// The server's frontier schema version this study writes.
-pub const FRONTIER_SCHEMA_VERSION: u32 = 2;
+pub const FRONTIER_SCHEMA_VERSION: u32 = 3;
 
 /// The reference configuration of `relative_cost`: ICS at this d, default mode.
 pub const COST_REFERENCE_D: f32 = 1.0;
@@ -37,7 +41,7 @@ pub struct FrontierPoint {
     pub slice_distance: f32,
     pub subsamples: u32,
     pub relative_cost: f64,
-    pub error_mad: f64,
+    pub error_mad_covered: f64,
 }
 
 /// The points of one scene class.
@@ -46,6 +50,8 @@ pub struct Frontier {
     pub schema_version: u32,
     pub scene_class: String,
     pub source: String,
+    pub error_metric: String,
+    pub reference_slice_distance: f32,
     pub points: Vec<FrontierPoint>,
 }
 
@@ -55,6 +61,7 @@ pub fn build(
     ms: &[Measurement],
     classes: &[(String, String)],
     source: &str,
+    reference_d: f32,
     excluded: &dyn Fn(&Setting) -> bool,
 ) -> Vec<Frontier> {
     let mut class_names: Vec<&str> = classes.iter().map(|(_, c)| c.as_str()).collect();
@@ -89,7 +96,7 @@ pub fn build(
                     && !excluded(&m.setting)
             }) {
                 let rel = m.time_median_s / base.time_median_s;
-                let err = m.err_conv.mean_abs;
+                let err = error(m);
                 match merged.iter_mut().find(|x| x.0.same(&m.setting)) {
                     Some(x) => {
                         x.1 = x.1.max(rel);
@@ -113,7 +120,7 @@ pub fn build(
                     slice_distance: s.d,
                     subsamples: s.method.effective_subsamples(s.n),
                     relative_cost: (rel * 1e4).round() / 1e4,
-                    error_mad: (err * 1e6).round() / 1e6,
+                    error_mad_covered: (err * 1e6).round() / 1e6,
                 }
             })
             .collect();
@@ -126,6 +133,8 @@ pub fn build(
             schema_version: FRONTIER_SCHEMA_VERSION,
             scene_class: class.to_string(),
             source: format!("{source}; scenes: {}", scenes.join(", ")),
+            error_metric: renderer::metrics::ERROR_METRIC.to_owned(),
+            reference_slice_distance: reference_d,
             points,
         });
     }
@@ -158,12 +167,12 @@ mod tests {
             ("hx".to_string(), "heart".to_string()),
         ];
         let excl = |s: &Setting| s.d < 0.2;
-        let f = build(&ms, &classes, "test", &excl);
+        let f = build(&ms, &classes, "test", 0.0625, &excl);
         assert_eq!(f.len(), 1);
         let f0 = &f[0];
         assert_eq!(f0.scene_class, "heart");
-        // Merged (max over scenes): ics1 (1.0, 0.03), ics.5 (2.0, 0.01), scs1/1 (1.1, 0.008),
-        // scs2/3 (1.0, 0.012). Front: scs2/3 (1.0, 0.012) → scs1/1 (1.1, 0.008); ICS d=1 ties
+        // Merged (max over scenes; `synth`'s covered-pixel error is 3× the numbers here): ics1
+        // (1.0, 0.03), ics.5 (2.0, 0.01), scs1/1 (1.1, 0.008), scs2/3 (1.0, 0.012). Front: scs2/3 (1.0, 0.012) → scs1/1 (1.1, 0.008); ICS d=1 ties
         // on cost with worse error, ICS 0.5 is dominated.
         let got: Vec<(Method, f32, u32)> = f0
             .points
@@ -174,6 +183,10 @@ mod tests {
         assert_eq!(f0.points[1].relative_cost, 1.0);
         assert!((f0.points[0].relative_cost - 1.1).abs() < 1e-9);
         assert_eq!(f0.schema_version, FRONTIER_SCHEMA_VERSION);
+        assert_eq!(f0.error_metric, "mad-covered");
+        assert_eq!(f0.reference_slice_distance, 0.0625);
+        // The error is the product's, covered pixels: SCS d=1 n=1 had 0.004 and 0.008 (×3).
+        assert!((f0.points[0].error_mad_covered - 0.024).abs() < 1e-9);
         // Round trip through JSON with the server's field names.
         let json = serde_json::to_string_pretty(&f).unwrap();
         for key in [
@@ -185,7 +198,9 @@ mod tests {
             "slice_distance",
             "subsamples",
             "relative_cost",
-            "error_mad",
+            "error_mad_covered",
+            "error_metric",
+            "reference_slice_distance",
         ] {
             assert!(json.contains(&format!("\"{key}\"")), "{key}");
         }

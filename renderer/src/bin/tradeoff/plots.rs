@@ -1,7 +1,7 @@
 //! PNG plots (plotters, bitmap backend): error against frame time per scene, every method and
 //! fidelity, with the Pareto front of the default-mode ICS family drawn as a line.
 
-use crate::analysis::{ErrorMetric, pareto_front};
+use crate::analysis::{ERROR_LABEL, error, pareto_front};
 use crate::measure::Measurement;
 use anyhow::{Result, anyhow};
 use plotters::prelude::*;
@@ -30,7 +30,6 @@ pub fn error_vs_time(
     path: &Path,
     scene: &str,
     ms: &[Measurement],
-    metric: ErrorMetric,
     excluded: &dyn Fn(&crate::grid::Setting) -> bool,
 ) -> Result<()> {
     let pts: Vec<&Measurement> = ms
@@ -40,7 +39,7 @@ pub fn error_vs_time(
     if pts.is_empty() {
         return Ok(());
     }
-    let e = |m: &Measurement| metric.of(m).max(ERROR_FLOOR);
+    let e = |m: &Measurement| error(m).max(ERROR_FLOOR);
     let t = |m: &Measurement| (m.time_median_s * 1e3).max(1e-3);
     let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
     for m in &pts {
@@ -66,7 +65,7 @@ pub fn error_vs_time(
     chart
         .configure_mesh()
         .x_desc("median frame time (ms)")
-        .y_desc(metric.label())
+        .y_desc(ERROR_LABEL)
         .y_label_formatter(&|v| format!("{v:.0e}"))
         .draw()
         .map_err(|e| err(&e))?;

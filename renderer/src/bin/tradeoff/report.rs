@@ -5,7 +5,7 @@
 //! Every number in it comes from the measurements passed in.
 
 use crate::analysis::{
-    ErrorMetric, cheapest_under, default_gain_at_equal_cost, geomean, pareto_front, speedup,
+    ERROR_LABEL, cheapest_under, default_gain_at_equal_cost, error, geomean, pareto_front, speedup,
     subsample_cost,
 };
 use crate::grid::{Setting, fidelity_name};
@@ -47,7 +47,6 @@ pub struct ReportInput<'a> {
     pub reference_d: f32,
     pub scenes: Vec<(String, String, String)>, // name, class, description
     pub ms: &'a [Measurement],
-    pub metric: ErrorMetric,
     pub threshold: f64,
     pub ref_checks: &'a [RefCheck],
     pub savings: &'a [SavingRow],
@@ -176,7 +175,6 @@ fn table_dn(
 pub fn render(inp: &ReportInput<'_>) -> String {
     let mut o = String::new();
     let ms = inp.ms;
-    let metric = inp.metric;
     let th = inp.threshold;
     let d_ref = inp.reference_d;
     let excl = &move |s: &Setting| crate::grid::is_reference(s, d_ref);
@@ -226,8 +224,7 @@ pub fn render(inp: &ReportInput<'_>) -> String {
         o,
         "- **Error threshold for \"aliasing-free\":** {} ≤ {} against the converged reference \
          (justified by the image strips below).\n",
-        metric.label(),
-        th
+        ERROR_LABEL, th
     );
     if !inp.backend_timings.is_empty() {
         let _ = writeln!(
@@ -256,7 +253,7 @@ pub fn render(inp: &ReportInput<'_>) -> String {
     let fams = [Method::Ics, Method::Scs, Method::PiIcs, Method::PiScs];
     for s in &scene_names {
         let sm: Vec<Measurement> = ms.iter().filter(|m| m.scene == *s).cloned().collect();
-        let pick = |m: Method| cheapest_under(&sm, m, Fidelity::Default, metric, th, excl);
+        let pick = |m: Method| cheapest_under(&sm, m, Fidelity::Default, th, excl);
         let ics = pick(Method::Ics);
         if let (Some(i), Some(x)) = (ics, pick(Method::Scs)) {
             scs_sp.push(i.time_median_s / x.time_median_s);
@@ -274,7 +271,7 @@ pub fn render(inp: &ReportInput<'_>) -> String {
             "- **SCS over ICS at equal error** ({} ≤ {th}, default mode): SCS is **{}** \
              on the geometric mean of {} scenes (per scene, t_ICS / t_SCS − 1: {}). The paper: \
              +137 % on average, +90 % worst, over +200 % with sharp TFs.",
-            metric.label(),
+            ERROR_LABEL,
             faster(g - 1.0),
             scs_sp.len(),
             scs_sp
@@ -308,7 +305,7 @@ pub fn render(inp: &ReportInput<'_>) -> String {
                     b.setting.d,
                     b.setting.n,
                     ms_fmt(b.time_median_s),
-                    metric.of(b),
+                    error(b),
                     pct(sp)
                 );
             }
@@ -400,7 +397,7 @@ pub fn render(inp: &ReportInput<'_>) -> String {
          most {th} (default mode; the ray casters against their own converged images), its \
          median frame time, and the speed-up over ICS at the same threshold \
          (t_ICS / t − 1, the paper's \"137 % faster\").\n",
-        metric.label()
+        ERROR_LABEL
     );
     let _ = writeln!(
         o,
@@ -413,9 +410,9 @@ pub fn render(inp: &ReportInput<'_>) -> String {
         .collect();
     for s in &scene_names {
         let sm: Vec<Measurement> = ms.iter().filter(|m| m.scene == *s).cloned().collect();
-        let ics = cheapest_under(&sm, Method::Ics, Fidelity::Default, metric, th, excl);
+        let ics = cheapest_under(&sm, Method::Ics, Fidelity::Default, th, excl);
         for m in Method::ALL {
-            match cheapest_under(&sm, m, Fidelity::Default, metric, th, excl) {
+            match cheapest_under(&sm, m, Fidelity::Default, th, excl) {
                 Some(x) => {
                     let d_max = sm
                         .iter()
@@ -441,7 +438,7 @@ pub fn render(inp: &ReportInput<'_>) -> String {
                         x.setting.d,
                         x.setting.n,
                         ms_fmt(x.time_median_s),
-                        metric.of(x),
+                        error(x),
                         x.err_conv.psnr,
                         x.err_conv.ssim,
                         x.err_conv.max_abs,
@@ -500,7 +497,7 @@ pub fn render(inp: &ReportInput<'_>) -> String {
             })
             .collect();
         ics.sort_by(|a, b| a.setting.d.total_cmp(&b.setting.d));
-        let pass = ics.iter().rev().find(|m| metric.of(m) <= th);
+        let pass = ics.iter().rev().find(|m| error(m) <= th);
         let fail = pass.and_then(|p| ics.iter().find(|m| m.setting.d > p.setting.d));
         let _ = writeln!(
             o,
@@ -508,13 +505,13 @@ pub fn render(inp: &ReportInput<'_>) -> String {
             pass.map_or("no d passes".into(), |p| format!(
                 "d = {} passes ({:.4}, max {:.3})",
                 p.setting.d,
-                metric.of(p),
+                error(p),
                 p.err_conv.max_abs
             )),
             fail.map_or("no coarser d measured (grid limit)".into(), |f| format!(
                 "d = {} fails ({:.4}, max {:.3})",
                 f.setting.d,
-                metric.of(f),
+                error(f),
                 f.err_conv.max_abs
             ))
         );
@@ -588,10 +585,7 @@ pub fn render(inp: &ReportInput<'_>) -> String {
                     && !excl(&m.setting)
             })
             .collect();
-        let pts: Vec<(f64, f64)> = fam
-            .iter()
-            .map(|m| (m.time_median_s, metric.of(m)))
-            .collect();
+        let pts: Vec<(f64, f64)> = fam.iter().map(|m| (m.time_median_s, error(m))).collect();
         let front = pareto_front(&pts);
         let _ = writeln!(
             o,
@@ -606,7 +600,7 @@ pub fn render(inp: &ReportInput<'_>) -> String {
                         m.setting.d,
                         m.setting.n,
                         ms_fmt(m.time_median_s),
-                        metric.of(m)
+                        error(m)
                     )
                 })
                 .collect::<Vec<_>>()
@@ -616,11 +610,15 @@ pub fn render(inp: &ReportInput<'_>) -> String {
     if !inp.frontier_classes.is_empty() {
         let _ = writeln!(
             o,
-            "The frontier file `docs/frontier.json` (server schema version 2) holds: {}. \
+            "The frontier file `docs/frontier.json` (server schema version {}) holds: {}. \
              `method` and `subsamples` there are the renderer's (`subsamples` = n), \
              `relative_cost` is relative to ICS d = 1 default mode of the same scene, \
-             `error_mad` is the all-pixel mean absolute difference to the converged reference \
-             on 8-bit sRGB values; scenes of one class are merged by the largest error and cost.\n",
+             `error_mad_covered` is the product's error `{}` ({}) at \
+             `reference_slice_distance`; scenes of one class are merged by the largest error \
+             and cost.\n",
+            crate::frontier::FRONTIER_SCHEMA_VERSION,
+            renderer::metrics::ERROR_METRIC,
+            renderer::metrics::ERROR_METRIC_DESCRIPTION,
             inp.frontier_classes
                 .iter()
                 .map(|(c, n)| format!("{c} ({n} points)"))
@@ -649,7 +647,7 @@ pub fn render(inp: &ReportInput<'_>) -> String {
             .cloned()
             .collect();
         for m in fams {
-            let g = default_gain_at_equal_cost(&sm, m, metric);
+            let g = default_gain_at_equal_cost(&sm, m);
             if g.is_empty() {
                 continue;
             }

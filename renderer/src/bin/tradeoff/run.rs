@@ -24,7 +24,7 @@ pub enum RefKind {
 
 impl RefKind {
     pub fn of(m: Method) -> RefKind {
-        match m {
+        match renderer::metrics::reference_method(m) {
             Method::Raycast => RefKind::Raycast,
             Method::RaycastPhong => RefKind::RaycastPhong,
             _ => RefKind::Illuminated,
