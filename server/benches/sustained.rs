@@ -118,7 +118,7 @@ async fn run(size: u32, rate: f64, viewport: u32, seconds: f64, backend: Backend
     for d in &measured {
         let e = counts
             .entry(d.chosen.to_string())
-            .or_insert((0, d.error_mad));
+            .or_insert((0, d.error_mad_covered));
         e.0 += 1;
     }
     let settled = counts

@@ -175,6 +175,7 @@
     for (const s of [series.frame, series.tick]) for (const k of Object.keys(s)) s[k].length = 0;
     st.prevCounts = null;
     dirty = true;
+    document.dispatchEvent(new CustomEvent('echo4d:clear'));
   }
 
   function onFrameMeta(meta) {
@@ -189,6 +190,7 @@
     f.n.push(meta.settings.subsamples);
     trim(f);
     dirty = true;
+    document.dispatchEvent(new CustomEvent('echo4d:frame', { detail: meta }));
   }
 
   const ms = (v) => (v == null ? '–' : (v * 1000).toFixed(1) + ' ms');
@@ -208,7 +210,7 @@
     $('now-dl').textContent = ms(s.deadline_s);
     $('now-pred').textContent = ms(s.predicted_s);
     $('now-lat').textContent = ms(s.latency_s.count ? s.latency_s.p95 : null);
-    $('now-err').textContent = s.estimated_error_mad == null ? '–' : s.estimated_error_mad.toFixed(4);
+    $('now-err').textContent = s.estimated_error_mad_covered == null ? '–' : s.estimated_error_mad_covered.toFixed(4);
     $('now-rate').textContent = s.volumes_per_s.toFixed(1) + ' vol/s · ' + s.mb_per_s.toFixed(1) + ' MB/s';
     $('now-counts').textContent = s.received + ' / ' + s.rendered;
     $('now-drops').textContent = s.skipped_stale + ' / ' + s.rejected;
@@ -232,6 +234,7 @@
 
     if (s.scene) applyScene(s.scene, false);
     renderDecisions(msg.decisions || []);
+    document.dispatchEvent(new CustomEvent('echo4d:stats', { detail: s }));
   }
 
   function setStreams(list, shown) {
@@ -258,12 +261,13 @@
       const d = ds[i];
       const tr = document.createElement('tr');
       if (d.changed) tr.className = 'changed';
+      if (d.audit_frame != null) tr.classList.add('audited');
       const cells = [
         String(d.frame),
         d.chosen.method + ' d=' + d.chosen.slice_distance.toFixed(2) + ' n=' + d.chosen.subsamples,
         ms(d.predicted_s),
         ms(d.deadline_s),
-        d.error_mad.toFixed(4),
+        d.error_mad_covered.toFixed(4),
         d.reason,
       ];
       cells.forEach((text, k) => {
@@ -413,7 +417,7 @@
     set('preset', (el) => { el.value = scene.preset; });
     set('method', (el) => { el.value = scene.method.mode === 'auto' ? 'auto' : scene.method.method; });
     set('budget', (el) => { el.value = String(Math.round(scene.latency_budget_s * 1000)); });
-    set('max-error', (el) => { el.value = scene.max_error_mad == null ? '' : String(scene.max_error_mad); });
+    set('max-error', (el) => { el.value = scene.max_error_mad_covered == null ? '' : String(scene.max_error_mad_covered); });
     // Unset (null) fields take the scene preset's values.
     const e = effective(scene);
     set('tf', (el) => { el.value = e.transfer_function || ''; });
@@ -516,7 +520,7 @@
   $('max-error').addEventListener('change', () => {
     st.editUntil = Date.now() + EDIT_HOLD_MS;
     const raw = $('max-error').value.trim();
-    putScene({ max_error_mad: raw === '' ? null : Number(raw) });
+    putScene({ max_error_mad_covered: raw === '' ? null : Number(raw) });
   });
   $('token').addEventListener('change', () => {
     st.token = $('token').value;

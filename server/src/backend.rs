@@ -1,7 +1,7 @@
 //! Building the configured renderer on the render thread.
 
 use protocol::Volume;
-use renderer::{Frame, Renderer, Scene};
+use renderer::{Frame, Region, Renderer, Scene};
 
 use crate::config::BackendChoice;
 use crate::render::{FrameRenderer, RenderFailure, SyntheticRenderer};
@@ -17,6 +17,16 @@ impl FrameRenderer for Renderer {
 
     fn render(&mut self, volume: &Volume, scene: &Scene) -> Result<Frame, RenderFailure> {
         Renderer::render(self, volume, scene).map_err(|e| RenderFailure::Render(e.to_string()))
+    }
+
+    fn render_region(
+        &mut self,
+        volume: &Volume,
+        scene: &Scene,
+        region: Region,
+    ) -> Result<Frame, RenderFailure> {
+        Renderer::render_region(self, volume, scene, Some(region))
+            .map_err(|e| RenderFailure::Render(e.to_string()))
     }
 }
 

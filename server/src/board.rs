@@ -124,7 +124,9 @@ impl Board {
         stats.current = last.map(|d| d.chosen);
         stats.predicted_s = last.map(|d| d.predicted_s);
         stats.measured_s = b.measured_last;
-        stats.estimated_error_mad = last.map(|d| d.error_mad);
+        stats.estimated_error_mad_covered = last.map(|d| d.error_mad_covered);
+        stats.frontier_error_mad_covered = last.map(|d| d.frontier_error_mad_covered);
+        stats.error_scale = last.map(|d| d.error_scale);
         stats.settings_changes = b.changes;
         stats.last_decision = last.cloned();
     }
@@ -146,7 +148,10 @@ mod tests {
             predicted_s: 0.01,
             deadline_s: 0.04,
             budget_s: 0.03,
-            error_mad: 0.01,
+            error_mad_covered: 0.01,
+            frontier_error_mad_covered: 0.01,
+            error_scale: 1.0,
+            audit_frame: None,
             changed,
             reason: "test".into(),
         }

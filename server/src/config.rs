@@ -208,6 +208,8 @@ pub struct ServerConfig {
     pub frontier: Option<PathBuf>,
     /// The controller's tuning.
     pub controller: ControllerConfig,
+    /// The live audit of the accuracy claim.
+    pub audit: crate::audit::AuditConfig,
     /// Record every incoming volume to NRRD files under this folder (one sub-folder per stream).
     pub record_dir: Option<PathBuf>,
     /// Volumes queued per stream for the recorder before further ones are dropped (counted).
@@ -244,6 +246,7 @@ impl Default for ServerConfig {
             stream_active_s: 1.0,
             frontier: None,
             controller: ControllerConfig::default(),
+            audit: crate::audit::AuditConfig::default(),
             record_dir: None,
             record_queue: 32,
             record_max_volumes: 10_000,
@@ -411,6 +414,8 @@ impl ServerConfig {
             prior,
             slice_range,
             in_range("controller.decisions_kept", c.decisions_kept, 1, 100_000),
+            c.calibration.validate(),
+            self.audit.validate(),
         ]
         .into_iter()
         .collect::<Result<(), String>>()

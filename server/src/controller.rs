@@ -9,7 +9,10 @@
 //!
 //! How a decision is made:
 //! 1. Candidates are the frontier's Pareto points that satisfy the user's constraints (method
-//!    fixed or automatic, minimum accuracy = largest acceptable error, which bounds `d`).
+//!    fixed or automatic, minimum accuracy = largest acceptable error, which bounds `d`). A
+//!    point's error is the frontier's ([`renderer::metrics::ERROR_METRIC`]) corrected by the
+//!    stream's audits ([`crate::calibration`]): the bound holds for the error the audit measures,
+//!    not only for the one measured offline.
 //! 2. The cost model predicts each candidate's frame time. Its slice count is the depth the
 //!    stream's frames really rendered (slices × d of the frames so far; the volume diagonal
 //!    before the first) over the candidate's `d`.
@@ -20,10 +23,12 @@
 //!    point only after it has been predicted to fit with an extra margin for `upgrade_patience`
 //!    consecutive frames. An upgrade that has to be undone soon doubles that patience.
 //!
-//! Every decision carries its reason in words.
+//! Every decision carries its reason in words; the first decision after an audit was applied
+//! says what the audit measured and names its frame.
 
 use serde::{Deserialize, Serialize};
 
+use crate::calibration::{Applied, AuditOutcome, Calibration, CalibrationConfig};
 use crate::cost_model::{CostModel, DEFAULT_COST_PRIOR, cost_features, diagonal_slices};
 use crate::frontier::FrontierPoint;
 use crate::scene::{MethodChoice, Settings};
@@ -53,6 +58,8 @@ pub struct ControllerConfig {
     pub max_slice_distance: f32,
     /// Decisions kept per stream for the statistics API (the render thread's board keeps them).
     pub decisions_kept: usize,
+    /// The correction of the frontier's error from the audits.
+    pub calibration: CalibrationConfig,
 }
 
 impl Default for ControllerConfig {
@@ -67,6 +74,7 @@ impl Default for ControllerConfig {
             min_slice_distance: 0.1,
             max_slice_distance: renderer::scene::MAX_SLICE_DISTANCE,
             decisions_kept: 256,
+            calibration: CalibrationConfig::default(),
         }
     }
 }
@@ -83,7 +91,12 @@ pub struct FrameRequest {
     /// The image's pixel count.
     pub pixels: u64,
     pub method: MethodChoice,
-    pub max_error_mad: Option<f64>,
+    /// The minimum accuracy: the largest acceptable error
+    /// ([`renderer::metrics::ERROR_METRIC`]), `None` for any.
+    pub max_error_mad_covered: Option<f64>,
+    /// [`crate::calibration::picture_key`] of the frame: a change of it makes the audits of the
+    /// old picture count less.
+    pub picture: u64,
 }
 
 /// What the render loop measured after a frame.
@@ -120,8 +133,16 @@ pub struct Decision {
     pub predicted_s: f64,
     pub deadline_s: f64,
     pub budget_s: f64,
-    /// Frontier error of the chosen point.
-    pub error_mad: f64,
+    /// The estimated error of the chosen point ([`renderer::metrics::ERROR_METRIC`]): the
+    /// frontier's, times `error_scale`.
+    pub error_mad_covered: f64,
+    /// The frontier's error of the chosen point, as measured by the trade study.
+    pub frontier_error_mad_covered: f64,
+    /// The audits' correction of the frontier's error for the chosen point (1: none yet).
+    pub error_scale: f64,
+    /// The frame whose audit was applied just before this decision (its reason says what the
+    /// audit measured).
+    pub audit_frame: Option<u64>,
     /// Whether the settings differ from the previous frame's.
     pub changed: bool,
     pub reason: String,
@@ -142,6 +163,9 @@ pub struct Controller {
     last_upgrade_frame: Option<u64>,
     stable_since: u64,
     consecutive_misses: u32,
+    calibration: Calibration,
+    /// An applied audit not yet reported by a decision: its frame and what it measured.
+    audit_note: Option<(u64, String)>,
 }
 
 fn ms(s: f64) -> String {
@@ -165,8 +189,36 @@ impl Controller {
             last_upgrade_frame: None,
             stable_since: 0,
             consecutive_misses: 0,
+            calibration: Calibration::new(cfg.calibration.clone()),
+            audit_note: None,
             cfg,
         }
+    }
+
+    /// The stream's correction of the frontier's error.
+    pub fn calibration(&self) -> &Calibration {
+        &self.calibration
+    }
+
+    /// The calibrated error estimate of `p`.
+    pub fn estimate(&self, p: &FrontierPoint) -> f64 {
+        self.calibration.estimate(p)
+    }
+
+    /// Takes an audit into the calibration; the next decision reports it.
+    pub fn calibrate(&mut self, a: &AuditOutcome) -> Applied {
+        let applied = self.calibration.apply(a);
+        if let Applied::Calibrated { scale } = applied {
+            self.audit_note = Some((
+                a.frame,
+                format!(
+                    "audit of frame {}: {} measured {:.4} against the frontier's {:.4}, \
+                     error scale ×{scale:.2}",
+                    a.frame, a.settings, a.measured_error, a.frontier_error
+                ),
+            ));
+        }
+        applied
     }
 
     pub fn config(&self) -> &ControllerConfig {
@@ -206,13 +258,32 @@ impl Controller {
         };
         let d_ok = p.slice_distance >= self.cfg.min_slice_distance
             && p.slice_distance <= self.cfg.max_slice_distance;
-        let acc_ok = req.max_error_mad.is_none_or(|e| p.error_mad <= e);
+        let acc_ok = req
+            .max_error_mad_covered
+            .is_none_or(|e| self.estimate(p) <= e);
         method_ok && d_ok && acc_ok
+    }
+
+    /// Why the current point `c` left the allowed set, in words.
+    fn why_not_allowed(&self, req: &FrameRequest, c: &FrontierPoint) -> String {
+        let unbounded = FrameRequest {
+            max_error_mad_covered: None,
+            ..*req
+        };
+        match req.max_error_mad_covered {
+            Some(bound) if self.allowed(&unbounded, c) => format!(
+                "{} no longer meets the minimum accuracy (estimated {:.4} > {bound})",
+                c.settings(),
+                self.estimate(c)
+            ),
+            _ => format!("constraints changed: {} no longer allowed", c.settings()),
+        }
     }
 
     /// Chooses the settings of the next frame.
     pub fn decide(&mut self, req: &FrameRequest) -> Decision {
         self.frame += 1;
+        self.calibration.picture(req.picture);
         let deadline = if req.deadline_s.is_finite() && req.deadline_s > 0.0 {
             req.deadline_s
         } else {
@@ -234,7 +305,7 @@ impl Controller {
             // The constraints exclude everything (e.g. a fixed method with no point as accurate
             // as asked): keep the method constraint, drop the accuracy bound, say so.
             let relaxed = FrameRequest {
-                max_error_mad: None,
+                max_error_mad_covered: None,
                 ..*req
             };
             allowed = (0..self.points.len())
@@ -282,8 +353,8 @@ impl Controller {
                 (
                     i,
                     format!(
-                        "constraints changed: {} no longer allowed; {} predicted {}",
-                        self.points[c].settings(),
+                        "{}; {} predicted {}",
+                        self.why_not_allowed(req, &self.points[c]),
                         self.points[i].settings(),
                         ms(pred(i))
                     ),
@@ -386,15 +457,23 @@ impl Controller {
         }
         self.current = Some(choice);
         let p = self.points[choice];
+        let audit = self.audit_note.take();
+        let reason = match &audit {
+            Some((_, what)) => format!("{what}; {reason}{note}"),
+            None => reason + &note,
+        };
         let decision = Decision {
             frame: self.frame,
             chosen: p.settings(),
             predicted_s: pred(choice),
             deadline_s: deadline,
             budget_s: budget,
-            error_mad: p.error_mad,
+            error_mad_covered: self.estimate(&p),
+            frontier_error_mad_covered: p.error_mad_covered,
+            error_scale: self.calibration.scale(&p.settings()),
+            audit_frame: audit.map(|(f, _)| f),
             changed,
-            reason: reason + &note,
+            reason,
         };
         if changed || prev.is_none() {
             tracing::debug!(frame = self.frame, reason = %decision.reason, "controller");
@@ -454,7 +533,7 @@ mod tests {
                     slice_distance: d,
                     subsamples,
                     relative_cost: cost / f64::from(d),
-                    error_mad: error * f64::from(d) + 0.0001 * k as f64,
+                    error_mad_covered: error * f64::from(d) + 0.0001 * k as f64,
                 })
             })
             .collect();
@@ -462,6 +541,8 @@ mod tests {
             schema_version: FRONTIER_SCHEMA_VERSION,
             scene_class: "heart".into(),
             source: "test".into(),
+            error_metric: renderer::metrics::ERROR_METRIC.into(),
+            reference_slice_distance: 0.125,
             points,
         }
     }
@@ -500,7 +581,8 @@ mod tests {
             dims: DIMS,
             pixels: PIXELS,
             method,
-            max_error_mad: None,
+            max_error_mad_covered: None,
+            picture: 0,
         }
     }
 
@@ -571,7 +653,7 @@ mod tests {
                 settings: d.chosen,
                 measured: t,
                 deadline,
-                error: d.error_mad,
+                error: d.error_mad_covered,
             });
         }
         log
@@ -682,7 +764,7 @@ mod tests {
     fn minimum_accuracy_bounds_d_and_fixed_method_is_respected() {
         let mut ctl = controller(ControllerConfig::default());
         let req = FrameRequest {
-            max_error_mad: Some(0.0045),
+            max_error_mad_covered: Some(0.0045),
             // An impossible deadline.
             ..request(0.001, 1.0, MethodChoice::Fixed(Method::Ics))
         };
@@ -690,7 +772,7 @@ mod tests {
         for _ in 0..5 {
             let d = ctl.decide(&req);
             assert_eq!(d.chosen.method, Method::Ics);
-            assert!(d.error_mad <= 0.0045, "{}", d.error_mad);
+            assert!(d.error_mad_covered <= 0.0045, "{}", d.error_mad_covered);
             assert!(d.chosen.slice_distance <= 1.0);
             last = Some(d);
         }
@@ -718,7 +800,7 @@ mod tests {
         let db = b.decide(&request(0.04, 0.5, MethodChoice::Auto));
         assert!((db.budget_s - da.budget_s / 2.0).abs() < 1e-12);
         assert!(db.predicted_s <= db.budget_s);
-        assert!(db.error_mad >= da.error_mad);
+        assert!(db.error_mad_covered >= da.error_mad_covered);
     }
 
     #[test]
@@ -749,7 +831,10 @@ mod tests {
         );
         // It spends the budget the skipped slices leave on accuracy.
         let full = controller(informed()).decide(&req);
-        assert!(d.error_mad < full.error_mad, "{d:?} vs {full:?}");
+        assert!(
+            d.error_mad_covered < full.error_mad_covered,
+            "{d:?} vs {full:?}"
+        );
         // Another volume size starts again from its diagonal.
         let other = FrameRequest {
             dims: [32, 32, 32],

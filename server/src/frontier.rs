@@ -2,13 +2,18 @@
 //! (`renderer`'s `tradeoff` binary) writes it and the controller chooses from.
 //!
 //! The file is JSON, one frontier object or an array of them (one per scene class); its schema is
-//! in `server/README.md`. Schema 2 speaks the renderer's vocabulary: `subsamples` is the
-//! renderer's `n`. Schema 1 files (where `subsamples` counted the tissue samples of a slab,
-//! `n + 1`, and 1 for the methods without subsamples) are converted once, when read.
+//! in `server/README.md`. Schema 3 speaks the renderer's vocabulary (`subsamples` is the
+//! renderer's `n`) and the product's one error measure, [`renderer::metrics::ERROR_METRIC`]
+//! (mean absolute difference over covered pixels), named in the file (`error_metric`,
+//! `error_mad_covered`) with the slice distance of the reference it was measured against. Older
+//! schemas measured the error over all pixels, which cannot be turned into the covered-pixel
+//! error without each view's coverage: they are refused with a message that says how to
+//! regenerate the file.
 
 use std::path::Path;
 
 use renderer::Method;
+use renderer::metrics::ERROR_METRIC;
 use renderer::scene::{MAX_SLICE_DISTANCE, MAX_SUBSAMPLES, MIN_SLICE_DISTANCE};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
@@ -16,14 +21,15 @@ use thiserror::Error;
 use crate::config::{FileError, read_bounded};
 use crate::scene::{Settings, method_json};
 
-/// Version of the frontier file schema this server writes and reads natively.
-pub const FRONTIER_SCHEMA_VERSION: u32 = 2;
-
-/// The oldest schema version still read (converted to [`FRONTIER_SCHEMA_VERSION`] on load).
-pub const OLDEST_FRONTIER_SCHEMA_VERSION: u32 = 1;
+/// Version of the frontier file schema this server writes and reads.
+pub const FRONTIER_SCHEMA_VERSION: u32 = 3;
 
 /// Largest accepted frontier file: a frontier is a few dozen points, not megabytes.
 pub const MAX_FRONTIER_FILE_BYTES: u64 = 1 << 20;
+
+/// How to make a current frontier file, for the messages that refuse an old one.
+pub const REGENERATE_HINT: &str = "regenerate it with the trade study: \
+     `cargo run --release -p renderer --bin tradeoff -- --out DIR` (writes DIR/frontier.json)";
 
 /// One measured point of the speed/accuracy trade.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -37,8 +43,9 @@ pub struct FrontierPoint {
     pub subsamples: u32,
     /// Frame time relative to the study's reference configuration (dimensionless).
     pub relative_cost: f64,
-    /// Mean absolute difference to the reference render (linear RGB, 0..1).
-    pub error_mad: f64,
+    /// The product's error ([`ERROR_METRIC`]) against the converged reference of the family at
+    /// the frontier's `reference_slice_distance`, mean over the study's views.
+    pub error_mad_covered: f64,
 }
 
 impl FrontierPoint {
@@ -53,6 +60,7 @@ impl FrontierPoint {
 
 /// The Pareto-optimal points of one scene class, as the trade study writes them.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Frontier {
     pub schema_version: u32,
     /// The scene preset the points were measured on (matched against the stream's preset).
@@ -60,6 +68,11 @@ pub struct Frontier {
     /// Where the numbers come from (machine, command, date); free text.
     #[serde(default)]
     pub source: String,
+    /// The error measure of `error_mad_covered`: must be [`ERROR_METRIC`].
+    pub error_metric: String,
+    /// Slice distance of the converged reference the errors were measured against (voxels);
+    /// the server's audit renders its references at this `d`.
+    pub reference_slice_distance: f32,
     pub points: Vec<FrontierPoint>,
 }
 
@@ -71,10 +84,26 @@ pub enum FrontierError {
     #[error("frontier JSON is invalid: {0}")]
     Json(#[from] serde_json::Error),
     #[error(
+        "frontier schema_version {0} measured `error_mad` over all pixels; this server's error \
+         is `{ERROR_METRIC}` (mean abs. difference over covered pixels, schema \
+         {FRONTIER_SCHEMA_VERSION}), which cannot be computed from it; {REGENERATE_HINT}"
+    )]
+    AllPixelError(u32),
+    #[error(
         "frontier schema_version {0} is not supported (this server reads \
-         {OLDEST_FRONTIER_SCHEMA_VERSION} to {FRONTIER_SCHEMA_VERSION})"
+         {FRONTIER_SCHEMA_VERSION}); {REGENERATE_HINT}"
     )]
     SchemaVersion(u32),
+    #[error(
+        "frontier for {scene_class:?} measured error {metric:?}; this server's error is \
+         {ERROR_METRIC:?}; {REGENERATE_HINT}"
+    )]
+    ErrorMetric { scene_class: String, metric: String },
+    #[error(
+        "frontier for {scene_class:?}: reference_slice_distance {d} not in \
+         [{MIN_SLICE_DISTANCE}, {MAX_SLICE_DISTANCE}]"
+    )]
+    ReferenceDistance { scene_class: String, d: f32 },
     #[error("frontier for {0:?} has no points")]
     Empty(String),
     #[error("frontier point {index} of {scene_class:?} is invalid: {reason}")]
@@ -87,32 +116,40 @@ pub enum FrontierError {
     NoFrontier,
 }
 
-#[derive(Deserialize)]
-#[serde(untagged)]
-enum FrontierFile {
-    One(Frontier),
-    Many(Vec<Frontier>),
-}
-
 /// The built-in frontier, measured on this project's CI-class machine (see `server/README.md`).
 const BUILTIN_FRONTIER_JSON: &str = include_str!("../config/frontier-default.json");
 
 impl Frontier {
     /// Parses a frontier file: one frontier object, or an array of them (one per scene class).
-    /// Older schemas come back converted to the current one.
+    /// The schema version is read first, so that an old file is refused for what it is rather
+    /// than for its field names.
     pub fn parse_all(json: &str) -> Result<Vec<Frontier>, FrontierError> {
-        let mut all = match serde_json::from_str::<FrontierFile>(json)? {
-            FrontierFile::One(f) => vec![f],
-            FrontierFile::Many(v) => v,
+        let values = match serde_json::from_str::<serde_json::Value>(json)? {
+            serde_json::Value::Array(v) => v,
+            one => vec![one],
         };
-        if all.is_empty() {
+        if values.is_empty() {
             return Err(FrontierError::NoFrontier);
         }
-        for f in &mut all {
-            f.upgrade()?;
-            f.validate()?;
-        }
-        Ok(all)
+        values
+            .into_iter()
+            .map(|v| {
+                match v.get("schema_version").and_then(serde_json::Value::as_u64) {
+                    Some(version @ (1 | 2)) => {
+                        return Err(FrontierError::AllPixelError(version as u32));
+                    }
+                    Some(version) if version != u64::from(FRONTIER_SCHEMA_VERSION) => {
+                        return Err(FrontierError::SchemaVersion(
+                            u32::try_from(version).unwrap_or(u32::MAX),
+                        ));
+                    }
+                    _ => {}
+                }
+                let f: Frontier = serde_json::from_value(v)?;
+                f.validate()?;
+                Ok(f)
+            })
+            .collect()
     }
 
     /// Loads a frontier file from disk, bounded in size.
@@ -134,37 +171,24 @@ impl Frontier {
             .or_else(|| all.first())
     }
 
-    /// Converts an older schema in place: schema 1 counted `n + 1` tissue samples per slab
-    /// for SCS / PI-SCS and 1 for every other method.
-    fn upgrade(&mut self) -> Result<(), FrontierError> {
-        match self.schema_version {
-            FRONTIER_SCHEMA_VERSION => Ok(()),
-            1 => {
-                for (index, p) in self.points.iter_mut().enumerate() {
-                    if !(1..=MAX_SUBSAMPLES + 1).contains(&p.subsamples) {
-                        return Err(FrontierError::BadPoint {
-                            scene_class: self.scene_class.clone(),
-                            index,
-                            reason: format!(
-                                "schema 1 subsamples {} not in [1, {}]",
-                                p.subsamples,
-                                MAX_SUBSAMPLES + 1
-                            ),
-                        });
-                    }
-                    p.subsamples = p.method.effective_subsamples(p.subsamples - 1);
-                }
-                self.schema_version = FRONTIER_SCHEMA_VERSION;
-                Ok(())
-            }
-            v => Err(FrontierError::SchemaVersion(v)),
-        }
-    }
-
-    /// Checks a current-schema frontier: every point within the renderer's ranges.
+    /// Checks a current-schema frontier: its error measure, its reference and every point
+    /// within the renderer's ranges.
     pub fn validate(&self) -> Result<(), FrontierError> {
         if self.schema_version != FRONTIER_SCHEMA_VERSION {
             return Err(FrontierError::SchemaVersion(self.schema_version));
+        }
+        if self.error_metric != ERROR_METRIC {
+            return Err(FrontierError::ErrorMetric {
+                scene_class: self.scene_class.clone(),
+                metric: self.error_metric.clone(),
+            });
+        }
+        let d = self.reference_slice_distance;
+        if !(d.is_finite() && (MIN_SLICE_DISTANCE..=MAX_SLICE_DISTANCE).contains(&d)) {
+            return Err(FrontierError::ReferenceDistance {
+                scene_class: self.scene_class.clone(),
+                d,
+            });
         }
         if self.points.is_empty() {
             return Err(FrontierError::Empty(self.scene_class.clone()));
@@ -188,8 +212,11 @@ impl Frontier {
                     ))
                 } else if !(p.relative_cost.is_finite() && p.relative_cost > 0.0) {
                     Some(format!("relative_cost {} not positive", p.relative_cost))
-                } else if !(p.error_mad.is_finite() && p.error_mad >= 0.0) {
-                    Some(format!("error_mad {} not non-negative", p.error_mad))
+                } else if !(p.error_mad_covered.is_finite() && p.error_mad_covered >= 0.0) {
+                    Some(format!(
+                        "error_mad_covered {} not non-negative",
+                        p.error_mad_covered
+                    ))
                 } else {
                     None
                 };
@@ -211,11 +238,14 @@ impl Frontier {
         pts.sort_by(|a, b| {
             a.relative_cost
                 .total_cmp(&b.relative_cost)
-                .then(a.error_mad.total_cmp(&b.error_mad))
+                .then(a.error_mad_covered.total_cmp(&b.error_mad_covered))
         });
         let mut kept: Vec<FrontierPoint> = Vec::new();
         for p in pts {
-            if kept.last().is_none_or(|k| p.error_mad < k.error_mad) {
+            if kept
+                .last()
+                .is_none_or(|k| p.error_mad_covered < k.error_mad_covered)
+            {
                 kept.push(p);
             }
         }
@@ -255,11 +285,25 @@ impl Frontiers {
     pub fn points_for(&self, preset: &str) -> Vec<FrontierPoint> {
         Frontier::select(&self.all, preset).map_or_else(Vec::new, Frontier::pareto)
     }
+
+    /// The reference slice distance the errors of `preset`'s frontier were measured at.
+    pub fn reference_slice_distance(&self, preset: &str) -> Option<f32> {
+        Frontier::select(&self.all, preset).map(|f| f.reference_slice_distance)
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A schema-3 file of one class with the given points (JSON objects).
+    fn file(class: &str, points: &[&str]) -> String {
+        format!(
+            r#"{{"schema_version":3,"scene_class":"{class}","error_metric":"mad-covered",
+            "reference_slice_distance":0.125,"points":[{}]}}"#,
+            points.join(",")
+        )
+    }
 
     #[test]
     fn builtin_frontier_parses_and_is_valid() {
@@ -267,6 +311,7 @@ mod tests {
         assert!(!all.is_empty(), "built-in frontier failed to parse");
         for f in &all {
             assert_eq!(f.schema_version, FRONTIER_SCHEMA_VERSION);
+            assert_eq!(f.error_metric, ERROR_METRIC);
             f.validate().unwrap();
             assert!(
                 f.pareto().len() >= 4,
@@ -277,61 +322,60 @@ mod tests {
     }
 
     #[test]
-    fn the_studys_committed_schema_1_file_is_converted() {
-        // Written by `tradeoff` before schema 2: subsamples there are n + 1.
-        let all = Frontier::parse_all(include_str!("../../docs/frontier.json")).unwrap();
-        assert!(!all.is_empty());
-        for f in &all {
-            assert_eq!(f.schema_version, FRONTIER_SCHEMA_VERSION);
-            for p in &f.points {
-                if matches!(p.method, Method::Ics | Method::PiIcs) {
-                    assert_eq!(p.subsamples, 0, "{p:?}");
-                }
+    fn older_schemas_are_refused_with_what_to_do() {
+        // The committed study output of schema 1, and a schema 2 file: both measured the error
+        // over all pixels.
+        let v2 = r#"{"schema_version":2,"scene_class":"x","points":[
+            {"method":"ics","slice_distance":1,"subsamples":0,"relative_cost":1,"error_mad":0.2}]}"#;
+        for old in [include_str!("../../docs/frontier.json"), v2] {
+            let e = Frontier::parse_all(old).unwrap_err();
+            assert!(matches!(e, FrontierError::AllPixelError(1 | 2)), "{e}");
+            let msg = e.to_string();
+            for what in ["all pixels", "mad-covered", "covered pixels", "tradeoff"] {
+                assert!(msg.contains(what), "{msg} lacks {what}");
             }
         }
-    }
-
-    #[test]
-    fn schema_1_subsamples_become_the_renderers_n() {
-        let v1 = r#"{"schema_version":1,"scene_class":"x","points":[
-            {"method":"pi_scs","slice_distance":1,"subsamples":3,"relative_cost":2,"error_mad":0.1},
-            {"method":"ics","slice_distance":1,"subsamples":1,"relative_cost":1,"error_mad":0.2}]}"#;
-        let v2 = r#"{"schema_version":2,"scene_class":"x","points":[
-            {"method":"pi-scs","slice_distance":1,"subsamples":2,"relative_cost":2,"error_mad":0.1},
-            {"method":"ics","slice_distance":1,"subsamples":0,"relative_cost":1,"error_mad":0.2}]}"#;
-        let a = Frontier::parse_all(v1).unwrap();
-        let b = Frontier::parse_all(v2).unwrap();
-        assert_eq!(a, b);
-        assert_eq!(a[0].points[0].settings().subsamples, 2);
-        // Schema 1 never had 0 samples per slab.
-        let zero = v1.replace("\"subsamples\":1", "\"subsamples\":0");
+        let point = r#"{"method":"ics","slice_distance":1,"subsamples":0,"relative_cost":1,"error_mad_covered":0.2}"#;
+        let good = file("x", &[point]);
+        let f = &Frontier::parse_all(&good).unwrap()[0];
+        assert_eq!(f.reference_slice_distance, 0.125);
+        assert_eq!(f.points[0].error_mad_covered, 0.2);
+        let other_metric = good.replace("\"mad-covered\"", "\"mad\"");
+        let e = Frontier::parse_all(&other_metric).unwrap_err();
+        assert!(matches!(e, FrontierError::ErrorMetric { .. }), "{e}");
+        let bad_ref = good.replace("0.125", "0");
         assert!(matches!(
-            Frontier::parse_all(&zero),
-            Err(FrontierError::BadPoint { index: 1, .. })
+            Frontier::parse_all(&bad_ref),
+            Err(FrontierError::ReferenceDistance { .. })
+        ));
+        let no_metric = good.replace(r#""error_metric":"mad-covered","#, "");
+        assert!(matches!(
+            Frontier::parse_all(&no_metric),
+            Err(FrontierError::Json(_))
         ));
     }
 
     #[test]
     fn frontier_rejects_bad_files() {
         assert!(matches!(
-            Frontier::parse_all(r#"{"schema_version":3,"scene_class":"x","points":[]}"#),
-            Err(FrontierError::SchemaVersion(3))
+            Frontier::parse_all(&file("x", &[]).replace(":3,", ":4,")),
+            Err(FrontierError::SchemaVersion(4))
         ));
         assert!(matches!(
-            Frontier::parse_all(r#"{"schema_version":2,"scene_class":"x","points":[]}"#),
+            Frontier::parse_all(&file("x", &[])),
             Err(FrontierError::Empty(_))
         ));
         for bad in [
-            r#"{"method":"scs","slice_distance":-1,"subsamples":2,"relative_cost":1,"error_mad":0.1}"#,
-            r#"{"method":"scs","slice_distance":9,"subsamples":2,"relative_cost":1,"error_mad":0.1}"#,
-            r#"{"method":"scs","slice_distance":1,"subsamples":17,"relative_cost":1,"error_mad":0.1}"#,
-            r#"{"method":"ics","slice_distance":1,"subsamples":2,"relative_cost":1,"error_mad":0.1}"#,
-            r#"{"method":"ics","slice_distance":1,"subsamples":0,"relative_cost":0,"error_mad":0.1}"#,
+            r#"{"method":"scs","slice_distance":-1,"subsamples":2,"relative_cost":1,"error_mad_covered":0.1}"#,
+            r#"{"method":"scs","slice_distance":9,"subsamples":2,"relative_cost":1,"error_mad_covered":0.1}"#,
+            r#"{"method":"scs","slice_distance":1,"subsamples":17,"relative_cost":1,"error_mad_covered":0.1}"#,
+            r#"{"method":"ics","slice_distance":1,"subsamples":2,"relative_cost":1,"error_mad_covered":0.1}"#,
+            r#"{"method":"ics","slice_distance":1,"subsamples":0,"relative_cost":0,"error_mad_covered":0.1}"#,
+            r#"{"method":"ics","slice_distance":1,"subsamples":0,"relative_cost":1,"error_mad_covered":-0.1}"#,
         ] {
-            let file = format!(r#"{{"schema_version":2,"scene_class":"x","points":[{bad}]}}"#);
             assert!(
                 matches!(
-                    Frontier::parse_all(&file),
+                    Frontier::parse_all(&file("x", &[bad])),
                     Err(FrontierError::BadPoint { index: 0, .. })
                 ),
                 "{bad}"
@@ -339,11 +383,22 @@ mod tests {
         }
         assert!(Frontier::parse_all("[]").is_err());
         assert!(Frontier::parse_all("not json").is_err());
-        let two = r#"[{"schema_version":2,"scene_class":"a","points":[
-            {"method":"ics","slice_distance":1,"subsamples":0,"relative_cost":1,"error_mad":0.1}]},
-            {"schema_version":2,"scene_class":"b","points":[
-            {"method":"scs","slice_distance":1,"subsamples":1,"relative_cost":1,"error_mad":0.1}]}]"#;
-        let all = Frontier::parse_all(two).unwrap();
+        let two = format!(
+            "[{}, {}]",
+            file(
+                "a",
+                &[
+                    r#"{"method":"ics","slice_distance":1,"subsamples":0,"relative_cost":1,"error_mad_covered":0.1}"#
+                ]
+            ),
+            file(
+                "b",
+                &[
+                    r#"{"method":"scs","slice_distance":1,"subsamples":1,"relative_cost":1,"error_mad_covered":0.1}"#
+                ]
+            )
+        );
+        let all = Frontier::parse_all(&two).unwrap();
         assert_eq!(Frontier::select(&all, "b").unwrap().scene_class, "b");
         assert_eq!(Frontier::select(&all, "zzz").unwrap().scene_class, "a");
     }
@@ -361,7 +416,7 @@ mod tests {
                     slice_distance: d,
                     subsamples: n,
                     relative_cost: c / f64::from(d),
-                    error_mad: e * f64::from(d) + 0.0001 * k as f64,
+                    error_mad_covered: e * f64::from(d) + 0.0001 * k as f64,
                 });
             }
         }
@@ -371,12 +426,14 @@ mod tests {
             slice_distance: 0.5,
             subsamples: 0,
             relative_cost: 100.0,
-            error_mad: 0.5,
+            error_mad_covered: 0.5,
         });
         let f = Frontier {
             schema_version: FRONTIER_SCHEMA_VERSION,
             scene_class: "heart".into(),
             source: "test".into(),
+            error_metric: ERROR_METRIC.into(),
+            reference_slice_distance: 0.125,
             points,
         };
         let p = f.pareto();
@@ -384,7 +441,7 @@ mod tests {
         for w in p.windows(2) {
             assert!(w[1].relative_cost > 0.0);
             assert!(w[1].relative_cost <= w[0].relative_cost);
-            assert!(w[1].error_mad > w[0].error_mad);
+            assert!(w[1].error_mad_covered > w[0].error_mad_covered);
         }
         assert!(p.len() < f.points.len());
     }

@@ -9,8 +9,10 @@
 //! [`handle::ServerHandle`] is the Rust API over all of it (statistics, scene changes,
 //! snapshots, frame subscription); [`state::Shared`] is what the stages share.
 
+pub mod audit;
 pub mod backend;
 pub mod board;
+pub mod calibration;
 pub mod config;
 pub mod connect;
 pub mod controller;

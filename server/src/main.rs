@@ -150,8 +150,10 @@ struct Knobs {
     /// Latency budget (seconds): the deadline is min(inter-arrival period, this) [default: 0.1].
     #[arg(long, value_name = "SECONDS")]
     latency_budget: Option<f64>,
-    /// Minimum accuracy: the largest acceptable frontier error (MAD); bounds d from above.
-    #[arg(long, value_name = "MAD")]
+    /// Minimum accuracy: the largest acceptable error (mad-covered: mean abs. difference over
+    /// covered pixels, 8-bit sRGB in [0, 1]; the frontier's, corrected by the audits); bounds d
+    /// from above.
+    #[arg(long, value_name = "MAD_COVERED")]
     max_error: Option<f64>,
     /// Fix the method (raycast, raycast-phong, ics, scs, pi-ics, pi-scs; the renderer's names,
     /// `pi_ics`-style spellings also accepted) or `auto` [default: auto].
@@ -231,6 +233,9 @@ struct Knobs {
     /// Dashboard HTTP server: write token, body limit, WebSocket limits.
     #[command(flatten)]
     http: server::http::HttpArgs,
+    /// The live audit of the accuracy claim.
+    #[command(flatten)]
+    audit: server::audit::AuditArgs,
 }
 
 fn parse_viewport(s: &str) -> Result<[u32; 2], String> {
@@ -273,7 +278,11 @@ impl Knobs {
         set!(c.default_scene.viewport, self.viewport);
         set!(c.default_scene.preset, self.preset);
         set!(c.default_scene.latency_budget_s, self.latency_budget);
-        set!(c.default_scene.max_error_mad, self.max_error.map(Some));
+        set!(
+            c.default_scene.max_error_mad_covered,
+            self.max_error.map(Some)
+        );
+        self.audit.apply(&mut c.audit);
         if let Some(m) = &self.method {
             c.default_scene.method = if m == "auto" {
                 MethodChoice::Auto
@@ -527,7 +536,7 @@ fn report(handle: &ServerHandle) {
     for s in handle.streams() {
         let cur = s.current.map_or_else(|| "-".to_owned(), |c| c.to_string());
         println!(
-            "{}: {:.1} vol/s {:.1} MB/s | recv {} rend {} stale {} rej {} | frame p50 {:.1} ms p99 {:.1} ms | latency p50 {:.1} ms | D {:.1} ms misses {} | {} err {:.4}",
+            "{}: {:.1} vol/s {:.1} MB/s | recv {} rend {} stale {} rej {} | frame p50 {:.1} ms p99 {:.1} ms | latency p50 {:.1} ms | D {:.1} ms misses {} | {} est. error {:.4} | audits {} measured {:.4}",
             s.stream,
             s.volumes_per_s,
             s.mb_per_s,
@@ -541,7 +550,12 @@ fn report(handle: &ServerHandle) {
             s.deadline_s * 1e3,
             s.deadline_misses,
             cur,
-            s.estimated_error_mad.unwrap_or(f64::NAN),
+            s.estimated_error_mad_covered.unwrap_or(f64::NAN),
+            s.audit.audited,
+            s.audit
+                .last
+                .as_ref()
+                .map_or(f64::NAN, |a| a.measured_error_mad_covered),
         );
     }
 }

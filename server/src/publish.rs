@@ -40,7 +40,9 @@ pub struct FrameMeta {
     /// Arrival of the volume to frame ready.
     pub latency_s: f64,
     pub deadline_s: f64,
-    pub error_mad: f64,
+    /// The controller's estimated error of the frame ([`renderer::metrics::ERROR_METRIC`]),
+    /// calibrated by the stream's audits.
+    pub error_mad_covered: f64,
     pub reason: String,
 }
 

@@ -9,7 +9,7 @@
 use std::time::{Duration, Instant};
 
 use protocol::Volume;
-use renderer::{Frame, FrameStats, Scene};
+use renderer::{Frame, FrameStats, Region, Scene};
 use thiserror::Error;
 
 use crate::cost_model::{cost_features, diagonal_slices};
@@ -29,6 +29,45 @@ pub trait FrameRenderer {
     /// Backend in words, for the status page ("gpu: NVIDIA …", "cpu: 2 threads", "synthetic …").
     fn describe(&self) -> String;
     fn render(&mut self, volume: &Volume, scene: &Scene) -> Result<Frame, RenderFailure>;
+    /// `region` of the frame (`renderer::Renderer::render_region`): the audit renders its
+    /// references in bands between live frames. This default renders the whole frame and
+    /// crops it (right, but each band costs a whole frame); the real renderer renders the
+    /// region alone.
+    fn render_region(
+        &mut self,
+        volume: &Volume,
+        scene: &Scene,
+        region: Region,
+    ) -> Result<Frame, RenderFailure> {
+        let whole = self.render(volume, scene)?;
+        crop(&whole, region)
+    }
+}
+
+/// `region` of `frame`, as a frame of its own.
+pub fn crop(frame: &Frame, region: Region) -> Result<Frame, RenderFailure> {
+    let (w, h) = (frame.width, frame.height);
+    if region.width == 0
+        || region.height == 0
+        || region.x.saturating_add(region.width) > w
+        || region.y.saturating_add(region.height) > h
+        || frame.rgba.len() != w as usize * h as usize * 4
+    {
+        return Err(RenderFailure::Render(format!(
+            "region {region:?} leaves the {w}x{h} frame"
+        )));
+    }
+    let mut rgba = Vec::with_capacity(region.pixels() as usize * 4);
+    for y in region.y..region.y + region.height {
+        let row = (y as usize * w as usize + region.x as usize) * 4;
+        rgba.extend_from_slice(&frame.rgba[row..row + region.width as usize * 4]);
+    }
+    Ok(Frame {
+        width: region.width,
+        height: region.height,
+        rgba,
+        stats: frame.stats.clone(),
+    })
 }
 
 /// Maximum-intensity projection along z with the frame's slice distance, taking as long as the
@@ -53,6 +92,10 @@ impl SyntheticRenderer {
     /// The time a frame should take under the cost model.
     pub fn modelled_time(&self, volume: &Volume, scene: &Scene) -> f64 {
         let pixels = u64::from(scene.viewport.width) * u64::from(scene.viewport.height);
+        self.modelled_pixels_time(volume, scene, pixels)
+    }
+
+    fn modelled_pixels_time(&self, volume: &Volume, scene: &Scene, pixels: u64) -> f64 {
         let phi = cost_features(&Settings::of(scene), Self::slices(volume, scene), pixels);
         (0..3).map(|i| self.cost[i] * phi[i]).sum::<f64>().max(0.0)
     }
@@ -87,23 +130,35 @@ impl FrameRenderer for SyntheticRenderer {
     }
 
     fn render(&mut self, volume: &Volume, scene: &Scene) -> Result<Frame, RenderFailure> {
+        let whole = Region::whole(scene.viewport.width, scene.viewport.height);
+        self.render_region(volume, scene, whole)
+    }
+
+    /// The rows and columns of `region` of the projection, in the modelled time of its pixels.
+    fn render_region(
+        &mut self,
+        volume: &Volume,
+        scene: &Scene,
+        region: Region,
+    ) -> Result<Frame, RenderFailure> {
         let t0 = Instant::now();
-        let rgba = SyntheticRenderer::project(volume, scene);
-        let target = self.modelled_time(volume, scene);
+        let whole = Frame {
+            width: scene.viewport.width,
+            height: scene.viewport.height,
+            rgba: SyntheticRenderer::project(volume, scene),
+            stats: FrameStats {
+                slices: Self::slices(volume, scene) as u32,
+                ..FrameStats::default()
+            },
+        };
+        let mut part = crop(&whole, region)?;
+        let target = self.modelled_pixels_time(volume, scene, region.pixels());
         let spent = t0.elapsed().as_secs_f64();
         if target > spent {
             std::thread::sleep(Duration::from_secs_f64(target - spent));
         }
-        Ok(Frame {
-            width: scene.viewport.width,
-            height: scene.viewport.height,
-            rgba,
-            stats: FrameStats {
-                slices: Self::slices(volume, scene) as u32,
-                render_s: t0.elapsed().as_secs_f64(),
-                ..FrameStats::default()
-            },
-        })
+        part.stats.render_s = t0.elapsed().as_secs_f64();
+        Ok(part)
     }
 }
 
@@ -129,5 +184,26 @@ mod tests {
         assert!(f.stats.render_s >= 0.02, "{}", f.stats.render_s);
         // ⌈√(3·8²)⌉ = 14 slices through the volume at d = 1.
         assert_eq!(f.stats.slices, 14);
+        // A region is the frame's pixels there, in the time of its pixels.
+        let band = r
+            .render_region(&vol, &scene, Region::rows(8, 3, 2))
+            .unwrap();
+        assert_eq!((band.width, band.height), (8, 2));
+        assert_eq!(band.rgba[..], f.rgba[3 * 8 * 4..5 * 8 * 4]);
+        assert!(
+            r.render_region(&vol, &scene, Region::rows(8, 7, 2))
+                .is_err()
+        );
+        let c = crop(
+            &f,
+            Region {
+                x: 3,
+                y: 4,
+                width: 1,
+                height: 1,
+            },
+        )
+        .unwrap();
+        assert_eq!(c.rgba, vec![1.0, 1.0, 1.0, 1.0]);
     }
 }

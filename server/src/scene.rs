@@ -21,8 +21,9 @@ use thiserror::Error;
 /// Longest accepted latency budget: beyond ten seconds a "live" view is not live.
 pub const MAX_LATENCY_BUDGET_S: f64 = 10.0;
 
-/// Largest accepted minimum-accuracy bound (mean absolute difference of linear RGB in 0..1).
-pub const MAX_ERROR_MAD: f64 = 1.0;
+/// Largest accepted minimum-accuracy bound ([`renderer::metrics::ERROR_METRIC`], 8-bit sRGB
+/// scaled to [0, 1]).
+pub const MAX_ERROR_MAD_COVERED: f64 = 1.0;
 
 /// The server's JSON spelling of a method: the renderer's name with `_` for `-` (`pi_ics`).
 pub fn method_json_name(m: Method) -> String {
@@ -117,9 +118,11 @@ pub struct SceneRequest {
     /// The longest acceptable time from arrival to frame ready; the deadline is
     /// `min(inter-arrival period, latency_budget_s)`.
     pub latency_budget_s: f64,
-    /// Minimum accuracy as the largest acceptable frontier error (mean absolute difference to
-    /// the reference render); `None` accepts every point. This bounds `d` from above.
-    pub max_error_mad: Option<f64>,
+    /// Minimum accuracy as the largest acceptable error ([`renderer::metrics::ERROR_METRIC`]:
+    /// mean absolute difference over covered pixels to the converged reference) — the
+    /// frontier's, corrected by the stream's audits; `None` accepts every point. This bounds `d`
+    /// from above.
+    pub max_error_mad_covered: Option<f64>,
 }
 
 impl Default for SceneRequest {
@@ -133,7 +136,7 @@ impl Default for SceneRequest {
             camera_elevation_deg: None,
             viewport: [256, 256],
             latency_budget_s: 0.1,
-            max_error_mad: None,
+            max_error_mad_covered: None,
         }
     }
 }
@@ -157,7 +160,7 @@ pub enum SceneUpdateError {
     },
     #[error("latency budget {0} s must be in (0, {MAX_LATENCY_BUDGET_S}]")]
     LatencyBudget(f64),
-    #[error("max_error_mad {0} must be in (0, {MAX_ERROR_MAD}] or null")]
+    #[error("max_error_mad_covered {0} must be in (0, {MAX_ERROR_MAD_COVERED}] or null")]
     MaxError(f64),
     #[error("unknown stream {0:?}")]
     UnknownStream(String),
@@ -201,7 +204,7 @@ pub struct SceneUpdate {
     pub latency_budget_s: Option<f64>,
     /// `Some(None)` clears the bound (JSON `null`), `Some(Some(x))` sets it.
     #[serde(default, with = "double_option")]
-    pub max_error_mad: Option<Option<f64>>,
+    pub max_error_mad_covered: Option<Option<f64>>,
 }
 
 mod double_option {
@@ -259,8 +262,8 @@ impl SceneRequest {
         if !(b.is_finite() && b > 0.0 && b <= MAX_LATENCY_BUDGET_S) {
             return Err(SceneUpdateError::LatencyBudget(b));
         }
-        if let Some(e) = self.max_error_mad
-            && !(e.is_finite() && e > 0.0 && e <= MAX_ERROR_MAD)
+        if let Some(e) = self.max_error_mad_covered
+            && !(e.is_finite() && e > 0.0 && e <= MAX_ERROR_MAD_COVERED)
         {
             return Err(SceneUpdateError::MaxError(e));
         }
@@ -288,7 +291,7 @@ impl SceneRequest {
         s.camera_elevation_deg = u.camera_elevation_deg.or(s.camera_elevation_deg);
         s.viewport = u.viewport.unwrap_or(s.viewport);
         s.latency_budget_s = u.latency_budget_s.unwrap_or(s.latency_budget_s);
-        s.max_error_mad = u.max_error_mad.unwrap_or(s.max_error_mad);
+        s.max_error_mad_covered = u.max_error_mad_covered.unwrap_or(s.max_error_mad_covered);
         s.validate()?;
         if let Some(l) = &mut s.light_dir {
             let n = l.iter().map(|c| c * c).sum::<f32>().sqrt();
@@ -419,7 +422,7 @@ mod tests {
             (r#"{"camera_azimuth_deg":1e6}"#, "camera_azimuth_deg"),
             (r#"{"viewport":[0,10]}"#, "viewport"),
             (r#"{"latency_budget_s":-1}"#, "latency budget"),
-            (r#"{"max_error_mad":0}"#, "max_error_mad"),
+            (r#"{"max_error_mad_covered":0}"#, "max_error_mad_covered"),
             // A valid field beside an invalid one: nothing of it is applied.
             (
                 r#"{"light_dir":[1,0,0],"preset":"nope"}"#,
@@ -445,8 +448,8 @@ mod tests {
                 "viewport",
             ),
             (
-                one(|u| u.max_error_mad = Some(Some(MAX_ERROR_MAD * 2.0))),
-                "max_error_mad",
+                one(|u| u.max_error_mad_covered = Some(Some(MAX_ERROR_MAD_COVERED * 2.0))),
+                "max_error_mad_covered",
             ),
             (
                 one(|u| u.latency_budget_s = Some(f64::NAN)),
@@ -474,7 +477,7 @@ mod tests {
                     viewport: Some([64, 48]),
                     camera_azimuth_deg: Some(-90.0),
                     camera_elevation_deg: Some(renderer::scene::MAX_ELEVATION_DEG),
-                    max_error_mad: Some(Some(0.01)),
+                    max_error_mad_covered: Some(Some(0.01)),
                     ..Default::default()
                 },
             )
@@ -482,17 +485,20 @@ mod tests {
         assert_eq!(ok.light_dir, Some([0.0, 0.0, 1.0]));
         assert_eq!(ok.viewport, [64, 48]);
         assert_eq!(ok.camera_azimuth_deg, Some(270.0));
-        assert_eq!(ok.max_error_mad, Some(0.01));
+        assert_eq!(ok.max_error_mad_covered, Some(0.01));
         assert_eq!(scenes.get("s"), ok);
         assert_eq!(scenes.get("other"), SceneRequest::default());
     }
 
     #[test]
     fn scene_update_json_null_clears_bound() {
-        let u: SceneUpdate = serde_json::from_str(r#"{"max_error_mad": null}"#).unwrap();
-        assert_eq!(u.max_error_mad, Some(None));
+        let u: SceneUpdate = serde_json::from_str(r#"{"max_error_mad_covered": null}"#).unwrap();
+        assert_eq!(u.max_error_mad_covered, Some(None));
         let u: SceneUpdate = serde_json::from_str(r#"{}"#).unwrap();
-        assert_eq!(u.max_error_mad, None);
+        assert_eq!(u.max_error_mad_covered, None);
+        // The all-pixel bound of before is refused by name, not taken for the new one.
+        let e = serde_json::from_str::<SceneUpdate>(r#"{"max_error_mad": 0.02}"#).unwrap_err();
+        assert!(e.to_string().contains("max_error_mad"), "{e}");
         let u: SceneUpdate =
             serde_json::from_str(r#"{"method": {"mode": "fixed", "method": "scs"}}"#).unwrap();
         assert_eq!(u.method, Some(MethodChoice::Fixed(Method::Scs)));

@@ -13,6 +13,7 @@
 use std::sync::OnceLock;
 use std::time::Instant;
 
+use crate::audit::Audits;
 use crate::board::Board;
 use crate::config::ServerConfig;
 use crate::frontier::Frontiers;
@@ -34,6 +35,8 @@ pub struct Shared {
     pub registry: Registry,
     pub scenes: Scenes,
     pub board: Board,
+    /// What the audit measured (the render thread writes, the handle reads).
+    pub audits: Audits,
     pub recorders: Recorders,
     pub connections: Connections,
 }
@@ -44,6 +47,7 @@ impl Shared {
             registry: Registry::new(&config),
             scenes: Scenes::new(config.default_scene.clone()),
             board: Board::new(config.controller.decisions_kept, config.stats_window),
+            audits: Audits::new(&config.audit),
             recorders: Recorders::new(&config),
             connections: Connections::default(),
             frontiers,
@@ -66,6 +70,7 @@ impl Shared {
         s.scene = self.scenes.get(stream);
         s.deadline_s = deadline_s(s.inter_arrival_s, s.scene.latency_budget_s);
         self.board.fill(stream, &mut s);
+        self.audits.fill(stream, &mut s);
         self.recorders.fill(stream, &mut s);
         Some(s)
     }
@@ -79,6 +84,11 @@ impl Shared {
             .collect()
     }
 
+    /// Seconds since the server started.
+    pub fn uptime_s(&self) -> f64 {
+        self.started.elapsed().as_secs_f64()
+    }
+
     pub fn status(&self) -> ServerStatus {
         let mut st = ServerStatus {
             version: env!("CARGO_PKG_VERSION").to_owned(),
@@ -86,6 +96,7 @@ impl Shared {
             listen: self.listen.get().cloned().unwrap_or_default(),
             backend: self.backend.get().cloned().unwrap_or_default(),
             frontier_source: self.frontiers.source.clone(),
+            audit: self.audits.totals_now(),
             ..ServerStatus::default()
         };
         self.registry.fill_status(&mut st);

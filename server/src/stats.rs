@@ -240,7 +240,15 @@ pub struct StreamStats {
     pub current: Option<Settings>,
     pub predicted_s: Option<f64>,
     pub measured_s: Option<f64>,
-    pub estimated_error_mad: Option<f64>,
+    /// The estimated error of the current settings ([`renderer::metrics::ERROR_METRIC`]): the
+    /// frontier's times `error_scale`.
+    pub estimated_error_mad_covered: Option<f64>,
+    /// The frontier's error of the current settings.
+    pub frontier_error_mad_covered: Option<f64>,
+    /// The audits' correction of the frontier's error for the current settings.
+    pub error_scale: Option<f64>,
+    /// What the audit measured of this stream's frames.
+    pub audit: crate::audit::AuditStats,
     pub settings_changes: u64,
     pub last_decision: Option<Decision>,
     pub scene: SceneRequest,
@@ -342,6 +350,9 @@ pub struct ServerStatus {
     pub streams: usize,
     pub frames_published: u64,
     pub frontier_source: String,
+    /// The audit's time against render time.
+    #[serde(default)]
+    pub audit: crate::audit::AuditTotals,
     pub shutting_down: bool,
 }
 

@@ -103,6 +103,17 @@ pub struct Job {
     pub share: f64,
 }
 
+/// When an active stream's next volume is due, as the render thread plans its spare time.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ArrivalOutlook {
+    pub stream: String,
+    /// Seconds since the stream's last volume arrived.
+    pub since_arrival_s: f64,
+    /// The inter-arrival period (`None`: no rate yet).
+    pub period_s: Option<f64>,
+    pub jitter_s: f64,
+}
+
 /// What became of a job.
 #[derive(Debug, Clone, PartialEq)]
 pub enum JobOutcome {
@@ -328,6 +339,24 @@ impl Registry {
 
     pub fn contains(&self, stream: &str) -> bool {
         self.lock().streams.contains_key(stream)
+    }
+
+    /// The streams that had a volume within `stream_active_s`, with when their next is due.
+    pub fn outlook(&self) -> Vec<ArrivalOutlook> {
+        let now = Instant::now();
+        self.lock()
+            .streams
+            .iter()
+            .filter_map(|(name, s)| {
+                let since = now.duration_since(s.last_arrival?);
+                (since <= self.stream_active).then(|| ArrivalOutlook {
+                    stream: name.clone(),
+                    since_arrival_s: since.as_secs_f64(),
+                    period_s: s.tracker.period_s(),
+                    jitter_s: s.tracker.jitter_s(),
+                })
+            })
+            .collect()
     }
 
     /// Stream names in order.

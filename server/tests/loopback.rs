@@ -266,7 +266,10 @@ async fn volumes_arriving_during_a_frame_are_skipped_stale_and_the_newest_wins()
         started: started_tx,
         go: go_rx,
     };
-    let (h, addr, task) = start_with(small_config(), gated).await;
+    // The audit would render in this renderer too, and take the test's go-aheads.
+    let mut cfg = small_config();
+    cfg.audit.enabled = false;
+    let (h, addr, task) = start_with(cfg, gated).await;
     let mut a = TcpStream::connect(addr).await.unwrap();
     a.write_all(&native_bytes(&volume("s", 0, 8)))
         .await

@@ -115,7 +115,10 @@ async fn streams_status_options_decisions_frontier() {
         "current",
         "predicted_s",
         "measured_s",
-        "estimated_error_mad",
+        "estimated_error_mad_covered",
+        "frontier_error_mad_covered",
+        "error_scale",
+        "audit",
         "scene",
     ] {
         assert!(s.get(key).is_some(), "stream stats lack {key}");
@@ -256,7 +259,7 @@ async fn scene_updates_and_bad_input_change_nothing() {
     let good = format!(
         r#"{{"preset":"shell","light_dir":[0,0,2],"camera_azimuth_deg":90,
         "camera_elevation_deg":-30,"transfer_function":"soft","method":{{"mode":"fixed","method":"{fixed}"}},
-        "latency_budget_s":0.25,"max_error_mad":0.5}}"#
+        "latency_budget_s":0.25,"max_error_mad_covered":0.5}}"#
     );
     let r = put_json(a, "/api/scene?stream=heart", &good, None).await;
     assert_eq!(r.status, 200, "{}", r.text());
@@ -274,7 +277,7 @@ async fn scene_updates_and_bad_input_change_nothing() {
     assert_eq!(h.camera_elevation_deg, Some(-30.0));
     assert_eq!(h.transfer_function.as_deref(), Some("soft"));
     assert_eq!(h.latency_budget_s, 0.25);
-    assert_eq!(h.max_error_mad, Some(0.5));
+    assert_eq!(h.max_error_mad_covered, Some(0.5));
     // The render loop picks the fixed method up.
     wait_for("a frame rendered with the fixed method", || {
         demo.handle
@@ -286,12 +289,15 @@ async fn scene_updates_and_bad_input_change_nothing() {
     let r = put_json(
         a,
         "/api/scene?stream=heart",
-        r#"{"method":{"mode":"auto"},"max_error_mad":null}"#,
+        r#"{"method":{"mode":"auto"},"max_error_mad_covered":null}"#,
         None,
     )
     .await;
     assert_eq!(r.status, 200, "{}", r.text());
-    assert_eq!(demo.handle.scene("heart").unwrap().max_error_mad, None);
+    assert_eq!(
+        demo.handle.scene("heart").unwrap().max_error_mad_covered,
+        None
+    );
 
     let reference = scene_now(a).await;
     let cases: &[(&str, u16, &str)] = &[
@@ -314,8 +320,18 @@ async fn scene_updates_and_bad_input_change_nothing() {
         (r#"{"latency_budget_s":-1}"#, 422, "latency budget"),
         (r#"{"latency_budget_s":100}"#, 422, "latency budget"),
         (r#"{"latency_budget_s":0}"#, 422, "latency budget"),
-        (r#"{"max_error_mad":5}"#, 422, "max_error_mad"),
-        (r#"{"max_error_mad":0}"#, 422, "max_error_mad"),
+        (
+            r#"{"max_error_mad_covered":5}"#,
+            422,
+            "max_error_mad_covered",
+        ),
+        (
+            r#"{"max_error_mad_covered":0}"#,
+            422,
+            "max_error_mad_covered",
+        ),
+        // The all-pixel bound of before is refused by name.
+        (r#"{"max_error_mad":0.02}"#, 400, "max_error_mad"),
         (r#"{"light_dir":[0,0,0]}"#, 422, "light_dir"),
         (r#"{"viewport":[0,64]}"#, 422, "viewport"),
         (r#"{"viewport":[64,100000]}"#, 422, "viewport"),

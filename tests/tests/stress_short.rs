@@ -38,7 +38,7 @@ async fn calibration_matches_the_cost_model() {
     let cal = calibration(&cfg).await;
     // The most accurate point of the built-in frontier, as the calibration restricts it to.
     let point = full_accuracy_point().expect("a built-in frontier");
-    assert_eq!(point.error_mad, cal.full_accuracy_error);
+    assert_eq!(point.error_mad_covered, cal.full_accuracy_error);
     let v = Volume::new(cfg.dims, Voxels::U8(vec![0; cfg.volume_bytes() as usize])).unwrap();
     let scene = SceneRequest {
         viewport: cfg.viewport,

@@ -34,6 +34,7 @@ pub const ASSETS: &[Asset] = &[
     asset("/", HTML, include_bytes!("../../dashboard/index.html")),
     asset("/app.js", JS, include_bytes!("../../dashboard/app.js")),
     asset("/app.css", CSS, include_bytes!("../../dashboard/app.css")),
+    asset("/audit.js", JS, include_bytes!("../../dashboard/audit.js")),
     asset(
         "/vendor/uPlot.iife.min.js",
         JS,

@@ -6,7 +6,7 @@ use renderer::scene::{MAX_AZIMUTH_DEG, MAX_ELEVATION_DEG, MAX_VIEWPORT};
 use serde::{Deserialize, Serialize};
 
 use super::state::{AppState, HttpStatus};
-use crate::scene::{MAX_ERROR_MAD, MAX_LATENCY_BUDGET_S, method_json_name};
+use crate::scene::{MAX_ERROR_MAD_COVERED, MAX_LATENCY_BUDGET_S, method_json_name};
 use crate::stats::ServerStatus;
 
 /// `?stream=NAME`; absent means the first stream.
@@ -55,7 +55,10 @@ pub struct Options {
     pub max_viewport_side: u32,
     pub max_camera_elevation_deg: f32,
     pub max_camera_azimuth_deg: f32,
-    pub max_error_mad: f64,
+    /// Largest `max_error_mad_covered` accepted.
+    pub max_error_mad_covered: f64,
+    /// The error measure of every error the API reports ([`renderer::metrics::ERROR_METRIC`]).
+    pub error_metric: &'static str,
     pub body_limit_bytes: usize,
     pub token_required: bool,
 }
@@ -84,7 +87,8 @@ pub fn options_value(state: &AppState) -> Options {
         max_viewport_side: MAX_VIEWPORT,
         max_camera_elevation_deg: MAX_ELEVATION_DEG,
         max_camera_azimuth_deg: MAX_AZIMUTH_DEG,
-        max_error_mad: MAX_ERROR_MAD,
+        max_error_mad_covered: MAX_ERROR_MAD_COVERED,
+        error_metric: renderer::metrics::ERROR_METRIC,
         body_limit_bytes: state.cfg.body_limit_bytes,
         token_required: state.cfg.token.is_some(),
     }

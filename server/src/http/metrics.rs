@@ -40,17 +40,17 @@ pub fn format_value(v: f64) -> String {
 }
 
 #[derive(Debug, Default)]
-struct Out {
+pub(crate) struct Out {
     text: String,
 }
 
 impl Out {
-    fn family(&mut self, name: &str, kind: &str, help: &str) {
+    pub(crate) fn family(&mut self, name: &str, kind: &str, help: &str) {
         let _ = writeln!(self.text, "# HELP {name} {help}");
         let _ = writeln!(self.text, "# TYPE {name} {kind}");
     }
 
-    fn sample(&mut self, name: &str, labels: &[(&str, &str)], v: f64) {
+    pub(crate) fn sample(&mut self, name: &str, labels: &[(&str, &str)], v: f64) {
         self.text.push_str(name);
         if !labels.is_empty() {
             self.text.push('{');
@@ -66,7 +66,7 @@ impl Out {
     }
 
     /// A family with one sample per stream.
-    fn per_stream(
+    pub(crate) fn per_stream(
         &mut self,
         streams: &[StreamStats],
         name: &str,
@@ -374,13 +374,7 @@ pub fn render(status: &ServerStatus, streams: &[StreamStats], http: &HttpStatus)
         "The measured frame time of the last frame.",
         |s| s.measured_s,
     );
-    o.per_stream(
-        streams,
-        "echo4d_estimated_error_mad",
-        "gauge",
-        "Frontier error (mean absolute difference to the reference) of the chosen settings.",
-        |s| s.estimated_error_mad,
-    );
+    crate::audit::metrics::render(&mut o, status, streams);
     o.per_stream(
         streams,
         "echo4d_settings_changes_total",

@@ -29,7 +29,7 @@ pub struct FrameRecord {
     pub latency_s: f64,
     pub frame_time_s: f64,
     pub deadline_s: f64,
-    pub error_mad: f64,
+    pub error_mad_covered: f64,
     /// When the subscriber received it.
     pub at: Instant,
 }
@@ -68,7 +68,7 @@ impl FrameLog {
                                 latency_s: f.meta.latency_s,
                                 frame_time_s: f.meta.frame_time_s,
                                 deadline_s: f.meta.deadline_s,
-                                error_mad: f.meta.error_mad,
+                                error_mad_covered: f.meta.error_mad_covered,
                                 at: Instant::now(),
                             });
                         }

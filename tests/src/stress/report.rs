@@ -42,7 +42,7 @@ pub struct ScenarioReport {
     pub latency_p50_s: f64,
     pub latency_p99_s: f64,
     /// Mean frontier error (MAD) of the frames after settling: the accuracy the controller chose.
-    pub mean_error_mad: f64,
+    pub mean_error_mad_covered: f64,
     /// Resident memory at the start and the peak during the scenario (bytes).
     pub rss_start: u64,
     pub rss_peak: u64,
@@ -112,7 +112,7 @@ impl ScenarioReport {
             fmt_ratio(self.deadline_met),
             self.latency_p50_s * 1e3,
             self.latency_p99_s * 1e3,
-            self.mean_error_mad
+            self.mean_error_mad_covered
         );
         let _ = writeln!(
             s,

@@ -192,7 +192,7 @@ pub struct Calibration {
     pub sustained_hz: f64,
     /// Median frame time at that point (s).
     pub frame_time_s: f64,
-    /// The most accurate frontier point's error (MAD).
+    /// The most accurate frontier point's error (mad-covered).
     pub full_accuracy_error: f64,
     pub frames: usize,
 }
@@ -204,12 +204,12 @@ pub fn full_accuracy_point() -> Option<FrontierPoint> {
     Frontier::select(&all, &preset)?
         .pareto()
         .into_iter()
-        .min_by(|a, b| a.error_mad.total_cmp(&b.error_mad))
+        .min_by(|a, b| a.error_mad_covered.total_cmp(&b.error_mad_covered))
 }
 
-/// Error (MAD) of [`full_accuracy_point`] (0 when there is no frontier).
+/// Error (mad-covered) of [`full_accuracy_point`] (0 when there is no frontier).
 pub fn full_accuracy_error() -> f64 {
-    full_accuracy_point().map_or(0.0, |p| p.error_mad)
+    full_accuracy_point().map_or(0.0, |p| p.error_mad_covered)
 }
 
 async fn build_producer(cfg: &StressConfig, scalar: ScalarType) -> Result<Producer, StressError> {
@@ -225,7 +225,10 @@ async fn build_producer(cfg: &StressConfig, scalar: ScalarType) -> Result<Produc
 pub async fn calibrate(cfg: &StressConfig) -> Result<Calibration, StressError> {
     let err = full_accuracy_error();
     let mut sc = cfg.server_config();
-    sc.default_scene.max_error_mad = Some(err * 1.0001 + 1e-12);
+    sc.default_scene.max_error_mad_covered = Some(err * 1.0001 + 1e-12);
+    // The bound selects the frontier's most accurate point here; the audits' correction of
+    // the synthetic renderer's error would move it.
+    sc.audit.enabled = false;
     let srv = TestServer::start(sc, cfg.synthetic_cost()).await?;
     let producer = build_producer(cfg, ScalarType::U8).await?;
     let log = FrameLog::start(&srv.handle);
@@ -747,7 +750,8 @@ pub async fn run_scenario(
     r.latency_p50_s = percentile(&mut lat, 0.5);
     r.latency_p99_s = percentile(&mut lat, 0.99);
     if !after.is_empty() {
-        r.mean_error_mad = after.iter().map(|f| f.error_mad).sum::<f64>() / after.len() as f64;
+        r.mean_error_mad_covered =
+            after.iter().map(|f| f.error_mad_covered).sum::<f64>() / after.len() as f64;
     }
 
     // Recovery: each fault's end to the next frame of a later volume of the same stream.
@@ -973,7 +977,7 @@ pub async fn run_scenario(
         Scenario::Steady4x | Scenario::Steady2x => {
             r.notes.push(format!(
                 "controller settled on mean error {:.4} (full accuracy {:.4})",
-                r.mean_error_mad, cal.full_accuracy_error
+                r.mean_error_mad_covered, cal.full_accuracy_error
             ));
         }
         Scenario::Bursts => {
