@@ -349,7 +349,8 @@ enum Skip {
 enum Step {
     /// At least this many bytes (from the magic) are needed.
     NeedMore(usize),
-    Frame(NativeMessage, usize),
+    /// A decoded frame (boxed: a volume header is large) and its length in bytes.
+    Frame(Box<NativeMessage>, usize),
     Bad(DecodeError, Skip),
 }
 
@@ -753,7 +754,7 @@ fn step(buf: &[u8], limits: &Limits) -> Step {
             }
         }
     };
-    Step::Frame(msg, total)
+    Step::Frame(Box::new(msg), total)
 }
 
 /// Skips to the next magic in `src` (or to a possible partial magic at its end). Returns how
@@ -791,7 +792,7 @@ pub fn decode(src: &mut BytesMut, limits: &Limits) -> Result<Option<NativeMessag
         Step::NeedMore(_) => Ok(None),
         Step::Frame(m, n) => {
             src.advance(n);
-            Ok(Some(m))
+            Ok(Some(*m))
         }
         Step::Bad(e, skip) => {
             match skip {
@@ -948,7 +949,7 @@ impl Decoder for NativeCodec {
                     src.advance(n);
                     self.resyncing = false;
                     self.scanned = 0;
-                    return Ok(Some(m));
+                    return Ok(Some(*m));
                 }
                 Step::Bad(e, Skip::Frame(n)) => {
                     let now = usize::try_from(n).unwrap_or(usize::MAX).min(src.len());

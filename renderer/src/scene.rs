@@ -993,8 +993,10 @@ mod tests {
 
     #[test]
     fn light_count_and_light_fields_name_the_light() {
-        let mut s = Scene::default();
-        s.lights = vec![Light::default(); MAX_LIGHTS];
+        let mut s = Scene {
+            lights: vec![Light::default(); MAX_LIGHTS],
+            ..Scene::default()
+        };
         s.validate().unwrap();
         s.lights.push(Light::default());
         let e = s.validate().unwrap_err();

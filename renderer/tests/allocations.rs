@@ -56,7 +56,8 @@ fn warm_frames_allocate_nothing_per_slice() {
         }
     };
     let one = |_: &mut renderer::Scene| {};
-    let cases: [(Method, Fidelity, &dyn Fn(&mut renderer::Scene)); 10] = [
+    type Tweak<'a> = &'a dyn Fn(&mut renderer::Scene);
+    let cases: [(Method, Fidelity, Tweak<'_>); 10] = [
         (Method::Ics, Fidelity::Default, &one),
         (Method::Scs, Fidelity::Default, &one),
         (Method::Scs, Fidelity::Paper, &one),

@@ -211,6 +211,8 @@ pub struct ServerConfig {
     pub frontier: Option<PathBuf>,
     /// The controller's tuning.
     pub controller: ControllerConfig,
+    /// The live audit of the accuracy claim.
+    pub audit: crate::audit::AuditConfig,
     /// Record every incoming volume to NRRD files under this folder (one sub-folder per stream).
     pub record_dir: Option<PathBuf>,
     /// Volumes queued per stream for the recorder before further ones are dropped (counted).
@@ -255,6 +257,7 @@ impl Default for ServerConfig {
             stream_active_s: 1.0,
             frontier: None,
             controller: ControllerConfig::default(),
+            audit: crate::audit::AuditConfig::default(),
             record_dir: None,
             record_queue: 32,
             record_max_volumes: 10_000,
@@ -430,6 +433,8 @@ impl ServerConfig {
             self.tls.validate(),
             self.access.validate(),
             self.memory.validate(),
+            c.calibration.validate(),
+            self.audit.validate(),
         ]
         .into_iter()
         .collect::<Result<(), String>>()

@@ -10,9 +10,11 @@
 //! snapshots, frame subscription); [`state::Shared`] is what the stages share.
 
 pub mod access;
+pub mod audit;
 pub mod backend;
 pub mod board;
 pub mod budget;
+pub mod calibration;
 pub mod config;
 pub mod connect;
 pub mod controller;

@@ -191,8 +191,8 @@ impl<T: Voxel> Classifier<'_, T> {
                 Some(v) => SegmentTables::light_rgb(table, v * self.to_table),
                 None => [1.0; 3],
             };
-            for c in 0..3 {
-                out[c][j] = t[c];
+            for (o, t) in out.iter_mut().zip(t) {
+                o[j] = t;
             }
         }
     }

@@ -154,8 +154,8 @@ fn row<T: Voxel, const PI: bool, const FTB: bool, const PERSP: bool>(
         gyn: [0.0; MAX_LATTICE],
     }; MAX_LIGHTS];
     let mut gs = [0f32; MAX_LATTICE];
-    for i in 0..=n {
-        gs[i] = sl.s[i] as f32;
+    for (g, &s) in gs.iter_mut().zip(&sl.s[..=n]) {
+        *g = s as f32;
     }
     for (li, rl) in at.iter_mut().enumerate().take(n_lights) {
         let l = &ctx.pass.lights[li];
@@ -234,15 +234,10 @@ fn row<T: Voxel, const PI: bool, const FTB: bool, const PERSP: bool>(
                 for e in radiance.iter_mut() {
                     e[..len].fill(0.0);
                 }
-                for li in 0..n_lights {
+                for (li, a) in at.iter().enumerate().take(n_lights) {
                     let rad = ctx.lights[li].rad;
                     for p in 0..channels {
-                        ls.front[li].read_run(
-                            p,
-                            at[li].gx0[0] + c0 as f32,
-                            at[li].gy[0],
-                            &mut lk_run[..len],
-                        );
+                        ls.front[li].read_run(p, a.gx0[0] + c0 as f32, a.gy[0], &mut lk_run[..len]);
                         let chans = if channels == 1 { 0..3 } else { p..p + 1 };
                         for c in chans {
                             for (e, &l) in radiance[c][..len].iter_mut().zip(lk_run.iter()) {

@@ -39,6 +39,7 @@ pub const ASSETS: &[Asset] = &[
         include_bytes!("../../dashboard/lights.js"),
     ),
     asset("/app.css", CSS, include_bytes!("../../dashboard/app.css")),
+    asset("/audit.js", JS, include_bytes!("../../dashboard/audit.js")),
     asset(
         "/review.js",
         JS,

@@ -766,7 +766,7 @@ pub fn refine_settings(points: &[FrontierPoint], method: MethodChoice) -> Option
             MethodChoice::Auto => true,
             MethodChoice::Fixed(m) => p.method == m,
         })
-        .min_by(|a, b| a.error_mad.total_cmp(&b.error_mad))
+        .min_by(|a, b| a.error_mad_covered.total_cmp(&b.error_mad_covered))
         .map(FrontierPoint::settings);
     match (best, method) {
         (Some(s), _) => Some(s),
@@ -922,7 +922,7 @@ mod tests {
             slice_distance: d,
             subsamples: 0,
             relative_cost: 1.0 / f64::from(d),
-            error_mad: err,
+            error_mad_covered: err,
         };
         use renderer::Method::*;
         let pts = [p(Ics, 0.25, 0.001), p(Scs, 0.5, 0.0008), p(Ics, 2.0, 0.02)];

@@ -262,7 +262,7 @@ pub(crate) mod tests {
             slices: 0,
             latency_s: 0.0,
             deadline_s: 0.0,
-            error_mad: 0.0,
+            error_mad_covered: 0.0,
             reason: String::new(),
             planes_s: 0.0,
         };

@@ -1,0 +1,107 @@
+//! What the slice planes cost beside the 3D frame they go with, side by side in one run.
+//!
+//! For each heart volume size: the three planes through the centre (fast path, and the direct
+//! f64 evaluation the tests hold it to), window/level, the outlines in the 3D view, one pick,
+//! and a CPU-path 3D frame of the same volume (the built-in heart scene, SCS d = 6, n = 1 — what
+//! the controller holds on a slow machine — at 256²) for the ratio. Times are medians.
+//!
+//! `cargo bench -p renderer --bench mpr -- [--sizes 64,128,256] [--reps N]`
+
+use std::time::Instant;
+
+use renderer::mpr::{self, PlaneAxes, Planes, WindowLevel};
+use renderer::view::View;
+use renderer::{BackendKind, Method, Renderer, Scene};
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+fn time<R>(reps: usize, mut f: impl FnMut() -> R) -> f64 {
+    median(
+        (0..reps)
+            .map(|_| {
+                let t0 = Instant::now();
+                std::hint::black_box(f());
+                t0.elapsed().as_secs_f64()
+            })
+            .collect(),
+    )
+}
+
+fn main() {
+    let argv: Vec<String> = std::env::args().skip(1).collect();
+    let arg = |name: &str| {
+        argv.iter()
+            .position(|a| a == name)
+            .and_then(|i| argv.get(i + 1))
+            .cloned()
+    };
+    let sizes: Vec<u32> = arg("--sizes")
+        .map(|s| s.split(',').filter_map(|x| x.trim().parse().ok()).collect())
+        .unwrap_or_else(|| vec![64, 128, 256]);
+    let reps: usize = arg("--reps").and_then(|s| s.parse().ok()).unwrap_or(9);
+    let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
+    println!(
+        "load average at start: {}; {} threads; medians of {reps}",
+        load.split_whitespace()
+            .take(3)
+            .collect::<Vec<_>>()
+            .join(" "),
+        rayon::current_num_threads()
+    );
+    println!(
+        "\n| volume | plane pixels | planes (fast) | planes (direct f64) | window/level | outlines | pick | 3D frame (CPU, SCS d=6 n=1, 256²) | planes / 3D |"
+    );
+    println!("|---|---:|---:|---:|---:|---:|---:|---:|---:|");
+    let mut renderer = Renderer::new(BackendKind::Cpu).expect("the CPU path");
+    for n in sizes {
+        let spec = simulator::PhantomSpec::new(simulator::PhantomKind::Heart, [n; 3]);
+        let volume = simulator::Generator::new(&spec, 7).generate(0.1);
+        let centre = volume.dims.map(|d| 0.5 * (f64::from(d) - 1.0));
+        let planes = Planes::new(&volume, centre, PlaneAxes::Volume).expect("planes");
+        let pixels: usize = planes.planes.iter().map(|p| p.pixels()).sum();
+        let mut out = Vec::new();
+        let fast = time(reps, || {
+            for p in &planes.planes {
+                mpr::resample(&volume, p, &mut out);
+            }
+        });
+        let direct = time(reps.min(3), || {
+            planes
+                .planes
+                .iter()
+                .map(|p| mpr::resample_direct(&volume, p).len())
+                .sum::<usize>()
+        });
+        mpr::resample(&volume, &planes.planes[0], &mut out);
+        let mut grey = Vec::new();
+        let wl = time(reps, || WindowLevel::default().apply(&out, &mut grey));
+        let mut scene = Scene::builtin("heart").expect("heart scene");
+        scene.method = Method::Scs;
+        scene.slice_distance = 6.0;
+        scene.subsamples = 1;
+        let view = View::new(volume.dims, volume.spacing, &scene);
+        let outlines = time(reps, || {
+            (0..3)
+                .map(|k| mpr::outline(&view, &scene, &planes, k).len())
+                .sum::<usize>()
+        });
+        let pick = time(reps.min(5), || mpr::pick(&volume, &scene, 128.0, 128.0));
+        let frame = time(reps.min(5), || {
+            renderer.render(&volume, &scene).map(|f| f.width)
+        });
+        let all = fast + wl * 3.0 + outlines;
+        println!(
+            "| {n}³ | {pixels} | {:.2} ms | {:.1} ms | {:.3} ms | {:.3} ms | {:.1} ms | {:.1} ms | {:.1} % |",
+            fast * 1e3,
+            direct * 1e3,
+            wl * 1e3 * 3.0,
+            outlines * 1e3,
+            pick * 1e3,
+            frame * 1e3,
+            100.0 * all / frame
+        );
+    }
+}
