@@ -78,23 +78,28 @@ fn warm_frames_allocate_nothing_per_slice() {
             r.render(&vol, &s).unwrap(); // warm: tables for this d, buffers
             let before = ALLOCATIONS.load(Ordering::Relaxed);
             let f = r.render(&vol, &s).unwrap();
-            (ALLOCATIONS.load(Ordering::Relaxed) - before, f.stats.slices)
+            let n = ALLOCATIONS.load(Ordering::Relaxed) - before;
+            (n, f.stats.slices, s.lights.len().max(1))
         };
-        let (coarse, few) = count(1.0, &mut r);
-        let (fine, many) = count(0.25, &mut r);
+        let (coarse, few, lights) = count(1.0, &mut r);
+        let (fine, many, _) = count(0.25, &mut r);
         eprintln!(
             "{method} {fidelity:?}: {coarse} allocations at {few} slices, {fine} at {many} slices"
         );
         assert!(many >= 3 * few, "{method}: {many} vs {few} slices");
-        // Work stealing splits the per-frame brick scan differently from frame to frame (a
-        // scratch row per split): a few allocations of slack; one per slice would be 150 more.
+        // Work stealing splits the per-frame brick scan and each light's set-up differently
+        // from frame to frame (a scratch row per split): a few allocations of slack per light;
+        // one per slice would be 150 more.
         assert!(
-            fine <= coarse + 8,
+            fine <= coarse + 8 * lights as u64,
             "{method} {fidelity:?}: {fine} allocations at {many} slices vs {coarse} at {few}"
         );
+        // Per frame: the frame's own buffers, the brick scan's splits, and each light's
+        // schedule and buffer views (three lights on two sides: about 210).
+        let per_frame = 64 + 64 * lights as u64;
         assert!(
-            coarse <= 128,
-            "{method} {fidelity:?}: {coarse} allocations per frame"
+            coarse <= per_frame,
+            "{method} {fidelity:?}: {coarse} allocations per frame (at most {per_frame} with {lights} light(s))"
         );
     }
 }

@@ -57,10 +57,11 @@ fn scenes(method: Method) -> Vec<(String, Scene)> {
     s.slice_distance = 0.5;
     s.subsamples = 1;
     if let Some(l) = s.lights.first_mut() {
+        // Half the intensity each, so that the lit image stays within [0, 1].
         l.direction = [0.95, 0.2, 0.25];
+        l.intensity *= 0.5;
         let mut fill = *l;
         fill.direction = [-0.5, 0.5, -0.7];
-        fill.intensity *= 0.5;
         s.lights.push(fill);
     }
     for p in &mut s.transfer_function.points {

@@ -23,7 +23,8 @@
     history.replaceState(null, '', location.pathname + location.search);
   }
 
-  // Extensions (review.js) register here; see hook().
+  // The page's other scripts (lights.js, review.js, audit.js) register objects of named
+  // handlers here: open, text, holdImage, streamChanged, click3d, clear, frame, stats, scene.
   const hooks = window.echo4dHooks || (window.echo4dHooks = []);
   // Calls every extension's `name` handler; true when one of them returned true.
   function hook(name, ...args) {
@@ -50,8 +51,6 @@
     prevCounts: null,
     token: sessionStorage.getItem('echo4d-token') || '',
   };
-  // Other scripts of the page (lights.js) follow the scene and the statistics through these.
-  const hooks = { scene: [], stats: [] };
 
   // ---------- connection state ----------
   function setConn(state, text) {
@@ -194,7 +193,7 @@
     for (const s of [series.frame, series.tick]) for (const k of Object.keys(s)) s[k].length = 0;
     st.prevCounts = null;
     dirty = true;
-    document.dispatchEvent(new CustomEvent('echo4d:clear'));
+    hook('clear');
   }
 
   function onFrameMeta(meta) {
@@ -209,7 +208,7 @@
     f.n.push(meta.settings.subsamples);
     trim(f);
     dirty = true;
-    document.dispatchEvent(new CustomEvent('echo4d:frame', { detail: meta }));
+    hook('frame', meta);
   }
 
   const ms = (v) => (v == null ? '–' : (v * 1000).toFixed(1) + ' ms');
@@ -234,7 +233,6 @@
     $('now-counts').textContent = s.received + ' / ' + s.rendered;
     $('now-drops').textContent = s.skipped_stale + ' / ' + s.rejected;
     $('now-misses').textContent = String(s.deadline_misses);
-    for (const f of hooks.stats) f(s);
 
     const now = Date.now() / 1000;
     const tk = series.tick;
@@ -254,7 +252,7 @@
 
     if (s.scene) applyScene(s.scene, false);
     renderDecisions(msg.decisions || []);
-    document.dispatchEvent(new CustomEvent('echo4d:stats', { detail: s }));
+    hook('stats', s);
   }
 
   function setStreams(list, shown) {
@@ -448,7 +446,7 @@
     }
     setRange('cam-az', e.camera_azimuth_deg);
     setRange('cam-el', e.camera_elevation_deg);
-    for (const f of hooks.scene) f(scene, e);
+    hook('scene', scene, e);
   }
 
   function effective(scene) {
@@ -604,11 +602,16 @@
   wrap.addEventListener('pointercancel', endDrag);
 
   // What extensions (lights.js, review.js) may use of the page.
-  window.echo4dDashboard = { hooks, putScene, throttled, lightDir, lightAngles, setRange };
+  // What the page's other scripts may use.
   window.echo4d = {
     shown: () => st.shown,
     token: () => st.token,
     message: showMessage,
+    putScene,
+    throttled,
+    lightDir,
+    lightAngles,
+    setRange,
   };
 
   setupCharts();

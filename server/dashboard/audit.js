@@ -3,7 +3,7 @@
 // difference over covered pixels, 8-bit sRGB in [0, 1]). This chart draws that measured error
 // (dots, red where it exceeded the minimum accuracy) beside the error every frame claims (the
 // controller's estimate: the frontier's, corrected by the audits) and the bound; the table lists
-// the newest audits. app.js hands over its messages as 'echo4d:frame' / 'echo4d:stats' events.
+// the newest audits. app.js calls its handlers (clear, frame, stats) through window.echo4dHooks.
 'use strict';
 (function () {
   const $ = (id) => document.getElementById(id);
@@ -33,10 +33,7 @@
     dirty = true;
   }
 
-  document.addEventListener('echo4d:clear', clear);
-
-  document.addEventListener('echo4d:frame', (ev) => {
-    const m = ev.detail;
+  const onFrame = (m) => {
     const now = Date.now() / 1000;
     frames.t.push(now);
     frames.est.push(m.error_mad_covered);
@@ -48,12 +45,11 @@
     }
     trim(frames);
     dirty = true;
-  });
+  };
 
   const fmt4 = (v) => (v == null || !Number.isFinite(v) ? '–' : v.toFixed(4));
 
-  document.addEventListener('echo4d:stats', (ev) => {
-    const s = ev.detail;
+  const onStats = (s) => {
     bound = s.scene ? s.scene.max_error_mad_covered : null;
     const a = s.audit;
     if (!a) return;
@@ -73,7 +69,8 @@
     trim(audits);
     const last = a.last;
     $('now-audit').textContent = last
-      ? fmt4(last.measured_error_mad_covered) + ' (×' + last.ratio.toFixed(2) + ')'
+      ? fmt4(last.measured_error_mad_covered) +
+        (Number.isFinite(last.ratio) ? ' (×' + last.ratio.toFixed(2) + ')' : '')
       : (a.in_progress ? 'auditing…' : '–');
     $('now-scale').textContent = s.error_scale == null ? '–' : '×' + s.error_scale.toFixed(2);
     $('audit-summary').textContent = a.audited + ' audited, ' + a.exceeded + ' over the bound' +
@@ -81,7 +78,8 @@
       (a.mean_ratio == null ? '' : ' · measured/estimated ' + a.mean_ratio.toFixed(2) + ' (geometric mean)') +
       (a.in_progress ? ' · auditing frame ' + a.in_progress.frame + ' (' + a.in_progress.rows_done + '/' + a.in_progress.rows + ' rows)' : '');
     renderAudits(a.recent || []);
-  });
+  };
+  (window.echo4dHooks || (window.echo4dHooks = [])).push({ clear, frame: onFrame, stats: onStats });
 
   function renderAudits(list) {
     const rows = [];

@@ -1,12 +1,13 @@
 // echo4d dashboard: the lights (key light intensity, softness and colour; an optional fill
 // light, from either side), the TF's light extinction per channel (the shadow colour), and the
-// pipeline the renderer chose for the last frame. Loaded after app.js, whose hooks it uses:
+// pipeline the renderer chose for the last frame. Loaded after app.js: uses window.echo4d and
+// registers its handlers in window.echo4dHooks;
 // every change is one PUT /api/scene with `lights` (the first light keeps the direction the
 // light sliders give) or `extinction`.
 'use strict';
 (function () {
   const $ = (id) => document.getElementById(id);
-  const app = window.echo4dDashboard;
+  const app = window.echo4d;
   if (!app) return;
   const DEFAULT_LIGHT = { direction: [-0.4, 0.5, 0.77], color: [1, 1, 1], intensity: 1, softness_deg: 20 };
 
@@ -60,7 +61,8 @@
   $('ext-reset').addEventListener('click', () => { app.putScene({ extinction: null }); });
 
   // The server's scene (not while the user edits: app.js holds those back).
-  app.hooks.scene.push((scene, effective) => {
+  const hooks = window.echo4dHooks || (window.echo4dHooks = []);
+  const onScene = (scene, effective) => {
     current = effective.lights && effective.lights.length ? effective.lights : [];
     const key = current[0];
     if (key) {
@@ -80,10 +82,10 @@
     $('ext-r').value = String(k[0]);
     $('ext-g').value = String(k[1]);
     $('ext-b').value = String(k[2]);
-  });
+  };
 
   // What the renderer modelled for the last frame.
-  app.hooks.stats.push((s) => {
+  const onStats = (s) => {
     const p = s.pipeline;
     if (!p) { $('now-pipeline').textContent = '–'; return; }
     const parts = [];
@@ -95,5 +97,6 @@
     if (p.crop) parts.push('crop');
     if (p.preintegration) parts.push('pre-integration');
     $('now-pipeline').textContent = parts.join(' · ');
-  });
+  };
+  hooks.push({ scene: onScene, stats: onStats });
 })();

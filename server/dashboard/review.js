@@ -405,6 +405,38 @@
     }
   }
 
+  // With a token set, exports need it (they hand out the acquired data): the links are
+  // fetched with the Authorization header and saved from a blob instead of followed.
+  for (const id of ['rv-png', 'rv-exr', 'rv-tar', 'rv-seq']) {
+    $(id).addEventListener('click', async (ev) => {
+      const a = ev.currentTarget;
+      const token = api() && api().token();
+      if (!token || !a.getAttribute('href')) return;
+      ev.preventDefault();
+      let r;
+      try {
+        r = await fetch(a.getAttribute('href'), { headers: { Authorization: 'Bearer ' + token } });
+      } catch (e) {
+        api().message('server unreachable', true);
+        return;
+      }
+      if (!r.ok) {
+        const data = await r.json().catch(() => null);
+        api().message((data && data.error) || 'HTTP ' + r.status, true);
+        return;
+      }
+      const name = /filename="?([^";]+)"?/.exec(r.headers.get('Content-Disposition') || '');
+      const url = URL.createObjectURL(await r.blob());
+      const save = document.createElement('a');
+      save.href = url;
+      save.download = name ? name[1] : (a.getAttribute('download') || 'export');
+      document.body.appendChild(save);
+      save.click();
+      save.remove();
+      setTimeout(() => URL.revokeObjectURL(url), 10000);
+    });
+  }
+
   // ---------- hooks from app.js ----------
   const hooks = window.echo4dHooks || (window.echo4dHooks = []);
   hooks.push({

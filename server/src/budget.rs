@@ -263,7 +263,14 @@ pub enum Use {
     Receiving,
     /// Voxels of a decoded volume: in a slot, being rendered, or queued for the recorder.
     Volumes,
+    /// Volumes and linear images the review's cine rings keep after their frame, granted only
+    /// within [`REVIEW_SHARE`] of the budget.
+    Review,
 }
+
+/// The largest share of the budget the cine rings' volumes may hold together: the rest stays
+/// for ingest, so that review never makes a live message wait.
+pub const REVIEW_SHARE: f64 = 0.5;
 
 /// Why memory was not granted.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -295,6 +302,8 @@ pub struct MemoryStatus {
     pub used_bytes: u64,
     pub receiving_bytes: u64,
     pub volumes_bytes: u64,
+    /// Held by the review's cine rings (at most [`REVIEW_SHARE`] of the budget).
+    pub review_bytes: u64,
     /// The most ever granted at once.
     pub peak_bytes: u64,
     pub granted_total: u64,
@@ -309,6 +318,7 @@ pub struct MemoryStatus {
 struct Tally {
     receiving: u64,
     volumes: u64,
+    review: u64,
     peak: u64,
     granted: u64,
     waits: u64,
@@ -318,13 +328,14 @@ struct Tally {
 
 impl Tally {
     fn used(&self) -> u64 {
-        self.receiving + self.volumes
+        self.receiving + self.volumes + self.review
     }
 
     fn slot(&mut self, u: Use) -> &mut u64 {
         match u {
             Use::Receiving => &mut self.receiving,
             Use::Volumes => &mut self.volumes,
+            Use::Review => &mut self.review,
         }
     }
 }
@@ -387,6 +398,25 @@ impl MemoryBudget {
         why
     }
 
+    /// Grants `bytes` of the review's share now, if everything granted then stays within
+    /// [`REVIEW_SHARE`] of the budget; `None` otherwise (not a refusal: the review keeps the
+    /// frame's images without its volume, and counts that itself).
+    pub fn try_charge_review(self: &Arc<Self>, bytes: u64) -> Option<Charge> {
+        let cap = (self.limit as f64 * REVIEW_SHARE) as u64;
+        let mut t = self.lock();
+        if t.used().checked_add(bytes)? > cap {
+            return None;
+        }
+        t.review += bytes;
+        t.peak = t.peak.max(t.used());
+        t.granted += 1;
+        Some(Charge {
+            budget: self.clone(),
+            bytes,
+            what: Use::Review,
+        })
+    }
+
     /// Grants `bytes` now or refuses ([`Refusal::NoRoom`]), counted.
     pub fn try_charge(self: &Arc<Self>, bytes: u64, what: Use) -> Result<Charge, Refusal> {
         if bytes > self.limit {
@@ -445,6 +475,7 @@ impl MemoryBudget {
             used_bytes: t.used(),
             receiving_bytes: t.receiving,
             volumes_bytes: t.volumes,
+            review_bytes: t.review,
             peak_bytes: t.peak,
             granted_total: t.granted,
             waits_total: t.waits,
@@ -553,6 +584,30 @@ mod tests {
             );
         }
         assert!(source.starts_with("auto"), "{source}");
+    }
+
+    #[test]
+    fn the_review_gets_at_most_its_share_and_never_refuses_ingest() {
+        let b = MemoryBudget::new(1000, Duration::ZERO);
+        let r1 = b.try_charge_review(300).expect("within the review's share");
+        assert!(b.try_charge_review(300).is_none(), "600 > half of 1000");
+        assert_eq!(b.status().review_bytes, 300);
+        // Ingest still has the rest of the budget.
+        let v = b
+            .try_charge(700, Use::Volumes)
+            .expect("ingest gets the rest");
+        assert!(
+            b.try_charge_review(1).is_none(),
+            "no review share when the budget is busy"
+        );
+        assert_eq!(b.status().used_bytes, 1000);
+        drop(r1);
+        drop(v);
+        assert_eq!(b.status().used_bytes, 0);
+        assert!(
+            b.status().refused_total.is_empty(),
+            "review misses are not refusals"
+        );
     }
 
     #[test]

@@ -323,11 +323,13 @@ mod tests {
 
     #[test]
     fn older_schemas_are_refused_with_what_to_do() {
-        // The committed study output of schema 1, and a schema 2 file: both measured the error
+        // Files of schema 1 (the study's n + 1 sub-sample count) and 2: both measured the error
         // over all pixels.
+        let v1 = r#"[{"schema_version":1,"scene_class":"heart","points":[
+            {"method":"scs","slice_distance":2,"subsamples":3,"relative_cost":1,"error_mad":0.01}]}]"#;
         let v2 = r#"{"schema_version":2,"scene_class":"x","points":[
             {"method":"ics","slice_distance":1,"subsamples":0,"relative_cost":1,"error_mad":0.2}]}"#;
-        for old in [include_str!("../../docs/frontier.json"), v2] {
+        for old in [v1, v2] {
             let e = Frontier::parse_all(old).unwrap_err();
             assert!(matches!(e, FrontierError::AllPixelError(1 | 2)), "{e}");
             let msg = e.to_string();

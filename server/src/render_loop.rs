@@ -497,16 +497,25 @@ impl RenderThread<'_> {
                 deadline_s: decision.deadline_s,
             },
         );
+        // The ring keeps the volume and linear image only within the review's share of the
+        // memory budget; otherwise the frame's images alone.
+        let held = self
+            .shared
+            .budget
+            .try_charge_review(Held::bytes_of(&job.volume, &rendered))
+            .map(|charge| Held {
+                volume: job.volume.clone(),
+                rendered: rendered.clone(),
+                charge: Some(Arc::new(charge)),
+            });
         self.shared.review.record(
             &job.stream,
             CineFrame::new(
                 published.clone(),
                 Arc::new(scene),
                 planes,
-                Held {
-                    volume: job.volume.clone(),
-                    rendered: rendered.clone(),
-                },
+                job.volume.dims,
+                held,
             ),
         );
         // No subscribers is not an error; slow ones lag on their own receivers.

@@ -44,7 +44,7 @@ async fn dashboard_files_and_path_tricks() {
         (
             "/lights.js",
             "text/javascript; charset=utf-8",
-            "echo4dDashboard",
+            "echo4dHooks",
         ),
         ("/app.css", "text/css; charset=utf-8", "#image-wrap"),
         (
@@ -458,7 +458,7 @@ async fn scene_updates_and_bad_input_change_nothing() {
 
     let st = get(a, "/api/status").await.json();
     assert!(st["http"]["scene_updates_refused_total"].as_u64().unwrap() >= cases.len() as u64);
-    assert_eq!(st["http"]["scene_updates_total"], 2);
+    assert_eq!(st["http"]["scene_updates_total"], 4);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -472,11 +472,12 @@ async fn write_token_and_host_check() {
     assert!(matches!(e, HttpError::TokenRequired(_)), "{e}");
     assert!(e.to_string().contains("ECHO4D_TOKEN"));
 
-    // Non-loopback with a token: writes need it, reads do not.
+    // Non-loopback with a token (over plain HTTP, said so): writes need it, reads do not.
     let demo = start_demo(DemoOptions {
         http_listen: any,
         http: HttpConfig {
             token: Some(TOKEN.into()),
+            insecure_http: true,
             ..HttpConfig::default()
         },
         ..DemoOptions::default()

@@ -641,7 +641,7 @@ async fn ring_bounds_have_limits_and_drop_volumes_before_frames() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn review_writes_need_the_token_reads_do_not() {
+async fn review_writes_and_exports_need_the_token_other_reads_do_not() {
     let _g = SERIAL.lock().await;
     let demo = start_demo(DemoOptions {
         http: HttpConfig {
@@ -672,4 +672,15 @@ async fn review_writes_need_the_token_reads_do_not() {
     let st =
         json_ok(post_json(a, "/api/review/freeze?stream=heart", "{}", Some(TOKEN)).await).await;
     assert_eq!(st["mode"], "frozen");
+    // Exports hand out the acquired data: the token, as for writes.
+    let bearer = format!("Bearer {TOKEN}");
+    for path in [
+        "/api/review/export.png?stream=heart",
+        "/api/review/export.seq.nrrd?stream=heart",
+    ] {
+        refused(&get(a, path).await, 401, "token");
+        let r = request(a, "GET", path, &[("Authorization", bearer.as_str())], b"").await;
+        assert_eq!(r.status, 200, "{path}: {}", r.text());
+        assert!(!r.body.is_empty(), "{path}");
+    }
 }

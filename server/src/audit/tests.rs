@@ -511,8 +511,8 @@ fn audits_never_delay_a_frame_past_its_deadline_and_stay_within_the_duty_cycle()
 
 #[test]
 fn with_a_minimum_accuracy_the_controller_refines_until_the_audit_is_within_it() {
-    // 2 volumes/s, 50 ms latency budget: only d ≥ 2.8 fits, so the bound decides. The frontier
-    // is optimistic: 2× at d ≥ 1.4, 1.25× finer.
+    // 2 volumes/s, 50 ms latency budget: the coarse end of the ladder fits, so the bound
+    // decides. The frontier is optimistic: 2× at d ≥ 1.4, 1.25× finer.
     let mut noise = Noise(8);
     let arr = arrivals(240, 0.5, 0.05, &mut noise);
     let mut world = synthetic(
@@ -526,6 +526,16 @@ fn with_a_minimum_accuracy_the_controller_refines_until_the_audit_is_within_it()
         ..AuditConfig::default()
     };
     let run = simulate(&mut world, &ladder(), &arr, 0.05, Some(bound), cfg);
+    for a in &run.audits {
+        eprintln!(
+            "audit frame {:3} {}: measured {:.4} estimated {:.4} exceeded {}",
+            a.frame,
+            a.settings,
+            a.measured_error_mad_covered,
+            a.estimated_error_mad_covered,
+            a.exceeded
+        );
+    }
     let last = &run.frames.last().unwrap().settings;
     assert!(
         run.audits.len() >= 4,
@@ -533,19 +543,17 @@ fn with_a_minimum_accuracy_the_controller_refines_until_the_audit_is_within_it()
         run.audits.len(),
         run.audits
     );
-    // It settled on a point the frontier says meets the bound and the audit says does not.
+    // It settled (held for at least 3 frames) on a point the frontier says meets the bound and
+    // the audit says does not.
+    let held = |s: &Settings| run.frames.iter().filter(|f| f.settings == *s).count();
     let a0 = run
         .audits
         .iter()
-        .find(|a| a.exceeded)
-        .expect("no audit found the frontier optimistic");
+        .find(|a| a.exceeded && held(&a.settings) >= 3)
+        .expect("no audit found a settled point optimistic");
     let first = &a0.settings;
     assert!(a0.estimated_error_mad_covered <= bound, "{a0:?}");
     assert!(a0.measured_error_mad_covered > bound, "{a0:?}");
-    assert!(
-        run.frames.iter().filter(|f| f.settings == *first).count() >= 3,
-        "never settled on {first}"
-    );
     assert!(run.stats.exceeded >= 1);
     // Then refined: finer settings, whose audits are within the bound.
     assert!(
@@ -573,14 +581,8 @@ fn with_a_minimum_accuracy_the_controller_refines_until_the_audit_is_within_it()
     let moved = run
         .decisions
         .iter()
-        .find(|d| d.changed && d.audit_frame.is_some())
-        .expect("no decision changed by an audit");
-    assert!(
-        run.audits
-            .iter()
-            .any(|a| a.exceeded && Some(a.frame) == moved.audit_frame),
-        "{moved:?}"
-    );
+        .find(|d| d.changed && d.audit_frame == Some(a0.frame))
+        .expect("no decision changed by the audit that found the settled point optimistic");
     for what in ["audit of frame", "no longer meets the minimum accuracy"] {
         assert!(moved.reason.contains(what), "{}", moved.reason);
     }
@@ -671,11 +673,14 @@ fn on_a_sharp_tf_with_a_grazing_light_the_measured_error_settles_within_the_boun
             a.error_scale_after
         );
     }
-    let a0 = &run.audits[0];
-    assert!(
-        a0.estimated_error_mad_covered <= bound && a0.exceeded,
-        "the frontier is not optimistic here: {a0:?}"
-    );
+    // The first frame takes the most accurate point (no cost is known yet); once the costs
+    // are, the controller settles on a point the frontier says meets the bound, and an audit
+    // finds it does not.
+    let a0 = run
+        .audits
+        .iter()
+        .find(|a| a.estimated_error_mad_covered <= bound && a.exceeded)
+        .unwrap_or_else(|| panic!("the frontier is not optimistic here: {:?}", run.audits));
     let last = run.frames.last().unwrap().settings;
     let settled: Vec<&AuditRecord> = run.audits.iter().filter(|a| a.settings == last).collect();
     assert!(

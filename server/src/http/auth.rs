@@ -56,7 +56,15 @@ pub fn is_loopback_host(host: &str) -> bool {
         .is_ok_and(|ip| ip.is_loopback())
 }
 
-/// Middleware: Host check on loopback listeners, bearer token on writes when one is set.
+/// Reads that hand out what was acquired, not only what is shown: the review's exports (a
+/// `.seq.nrrd` of the ring's volumes, the frames as PNG/EXR/tar). They need the token as writes
+/// do, so that reaching the port is not enough to download patient data.
+pub(super) fn is_export(path: &str) -> bool {
+    path.starts_with("/api/review/export")
+}
+
+/// Middleware: Host check on loopback listeners, bearer token on writes and exports when one is
+/// set.
 pub async fn guard(State(state): State<AppState>, req: Request, next: Next) -> Response {
     if state.loopback
         && let Some(host) = req.headers().get(header::HOST)
@@ -70,7 +78,7 @@ pub async fn guard(State(state): State<AppState>, req: Request, next: Next) -> R
             .into_response();
         }
     }
-    if is_write(req.method())
+    if (is_write(req.method()) || is_export(req.uri().path()))
         && let Some(expected) = &state.cfg.token
     {
         let ok =
@@ -82,7 +90,7 @@ pub async fn guard(State(state): State<AppState>, req: Request, next: Next) -> R
                 .fetch_add(1, Ordering::Relaxed);
             let mut r = ApiError::new(
                 StatusCode::UNAUTHORIZED,
-                "write requests need the server's token: Authorization: Bearer <token>",
+                "write requests and exports need the server's token: Authorization: Bearer <token>",
             )
             .into_response();
             r.headers_mut().insert(

@@ -120,11 +120,13 @@ fn memory(o: &mut Out, m: &MemoryStatus) {
         "echo4d_memory_used_bytes",
         "gauge",
         "Memory the budget grants now, by use (receiving: message buffers; volumes: decoded \
-         volumes waiting, rendering or queued for the recorder).",
+         volumes waiting, rendering or queued for the recorder; review: volumes and images the \
+         cine rings keep).",
     );
     for (what, v) in [
         ("receiving", m.receiving_bytes),
         ("volumes", m.volumes_bytes),
+        ("review", m.review_bytes),
     ] {
         o.sample("echo4d_memory_used_bytes", &[("use", what)], v as f64);
     }

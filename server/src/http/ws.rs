@@ -153,7 +153,8 @@ fn present<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<Option<Strin
     Option::<String>::deserialize(d).map(Some)
 }
 
-/// Keeps the client's plane subscription on the stream it is shown, while it wants planes.
+/// Keeps the client's plane subscription on the stream it is shown, while it wants planes (a
+/// stream that does not exist yet is tried again at the next tick).
 fn sync_planes(
     state: &AppState,
     sub: &mut Option<PlaneSubscription>,
@@ -162,7 +163,7 @@ fn sync_planes(
 ) {
     match (want, shown) {
         (true, Some(s)) if sub.as_ref().is_none_or(|p| p.stream() != s) => {
-            *sub = Some(state.handle.subscribe_planes(s));
+            *sub = state.handle.subscribe_planes(s);
         }
         (true, Some(_)) => {}
         _ => *sub = None,

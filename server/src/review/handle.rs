@@ -314,12 +314,15 @@ impl ServerHandle {
     }
 
     /// Keeps `stream`'s live planes coming while the subscription lives (a dashboard asked).
-    pub fn subscribe_planes(&self, stream: &str) -> PlaneSubscription {
+    /// `None` for a stream the server does not have (yet): a client naming streams cannot
+    /// make review state for streams that never sent a volume.
+    pub fn subscribe_planes(&self, stream: &str) -> Option<PlaneSubscription> {
+        self.known(stream).ok()?;
         self.shared.review.add_ws_interest(stream, 1);
-        PlaneSubscription {
+        Some(PlaneSubscription {
             shared: self.shared.clone(),
             stream: stream.to_owned(),
-        }
+        })
     }
 }
 

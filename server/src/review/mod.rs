@@ -125,6 +125,9 @@ pub struct ReviewCounters {
     pub frames_evicted: u64,
     /// Frames that gave up their volume and linear image for memory.
     pub volumes_dropped: u64,
+    /// Frames recorded without their volume and linear image: the review's share of the
+    /// memory budget was full.
+    pub volumes_not_kept: u64,
     pub planes_computed: u64,
     /// Frames rendered without planes: nobody wanted them, or the stream was frozen.
     pub planes_skipped: u64,
@@ -431,6 +434,9 @@ impl Review {
             if s.is_frozen() {
                 s.counters.frames_not_recorded_frozen += 1;
                 return;
+            }
+            if frame.held.is_none() {
+                s.counters.volumes_not_kept += 1;
             }
             let ev = s.ring.push(frame, arrival_us, b.ring_s, b.ring_mib << 20);
             s.counters.frames_recorded += 1;

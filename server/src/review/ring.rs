@@ -16,6 +16,7 @@ use std::sync::Arc;
 use protocol::Volume;
 use renderer::{Frame, Scene};
 
+use crate::budget::Charge;
 use crate::publish::PublishedFrame;
 
 use super::planes::PublishedPlanes;
@@ -28,11 +29,19 @@ const FRAME_OVERHEAD_BYTES: u64 = 4 << 10;
 pub struct Held {
     pub volume: Arc<Volume>,
     pub rendered: Arc<Frame>,
+    /// Their share of the memory budget, given back when the last clone goes (`None`: not
+    /// under a budget, as in tests).
+    pub charge: Option<Arc<Charge>>,
 }
 
 impl Held {
+    /// What a frame's volume and linear image take.
+    pub fn bytes_of(volume: &Volume, rendered: &Frame) -> u64 {
+        volume.byte_len() as u64 + (rendered.rgba.len() * 4) as u64
+    }
+
     fn bytes(&self) -> u64 {
-        self.volume.byte_len() as u64 + (self.rendered.rgba.len() * 4) as u64
+        Held::bytes_of(&self.volume, &self.rendered)
     }
 }
 
@@ -52,19 +61,21 @@ pub struct CineFrame {
 }
 
 impl CineFrame {
-    /// A frame of `held.volume`'s grid, before the ring sets its time.
+    /// A frame of a volume of grid `dims`, with the volume itself where memory allows,
+    /// before the ring sets its time.
     pub fn new(
         published: Arc<PublishedFrame>,
         scene: Arc<Scene>,
         planes: Option<Arc<PublishedPlanes>>,
-        held: Held,
+        dims: [u32; 3],
+        held: Option<Held>,
     ) -> Self {
         CineFrame {
             published,
             scene,
             planes,
-            dims: held.volume.dims,
-            held: Some(held),
+            dims,
+            held,
             t_us: 0,
         }
     }
@@ -282,10 +293,12 @@ pub(crate) mod tests {
             published,
             Arc::new(Scene::default()),
             None,
-            Held {
+            volume.dims,
+            Some(Held {
                 volume: Arc::new(volume),
                 rendered: Arc::new(rendered),
-            },
+                charge: None,
+            }),
         )
     }
 

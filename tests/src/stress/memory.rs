@@ -460,12 +460,21 @@ pub async fn run(cfg: &MemoryStressConfig) -> Result<MemoryStressReport, StressE
             control[0], control[1], control[2], control[3]
         ),
     );
+    // What the review's cine rings keep after the load stays theirs (within their share of
+    // the budget); everything ingest took comes back.
+    let after = srv.handle.status().memory;
+    let ingest_left = after.used_bytes - after.review_bytes;
     r.check(
         "memory given back",
-        drained && srv.handle.status().memory.used_bytes == 0,
+        drained
+            && ingest_left == 0
+            && after.review_bytes as f64 <= cfg.budget as f64 * server::budget::REVIEW_SHARE,
         format!(
-            "drained {drained}, {} still granted",
-            format_bytes(srv.handle.status().memory.used_bytes)
+            "drained {drained}, {} still granted to ingest; the cine rings keep {} (at most {} of \
+             the budget)",
+            format_bytes(ingest_left),
+            format_bytes(after.review_bytes),
+            server::budget::REVIEW_SHARE
         ),
     );
     r.check("server stops cleanly", srv.stop().await, String::new());
