@@ -586,9 +586,11 @@ impl Auditor {
         &self.cfg
     }
 
-    /// A frame took `secs` of the render thread: it earns audit credit.
-    pub fn rendered(&mut self, secs: f64) {
+    /// A frame took `secs` of the render thread: it earns audit credit, and the totals the API
+    /// shows follow (also between audits, and with auditing off).
+    pub fn rendered(&mut self, secs: f64, audits: &Audits) {
         self.duty.rendered(secs);
+        audits.totals(&self.duty);
     }
 
     /// The stream whose audit is under way.

@@ -163,10 +163,23 @@ pub struct Controller {
     last_upgrade_frame: Option<u64>,
     stable_since: u64,
     consecutive_misses: u32,
+    /// The last frame's measured time (what a probe compares with the budget).
+    last_measured_s: Option<f64>,
+    /// Frames held with no upgrade predicted to fit while the frames took far less than the
+    /// budget (see [`PROBE_IDLE`]).
+    probe_streak: u32,
     calibration: Calibration,
     /// An applied audit not yet reported by a decision: its frame and what it measured.
     audit_note: Option<(u64, String)>,
 }
+
+/// A held point whose frames take at most this share of the upgrade budget, while the cost
+/// model predicts that no more accurate point fits, is probed upwards (the model's prediction
+/// for points it has not seen lately is stale).
+pub const PROBE_IDLE: f64 = 0.5;
+
+/// Frames of such holding before a probe, in units of the upgrade patience.
+pub const PROBE_PATIENCE: u32 = 4;
 
 fn ms(s: f64) -> String {
     format!("{:.1} ms", s * 1e3)
@@ -187,6 +200,8 @@ impl Controller {
             patience,
             frame: 0,
             last_upgrade_frame: None,
+            last_measured_s: None,
+            probe_streak: 0,
             stable_since: 0,
             consecutive_misses: 0,
             calibration: Calibration::new(cfg.calibration.clone()),
@@ -424,15 +439,61 @@ impl Controller {
                 }
                 _ => {
                     self.upgrade_streak = 0;
-                    (
-                        c,
-                        format!(
-                            "hold: {} predicted {} ≤ budget {}",
-                            self.points[c].settings(),
-                            ms(pred(c)),
-                            ms(budget)
-                        ),
-                    )
+                    // The cost model learns only from the settings it sees: held at one point,
+                    // it cannot correct what it predicts for the others (after a slow spell,
+                    // say). When the frames take far less than the budget and yet no upgrade is
+                    // predicted to fit, try the next more accurate point to measure it; if it
+                    // does not hold, the patience doubles as after any undone upgrade.
+                    let pos = allowed.iter().position(|&i| i == c).unwrap_or(0);
+                    let next = pos.checked_sub(1).map(|k| allowed[k]);
+                    let idle = self
+                        .last_measured_s
+                        .filter(|&m| m <= PROBE_IDLE * upgrade_budget);
+                    match (next, idle) {
+                        (Some(u), Some(m)) => {
+                            self.probe_streak += 1;
+                            if self.probe_streak >= PROBE_PATIENCE * self.patience {
+                                self.probe_streak = 0;
+                                (
+                                    u,
+                                    format!(
+                                        "probe: {} measured {} ≤ {:.0} % of the upgrade budget {}, yet {} is predicted {}; trying it to measure it",
+                                        self.points[c].settings(),
+                                        ms(m),
+                                        PROBE_IDLE * 100.0,
+                                        ms(upgrade_budget),
+                                        self.points[u].settings(),
+                                        ms(pred(u))
+                                    ),
+                                )
+                            } else {
+                                (
+                                    c,
+                                    format!(
+                                        "hold: {} predicted {} ≤ budget {}; measured {}, a probe of {} in {} frames",
+                                        self.points[c].settings(),
+                                        ms(pred(c)),
+                                        ms(budget),
+                                        ms(m),
+                                        self.points[u].settings(),
+                                        PROBE_PATIENCE * self.patience - self.probe_streak
+                                    ),
+                                )
+                            }
+                        }
+                        _ => {
+                            self.probe_streak = 0;
+                            (
+                                c,
+                                format!(
+                                    "hold: {} predicted {} ≤ budget {}",
+                                    self.points[c].settings(),
+                                    ms(pred(c)),
+                                    ms(budget)
+                                ),
+                            )
+                        }
+                    }
                 }
             },
         };
@@ -440,6 +501,7 @@ impl Controller {
         let changed = prev.is_some_and(|p| p != choice);
         if changed {
             self.upgrade_streak = 0;
+            self.probe_streak = 0;
             self.consecutive_misses = 0;
             let is_upgrade = prev.is_some_and(|p| choice < p);
             if is_upgrade {
@@ -501,6 +563,7 @@ impl Controller {
             let seen = slices * f64::from(o.settings.slice_distance);
             depth.voxels += DEPTH_WEIGHT * (seen - depth.voxels);
         }
+        self.last_measured_s = Some(o.measured_s);
         if o.measured_s > o.deadline_s {
             self.consecutive_misses += 1;
         } else {
@@ -679,6 +742,60 @@ mod tests {
 
     fn met(log: &[FrameLog]) -> f64 {
         log.iter().filter(|f| f.measured <= f.deadline).count() as f64 / log.len() as f64
+    }
+
+    /// After a slow spell (another process took the machine) the model predicts the finer
+    /// points too slow; held at a coarse one it learns little about them. The probe measures
+    /// the next finer point instead of waiting for the model, and the controller ends where an
+    /// informed one settles, with few misses on the way.
+    #[test]
+    fn after_a_slow_spell_probes_climb_back_to_the_points_that_fit() {
+        let mut ctl = controller(informed());
+        let deadline = 0.040;
+        let req = request(deadline, 1.0, MethodChoice::Auto);
+        // The spell costs per slice (a competing process slows every pass), so the model's
+        // slope is what it learns wrong; at the cheapest point (few slices) the intercept
+        // absorbs the correction and the slope stays high.
+        let run = |ctl: &mut Controller, frames: usize, per_slice_s: f64| {
+            let mut log = Vec::new();
+            for _ in 0..frames {
+                let d = ctl.decide(&req);
+                let n = slices(&d.chosen, 1.0);
+                let t = true_cost(&d.chosen, n) + per_slice_s * f64::from(n);
+                ctl.observe(&Observation {
+                    settings: d.chosen,
+                    slices: n,
+                    pixels: PIXELS,
+                    measured_s: t,
+                    deadline_s: deadline,
+                });
+                log.push((d, t));
+            }
+            log
+        };
+        let slow = run(&mut ctl, 40, 1e-3);
+        let cheapest = slow.last().unwrap().0.chosen;
+        let log = run(&mut ctl, 600, 0.0);
+        let last = log.last().unwrap().0.clone();
+        assert_ne!(last.chosen, cheapest, "still at the cheapest point");
+        assert!(
+            log.iter().any(|(d, _)| d.reason.starts_with("probe:")),
+            "no probe"
+        );
+        // It ends where an informed controller settles: the most accurate point that fits.
+        let mut fresh = controller(informed());
+        let settled = (0..50).map(|_| fresh.decide(&req)).last().unwrap();
+        assert!(
+            last.error_mad_covered <= settled.error_mad_covered * 1.5,
+            "ends at {} ({}), an informed controller at {} ({})",
+            last.chosen,
+            last.error_mad_covered,
+            settled.chosen,
+            settled.error_mad_covered
+        );
+        // Probes that do not fit are undone and become rarer: few misses in all.
+        let misses = log.iter().filter(|(_, t)| *t > deadline).count();
+        assert!(misses <= 10, "{misses} misses in 600 frames");
     }
 
     #[test]

@@ -322,6 +322,17 @@ mod tests {
     }
 
     #[test]
+    fn the_committed_study_output_loads() {
+        // `server demo --frontier docs/frontier.json` is what the READMEs suggest.
+        let all = Frontier::parse_all(include_str!("../../docs/frontier.json")).unwrap();
+        assert!(all.len() >= 4, "{} scene classes", all.len());
+        for f in &all {
+            assert_eq!(f.error_metric, ERROR_METRIC);
+            assert!(f.pareto().len() >= 4, "{}", f.scene_class);
+        }
+    }
+
+    #[test]
     fn older_schemas_are_refused_with_what_to_do() {
         // Files of schema 1 (the study's n + 1 sub-sample count) and 2: both measured the error
         // over all pixels.

@@ -572,7 +572,7 @@ fn report(handle: &ServerHandle) {
     for s in handle.streams() {
         let cur = s.current.map_or_else(|| "-".to_owned(), |c| c.to_string());
         println!(
-            "{}: {:.1} vol/s {:.1} MB/s | recv {} rend {} stale {} rej {} | frame p50 {:.1} ms p99 {:.1} ms | latency p50 {:.1} ms | D {:.1} ms misses {} | {} est. error {:.4} | audits {} measured {:.4}",
+            "{}: {:.1} vol/s {:.1} MB/s | recv {} rend {} stale {} rej {} | frame p50 {:.1} ms p99 {:.1} ms | latency p50 {:.1} ms | D {:.1} ms misses {} | {} est. error {} | audits {}{}",
             s.stream,
             s.volumes_per_s,
             s.mb_per_s,
@@ -586,12 +586,13 @@ fn report(handle: &ServerHandle) {
             s.deadline_s * 1e3,
             s.deadline_misses,
             cur,
-            s.estimated_error_mad_covered.unwrap_or(f64::NAN),
+            s.estimated_error_mad_covered
+                .map_or_else(|| "–".to_owned(), |e| format!("{e:.4}")),
             s.audit.audited,
-            s.audit
-                .last
-                .as_ref()
-                .map_or(f64::NAN, |a| a.measured_error_mad_covered),
+            s.audit.last.as_ref().map_or_else(String::new, |a| format!(
+                " measured {:.4} ({} ×{:.2})",
+                a.measured_error_mad_covered, a.settings, a.error_scale_after
+            )),
         );
     }
 }

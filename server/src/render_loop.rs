@@ -188,7 +188,7 @@ impl RenderThread<'_> {
                 control.controller.predict(&p.settings(), &frame_request),
             )
         });
-        self.auditor.rendered(frame_s);
+        self.auditor.rendered(frame_s, &self.shared.audits);
 
         let frame = self.publish(job, &decision, scene.clone(), frame, image, planes, frame_s);
         let rendered = RenderedFrame {

@@ -394,3 +394,47 @@ async fn message_timeout_stops_tricklers_but_not_busy_senders() {
     assert_eq!(closes.total(), 4, "{closes:?}");
     drop((busy, quiet));
 }
+
+/// The real render loop with the audit on: volumes arrive at a live rate, frames are published,
+/// and in the time between them the audit renders references in bands and records what it
+/// measured, within its duty cycle.
+#[tokio::test]
+async fn the_render_loop_audits_live_frames_within_the_duty_cycle() {
+    let mut cfg = small_config();
+    cfg.audit.duty_cycle = 0.5;
+    // 4 ms a frame plus a cost per slice: a reference (d = 0.125) takes many live frames.
+    let (h, _addr, task) = start(cfg, [0.004, 0.0, 2e-4]).await;
+    let t0 = Instant::now();
+    let mut seq = 0;
+    let stats = loop {
+        h.offer_volume(volume("s", seq, 16), "test");
+        seq += 1;
+        tokio::time::sleep(Duration::from_millis(40)).await;
+        if let Some(s) = h.stream("s")
+            && s.audit.audited >= 2
+        {
+            break s;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(60),
+            "no two audits in 60 s: {:?}",
+            h.stream("s").map(|s| s.audit)
+        );
+    };
+    let a = &stats.audit;
+    let last = a.last.as_ref().expect("the last audit");
+    assert!(last.measured_error_mad_covered.is_finite());
+    assert!(last.pieces >= 1 && last.cost_s > 0.0, "{last:?}");
+    assert_eq!(a.recent.len() as u64, a.audited);
+    assert!(stats.rendered >= 2);
+    let totals = h.status().audit;
+    assert!(totals.enabled);
+    assert!(
+        totals.audit_s <= 0.5 * totals.render_s + 0.1,
+        "audits {:.3} s against {:.3} s of frames",
+        totals.audit_s,
+        totals.render_s
+    );
+    h.shutdown();
+    let _ = task.await;
+}

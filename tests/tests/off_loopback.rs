@@ -583,8 +583,17 @@ async fn memory_budget_is_never_exceeded_and_refusals_keep_the_connection() {
     drop(conns);
     let (_, drained) = tests::drain(&srv.handle, Duration::from_millis(200), WAIT).await;
     assert!(drained);
+    // Ingest gives everything back; what the cine rings keep stays within their share.
     let m = srv.handle.status().memory;
-    assert_eq!(m.used_bytes, 0, "memory not given back: {m:?}");
+    assert_eq!(
+        m.used_bytes - m.review_bytes,
+        0,
+        "memory not given back: {m:?}"
+    );
+    assert!(
+        m.review_bytes as f64 <= m.budget_bytes as f64 * server::budget::REVIEW_SHARE,
+        "{m:?}"
+    );
 
     // /metrics shows the budget, its use and its refusals.
     let text = server::http::metrics::render(
@@ -600,6 +609,7 @@ async fn memory_budget_is_never_exceeded_and_refusals_keep_the_connection() {
         metric(&text, "echo4d_memory_used_bytes{use=\"volumes\"}"),
         Some(0.0)
     );
+    assert!(metric(&text, "echo4d_memory_used_bytes{use=\"review\"}").is_some());
     assert!(
         metric(
             &text,

@@ -135,7 +135,7 @@ fn simulate(
             next_frame = ctl
                 .current()
                 .map(|p| (deadline, ctl.predict(&p.settings(), &req)));
-            auditor.rendered(cost);
+            auditor.rendered(cost, &audits);
             blocked = false;
             let stream = "s".to_owned();
             if auditor.wants(&stream, std::slice::from_ref(&stream)) {
@@ -673,14 +673,13 @@ fn on_a_sharp_tf_with_a_grazing_light_the_measured_error_settles_within_the_boun
             a.error_scale_after
         );
     }
-    // The first frame takes the most accurate point (no cost is known yet); once the costs
-    // are, the controller settles on a point the frontier says meets the bound, and an audit
-    // finds it does not.
-    let a0 = run
-        .audits
-        .iter()
-        .find(|a| a.estimated_error_mad_covered <= bound && a.exceeded)
-        .unwrap_or_else(|| panic!("the frontier is not optimistic here: {:?}", run.audits));
+    // The frontier is optimistic here: the first audit (of the first frame, the most accurate
+    // point, no cost being known yet) measures well above it.
+    let first = &run.audits[0];
+    assert!(
+        first.measured_error_mad_covered > 1.5 * first.frontier_error_mad_covered,
+        "the frontier is not optimistic here: {first:?}"
+    );
     let last = run.frames.last().unwrap().settings;
     let settled: Vec<&AuditRecord> = run.audits.iter().filter(|a| a.settings == last).collect();
     assert!(
@@ -693,8 +692,27 @@ fn on_a_sharp_tf_with_a_grazing_light_the_measured_error_settles_within_the_boun
             .all(|a| a.measured_error_mad_covered <= bound),
         "settled on {last}: {settled:?}"
     );
+    // Wherever the calibrated controller settled on a point the audit then found over the
+    // bound, it refined from there. (With the first audit's stream-wide scale it may also pick
+    // a point within the bound at once.)
+    if let Some(a0) = run
+        .audits
+        .iter()
+        .find(|a| a.estimated_error_mad_covered <= bound && a.exceeded)
+    {
+        assert!(
+            last.slice_distance < a0.settings.slice_distance
+                || last.subsamples > a0.settings.subsamples,
+            "settled on {last} after {a0:?}"
+        );
+    }
+    // The settled frames claim what their audits measure: the frontier's figure times the
+    // audits' scale, not the frontier's alone.
+    let claim = settled.last().unwrap();
     assert!(
-        last.slice_distance < a0.settings.slice_distance
-            || last.subsamples > a0.settings.subsamples
+        (claim.estimated_error_mad_covered - claim.measured_error_mad_covered).abs()
+            <= 0.05 * claim.measured_error_mad_covered,
+        "{claim:?}"
     );
+    assert!(claim.measured_error_mad_covered > 1.5 * claim.frontier_error_mad_covered);
 }
