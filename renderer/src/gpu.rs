@@ -17,7 +17,7 @@ use crate::preintegration::PreintegrationTable;
 use crate::scene::MAX_LIGHTS;
 use crate::scene::{Fidelity, Method};
 use crate::tf_table::TfTable;
-use crate::{FrameStats, RenderError};
+use crate::{FrameInputs, FrameStats, RenderError};
 use bytemuck::{Pod, Zeroable};
 use protocol::{Volume, Voxels};
 use std::collections::HashMap;
@@ -622,17 +622,14 @@ impl GpuBackend {
 
     /// Renders `plan`; returns linear RGBA (finalised with [`FramePlan::finalize_pixel`]) and, when
     /// `light_readback`, the last light buffer of every light.
-    #[allow(clippy::too_many_arguments)]
     pub fn render(
         &mut self,
-        plan: &FramePlan,
-        volume: &Volume,
-        tf: &TfTable,
-        tf_version: u64,
-        pi: Option<&PreintegrationTable>,
+        inputs: &FrameInputs<'_>,
         light_readback: bool,
         stats: &mut FrameStats,
     ) -> Result<(Vec<f32>, Vec<Vec<f32>>), RenderError> {
+        let (plan, volume, tf) = (inputs.plan, inputs.volume, inputs.tf);
+        let (tf_version, pi) = (inputs.tf_version, inputs.pi);
         let max2 = self.limits.max_texture_dimension_2d;
         for v in [plan.width, plan.height] {
             if v > max2 {

@@ -194,6 +194,18 @@ pub fn normalized_voxels(volume: &Volume) -> (Vec<f32>, u64) {
     }
 }
 
+/// What a backend renders a frame from: the plan, the volume, the TF's table and its version
+/// (the key of the backends' caches) and, for the pre-integrated methods, the table of the
+/// frame's segment length.
+#[derive(Debug, Clone, Copy)]
+pub struct FrameInputs<'a> {
+    pub plan: &'a FramePlan,
+    pub volume: &'a Volume,
+    pub tf: &'a TfTable,
+    pub tf_version: u64,
+    pub pi: Option<&'a preintegration::PreintegrationTable>,
+}
+
 /// Owns one backend and the per-scene caches.
 #[derive(Debug)]
 pub struct Renderer {
@@ -320,8 +332,142 @@ impl Renderer {
         scene: &Scene,
         region: Option<Region>,
     ) -> Result<Frame, RenderError> {
-        scene.validate()?;
         let t0 = Instant::now();
+        let (plan, mut stats, version) = self.prepare(volume, scene, region)?;
+        let Some((_, tf)) = &self.tf_cache else {
+            return Err(RenderError::Gpu("TF cache empty".into()));
+        };
+        let pi = preintegration_for(&mut self.pi_cache, &plan, tf, version, &mut stats);
+        let inputs = FrameInputs {
+            plan: &plan,
+            volume,
+            tf,
+            tf_version: version,
+            pi,
+        };
+        let (rgba, light) = execute(&mut self.backend, &inputs, self.light_readback, &mut stats)?;
+        self.last_light = light;
+        stats.render_s = t0.elapsed().as_secs_f64() - stats.upload_s;
+        Ok(Frame {
+            width: plan.width,
+            height: plan.height,
+            rgba,
+            stats,
+        })
+    }
+
+    /// Starts a frame of `volume` with `scene` to be rendered a few steps at a time
+    /// ([`Renderer::render_steps`]), so that a frame far longer than the time between two
+    /// others (a converged reference, say) can be rendered in the gaps. The frame keeps its
+    /// own plan and tables, and on the CPU path its own buffers: frames rendered between its
+    /// pieces do not disturb it.
+    pub fn begin_steps(
+        &mut self,
+        volume: &Volume,
+        scene: &Scene,
+    ) -> Result<SteppedFrame, RenderError> {
+        let (plan, mut stats, version) = self.prepare(volume, scene, None)?;
+        let Some((_, tf)) = &self.tf_cache else {
+            return Err(RenderError::Gpu("TF cache empty".into()));
+        };
+        let pi = preintegration_for(&mut self.pi_cache, &plan, tf, version, &mut stats).cloned();
+        let steps = match &self.backend {
+            Backend::Cpu(_) => cpu::CpuBackend::units(&plan),
+            Backend::Reference | Backend::Gpu(_) => 1,
+        };
+        Ok(SteppedFrame {
+            tf: tf.clone(),
+            tf_version: version,
+            pi,
+            stats,
+            cpu: None,
+            cursor: cpu::Cursor::default(),
+            backend_kind: self.kind(),
+            steps,
+            done: 0,
+            render_s: 0.0,
+            plan,
+        })
+    }
+
+    /// Renders at most `max_steps` more steps of `frame` ([`Renderer::begin_steps`]) and returns
+    /// the frame when its last step is done. `volume` must be the one the frame was begun
+    /// with. The CPU path renders exactly the steps asked for; the other backends render the
+    /// whole frame in the first call (one step).
+    pub fn render_steps(
+        &mut self,
+        frame: &mut SteppedFrame,
+        volume: &Volume,
+        max_steps: u32,
+    ) -> Result<Option<Frame>, RenderError> {
+        if volume.dims != frame.plan.dims {
+            return Err(RenderError::InvalidVolume(format!(
+                "a stepped frame of a {:?} volume continued with a {:?} one",
+                frame.plan.dims, volume.dims
+            )));
+        }
+        if frame.done >= frame.steps {
+            return Err(RenderError::InvalidScene {
+                field: "steps".into(),
+                message: "the stepped frame is already finished".into(),
+            });
+        }
+        let t0 = Instant::now();
+        let rgba = match &self.backend {
+            Backend::Cpu(own) => {
+                let isa = own.isa();
+                let mut cpu = frame.cpu.take().unwrap_or_else(|| {
+                    let mut c = Box::new(cpu::CpuBackend::new());
+                    c.set_isa(isa);
+                    c
+                });
+                let mut cursor = std::mem::take(&mut frame.cursor);
+                let out = cpu.render_units(&frame.inputs(volume), false, &mut cursor, max_steps);
+                frame.cpu = Some(cpu);
+                frame.cursor = cursor;
+                frame.done = frame.cursor.done();
+                match out? {
+                    Some(f) => {
+                        frame.stats.non_finite_voxels = f.non_finite_voxels;
+                        frame.stats.upload_s += f.upload_s;
+                        Some(f.rgba)
+                    }
+                    None => None,
+                }
+            }
+            Backend::Reference | Backend::Gpu(_) => {
+                let inputs = frame.inputs(volume);
+                let mut stats = frame.stats.clone();
+                let (rgba, _) = execute(&mut self.backend, &inputs, false, &mut stats)?;
+                frame.stats = stats;
+                frame.done = frame.steps;
+                Some(rgba)
+            }
+        };
+        frame.render_s += t0.elapsed().as_secs_f64();
+        Ok(rgba.map(|rgba| {
+            // Drop the frame's own buffers with the frame: they were for this frame only.
+            frame.cpu = None;
+            let mut stats = frame.stats.clone();
+            stats.render_s = frame.render_s - stats.upload_s;
+            Frame {
+                width: frame.plan.width,
+                height: frame.plan.height,
+                rgba,
+                stats,
+            }
+        }))
+    }
+
+    /// The plan of `region` of a frame of `volume` with `scene`, the statistics the plan
+    /// decides, and the TF version (the TF cache holds its table).
+    fn prepare(
+        &mut self,
+        volume: &Volume,
+        scene: &Scene,
+        region: Option<Region>,
+    ) -> Result<(FramePlan, FrameStats, u64), RenderError> {
+        scene.validate()?;
         let version = scene.transfer_function.version();
         if self.tf_cache.as_ref().is_none_or(|(v, _)| *v != version) {
             self.tf_cache = Some((version, TfTable::new(&scene.transfer_function)));
@@ -330,7 +476,7 @@ impl Renderer {
             return Err(RenderError::Gpu("TF cache empty".into()));
         };
         let plan = FramePlan::new_region(volume, scene, tf, region)?;
-        let mut stats = FrameStats {
+        let stats = FrameStats {
             slices: plan.total_steps() as u32,
             slices_skipped: plan.n_slabs.saturating_sub(plan.occupied_steps()),
             light_clamped: plan.lights().any(|l| l.clamped),
@@ -347,65 +493,122 @@ impl Renderer {
             pipeline: plan.pipeline,
             ..FrameStats::default()
         };
-        let pi = if plan.method.is_preintegrated() {
-            let delta = plan.d / f64::from(plan.n_sub + 1);
-            let (t, rebuilt, secs) = self.pi_cache.get(tf, version, delta);
-            stats.preintegration_rebuilt = rebuilt;
-            stats.preintegration_build_s = secs;
-            Some(t)
-        } else {
-            None
-        };
-        let rgba = match &mut self.backend {
-            Backend::Cpu(c) => {
-                let f = c.render(&plan, volume, tf, version, pi, self.light_readback)?;
-                stats.non_finite_voxels = f.non_finite_voxels;
-                stats.upload_s = f.upload_s;
-                stats.stage_s = f.stage_s;
-                self.last_light = f.light;
-                f.rgba
-            }
-            Backend::Reference => {
-                let tu = Instant::now();
-                let (data, bad) = normalized_voxels(volume);
-                stats.non_finite_voxels = bad;
-                stats.upload_s = tu.elapsed().as_secs_f64();
-                let vol = reference::CpuVolume {
-                    dims: volume.dims,
-                    data: &data,
-                };
-                let (rgba, light) = reference::render_with_light(&plan, &vol, tf, pi);
-                self.last_light = if self.light_readback {
-                    light
-                        .iter()
-                        .map(|l| l.iter().map(|&v| v as f32).collect())
-                        .collect()
-                } else {
-                    Vec::new()
-                };
-                rgba
-            }
-            Backend::Gpu(g) => {
-                let (rgba, light) = g.render(
-                    &plan,
-                    volume,
-                    tf,
-                    version,
-                    pi,
-                    self.light_readback,
-                    &mut stats,
-                )?;
-                self.last_light = light;
-                rgba
-            }
-        };
-        stats.render_s = t0.elapsed().as_secs_f64() - stats.upload_s;
-        Ok(Frame {
-            width: plan.width,
-            height: plan.height,
-            rgba,
-            stats,
-        })
+        Ok((plan, stats, version))
+    }
+}
+
+/// The pre-integration table of `plan`'s segment length (`None` unless its method is
+/// pre-integrated), from `cache`; records in `stats` whether it was rebuilt.
+fn preintegration_for<'c>(
+    cache: &'c mut PreintegrationCache,
+    plan: &FramePlan,
+    tf: &TfTable,
+    version: u64,
+    stats: &mut FrameStats,
+) -> Option<&'c preintegration::PreintegrationTable> {
+    if !plan.method.is_preintegrated() {
+        return None;
+    }
+    let delta = plan.d / f64::from(plan.n_sub + 1);
+    let (t, rebuilt, secs) = cache.get(tf, version, delta);
+    stats.preintegration_rebuilt = rebuilt;
+    stats.preintegration_build_s = secs;
+    Some(t)
+}
+
+/// Runs a frame on `backend`: linear RGBA and, with `light_readback`, the last light buffers.
+fn execute(
+    backend: &mut Backend,
+    inputs: &FrameInputs<'_>,
+    light_readback: bool,
+    stats: &mut FrameStats,
+) -> Result<(Vec<f32>, Vec<Vec<f32>>), RenderError> {
+    let (plan, volume) = (inputs.plan, inputs.volume);
+    match backend {
+        Backend::Cpu(c) => {
+            let f = c.render(inputs, light_readback)?;
+            stats.non_finite_voxels = f.non_finite_voxels;
+            stats.upload_s = f.upload_s;
+            stats.stage_s = f.stage_s;
+            Ok((f.rgba, f.light))
+        }
+        Backend::Reference => {
+            let tu = Instant::now();
+            let (data, bad) = normalized_voxels(volume);
+            stats.non_finite_voxels = bad;
+            stats.upload_s = tu.elapsed().as_secs_f64();
+            let vol = reference::CpuVolume {
+                dims: volume.dims,
+                data: &data,
+            };
+            let (rgba, light) = reference::render_with_light(plan, &vol, inputs.tf, inputs.pi);
+            let light = if light_readback {
+                light
+                    .iter()
+                    .map(|l| l.iter().map(|&v| v as f32).collect())
+                    .collect()
+            } else {
+                Vec::new()
+            };
+            Ok((rgba, light))
+        }
+        Backend::Gpu(g) => g.render(inputs, light_readback, stats),
+    }
+}
+
+/// A frame rendered a few steps at a time ([`Renderer::begin_steps`]): a step is one slice of
+/// a slicing pass (an eye slab of a pass without light) or a row band of a ray-cast frame on
+/// the CPU path, the whole frame on the other backends.
+#[derive(Debug)]
+pub struct SteppedFrame {
+    plan: FramePlan,
+    tf: TfTable,
+    tf_version: u64,
+    pi: Option<preintegration::PreintegrationTable>,
+    stats: FrameStats,
+    /// The CPU path's buffers of this frame (made at its first step, dropped at its last).
+    cpu: Option<Box<cpu::CpuBackend>>,
+    cursor: cpu::Cursor,
+    backend_kind: BackendKind,
+    steps: u32,
+    done: u32,
+    render_s: f64,
+}
+
+impl SteppedFrame {
+    fn inputs<'a>(&'a self, volume: &'a Volume) -> FrameInputs<'a> {
+        FrameInputs {
+            plan: &self.plan,
+            volume,
+            tf: &self.tf,
+            tf_version: self.tf_version,
+            pi: self.pi.as_ref(),
+        }
+    }
+
+    /// Steps of the whole frame.
+    pub fn steps(&self) -> u32 {
+        self.steps
+    }
+
+    /// Steps rendered so far.
+    pub fn steps_done(&self) -> u32 {
+        self.done
+    }
+
+    /// Viewport pixels of the frame (what one step of a slicing pass walks at most).
+    pub fn pixels(&self) -> u64 {
+        u64::from(self.plan.width) * u64::from(self.plan.height)
+    }
+
+    /// Whether a call renders the steps asked for (the CPU path), rather than the whole frame.
+    pub fn is_granular(&self) -> bool {
+        matches!(self.backend_kind, BackendKind::Cpu)
+    }
+
+    /// Whether every step is rendered.
+    pub fn is_done(&self) -> bool {
+        self.done >= self.steps
     }
 }
 

@@ -41,14 +41,10 @@ fn scenes(method: Method) -> Vec<(String, Scene)> {
         ("above", [0.1, 0.9, 0.4]),
         ("behind", [-0.5, 0.5, -0.7]),
     ] {
-        let mut s = common::scene(method, "sharp", 48);
-        s.viewport.height = 40;
-        s.slice_distance = 0.5;
-        s.subsamples = 1;
-        if let Some(l) = s.lights.first_mut() {
-            l.direction = dir;
-        }
-        out.push((format!("{method}-{name}"), s));
+        out.push((
+            format!("{method}-{name}"),
+            common::sharp_lit(method, 48, 40, dir),
+        ));
     }
     // Two lights from opposite sides through chromatic tissue: each light's grid and the RGB
     // buffer follow the band.
@@ -56,17 +52,7 @@ fn scenes(method: Method) -> Vec<(String, Scene)> {
     s.viewport.height = 40;
     s.slice_distance = 0.5;
     s.subsamples = 1;
-    if let Some(l) = s.lights.first_mut() {
-        // Half the intensity each, so that the lit image stays within [0, 1].
-        l.direction = [0.95, 0.2, 0.25];
-        l.intensity *= 0.5;
-        let mut fill = *l;
-        fill.direction = [-0.5, 0.5, -0.7];
-        s.lights.push(fill);
-    }
-    for p in &mut s.transfer_function.points {
-        p.extinction = Some([0.2, 0.6, 1.0]);
-    }
+    common::two_lights_chromatic(&mut s);
     out.push((format!("{method}-two-lights-chromatic"), s));
     out
 }

@@ -99,9 +99,9 @@ fn main() {
             .trim()
     );
     println!(
-        "| scene | settled on | frontier error | 1st audit: measured | after calibration: claimed | measured (mean of later audits) | audits | audit cost | duty used | frames/s |"
+        "| scene | settled on | frontier error | 1st audit: measured | after calibration: claimed | measured (mean of later audits) | audits | audit cost | duty used | frames/s | deadlines missed |"
     );
-    println!("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|");
+    println!("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
     let rt = tokio::runtime::Runtime::new().expect("tokio runtime");
     for case in cases() {
         if !only.is_empty() && !only.iter().any(|n| n == case.name) {
@@ -177,7 +177,7 @@ async fn run(
     let f4 = |v: Option<f64>| v.map_or_else(|| "–".into(), |v| format!("{v:.4}"));
     let totals = h.status().audit;
     println!(
-        "| {} | {cur} | {} | {} ({}) | {} | {} ({} audits) | {} | {} | {:.3} | {:.1} |",
+        "| {} | {cur} | {} | {} ({}) | {} | {} ({} audits) | {} | {} | {:.3} | {:.1} | {} of {} |",
         case.name,
         f4(s.frontier_error_mad_covered),
         f4(first.map(|r| r.measured_error_mad_covered)),
@@ -196,10 +196,12 @@ async fn run(
         },
         totals.measured_duty_cycle,
         s.rendered as f64 / seconds,
+        s.deadline_misses,
+        s.rendered,
     );
     for r in &a.recent {
         eprintln!(
-            "  {} frame {} {}: measured {:.4} claimed {:.4} (frontier {:.4}) bound {:?} {} bands {:.0} ms {}",
+            "  {} frame {} {}: measured {:.4} claimed {:.4} (frontier {:.4}) bound {:?} {} pieces {:.0} ms {}",
             case.name,
             r.frame,
             r.settings,

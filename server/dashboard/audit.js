@@ -76,7 +76,7 @@
     $('audit-summary').textContent = a.audited + ' audited, ' + a.exceeded + ' over the bound' +
       (a.abandoned ? ', ' + a.abandoned + ' abandoned' : '') +
       (a.mean_ratio == null ? '' : ' · measured/estimated ' + a.mean_ratio.toFixed(2) + ' (geometric mean)') +
-      (a.in_progress ? ' · auditing frame ' + a.in_progress.frame + ' (' + a.in_progress.rows_done + '/' + a.in_progress.rows + ' rows)' : '');
+      (a.in_progress ? ' · auditing frame ' + a.in_progress.frame + ' (' + a.in_progress.steps_done + '/' + a.in_progress.steps + ' slices)' : '');
     renderAudits(a.recent || []);
   };
   (window.echo4dHooks || (window.echo4dHooks = [])).push({ clear, frame: onFrame, stats: onStats });

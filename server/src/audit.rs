@@ -10,18 +10,20 @@
 //! `/metrics` and the dashboard ([`AuditStats`]).
 //!
 //! A reference frame costs many live frames (at `d = 0.125` it walks 8 to 48 times the slices
-//! of a live frame), so the render thread never renders it in one go. It renders it in
-//! horizontal bands ([`renderer::Region`]) in the time it has left between frames:
+//! of a live frame), so the render thread never renders it in one go. It renders it a few
+//! slices at a time ([`crate::render::StepJob`]: the reference keeps its light buffers and its
+//! accumulated image between pieces, so no piece repeats another's work) in the time it has
+//! left between frames:
 //!
-//! - **Slack** ([`slack_s`]): a band may start only if it ends before the next frame must
+//! - **Slack** ([`slack_s`]): a piece may start only if it ends before the next frame must
 //!   start to meet its deadline: before the next expected volume (the stream's period after
 //!   its last arrival, less three jitters) plus what that volume's deadline leaves after the
-//!   predicted frame times of every active stream. A band is sized ([`PiecePlanner`]) to use at
-//!   most `slack_fraction` of it, with a cost model of its own fitted on the bands rendered.
+//!   predicted frame times of every active stream. A piece is sized ([`PiecePlanner`]) to use
+//!   at most `slack_fraction` of it, with a cost model of its own fitted on the pieces rendered.
 //! - **Duty cycle** ([`DutyCycle`]): audit time is at most `duty_cycle` of render time: every
-//!   rendered frame earns `duty_cycle × its time` of credit, every band spends its time, and a
-//!   band starts only on positive credit, so after any run
-//!   `audit time ≤ duty_cycle × render time + one band`.
+//!   rendered frame earns `duty_cycle × its time` of credit, every piece spends its time, and a
+//!   piece starts only on positive credit, so after any run
+//!   `audit time ≤ duty_cycle × render time + one piece`.
 //!
 //! One audit runs at a time, server-wide; streams take turns. Memory: the audited volume and
 //! its reference image (one volume and one frame, server-wide).
@@ -31,13 +33,14 @@ use std::sync::{Arc, Mutex, MutexGuard};
 
 use protocol::Volume;
 use renderer::metrics::{ERROR_METRIC, reference_scene};
-use renderer::{Frame, Region, Scene};
+use renderer::{Frame, Scene};
 use serde::{Deserialize, Serialize};
 
 use crate::calibration::{Applied, AuditOutcome};
 use crate::config::in_range;
 use crate::controller::Decision;
 use crate::cost_model::{COST_NOISE_S, CostModel};
+use crate::render::StepJob;
 use crate::scene::Settings;
 use crate::stats::StreamStats;
 
@@ -59,7 +62,7 @@ pub struct AuditConfig {
     /// Largest share of the render thread's time spent on audits, as a fraction of the time
     /// spent rendering frames ((0, 1]).
     pub duty_cycle: f64,
-    /// A band of a reference frame may use at most this fraction of the slack before the next
+    /// A piece of a reference frame may use at most this fraction of the slack before the next
     /// frame must start ((0, 1]).
     pub slack_fraction: f64,
     /// Slice distance of the references (voxels); absent: the frontier's
@@ -126,7 +129,7 @@ pub struct AuditArgs {
     /// Audit time as a fraction of render time, (0, 1] [default: 0.05].
     #[arg(long, value_name = "FRACTION")]
     pub audit_duty_cycle: Option<f64>,
-    /// Fraction of the slack before the next frame an audit band may use, (0, 1] [default: 0.5].
+    /// Fraction of the slack before the next frame an audit piece may use, (0, 1] [default: 0.5].
     #[arg(long, value_name = "FRACTION")]
     pub audit_slack_fraction: Option<f64>,
     /// Slice distance of the audit's references (voxels) [default: the frontier's].
@@ -197,7 +200,7 @@ pub fn slack_s(streams: &[Outlook]) -> f64 {
         .fold(f64::INFINITY, f64::min)
 }
 
-/// The duty-cycle bound: audit time ≤ `fraction` × render time (+ one band).
+/// The duty-cycle bound: audit time ≤ `fraction` × render time (+ one piece).
 #[derive(Debug, Clone, PartialEq)]
 pub struct DutyCycle {
     fraction: f64,
@@ -249,20 +252,20 @@ impl DutyCycle {
     }
 }
 
-/// The cost of a band of a reference frame: `t ≈ a + b·S + c·S·P` (`S` slices, `P` pixels),
-/// the controller's [`CostModel`] (RLS with forgetting) on regressors of its own: a band of a
-/// few rows at a fine `d` pays the per-slice work (one fork-join per slice on the CPU path)
-/// whatever its size.
+/// The cost of a piece of a reference frame: `t ≈ a + b·S + c·S·P` (`S` steps, i.e. slices,
+/// of the reference, `P` its pixels), the controller's [`CostModel`] (RLS with forgetting) on
+/// regressors of its own: a piece pays a fixed cost (the call, one fork-join per slice on the
+/// CPU path) besides its slices.
 #[derive(Debug, Clone)]
 pub struct PiecePlanner {
     model: CostModel,
 }
 
-/// Forgetting of the band cost model: reference bands are few, keep most of what they said.
+/// Forgetting of the piece cost model: reference pieces are few, keep most of what they said.
 const PIECE_FORGETTING: f64 = 0.95;
 
-fn piece_features(slices: f64, pixels: u64) -> [f64; 3] {
-    let s = slices.max(1.0);
+fn piece_features(steps: u32, pixels: u64) -> [f64; 3] {
+    let s = f64::from(steps.max(1));
     [1.0, s * 1e-3, s * pixels as f64 * 1e-6]
 }
 
@@ -270,34 +273,27 @@ impl PiecePlanner {
     /// `per_slice_pixel_s`: seconds per million slice-pixels to start from (the stream's own
     /// cost model knows it for live frames).
     pub fn new(per_slice_pixel_s: f64) -> Self {
-        // 1 ms a band and 10 µs a slice before anything is measured: pessimistic on a fast
-        // machine, so the first band is small; each band refits.
+        // 1 ms a piece and 10 µs a slice before anything is measured: pessimistic on a fast
+        // machine, so the first piece is small; each piece refits.
         let prior = [1e-3, 1e-2, per_slice_pixel_s.max(COST_NOISE_S * 1e-3)];
         PiecePlanner {
             model: CostModel::new(prior, PIECE_FORGETTING),
         }
     }
 
-    /// Predicted seconds of a band of `pixels` pixels through `slices` slices.
-    pub fn predict(&self, slices: f64, pixels: u64) -> f64 {
-        self.model.predict(&piece_features(slices, pixels))
+    /// Predicted seconds of `steps` steps of a frame of `pixels` pixels.
+    pub fn predict(&self, steps: u32, pixels: u64) -> f64 {
+        self.model.predict(&piece_features(steps, pixels))
     }
 
-    /// The most rows (of `width` pixels, at most `rows_left`) predicted to take at most
-    /// `allowed_s`; `None` when not even one row is.
-    pub fn rows_within(
-        &self,
-        allowed_s: f64,
-        width: u32,
-        rows_left: u32,
-        slices: f64,
-    ) -> Option<u32> {
-        let fits =
-            |rows: u32| self.predict(slices, u64::from(width) * u64::from(rows)) <= allowed_s;
-        if rows_left == 0 || !fits(1) {
+    /// The most steps (at most `steps_left`) of a frame of `pixels` pixels predicted to take at
+    /// most `allowed_s`; `None` when not even one is.
+    pub fn steps_within(&self, allowed_s: f64, steps_left: u32, pixels: u64) -> Option<u32> {
+        let fits = |steps: u32| self.predict(steps, pixels) <= allowed_s;
+        if steps_left == 0 || !fits(1) {
             return None;
         }
-        let (mut lo, mut hi) = (1u32, rows_left);
+        let (mut lo, mut hi) = (1u32, steps_left);
         while lo < hi {
             let mid = lo + (hi - lo).div_ceil(2);
             if fits(mid) {
@@ -309,9 +305,9 @@ impl PiecePlanner {
         Some(lo)
     }
 
-    /// A band of `pixels` pixels through `slices` slices took `secs`.
-    pub fn learn(&mut self, slices: f64, pixels: u64, secs: f64) {
-        self.model.update(&piece_features(slices, pixels), secs);
+    /// `steps` steps of a frame of `pixels` pixels took `secs`.
+    pub fn learn(&mut self, steps: u32, pixels: u64, secs: f64) {
+        self.model.update(&piece_features(steps, pixels), secs);
     }
 }
 
@@ -358,7 +354,7 @@ pub struct AuditRecord {
     /// The audits' correction of the frontier's error for these settings after this audit.
     pub error_scale_after: f64,
     pub reference_slice_distance: f32,
-    /// Bands the reference was rendered in, and their total render-thread time.
+    /// Pieces the reference was rendered in, and their total render-thread time.
     pub pieces: u32,
     pub cost_s: f64,
     /// Server uptime when the audit started and when it finished (seconds).
@@ -370,8 +366,9 @@ pub struct AuditRecord {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct AuditProgress {
     pub frame: u64,
-    pub rows_done: u32,
-    pub rows: u32,
+    /// Steps (slices) of the reference rendered, of `steps`.
+    pub steps_done: u32,
+    pub steps: u32,
     pub pieces: u32,
 }
 
@@ -518,10 +515,10 @@ impl Audits {
     }
 }
 
-/// A band of the reference to render now.
+/// A piece of the reference to render now: its next `steps` steps.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Piece {
-    pub region: Region,
+    pub steps: u32,
 }
 
 /// An audit under way.
@@ -530,13 +527,29 @@ struct Job {
     cand: Candidate,
     reference: Scene,
     reference_d: f32,
-    rgba: Vec<f32>,
-    rows_done: u32,
+    /// The reference's stepped frame (begun by the render thread at the first piece).
+    steps: Option<StepJob>,
+    /// The reference's slices, estimated from the frame's depth (what a renderer that renders
+    /// a frame only whole is modelled with).
+    slices: u32,
     pieces: u32,
     cost_s: f64,
-    /// Slices of the reference (known after its first band; estimated before).
-    slices: f64,
     started_s: f64,
+}
+
+impl Job {
+    fn progress(&self) -> AuditProgress {
+        let (steps_done, steps) = self
+            .steps
+            .as_ref()
+            .map_or((0, 0), |s| (s.steps_done(), s.steps()));
+        AuditProgress {
+            frame: self.cand.decision.frame,
+            steps_done,
+            steps,
+            pieces: self.pieces,
+        }
+    }
 }
 
 /// What a finished audit gives back: the record and what the calibration takes.
@@ -554,12 +567,12 @@ pub enum Idle {
     NoJob,
     /// The duty cycle is spent until more frames are rendered.
     NoCredit,
-    /// Not even one row fits in the slack now.
+    /// Not even one step fits in the slack now.
     NoSlack,
 }
 
-/// The render thread's audit state: the duty cycle, the band cost model, the audit under way
-/// and whose turn is next. Pure bookkeeping: the caller renders the bands and keeps the clock,
+/// The render thread's audit state: the duty cycle, the piece cost model, the audit under way
+/// and whose turn is next. Pure bookkeeping: the caller renders the pieces and keeps the clock,
 /// so the scheduling is tested on a virtual clock.
 #[derive(Debug)]
 pub struct Auditor {
@@ -616,7 +629,7 @@ impl Auditor {
     }
 
     /// Starts auditing `cand` at reference distance `reference_d`. `per_slice_pixel_s` seeds
-    /// the band cost model the first time (the stream's cost model for live frames).
+    /// the piece cost model the first time (the stream's cost model for live frames).
     pub fn start(
         &mut self,
         cand: Candidate,
@@ -626,11 +639,12 @@ impl Auditor {
         audits: &Audits,
     ) {
         let reference = reference_scene(&cand.scene, reference_d);
-        let (w, h) = (cand.frame.width, cand.frame.height);
-        // The depth the frame walked, at the reference's d (refined by the first band).
+        // The depth the frame walked, at the reference's d.
         let depth =
             f64::from(cand.frame.stats.slices.max(1)) * f64::from(cand.scene.slice_distance);
-        let slices = (depth / f64::from(reference_d.max(1e-3))).ceil().max(1.0);
+        let slices = (depth / f64::from(reference_d.max(1e-3)))
+            .ceil()
+            .clamp(1.0, 1e6) as u32;
         if self.planner.is_none() {
             self.planner = Some(PiecePlanner::new(per_slice_pixel_s));
         }
@@ -638,11 +652,10 @@ impl Auditor {
         self.job = Some(Job {
             reference,
             reference_d,
-            rgba: vec![0.0; w as usize * h as usize * 4],
-            rows_done: 0,
+            steps: None,
+            slices,
             pieces: 0,
             cost_s: 0.0,
-            slices,
             started_s: now_s,
             cand,
         });
@@ -653,53 +666,60 @@ impl Auditor {
 
     /// The audit under way, as the API shows it.
     pub fn progress(&self) -> Option<(String, AuditProgress)> {
-        self.job.as_ref().map(|j| {
-            (
-                j.cand.stream.clone(),
-                AuditProgress {
-                    frame: j.cand.decision.frame,
-                    rows_done: j.rows_done,
-                    rows: j.cand.frame.height,
-                    pieces: j.pieces,
-                },
-            )
-        })
+        self.job
+            .as_ref()
+            .map(|j| (j.cand.stream.clone(), j.progress()))
     }
 
-    /// The next band to render within `slack_s`, or why there is none now. A perspective frame
-    /// is rendered whole (its rays fan out from the viewport's centre), so only when it all fits.
+    /// The reference still to be begun ([`Auditor::begun`]): its volume and scene.
+    pub fn to_begin(&self) -> Option<(&Volume, &Scene)> {
+        self.job
+            .as_ref()
+            .filter(|j| j.steps.is_none())
+            .map(|j| (&*j.cand.volume, &j.reference))
+    }
+
+    /// The renderer began the reference's stepped frame.
+    pub fn begun(&mut self, steps: StepJob) {
+        if let Some(j) = &mut self.job {
+            j.steps = Some(steps);
+        }
+    }
+
+    /// The next piece to render within `slack_s`, or why there is none now. A renderer that
+    /// renders a frame only whole ([`StepJob::is_granular`]) gets it only when it all fits.
     pub fn next_piece(&self, slack_s: f64) -> Result<Piece, Idle> {
         let job = self.job.as_ref().ok_or(Idle::NoJob)?;
+        let steps = job.steps.as_ref().ok_or(Idle::NoJob)?;
         if !self.duty.has_credit() {
             return Err(Idle::NoCredit);
         }
         let planner = self.planner.as_ref().ok_or(Idle::NoJob)?;
         let allowed = slack_s * self.cfg.slack_fraction;
-        let (w, h) = (job.cand.frame.width, job.cand.frame.height);
-        let left = h - job.rows_done;
-        let rows = if job.reference.camera.projection == renderer::Projection::Perspective {
-            (planner.predict(job.slices, u64::from(w) * u64::from(h)) <= allowed).then_some(h)
+        let left = steps.steps_left();
+        let n = if steps.is_granular() {
+            planner.steps_within(allowed, left, steps.pixels())
         } else {
-            planner.rows_within(allowed, w, left, job.slices)
+            (planner.predict(job.slices, steps.pixels()) <= allowed).then_some(left)
         };
-        rows.map(|rows| Piece {
-            region: Region::rows(w, job.rows_done, rows),
-        })
-        .ok_or(Idle::NoSlack)
+        n.map(|steps| Piece { steps }).ok_or(Idle::NoSlack)
     }
 
-    /// The volume and reference scene the band is rendered from.
-    pub fn inputs(&self) -> Option<(&Volume, &Scene)> {
-        self.job.as_ref().map(|j| (&*j.cand.volume, &j.reference))
+    /// The volume and the stepped frame the next piece is rendered from.
+    pub fn stepping(&mut self) -> Option<(&Volume, &mut StepJob)> {
+        let j = self.job.as_mut()?;
+        let steps = j.steps.as_mut()?;
+        Some((&*j.cand.volume, steps))
     }
 
-    /// A band was rendered in `secs`; when it was the last one, the audit's result. The result
-    /// is also recorded in `audits`; the caller gives `outcome` to the stream's controller and
-    /// reports what it did with [`Auditor::applied`].
+    /// A piece was rendered in `secs` (`done`: `steps` steps, and the reference when they were
+    /// its last); when it was the last, the audit's result. The result is also recorded in
+    /// `audits`; the caller gives `outcome` to the stream's controller and reports what it did
+    /// with [`Auditor::applied`].
     pub fn piece_done(
         &mut self,
-        piece: &Piece,
-        band: &Frame,
+        steps: u32,
+        reference: Option<&Frame>,
         secs: f64,
         now_s: f64,
         audits: &Audits,
@@ -707,41 +727,32 @@ impl Auditor {
         self.duty.spent(secs);
         audits.totals(&self.duty);
         let job = self.job.as_mut()?;
-        let r = piece.region;
-        let w = job.cand.frame.width as usize;
-        let fits = band.width == r.width
-            && band.height == r.height
-            && band.rgba.len() == r.pixels() as usize * 4
-            && r.y == job.rows_done
-            && r.width as usize == w;
-        if !fits {
-            tracing::warn!(stream = %job.cand.stream, ?r, "audit band of the wrong shape, audit abandoned");
+        let Some(job_steps) = &job.steps else {
             return self.abandon(audits, secs);
-        }
-        let at = r.y as usize * w * 4;
-        job.rgba[at..at + band.rgba.len()].copy_from_slice(&band.rgba);
-        job.rows_done += r.height;
+        };
+        let pixels = job_steps.pixels();
+        let modelled = if job_steps.is_granular() {
+            steps
+        } else {
+            job.slices
+        };
         job.pieces += 1;
         job.cost_s += secs;
-        job.slices = f64::from(band.stats.slices.max(1));
-        if let Some(p) = self.planner.as_mut() {
-            p.learn(job.slices, r.pixels(), secs);
+        if let Some(p) = self.planner.as_mut()
+            && steps > 0
+        {
+            p.learn(modelled, pixels, secs);
         }
-        let done = job.rows_done >= job.cand.frame.height;
         let stream = job.cand.stream.clone();
-        let progress = Some(AuditProgress {
-            frame: job.cand.decision.frame,
-            rows_done: job.rows_done,
-            rows: job.cand.frame.height,
-            pieces: job.pieces,
-        });
-        audits.progress(&stream, progress.filter(|_| !done), secs);
-        if !done {
+        let progress = job.progress();
+        let Some(reference) = reference else {
+            audits.progress(&stream, Some(progress), secs);
             return None;
-        }
+        };
+        audits.progress(&stream, None, secs);
         let job = self.job.take()?;
         let f = &job.cand.frame;
-        let measured = match renderer::metrics::error(f.width, f.height, &f.rgba, &job.rgba) {
+        let measured = match renderer::metrics::error(f.width, f.height, &f.rgba, &reference.rgba) {
             Ok(e) => e,
             Err(e) => {
                 tracing::warn!(stream = %stream, error = %e, "audit: frame and reference differ in size");

@@ -1,10 +1,10 @@
 //! Building the configured renderer on the render thread.
 
 use protocol::Volume;
-use renderer::{Frame, Region, Renderer, Scene};
+use renderer::{Frame, Renderer, Scene};
 
 use crate::config::BackendChoice;
-use crate::render::{FrameRenderer, RenderFailure, SyntheticRenderer};
+use crate::render::{FrameRenderer, RenderFailure, StepJob, SyntheticRenderer};
 use crate::render_loop::RendererFactory;
 
 /// Cost model of the synthetic renderer when chosen from the command line.
@@ -19,14 +19,30 @@ impl FrameRenderer for Renderer {
         Renderer::render(self, volume, scene).map_err(|e| RenderFailure::Render(e.to_string()))
     }
 
-    fn render_region(
-        &mut self,
-        volume: &Volume,
-        scene: &Scene,
-        region: Region,
-    ) -> Result<Frame, RenderFailure> {
-        Renderer::render_region(self, volume, scene, Some(region))
+    fn begin_steps(&mut self, volume: &Volume, scene: &Scene) -> Result<StepJob, RenderFailure> {
+        Renderer::begin_steps(self, volume, scene)
+            .map(|f| StepJob::stepped(scene, f))
             .map_err(|e| RenderFailure::Render(e.to_string()))
+    }
+
+    fn render_steps(
+        &mut self,
+        job: &mut StepJob,
+        volume: &Volume,
+        max_steps: u32,
+    ) -> Result<Option<Frame>, RenderFailure> {
+        if max_steps == 0 || job.is_done() {
+            return Ok(None);
+        }
+        let Some(frame) = job.frame_mut() else {
+            return Err(RenderFailure::Render(
+                "a stepped frame begun by another renderer".into(),
+            ));
+        };
+        let out = Renderer::render_steps(self, frame, volume, max_steps)
+            .map_err(|e| RenderFailure::Render(e.to_string()));
+        job.sync();
+        out
     }
 }
 

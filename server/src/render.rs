@@ -9,7 +9,7 @@
 use std::time::{Duration, Instant};
 
 use protocol::Volume;
-use renderer::{Frame, FrameStats, Region, Scene};
+use renderer::{Frame, FrameStats, Scene};
 use thiserror::Error;
 
 use crate::cost_model::{cost_features, diagonal_slices};
@@ -29,45 +29,127 @@ pub trait FrameRenderer {
     /// Backend in words, for the status page ("gpu: NVIDIA …", "cpu: 2 threads", "synthetic …").
     fn describe(&self) -> String;
     fn render(&mut self, volume: &Volume, scene: &Scene) -> Result<Frame, RenderFailure>;
-    /// `region` of the frame (`renderer::Renderer::render_region`): the audit renders its
-    /// references in bands between live frames. This default renders the whole frame and
-    /// crops it (right, but each band costs a whole frame); the real renderer renders the
-    /// region alone.
-    fn render_region(
+    /// Starts `scene`'s frame of `volume` to be rendered a few steps at a time
+    /// ([`FrameRenderer::render_steps`]): the audit renders its converged references so, in
+    /// the time left between live frames. This default makes one step of the whole frame.
+    fn begin_steps(&mut self, volume: &Volume, scene: &Scene) -> Result<StepJob, RenderFailure> {
+        let _ = volume;
+        Ok(StepJob::whole(scene))
+    }
+
+    /// Renders at most `max_steps` more steps of `job` and returns the frame when its last
+    /// step is done. This default renders the whole frame in the first call.
+    fn render_steps(
         &mut self,
+        job: &mut StepJob,
         volume: &Volume,
-        scene: &Scene,
-        region: Region,
-    ) -> Result<Frame, RenderFailure> {
-        let whole = self.render(volume, scene)?;
-        crop(&whole, region)
+        max_steps: u32,
+    ) -> Result<Option<Frame>, RenderFailure> {
+        if max_steps == 0 || job.is_done() {
+            return Ok(None);
+        }
+        let f = self.render(volume, &job.scene)?;
+        job.done = job.steps;
+        Ok(Some(f))
     }
 }
 
-/// `region` of `frame`, as a frame of its own.
-pub fn crop(frame: &Frame, region: Region) -> Result<Frame, RenderFailure> {
-    let (w, h) = (frame.width, frame.height);
-    if region.width == 0
-        || region.height == 0
-        || region.x.saturating_add(region.width) > w
-        || region.y.saturating_add(region.height) > h
-        || frame.rgba.len() != w as usize * h as usize * 4
-    {
-        return Err(RenderFailure::Render(format!(
-            "region {region:?} leaves the {w}x{h} frame"
-        )));
+/// A frame rendered a few steps at a time between other frames ([`FrameRenderer::begin_steps`]).
+/// A step is a slice of the frame on the renderer's CPU path; `granular: false` means the
+/// renderer renders the whole frame in one call (a GPU: fast enough for that).
+#[derive(Debug)]
+pub struct StepJob {
+    scene: Scene,
+    steps: u32,
+    done: u32,
+    pixels: u64,
+    granular: bool,
+    /// The renderer's own stepped frame (`None`: the steps are only counted).
+    frame: Option<Box<renderer::SteppedFrame>>,
+}
+
+impl StepJob {
+    /// One step: the whole frame.
+    pub fn whole(scene: &Scene) -> Self {
+        StepJob {
+            scene: scene.clone(),
+            steps: 1,
+            done: 0,
+            pixels: u64::from(scene.viewport.width) * u64::from(scene.viewport.height),
+            granular: false,
+            frame: None,
+        }
     }
-    let mut rgba = Vec::with_capacity(region.pixels() as usize * 4);
-    for y in region.y..region.y + region.height {
-        let row = (y as usize * w as usize + region.x as usize) * 4;
-        rgba.extend_from_slice(&frame.rgba[row..row + region.width as usize * 4]);
+
+    /// `steps` steps that the caller counts off ([`StepJob::advance`]): stand-in renderers.
+    pub fn counted(scene: &Scene, steps: u32) -> Self {
+        StepJob {
+            steps: steps.max(1),
+            granular: true,
+            ..StepJob::whole(scene)
+        }
     }
-    Ok(Frame {
-        width: region.width,
-        height: region.height,
-        rgba,
-        stats: frame.stats.clone(),
-    })
+
+    /// The renderer's stepped frame of `scene`.
+    pub fn stepped(scene: &Scene, frame: renderer::SteppedFrame) -> Self {
+        StepJob {
+            steps: frame.steps().max(1),
+            pixels: frame.pixels(),
+            granular: frame.is_granular(),
+            frame: Some(Box::new(frame)),
+            ..StepJob::whole(scene)
+        }
+    }
+
+    pub fn scene(&self) -> &Scene {
+        &self.scene
+    }
+
+    /// Steps of the whole frame.
+    pub fn steps(&self) -> u32 {
+        self.steps
+    }
+
+    pub fn steps_done(&self) -> u32 {
+        self.done
+    }
+
+    pub fn steps_left(&self) -> u32 {
+        self.steps - self.done
+    }
+
+    /// Viewport pixels of the frame.
+    pub fn pixels(&self) -> u64 {
+        self.pixels
+    }
+
+    /// Whether a call renders the steps asked for (else the whole frame at once).
+    pub fn is_granular(&self) -> bool {
+        self.granular
+    }
+
+    pub fn is_done(&self) -> bool {
+        self.done >= self.steps
+    }
+
+    /// Counts off at most `n` steps; the steps counted.
+    pub fn advance(&mut self, n: u32) -> u32 {
+        let k = n.min(self.steps_left());
+        self.done += k;
+        k
+    }
+
+    /// The renderer's stepped frame, for the renderer that began it.
+    pub(crate) fn frame_mut(&mut self) -> Option<&mut renderer::SteppedFrame> {
+        self.frame.as_deref_mut()
+    }
+
+    /// Takes the renderer's count after a call.
+    pub(crate) fn sync(&mut self) {
+        if let Some(f) = &self.frame {
+            self.done = f.steps_done().min(self.steps);
+        }
+    }
 }
 
 /// Maximum-intensity projection along z with the frame's slice distance, taking as long as the
@@ -92,10 +174,6 @@ impl SyntheticRenderer {
     /// The time a frame should take under the cost model.
     pub fn modelled_time(&self, volume: &Volume, scene: &Scene) -> f64 {
         let pixels = u64::from(scene.viewport.width) * u64::from(scene.viewport.height);
-        self.modelled_pixels_time(volume, scene, pixels)
-    }
-
-    fn modelled_pixels_time(&self, volume: &Volume, scene: &Scene, pixels: u64) -> f64 {
         let phi = cost_features(&Settings::of(scene), Self::slices(volume, scene), pixels);
         (0..3).map(|i| self.cost[i] * phi[i]).sum::<f64>().max(0.0)
     }
@@ -129,20 +207,40 @@ impl FrameRenderer for SyntheticRenderer {
         format!("synthetic (MIP, cost model {:?})", self.cost)
     }
 
+    /// The projection, in the modelled time.
     fn render(&mut self, volume: &Volume, scene: &Scene) -> Result<Frame, RenderFailure> {
-        let whole = Region::whole(scene.viewport.width, scene.viewport.height);
-        self.render_region(volume, scene, whole)
+        let t0 = Instant::now();
+        let target = self.modelled_time(volume, scene);
+        let mut f = Self::frame(volume, scene);
+        Self::sleep_until(t0, target);
+        f.stats.render_s = t0.elapsed().as_secs_f64();
+        Ok(f)
     }
 
-    /// The rows and columns of `region` of the projection, in the modelled time of its pixels.
-    fn render_region(
+    /// One step a slice: each piece takes its share of the modelled time.
+    fn begin_steps(&mut self, volume: &Volume, scene: &Scene) -> Result<StepJob, RenderFailure> {
+        Ok(StepJob::counted(scene, Self::slices(volume, scene) as u32))
+    }
+
+    fn render_steps(
         &mut self,
+        job: &mut StepJob,
         volume: &Volume,
-        scene: &Scene,
-        region: Region,
-    ) -> Result<Frame, RenderFailure> {
+        max_steps: u32,
+    ) -> Result<Option<Frame>, RenderFailure> {
         let t0 = Instant::now();
-        let whole = Frame {
+        let k = job.advance(max_steps);
+        let share = f64::from(k) / f64::from(job.steps());
+        let target = self.modelled_time(volume, job.scene()) * share;
+        let out = (k > 0 && job.is_done()).then(|| Self::frame(volume, job.scene()));
+        Self::sleep_until(t0, target);
+        Ok(out)
+    }
+}
+
+impl SyntheticRenderer {
+    fn frame(volume: &Volume, scene: &Scene) -> Frame {
+        Frame {
             width: scene.viewport.width,
             height: scene.viewport.height,
             rgba: SyntheticRenderer::project(volume, scene),
@@ -150,15 +248,14 @@ impl FrameRenderer for SyntheticRenderer {
                 slices: Self::slices(volume, scene) as u32,
                 ..FrameStats::default()
             },
-        };
-        let mut part = crop(&whole, region)?;
-        let target = self.modelled_pixels_time(volume, scene, region.pixels());
-        let spent = t0.elapsed().as_secs_f64();
-        if target > spent {
-            std::thread::sleep(Duration::from_secs_f64(target - spent));
         }
-        part.stats.render_s = t0.elapsed().as_secs_f64();
-        Ok(part)
+    }
+
+    fn sleep_until(t0: Instant, target_s: f64) {
+        let spent = t0.elapsed().as_secs_f64();
+        if target_s > spent {
+            std::thread::sleep(Duration::from_secs_f64(target_s - spent));
+        }
     }
 }
 
@@ -184,26 +281,16 @@ mod tests {
         assert!(f.stats.render_s >= 0.02, "{}", f.stats.render_s);
         // ⌈√(3·8²)⌉ = 14 slices through the volume at d = 1.
         assert_eq!(f.stats.slices, 14);
-        // A region is the frame's pixels there, in the time of its pixels.
-        let band = r
-            .render_region(&vol, &scene, Region::rows(8, 3, 2))
-            .unwrap();
-        assert_eq!((band.width, band.height), (8, 2));
-        assert_eq!(band.rgba[..], f.rgba[3 * 8 * 4..5 * 8 * 4]);
-        assert!(
-            r.render_region(&vol, &scene, Region::rows(8, 7, 2))
-                .is_err()
-        );
-        let c = crop(
-            &f,
-            Region {
-                x: 3,
-                y: 4,
-                width: 1,
-                height: 1,
-            },
-        )
-        .unwrap();
-        assert_eq!(c.rgba, vec![1.0, 1.0, 1.0, 1.0]);
+        // In steps: one a slice, each piece its share of the time, the frame at the last.
+        let mut job = r.begin_steps(&vol, &scene).unwrap();
+        assert_eq!((job.steps(), job.is_granular()), (14, true));
+        let t0 = Instant::now();
+        assert!(r.render_steps(&mut job, &vol, 7).unwrap().is_none());
+        assert!(t0.elapsed().as_secs_f64() >= 0.01);
+        assert_eq!(job.steps_done(), 7);
+        let last = r.render_steps(&mut job, &vol, 100).unwrap().unwrap();
+        assert_eq!(last.rgba, f.rgba);
+        assert!(job.is_done());
+        assert!(r.render_steps(&mut job, &vol, 1).unwrap().is_none());
     }
 }

@@ -4,12 +4,12 @@
 //! (part of the frame's time, so the controller accounts for them), tells the controller what
 //! that took, and publishes the frame (to subscribers, the board and the review's cine ring).
 //! Between frames it runs the review's refine requests (no deadline applies to them). In the
-//! time left before the next frame must start it audits a recent frame, one
-//! band of its reference at a time ([`crate::audit`]), and gives what the audit measured to
-//! that stream's controller.
+//! time left before the next frame must start it audits a recent frame, a few slices of its
+//! reference at a time ([`crate::audit`]), and gives what the audit measured to that stream's
+//! controller.
 //!
 //! It never waits on a subscriber (broadcast) and holds no lock while it renders. On shutdown
-//! it finishes the frame (or audit band) in flight and returns.
+//! it finishes the frame (or audit piece) in flight and returns.
 
 use std::collections::BTreeMap;
 use std::panic::AssertUnwindSafe;
@@ -96,7 +96,7 @@ struct RenderThread<'a> {
     frames: &'a broadcast::Sender<Arc<PublishedFrame>>,
     controls: BTreeMap<String, StreamControl>,
     auditor: Auditor,
-    /// No audit band fitted the slack since the last frame: wait for the next volume.
+    /// No audit piece fitted the slack since the last frame: wait for the next volume.
     audit_blocked: bool,
 }
 
@@ -122,7 +122,7 @@ impl RenderThread<'_> {
                     return;
                 }
                 if audit_now {
-                    self.audit_band();
+                    self.audit_piece();
                 } else {
                     self.auditor
                         .give_up(self.shared.uptime_s(), false, &self.shared.audits);
@@ -283,11 +283,29 @@ impl RenderThread<'_> {
         v
     }
 
-    /// One band of the audit's reference, if one fits in the slack now.
-    fn audit_band(&mut self) {
+    /// One piece of the audit's reference, if one fits in the slack now.
+    fn audit_piece(&mut self) {
         let audits = &self.shared.audits;
         if self.auditor.give_up(self.shared.uptime_s(), false, audits) {
             return;
+        }
+        if let Some((volume, scene)) = self.auditor.to_begin() {
+            // Planning the reference's frame is cheap (no slices are rendered).
+            let renderer = &mut *self.renderer;
+            match std::panic::catch_unwind(AssertUnwindSafe(|| renderer.begin_steps(volume, scene)))
+            {
+                Ok(Ok(job)) => self.auditor.begun(job),
+                Ok(Err(e)) => {
+                    tracing::warn!(error = %e, "audit reference refused by the renderer");
+                    self.auditor.give_up(0.0, true, audits);
+                    return;
+                }
+                Err(_) => {
+                    tracing::error!("renderer panicked planning an audit reference");
+                    self.auditor.give_up(0.0, true, audits);
+                    return;
+                }
+            }
         }
         let piece = match self.auditor.next_piece(slack_s(&self.outlook())) {
             Ok(p) => p,
@@ -296,19 +314,24 @@ impl RenderThread<'_> {
                 return;
             }
         };
-        let Some((volume, scene)) = self.auditor.inputs() else {
+        let Some((volume, job)) = self.auditor.stepping() else {
             return;
         };
         let renderer = &mut *self.renderer;
+        let before = job.steps_done();
         let t0 = Instant::now();
         let result = std::panic::catch_unwind(AssertUnwindSafe(|| {
-            renderer.render_region(volume, scene, piece.region)
+            renderer.render_steps(job, volume, piece.steps)
         }));
+        let steps = job.steps_done().saturating_sub(before);
         let secs = t0.elapsed().as_secs_f64();
         match result {
-            Ok(Ok(band)) => {
+            Ok(Ok(reference)) => {
                 let now = self.shared.uptime_s();
-                if let Some(done) = self.auditor.piece_done(&piece, &band, secs, now, audits) {
+                if let Some(done) =
+                    self.auditor
+                        .piece_done(steps, reference.as_ref(), secs, now, audits)
+                {
                     self.finish_audit(done);
                 }
             }

@@ -41,9 +41,9 @@ use crate::preintegration::PreintegrationTable;
 use crate::reference::binomial;
 use crate::scene::{Fidelity, MAX_LIGHTS, MAX_SUBSAMPLES};
 use crate::tf_table::TfTable;
-use crate::{RenderError, StageSeconds};
+use crate::{FrameInputs, RenderError, StageSeconds};
 use multiversion::multiversion;
-use protocol::{Volume, Voxels};
+use protocol::Voxels;
 use rayon::prelude::*;
 use std::time::Instant;
 
@@ -231,6 +231,34 @@ struct Band {
     times: StageSeconds,
 }
 
+/// Where a frame rendered in pieces ([`CpuBackend::render_units`]) stands. Its work units
+/// are the steps of each slicing pass (the eye slabs of a pass without light) or, ray casting,
+/// the row bands.
+#[derive(Debug, Clone, Default)]
+pub struct Cursor {
+    /// The frame's buffers are laid out (false: the next call starts the frame).
+    started: bool,
+    pass: usize,
+    /// The pass's buffers are laid out.
+    entered: bool,
+    /// Units of the pass done.
+    unit: usize,
+    /// Eye jobs of the pass taken.
+    job: usize,
+    /// Lights of the passes done (the index of this pass's first light among the frame's).
+    first_light: usize,
+    done: u32,
+    /// The light buffers read back from the passes done.
+    light: Vec<Vec<f32>>,
+}
+
+impl Cursor {
+    /// Units done so far.
+    pub fn done(&self) -> u32 {
+        self.done
+    }
+}
+
 /// The production CPU renderer and every buffer it reuses across frames.
 #[derive(Debug)]
 pub struct CpuBackend {
@@ -397,13 +425,54 @@ impl CpuBackend {
     /// replaced by 0, and the stage times.
     pub fn render(
         &mut self,
-        plan: &FramePlan,
-        volume: &Volume,
-        tf: &TfTable,
-        tf_version: u64,
-        pi: Option<&PreintegrationTable>,
+        inputs: &FrameInputs<'_>,
         light_readback: bool,
     ) -> Result<CpuFrame, RenderError> {
+        let mut cursor = Cursor::default();
+        self.render_units(inputs, light_readback, &mut cursor, u32::MAX)?
+            .ok_or_else(|| RenderError::InvalidScene {
+                field: "plan".into(),
+                message: "the frame did not finish".into(),
+            })
+    }
+
+    /// The work units of `plan` ([`Cursor`]): the steps of its slicing passes (the eye slabs
+    /// of a pass without light), or the row bands of a ray-cast frame.
+    pub fn units(plan: &FramePlan) -> u32 {
+        if !plan.method.is_slice_based() {
+            return Self::band_count(plan.height) * plan.passes.len() as u32;
+        }
+        plan.passes
+            .iter()
+            .map(|p| {
+                if p.has_light() {
+                    p.steps.len()
+                } else {
+                    p.eye_jobs.len()
+                }
+            })
+            .sum::<usize>() as u32
+    }
+
+    fn band_count(height: u32) -> u32 {
+        let threads = rayon::current_num_threads().max(1) as u32;
+        (height / MIN_BAND_ROWS).clamp(1, threads * BANDS_PER_THREAD)
+    }
+
+    /// Renders at most `max_units` more work units of `plan` from where `cursor` stands, and
+    /// the frame when its last unit is done (else `None`). The frame's state (accumulators,
+    /// light buffers) stays in this backend between calls, so a long frame can be rendered in
+    /// pieces between other work; the backend must render nothing else until it is done (a
+    /// new cursor starts over). The inputs must be the same in every call of one cursor.
+    pub fn render_units(
+        &mut self,
+        inputs: &FrameInputs<'_>,
+        light_readback: bool,
+        cursor: &mut Cursor,
+        max_units: u32,
+    ) -> Result<Option<CpuFrame>, RenderError> {
+        let (plan, volume, tf) = (inputs.plan, inputs.volume, inputs.tf);
+        let (tf_version, pi) = (inputs.tf_version, inputs.pi);
         let delta = if plan.method.is_slice_based() {
             plan.d / f64::from(plan.n_sub + 1)
         } else {
@@ -436,6 +505,8 @@ impl CpuBackend {
                 255.0,
                 pi,
                 light_readback,
+                cursor,
+                max_units,
             ),
             Voxels::U16(v) => self.run(
                 plan,
@@ -445,6 +516,8 @@ impl CpuBackend {
                 65535.0,
                 pi,
                 light_readback,
+                cursor,
+                max_units,
             ),
             Voxels::F32(v) => {
                 let mut buf = std::mem::take(&mut self.sanitized);
@@ -466,18 +539,24 @@ impl CpuBackend {
                     1.0,
                     pi,
                     light_readback,
+                    cursor,
+                    max_units,
                 );
                 self.sanitized = buf;
-                r.map(|mut f| {
-                    f.upload_s = upload_s;
-                    f
+                r.map(|f| {
+                    f.map(|mut f| {
+                        f.upload_s = upload_s;
+                        f
+                    })
                 })
             }
         };
         self.occupancy = occ;
-        out.map(|mut f| {
-            f.non_finite_voxels = non_finite;
-            f
+        out.map(|f| {
+            f.map(|mut f| {
+                f.non_finite_voxels = non_finite;
+                f
+            })
         })
     }
 
@@ -492,7 +571,9 @@ impl CpuBackend {
         raw_max: f32,
         pi: Option<&PreintegrationTable>,
         light_readback: bool,
-    ) -> Result<CpuFrame, RenderError> {
+        cursor: &mut Cursor,
+        max_units: u32,
+    ) -> Result<Option<CpuFrame>, RenderError> {
         let to_table = (SEGMENT_TABLE_SIZE - 1) as f32 / raw_max;
         let to_pi = pi.map_or(0.0, |t| (t.size - 1) as f32) / raw_max;
         let max_passes = plan
@@ -510,15 +591,15 @@ impl CpuBackend {
             self.weights
                 .push(binomial(p).into_iter().map(|w| w as f32).collect());
         }
-        self.layout_frame(plan);
-        let mut light_out = Vec::new();
-        let mut first_light = 0;
-        for (pi_index, pass) in plan.passes.iter().enumerate() {
-            if pi_index > 0 {
-                for b in &mut self.bands {
-                    b.acc.next_pass(plan.width);
-                }
-            }
+        if !cursor.started {
+            self.layout_frame(plan);
+            *cursor = Cursor {
+                started: true,
+                ..Cursor::default()
+            };
+        }
+        let mut budget = max_units as usize;
+        while let Some(pass) = plan.passes.get(cursor.pass) {
             let propagates = pass.has_light();
             let mut lights = [LightCtx::default(); MAX_LIGHTS];
             for (i, (lc, l)) in lights.iter_mut().zip(&pass.lights).enumerate() {
@@ -538,17 +619,25 @@ impl CpuBackend {
                     pad,
                     rad: l.radiance.map(|r| r as f32),
                     path_scale: l.path_scale as f32,
-                    table: first_light + i,
+                    table: cursor.first_light + i,
                 };
             }
             let n_lights = pass.lights.len();
             let channels = plan.channels.max(1);
-            self.layout_pass(
-                plan,
-                pass,
-                &lights[..if propagates { n_lights } else { 0 }],
-                channels,
-            );
+            if !cursor.entered {
+                if cursor.pass > 0 {
+                    for b in &mut self.bands {
+                        b.acc.next_pass(plan.width);
+                    }
+                }
+                self.layout_pass(
+                    plan,
+                    pass,
+                    &lights[..if propagates { n_lights } else { 0 }],
+                    channels,
+                );
+                cursor.entered = true;
+            }
             let tables = self
                 .tables
                 .as_ref()
@@ -586,15 +675,20 @@ impl CpuBackend {
                 kd: (1.0 - plan.ambient) as f32,
                 timing: self.stage_timing,
             };
-            first_light += n_lights;
+            let units = if !plan.method.is_slice_based() {
+                self.bands.len()
+            } else if propagates {
+                pass.steps.len()
+            } else {
+                pass.eye_jobs.len()
+            };
+            let (from, to) = (cursor.unit, units.min(cursor.unit.saturating_add(budget)));
             if !plan.method.is_slice_based() {
-                self.bands
+                self.bands[from..to]
                     .par_iter_mut()
                     .for_each(|b| raycast::raycast(&ctx, b));
-                continue;
-            }
-            if !propagates {
-                for job in &pass.eye_jobs {
+            } else if !propagates {
+                for job in &pass.eye_jobs[from..to] {
                     let slab = Slab::new(plan, pass, job.q);
                     self.bands.par_iter_mut().for_each(|b| {
                         let t0 = ctx.timing.then(Instant::now);
@@ -623,42 +717,57 @@ impl CpuBackend {
                         }
                     });
                 }
-                continue;
-            }
-            let shade = if plan.fidelity == Fidelity::Paper {
-                Shade::Front
             } else {
-                Shade::Local
-            };
-            let mut jobs = pass.eye_jobs.iter().peekable();
-            let last = pass.steps.len().saturating_sub(1);
-            for (si, step) in pass.steps.iter().enumerate() {
-                let slab = Slab::new(plan, pass, step.q);
-                // A band keeps this step's L_q and the previous one's: the jobs read those.
-                let eye = jobs.next_if(|j| j.ready == si).map(|j| {
-                    debug_assert!(j.light + 1 >= si && j.next.is_none_or(|n| n == si));
-                    let shade = if j.next.is_some() { Shade::Lerp } else { shade };
-                    (Slab::new(plan, pass, j.q), shade)
-                });
-                let work = StepWork {
-                    step: *step,
-                    slab,
-                    eye,
-                    keep_for_next: pass.need_next && step.occupied,
-                    write_lq: light_readback && si == last,
+                let shade = if plan.fidelity == Fidelity::Paper {
+                    Shade::Front
+                } else {
+                    Shade::Local
                 };
-                let parity = si % 2;
-                let [a, b] = &mut self.outs;
-                let (read, write) = if parity == 0 { (&*a, b) } else { (&*b, a) };
-                let row_loc = &self.row_loc;
-                self.bands
-                    .par_iter_mut()
-                    .zip(write.par_iter_mut())
-                    .for_each(|(band, out)| {
-                        run_step(&ctx, &work, parity, band, read, row_loc, out);
-                    });
+                let last = pass.steps.len().saturating_sub(1);
+                for si in from..to {
+                    let step = &pass.steps[si];
+                    let slab = Slab::new(plan, pass, step.q);
+                    // A band keeps this step's L_q and the previous one's: the jobs read those.
+                    let eye = pass
+                        .eye_jobs
+                        .get(cursor.job)
+                        .filter(|j| j.ready == si)
+                        .map(|j| {
+                            debug_assert!(j.light + 1 >= si && j.next.is_none_or(|n| n == si));
+                            cursor.job += 1;
+                            let shade = if j.next.is_some() { Shade::Lerp } else { shade };
+                            (Slab::new(plan, pass, j.q), shade)
+                        });
+                    let work = StepWork {
+                        step: *step,
+                        slab,
+                        eye,
+                        keep_for_next: pass.need_next && step.occupied,
+                        write_lq: light_readback && si == last,
+                    };
+                    let parity = si % 2;
+                    let [a, b] = &mut self.outs;
+                    let (read, write) = if parity == 0 { (&*a, b) } else { (&*b, a) };
+                    let row_loc = &self.row_loc;
+                    self.bands
+                        .par_iter_mut()
+                        .zip(write.par_iter_mut())
+                        .for_each(|(band, out)| {
+                            run_step(&ctx, &work, parity, band, read, row_loc, out);
+                        });
+                }
             }
-            if light_readback && !pass.steps.is_empty() {
+            budget -= to - from;
+            cursor.unit = to;
+            cursor.done += (to - from) as u32;
+            if to < units {
+                return Ok(None);
+            }
+            if plan.method.is_slice_based()
+                && propagates
+                && light_readback
+                && !pass.steps.is_empty()
+            {
                 let written = &self.outs[((pass.steps.len() - 1) % 2) ^ 1];
                 for (li, lc) in ctx.lights[..n_lights].iter().enumerate() {
                     let stride = lc.stride();
@@ -680,9 +789,14 @@ impl CpuBackend {
                             }
                         }
                     }
-                    light_out.push(l);
+                    cursor.light.push(l);
                 }
             }
+            cursor.first_light += n_lights;
+            cursor.pass += 1;
+            cursor.unit = 0;
+            cursor.job = 0;
+            cursor.entered = false;
         }
         let rgba = self.finalize(plan);
         let mut times = StageSeconds::default();
@@ -690,21 +804,22 @@ impl CpuBackend {
             times.add(&b.times);
             b.times = StageSeconds::default();
         }
-        Ok(CpuFrame {
+        // The frame is done: a next call starts a new one.
+        cursor.started = false;
+        Ok(Some(CpuFrame {
             rgba,
-            light: light_out,
+            light: std::mem::take(&mut cursor.light),
             non_finite_voxels: 0,
             upload_s: 0.0,
             stage_s: times,
-        })
+        }))
     }
 
     /// Sizes the bands and their accumulators for this frame (no allocation when the frame is
     /// like the last).
     fn layout_frame(&mut self, plan: &FramePlan) {
         let (w, h) = (plan.width, plan.height);
-        let threads = rayon::current_num_threads().max(1) as u32;
-        let nb = (h / MIN_BAND_ROWS).clamp(1, threads * BANDS_PER_THREAD);
+        let nb = Self::band_count(h);
         self.bands.resize_with(nb as usize, Band::default);
         for o in &mut self.outs {
             o.resize_with(nb as usize, BandOut::default);

@@ -75,6 +75,34 @@ pub fn scene(method: renderer::Method, preset: &str, w: u32) -> Scene {
 }
 
 /// The production CPU path.
+/// The sharp TF at `w × h`, `d = 0.5`, one sub-sample, its light from `dir`.
+pub fn sharp_lit(method: renderer::Method, w: u32, h: u32, dir: [f32; 3]) -> Scene {
+    let mut s = scene(method, "sharp", w);
+    s.viewport.height = h;
+    s.slice_distance = 0.5;
+    s.subsamples = 1;
+    if let Some(l) = s.lights.first_mut() {
+        l.direction = dir;
+    }
+    s
+}
+
+/// Two half-intensity lights from opposite sides (a grazing one from the right, one from behind)
+/// through chromatic tissue: two slicing passes, each with its own RGB light buffer.
+pub fn two_lights_chromatic(s: &mut Scene) {
+    if let Some(l) = s.lights.first_mut() {
+        // Half the intensity each, so that the lit image stays within [0, 1].
+        l.direction = [0.95, 0.2, 0.25];
+        l.intensity *= 0.5;
+        let mut fill = *l;
+        fill.direction = [-0.5, 0.5, -0.7];
+        s.lights.push(fill);
+    }
+    for p in &mut s.transfer_function.points {
+        p.extinction = Some([0.2, 0.6, 1.0]);
+    }
+}
+
 pub fn cpu() -> Renderer {
     Renderer::new(BackendKind::Cpu).unwrap()
 }

@@ -1,4 +1,4 @@
-//! The audit on a virtual clock: the render thread's loop (frames first, reference bands in the
+//! The audit on a virtual clock: the render thread's loop (frames first, reference pieces in the
 //! slack, the duty cycle) driven by a simulated machine, with the stream's real controller. The
 //! images are either synthetic (an error chosen per setting) or the renderer's CPU path on a
 //! scene where the frontier is known to be optimistic.
@@ -7,6 +7,7 @@ use super::*;
 use crate::controller::{Controller, ControllerConfig, FrameRequest, Observation};
 use crate::cost_model::cost_features;
 use crate::frontier::{FRONTIER_SCHEMA_VERSION, Frontier, FrontierPoint};
+use crate::render::FrameRenderer;
 use crate::scene::MethodChoice;
 use crate::stats::{ArrivalTracker, DEFAULT_RATE_WINDOW};
 use protocol::Voxels;
@@ -34,12 +35,14 @@ trait World {
     fn volume(&self) -> &Volume;
     /// The frame the settings give, with the slices it walked.
     fn frame(&mut self, s: &Settings) -> Frame;
-    /// A band of the reference.
-    fn band(&mut self, reference: &Scene, region: Region) -> Frame;
+    /// Begins the reference's stepped frame.
+    fn begin(&mut self, reference: &Scene) -> StepJob;
+    /// At most `steps` more steps of it; the reference when they were its last.
+    fn steps(&mut self, job: &mut StepJob, steps: u32) -> Option<Frame>;
     /// Virtual seconds of a frame of `slices` slices.
     fn frame_cost(&mut self, s: &Settings, slices: u32) -> f64;
-    /// Virtual seconds of a band.
-    fn band_cost(&mut self, slices: u32, pixels: u64) -> f64;
+    /// Virtual seconds of `steps` steps of a frame of `pixels` pixels.
+    fn piece_cost(&mut self, steps: u32, pixels: u64) -> f64;
 }
 
 /// A frame as the simulation saw it.
@@ -49,7 +52,7 @@ struct Clocked {
     start: f64,
     end: f64,
     deadline: f64,
-    /// An audit band was running while this volume waited.
+    /// An audit piece was running while this volume waited.
     waited_for_audit: bool,
     settings: Settings,
 }
@@ -59,12 +62,12 @@ struct Run {
     decisions: Vec<Decision>,
     audits: Vec<AuditRecord>,
     duty: DutyCycle,
-    max_band_s: f64,
+    max_piece_s: f64,
     stats: AuditStats,
 }
 
 /// The render thread's loop of `render_loop.rs` on a virtual clock: a waiting volume is
-/// rendered first (latest wins); otherwise, with audit work and credit, one band that fits the
+/// rendered first (latest wins); otherwise, with audit work and credit, one piece that fits the
 /// slack; otherwise idle until the next volume.
 fn simulate(
     world: &mut impl World,
@@ -83,7 +86,7 @@ fn simulate(
     let (mut now, mut i) = (0.0f64, 0usize);
     let mut pending: Option<f64> = None;
     let mut last_arrival = 0.0;
-    let mut last_band_end = f64::NEG_INFINITY;
+    let mut last_piece_end = f64::NEG_INFINITY;
     let mut blocked = false;
     let mut next_frame: Option<(f64, f64)> = None;
     let mut run = Run {
@@ -91,7 +94,7 @@ fn simulate(
         decisions: Vec::new(),
         audits: Vec::new(),
         duty: DutyCycle::new(0.0),
-        max_band_s: 0.0,
+        max_piece_s: 0.0,
         stats: AuditStats::default(),
     };
     loop {
@@ -129,7 +132,7 @@ fn simulate(
                 start,
                 end: now,
                 deadline,
-                waited_for_audit: last_band_end > arrival,
+                waited_for_audit: last_piece_end > arrival,
                 settings: d.chosen,
             });
             next_frame = ctl
@@ -170,15 +173,24 @@ fn simulate(
                 deadline_s,
                 predicted_s,
             }];
+            if let Some((_, reference)) = auditor.to_begin() {
+                let reference = reference.clone();
+                auditor.begun(world.begin(&reference));
+            }
             match auditor.next_piece(slack_s(&outlook)) {
                 Ok(piece) => {
-                    let reference = auditor.inputs().map(|(_, s)| s.clone()).unwrap();
-                    let band = world.band(&reference, piece.region);
-                    let secs = world.band_cost(band.stats.slices, piece.region.pixels());
+                    let (_, job) = auditor.stepping().unwrap();
+                    let before = job.steps_done();
+                    let reference = world.steps(job, piece.steps);
+                    let steps = job.steps_done() - before;
+                    assert!(steps >= 1 && steps <= piece.steps);
+                    let secs = world.piece_cost(steps, job.pixels());
                     now += secs;
-                    last_band_end = now;
-                    run.max_band_s = run.max_band_s.max(secs);
-                    if let Some(done) = auditor.piece_done(&piece, &band, secs, now, &audits) {
+                    last_piece_end = now;
+                    run.max_piece_s = run.max_piece_s.max(secs);
+                    if let Some(done) =
+                        auditor.piece_done(steps, reference.as_ref(), secs, now, &audits)
+                    {
                         let a = ctl.calibrate(&done.outcome);
                         let scale = ctl.calibration().scale(&done.outcome.settings);
                         run.audits
@@ -267,9 +279,9 @@ struct Synthetic {
     frame_cost: [f64; 3],
     noise: Noise,
     cost_noise: f64,
-    /// Slices of the reference, and seconds per band, per slice, per slice-pixel.
+    /// Slices of the reference, and seconds per piece, per slice, per slice-pixel.
     reference_slices: u32,
-    band_cost: [f64; 3],
+    piece_cost: [f64; 3],
 }
 
 impl Synthetic {
@@ -324,26 +336,30 @@ impl World for Synthetic {
             },
         }
     }
-    fn band(&mut self, _reference: &Scene, region: Region) -> Frame {
+    fn begin(&mut self, reference: &Scene) -> StepJob {
+        StepJob::counted(reference, self.reference_slices)
+    }
+    fn steps(&mut self, job: &mut StepJob, steps: u32) -> Option<Frame> {
+        job.advance(steps);
         let r = linear_of(Self::REFERENCE_LEVEL);
-        Frame {
-            width: region.width,
-            height: region.height,
-            rgba: (0..region.pixels()).flat_map(|_| [r, r, r, 1.0]).collect(),
+        job.is_done().then(|| Frame {
+            width: self.w,
+            height: self.h,
+            rgba: (0..self.w * self.h).flat_map(|_| [r, r, r, 1.0]).collect(),
             stats: renderer::FrameStats {
                 slices: self.reference_slices,
                 ..Default::default()
             },
-        }
+        })
     }
     fn frame_cost(&mut self, s: &Settings, slices: u32) -> f64 {
         let phi = cost_features(s, f64::from(slices), u64::from(self.w * self.h));
         let t: f64 = (0..3).map(|i| self.frame_cost[i] * phi[i]).sum();
         t * (1.0 + self.cost_noise * self.noise.next())
     }
-    fn band_cost(&mut self, slices: u32, pixels: u64) -> f64 {
-        let s = f64::from(slices);
-        let [a, b, c] = self.band_cost;
+    fn piece_cost(&mut self, steps: u32, pixels: u64) -> f64 {
+        let s = f64::from(steps);
+        let [a, b, c] = self.piece_cost;
         (a + b * s + c * s * pixels as f64) * (1.0 + self.cost_noise * self.noise.next())
     }
 }
@@ -360,7 +376,7 @@ fn synthetic(optimism: fn(f32) -> f64, frame_cost: [f64; 3]) -> Synthetic {
         cost_noise: 0.1,
         reference_slices: 900,
         // A whole 128×96 reference: 0.5 ms + 4.5 ms + 900·12288·6 ns = 71 ms, several frames.
-        band_cost: [5e-4, 5e-6, 6e-9],
+        piece_cost: [5e-4, 5e-6, 6e-9],
     }
 }
 
@@ -420,35 +436,32 @@ fn the_duty_cycle_bounds_audit_time_by_render_time() {
 }
 
 #[test]
-fn bands_are_sized_to_the_slack_and_the_model_learns_them() {
+fn pieces_are_sized_to_the_slack_and_the_model_learns_them() {
     let mut p = PiecePlanner::new(0.005);
-    let slices = 400.0;
-    let rows = p.rows_within(0.02, 256, 256, slices);
-    // Whatever the prior, more time never gives fewer rows, and rows are within [1, left].
-    let more = p.rows_within(0.2, 256, 256, slices);
-    assert!(rows.unwrap_or(0) <= more.unwrap_or(0));
-    assert!(more.unwrap_or(0) <= 256);
-    assert_eq!(p.rows_within(1e-9, 256, 256, slices), None);
-    assert_eq!(p.rows_within(10.0, 256, 7, slices), Some(7));
-    // The true machine: 1 ms + 4 µs a slice + 3 ns a slice-pixel.
-    let truth = |s: f64, px: u64| 1e-3 + 4e-6 * s + 3e-9 * s * px as f64;
+    let pixels = 256 * 256;
+    let steps = p.steps_within(0.02, 1000, pixels);
+    // Whatever the prior, more time never gives fewer steps, and steps are within [1, left].
+    let more = p.steps_within(0.2, 1000, pixels);
+    assert!(steps.unwrap_or(0) <= more.unwrap_or(0));
+    assert!(more.unwrap_or(0) <= 1000);
+    assert_eq!(p.steps_within(1e-9, 1000, pixels), None);
+    assert_eq!(p.steps_within(10.0, 7, pixels), Some(7));
+    assert_eq!(p.steps_within(10.0, 0, pixels), None);
+    // The true machine: 1 ms a piece + 4 µs a slice + 3 ns a slice-pixel.
+    let truth = |s: u32, px: u64| 1e-3 + 4e-6 * f64::from(s) + 3e-9 * f64::from(s) * px as f64;
     for k in 0..30u32 {
-        let rows = 1 + (k * 37) % 64;
-        let px = 256 * u64::from(rows);
-        p.learn(slices, px, truth(slices, px));
+        let s = 1 + (k * 37) % 64;
+        p.learn(s, pixels, truth(s, pixels));
     }
-    let rows = p.rows_within(0.02, 256, 256, slices).unwrap();
-    let t = truth(slices, 256 * u64::from(rows));
-    assert!(t <= 0.02 * 1.05, "{rows} rows take {t}");
-    assert!(
-        truth(slices, 256 * u64::from(rows + 2)) > 0.02,
-        "{rows} rows is too few"
-    );
+    let n = p.steps_within(0.02, 1000, pixels).unwrap();
+    let t = truth(n, pixels);
+    assert!(t <= 0.02 * 1.05, "{n} steps take {t}");
+    assert!(truth(n + 2, pixels) > 0.02, "{n} steps is too few");
 }
 
 #[test]
 fn audits_never_delay_a_frame_past_its_deadline_and_stay_within_the_duty_cycle() {
-    // 25 volumes/s with ±10 % jitter for 60 s; frames and bands with ±10 % cost noise.
+    // 25 volumes/s with ±10 % jitter for 60 s; frames and pieces with ±10 % cost noise.
     let mut noise = Noise(5);
     let arr = arrivals(1500, 0.040, 0.10, &mut noise);
     let mut world = synthetic(|_| 1.5, [0.004, 0.0016, 0.0012]);
@@ -460,37 +473,37 @@ fn audits_never_delay_a_frame_past_its_deadline_and_stay_within_the_duty_cycle()
     let frames = &run.frames;
     assert!(frames.len() > 1000, "{} frames", frames.len());
     let waited: Vec<&Clocked> = frames.iter().filter(|f| f.waited_for_audit).collect();
-    // The bands do use the deadline's slack (volumes do wait for them), and never so long that
+    // The pieces do use the deadline's slack (volumes do wait for them), and never so long that
     // a frame finishes late.
     assert!(
         !waited.is_empty(),
-        "no volume ever waited for a band: the test tests nothing"
+        "no volume ever waited for a piece: the test tests nothing"
     );
     for f in &waited {
         assert!(
             f.end - f.arrival <= f.deadline,
-            "a frame waited {:.1} ms for an audit band and finished {:.1} ms after arrival, \
+            "a frame waited {:.1} ms for an audit piece and finished {:.1} ms after arrival, \
              deadline {:.1} ms",
             (f.start - f.arrival) * 1e3,
             (f.end - f.arrival) * 1e3,
             f.deadline * 1e3
         );
     }
-    // The duty cycle: audit time ≤ 5 % of render time, plus at most one band.
+    // The duty cycle: audit time ≤ 5 % of render time, plus at most one piece.
     let d = &run.duty;
     assert!(d.audit_s > 0.0);
     assert!(
-        d.audit_s <= 0.05 * d.render_s + run.max_band_s,
+        d.audit_s <= 0.05 * d.render_s + run.max_piece_s,
         "audits {:.3} s against {:.3} s of frames",
         d.audit_s,
         d.render_s
     );
     assert!(d.measured() > 0.02, "duty cycle used {}", d.measured());
-    // And they get done: a 71 ms reference in bands of a few ms, of which 5 ms are the band's
-    // per-slice work whatever its size, so about one audit every 4–5 s.
+    // And they get done: a 71 ms reference in pieces of a few ms, about one audit every 1.5 s
+    // at 5 % of 25 frames/s of about 30 ms.
     assert!(run.audits.len() >= 10, "{} audits", run.audits.len());
     // The first frames have the latency budget (1 s) as deadline, no rate being known yet:
-    // their audit fits whole. From then on a reference takes several bands.
+    // their audit fits whole. From then on a reference takes several pieces.
     assert!(
         run.audits.iter().skip(1).all(|a| a.pieces >= 4),
         "{:?}",
@@ -614,10 +627,11 @@ impl World for Rendered {
         let scene = self.scene(s);
         self.renderer.render(&self.volume, &scene).unwrap()
     }
-    fn band(&mut self, reference: &Scene, region: Region) -> Frame {
-        self.renderer
-            .render_region(&self.volume, reference, Some(region))
-            .unwrap()
+    fn begin(&mut self, reference: &Scene) -> StepJob {
+        FrameRenderer::begin_steps(&mut self.renderer, &self.volume, reference).unwrap()
+    }
+    fn steps(&mut self, job: &mut StepJob, steps: u32) -> Option<Frame> {
+        FrameRenderer::render_steps(&mut self.renderer, job, &self.volume, steps).unwrap()
     }
     fn frame_cost(&mut self, s: &Settings, slices: u32) -> f64 {
         let phi = cost_features(
@@ -627,8 +641,8 @@ impl World for Rendered {
         );
         (0..3).map(|i| self.frame_cost[i] * phi[i]).sum()
     }
-    fn band_cost(&mut self, slices: u32, pixels: u64) -> f64 {
-        1e-3 + 4e-6 * f64::from(slices) + 3e-9 * f64::from(slices) * pixels as f64
+    fn piece_cost(&mut self, steps: u32, pixels: u64) -> f64 {
+        1e-3 + 4e-6 * f64::from(steps) + 3e-9 * f64::from(steps) * pixels as f64
     }
 }
 
