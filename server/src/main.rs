@@ -252,6 +252,9 @@ struct Knobs {
     audit: server::audit::AuditArgs,
 }
 
+/// How long the demo waits at its end for the simulator to finish its stream.
+const DEMO_GOODBYE: Duration = Duration::from_secs(5);
+
 /// Shortest demo snapshot period (seconds): a PNG encode per frame would compete with rendering.
 const MIN_SNAPSHOT_EVERY_S: f64 = 0.5;
 
@@ -521,10 +524,12 @@ async fn run(command: Command) -> Result<()> {
                     None => shutdown_signal().await,
                 }
                 stop.cancel();
+                // The simulator says goodbye while the server still listens, so that its last
+                // frame is confirmed rather than cut off by the shutdown.
+                let _ = tokio::time::timeout(DEMO_GOODBYE, feeder).await;
             };
             server.run(listener, end).await?;
             side.abort();
-            let _ = feeder.await;
             report(&h2);
             Ok(())
         }

@@ -141,7 +141,9 @@ impl Producer {
                         frames: cycle_frames,
                         generation_time: Duration::ZERO,
                         budget,
-                        reason: "cine loop requested".into(),
+                        reason: format!(
+                            "cine loop requested: {cycle_frames} phases of one cycle, precomputed"
+                        ),
                     };
                     (Some(build(cycle_frames, period)), Some(info))
                 }
@@ -173,8 +175,13 @@ impl Producer {
                 }
             }
         };
-        if let Some(i) = &info {
-            tracing::warn!(frames = i.frames, "{}", i.reason);
+        // A fallback the machine forced is worth a warning; a loop asked for is not.
+        match &info {
+            Some(i) if !i.generation_time.is_zero() => {
+                tracing::warn!(frames = i.frames, "{}", i.reason);
+            }
+            Some(i) => tracing::info!(frames = i.frames, "{}", i.reason),
+            None => {}
         }
         Producer {
             kind: Kind::Phantom {
