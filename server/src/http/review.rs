@@ -4,8 +4,9 @@
 
 use axum::Router;
 use axum::body::Bytes;
-use axum::extract::rejection::{BytesRejection, QueryRejection};
-use axum::extract::{Query, State};
+use axum::extract::rejection::BytesRejection;
+use axum::extract::{FromRequest, FromRequestParts, Query, Request, State};
+use axum::http::request::Parts;
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post, put};
@@ -16,8 +17,12 @@ use super::error::ApiError;
 use super::routes::{is_json, json, resolve};
 use super::state::AppState;
 use crate::config::ImageFormat;
+use crate::handle::ServerHandle;
 use crate::review::config::{MAX_RING_MIB, MAX_RING_S};
-use crate::review::{CursorUpdate, FrameExport, MprUpdate, PickRequest, ReviewError, RingUpdate};
+use crate::review::{
+    CursorUpdate, FrameExport, MprUpdate, PickRequest, PublishedPlanes, ReviewError, RingUpdate,
+};
+use std::sync::Arc;
 
 type ApiResult<T> = Result<T, ApiError>;
 
@@ -89,6 +94,44 @@ pub struct StreamOnly {
     pub stream: Option<String>,
 }
 
+/// A query that names a stream (`?stream=`).
+trait Streamed {
+    fn stream(&self) -> Option<&str>;
+}
+
+macro_rules! streamed {
+    ($($t:ty),*) => {
+        $(impl Streamed for $t {
+            fn stream(&self) -> Option<&str> {
+                self.stream.as_deref()
+            }
+        })*
+    };
+}
+streamed!(FrameQuery, ReviewQuery, RangeQuery, StreamOnly);
+
+/// A read of one stream's review: its query `Q` and the stream it names, resolved (the first
+/// stream when absent).
+struct OnStream<Q> {
+    state: AppState,
+    stream: String,
+    q: Q,
+}
+
+impl<Q: DeserializeOwned + Streamed + Send> FromRequestParts<AppState> for OnStream<Q> {
+    type Rejection = ApiError;
+
+    async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Self, ApiError> {
+        let Query(q) = Query::<Q>::try_from_uri(&parts.uri)?;
+        let stream = resolve(state, q.stream())?;
+        Ok(OnStream {
+            state: state.clone(),
+            stream,
+            q,
+        })
+    }
+}
+
 /// A JSON body of a write (`Content-Type: application/json`); an empty body is `{}`.
 fn body<T: DeserializeOwned>(
     headers: &HeaderMap,
@@ -107,6 +150,32 @@ fn body<T: DeserializeOwned>(
         &body
     };
     serde_json::from_slice(text).map_err(|e| ApiError::bad_request(format!("invalid body: {e}")))
+}
+
+/// A write on one stream's review: the stream (`?stream=`, resolved: the first stream when
+/// absent) and the JSON body ([`body`]), checked in that order (a bad query, then a bad body,
+/// then an unknown stream).
+struct StreamWrite<T> {
+    state: AppState,
+    stream: String,
+    body: T,
+}
+
+impl<T: DeserializeOwned + Send> FromRequest<AppState> for StreamWrite<T> {
+    type Rejection = ApiError;
+
+    async fn from_request(req: Request, state: &AppState) -> Result<Self, ApiError> {
+        let Query(q) = Query::<StreamOnly>::try_from_uri(req.uri())?;
+        let headers = req.headers().clone();
+        let b = Bytes::from_request(req, state).await;
+        let body = body(&headers, b)?;
+        let stream = resolve(state, q.stream.as_deref())?;
+        Ok(StreamWrite {
+            state: state.clone(),
+            stream,
+            body,
+        })
+    }
 }
 
 /// An empty JSON object body (`{}`, or nothing) of the writes that take no fields.
@@ -129,105 +198,44 @@ async fn blocking<T: Send + 'static>(
         .map_err(review_error)
 }
 
-async fn get_mpr(
-    State(state): State<AppState>,
-    q: Result<Query<StreamOnly>, QueryRejection>,
-) -> ApiResult<Response> {
-    let Query(q) = q?;
-    let stream = resolve(&state, q.stream.as_deref())?;
-    Ok(json(&state.handle.mpr(&stream).map_err(review_error)?))
+async fn get_mpr(r: OnStream<StreamOnly>) -> ApiResult<Response> {
+    Ok(json(&r.state.handle.mpr(&r.stream).map_err(review_error)?))
 }
 
-async fn put_mpr(
-    State(state): State<AppState>,
-    q: Result<Query<StreamOnly>, QueryRejection>,
-    headers: HeaderMap,
-    b: Result<Bytes, BytesRejection>,
-) -> ApiResult<Response> {
-    let Query(q) = q?;
-    let u: MprUpdate = body(&headers, b)?;
-    let stream = resolve(&state, q.stream.as_deref())?;
-    Ok(json(
-        &state.handle.set_mpr(&stream, &u).map_err(review_error)?,
-    ))
+async fn put_mpr(w: StreamWrite<MprUpdate>) -> ApiResult<Response> {
+    let mpr = w.state.handle.set_mpr(&w.stream, &w.body);
+    Ok(json(&mpr.map_err(review_error)?))
 }
 
-async fn pick(
-    State(state): State<AppState>,
-    q: Result<Query<StreamOnly>, QueryRejection>,
-    headers: HeaderMap,
-    b: Result<Bytes, BytesRejection>,
-) -> ApiResult<Response> {
-    let Query(q) = q?;
-    let req: PickRequest = body(&headers, b)?;
-    let stream = resolve(&state, q.stream.as_deref())?;
-    let handle = state.handle.clone();
+async fn pick(w: StreamWrite<PickRequest>) -> ApiResult<Response> {
+    let (handle, stream, req) = (w.state.handle, w.stream, w.body);
     Ok(json(&blocking(move || handle.pick(&stream, &req)).await?))
 }
 
-async fn get_review(
-    State(state): State<AppState>,
-    q: Result<Query<ReviewQuery>, QueryRejection>,
-) -> ApiResult<Response> {
-    let Query(q) = q?;
-    let stream = resolve(&state, q.stream.as_deref())?;
-    let frames = q.frames.unwrap_or(true);
+async fn get_review(r: OnStream<ReviewQuery>) -> ApiResult<Response> {
+    let review = r.state.handle.review(&r.stream, r.q.frames.unwrap_or(true));
+    Ok(json(&review.map_err(review_error)?))
+}
+
+async fn freeze(w: StreamWrite<Empty>) -> ApiResult<Response> {
     Ok(json(
-        &state.handle.review(&stream, frames).map_err(review_error)?,
+        &w.state.handle.freeze(&w.stream).map_err(review_error)?,
     ))
 }
 
-async fn freeze(
-    State(state): State<AppState>,
-    q: Result<Query<StreamOnly>, QueryRejection>,
-    headers: HeaderMap,
-    b: Result<Bytes, BytesRejection>,
-) -> ApiResult<Response> {
-    let Query(q) = q?;
-    let Empty {} = body(&headers, b)?;
-    let stream = resolve(&state, q.stream.as_deref())?;
-    Ok(json(&state.handle.freeze(&stream).map_err(review_error)?))
-}
-
-async fn live(
-    State(state): State<AppState>,
-    q: Result<Query<StreamOnly>, QueryRejection>,
-    headers: HeaderMap,
-    b: Result<Bytes, BytesRejection>,
-) -> ApiResult<Response> {
-    let Query(q) = q?;
-    let Empty {} = body(&headers, b)?;
-    let stream = resolve(&state, q.stream.as_deref())?;
-    Ok(json(&state.handle.go_live(&stream).map_err(review_error)?))
-}
-
-async fn cursor(
-    State(state): State<AppState>,
-    q: Result<Query<StreamOnly>, QueryRejection>,
-    headers: HeaderMap,
-    b: Result<Bytes, BytesRejection>,
-) -> ApiResult<Response> {
-    let Query(q) = q?;
-    let u: CursorUpdate = body(&headers, b)?;
-    let stream = resolve(&state, q.stream.as_deref())?;
+async fn live(w: StreamWrite<Empty>) -> ApiResult<Response> {
     Ok(json(
-        &state
-            .handle
-            .review_cursor(&stream, &u)
-            .map_err(review_error)?,
+        &w.state.handle.go_live(&w.stream).map_err(review_error)?,
     ))
 }
 
-async fn refine(
-    State(state): State<AppState>,
-    q: Result<Query<StreamOnly>, QueryRejection>,
-    headers: HeaderMap,
-    b: Result<Bytes, BytesRejection>,
-) -> ApiResult<Response> {
-    let Query(q) = q?;
-    let Empty {} = body(&headers, b)?;
-    let stream = resolve(&state, q.stream.as_deref())?;
-    let status = state.handle.refine(&stream).map_err(review_error)?;
+async fn cursor(w: StreamWrite<CursorUpdate>) -> ApiResult<Response> {
+    let review = w.state.handle.review_cursor(&w.stream, &w.body);
+    Ok(json(&review.map_err(review_error)?))
+}
+
+async fn refine(w: StreamWrite<Empty>) -> ApiResult<Response> {
+    let status = w.state.handle.refine(&w.stream).map_err(review_error)?;
     let mut r = json(&status);
     *r.status_mut() = StatusCode::ACCEPTED;
     Ok(r)
@@ -287,105 +295,80 @@ fn mime(f: ImageFormat) -> &'static str {
     }
 }
 
-async fn frame_image(
-    State(state): State<AppState>,
-    q: Result<Query<FrameQuery>, QueryRejection>,
-) -> ApiResult<Response> {
-    let Query(q) = q?;
-    let stream = resolve(&state, q.stream.as_deref())?;
-    let img = state
+async fn frame_image(r: OnStream<FrameQuery>) -> ApiResult<Response> {
+    let img = r
+        .state
         .handle
-        .review_image(&stream, q.index)
+        .review_image(&r.stream, r.q.index)
         .map_err(review_error)?;
-    let mut r = bytes(img.bytes.to_vec(), mime(img.format), None);
-    r.headers_mut().insert(
+    let mut resp = bytes(img.bytes.to_vec(), mime(img.format), None);
+    resp.headers_mut().insert(
         "x-echo4d-refined",
         HeaderValue::from_static(if img.refined { "true" } else { "false" }),
     );
-    Ok(r)
+    Ok(resp)
 }
 
-async fn planes(
-    State(state): State<AppState>,
-    q: Result<Query<FrameQuery>, QueryRejection>,
-) -> ApiResult<Response> {
-    let Query(q) = q?;
-    let stream = resolve(&state, q.stream.as_deref())?;
-    let handle = state.handle.clone();
-    let p = blocking(move || handle.review_planes(&stream, q.index)).await?;
-    Ok(json(&*p))
+/// The slice planes of a ring frame (resampled off the async workers).
+async fn ring_planes(r: OnStream<FrameQuery>) -> ApiResult<Arc<PublishedPlanes>> {
+    let (handle, stream, index) = (r.state.handle, r.stream, r.q.index);
+    blocking(move || handle.review_planes(&stream, index)).await
 }
 
-async fn planes_png(
-    State(state): State<AppState>,
-    q: Result<Query<FrameQuery>, QueryRejection>,
-) -> ApiResult<Response> {
-    let Query(q) = q?;
-    let stream = resolve(&state, q.stream.as_deref())?;
-    let handle = state.handle.clone();
-    let p = blocking(move || handle.review_planes(&stream, q.index)).await?;
-    Ok(bytes(p.png(), "image/png", None))
+async fn planes(r: OnStream<FrameQuery>) -> ApiResult<Response> {
+    Ok(json(&*ring_planes(r).await?))
+}
+
+async fn planes_png(r: OnStream<FrameQuery>) -> ApiResult<Response> {
+    Ok(bytes(ring_planes(r).await?.png(), "image/png", None))
 }
 
 fn file_name(stream: &str, what: &str) -> String {
     format!("{}_{what}", crate::record::safe_name(stream))
 }
 
-async fn export_frame(state: AppState, q: FrameQuery, format: FrameExport) -> ApiResult<Response> {
-    let stream = resolve(&state, q.stream.as_deref())?;
-    let handle = state.handle.clone();
+async fn export_frame(r: OnStream<FrameQuery>, format: FrameExport) -> ApiResult<Response> {
+    let (handle, stream, index) = (r.state.handle, r.stream, r.q.index);
     let name = stream.clone();
-    let data = blocking(move || handle.export_frame(&name, q.index, format)).await?;
+    let data = blocking(move || handle.export_frame(&name, index, format)).await?;
     Ok(match format {
         FrameExport::Png => bytes(data, "image/png", Some(file_name(&stream, "frame.png"))),
         FrameExport::Exr => bytes(data, "image/x-exr", Some(file_name(&stream, "frame.exr"))),
     })
 }
 
-async fn export_png(
-    State(state): State<AppState>,
-    q: Result<Query<FrameQuery>, QueryRejection>,
-) -> ApiResult<Response> {
-    let Query(q) = q?;
-    export_frame(state, q, FrameExport::Png).await
+async fn export_png(r: OnStream<FrameQuery>) -> ApiResult<Response> {
+    export_frame(r, FrameExport::Png).await
 }
 
-async fn export_exr(
-    State(state): State<AppState>,
-    q: Result<Query<FrameQuery>, QueryRejection>,
-) -> ApiResult<Response> {
-    let Query(q) = q?;
-    export_frame(state, q, FrameExport::Exr).await
+async fn export_exr(r: OnStream<FrameQuery>) -> ApiResult<Response> {
+    export_frame(r, FrameExport::Exr).await
 }
 
-async fn export_seq(
-    State(state): State<AppState>,
-    q: Result<Query<RangeQuery>, QueryRejection>,
+/// A range of the ring as one file: `export` makes its bytes off the async workers.
+async fn export_range(
+    r: OnStream<RangeQuery>,
+    export: fn(&ServerHandle, &str, Option<usize>, Option<usize>) -> Result<Vec<u8>, ReviewError>,
+    ctype: &'static str,
+    what: &str,
 ) -> ApiResult<Response> {
-    let Query(q) = q?;
-    let stream = resolve(&state, q.stream.as_deref())?;
-    let handle = state.handle.clone();
+    let (handle, stream, q) = (r.state.handle, r.stream, r.q);
     let name = stream.clone();
-    let data = blocking(move || handle.export_sequence(&name, q.from, q.to)).await?;
-    Ok(bytes(
-        data,
-        "application/octet-stream",
-        Some(file_name(&stream, "ring.seq.nrrd")),
-    ))
+    let data = blocking(move || export(&handle, &name, q.from, q.to)).await?;
+    Ok(bytes(data, ctype, Some(file_name(&stream, what))))
 }
 
-async fn export_tar(
-    State(state): State<AppState>,
-    q: Result<Query<RangeQuery>, QueryRejection>,
-) -> ApiResult<Response> {
-    let Query(q) = q?;
-    let stream = resolve(&state, q.stream.as_deref())?;
-    let handle = state.handle.clone();
-    let name = stream.clone();
-    let data = blocking(move || handle.export_pngs(&name, q.from, q.to)).await?;
-    Ok(bytes(
-        data,
+async fn export_seq(r: OnStream<RangeQuery>) -> ApiResult<Response> {
+    let seq = ServerHandle::export_sequence;
+    export_range(r, seq, "application/octet-stream", "ring.seq.nrrd").await
+}
+
+async fn export_tar(r: OnStream<RangeQuery>) -> ApiResult<Response> {
+    export_range(
+        r,
+        ServerHandle::export_pngs,
         "application/x-tar",
-        Some(file_name(&stream, "ring.tar")),
-    ))
+        "ring.tar",
+    )
+    .await
 }
