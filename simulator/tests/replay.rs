@@ -7,17 +7,17 @@ use futures::StreamExt;
 use protocol::file::{self, ReadOptions, Window, WriteOptions};
 use protocol::igtl::{self, HeaderVersion, IgtlCodec, Message};
 use protocol::native::{NativeCodec, NativeMessage};
-use protocol::{DecodeError, Limits, Volume, Voxels, WireFormat};
+use protocol::{DecodeError, Volume, Voxels, WireFormat};
 use simulator::stream::{
     Fault, FaultPlan, Replay, ReplayOptions, Schedule, StopReason, StreamConfig, run_igtl_server,
     run_with,
 };
+mod common;
+
+use common::{native_receiver, pipes};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Duration;
-use tokio::io::DuplexStream;
-use tokio::sync::mpsc;
-use tokio::time::Instant;
 use tokio_util::codec::FramedRead;
 
 struct Scratch(PathBuf);
@@ -47,50 +47,6 @@ fn frame(k: u64, t_us: u64) -> Volume {
     v.sequence = k;
     v.timestamp_us = t_us;
     v
-}
-
-fn pipes() -> (
-    impl FnMut() -> std::future::Ready<std::io::Result<DuplexStream>>,
-    mpsc::UnboundedReceiver<DuplexStream>,
-) {
-    let (tx, rx) = mpsc::unbounded_channel();
-    let connect = move || {
-        let (a, b) = tokio::io::duplex(1 << 20);
-        let _ = tx.send(b);
-        std::future::ready(Ok(a))
-    };
-    (connect, rx)
-}
-
-async fn native_receiver(
-    mut conns: mpsc::UnboundedReceiver<DuplexStream>,
-) -> (Vec<(Instant, Volume)>, Vec<DecodeError>) {
-    let mut got = Vec::new();
-    let mut errors = Vec::new();
-    while let Some(c) = conns.recv().await {
-        let mut frames = FramedRead::new(c, NativeCodec::new(Limits::default()));
-        let mut after_error = false;
-        loop {
-            match frames.next().await {
-                Some(Ok(NativeMessage::Volume(v))) => got.push((Instant::now(), v)),
-                Some(Ok(_)) => {}
-                Some(Err(e)) => {
-                    if let Some(d) = e.decode_error() {
-                        errors.push(d.clone());
-                    }
-                    if !e.is_recoverable() {
-                        break;
-                    }
-                    after_error = true;
-                    continue;
-                }
-                None if after_error => {}
-                None => break,
-            }
-            after_error = false;
-        }
-    }
-    (got, errors)
 }
 
 fn config(format: WireFormat) -> StreamConfig {
