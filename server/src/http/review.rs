@@ -345,10 +345,14 @@ async fn export_exr(r: OnStream<FrameQuery>) -> ApiResult<Response> {
     export_frame(r, FrameExport::Exr).await
 }
 
+/// A ring export of the frames `[from, to]` of a stream, as one file's bytes.
+type RangeExport =
+    fn(&ServerHandle, &str, Option<usize>, Option<usize>) -> Result<Vec<u8>, ReviewError>;
+
 /// A range of the ring as one file: `export` makes its bytes off the async workers.
 async fn export_range(
     r: OnStream<RangeQuery>,
-    export: fn(&ServerHandle, &str, Option<usize>, Option<usize>) -> Result<Vec<u8>, ReviewError>,
+    export: RangeExport,
     ctype: &'static str,
     what: &str,
 ) -> ApiResult<Response> {
