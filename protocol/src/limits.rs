@@ -29,7 +29,10 @@ pub const DEFAULT_MAX_RESYNC_BYTES: u64 = 2 * DEFAULT_MAX_BODY_BYTES;
 /// let limits = protocol::Limits { max_axis: 256, ..Default::default() };
 /// assert_eq!(limits.max_voxels, 512 * 512 * 512);
 /// ```
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+///
+/// It reads from and writes to configuration files (serde); a field left out keeps its default.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct Limits {
     /// Largest size of any one axis of a volume (voxels).
     pub max_axis: u32,

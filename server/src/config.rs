@@ -127,43 +127,6 @@ impl clap::ValueEnum for BackendChoice {
     }
 }
 
-/// Decoder bounds (mirrors `protocol::Limits`; every size from the wire is checked before
-/// anything is allocated).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct LimitsConfig {
-    /// Largest accepted size of one volume axis (voxels).
-    pub max_axis: u32,
-    /// Largest accepted voxel count of one volume.
-    pub max_voxels: u64,
-    /// Largest accepted message body (bytes).
-    pub max_body_bytes: u64,
-    /// Largest number of metadata entries per message.
-    pub max_metadata_entries: u32,
-    /// Largest metadata size per message (bytes).
-    pub max_metadata_bytes: u64,
-    /// Bytes the native decoder scans for the next frame before giving a connection up.
-    pub max_resync_bytes: u64,
-    /// Check OpenIGTLink CRC-64s (some senders write 0).
-    pub verify_igtl_crc: bool,
-}
-
-impl Default for LimitsConfig {
-    fn default() -> Self {
-        // 512³ u8 is 128 MiB: generous for 4D echo (typically ≤ 256³), and a bound on what one
-        // connection can make the server hold.
-        LimitsConfig {
-            max_axis: 1024,
-            max_voxels: 512 * 512 * 512,
-            max_body_bytes: 512 * 512 * 512 * 4 + (1 << 20),
-            max_metadata_entries: 256,
-            max_metadata_bytes: 64 * 1024,
-            max_resync_bytes: 2 * (512 * 512 * 512 * 4 + (1 << 20)),
-            verify_igtl_crc: true,
-        }
-    }
-}
-
 /// Everything the server reads from its config file.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -184,8 +147,9 @@ pub struct ServerConfig {
     pub message_timeout_s: f64,
     /// On shutdown, how long to wait for the frame in flight and the recorders (seconds).
     pub shutdown_grace_s: f64,
-    /// Decoder bounds.
-    pub limits: LimitsConfig,
+    /// Decoder bounds (`protocol::Limits`: every size from the wire is checked before anything
+    /// is allocated for it).
+    pub limits: protocol::Limits,
     /// The scene every new stream starts with.
     pub default_scene: SceneRequest,
     /// Renderer backend.
@@ -245,7 +209,7 @@ impl Default for ServerConfig {
             max_streams: 16,
             read_timeout_s: 10.0,
             message_timeout_s: 30.0,
-            limits: LimitsConfig::default(),
+            limits: protocol::Limits::default(),
             default_scene: SceneRequest::default(),
             backend: BackendChoice::Auto,
             publish_format: ImageFormat::Jpeg,

@@ -13,7 +13,7 @@ use tokio::net::TcpStream;
 use tokio_util::sync::CancellationToken;
 
 use crate::handle::ServerHandle;
-use crate::ingest::{Flow, IgtlIngest, Inbox, IngestError, protocol_limits};
+use crate::ingest::{Flow, IgtlIngest, Inbox, IngestError};
 use crate::state::Shared;
 
 /// How to ask the image server for images.
@@ -169,7 +169,7 @@ async fn read_loop(
     cancel: &CancellationToken,
 ) -> Result<u64, (u64, IngestError)> {
     let cfg = &shared.config;
-    let mut st = IgtlIngest::new(protocol_limits(&cfg.limits), opts.addr.clone());
+    let mut st = IgtlIngest::new(cfg.limits, opts.addr.clone());
     let first = match opts.mode {
         RequestMode::Stream => Message::StartImage,
         RequestMode::Poll { .. } => Message::GetImage,

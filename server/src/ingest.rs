@@ -35,7 +35,7 @@ use tokio_util::sync::CancellationToken;
 
 use crate::access::StreamPermit;
 use crate::budget::{Charge, MemoryBudget, Use, format_bytes};
-use crate::config::{LimitsConfig, ServerConfig};
+use crate::config::ServerConfig;
 use crate::record::{RecordSettings, Recorder};
 use crate::state::Shared;
 use crate::stats::{CloseReason, StreamStats};
@@ -255,19 +255,6 @@ pub enum IngestError {
     UnknownFormat(Vec<u8>),
     #[error("stream cannot be decoded further: {0}")]
     Fatal(String),
-}
-
-/// The protocol limits a config asks for.
-pub fn protocol_limits(l: &LimitsConfig) -> Limits {
-    Limits {
-        max_axis: l.max_axis,
-        max_voxels: l.max_voxels,
-        max_body_bytes: l.max_body_bytes,
-        max_metadata_entries: l.max_metadata_entries,
-        max_metadata_bytes: l.max_metadata_bytes,
-        max_resync_bytes: l.max_resync_bytes,
-        verify_igtl_crc: l.verify_igtl_crc,
-    }
 }
 
 /// Wire format name used in the statistics.
@@ -717,7 +704,7 @@ pub async fn serve_connection<S: AsyncRead + Unpin>(
     cancel: CancellationToken,
 ) -> Result<Ended, IngestError> {
     let cfg = &shared.config;
-    let limits = protocol_limits(&cfg.limits);
+    let limits = cfg.limits;
     let mut inbox = Inbox::new();
     // Sniff: wait for the first bytes.
     let format = loop {

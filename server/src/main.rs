@@ -132,7 +132,7 @@ struct Knobs {
     /// Largest accepted voxel count per volume [default: 512³].
     #[arg(long)]
     max_voxels: Option<u64>,
-    /// Largest accepted message body (bytes) [default: 512³·4 + 1 MiB].
+    /// Largest accepted message body (bytes) [default: 1 GiB + 1 MiB: a 512³ f64 volume].
     #[arg(long)]
     max_body_bytes: Option<u64>,
     /// Accept OpenIGTLink messages whose CRC does not match (some senders write 0).
