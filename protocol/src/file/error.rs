@@ -80,6 +80,60 @@ pub enum FileErrorKind {
     Unwritable(String),
 }
 
+/// A required header field that is not there, and why a header needs it.
+pub(crate) fn missing(name: &'static str, why: &str) -> FileErrorKind {
+    FileErrorKind::Missing {
+        field: name,
+        why: why.to_owned(),
+    }
+}
+
+/// At most the first 60 characters of a header value, for an error message.
+pub(crate) fn clip(s: &str) -> String {
+    s.chars().take(60).collect()
+}
+
+/// The number of dimensions in header field `name`: 3 (a volume) or 4 (a sequence).
+pub(crate) fn dimension(name: &str, s: &str) -> Result<usize, FileErrorKind> {
+    let n: usize = s
+        .parse()
+        .map_err(|_| field(name, format!("{:?} is not a whole number", clip(s))))?;
+    if n == 3 || n == 4 {
+        Ok(n)
+    } else {
+        Err(field(
+            name,
+            format!("{n}: allowed 3 (a volume) or 4 (a sequence of volumes)"),
+        ))
+    }
+}
+
+/// The `n` axis sizes in header field `name` (`dim_name` names the dimension field).
+pub(crate) fn axis_sizes(
+    name: &str,
+    s: &str,
+    n: usize,
+    dim_name: &str,
+) -> Result<Vec<u64>, FileErrorKind> {
+    let sizes: Vec<u64> = s
+        .split_whitespace()
+        .map(str::parse::<u64>)
+        .collect::<Result<_, _>>()
+        .map_err(|_| {
+            field(
+                name,
+                format!("{:?}: whole numbers ≥ 1, one per axis", clip(s)),
+            )
+        })?;
+    if sizes.len() != n {
+        return Err(field(
+            name,
+            format!("{} sizes for {dim_name} {n}", sizes.len()),
+        ));
+    }
+    Ok(sizes)
+}
+
 /// Shorthand for the common "field out of range" error.
 pub(crate) fn field(name: &str, problem: impl Into<String>) -> FileErrorKind {
     FileErrorKind::Field {

@@ -16,7 +16,7 @@
 //! Written: what SimpleITK writes (`ObjectType = Image` … `ElementDataFile`), little-endian,
 //! raw or zlib-compressed, LPS (RAS volumes are converted), 4D with `Seq_Frame` timestamps.
 
-use super::error::{FileErrorKind, field};
+use super::error::{FileErrorKind, axis_sizes, dimension, field, missing};
 use super::sample::{SampleType, Window};
 use super::{DataEncoding, Encoding, FileFormat, FileLimits, Layout};
 use crate::{CoordinateFrame, IDENTITY_TRANSFORM, ScalarType, Volume};
@@ -142,10 +142,6 @@ impl MetaHeader {
     }
 
     pub(crate) fn layout(&self, limits: &FileLimits) -> Result<Layout, FileErrorKind> {
-        let missing = |f: &'static str, why: &str| FileErrorKind::Missing {
-            field: f,
-            why: why.to_owned(),
-        };
         if let Some(t) = self.get("ObjectType")
             && !t.eq_ignore_ascii_case("Image")
         {
@@ -154,34 +150,11 @@ impl MetaHeader {
         let nd_s = self
             .get("NDims")
             .ok_or_else(|| missing("NDims", "a MetaImage header gives its number of dimensions"))?;
-        let nd: usize = nd_s
-            .parse()
-            .map_err(|_| field("NDims", format!("{nd_s:?} is not a whole number")))?;
-        if !(nd == 3 || nd == 4) {
-            return Err(field(
-                "NDims",
-                format!("{nd}: allowed 3 (a volume) or 4 (a sequence of volumes)"),
-            ));
-        }
+        let nd = dimension("NDims", nd_s)?;
         let size_s = self
             .get("DimSize")
             .ok_or_else(|| missing("DimSize", "a MetaImage header gives the size of each axis"))?;
-        let sizes: Vec<u64> = size_s
-            .split_whitespace()
-            .map(str::parse::<u64>)
-            .collect::<Result<_, _>>()
-            .map_err(|_| {
-                field(
-                    "DimSize",
-                    format!("{size_s:?}: whole numbers ≥ 1, one per axis"),
-                )
-            })?;
-        if sizes.len() != nd {
-            return Err(field(
-                "DimSize",
-                format!("{} sizes for NDims {nd}", sizes.len()),
-            ));
-        }
+        let sizes = axis_sizes("DimSize", size_s, nd, "NDims")?;
         let mut dims = [0u32; 3];
         for a in 0..3 {
             if sizes[a] == 0 {

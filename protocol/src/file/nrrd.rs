@@ -21,7 +21,7 @@ use std::fs::{File, OpenOptions};
 use std::io::{Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 
-use super::error::{FileError, FileErrorKind, field};
+use super::error::{FileError, FileErrorKind, axis_sizes, clip, dimension, field, missing};
 use super::sample::{self, SampleType, Window};
 use super::{DataEncoding, Encoding, FileFormat, FileLimits, Layout};
 use crate::{AcousticGeometry, CoordinateFrame, IDENTITY_TRANSFORM, ScalarType, Volume};
@@ -125,10 +125,6 @@ pub fn parse_header(bytes: &[u8], limits: &FileLimits) -> Result<NrrdHeader, Fil
         h.fields.push((norm, value.trim().to_owned()));
     }
     Ok(h)
-}
-
-fn clip(s: &str) -> String {
-    s.chars().take(60).collect()
 }
 
 /// Key/value escapes of the format: `\n` and `\\`.
@@ -334,10 +330,6 @@ impl NrrdHeader {
     /// The header's layout: geometry, frames, data location, checked for consistency (the
     /// sizes against the limits are checked when the data is read).
     pub(crate) fn layout(&self, limits: &FileLimits) -> Result<Layout, FileErrorKind> {
-        let missing = |f: &'static str, why: &str| FileErrorKind::Missing {
-            field: f,
-            why: why.to_owned(),
-        };
         let sample = parse_type(
             self.get("type")
                 .ok_or_else(|| missing("type", "every NRRD header names its scalar type"))?,
@@ -345,34 +337,11 @@ impl NrrdHeader {
         let dim_s = self
             .get("dimension")
             .ok_or_else(|| missing("dimension", "every NRRD header gives its dimension"))?;
-        let dim: usize = dim_s
-            .parse()
-            .map_err(|_| field("dimension", format!("{dim_s:?} is not a whole number")))?;
-        if !(dim == 3 || dim == 4) {
-            return Err(field(
-                "dimension",
-                format!("{dim}: allowed 3 (a volume) or 4 (a sequence of volumes)"),
-            ));
-        }
+        let dim = dimension("dimension", dim_s)?;
         let sizes_s = self
             .get("sizes")
             .ok_or_else(|| missing("sizes", "every NRRD header gives the size of each axis"))?;
-        let sizes: Vec<u64> = sizes_s
-            .split_whitespace()
-            .map(|s| s.parse::<u64>())
-            .collect::<Result<_, _>>()
-            .map_err(|_| {
-                field(
-                    "sizes",
-                    format!("{:?}: whole numbers ≥ 1, one per axis", clip(sizes_s)),
-                )
-            })?;
-        if sizes.len() != dim {
-            return Err(field(
-                "sizes",
-                format!("{} sizes for dimension {dim}", sizes.len()),
-            ));
-        }
+        let sizes = axis_sizes("sizes", sizes_s, dim, "dimension")?;
         let per_axis = |name: &str, n: usize| -> Result<(), FileErrorKind> {
             if n == dim {
                 Ok(())

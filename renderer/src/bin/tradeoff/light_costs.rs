@@ -5,8 +5,7 @@
 //! slicing passes). Median frame time over the viewpoints, same views for every variant.
 
 use crate::grid::Setting;
-use crate::measure::quantile;
-use crate::run::{frame_error, frame_scene, render_timed};
+use crate::run::{frame_error, median_frames};
 use crate::scenes::StudyScene;
 use anyhow::Result;
 use protocol::Volume;
@@ -41,28 +40,6 @@ impl LightCostRow {
     pub fn relative(&self) -> f64 {
         self.time_s / self.base_s
     }
-}
-
-/// The median time and the frames of `base` edited by `edit` over `cams`.
-fn measure(
-    r: &mut Renderer,
-    vol: &Volume,
-    base: &Scene,
-    s: &Setting,
-    cams: &[Camera],
-    viewport: u32,
-    edit: &dyn Fn(&mut Scene),
-) -> Result<(f64, Vec<Frame>)> {
-    let mut times = Vec::new();
-    let mut frames = Vec::new();
-    for cam in cams {
-        let mut sc = frame_scene(base, s, cam, viewport);
-        edit(&mut sc);
-        let (f, t) = render_timed(r, vol, &sc)?;
-        times.push(t);
-        frames.push(f);
-    }
-    Ok((quantile(&times, 0.5), frames))
 }
 
 /// Measures every variant on one scene at `setting`.
@@ -150,7 +127,7 @@ pub fn run(
     let mut rows = Vec::new();
     let mut base: Option<(f64, Vec<Frame>)> = None;
     for (variant, edit, same_image) in variants {
-        let (t, frames) = measure(r, vol, &base_scene, setting, cams, viewport, &*edit)?;
+        let (t, frames) = median_frames(r, vol, &base_scene, setting, cams, viewport, &*edit)?;
         let (base_s, image_diff) = match &base {
             None => (t, None),
             Some((bt, bf)) => {

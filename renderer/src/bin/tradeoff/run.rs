@@ -55,6 +55,28 @@ pub fn frame_scene(base: &Scene, s: &Setting, camera: &Camera, viewport: u32) ->
     }
 }
 
+/// The median time and the frames of `base` at `s`, edited by `edit`, over `cams`.
+pub fn median_frames(
+    r: &mut Renderer,
+    vol: &Volume,
+    base: &Scene,
+    s: &Setting,
+    cams: &[Camera],
+    viewport: u32,
+    edit: &dyn Fn(&mut Scene),
+) -> Result<(f64, Vec<Frame>)> {
+    let mut times = Vec::new();
+    let mut frames = Vec::new();
+    for cam in cams {
+        let mut sc = frame_scene(base, s, cam, viewport);
+        edit(&mut sc);
+        let (f, t) = render_timed(r, vol, &sc)?;
+        times.push(t);
+        frames.push(f);
+    }
+    Ok((crate::measure::quantile(&times, 0.5), frames))
+}
+
 /// Renders and times one frame (wall time of `Renderer::render`).
 pub fn render_timed(r: &mut Renderer, vol: &Volume, scene: &Scene) -> Result<(Frame, f64)> {
     let t0 = Instant::now();

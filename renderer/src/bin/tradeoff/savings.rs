@@ -8,8 +8,7 @@
 //! The pre-integration table cache is measured through the frame statistics (build time of a
 //! new table vs a cached one).
 
-use crate::measure::quantile;
-use crate::run::{frame_error, frame_scene, render_timed};
+use crate::run::{frame_error, frame_scene, median_frames, render_timed};
 use crate::scenes::StudyScene;
 use anyhow::Result;
 use protocol::Volume;
@@ -45,27 +44,6 @@ impl SavingRow {
     }
 }
 
-fn median_over(
-    r: &mut Renderer,
-    vol: &Volume,
-    base: &Scene,
-    s: &Setting,
-    cams: &[Camera],
-    viewport: u32,
-    edit: &dyn Fn(&mut Scene),
-) -> Result<(f64, Vec<Frame>)> {
-    let mut times = Vec::new();
-    let mut frames = Vec::new();
-    for cam in cams {
-        let mut sc = frame_scene(base, s, cam, viewport);
-        edit(&mut sc);
-        let (f, t) = render_timed(r, vol, &sc)?;
-        times.push(t);
-        frames.push(f);
-    }
-    Ok((quantile(&times, 0.5), frames))
-}
-
 fn mean_diff(a: &[Frame], b: &[Frame]) -> Result<f64> {
     let mut sum = 0.0;
     for (x, y) in a.iter().zip(b) {
@@ -93,8 +71,8 @@ pub fn run(
             p.extinction = None;
         }
     };
-    let (t_white, f_white) = median_over(r, vol, base, setting, cams, viewport, &white)?;
-    let (t_rgb, f_rgb) = median_over(r, vol, base, setting, cams, viewport, &|s: &mut Scene| {
+    let (t_white, f_white) = median_frames(r, vol, base, setting, cams, viewport, &white)?;
+    let (t_rgb, f_rgb) = median_frames(r, vol, base, setting, cams, viewport, &|s: &mut Scene| {
         white(s);
         s.rgb_light_buffer = true;
     })?;
@@ -108,9 +86,10 @@ pub fn run(
                one, so the renderer keeps the scalar buffer unless the TF is chromatic"
             .into(),
     });
-    let (t_none, f_none) = median_over(r, vol, base, setting, cams, viewport, &|s: &mut Scene| {
-        s.lights.clear();
-    })?;
+    let (t_none, f_none) =
+        median_frames(r, vol, base, setting, cams, viewport, &|s: &mut Scene| {
+            s.lights.clear();
+        })?;
     rows.push(SavingRow {
         scene: scene.name.clone(),
         choice: "no light (ambient only) vs one white light".into(),
@@ -125,7 +104,7 @@ pub fn run(
             p.alpha = p.alpha.max(OCCUPANCY_DEFEAT_ALPHA);
         }
     };
-    let (t_all, f_all) = median_over(r, vol, base, setting, cams, viewport, &floor)?;
+    let (t_all, f_all) = median_frames(r, vol, base, setting, cams, viewport, &floor)?;
     rows.push(SavingRow {
         scene: scene.name.clone(),
         choice: "occupancy-based slice skipping vs every slab occupied".into(),
