@@ -119,3 +119,24 @@ fn a_stepped_frame_refuses_another_volume_and_more_steps_after_its_last() {
     let e = r.render_steps(&mut job, &vol, 1).unwrap_err();
     assert!(e.to_string().contains("finished"), "{e}");
 }
+
+#[test]
+fn an_f32_volume_in_steps_equals_it_whole_and_counts_its_non_finite_voxels() {
+    let u8_vol = sphere_plane(24);
+    let protocol::Voxels::U8(v) = &u8_vol.voxels else {
+        unreachable!("sphere_plane is u8")
+    };
+    let mut data: Vec<f32> = v.iter().map(|&x| f32::from(x) / 255.0).collect();
+    for (i, x) in data.iter_mut().enumerate().filter(|(i, _)| i % 997 == 0) {
+        *x = if i % 2 == 0 { f32::NAN } else { f32::INFINITY };
+    }
+    let vol = Volume::new(u8_vol.dims, protocol::Voxels::F32(data)).unwrap();
+    let scene = common::sharp_lit(Method::Ics, 32, 32, [0.95, 0.2, 0.25]);
+    let mut r = cpu();
+    let whole = r.render(&vol, &scene).unwrap();
+    assert!(whole.stats.non_finite_voxels > 0);
+    let (f, pieces) = in_steps(&mut r, &vol, &scene, &[2], &scene);
+    assert!(pieces > 5);
+    assert!(f.rgba == whole.rgba);
+    assert_eq!(f.stats.non_finite_voxels, whole.stats.non_finite_voxels);
+}

@@ -248,6 +248,8 @@ pub struct Cursor {
     /// Lights of the passes done (the index of this pass's first light among the frame's).
     first_light: usize,
     done: u32,
+    /// Non-finite f32 voxels replaced by 0 (counted when the frame started).
+    non_finite: u64,
     /// The light buffers read back from the passes done.
     light: Vec<Vec<f32>>,
 }
@@ -490,10 +492,15 @@ impl CpuBackend {
         {
             self.tables = Some(SegmentTables::build_for(tf, tf_version, delta, spec));
         }
+        // The occupancy mask and an f32 volume's sanitised copy are made once per frame: later
+        // pieces of a frame in pieces reuse them (same plan, same volume).
+        let fresh = !cursor.started;
         let t_up = Instant::now();
         let mut non_finite = 0;
         let mut occ = std::mem::take(&mut self.occupancy);
-        occupancy_mask(&plan.occupancy, &mut occ);
+        if fresh {
+            occupancy_mask(&plan.occupancy, &mut occ);
+        }
         let bricks = plan.occupancy.bricks;
         let skip = plan.pipeline.empty_space_skipping;
         let out = match &volume.voxels {
@@ -521,15 +528,17 @@ impl CpuBackend {
             ),
             Voxels::F32(v) => {
                 let mut buf = std::mem::take(&mut self.sanitized);
-                buf.clear();
-                buf.extend(v.iter().map(|&x| {
-                    if x.is_finite() {
-                        x.clamp(0.0, 1.0)
-                    } else {
-                        non_finite += 1;
-                        0.0
-                    }
-                }));
+                if fresh {
+                    buf.clear();
+                    buf.extend(v.iter().map(|&x| {
+                        if x.is_finite() {
+                            x.clamp(0.0, 1.0)
+                        } else {
+                            non_finite += 1;
+                            0.0
+                        }
+                    }));
+                }
                 let upload_s = t_up.elapsed().as_secs_f64();
                 let r = self.run(
                     plan,
@@ -552,6 +561,10 @@ impl CpuBackend {
             }
         };
         self.occupancy = occ;
+        if fresh {
+            cursor.non_finite = non_finite;
+        }
+        let non_finite = cursor.non_finite;
         out.map(|f| {
             f.map(|mut f| {
                 f.non_finite_voxels = non_finite;
