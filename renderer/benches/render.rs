@@ -11,7 +11,7 @@
 //!
 //! `cargo bench -p renderer --bench render -- [--quick] [--sizes 128,256] [--viewports 256,512]
 //!  [--methods ics,scs] [--backends cpu,reference,gpu] [--slow 128x256] [--frames N] [--d 1.0]
-//!  [--no-extras]`
+//!  [--no-extras] [--isa scalar|avx2]`
 //!
 //! The reference and lavapipe take seconds per frame, so they run only on the `--slow`
 //! configurations (default `128x256`; `all` for every one); a hardware GPU runs everywhere.
@@ -33,6 +33,8 @@ struct Args {
     frames: u32,
     d: f32,
     extras: bool,
+    /// The CPU path's kernels (default: what the CPU picks).
+    isa: Option<renderer::cpu::Isa>,
 }
 
 fn parse() -> Args {
@@ -45,6 +47,7 @@ fn parse() -> Args {
         frames: 5,
         d: 1.0,
         extras: true,
+        isa: None,
     };
     let argv: Vec<String> = std::env::args().skip(1).collect();
     let list = |s: &str| -> Vec<String> { s.split(',').map(|x| x.trim().to_string()).collect() };
@@ -83,6 +86,14 @@ fn parse() -> Args {
             }
             "--frames" => a.frames = val.parse().unwrap_or(1).max(1),
             "--d" => a.d = val.parse().unwrap_or(1.0),
+            "--isa" => {
+                use renderer::cpu::Isa;
+                a.isa = match val.as_str() {
+                    "scalar" => Some(Isa::Scalar),
+                    "avx2" => Some(Isa::Avx2),
+                    _ => None,
+                }
+            }
             // cargo bench passes --bench; ignore unknown flags.
             _ => {
                 i += 1;
@@ -162,6 +173,9 @@ fn main() {
             Ok(mut r) => {
                 println!("backend {k}: {}", r.backend_description());
                 r.set_stage_timing(k == BackendKind::Cpu);
+                if let Some(isa) = a.isa {
+                    r.set_cpu_isa(isa);
+                }
                 renderers.push((k, r));
             }
             Err(e) => println!("backend {k}: unavailable ({e})"),
@@ -255,6 +269,7 @@ fn main() {
     let vol = phantom(n);
     subsample_cost(cpu, &vol, n, a.frames);
     live_target(cpu, a.frames);
+    kernels(cpu, a.frames);
     peers(cpu, a.frames);
     savings(cpu, &vol, n, a.viewports[0], a.d, a.frames);
     let tf = renderer::tf_table::TfTable::new(&heart(Method::Ics, 1.0, 8).transfer_function);
@@ -343,6 +358,37 @@ fn live_target(r: &mut Renderer, frames: u32) {
             t.render_s * 1e3,
             1.0 / t.render_s
         );
+    }
+}
+
+/// The CPU path's kernels side by side on the live target (128³ heart at 256², ICS d = 1):
+/// the scalar kernels against AVX2 + FMA; then back to the ones [`renderer::cpu::Isa::detect`]
+/// picks.
+fn kernels(r: &mut Renderer, frames: u32) {
+    use renderer::cpu::Isa;
+    let vol = phantom(128);
+    let s = heart(Method::Ics, 1.0, 256);
+    println!(
+        "\nkernels: 128³ heart at 256², ICS d = 1 (CPU path; this CPU picks {})\n",
+        Isa::detect().name()
+    );
+    println!("| kernels | ms | ÷ picked |");
+    println!("|---|---|---|");
+    let mut rows = Vec::new();
+    for isa in [Isa::Scalar, Isa::Avx2] {
+        if isa == Isa::Avx2 && Isa::detect() != Isa::Avx2 {
+            continue;
+        }
+        r.set_cpu_isa(isa);
+        rows.push((isa, time(r, &vol, &s, frames).render_s));
+    }
+    r.set_cpu_isa(Isa::detect());
+    let picked = rows
+        .iter()
+        .find(|(i, _)| *i == Isa::detect())
+        .map_or(f64::NAN, |r| r.1);
+    for (isa, t) in rows {
+        println!("| {} | {:.1} | {:.2}× |", isa.name(), t * 1e3, t / picked);
     }
 }
 

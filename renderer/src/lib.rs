@@ -272,7 +272,11 @@ impl Renderer {
 
     pub fn backend_description(&self) -> String {
         match &self.backend {
-            Backend::Cpu(_) => format!("cpu: {} threads", rayon::current_num_threads()),
+            Backend::Cpu(c) => format!(
+                "cpu: {} threads, {} kernels",
+                rayon::current_num_threads(),
+                c.isa().name()
+            ),
             Backend::Reference => {
                 format!("reference (f64): {} threads", rayon::current_num_threads())
             }
@@ -297,6 +301,14 @@ impl Renderer {
     pub fn set_stage_timing(&mut self, on: bool) {
         if let Backend::Cpu(c) = &mut self.backend {
             c.set_stage_timing(on);
+        }
+    }
+
+    /// The CPU path's kernels (benchmarks compare them; [`cpu::Isa::detect`] picks the fastest
+    /// this CPU runs). Other backends ignore it.
+    pub fn set_cpu_isa(&mut self, isa: cpu::Isa) {
+        if let Backend::Cpu(c) = &mut self.backend {
+            c.set_isa(isa);
         }
     }
 
