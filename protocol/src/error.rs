@@ -56,6 +56,22 @@ impl CodecError {
         matches!(self, CodecError::Frame(_))
     }
 
+    /// A codec's end of stream with `rest` left after its last whole message: nothing when
+    /// `rest` is empty, else a fatal "stream ended N bytes into a `unit`" (the rest is dropped).
+    pub(crate) fn at_end<T>(
+        rest: &mut bytes::BytesMut,
+        unit: &str,
+    ) -> Result<Option<T>, CodecError> {
+        if rest.is_empty() {
+            return Ok(None);
+        }
+        let n = rest.len();
+        rest.clear();
+        Err(CodecError::Fatal(DecodeError::Invalid(format!(
+            "stream ended {n} bytes into a {unit}"
+        ))))
+    }
+
     /// The decode error inside, if it is one.
     pub fn decode_error(&self) -> Option<&DecodeError> {
         match self {

@@ -1103,14 +1103,7 @@ impl Decoder for IgtlCodec {
     fn decode_eof(&mut self, src: &mut BytesMut) -> Result<Option<(Header, Message)>, CodecError> {
         match self.decode(src)? {
             Some(m) => Ok(Some(m)),
-            None if src.is_empty() => Ok(None),
-            None => {
-                let n = src.len();
-                src.clear();
-                Err(CodecError::Fatal(DecodeError::Invalid(format!(
-                    "stream ended {n} bytes into a message"
-                ))))
-            }
+            None => CodecError::at_end(src, "message"),
         }
     }
 }
@@ -1118,7 +1111,7 @@ impl Decoder for IgtlCodec {
 impl Encoder<Outgoing> for IgtlCodec {
     type Error = CodecError;
     fn encode(&mut self, item: Outgoing, dst: &mut BytesMut) -> Result<(), CodecError> {
-        encode_outgoing(&item, dst).map_err(CodecError::from)
+        self.encode(&item, dst)
     }
 }
 

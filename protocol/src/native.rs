@@ -250,22 +250,8 @@ fn encode_volume(v: &Volume, dst: &mut BytesMut) -> Result<(), EncodeError> {
     for x in v.transform.iter().flatten() {
         dst.put_f32_le(*x);
     }
-    let g = v.acoustic.unwrap_or(AcousticGeometry {
-        azimuth_rad: 0.0,
-        elevation_rad: 0.0,
-        depth_min_mm: 0.0,
-        depth_max_mm: 0.0,
-        apex_mm: [0.0; 3],
-    });
-    for x in [
-        g.azimuth_rad,
-        g.elevation_rad,
-        g.depth_min_mm,
-        g.depth_max_mm,
-        g.apex_mm[0],
-        g.apex_mm[1],
-        g.apex_mm[2],
-    ] {
+    // Zeros without a geometry (the flag says which).
+    for x in v.acoustic.map_or([0.0; 7], |g| g.fields()) {
         dst.put_f32_le(x);
     }
     dst.put_slice(name.as_bytes());
@@ -440,13 +426,7 @@ fn parse_volume_header(
     for x in &mut g {
         *x = r.f32_le()?;
     }
-    let acoustic = (flags & FLAG_ACOUSTIC != 0).then_some(AcousticGeometry {
-        azimuth_rad: g[0],
-        elevation_rad: g[1],
-        depth_min_mm: g[2],
-        depth_max_mm: g[3],
-        apex_mm: [g[4], g[5], g[6]],
-    });
+    let acoustic = (flags & FLAG_ACOUSTIC != 0).then_some(AcousticGeometry::from_fields(g));
     let name = text(r.take(name_len)?, "stream name")?;
     let count = limits.check_dims(dims)?;
     let expected = count
@@ -709,17 +689,15 @@ fn step(buf: &[u8], limits: &Limits) -> Step {
         return Step::NeedMore(total);
     }
     let payload = &buf[header_len..total];
+    let mismatch = |actual: u32| DecodeError::Checksum {
+        expected: u64::from(payload_crc),
+        actual: u64::from(actual),
+    };
     let msg = match volume_header {
         Some(h) => {
             let (voxels, actual) = copy_voxels_le(payload, h.scalar);
             if actual != payload_crc {
-                return Step::Bad(
-                    DecodeError::Checksum {
-                        expected: u64::from(payload_crc),
-                        actual: u64::from(actual),
-                    },
-                    skip,
-                );
+                return Step::Bad(mismatch(actual), skip);
             }
             let v = Volume {
                 stream: h.stream,
@@ -740,13 +718,7 @@ fn step(buf: &[u8], limits: &Limits) -> Step {
         None => {
             let actual = crc32c(payload);
             if actual != payload_crc {
-                return Step::Bad(
-                    DecodeError::Checksum {
-                        expected: u64::from(payload_crc),
-                        actual: u64::from(actual),
-                    },
-                    skip,
-                );
+                return Step::Bad(mismatch(actual), skip);
             }
             match parse_control(kind, payload, limits) {
                 Ok(m) => m,
@@ -978,17 +950,12 @@ impl Decoder for NativeCodec {
     fn decode_eof(&mut self, src: &mut BytesMut) -> Result<Option<NativeMessage>, CodecError> {
         match self.decode(src)? {
             Some(m) => Ok(Some(m)),
-            None if src.is_empty() || self.resyncing => {
+            // Bytes skipped while looking for the next frame are not a frame cut short.
+            None if self.resyncing => {
                 src.clear();
                 Ok(None)
             }
-            None => {
-                let n = src.len();
-                src.clear();
-                Err(CodecError::Fatal(DecodeError::Invalid(format!(
-                    "stream ended {n} bytes into a frame"
-                ))))
-            }
+            None => CodecError::at_end(src, "frame"),
         }
     }
 }
@@ -996,7 +963,7 @@ impl Decoder for NativeCodec {
 impl Encoder<NativeMessage> for NativeCodec {
     type Error = CodecError;
     fn encode(&mut self, item: NativeMessage, dst: &mut BytesMut) -> Result<(), CodecError> {
-        encode(&item, dst).map_err(CodecError::from)
+        self.encode(&item, dst)
     }
 }
 

@@ -142,6 +142,42 @@ pub struct AcousticGeometry {
 }
 
 impl AcousticGeometry {
+    /// The geometry as the wire and the files write it: azimuth, elevation, depth min, depth
+    /// max, apex x, y, z.
+    pub fn fields(&self) -> [f32; 7] {
+        let [x, y, z] = self.apex_mm;
+        [
+            self.azimuth_rad,
+            self.elevation_rad,
+            self.depth_min_mm,
+            self.depth_max_mm,
+            x,
+            y,
+            z,
+        ]
+    }
+
+    /// The inverse of [`AcousticGeometry::fields`].
+    pub fn from_fields(
+        [
+            azimuth_rad,
+            elevation_rad,
+            depth_min_mm,
+            depth_max_mm,
+            x,
+            y,
+            z,
+        ]: [f32; 7],
+    ) -> Self {
+        AcousticGeometry {
+            azimuth_rad,
+            elevation_rad,
+            depth_min_mm,
+            depth_max_mm,
+            apex_mm: [x, y, z],
+        }
+    }
+
     /// Whether a point in volume coordinates (millimetres) lies inside the sector.
     pub fn contains(&self, p_mm: [f32; 3]) -> bool {
         let rel = [

@@ -1,6 +1,9 @@
-//! What both fuzz targets share: small limits, and feeding a codec the stream in chunks.
+//! What the fuzz targets share: small limits, feeding a codec the stream in chunks, and reading
+//! a volume file after its header.
+#![allow(dead_code)] // each target uses part of it
 
 use bytes::BytesMut;
+use protocol::file::{self, FileLimits, ReadOptions};
 use protocol::{CodecError, Limits};
 use tokio_util::codec::Decoder;
 
@@ -30,4 +33,31 @@ pub fn feed_in_chunks<C: Decoder<Error = CodecError>>(mut codec: C, data: &[u8],
         }
     }
     let _ = codec.decode_eof(&mut buf);
+}
+
+/// File limits small enough that no input can make a reader allocate much.
+pub fn small_file_limits() -> FileLimits {
+    FileLimits {
+        max_header_bytes: 16 << 10,
+        max_axis: 64,
+        max_frames: 16,
+        max_data_bytes: 1 << 20,
+        max_data_files: 16,
+    }
+}
+
+/// `parse_header` on the input, then the whole input read as a file called `name` (whose
+/// extension picks the format), both under [`small_file_limits`].
+pub fn header_then_file<T, E>(
+    data: &[u8],
+    name: &str,
+    parse_header: impl Fn(&[u8], &FileLimits) -> Result<T, E>,
+) {
+    let limits = small_file_limits();
+    let _ = parse_header(data, &limits);
+    let opts = ReadOptions {
+        limits,
+        ..ReadOptions::default()
+    };
+    let _ = file::read_bytes(data, name, &opts);
 }

@@ -1,27 +1,12 @@
-//! NRRD header parser and reader: `nrrd::parse_header` and its layout on the input, then the
-//! whole input read as an attached file. Must never panic, hang or allocate past the (small)
-//! limits.
+//! NRRD header parser and reader: `nrrd::parse_header` on the input, then the whole input read
+//! as an attached file. Must never panic, hang or allocate past the (small) limits.
 #![no_main]
 
-use libfuzzer_sys::fuzz_target;
-use protocol::file::{self, FileLimits, ReadOptions, nrrd};
+mod common;
 
-fn limits() -> FileLimits {
-    FileLimits {
-        max_header_bytes: 16 << 10,
-        max_axis: 64,
-        max_frames: 16,
-        max_data_bytes: 1 << 20,
-        max_data_files: 16,
-    }
-}
+use libfuzzer_sys::fuzz_target;
+use protocol::file::nrrd;
 
 fuzz_target!(|data: &[u8]| {
-    let limits = limits();
-    let _ = nrrd::parse_header(data, &limits);
-    let opts = ReadOptions {
-        limits,
-        ..ReadOptions::default()
-    };
-    let _ = file::read_bytes(data, "fuzz.nrrd", &opts);
+    common::header_then_file(data, "fuzz.nrrd", nrrd::parse_header);
 });

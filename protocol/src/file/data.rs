@@ -31,14 +31,7 @@ pub(crate) fn read_header_bytes(
             .take(room + 1)
             .read_until(b'\n', &mut line)
             .map_err(FileErrorKind::Io)?;
-        if out.len() as u64 + n as u64 > limits.max_header_bytes {
-            return Err(FileErrorKind::Limit {
-                what: "header size (bytes)",
-                value: out.len() as u64 + n as u64,
-                limit: limits.max_header_bytes,
-                flag: "FileLimits::max_header_bytes",
-            });
-        }
+        limits.check_header_bytes(out.len() as u64 + n as u64)?;
         if n == 0 {
             return Ok(out);
         }
@@ -272,46 +265,32 @@ impl<'a> DataReader<'a> {
 
     /// Appends exactly `n` bytes to `out` (growing it as the data arrives for compressed and
     /// text encodings; at once for raw data, whose presence `prepare` has checked).
-    fn read_into(&mut self, out: &mut Vec<u8>, mut n: u64) -> Result<(), FileError> {
+    fn read_into(&mut self, out: &mut Vec<u8>, n: u64) -> Result<(), FileError> {
         if self.layout.encoding == DataEncoding::Raw {
             out.reserve_exact(n as usize);
         } else {
             out.reserve(n.min(1 << 20) as usize);
         }
-        while n > 0 {
-            if self.left_in_source == 0 || self.current.is_none() {
-                self.current = None;
-                if !self.open_next()? {
-                    return Err(self.truncated(n));
-                }
-            }
-            let want = n.min(self.left_in_source);
-            let (path, r) = self.current.as_mut().expect("opened above");
-            let before = out.len();
-            let got = r
-                .take(want)
-                .read_to_end(out)
-                .map_err(|e| data_error(path, self.layout, e))? as u64;
-            debug_assert_eq!(out.len() - before, got as usize);
-            if got < want {
-                let expected = self.per_source;
-                let got_total = self.per_source - self.left_in_source + got;
-                return Err(FileError::new(
-                    path.clone(),
-                    FileErrorKind::Truncated {
-                        expected,
-                        got: got_total,
-                    },
-                ));
-            }
-            self.left_in_source -= got;
-            n -= got;
-        }
-        Ok(())
+        self.pump(n, |r, want| {
+            r.take(want).read_to_end(out).map(|got| got as u64)
+        })
     }
 
     /// Reads and drops `n` bytes.
-    fn skip(&mut self, mut n: u64) -> Result<(), FileError> {
+    fn skip(&mut self, n: u64) -> Result<(), FileError> {
+        self.pump(n, |r, want| {
+            std::io::copy(&mut r.take(want), &mut std::io::sink())
+        })
+    }
+
+    /// Moves `n` bytes out of the data sources, opening the next when one is used up:
+    /// `take(reader, want)` takes at most `want` bytes and says how many it took; fewer than
+    /// `want` is a truncated source.
+    fn pump(
+        &mut self,
+        mut n: u64,
+        mut take: impl FnMut(&mut (dyn Read + 'a), u64) -> std::io::Result<u64>,
+    ) -> Result<(), FileError> {
         while n > 0 {
             if self.left_in_source == 0 || self.current.is_none() {
                 self.current = None;
@@ -321,8 +300,7 @@ impl<'a> DataReader<'a> {
             }
             let want = n.min(self.left_in_source);
             let (path, r) = self.current.as_mut().expect("opened above");
-            let got = std::io::copy(&mut r.take(want), &mut std::io::sink())
-                .map_err(|e| data_error(path, self.layout, e))?;
+            let got = take(r.as_mut(), want).map_err(|e| data_error(path, self.layout, e))?;
             if got < want {
                 return Err(FileError::new(
                     path.clone(),

@@ -134,6 +134,41 @@ pub(crate) fn axis_sizes(
     Ok(sizes)
 }
 
+/// A header's bytes as text, within [`super::FileLimits::max_header_bytes`].
+pub(crate) fn header_str<'a>(
+    bytes: &'a [u8],
+    limits: &super::FileLimits,
+) -> Result<&'a str, FileErrorKind> {
+    limits.check_header_bytes(bytes.len() as u64)?;
+    std::str::from_utf8(bytes).map_err(|e| FileErrorKind::Header(format!("not UTF-8 text ({e})")))
+}
+
+/// The rotation whose columns are the unit axis directions `cols` (header field `name`; axis
+/// `a` is called `axis[a]` in messages): sheared grids are refused.
+pub(crate) fn rotation(
+    name: &str,
+    cols: &[[f64; 3]; 3],
+    axis: [usize; 3],
+) -> Result<[[f32; 3]; 3], FileErrorKind> {
+    for a in 0..3 {
+        for b in (a + 1)..3 {
+            let dot: f64 = (0..3).map(|r| cols[a][r] * cols[b][r]).sum();
+            if dot.abs() > 1e-4 {
+                return Err(field(
+                    name,
+                    format!(
+                        "axes {} and {} are not orthogonal (cosine {dot:.4}): sheared grids are not read",
+                        axis[a], axis[b]
+                    ),
+                ));
+            }
+        }
+    }
+    Ok(std::array::from_fn(|r| {
+        std::array::from_fn(|a| cols[a][r] as f32)
+    }))
+}
+
 /// Shorthand for the common "field out of range" error.
 pub(crate) fn field(name: &str, problem: impl Into<String>) -> FileErrorKind {
     FileErrorKind::Field {

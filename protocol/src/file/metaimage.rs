@@ -16,7 +16,7 @@
 //! Written: what SimpleITK writes (`ObjectType = Image` … `ElementDataFile`), little-endian,
 //! raw or zlib-compressed, LPS (RAS volumes are converted), 4D with `Seq_Frame` timestamps.
 
-use super::error::{FileErrorKind, axis_sizes, dimension, field, missing};
+use super::error::{FileErrorKind, axis_sizes, dimension, field, header_str, missing, rotation};
 use super::sample::{SampleType, Window};
 use super::{DataEncoding, Encoding, FileFormat, FileLimits, Layout};
 use crate::{CoordinateFrame, IDENTITY_TRANSFORM, ScalarType, Volume};
@@ -49,16 +49,7 @@ const TYPES: &str = "MET_CHAR, MET_UCHAR, MET_SHORT, MET_USHORT, MET_INT, MET_UI
 
 /// Parses the header text (up to and including `ElementDataFile`, and its `LIST`).
 pub fn parse_header(bytes: &[u8], limits: &FileLimits) -> Result<MetaHeader, FileErrorKind> {
-    if bytes.len() as u64 > limits.max_header_bytes {
-        return Err(FileErrorKind::Limit {
-            what: "header size (bytes)",
-            value: bytes.len() as u64,
-            limit: limits.max_header_bytes,
-            flag: "FileLimits::max_header_bytes",
-        });
-    }
-    let text = std::str::from_utf8(bytes)
-        .map_err(|e| FileErrorKind::Header(format!("not UTF-8 text ({e})")))?;
+    let text = header_str(bytes, limits)?;
     let mut h = MetaHeader::default();
     let mut in_list = false;
     for line in text.lines() {
@@ -67,14 +58,7 @@ pub fn parse_header(bytes: &[u8], limits: &FileLimits) -> Result<MetaHeader, Fil
             if name.is_empty() {
                 continue;
             }
-            if h.data_file_list.len() as u64 >= limits.max_data_files {
-                return Err(FileErrorKind::Limit {
-                    what: "number of data files",
-                    value: h.data_file_list.len() as u64 + 1,
-                    limit: limits.max_data_files,
-                    flag: "FileLimits::max_data_files",
-                });
-            }
+            limits.check_data_files(h.data_file_list.len() as u64 + 1)?;
             h.data_file_list.push(name.to_owned());
             continue;
         }
@@ -160,26 +144,12 @@ impl MetaHeader {
             if sizes[a] == 0 {
                 return Err(field("DimSize", format!("axis {a} has size 0")));
             }
-            if sizes[a] > u64::from(limits.max_axis) {
-                return Err(FileErrorKind::Limit {
-                    what: ["x axis size", "y axis size", "z axis size"][a],
-                    value: sizes[a],
-                    limit: u64::from(limits.max_axis),
-                    flag: "FileLimits::max_axis",
-                });
-            }
+            limits.check_axis(["x axis size", "y axis size", "z axis size"][a], sizes[a])?;
             dims[a] = sizes[a] as u32;
         }
         let frames = if nd == 4 { sizes[3] } else { 1 };
-        if frames > limits.max_frames {
-            // Before the per-frame times are looked up.
-            return Err(FileErrorKind::Limit {
-                what: "frame count",
-                value: frames,
-                limit: limits.max_frames,
-                flag: "FileLimits::max_frames",
-            });
-        }
+        // Before the per-frame times are looked up.
+        limits.check_frames(frames)?;
         let et = self
             .get("ElementType")
             .ok_or_else(|| missing("ElementType", "a MetaImage header names its voxel type"))?;
@@ -282,23 +252,9 @@ impl MetaHeader {
                 }
                 *col = [d[0] / n, d[1] / n, d[2] / n];
             }
-            for a in 0..3 {
-                for b in (a + 1)..3 {
-                    let dot: f64 = (0..3).map(|r| cols[a][r] * cols[b][r]).sum();
-                    if dot.abs() > 1e-4 {
-                        return Err(field(
-                            k,
-                            format!(
-                                "axes {a} and {b} are not orthogonal (cosine {dot:.4}): sheared grids are not read"
-                            ),
-                        ));
-                    }
-                }
-            }
-            for (a, c) in cols.iter().enumerate() {
-                for r in 0..3 {
-                    transform[r][a] = c[r] as f32;
-                }
+            let rot = rotation(k, &cols, [0, 1, 2])?;
+            for (t, r) in transform.iter_mut().zip(rot) {
+                t[..3].copy_from_slice(&r);
             }
         }
         // Data files.
@@ -390,14 +346,7 @@ fn pattern_files(parts: &[&str], limits: &FileLimits) -> Result<Vec<String>, Fil
             format!("min {min}, max {max}, step {step}: the step must go from min to max"),
         )
     })?;
-    if count > limits.max_data_files {
-        return Err(FileErrorKind::Limit {
-            what: "number of data files",
-            value: count,
-            limit: limits.max_data_files,
-            flag: "FileLimits::max_data_files",
-        });
-    }
+    limits.check_data_files(count)?;
     let pat = parts[0];
     let i = pat.find('%').unwrap_or(0);
     let rest = &pat[i + 1..];

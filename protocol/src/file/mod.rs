@@ -65,6 +65,61 @@ pub struct FileLimits {
     pub max_data_files: u64,
 }
 
+impl FileLimits {
+    /// A header of `n` bytes is within [`FileLimits::max_header_bytes`].
+    pub(crate) fn check_header_bytes(&self, n: u64) -> Result<(), FileErrorKind> {
+        over(
+            "header size (bytes)",
+            n,
+            self.max_header_bytes,
+            "FileLimits::max_header_bytes",
+        )
+    }
+
+    /// An axis (`what`) of `n` voxels is within [`FileLimits::max_axis`].
+    pub(crate) fn check_axis(&self, what: &'static str, n: u64) -> Result<(), FileErrorKind> {
+        over(what, n, u64::from(self.max_axis), "FileLimits::max_axis")
+    }
+
+    /// `n` frames are within [`FileLimits::max_frames`].
+    pub(crate) fn check_frames(&self, n: u64) -> Result<(), FileErrorKind> {
+        over("frame count", n, self.max_frames, "FileLimits::max_frames")
+    }
+
+    /// A data size (`what`) of `n` bytes is within [`FileLimits::max_data_bytes`].
+    pub(crate) fn check_data_bytes(&self, what: &'static str, n: u64) -> Result<(), FileErrorKind> {
+        over(what, n, self.max_data_bytes, "FileLimits::max_data_bytes")
+    }
+
+    /// `n` data files are within [`FileLimits::max_data_files`].
+    pub(crate) fn check_data_files(&self, n: u64) -> Result<(), FileErrorKind> {
+        over(
+            "number of data files",
+            n,
+            self.max_data_files,
+            "FileLimits::max_data_files",
+        )
+    }
+}
+
+/// `value` over `limit` is [`FileErrorKind::Limit`], naming the setting (`flag`) that raises it.
+fn over(
+    what: &'static str,
+    value: u64,
+    limit: u64,
+    flag: &'static str,
+) -> Result<(), FileErrorKind> {
+    if value <= limit {
+        return Ok(());
+    }
+    Err(FileErrorKind::Limit {
+        what,
+        value,
+        limit,
+        flag,
+    })
+}
+
 impl Default for FileLimits {
     fn default() -> Self {
         FileLimits {
@@ -514,26 +569,12 @@ impl Layout {
                     format!("axis {a} has size 0: every axis needs at least one sample"),
                 ));
             }
-            if d > limits.max_axis {
-                return Err(FileErrorKind::Limit {
-                    what: AXES[a],
-                    value: u64::from(d),
-                    limit: u64::from(limits.max_axis),
-                    flag: "FileLimits::max_axis",
-                });
-            }
+            limits.check_axis(AXES[a], u64::from(d))?;
         }
         if self.frames == 0 {
             return Err(error::field("sizes", "the frame axis has size 0"));
         }
-        if self.frames > limits.max_frames {
-            return Err(FileErrorKind::Limit {
-                what: "frame count",
-                value: self.frames,
-                limit: limits.max_frames,
-                flag: "FileLimits::max_frames",
-            });
-        }
+        limits.check_frames(self.frames)?;
         let frame_bytes = self
             .dims
             .iter()
@@ -541,23 +582,9 @@ impl Layout {
             .product::<u64>()
             .saturating_mul(self.sample.size() as u64);
         let total = frame_bytes.saturating_mul(self.frames);
-        if total > limits.max_data_bytes {
-            return Err(FileErrorKind::Limit {
-                what: "declared data size (bytes)",
-                value: total,
-                limit: limits.max_data_bytes,
-                flag: "FileLimits::max_data_bytes",
-            });
-        }
+        limits.check_data_bytes("declared data size (bytes)", total)?;
         let files = self.data_files.len() as u64;
-        if files > limits.max_data_files {
-            return Err(FileErrorKind::Limit {
-                what: "number of data files",
-                value: files,
-                limit: limits.max_data_files,
-                flag: "FileLimits::max_data_files",
-            });
-        }
+        limits.check_data_files(files)?;
         let samples = total / self.sample.size() as u64;
         if files > 1 && !samples.is_multiple_of(files) {
             return Err(error::field(
@@ -576,13 +603,9 @@ impl Layout {
                 ),
             ));
         }
-        if self.byte_skip > 0 && self.byte_skip as u64 > limits.max_data_bytes {
-            return Err(FileErrorKind::Limit {
-                what: "byte skip",
-                value: self.byte_skip as u64,
-                limit: limits.max_data_bytes,
-                flag: "FileLimits::max_data_bytes",
-            });
+        // A negative skip (-1: the data is the file's last bytes) skips nothing up front.
+        if self.byte_skip > 0 {
+            limits.check_data_bytes("byte skip", self.byte_skip as u64)?;
         }
         if self.byte_skip == -1 && self.encoding != DataEncoding::Raw {
             return Err(error::field(

@@ -21,7 +21,9 @@ use std::fs::{File, OpenOptions};
 use std::io::{Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 
-use super::error::{FileError, FileErrorKind, axis_sizes, clip, dimension, field, missing};
+use super::error::{
+    FileError, FileErrorKind, axis_sizes, clip, dimension, field, header_str, missing, rotation,
+};
 use super::sample::{self, SampleType, Window};
 use super::{DataEncoding, Encoding, FileFormat, FileLimits, Layout};
 use crate::{AcousticGeometry, CoordinateFrame, IDENTITY_TRANSFORM, ScalarType, Volume};
@@ -45,16 +47,7 @@ const TYPES: &str = "int8 (signed char), uint8 (uchar, unsigned char), int16 (sh
 
 /// Parses the header text (magic to the blank line, or to the end of a detached header).
 pub fn parse_header(bytes: &[u8], limits: &FileLimits) -> Result<NrrdHeader, FileErrorKind> {
-    if bytes.len() as u64 > limits.max_header_bytes {
-        return Err(FileErrorKind::Limit {
-            what: "header size (bytes)",
-            value: bytes.len() as u64,
-            limit: limits.max_header_bytes,
-            flag: "FileLimits::max_header_bytes",
-        });
-    }
-    let text = std::str::from_utf8(bytes)
-        .map_err(|e| FileErrorKind::Header(format!("not UTF-8 text ({e})")))?;
+    let text = header_str(bytes, limits)?;
     let mut lines = text.lines();
     let magic = lines.next().unwrap_or("").trim_end();
     let version = match magic.strip_prefix("NRRD000") {
@@ -78,14 +71,7 @@ pub fn parse_header(bytes: &[u8], limits: &FileLimits) -> Result<NrrdHeader, Fil
             if name.is_empty() {
                 break;
             }
-            if h.data_file_list.len() as u64 >= limits.max_data_files {
-                return Err(FileErrorKind::Limit {
-                    what: "number of data files",
-                    value: h.data_file_list.len() as u64 + 1,
-                    limit: limits.max_data_files,
-                    flag: "FileLimits::max_data_files",
-                });
-            }
+            limits.check_data_files(h.data_file_list.len() as u64 + 1)?;
             h.data_file_list.push(name.to_owned());
             continue;
         }
@@ -427,26 +413,12 @@ impl NrrdHeader {
             if n == 0 {
                 return Err(field("sizes", format!("axis {ax} has size 0")));
             }
-            if n > u64::from(limits.max_axis) {
-                return Err(FileErrorKind::Limit {
-                    what: ["x axis size", "y axis size", "z axis size"][a],
-                    value: n,
-                    limit: u64::from(limits.max_axis),
-                    flag: "FileLimits::max_axis",
-                });
-            }
+            limits.check_axis(["x axis size", "y axis size", "z axis size"][a], n)?;
             dims[a] = n as u32;
         }
         let frames = frame_axis.map_or(1, |a| sizes[a]);
-        if frames > limits.max_frames {
-            // Before the per-frame times are built.
-            return Err(FileErrorKind::Limit {
-                what: "frame count",
-                value: frames,
-                limit: limits.max_frames,
-                flag: "FileLimits::max_frames",
-            });
-        }
+        // Before the per-frame times are built.
+        limits.check_frames(frames)?;
         let big_endian = match self.get("endian") {
             Some("little") => false,
             Some("big") => true,
@@ -548,24 +520,9 @@ impl NrrdHeader {
                 spacing[a] = n as f32;
                 cols[a] = [d[0] / n, d[1] / n, d[2] / n];
             }
-            for a in 0..3 {
-                for b in (a + 1)..3 {
-                    let dot: f64 = (0..3).map(|r| cols[a][r] * cols[b][r]).sum();
-                    if dot.abs() > 1e-4 {
-                        return Err(field(
-                            "space directions",
-                            format!(
-                                "axes {} and {} are not orthogonal (cosine {dot:.4}): sheared grids are not read",
-                                spatial[a], spatial[b]
-                            ),
-                        ));
-                    }
-                }
-            }
-            for (a, c) in cols.iter().enumerate() {
-                for r in 0..3 {
-                    transform[r][a] = c[r] as f32;
-                }
+            let rot = rotation("space directions", &cols, spatial)?;
+            for (t, r) in transform.iter_mut().zip(rot) {
+                t[..3].copy_from_slice(&r);
             }
         } else if let Some(s) = self.get("spacings") {
             let s = numbers_or_nan("spacings", s)?;
@@ -620,13 +577,9 @@ impl NrrdHeader {
             Some(s) => {
                 let v = numbers("echo4d acoustic", s)?;
                 match v.as_slice() {
-                    [az, el, d0, d1, x, y, z] => Some(AcousticGeometry {
-                        azimuth_rad: *az as f32,
-                        elevation_rad: *el as f32,
-                        depth_min_mm: *d0 as f32,
-                        depth_max_mm: *d1 as f32,
-                        apex_mm: [*x as f32, *y as f32, *z as f32],
-                    }),
+                    &[az, el, d0, d1, x, y, z] => Some(AcousticGeometry::from_fields(
+                        [az, el, d0, d1, x, y, z].map(|v| v as f32),
+                    )),
                     _ => {
                         return Err(field(
                             "echo4d acoustic",
@@ -700,14 +653,7 @@ impl NrrdHeader {
                     format!("min {min}, max {max}, step {step}: the step must go from min to max"),
                 )
             })?;
-            if count > limits.max_data_files {
-                return Err(FileErrorKind::Limit {
-                    what: "number of data files",
-                    value: count,
-                    limit: limits.max_data_files,
-                    flag: "FileLimits::max_data_files",
-                });
-            }
+            limits.check_data_files(count)?;
             let pattern = Pattern::parse(parts[0])?;
             return Ok((0..count)
                 .map(|i| pattern.render(i128::from(min) + i128::from(i) * i128::from(step)))
@@ -1009,17 +955,7 @@ pub(crate) fn render(h: &HeaderInfo<'_>) -> String {
         let _ = writeln!(s, "echo4d stream:={}", escape(h.stream));
     }
     if let Some(g) = &h.acoustic {
-        let _ = writeln!(
-            s,
-            "echo4d acoustic:={} {} {} {} {} {} {}",
-            g.azimuth_rad,
-            g.elevation_rad,
-            g.depth_min_mm,
-            g.depth_max_mm,
-            g.apex_mm[0],
-            g.apex_mm[1],
-            g.apex_mm[2]
-        );
+        let _ = writeln!(s, "echo4d acoustic:={}", join(&g.fields()));
     }
     let _ = writeln!(s);
     s
