@@ -50,29 +50,24 @@ pub fn to_srgb8(frame: &Frame) -> Vec<u8> {
         .rgba
         .chunks_exact(4)
         .flat_map(|p| {
-            [
-                linear_to_srgb8(p[0]),
-                linear_to_srgb8(p[1]),
-                linear_to_srgb8(p[2]),
-                (p[3].clamp(0.0, 1.0) * 255.0 + 0.5) as u8,
-            ]
+            let [r, g, b] = srgb8(p);
+            [r, g, b, (p[3].clamp(0.0, 1.0) * 255.0 + 0.5) as u8]
         })
         .collect()
 }
 
 /// sRGB 8-bit RGB without alpha (the background is already composited).
 fn to_srgb8_rgb(frame: &Frame) -> Vec<u8> {
-    frame
-        .rgba
-        .chunks_exact(4)
-        .flat_map(|p| {
-            [
-                linear_to_srgb8(p[0]),
-                linear_to_srgb8(p[1]),
-                linear_to_srgb8(p[2]),
-            ]
-        })
-        .collect()
+    frame.rgba.chunks_exact(4).flat_map(srgb8).collect()
+}
+
+/// The sRGB 8-bit colour of one linear RGBA pixel.
+fn srgb8(p: &[f32]) -> [u8; 3] {
+    [
+        linear_to_srgb8(p[0]),
+        linear_to_srgb8(p[1]),
+        linear_to_srgb8(p[2]),
+    ]
 }
 
 /// PNG bytes (RGB, sRGB).

@@ -209,9 +209,24 @@ impl PreintegrationTable {
     /// channel when the TF has no light extinction of its own.
     #[inline]
     pub fn lookup_light(&self, s_f: f64, s_b: f64) -> [f64; 3] {
-        let Some(plane) = &self.light else {
-            return [self.lookup(s_f, s_b)[3]; 3];
-        };
+        match &self.light {
+            Some(plane) => {
+                let e = self.bilinear(plane, s_f, s_b);
+                [e[0], e[1], e[2]]
+            }
+            None => [self.lookup(s_f, s_b)[3]; 3],
+        }
+    }
+
+    /// Bilinear lookup (f64) at `(s_f, s_b)`: `[r, g, b, ∫τ]`.
+    #[inline]
+    pub fn lookup(&self, s_f: f64, s_b: f64) -> [f64; 4] {
+        self.bilinear(&self.data, s_f, s_b)
+    }
+
+    /// Bilinear interpolation of `plane` (this table's size) at `(s_f, s_b)`.
+    #[inline]
+    fn bilinear(&self, plane: &[[f32; 4]], s_f: f64, s_b: f64) -> [f64; 4] {
         let k = self.size;
         let x = s_f.clamp(0.0, 1.0) * (k - 1) as f64;
         let y = s_b.clamp(0.0, 1.0) * (k - 1) as f64;
@@ -221,26 +236,6 @@ impl PreintegrationTable {
         );
         let (fx, fy) = (x - i as f64, y - j as f64);
         let at = |i: usize, j: usize| plane[j * k + i];
-        let (a, b, c, d) = (at(i, j), at(i + 1, j), at(i, j + 1), at(i + 1, j + 1));
-        std::array::from_fn(|ch| {
-            let top = f64::from(a[ch]) + fx * (f64::from(b[ch]) - f64::from(a[ch]));
-            let bot = f64::from(c[ch]) + fx * (f64::from(d[ch]) - f64::from(c[ch]));
-            top + fy * (bot - top)
-        })
-    }
-
-    /// Bilinear lookup (f64) at `(s_f, s_b)`: `[r, g, b, ∫τ]`.
-    #[inline]
-    pub fn lookup(&self, s_f: f64, s_b: f64) -> [f64; 4] {
-        let k = self.size;
-        let x = s_f.clamp(0.0, 1.0) * (k - 1) as f64;
-        let y = s_b.clamp(0.0, 1.0) * (k - 1) as f64;
-        let (i, j) = (
-            (x.floor() as usize).min(k - 2),
-            (y.floor() as usize).min(k - 2),
-        );
-        let (fx, fy) = (x - i as f64, y - j as f64);
-        let at = |i: usize, j: usize| self.data[j * k + i];
         let (a, b, c, d) = (at(i, j), at(i + 1, j), at(i, j + 1), at(i + 1, j + 1));
         std::array::from_fn(|ch| {
             let top = f64::from(a[ch]) + fx * (f64::from(b[ch]) - f64::from(a[ch]));

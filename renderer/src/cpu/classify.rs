@@ -92,6 +92,29 @@ impl Isa {
     }
 }
 
+/// Runs AVX2 kernel `avx2::$kernel` (in the instance with or without the brick test) and
+/// returns, where the CPU has AVX2 and FMA and the volume suits the gathers; else falls
+/// through to the scalar code after it.
+macro_rules! avx2_or_scalar {
+    ($c:ident, $kernel:ident($($arg:expr),*)) => {
+        #[cfg(target_arch = "x86_64")]
+        if $c.isa == Isa::Avx2 && $c.vol.simd_ready() {
+            // SAFETY: `Isa::Avx2` is only constructed after detecting AVX2 and FMA; every read
+            // a kernel makes lies inside its slice (the `avx2` module docs) and the caller
+            // asserted the run fits its output.
+            #[allow(unsafe_code)]
+            unsafe {
+                if $c.skip {
+                    avx2::$kernel::<T, true>($c, $($arg),*)
+                } else {
+                    avx2::$kernel::<T, false>($c, $($arg),*)
+                }
+            };
+            return;
+        }
+    };
+}
+
 /// Everything a run needs: the sampler, the tables, and the SIMD view of the same data.
 #[derive(Debug, Clone, Copy)]
 pub struct Classifier<'a, T> {
@@ -110,19 +133,7 @@ impl<T: Voxel> Classifier<'_, T> {
     #[inline]
     pub fn eye(&self, line: Line, k0: u32, n: usize, off: usize, out: &mut EyeChunk) {
         assert!(off + n <= CHUNK);
-        #[cfg(target_arch = "x86_64")]
-        if self.isa == Isa::Avx2 && self.vol.simd_ready() {
-            // SAFETY: `Isa::Avx2` is only constructed after detecting AVX2 and FMA.
-            #[allow(unsafe_code)]
-            unsafe {
-                if self.skip {
-                    avx2::eye::<T, true>(self, line, k0, n, off, out)
-                } else {
-                    avx2::eye::<T, false>(self, line, k0, n, off, out)
-                }
-            };
-            return;
-        }
+        avx2_or_scalar!(self, eye(line, k0, n, off, out));
         for j in 0..n {
             let e = match self.vol.sample(line.at((k0 + j as u32) as f32)) {
                 Some(v) => self.tables.eye(v * self.to_table),
@@ -140,19 +151,7 @@ impl<T: Voxel> Classifier<'_, T> {
     #[inline]
     pub fn light(&self, table: &[f32], line: Line, k0: u32, n: usize, out: &mut [f32; CHUNK_LEN]) {
         assert!(n <= CHUNK && table.len() > SEGMENT_TABLE_SIZE);
-        #[cfg(target_arch = "x86_64")]
-        if self.isa == Isa::Avx2 && self.vol.simd_ready() {
-            // SAFETY: as in `eye`; the table has K + 1 entries (asserted).
-            #[allow(unsafe_code)]
-            unsafe {
-                if self.skip {
-                    avx2::light::<T, true>(self, table, line, k0, n, out)
-                } else {
-                    avx2::light::<T, false>(self, table, line, k0, n, out)
-                }
-            };
-            return;
-        }
+        avx2_or_scalar!(self, light(table, line, k0, n, out));
         for (j, o) in out.iter_mut().enumerate().take(n) {
             *o = match self.vol.sample(line.at((k0 + j as u32) as f32)) {
                 Some(v) => SegmentTables::light(table, v * self.to_table),
@@ -173,19 +172,7 @@ impl<T: Voxel> Classifier<'_, T> {
         out: &mut [[f32; CHUNK_LEN]; 3],
     ) {
         assert!(n <= CHUNK && table.len() > SEGMENT_TABLE_SIZE);
-        #[cfg(target_arch = "x86_64")]
-        if self.isa == Isa::Avx2 && self.vol.simd_ready() {
-            // SAFETY: as in `light`.
-            #[allow(unsafe_code)]
-            unsafe {
-                if self.skip {
-                    avx2::light_rgb::<T, true>(self, table, line, k0, n, out)
-                } else {
-                    avx2::light_rgb::<T, false>(self, table, line, k0, n, out)
-                }
-            };
-            return;
-        }
+        avx2_or_scalar!(self, light_rgb(table, line, k0, n, out));
         for j in 0..n {
             let t = match self.vol.sample(line.at((k0 + j as u32) as f32)) {
                 Some(v) => SegmentTables::light_rgb(table, v * self.to_table),

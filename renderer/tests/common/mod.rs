@@ -7,27 +7,15 @@ use protocol::{Volume, Voxels};
 use renderer::{BackendKind, Frame, Renderer, Scene};
 use std::path::PathBuf;
 
-/// Sphere of radius `r` (fraction of the edge) centred above a slab ("plane") near the bottom.
-pub fn sphere_plane(n: u32) -> Volume {
-    let nf = n as f32;
+/// An `n³` u8 volume whose voxel at unit-cube position `p` (corners at 0 and 1) is
+/// `round(255·f(p))`.
+pub fn field(n: u32, f: impl Fn([f32; 3]) -> f32) -> Volume {
+    let e = n as f32 - 1.0;
     let mut v = Vec::with_capacity((n * n * n) as usize);
     for z in 0..n {
         for y in 0..n {
             for x in 0..n {
-                let p = [
-                    x as f32 / (nf - 1.0),
-                    y as f32 / (nf - 1.0),
-                    z as f32 / (nf - 1.0),
-                ];
-                let d = ((p[0] - 0.5).powi(2) + (p[1] - 0.6).powi(2) + (p[2] - 0.5).powi(2)).sqrt();
-                let sphere =
-                    (1.0 - (d - 0.22) * 8.0).clamp(0.0, 1.0) * 0.5 + 0.25 * (d < 0.22) as u8 as f32;
-                let plane = if (0.12..0.22).contains(&p[1]) {
-                    0.9
-                } else {
-                    0.0
-                };
-                let s = sphere.max(plane).min(1.0);
+                let s = f([x as f32 / e, y as f32 / e, z as f32 / e]);
                 v.push((s * 255.0).round() as u8);
             }
         }
@@ -35,25 +23,27 @@ pub fn sphere_plane(n: u32) -> Volume {
     Volume::new([n, n, n], Voxels::U8(v)).unwrap()
 }
 
+/// Sphere of radius 0.22 (fraction of the edge) centred above a slab ("plane") near the bottom.
+pub fn sphere_plane(n: u32) -> Volume {
+    field(n, |p| {
+        let d = ((p[0] - 0.5).powi(2) + (p[1] - 0.6).powi(2) + (p[2] - 0.5).powi(2)).sqrt();
+        let sphere =
+            (1.0 - (d - 0.22) * 8.0).clamp(0.0, 1.0) * 0.5 + 0.25 * (d < 0.22) as u8 as f32;
+        let plane = if (0.12..0.22).contains(&p[1]) {
+            0.9
+        } else {
+            0.0
+        };
+        sphere.max(plane).min(1.0)
+    })
+}
+
 /// Spherical shell with a smooth profile.
 pub fn shell(n: u32) -> Volume {
-    let nf = n as f32;
-    let mut v = Vec::with_capacity((n * n * n) as usize);
-    for z in 0..n {
-        for y in 0..n {
-            for x in 0..n {
-                let p = [
-                    x as f32 / (nf - 1.0) - 0.5,
-                    y as f32 / (nf - 1.0) - 0.5,
-                    z as f32 / (nf - 1.0) - 0.5,
-                ];
-                let r = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
-                let s = (1.0 - ((r - 0.32) / 0.06).powi(2)).max(0.0);
-                v.push((s * 255.0).round() as u8);
-            }
-        }
-    }
-    Volume::new([n, n, n], Voxels::U8(v)).unwrap()
+    field(n, |p| {
+        let r = ((p[0] - 0.5).powi(2) + (p[1] - 0.5).powi(2) + (p[2] - 0.5).powi(2)).sqrt();
+        (1.0 - ((r - 0.32) / 0.06).powi(2)).max(0.0)
+    })
 }
 
 /// Every voxel the same value.
