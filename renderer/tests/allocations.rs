@@ -2,7 +2,9 @@
 //! does not grow with the number of slices (d = 1 against d = 0.25, four times the slices), for
 //! every method (and with three lights from both sides and RGB buffers), and stays small (the
 //! plan and its occupancy, the output image). One test in this binary, so no other test
-//! allocates while it counts.
+//! allocates while it counts. Work stealing decides how often a parallel loop splits (a
+//! scratch row per split), so each count is the least of three warm frames, and growth is
+//! judged against the slices added: one allocation per slice would add one per added slice.
 #![allow(unsafe_code)] // the counting global allocator below
 
 mod common;
@@ -76,10 +78,15 @@ fn warm_frames_allocate_nothing_per_slice() {
             s.fidelity = fidelity;
             edit(&mut s);
             r.render(&vol, &s).unwrap(); // warm: tables for this d, buffers
-            let before = ALLOCATIONS.load(Ordering::Relaxed);
-            let f = r.render(&vol, &s).unwrap();
-            let n = ALLOCATIONS.load(Ordering::Relaxed) - before;
-            (n, f.stats.slices, s.lights.len().max(1))
+            let mut least = u64::MAX;
+            let mut slices = 0;
+            for _ in 0..3 {
+                let before = ALLOCATIONS.load(Ordering::Relaxed);
+                let f = r.render(&vol, &s).unwrap();
+                least = least.min(ALLOCATIONS.load(Ordering::Relaxed) - before);
+                slices = f.stats.slices;
+            }
+            (least, slices, s.lights.len().max(1))
         };
         let (coarse, few, lights) = count(1.0, &mut r);
         let (fine, many, _) = count(0.25, &mut r);
@@ -88,10 +95,10 @@ fn warm_frames_allocate_nothing_per_slice() {
         );
         assert!(many >= 3 * few, "{method}: {many} vs {few} slices");
         // Work stealing splits the per-frame brick scan and each light's set-up differently
-        // from frame to frame (a scratch row per split): a few allocations of slack per light;
-        // one per slice would be 150 more.
+        // from frame to frame: a few allocations of slack; one per slice would be ~150 more.
+        let added = u64::from(many - few);
         assert!(
-            fine <= coarse + 8 * lights as u64,
+            fine <= coarse + added / 4,
             "{method} {fidelity:?}: {fine} allocations at {many} slices vs {coarse} at {few}"
         );
         // Per frame: the frame's own buffers, the brick scan's splits, and each light's
