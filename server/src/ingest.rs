@@ -405,10 +405,10 @@ impl Inbox {
         cancel: &CancellationToken,
     ) -> Flow {
         let stream = named(&a.stream);
-        if !d.permit().allows(stream) {
+        if !d.sender().permit.allows(stream) {
             shared.registry.reject(None, REFUSED_STREAM);
             if !std::mem::replace(&mut self.logged_refusal, true) {
-                tracing::warn!(peer = %d.peer(), %stream, allowed = %d.permit(), "message refused: this sender may not send this stream (further ones on this connection are only counted)");
+                tracing::warn!(peer = %d.sender().peer, %stream, allowed = %d.sender().permit, "message refused: this sender may not send this stream (further ones on this connection are only counted)");
             }
             self.refuse(a.wire_bytes);
             return Flow::NeedBytes;
@@ -439,7 +439,7 @@ impl Inbox {
                 shared.registry.reject(Some(stream), REFUSED_MEMORY);
                 let st = shared.budget.status();
                 tracing::warn!(
-                    peer = %d.peer(),
+                    peer = %d.sender().peer,
                     %stream,
                     message = %format_bytes(a.wire_bytes as u64),
                     needs = %format_bytes(need),
@@ -518,21 +518,35 @@ impl Inbox {
 #[derive(Debug)]
 pub struct IgtlIngest {
     codec: IgtlCodec,
-    /// The device name of the last image, to charge body errors to.
-    pub stream: Option<String>,
-    pub peer: String,
+    pub sender: Sender,
     pub images: u64,
-    /// The streams this sender may send.
-    pub permit: StreamPermit,
 }
 
 impl IgtlIngest {
     pub fn new(limits: Limits, peer: String) -> Self {
         IgtlIngest {
             codec: IgtlCodec::new(limits),
-            stream: None,
-            peer,
+            sender: Sender::new(peer),
             images: 0,
+        }
+    }
+}
+
+/// Who is sending on a connection: its address, the stream of its last volume (an OpenIGTLink
+/// device name), to charge errors to, and the streams it may send.
+#[derive(Debug)]
+pub struct Sender {
+    pub peer: String,
+    pub stream: Option<String>,
+    pub permit: StreamPermit,
+}
+
+impl Sender {
+    /// A sender at `peer` that may send any stream.
+    pub fn new(peer: String) -> Sender {
+        Sender {
+            peer,
+            stream: None,
             permit: StreamPermit::Any,
         }
     }
@@ -542,22 +556,17 @@ impl IgtlIngest {
 #[derive(Debug)]
 pub struct NativeIngest {
     codec: NativeCodec,
-    pub stream: Option<String>,
-    pub peer: String,
+    pub sender: Sender,
     /// The sender said goodbye.
     pub bye: bool,
-    /// The streams this sender may send.
-    pub permit: StreamPermit,
 }
 
 impl NativeIngest {
     pub fn new(limits: Limits, peer: String) -> Self {
         NativeIngest {
             codec: NativeCodec::new(limits),
-            stream: None,
-            peer,
+            sender: Sender::new(peer),
             bye: false,
-            permit: StreamPermit::Any,
         }
     }
 }
@@ -575,11 +584,8 @@ pub(crate) trait Decoding {
         shared: &Shared,
         voxels: &mut Option<Charge>,
     ) -> Result<bool, IngestError>;
-    /// The stream of the connection's last volume, to charge errors to.
-    fn stream(&self) -> Option<&str>;
-    /// The streams this sender may send.
-    fn permit(&self) -> &StreamPermit;
-    fn peer(&self) -> &str;
+    /// Who sends on the connection.
+    fn sender(&self) -> &Sender;
     /// The sender said it is done.
     fn said_bye(&self) -> bool {
         false
@@ -601,32 +607,26 @@ impl Decoding for NativeIngest {
         match self.codec.decode(buf) {
             Ok(None) => return Ok(buf.len() < before),
             Ok(Some(NativeMessage::Volume(v))) => {
-                self.stream = Some(stream_name(&v));
-                offer(shared, v, "native", &self.peer, voxels.take());
+                self.sender.stream = Some(stream_name(&v));
+                offer(shared, v, "native", &self.sender.peer, voxels.take());
             }
             Ok(Some(NativeMessage::Hello(h))) => {
-                tracing::info!(peer = %self.peer, client = %h.client, "native hello");
+                tracing::info!(peer = %self.sender.peer, client = %h.client, "native hello");
             }
             Ok(Some(NativeMessage::Stats(_))) => {}
             Ok(Some(NativeMessage::Bye { reason })) => {
-                tracing::info!(peer = %self.peer, %reason, "native bye");
+                tracing::info!(peer = %self.sender.peer, %reason, "native bye");
                 self.bye = true;
             }
-            Err(e) => skip_bad_message(&e, self.stream.as_deref(), shared, &self.peer)?,
+            Err(e) => {
+                skip_bad_message(&e, self.sender.stream.as_deref(), shared, &self.sender.peer)?
+            }
         }
         Ok(true)
     }
 
-    fn stream(&self) -> Option<&str> {
-        self.stream.as_deref()
-    }
-
-    fn permit(&self) -> &StreamPermit {
-        &self.permit
-    }
-
-    fn peer(&self) -> &str {
-        &self.peer
+    fn sender(&self) -> &Sender {
+        &self.sender
     }
 
     fn said_bye(&self) -> bool {
@@ -653,44 +653,38 @@ impl Decoding for IgtlIngest {
                     if v.stream.is_empty() {
                         v.stream = header.device.clone();
                     }
-                    self.stream = Some(stream_name(&v));
+                    self.sender.stream = Some(stream_name(&v));
                     // OpenIGTLink IMAGE has no sequence number: number the images of
                     // the connection so frames can be matched to volumes.
                     if v.sequence == 0 {
                         v.sequence = self.images;
                     }
                     self.images += 1;
-                    offer(shared, v, "igtl", &self.peer, voxels.take());
+                    offer(shared, v, "igtl", &self.sender.peer, voxels.take());
                 }
                 Message::Status(s) => {
-                    tracing::debug!(peer = %self.peer, code = s.code, message = %s.message, "STATUS");
+                    tracing::debug!(peer = %self.sender.peer, code = s.code, message = %s.message, "STATUS");
                 }
                 Message::RtsImage { status } => {
-                    tracing::debug!(peer = %self.peer, status, "RTS_IMAGE");
+                    tracing::debug!(peer = %self.sender.peer, status, "RTS_IMAGE");
                 }
                 Message::GetImage | Message::StartImage | Message::StopImage => {
                     // This server consumes images; it does not serve them.
-                    tracing::debug!(peer = %self.peer, type_name = %header.type_name, "request ignored");
+                    tracing::debug!(peer = %self.sender.peer, type_name = %header.type_name, "request ignored");
                 }
                 Message::Unknown { type_name, .. } => {
-                    tracing::debug!(peer = %self.peer, %type_name, "unknown message skipped");
+                    tracing::debug!(peer = %self.sender.peer, %type_name, "unknown message skipped");
                 }
             },
-            Err(e) => skip_bad_message(&e, self.stream.as_deref(), shared, &self.peer)?,
+            Err(e) => {
+                skip_bad_message(&e, self.sender.stream.as_deref(), shared, &self.sender.peer)?
+            }
         }
         Ok(true)
     }
 
-    fn stream(&self) -> Option<&str> {
-        self.stream.as_deref()
-    }
-
-    fn permit(&self) -> &StreamPermit {
-        &self.permit
-    }
-
-    fn peer(&self) -> &str {
-        &self.peer
+    fn sender(&self) -> &Sender {
+        &self.sender
     }
 }
 
@@ -737,12 +731,12 @@ pub async fn serve_connection<S: AsyncRead + Unpin>(
     match format {
         WireFormat::Native => {
             let mut d = NativeIngest::new(limits, peer);
-            d.permit = permit;
+            d.sender.permit = permit;
             conn.pump(d).await
         }
         WireFormat::OpenIgtLink => {
             let mut d = IgtlIngest::new(limits, peer);
-            d.permit = permit;
+            d.sender.permit = permit;
             conn.pump(d).await
         }
     }
@@ -775,7 +769,11 @@ impl<S: AsyncRead + Unpin> Connection<'_, S> {
                 _ = self.cancel.cancelled() => return Ok(Ended::Shutdown),
             };
             if !more {
-                return end_of_stream(self.inbox.bytes(), decoding.stream(), self.shared);
+                return end_of_stream(
+                    self.inbox.bytes(),
+                    decoding.sender().stream.as_deref(),
+                    self.shared,
+                );
             }
         }
     }

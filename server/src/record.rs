@@ -371,6 +371,19 @@ mod tests {
         v
     }
 
+    /// A recorder of stream `s` under `root` (no fsync) that was offered frames 0, 1, 2.
+    fn three_frames(root: &Path) -> Recorder {
+        let settings = RecordSettings {
+            fsync: false,
+            ..RecordSettings::default()
+        };
+        let r = Recorder::start_with(root, "s", &settings);
+        for k in 0..3 {
+            r.offer(&vol(k, [2, 2, 2]));
+        }
+        r
+    }
+
     fn scratch(tag: &str) -> PathBuf {
         let root = std::env::temp_dir().join(format!("server-record-{tag}-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&root);
@@ -454,17 +467,7 @@ mod tests {
     fn a_restart_trims_the_torn_tail_of_a_killed_recording() {
         use std::io::Write;
         let root = scratch("torn");
-        let r = Recorder::start_with(
-            &root,
-            "s",
-            &RecordSettings {
-                fsync: false,
-                ..RecordSettings::default()
-            },
-        );
-        for k in 0..3 {
-            r.offer(&vol(k, [2, 2, 2]));
-        }
+        let r = three_frames(&root);
         let dir = r.dir.clone();
         r.finish();
         let mut d = std::fs::OpenOptions::new()
@@ -489,17 +492,7 @@ mod tests {
     #[test]
     fn a_full_disk_stops_the_recording_and_keeps_what_was_written() {
         let root = scratch("full");
-        let r = Recorder::start_with(
-            &root,
-            "s",
-            &RecordSettings {
-                fsync: false,
-                ..RecordSettings::default()
-            },
-        );
-        for k in 0..3 {
-            r.offer(&vol(k, [2, 2, 2]));
-        }
+        let r = three_frames(&root);
         let deadline = std::time::Instant::now() + std::time::Duration::from_secs(20);
         while r.written() < 3 {
             assert!(std::time::Instant::now() < deadline, "3 frames not written");

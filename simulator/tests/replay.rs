@@ -2,19 +2,17 @@
 //! signed MetaImage files looping at a rate with a fault, folder order and timestamps, the
 //! OpenIGTLink server pushing a replay to a client that asks for nothing, and the CLI.
 
-use bytes::BytesMut;
 use futures::StreamExt;
 use protocol::file::{self, ReadOptions, Window, WriteOptions};
-use protocol::igtl::{self, HeaderVersion, IgtlCodec, Message};
+use protocol::igtl::{self, Message};
 use protocol::native::{NativeCodec, NativeMessage};
 use protocol::{DecodeError, Volume, Voxels, WireFormat};
 use simulator::stream::{
-    Fault, FaultPlan, Replay, ReplayOptions, Schedule, StopReason, StreamConfig, run_igtl_server,
-    run_with,
+    Fault, FaultPlan, Replay, ReplayOptions, Schedule, StopReason, StreamConfig, run_with,
 };
 mod common;
 
-use common::{native_receiver, pipes};
+use common::{IgtlSession, client_message, igtl_session, native_receiver, pipes};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Duration;
@@ -193,27 +191,18 @@ fn folder_order_and_file_timestamps() {
     assert!(e.contains("over the limit of 200 (--max-file-mib)"), "{e}");
 }
 
-fn send(m: Message) -> BytesMut {
-    let mut b = BytesMut::new();
-    igtl::encode(&m, "client", 0, HeaderVersion::V1, &mut b).unwrap();
-    b
-}
-
 #[tokio::test]
 async fn serve_pushes_a_replay_to_a_silent_client_and_honours_stop_get_start() {
     use tokio::io::AsyncWriteExt;
     let frames: Vec<Volume> = (0..3).map(|k| frame(k, 0)).collect();
     let r = Arc::new(Replay::from_frames(frames.clone(), None, "three frames").unwrap());
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let addr = listener.local_addr().unwrap();
     let c = config(WireFormat::OpenIgtLink).with_replay(r, true, Some(Schedule::steady(50.0)));
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let server = tokio::spawn(run_igtl_server(listener, c, async {
-        let _ = stop_rx.await;
-    }));
-    let sock = tokio::net::TcpStream::connect(addr).await.unwrap();
-    let (rd, mut wr) = sock.into_split();
-    let mut msgs = FramedRead::new(rd, IgtlCodec::default());
+    let IgtlSession {
+        mut msgs,
+        mut wr,
+        stop: stop_tx,
+        server,
+    } = igtl_session(c).await;
     let next =
         |m: Option<Result<(igtl::Header, Message), protocol::CodecError>>| m.unwrap().unwrap();
     // Nothing sent: images arrive anyway, the replay in order, looping.
@@ -229,7 +218,9 @@ async fn serve_pushes_a_replay_to_a_silent_client_and_honours_stop_get_start() {
             "pushed image {k}"
         );
     }
-    wr.write_all(&send(Message::StopImage)).await.unwrap();
+    wr.write_all(&client_message(Message::StopImage))
+        .await
+        .unwrap();
     loop {
         let (h, _) = next(msgs.next().await);
         if h.type_name == "RTS_IMAGE" {
@@ -238,11 +229,15 @@ async fn serve_pushes_a_replay_to_a_silent_client_and_honours_stop_get_start() {
     }
     let quiet = tokio::time::timeout(Duration::from_millis(200), msgs.next()).await;
     assert!(quiet.is_err(), "images after STP_IMAGE");
-    wr.write_all(&send(Message::GetImage)).await.unwrap();
+    wr.write_all(&client_message(Message::GetImage))
+        .await
+        .unwrap();
     let (h, m) = next(msgs.next().await);
     assert_eq!(h.type_name, "IMAGE");
     assert!(matches!(m, Message::Image(_)));
-    wr.write_all(&send(Message::StartImage)).await.unwrap();
+    wr.write_all(&client_message(Message::StartImage))
+        .await
+        .unwrap();
     let (h, _) = next(msgs.next().await);
     assert_eq!(h.type_name, "RTS_IMAGE");
     let (h, m) = next(msgs.next().await);

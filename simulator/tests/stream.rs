@@ -11,12 +11,11 @@ use simulator::phantom::{PhantomKind, PhantomSpec, generate};
 use simulator::stream::client::encode_volume;
 use simulator::stream::fault::{self, GARBAGE_LEN, OVERSIZED_CLAIM};
 use simulator::stream::{
-    CineMode, Fault, FaultPlan, Schedule, Segment, StopReason, StreamConfig, run_client,
-    run_igtl_server, run_with,
+    CineMode, Fault, FaultPlan, Schedule, Segment, StopReason, StreamConfig, run_client, run_with,
 };
 mod common;
 
-use common::{native_receiver, pipes};
+use common::{IgtlSession, client_message, igtl_session, native_receiver, pipes};
 use std::time::Duration;
 use tokio::io::AsyncReadExt;
 use tokio_util::codec::FramedRead;
@@ -404,24 +403,17 @@ async fn tcp_client_feeds_a_listening_socket() {
 
 #[tokio::test]
 async fn igtl_server_answers_get_start_and_stop_like_plus() {
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let addr = listener.local_addr().unwrap();
     let mut c = small_config(WireFormat::OpenIgtLink, 50.0);
     c.device = "Image_Reference".into();
     // Request-only: what each request sends, without the push of new connections.
     c.push = false;
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let server = tokio::spawn(run_igtl_server(listener, c, async {
-        let _ = stop_rx.await;
-    }));
-    let sock = tokio::net::TcpStream::connect(addr).await.unwrap();
-    let (rd, mut wr) = sock.into_split();
-    let mut msgs = FramedRead::new(rd, IgtlCodec::default());
-    let send = |m: Message| {
-        let mut b = BytesMut::new();
-        igtl::encode(&m, "client", 0, HeaderVersion::V1, &mut b).unwrap();
-        b
-    };
+    let IgtlSession {
+        mut msgs,
+        mut wr,
+        stop: stop_tx,
+        server,
+    } = igtl_session(c).await;
+    let send = client_message;
     use tokio::io::AsyncWriteExt;
     wr.write_all(&send(Message::GetImage)).await.unwrap();
     let (h, m) = msgs.next().await.unwrap().unwrap();

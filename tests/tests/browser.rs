@@ -35,6 +35,25 @@ fn light_dir(az_deg: f32, el_deg: f32) -> [f32; 3] {
     [e.cos() * a.sin(), e.sin(), e.cos() * a.cos()]
 }
 
+/// Waits (up to [`WAIT`]) until the server's scene of the demo's stream has light direction
+/// `want`; `what` says what failed otherwise.
+async fn light_reaches_the_server(demo: &support::Demo, want: [f32; 3], what: &str) {
+    let t0 = Instant::now();
+    loop {
+        let got = demo
+            .handle
+            .scene(&demo.stream)
+            .expect("stream")
+            .light_dir
+            .unwrap_or_default();
+        if got.iter().zip(want).all(|(g, w)| (g - w).abs() < 1e-3) {
+            return;
+        }
+        assert!(t0.elapsed() < WAIT, "{what}: {got:?} vs {want:?}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
 fn demo_options(http_listen: SocketAddr) -> DemoOptions {
     DemoOptions {
         // `server demo`'s own renderer choice: the real picture where the renderer runs.
@@ -127,23 +146,7 @@ async fn dashboard_in_headless_chromium() {
     )
     .await;
     let want = light_dir(120.0, -20.0);
-    let t0 = Instant::now();
-    loop {
-        let got = demo
-            .handle
-            .scene(&demo.stream)
-            .expect("stream")
-            .light_dir
-            .unwrap_or_default();
-        if got.iter().zip(want).all(|(g, w)| (g - w).abs() < 1e-3) {
-            break;
-        }
-        assert!(
-            t0.elapsed() < WAIT,
-            "light direction never reached the server: {got:?} vs {want:?}"
-        );
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    light_reaches_the_server(&demo, want, "light direction never reached the server").await;
     let api = support::get(http, "/api/scene").await.json();
     let api_dir: Vec<f64> = api["light_dir"]
         .as_array()
@@ -346,23 +349,12 @@ async fn dashboard_over_https_in_headless_chromium() {
         .as_f64()
         .unwrap_or(0.0) as f32,
     );
-    let t0 = Instant::now();
-    loop {
-        let got = demo
-            .handle
-            .scene(&demo.stream)
-            .expect("stream")
-            .light_dir
-            .unwrap_or_default();
-        if got.iter().zip(want).all(|(g, w)| (g - w).abs() < 1e-3) {
-            break;
-        }
-        assert!(
-            t0.elapsed() < WAIT,
-            "the page's write over HTTPS never reached the server: {got:?} vs {want:?}"
-        );
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    light_reaches_the_server(
+        &demo,
+        want,
+        "the page's write over HTTPS never reached the server",
+    )
+    .await;
     let st = demo.handle.status();
     assert!(st.frames_published >= 2);
     c.close().await.expect("session closes");

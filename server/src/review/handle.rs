@@ -290,12 +290,7 @@ impl ServerHandle {
         from: Option<usize>,
         to: Option<usize>,
     ) -> Result<Vec<u8>, ReviewError> {
-        self.known(stream)?;
-        let review = &self.shared.review;
-        review.exclusive(|| {
-            let frames = review.range(stream, from, to)?;
-            export::sequence(&frames, from.unwrap_or(0))
-        })
+        self.export_range(stream, from, to, export::sequence)
     }
 
     /// Frames `from..=to` (default: the whole ring) as a tar of PNGs with `index.json`.
@@ -305,11 +300,22 @@ impl ServerHandle {
         from: Option<usize>,
         to: Option<usize>,
     ) -> Result<Vec<u8>, ReviewError> {
+        self.export_range(stream, from, to, export::png_tar)
+    }
+
+    /// `encode(frames, first index)` of frames `from..=to` of `stream`, one export at a time.
+    fn export_range(
+        &self,
+        stream: &str,
+        from: Option<usize>,
+        to: Option<usize>,
+        encode: impl FnOnce(&[CineFrame], usize) -> Result<Vec<u8>, ReviewError>,
+    ) -> Result<Vec<u8>, ReviewError> {
         self.known(stream)?;
         let review = &self.shared.review;
         review.exclusive(|| {
             let frames: Vec<CineFrame> = review.range(stream, from, to)?;
-            export::png_tar(&frames, from.unwrap_or(0))
+            encode(&frames, from.unwrap_or(0))
         })
     }
 

@@ -1,4 +1,6 @@
-//! What the streamer's tests share: an in-memory connector and a native receiver.
+//! What the streamer's tests share: an in-memory connector, a native receiver, and an
+//! OpenIGTLink server with one client.
+#![allow(dead_code)] // each test binary uses part of it
 
 use futures::StreamExt;
 use protocol::native::{NativeCodec, NativeMessage};
@@ -7,6 +9,46 @@ use tokio::io::DuplexStream;
 use tokio::sync::mpsc;
 use tokio::time::Instant;
 use tokio_util::codec::FramedRead;
+
+use bytes::BytesMut;
+use protocol::igtl::{self, HeaderVersion, IgtlCodec, Message};
+use simulator::stream::{ServeReport, StreamConfig, StreamError, run_igtl_server};
+use tokio::net::tcp::{OwnedReadHalf, OwnedWriteHalf};
+use tokio::sync::oneshot;
+use tokio::task::JoinHandle;
+
+/// An OpenIGTLink server (as PlusServer is) of `config` on a loopback port, with one client
+/// connected: its message reader and write half, the server's stop signal and task.
+pub struct IgtlSession {
+    pub msgs: FramedRead<OwnedReadHalf, IgtlCodec>,
+    pub wr: OwnedWriteHalf,
+    pub stop: oneshot::Sender<()>,
+    pub server: JoinHandle<Result<ServeReport, StreamError>>,
+}
+
+pub async fn igtl_session(config: StreamConfig) -> IgtlSession {
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let (stop, stop_rx) = oneshot::channel::<()>();
+    let server = tokio::spawn(run_igtl_server(listener, config, async {
+        let _ = stop_rx.await;
+    }));
+    let sock = tokio::net::TcpStream::connect(addr).await.unwrap();
+    let (rd, wr) = sock.into_split();
+    IgtlSession {
+        msgs: FramedRead::new(rd, IgtlCodec::default()),
+        wr,
+        stop,
+        server,
+    }
+}
+
+/// `m` as a client (device "client") sends it.
+pub fn client_message(m: Message) -> BytesMut {
+    let mut b = BytesMut::new();
+    igtl::encode(&m, "client", 0, HeaderVersion::V1, &mut b).unwrap();
+    b
+}
 
 /// An in-memory connector: each connection's server side goes to the returned receiver.
 pub fn pipes() -> (
