@@ -423,56 +423,56 @@ fn main() -> Result<()> {
             .filter(|m| m.setting.method == Method::Ics && m.setting.fidelity == Fidelity::Default)
             .collect();
         sweep.sort_by(|a, b| a.setting.d.total_cmp(&b.setting.d));
-        if !sweep.is_empty() {
-            let frames: Vec<&Frame> = sweep.iter().filter_map(|m| frame_of(m)).collect();
-            let file = format!("strip-{name}-ics-sweep.png");
+        // A strip of the measurements' view-0 frames beside the reference, with its caption.
+        let mut strip = |kind: &str, ms: &[&Measurement], caption: String| -> Result<()> {
+            if ms.is_empty() {
+                return Ok(());
+            }
+            let frames: Vec<&Frame> = ms.iter().filter_map(|m| frame_of(m)).collect();
+            let file = format!("strip-{name}-{kind}.png");
             images::write_strip(&sub.join(&file), &frames, reference)?;
             strips.push(Strip {
                 scene: name.clone(),
                 file,
-                caption: format!(
-                    "ICS, default mode, left to right d = {} (errors {} = {})",
-                    sweep
-                        .iter()
-                        .map(|m| m.setting.d.to_string())
-                        .collect::<Vec<_>>()
-                        .join(", "),
-                    ERROR_LABEL,
-                    sweep
-                        .iter()
-                        .map(|m| format!("{:.4}", error(m)))
-                        .collect::<Vec<_>>()
-                        .join(", ")
-                ),
+                caption,
             });
-        }
+            Ok(())
+        };
+        let list = |ms: &[&Measurement], item: &dyn Fn(&Measurement) -> String, sep: &str| {
+            ms.iter().map(|m| item(m)).collect::<Vec<_>>().join(sep)
+        };
+        strip(
+            "ics-sweep",
+            &sweep,
+            format!(
+                "ICS, default mode, left to right d = {} (errors {} = {})",
+                list(&sweep, &|m| m.setting.d.to_string(), ", "),
+                ERROR_LABEL,
+                list(&sweep, &|m| format!("{:.4}", error(m)), ", ")
+            ),
+        )?;
         let chosen: Vec<&Measurement> = [Method::Ics, Method::Scs, Method::PiIcs, Method::PiScs]
             .iter()
             .filter_map(|&m| cheapest_under(mine, m, Fidelity::Default, args.threshold, &excluded))
             .collect();
-        if !chosen.is_empty() {
-            let frames: Vec<&Frame> = chosen.iter().filter_map(|m| frame_of(m)).collect();
-            let file = format!("strip-{name}-chosen.png");
-            images::write_strip(&sub.join(&file), &frames, reference)?;
-            strips.push(Strip {
-                scene: name.clone(),
-                file,
-                caption: format!(
-                    "each method at its setting under the threshold: {}",
-                    chosen
-                        .iter()
-                        .map(|m| format!(
-                            "{} d={} n={} ({:.4})",
-                            m.setting.method,
-                            m.setting.d,
-                            m.setting.n,
-                            error(m)
-                        ))
-                        .collect::<Vec<_>>()
-                        .join("; ")
-                ),
-            });
-        }
+        strip(
+            "chosen",
+            &chosen,
+            format!(
+                "each method at its setting under the threshold: {}",
+                list(
+                    &chosen,
+                    &|m| format!(
+                        "{} d={} n={} ({:.4})",
+                        m.setting.method,
+                        m.setting.d,
+                        m.setting.n,
+                        error(m)
+                    ),
+                    "; "
+                )
+            ),
+        )?;
     }
 
     // Plots.

@@ -90,6 +90,34 @@ pub fn render_timed(r: &mut Renderer, vol: &Volume, scene: &Scene) -> Result<(Fr
 }
 
 /// Non-finite values and the range of the finite ones.
+/// The record of frame `f` of `setting` from view `view`, rendered in `frame_s`, with its error
+/// against the converged reference `conv` and the paper-mode reference `paper`.
+fn record(
+    scene: &str,
+    setting: Setting,
+    view: usize,
+    frame_s: f64,
+    f: &Frame,
+    conv: &Frame,
+    paper: &Frame,
+) -> Result<FrameRecord> {
+    let (non_finite, min, max) = value_stats(&f.rgba);
+    Ok(FrameRecord {
+        scene: scene.to_owned(),
+        setting,
+        view: view as u32,
+        frame_s,
+        slices: f.stats.slices,
+        slices_skipped: f.stats.slices_skipped,
+        preint_build_s: f.stats.preintegration_build_s,
+        non_finite,
+        min,
+        max,
+        err_conv: frame_error(f, conv)?,
+        err_paper: frame_error(f, paper)?,
+    })
+}
+
 pub fn value_stats(rgba: &[f32]) -> (u64, f32, f32) {
     let mut bad = 0u64;
     let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
@@ -227,21 +255,15 @@ pub fn run_scene(
         let mut frames = Vec::new();
         for (v, cam) in cams.iter().enumerate() {
             let (f, wall) = render_timed(r, vol, &frame_scene(&scene.scene, s, cam, cfg.viewport))?;
-            let (non_finite, min, max) = value_stats(&f.rgba);
-            frames.push(FrameRecord {
-                scene: scene.name.clone(),
-                setting: *s,
-                view: v as u32,
-                frame_s: wall,
-                slices: f.stats.slices,
-                slices_skipped: f.stats.slices_skipped,
-                preint_build_s: f.stats.preintegration_build_s,
-                non_finite,
-                min,
-                max,
-                err_conv: frame_error(&f, &conv_refs[v])?,
-                err_paper: frame_error(&f, &refs.paper[v])?,
-            });
+            frames.push(record(
+                &scene.name,
+                *s,
+                v,
+                wall,
+                &f,
+                &conv_refs[v],
+                &refs.paper[v],
+            )?);
             if v == 0 {
                 view0.push(f);
             }
@@ -258,21 +280,15 @@ pub fn run_scene(
         let s = Setting::new(k.method(), cfg.reference_d, 0, Fidelity::Default);
         let mut recs = Vec::new();
         for (v, (f, t)) in frames.iter().zip(times).enumerate() {
-            let (non_finite, min, max) = value_stats(&f.rgba);
-            recs.push(FrameRecord {
-                scene: scene.name.clone(),
-                setting: s,
-                view: v as u32,
-                frame_s: *t,
-                slices: f.stats.slices,
-                slices_skipped: f.stats.slices_skipped,
-                preint_build_s: f.stats.preintegration_build_s,
-                non_finite,
-                min,
-                max,
-                err_conv: frame_error(f, &frames[v])?,
-                err_paper: frame_error(f, &refs.paper[v])?,
-            });
+            recs.push(record(
+                &scene.name,
+                s,
+                v,
+                *t,
+                f,
+                &frames[v],
+                &refs.paper[v],
+            )?);
         }
         if let Some(m) = Measurement::from_frames(&recs) {
             measurements.push(m);
