@@ -12,7 +12,7 @@ use simulator::stream::{
 };
 mod common;
 
-use common::{IgtlSession, client_message, igtl_session, native_receiver, pipes};
+use common::{client_message, igtl_session, native_receiver, pipes};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Duration;
@@ -197,12 +197,7 @@ async fn serve_pushes_a_replay_to_a_silent_client_and_honours_stop_get_start() {
     let frames: Vec<Volume> = (0..3).map(|k| frame(k, 0)).collect();
     let r = Arc::new(Replay::from_frames(frames.clone(), None, "three frames").unwrap());
     let c = config(WireFormat::OpenIgtLink).with_replay(r, true, Some(Schedule::steady(50.0)));
-    let IgtlSession {
-        mut msgs,
-        mut wr,
-        stop: stop_tx,
-        server,
-    } = igtl_session(c).await;
+    let (mut msgs, mut wr, stop_tx, server) = igtl_session(c).await;
     let next =
         |m: Option<Result<(igtl::Header, Message), protocol::CodecError>>| m.unwrap().unwrap();
     // Nothing sent: images arrive anyway, the replay in order, looping.

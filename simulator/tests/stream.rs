@@ -15,7 +15,7 @@ use simulator::stream::{
 };
 mod common;
 
-use common::{IgtlSession, client_message, igtl_session, native_receiver, pipes};
+use common::{client_message, igtl_session, native_receiver, pipes};
 use std::time::Duration;
 use tokio::io::AsyncReadExt;
 use tokio_util::codec::FramedRead;
@@ -407,12 +407,7 @@ async fn igtl_server_answers_get_start_and_stop_like_plus() {
     c.device = "Image_Reference".into();
     // Request-only: what each request sends, without the push of new connections.
     c.push = false;
-    let IgtlSession {
-        mut msgs,
-        mut wr,
-        stop: stop_tx,
-        server,
-    } = igtl_session(c).await;
+    let (mut msgs, mut wr, stop_tx, server) = igtl_session(c).await;
     let send = client_message;
     use tokio::io::AsyncWriteExt;
     wr.write_all(&send(Message::GetImage)).await.unwrap();

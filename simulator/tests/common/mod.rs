@@ -18,15 +18,15 @@ use tokio::sync::oneshot;
 use tokio::task::JoinHandle;
 
 /// An OpenIGTLink server (as PlusServer is) of `config` on a loopback port, with one client
-/// connected: its message reader and write half, the server's stop signal and task.
-pub struct IgtlSession {
-    pub msgs: FramedRead<OwnedReadHalf, IgtlCodec>,
-    pub wr: OwnedWriteHalf,
-    pub stop: oneshot::Sender<()>,
-    pub server: JoinHandle<Result<ServeReport, StreamError>>,
-}
-
-pub async fn igtl_session(config: StreamConfig) -> IgtlSession {
+/// connected: the client's message reader and write half, the server's stop signal and task.
+pub async fn igtl_session(
+    config: StreamConfig,
+) -> (
+    FramedRead<OwnedReadHalf, IgtlCodec>,
+    OwnedWriteHalf,
+    oneshot::Sender<()>,
+    JoinHandle<Result<ServeReport, StreamError>>,
+) {
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let addr = listener.local_addr().unwrap();
     let (stop, stop_rx) = oneshot::channel::<()>();
@@ -35,12 +35,7 @@ pub async fn igtl_session(config: StreamConfig) -> IgtlSession {
     }));
     let sock = tokio::net::TcpStream::connect(addr).await.unwrap();
     let (rd, wr) = sock.into_split();
-    IgtlSession {
-        msgs: FramedRead::new(rd, IgtlCodec::default()),
-        wr,
-        stop,
-        server,
-    }
+    (FramedRead::new(rd, IgtlCodec::default()), wr, stop, server)
 }
 
 /// `m` as a client (device "client") sends it.
