@@ -575,43 +575,12 @@ impl Controller {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::frontier::{FRONTIER_SCHEMA_VERSION, Frontier};
+    use crate::frontier::test_frontier;
     use crate::stats::ArrivalTracker;
     use renderer::Method;
 
-    /// A synthetic frontier shaped like the measured one: for each method a ladder of d.
-    fn test_frontier() -> Frontier {
-        let ladder = [0.25f32, 0.35, 0.5, 0.7, 1.0, 1.4, 2.0, 2.8, 4.0];
-        // (method, n, cost × d, error / d): PI-SCS dearer and twice as accurate as ICS.
-        let methods = [
-            (Method::PiScs, 1, 3.25, 0.002),
-            (Method::Ics, 0, 2.0, 0.004),
-        ];
-        let points = ladder
-            .iter()
-            .enumerate()
-            .flat_map(|(k, &d)| {
-                methods.map(|(method, subsamples, cost, error)| FrontierPoint {
-                    method,
-                    slice_distance: d,
-                    subsamples,
-                    relative_cost: cost / f64::from(d),
-                    error_mad_covered: error * f64::from(d) + 0.0001 * k as f64,
-                })
-            })
-            .collect();
-        Frontier {
-            schema_version: FRONTIER_SCHEMA_VERSION,
-            scene_class: "heart".into(),
-            source: "test".into(),
-            error_metric: renderer::metrics::ERROR_METRIC.into(),
-            reference_slice_distance: 0.125,
-            points,
-        }
-    }
-
     fn controller(cfg: ControllerConfig) -> Controller {
-        Controller::new(cfg, test_frontier().pareto())
+        Controller::new(cfg, test_frontier())
     }
 
     /// A prior equal to the synthetic machine, so the first decision is already informed.

@@ -292,6 +292,40 @@ impl Frontiers {
     }
 }
 
+/// A synthetic frontier shaped like the measured one, for tests: for PI-SCS (n = 1) and ICS a
+/// ladder of d from 0.25 to 4, PI-SCS dearer and twice as accurate; its Pareto points.
+#[cfg(test)]
+pub(crate) fn test_frontier() -> Vec<FrontierPoint> {
+    let ladder = [0.25f32, 0.35, 0.5, 0.7, 1.0, 1.4, 2.0, 2.8, 4.0];
+    // (method, n, cost × d, error / d)
+    let methods = [
+        (Method::PiScs, 1, 3.25, 0.002),
+        (Method::Ics, 0, 2.0, 0.004),
+    ];
+    let points = ladder
+        .iter()
+        .enumerate()
+        .flat_map(|(k, &d)| {
+            methods.map(|(method, subsamples, cost, error)| FrontierPoint {
+                method,
+                slice_distance: d,
+                subsamples,
+                relative_cost: cost / f64::from(d),
+                error_mad_covered: error * f64::from(d) + 0.0001 * k as f64,
+            })
+        })
+        .collect();
+    Frontier {
+        schema_version: FRONTIER_SCHEMA_VERSION,
+        scene_class: "heart".into(),
+        source: "test".into(),
+        error_metric: ERROR_METRIC.into(),
+        reference_slice_distance: 0.125,
+        points,
+    }
+    .pareto()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

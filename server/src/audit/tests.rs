@@ -6,12 +6,11 @@
 use super::*;
 use crate::controller::{Controller, ControllerConfig, FrameRequest, Observation};
 use crate::cost_model::cost_features;
-use crate::frontier::{FRONTIER_SCHEMA_VERSION, Frontier, FrontierPoint};
+use crate::frontier::{FrontierPoint, test_frontier};
 use crate::render::FrameRenderer;
 use crate::scene::MethodChoice;
 use crate::stats::{ArrivalTracker, DEFAULT_RATE_WINDOW};
 use protocol::Voxels;
-use renderer::Method;
 
 /// Deterministic pseudo-random numbers in [-1, 1) (xorshift).
 struct Noise(u64);
@@ -223,37 +222,6 @@ fn arrivals(n: usize, period: f64, jitter: f64, noise: &mut Noise) -> Vec<f64> {
         .collect()
 }
 
-/// A frontier shaped like the measured one (the controller's tests use the same ladder).
-fn ladder() -> Vec<FrontierPoint> {
-    let d = [0.25f32, 0.35, 0.5, 0.7, 1.0, 1.4, 2.0, 2.8, 4.0];
-    let points = d
-        .iter()
-        .enumerate()
-        .flat_map(|(k, &d)| {
-            [
-                (Method::PiScs, 1, 3.25, 0.002),
-                (Method::Ics, 0, 2.0, 0.004),
-            ]
-            .map(|(method, subsamples, cost, error)| FrontierPoint {
-                method,
-                slice_distance: d,
-                subsamples,
-                relative_cost: cost / f64::from(d),
-                error_mad_covered: error * f64::from(d) + 0.0001 * k as f64,
-            })
-        })
-        .collect();
-    Frontier {
-        schema_version: FRONTIER_SCHEMA_VERSION,
-        scene_class: "heart".into(),
-        source: "test".into(),
-        error_metric: ERROR_METRIC.into(),
-        reference_slice_distance: 0.125,
-        points,
-    }
-    .pareto()
-}
-
 /// Linear value whose 8-bit sRGB display value is `level`.
 fn linear_of(level: u8) -> f32 {
     let s = f64::from(level) / 255.0;
@@ -370,7 +338,7 @@ fn synthetic(optimism: fn(f32) -> f64, frame_cost: [f64; 3]) -> Synthetic {
         h: 96,
         volume: Volume::new([2, 2, 2], Voxels::U8(vec![0; 8])).unwrap(),
         optimism,
-        frontier: ladder(),
+        frontier: test_frontier(),
         frame_cost,
         noise: Noise(99),
         cost_noise: 0.1,
@@ -469,7 +437,7 @@ fn audits_never_delay_a_frame_past_its_deadline_and_stay_within_the_duty_cycle()
         duty_cycle: 0.05,
         ..AuditConfig::default()
     };
-    let run = simulate(&mut world, &ladder(), &arr, 1.0, None, cfg);
+    let run = simulate(&mut world, &test_frontier(), &arr, 1.0, None, cfg);
     let frames = &run.frames;
     assert!(frames.len() > 1000, "{} frames", frames.len());
     let waited: Vec<&Clocked> = frames.iter().filter(|f| f.waited_for_audit).collect();
@@ -538,7 +506,7 @@ fn with_a_minimum_accuracy_the_controller_refines_until_the_audit_is_within_it()
         duty_cycle: 0.2,
         ..AuditConfig::default()
     };
-    let run = simulate(&mut world, &ladder(), &arr, 0.05, Some(bound), cfg);
+    let run = simulate(&mut world, &test_frontier(), &arr, 0.05, Some(bound), cfg);
     for a in &run.audits {
         eprintln!(
             "audit frame {:3} {}: measured {:.4} estimated {:.4} exceeded {}",
