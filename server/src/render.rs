@@ -26,7 +26,8 @@ pub enum RenderFailure {
 
 /// What the render thread owns. Created on the render thread (a GPU device belongs to it).
 pub trait FrameRenderer {
-    /// Backend in words, for the status page ("gpu: NVIDIA …", "cpu: 2 threads, avx2+fma kernels", "synthetic …").
+    /// Backend in words, for the status page ("gpu: NVIDIA …", "cpu: 2 threads, avx2+fma
+    /// kernels", "synthetic …").
     fn describe(&self) -> String;
     fn render(&mut self, volume: &Volume, scene: &Scene) -> Result<Frame, RenderFailure>;
     /// Starts `scene`'s frame of `volume` to be rendered a few steps at a time
