@@ -315,6 +315,12 @@ pub(crate) fn test_frontier() -> Vec<FrontierPoint> {
             })
         })
         .collect();
+    test_heart(points).pareto()
+}
+
+/// A heart-class frontier of `points` (reference d = 0.125), for tests.
+#[cfg(test)]
+pub(crate) fn test_heart(points: Vec<FrontierPoint>) -> Frontier {
     Frontier {
         schema_version: FRONTIER_SCHEMA_VERSION,
         scene_class: "heart".into(),
@@ -323,7 +329,6 @@ pub(crate) fn test_frontier() -> Vec<FrontierPoint> {
         reference_slice_distance: 0.125,
         points,
     }
-    .pareto()
 }
 
 #[cfg(test)]
@@ -475,14 +480,7 @@ mod tests {
             relative_cost: 100.0,
             error_mad_covered: 0.5,
         });
-        let f = Frontier {
-            schema_version: FRONTIER_SCHEMA_VERSION,
-            scene_class: "heart".into(),
-            source: "test".into(),
-            error_metric: ERROR_METRIC.into(),
-            reference_slice_distance: 0.125,
-            points,
-        };
+        let f = test_heart(points);
         let p = f.pareto();
         // Every kept point is strictly cheaper and strictly less accurate than the one before.
         for w in p.windows(2) {

@@ -408,9 +408,10 @@ async fn igtl_server_answers_get_start_and_stop_like_plus() {
     // Request-only: what each request sends, without the push of new connections.
     c.push = false;
     let (mut msgs, mut wr, stop_tx, server) = igtl_session(c).await;
-    let send = client_message;
     use tokio::io::AsyncWriteExt;
-    wr.write_all(&send(Message::GetImage)).await.unwrap();
+    wr.write_all(&client_message(Message::GetImage))
+        .await
+        .unwrap();
     let (h, m) = msgs.next().await.unwrap().unwrap();
     assert_eq!(h.type_name, "IMAGE");
     assert_eq!(h.device, "Image_Reference");
@@ -420,7 +421,9 @@ async fn igtl_server_answers_get_start_and_stop_like_plus() {
     assert_eq!(v.dims, [10, 10, 12]);
     assert_eq!(v.sequence, 0);
 
-    wr.write_all(&send(Message::StartImage)).await.unwrap();
+    wr.write_all(&client_message(Message::StartImage))
+        .await
+        .unwrap();
     let (h, m) = msgs.next().await.unwrap().unwrap();
     assert_eq!(
         (h.type_name.as_str(), m),
@@ -444,7 +447,9 @@ async fn igtl_server_answers_get_start_and_stop_like_plus() {
     // loaded machine only makes it later).
     assert!(took > 0.15, "{took}");
 
-    wr.write_all(&send(Message::StopImage)).await.unwrap();
+    wr.write_all(&client_message(Message::StopImage))
+        .await
+        .unwrap();
     // Images already in flight may precede the RTS.
     loop {
         let (h, m) = msgs.next().await.unwrap().unwrap();

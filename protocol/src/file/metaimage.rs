@@ -144,7 +144,7 @@ impl MetaHeader {
             if sizes[a] == 0 {
                 return Err(field("DimSize", format!("axis {a} has size 0")));
             }
-            limits.check_axis(["x axis size", "y axis size", "z axis size"][a], sizes[a])?;
+            limits.check_axis(a, sizes[a])?;
             dims[a] = sizes[a] as u32;
         }
         let frames = if nd == 4 { sizes[3] } else { 1 };

@@ -76,9 +76,16 @@ impl FileLimits {
         )
     }
 
-    /// An axis (`what`) of `n` voxels is within [`FileLimits::max_axis`].
-    pub(crate) fn check_axis(&self, what: &'static str, n: u64) -> Result<(), FileErrorKind> {
-        over(what, n, u64::from(self.max_axis), "FileLimits::max_axis")
+    /// Spatial axis `axis` (0 = x, 1 = y, 2 = z) of `n` voxels is within
+    /// [`FileLimits::max_axis`].
+    pub(crate) fn check_axis(&self, axis: usize, n: u64) -> Result<(), FileErrorKind> {
+        const AXES: [&str; 3] = ["x axis size", "y axis size", "z axis size"];
+        over(
+            AXES[axis],
+            n,
+            u64::from(self.max_axis),
+            "FileLimits::max_axis",
+        )
     }
 
     /// `n` frames are within [`FileLimits::max_frames`].
@@ -561,7 +568,6 @@ impl DataEncoding {
 impl Layout {
     /// Checks the declared sizes against the limits; returns the bytes of one frame.
     pub fn check(&self, limits: &FileLimits) -> Result<u64, FileErrorKind> {
-        const AXES: [&str; 3] = ["x axis size", "y axis size", "z axis size"];
         for (a, &d) in self.dims.iter().enumerate() {
             if d == 0 {
                 return Err(error::field(
@@ -569,7 +575,7 @@ impl Layout {
                     format!("axis {a} has size 0: every axis needs at least one sample"),
                 ));
             }
-            limits.check_axis(AXES[a], u64::from(d))?;
+            limits.check_axis(a, u64::from(d))?;
         }
         if self.frames == 0 {
             return Err(error::field("sizes", "the frame axis has size 0"));

@@ -413,7 +413,7 @@ impl NrrdHeader {
             if n == 0 {
                 return Err(field("sizes", format!("axis {ax} has size 0")));
             }
-            limits.check_axis(["x axis size", "y axis size", "z axis size"][a], n)?;
+            limits.check_axis(a, n)?;
             dims[a] = n as u32;
         }
         let frames = frame_axis.map_or(1, |a| sizes[a]);

@@ -2,20 +2,18 @@
 //! OpenIGTLink server with one client.
 #![allow(dead_code)] // each test binary uses part of it
 
+use bytes::BytesMut;
 use futures::StreamExt;
+use protocol::igtl::{self, HeaderVersion, IgtlCodec, Message};
 use protocol::native::{NativeCodec, NativeMessage};
 use protocol::{DecodeError, Limits, Volume};
+use simulator::stream::{ServeReport, StreamConfig, StreamError, run_igtl_server};
 use tokio::io::DuplexStream;
-use tokio::sync::mpsc;
+use tokio::net::tcp::{OwnedReadHalf, OwnedWriteHalf};
+use tokio::sync::{mpsc, oneshot};
+use tokio::task::JoinHandle;
 use tokio::time::Instant;
 use tokio_util::codec::FramedRead;
-
-use bytes::BytesMut;
-use protocol::igtl::{self, HeaderVersion, IgtlCodec, Message};
-use simulator::stream::{ServeReport, StreamConfig, StreamError, run_igtl_server};
-use tokio::net::tcp::{OwnedReadHalf, OwnedWriteHalf};
-use tokio::sync::oneshot;
-use tokio::task::JoinHandle;
 
 /// An OpenIGTLink server (as PlusServer is) of `config` on a loopback port, with one client
 /// connected: the client's message reader and write half, the server's stop signal and task.

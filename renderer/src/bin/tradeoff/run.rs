@@ -89,7 +89,6 @@ pub fn render_timed(r: &mut Renderer, vol: &Volume, scene: &Scene) -> Result<(Fr
     Ok((f, t0.elapsed().as_secs_f64()))
 }
 
-/// Non-finite values and the range of the finite ones.
 /// The record of frame `f` of `setting` from view `view`, rendered in `frame_s`, with its error
 /// against the converged reference `conv` and the paper-mode reference `paper`.
 fn record(
@@ -118,6 +117,7 @@ fn record(
     })
 }
 
+/// Non-finite values and the range of the finite ones.
 pub fn value_stats(rgba: &[f32]) -> (u64, f32, f32) {
     let mut bad = 0u64;
     let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
