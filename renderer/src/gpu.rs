@@ -631,7 +631,7 @@ impl GpuBackend {
         let (plan, volume, tf) = (inputs.plan, inputs.volume, inputs.tf);
         let (tf_version, pi) = (inputs.tf_version, inputs.pi);
         let max2 = self.limits.max_texture_dimension_2d;
-        for v in [plan.width, plan.height] {
+        for v in [plan.view.width, plan.view.height] {
             if v > max2 {
                 return Err(RenderError::DeviceLimit {
                     what: "viewport edge (2-D texture size)".into(),
@@ -650,7 +650,7 @@ impl GpuBackend {
             .map(|p| frame_uniforms(plan, p, tf.entries.len() as u32))
             .collect();
         let passes = dispatches(plan);
-        let pixels = u64::from(plan.width) * u64::from(plan.height);
+        let pixels = u64::from(plan.view.width) * u64::from(plan.view.height);
         let total: usize = passes.iter().map(Vec::len).sum();
         self.ensure_buffers(
             layout.values,
@@ -864,7 +864,7 @@ impl GpuBackend {
                     // Eye-only dispatches need the viewport only, light-only ones the grid.
                     let eye = s.off[3] & FLAG_EYE != 0 || !plan.method.is_slice_based();
                     let (mut x, mut y) = if eye {
-                        (plan.width, plan.height)
+                        (plan.view.width, plan.view.height)
                     } else {
                         (0, 0)
                     };
@@ -1064,18 +1064,18 @@ pub fn frame_uniforms(plan: &FramePlan, p: usize, tf_entries: u32) -> FrameGpu {
             grid: [l.grid.x0, l.grid.y0, l.grid.nx as i32, l.grid.ny as i32],
         };
     }
-    let pixels = plan.width * plan.height;
+    let pixels = plan.view.width * plan.view.height;
     FrameGpu {
-        idx_o: v3(plan.idx_o, 0.0),
-        idx_ax: v3(plan.idx_ax, 0.0),
-        idx_ay: v3(plan.idx_ay, 0.0),
-        idx_az: v3(plan.idx_az, 0.0),
+        idx_o: v3(plan.view.idx_o, 0.0),
+        idx_ax: v3(plan.view.idx_ax, 0.0),
+        idx_ay: v3(plan.view.idx_ay, 0.0),
+        idx_az: v3(plan.view.idx_az, 0.0),
         box_lo: v3(plan.box_lo, 0.0),
         box_hi: v3(plan.box_hi, 0.0),
-        idx_per_world: v3(plan.idx_per_world, 0.0),
-        basis_u: v3(plan.basis[0], 0.0),
-        basis_w: v3(plan.basis[1], 0.0),
-        basis_v: v3(plan.basis[2], 0.0),
+        idx_per_world: v3(plan.view.idx_per_world, 0.0),
+        basis_u: v3(plan.view.basis[0], 0.0),
+        basis_w: v3(plan.view.basis[1], 0.0),
+        basis_v: v3(plan.view.basis[2], 0.0),
         shade: [
             if pass.ambient { f(plan.ambient) } else { 0.0 },
             f(1.0 - plan.ambient),
@@ -1084,16 +1084,21 @@ pub fn frame_uniforms(plan: &FramePlan, p: usize, tf_entries: u32) -> FrameGpu {
         ],
         lattice: [f(plan.d), f(plan.d / f64::from(plan.n_sub + 1)), 0.0, 0.0],
         cam: [
-            f(plan.cam_dist),
-            if plan.perspective { 1.0 } else { 0.0 },
-            f(f64::from(plan.width) * 0.5),
-            f(f64::from(plan.height) * 0.5),
+            f(plan.view.cam_dist),
+            if plan.view.perspective { 1.0 } else { 0.0 },
+            f(f64::from(plan.view.width) * 0.5),
+            f(f64::from(plan.view.height) * 0.5),
         ],
         phong: v3(plan.phong, 0.0),
-        dims: [plan.dims[0], plan.dims[1], plan.dims[2], tf_entries],
+        dims: [
+            plan.view.dims[0],
+            plan.view.dims[1],
+            plan.view.dims[2],
+            tf_entries,
+        ],
         view: [
-            plan.width,
-            plan.height,
+            plan.view.width,
+            plan.view.height,
             pass.lights.len() as u32,
             p as u32 * pixels,
         ],

@@ -361,8 +361,8 @@ impl Renderer {
         self.last_light = light;
         stats.render_s = t0.elapsed().as_secs_f64() - stats.upload_s;
         Ok(Frame {
-            width: plan.width,
-            height: plan.height,
+            width: plan.view.width,
+            height: plan.view.height,
             rgba,
             stats,
         })
@@ -412,10 +412,10 @@ impl Renderer {
         volume: &Volume,
         max_steps: u32,
     ) -> Result<Option<Frame>, RenderError> {
-        if volume.dims != frame.plan.dims {
+        if volume.dims != frame.plan.view.dims {
             return Err(RenderError::InvalidVolume(format!(
                 "a stepped frame of a {:?} volume continued with a {:?} one",
-                frame.plan.dims, volume.dims
+                frame.plan.view.dims, volume.dims
             )));
         }
         if frame.done >= frame.steps {
@@ -463,8 +463,8 @@ impl Renderer {
             let mut stats = frame.stats.clone();
             stats.render_s = frame.render_s - stats.upload_s;
             Frame {
-                width: frame.plan.width,
-                height: frame.plan.height,
+                width: frame.plan.view.width,
+                height: frame.plan.view.height,
                 rgba,
                 stats,
             }
@@ -610,7 +610,7 @@ impl SteppedFrame {
 
     /// Viewport pixels of the frame (what one step of a slicing pass walks at most).
     pub fn pixels(&self) -> u64 {
-        u64::from(self.plan.width) * u64::from(self.plan.height)
+        u64::from(self.plan.view.width) * u64::from(self.plan.view.height)
     }
 
     /// Whether a call renders the steps asked for (the CPU path), rather than the whole frame.

@@ -325,27 +325,14 @@ impl std::fmt::Display for Pipeline {
 pub struct FramePlan {
     pub method: Method,
     pub fidelity: Fidelity,
-    pub width: u32,
-    pub height: u32,
-    pub perspective: bool,
-    /// Perspective: camera distance from the focal plane (voxel units).
-    pub cam_dist: f64,
-    /// Pixel size on the focal plane (voxel units).
-    pub pixel: f64,
-    /// Index-space position `o + ppx·ax + ppy·ay + z·az` of a focal-plane point.
-    pub idx_o: [f64; 3],
-    pub idx_ax: [f64; 3],
-    pub idx_ay: [f64; 3],
-    pub idx_az: [f64; 3],
+    /// The camera and pixels of the plan's region: `width × height` is the region's size and
+    /// its pixel (0, 0) is the viewport's (`region.x`, `region.y`) (the whole viewport's view
+    /// for a whole frame).
+    pub view: View,
     /// Cropped box in index space, widened by [`BOX_TOLERANCE`]: a sample at `p` is inside
     /// when `box_lo ≤ p ≤ box_hi` on every axis ([`FramePlan::inside`]).
     pub box_lo: [f64; 3],
     pub box_hi: [f64; 3],
-    /// Index-space step per world unit along each axis (for gradients).
-    pub idx_per_world: [f64; 3],
-    /// World-space view basis (right, up, towards viewer).
-    pub basis: [[f64; 3]; 3],
-    pub dims: [u32; 3],
     pub z_front: f64,
     pub d: f64,
     /// Light slabs over the whole cropped box.
@@ -372,30 +359,11 @@ pub struct FramePlan {
 }
 
 impl FramePlan {
-    /// Perspective scale of plane pixel coordinates at depth `z` (1 orthographic).
-    pub fn scale(&self, z: f64) -> f64 {
-        if self.perspective {
-            (self.cam_dist - z) / self.cam_dist
-        } else {
-            1.0
-        }
-    }
-    /// Index-space position of plane-pixel point `(ppx, ppy)` on plane `z`.
-    #[inline]
-    pub fn index_pos(&self, ppx: f64, ppy: f64, z: f64) -> [f64; 3] {
-        std::array::from_fn(|a| {
-            self.idx_o[a] + ppx * self.idx_ax[a] + ppy * self.idx_ay[a] + z * self.idx_az[a]
-        })
-    }
     /// Where the ray of pixel centre `(px + ½, py + ½)` meets plane `z`, in plane pixels.
     #[inline]
     pub fn ray_pp(&self, px: u32, py: u32, z: f64) -> [f64; 2] {
-        let s = self.scale(z);
-        let (hw, hh) = (f64::from(self.width) * 0.5, f64::from(self.height) * 0.5);
-        [
-            hw + (f64::from(px) + 0.5 - hw) * s,
-            hh + (f64::from(py) + 0.5 - hh) * s,
-        ]
+        self.view
+            .plane_point(f64::from(px) + 0.5, f64::from(py) + 0.5, z)
     }
     /// The output pixel of accumulator `[C, T]`: `C + T·background`, alpha = 1 − T.
     #[inline]
@@ -461,12 +429,11 @@ impl FramePlan {
             .map_err(|e| RenderError::InvalidVolume(e.to_string()))?;
         let dims = volume.dims;
         let view = View::new(dims, volume.spacing, scene);
-        let idx_per_world = view.idx_per_world;
         let [u, w, v] = view.basis;
         let (wd, ht) = (view.width, view.height);
         let (perspective, cam_dist, pixel) = (view.perspective, view.cam_dist, view.pixel);
         let (hw, hh) = (f64::from(wd) * 0.5, f64::from(ht) * 0.5);
-        let (ax, ay, azv) = (view.idx_ax, view.idx_ay, view.idx_az);
+        let (ax, ay) = (view.idx_ax, view.idx_ay);
         let region = region.unwrap_or(Region::whole(wd, ht));
         region.check(wd, ht, perspective)?;
         // The region's pixel (0, 0) is the viewport's (region.x, region.y).
@@ -688,20 +655,14 @@ impl FramePlan {
         Ok(FramePlan {
             method,
             fidelity: scene.fidelity,
-            width: region.width,
-            height: region.height,
-            perspective,
-            cam_dist,
-            pixel,
-            idx_o,
-            idx_ax: ax,
-            idx_ay: ay,
-            idx_az: azv,
+            view: View {
+                width: region.width,
+                height: region.height,
+                idx_o,
+                ..view
+            },
             box_lo: box_lo.map(|v| v - BOX_TOLERANCE),
             box_hi: box_hi.map(|v| v + BOX_TOLERANCE),
-            idx_per_world,
-            basis: [u, w, v],
-            dims,
             z_front,
             d,
             n_slabs,

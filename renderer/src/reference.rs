@@ -168,7 +168,7 @@ fn slab_scalars(
     for (i, o) in out.iter_mut().enumerate().take(count) {
         let z = z0 + dz * i as f64;
         let pp = pp_at(i, z);
-        *o = sample(plan, vol, plan.index_pos(pp[0], pp[1], z));
+        *o = sample(plan, vol, plan.view.index_pos(pp[0], pp[1], z));
     }
 }
 
@@ -304,7 +304,7 @@ pub fn eye_composite(
     lights: &[EyeLight<'_>],
     acc: &mut [[f64; 4]],
 ) {
-    let w = plan.width as usize;
+    let w = plan.view.width as usize;
     let n = plan.n_sub as usize;
     let ch = plan.channels.max(1);
     let count = n + 1 + usize::from(pi.is_some());
@@ -376,11 +376,11 @@ pub fn raycast(plan: &FramePlan, vol: &CpuVolume<'_>, tf: &TfTable, acc: &mut [[
         return;
     };
     let (k0, k1) = (first.q, last.q);
-    let w = plan.width as usize;
+    let w = plan.view.width as usize;
     let phong = plan.method == Method::RaycastPhong;
     let ka = plan.ambient;
     let [kd, ks, shin] = plan.phong;
-    let [u, wv, v] = plan.basis;
+    let [u, wv, v] = plan.view.basis;
     acc.par_chunks_mut(w).enumerate().for_each(|(py, row)| {
         for (px, a) in row.iter_mut().enumerate() {
             for k in k0..=k1 {
@@ -389,7 +389,7 @@ pub fn raycast(plan: &FramePlan, vol: &CpuVolume<'_>, tf: &TfTable, acc: &mut [[
                 }
                 let z = pass.plane_z(k);
                 let pp = plan.ray_pp(px as u32, py as u32, z);
-                let p = plan.index_pos(pp[0], pp[1], z);
+                let p = plan.view.index_pos(pp[0], pp[1], z);
                 let Some(sv) = sample(plan, vol, p) else {
                     continue;
                 };
@@ -408,7 +408,8 @@ pub fn raycast(plan: &FramePlan, vol: &CpuVolume<'_>, tf: &TfTable, acc: &mut [[
                             let (mut hi, mut lo) = (p, p);
                             hi[ax] += 1.0;
                             lo[ax] -= 1.0;
-                            0.5 * (vol.trilinear(hi) - vol.trilinear(lo)) * plan.idx_per_world[ax]
+                            0.5 * (vol.trilinear(hi) - vol.trilinear(lo))
+                                * plan.view.idx_per_world[ax]
                         });
                         let dot3 =
                             |x: [f64; 3], y: [f64; 3]| x[0] * y[0] + x[1] * y[1] + x[2] * y[2];
@@ -537,7 +538,7 @@ pub fn render_with_light(
     tf: &TfTable,
     pi: Option<&PreintegrationTable>,
 ) -> (Vec<f32>, Vec<Vec<f64>>) {
-    let pixels = plan.width as usize * plan.height as usize;
+    let pixels = plan.view.width as usize * plan.view.height as usize;
     let mut acc = vec![[0.0, 0.0, 0.0, 1.0]; pixels];
     if !plan.method.is_slice_based() {
         raycast(plan, vol, tf, &mut acc);

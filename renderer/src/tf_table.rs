@@ -94,10 +94,7 @@ impl TfTable {
     /// The light's extinction per channel at `s`, linear between entries as [`Self::sample`].
     #[inline]
     pub fn sample_light(&self, s: f64) -> [f64; 3] {
-        let k = self.entries.len();
-        let x = s.clamp(0.0, 1.0) * (k - 1) as f64;
-        let i = (x.floor() as usize).min(k - 2);
-        let f = x - i as f64;
+        let (i, f) = self.coord(s);
         let (a, b) = (self.light_entry(i), self.light_entry(i + 1));
         std::array::from_fn(|c| a[c] + f * (b[c] - a[c]))
     }
@@ -110,12 +107,18 @@ impl TfTable {
     /// Colour and τ at `s` (clamped to [0, 1]), linear between entries.
     #[inline]
     pub fn sample(&self, s: f64) -> [f64; 4] {
+        let (i, f) = self.coord(s);
+        let (a, b) = (self.entries[i], self.entries[i + 1]);
+        std::array::from_fn(|c| a[c] + f * (b[c] - a[c]))
+    }
+
+    /// The entry below `s` (clamped to [0, 1]) and the fraction towards the next one.
+    #[inline]
+    fn coord(&self, s: f64) -> (usize, f64) {
         let k = self.entries.len();
         let x = s.clamp(0.0, 1.0) * (k - 1) as f64;
         let i = (x.floor() as usize).min(k - 2);
-        let f = x - i as f64;
-        let (a, b) = (self.entries[i], self.entries[i + 1]);
-        std::array::from_fn(|c| a[c] + f * (b[c] - a[c]))
+        (i, x - i as f64)
     }
 
     /// Whether any scalar in `[lo, hi]` has τ > 0 (conservative: includes the bracketing entries).

@@ -172,9 +172,16 @@ impl View {
     /// The ray through image position `(x, y)` (pixel units, as [`View::project`]): the index
     /// position at view depth `z`.
     pub fn ray(&self, x: f64, y: f64, z: f64) -> [f64; 3] {
+        let [px, py] = self.plane_point(x, y, z);
+        self.index_pos(px, py, z)
+    }
+
+    /// Where the ray through image position `(x, y)` meets plane `z`, in plane pixels.
+    #[inline]
+    pub fn plane_point(&self, x: f64, y: f64, z: f64) -> [f64; 2] {
         let s = self.scale(z);
         let (hw, hh) = (f64::from(self.width) * 0.5, f64::from(self.height) * 0.5);
-        self.index_pos(hw + (x - hw) * s, hh + (y - hh) * s, z)
+        [hw + (x - hw) * s, hh + (y - hh) * s]
     }
 
     /// Nearest and farthest view depth of the box `[lo, hi]` (index space): `(front, back)`.

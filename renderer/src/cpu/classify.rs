@@ -380,6 +380,28 @@ mod avx2 {
         (i, _mm256_sub_ps(x, _mm256_cvtepi32_ps(i)))
     }
 
+    /// Channels `0..N` (`N ≤ 4`) of a `[f32; 4]`-row segment table at the lanes' table
+    /// coordinates (from [`table_coord`]), each interpolated between rows `i` and `i + 1`.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn rows<const N: usize>(tab: &[[f32; 4]], (i, f): (__m256i, __m256)) -> [__m256; N] {
+        debug_assert!(N <= 4 && tab.len() > SEGMENT_TABLE_SIZE);
+        let p = tab.as_ptr() as *const f32;
+        let i4 = _mm256_slli_epi32::<2>(i);
+        let i4n = _mm256_add_epi32(i4, _mm256_set1_epi32(4));
+        std::array::from_fn(|o| {
+            // SAFETY: `table_coord` clamps i to K − 1, so rows i and i + 1 ≤ K lie in the
+            // K + 1 rows of every segment table; `o < N ≤ 4`.
+            let (lo, hi) = unsafe {
+                (
+                    _mm256_i32gather_ps::<4>(p.add(o), i4),
+                    _mm256_i32gather_ps::<4>(p.add(o), i4n),
+                )
+            };
+            lerp(lo, hi, f)
+        })
+    }
+
     /// [`crate::cpu::tables::exp_neg`] on 8 lanes, the same operations in the same order (with
     /// fused multiply-adds in the polynomial).
     #[inline]
@@ -447,7 +469,7 @@ mod avx2 {
         off: usize,
         out: &mut EyeChunk,
     ) {
-        let tab = c.tables.eye_table().as_ptr() as *const f32;
+        let eye_tab = c.tables.eye_table();
         let mut j = 0;
         while j < n {
             let (l, m) = lanes::<T, SKIP>(c, line, k0, j, n);
@@ -456,24 +478,12 @@ mod avx2 {
                 (z, z, z, z)
             } else {
                 let v = trilinear(c, &l);
-                let (i, f) = table_coord(c, v);
-                let i4 = _mm256_slli_epi32::<2>(i);
-                let i4n = _mm256_add_epi32(i4, _mm256_set1_epi32(4));
-                let ch = |o: usize| {
-                    // SAFETY: rows i and i + 1 ≤ K of a K + 1 row table; `o < 4`.
-                    let (lo, hi) = unsafe {
-                        (
-                            _mm256_i32gather_ps::<4>(tab.add(o), i4),
-                            _mm256_i32gather_ps::<4>(tab.add(o), i4n),
-                        )
-                    };
-                    lerp(lo, hi, f)
-                };
-                let alpha = _mm256_and_ps(_mm256_sub_ps(_mm256_set1_ps(1.0), exp_neg(ch(3))), m);
+                let [cr, cg, cb, od] = rows::<4>(eye_tab, table_coord(c, v));
+                let alpha = _mm256_and_ps(_mm256_sub_ps(_mm256_set1_ps(1.0), exp_neg(od)), m);
                 (
-                    _mm256_mul_ps(ch(0), alpha),
-                    _mm256_mul_ps(ch(1), alpha),
-                    _mm256_mul_ps(ch(2), alpha),
+                    _mm256_mul_ps(cr, alpha),
+                    _mm256_mul_ps(cg, alpha),
+                    _mm256_mul_ps(cb, alpha),
                     alpha,
                 )
             };
@@ -532,7 +542,6 @@ mod avx2 {
         n: usize,
         out: &mut [[f32; super::CHUNK_LEN]; 3],
     ) {
-        let tab = table.as_ptr() as *const f32;
         let one = _mm256_set1_ps(1.0);
         let mut j = 0;
         while j < n {
@@ -541,20 +550,7 @@ mod avx2 {
                 [one; 3]
             } else {
                 let v = trilinear(c, &l);
-                let (i, f) = table_coord(c, v);
-                let i4 = _mm256_slli_epi32::<2>(i);
-                let i4n = _mm256_add_epi32(i4, _mm256_set1_epi32(4));
-                let ch = |o: usize| {
-                    // SAFETY: rows i and i + 1 ≤ K of a K + 1 row table; `o < 3`.
-                    let (lo, hi) = unsafe {
-                        (
-                            _mm256_i32gather_ps::<4>(tab.add(o), i4),
-                            _mm256_i32gather_ps::<4>(tab.add(o), i4n),
-                        )
-                    };
-                    _mm256_blendv_ps(one, exp_neg(lerp(lo, hi, f)), m)
-                };
-                [ch(0), ch(1), ch(2)]
+                rows::<3>(table, table_coord(c, v)).map(|od| _mm256_blendv_ps(one, exp_neg(od), m))
             };
             for (o, tc) in out.iter_mut().zip(t) {
                 // SAFETY: j + 8 ≤ n + 7 < CHUNK_LEN.

@@ -22,7 +22,7 @@ pub(super) fn eye_rows<T>(
     p1: u32,
 ) -> (i32, i32) {
     let plan = ctx.plan;
-    let hh = f64::from(plan.height) * 0.5;
+    let hh = f64::from(plan.view.height) * 0.5;
     let y0 = f64::from(ctx.pass.lights[li].grid.y0);
     let ny = ctx.lights[li].ny as f64;
     let (mut lo, mut hi) = (i32::MAX, i32::MIN);
@@ -51,7 +51,7 @@ pub(super) fn eye_composite<T: Voxel>(
     lights: Option<&EyeLights<'_>>,
 ) {
     let pi = ctx.pi.is_some();
-    let persp = ctx.plan.perspective;
+    let persp = ctx.plan.view.perspective;
     macro_rules! go {
         ($pi:literal, $ftb:literal, $persp:literal) => {
             row::<T, $pi, $ftb, $persp>(ctx, sl, shade, py, p0, acc, scratch, lights)
@@ -91,7 +91,7 @@ fn row<T: Voxel, const PI: bool, const FTB: bool, const PERSP: bool>(
     lights: Option<&EyeLights<'_>>,
 ) {
     let plan = ctx.plan;
-    let w = plan.width;
+    let w = plan.view.width;
     let r = (py - p0) as usize;
     let base = r * w as usize;
     let n = plan.n_sub as usize;
@@ -118,19 +118,21 @@ fn row<T: Voxel, const PI: bool, const FTB: bool, const PERSP: bool>(
     }
 
     // Per lattice point: the row's span inside the box and its affine position in f32.
-    let hw = f64::from(plan.width) * 0.5;
-    let hh = f64::from(plan.height) * 0.5;
+    let hw = f64::from(plan.view.width) * 0.5;
+    let hh = f64::from(plan.view.height) * 0.5;
     let mut a32 = [[0f32; 3]; MAX_LATTICE];
     let mut b32 = [[0f32; 3]; MAX_LATTICE];
     let mut sp = [(0u32, 0u32); MAX_LATTICE];
     let (mut lo, mut hi) = (u32::MAX, 0u32);
     for i in 0..count {
         let (z, s) = (sl.z[i], sl.s[i]);
-        let a = plan.index_pos(hw + (0.5 - hw) * s, hh + (f64::from(py) + 0.5 - hh) * s, z);
-        let b = plan.idx_ax.map(|v| v * s);
+        let a = plan
+            .view
+            .index_pos(hw + (0.5 - hw) * s, hh + (f64::from(py) + 0.5 - hh) * s, z);
+        let b = plan.view.idx_ax.map(|v| v * s);
         sp[i] = span(a, b, &plan.box_lo, &plan.box_hi, w, |px| {
             let pp = plan.ray_pp(px, py, z);
-            plan.inside(plan.index_pos(pp[0], pp[1], z))
+            plan.inside(plan.view.index_pos(pp[0], pp[1], z))
         });
         a32[i] = a.map(|v| v as f32);
         b32[i] = b.map(|v| v as f32);

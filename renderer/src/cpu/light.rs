@@ -139,7 +139,7 @@ pub(super) fn light_attenuate<T: Voxel>(
     let (x0, y0) = (f64::from(l.grid.x0), f64::from(l.grid.y0));
     let f = sl.frac[li];
     let cy = y0 + f64::from(my) + 0.5 - f[1];
-    let b32 = plan.idx_ax.map(|v| v as f32);
+    let b32 = plan.view.idx_ax.map(|v| v as f32);
     let mut lines = [Line {
         a: [0.0; 3],
         b: b32,
@@ -150,10 +150,10 @@ pub(super) fn light_attenuate<T: Voxel>(
         let u = i as f64 / n1;
         let z = sl.z[i];
         let (dx, dy) = (l.delta[0] * u, l.delta[1] * u);
-        let a = plan.index_pos(x0 + 0.5 - f[0] - dx, cy - dy, z);
-        sp[i] = span(a, plan.idx_ax, &plan.box_lo, &plan.box_hi, nx, |mx| {
+        let a = plan.view.index_pos(x0 + 0.5 - f[0] - dx, cy - dy, z);
+        sp[i] = span(a, plan.view.idx_ax, &plan.box_lo, &plan.box_hi, nx, |mx| {
             let cx = x0 + f64::from(mx) + 0.5 - f[0];
-            plan.inside(plan.index_pos(cx - dx, cy - dy, z))
+            plan.inside(plan.view.index_pos(cx - dx, cy - dy, z))
         });
         lines[i].a = a.map(|v| v as f32);
         if i <= n && sp[i].0 < sp[i].1 {

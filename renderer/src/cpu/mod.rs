@@ -316,7 +316,7 @@ impl Slab {
         Slab {
             q,
             z,
-            s: z.map(|z| plan.scale(z)),
+            s: z.map(|z| plan.view.scale(z)),
             frac,
         }
     }
@@ -442,7 +442,7 @@ impl CpuBackend {
     /// of a pass without light), or the row bands of a ray-cast frame.
     pub fn units(plan: &FramePlan) -> u32 {
         if !plan.method.is_slice_based() {
-            return Self::band_count(plan.height) * plan.passes.len() as u32;
+            return Self::band_count(plan.view.height) * plan.passes.len() as u32;
         }
         plan.passes
             .iter()
@@ -503,29 +503,25 @@ impl CpuBackend {
         }
         let bricks = plan.occupancy.bricks;
         let skip = plan.pipeline.empty_space_skipping;
+        // The frame over voxels `v` whose largest raw value is `max`.
+        macro_rules! run {
+            ($v:expr, $max:expr) => {
+                self.run(
+                    plan,
+                    tf,
+                    Sampler::new(volume.dims, $v, bricks, &occ),
+                    skip,
+                    $max,
+                    pi,
+                    light_readback,
+                    cursor,
+                    max_units,
+                )
+            };
+        }
         let out = match &volume.voxels {
-            Voxels::U8(v) => self.run(
-                plan,
-                tf,
-                Sampler::new(volume.dims, v, bricks, &occ),
-                skip,
-                255.0,
-                pi,
-                light_readback,
-                cursor,
-                max_units,
-            ),
-            Voxels::U16(v) => self.run(
-                plan,
-                tf,
-                Sampler::new(volume.dims, v, bricks, &occ),
-                skip,
-                65535.0,
-                pi,
-                light_readback,
-                cursor,
-                max_units,
-            ),
+            Voxels::U8(v) => run!(v, 255.0),
+            Voxels::U16(v) => run!(v, 65535.0),
             Voxels::F32(v) => {
                 let mut buf = std::mem::take(&mut self.sanitized);
                 if fresh {
@@ -540,17 +536,7 @@ impl CpuBackend {
                     }));
                 }
                 let upload_s = t_up.elapsed().as_secs_f64();
-                let r = self.run(
-                    plan,
-                    tf,
-                    Sampler::new(volume.dims, &buf, bricks, &occ),
-                    skip,
-                    1.0,
-                    pi,
-                    light_readback,
-                    cursor,
-                    max_units,
-                );
+                let r = run!(&buf, 1.0);
                 self.sanitized = buf;
                 r.map(|f| {
                     f.map(|mut f| {
@@ -640,7 +626,7 @@ impl CpuBackend {
             if !cursor.entered {
                 if cursor.pass > 0 {
                     for b in &mut self.bands {
-                        b.acc.next_pass(plan.width);
+                        b.acc.next_pass(plan.view.width);
                     }
                 }
                 self.layout_pass(
@@ -831,7 +817,7 @@ impl CpuBackend {
     /// Sizes the bands and their accumulators for this frame (no allocation when the frame is
     /// like the last).
     fn layout_frame(&mut self, plan: &FramePlan) {
-        let (w, h) = (plan.width, plan.height);
+        let (w, h) = (plan.view.width, plan.view.height);
         let nb = Self::band_count(h);
         self.bands.resize_with(nb as usize, Band::default);
         for o in &mut self.outs {
@@ -862,13 +848,13 @@ impl CpuBackend {
     /// Sizes the light rows of `pass`'s lights: each light's grid rows follow the pixel rows
     /// (the grid row of a pixel row at mid depth), so each band owns a run of them.
     fn layout_pass(&mut self, plan: &FramePlan, pass: &Pass, lights: &[LightCtx], channels: usize) {
-        let h = plan.height;
+        let h = plan.view.height;
         let nb = self.bands.len() as u32;
         for (li, (lc, l)) in lights.iter().zip(&pass.lights).enumerate() {
             let ny = lc.ny;
             let grid_row = |py: u32| -> u32 {
                 let z = pass.plane_z(plan.n_slabs / 2);
-                let s = plan.scale(z);
+                let s = plan.view.scale(z);
                 let hh = f64::from(h) * 0.5;
                 let gy = hh + (f64::from(py) + 0.5 - hh) * s - f64::from(l.grid.y0) - 0.5;
                 gy.floor().clamp(0.0, ny as f64) as u32
@@ -906,9 +892,9 @@ impl CpuBackend {
     }
 
     fn finalize(&self, plan: &FramePlan) -> Vec<f32> {
-        let w = plan.width as usize;
+        let w = plan.view.width as usize;
         let bg = plan.background.map(|v| v as f32);
-        let mut out = vec![0.0f32; w * plan.height as usize * 4];
+        let mut out = vec![0.0f32; w * plan.view.height as usize * 4];
         let mut px = out.chunks_exact_mut(4);
         for b in &self.bands {
             let a = &b.acc;

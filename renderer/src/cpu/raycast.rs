@@ -23,16 +23,16 @@ pub(super) fn raycast<T: Voxel>(ctx: &Ctx<'_, T>, band: &mut Band) {
     let t0 = ctx.timing.then(Instant::now);
     let (k0, k1) = (first.q, last.q);
     let n_k = k1 - k0 + 1;
-    let w = plan.width as usize;
+    let w = plan.view.width as usize;
     let phong = plan.method == Method::RaycastPhong;
     let [kd, ks, shin] = plan.phong.map(|v| v as f32);
-    let [u, wv, v] = plan.basis.map(|b| b.map(|c| c as f32));
-    let ipw = plan.idx_per_world.map(|c| c as f32);
+    let [u, wv, v] = plan.view.basis.map(|b| b.map(|c| c as f32));
+    let ipw = plan.view.idx_per_world.map(|c| c as f32);
     let (ka, eps) = (ctx.ka, ctx.eps);
     let pos = |px: u32, py: u32, k: u32| {
         let z = pass.plane_z(k);
         let pp = plan.ray_pp(px, py, z);
-        plan.index_pos(pp[0], pp[1], z)
+        plan.view.index_pos(pp[0], pp[1], z)
     };
     // Every light of the scene shades (none are propagated).
     let mut lights = [([0f32; 3], [0f32; 3]); crate::scene::MAX_LIGHTS];
@@ -47,7 +47,7 @@ pub(super) fn raycast<T: Voxel>(ctx: &Ctx<'_, T>, band: &mut Band) {
     let unit = ctx.to_unit;
     for py in band.p0..band.p1 {
         let r = (py - band.p0) as usize;
-        for px in 0..plan.width {
+        for px in 0..plan.view.width {
             // The ray is affine in k (orthographic and perspective alike).
             let a = pos(px, py, k0);
             let b = {
