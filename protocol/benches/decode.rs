@@ -53,24 +53,29 @@ fn timed_fresh<T>(bytes: &BytesMut, iters: u64, decode: impl Fn(&mut BytesMut) -
     total
 }
 
+/// `v` as one native frame.
+fn native_frame(v: &Volume) -> BytesMut {
+    let mut frame = BytesMut::new();
+    native::encode(&native::NativeMessage::Volume(v.clone()), &mut frame).expect("encode");
+    frame
+}
+
 fn bench(c: &mut Criterion) {
     let limits = Limits::default();
+    let decode_native = |buf: &mut BytesMut| {
+        native::decode(buf, &limits)
+            .expect("decode")
+            .expect("frame")
+    };
     let mut group = c.benchmark_group("decode");
     group.sample_size(20);
     for n in [128u32, 256] {
         let v = volume(n);
 
-        let mut frame = BytesMut::new();
-        native::encode(&native::NativeMessage::Volume(v.clone()), &mut frame).expect("encode");
+        let frame = native_frame(&v);
         group.throughput(Throughput::BytesDecimal(frame.len() as u64));
         group.bench_function(format!("native {n}^3 u8"), |b| {
-            b.iter_custom(|iters| {
-                timed(&frame, iters, |buf| {
-                    native::decode(buf, &limits)
-                        .expect("decode")
-                        .expect("frame")
-                })
-            })
+            b.iter_custom(|iters| timed(&frame, iters, decode_native))
         });
 
         let mut msg = BytesMut::new();
@@ -94,18 +99,10 @@ fn bench(c: &mut Criterion) {
         });
     }
     // Fresh buffers per iteration, 256³ only.
-    let v = volume(256);
-    let mut frame = BytesMut::new();
-    native::encode(&native::NativeMessage::Volume(v.clone()), &mut frame).expect("encode");
+    let frame = native_frame(&volume(256));
     group.throughput(Throughput::BytesDecimal(frame.len() as u64));
     group.bench_function("native 256^3 u8, fresh buffers", |b| {
-        b.iter_custom(|iters| {
-            timed_fresh(&frame, iters, |buf| {
-                native::decode(buf, &limits)
-                    .expect("decode")
-                    .expect("frame")
-            })
-        })
+        b.iter_custom(|iters| timed_fresh(&frame, iters, decode_native))
     });
     group.finish();
 

@@ -61,6 +61,13 @@ impl RawImage {
         }
     }
 
+    /// [`RawImage::small`] with one `change`.
+    fn small_with(change: impl FnOnce(&mut RawImage)) -> RawImage {
+        let mut raw = RawImage::small();
+        change(&mut raw);
+        raw
+    }
+
     fn content(&self) -> Vec<u8> {
         let mut b = Vec::new();
         b.extend_from_slice(&1u16.to_be_bytes()); // 0 version
@@ -582,34 +589,36 @@ fn malformed_image_contents() {
         matches!(&e, DecodeError::Invalid(m) if m.contains("needs 6")),
         "{e}"
     );
-    let zero = RawImage {
-        size: [3, 0, 1],
-        ..RawImage::small()
-    };
-    assert!(matches!(one(&zero.v1()), Err(DecodeError::Invalid(_))));
-    let vector = RawImage {
-        components: 3,
-        ..RawImage::small()
-    };
-    assert!(matches!(
-        one(&vector.v1()),
-        Err(DecodeError::Unsupported(_))
-    ));
-    let odd = RawImage {
-        scalar: 9,
-        ..RawImage::small()
-    };
-    assert!(matches!(one(&odd.v1()), Err(DecodeError::Unsupported(_))));
-    let endian = RawImage {
-        endian: 3,
-        ..RawImage::small()
-    };
-    assert!(matches!(one(&endian.v1()), Err(DecodeError::Invalid(_))));
-    let flat = RawImage {
-        matrix: [0.0; 12],
-        ..RawImage::small()
-    };
-    assert!(matches!(one(&flat.v1()), Err(DecodeError::Invalid(_))));
+    for (what, raw, kind) in [
+        (
+            "vector",
+            RawImage::small_with(|r| r.components = 3),
+            "unsupported",
+        ),
+        (
+            "scalar type 9",
+            RawImage::small_with(|r| r.scalar = 9),
+            "unsupported",
+        ),
+        (
+            "zero size",
+            RawImage::small_with(|r| r.size = [3, 0, 1]),
+            "invalid",
+        ),
+        (
+            "endian 3",
+            RawImage::small_with(|r| r.endian = 3),
+            "invalid",
+        ),
+        (
+            "flat matrix",
+            RawImage::small_with(|r| r.matrix = [0.0; 12]),
+            "invalid",
+        ),
+    ] {
+        let e = one(&raw.v1()).unwrap_err();
+        assert_eq!(common::error_kind(&e), kind, "{what}: {e}");
+    }
     let mut truncated = vec![0u8; 40];
     // Version 1, 1 component, u8, little-endian, RAS, then 34 of the 66 remaining header bytes.
     truncated[..6].copy_from_slice(&[0, 1, 1, 3, 2, 1]);
@@ -698,57 +707,60 @@ fn metadata_sizes_pointing_past_the_body() {
         matches!(&e, DecodeError::Invalid(m) if m.contains("past")),
         "{e}"
     );
-    // Metadata header size not 2 + 8 × count.
-    let mut body = good.clone();
-    body[2..4].copy_from_slice(&9u16.to_be_bytes());
-    body[4..8].copy_from_slice(&7u32.to_be_bytes());
-    assert!(matches!(
-        one(&message(2, b"IMAGE", b"P", 0, &body)),
-        Err(DecodeError::Invalid(_))
-    ));
-    // Entry sizes that do not add up to the metadata size.
-    let mut body = good.clone();
-    let index_at = body.len() - 8 - 10;
-    body[index_at + 2..index_at + 4].copy_from_slice(&4u16.to_be_bytes()); // key size 3 → 4
-    assert!(matches!(
-        one(&message(2, b"IMAGE", b"P", 0, &body)),
-        Err(DecodeError::Invalid(_))
-    ));
-    // Extended header size larger than the body.
-    let mut body = good.clone();
-    body[0..2].copy_from_slice(&60_000u16.to_be_bytes());
-    assert!(matches!(
-        one(&message(2, b"IMAGE", b"P", 0, &body)),
-        Err(DecodeError::Invalid(_))
-    ));
+    let assert_invalid = |what: &str, corrupt: &dyn Fn(&mut [u8])| {
+        let mut body = good.clone();
+        corrupt(&mut body);
+        assert!(
+            matches!(
+                one(&message(2, b"IMAGE", b"P", 0, &body)),
+                Err(DecodeError::Invalid(_))
+            ),
+            "{what}"
+        );
+    };
+    assert_invalid("metadata header size not 2 + 8 × count", &|body| {
+        body[2..4].copy_from_slice(&9u16.to_be_bytes());
+        body[4..8].copy_from_slice(&7u32.to_be_bytes());
+    });
+    assert_invalid(
+        "entry sizes that do not add up to the metadata size",
+        &|body| {
+            let index_at = body.len() - 8 - 10;
+            body[index_at + 2..index_at + 4].copy_from_slice(&4u16.to_be_bytes()); // key size 3 → 4
+        },
+    );
+    assert_invalid("extended header size larger than the body", &|body| {
+        body[0..2].copy_from_slice(&60_000u16.to_be_bytes());
+    });
     // Too many entries, too many bytes.
     let many: Vec<(String, String)> = (0..5).map(|i| (format!("k{i}"), "v".into())).collect();
     let refs: Vec<(&str, &str)> = many.iter().map(|(k, v)| (k.as_str(), v.as_str())).collect();
     let bytes = message(2, b"IMAGE", b"P", 0, &v3_body(&content, 1, &refs));
-    let l = Limits {
-        max_metadata_entries: 4,
-        ..Default::default()
-    };
-    assert!(matches!(
-        igtl::decode(&mut buf(&bytes), &l),
-        Err(DecodeError::LimitExceeded {
-            what: "metadata entries",
-            value: 5,
-            ..
-        })
-    ));
-    let l = Limits {
-        max_metadata_bytes: 10,
-        ..Default::default()
-    };
-    assert!(matches!(
-        igtl::decode(&mut buf(&bytes), &l),
-        Err(DecodeError::LimitExceeded {
-            what: "metadata size",
-            value: 15,
-            ..
-        })
-    ));
+    for (l, limit_what, limit_value) in [
+        (
+            Limits {
+                max_metadata_entries: 4,
+                ..Default::default()
+            },
+            "metadata entries",
+            5,
+        ),
+        (
+            Limits {
+                max_metadata_bytes: 10,
+                ..Default::default()
+            },
+            "metadata size",
+            15,
+        ),
+    ] {
+        let e = igtl::decode(&mut buf(&bytes), &l).unwrap_err();
+        assert!(
+            matches!(e, DecodeError::LimitExceeded { what, value, .. }
+                if what == limit_what && value == limit_value),
+            "{e}"
+        );
+    }
     assert!(one(&message(2, b"IMAGE", b"P", 0, &good)).is_ok());
 }
 

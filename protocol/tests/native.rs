@@ -60,6 +60,13 @@ impl Raw {
         }
     }
 
+    /// [`Raw::small`] with one `change`.
+    fn small_with(change: impl FnOnce(&mut Raw)) -> Raw {
+        let mut raw = Raw::small();
+        change(&mut raw);
+        raw
+    }
+
     fn bytes(&self) -> Vec<u8> {
         let header_len = 164 + self.name.len() + 4;
         let mut b = Vec::new();
@@ -484,67 +491,48 @@ fn codec_reserves_a_payload_only_after_the_header_checks() {
 
 #[test]
 fn unsupported_version_kind_and_flags() {
-    let e = one(&Raw {
-        version: 2,
-        ..Raw::small()
+    for (raw, kind) in [
+        (Raw::small_with(|r| r.version = 2), "unsupported"),
+        (Raw::small_with(|r| r.kind = 9), "unsupported"),
+        (Raw::small_with(|r| r.flags = 0x8000), "unsupported"),
+        (Raw::small_with(|r| r.scalar = 7), "unsupported"),
+        (Raw::small_with(|r| r.frame = 3), "invalid"),
+    ] {
+        let e = one(&raw.bytes()).unwrap_err();
+        assert_eq!(common::error_kind(&e), kind, "{e}");
     }
-    .bytes())
-    .unwrap_err();
-    assert!(matches!(e, DecodeError::Unsupported(_)), "{e}");
-    let e = one(&Raw {
-        kind: 9,
-        ..Raw::small()
-    }
-    .bytes())
-    .unwrap_err();
-    assert!(matches!(e, DecodeError::Unsupported(_)), "{e}");
-    let e = one(&Raw {
-        flags: 0x8000,
-        ..Raw::small()
-    }
-    .bytes())
-    .unwrap_err();
-    assert!(matches!(e, DecodeError::Unsupported(_)), "{e}");
-    let e = one(&Raw {
-        scalar: 7,
-        ..Raw::small()
-    }
-    .bytes())
-    .unwrap_err();
-    assert!(matches!(e, DecodeError::Unsupported(_)), "{e}");
-    let e = one(&Raw {
-        frame: 3,
-        ..Raw::small()
-    }
-    .bytes())
-    .unwrap_err();
-    assert!(matches!(e, DecodeError::Invalid(_)), "{e}");
 }
 
 #[test]
 fn bad_geometry_and_names_are_invalid() {
-    let mut raw = Raw::small();
-    raw.spacing[1] = -1.0;
-    assert!(matches!(one(&raw.bytes()), Err(DecodeError::Invalid(_))));
-    let mut raw = Raw::small();
-    raw.transform[12] = 1.0; // last row must be 0 0 0 1
-    assert!(matches!(one(&raw.bytes()), Err(DecodeError::Invalid(_))));
-    let raw = Raw {
-        flags: 1,
-        acoustic: [4.0, 0.5, 5.0, 100.0, 0.0, 0.0, 0.0], // azimuth over π
-        ..Raw::small()
-    };
-    assert!(matches!(one(&raw.bytes()), Err(DecodeError::Invalid(_))));
-    let raw = Raw {
-        name: vec![0xff, 0xfe],
-        ..Raw::small()
-    };
-    assert!(matches!(one(&raw.bytes()), Err(DecodeError::Invalid(_))));
-    let raw = Raw {
-        name: b"a\nb".to_vec(),
-        ..Raw::small()
-    };
-    assert!(matches!(one(&raw.bytes()), Err(DecodeError::Invalid(_))));
+    for (what, raw) in [
+        ("negative spacing", Raw::small_with(|r| r.spacing[1] = -1.0)),
+        // The last row must be 0 0 0 1.
+        (
+            "transform's last row",
+            Raw::small_with(|r| r.transform[12] = 1.0),
+        ),
+        (
+            "azimuth over π",
+            Raw::small_with(|r| {
+                r.flags = 1;
+                r.acoustic = [4.0, 0.5, 5.0, 100.0, 0.0, 0.0, 0.0];
+            }),
+        ),
+        (
+            "name not UTF-8",
+            Raw::small_with(|r| r.name = vec![0xff, 0xfe]),
+        ),
+        (
+            "control character in the name",
+            Raw::small_with(|r| r.name = b"a\nb".to_vec()),
+        ),
+    ] {
+        assert!(
+            matches!(one(&raw.bytes()), Err(DecodeError::Invalid(_))),
+            "{what}"
+        );
+    }
 }
 
 #[test]

@@ -72,11 +72,7 @@ enum Command {
         #[arg(long, value_enum, default_value_t = Format::Native)]
         format: Format,
         #[command(flatten)]
-        pacing: PacingArgs,
-        #[command(flatten)]
-        phantom: PhantomArgs,
-        #[command(flatten)]
-        file: FileArgs,
+        source: SourceArgs,
         /// Do not reconnect after a disconnect (injected or not): stop instead.
         #[arg(long)]
         no_reconnect: bool,
@@ -101,12 +97,27 @@ enum Command {
         #[arg(long)]
         no_push: bool,
         #[command(flatten)]
-        pacing: PacingArgs,
-        #[command(flatten)]
-        phantom: PhantomArgs,
-        #[command(flatten)]
-        file: FileArgs,
+        source: SourceArgs,
     },
+}
+
+/// What a stream sends (the phantom, or a recorded file) and when: the options `stream` and
+/// `serve` share.
+#[derive(Debug, Clone, Args)]
+struct SourceArgs {
+    #[command(flatten)]
+    pacing: PacingArgs,
+    #[command(flatten)]
+    phantom: PhantomArgs,
+    #[command(flatten)]
+    file: FileArgs,
+}
+
+impl SourceArgs {
+    fn config(&self, target: String, format: WireFormat) -> Result<StreamConfig> {
+        self.pacing
+            .config(target, format, &self.phantom, &self.file)
+    }
 }
 
 /// Wire format of a client stream.
@@ -529,9 +540,7 @@ fn main() -> Result<()> {
         Command::Stream {
             to,
             format,
-            pacing,
-            phantom,
-            file,
+            source,
             no_reconnect,
             max_reconnects,
             connect_timeout_s,
@@ -540,7 +549,7 @@ fn main() -> Result<()> {
                 Format::Native => WireFormat::Native,
                 Format::Igtl => WireFormat::OpenIgtLink,
             };
-            let mut config = pacing.config(to, format, &phantom, &file)?;
+            let mut config = source.config(to, format)?;
             config.reconnect = !no_reconnect;
             config.max_reconnects = max_reconnects;
             config.connect_timeout = secs(connect_timeout_s, "--connect-timeout-s")?;
@@ -565,12 +574,9 @@ fn main() -> Result<()> {
             listen,
             max_connections,
             no_push,
-            pacing,
-            phantom,
-            file,
+            source,
         } => {
-            let mut config =
-                pacing.config(listen.clone(), WireFormat::OpenIgtLink, &phantom, &file)?;
+            let mut config = source.config(listen.clone(), WireFormat::OpenIgtLink)?;
             config.max_connections = max_connections;
             config.push = !no_push;
             config.validate()?;

@@ -143,6 +143,15 @@ fn scan_conversion_of_an_analytic_function_is_second_order_accurate() {
     assert!(max2 < max1 / 2.5, "max {max1} → {max2}");
 }
 
+/// The static speckle field of `seed` on the beam grid of a `dims` volume in the default
+/// sector.
+fn static_speckle(dims: [u32; 3], seed: u64) -> (BeamGrid, SpeckleField) {
+    let sector = SectorParams::default();
+    let grid = BeamGrid::new(&Layout::new(dims, &sector), &sector);
+    let field = SpeckleField::new(&grid, seed, STATIC_KEY);
+    (grid, field)
+}
+
 fn std_over_mean(v: &[f32]) -> f64 {
     let n = v.len() as f64;
     let mean = v.iter().map(|&x| f64::from(x)).sum::<f64>() / n;
@@ -157,10 +166,7 @@ fn std_over_mean(v: &[f32]) -> f64 {
 #[test]
 fn speckle_envelope_is_rayleigh_before_log_compression() {
     // The raw field.
-    let sector = SectorParams::default();
-    let layout = Layout::new([64, 64, 64], &sector);
-    let grid = BeamGrid::new(&layout, &sector);
-    let field = SpeckleField::new(&grid, 9, STATIC_KEY);
+    let (grid, field) = static_speckle([64, 64, 64], 9);
     let env: Vec<f32> = (0..grid.len()).map(|i| field.envelope(i)).collect();
     let r = std_over_mean(&env);
     eprintln!("field std/mean {r}");
@@ -249,10 +255,7 @@ fn correlation_length(field: &SpeckleField, grid: &BeamGrid, lateral: bool) -> f
 
 #[test]
 fn speckle_is_longer_laterally_than_axially() {
-    let sector = SectorParams::default();
-    let layout = Layout::new([64, 64, 96], &sector);
-    let grid = BeamGrid::new(&layout, &sector);
-    let field = SpeckleField::new(&grid, 4, STATIC_KEY);
+    let (grid, field) = static_speckle([64, 64, 96], 4);
     let axial = correlation_length(&field, &grid, false);
     let lateral = correlation_length(&field, &grid, true);
     eprintln!("correlation length: lateral {lateral:.2} mm, axial {axial:.2} mm");

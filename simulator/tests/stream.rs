@@ -28,6 +28,14 @@ fn small_config(format: WireFormat, rate: f64) -> StreamConfig {
     c
 }
 
+/// A listener on a loopback port, and a [`small_config`] for a real TCP client aimed at it.
+async fn tcp_target(format: WireFormat, rate: f64) -> (tokio::net::TcpListener, StreamConfig) {
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let mut c = small_config(format, rate);
+    c.target = listener.local_addr().unwrap().to_string();
+    (listener, c)
+}
+
 #[tokio::test(start_paused = true)]
 async fn steady_rate_on_a_virtual_clock_is_exact_to_one_percent() {
     let mut c = small_config(WireFormat::Native, 25.0);
@@ -380,21 +388,11 @@ async fn shutdown_stops_an_endless_stream() {
 
 #[tokio::test]
 async fn tcp_client_feeds_a_listening_socket() {
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let addr = listener.local_addr().unwrap();
+    let (listener, mut c) = tcp_target(WireFormat::Native, 100.0).await;
     let rx = tokio::spawn(async move {
         let (s, _) = listener.accept().await.unwrap();
-        let mut frames = FramedRead::new(s, NativeCodec::default());
-        let mut n = 0;
-        while let Some(Ok(m)) = frames.next().await {
-            if matches!(m, NativeMessage::Volume(_)) {
-                n += 1;
-            }
-        }
-        n
+        read_volumes(s, None).await
     });
-    let mut c = small_config(WireFormat::Native, 100.0);
-    c.target = addr.to_string();
     c.count = Some(8);
     let report = run_client(c, std::future::pending()).await.unwrap();
     assert_eq!(report.frames, 8);
@@ -510,8 +508,7 @@ fn pausing_schedule() -> Schedule {
 
 #[tokio::test]
 async fn a_receiver_closing_during_a_pause_costs_no_volume() {
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let addr = listener.local_addr().unwrap();
+    let (listener, mut c) = tcp_target(WireFormat::Native, 20.0).await;
     let rx = tokio::spawn(async move {
         // The first connection is closed by the receiver after 3 volumes (an idle close).
         let (s, _) = listener.accept().await.unwrap();
@@ -519,8 +516,6 @@ async fn a_receiver_closing_during_a_pause_costs_no_volume() {
         let (s, _) = listener.accept().await.unwrap();
         (first, read_volumes(s, None).await)
     });
-    let mut c = small_config(WireFormat::Native, 20.0);
-    c.target = addr.to_string();
     c.schedule = pausing_schedule();
     c.reconnect_delay = Duration::from_millis(10);
     let report = run_client(c, std::future::pending()).await.unwrap();
@@ -534,8 +529,7 @@ async fn a_receiver_closing_during_a_pause_costs_no_volume() {
 
 #[tokio::test]
 async fn a_receiver_that_never_confirms_the_end_leaves_the_last_volume_uncounted() {
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let addr = listener.local_addr().unwrap();
+    let (listener, mut c) = tcp_target(WireFormat::OpenIgtLink, 100.0).await;
     let (done_tx, done_rx) = tokio::sync::oneshot::channel::<()>();
     let rx = tokio::spawn(async move {
         // Accepts and holds the socket open without reading until the client is done.
@@ -543,8 +537,6 @@ async fn a_receiver_that_never_confirms_the_end_leaves_the_last_volume_uncounted
         let _ = done_rx.await;
         drop(s);
     });
-    let mut c = small_config(WireFormat::OpenIgtLink, 100.0);
-    c.target = addr.to_string();
     c.count = Some(4);
     c.write_timeout = Duration::from_millis(300);
     let t0 = std::time::Instant::now();
@@ -563,8 +555,7 @@ async fn a_receiver_that_never_confirms_the_end_leaves_the_last_volume_uncounted
 
 #[tokio::test]
 async fn status_messages_from_an_igtl_receiver_are_read_not_taken_for_a_close() {
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let addr = listener.local_addr().unwrap();
+    let (listener, mut c) = tcp_target(WireFormat::OpenIgtLink, 50.0).await;
     let rx = tokio::spawn(async move {
         use tokio::io::AsyncWriteExt;
         let (s, _) = listener.accept().await.unwrap();
@@ -582,8 +573,6 @@ async fn status_messages_from_an_igtl_receiver_are_read_not_taken_for_a_close() 
         }
         (n, b.len() as u64)
     });
-    let mut c = small_config(WireFormat::OpenIgtLink, 50.0);
-    c.target = addr.to_string();
     c.count = Some(5);
     let report = run_client(c, std::future::pending()).await.unwrap();
     let (n, status_len) = rx.await.unwrap();

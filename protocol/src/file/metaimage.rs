@@ -331,22 +331,7 @@ impl MetaHeader {
 
 /// `ElementDataFile = name%03d.raw min max step`.
 fn pattern_files(parts: &[&str], limits: &FileLimits) -> Result<Vec<String>, FileErrorKind> {
-    let p = |s: &str| {
-        s.parse::<i64>().map_err(|_| {
-            field(
-                "ElementDataFile",
-                format!("{s:?}: min, max and step are whole numbers"),
-            )
-        })
-    };
-    let (min, max, step) = (p(parts[1])?, p(parts[2])?, p(parts[3])?);
-    let count = super::nrrd::pattern_count(min, max, step).ok_or_else(|| {
-        field(
-            "ElementDataFile",
-            format!("min {min}, max {max}, step {step}: the step must go from min to max"),
-        )
-    })?;
-    limits.check_data_files(count)?;
+    let (min, step, count) = super::nrrd::pattern_range("ElementDataFile", parts, limits)?;
     let pat = parts[0];
     let i = pat.find('%').unwrap_or(0);
     let rest = &pat[i + 1..];

@@ -456,31 +456,34 @@ fn encode_data<V: Borrow<Volume>>(
             }
         }
         Encoding::Gzip => {
-            let mut raw = Vec::new();
             let level = flate2::Compression::default();
             match format {
                 FileFormat::Nrrd => {
                     let mut e = flate2::write::GzEncoder::new(std::mem::take(out), level);
-                    for f in frames {
-                        raw.clear();
-                        sample::extend_voxel_bytes(&mut raw, &f.borrow().voxels);
-                        e.write_all(&raw)?;
-                    }
+                    write_voxel_bytes(frames, &mut e)?;
                     *out = e.finish()?;
                 }
                 FileFormat::MetaImage => {
                     let mut e = flate2::write::ZlibEncoder::new(std::mem::take(out), level);
-                    for f in frames {
-                        raw.clear();
-                        sample::extend_voxel_bytes(&mut raw, &f.borrow().voxels);
-                        e.write_all(&raw)?;
-                    }
+                    write_voxel_bytes(frames, &mut e)?;
                     *out = e.finish()?;
                 }
             }
         }
     }
     Ok(out.len() as u64)
+}
+
+/// Writes the voxels of `frames` to `w` (a compressor), one frame's little-endian bytes at a
+/// time.
+fn write_voxel_bytes<V: Borrow<Volume>>(frames: &[V], w: &mut impl Write) -> std::io::Result<()> {
+    let mut raw = Vec::new();
+    for f in frames {
+        raw.clear();
+        sample::extend_voxel_bytes(&mut raw, &f.borrow().voxels);
+        w.write_all(&raw)?;
+    }
+    Ok(())
 }
 
 /// Writes `parts` to `path` through a temporary file in the same folder, flushed to disk and

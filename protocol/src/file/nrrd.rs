@@ -638,22 +638,7 @@ impl NrrdHeader {
         }
         if parts.len() >= 4 && v.contains('%') {
             // `data file: <format> <min> <max> <step> [<subdim>]`.
-            let p = |s: &str| {
-                s.parse::<i64>().map_err(|_| {
-                    field(
-                        "data file",
-                        format!("{s:?}: min, max and step are whole numbers"),
-                    )
-                })
-            };
-            let (min, max, step) = (p(parts[1])?, p(parts[2])?, p(parts[3])?);
-            let count = pattern_count(min, max, step).ok_or_else(|| {
-                field(
-                    "data file",
-                    format!("min {min}, max {max}, step {step}: the step must go from min to max"),
-                )
-            })?;
-            limits.check_data_files(count)?;
+            let (min, step, count) = pattern_range("data file", &parts, limits)?;
             let pattern = Pattern::parse(parts[0])?;
             return Ok((0..count)
                 .map(|i| pattern.render(i128::from(min) + i128::from(i) * i128::from(step)))
@@ -765,9 +750,32 @@ fn time_unit_scale(u: &str) -> Option<f64> {
     }
 }
 
+/// The numbers of a data-file name pattern, `parts[1..4]` = `min max step` (whole numbers, the
+/// step going from min to max): `(min, step, count)`, the count checked against the data-file
+/// limit. `key` names the header field in the errors.
+pub(crate) fn pattern_range(
+    key: &str,
+    parts: &[&str],
+    limits: &FileLimits,
+) -> Result<(i64, i64, u64), FileErrorKind> {
+    let p = |s: &str| {
+        s.parse::<i64>()
+            .map_err(|_| field(key, format!("{s:?}: min, max and step are whole numbers")))
+    };
+    let (min, max, step) = (p(parts[1])?, p(parts[2])?, p(parts[3])?);
+    let count = pattern_count(min, max, step).ok_or_else(|| {
+        field(
+            key,
+            format!("min {min}, max {max}, step {step}: the step must go from min to max"),
+        )
+    })?;
+    limits.check_data_files(count)?;
+    Ok((min, step, count))
+}
+
 /// How many names `min, min + step, …` up to `max` gives (None: a zero step or one pointing
 /// away from `max`). Computed wide: no overflow for any i64 inputs.
-pub(crate) fn pattern_count(min: i64, max: i64, step: i64) -> Option<u64> {
+fn pattern_count(min: i64, max: i64, step: i64) -> Option<u64> {
     let span = i128::from(max) - i128::from(min);
     if step == 0 || span.signum() * i128::from(step.signum()) < 0 {
         return None;

@@ -135,11 +135,8 @@ pub fn apply(
     sequence: u64,
 ) -> Wire {
     let half = frame.len() / 2;
-    match fault {
-        None => Wire {
-            bytes: frame,
-            disconnect: false,
-        },
+    let bytes = match fault {
+        None => frame,
         Some(Fault::WrongCrc) => {
             match format {
                 WireFormat::Native => {
@@ -152,17 +149,11 @@ pub fn apply(
                     frame[at..at + 8].iter_mut().for_each(|b| *b ^= 0xFF);
                 }
             }
-            Wire {
-                bytes: frame,
-                disconnect: false,
-            }
+            frame
         }
-        Some(Fault::Truncated) => {
+        Some(Fault::Truncated | Fault::DisconnectMidFrame) => {
             frame.truncate(half);
-            Wire {
-                bytes: frame,
-                disconnect: false,
-            }
+            frame
         }
         Some(Fault::OversizedHeader) => {
             match format {
@@ -176,26 +167,17 @@ pub fn apply(
                     frame[at..at + 8].copy_from_slice(&OVERSIZED_CLAIM.to_be_bytes());
                 }
             }
-            Wire {
-                bytes: frame,
-                disconnect: false,
-            }
+            frame
         }
         Some(Fault::Garbage) => {
             let mut bytes = garbage(seed, sequence);
             bytes.extend_from_slice(&frame);
-            Wire {
-                bytes,
-                disconnect: false,
-            }
+            bytes
         }
-        Some(Fault::DisconnectMidFrame) => {
-            frame.truncate(half);
-            Wire {
-                bytes: frame,
-                disconnect: true,
-            }
-        }
+    };
+    Wire {
+        bytes,
+        disconnect: fault == Some(Fault::DisconnectMidFrame),
     }
 }
 

@@ -425,22 +425,18 @@ mod tests {
         )
         .unwrap();
         assert_eq!(r.period(), Some(ms(120)));
-        assert_eq!(
-            r.frame_at(ms(29), true).unwrap().voxels,
-            Voxels::U8(vec![0])
-        );
-        assert_eq!(
-            r.frame_at(ms(85), true).unwrap().voxels,
-            Voxels::U8(vec![2])
-        );
-        assert_eq!(
-            r.frame_at(ms(125), true).unwrap().voxels,
-            Voxels::U8(vec![0])
-        );
-        assert_eq!(
-            r.frame_at(ms(500), false).unwrap().voxels,
-            Voxels::U8(vec![2])
-        );
+        for (at_ms, looped, want) in [
+            (29, true, 0),
+            (85, true, 2),
+            (125, true, 0),
+            (500, false, 2),
+        ] {
+            assert_eq!(
+                r.frame_at(ms(at_ms), looped).unwrap().voxels,
+                Voxels::U8(vec![want]),
+                "{at_ms} ms, looped {looped}"
+            );
+        }
         assert_eq!(r.frame(4).voxels, Voxels::U8(vec![1]));
         let s = r.timeline(true).unwrap();
         s.validate().unwrap();
