@@ -15,21 +15,14 @@
 
 use std::time::{Duration, Instant};
 
+use server::ServerConfig;
 use server::audit::AuditRecord;
 use server::config::BackendChoice;
 use server::scene::SceneUpdate;
-use server::{Server, ServerConfig};
-use simulator::phantom::{Generator, PhantomKind, PhantomSpec};
+use simulator::phantom::{PhantomKind, PhantomSpec};
 
-/// Distinct phases of a moving phantom (generated up front).
-const PHASES: u32 = 6;
-
-fn env<T: std::str::FromStr>(name: &str, default: T) -> T {
-    std::env::var(name)
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(default)
-}
+mod common;
+use common::env;
 
 /// One measured configuration.
 struct Case {
@@ -119,31 +112,16 @@ async fn run(
     backend: BackendChoice,
     duty: f64,
 ) {
-    let spec = PhantomSpec::new(case.phantom, [size; 3]);
-    let g = Generator::new(&spec, 7);
-    let phases: Vec<protocol::Volume> = (0..PHASES)
-        .map(|i| {
-            let mut v = g.generate(spec.heart.period_s() * f64::from(i) / f64::from(PHASES));
-            v.stream = "s".into();
-            v
-        })
-        .collect();
+    let mut spec = PhantomSpec::new(case.phantom, [size; 3]);
+    spec.stream = "s".into();
+    let phases = common::phases(&spec);
     let mut cfg = ServerConfig {
         backend,
         ..ServerConfig::default()
     };
     cfg.default_scene.viewport = [viewport, viewport];
     cfg.audit.duty_cycle = duty;
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
-        .await
-        .expect("bind");
-    let server = tokio::task::spawn_blocking(move || Server::start(cfg))
-        .await
-        .expect("join")
-        .expect("server start");
-    let h = server.handle();
-    let serve =
-        tokio::spawn(async move { server.run(listener, std::future::pending::<()>()).await });
+    let (h, _, serve) = common::serve(cfg).await;
     let t0 = Instant::now();
     let period = Duration::from_secs_f64(1.0 / case.rate);
     let mut seq = 0u64;

@@ -17,23 +17,17 @@ use std::time::{Duration, Instant};
 
 use bytes::BytesMut;
 use protocol::native::{self, NativeMessage};
+use server::ServerConfig;
 use server::config::BackendChoice;
-use server::{Server, ServerConfig};
-use simulator::phantom::{Generator, PhantomKind, PhantomSpec};
+use simulator::phantom::{PhantomKind, PhantomSpec};
 use tokio::io::AsyncWriteExt;
-use tokio::net::{TcpListener, TcpStream};
+use tokio::net::TcpStream;
 
-/// Distinct heart phases cycled through by the sender (generated up front).
-const PHASES: u32 = 6;
+mod common;
+use common::{PHASES, env};
+
 /// Seconds at the start of each run not counted (controller settling, caches).
 const WARMUP_S: f64 = 4.0;
-
-fn env<T: std::str::FromStr>(name: &str, default: T) -> T {
-    std::env::var(name)
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(default)
-}
 
 fn main() {
     let seconds: f64 = env("SUSTAINED_SECONDS", 20.0);
@@ -58,15 +52,9 @@ async fn run(size: u32, rate: f64, viewport: u32, seconds: f64, backend: Backend
     let mut spec = PhantomSpec::new(PhantomKind::Heart, [size; 3]);
     spec.stream = "heart".into();
     let t_gen = Instant::now();
-    let phases = tokio::task::spawn_blocking(move || {
-        let g = Generator::new(&spec, 7);
-        let period = spec.heart.period_s();
-        (0..PHASES)
-            .map(|i| g.generate(period * f64::from(i) / f64::from(PHASES)))
-            .collect::<Vec<_>>()
-    })
-    .await
-    .expect("phantom generation");
+    let phases = tokio::task::spawn_blocking(move || common::phases(&spec))
+        .await
+        .expect("phantom generation");
     let gen_s = t_gen.elapsed().as_secs_f64();
 
     let mut cfg = ServerConfig {
@@ -75,15 +63,8 @@ async fn run(size: u32, rate: f64, viewport: u32, seconds: f64, backend: Backend
     };
     cfg.default_scene.viewport = [viewport, viewport];
     cfg.default_scene.latency_budget_s = 0.5;
-    let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
-    let addr = listener.local_addr().expect("addr");
-    let server = tokio::task::spawn_blocking(move || Server::start(cfg))
-        .await
-        .expect("join")
-        .expect("server start");
-    let h = server.handle();
+    let (h, addr, run) = common::serve(cfg).await;
     let backend_desc = h.status().backend;
-    let run = tokio::spawn(async move { server.run(listener, std::future::pending::<()>()).await });
 
     // Encode once per phase; patch nothing per send but the sequence (re-encode is cheap
     // relative to the render, and keeps the CRCs right).

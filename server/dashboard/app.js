@@ -182,6 +182,8 @@
   };
   let dirty = true;
 
+  // A set of series is an object of equally long arrays, `t` (seconds) among them: one entry
+  // per sample. This drops the samples older than the charts' window.
   function trim(s) {
     const cut = Date.now() / 1000 - WINDOW_S;
     let k = 0;
@@ -189,8 +191,13 @@
     if (k > 0) for (const key of Object.keys(s)) s[key].splice(0, k);
   }
 
+  // Empties every series of the sets given.
+  function empty(...sets) {
+    for (const s of sets) for (const k of Object.keys(s)) s[k].length = 0;
+  }
+
   function clearSeries() {
-    for (const s of [series.frame, series.tick]) for (const k of Object.keys(s)) s[k].length = 0;
+    empty(series.frame, series.tick);
     st.prevCounts = null;
     dirty = true;
     hook('clear');
@@ -306,6 +313,14 @@
     values: (u, splits) => splits.map((v) => Math.round(v - Date.now() / 1000) + ' s'),
   });
   const fmt = (digits) => (u, v) => (v == null ? '–' : v.toFixed(digits));
+  // A scale from 0 to `headroom` × the largest value, and at least to `floor`.
+  const fromZero = (floor, headroom) => ({ range: (u, min, max) => [0, Math.max(floor, max * headroom)] });
+  // The axes of a chart of two scales: `left` on the left, `right` (`rightSize` wide, without
+  // grid lines of its own) on the right.
+  const twoAxes = (left, right, rightSize) => [
+    Object.assign({ scale: left, size: 50 }, axis),
+    Object.assign({ scale: right, side: 1, size: rightSize }, axis, { grid: { show: false } }),
+  ];
   const charts = [];
 
   function makeChart(id, seriesDefs, data, scales, axes) {
@@ -338,18 +353,16 @@
     ], () => [tk.t, tk.vps, tk.mbps], {
       // Different headroom on the two scales, so two steady lines do not draw on top of each
       // other (uPlot centres a flat series).
-      vps: { range: (u, min, max) => [0, Math.max(1, max * 1.25)] },
-      mbps: { range: (u, min, max) => [0, Math.max(1, max * 1.6)] },
-    },
-    [Object.assign({ scale: 'vps', size: 50 }, axis), Object.assign({ scale: 'mbps', side: 1, size: 50 }, axis, { grid: { show: false } })]);
+      vps: fromZero(1, 1.25),
+      mbps: fromZero(1, 1.6),
+    }, twoAxes('vps', 'mbps', 50));
     makeChart('chart-quality', [
       { label: 'd (voxels)', stroke: '#58a6ff', width: 1.5, scale: 'd', value: fmt(2) },
       { label: 'n', stroke: '#d29922', width: 1.5, dash: [5, 3], scale: 'n', value: fmt(0) },
     ], () => [f.t, f.d, f.n], {
-      d: { range: (u, min, max) => [0, Math.max(1, max * 1.25)] },
-      n: { range: (u, min, max) => [0, Math.max(2, max * 2)] },
-    },
-    [Object.assign({ scale: 'd', size: 50 }, axis), Object.assign({ scale: 'n', side: 1, size: 40 }, axis, { grid: { show: false } })]);
+      d: fromZero(1, 1.25),
+      n: fromZero(2, 2),
+    }, twoAxes('d', 'n', 40));
     makeChart('chart-drops', [
       { label: 'skipped stale/s', stroke: '#d29922', width: 1.5, value: fmt(1) },
       { label: 'rejected/s', stroke: '#f85149', width: 1.5, value: fmt(1) },
@@ -601,9 +614,11 @@
   wrap.addEventListener('pointerup', endDrag);
   wrap.addEventListener('pointercancel', endDrag);
 
-  // What extensions (lights.js, review.js) may use of the page.
   // What the page's other scripts may use.
   window.echo4d = {
+    windowS: WINDOW_S,
+    trim,
+    empty,
     shown: () => st.shown,
     token: () => st.token,
     message: showMessage,

@@ -3,11 +3,14 @@
 // difference over covered pixels, 8-bit sRGB in [0, 1]). This chart draws that measured error
 // (dots, red where it exceeded the minimum accuracy) beside the error every frame claims (the
 // controller's estimate: the frontier's, corrected by the audits) and the bound; the table lists
-// the newest audits. app.js calls its handlers (clear, frame, stats) through window.echo4dHooks.
+// the newest audits. Loaded after app.js: app.js calls its handlers (clear, frame, stats) through
+// window.echo4dHooks; it uses window.echo4d's chart window and series helpers.
 'use strict';
 (function () {
   const $ = (id) => document.getElementById(id);
-  const WINDOW_S = 60;
+  const app = window.echo4d;
+  if (!app) return;
+  const WINDOW_S = app.windowS;
   const REDRAW_MS = 250;
   const ROWS = 12;
 
@@ -19,15 +22,8 @@
   let dirty = true;
   let chart = null;
 
-  function trim(s) {
-    const cut = Date.now() / 1000 - WINDOW_S;
-    let k = 0;
-    while (k < s.t.length && s.t[k] < cut) k++;
-    if (k > 0) for (const key of Object.keys(s)) s[key].splice(0, k);
-  }
-
   function clear() {
-    for (const s of [frames, audits]) for (const k of Object.keys(s)) s[k].length = 0;
+    app.empty(frames, audits);
     frameTime.clear();
     lastAudited = -1;
     dirty = true;
@@ -43,7 +39,7 @@
       if (t >= now - WINDOW_S) break;
       frameTime.delete(f);
     }
-    trim(frames);
+    app.trim(frames);
     dirty = true;
   };
 
@@ -66,7 +62,7 @@
       audits.over.splice(k, 0, r.exceeded ? r.measured_error_mad_covered : null);
       dirty = true;
     }
-    trim(audits);
+    app.trim(audits);
     const last = a.last;
     $('now-audit').textContent = last
       ? fmt4(last.measured_error_mad_covered) +

@@ -343,6 +343,16 @@ impl Controller {
         let best_upgrade = allowed.iter().copied().find(|&i| pred(i) <= upgrade_budget);
         let cheapest = *allowed.last().unwrap_or(&0);
 
+        // What a hold at point `c` says first.
+        let hold = |c: usize| {
+            format!(
+                "hold: {} predicted {} ≤ budget {}",
+                self.points[c].settings(),
+                ms(pred(c)),
+                ms(budget)
+            )
+        };
+
         let prev = self.current;
         let (choice, reason) = match self.current {
             None => match best_fit {
@@ -427,10 +437,8 @@ impl Controller {
                         (
                             c,
                             format!(
-                                "hold: {} predicted {} ≤ budget {}; a more accurate point fits ({}/{} frames)",
-                                self.points[c].settings(),
-                                ms(pred(c)),
-                                ms(budget),
+                                "{}; a more accurate point fits ({}/{} frames)",
+                                hold(c),
                                 self.upgrade_streak,
                                 self.patience
                             ),
@@ -470,10 +478,8 @@ impl Controller {
                                 (
                                     c,
                                     format!(
-                                        "hold: {} predicted {} ≤ budget {}; measured {}, a probe of {} in {} frames",
-                                        self.points[c].settings(),
-                                        ms(pred(c)),
-                                        ms(budget),
+                                        "{}; measured {}, a probe of {} in {} frames",
+                                        hold(c),
                                         ms(m),
                                         self.points[u].settings(),
                                         PROBE_PATIENCE * self.patience - self.probe_streak
@@ -483,15 +489,7 @@ impl Controller {
                         }
                         _ => {
                             self.probe_streak = 0;
-                            (
-                                c,
-                                format!(
-                                    "hold: {} predicted {} ≤ budget {}",
-                                    self.points[c].settings(),
-                                    ms(pred(c)),
-                                    ms(budget)
-                                ),
-                            )
+                            (c, hold(c))
                         }
                     }
                 }
@@ -572,6 +570,35 @@ impl Controller {
     }
 }
 
+/// Deterministic pseudo-random numbers in [-1, 1) (xorshift) for the simulated machines of the
+/// tests (the controller's and the audit's), so tests need no rand crate.
+#[cfg(test)]
+pub(crate) struct Noise(pub u64);
+
+#[cfg(test)]
+impl Noise {
+    pub fn next(&mut self) -> f64 {
+        self.0 ^= self.0 << 13;
+        self.0 ^= self.0 >> 7;
+        self.0 ^= self.0 << 17;
+        (self.0 >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
+    }
+
+    /// Arrival times (seconds) of volumes sent in runs of `(count, period)`, each gap off its
+    /// period by up to ± `jitter` of it.
+    pub fn arrivals(&mut self, runs: &[(usize, f64)], jitter: f64) -> Vec<f64> {
+        let mut t = 0.0;
+        let mut out = Vec::new();
+        for &(n, p) in runs {
+            for _ in 0..n {
+                t += p * (1.0 + jitter * self.next());
+                out.push(t);
+            }
+        }
+        out
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -618,15 +645,26 @@ mod tests {
         }
     }
 
-    /// Deterministic pseudo-random numbers in [-1, 1) (xorshift), so tests need no rand crate.
-    struct Noise(u64);
-    impl Noise {
-        fn next(&mut self) -> f64 {
-            self.0 ^= self.0 << 13;
-            self.0 ^= self.0 >> 7;
-            self.0 ^= self.0 << 17;
-            (self.0 >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
-        }
+    /// One frame on the synthetic machine: the controller decides for `req`, the frame walks
+    /// `depth_fraction` of the volume and takes `took(true cost, slices)` seconds, and the
+    /// controller observes that. The decision and the seconds.
+    fn one_frame(
+        ctl: &mut Controller,
+        req: &FrameRequest,
+        depth_fraction: f64,
+        took: impl FnOnce(f64, u32) -> f64,
+    ) -> (Decision, f64) {
+        let d = ctl.decide(req);
+        let n = slices(&d.chosen, depth_fraction);
+        let t = took(true_cost(&d.chosen, n), n);
+        ctl.observe(&Observation {
+            settings: d.chosen,
+            slices: n,
+            pixels: PIXELS,
+            measured_s: t,
+            deadline_s: req.deadline_s,
+        });
+        (d, t)
     }
 
     struct FrameLog {
@@ -669,15 +707,9 @@ mod tests {
             };
             pending = false;
             let deadline = tracker.deadline_s(1.0);
-            let d = ctl.decide(&request(deadline, 1.0, MethodChoice::Auto));
-            let n = slices(&d.chosen, 1.0);
-            let t = true_cost(&d.chosen, n) * (1.0 + cost_noise * noise.next());
-            ctl.observe(&Observation {
-                settings: d.chosen,
-                slices: n,
-                pixels: PIXELS,
-                measured_s: t,
-                deadline_s: deadline,
+            let req = request(deadline, 1.0, MethodChoice::Auto);
+            let (d, t) = one_frame(ctl, &req, 1.0, |cost, _| {
+                cost * (1.0 + cost_noise * noise.next())
             });
             busy_until = now + t;
             log.push(FrameLog {
@@ -689,18 +721,6 @@ mod tests {
             });
         }
         log
-    }
-
-    fn arrivals(periods: &[(usize, f64)], jitter: f64, noise: &mut Noise) -> Vec<f64> {
-        let mut t = 0.0;
-        let mut out = Vec::new();
-        for &(n, p) in periods {
-            for _ in 0..n {
-                t += p * (1.0 + jitter * noise.next());
-                out.push(t);
-            }
-        }
-        out
     }
 
     fn changes(log: &[FrameLog]) -> usize {
@@ -728,17 +748,9 @@ mod tests {
         let run = |ctl: &mut Controller, frames: usize, per_slice_s: f64| {
             let mut log = Vec::new();
             for _ in 0..frames {
-                let d = ctl.decide(&req);
-                let n = slices(&d.chosen, 1.0);
-                let t = true_cost(&d.chosen, n) + per_slice_s * f64::from(n);
-                ctl.observe(&Observation {
-                    settings: d.chosen,
-                    slices: n,
-                    pixels: PIXELS,
-                    measured_s: t,
-                    deadline_s: deadline,
-                });
-                log.push((d, t));
+                log.push(one_frame(ctl, &req, 1.0, |cost, n| {
+                    cost + per_slice_s * f64::from(n)
+                }));
             }
             log
         };
@@ -772,7 +784,7 @@ mod tests {
         let mut noise = Noise(42);
         let mut ctl = controller(ControllerConfig::default());
         // 25 volumes/s with ±10 % jitter, 600 volumes.
-        let arr = arrivals(&[(600, 0.040)], 0.10, &mut noise);
+        let arr = noise.arrivals(&[(600, 0.040)], 0.10);
         let log = simulate(&mut ctl, &arr, &mut noise, 0.05);
         assert!(log.len() > 300, "only {} frames", log.len());
         let settle = 30;
@@ -794,11 +806,7 @@ mod tests {
         let mut noise = Noise(3);
         let mut ctl = controller(ControllerConfig::default());
         // 10/s → 40/s → 10/s, with ±5 % jitter.
-        let arr = arrivals(
-            &[(150, 0.100), (600, 0.025), (150, 0.100)],
-            0.05,
-            &mut noise,
-        );
+        let arr = noise.arrivals(&[(150, 0.100), (600, 0.025), (150, 0.100)], 0.05);
         let (t1, t2) = (arr[149], arr[749]);
         let log = simulate(&mut ctl, &arr, &mut noise, 0.03);
         let slow1: Vec<&FrameLog> = log.iter().filter(|f| f.start <= t1).collect();
@@ -837,7 +845,7 @@ mod tests {
             periods.push((3, 0.005));
             periods.push((1, 0.145));
         }
-        let arr = arrivals(&periods, 0.0, &mut noise);
+        let arr = noise.arrivals(&periods, 0.0);
         let log = simulate(&mut ctl, &arr, &mut noise, 0.03);
         let steady = &log[30..];
         for chunk in steady.chunks(100) {
@@ -897,17 +905,7 @@ mod tests {
         let req = request(0.04, 1.0, MethodChoice::Auto);
         let mut last = None;
         for _ in 0..60 {
-            let d = ctl.decide(&req);
-            let n = slices(&d.chosen, 1.0 / 3.0);
-            let t = true_cost(&d.chosen, n);
-            ctl.observe(&Observation {
-                settings: d.chosen,
-                slices: n,
-                pixels: PIXELS,
-                measured_s: t,
-                deadline_s: req.deadline_s,
-            });
-            last = Some((d, t));
+            last = Some(one_frame(&mut ctl, &req, 1.0 / 3.0, |cost, _| cost));
         }
         let (d, t) = last.unwrap();
         assert!(

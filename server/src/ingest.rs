@@ -25,9 +25,9 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use bytes::{Buf, BytesMut};
-use protocol::igtl::{IgtlCodec, Message};
+use protocol::igtl::{Header, IgtlCodec, Message};
 use protocol::native::{NativeCodec, NativeMessage};
-use protocol::{Announced, DecodeError, Limits, Volume, WireFormat, sniff};
+use protocol::{Announced, CodecError, DecodeError, Limits, Volume, WireFormat, sniff};
 use thiserror::Error;
 use tokio::io::{AsyncRead, AsyncReadExt};
 use tokio_util::codec::Decoder;
@@ -84,7 +84,7 @@ fn named(stream: &str) -> &str {
 /// Counts a message the decoder refused against the connection's stream; `Err` when the
 /// decoder cannot find the next message (the connection must close).
 fn skip_bad_message(
-    e: &protocol::CodecError,
+    e: &CodecError,
     stream: Option<&str>,
     shared: &Shared,
     peer: &str,
@@ -573,30 +573,25 @@ impl NativeIngest {
 
 /// A connection's decoding state, one per wire format.
 pub(crate) trait Decoding {
+    /// A message of the wire format.
+    type Message;
     /// The message at the front of `buf` once its header is verified (`protocol::Announced`).
     fn announced(&self, buf: &[u8]) -> Option<Announced>;
-    /// Decodes at most one message from `buf`; a volume goes to [`offer`] with `voxels`, the
-    /// memory granted for it. `Ok(true)` when bytes were consumed; `Err` when the connection
-    /// must close.
-    fn decode_one(
-        &mut self,
-        buf: &mut BytesMut,
-        shared: &Shared,
-        voxels: &mut Option<Charge>,
-    ) -> Result<bool, IngestError>;
+    /// The format's codec on `buf`: a message, `None` when it needs more bytes (it may still
+    /// have consumed some), or the error of a bad one.
+    fn decode(&mut self, buf: &mut BytesMut) -> Result<Option<Self::Message>, CodecError>;
+    /// Acts on a decoded message; a volume goes to [`offer`] with `voxels`, the memory granted
+    /// for it.
+    fn received(&mut self, msg: Self::Message, shared: &Shared, voxels: &mut Option<Charge>);
     /// Who sends on the connection.
     fn sender(&self) -> &Sender;
     /// The sender said it is done.
     fn said_bye(&self) -> bool {
         false
     }
-}
 
-impl Decoding for NativeIngest {
-    fn announced(&self, buf: &[u8]) -> Option<Announced> {
-        self.codec.announced(buf)
-    }
-
+    /// Decodes at most one message from `buf` and acts on it. `Ok(true)` when bytes were
+    /// consumed; `Err` when the connection must close.
     fn decode_one(
         &mut self,
         buf: &mut BytesMut,
@@ -604,25 +599,44 @@ impl Decoding for NativeIngest {
         voxels: &mut Option<Charge>,
     ) -> Result<bool, IngestError> {
         let before = buf.len();
-        match self.codec.decode(buf) {
+        match self.decode(buf) {
             Ok(None) => return Ok(buf.len() < before),
-            Ok(Some(NativeMessage::Volume(v))) => {
-                self.sender.stream = Some(stream_name(&v));
-                offer(shared, v, "native", &self.sender.peer, voxels.take());
-            }
-            Ok(Some(NativeMessage::Hello(h))) => {
-                tracing::info!(peer = %self.sender.peer, client = %h.client, "native hello");
-            }
-            Ok(Some(NativeMessage::Stats(_))) => {}
-            Ok(Some(NativeMessage::Bye { reason })) => {
-                tracing::info!(peer = %self.sender.peer, %reason, "native bye");
-                self.bye = true;
-            }
+            Ok(Some(msg)) => self.received(msg, shared, voxels),
             Err(e) => {
-                skip_bad_message(&e, self.sender.stream.as_deref(), shared, &self.sender.peer)?
+                let sender = self.sender();
+                skip_bad_message(&e, sender.stream.as_deref(), shared, &sender.peer)?
             }
         }
         Ok(true)
+    }
+}
+
+impl Decoding for NativeIngest {
+    type Message = NativeMessage;
+
+    fn announced(&self, buf: &[u8]) -> Option<Announced> {
+        self.codec.announced(buf)
+    }
+
+    fn decode(&mut self, buf: &mut BytesMut) -> Result<Option<NativeMessage>, CodecError> {
+        self.codec.decode(buf)
+    }
+
+    fn received(&mut self, msg: NativeMessage, shared: &Shared, voxels: &mut Option<Charge>) {
+        match msg {
+            NativeMessage::Volume(v) => {
+                self.sender.stream = Some(stream_name(&v));
+                offer(shared, v, "native", &self.sender.peer, voxels.take());
+            }
+            NativeMessage::Hello(h) => {
+                tracing::info!(peer = %self.sender.peer, client = %h.client, "native hello");
+            }
+            NativeMessage::Stats(_) => {}
+            NativeMessage::Bye { reason } => {
+                tracing::info!(peer = %self.sender.peer, %reason, "native bye");
+                self.bye = true;
+            }
+        }
     }
 
     fn sender(&self) -> &Sender {
@@ -635,52 +649,50 @@ impl Decoding for NativeIngest {
 }
 
 impl Decoding for IgtlIngest {
+    type Message = (Header, Message);
+
     fn announced(&self, buf: &[u8]) -> Option<Announced> {
         self.codec.announced(buf)
     }
 
-    fn decode_one(
+    fn decode(&mut self, buf: &mut BytesMut) -> Result<Option<(Header, Message)>, CodecError> {
+        self.codec.decode(buf)
+    }
+
+    fn received(
         &mut self,
-        buf: &mut BytesMut,
+        (header, msg): (Header, Message),
         shared: &Shared,
         voxels: &mut Option<Charge>,
-    ) -> Result<bool, IngestError> {
-        let before = buf.len();
-        match self.codec.decode(buf) {
-            Ok(None) => return Ok(buf.len() < before),
-            Ok(Some((header, msg))) => match msg {
-                Message::Image(mut v) => {
-                    if v.stream.is_empty() {
-                        v.stream = header.device.clone();
-                    }
-                    self.sender.stream = Some(stream_name(&v));
-                    // OpenIGTLink IMAGE has no sequence number: number the images of
-                    // the connection so frames can be matched to volumes.
-                    if v.sequence == 0 {
-                        v.sequence = self.images;
-                    }
-                    self.images += 1;
-                    offer(shared, v, "igtl", &self.sender.peer, voxels.take());
+    ) {
+        match msg {
+            Message::Image(mut v) => {
+                if v.stream.is_empty() {
+                    v.stream = header.device.clone();
                 }
-                Message::Status(s) => {
-                    tracing::debug!(peer = %self.sender.peer, code = s.code, message = %s.message, "STATUS");
+                self.sender.stream = Some(stream_name(&v));
+                // OpenIGTLink IMAGE has no sequence number: number the images of
+                // the connection so frames can be matched to volumes.
+                if v.sequence == 0 {
+                    v.sequence = self.images;
                 }
-                Message::RtsImage { status } => {
-                    tracing::debug!(peer = %self.sender.peer, status, "RTS_IMAGE");
-                }
-                Message::GetImage | Message::StartImage | Message::StopImage => {
-                    // This server consumes images; it does not serve them.
-                    tracing::debug!(peer = %self.sender.peer, type_name = %header.type_name, "request ignored");
-                }
-                Message::Unknown { type_name, .. } => {
-                    tracing::debug!(peer = %self.sender.peer, %type_name, "unknown message skipped");
-                }
-            },
-            Err(e) => {
-                skip_bad_message(&e, self.sender.stream.as_deref(), shared, &self.sender.peer)?
+                self.images += 1;
+                offer(shared, v, "igtl", &self.sender.peer, voxels.take());
+            }
+            Message::Status(s) => {
+                tracing::debug!(peer = %self.sender.peer, code = s.code, message = %s.message, "STATUS");
+            }
+            Message::RtsImage { status } => {
+                tracing::debug!(peer = %self.sender.peer, status, "RTS_IMAGE");
+            }
+            Message::GetImage | Message::StartImage | Message::StopImage => {
+                // This server consumes images; it does not serve them.
+                tracing::debug!(peer = %self.sender.peer, type_name = %header.type_name, "request ignored");
+            }
+            Message::Unknown { type_name, .. } => {
+                tracing::debug!(peer = %self.sender.peer, %type_name, "unknown message skipped");
             }
         }
-        Ok(true)
     }
 
     fn sender(&self) -> &Sender {

@@ -390,8 +390,8 @@ mod tests {
         root
     }
 
-    /// Every frame of every segment, in segment order.
-    fn read_all(dir: &Path) -> Vec<Volume> {
+    /// The segments' headers in `dir`, in segment order.
+    fn headers(dir: &Path) -> Vec<PathBuf> {
         let mut headers: Vec<PathBuf> = std::fs::read_dir(dir)
             .unwrap()
             .map(|e| e.unwrap().path())
@@ -399,9 +399,21 @@ mod tests {
             .collect();
         headers.sort();
         headers
+    }
+
+    /// Every frame of every segment, in segment order.
+    fn read_all(dir: &Path) -> Vec<Volume> {
+        headers(dir)
             .iter()
             .flat_map(|h| file::read(h, &ReadOptions::default()).unwrap().frames)
             .collect()
+    }
+
+    /// Bytes in the data file of stream `s`'s first segment.
+    fn first_data_len(dir: &Path) -> u64 {
+        std::fs::metadata(dir.join("s_000000.seq.raw"))
+            .unwrap()
+            .len()
     }
 
     #[test]
@@ -442,17 +454,10 @@ mod tests {
             assert_eq!(v.stream, "s/1");
         }
         // Segments: [0 1 2] (count) [3] (grid) [4] (grid) [5 6 7] [8].
-        let sizes: Vec<u64> = {
-            let mut h: Vec<PathBuf> = std::fs::read_dir(&dir)
-                .unwrap()
-                .map(|e| e.unwrap().path())
-                .filter(|p| p.to_string_lossy().ends_with(".seq.nrrd"))
-                .collect();
-            h.sort();
-            h.iter()
-                .map(|p| file::read(p, &ReadOptions::default()).unwrap().frame_count)
-                .collect()
-        };
+        let sizes: Vec<u64> = headers(&dir)
+            .iter()
+            .map(|p| file::read(p, &ReadOptions::default()).unwrap().frame_count)
+            .collect();
         assert_eq!(sizes, vec![3, 1, 1, 3, 1]);
         // A restart continues after the highest index instead of overwriting.
         let r = Recorder::start_with(&root, "s/1", &settings);
@@ -477,12 +482,7 @@ mod tests {
         d.write_all(&[1, 2, 3]).unwrap();
         drop(d);
         Recorder::start_with(&root, "s", &RecordSettings::default()).finish();
-        assert_eq!(
-            std::fs::metadata(dir.join("s_000000.seq.raw"))
-                .unwrap()
-                .len(),
-            3 * 8
-        );
+        assert_eq!(first_data_len(&dir), 3 * 8);
         let _ = std::fs::remove_dir_all(&root);
     }
 
@@ -528,12 +528,7 @@ mod tests {
             vec![0, 1, 2]
         );
         // The data file was cut back to the frames the header describes.
-        assert_eq!(
-            std::fs::metadata(dir.join("s_000000.seq.raw"))
-                .unwrap()
-                .len(),
-            3 * 8
-        );
+        assert_eq!(first_data_len(&dir), 3 * 8);
         let _ = std::fs::remove_dir_all(&root);
     }
 }

@@ -4,24 +4,13 @@
 //! scene where the frontier is known to be optimistic.
 
 use super::*;
-use crate::controller::{Controller, ControllerConfig, FrameRequest, Observation};
+use crate::controller::{Controller, ControllerConfig, FrameRequest, Noise, Observation};
 use crate::cost_model::cost_features;
 use crate::frontier::{FrontierPoint, test_frontier};
 use crate::render::FrameRenderer;
 use crate::scene::MethodChoice;
 use crate::stats::{ArrivalTracker, DEFAULT_RATE_WINDOW};
 use protocol::Voxels;
-
-/// Deterministic pseudo-random numbers in [-1, 1) (xorshift).
-struct Noise(u64);
-impl Noise {
-    fn next(&mut self) -> f64 {
-        self.0 ^= self.0 << 13;
-        self.0 ^= self.0 >> 7;
-        self.0 ^= self.0 << 17;
-        (self.0 >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
-    }
-}
 
 const DIMS: [u32; 3] = [64, 64, 64];
 
@@ -210,16 +199,6 @@ fn simulate(
     audits.fill("s", &mut s);
     run.stats = s.audit;
     run
-}
-
-fn arrivals(n: usize, period: f64, jitter: f64, noise: &mut Noise) -> Vec<f64> {
-    let mut t = 0.0;
-    (0..n)
-        .map(|_| {
-            t += period * (1.0 + jitter * noise.next());
-            t
-        })
-        .collect()
 }
 
 /// Linear value whose 8-bit sRGB display value is `level`.
@@ -431,7 +410,7 @@ fn pieces_are_sized_to_the_slack_and_the_model_learns_them() {
 fn audits_never_delay_a_frame_past_its_deadline_and_stay_within_the_duty_cycle() {
     // 25 volumes/s with ±10 % jitter for 60 s; frames and pieces with ±10 % cost noise.
     let mut noise = Noise(5);
-    let arr = arrivals(1500, 0.040, 0.10, &mut noise);
+    let arr = noise.arrivals(&[(1500, 0.040)], 0.10);
     let mut world = synthetic(|_| 1.5, [0.004, 0.0016, 0.0012]);
     let cfg = AuditConfig {
         duty_cycle: 0.05,
@@ -495,7 +474,7 @@ fn with_a_minimum_accuracy_the_controller_refines_until_the_audit_is_within_it()
     // 2 volumes/s, 50 ms latency budget: the coarse end of the ladder fits, so the bound
     // decides. The frontier is optimistic: 2× at d ≥ 1.4, 1.25× finer.
     let mut noise = Noise(8);
-    let arr = arrivals(240, 0.5, 0.05, &mut noise);
+    let arr = noise.arrivals(&[(240, 0.5)], 0.05);
     let mut world = synthetic(
         |d| if d >= 1.4 { 2.0 } else { 1.25 },
         // PI-SCS d = 2.8 takes 40 ms, d = 2 takes 55 ms.
@@ -637,7 +616,7 @@ fn on_a_sharp_tf_with_a_grazing_light_the_measured_error_settles_within_the_boun
         frame_cost: [0.004, 0.2, 0.1],
     };
     let mut noise = Noise(3);
-    let arr = arrivals(120, 0.5, 0.05, &mut noise);
+    let arr = noise.arrivals(&[(120, 0.5)], 0.05);
     let bound = 0.03;
     let cfg = AuditConfig {
         duty_cycle: 1.0,

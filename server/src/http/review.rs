@@ -7,14 +7,15 @@ use axum::body::Bytes;
 use axum::extract::rejection::BytesRejection;
 use axum::extract::{FromRequest, FromRequestParts, Query, Request, State};
 use axum::http::request::Parts;
-use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
-use axum::response::{IntoResponse, Response};
+use axum::http::{HeaderMap, HeaderValue, StatusCode};
+use axum::response::Response;
 use axum::routing::{get, post, put};
 use serde::Deserialize;
 use serde::de::DeserializeOwned;
 
+use super::bodies::StreamQuery;
 use super::error::ApiError;
-use super::routes::{is_json, json, resolve};
+use super::routes::{blocking, bytes, is_json, json, resolve};
 use super::state::AppState;
 use crate::config::ImageFormat;
 use crate::handle::ServerHandle;
@@ -87,13 +88,6 @@ pub struct RangeQuery {
     pub to: Option<usize>,
 }
 
-/// `?stream=` alone.
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct StreamOnly {
-    pub stream: Option<String>,
-}
-
 /// A query that names a stream (`?stream=`).
 trait Streamed {
     fn stream(&self) -> Option<&str>;
@@ -108,7 +102,7 @@ macro_rules! streamed {
         })*
     };
 }
-streamed!(FrameQuery, ReviewQuery, RangeQuery, StreamOnly);
+streamed!(FrameQuery, ReviewQuery, RangeQuery, StreamQuery);
 
 /// A read of one stream's review: its query `Q` and the stream it names, resolved (the first
 /// stream when absent).
@@ -165,7 +159,7 @@ impl<T: DeserializeOwned + Send> FromRequest<AppState> for StreamWrite<T> {
     type Rejection = ApiError;
 
     async fn from_request(req: Request, state: &AppState) -> Result<Self, ApiError> {
-        let Query(q) = Query::<StreamOnly>::try_from_uri(req.uri())?;
+        let Query(q) = Query::<StreamQuery>::try_from_uri(req.uri())?;
         let headers = req.headers().clone();
         let b = Bytes::from_request(req, state).await;
         let body = body(&headers, b)?;
@@ -184,21 +178,13 @@ impl<T: DeserializeOwned + Send> FromRequest<AppState> for StreamWrite<T> {
 struct Empty {}
 
 /// Runs a blocking review call (resampling, encoding) off the async workers.
-async fn blocking<T: Send + 'static>(
+async fn off_workers<T: Send + 'static>(
     f: impl FnOnce() -> Result<T, ReviewError> + Send + 'static,
 ) -> ApiResult<T> {
-    tokio::task::spawn_blocking(f)
-        .await
-        .map_err(|e| {
-            ApiError::new(
-                StatusCode::INTERNAL_SERVER_ERROR,
-                format!("review task failed: {e}"),
-            )
-        })?
-        .map_err(review_error)
+    blocking("review", f, review_error).await
 }
 
-async fn get_mpr(r: OnStream<StreamOnly>) -> ApiResult<Response> {
+async fn get_mpr(r: OnStream<StreamQuery>) -> ApiResult<Response> {
     Ok(json(&r.state.handle.mpr(&r.stream).map_err(review_error)?))
 }
 
@@ -209,7 +195,9 @@ async fn put_mpr(w: StreamWrite<MprUpdate>) -> ApiResult<Response> {
 
 async fn pick(w: StreamWrite<PickRequest>) -> ApiResult<Response> {
     let (handle, stream, req) = (w.state.handle, w.stream, w.body);
-    Ok(json(&blocking(move || handle.pick(&stream, &req)).await?))
+    Ok(json(
+        &off_workers(move || handle.pick(&stream, &req)).await?,
+    ))
 }
 
 async fn get_review(r: OnStream<ReviewQuery>) -> ApiResult<Response> {
@@ -274,20 +262,6 @@ async fn put_ring(
     Ok(ring_body(&state))
 }
 
-/// Bytes with a content type, not cached (the ring moves on while live).
-fn bytes(data: Vec<u8>, ctype: &'static str, filename: Option<String>) -> Response {
-    let mut r = (StatusCode::OK, data).into_response();
-    let h = r.headers_mut();
-    h.insert(header::CONTENT_TYPE, HeaderValue::from_static(ctype));
-    h.insert(header::CACHE_CONTROL, HeaderValue::from_static("no-store"));
-    if let Some(v) =
-        filename.and_then(|f| HeaderValue::from_str(&format!("attachment; filename=\"{f}\"")).ok())
-    {
-        h.insert(header::CONTENT_DISPOSITION, v);
-    }
-    r
-}
-
 fn mime(f: ImageFormat) -> &'static str {
     match f {
         ImageFormat::Jpeg => "image/jpeg",
@@ -312,7 +286,7 @@ async fn frame_image(r: OnStream<FrameQuery>) -> ApiResult<Response> {
 /// The slice planes of a ring frame (resampled off the async workers).
 async fn ring_planes(r: OnStream<FrameQuery>) -> ApiResult<Arc<PublishedPlanes>> {
     let (handle, stream, index) = (r.state.handle, r.stream, r.q.index);
-    blocking(move || handle.review_planes(&stream, index)).await
+    off_workers(move || handle.review_planes(&stream, index)).await
 }
 
 async fn planes(r: OnStream<FrameQuery>) -> ApiResult<Response> {
@@ -323,17 +297,19 @@ async fn planes_png(r: OnStream<FrameQuery>) -> ApiResult<Response> {
     Ok(bytes(ring_planes(r).await?.png(), "image/png", None))
 }
 
-fn file_name(stream: &str, what: &str) -> String {
-    format!("{}_{what}", crate::record::safe_name(stream))
+/// The `Content-Disposition` of an export of `stream`: a download named `{stream}_{what}`.
+fn attachment(stream: &str, what: &str) -> String {
+    let name = crate::record::safe_name(stream);
+    format!("attachment; filename=\"{name}_{what}\"")
 }
 
 async fn export_frame(r: OnStream<FrameQuery>, format: FrameExport) -> ApiResult<Response> {
     let (handle, stream, index) = (r.state.handle, r.stream, r.q.index);
     let name = stream.clone();
-    let data = blocking(move || handle.export_frame(&name, index, format)).await?;
+    let data = off_workers(move || handle.export_frame(&name, index, format)).await?;
     Ok(match format {
-        FrameExport::Png => bytes(data, "image/png", Some(file_name(&stream, "frame.png"))),
-        FrameExport::Exr => bytes(data, "image/x-exr", Some(file_name(&stream, "frame.exr"))),
+        FrameExport::Png => bytes(data, "image/png", Some(attachment(&stream, "frame.png"))),
+        FrameExport::Exr => bytes(data, "image/x-exr", Some(attachment(&stream, "frame.exr"))),
     })
 }
 
@@ -358,8 +334,8 @@ async fn export_range(
 ) -> ApiResult<Response> {
     let (handle, stream, q) = (r.state.handle, r.stream, r.q);
     let name = stream.clone();
-    let data = blocking(move || export(&handle, &name, q.from, q.to)).await?;
-    Ok(bytes(data, ctype, Some(file_name(&stream, what))))
+    let data = off_workers(move || export(&handle, &name, q.from, q.to)).await?;
+    Ok(bytes(data, ctype, Some(attachment(&stream, what))))
 }
 
 async fn export_seq(r: OnStream<RangeQuery>) -> ApiResult<Response> {

@@ -41,6 +41,41 @@ pub(super) fn json<T: Serialize + ?Sized>(v: &T) -> Response {
     r
 }
 
+/// Bytes with a content type, not cached (the live frame and the ring move on), with the
+/// `Content-Disposition` `disposition` when one is given and is a valid header value.
+pub(super) fn bytes(data: Vec<u8>, ctype: &'static str, disposition: Option<String>) -> Response {
+    let mut r = (StatusCode::OK, data).into_response();
+    let h = r.headers_mut();
+    h.insert(header::CONTENT_TYPE, HeaderValue::from_static(ctype));
+    h.insert(header::CACHE_CONTROL, HeaderValue::from_static("no-store"));
+    if let Some(v) = disposition.and_then(|d| HeaderValue::from_str(&d).ok()) {
+        h.insert(header::CONTENT_DISPOSITION, v);
+    }
+    r
+}
+
+/// Runs a blocking call (resampling, encoding) off the async workers: its error goes through
+/// `error`; a task that failed is an internal error naming `what`.
+pub(super) async fn blocking<T, E>(
+    what: &str,
+    f: impl FnOnce() -> Result<T, E> + Send + 'static,
+    error: impl FnOnce(E) -> ApiError,
+) -> ApiResult<T>
+where
+    T: Send + 'static,
+    E: Send + 'static,
+{
+    tokio::task::spawn_blocking(f)
+        .await
+        .map_err(|e| {
+            ApiError::new(
+                StatusCode::INTERNAL_SERVER_ERROR,
+                format!("{what} task failed: {e}"),
+            )
+        })?
+        .map_err(error)
+}
+
 /// The whole HTTP application.
 pub fn router(state: AppState) -> Router {
     let limit = state.cfg.body_limit_bytes;
@@ -181,31 +216,18 @@ async fn snapshot(state: AppState, stream: String, kind: SnapshotKind) -> ApiRes
     let handle = state.handle.clone();
     let name = stream.clone();
     // Encoding a large frame takes milliseconds: off the async workers.
-    let bytes = tokio::task::spawn_blocking(move || match kind {
+    let encode = move || match kind {
         SnapshotKind::Png => handle.snapshot_png(&name),
         SnapshotKind::Exr => handle.snapshot_exr(&name),
-    })
-    .await
-    .map_err(|e| {
-        ApiError::new(
-            StatusCode::INTERNAL_SERVER_ERROR,
-            format!("snapshot task failed: {e}"),
-        )
-    })?
-    .map_err(snapshot_error)?;
+    };
+    let data = blocking("snapshot", encode, snapshot_error).await?;
     let (ctype, ext) = match kind {
         SnapshotKind::Png => ("image/png", "png"),
         SnapshotKind::Exr => ("image/x-exr", "exr"),
     };
     let safe = crate::record::safe_name(&stream);
-    let mut r = (StatusCode::OK, bytes).into_response();
-    let h = r.headers_mut();
-    h.insert(header::CONTENT_TYPE, HeaderValue::from_static(ctype));
-    h.insert(header::CACHE_CONTROL, HeaderValue::from_static("no-store"));
-    if let Ok(v) = HeaderValue::from_str(&format!("inline; filename=\"{safe}.{ext}\"")) {
-        h.insert(header::CONTENT_DISPOSITION, v);
-    }
-    Ok(r)
+    let disposition = format!("inline; filename=\"{safe}.{ext}\"");
+    Ok(bytes(data, ctype, Some(disposition)))
 }
 
 async fn snapshot_png(State(state): State<AppState>, Selected(s): Selected) -> ApiResult<Response> {

@@ -304,27 +304,26 @@ mod tests {
     fn updates_are_checked_before_anything_changes() {
         let s = MprSettings::new(PlaneAxes::Volume);
         let dims = [10, 10, 10];
-        let e = s
-            .updated(
-                &MprUpdate {
+        for (bad, says) in [
+            (
+                MprUpdate {
                     point: Some([3.0, 12.0, 1.0]),
                     window: Some(0.5),
                     ..MprUpdate::default()
                 },
-                dims,
-            )
-            .unwrap_err();
-        assert!(e.to_string().contains("outside the volume"), "{e}");
-        let e = s
-            .updated(
-                &MprUpdate {
+                "outside the volume",
+            ),
+            (
+                MprUpdate {
                     level: Some(2.0),
                     ..MprUpdate::default()
                 },
-                dims,
-            )
-            .unwrap_err();
-        assert!(e.to_string().contains("level"), "{e}");
+                "level",
+            ),
+        ] {
+            let e = s.updated(&bad, dims).unwrap_err();
+            assert!(e.to_string().contains(says), "{e}");
+        }
         let s2 = s
             .updated(
                 &MprUpdate {
