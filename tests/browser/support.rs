@@ -1,8 +1,8 @@
 //! Shared helpers of the HTTP API, slow-client and browser tests: an in-process demo server
 //! (server + HTTP + a paced heart-phantom feeder), a raw HTTP/1.1 client (raw, so tests can send
-//! exactly the bytes they mean: path tricks, huge bodies, missing headers), a WebSocket
-//! client that completes the handshake and then never reads (the slow client), and a
-//! self-signed certificate in PEM files for the HTTPS tests.
+//! exactly the bytes they mean: path tricks, huge bodies, missing headers) with its JSON requests
+//! and the checks of their answers, a WebSocket client that completes the handshake and then
+//! never reads (the slow client), and a self-signed certificate in PEM files for the HTTPS tests.
 
 #![allow(dead_code)]
 
@@ -353,13 +353,41 @@ pub async fn get(addr: SocketAddr, path: &str) -> Response {
     request(addr, "GET", path, &[], b"").await
 }
 
-pub async fn put_json(addr: SocketAddr, path: &str, body: &str, token: Option<&str>) -> Response {
+/// A JSON body sent with `method`, with `Authorization: Bearer <token>` where a token is given.
+async fn send_json(
+    addr: SocketAddr,
+    method: &str,
+    path: &str,
+    body: &str,
+    token: Option<&str>,
+) -> Response {
     let auth = token.map(|t| format!("Bearer {t}"));
     let mut headers = vec![("Content-Type", "application/json")];
     if let Some(a) = &auth {
         headers.push(("Authorization", a.as_str()));
     }
-    request(addr, "PUT", path, &headers, body.as_bytes()).await
+    request(addr, method, path, &headers, body.as_bytes()).await
+}
+
+pub async fn put_json(addr: SocketAddr, path: &str, body: &str, token: Option<&str>) -> Response {
+    send_json(addr, "PUT", path, body, token).await
+}
+
+pub async fn post_json(addr: SocketAddr, path: &str, body: &str, token: Option<&str>) -> Response {
+    send_json(addr, "POST", path, body, token).await
+}
+
+/// The JSON body of a 200 response (asserts the status).
+pub fn json_ok(r: Response) -> serde_json::Value {
+    assert_eq!(r.status, 200, "{}", r.text());
+    r.json()
+}
+
+/// Asserts a refusal: `status`, with a JSON error message containing `needle`.
+pub fn refused(r: &Response, status: u16, needle: &str) {
+    assert_eq!(r.status, status, "{}", r.text());
+    let e = r.error();
+    assert!(e.contains(needle), "{e:?} does not mention {needle:?}");
 }
 
 /// A WebSocket client that completes the upgrade and then never reads: the server's writes

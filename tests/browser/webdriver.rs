@@ -1,18 +1,21 @@
 //! WebDriver helpers of the browser tests: finding Chromium and chromedriver (skipping, or
 //! failing under `CI=true`, without them), a chromedriver on a free port with a fresh profile,
-//! a headless session, scripts and bounded polls, and the page probes the tests share.
+//! a headless session, scripts and bounded polls, the page probes the tests share, the demo they
+//! drive and where their screenshots are kept.
 
 #![allow(dead_code)]
 
-use std::net::TcpListener as StdListener;
+use std::ffi::OsStr;
+use std::net::{SocketAddr, TcpListener as StdListener};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use fantoccini::{Client, ClientBuilder};
 use serde_json::{Value, json};
+use server::config::BackendChoice;
 
-use crate::support::WAIT;
+use crate::support::{DemoOptions, Feed, Renderer, WAIT};
 
 /// The Chromium flags of a reproducible headless run (no first-run UI, no background traffic).
 pub const CHROMIUM_ARGS: &[&str] = &[
@@ -163,6 +166,34 @@ pub fn artifacts_dir() -> PathBuf {
         .map(PathBuf::from)
         .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../target"));
     target.join("test-artifacts")
+}
+
+/// Writes a screenshot to `name` in [`artifacts_dir`] (and says where), and also to `also`
+/// where that is given.
+pub fn keep_screenshot(png: &[u8], name: &str, also: Option<&OsStr>) {
+    let dir = artifacts_dir();
+    std::fs::create_dir_all(&dir).expect("artifacts dir");
+    std::fs::write(dir.join(name), png).expect("write screenshot");
+    println!("screenshot: {}", dir.join(name).display());
+    if let Some(p) = also {
+        std::fs::write(p, png).expect("write docs screenshot");
+    }
+}
+
+/// `server demo` as the browser tests drive it: its own renderer choice (the real picture where
+/// the renderer runs), the simulator streaming a 64³ heart at 20 volumes/s, 192² frames; HTTP
+/// on `http_listen`.
+pub fn server_demo_options(http_listen: SocketAddr) -> DemoOptions {
+    DemoOptions {
+        renderer: Renderer::Configured(BackendChoice::Auto),
+        feed: Feed::Simulator,
+        stream: server::demo::DEMO_STREAM.into(),
+        dims: [64, 64, 64],
+        viewport: [192, 192],
+        rate_hz: 20.0,
+        http_listen,
+        ..DemoOptions::default()
+    }
 }
 
 /// Chromium and chromedriver, or `None` (printed) where they are missing; under `CI=true`

@@ -18,11 +18,23 @@ use std::net::SocketAddr;
 use std::time::{Duration, Instant};
 
 use serde_json::Value;
-use server::config::BackendChoice;
-use support::{DemoOptions, Feed, Renderer, WAIT, start_demo};
+use server::scene::SceneRequest;
+use support::{DemoOptions, WAIT, start_demo};
 use webdriver::{
-    CONN, FRAMES, IMAGE_HASH, artifacts_dir, browser_tools, js, session, start_driver, wait_js,
+    CONN, FRAMES, IMAGE_HASH, browser_tools, js, keep_screenshot, server_demo_options, session,
+    start_driver, wait_js,
 };
+
+/// Defines `set(id, v)` for the scripts after it: sets an input's value as a user would, with
+/// its `input` and `change` events.
+const SET_INPUT: &str = r#"
+const set = (id, v) => {
+    const el = document.getElementById(id);
+    el.value = String(v);
+    el.dispatchEvent(new Event('input', { bubbles: true }));
+    el.dispatchEvent(new Event('change', { bubbles: true }));
+};
+"#;
 
 fn points(id: &str) -> String {
     format!("return Number(document.getElementById('{id}').dataset.points)")
@@ -35,36 +47,35 @@ fn light_dir(az_deg: f32, el_deg: f32) -> [f32; 3] {
     [e.cos() * a.sin(), e.sin(), e.cos() * a.cos()]
 }
 
-/// Waits (up to [`WAIT`]) until the server's scene of the demo's stream has light direction
-/// `want`; `what` says what failed otherwise.
-async fn light_reaches_the_server(demo: &support::Demo, want: [f32; 3], what: &str) {
+/// Whether two directions agree to 1e-3 in every component.
+fn same_dir(a: [f32; 3], b: [f32; 3]) -> bool {
+    a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-3)
+}
+
+/// Waits (up to [`WAIT`]) until the server's scene of the demo's stream satisfies `ok`, and
+/// returns it; fails saying `what` and the last scene otherwise.
+async fn scene_reaches(
+    demo: &support::Demo,
+    what: &str,
+    ok: impl Fn(&SceneRequest) -> bool,
+) -> SceneRequest {
     let t0 = Instant::now();
     loop {
-        let got = demo
-            .handle
-            .scene(&demo.stream)
-            .expect("stream")
-            .light_dir
-            .unwrap_or_default();
-        if got.iter().zip(want).all(|(g, w)| (g - w).abs() < 1e-3) {
-            return;
+        let s = demo.handle.scene(&demo.stream).expect("stream");
+        if ok(&s) {
+            return s;
         }
-        assert!(t0.elapsed() < WAIT, "{what}: {got:?} vs {want:?}");
+        assert!(t0.elapsed() < WAIT, "{what}: {s:?}");
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
 }
 
-fn demo_options(http_listen: SocketAddr) -> DemoOptions {
-    DemoOptions {
-        // `server demo`'s own renderer choice: the real picture where the renderer runs.
-        renderer: Renderer::Configured(BackendChoice::Auto),
-        feed: Feed::Simulator,
-        dims: [64, 64, 64],
-        viewport: [192, 192],
-        rate_hz: 20.0,
-        http_listen,
-        ..DemoOptions::default()
-    }
+/// Waits until the server's scene of the demo's stream has light direction `want`.
+async fn light_reaches_the_server(demo: &support::Demo, want: [f32; 3], what: &str) {
+    scene_reaches(demo, &format!("{what} (want {want:?})"), |s| {
+        same_dir(s.light_dir.unwrap_or_default(), want)
+    })
+    .await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -73,7 +84,7 @@ async fn dashboard_in_headless_chromium() {
         return;
     };
 
-    let demo = start_demo(demo_options(SocketAddr::from(([127, 0, 0, 1], 0)))).await;
+    let demo = start_demo(server_demo_options(SocketAddr::from(([127, 0, 0, 1], 0)))).await;
     let http = demo.http;
     let driver = start_driver(&chromedriver).await;
     let c = session(&driver, &chromium, &[]).await;
@@ -132,17 +143,7 @@ async fn dashboard_in_headless_chromium() {
     // The light direction through the sliders.
     js(
         &c,
-        r#"
-        const set = (id, v) => {
-            const el = document.getElementById(id);
-            el.value = String(v);
-            el.dispatchEvent(new Event('input', { bubbles: true }));
-            el.dispatchEvent(new Event('change', { bubbles: true }));
-        };
-        set('light-az', 120);
-        set('light-el', -20);
-        return true;
-    "#,
+        &format!("{SET_INPUT} set('light-az', 120); set('light-el', -20); return true;"),
     )
     .await;
     let want = light_dir(120.0, -20.0);
@@ -166,47 +167,27 @@ async fn dashboard_in_headless_chromium() {
     // pipeline the renderer chose is shown.
     js(
         &c,
-        r#"
-        const set = (id, v) => {
-            const el = document.getElementById(id);
-            el.value = String(v);
-            el.dispatchEvent(new Event('input', { bubbles: true }));
-            el.dispatchEvent(new Event('change', { bubbles: true }));
-        };
+        &format!(
+            r#"{SET_INPUT}
         const fill = document.getElementById('fill-on');
         fill.checked = true;
-        fill.dispatchEvent(new Event('change', { bubbles: true }));
+        fill.dispatchEvent(new Event('change', {{ bubbles: true }}));
         set('fill-int', 0.6);
         set('ext-r', 0.5);
         return true;
-    "#,
+    "#
+        ),
     )
     .await;
-    let t0 = Instant::now();
-    loop {
-        let s = demo.handle.scene(&demo.stream).expect("stream");
-        let lights = s.lights.unwrap_or_default();
+    let s = scene_reaches(&demo, "lights never reached the server", |s| {
+        let lights = s.lights.as_deref().unwrap_or_default();
         let fill_ok = lights.len() == 2 && (lights[1].intensity - 0.6).abs() < 1e-6;
-        if fill_ok && s.extinction == Some([0.5, 1.0, 1.0]) {
-            // The key light keeps the direction the sliders gave it.
-            assert!(
-                lights[0]
-                    .direction
-                    .iter()
-                    .zip(want)
-                    .all(|(g, w)| (g - w).abs() < 1e-3),
-                "{:?}",
-                lights[0].direction
-            );
-            break;
-        }
-        assert!(
-            t0.elapsed() < WAIT,
-            "lights never reached the server: {lights:?} {:?}",
-            s.extinction
-        );
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+        fill_ok && s.extinction == Some([0.5, 1.0, 1.0])
+    })
+    .await;
+    // The key light keeps the direction the sliders gave it.
+    let key = s.lights.unwrap_or_default()[0].direction;
+    assert!(same_dir(key, want), "{key:?}");
     wait_js(
         &c,
         "the pipeline shown",
@@ -235,23 +216,12 @@ async fn dashboard_in_headless_chromium() {
     )
     .await;
     let want_az = (az0 + 30.0).rem_euclid(360.0).round();
-    let t0 = Instant::now();
-    loop {
-        let az = demo
-            .handle
-            .scene(&demo.stream)
-            .unwrap()
-            .camera_azimuth_deg
-            .unwrap_or(f32::NAN);
-        if (az - want_az).abs() < 1.01 {
-            break;
-        }
-        assert!(
-            t0.elapsed() < WAIT,
-            "drag did not orbit the camera: {az} (from {az0}, want {want_az})"
-        );
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    scene_reaches(
+        &demo,
+        &format!("drag did not orbit the camera (from {az0}, want {want_az})"),
+        |s| (s.camera_azimuth_deg.unwrap_or(f32::NAN) - want_az).abs() < 1.01,
+    )
+    .await;
 
     // Let the charts fill with more frames (many more for the README's picture), then keep a
     // screenshot.
@@ -270,20 +240,14 @@ async fn dashboard_in_headless_chromium() {
         img.width(),
         img.height()
     );
-    let dir = artifacts_dir();
-    std::fs::create_dir_all(&dir).expect("artifacts dir");
-    std::fs::write(dir.join("dashboard.png"), &png).expect("write screenshot");
-    println!("screenshot: {}", dir.join("dashboard.png").display());
-    if let Some(p) = docs {
-        std::fs::write(&p, &png).expect("write docs screenshot");
-    }
+    keep_screenshot(&png, "dashboard.png", docs.as_deref());
 
     // The server restarts on the same port: the badge goes down, then live again, and frames
     // come again.
     drop(demo);
     wait_js(&c, "the badge leaving live", CONN, |v| v != "live").await;
     let before = js(&c, FRAMES).await.as_f64().unwrap_or(0.0);
-    let demo = start_demo(demo_options(http)).await;
+    let demo = start_demo(server_demo_options(http)).await;
     wait_js(&c, "the live badge after the restart", CONN, |v| {
         v == "live"
     })
@@ -330,13 +294,7 @@ async fn dashboard_over_https_in_headless_chromium() {
     // A write from the page (its own https origin) passes the origin check.
     js(
         &c,
-        r#"
-        const el = document.getElementById('light-az');
-        el.value = '75';
-        el.dispatchEvent(new Event('input', { bubbles: true }));
-        el.dispatchEvent(new Event('change', { bubbles: true }));
-        return true;
-    "#,
+        &format!("{SET_INPUT} set('light-az', 75); return true;"),
     )
     .await;
     let want = light_dir(

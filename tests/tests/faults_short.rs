@@ -7,24 +7,10 @@
 use bytes::BytesMut;
 use protocol::native::{NativeCodec, NativeMessage};
 use protocol::{DecodeError, Limits, ScalarType, WireFormat};
+use tests::stress::Scenario;
 use tests::stress::sender::{self, DIMS_CLAIM};
-use tests::stress::{Calibration, Scenario, StressConfig, calibrate, run_scenario};
-use tokio::sync::{Mutex, OnceCell};
+use tests::stress::short::run;
 use tokio_util::codec::Decoder;
-
-static ONE_AT_A_TIME: Mutex<()> = Mutex::const_new(());
-static CALIBRATION: OnceCell<Calibration> = OnceCell::const_new();
-
-async fn run(s: Scenario) {
-    let _one = ONE_AT_A_TIME.lock().await;
-    let cfg = StressConfig::short();
-    let cal = CALIBRATION
-        .get_or_init(|| async { calibrate(&cfg).await.expect("calibration ran") })
-        .await;
-    let r = run_scenario(s, &cfg, cal).await.expect("scenario ran");
-    println!("{}", r.text());
-    assert!(r.passed(), "{} failed:\n{}", s.name(), r.text());
-}
 
 /// The harness's own dimension-claim fault is what it says: a trusted header whose dims exceed
 /// the limits, rejected before any allocation, and the next frame decodes.

@@ -12,7 +12,9 @@ use std::time::{Duration, Instant};
 use futures::{SinkExt, StreamExt};
 use server::config::ImageFormat;
 use server::http::{HttpConfig, HttpError};
-use support::{DemoOptions, Renderer, get, put_json, request, start_demo, wait_for};
+use support::{
+    DemoOptions, Renderer, get, json_ok, put_json, refused, request, start_demo, wait_for,
+};
 use tokio_tungstenite::tungstenite::Message;
 
 /// The tests of this file share two CPU cores; the slow-client test measures a rate, so run
@@ -180,9 +182,11 @@ async fn streams_status_options_decisions_frontier() {
 
     let bad = get(a, "/api/streams/../status").await;
     assert_eq!(bad.status, 404);
-    let unknown = get(a, "/api/decisions?stream=nope").await;
-    assert_eq!(unknown.status, 404);
-    assert!(unknown.error().contains("unknown stream"));
+    refused(
+        &get(a, "/api/decisions?stream=nope").await,
+        404,
+        "unknown stream",
+    );
     let unknown_param = get(a, "/api/scene?stream=heart&bogus=1").await;
     assert_eq!(unknown_param.status, 400);
     unknown_param.error();
@@ -217,9 +221,11 @@ async fn snapshots_png_and_exr() {
     assert_eq!(exr.header("content-type"), Some("image/x-exr"));
     assert_eq!(&exr.body[..4], &[0x76, 0x2f, 0x31, 0x01]);
 
-    let unknown = get(a, "/api/snapshot.png?stream=nope").await;
-    assert_eq!(unknown.status, 404);
-    assert!(unknown.error().contains("unknown stream"));
+    refused(
+        &get(a, "/api/snapshot.png?stream=nope").await,
+        404,
+        "unknown stream",
+    );
     let long = format!("/api/snapshot.exr?stream={}", "x".repeat(300));
     let r = get(a, &long).await;
     assert_eq!(r.status, 400);
@@ -228,9 +234,7 @@ async fn snapshots_png_and_exr() {
 
 /// The scene as the API and the handle report it.
 async fn scene_now(a: SocketAddr) -> serde_json::Value {
-    let r = get(a, "/api/scene?stream=heart").await;
-    assert_eq!(r.status, 200, "{}", r.text());
-    r.json()
+    json_ok(get(a, "/api/scene?stream=heart").await)
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -266,9 +270,7 @@ async fn scene_updates_and_bad_input_change_nothing() {
         "camera_elevation_deg":-30,"transfer_function":"soft","method":{{"mode":"fixed","method":"{fixed}"}},
         "latency_budget_s":0.25,"max_error_mad_covered":0.5}}"#
     );
-    let r = put_json(a, "/api/scene?stream=heart", &good, None).await;
-    assert_eq!(r.status, 200, "{}", r.text());
-    let s = r.json();
+    let s = json_ok(put_json(a, "/api/scene?stream=heart", &good, None).await);
     assert_eq!(s["light_dir"], serde_json::json!([0.0, 0.0, 1.0]));
     assert_eq!(s["preset"], "shell");
     assert_eq!(
@@ -311,8 +313,7 @@ async fn scene_updates_and_bad_input_change_nothing() {
         None,
     )
     .await;
-    assert_eq!(r.status, 200, "{}", r.text());
-    let s = r.json();
+    let s = json_ok(r);
     assert_eq!(
         s["lights"][0]["direction"],
         serde_json::json!([0.0, 0.6, 0.8])
@@ -428,8 +429,7 @@ async fn scene_updates_and_bad_input_change_nothing() {
     assert_eq!(r.status, 415);
     r.error();
     let r = put_json(a, "/api/scene?stream=nope", r#"{"preset":"heart"}"#, None).await;
-    assert_eq!(r.status, 404);
-    assert!(r.error().contains("unknown stream"));
+    refused(&r, 404, "unknown stream");
     let r = request(a, "DELETE", "/api/scene?stream=heart", &[], b"").await;
     assert_eq!(r.status, 405);
     r.error();
@@ -437,8 +437,7 @@ async fn scene_updates_and_bad_input_change_nothing() {
     // A huge body (1 MiB, limit 64 KiB) is refused with 413 before it is parsed.
     let huge = format!(r#"{{"preset":"{}"}}"#, "x".repeat(1 << 20));
     let r = put_json(a, "/api/scene?stream=heart", &huge, None).await;
-    assert_eq!(r.status, 413, "{}", r.text());
-    assert!(r.error().contains("limit"));
+    refused(&r, 413, "limit");
     // Also when the client does not announce the length (chunked).
     let mut raw = format!(
         "PUT /api/scene?stream=heart HTTP/1.1\r\nHost: {a}\r\nConnection: close\r\n\

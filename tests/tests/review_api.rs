@@ -13,7 +13,9 @@ use std::time::{Duration, Instant};
 
 use futures::{SinkExt, StreamExt};
 use server::http::HttpConfig;
-use support::{DemoOptions, Response, get, put_json, request, start_demo, wait_for};
+use support::{
+    DemoOptions, get, json_ok, post_json, put_json, refused, request, start_demo, wait_for,
+};
 use tokio_tungstenite::tungstenite::Message;
 
 /// The tests of this file run one at a time (two cores).
@@ -21,22 +23,8 @@ static SERIAL: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
 
 const TOKEN: &str = "review-token-0123456789";
 
-async fn post_json(a: SocketAddr, path: &str, body: &str, token: Option<&str>) -> Response {
-    let auth = token.map(|t| format!("Bearer {t}"));
-    let mut headers = vec![("Content-Type", "application/json")];
-    if let Some(a) = &auth {
-        headers.push(("Authorization", a.as_str()));
-    }
-    request(a, "POST", path, &headers, body.as_bytes()).await
-}
-
-async fn json_ok(r: Response) -> serde_json::Value {
-    assert_eq!(r.status, 200, "{}", r.text());
-    r.json()
-}
-
 async fn review(a: SocketAddr) -> serde_json::Value {
-    json_ok(get(a, "/api/review?stream=heart").await).await
+    json_ok(get(a, "/api/review?stream=heart").await)
 }
 
 /// The decoded planes PNG of a planes JSON.
@@ -49,13 +37,6 @@ fn planes_image(p: &serde_json::Value) -> image::GrayAlphaImage {
     image::load_from_memory(&png)
         .expect("planes PNG")
         .to_luma_alpha8()
-}
-
-/// Asserts a 4xx with a JSON message containing `needle`.
-fn refused(r: &Response, status: u16, needle: &str) {
-    assert_eq!(r.status, status, "{}", r.text());
-    let e = r.error();
-    assert!(e.contains(needle), "{e:?} does not mention {needle:?}");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -77,7 +58,7 @@ async fn planes_are_computed_when_wanted_and_follow_the_point() {
 
     // An HTTP request for planes returns them (from the newest frame's volume) and turns them
     // on for the live frames: computed in the render thread, part of the frame time.
-    let p = json_ok(get(a, "/api/review/planes?stream=heart").await).await;
+    let p = json_ok(get(a, "/api/review/planes?stream=heart").await);
     assert_eq!(p["axes"], "volume");
     assert_eq!(p["dims"], serde_json::json!([48, 48, 48]));
     let names: Vec<&str> = p["planes"]
@@ -130,11 +111,11 @@ async fn planes_are_computed_when_wanted_and_follow_the_point() {
     assert!(computed > 0);
 
     // Moving the point moves the planes.
-    let before_mpr = json_ok(get(a, "/api/mpr?stream=heart").await).await;
+    let before_mpr = json_ok(get(a, "/api/mpr?stream=heart").await);
     let r = put_json(a, "/api/mpr?stream=heart", r#"{"point":[10,20,30]}"#, None).await;
-    let m = json_ok(r).await;
+    let m = json_ok(r);
     assert_eq!(m["point"], serde_json::json!([10.0, 20.0, 30.0]));
-    let q = json_ok(get(a, "/api/review/planes?stream=heart").await).await;
+    let q = json_ok(get(a, "/api/review/planes?stream=heart").await);
     assert_eq!(q["point"], serde_json::json!([10.0, 20.0, 30.0]));
     // In plane C (constant k) the point is at i = 10, j = 20: left of and above the centre.
     let c = &q["planes"][2]["point"];
@@ -159,11 +140,10 @@ async fn planes_are_computed_when_wanted_and_follow_the_point() {
             None,
         )
         .await,
-    )
-    .await;
+    );
     assert!((m["window"].as_f64().unwrap() - 0.2).abs() < 1e-6, "{m}");
     assert!((m["level"].as_f64().unwrap() - 0.3).abs() < 1e-6, "{m}");
-    let w = json_ok(get(a, "/api/review/planes?stream=heart").await).await;
+    let w = json_ok(get(a, "/api/review/planes?stream=heart").await);
     let (hist_wide, hist_narrow) = (planes_image(&q), planes_image(&w));
     let extremes = |img: &image::GrayAlphaImage| {
         img.pixels()
@@ -173,7 +153,7 @@ async fn planes_are_computed_when_wanted_and_follow_the_point() {
     assert!(extremes(&hist_narrow) > extremes(&hist_wide));
 
     // Bad input: a clear error, nothing changes.
-    let now = json_ok(get(a, "/api/mpr?stream=heart").await).await;
+    let now = json_ok(get(a, "/api/mpr?stream=heart").await);
     for (body, status, needle) in [
         (r#"{"point":[10,20,48.2]}"#, 422, "outside the volume"),
         (r#"{"point":[-1,0,0]}"#, 422, "outside the volume"),
@@ -186,7 +166,7 @@ async fn planes_are_computed_when_wanted_and_follow_the_point() {
         let r = put_json(a, "/api/mpr?stream=heart", body, None).await;
         refused(&r, status, needle);
         assert_eq!(
-            json_ok(get(a, "/api/mpr?stream=heart").await).await,
+            json_ok(get(a, "/api/mpr?stream=heart").await),
             now,
             "{body}"
         );
@@ -212,15 +192,14 @@ async fn planes_are_computed_when_wanted_and_follow_the_point() {
             None,
         )
         .await,
-    )
-    .await;
+    );
     let picked = m["point"].clone();
     assert_eq!(picked[2], 30.0);
     assert!(
         picked[0].as_f64().unwrap() < 10.0 && picked[1].as_f64().unwrap() < 20.0,
         "{m}"
     );
-    let q = json_ok(get(a, "/api/review/planes?stream=heart").await).await;
+    let q = json_ok(get(a, "/api/review/planes?stream=heart").await);
     let c = &q["planes"][2]["point"];
     assert!(
         (c[0].as_f64().unwrap() - 5.5).abs() < 1e-6 && (c[1].as_f64().unwrap() - 9.5).abs() < 1e-6,
@@ -236,8 +215,7 @@ async fn planes_are_computed_when_wanted_and_follow_the_point() {
             None,
         )
         .await,
-    )
-    .await;
+    );
     assert_ne!(m["point"], before);
     let picked = m["point"].clone();
     for (body, needle) in [
@@ -253,7 +231,7 @@ async fn planes_are_computed_when_wanted_and_follow_the_point() {
         refused(&r, 422, needle);
     }
     assert_eq!(
-        json_ok(get(a, "/api/mpr?stream=heart").await).await["point"],
+        json_ok(get(a, "/api/mpr?stream=heart").await)["point"],
         picked
     );
 
@@ -308,7 +286,7 @@ async fn freeze_scrub_play_refine_export_and_live() {
         (s.count >= 20).then_some(())
     })
     .await;
-    let st = json_ok(post_json(a, "/api/review/freeze?stream=heart", "", None).await).await;
+    let st = json_ok(post_json(a, "/api/review/freeze?stream=heart", "", None).await);
     assert_eq!(st["mode"], "frozen");
     let count = st["count"].as_u64().unwrap() as usize;
     assert_eq!(st["index"], count - 1);
@@ -361,8 +339,7 @@ async fn freeze_scrub_play_refine_export_and_live() {
     .await;
     assert_eq!(other.status, 200);
     assert_eq!(other.header("content-type"), Some("image/jpeg"));
-    let st =
-        json_ok(put_json(a, "/api/review/cursor?stream=heart", r#"{"index":3}"#, None).await).await;
+    let st = json_ok(put_json(a, "/api/review/cursor?stream=heart", r#"{"index":3}"#, None).await);
     assert_eq!(st["index"], 3);
     let third = get(a, "/api/review/frame?stream=heart").await;
     assert_ne!(
@@ -408,8 +385,7 @@ async fn freeze_scrub_play_refine_export_and_live() {
             None,
         )
         .await,
-    )
-    .await;
+    );
     let i = st["index"].as_u64().unwrap() as usize;
     assert!(
         t[i] <= 0.1 + 1e-9 && (i + 1 == count || t[i + 1] > 0.1),
@@ -425,8 +401,7 @@ async fn freeze_scrub_play_refine_export_and_live() {
             None,
         )
         .await,
-    )
-    .await;
+    );
     tokio::time::sleep(Duration::from_millis(300)).await;
     let st = json_ok(
         put_json(
@@ -436,20 +411,19 @@ async fn freeze_scrub_play_refine_export_and_live() {
             None,
         )
         .await,
-    )
-    .await;
+    );
     // (The timing itself is the review's unit test; here only that it moves.)
     let moved = st["index"].as_u64().unwrap();
     assert!(moved > 0, "the cursor did not move in 0.3 s of play");
     assert_eq!(st["playing"], false);
 
     // Planes of a frozen frame, at any point.
-    json_ok(put_json(a, "/api/mpr?stream=heart", r#"{"point":[20,20,20]}"#, None).await).await;
-    let p = json_ok(get(a, "/api/review/planes?stream=heart&index=0").await).await;
+    json_ok(put_json(a, "/api/mpr?stream=heart", r#"{"point":[20,20,20]}"#, None).await);
+    let p = json_ok(get(a, "/api/review/planes?stream=heart&index=0").await);
     assert_eq!(p["frame"], frames[0]["frame"]);
     assert_eq!(p["point"], serde_json::json!([20.0, 20.0, 20.0]));
     let far = opposite(0);
-    let p2 = json_ok(get(a, &format!("/api/review/planes?stream=heart&index={far}")).await).await;
+    let p2 = json_ok(get(a, &format!("/api/review/planes?stream=heart&index={far}")).await);
     assert_ne!(
         p["png_base64"], p2["png_base64"],
         "the heart did not move in half a cycle"
@@ -513,7 +487,7 @@ async fn freeze_scrub_play_refine_export_and_live() {
     assert_eq!(refined.header("content-type"), Some("image/png"));
 
     // Back to live: the ring takes frames again.
-    let st = json_ok(post_json(a, "/api/review/live?stream=heart", "{}", None).await).await;
+    let st = json_ok(post_json(a, "/api/review/live?stream=heart", "{}", None).await);
     assert_eq!(st["mode"], "live");
     assert_eq!(st["refine"]["state"], "idle");
     let recorded = st["counters"]["frames_recorded"].as_u64().unwrap();
@@ -539,7 +513,7 @@ async fn ring_bounds_have_limits_and_drop_volumes_before_frames() {
     let _g = SERIAL.lock().await;
     let demo = start_demo(DemoOptions::default()).await;
     let a = demo.http;
-    let ring = json_ok(get(a, "/api/review/ring").await).await;
+    let ring = json_ok(get(a, "/api/review/ring").await);
     assert_eq!(
         (ring["ring_mib"].as_u64(), ring["ring_s"].as_f64()),
         (Some(256), Some(10.0))
@@ -555,11 +529,7 @@ async fn ring_bounds_have_limits_and_drop_volumes_before_frames() {
             422,
             needle,
         );
-        assert_eq!(
-            json_ok(get(a, "/api/review/ring").await).await,
-            ring,
-            "{body}"
-        );
+        assert_eq!(json_ok(get(a, "/api/review/ring").await), ring, "{body}");
     }
     // 1 MiB holds a few 48³ volumes (110 KiB each) but many more published images.
     wait_for("30 frames", || {
@@ -567,7 +537,7 @@ async fn ring_bounds_have_limits_and_drop_volumes_before_frames() {
         (s.count >= 30).then_some(())
     })
     .await;
-    json_ok(put_json(a, "/api/review/ring", r#"{"ring_mib":1}"#, None).await).await;
+    json_ok(put_json(a, "/api/review/ring", r#"{"ring_mib":1}"#, None).await);
     let st = wait_for("volumes dropped", || {
         let s = demo.handle.review("heart", false).ok()?;
         (s.counters.volumes_dropped > 0 && s.count > s.volumes_held).then_some(s)
@@ -576,7 +546,7 @@ async fn ring_bounds_have_limits_and_drop_volumes_before_frames() {
     // The bound, plus the newest frame, which always stays whole.
     assert!(st.bytes <= (1 << 20) + (512 << 10), "{} bytes", st.bytes);
     assert!(st.volumes_held >= 1);
-    json_ok(post_json(a, "/api/review/freeze?stream=heart", "{}", None).await).await;
+    json_ok(post_json(a, "/api/review/freeze?stream=heart", "{}", None).await);
     let st = review(a).await;
     let from = st["volumes_from"].as_u64().unwrap();
     assert!(from > 0);
@@ -617,7 +587,7 @@ async fn ring_bounds_have_limits_and_drop_volumes_before_frames() {
         409,
         "no longer holds its volume",
     );
-    json_ok(post_json(a, "/api/review/live?stream=heart", "{}", None).await).await;
+    json_ok(post_json(a, "/api/review/live?stream=heart", "{}", None).await);
     json_ok(
         put_json(
             a,
@@ -626,8 +596,7 @@ async fn ring_bounds_have_limits_and_drop_volumes_before_frames() {
             None,
         )
         .await,
-    )
-    .await;
+    );
     let st = wait_for("a half-second ring", || {
         let s = demo.handle.review("heart", false).ok()?;
         (s.span_s <= 0.5 + 1e-9 && s.count > 1).then_some(s)
@@ -669,8 +638,7 @@ async fn review_writes_and_exports_need_the_token_other_reads_do_not() {
     }
     assert_eq!(review(a).await["mode"], "live");
     assert_eq!(get(a, "/api/review/planes?stream=heart").await.status, 200);
-    let st =
-        json_ok(post_json(a, "/api/review/freeze?stream=heart", "{}", Some(TOKEN)).await).await;
+    let st = json_ok(post_json(a, "/api/review/freeze?stream=heart", "{}", Some(TOKEN)).await);
     assert_eq!(st["mode"], "frozen");
     // Exports hand out the acquired data: the token, as for writes.
     let bearer = format!("Bearer {TOKEN}");

@@ -19,10 +19,10 @@ use std::net::SocketAddr;
 use std::time::{Duration, Instant};
 
 use fantoccini::Locator;
-use server::config::BackendChoice;
-use support::{DemoOptions, Feed, Renderer, WAIT, start_demo, wait_for};
+use support::{WAIT, start_demo, wait_for};
 use webdriver::{
-    CONN, FRAMES, IMAGE_HASH, artifacts_dir, browser_tools, js, session, start_driver, wait_js,
+    CONN, FRAMES, IMAGE_HASH, browser_tools, js, keep_screenshot, server_demo_options, session,
+    start_driver, wait_js,
 };
 
 /// A hash of a canvas's pixels (null while it is empty).
@@ -87,17 +87,7 @@ async fn review_in_headless_chromium() {
     let Some((chromium, chromedriver)) = browser_tools() else {
         return;
     };
-    let demo = start_demo(DemoOptions {
-        renderer: Renderer::Configured(BackendChoice::Auto),
-        feed: Feed::Simulator,
-        dims: [64, 64, 64],
-        viewport: [192, 192],
-        rate_hz: 20.0,
-        stream: server::demo::DEMO_STREAM.into(),
-        http_listen: SocketAddr::from(([127, 0, 0, 1], 0)),
-        ..DemoOptions::default()
-    })
-    .await;
+    let demo = start_demo(server_demo_options(SocketAddr::from(([127, 0, 0, 1], 0)))).await;
     let stream = demo.stream.clone();
     let driver = start_driver(&chromedriver).await;
     let c = session(&driver, &chromium, &[]).await;
@@ -300,13 +290,11 @@ async fn review_in_headless_chromium() {
     tokio::time::sleep(Duration::from_millis(800)).await;
     let png = c.screenshot().await.expect("screenshot");
     image::load_from_memory(&png).expect("screenshot is an image");
-    let dir = artifacts_dir();
-    std::fs::create_dir_all(&dir).expect("artifacts dir");
-    std::fs::write(dir.join("review.png"), &png).expect("write screenshot");
-    println!("screenshot: {}", dir.join("review.png").display());
-    if let Some(p) = std::env::var_os("ECHO4D_REVIEW_SCREENSHOT") {
-        std::fs::write(&p, &png).expect("write docs screenshot");
-    }
+    keep_screenshot(
+        &png,
+        "review.png",
+        std::env::var_os("ECHO4D_REVIEW_SCREENSHOT").as_deref(),
+    );
 
     // Live again: the image moves on.
     click("rv-freeze").await;

@@ -10,32 +10,14 @@ use protocol::{Volume, Voxels};
 use server::render::SyntheticRenderer;
 use server::scene::SceneRequest;
 use tests::stress::scenarios::full_accuracy_point;
-use tests::stress::{Calibration, Scenario, StressConfig, calibrate, run_scenario};
-use tokio::sync::{Mutex, OnceCell};
-
-static ONE_AT_A_TIME: Mutex<()> = Mutex::const_new(());
-static CALIBRATION: OnceCell<Calibration> = OnceCell::const_new();
-
-async fn calibration(cfg: &StressConfig) -> &'static Calibration {
-    CALIBRATION
-        .get_or_init(|| async { calibrate(cfg).await.expect("calibration ran") })
-        .await
-}
-
-async fn run(s: Scenario) {
-    let _one = ONE_AT_A_TIME.lock().await;
-    let cfg = StressConfig::short();
-    let cal = calibration(&cfg).await;
-    let r = run_scenario(s, &cfg, cal).await.expect("scenario ran");
-    println!("{}", r.text());
-    assert!(r.passed(), "{} failed:\n{}", s.name(), r.text());
-}
+use tests::stress::short::{calibration, one_at_a_time, run};
+use tests::stress::{Scenario, StressConfig};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn calibration_matches_the_cost_model() {
-    let _one = ONE_AT_A_TIME.lock().await;
+    let _one = one_at_a_time().await;
     let cfg = StressConfig::short();
-    let cal = calibration(&cfg).await;
+    let cal = calibration().await;
     // The most accurate point of the built-in frontier, as the calibration restricts it to.
     let point = full_accuracy_point().expect("a built-in frontier");
     assert_eq!(point.error_mad_covered, cal.full_accuracy_error);

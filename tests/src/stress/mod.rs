@@ -8,7 +8,8 @@
 //! [`observe`] the frame log and the memory sampler, [`attacks`] the misbehaving connections
 //! (slowloris, reconnect storms, crafted headers), [`scenarios`] the scenarios themselves and
 //! [`report`] the per-scenario report and its checks; [`memory`] is the memory-budget stress
-//! (many large senders against the server's memory budget).
+//! (many large senders against the server's memory budget); [`short`] runs the short scenarios
+//! as the integration tests do.
 //!
 //! Everything binds `127.0.0.1` only, and every loop is bounded in count and time.
 
@@ -18,6 +19,7 @@ pub mod observe;
 pub mod report;
 pub mod scenarios;
 pub mod sender;
+pub mod short;
 pub mod ws;
 
 use std::time::Duration;

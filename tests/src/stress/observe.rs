@@ -9,6 +9,8 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use server::ServerHandle;
+use server::publish::PublishedFrame;
+use tokio::sync::broadcast;
 use tokio::sync::broadcast::error::RecvError;
 use tokio_util::sync::CancellationToken;
 
@@ -46,39 +48,31 @@ pub struct FrameLog {
 
 impl FrameLog {
     pub fn start(handle: &ServerHandle) -> FrameLog {
-        let mut rx = handle.subscribe_frames();
+        let rx = handle.subscribe_frames();
         let records = Arc::new(Mutex::new(Vec::new()));
         let lagged = Arc::new(AtomicU64::new(0));
         let cancel = CancellationToken::new();
         let (r, l, c) = (records.clone(), lagged.clone(), cancel.clone());
         let task = tokio::spawn(async move {
-            loop {
-                let got = tokio::select! {
-                    _ = c.cancelled() => return,
-                    got = rx.recv() => got,
-                };
-                match got {
-                    Ok(f) => {
-                        let mut v = r.lock().unwrap_or_else(|p| p.into_inner());
-                        if v.len() < MAX_FRAME_RECORDS {
-                            v.push(FrameRecord {
-                                stream: f.meta.stream.clone(),
-                                sequence: f.meta.sequence,
-                                timestamp_us: f.meta.timestamp_us,
-                                latency_s: f.meta.latency_s,
-                                frame_time_s: f.meta.frame_time_s,
-                                deadline_s: f.meta.deadline_s,
-                                error_mad_covered: f.meta.error_mad_covered,
-                                at: Instant::now(),
-                            });
-                        }
-                    }
-                    Err(RecvError::Lagged(n)) => {
-                        l.fetch_add(n, Ordering::Relaxed);
-                    }
-                    Err(RecvError::Closed) => return,
+            let record = |f: Arc<PublishedFrame>| {
+                let mut v = r.lock().unwrap_or_else(|p| p.into_inner());
+                if v.len() < MAX_FRAME_RECORDS {
+                    v.push(FrameRecord {
+                        stream: f.meta.stream.clone(),
+                        sequence: f.meta.sequence,
+                        timestamp_us: f.meta.timestamp_us,
+                        latency_s: f.meta.latency_s,
+                        frame_time_s: f.meta.frame_time_s,
+                        deadline_s: f.meta.deadline_s,
+                        error_mad_covered: f.meta.error_mad_covered,
+                        at: Instant::now(),
+                    });
                 }
-            }
+            };
+            let lag = |n| {
+                l.fetch_add(n, Ordering::Relaxed);
+            };
+            read_frames(rx, &c, Duration::ZERO, record, lag).await;
         });
         FrameLog {
             records,
@@ -120,29 +114,11 @@ impl Subscribers {
         let cancel = CancellationToken::new();
         let tasks = (0..count)
             .map(|_| {
-                let mut rx = handle.subscribe_frames();
+                let rx = handle.subscribe_frames();
                 let c = cancel.clone();
                 tokio::spawn(async move {
                     let (mut got, mut lagged) = (0u64, 0u64);
-                    loop {
-                        let r = tokio::select! {
-                            _ = c.cancelled() => break,
-                            r = rx.recv() => r,
-                        };
-                        match r {
-                            Ok(_) => {
-                                got += 1;
-                                if !delay.is_zero() {
-                                    tokio::select! {
-                                        _ = c.cancelled() => break,
-                                        _ = tokio::time::sleep(delay) => {}
-                                    }
-                                }
-                            }
-                            Err(RecvError::Lagged(n)) => lagged += n,
-                            Err(RecvError::Closed) => break,
-                        }
-                    }
+                    read_frames(rx, &c, delay, |_| got += 1, |n| lagged += n).await;
                     (got, lagged)
                 })
             })
@@ -163,6 +139,37 @@ impl Subscribers {
             }
         }
         t
+    }
+}
+
+/// Reads `rx` until `cancel` or until the channel closes: `on_frame` with each frame, then a
+/// sleep of `delay` (none when zero; `cancel` cuts it short); `on_lag` with the number of frames
+/// skipped each time the receiver fell behind.
+async fn read_frames<T: Clone>(
+    mut rx: broadcast::Receiver<T>,
+    cancel: &CancellationToken,
+    delay: Duration,
+    mut on_frame: impl FnMut(T),
+    mut on_lag: impl FnMut(u64),
+) {
+    loop {
+        let got = tokio::select! {
+            _ = cancel.cancelled() => return,
+            got = rx.recv() => got,
+        };
+        match got {
+            Ok(f) => {
+                on_frame(f);
+                if !delay.is_zero() {
+                    tokio::select! {
+                        _ = cancel.cancelled() => return,
+                        _ = tokio::time::sleep(delay) => {}
+                    }
+                }
+            }
+            Err(RecvError::Lagged(n)) => on_lag(n),
+            Err(RecvError::Closed) => return,
+        }
     }
 }
 

@@ -1,0 +1,36 @@
+//! The short (CI) scenarios as the integration tests run them: one at a time in a test process
+//! (they time things), against one calibration of [`StressConfig::short`] measured on first use.
+
+use tokio::sync::{Mutex, MutexGuard, OnceCell};
+
+use super::{Calibration, Scenario, StressConfig, calibrate, run_scenario};
+
+static ONE_AT_A_TIME: Mutex<()> = Mutex::const_new(());
+static CALIBRATION: OnceCell<Calibration> = OnceCell::const_new();
+
+/// Waits until no other short scenario of this process runs; it runs alone while the guard
+/// lives.
+pub async fn one_at_a_time() -> MutexGuard<'static, ()> {
+    ONE_AT_A_TIME.lock().await
+}
+
+/// The calibration of [`StressConfig::short`], measured the first time this process asks.
+pub async fn calibration() -> &'static Calibration {
+    CALIBRATION
+        .get_or_init(|| async {
+            calibrate(&StressConfig::short())
+                .await
+                .expect("calibration ran")
+        })
+        .await
+}
+
+/// Runs `s` in the short configuration, alone, prints its report and asserts its checks pass.
+pub async fn run(s: Scenario) {
+    let _one = one_at_a_time().await;
+    let cfg = StressConfig::short();
+    let cal = calibration().await;
+    let r = run_scenario(s, &cfg, cal).await.expect("scenario ran");
+    println!("{}", r.text());
+    assert!(r.passed(), "{} failed:\n{}", s.name(), r.text());
+}
