@@ -7,16 +7,14 @@
 //!
 //! `cargo bench -p renderer --bench mpr -- [--sizes 64,128,256] [--reps N]`
 
+mod common;
+
 use std::time::Instant;
 
+use common::{load_average, median};
 use renderer::mpr::{self, PlaneAxes, Planes, WindowLevel};
 use renderer::view::View;
 use renderer::{BackendKind, Method, Renderer, Scene};
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
-}
 
 fn time<R>(reps: usize, mut f: impl FnMut() -> R) -> f64 {
     median(
@@ -42,13 +40,9 @@ fn main() {
         .map(|s| s.split(',').filter_map(|x| x.trim().parse().ok()).collect())
         .unwrap_or_else(|| vec![64, 128, 256]);
     let reps: usize = arg("--reps").and_then(|s| s.parse().ok()).unwrap_or(9);
-    let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
     println!(
         "load average at start: {}; {} threads; medians of {reps}",
-        load.split_whitespace()
-            .take(3)
-            .collect::<Vec<_>>()
-            .join(" "),
+        load_average(),
         rayon::current_num_threads()
     );
     println!(

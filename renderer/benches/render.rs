@@ -17,6 +17,9 @@
 //! configurations (default `128x256`; `all` for every one); a hardware GPU runs everywhere.
 //! `--quick`: 128³ at 256² only.
 
+mod common;
+
+use common::{load_average, median};
 use protocol::Volume;
 use renderer::{BackendKind, FrameStats, Method, Renderer, Scene, Viewport};
 use std::path::Path;
@@ -144,11 +147,9 @@ fn time(r: &mut Renderer, vol: &Volume, s: &Scene, frames: u32) -> Timing {
         up.push(f.stats.upload_s);
         stats = f.stats;
     }
-    t.sort_by(f64::total_cmp);
-    up.sort_by(f64::total_cmp);
     Timing {
-        render_s: t[t.len() / 2],
-        upload_s: up[up.len() / 2],
+        render_s: median(t),
+        upload_s: median(up),
         stats,
     }
 }
@@ -159,14 +160,7 @@ fn ns_per_pixel_slice(t: f64, w: u32, slices: u32) -> f64 {
 
 fn main() {
     let a = parse();
-    let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
-    println!(
-        "load average at start: {}",
-        load.split_whitespace()
-            .take(3)
-            .collect::<Vec<_>>()
-            .join(" ")
-    );
+    println!("load average at start: {}", load_average());
     let mut renderers: Vec<(BackendKind, Renderer)> = Vec::new();
     for &k in &a.backends {
         match Renderer::new(k) {

@@ -10,12 +10,6 @@ use renderer::{CropBox, Fidelity, Method, Projection};
 
 const METHODS: [Method; 6] = Method::ALL;
 
-fn light_back(s: &mut renderer::Scene) {
-    if let Some(l) = s.lights.first_mut() {
-        l.direction = [0.3, 0.4, -0.8];
-    }
-}
-
 #[test]
 fn every_method_fidelity_and_light_side() {
     let (mut c, mut r) = (cpu(), reference());
@@ -28,13 +22,7 @@ fn every_method_fidelity_and_light_side() {
                 s.slice_distance = if method.is_slice_based() { 1.5 } else { 1.0 };
                 s.subsamples = 2;
                 s.fidelity = fidelity;
-                if back {
-                    light_back(&mut s);
-                }
-                let name = format!(
-                    "{method}-{fidelity:?}-{}",
-                    if back { "back" } else { "front" }
-                );
+                let name = format!("{method}-{fidelity:?}-{}", light_side(&mut s, back));
                 assert_agree(&mut c, &mut r, &vol, &s, &name, 0.1);
             }
         }
@@ -55,13 +43,7 @@ fn perspective_and_crop_front_and_back() {
                 max: [0.8, 1.0, 0.9],
             };
             s.subsamples = 3;
-            if back {
-                light_back(&mut s);
-            }
-            let name = format!(
-                "{method}-perspective-crop-{}",
-                if back { "back" } else { "front" }
-            );
+            let name = format!("{method}-perspective-crop-{}", light_side(&mut s, back));
             assert_agree(&mut c, &mut r, &vol, &s, &name, 0.1);
         }
     }
@@ -196,11 +178,7 @@ fn last_light_buffer_agrees() {
             r.last_light_buffer().unwrap(),
         );
         assert_eq!(lc.len(), lr.len());
-        let worst = lc
-            .iter()
-            .zip(lr)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0.0f32, f32::max);
+        let worst = max_abs_diff(lc, lr);
         assert!(worst < 2e-3, "{method}: light buffers differ by {worst}");
         assert!(
             lr.iter().any(|&v| v < 0.5),
@@ -320,11 +298,7 @@ fn every_light_buffer_agrees() {
         assert_eq!(lc.len(), lr.len());
         for (i, (a, b)) in lc.iter().zip(lr).enumerate() {
             assert_eq!(a.len(), b.len());
-            let worst = a
-                .iter()
-                .zip(b)
-                .map(|(x, y)| (x - y).abs())
-                .fold(0.0f32, f32::max);
+            let worst = max_abs_diff(a, b);
             assert!(
                 worst < 2e-3,
                 "{method} light {i}: buffers differ by {worst}"

@@ -87,9 +87,7 @@ fn check(r: &mut Renderer, name: &str, frame: &Frame) {
 #[test]
 fn golden_images() {
     let vol = sphere_plane(40);
-    let mut backends = vec![reference(), cpu()];
-    backends.extend(gpu());
-    for r in &mut backends {
+    for r in &mut backends() {
         for (name, s) in cases() {
             let f = render(r, &vol, &s);
             check(r, name, &f);

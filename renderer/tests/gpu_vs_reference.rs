@@ -13,12 +13,9 @@ fn check(method: Method, fidelity: Fidelity, light_back: bool, preset: &str, d: 
     s.slice_distance = d;
     s.subsamples = 2;
     s.fidelity = fidelity;
-    if let (true, Some(l)) = (light_back, s.lights.first_mut()) {
-        l.direction = [0.3, 0.4, -0.8];
-    }
     let name = format!(
         "gpu-{method}-{fidelity:?}-{}",
-        if light_back { "back" } else { "front" }
+        light_side(&mut s, light_back)
     );
     assert_agree(&mut g, &mut r, &vol, &s, &name, 0.1);
 }

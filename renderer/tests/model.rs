@@ -9,19 +9,10 @@ use protocol::{Volume, Voxels};
 use renderer::metrics::compare;
 use renderer::{Camera, Light, Method, Renderer, Scene, TransferFunction};
 
-fn max_linear_diff(a: &[f32], b: &[f32]) -> f32 {
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f32::max)
-}
-
 #[test]
 fn scs_with_zero_subsamples_equals_ics() {
     let vol = sphere_plane(32);
-    let mut backends = vec![reference(), cpu()];
-    backends.extend(gpu());
-    for r in &mut backends {
+    for r in &mut backends() {
         let mut s = scene(Method::Ics, "sharp", 32);
         let ics = render(r, &vol, &s);
         s.method = Method::Scs;
@@ -59,9 +50,7 @@ fn transparent_scene_keeps_light_at_one_through_10000_slices() {
         empty_space_skipping: false,
         ..Scene::default()
     };
-    let mut backends = vec![reference(), cpu()];
-    backends.extend(gpu());
-    for r in &mut backends {
+    for r in &mut backends() {
         r.set_light_readback(true);
         let f = render(r, &vol, &scene);
         assert!(f.stats.slices >= 10_000, "only {} slices", f.stats.slices);
@@ -84,9 +73,7 @@ fn transparent_scene_keeps_light_at_one_through_10000_slices() {
 #[test]
 fn empty_space_skipping_is_exact_and_cheaper() {
     let vol = sphere_plane(40);
-    let mut backends = vec![reference(), cpu()];
-    backends.extend(gpu());
-    for r in &mut backends {
+    for r in &mut backends() {
         for method in [Method::Ics, Method::PiScs] {
             let mut s = scene(method, "sharp", 40);
             s.slice_distance = 0.5;
@@ -100,7 +87,7 @@ fn empty_space_skipping_is_exact_and_cheaper() {
                 full.stats.slices
             );
             assert!(skip.stats.slices_skipped > 0);
-            let d = max_linear_diff(&skip.rgba, &full.rgba);
+            let d = max_abs_diff(&skip.rgba, &full.rgba);
             assert!(
                 d < 2e-5,
                 "{} {method}: skipping changed the image by {d}",
@@ -140,11 +127,11 @@ fn light_from_viewer_side_and_from_behind() {
     }
     let f2b = render(&mut c, &vol, &s);
     assert!(!b2f.stats.front_to_back && f2b.stats.front_to_back);
-    let m = max_linear_diff(&b2f.rgba, &f2b.rgba);
+    let m = max_abs_diff(&b2f.rgba, &f2b.rgba);
     assert!(m < 1e-6, "back-to-front vs front-to-back unshaded: {m}");
     if let Some(mut g) = gpu() {
         let gb = render(&mut g, &vol, &s);
-        assert!(max_linear_diff(&gb.rgba, &f2b.rgba) < 1e-4);
+        assert!(max_abs_diff(&gb.rgba, &f2b.rgba) < 1e-4);
     }
 }
 

@@ -7,20 +7,17 @@
 
 mod common;
 use common::*;
-use renderer::{LightBuffer, Method, Renderer, Scene};
+use renderer::{Frame, LightBuffer, Method, Renderer, Scene};
 
-fn max_linear_diff(a: &[f32], b: &[f32]) -> f32 {
-    assert_eq!(a.len(), b.len());
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f32::max)
-}
-
-fn backends() -> Vec<Renderer> {
-    let mut b = vec![reference(), cpu()];
-    b.extend(gpu());
-    b
+/// Asserts that `a` and `b` differ by at most `tol` in linear RGBA (printing the difference).
+fn assert_linear_close(r: &Renderer, what: &str, a: &Frame, b: &Frame, tol: f32) {
+    let d = max_abs_diff(&a.rgba, &b.rgba);
+    eprintln!("{} {what}: {d:e}", r.backend_description());
+    assert!(
+        d <= tol,
+        "{} {what}: differs by {d}, over {tol}",
+        r.backend_description()
+    );
 }
 
 /// Scenes that cover the kernels: orthographic ICS and SCS (the vectorised composite), PI and
@@ -73,16 +70,8 @@ fn achromatic_scene_with_rgb_buffers_equals_scalar_buffers() {
                 let rgb = render(r, &vol, &s);
                 assert_eq!(scalar.stats.pipeline.light_buffer, LightBuffer::Scalar);
                 assert_eq!(rgb.stats.pipeline.light_buffer, LightBuffer::Rgb);
-                let d = max_linear_diff(&scalar.rgba, &rgb.rgba);
-                eprintln!(
-                    "{} {name} lights={lights}: RGB vs scalar {d:e}",
-                    r.backend_description()
-                );
-                assert!(
-                    d <= 1e-6,
-                    "{} {name} lights={lights}: RGB buffer differs from scalar by {d}",
-                    r.backend_description()
-                );
+                let what = format!("{name} lights={lights}: RGB buffer vs scalar");
+                assert_linear_close(r, &what, &scalar, &rgb, 1e-6);
             }
         }
     }
@@ -102,16 +91,8 @@ fn two_half_lights_equal_one_light() {
                 (one.stats.pipeline.lights, two.stats.pipeline.lights),
                 (1, 2)
             );
-            let d = max_linear_diff(&one.rgba, &two.rgba);
-            eprintln!(
-                "{} {name}: two halves vs one {d:e}",
-                r.backend_description()
-            );
-            assert!(
-                d <= 1e-6,
-                "{} {name}: two lights at half intensity differ from one by {d}",
-                r.backend_description()
-            );
+            let what = format!("{name}: two lights at half intensity vs one");
+            assert_linear_close(r, &what, &one, &two, 1e-6);
         }
     }
 }
@@ -205,8 +186,8 @@ fn lights_from_both_hemispheres_add_up() {
                 r.backend_description()
             );
             // And both sides are visible in the image.
-            assert!(max_linear_diff(&both.rgba, &a.rgba) > 0.01);
-            assert!(max_linear_diff(&both.rgba, &b.rgba) > 0.01);
+            assert!(max_abs_diff(&both.rgba, &a.rgba) > 0.01);
+            assert!(max_abs_diff(&both.rgba, &b.rgba) > 0.01);
         }
     }
 }

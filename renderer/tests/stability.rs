@@ -82,12 +82,7 @@ fn alpha_ref_zero_and_one_regions_and_tf_steps_at_d_0_01() {
     if let Some(mut g) = gpu() {
         let fg = render(&mut g, &vol, &s);
         assert_valid(&fg, "gpu");
-        let m = fc
-            .rgba
-            .iter()
-            .zip(&fg.rgba)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0.0f32, f32::max);
+        let m = max_abs_diff(&fc.rgba, &fg.rgba);
         eprintln!("f32 (gpu) vs f64 (cpu) max {m:e}");
         // Measured 2.1e-4: f32 trilinear next to a TF step flips a few samples across it.
         assert!(m < 1e-3, "f32 vs f64 max {m}");

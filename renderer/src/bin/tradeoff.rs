@@ -41,7 +41,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use measure::{Measurement, csv, frame_header, frame_row, measurement_header, measurement_row};
 use renderer::{BackendKind, Fidelity, Frame, Method, Renderer};
 use report::{RefCheck, ReportInput, Strip};
-use run::{RefKind, RunConfig, cost_units, frame_error, frame_scene, render_timed};
+use run::{RefKind, RunConfig, Views, cost_units, frame_error, frame_scene, render_timed};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -349,45 +349,30 @@ fn main() -> Result<()> {
         // The references' own error (view 0).
         if let Some(conv) = refs.conv(RefKind::Illuminated) {
             let r0 = &conv[0];
-            let e = frame_error(&refs.paper[0], r0)?;
-            ref_checks.push(RefCheck {
-                scene: sc.name.clone(),
-                what: format!(
-                    "paper's reference (ICS d = 0.25, paper) vs converged (d = {reference_d})"
-                ),
-                mad: e.mean_abs,
-                mad_covered: e.mean_abs_covered,
-                max: e.max_abs,
-            });
-            let pi = Setting::new(Method::PiIcs, reference_d, 0, Fidelity::Default);
-            let (f, _) = render_timed(
-                &mut renderer,
-                &vol,
-                &frame_scene(&sc.scene, &pi, &cams[0], cfg.viewport),
-            )?;
-            let e = frame_error(&f, r0)?;
-            ref_checks.push(RefCheck {
-                scene: sc.name.clone(),
-                what: format!("PI-ICS vs ICS, both at d = {reference_d} (shared reference)"),
-                mad: e.mean_abs,
-                mad_covered: e.mean_abs_covered,
-                max: e.max_abs,
-            });
+            // View 0 of the scene at another setting.
+            let mut view0 = |s: Setting| -> Result<Frame> {
+                let scene = frame_scene(&sc.scene, &s, &cams[0], cfg.viewport);
+                Ok(render_timed(&mut renderer, &vol, &scene)?.0)
+            };
+            ref_checks.push(RefCheck::new(
+                &sc.name,
+                format!("paper's reference (ICS d = 0.25, paper) vs converged (d = {reference_d})"),
+                &frame_error(&refs.paper[0], r0)?,
+            ));
+            let pi_ics = Setting::new(Method::PiIcs, reference_d, 0, Fidelity::Default);
+            let pi = view0(pi_ics)?;
+            ref_checks.push(RefCheck::new(
+                &sc.name,
+                format!("PI-ICS vs ICS, both at d = {reference_d} (shared reference)"),
+                &frame_error(&pi, r0)?,
+            ));
             if let Some(dc) = args.check_reference_d {
-                let fine = Setting::new(Method::Ics, dc, 0, Fidelity::Default);
-                let (f, _) = render_timed(
-                    &mut renderer,
-                    &vol,
-                    &frame_scene(&sc.scene, &fine, &cams[0], cfg.viewport),
-                )?;
-                let e = frame_error(r0, &f)?;
-                ref_checks.push(RefCheck {
-                    scene: sc.name.clone(),
-                    what: format!("converged reference (ICS d = {reference_d}) vs ICS d = {dc}"),
-                    mad: e.mean_abs,
-                    mad_covered: e.mean_abs_covered,
-                    max: e.max_abs,
-                });
+                let fine = view0(Setting::new(Method::Ics, dc, 0, Fidelity::Default))?;
+                ref_checks.push(RefCheck::new(
+                    &sc.name,
+                    format!("converged reference (ICS d = {reference_d}) vs ICS d = {dc}"),
+                    &frame_error(r0, &fine)?,
+                ));
             }
         }
         let res = run::run_scene(&mut renderer, sc, &vol, &cams, &cfg, &settings, &refs, &pb)?;
@@ -485,6 +470,9 @@ fn main() -> Result<()> {
         }
     }
 
+    // The setting of the savings, the light costs and the backend comparison.
+    let ics1 = Setting::new(Method::Ics, 1.0, 0, Fidelity::Default);
+
     // Savings, and what lights and RGB buffers cost.
     let mut savings_rows = Vec::new();
     let mut light_cost_rows = Vec::new();
@@ -494,28 +482,13 @@ fn main() -> Result<()> {
         } else {
             args.savings_scenes.clone()
         };
-        let s = Setting::new(Method::Ics, 1.0, 0, Fidelity::Default);
         for (sc, vol) in scenes.iter().zip(&volumes) {
             if !names.contains(&sc.name) {
                 continue;
             }
-            let cams = grid::viewpoints(&sc.scene.camera, args.viewpoints);
-            savings_rows.extend(savings::run(
-                &mut renderer,
-                sc,
-                vol,
-                &cams,
-                cfg.viewport,
-                &s,
-            )?);
-            light_cost_rows.extend(light_costs::run(
-                &mut renderer,
-                sc,
-                vol,
-                &cams,
-                cfg.viewport,
-                &s,
-            )?);
+            let views = Views::new(sc, vol, args.viewpoints, cfg.viewport, ics1);
+            savings_rows.extend(savings::run(&mut renderer, &views)?);
+            light_cost_rows.extend(light_costs::run(&mut renderer, &views)?);
         }
     }
 
@@ -524,26 +497,14 @@ fn main() -> Result<()> {
     if args.compare_backends
         && let (Some(sc), Some(vol)) = (scenes.first(), volumes.first())
     {
-        {
-            let s = Setting::new(Method::Ics, 1.0, 0, Fidelity::Default);
-            let cams = grid::viewpoints(&sc.scene.camera, args.viewpoints);
-            for kind in [BackendKind::Cpu, BackendKind::Gpu] {
-                match Renderer::new(kind) {
-                    Ok(mut r) => {
-                        let mut times = Vec::new();
-                        for cam in &cams {
-                            let (_, t) = render_timed(
-                                &mut r,
-                                vol,
-                                &frame_scene(&sc.scene, &s, cam, cfg.viewport),
-                            )?;
-                            times.push(t);
-                        }
-                        backend_timings
-                            .push((r.backend_description(), measure::quantile(&times, 0.5)));
-                    }
-                    Err(e) => eprintln!("backend {kind:?} unavailable: {e}"),
+        let views = Views::new(sc, vol, args.viewpoints, cfg.viewport, ics1);
+        for kind in [BackendKind::Cpu, BackendKind::Gpu] {
+            match Renderer::new(kind) {
+                Ok(mut r) => {
+                    let (t, _) = views.median_frames(&mut r, &sc.scene, &|_| {})?;
+                    backend_timings.push((r.backend_description(), t));
                 }
+                Err(e) => eprintln!("backend {kind:?} unavailable: {e}"),
             }
         }
     }

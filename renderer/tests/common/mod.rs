@@ -93,6 +93,36 @@ pub fn two_lights_chromatic(s: &mut Scene) {
     }
 }
 
+/// Puts the scene's first light behind the volume when `back` (else leaves it in front) and
+/// names the side, for test case names.
+pub fn light_side(s: &mut Scene, back: bool) -> &'static str {
+    if !back {
+        return "front";
+    }
+    if let Some(l) = s.lights.first_mut() {
+        l.direction = [0.3, 0.4, -0.8];
+    }
+    "back"
+}
+
+/// Every backend this machine has: the reference, the CPU path and, where an adapter exists,
+/// the GPU path.
+pub fn backends() -> Vec<Renderer> {
+    let mut b = vec![reference(), cpu()];
+    b.extend(gpu());
+    b
+}
+
+/// The largest absolute difference of two equally long sets of values (linear RGBA images,
+/// light buffers).
+pub fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
+}
+
 pub fn cpu() -> Renderer {
     Renderer::new(BackendKind::Cpu).unwrap()
 }
@@ -119,12 +149,7 @@ pub fn assert_agree(
     assert_valid(&ft, &format!("{name} ({})", test.kind()));
     assert_valid(&fr, &format!("{name} ({})", reference.kind()));
     let d = renderer::metrics::compare(ft.width, ft.height, &ft.rgba, &fr.rgba).unwrap();
-    let linear_max = ft
-        .rgba
-        .iter()
-        .zip(&fr.rgba)
-        .map(|(a, b)| (a - b).abs())
-        .fold(0.0f32, f32::max);
+    let linear_max = max_abs_diff(&ft.rgba, &fr.rgba);
     eprintln!(
         "{name}: mean {:.3}/255 max {:.2}/255 (linear max {linear_max:.1e}) covered {:.2}",
         d.mean_abs * 255.0,

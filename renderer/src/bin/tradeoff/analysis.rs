@@ -63,6 +63,14 @@ pub fn speedup(t_ref: f64, t: f64) -> f64 {
     if t > 0.0 { t_ref / t - 1.0 } else { f64::NAN }
 }
 
+/// The `n = 0` member of a subsample family: PI-ICS for PI-SCS, ICS for SCS.
+pub fn base_method(family: Method) -> Method {
+    match family {
+        Method::PiScs => Method::PiIcs,
+        _ => Method::Ics,
+    }
+}
+
 /// Frame time of the family (SCS or PI-SCS) with `n` subsamples relative to `n = 0`
 /// (ICS / PI-ICS) at the same `d`, fidelity and scene, averaged over the `d` values where both
 /// exist. Index `n` of the result; `None` where nothing was measured.
@@ -72,15 +80,12 @@ pub fn subsample_cost(
     fidelity: Fidelity,
     n_max: u32,
 ) -> Vec<Option<f64>> {
-    let base_method = match family {
-        Method::PiScs => Method::PiIcs,
-        _ => Method::Ics,
-    };
+    let base = base_method(family);
     (0..=n_max)
         .map(|n| {
             let ratios: Vec<f64> = ms
                 .iter()
-                .filter(|b| b.setting.method == base_method && b.setting.fidelity == fidelity)
+                .filter(|b| b.setting.method == base && b.setting.fidelity == fidelity)
                 .filter_map(|b| {
                     if n == 0 {
                         return Some(1.0);
@@ -124,6 +129,22 @@ pub fn default_gain_at_equal_cost(ms: &[Measurement], method: Method) -> Vec<(f6
                 .map(|e_def| (t, e_paper, e_def))
         })
         .collect()
+}
+
+/// Least-squares slope of `y` over `x` of the points `(x, y)`; `None` for fewer than two points
+/// or when every `x` is the same.
+pub fn slope(pts: &[(f64, f64)]) -> Option<f64> {
+    if pts.len() < 2 {
+        return None;
+    }
+    let n = pts.len() as f64;
+    let (mx, my) = (
+        pts.iter().map(|p| p.0).sum::<f64>() / n,
+        pts.iter().map(|p| p.1).sum::<f64>() / n,
+    );
+    let sxx: f64 = pts.iter().map(|p| (p.0 - mx).powi(2)).sum();
+    let sxy: f64 = pts.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum();
+    (sxx > 0.0).then(|| sxy / sxx)
 }
 
 /// Geometric mean of positive values (NaN for none).

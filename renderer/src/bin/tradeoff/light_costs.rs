@@ -4,12 +4,10 @@
 //! with 2, 3 and 4 lights on the viewer's side, and with a second light from behind (two
 //! slicing passes). Median frame time over the viewpoints, same views for every variant.
 
-use crate::grid::Setting;
-use crate::run::{frame_error, median_frames};
-use crate::scenes::StudyScene;
+use crate::analysis::slope;
+use crate::run::{Views, mean_diff};
 use anyhow::Result;
-use protocol::Volume;
-use renderer::{Camera, Frame, Light, LightBuffer, Renderer, Scene};
+use renderer::{Frame, Light, LightBuffer, Renderer, Scene};
 
 /// The extra lights' directions (view space): on the viewer's side, spread around the view axis.
 const EXTRA_FRONT: [[f32; 3]; 3] = [[0.6, -0.2, 0.77], [-0.1, -0.7, 0.7], [0.5, 0.6, 0.6]];
@@ -42,15 +40,9 @@ impl LightCostRow {
     }
 }
 
-/// Measures every variant on one scene at `setting`.
-pub fn run(
-    r: &mut Renderer,
-    scene: &StudyScene,
-    vol: &Volume,
-    cams: &[Camera],
-    viewport: u32,
-    setting: &Setting,
-) -> Result<Vec<LightCostRow>> {
+/// Measures every variant on `views`.
+pub fn run(r: &mut Renderer, views: &Views<'_>) -> Result<Vec<LightCostRow>> {
+    let scene = views.scene;
     let key = Light {
         color: [1.0; 3],
         ..scene.scene.lights.first().copied().unwrap_or_default()
@@ -127,16 +119,12 @@ pub fn run(
     let mut rows = Vec::new();
     let mut base: Option<(f64, Vec<Frame>)> = None;
     for (variant, edit, same_image) in variants {
-        let (t, frames) = median_frames(r, vol, &base_scene, setting, cams, viewport, &*edit)?;
+        let (t, frames) = views.median_frames(r, &base_scene, &*edit)?;
         let (base_s, image_diff) = match &base {
             None => (t, None),
             Some((bt, bf)) => {
                 let diff = if same_image {
-                    let mut sum = 0.0;
-                    for (x, y) in frames.iter().zip(bf) {
-                        sum += frame_error(x, y)?.mean_abs;
-                    }
-                    Some(sum / frames.len().max(1) as f64)
+                    Some(mean_diff(&frames, bf)?)
                 } else {
                     None
                 };
@@ -169,17 +157,7 @@ pub fn per_extra_light(rows: &[LightCostRow]) -> Option<f64> {
         .filter(|r| r.passes == 1 && r.buffer == LightBuffer::Scalar)
         .map(|r| (f64::from(r.lights), r.relative()))
         .collect();
-    if pts.len() < 2 {
-        return None;
-    }
-    let n = pts.len() as f64;
-    let (mx, my) = (
-        pts.iter().map(|p| p.0).sum::<f64>() / n,
-        pts.iter().map(|p| p.1).sum::<f64>() / n,
-    );
-    let sxx: f64 = pts.iter().map(|p| (p.0 - mx).powi(2)).sum();
-    let sxy: f64 = pts.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum();
-    (sxx > 0.0).then(|| sxy / sxx)
+    slope(&pts)
 }
 
 #[cfg(test)]

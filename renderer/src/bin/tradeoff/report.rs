@@ -6,12 +6,12 @@
 //! Every number in it comes from the measurements passed in.
 
 use crate::analysis::{
-    ERROR_LABEL, cheapest_under, default_gain_at_equal_cost, error, geomean, pareto_front, speedup,
-    subsample_cost,
+    ERROR_LABEL, base_method, cheapest_under, default_gain_at_equal_cost, error, geomean,
+    pareto_front, slope, speedup, subsample_cost,
 };
 use crate::grid::{Setting, fidelity_name};
 use crate::light_costs::{LightCostRow, per_extra_light};
-use crate::measure::Measurement;
+use crate::measure::{FrameError, Measurement};
 use crate::savings::SavingRow;
 use crate::stability::StabilityRow;
 use renderer::{Fidelity, Method};
@@ -25,6 +25,19 @@ pub struct RefCheck {
     pub mad: f64,
     pub mad_covered: f64,
     pub max: f64,
+}
+
+impl RefCheck {
+    /// The check `what` on `scene`, with the error `e` it measured.
+    pub fn new(scene: &str, what: String, e: &FrameError) -> RefCheck {
+        RefCheck {
+            scene: scene.to_owned(),
+            what,
+            mad: e.mean_abs,
+            mad_covered: e.mean_abs_covered,
+            max: e.max_abs,
+        }
+    }
 }
 
 /// An image strip written for the report.
@@ -114,11 +127,7 @@ fn find<'a>(
 
 /// The (d, n) grid of the SCS family in a scene: d values and n values present.
 fn scs_axes(ms: &[Measurement], scene: &str, family: Method) -> (Vec<f32>, Vec<u32>) {
-    let base = if family == Method::PiScs {
-        Method::PiIcs
-    } else {
-        Method::Ics
-    };
+    let base = base_method(family);
     let mut ds: Vec<f32> = ms
         .iter()
         .filter(|m| m.scene == scene && (m.setting.method == family || m.setting.method == base))
@@ -147,11 +156,7 @@ fn table_dn(
     fid: Fidelity,
     cell: &dyn Fn(&Measurement) -> String,
 ) {
-    let base = if family == Method::PiScs {
-        Method::PiIcs
-    } else {
-        Method::Ics
-    };
+    let base = base_method(family);
     let (ds, ns) = scs_axes(ms, scene, family);
     let _ = write!(out, "| d \\ n |");
     for n in &ns {
@@ -553,26 +558,20 @@ pub fn render(inp: &ReportInput<'_>) -> String {
         let f = |v: &Option<f64>| v.map_or("—".to_string(), |x| format!("{x:.2}×"));
         let _ = writeln!(o, "| {n} | {} | {} |", f(&sc[n]), f(&pc[n]));
     }
-    let slope = |v: &[Option<f64>]| -> f64 {
+    // Least-squares slope of the relative frame time over n, on the measured n only.
+    let per_subsample = |v: &[Option<f64>]| -> f64 {
         let pts: Vec<(f64, f64)> = v
             .iter()
             .enumerate()
             .filter_map(|(n, x)| x.map(|x| (n as f64, x)))
             .collect();
-        if pts.len() < 2 {
-            return f64::NAN;
-        }
-        let mx = pts.iter().map(|p| p.0).sum::<f64>() / pts.len() as f64;
-        let my = pts.iter().map(|p| p.1).sum::<f64>() / pts.len() as f64;
-        let sxy: f64 = pts.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum();
-        let sxx: f64 = pts.iter().map(|p| (p.0 - mx).powi(2)).sum();
-        sxy / sxx
+        slope(&pts).unwrap_or(f64::NAN)
     };
     let _ = writeln!(
         o,
         "\nLeast-squares cost per extra subsample: SCS {}, PI-SCS {} of the n = 0 frame time.\n",
-        pct(slope(&sc)),
-        pct(slope(&pc))
+        pct(per_subsample(&sc)),
+        pct(per_subsample(&pc))
     );
 
     // Pareto.

@@ -55,26 +55,54 @@ pub fn frame_scene(base: &Scene, s: &Setting, camera: &Camera, viewport: u32) ->
     }
 }
 
-/// The median time and the frames of `base` at `s`, edited by `edit`, over `cams`.
-pub fn median_frames(
-    r: &mut Renderer,
-    vol: &Volume,
-    base: &Scene,
-    s: &Setting,
-    cams: &[Camera],
-    viewport: u32,
-    edit: &dyn Fn(&mut Scene),
-) -> Result<(f64, Vec<Frame>)> {
-    let mut times = Vec::new();
-    let mut frames = Vec::new();
-    for cam in cams {
-        let mut sc = frame_scene(base, s, cam, viewport);
-        edit(&mut sc);
-        let (f, t) = render_timed(r, vol, &sc)?;
-        times.push(t);
-        frames.push(f);
+/// One study scene measured from the same views at one setting, for every variant of it (the
+/// savings, the light costs and the backend comparison).
+pub struct Views<'a> {
+    pub scene: &'a StudyScene,
+    pub vol: &'a Volume,
+    pub cams: Vec<Camera>,
+    /// Viewport edge (pixels, square).
+    pub viewport: u32,
+    pub setting: Setting,
+}
+
+impl<'a> Views<'a> {
+    /// `scene` from `count` of the study's viewpoints around its camera
+    /// ([`crate::grid::viewpoints`]).
+    pub fn new(
+        scene: &'a StudyScene,
+        vol: &'a Volume,
+        count: u32,
+        viewport: u32,
+        setting: Setting,
+    ) -> Views<'a> {
+        Views {
+            scene,
+            vol,
+            cams: crate::grid::viewpoints(&scene.scene.camera, count),
+            viewport,
+            setting,
+        }
     }
-    Ok((crate::measure::quantile(&times, 0.5), frames))
+
+    /// The median time and the frames of `base` at the setting, edited by `edit`, over the views.
+    pub fn median_frames(
+        &self,
+        r: &mut Renderer,
+        base: &Scene,
+        edit: &dyn Fn(&mut Scene),
+    ) -> Result<(f64, Vec<Frame>)> {
+        let mut times = Vec::new();
+        let mut frames = Vec::new();
+        for cam in &self.cams {
+            let mut sc = frame_scene(base, &self.setting, cam, self.viewport);
+            edit(&mut sc);
+            let (f, t) = render_timed(r, self.vol, &sc)?;
+            times.push(t);
+            frames.push(f);
+        }
+        Ok((crate::measure::quantile(&times, 0.5), frames))
+    }
 }
 
 /// Renders and times one frame (wall time of `Renderer::render`).
@@ -222,6 +250,16 @@ pub fn render_references(
 /// Error of `f` against `reference` (both from the same view).
 pub fn frame_error(f: &Frame, reference: &Frame) -> Result<FrameError> {
     Ok(compare(f.width, f.height, &f.rgba, &reference.rgba)?.into())
+}
+
+/// Mean absolute difference (all pixels) of the frames `a` against the frames `b` of the same
+/// views, averaged over the views.
+pub fn mean_diff(a: &[Frame], b: &[Frame]) -> Result<f64> {
+    let mut sum = 0.0;
+    for (x, y) in a.iter().zip(b) {
+        sum += frame_error(x, y)?.mean_abs;
+    }
+    Ok(sum / a.len().max(1) as f64)
 }
 
 /// Measures every setting of `settings` (the reference settings included: their error against

@@ -8,13 +8,10 @@
 //! The pre-integration table cache is measured through the frame statistics (build time of a
 //! new table vs a cached one).
 
-use crate::run::{frame_error, frame_scene, median_frames, render_timed};
-use crate::scenes::StudyScene;
-use anyhow::Result;
-use protocol::Volume;
-use renderer::{Camera, Frame, Method, Renderer, Scene};
-
 use crate::grid::Setting;
+use crate::run::{Views, frame_error, frame_scene, mean_diff, render_timed};
+use anyhow::Result;
+use renderer::{Method, Renderer, Scene};
 
 /// Opacity floor (α_ref per voxel at every scalar) that defeats occupancy skipping.
 pub const OCCUPANCY_DEFEAT_ALPHA: f32 = 1e-5;
@@ -44,23 +41,14 @@ impl SavingRow {
     }
 }
 
-fn mean_diff(a: &[Frame], b: &[Frame]) -> Result<f64> {
-    let mut sum = 0.0;
-    for (x, y) in a.iter().zip(b) {
-        sum += frame_error(x, y)?.mean_abs;
-    }
-    Ok(sum / a.len().max(1) as f64)
-}
-
-/// Measures every choice on one scene at `setting` (ICS family).
-pub fn run(
-    r: &mut Renderer,
-    scene: &StudyScene,
-    vol: &Volume,
-    cams: &[Camera],
-    viewport: u32,
-    setting: &Setting,
-) -> Result<Vec<SavingRow>> {
+/// Measures every choice on `views` (ICS family).
+pub fn run(r: &mut Renderer, views: &Views<'_>) -> Result<Vec<SavingRow>> {
+    let Views {
+        scene,
+        vol,
+        viewport,
+        ..
+    } = *views;
     let base = &scene.scene;
     let mut rows = Vec::new();
     let white = |s: &mut Scene| {
@@ -71,8 +59,8 @@ pub fn run(
             p.extinction = None;
         }
     };
-    let (t_white, f_white) = median_frames(r, vol, base, setting, cams, viewport, &white)?;
-    let (t_rgb, f_rgb) = median_frames(r, vol, base, setting, cams, viewport, &|s: &mut Scene| {
+    let (t_white, f_white) = views.median_frames(r, base, &white)?;
+    let (t_rgb, f_rgb) = views.median_frames(r, base, &|s: &mut Scene| {
         white(s);
         s.rgb_light_buffer = true;
     })?;
@@ -86,10 +74,9 @@ pub fn run(
                one, so the renderer keeps the scalar buffer unless the TF is chromatic"
             .into(),
     });
-    let (t_none, f_none) =
-        median_frames(r, vol, base, setting, cams, viewport, &|s: &mut Scene| {
-            s.lights.clear();
-        })?;
+    let (t_none, f_none) = views.median_frames(r, base, &|s: &mut Scene| {
+        s.lights.clear();
+    })?;
     rows.push(SavingRow {
         scene: scene.name.clone(),
         choice: "no light (ambient only) vs one white light".into(),
@@ -104,7 +91,7 @@ pub fn run(
             p.alpha = p.alpha.max(OCCUPANCY_DEFEAT_ALPHA);
         }
     };
-    let (t_all, f_all) = median_frames(r, vol, base, setting, cams, viewport, &floor)?;
+    let (t_all, f_all) = views.median_frames(r, base, &floor)?;
     rows.push(SavingRow {
         scene: scene.name.clone(),
         choice: "occupancy-based slice skipping vs every slab occupied".into(),
@@ -121,8 +108,9 @@ pub fn run(
         ),
     });
     // Pre-integration table: a new Δ forces a rebuild; the same Δ is cached.
-    let pi = Setting::new(Method::PiIcs, setting.d * 1.01, 0, setting.fidelity);
-    let cam = cams.first().copied().unwrap_or_default();
+    let s = views.setting;
+    let pi = Setting::new(Method::PiIcs, s.d * 1.01, 0, s.fidelity);
+    let cam = views.cams.first().copied().unwrap_or_default();
     let (f_new, t_new) = render_timed(r, vol, &frame_scene(base, &pi, &cam, viewport))?;
     let (f_cached, t_cached) = render_timed(r, vol, &frame_scene(base, &pi, &cam, viewport))?;
     rows.push(SavingRow {

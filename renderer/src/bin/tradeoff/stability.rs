@@ -26,6 +26,24 @@ pub struct StabilityRow {
     pub note: String,
 }
 
+impl StabilityRow {
+    /// A row without a frame to measure (refused, or failed to render): `ok` says whether that
+    /// was right, `note` what happened.
+    fn without_frame(parameter: &str, value: &str, ok: bool, note: String) -> StabilityRow {
+        StabilityRow {
+            parameter: parameter.into(),
+            value: value.into(),
+            reference: String::new(),
+            ok,
+            non_finite: None,
+            min: 0.0,
+            max: 0.0,
+            error: None,
+            note,
+        }
+    }
+}
+
 /// Sizes of the stability runs (small: a row must not take more than a few seconds).
 #[derive(Debug, Clone, Copy)]
 pub struct StabilityConfig {
@@ -73,17 +91,12 @@ impl Ctx<'_> {
         let (f, _) = match render_timed(self.r, vol, scene) {
             Ok(x) => x,
             Err(e) => {
-                self.rows.push(StabilityRow {
-                    parameter: parameter.into(),
-                    value: value.into(),
-                    non_finite: None,
-                    min: 0.0,
-                    max: 0.0,
-                    error: None,
-                    reference: String::new(),
-                    ok: false,
-                    note: format!("unexpected error: {e:#}"),
-                });
+                self.rows.push(StabilityRow::without_frame(
+                    parameter,
+                    value,
+                    false,
+                    format!("unexpected error: {e:#}"),
+                ));
                 return Ok(None);
             }
         };
@@ -116,17 +129,8 @@ impl Ctx<'_> {
             Ok(_) => (false, "rendered, but should have been refused".to_string()),
             Err(e) => (true, format!("refused: {e}")),
         };
-        self.rows.push(StabilityRow {
-            parameter: parameter.into(),
-            value: value.into(),
-            non_finite: None,
-            min: 0.0,
-            max: 0.0,
-            error: None,
-            reference: String::new(),
-            ok,
-            note,
-        });
+        self.rows
+            .push(StabilityRow::without_frame(parameter, value, ok, note));
     }
 }
 
@@ -134,6 +138,10 @@ fn with(s: &Scene, f: impl FnOnce(&mut Scene)) -> Scene {
     let mut s = s.clone();
     f(&mut s);
     s
+}
+
+fn with_viewport(s: &Scene, width: u32, height: u32) -> Scene {
+    with(s, |s| s.viewport = Viewport { width, height })
 }
 
 fn light_at(angle_deg: f32, back: bool) -> Light {
@@ -360,40 +368,17 @@ pub fn run(r: &mut Renderer, sphere: &Volume, cfg: &StabilityConfig) -> Result<V
             row.note = format!("{} non-finite voxels sanitised", f.stats.non_finite_voxels);
         }
     }
-    // Viewports.
-    let one = with(&base, |s| {
-        s.viewport = Viewport {
-            width: 1,
-            height: 1,
-        }
-    });
+    // Viewports: 1×1, and too wide for the renderer (and for the device where its limit is lower).
+    let one = with_viewport(&base, 1, 1);
     c.row("viewport", "1×1", sphere, &one, None, "")?;
-    let over = with(&base, |s| {
-        s.viewport = Viewport {
-            width: MAX_VIEWPORT + 1,
-            height: 1,
-        }
-    });
-    c.refused(
-        "viewport",
-        &format!("{}×1", MAX_VIEWPORT + 1),
-        sphere,
-        &over,
-    );
+    let mut too_wide = vec![("viewport", MAX_VIEWPORT + 1)];
     let max_vp = c.r.max_viewport();
     if max_vp < MAX_VIEWPORT {
-        let over_dev = with(&base, |s| {
-            s.viewport = Viewport {
-                width: max_vp + 1,
-                height: 1,
-            }
-        });
-        c.refused(
-            "viewport over the device limit",
-            &format!("{}×1", max_vp + 1),
-            sphere,
-            &over_dev,
-        );
+        too_wide.push(("viewport over the device limit", max_vp + 1));
+    }
+    for (parameter, width) in too_wide {
+        let s = with_viewport(&base, width, 1);
+        c.refused(parameter, &format!("{width}×1"), sphere, &s);
     }
     Ok(c.rows)
 }
