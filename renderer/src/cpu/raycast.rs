@@ -71,13 +71,21 @@ pub(super) fn raycast<T: Voxel>(ctx: &Ctx<'_, T>, band: &mut Band) {
             'ray: while j0 < e && t >= eps {
                 let len = (e - j0).min(RAY_CHUNK) as usize;
                 cls.eye(line, j0, len, 0, ch);
-                if phong && !lights.is_empty() {
+                // Gradients only over the chunk's visible samples (none in empty space).
+                let visible = (phong && !lights.is_empty())
+                    .then(|| {
+                        let q0 = ch.a[..len].iter().position(|&a| a > 0.0)?;
+                        let q1 = ch.a[..len].iter().rposition(|&a| a > 0.0)?;
+                        Some((q0, q1 + 1 - q0))
+                    })
+                    .flatten();
+                if let Some((q0, n)) = visible {
                     // Central differences of the raw scalar along each index axis.
                     for ax in 0..3 {
                         for (o, sign) in [(0usize, 1.0f32), (1, -1.0)] {
                             let mut l = line;
                             l.a[ax] += sign;
-                            cls.values(l, j0, len, 0, &mut values[2 * ax + o]);
+                            cls.values(l, j0 + q0 as u32, n, q0, &mut values[2 * ax + o]);
                         }
                     }
                 }
