@@ -117,15 +117,17 @@ impl TfTable {
     fn coord(&self, s: f64) -> (usize, f64) {
         let k = self.entries.len();
         let x = s.clamp(0.0, 1.0) * (k - 1) as f64;
-        let i = (x.floor() as usize).min(k - 2);
+        let i = (x as usize).min(k - 2);
         (i, x - i as f64)
     }
 
     /// Whether any scalar in `[lo, hi]` has τ > 0 (conservative: includes the bracketing entries).
     pub fn any_opaque(&self, lo: f64, hi: f64) -> bool {
         let k = self.entries.len();
-        let i0 = (lo.clamp(0.0, 1.0) * (k - 1) as f64).floor() as usize;
-        let i1 = ((hi.clamp(0.0, 1.0) * (k - 1) as f64).ceil() as usize).min(k - 1);
+        // Non-negative: truncation is the floor (and no call into libm on the hot paths).
+        let i0 = (lo.clamp(0.0, 1.0) * (k - 1) as f64) as usize;
+        let x1 = hi.clamp(0.0, 1.0) * (k - 1) as f64;
+        let i1 = ((x1 as usize) + usize::from(((x1 as usize) as f64) < x1)).min(k - 1);
         self.occupied_prefix[i1 + 1] > self.occupied_prefix[i0]
     }
 

@@ -230,11 +230,14 @@ fn bilinear(data: &[[f32; 4]], k: usize, xf: f32, xb: f32) -> [f32; 4] {
     let (fx, fy) = (x - i as f32, y - j as f32);
     let r0 = &data[j * k + i..j * k + i + 2];
     let r1 = &data[(j + 1) * k + i..(j + 1) * k + i + 2];
-    std::array::from_fn(|c| {
+    // Written out rather than `array::from_fn`, whose closure the compiler left out of line
+    // in the pre-integrated loops.
+    let at = |c: usize| {
         let top = r0[0][c] + fx * (r0[1][c] - r0[0][c]);
         let bot = r1[0][c] + fx * (r1[1][c] - r1[0][c]);
         top + fy * (bot - top)
-    })
+    };
+    [at(0), at(1), at(2), at(3)]
 }
 
 #[cfg(test)]
