@@ -312,6 +312,14 @@ impl Renderer {
         }
     }
 
+    /// The CPU path's segment-end skipping in the pre-integrated methods
+    /// ([`cpu::CpuBackend::set_segment_skipping`]); other backends ignore it.
+    pub fn set_cpu_segment_skipping(&mut self, on: bool) {
+        if let Backend::Cpu(c) = &mut self.backend {
+            c.set_segment_skipping(on);
+        }
+    }
+
     /// Keep a copy of the last light buffer of each frame (tests and diagnostics; costs a
     /// readback on the GPU).
     pub fn set_light_readback(&mut self, on: bool) {

@@ -784,7 +784,17 @@ pub struct Occupancy {
     pub bricks: [u32; 3],
     /// `bricks[0]·bricks[1]·bricks[2]` flags, x fastest.
     pub occupied: Vec<bool>,
+    /// Per brick (x fastest): whether every pre-integrated segment of at most one brick edge
+    /// ([`SEGMENT_FREE_LENGTH`]) with an end in the brick is transparent, because the hull of
+    /// the scalar ranges of the brick and its 26 neighbours is. A backend may leave the value of
+    /// such an end unsampled and take its segments as transparent without changing the image.
+    pub segment_free: Vec<bool>,
 }
+
+/// The longest pre-integrated segment (index units) for which [`Occupancy::segment_free`]
+/// holds: its two ends' base voxels then lie in the same or neighbouring bricks (with room for
+/// the rounding of positions).
+pub const SEGMENT_FREE_LENGTH: f64 = BRICK as f64 - 0.01;
 
 impl Occupancy {
     /// Whether samples with base voxel `(x, y, z)` may have τ > 0.
@@ -908,6 +918,28 @@ fn brick_ranges(volume: &Volume) -> ([u32; 3], Vec<[f32; 2]>) {
     }
 }
 
+/// Per brick (x fastest, `nb` bricks per axis): the hull of its and its 26 neighbours' scalar
+/// ranges (a separable min/max over three bricks per axis).
+fn dilate(nb: [u32; 3], ranges: &[[f32; 2]]) -> Vec<[f32; 2]> {
+    let n = nb.map(|v| v as usize);
+    let stride = [1, n[0], n[0] * n[1]];
+    let mut cur = ranges.to_vec();
+    for ax in 0..3 {
+        let prev = cur.clone();
+        for (i, r) in cur.iter_mut().enumerate() {
+            let c = i / stride[ax] % n[ax];
+            for nbh in [c.wrapping_sub(1), c + 1] {
+                if nbh < n[ax] {
+                    let o = prev[i - c * stride[ax] + nbh * stride[ax]];
+                    r[0] = r[0].min(o[0]);
+                    r[1] = r[1].max(o[1]);
+                }
+            }
+        }
+    }
+    cur
+}
+
 /// The per-brick occupancy under `tf`, and the depth intervals `[z_min, z_max]` (view space)
 /// of the occupied bricks clipped to the box.
 fn occupancy(
@@ -922,6 +954,10 @@ fn occupancy(
     let occupied: Vec<bool> = ranges
         .iter()
         .map(|r| tf.any_opaque(f64::from(r[0]), f64::from(r[1])))
+        .collect();
+    let segment_free = dilate(nb, &ranges)
+        .iter()
+        .map(|r| !tf.any_opaque(f64::from(r[0]), f64::from(r[1])))
         .collect();
     let mut out = Vec::with_capacity(occupied.iter().filter(|&&o| o).count());
     for bz in 0..nb[2] {
@@ -970,6 +1006,7 @@ fn occupancy(
         Occupancy {
             bricks: nb,
             occupied,
+            segment_free,
         },
         out,
     )
@@ -1171,6 +1208,53 @@ mod tests {
             ..sharp
         };
         assert!(!plan(&vol, &off).pipeline.empty_space_skipping);
+    }
+
+    /// A brick is segment-free exactly when the hull of its and its 26 neighbours' ranges is
+    /// transparent: next to a bright blob an empty brick is not (a segment may reach into the
+    /// blob), two bricks away it is.
+    #[test]
+    fn segment_free_bricks_are_those_whose_neighbourhood_is_transparent() {
+        let dims = [40u32, 24, 24];
+        let mut data = vec![0u8; (dims[0] * dims[1] * dims[2]) as usize];
+        let vol0 = Volume::new(dims, Voxels::U8(data.clone())).unwrap();
+        for z in 10..13 {
+            for y in 10..13 {
+                for x in 19..22 {
+                    data[vol0.index(x, y, z)] = 255;
+                }
+            }
+        }
+        let vol = Volume::new(dims, Voxels::U8(data)).unwrap();
+        let tf = TfTable::new(&TransferFunction::preset("sharp").unwrap());
+        let (occ, _) = occupancy(&vol, &tf, [0.0; 3], [39.0, 23.0, 23.0], |p| p[2]);
+        let (nb, ranges) = brick_ranges(&vol);
+        let at =
+            |b: [i64; 3]| (b[0] + i64::from(nb[0]) * (b[1] + i64::from(nb[1]) * b[2])) as usize;
+        for bz in 0..i64::from(nb[2]) {
+            for by in 0..i64::from(nb[1]) {
+                for bx in 0..i64::from(nb[0]) {
+                    let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
+                    for dz in -1..=1 {
+                        for dy in -1..=1 {
+                            for dx in -1..=1 {
+                                let n = [bx + dx, by + dy, bz + dz];
+                                if (0..3).all(|a| (0..i64::from(nb[a])).contains(&n[a])) {
+                                    lo = lo.min(ranges[at(n)][0]);
+                                    hi = hi.max(ranges[at(n)][1]);
+                                }
+                            }
+                        }
+                    }
+                    let free = !tf.any_opaque(f64::from(lo), f64::from(hi));
+                    assert_eq!(occ.segment_free[at([bx, by, bz])], free, "{bx} {by} {bz}");
+                }
+            }
+        }
+        // The blob sits in brick (2, 1, 1); (3, 1, 1) is empty but next to it, (4, 1, 1) is not.
+        assert!(occ.occupied[at([2, 1, 1])]);
+        assert!(!occ.occupied[at([3, 1, 1])] && !occ.segment_free[at([3, 1, 1])]);
+        assert!(occ.segment_free[at([4, 1, 1])]);
     }
 
     #[test]

@@ -7,7 +7,7 @@ mod common;
 use common::*;
 use protocol::{Volume, Voxels};
 use renderer::metrics::compare;
-use renderer::{Camera, Light, Method, Renderer, Scene, TransferFunction};
+use renderer::{Camera, Fidelity, Light, Method, Renderer, Scene, TransferFunction};
 
 #[test]
 fn scs_with_zero_subsamples_equals_ics() {
@@ -92,6 +92,49 @@ fn empty_space_skipping_is_exact_and_cheaper() {
                 d < 2e-5,
                 "{} {method}: skipping changed the image by {d}",
                 r.backend_description()
+            );
+        }
+    }
+}
+
+/// The CPU path's pre-integrated methods leave segment ends in segment-free bricks unsampled:
+/// the image is bit-identical to sampling them, for both fidelity modes, light from either
+/// side, several lights and perspective.
+#[test]
+fn segment_skipping_is_exact() {
+    // A ball in empty space: the corners are far from it.
+    let vol = field(48, |p| {
+        let d = ((p[0] - 0.5).powi(2) + (p[1] - 0.55).powi(2) + (p[2] - 0.5).powi(2)).sqrt();
+        (1.0 - (d - 0.2) * 10.0).clamp(0.0, 1.0)
+    });
+    let mut c = cpu();
+    for method in [Method::PiIcs, Method::PiScs] {
+        for (fidelity, back, persp) in [
+            (Fidelity::Default, false, false),
+            (Fidelity::Paper, true, false),
+            (Fidelity::Default, true, true),
+        ] {
+            let mut s = scene(method, "sharp", 40);
+            s.slice_distance = 0.75;
+            s.subsamples = 2;
+            s.fidelity = fidelity;
+            let side = light_side(&mut s, back);
+            if persp {
+                s.camera.projection = renderer::Projection::Perspective;
+                s.camera.distance = 2.5;
+                two_lights_chromatic(&mut s);
+            }
+            // The scene has segment-free bricks.
+            let tf = renderer::tf_table::TfTable::new(&s.transfer_function);
+            let plan = renderer::plan::FramePlan::new(&vol, &s, &tf).unwrap();
+            assert!(plan.occupancy.segment_free.contains(&true));
+            c.set_cpu_segment_skipping(true);
+            let on = render(&mut c, &vol, &s);
+            c.set_cpu_segment_skipping(false);
+            let off = render(&mut c, &vol, &s);
+            assert_eq!(
+                on.rgba, off.rgba,
+                "{method} {fidelity:?} {side} perspective={persp}: segment skipping changed the image"
             );
         }
     }

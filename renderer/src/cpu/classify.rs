@@ -194,12 +194,36 @@ impl<T: Voxel> Classifier<'_, T> {
             // SAFETY: as in `eye`.
             #[allow(unsafe_code)]
             unsafe {
-                avx2::values(self, line, k0, n, off, out)
+                avx2::values::<T, false>(self, line, k0, n, off, out)
             };
             return;
         }
         for j in 0..n {
             out[off + j] = self.vol.trilinear(line.at((k0 + j as u32) as f32));
+        }
+    }
+
+    /// [`Classifier::values`] for the ends of pre-integrated segments: with `skip`, NaN for the
+    /// samples in bricks the sampler's mask marks (the segment-free bricks,
+    /// [`crate::plan::Occupancy::segment_free`]), whose segments are transparent.
+    #[inline]
+    pub fn segment_values(
+        &self,
+        line: Line,
+        k0: u32,
+        n: usize,
+        off: usize,
+        out: &mut [f32; CHUNK_LEN],
+    ) {
+        assert!(off + n <= CHUNK);
+        avx2_or_scalar!(self, values(line, k0, n, off, out));
+        for j in 0..n {
+            let p = line.at((k0 + j as u32) as f32);
+            out[off + j] = if self.skip {
+                self.vol.sample(p).unwrap_or(f32::NAN)
+            } else {
+                self.vol.trilinear(p)
+            };
         }
     }
 }
@@ -560,8 +584,9 @@ mod avx2 {
         }
     }
 
+    /// Raw values; with `SKIP`, NaN in the bricks the sampler's mask marks.
     #[target_feature(enable = "avx2,fma")]
-    pub(super) fn values<T: Voxel>(
+    pub(super) fn values<T: Voxel, const SKIP: bool>(
         c: &Classifier<'_, T>,
         line: Line,
         k0: u32,
@@ -569,10 +594,19 @@ mod avx2 {
         off: usize,
         out: &mut [f32; super::CHUNK_LEN],
     ) {
+        let nan = _mm256_set1_ps(f32::NAN);
         let mut j = 0;
         while j < n {
-            let (l, _) = positions(c, line, k0, j);
-            let v = trilinear(c, &l);
+            let v = if SKIP {
+                let (l, m) = lanes::<T, true>(c, line, k0, j, n);
+                if _mm256_movemask_ps(m) == 0 {
+                    nan
+                } else {
+                    _mm256_blendv_ps(nan, trilinear(c, &l), m)
+                }
+            } else {
+                trilinear(c, &positions(c, line, k0, j).0)
+            };
             // SAFETY: off + j + 8 < CHUNK_LEN as in `eye`.
             unsafe { _mm256_storeu_ps(out.as_mut_ptr().add(off + j), v) };
             j += 8;

@@ -214,7 +214,8 @@ fn row<T: Voxel, const PI: bool, const FTB: bool, const PERSP: bool>(
             let (s_off, e_off) = ((s - c0) as usize, (e - c0) as usize);
             if PI {
                 if s < e {
-                    cls.values(lines[i], s, e_off - s_off, s_off, &mut values[i]);
+                    ctx.seg
+                        .segment_values(lines[i], s, e_off - s_off, s_off, &mut values[i]);
                 }
             } else if i <= n {
                 let ch = &mut chunks[i];
@@ -291,11 +292,15 @@ fn row<T: Voxel, const PI: bool, const FTB: bool, const PERSP: bool>(
                     };
                     let b = nxt.unwrap_or(a);
                     cur = nxt;
-                    // A segment whose scalar range is transparent under the TF integrates to 0.
-                    if !ctx.tf.any_opaque(
-                        f64::from(a.min(b) * ctx.to_unit),
-                        f64::from(a.max(b) * ctx.to_unit),
-                    ) {
+                    // A segment with an end in a segment-free brick (NaN), or whose scalar
+                    // range is transparent under the TF, integrates to 0.
+                    if a.is_nan()
+                        || b.is_nan()
+                        || !ctx.tf.any_opaque(
+                            f64::from(a.min(b) * ctx.to_unit),
+                            f64::from(a.max(b) * ctx.to_unit),
+                        )
+                    {
                         continue;
                     }
                     let (sf, sb) = if FTB { (a, b) } else { (b, a) };

@@ -211,7 +211,7 @@ pub(super) fn light_attenuate<T: Voxel>(
                 for i in 0..count {
                     let (s, e) = (sp[i].0.clamp(c0, c1), sp[i].1.clamp(c0, c1));
                     if s < e {
-                        cls.values(
+                        ctx.seg.segment_values(
                             lines[i],
                             s,
                             (e - s) as usize,
@@ -229,8 +229,12 @@ pub(super) fn light_attenuate<T: Voxel>(
                         if let Some(a) = cur {
                             let b = nxt.unwrap_or(a);
                             let (lo, hi) = (a.min(b) * ctx.to_unit, a.max(b) * ctx.to_unit);
-                            // Transparent scalar range: the segment's optical depth is 0.
-                            if ctx.tf.any_opaque(f64::from(lo), f64::from(hi)) {
+                            // An end in a segment-free brick (NaN) or a transparent scalar
+                            // range: the segment's optical depth is 0.
+                            if !a.is_nan()
+                                && !b.is_nan()
+                                && ctx.tf.any_opaque(f64::from(lo), f64::from(hi))
+                            {
                                 let (sf, sb) = if ctx.ftb { (a, b) } else { (b, a) };
                                 if own {
                                     let e = preintegrated_light(pt, sf * to_pi, sb * to_pi);

@@ -33,10 +33,10 @@ mod sampler;
 mod tables;
 
 pub use classify::{CHUNK, Classifier, EyeChunk, Isa, Line};
-pub use sampler::{Sampler, Voxel, occupancy_mask, span};
+pub use sampler::{Sampler, Voxel, occupancy_mask, segment_mask, span};
 pub use tables::{SEGMENT_TABLE_SIZE, SegmentTables, exp_neg, preintegrated};
 
-use crate::plan::{FramePlan, Pass, Step};
+use crate::plan::{FramePlan, Pass, SEGMENT_FREE_LENGTH, Step};
 use crate::preintegration::PreintegrationTable;
 use crate::reference::binomial;
 use crate::scene::{Fidelity, MAX_LIGHTS, MAX_SUBSAMPLES};
@@ -276,8 +276,11 @@ pub struct CpuBackend {
     weights: Vec<Vec<f32>>,
     /// The frame's occupancy as the mask the samplers read.
     occupancy: Vec<i32>,
+    /// Pre-integrated frames: the segment-free bricks as a mask ([`segment_mask`]).
+    segments: Vec<i32>,
     isa: Isa,
     stage_timing: bool,
+    segment_skipping: bool,
 }
 
 /// How the eye samples of a slab are lit.
@@ -356,11 +359,39 @@ impl LightCtx {
 }
 
 /// Everything a band reads and nobody writes during a pass.
+/// Whether a pre-integrated frame may leave the ends of its segments in segment-free bricks
+/// unsampled: some brick is, and every segment (eye and light, in index space) is at most
+/// [`SEGMENT_FREE_LENGTH`] long.
+fn segments_may_skip(plan: &FramePlan) -> bool {
+    if !plan.occupancy.segment_free.contains(&true) {
+        return false;
+    }
+    let step = plan.d / f64::from(plan.n_sub + 1);
+    let v = &plan.view;
+    // A perspective ray crosses the slab planes obliquely, at most at the viewport's corner.
+    let eye = if v.perspective {
+        let corner = v.pixel * 0.5 * f64::from(v.width).hypot(f64::from(v.height));
+        step * (1.0 + (corner / v.cam_dist).powi(2)).sqrt()
+    } else {
+        step
+    };
+    let light = plan
+        .passes
+        .iter()
+        .flat_map(|p| &p.lights)
+        .map(|l| step / l.dir[2].abs())
+        .fold(0.0, f64::max);
+    eye.max(light) <= SEGMENT_FREE_LENGTH
+}
+
 struct Ctx<'a, T> {
     plan: &'a FramePlan,
     pass: &'a Pass,
     tf: &'a TfTable,
     cls: Classifier<'a, T>,
+    /// The pre-integrated segment ends' classifier: with `skip`, its sampler reads the
+    /// segment-free bricks ([`Classifier::segment_values`]).
+    seg: Classifier<'a, T>,
     /// Raw voxel value → pre-integration table coordinate.
     to_pi: f32,
     /// Raw voxel value → normalised scalar in [0, 1].
@@ -394,8 +425,10 @@ impl Default for CpuBackend {
             sanitized: Vec::new(),
             weights: Vec::new(),
             occupancy: Vec::new(),
+            segments: Vec::new(),
             isa: Isa::detect(),
             stage_timing: false,
+            segment_skipping: true,
         }
     }
 }
@@ -414,6 +447,13 @@ impl CpuBackend {
     /// without it).
     pub fn set_isa(&mut self, isa: Isa) {
         self.isa = if isa == Isa::Avx2 { Isa::detect() } else { isa };
+    }
+
+    /// Whether pre-integrated frames leave segment ends in segment-free bricks unsampled
+    /// (default on; the image is the same either way, which the tests check, and the benchmark
+    /// measures the difference).
+    pub fn set_segment_skipping(&mut self, on: bool) {
+        self.segment_skipping = on;
     }
 
     /// Measure the time of each stage (a clock read per band and stage; the benchmark turns it
@@ -498,11 +538,17 @@ impl CpuBackend {
         let t_up = Instant::now();
         let mut non_finite = 0;
         let mut occ = std::mem::take(&mut self.occupancy);
+        let mut seg = std::mem::take(&mut self.segments);
+        let skip = plan.pipeline.empty_space_skipping;
+        let seg_skip = skip && self.segment_skipping && pi.is_some() && segments_may_skip(plan);
         if fresh {
             occupancy_mask(&plan.occupancy, &mut occ);
+            if seg_skip {
+                segment_mask(&plan.occupancy, &mut seg);
+            }
         }
+        let segments = seg_skip.then_some(&seg[..]);
         let bricks = plan.occupancy.bricks;
-        let skip = plan.pipeline.empty_space_skipping;
         // The frame over voxels `v` whose largest raw value is `max`.
         macro_rules! run {
             ($v:expr, $max:expr) => {
@@ -511,6 +557,7 @@ impl CpuBackend {
                     tf,
                     Sampler::new(volume.dims, $v, bricks, &occ),
                     skip,
+                    segments,
                     $max,
                     pi,
                     light_readback,
@@ -547,6 +594,7 @@ impl CpuBackend {
             }
         };
         self.occupancy = occ;
+        self.segments = seg;
         if fresh {
             cursor.non_finite = non_finite;
         }
@@ -567,6 +615,7 @@ impl CpuBackend {
         tf: &TfTable,
         vol: Sampler<'_, T>,
         skip: bool,
+        segments: Option<&[i32]>,
         raw_max: f32,
         pi: Option<&PreintegrationTable>,
         light_readback: bool,
@@ -654,6 +703,13 @@ impl CpuBackend {
                     to_table,
                     isa: self.isa,
                     skip,
+                },
+                seg: Classifier {
+                    vol: segments.map_or(vol, |m| vol.with_mask(m)),
+                    tables,
+                    to_table,
+                    isa: self.isa,
+                    skip: segments.is_some(),
                 },
                 to_pi,
                 to_unit: 1.0 / raw_max,

@@ -9,6 +9,13 @@ pub fn occupancy_mask(occ: &Occupancy, out: &mut Vec<i32>) {
     out.extend(occ.occupied.iter().map(|&o| if o { -1 } else { 0 }));
 }
 
+/// The segment-free bricks ([`Occupancy::segment_free`]) as a mask of the same kind (0 where
+/// a pre-integrated segment end need not be sampled, −1 elsewhere), into `out`.
+pub fn segment_mask(occ: &Occupancy, out: &mut Vec<i32>) {
+    out.clear();
+    out.extend(occ.segment_free.iter().map(|&f| if f { 0 } else { -1 }));
+}
+
 /// The storage types the SIMD kernels gather from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum VoxelKind {
@@ -91,6 +98,11 @@ impl<'a, T: Voxel> Sampler<'a, T> {
             row,
             plane,
         }
+    }
+
+    /// The same sampler reading brick mask `occupied` (of the same bricks).
+    pub fn with_mask(self, occupied: &'a [i32]) -> Sampler<'a, T> {
+        Sampler { occupied, ..self }
     }
 
     /// The sample at index-space `p`, as a texture with clamp-to-edge gives it. Clamping the
