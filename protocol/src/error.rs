@@ -25,6 +25,19 @@ pub enum DecodeError {
     Checksum { expected: u64, actual: u64 },
 }
 
+impl DecodeError {
+    /// A short, stable key of the kind of error, without its details (the server's per-reason
+    /// counters and metrics use it).
+    pub fn key(&self) -> &'static str {
+        match self {
+            DecodeError::Invalid(_) => "invalid",
+            DecodeError::Unsupported(_) => "unsupported",
+            DecodeError::LimitExceeded { .. } => "limit_exceeded",
+            DecodeError::Checksum { .. } => "checksum",
+        }
+    }
+}
+
 /// Why a message could not be encoded (a value the wire format cannot carry).
 #[derive(Debug, Error, Clone, PartialEq, Eq)]
 pub enum EncodeError {

@@ -617,7 +617,7 @@ fn malformed_image_contents() {
         ),
     ] {
         let e = one(&raw.v1()).unwrap_err();
-        assert_eq!(common::error_kind(&e), kind, "{what}: {e}");
+        assert_eq!(e.key(), kind, "{what}: {e}");
     }
     let mut truncated = vec![0u8; 40];
     // Version 1, 1 component, u8, little-endian, RAS, then 34 of the 66 remaining header bytes.

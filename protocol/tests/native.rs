@@ -499,7 +499,7 @@ fn unsupported_version_kind_and_flags() {
         (Raw::small_with(|r| r.frame = 3), "invalid"),
     ] {
         let e = one(&raw.bytes()).unwrap_err();
-        assert_eq!(common::error_kind(&e), kind, "{e}");
+        assert_eq!(e.key(), kind, "{e}");
     }
 }
 

@@ -57,16 +57,6 @@ pub const REFUSED_MEMORY: &str = "memory_budget";
 /// Reject reason of a message for a stream its sender may not send (counted server-wide).
 pub const REFUSED_STREAM: &str = "stream_not_allowed";
 
-/// Short, stable key of a decode error for the per-reason counters.
-pub fn reason_key(e: &DecodeError) -> &'static str {
-    match e {
-        DecodeError::Invalid(_) => "invalid",
-        DecodeError::Unsupported(_) => "unsupported",
-        DecodeError::LimitExceeded { .. } => "limit_exceeded",
-        DecodeError::Checksum { .. } => "checksum",
-    }
-}
-
 /// The stream a volume belongs to: its own name, or [`DEFAULT_STREAM`].
 fn stream_name(v: &Volume) -> String {
     named(&v.stream).to_owned()
@@ -91,7 +81,7 @@ fn skip_bad_message(
 ) -> Result<(), IngestError> {
     shared
         .registry
-        .reject(stream, e.decode_error().map_or("io", reason_key));
+        .reject(stream, e.decode_error().map_or("io", DecodeError::key));
     if !e.is_recoverable() {
         return Err(IngestError::Fatal(e.to_string()));
     }

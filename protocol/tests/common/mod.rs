@@ -6,7 +6,7 @@
 use std::path::PathBuf;
 
 use proptest::prelude::*;
-use protocol::{CoordinateFrame, DecodeError, ScalarType, Volume, Voxels};
+use protocol::{CoordinateFrame, ScalarType, Volume, Voxels};
 
 /// `n` voxels of a random scalar type (u8, u16 or f32 in [-1, 2)).
 pub fn arb_voxels(n: usize) -> BoxedStrategy<Voxels> {
@@ -21,17 +21,6 @@ pub fn arb_voxels(n: usize) -> BoxedStrategy<Voxels> {
 /// Small dimensions (at most 4 × 4 × 3 voxels).
 pub fn arb_dims() -> impl Strategy<Value = [u32; 3]> {
     (1u32..5, 1u32..5, 1u32..4).prop_map(|(x, y, z)| [x, y, z])
-}
-
-/// Which variant of [`DecodeError`] `e` is, without its details: what a table of malformed
-/// messages expects of each.
-pub fn error_kind(e: &DecodeError) -> &'static str {
-    match e {
-        DecodeError::Invalid(_) => "invalid",
-        DecodeError::Unsupported(_) => "unsupported",
-        DecodeError::LimitExceeded { .. } => "limit exceeded",
-        DecodeError::Checksum { .. } => "checksum",
-    }
 }
 
 pub fn coordinate_frame(lps: bool) -> CoordinateFrame {
