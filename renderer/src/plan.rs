@@ -571,10 +571,13 @@ impl FramePlan {
         // Occupancy: bricks with τ > 0 somewhere → occupied depth intervals. Skipping is part
         // of the frame only where some brick is empty under the TF.
         let (mut occ, mut intervals) =
-            occupancy(volume, tf, box_lo, box_hi, |p| dot(idx_to_world(p), v));
+            occupancy(volume, tf, method.is_preintegrated(), box_lo, box_hi, |p| {
+                dot(idx_to_world(p), v)
+            });
         let skipping = scene.empty_space_skipping && occ.occupied.iter().any(|&o| !o);
         if !skipping {
             occ.occupied.fill(true);
+            occ.segment_free.fill(false);
         }
         intervals.sort_by(|a, b| a.0.total_cmp(&b.0));
         let mut occupied = vec![!scene.empty_space_skipping; n_slabs as usize];
@@ -784,7 +787,8 @@ pub struct Occupancy {
     pub bricks: [u32; 3],
     /// `bricks[0]·bricks[1]·bricks[2]` flags, x fastest.
     pub occupied: Vec<bool>,
-    /// Per brick (x fastest): whether every pre-integrated segment of at most one brick edge
+    /// Pre-integrated frames with skipping, per brick (x fastest; empty otherwise): whether
+    /// every pre-integrated segment of at most one brick edge
     /// ([`SEGMENT_FREE_LENGTH`]) with an end in the brick is transparent, because the hull of
     /// the scalar ranges of the brick and its 26 neighbours is. A backend may leave the value of
     /// such an end unsampled and take its segments as transparent without changing the image.
@@ -940,11 +944,13 @@ fn dilate(nb: [u32; 3], ranges: &[[f32; 2]]) -> Vec<[f32; 2]> {
     cur
 }
 
-/// The per-brick occupancy under `tf`, and the depth intervals `[z_min, z_max]` (view space)
+/// The per-brick occupancy under `tf` (with the segment-free bricks when `segments`: a
+/// pre-integrated method), and the depth intervals `[z_min, z_max]` (view space)
 /// of the occupied bricks clipped to the box.
 fn occupancy(
     volume: &Volume,
     tf: &TfTable,
+    segments: bool,
     box_lo: [f64; 3],
     box_hi: [f64; 3],
     depth: impl Fn([f64; 3]) -> f64,
@@ -955,10 +961,14 @@ fn occupancy(
         .iter()
         .map(|r| tf.any_opaque(f64::from(r[0]), f64::from(r[1])))
         .collect();
-    let segment_free = dilate(nb, &ranges)
-        .iter()
-        .map(|r| !tf.any_opaque(f64::from(r[0]), f64::from(r[1])))
-        .collect();
+    let segment_free = if segments {
+        dilate(nb, &ranges)
+            .iter()
+            .map(|r| !tf.any_opaque(f64::from(r[0]), f64::from(r[1])))
+            .collect()
+    } else {
+        Vec::new()
+    };
     let mut out = Vec::with_capacity(occupied.iter().filter(|&&o| o).count());
     for bz in 0..nb[2] {
         for by in 0..nb[1] {
@@ -1227,7 +1237,7 @@ mod tests {
         }
         let vol = Volume::new(dims, Voxels::U8(data)).unwrap();
         let tf = TfTable::new(&TransferFunction::preset("sharp").unwrap());
-        let (occ, _) = occupancy(&vol, &tf, [0.0; 3], [39.0, 23.0, 23.0], |p| p[2]);
+        let (occ, _) = occupancy(&vol, &tf, true, [0.0; 3], [39.0, 23.0, 23.0], |p| p[2]);
         let (nb, ranges) = brick_ranges(&vol);
         let at =
             |b: [i64; 3]| (b[0] + i64::from(nb[0]) * (b[1] + i64::from(nb[1]) * b[2])) as usize;

@@ -33,7 +33,8 @@ mod sampler;
 mod tables;
 
 pub use classify::{CHUNK, Classifier, EyeChunk, Isa, Line};
-pub use sampler::{Sampler, Voxel, occupancy_mask, segment_mask, span};
+use sampler::segment_mask;
+pub use sampler::{Sampler, Voxel, occupancy_mask, span};
 pub use tables::{SEGMENT_TABLE_SIZE, SegmentTables, exp_neg, preintegrated};
 
 use crate::plan::{FramePlan, Pass, SEGMENT_FREE_LENGTH, Step};
@@ -358,7 +359,6 @@ impl LightCtx {
     }
 }
 
-/// Everything a band reads and nobody writes during a pass.
 /// Whether a pre-integrated frame may leave the ends of its segments in segment-free bricks
 /// unsampled: some brick is, and every segment (eye and light, in index space) is at most
 /// [`SEGMENT_FREE_LENGTH`] long.
@@ -384,6 +384,7 @@ fn segments_may_skip(plan: &FramePlan) -> bool {
     eye.max(light) <= SEGMENT_FREE_LENGTH
 }
 
+/// Everything a band reads and nobody writes during a pass.
 struct Ctx<'a, T> {
     plan: &'a FramePlan,
     pass: &'a Pass,
@@ -450,8 +451,7 @@ impl CpuBackend {
     }
 
     /// Whether pre-integrated frames leave segment ends in segment-free bricks unsampled
-    /// (default on; the image is the same either way, which the tests check, and the benchmark
-    /// measures the difference).
+    /// (default on; the image is the same either way, which the tests check with this switch).
     pub fn set_segment_skipping(&mut self, on: bool) {
         self.segment_skipping = on;
     }
@@ -540,7 +540,7 @@ impl CpuBackend {
         let mut occ = std::mem::take(&mut self.occupancy);
         let mut seg = std::mem::take(&mut self.segments);
         let skip = plan.pipeline.empty_space_skipping;
-        let seg_skip = skip && self.segment_skipping && pi.is_some() && segments_may_skip(plan);
+        let seg_skip = self.segment_skipping && pi.is_some() && segments_may_skip(plan);
         if fresh {
             occupancy_mask(&plan.occupancy, &mut occ);
             if seg_skip {
