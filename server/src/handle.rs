@@ -26,7 +26,7 @@ pub enum SnapshotError {
     #[error("stream {0:?} has no rendered frame yet")]
     NoFrame(String),
     #[error(transparent)]
-    Encode(#[from] publish::EncodeError),
+    Encode(#[from] renderer::output::OutputError),
 }
 
 /// Handle on a running server.
@@ -104,7 +104,7 @@ impl ServerHandle {
     /// The latest frame of `stream` as a linear f32 OpenEXR file.
     pub fn snapshot_exr(&self, stream: &str) -> Result<Vec<u8>, SnapshotError> {
         let l = self.latest_or_err(stream)?;
-        Ok(publish::encode_exr(&l.rendered)?)
+        Ok(renderer::output::encode_exr(&l.rendered)?)
     }
 
     /// The latest frame as the renderer returned it: linear RGBA f32 and its `FrameStats`.

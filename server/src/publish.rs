@@ -1,18 +1,16 @@
 //! Publish: the frame as subscribers receive it (encoded image + the numbers that go with it),
-//! and the image encodings: sRGB JPEG/PNG for live frames and snapshots (the renderer's
-//! `output` encoders) and linear EXR in memory.
+//! and the live frame's encoding: sRGB JPEG or PNG, by the renderer's `output` encoders (which
+//! also write the linear EXR of snapshots and exports).
 //!
 //! Frames go out through a `tokio::sync::broadcast` of `Arc<PublishedFrame>`: a slow subscriber
 //! lags and skips (its receiver reports how many), the render thread never waits for anyone.
 
-use std::io::Cursor;
 use std::sync::Arc;
 
 use bytes::Bytes;
 use renderer::Frame;
 use renderer::output::{self, OutputError};
 use serde::{Deserialize, Serialize};
-use thiserror::Error;
 
 use crate::config::ImageFormat;
 use crate::review::PublishedPlanes;
@@ -62,58 +60,17 @@ pub struct PublishedFrame {
     pub planes: Option<Arc<PublishedPlanes>>,
 }
 
-/// Why an image could not be encoded.
-#[derive(Debug, Error)]
-pub enum EncodeError {
-    #[error(transparent)]
-    Output(#[from] OutputError),
-    #[error("frame buffer holds {got} floats, {width}×{height} RGBA needs {need}")]
-    Size {
-        width: u32,
-        height: u32,
-        got: usize,
-        need: usize,
-    },
-    #[error("EXR encoding failed: {0}")]
-    Exr(#[from] exr::error::Error),
-}
-
 /// Encodes a rendered frame as sRGB PNG or JPEG (the renderer's encoders: alpha dropped, the
 /// background is composited).
 pub fn encode(
     frame: &Frame,
     format: ImageFormat,
     jpeg_quality: u8,
-) -> Result<Vec<u8>, EncodeError> {
+) -> Result<Vec<u8>, OutputError> {
     Ok(match format {
         ImageFormat::Png => output::encode_png(frame)?,
         ImageFormat::Jpeg => output::encode_jpeg(frame, jpeg_quality)?,
     })
-}
-
-/// Encodes a rendered frame as an OpenEXR file in memory (f32, linear, as rendered).
-pub fn encode_exr(frame: &Frame) -> Result<Vec<u8>, EncodeError> {
-    use exr::prelude::*;
-    let (w, h) = (frame.width as usize, frame.height as usize);
-    let need = w * h * 4;
-    if frame.rgba.len() != need || need == 0 {
-        return Err(EncodeError::Size {
-            width: frame.width,
-            height: frame.height,
-            got: frame.rgba.len(),
-            need,
-        });
-    }
-    let rgba = &frame.rgba;
-    let channels = SpecificChannels::rgba(|Vec2(x, y): Vec2<usize>| {
-        let i = (y * w + x) * 4;
-        (rgba[i], rgba[i + 1], rgba[i + 2], rgba[i + 3])
-    });
-    let mut out = Cursor::new(Vec::new());
-    Image::from_channels((w, h), channels)
-        .write()
-        .to_buffered(&mut out)?;
-    Ok(out.into_inner())
 }
 
 #[cfg(test)]
@@ -138,13 +95,10 @@ mod tests {
         assert_eq!(img.get_pixel(0, 0).0, [0, 188, 0]);
         let jpg = encode(&frame, ImageFormat::Jpeg, 90).unwrap();
         assert_eq!(&jpg[..2], &[0xFF, 0xD8]);
-        let exr = encode_exr(&frame).unwrap();
-        assert_eq!(&exr[..4], &[0x76, 0x2f, 0x31, 0x01]);
         let short = Frame {
             rgba: frame.rgba[..8].to_vec(),
             ..frame
         };
         assert!(encode(&short, ImageFormat::Png, 90).is_err());
-        assert!(encode_exr(&short).is_err());
     }
 }

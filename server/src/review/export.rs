@@ -12,11 +12,12 @@ use super::{CineFrame, Refined, ReviewError};
 use crate::config::ImageFormat;
 use crate::publish;
 use crate::scene::Settings;
+use renderer::output::OutputError;
 
 /// The frame as an sRGB PNG: the refined image when there is one, else from the linear image
 /// while it is held, else the published image (decoded when it was a JPEG).
 pub fn frame_png(f: &CineFrame, refined: Option<&Refined>) -> Result<Vec<u8>, ReviewError> {
-    let enc = |e: publish::EncodeError| ReviewError::Encode(e.to_string());
+    let enc = |e: OutputError| ReviewError::Encode(e.to_string());
     if let Some(r) = refined {
         return Ok(r.png.to_vec());
     }
@@ -49,7 +50,7 @@ pub fn frame_exr(f: &CineFrame, refined: Option<&Refined>) -> Result<Vec<u8>, Re
             )));
         }
     };
-    publish::encode_exr(rendered).map_err(|e| ReviewError::Encode(e.to_string()))
+    renderer::output::encode_exr(rendered).map_err(|e| ReviewError::Encode(e.to_string()))
 }
 
 /// The frames' volumes as one `.seq.nrrd` (their acquisition times on the list axis). Every
