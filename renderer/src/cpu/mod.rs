@@ -52,8 +52,10 @@ use std::time::Instant;
 const MAX_LATTICE: usize = MAX_SUBSAMPLES as usize + 2;
 /// Pixel rows per band at least: a band recomputes one or two light rows of halo.
 const MIN_BAND_ROWS: u32 = 8;
-/// Bands per worker thread, so that work stealing evens out the uneven footprint.
-const BANDS_PER_THREAD: u32 = 4;
+/// Bands per worker thread, so that work stealing evens out the uneven footprint. Eight beat
+/// four by about 4 % on ICS and 8–12 % on the Phong ray caster (128³ heart, 256² and 512², two
+/// threads, interleaved runs); two were 5 % slower than four.
+const BANDS_PER_THREAD: u32 = 8;
 
 /// Light rows `[r0, r0 + rows)` of one band, `width = nx + 3` cells each: grid columns
 /// `−1 ..= nx + 1`, the outer ones held at 1 (reads outside the light buffer return 1). An RGB
