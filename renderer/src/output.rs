@@ -135,13 +135,20 @@ pub fn to_srgb8(frame: &Frame) -> Vec<u8> {
     out
 }
 
-/// sRGB 8-bit RGB without alpha (the background is already composited).
+/// sRGB 8-bit RGB without alpha (the background is already composited). Rows in parallel: the
+/// server converts every live frame on its render thread, while the workers are idle.
 pub fn to_srgb8_rgb(frame: &Frame) -> Vec<u8> {
+    use rayon::prelude::*;
     let t = srgb_table();
+    let w = (frame.width as usize).max(1);
     let mut out = vec![0u8; frame.rgba.len() / 4 * 3];
-    for (o, p) in out.chunks_exact_mut(3).zip(frame.rgba.chunks_exact(4)) {
-        o.copy_from_slice(&t.rgb(p));
-    }
+    out.par_chunks_mut(3 * w)
+        .zip(frame.rgba.par_chunks(4 * w))
+        .for_each(|(o, p)| {
+            for (o, p) in o.chunks_exact_mut(3).zip(p.chunks_exact(4)) {
+                o.copy_from_slice(&t.rgb(p));
+            }
+        });
     out
 }
 
