@@ -9,37 +9,14 @@
 
 mod common;
 
-use std::time::Instant;
-
-use common::{load_average, median};
+use common::{flag, flag_list, load_average, time};
 use renderer::mpr::{self, PlaneAxes, Planes, WindowLevel};
 use renderer::view::View;
 use renderer::{BackendKind, Method, Renderer, Scene};
 
-fn time<R>(reps: usize, mut f: impl FnMut() -> R) -> f64 {
-    median(
-        (0..reps)
-            .map(|_| {
-                let t0 = Instant::now();
-                std::hint::black_box(f());
-                t0.elapsed().as_secs_f64()
-            })
-            .collect(),
-    )
-}
-
 fn main() {
-    let argv: Vec<String> = std::env::args().skip(1).collect();
-    let arg = |name: &str| {
-        argv.iter()
-            .position(|a| a == name)
-            .and_then(|i| argv.get(i + 1))
-            .cloned()
-    };
-    let sizes: Vec<u32> = arg("--sizes")
-        .map(|s| s.split(',').filter_map(|x| x.trim().parse().ok()).collect())
-        .unwrap_or_else(|| vec![64, 128, 256]);
-    let reps: usize = arg("--reps").and_then(|s| s.parse().ok()).unwrap_or(9);
+    let sizes = flag_list("--sizes", &[64, 128, 256]);
+    let reps: usize = flag("--reps").and_then(|s| s.parse().ok()).unwrap_or(9);
     println!(
         "load average at start: {}; {} threads; medians of {reps}",
         load_average(),

@@ -12,26 +12,12 @@
 
 mod common;
 
-use std::time::Instant;
-
-use common::{load_average, median};
+use common::{flag, flag_list, load_average, time};
 use renderer::output::{self, srgb8_curve};
 use renderer::{BackendKind, Frame, Renderer, Scene, Viewport};
 
 /// The server's default live JPEG quality.
 const QUALITY: u8 = 85;
-
-fn time<R>(reps: usize, mut f: impl FnMut() -> R) -> f64 {
-    median(
-        (0..reps)
-            .map(|_| {
-                let t0 = Instant::now();
-                std::hint::black_box(f());
-                t0.elapsed().as_secs_f64()
-            })
-            .collect(),
-    )
-}
 
 fn rgb(frame: &Frame, f: impl Fn(f32) -> u8) -> Vec<u8> {
     frame
@@ -42,17 +28,8 @@ fn rgb(frame: &Frame, f: impl Fn(f32) -> u8) -> Vec<u8> {
 }
 
 fn main() {
-    let argv: Vec<String> = std::env::args().skip(1).collect();
-    let arg = |name: &str| {
-        argv.iter()
-            .position(|a| a == name)
-            .and_then(|i| argv.get(i + 1))
-            .cloned()
-    };
-    let viewports: Vec<u32> = arg("--viewports")
-        .map(|s| s.split(',').filter_map(|x| x.trim().parse().ok()).collect())
-        .unwrap_or_else(|| vec![256, 512]);
-    let reps: usize = arg("--reps").and_then(|s| s.parse().ok()).unwrap_or(21);
+    let viewports = flag_list("--viewports", &[256, 512]);
+    let reps: usize = flag("--reps").and_then(|s| s.parse().ok()).unwrap_or(21);
     println!("load average at start: {}", load_average());
     let spec =
         simulator::phantom::PhantomSpec::new(simulator::phantom::PhantomKind::Heart, [128; 3]);
