@@ -168,8 +168,9 @@ pub fn encode_png(frame: &Frame) -> Result<Vec<u8>, OutputError> {
 }
 
 /// JPEG bytes at `quality` (1–100), baseline, 4:4:4 (no chroma subsampling: coloured light
-/// and tissue keep their edges). `jpeg-encoder` with its AVX2 path: a third of the time the
-/// `image` crate's encoder took for the same output (`cargo bench -p renderer --bench output`).
+/// and tissue keep their edges). `jpeg-encoder` with its AVX2 path; with the table's sRGB
+/// conversion, the live JPEG takes 2.6× less time than the formula and the `image` crate's
+/// encoder did (`cargo bench -p renderer --bench output`).
 pub fn encode_jpeg(frame: &Frame, quality: u8) -> Result<Vec<u8>, OutputError> {
     check(frame)?;
     let (Ok(w), Ok(h)) = (u16::try_from(frame.width), u16::try_from(frame.height)) else {

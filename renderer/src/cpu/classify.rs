@@ -4,9 +4,10 @@
 //! premultiplied colour and opacity; light: transmittance) or returned raw (pre-integration,
 //! gradients). Samples in bricks the occupancy proves transparent are not interpolated.
 //!
-//! Two implementations with one contract: AVX2 + FMA, 8 lanes (hardware gathers for the voxels;
-//! per-lane loads for the table rows, which are contiguous), chosen at run time when the CPU has it (no `target-cpu` needed for the released binary); and a scalar
-//! one, the twin the tests hold it to (and what other CPUs run). When no brick is empty the
+//! Two implementations with one contract: AVX2 + FMA, 8 lanes (hardware gathers for the voxels,
+//! per-lane loads for the table rows, which are contiguous), chosen at run time when the CPU
+//! has it (no `target-cpu` needed for the released binary); and a scalar one, the twin the
+//! tests hold it to (and what other CPUs run). When no brick is empty the
 //! frame has no skipping and the AVX2 kernels leave the brick test out (a second instance of
 //! each kernel).
 
