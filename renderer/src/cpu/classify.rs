@@ -4,12 +4,13 @@
 //! premultiplied colour and opacity; light: transmittance) or returned raw (pre-integration,
 //! gradients). Samples in bricks the occupancy proves transparent are not interpolated.
 //!
-//! Two implementations with one contract: AVX2 + FMA, 8 lanes (hardware gathers for the voxels,
-//! per-lane loads for the table rows, which are contiguous), chosen at run time when the CPU
-//! has it (no `target-cpu` needed for the released binary); and a scalar one, the twin the
-//! tests hold it to (and what other CPUs run). When no brick is empty the
-//! frame has no skipping and the AVX2 kernels leave the brick test out (a second instance of
-//! each kernel).
+//! Two implementations with one contract: AVX2 + FMA, 8 lanes (hardware gathers for the voxels:
+//! two per sample from a u8 volume's row pairs, each 4 bytes the 2 × 2 taps of a plane, else
+//! four of two x-neighbours; per-lane loads for the table rows, which are contiguous), chosen
+//! at run time when the CPU has it (no `target-cpu` needed for the released binary); and a
+//! scalar one, the twin the tests hold it to (and what other CPUs run). When no brick is empty
+//! the frame has no skipping and the AVX2 kernels leave the brick test out (a second instance
+//! of each kernel).
 
 use super::sampler::{Sampler, Voxel};
 use super::tables::{SEGMENT_TABLE_SIZE, SegmentTables};
@@ -246,6 +247,8 @@ mod avx2 {
     /// The per-lane state after positions: base index, fractions, occupancy mask.
     struct Lanes {
         idx: __m256i,
+        /// Index into the row pairs (`x + nx·y + nx·(ny − 1)·z`; unused without them).
+        pidx: __m256i,
         fx: __m256,
         fy: __m256,
         fz: __m256,
@@ -280,12 +283,14 @@ mod avx2 {
         let (ix, fx) = axis(0);
         let (iy, fy) = axis(1);
         let (iz, fz) = axis(2);
+        let row_y = _mm256_add_epi32(ix, _mm256_mullo_epi32(iy, _mm256_set1_epi32(s.row as i32)));
         let idx = _mm256_add_epi32(
-            ix,
-            _mm256_add_epi32(
-                _mm256_mullo_epi32(iy, _mm256_set1_epi32(s.row as i32)),
-                _mm256_mullo_epi32(iz, _mm256_set1_epi32(s.plane as i32)),
-            ),
+            row_y,
+            _mm256_mullo_epi32(iz, _mm256_set1_epi32(s.plane as i32)),
+        );
+        let pidx = _mm256_add_epi32(
+            row_y,
+            _mm256_mullo_epi32(iz, _mm256_set1_epi32(s.pair_plane as i32)),
         );
         let brick = _mm256_add_epi32(
             _mm256_srli_epi32::<3>(ix),
@@ -300,7 +305,16 @@ mod avx2 {
                 ),
             ),
         );
-        (Lanes { idx, fx, fy, fz }, brick)
+        (
+            Lanes {
+                idx,
+                pidx,
+                fx,
+                fy,
+                fz,
+            },
+            brick,
+        )
     }
 
     /// Occupancy of the lanes' bricks as an all-ones / zero mask.
@@ -376,6 +390,30 @@ mod avx2 {
     #[target_feature(enable = "avx2,fma")]
     fn trilinear<T: Voxel>(c: &Classifier<'_, T>, l: &Lanes) -> __m256 {
         let s = &c.vol;
+        if let Some(pairs) = s.pairs() {
+            // The same operations in the same order as below, from 2 gathers instead of 4.
+            let quad = |i: __m256i| {
+                // SAFETY: a base index has x ≤ nx − 2 and y ≤ ny − 2 (and z ≤ nz − 2 where the
+                // z tap is added), so its 4 bytes at 2·i lie in its row pair (`row_pairs`).
+                let g = unsafe { _mm256_i32gather_epi32::<2>(pairs.as_ptr() as *const i32, i) };
+                let m = _mm256_set1_epi32(0xFF);
+                let b = |k: i32| {
+                    _mm256_cvtepi32_ps(_mm256_and_si256(
+                        _mm256_srlv_epi32(g, _mm256_set1_epi32(8 * k)),
+                        m,
+                    ))
+                };
+                let c0 = lerp(b(0), b(2), l.fx);
+                let c1 = lerp(b(1), b(3), l.fx);
+                lerp(c0, c1, l.fy)
+            };
+            let up = _mm256_set1_epi32(if s.tap[2] != 0 {
+                s.pair_plane as i32
+            } else {
+                0
+            });
+            return lerp(quad(l.pidx), quad(_mm256_add_epi32(l.pidx, up)), l.fz);
+        }
         let ty = _mm256_set1_epi32(s.tap[1] as i32);
         let tz = _mm256_set1_epi32(s.tap[2] as i32);
         let i01 = _mm256_add_epi32(l.idx, ty);
@@ -775,6 +813,8 @@ mod tests {
                     }
                 }
             }
+            let mut pairs = Vec::new();
+            crate::cpu::row_pairs(dims, &u8s, &mut pairs);
             for (occ, skip) in [(&some_empty, true), (&all_occupied, false)] {
                 check(
                     Sampler::new(dims, &u8s, bricks, occ),
@@ -783,6 +823,20 @@ mod tests {
                     &rgb,
                     255.0,
                     &format!("u8 {dims:?} skip={skip}"),
+                );
+                let paired = Sampler::new(dims, &u8s, bricks, occ).with_row_pairs(&pairs);
+                assert_eq!(
+                    paired.pairs().is_some(),
+                    dims[0] > 1 && dims[1] > 1,
+                    "row pairs of {dims:?}"
+                );
+                check(
+                    paired,
+                    skip,
+                    &tables,
+                    &rgb,
+                    255.0,
+                    &format!("u8 {dims:?} row pairs skip={skip}"),
                 );
                 check(
                     Sampler::new(dims, &u16s, bricks, occ),

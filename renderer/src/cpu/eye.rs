@@ -120,8 +120,10 @@ fn row<T: Voxel, const PI: bool, const FTB: bool, const PERSP: bool>(
     // Per lattice point: the row's span inside the box and its affine position in f32.
     let hw = f64::from(plan.view.width) * 0.5;
     let hh = f64::from(plan.view.height) * 0.5;
-    let mut a32 = [[0f32; 3]; MAX_LATTICE];
-    let mut b32 = [[0f32; 3]; MAX_LATTICE];
+    let mut lines = [Line {
+        a: [0.0; 3],
+        b: [0.0; 3],
+    }; MAX_LATTICE];
     let mut sp = [(0u32, 0u32); MAX_LATTICE];
     let (mut lo, mut hi) = (u32::MAX, 0u32);
     for i in 0..count {
@@ -134,8 +136,10 @@ fn row<T: Voxel, const PI: bool, const FTB: bool, const PERSP: bool>(
             let pp = plan.ray_pp(px, py, z);
             plan.inside(plan.view.index_pos(pp[0], pp[1], z))
         });
-        a32[i] = a.map(|v| v as f32);
-        b32[i] = b.map(|v| v as f32);
+        lines[i] = Line {
+            a: a.map(|v| v as f32),
+            b: b.map(|v| v as f32),
+        };
         if i <= n && sp[i].0 < sp[i].1 {
             lo = lo.min(sp[i].0);
             hi = hi.max(sp[i].1);
@@ -180,10 +184,6 @@ fn row<T: Voxel, const PI: bool, const FTB: bool, const PERSP: bool>(
     let rad = ctx.lights[0].rad;
     let to_pi = ctx.to_pi;
     let cls = &ctx.cls;
-    let lines: [Line; MAX_LATTICE] = std::array::from_fn(|i| Line {
-        a: a32[i],
-        b: b32[i],
-    });
     let Scratch {
         eye: chunks,
         values,

@@ -6,7 +6,8 @@
 //!
 //! Where the time goes and what keeps it short (measured in the renderer README):
 //! - voxels are read from the volume's own u8 / u16 storage (an f32 volume gets one sanitising
-//!   copy per frame); the position is clamped once, so the 8 trilinear taps need no clamps;
+//!   copy per frame; a u8 volume one copy with its rows interleaved in pairs, so that one 4-byte
+//!   read holds 4 of the 8 taps); the position is clamped once, so the taps need no clamps;
 //! - positions are affine along a row: one multiply-add per axis and sample;
 //! - only the pixels and light cells whose sample lies inside the cropped box are visited: an
 //!   exact span per row and sub-sample (the slab's footprint);
@@ -34,7 +35,7 @@ mod tables;
 
 pub use classify::{CHUNK, Classifier, EyeChunk, Isa, Line};
 use sampler::segment_mask;
-pub use sampler::{Sampler, Voxel, occupancy_mask, span};
+pub use sampler::{Sampler, Voxel, occupancy_mask, row_pairs, span};
 pub use tables::{SEGMENT_TABLE_SIZE, SegmentTables, exp_neg, preintegrated};
 
 use crate::plan::{FramePlan, Pass, SEGMENT_FREE_LENGTH, Step};
@@ -275,6 +276,8 @@ pub struct CpuBackend {
     tables: Option<SegmentTables>,
     /// f32 volumes: the sanitised copy (NaN/Inf → 0, clamped to [0, 1]).
     sanitized: Vec<f32>,
+    /// u8 volumes: the frame's row pairs ([`sampler::row_pairs`]).
+    pairs: Vec<u8>,
     /// Binomial weights of `p` 1-2-1 passes, index `p`.
     weights: Vec<Vec<f32>>,
     /// The frame's occupancy as the mask the samplers read.
@@ -426,6 +429,7 @@ impl Default for CpuBackend {
             row_loc: Default::default(),
             tables: None,
             sanitized: Vec::new(),
+            pairs: Vec::new(),
             weights: Vec::new(),
             occupancy: Vec::new(),
             segments: Vec::new(),
@@ -534,8 +538,9 @@ impl CpuBackend {
         {
             self.tables = Some(SegmentTables::build_for(tf, tf_version, delta, spec));
         }
-        // The occupancy mask and an f32 volume's sanitised copy are made once per frame: later
-        // pieces of a frame in pieces reuse them (same plan, same volume).
+        // The occupancy mask, an f32 volume's sanitised copy and a u8 volume's row pairs are
+        // made once per frame: later pieces of a frame in pieces reuse them (same plan, same
+        // volume). The copies are the frame's upload.
         let fresh = !cursor.started;
         let t_up = Instant::now();
         let mut non_finite = 0;
@@ -551,13 +556,13 @@ impl CpuBackend {
         }
         let segments = seg_skip.then_some(&seg[..]);
         let bricks = plan.occupancy.bricks;
-        // The frame over voxels `v` whose largest raw value is `max`.
+        // The frame through sampler `s` whose largest raw value is `max`.
         macro_rules! run {
-            ($v:expr, $max:expr) => {
+            ($s:expr, $max:expr) => {
                 self.run(
                     plan,
                     tf,
-                    Sampler::new(volume.dims, $v, bricks, &occ),
+                    $s,
                     skip,
                     segments,
                     $max,
@@ -568,9 +573,24 @@ impl CpuBackend {
                 )
             };
         }
-        let out = match &volume.voxels {
-            Voxels::U8(v) => run!(v, 255.0),
-            Voxels::U16(v) => run!(v, 65535.0),
+        let (out, upload_s) = match &volume.voxels {
+            Voxels::U8(v) => {
+                let mut pairs = std::mem::take(&mut self.pairs);
+                if fresh {
+                    sampler::row_pairs(volume.dims, v, &mut pairs);
+                }
+                let upload_s = t_up.elapsed().as_secs_f64();
+                let r = run!(
+                    Sampler::new(volume.dims, v, bricks, &occ).with_row_pairs(&pairs),
+                    255.0
+                );
+                self.pairs = pairs;
+                (r, Some(upload_s))
+            }
+            Voxels::U16(v) => (
+                run!(Sampler::new(volume.dims, v, bricks, &occ), 65535.0),
+                None,
+            ),
             Voxels::F32(v) => {
                 let mut buf = std::mem::take(&mut self.sanitized);
                 if fresh {
@@ -585,14 +605,9 @@ impl CpuBackend {
                     }));
                 }
                 let upload_s = t_up.elapsed().as_secs_f64();
-                let r = run!(&buf, 1.0);
+                let r = run!(Sampler::new(volume.dims, &buf, bricks, &occ), 1.0);
                 self.sanitized = buf;
-                r.map(|f| {
-                    f.map(|mut f| {
-                        f.upload_s = upload_s;
-                        f
-                    })
-                })
+                (r, Some(upload_s))
             }
         };
         self.occupancy = occ;
@@ -604,6 +619,9 @@ impl CpuBackend {
         out.map(|f| {
             f.map(|mut f| {
                 f.non_finite_voxels = non_finite;
+                if let Some(u) = upload_s {
+                    f.upload_s = u;
+                }
                 f
             })
         })

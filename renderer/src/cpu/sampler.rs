@@ -72,6 +72,50 @@ pub struct Sampler<'a, T> {
     pub(super) tap: [usize; 3],
     pub(super) row: usize,
     pub(super) plane: usize,
+    /// u8 volumes: the row pairs ([`row_pairs`]), so that one 4-byte read holds the 2 × 2
+    /// taps of a plane (the SIMD kernels make 2 gathers per sample instead of 4).
+    pairs: Option<&'a [u8]>,
+    /// Values per z-plane of `pairs`' indices: `nx · (ny − 1)`.
+    pub(super) pair_plane: usize,
+}
+
+/// `dst[2x] = a[x]`, `dst[2x + 1] = b[x]`.
+#[multiversion::multiversion(targets("x86_64+avx2"))]
+fn interleave(dst: &mut [u8], a: &[u8], b: &[u8]) {
+    for ((d, &p), &q) in dst.chunks_exact_mut(2).zip(a).zip(b) {
+        d[0] = p;
+        d[1] = q;
+    }
+}
+
+/// Whether a volume of `dims` gets [`row_pairs`]: at least two voxels along x and y.
+pub fn has_row_pairs(dims: [u32; 3]) -> bool {
+    dims[0] > 1 && dims[1] > 1
+}
+
+/// The rows of a u8 volume interleaved in pairs into `out`: for each z and each y < ny − 1,
+/// `out[2·(x + nx·y + nx·(ny − 1)·z) + {0, 1}] = v(x, y, z), v(x, y + 1, z)`. The 4 bytes from
+/// there are `v(x, y), v(x, y + 1), v(x + 1, y), v(x + 1, y + 1)` of plane z. Twice the volume's
+/// bytes; made once per frame, on the rayon pool.
+pub fn row_pairs(dims: [u32; 3], data: &[u8], out: &mut Vec<u8>) {
+    use rayon::prelude::*;
+    let (nx, ny) = (dims[0] as usize, dims[1] as usize);
+    if !has_row_pairs(dims) {
+        out.clear();
+        return;
+    }
+    let plane_in = nx * ny;
+    let plane_out = 2 * nx * (ny - 1);
+    // Every byte is written below: a buffer of the right size is reused as it is.
+    out.resize(plane_out * dims[2] as usize, 0);
+    out.par_chunks_exact_mut(plane_out)
+        .zip(data.par_chunks_exact(plane_in))
+        .for_each(|(o, v)| {
+            for (y, dst) in o.chunks_exact_mut(2 * nx).enumerate() {
+                let (a, b) = (&v[y * nx..(y + 1) * nx], &v[(y + 1) * nx..(y + 2) * nx]);
+                interleave(dst, a, b);
+            }
+        });
 }
 
 impl<'a, T: Voxel> Sampler<'a, T> {
@@ -97,7 +141,27 @@ impl<'a, T: Voxel> Sampler<'a, T> {
             tap: std::array::from_fn(|a| if dims[a] > 1 { stride[a] } else { 0 }),
             row,
             plane,
+            pairs: None,
+            pair_plane: row * dims[1].saturating_sub(1) as usize,
         }
+    }
+
+    /// The same sampler with the volume's [`row_pairs`] (ignored unless they fit the volume).
+    pub fn with_row_pairs(self, pairs: &'a [u8]) -> Sampler<'a, T> {
+        let fits = T::KIND == VoxelKind::U8
+            && self.tap[0] == 1
+            && self.tap[1] == self.row
+            && pairs.len() == 2 * self.pair_plane * (self.data.len() / self.plane.max(1));
+        Sampler {
+            pairs: fits.then_some(pairs),
+            ..self
+        }
+    }
+
+    /// The row pairs, where the kernels may read them (`simd_ready` also holds for them).
+    pub(super) fn pairs(&self) -> Option<&'a [u8]> {
+        self.pairs
+            .filter(|p| p.len() >= 4 && p.len() < i32::MAX as usize)
     }
 
     /// The same sampler reading brick mask `occupied` (of the same bricks).
@@ -273,6 +337,42 @@ const SPAN_MARGIN: f64 = 1e-9;
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn row_pairs_hold_each_row_beside_the_next() {
+        let dims = [5u32, 4, 3];
+        let data: Vec<u8> = (0..60).map(|i| (i * 37 % 256) as u8).collect();
+        let mut out = vec![9; 3];
+        row_pairs(dims, &data, &mut out);
+        assert_eq!(out.len(), 2 * 5 * 3 * 3);
+        let v = |x: usize, y: usize, z: usize| data[x + 5 * y + 20 * z];
+        for z in 0..3 {
+            for y in 0..3 {
+                for x in 0..5 {
+                    let i = 2 * (x + 5 * y + 15 * z);
+                    assert_eq!([out[i], out[i + 1]], [v(x, y, z), v(x, y + 1, z)]);
+                }
+            }
+        }
+        // Reused at the same size, rewritten whole.
+        let other: Vec<u8> = data.iter().map(|&b| b ^ 0xFF).collect();
+        row_pairs(dims, &other, &mut out);
+        assert_eq!(out[2 * (4 + 5 * 2 + 15 * 2) + 1], other[4 + 5 * 3 + 20 * 2]);
+        // A volume one voxel high or wide has none; a sampler refuses pairs of another volume.
+        row_pairs([5, 1, 3], &data[..15], &mut out);
+        assert!(out.is_empty());
+        let occ = [-1];
+        let pairs = vec![0u8; 2 * 5 * 3 * 3];
+        let s = Sampler::new(dims, &data, [1, 1, 1], &occ);
+        assert!(s.with_row_pairs(&pairs).pairs().is_some());
+        assert!(
+            s.with_row_pairs(&pairs[..pairs.len() - 2])
+                .pairs()
+                .is_none()
+        );
+        let wide = Sampler::new([5, 12, 1], &data, [1, 2, 1], &occ);
+        assert!(wide.with_row_pairs(&pairs).pairs().is_none());
+    }
 
     fn reference_trilinear(dims: [u32; 3], data: &[f32], p: [f64; 3]) -> f64 {
         let d = dims.map(i64::from);
