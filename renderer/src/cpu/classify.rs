@@ -541,6 +541,39 @@ mod avx2 {
         }
     }
 
+    /// Opacity-weighted colour and opacity of lanes `l` (mask `m`) through the eye table.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn eye_rgba<T: Voxel>(c: &Classifier<'_, T>, v: __m256, m: __m256) -> [__m256; 4] {
+        let [cr, cg, cb, od] = rows4(c.tables.eye_table(), table_coord(c, v));
+        let alpha = _mm256_and_ps(_mm256_sub_ps(_mm256_set1_ps(1.0), exp_neg(od)), m);
+        [
+            _mm256_mul_ps(cr, alpha),
+            _mm256_mul_ps(cg, alpha),
+            _mm256_mul_ps(cb, alpha),
+            alpha,
+        ]
+    }
+
+    /// Stores 8 lanes of eye results at `out[.. at ..]`.
+    ///
+    /// # Safety
+    /// `at + 8 ≤ CHUNK_LEN`.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn store_eye(out: &mut EyeChunk, at: usize, e: [__m256; 4]) {
+        // SAFETY: the caller's contract.
+        unsafe {
+            _mm256_storeu_ps(out.c[0].as_mut_ptr().add(at), e[0]);
+            _mm256_storeu_ps(out.c[1].as_mut_ptr().add(at), e[1]);
+            _mm256_storeu_ps(out.c[2].as_mut_ptr().add(at), e[2]);
+            _mm256_storeu_ps(out.a.as_mut_ptr().add(at), e[3]);
+        }
+    }
+
+    /// Two chunks of 8 lanes at a time: both chunks' gathers are issued before either result
+    /// is used, so their latencies overlap (one chunk's work does not fit the out-of-order
+    /// window while its gathers wait); a last chunk on its own.
     #[target_feature(enable = "avx2,fma")]
     pub(super) fn eye<T: Voxel, const SKIP: bool>(
         c: &Classifier<'_, T>,
@@ -550,36 +583,38 @@ mod avx2 {
         off: usize,
         out: &mut EyeChunk,
     ) {
-        let eye_tab = c.tables.eye_table();
+        let zero = [_mm256_setzero_ps(); 4];
         let mut j = 0;
-        while j < n {
-            let (l, m) = lanes::<T, SKIP>(c, line, k0, j, n);
-            let (r, g, b, a) = if _mm256_movemask_ps(m) == 0 {
-                let z = _mm256_setzero_ps();
-                (z, z, z, z)
+        // SAFETY (stores): off + j + 8 ≤ off + n + 7 < CHUNK + CHUNK_PAD (the caller asserted
+        // off + n ≤ CHUNK), for j + 8 < n also at j + 8.
+        while j + 8 < n {
+            let (la, ma) = lanes::<T, SKIP>(c, line, k0, j, n);
+            let (lb, mb) = lanes::<T, SKIP>(c, line, k0, j + 8, n);
+            let (ea, eb) = if _mm256_movemask_ps(_mm256_or_ps(ma, mb)) == 0 {
+                (zero, zero)
             } else {
-                let v = trilinear(c, &l);
-                let [cr, cg, cb, od] = rows4(eye_tab, table_coord(c, v));
-                let alpha = _mm256_and_ps(_mm256_sub_ps(_mm256_set1_ps(1.0), exp_neg(od)), m);
-                (
-                    _mm256_mul_ps(cr, alpha),
-                    _mm256_mul_ps(cg, alpha),
-                    _mm256_mul_ps(cb, alpha),
-                    alpha,
-                )
+                let va = trilinear(c, &la);
+                let vb = trilinear(c, &lb);
+                (eye_rgba(c, va, ma), eye_rgba(c, vb, mb))
             };
-            // SAFETY: off + j + 8 ≤ off + n + 7 < CHUNK + CHUNK_PAD (the caller asserted
-            // off + n ≤ CHUNK).
             unsafe {
-                _mm256_storeu_ps(out.c[0].as_mut_ptr().add(off + j), r);
-                _mm256_storeu_ps(out.c[1].as_mut_ptr().add(off + j), g);
-                _mm256_storeu_ps(out.c[2].as_mut_ptr().add(off + j), b);
-                _mm256_storeu_ps(out.a.as_mut_ptr().add(off + j), a);
+                store_eye(out, off + j, ea);
+                store_eye(out, off + j + 8, eb);
             }
-            j += 8;
+            j += 16;
+        }
+        if j < n {
+            let (l, m) = lanes::<T, SKIP>(c, line, k0, j, n);
+            let e = if _mm256_movemask_ps(m) == 0 {
+                zero
+            } else {
+                eye_rgba(c, trilinear(c, &l), m)
+            };
+            unsafe { store_eye(out, off + j, e) };
         }
     }
 
+    /// Two chunks at a time as in [`eye`].
     #[target_feature(enable = "avx2,fma")]
     pub(super) fn light<T: Voxel, const SKIP: bool>(
         c: &Classifier<'_, T>,
@@ -591,29 +626,49 @@ mod avx2 {
     ) {
         let tab = table.as_ptr();
         let one = _mm256_set1_ps(1.0);
+        // SAFETY: entries i and i + 1 ≤ K of a K + 1 table.
+        let entries = |(i, f): (__m256i, __m256)| unsafe {
+            (
+                _mm256_i32gather_ps::<4>(tab, i),
+                _mm256_i32gather_ps::<4>(tab.add(1), i),
+                f,
+            )
+        };
+        let t = |(lo, hi, f): (__m256, __m256, __m256), m: __m256| {
+            _mm256_blendv_ps(one, exp_neg(lerp(lo, hi, f)), m)
+        };
         let mut j = 0;
-        while j < n {
+        // SAFETY (stores): j + 8 ≤ n + 7 < CHUNK_LEN.
+        while j + 8 < n {
+            let (la, ma) = lanes::<T, SKIP>(c, line, k0, j, n);
+            let (lb, mb) = lanes::<T, SKIP>(c, line, k0, j + 8, n);
+            let (ta, tb) = if _mm256_movemask_ps(_mm256_or_ps(ma, mb)) == 0 {
+                (one, one)
+            } else {
+                let va = trilinear(c, &la);
+                let vb = trilinear(c, &lb);
+                let ea = entries(table_coord(c, va));
+                let eb = entries(table_coord(c, vb));
+                (t(ea, ma), t(eb, mb))
+            };
+            unsafe {
+                _mm256_storeu_ps(out.as_mut_ptr().add(j), ta);
+                _mm256_storeu_ps(out.as_mut_ptr().add(j + 8), tb);
+            }
+            j += 16;
+        }
+        if j < n {
             let (l, m) = lanes::<T, SKIP>(c, line, k0, j, n);
-            let t = if _mm256_movemask_ps(m) == 0 {
+            let tr = if _mm256_movemask_ps(m) == 0 {
                 one
             } else {
-                let v = trilinear(c, &l);
-                let (i, f) = table_coord(c, v);
-                // SAFETY: entries i and i + 1 ≤ K of a K + 1 table.
-                let (lo, hi) = unsafe {
-                    (
-                        _mm256_i32gather_ps::<4>(tab, i),
-                        _mm256_i32gather_ps::<4>(tab.add(1), i),
-                    )
-                };
-                _mm256_blendv_ps(one, exp_neg(lerp(lo, hi, f)), m)
+                t(entries(table_coord(c, trilinear(c, &l))), m)
             };
-            // SAFETY: j + 8 ≤ n + 7 < CHUNK_LEN.
-            unsafe { _mm256_storeu_ps(out.as_mut_ptr().add(j), t) };
-            j += 8;
+            unsafe { _mm256_storeu_ps(out.as_mut_ptr().add(j), tr) };
         }
     }
 
+    /// Two chunks at a time as in [`eye`].
     #[target_feature(enable = "avx2,fma")]
     pub(super) fn light_rgb<T: Voxel, const SKIP: bool>(
         c: &Classifier<'_, T>,
@@ -624,25 +679,44 @@ mod avx2 {
         out: &mut [[f32; super::CHUNK_LEN]; 3],
     ) {
         let one = _mm256_set1_ps(1.0);
+        let t = |v: __m256, m: __m256| {
+            let [r, g, b, _] = rows4(table, table_coord(c, v));
+            [r, g, b].map(|od| _mm256_blendv_ps(one, exp_neg(od), m))
+        };
+        // SAFETY: at + 8 ≤ n + 7 < CHUNK_LEN.
+        let store = |out: &mut [[f32; super::CHUNK_LEN]; 3], at: usize, tr: [__m256; 3]| {
+            for (o, tc) in out.iter_mut().zip(tr) {
+                unsafe { _mm256_storeu_ps(o.as_mut_ptr().add(at), tc) };
+            }
+        };
         let mut j = 0;
-        while j < n {
+        while j + 8 < n {
+            let (la, ma) = lanes::<T, SKIP>(c, line, k0, j, n);
+            let (lb, mb) = lanes::<T, SKIP>(c, line, k0, j + 8, n);
+            let (ta, tb) = if _mm256_movemask_ps(_mm256_or_ps(ma, mb)) == 0 {
+                ([one; 3], [one; 3])
+            } else {
+                let va = trilinear(c, &la);
+                let vb = trilinear(c, &lb);
+                (t(va, ma), t(vb, mb))
+            };
+            store(out, j, ta);
+            store(out, j + 8, tb);
+            j += 16;
+        }
+        if j < n {
             let (l, m) = lanes::<T, SKIP>(c, line, k0, j, n);
-            let t = if _mm256_movemask_ps(m) == 0 {
+            let tr = if _mm256_movemask_ps(m) == 0 {
                 [one; 3]
             } else {
-                let v = trilinear(c, &l);
-                let [r, g, b, _] = rows4(table, table_coord(c, v));
-                [r, g, b].map(|od| _mm256_blendv_ps(one, exp_neg(od), m))
+                t(trilinear(c, &l), m)
             };
-            for (o, tc) in out.iter_mut().zip(t) {
-                // SAFETY: j + 8 ≤ n + 7 < CHUNK_LEN.
-                unsafe { _mm256_storeu_ps(o.as_mut_ptr().add(j), tc) };
-            }
-            j += 8;
+            store(out, j, tr);
         }
     }
 
-    /// Raw values; with `SKIP`, NaN in the bricks the sampler's mask marks.
+    /// Raw values; with `SKIP`, NaN in the bricks the sampler's mask marks. Two chunks at a
+    /// time as in [`eye`].
     #[target_feature(enable = "avx2,fma")]
     pub(super) fn values<T: Voxel, const SKIP: bool>(
         c: &Classifier<'_, T>,
@@ -653,21 +727,37 @@ mod avx2 {
         out: &mut [f32; super::CHUNK_LEN],
     ) {
         let nan = _mm256_set1_ps(f32::NAN);
-        let mut j = 0;
-        while j < n {
-            let v = if SKIP {
-                let (l, m) = lanes::<T, true>(c, line, k0, j, n);
-                if _mm256_movemask_ps(m) == 0 {
-                    nan
-                } else {
-                    _mm256_blendv_ps(nan, trilinear(c, &l), m)
-                }
+        let masked = |l: &Lanes, m: __m256| {
+            if SKIP {
+                _mm256_blendv_ps(nan, trilinear(c, l), m)
             } else {
-                trilinear(c, &positions(c, line, k0, j).0)
+                trilinear(c, l)
+            }
+        };
+        // SAFETY (stores): off + j + 8 < CHUNK_LEN as in `eye`, for j + 8 < n also at j + 8.
+        let mut j = 0;
+        while j + 8 < n {
+            let (la, ma) = lanes::<T, SKIP>(c, line, k0, j, n);
+            let (lb, mb) = lanes::<T, SKIP>(c, line, k0, j + 8, n);
+            let (va, vb) = if SKIP && _mm256_movemask_ps(_mm256_or_ps(ma, mb)) == 0 {
+                (nan, nan)
+            } else {
+                (masked(&la, ma), masked(&lb, mb))
             };
-            // SAFETY: off + j + 8 < CHUNK_LEN as in `eye`.
+            unsafe {
+                _mm256_storeu_ps(out.as_mut_ptr().add(off + j), va);
+                _mm256_storeu_ps(out.as_mut_ptr().add(off + j + 8), vb);
+            }
+            j += 16;
+        }
+        if j < n {
+            let (l, m) = lanes::<T, SKIP>(c, line, k0, j, n);
+            let v = if SKIP && _mm256_movemask_ps(m) == 0 {
+                nan
+            } else {
+                masked(&l, m)
+            };
             unsafe { _mm256_storeu_ps(out.as_mut_ptr().add(off + j), v) };
-            j += 8;
         }
     }
 }
