@@ -626,11 +626,20 @@ mod avx2 {
     ) {
         let tab = table.as_ptr();
         let one = _mm256_set1_ps(1.0);
-        // SAFETY: entries i and i + 1 ≤ K of a K + 1 table.
-        let entries = |(i, f): (__m256i, __m256)| unsafe {
+        let entries = |(i, f): (__m256i, __m256)| {
+            let mut idx = [0i32; 8];
+            // SAFETY: 8 lanes into an 8-element array.
+            unsafe { _mm256_storeu_si256(idx.as_mut_ptr() as *mut __m256i, i) };
+            // SAFETY: entries i and i + 1 ≤ K of a K + 1 table.
+            let two = |a: usize, b: usize| unsafe {
+                let lo = _mm_load_sd(tab.add(idx[a] as usize) as *const f64);
+                _mm_castpd_ps(_mm_loadh_pd(lo, tab.add(idx[b] as usize) as *const f64))
+            };
+            let v0 = _mm256_set_m128(two(4, 5), two(0, 1));
+            let v1 = _mm256_set_m128(two(6, 7), two(2, 3));
             (
-                _mm256_i32gather_ps::<4>(tab, i),
-                _mm256_i32gather_ps::<4>(tab.add(1), i),
+                _mm256_shuffle_ps::<0b10_00_10_00>(v0, v1),
+                _mm256_shuffle_ps::<0b11_01_11_01>(v0, v1),
                 f,
             )
         };
