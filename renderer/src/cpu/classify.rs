@@ -483,6 +483,31 @@ mod avx2 {
         ]
     }
 
+    /// Entries `i` and `i + 1` of a scalar table at the lanes' table coordinates (from
+    /// [`table_coord`]), and the fraction: per lane both entries in one 8-byte read, then a
+    /// deinterleave. Eight loads instead of two hardware gathers.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn entries2(tab: *const f32, (i, f): (__m256i, __m256)) -> (__m256, __m256, __m256) {
+        let mut idx = [0i32; 8];
+        // SAFETY: 8 lanes into an 8-element array.
+        unsafe { _mm256_storeu_si256(idx.as_mut_ptr() as *mut __m256i, i) };
+        // Lanes a and b as [t_a, t_a+1, t_b, t_b+1].
+        // SAFETY: `table_coord` clamps i to K − 1, so entries i and i + 1 ≤ K lie in the K + 1
+        // entries of every light table (`Classifier::light` asserts the length).
+        let two = |a: usize, b: usize| unsafe {
+            let lo = _mm_load_sd(tab.add(idx[a] as usize) as *const f64);
+            _mm_castpd_ps(_mm_loadh_pd(lo, tab.add(idx[b] as usize) as *const f64))
+        };
+        let v0 = _mm256_set_m128(two(4, 5), two(0, 1));
+        let v1 = _mm256_set_m128(two(6, 7), two(2, 3));
+        (
+            _mm256_shuffle_ps::<0b10_00_10_00>(v0, v1),
+            _mm256_shuffle_ps::<0b11_01_11_01>(v0, v1),
+            f,
+        )
+    }
+
     /// [`crate::cpu::tables::exp_neg`] on 8 lanes, the same operations in the same order (with
     /// fused multiply-adds in the polynomial).
     #[inline]
@@ -571,9 +596,55 @@ mod avx2 {
         }
     }
 
-    /// Two chunks of 8 lanes at a time: both chunks' gathers are issued before either result
-    /// is used, so their latencies overlap (one chunk's work does not fit the out-of-order
-    /// window while its gathers wait); a last chunk on its own.
+    /// The lanes `0..n` of `line` from `k0`, 8 at a time: `class` turns a chunk's trilinear
+    /// value and mask into its result (`empty` where, with `SKIP`, no lane's brick may be
+    /// visible) and `store(j, r)` keeps the result of lanes `j..j + 8`.
+    ///
+    /// Two chunks per iteration, both chunks' brick and voxel gathers issued before either
+    /// result is used: one chunk's work (about 300 micro-ops on Zen 1) does not fit the
+    /// out-of-order window, so one chunk at a time left every gather's latency exposed. A last
+    /// odd chunk runs on its own. Every `j` passed to `store` is below `n`.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn chunks<T: Voxel, const SKIP: bool, R: Copy>(
+        c: &Classifier<'_, T>,
+        line: Line,
+        k0: u32,
+        n: usize,
+        empty: R,
+        class: impl Fn(__m256, __m256) -> R,
+        mut store: impl FnMut(usize, R),
+    ) {
+        // Without `SKIP` the masks are only `valid`, never empty for a chunk below `n`.
+        let none = |m: __m256| SKIP && _mm256_movemask_ps(m) == 0;
+        let mut j = 0;
+        while j + 8 < n {
+            let (la, ma) = lanes::<T, SKIP>(c, line, k0, j, n);
+            let (lb, mb) = lanes::<T, SKIP>(c, line, k0, j + 8, n);
+            let (ra, rb) = if none(_mm256_or_ps(ma, mb)) {
+                (empty, empty)
+            } else {
+                let va = trilinear(c, &la);
+                let vb = trilinear(c, &lb);
+                (class(va, ma), class(vb, mb))
+            };
+            store(j, ra);
+            store(j + 8, rb);
+            j += 16;
+        }
+        if j < n {
+            let (l, m) = lanes::<T, SKIP>(c, line, k0, j, n);
+            store(
+                j,
+                if none(m) {
+                    empty
+                } else {
+                    class(trilinear(c, &l), m)
+                },
+            );
+        }
+    }
+
     #[target_feature(enable = "avx2,fma")]
     pub(super) fn eye<T: Voxel, const SKIP: bool>(
         c: &Classifier<'_, T>,
@@ -584,37 +655,19 @@ mod avx2 {
         out: &mut EyeChunk,
     ) {
         let zero = [_mm256_setzero_ps(); 4];
-        let mut j = 0;
-        // SAFETY (stores): off + j + 8 ≤ off + n + 7 < CHUNK + CHUNK_PAD (the caller asserted
-        // off + n ≤ CHUNK), for j + 8 < n also at j + 8.
-        while j + 8 < n {
-            let (la, ma) = lanes::<T, SKIP>(c, line, k0, j, n);
-            let (lb, mb) = lanes::<T, SKIP>(c, line, k0, j + 8, n);
-            let (ea, eb) = if _mm256_movemask_ps(_mm256_or_ps(ma, mb)) == 0 {
-                (zero, zero)
-            } else {
-                let va = trilinear(c, &la);
-                let vb = trilinear(c, &lb);
-                (eye_rgba(c, va, ma), eye_rgba(c, vb, mb))
-            };
-            unsafe {
-                store_eye(out, off + j, ea);
-                store_eye(out, off + j + 8, eb);
-            }
-            j += 16;
-        }
-        if j < n {
-            let (l, m) = lanes::<T, SKIP>(c, line, k0, j, n);
-            let e = if _mm256_movemask_ps(m) == 0 {
-                zero
-            } else {
-                eye_rgba(c, trilinear(c, &l), m)
-            };
-            unsafe { store_eye(out, off + j, e) };
-        }
+        chunks::<T, SKIP, _>(
+            c,
+            line,
+            k0,
+            n,
+            zero,
+            |v, m| eye_rgba(c, v, m),
+            // SAFETY: off + j + 8 ≤ off + n + 7 < CHUNK + CHUNK_PAD (the caller asserted
+            // off + n ≤ CHUNK).
+            |j, e| unsafe { store_eye(out, off + j, e) },
+        );
     }
 
-    /// Two chunks at a time as in [`eye`].
     #[target_feature(enable = "avx2,fma")]
     pub(super) fn light<T: Voxel, const SKIP: bool>(
         c: &Classifier<'_, T>,
@@ -626,58 +679,16 @@ mod avx2 {
     ) {
         let tab = table.as_ptr();
         let one = _mm256_set1_ps(1.0);
-        let entries = |(i, f): (__m256i, __m256)| {
-            let mut idx = [0i32; 8];
-            // SAFETY: 8 lanes into an 8-element array.
-            unsafe { _mm256_storeu_si256(idx.as_mut_ptr() as *mut __m256i, i) };
-            // SAFETY: entries i and i + 1 ≤ K of a K + 1 table.
-            let two = |a: usize, b: usize| unsafe {
-                let lo = _mm_load_sd(tab.add(idx[a] as usize) as *const f64);
-                _mm_castpd_ps(_mm_loadh_pd(lo, tab.add(idx[b] as usize) as *const f64))
-            };
-            let v0 = _mm256_set_m128(two(4, 5), two(0, 1));
-            let v1 = _mm256_set_m128(two(6, 7), two(2, 3));
-            (
-                _mm256_shuffle_ps::<0b10_00_10_00>(v0, v1),
-                _mm256_shuffle_ps::<0b11_01_11_01>(v0, v1),
-                f,
-            )
-        };
-        let t = |(lo, hi, f): (__m256, __m256, __m256), m: __m256| {
+        let transmittance = |v: __m256, m: __m256| {
+            let (lo, hi, f) = entries2(tab, table_coord(c, v));
             _mm256_blendv_ps(one, exp_neg(lerp(lo, hi, f)), m)
         };
-        let mut j = 0;
-        // SAFETY (stores): j + 8 ≤ n + 7 < CHUNK_LEN.
-        while j + 8 < n {
-            let (la, ma) = lanes::<T, SKIP>(c, line, k0, j, n);
-            let (lb, mb) = lanes::<T, SKIP>(c, line, k0, j + 8, n);
-            let (ta, tb) = if _mm256_movemask_ps(_mm256_or_ps(ma, mb)) == 0 {
-                (one, one)
-            } else {
-                let va = trilinear(c, &la);
-                let vb = trilinear(c, &lb);
-                let ea = entries(table_coord(c, va));
-                let eb = entries(table_coord(c, vb));
-                (t(ea, ma), t(eb, mb))
-            };
-            unsafe {
-                _mm256_storeu_ps(out.as_mut_ptr().add(j), ta);
-                _mm256_storeu_ps(out.as_mut_ptr().add(j + 8), tb);
-            }
-            j += 16;
-        }
-        if j < n {
-            let (l, m) = lanes::<T, SKIP>(c, line, k0, j, n);
-            let tr = if _mm256_movemask_ps(m) == 0 {
-                one
-            } else {
-                t(entries(table_coord(c, trilinear(c, &l))), m)
-            };
-            unsafe { _mm256_storeu_ps(out.as_mut_ptr().add(j), tr) };
-        }
+        chunks::<T, SKIP, _>(c, line, k0, n, one, transmittance, |j, t| {
+            // SAFETY: j + 8 ≤ n + 7 < CHUNK_LEN.
+            unsafe { _mm256_storeu_ps(out.as_mut_ptr().add(j), t) }
+        });
     }
 
-    /// Two chunks at a time as in [`eye`].
     #[target_feature(enable = "avx2,fma")]
     pub(super) fn light_rgb<T: Voxel, const SKIP: bool>(
         c: &Classifier<'_, T>,
@@ -688,44 +699,19 @@ mod avx2 {
         out: &mut [[f32; super::CHUNK_LEN]; 3],
     ) {
         let one = _mm256_set1_ps(1.0);
-        let t = |v: __m256, m: __m256| {
+        let transmittance = |v: __m256, m: __m256| {
             let [r, g, b, _] = rows4(table, table_coord(c, v));
             [r, g, b].map(|od| _mm256_blendv_ps(one, exp_neg(od), m))
         };
-        // SAFETY: at + 8 ≤ n + 7 < CHUNK_LEN.
-        let store = |out: &mut [[f32; super::CHUNK_LEN]; 3], at: usize, tr: [__m256; 3]| {
-            for (o, tc) in out.iter_mut().zip(tr) {
-                unsafe { _mm256_storeu_ps(o.as_mut_ptr().add(at), tc) };
+        chunks::<T, SKIP, _>(c, line, k0, n, [one; 3], transmittance, |j, t| {
+            for (o, tc) in out.iter_mut().zip(t) {
+                // SAFETY: j + 8 ≤ n + 7 < CHUNK_LEN.
+                unsafe { _mm256_storeu_ps(o.as_mut_ptr().add(j), tc) };
             }
-        };
-        let mut j = 0;
-        while j + 8 < n {
-            let (la, ma) = lanes::<T, SKIP>(c, line, k0, j, n);
-            let (lb, mb) = lanes::<T, SKIP>(c, line, k0, j + 8, n);
-            let (ta, tb) = if _mm256_movemask_ps(_mm256_or_ps(ma, mb)) == 0 {
-                ([one; 3], [one; 3])
-            } else {
-                let va = trilinear(c, &la);
-                let vb = trilinear(c, &lb);
-                (t(va, ma), t(vb, mb))
-            };
-            store(out, j, ta);
-            store(out, j + 8, tb);
-            j += 16;
-        }
-        if j < n {
-            let (l, m) = lanes::<T, SKIP>(c, line, k0, j, n);
-            let tr = if _mm256_movemask_ps(m) == 0 {
-                [one; 3]
-            } else {
-                t(trilinear(c, &l), m)
-            };
-            store(out, j, tr);
-        }
+        });
     }
 
-    /// Raw values; with `SKIP`, NaN in the bricks the sampler's mask marks. Two chunks at a
-    /// time as in [`eye`].
+    /// Raw values; with `SKIP`, NaN in the bricks the sampler's mask marks.
     #[target_feature(enable = "avx2,fma")]
     pub(super) fn values<T: Voxel, const SKIP: bool>(
         c: &Classifier<'_, T>,
@@ -736,38 +722,13 @@ mod avx2 {
         out: &mut [f32; super::CHUNK_LEN],
     ) {
         let nan = _mm256_set1_ps(f32::NAN);
-        let masked = |l: &Lanes, m: __m256| {
-            if SKIP {
-                _mm256_blendv_ps(nan, trilinear(c, l), m)
-            } else {
-                trilinear(c, l)
-            }
+        let raw = |v: __m256, m: __m256| {
+            if SKIP { _mm256_blendv_ps(nan, v, m) } else { v }
         };
-        // SAFETY (stores): off + j + 8 < CHUNK_LEN as in `eye`, for j + 8 < n also at j + 8.
-        let mut j = 0;
-        while j + 8 < n {
-            let (la, ma) = lanes::<T, SKIP>(c, line, k0, j, n);
-            let (lb, mb) = lanes::<T, SKIP>(c, line, k0, j + 8, n);
-            let (va, vb) = if SKIP && _mm256_movemask_ps(_mm256_or_ps(ma, mb)) == 0 {
-                (nan, nan)
-            } else {
-                (masked(&la, ma), masked(&lb, mb))
-            };
-            unsafe {
-                _mm256_storeu_ps(out.as_mut_ptr().add(off + j), va);
-                _mm256_storeu_ps(out.as_mut_ptr().add(off + j + 8), vb);
-            }
-            j += 16;
-        }
-        if j < n {
-            let (l, m) = lanes::<T, SKIP>(c, line, k0, j, n);
-            let v = if SKIP && _mm256_movemask_ps(m) == 0 {
-                nan
-            } else {
-                masked(&l, m)
-            };
-            unsafe { _mm256_storeu_ps(out.as_mut_ptr().add(off + j), v) };
-        }
+        chunks::<T, SKIP, _>(c, line, k0, n, nan, raw, |j, v| {
+            // SAFETY: off + j + 8 < CHUNK_LEN as in `eye`.
+            unsafe { _mm256_storeu_ps(out.as_mut_ptr().add(off + j), v) }
+        });
     }
 }
 
