@@ -566,7 +566,8 @@ mod avx2 {
         }
     }
 
-    /// Opacity-weighted colour and opacity of lanes `l` (mask `m`) through the eye table.
+    /// Opacity-weighted colour and opacity of the trilinear values `v` (lanes in mask `m`)
+    /// through the eye table.
     #[inline]
     #[target_feature(enable = "avx2,fma")]
     fn eye_rgba<T: Voxel>(c: &Classifier<'_, T>, v: __m256, m: __m256) -> [__m256; 4] {

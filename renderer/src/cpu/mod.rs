@@ -575,8 +575,11 @@ impl CpuBackend {
         }
         let (out, upload_s) = match &volume.voxels {
             Voxels::U8(v) => {
+                // Only the AVX2 kernels read the row pairs; the scalar ones get none.
                 let mut pairs = std::mem::take(&mut self.pairs);
-                if fresh {
+                if self.isa != Isa::Avx2 {
+                    pairs.clear();
+                } else if fresh {
                     sampler::row_pairs(volume.dims, v, &mut pairs);
                 }
                 let upload_s = t_up.elapsed().as_secs_f64();

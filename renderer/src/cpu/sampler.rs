@@ -158,8 +158,12 @@ impl<'a, T: Voxel> Sampler<'a, T> {
         }
     }
 
-    /// The row pairs, where the kernels may read them (`simd_ready` also holds for them).
+    /// The row pairs, where the kernels may read them (`simd_ready` also holds for them). None
+    /// for other voxel types at compile time, so their kernels compute no pair index.
     pub(super) fn pairs(&self) -> Option<&'a [u8]> {
+        if T::KIND != VoxelKind::U8 {
+            return None;
+        }
         self.pairs
             .filter(|p| p.len() >= 4 && p.len() < i32::MAX as usize)
     }
