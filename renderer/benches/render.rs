@@ -11,7 +11,7 @@
 //!
 //! `cargo bench -p renderer --bench render -- [--quick] [--sizes 128,256] [--viewports 256,512]
 //!  [--methods ics,scs] [--backends cpu,reference,gpu] [--slow 128x256] [--frames N] [--d 1.0]
-//!  [--no-extras] [--isa scalar|avx2]`
+//!  [--no-extras] [--isa scalar|avx2|avx512]`
 //!
 //! The reference and lavapipe take seconds per frame, so they run only on the `--slow`
 //! configurations (default `128x256`; `all` for every one); a hardware GPU runs everywhere.
@@ -89,14 +89,7 @@ fn parse() -> Args {
             }
             "--frames" => a.frames = val.parse().unwrap_or(1).max(1),
             "--d" => a.d = val.parse().unwrap_or(1.0),
-            "--isa" => {
-                use renderer::cpu::Isa;
-                a.isa = match val.as_str() {
-                    "scalar" => Some(Isa::Scalar),
-                    "avx2" => Some(Isa::Avx2),
-                    _ => None,
-                }
-            }
+            "--isa" => a.isa = renderer::cpu::Isa::parse(&val),
             // cargo bench passes --bench; ignore unknown flags.
             _ => {
                 i += 1;
@@ -356,8 +349,8 @@ fn live_target(r: &mut Renderer, frames: u32) {
 }
 
 /// The CPU path's kernels side by side on the live target (128³ heart at 256², ICS d = 1):
-/// the scalar kernels against AVX2 + FMA; then back to the ones [`renderer::cpu::Isa::detect`]
-/// picks.
+/// the scalar kernels against AVX2 + FMA and AVX-512 (where the CPU has them); then back to
+/// the ones [`renderer::cpu::Isa::detect`] picks.
 fn kernels(r: &mut Renderer, frames: u32) {
     use renderer::cpu::Isa;
     let vol = phantom(128);
@@ -369,8 +362,8 @@ fn kernels(r: &mut Renderer, frames: u32) {
     println!("| kernels | ms | ÷ picked |");
     println!("|---|---|---|");
     let mut rows = Vec::new();
-    for isa in [Isa::Scalar, Isa::Avx2] {
-        if isa == Isa::Avx2 && Isa::detect() != Isa::Avx2 {
+    for isa in [Isa::Scalar, Isa::Avx2, Isa::Avx512] {
+        if !isa.supported() {
             continue;
         }
         r.set_cpu_isa(isa);

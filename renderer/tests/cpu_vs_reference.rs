@@ -309,18 +309,21 @@ fn every_light_buffer_agrees() {
 }
 
 /// The scalar kernels (what a CPU without AVX2 + FMA runs, with no row pairs made) agree with
-/// the reference too, and one CPU backend switched between the kernel sets keeps agreeing:
-/// the AVX2 kernels read the u8 volume's row pairs, the scalar ones do not need them.
+/// the reference too, and one CPU backend switched between the kernel sets (every one this CPU
+/// has) keeps agreeing: the SIMD kernels read the u8 volume's row pairs, the scalar ones do not
+/// need them.
 #[test]
 fn scalar_kernels_and_switching_kernel_sets() {
+    use renderer::cpu::Isa;
     let (mut c, mut r) = (cpu(), reference());
     let vol = sphere_plane(40);
-    let picked = renderer::cpu::Isa::detect();
-    for isa in [
-        renderer::cpu::Isa::Scalar,
-        picked,
-        renderer::cpu::Isa::Scalar,
-    ] {
+    let simd = [Isa::Avx2, Isa::Avx512]
+        .into_iter()
+        .filter(|i| i.supported());
+    for isa in std::iter::once(Isa::Scalar)
+        .chain(simd)
+        .chain(std::iter::once(Isa::Scalar))
+    {
         c.set_cpu_isa(isa);
         for method in [Method::Ics, Method::Scs, Method::Raycast] {
             let mut s = scene(method, "sharp", 48);

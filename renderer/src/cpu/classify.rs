@@ -4,13 +4,13 @@
 //! premultiplied colour and opacity; light: transmittance) or returned raw (pre-integration,
 //! gradients). Samples in bricks the occupancy proves transparent are not interpolated.
 //!
-//! Two implementations with one contract: AVX2 + FMA, 8 lanes (hardware gathers for the voxels:
-//! two per sample from a u8 volume's row pairs, each 4 bytes the 2 × 2 taps of a plane, else
-//! four of two x-neighbours; per-lane loads for the table rows, which are contiguous), chosen
-//! at run time when the CPU has it (no `target-cpu` needed for the released binary); and a
-//! scalar one, the twin the tests hold it to (and what other CPUs run). When no brick is empty
-//! the frame has no skipping and the AVX2 kernels leave the brick test out (a second instance
-//! of each kernel).
+//! Three implementations with one contract: AVX2 + FMA, 8 lanes (hardware gathers for the
+//! voxels: two per sample from a u8 volume's row pairs, each 4 bytes the 2 × 2 taps of a plane,
+//! else four of two x-neighbours; per-lane loads for the table rows, which are contiguous); the
+//! same operations on 16 lanes with AVX-512F; chosen at run time, the widest the CPU has (no
+//! `target-cpu` needed for the released binary); and a scalar one, the twin the tests hold
+//! both to (and what other CPUs run). When no brick is empty the frame has no skipping and the
+//! SIMD kernels leave the brick test out (a second instance of each kernel).
 
 use super::sampler::{Sampler, Voxel};
 use super::tables::{SEGMENT_TABLE_SIZE, SegmentTables};
@@ -67,49 +67,93 @@ impl EyeChunk {
     }
 }
 
-/// The instruction set the kernels run with, found once per renderer.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// The instruction set the kernels run with, found once per renderer (ordered by width).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
 pub enum Isa {
     Scalar,
     /// AVX2 and FMA are present (checked with `is_x86_feature_detected!`).
     Avx2,
+    /// AVX-512F as well: the same kernels on 16 lanes.
+    Avx512,
 }
 
 impl Isa {
+    /// The widest the CPU has.
     pub fn detect() -> Isa {
+        [Isa::Avx512, Isa::Avx2]
+            .into_iter()
+            .find(|i| i.supported())
+            .unwrap_or(Isa::Scalar)
+    }
+
+    /// Whether this CPU can run the kernels of `self`.
+    pub fn supported(self) -> bool {
         #[cfg(target_arch = "x86_64")]
         {
-            if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-                return Isa::Avx2;
+            let avx2 =
+                std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma");
+            match self {
+                Isa::Scalar => true,
+                Isa::Avx2 => avx2,
+                Isa::Avx512 => avx2 && std::is_x86_feature_detected!("avx512f"),
             }
         }
-        Isa::Scalar
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            self == Isa::Scalar
+        }
+    }
+
+    /// `self` where the CPU has it, else the widest it has below it.
+    pub fn at_most(self) -> Isa {
+        Isa::detect().min(self)
+    }
+
+    /// Whether the kernels are SIMD ones (which read a u8 volume's row pairs).
+    pub fn simd(self) -> bool {
+        self != Isa::Scalar
     }
 
     pub fn name(self) -> &'static str {
         match self {
             Isa::Scalar => "scalar",
             Isa::Avx2 => "avx2+fma",
+            Isa::Avx512 => "avx512",
+        }
+    }
+
+    /// The name a command line gives (`scalar`, `avx2`, `avx512`).
+    pub fn parse(s: &str) -> Option<Isa> {
+        match s {
+            "scalar" => Some(Isa::Scalar),
+            "avx2" => Some(Isa::Avx2),
+            "avx512" => Some(Isa::Avx512),
+            _ => None,
         }
     }
 }
 
-/// Runs AVX2 kernel `avx2::$kernel` (in the instance with or without the brick test) and
-/// returns, where the CPU has AVX2 and FMA and the volume suits the gathers; else falls
-/// through to the scalar code after it.
-macro_rules! avx2_or_scalar {
+/// Runs SIMD kernel `$kernel` of the classifier's instruction set (in the instance with or
+/// without the brick test) and returns, where the volume suits the gathers; else falls through
+/// to the scalar code after it.
+macro_rules! simd_or_scalar {
     ($c:ident, $kernel:ident($($arg:expr),*)) => {
+        simd_or_scalar!($c, $c.skip, $kernel($($arg),*))
+    };
+    ($c:ident, $skip:expr, $kernel:ident($($arg:expr),*)) => {
         #[cfg(target_arch = "x86_64")]
-        if $c.isa == Isa::Avx2 && $c.vol.simd_ready() {
-            // SAFETY: `Isa::Avx2` is only constructed after detecting AVX2 and FMA; every read
-            // a kernel makes lies inside its slice (the `avx2` module docs) and the caller
-            // asserted the run fits its output.
+        if $c.isa.simd() && $c.vol.simd_ready() {
+            // SAFETY: `Isa::Avx2` and `Isa::Avx512` only reach a classifier after detecting
+            // their features (`Isa::at_most`); every read a kernel makes lies inside its slice
+            // (the `avx2` and `avx512` module docs) and the caller asserted the run fits its
+            // output.
             #[allow(unsafe_code)]
             unsafe {
-                if $c.skip {
-                    avx2::$kernel::<T, true>($c, $($arg),*)
-                } else {
-                    avx2::$kernel::<T, false>($c, $($arg),*)
+                match ($c.isa, $skip) {
+                    (Isa::Avx512, true) => avx512::$kernel::<T, true>($c, $($arg),*),
+                    (Isa::Avx512, false) => avx512::$kernel::<T, false>($c, $($arg),*),
+                    (_, true) => avx2::$kernel::<T, true>($c, $($arg),*),
+                    (_, false) => avx2::$kernel::<T, false>($c, $($arg),*),
                 }
             };
             return;
@@ -135,7 +179,7 @@ impl<T: Voxel> Classifier<'_, T> {
     #[inline]
     pub fn eye(&self, line: Line, k0: u32, n: usize, off: usize, out: &mut EyeChunk) {
         assert!(off + n <= CHUNK);
-        avx2_or_scalar!(self, eye(line, k0, n, off, out));
+        simd_or_scalar!(self, eye(line, k0, n, off, out));
         for j in 0..n {
             let e = match self.vol.sample(line.at((k0 + j as u32) as f32)) {
                 Some(v) => self.tables.eye(v * self.to_table),
@@ -153,7 +197,7 @@ impl<T: Voxel> Classifier<'_, T> {
     #[inline]
     pub fn light(&self, table: &[f32], line: Line, k0: u32, n: usize, out: &mut [f32; CHUNK_LEN]) {
         assert!(n <= CHUNK && table.len() > SEGMENT_TABLE_SIZE);
-        avx2_or_scalar!(self, light(table, line, k0, n, out));
+        simd_or_scalar!(self, light(table, line, k0, n, out));
         for (j, o) in out.iter_mut().enumerate().take(n) {
             *o = match self.vol.sample(line.at((k0 + j as u32) as f32)) {
                 Some(v) => SegmentTables::light(table, v * self.to_table),
@@ -174,7 +218,7 @@ impl<T: Voxel> Classifier<'_, T> {
         out: &mut [[f32; CHUNK_LEN]; 3],
     ) {
         assert!(n <= CHUNK && table.len() > SEGMENT_TABLE_SIZE);
-        avx2_or_scalar!(self, light_rgb(table, line, k0, n, out));
+        simd_or_scalar!(self, light_rgb(table, line, k0, n, out));
         for j in 0..n {
             let t = match self.vol.sample(line.at((k0 + j as u32) as f32)) {
                 Some(v) => SegmentTables::light_rgb(table, v * self.to_table),
@@ -191,15 +235,7 @@ impl<T: Voxel> Classifier<'_, T> {
     #[inline]
     pub fn values(&self, line: Line, k0: u32, n: usize, off: usize, out: &mut [f32; CHUNK_LEN]) {
         assert!(off + n <= CHUNK);
-        #[cfg(target_arch = "x86_64")]
-        if self.isa == Isa::Avx2 && self.vol.simd_ready() {
-            // SAFETY: as in `eye`.
-            #[allow(unsafe_code)]
-            unsafe {
-                avx2::values::<T, false>(self, line, k0, n, off, out)
-            };
-            return;
-        }
+        simd_or_scalar!(self, false, values(line, k0, n, off, out));
         for j in 0..n {
             out[off + j] = self.vol.trilinear(line.at((k0 + j as u32) as f32));
         }
@@ -218,7 +254,7 @@ impl<T: Voxel> Classifier<'_, T> {
         out: &mut [f32; CHUNK_LEN],
     ) {
         assert!(off + n <= CHUNK);
-        avx2_or_scalar!(self, values(line, k0, n, off, out));
+        simd_or_scalar!(self, values(line, k0, n, off, out));
         for j in 0..n {
             let p = line.at((k0 + j as u32) as f32);
             out[off + j] = if self.skip {
@@ -229,6 +265,10 @@ impl<T: Voxel> Classifier<'_, T> {
         }
     }
 }
+
+#[cfg(target_arch = "x86_64")]
+#[allow(unsafe_code)]
+mod avx512;
 
 #[cfg(target_arch = "x86_64")]
 #[allow(unsafe_code)]
@@ -742,13 +782,21 @@ mod tests {
     use crate::scene::TransferFunction;
     use crate::tf_table::TfTable;
 
-    /// The AVX2 kernels equal the scalar twin on odd shapes, lines leaving the volume, empty
-    /// bricks (and, without skipping, every brick occupied) and every voxel type: within 1e-4
-    /// in opacity, colour and transmittance (scalar and per channel) and 2e-6 of the voxel range
-    /// in raw values (the SIMD lerps are fused multiply-adds).
+    /// The SIMD kernels (each the CPU has) equal the scalar twin on odd shapes, lines leaving
+    /// the volume, empty bricks (and, without skipping, every brick occupied) and every voxel
+    /// type: within 1e-4 in opacity, colour and transmittance (scalar and per channel) and 2e-6
+    /// of the voxel range in raw values (the SIMD lerps are fused multiply-adds); and they
+    /// write nothing past the run.
     #[test]
     fn simd_kernels_equal_the_scalar_twin() {
-        if Isa::detect() != Isa::Avx2 {
+        let isas: Vec<Isa> = [Isa::Avx2, Isa::Avx512]
+            .into_iter()
+            .filter(|i| i.supported())
+            .collect();
+        if !isas.contains(&Isa::Avx512) {
+            eprintln!("SKIPPED for AVX-512: this CPU has no AVX-512F");
+        }
+        if isas.is_empty() {
             eprintln!("SKIPPED: this CPU has no AVX2 + FMA; only the scalar kernels run here");
             return;
         }
@@ -800,6 +848,7 @@ mod tests {
                 rgb: &SegmentTables,
                 vmax: f32,
                 what: &str,
+                isas: &[Isa],
             ) {
                 let to_table = (SEGMENT_TABLE_SIZE - 1) as f32 / vmax;
                 let scalar = Classifier {
@@ -809,11 +858,9 @@ mod tests {
                     isa: Isa::Scalar,
                     skip,
                 };
-                let simd = Classifier {
-                    isa: Isa::Avx2,
-                    ..scalar
-                };
-                for case in 0..40 {
+                for (&isa, case) in isas.iter().flat_map(|i| std::iter::repeat(i).zip(0..40)) {
+                    let simd = Classifier { isa, ..scalar };
+                    let what = format!("{what} {}", isa.name());
                     let t = case as f32;
                     let line = Line {
                         a: [
@@ -823,33 +870,63 @@ mod tests {
                         ],
                         b: [(t * 0.3).cos() * 0.9, (t * 0.9).sin() * 0.6, 0.35],
                     };
-                    let (k0, n, off) = (case % 5, 1 + (case as usize * 7) % CHUNK, 0);
+                    let (k0, n, off) = (
+                        case % 5,
+                        1 + (case as usize * 7) % CHUNK,
+                        case as usize % 3 * 5,
+                    );
                     let n = n.min(CHUNK - off);
                     let light = (case % 2) as usize;
+                    // Entries a run may not write hold a sentinel.
+                    const UNSET: f32 = -7.0;
                     let (mut e1, mut e2) = (EyeChunk::default(), EyeChunk::default());
+                    e2.c = [[UNSET; CHUNK_LEN]; 3];
+                    e2.a = [UNSET; CHUNK_LEN];
                     scalar.eye(line, k0, n, off, &mut e1);
                     simd.eye(line, k0, n, off, &mut e2);
-                    let (mut l1, mut l2) = ([0.0; CHUNK_LEN], [0.0; CHUNK_LEN]);
+                    let (mut l1, mut l2) = ([0.0; CHUNK_LEN], [UNSET; CHUNK_LEN]);
                     scalar.light(tables.light_table(light), line, k0, n, &mut l1);
                     simd.light(tables.light_table(light), line, k0, n, &mut l2);
-                    let (mut r1, mut r2) = ([[0.0; CHUNK_LEN]; 3], [[0.0; CHUNK_LEN]; 3]);
+                    let (mut r1, mut r2) = ([[0.0; CHUNK_LEN]; 3], [[UNSET; CHUNK_LEN]; 3]);
                     scalar.light_rgb(rgb.light_table_rgb(light), line, k0, n, &mut r1);
                     simd.light_rgb(rgb.light_table_rgb(light), line, k0, n, &mut r2);
-                    let (mut v1, mut v2) = ([0.0; CHUNK_LEN], [0.0; CHUNK_LEN]);
+                    let (mut v1, mut v2) = ([0.0; CHUNK_LEN], [UNSET; CHUNK_LEN]);
                     scalar.values(line, k0, n, off, &mut v1);
                     simd.values(line, k0, n, off, &mut v2);
+                    // AVX2 may write up to the next multiple of 8, AVX-512 only the run.
+                    let end = if isa == Isa::Avx2 {
+                        n.next_multiple_of(8)
+                    } else {
+                        n
+                    };
+                    let untouched = |v: &[f32], from: usize| v[from..].iter().all(|&x| x == UNSET);
+                    assert!(
+                        untouched(&e2.a, off + end)
+                            && e2.c.iter().all(|c| untouched(c, off + end))
+                            && untouched(&v2, off + end)
+                            && untouched(&l2, end)
+                            && r2.iter().all(|c| untouched(c, end))
+                            && e2.a[..off].iter().all(|&x| x == UNSET)
+                            && v2[..off].iter().all(|&x| x == UNSET),
+                        "{what} case {case}: an entry outside the run was written"
+                    );
                     for j in 0..n {
+                        let (l1, l2, r1, r2) = (&l1, &l2, &r1, &r2);
+                        let (e1a, e2a) = (&e1.a[off..], &e2.a[off..]);
+                        let e1c = e1.c.each_ref().map(|c| &c[off..]);
+                        let e2c = e2.c.each_ref().map(|c| &c[off..]);
+                        let (v1, v2) = (&v1[off..], &v2[off..]);
                         let close =
                             |a: f32, b: f32, scale: f32| (a - b).abs() <= 1e-4 * scale.max(1.0);
                         assert!(
-                            close(e1.a[j], e2.a[j], 1.0),
+                            close(e1a[j], e2a[j], 1.0),
                             "{what} case {case} j {j}: α {} vs {}",
-                            e1.a[j],
-                            e2.a[j]
+                            e1a[j],
+                            e2a[j]
                         );
                         for c in 0..3 {
                             assert!(
-                                close(e1.c[c][j], e2.c[c][j], 1.0),
+                                close(e1c[c][j], e2c[c][j], 1.0),
                                 "{what} case {case} j {j} colour"
                             );
                             assert!(
@@ -884,6 +961,7 @@ mod tests {
                     &rgb,
                     255.0,
                     &format!("u8 {dims:?} skip={skip}"),
+                    &isas,
                 );
                 let paired = Sampler::new(dims, &u8s, bricks, occ).with_row_pairs(&pairs);
                 assert_eq!(
@@ -898,6 +976,7 @@ mod tests {
                     &rgb,
                     255.0,
                     &format!("u8 {dims:?} row pairs skip={skip}"),
+                    &isas,
                 );
                 check(
                     Sampler::new(dims, &u16s, bricks, occ),
@@ -906,6 +985,7 @@ mod tests {
                     &rgb,
                     65535.0,
                     &format!("u16 {dims:?} skip={skip}"),
+                    &isas,
                 );
                 check(
                     Sampler::new(dims, &f32s, bricks, occ),
@@ -914,6 +994,7 @@ mod tests {
                     &rgb,
                     1.0,
                     &format!("f32 {dims:?} skip={skip}"),
+                    &isas,
                 );
             }
         }

@@ -445,15 +445,15 @@ impl CpuBackend {
         CpuBackend::default()
     }
 
-    /// The instruction set the kernels use (AVX2 + FMA where the CPU has them).
+    /// The instruction set the kernels use (the widest the CPU has).
     pub fn isa(&self) -> Isa {
         self.isa
     }
 
-    /// Forces the scalar kernels (tests compare the two; `Isa::Avx2` is ignored on a CPU
-    /// without it).
+    /// Forces narrower kernels (tests and benchmarks compare them); an instruction set the CPU
+    /// lacks gives the widest it has below it.
     pub fn set_isa(&mut self, isa: Isa) {
-        self.isa = if isa == Isa::Avx2 { Isa::detect() } else { isa };
+        self.isa = isa.at_most();
     }
 
     /// Whether pre-integrated frames leave segment ends in segment-free bricks unsampled
@@ -575,9 +575,9 @@ impl CpuBackend {
         }
         let (out, upload_s) = match &volume.voxels {
             Voxels::U8(v) => {
-                // Only the AVX2 kernels read the row pairs; the scalar ones get none.
+                // Only the SIMD kernels read the row pairs; the scalar ones get none.
                 let mut pairs = std::mem::take(&mut self.pairs);
-                if self.isa != Isa::Avx2 {
+                if !self.isa.simd() {
                     pairs.clear();
                 } else if fresh {
                     sampler::row_pairs(volume.dims, v, &mut pairs);
