@@ -122,12 +122,51 @@ fn tiny_study_end_to_end() {
         assert!(c <= last_cost && er > last_err, "{pts:?}");
         (last_cost, last_err) = (c, er);
     }
-    let d1 = pts
+    // The front is the Pareto set of the measured settings (costs from this run's frame times,
+    // so which settings it holds depends on the machine; the rule does not): each point is a
+    // measurement, and a measured setting is on it exactly when no other dominates it. The CSV
+    // holds times to the microsecond, so costs here are good to 0.2 %, and a setting whose
+    // cost is that close to another's is not judged.
+    let t1 = num(find("ics", 1.0, "default"), t);
+    let measured: Vec<(f64, f64, f64)> = [2.0, 1.0, 0.5]
         .iter()
-        .find(|p| p["slice_distance"].as_f64() == Some(1.0))
-        .expect("ICS d=1 is on this front");
-    assert_eq!(d1["relative_cost"].as_f64(), Some(1.0));
-    assert!((d1["error_mad_covered"].as_f64().unwrap() - e[1]).abs() < 1e-6);
+        .map(|&dd| {
+            let r = find("ics", dd, "default");
+            (dd, num(r, t) / t1, num(r, conv))
+        })
+        .collect();
+    let close = |a: f64, b: f64| (a - b).abs() <= 2e-3 * a.max(b);
+    for &(dd, cost, err) in &measured {
+        let on_front = pts
+            .iter()
+            .find(|p| p["slice_distance"].as_f64() == Some(dd));
+        if let Some(p) = on_front {
+            assert!(
+                close(p["relative_cost"].as_f64().unwrap(), cost),
+                "{p} vs {cost}"
+            );
+            assert!(
+                (p["error_mad_covered"].as_f64().unwrap() - err).abs() < 1e-6,
+                "{p}"
+            );
+        }
+        if measured
+            .iter()
+            .any(|&(other, c, _)| other != dd && close(c, cost))
+        {
+            continue;
+        }
+        let dominated = measured
+            .iter()
+            .any(|&(_, c, e)| c <= cost && e <= err && (c < cost || e < err));
+        assert_eq!(
+            on_front.is_some(),
+            !dominated,
+            "d = {dd}: {pts:?} vs {measured:?}"
+        );
+    }
+    // The most accurate setting is never dominated.
+    assert_eq!(pts[0]["slice_distance"].as_f64(), Some(0.5), "{pts:?}");
 
     // Report and plots.
     let md = std::fs::read_to_string(dir.join("tradeoff.md")).unwrap();
