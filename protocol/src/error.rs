@@ -93,3 +93,24 @@ impl CodecError {
         }
     }
 }
+
+/// A codec's `Encoder` impls, for a message and for a reference to one, over the format's
+/// encode function: sending never needs to give up the message.
+macro_rules! encoders {
+    ($codec:ty, $item:ty, $encode:path) => {
+        impl tokio_util::codec::Encoder<$item> for $codec {
+            type Error = $crate::CodecError;
+            fn encode(&mut self, item: $item, dst: &mut BytesMut) -> Result<(), Self::Error> {
+                $encode(&item, dst).map_err($crate::CodecError::from)
+            }
+        }
+
+        impl tokio_util::codec::Encoder<&$item> for $codec {
+            type Error = $crate::CodecError;
+            fn encode(&mut self, item: &$item, dst: &mut BytesMut) -> Result<(), Self::Error> {
+                $encode(item, dst).map_err($crate::CodecError::from)
+            }
+        }
+    };
+}
+pub(crate) use encoders;

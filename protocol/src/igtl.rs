@@ -21,7 +21,7 @@
 
 use bytes::{Buf, BufMut, BytesMut};
 use crc_fast::Digest;
-use tokio_util::codec::{Decoder, Encoder};
+use tokio_util::codec::Decoder;
 
 use crate::checksum::{FUSED_CHUNK, crc64_digest, crc64_igtl};
 use crate::wire::{Reader, text};
@@ -229,7 +229,7 @@ impl IgtlScalar {
 /// read); the device name is taken as UTF-8 with anything unprintable replaced.
 pub fn parse_header(b: &[u8; HEADER_LEN]) -> Result<Header, DecodeError> {
     let mut r = Reader::new(b, "OpenIGTLink header");
-    let version = match r.u16_be()? {
+    let version = match r.be::<u16>()? {
         1 => HeaderVersion::V1,
         2 => HeaderVersion::V2,
         v => {
@@ -255,9 +255,9 @@ pub fn parse_header(b: &[u8; HEADER_LEN]) -> Result<Header, DecodeError> {
         version,
         type_name,
         device,
-        timestamp: r.u64_be()?,
-        body_size: r.u64_be()?,
-        crc: r.u64_be()?,
+        timestamp: r.be::<u64>()?,
+        body_size: r.be::<u64>()?,
+        crc: r.be::<u64>()?,
         message_id: 0,
         metadata: Vec::new(),
     })
@@ -290,10 +290,10 @@ fn parse_envelope(
         });
     }
     let mut r = Reader::new(body, "extended header");
-    let ext_len = usize::from(r.u16_be()?);
-    let meta_header_len = usize::from(r.u16_be()?);
-    let meta_len = u64::from(r.u32_be()?);
-    let message_id = r.u32_be()?;
+    let ext_len = usize::from(r.be::<u16>()?);
+    let meta_header_len = usize::from(r.be::<u16>()?);
+    let meta_len = u64::from(r.be::<u32>()?);
+    let message_id = r.be::<u32>()?;
     if ext_len < EXT_HEADER_LEN || ext_len > body.len() {
         return Err(DecodeError::Invalid(format!(
             "extended header size {ext_len} (must be ≥ {EXT_HEADER_LEN} and within the {}-byte body)",
@@ -343,7 +343,7 @@ fn parse_metadata(
         return Ok(Vec::new());
     }
     let mut r = Reader::new(index, "metadata header");
-    let count = r.u16_be()?;
+    let count = r.be::<u16>()?;
     if u32::from(count) > limits.max_metadata_entries {
         return Err(DecodeError::LimitExceeded {
             what: "metadata entries",
@@ -360,9 +360,9 @@ fn parse_metadata(
     let mut sizes = Vec::with_capacity(usize::from(count));
     let mut total = 0u64;
     for _ in 0..count {
-        let key = usize::from(r.u16_be()?);
-        let _encoding = r.u16_be()?;
-        let value = r.u32_be()? as usize;
+        let key = usize::from(r.be::<u16>()?);
+        let _encoding = r.be::<u16>()?;
+        let value = r.be::<u32>()? as usize;
         total += key as u64 + value as u64;
         sizes.push((key, value));
     }
@@ -395,7 +395,7 @@ struct ImageHeader {
 
 fn parse_image_header(content: &[u8], limits: &Limits) -> Result<ImageHeader, DecodeError> {
     let mut r = Reader::new(content, "IMAGE header");
-    let version = r.u16_be()?;
+    let version = r.be::<u16>()?;
     if !(1..=2).contains(&version) {
         return Err(DecodeError::Unsupported(format!(
             "IMAGE header version {version} (known: 1, 2)"
@@ -431,13 +431,13 @@ fn parse_image_header(content: &[u8], limits: &Limits) -> Result<ImageHeader, De
             )));
         }
     };
-    let size = [r.u16_be()?, r.u16_be()?, r.u16_be()?].map(u32::from);
+    let size = [r.be::<u16>()?, r.be::<u16>()?, r.be::<u16>()?].map(u32::from);
     let mut matrix = [0f32; 12];
     for m in &mut matrix {
-        *m = r.f32_be()?;
+        *m = r.be::<f32>()?;
     }
-    let sub_offset = [r.u16_be()?, r.u16_be()?, r.u16_be()?].map(u32::from);
-    let sub_size = [r.u16_be()?, r.u16_be()?, r.u16_be()?].map(u32::from);
+    let sub_offset = [r.be::<u16>()?, r.be::<u16>()?, r.be::<u16>()?].map(u32::from);
+    let sub_size = [r.be::<u16>()?, r.be::<u16>()?, r.be::<u16>()?].map(u32::from);
     limits.check_dims(size)?;
     for a in 0..3 {
         if sub_size[a] == 0 || sub_offset[a] + sub_size[a] > size[a] {
@@ -683,8 +683,8 @@ fn decode_body(header: &mut Header, body: &[u8], limits: &Limits) -> Result<Mess
     let mut r = Reader::new(content, "message content");
     Ok(match header.type_name.as_str() {
         "STATUS" => {
-            let code = r.u16_be()?;
-            let subcode = r.u64_be()? as i64;
+            let code = r.be::<u16>()?;
+            let subcode = r.be::<u64>()? as i64;
             let name = until_nul(r.take(20)?);
             let rest = r.take(r.remaining())?;
             Status {
@@ -1108,16 +1108,4 @@ impl Decoder for IgtlCodec {
     }
 }
 
-impl Encoder<Outgoing> for IgtlCodec {
-    type Error = CodecError;
-    fn encode(&mut self, item: Outgoing, dst: &mut BytesMut) -> Result<(), CodecError> {
-        self.encode(&item, dst)
-    }
-}
-
-impl Encoder<&Outgoing> for IgtlCodec {
-    type Error = CodecError;
-    fn encode(&mut self, item: &Outgoing, dst: &mut BytesMut) -> Result<(), CodecError> {
-        encode_outgoing(item, dst).map_err(CodecError::from)
-    }
-}
+crate::error::encoders!(IgtlCodec, Outgoing, encode_outgoing);

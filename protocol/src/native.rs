@@ -19,7 +19,7 @@
 //! - bytes without a magic are skipped (reported once per run of garbage).
 
 use bytes::{Buf, BufMut, BytesMut};
-use tokio_util::codec::{Decoder, Encoder};
+use tokio_util::codec::Decoder;
 
 use crate::checksum::{FUSED_CHUNK, crc32c, crc32c_digest};
 use crate::wire::{Reader, text};
@@ -384,10 +384,10 @@ fn parse_volume_header(
         )));
     }
     let mut r = Reader::new(&h[OFFSET_STREAM_ID..], "volume header");
-    let id = r.u32_le()?;
-    let sequence = r.u64_le()?;
-    let timestamp_us = r.u64_le()?;
-    let dims = [r.u32_le()?, r.u32_le()?, r.u32_le()?];
+    let id = r.le::<u32>()?;
+    let sequence = r.le::<u64>()?;
+    let timestamp_us = r.le::<u64>()?;
+    let dims = [r.le::<u32>()?, r.le::<u32>()?, r.le::<u32>()?];
     let scalar = match r.u8()? {
         SCALAR_U8 => ScalarType::U8,
         SCALAR_U16 => ScalarType::U16,
@@ -407,7 +407,7 @@ fn parse_volume_header(
             )));
         }
     };
-    let name_len = usize::from(r.u16_le()?);
+    let name_len = usize::from(r.le::<u16>()?);
     if name_len > MAX_STREAM_NAME_LEN || h.len() != HEADER_LEN + name_len {
         return Err(DecodeError::Invalid(format!(
             "stream name length {name_len} does not fit header length {} (expected {} + name, name ≤ {MAX_STREAM_NAME_LEN})",
@@ -415,16 +415,16 @@ fn parse_volume_header(
             HEADER_LEN
         )));
     }
-    let spacing = [r.f32_le()?, r.f32_le()?, r.f32_le()?];
+    let spacing = [r.le::<f32>()?, r.le::<f32>()?, r.le::<f32>()?];
     let mut transform = [[0f32; 4]; 4];
     for row in &mut transform {
         for x in row.iter_mut() {
-            *x = r.f32_le()?;
+            *x = r.le::<f32>()?;
         }
     }
     let mut g = [0f32; 7];
     for x in &mut g {
-        *x = r.f32_le()?;
+        *x = r.le::<f32>()?;
     }
     let acoustic = (flags & FLAG_ACOUSTIC != 0).then_some(AcousticGeometry::from_fields(g));
     let name = text(r.take(name_len)?, "stream name")?;
@@ -511,14 +511,14 @@ fn parse_control(kind: u8, p: &[u8], limits: &Limits) -> Result<NativeMessage, D
     };
     let msg = match kind {
         KIND_HELLO => {
-            let protocol_version = r.u16_le()?;
-            let n = usize::from(r.u16_le()?);
+            let protocol_version = r.le::<u16>()?;
+            let n = usize::from(r.le::<u16>()?);
             let client = text(r.take(n)?, "client name")?;
-            let count = r.u16_le()?;
+            let count = r.le::<u16>()?;
             check_count(count, "hello capabilities")?;
             let mut capabilities = Vec::with_capacity(usize::from(count));
             for _ in 0..count {
-                let n = usize::from(r.u16_le()?);
+                let n = usize::from(r.le::<u16>()?);
                 capabilities.push(text(r.take(n)?, "capability")?);
             }
             NativeMessage::Hello(Hello {
@@ -528,13 +528,13 @@ fn parse_control(kind: u8, p: &[u8], limits: &Limits) -> Result<NativeMessage, D
             })
         }
         KIND_STATS => {
-            let count = r.u16_le()?;
+            let count = r.le::<u16>()?;
             check_count(count, "stats entries")?;
             let mut entries = Vec::with_capacity(usize::from(count));
             for _ in 0..count {
-                let n = usize::from(r.u16_le()?);
+                let n = usize::from(r.le::<u16>()?);
                 let key = text(r.take(n)?, "stats key")?;
-                entries.push((key, r.f64_le()?));
+                entries.push((key, r.le::<f64>()?));
             }
             NativeMessage::Stats(Stats { entries })
         }
@@ -960,16 +960,4 @@ impl Decoder for NativeCodec {
     }
 }
 
-impl Encoder<NativeMessage> for NativeCodec {
-    type Error = CodecError;
-    fn encode(&mut self, item: NativeMessage, dst: &mut BytesMut) -> Result<(), CodecError> {
-        self.encode(&item, dst)
-    }
-}
-
-impl Encoder<&NativeMessage> for NativeCodec {
-    type Error = CodecError;
-    fn encode(&mut self, item: &NativeMessage, dst: &mut BytesMut) -> Result<(), CodecError> {
-        encode(item, dst).map_err(CodecError::from)
-    }
-}
+crate::error::encoders!(NativeCodec, NativeMessage, encode);

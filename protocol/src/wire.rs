@@ -42,34 +42,39 @@ impl<'a> Reader<'a> {
     pub(crate) fn u8(&mut self) -> Result<u8, DecodeError> {
         Ok(self.array::<1>()?[0])
     }
-    pub(crate) fn u16_le(&mut self) -> Result<u16, DecodeError> {
-        Ok(u16::from_le_bytes(self.array()?))
+    /// A little-endian number.
+    pub(crate) fn le<T: Number>(&mut self) -> Result<T, DecodeError> {
+        Ok(T::from_le(self.take(T::SIZE)?))
     }
-    pub(crate) fn u32_le(&mut self) -> Result<u32, DecodeError> {
-        Ok(u32::from_le_bytes(self.array()?))
-    }
-    pub(crate) fn u64_le(&mut self) -> Result<u64, DecodeError> {
-        Ok(u64::from_le_bytes(self.array()?))
-    }
-    pub(crate) fn f32_le(&mut self) -> Result<f32, DecodeError> {
-        Ok(f32::from_le_bytes(self.array()?))
-    }
-    pub(crate) fn f64_le(&mut self) -> Result<f64, DecodeError> {
-        Ok(f64::from_le_bytes(self.array()?))
-    }
-    pub(crate) fn u16_be(&mut self) -> Result<u16, DecodeError> {
-        Ok(u16::from_be_bytes(self.array()?))
-    }
-    pub(crate) fn u32_be(&mut self) -> Result<u32, DecodeError> {
-        Ok(u32::from_be_bytes(self.array()?))
-    }
-    pub(crate) fn u64_be(&mut self) -> Result<u64, DecodeError> {
-        Ok(u64::from_be_bytes(self.array()?))
-    }
-    pub(crate) fn f32_be(&mut self) -> Result<f32, DecodeError> {
-        Ok(f32::from_be_bytes(self.array()?))
+
+    /// A big-endian (network order) number.
+    pub(crate) fn be<T: Number>(&mut self) -> Result<T, DecodeError> {
+        Ok(T::from_be(self.take(T::SIZE)?))
     }
 }
+
+/// A fixed-size number as the wire carries it, in either byte order.
+pub(crate) trait Number: Sized {
+    const SIZE: usize;
+    /// From exactly [`Number::SIZE`] bytes.
+    fn from_le(bytes: &[u8]) -> Self;
+    fn from_be(bytes: &[u8]) -> Self;
+}
+
+macro_rules! numbers {
+    ($($t:ty),*) => {$(
+        impl Number for $t {
+            const SIZE: usize = std::mem::size_of::<$t>();
+            fn from_le(bytes: &[u8]) -> Self {
+                <$t>::from_le_bytes(bytes.try_into().expect("Reader::take returns SIZE bytes"))
+            }
+            fn from_be(bytes: &[u8]) -> Self {
+                <$t>::from_be_bytes(bytes.try_into().expect("Reader::take returns SIZE bytes"))
+            }
+        }
+    )*};
+}
+numbers!(u16, u32, u64, f32, f64);
 
 /// Text from the wire: valid UTF-8 with no control characters (they would forge log lines).
 pub(crate) fn text(bytes: &[u8], what: &str) -> Result<String, DecodeError> {

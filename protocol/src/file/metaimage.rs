@@ -54,12 +54,8 @@ pub fn parse_header(bytes: &[u8], limits: &FileLimits) -> Result<MetaHeader, Fil
     let mut in_list = false;
     for line in text.lines() {
         if in_list {
-            let name = line.trim();
-            if name.is_empty() {
-                continue;
-            }
-            limits.check_data_files(h.data_file_list.len() as u64 + 1)?;
-            h.data_file_list.push(name.to_owned());
+            // Blank lines inside the list are passed over.
+            limits.list_data_file(&mut h.data_file_list, line)?;
             continue;
         }
         if line.trim().is_empty() {

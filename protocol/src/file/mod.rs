@@ -107,6 +107,22 @@ impl FileLimits {
             "FileLimits::max_data_files",
         )
     }
+
+    /// One line of a header's list of data files: a name is added to `list` within
+    /// [`FileLimits::max_data_files`]; a blank line is not, and returns `false`.
+    pub(crate) fn list_data_file(
+        &self,
+        list: &mut Vec<String>,
+        line: &str,
+    ) -> Result<bool, FileErrorKind> {
+        let name = line.trim();
+        if name.is_empty() {
+            return Ok(false);
+        }
+        self.check_data_files(list.len() as u64 + 1)?;
+        list.push(name.to_owned());
+        Ok(true)
+    }
 }
 
 /// `value` over `limit` is [`FileErrorKind::Limit`], naming the setting (`flag`) that raises it.

@@ -67,12 +67,10 @@ pub fn parse_header(bytes: &[u8], limits: &FileLimits) -> Result<NrrdHeader, Fil
     let mut seen = std::collections::HashSet::new();
     for line in lines {
         if in_list {
-            let name = line.trim();
-            if name.is_empty() {
+            // The list runs to the blank line that ends the header.
+            if !limits.list_data_file(&mut h.data_file_list, line)? {
                 break;
             }
-            limits.check_data_files(h.data_file_list.len() as u64 + 1)?;
-            h.data_file_list.push(name.to_owned());
             continue;
         }
         if line.is_empty() {
