@@ -37,24 +37,32 @@ pub(super) fn eye_rows<T>(
     (lo - 1, hi + 1)
 }
 
-/// Composites the eye samples of slab `sl` for pixel row `py` of a band whose first row is
-/// `p0`. `lights` are the pass's light buffers (None without light).
-#[allow(clippy::too_many_arguments)]
+/// What the eye composites of one slab read: the slab, how its samples are lit, and the
+/// pass's light buffers (`None` without light).
+#[derive(Clone, Copy)]
+pub(super) struct EyeSlab<'a> {
+    pub sl: &'a Slab,
+    pub shade: Shade,
+    pub lights: Option<&'a EyeLights<'a>>,
+}
+
+/// Composites the eye samples of `es` for the pixel rows `rows` of a band whose first row is
+/// `rows.start`.
 pub(super) fn eye_composite<T: Voxel>(
     ctx: &Ctx<'_, T>,
-    sl: &Slab,
-    shade: Shade,
-    py: u32,
-    p0: u32,
+    es: EyeSlab<'_>,
+    rows: std::ops::Range<u32>,
     acc: &mut Acc,
     scratch: &mut Scratch,
-    lights: Option<&EyeLights<'_>>,
 ) {
     let pi = ctx.pi.is_some();
     let persp = ctx.plan.view.perspective;
+    let p0 = rows.start;
     macro_rules! go {
         ($pi:literal, $ftb:literal, $persp:literal) => {
-            row::<T, $pi, $ftb, $persp>(ctx, sl, shade, py, p0, acc, scratch, lights)
+            for py in rows {
+                row::<T, $pi, $ftb, $persp>(ctx, es, py, p0, acc, scratch)
+            }
         };
     }
     match (pi, ctx.ftb, persp) {
@@ -79,17 +87,15 @@ struct RowLight {
     gyn: [f32; MAX_LATTICE],
 }
 
-#[allow(clippy::too_many_arguments)]
 fn row<T: Voxel, const PI: bool, const FTB: bool, const PERSP: bool>(
     ctx: &Ctx<'_, T>,
-    sl: &Slab,
-    shade: Shade,
+    es: EyeSlab<'_>,
     py: u32,
     p0: u32,
     acc: &mut Acc,
     scratch: &mut Scratch,
-    lights: Option<&EyeLights<'_>>,
 ) {
+    let EyeSlab { sl, shade, lights } = es;
     let plan = ctx.plan;
     let w = plan.view.width;
     let r = (py - p0) as usize;

@@ -778,18 +778,12 @@ impl CpuBackend {
                             scratch,
                             ..
                         } = b;
-                        for py in *p0..*p1 {
-                            eye::eye_composite(
-                                &ctx,
-                                &slab,
-                                Shade::Ambient,
-                                py,
-                                *p0,
-                                acc,
-                                scratch,
-                                None,
-                            );
-                        }
+                        let es = eye::EyeSlab {
+                            sl: &slab,
+                            shade: Shade::Ambient,
+                            lights: None,
+                        };
+                        eye::eye_composite(&ctx, es, *p0..*p1, acc, scratch);
                         if let Some(t0) = t0 {
                             times.eye += t0.elapsed().as_secs_f64();
                         }
@@ -1099,9 +1093,12 @@ fn run_step<T: Voxel>(
                 next: None,
             },
         };
-        for py in *p0..*p1 {
-            eye::eye_composite(ctx, es, *shade, py, *p0, acc, scratch, Some(&lights));
-        }
+        let es = eye::EyeSlab {
+            sl: es,
+            shade: *shade,
+            lights: Some(&lights),
+        };
+        eye::eye_composite(ctx, es, *p0..*p1, acc, scratch);
     }
     let t2 = ctx.timing.then(Instant::now);
     for (li, lc) in ctx.lights[..ctx.n_lights].iter().enumerate() {
