@@ -181,70 +181,68 @@ fn segment_ends(pass: &Pass, s: &[Option<f64>; 20], i: usize) -> Option<(f64, f6
     Some(if pass.front_to_back { (a, b) } else { (b, a) })
 }
 
-/// Colour (premultiplied, RGB) and optical depth of segment `i` of a slab from its lattice scalars.
-#[inline]
-fn segment(
-    plan: &FramePlan,
-    pass: &Pass,
-    tf: &TfTable,
-    pi: Option<&PreintegrationTable>,
-    s: &[Option<f64>; 20],
-    i: usize,
-) -> ([f64; 3], f64) {
-    let delta = plan.d / f64::from(plan.n_sub + 1);
-    match pi {
-        None => match s[i] {
-            None => ([0.0; 3], 0.0),
-            Some(v) => {
-                let e = tf.sample(v);
-                let a = opacity(e[3] * delta);
-                ([e[0] * a, e[1] * a, e[2] * a], e[3] * delta)
-            }
-        },
-        Some(t) => match segment_ends(pass, s, i) {
-            None => ([0.0; 3], 0.0),
-            Some((sf, sb)) => {
-                let e = t.lookup(sf, sb);
-                ([e[0], e[1], e[2]], e[3])
-            }
-        },
-    }
+/// What classifies the segments of a pass's slabs: the plan, the pass (its direction orders a
+/// pre-integrated segment's ends), the TF and, for the pre-integrated methods, their table.
+#[derive(Clone, Copy)]
+struct Segments<'a> {
+    plan: &'a FramePlan,
+    pass: &'a Pass,
+    tf: &'a TfTable,
+    pi: Option<&'a PreintegrationTable>,
 }
 
-/// The light's optical depth per channel over segment `i`: the eye's own unless the TF gives
-/// the light an extinction of its own (chromatic or scaled).
-#[inline]
-fn light_depth(
-    plan: &FramePlan,
-    pass: &Pass,
-    tf: &TfTable,
-    pi: Option<&PreintegrationTable>,
-    s: &[Option<f64>; 20],
-    i: usize,
-) -> [f64; 3] {
-    if !plan.light_extinction {
-        return [segment(plan, pass, tf, pi, s, i).1; 3];
+impl Segments<'_> {
+    /// Colour (premultiplied, RGB) and optical depth of segment `i` of a slab from its lattice
+    /// scalars.
+    #[inline]
+    fn colour_depth(&self, s: &[Option<f64>; 20], i: usize) -> ([f64; 3], f64) {
+        let delta = self.plan.d / f64::from(self.plan.n_sub + 1);
+        match self.pi {
+            None => match s[i] {
+                None => ([0.0; 3], 0.0),
+                Some(v) => {
+                    let e = self.tf.sample(v);
+                    let a = opacity(e[3] * delta);
+                    ([e[0] * a, e[1] * a, e[2] * a], e[3] * delta)
+                }
+            },
+            Some(t) => match segment_ends(self.pass, s, i) {
+                None => ([0.0; 3], 0.0),
+                Some((sf, sb)) => {
+                    let e = t.lookup(sf, sb);
+                    ([e[0], e[1], e[2]], e[3])
+                }
+            },
+        }
     }
-    let delta = plan.d / f64::from(plan.n_sub + 1);
-    match pi {
-        None => s[i].map_or([0.0; 3], |v| tf.sample_light(v).map(|t| t * delta)),
-        Some(t) => segment_ends(pass, s, i).map_or([0.0; 3], |(sf, sb)| t.lookup_light(sf, sb)),
+
+    /// The light's optical depth per channel over segment `i`: the eye's own unless the TF
+    /// gives the light an extinction of its own (chromatic or scaled).
+    #[inline]
+    fn light_depth(&self, s: &[Option<f64>; 20], i: usize) -> [f64; 3] {
+        if !self.plan.light_extinction {
+            return [self.colour_depth(s, i).1; 3];
+        }
+        let delta = self.plan.d / f64::from(self.plan.n_sub + 1);
+        match self.pi {
+            None => s[i].map_or([0.0; 3], |v| self.tf.sample_light(v).map(|t| t * delta)),
+            Some(t) => {
+                segment_ends(self.pass, s, i).map_or([0.0; 3], |(sf, sb)| t.lookup_light(sf, sb))
+            }
+        }
     }
 }
 
 /// `L'_q = L_q · t_q`: the slab's light transmittance along light `l`'s oblique path, per cell
 /// and channel.
-#[allow(clippy::too_many_arguments)]
-pub fn light_attenuate(
-    plan: &FramePlan,
-    pass: &Pass,
+fn light_attenuate(
+    segments: &Segments<'_>,
     l: &LightPlan,
     vol: &CpuVolume<'_>,
-    tf: &TfTable,
-    pi: Option<&PreintegrationTable>,
     q: u32,
     light_in: &[f64],
 ) -> Vec<f64> {
+    let Segments { plan, pass, pi, .. } = *segments;
     let g = l.grid;
     let ch = plan.channels;
     let f = l.frac(q);
@@ -272,7 +270,7 @@ pub fn light_attenuate(
                 );
                 let mut od = [0.0f64; 3];
                 for i in 0..=plan.n_sub as usize {
-                    let d = light_depth(plan, pass, tf, pi, &s, i);
+                    let d = segments.light_depth(&s, i);
                     for c in 0..3 {
                         od[c] += d[c];
                     }
@@ -293,17 +291,14 @@ pub type EyeLight<'a> = (&'a [f64], Option<&'a [f64]>);
 /// Shades and composites the eye samples of slab `q` into the accumulator (`[C.rgb, T]` per
 /// pixel): `S = k_a + (1 − k_a)·Σ_l L_seg,l·I_l` over the pass's lights (`lights` empty: ambient
 /// only); a pass without the ambient term adds its lights' share alone.
-#[allow(clippy::too_many_arguments)]
-pub fn eye_composite(
-    plan: &FramePlan,
-    pass: &Pass,
+fn eye_composite(
+    segments: &Segments<'_>,
     vol: &CpuVolume<'_>,
-    tf: &TfTable,
-    pi: Option<&PreintegrationTable>,
     q: u32,
     lights: &[EyeLight<'_>],
     acc: &mut [[f64; 4]],
 ) {
+    let Segments { plan, pass, pi, .. } = *segments;
     let w = plan.view.width as usize;
     let n = plan.n_sub as usize;
     let ch = plan.channels.max(1);
@@ -331,7 +326,7 @@ pub fn eye_composite(
             let z0 = pass.plane_z(q);
             let dz = pass.travel_sign() * plan.d / (n + 1) as f64;
             for i in 0..=n {
-                let (col, od) = segment(plan, pass, tf, pi, &s, i);
+                let (col, od) = segments.colour_depth(&s, i);
                 let alpha = opacity(od);
                 let mut shade = [ka; 3];
                 let pp = plan.ray_pp(px as u32, py as u32, z0 + dz * i as f64);
@@ -475,11 +470,12 @@ fn render_pass(
     pi: Option<&PreintegrationTable>,
     acc: &mut [[f64; 4]],
 ) -> Vec<Vec<f64>> {
+    let segments = Segments { plan, pass, tf, pi };
     let mut jobs = pass.eye_jobs.iter().peekable();
     if !pass.has_light() {
         for s in 0..pass.steps.len() {
             while let Some(job) = jobs.next_if(|j| j.ready == s) {
-                eye_composite(plan, pass, vol, tf, pi, job.q, &[], acc);
+                eye_composite(&segments, vol, job.q, &[], acc);
             }
         }
         return Vec::new();
@@ -513,13 +509,13 @@ fn render_pass(
                     Some((front, job.next.and_then(|n| buffer(n, li))))
                 })
                 .collect();
-            eye_composite(plan, pass, vol, tf, pi, job.q, &lights, acc);
+            eye_composite(&segments, vol, job.q, &lights, acc);
         }
         // An unoccupied slab has τ = 0 everywhere (conservative occupancy): t = 1 exactly.
         prev_out = (0..nl)
             .map(|li| {
                 if step.occupied {
-                    light_attenuate(plan, pass, &pass.lights[li], vol, tf, pi, step.q, &l_q[li])
+                    light_attenuate(&segments, &pass.lights[li], vol, step.q, &l_q[li])
                 } else {
                     l_q[li].clone()
                 }
