@@ -94,6 +94,17 @@ impl CodecError {
     }
 }
 
+/// A name that is not one of an enum's ([`named_enum!`](crate::named_enum)).
+#[derive(Debug, Clone, PartialEq, Eq, Error)]
+#[error("unknown {what} {given:?}; allowed: {}", allowed.join(", "))]
+pub struct UnknownName {
+    /// What was being named ("backend", "phantom").
+    pub what: &'static str,
+    pub given: String,
+    /// The names allowed, in order.
+    pub allowed: &'static [&'static str],
+}
+
 /// A codec's `Encoder` impls, for a message and for a reference to one, over the format's
 /// encode function: sending never needs to give up the message.
 macro_rules! encoders {

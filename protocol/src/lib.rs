@@ -13,6 +13,55 @@
 //! - [`file`]: volume files (NRRD, MetaImage), read and written, with their own bounds
 //!   ([`file::FileLimits`]) and errors ([`file::FileError`]).
 
+/// `ALL`, `name()`, `Display` and `FromStr` of a fieldless enum that is named on command lines
+/// and in config files, from one list of its variants and their names: each name is written
+/// once. Parsing ignores surrounding white space and ASCII case, and a name it does not know is
+/// an [`UnknownName`] that lists the names allowed.
+///
+/// ```
+/// #[derive(Debug, Clone, Copy, PartialEq)]
+/// enum Side { Front, Back }
+/// protocol::named_enum!(Side, "side" { Front => "front", Back => "back" });
+/// assert_eq!(" Back".parse::<Side>(), Ok(Side::Back));
+/// assert_eq!(Side::Front.to_string(), "front");
+/// let e = "top".parse::<Side>().unwrap_err();
+/// assert_eq!(e.to_string(), r#"unknown side "top"; allowed: front, back"#);
+/// ```
+#[macro_export]
+macro_rules! named_enum {
+    ($ty:ident, $what:literal { $($variant:ident => $name:literal),+ $(,)? }) => {
+        impl $ty {
+            pub const ALL: [$ty; [$($name),+].len()] = [$($ty::$variant),+];
+
+            pub const fn name(self) -> &'static str {
+                match self {
+                    $($ty::$variant => $name),+
+                }
+            }
+        }
+
+        impl std::fmt::Display for $ty {
+            fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                f.write_str(self.name())
+            }
+        }
+
+        impl std::str::FromStr for $ty {
+            type Err = $crate::UnknownName;
+            fn from_str(s: &str) -> Result<Self, $crate::UnknownName> {
+                $ty::ALL
+                    .into_iter()
+                    .find(|v| v.name().eq_ignore_ascii_case(s.trim()))
+                    .ok_or_else(|| $crate::UnknownName {
+                        what: $what,
+                        given: s.to_owned(),
+                        allowed: &[$($name),+],
+                    })
+            }
+        }
+    };
+}
+
 mod announce;
 pub mod checksum;
 mod error;
@@ -25,7 +74,7 @@ pub mod volume;
 mod wire;
 
 pub use announce::Announced;
-pub use error::{CodecError, DecodeError, EncodeError};
+pub use error::{CodecError, DecodeError, EncodeError, UnknownName};
 pub use igtl::IgtlCodec;
 pub use limits::*;
 pub use native::{NativeCodec, NativeMessage};

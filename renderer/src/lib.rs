@@ -43,33 +43,11 @@ pub enum BackendKind {
     Reference,
 }
 
-impl BackendKind {
-    pub const ALL: [BackendKind; 3] = [BackendKind::Gpu, BackendKind::Cpu, BackendKind::Reference];
-
-    pub fn name(self) -> &'static str {
-        match self {
-            BackendKind::Gpu => "gpu",
-            BackendKind::Cpu => "cpu",
-            BackendKind::Reference => "reference",
-        }
-    }
-}
-
-impl std::fmt::Display for BackendKind {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.name())
-    }
-}
-
-impl std::str::FromStr for BackendKind {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        BackendKind::ALL
-            .into_iter()
-            .find(|k| k.name() == s)
-            .ok_or_else(|| format!("unknown backend {s:?}; allowed: gpu, cpu, reference"))
-    }
-}
+protocol::named_enum!(BackendKind, "backend" {
+    Gpu => "gpu",
+    Cpu => "cpu",
+    Reference => "reference",
+});
 
 /// Why a frame could not be rendered.
 #[derive(Debug, thiserror::Error)]

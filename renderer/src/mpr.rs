@@ -57,38 +57,18 @@ pub enum PlaneAxes {
     World,
 }
 
+protocol::named_enum!(PlaneAxes, "plane axes" {
+    Volume => "volume",
+    World => "world",
+});
+
 impl PlaneAxes {
-    pub const ALL: [PlaneAxes; 2] = [PlaneAxes::Volume, PlaneAxes::World];
-
-    pub fn name(self) -> &'static str {
-        match self {
-            PlaneAxes::Volume => "volume",
-            PlaneAxes::World => "world",
-        }
-    }
-
     /// The names of the three planes, in order.
     pub fn plane_names(self) -> [&'static str; 3] {
         match self {
             PlaneAxes::Volume => ["A", "B", "C"],
             PlaneAxes::World => ["axial", "coronal", "sagittal"],
         }
-    }
-}
-
-impl std::fmt::Display for PlaneAxes {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.name())
-    }
-}
-
-impl std::str::FromStr for PlaneAxes {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        PlaneAxes::ALL
-            .into_iter()
-            .find(|a| a.name() == s)
-            .ok_or_else(|| format!("unknown plane axes {s:?}; allowed: volume, world"))
     }
 }
 

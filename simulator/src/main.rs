@@ -270,7 +270,11 @@ fn parse_fault_at(s: &str) -> Result<(u64, Fault), String> {
         .split_once('=')
         .ok_or_else(|| format!("{s:?}: expected SEQUENCE=FAULT"))?;
     let seq = seq.trim().parse().map_err(|e| format!("{seq:?}: {e}"))?;
-    Ok((seq, f.parse()?))
+    Ok((
+        seq,
+        f.parse()
+            .map_err(|e: protocol::UnknownName| e.to_string())?,
+    ))
 }
 
 fn secs(s: f64, what: &str) -> Result<Duration> {

@@ -14,8 +14,6 @@ use crate::echo::{EchoParams, FrameShift, STATIC_KEY, SpeckleField, mixed_envelo
 use protocol::{CoordinateFrame, ScalarType, Volume, Voxels};
 use rayon::prelude::*;
 use std::f64::consts::PI;
-use std::fmt;
-use std::str::FromStr;
 
 /// Smallest accepted edge length of a volume (voxels).
 pub const MIN_DIM: u32 = 2;
@@ -36,44 +34,12 @@ pub enum PhantomKind {
     MarschnerLobb,
 }
 
-impl PhantomKind {
-    pub const ALL: [PhantomKind; 4] = [
-        PhantomKind::Heart,
-        PhantomKind::Shell,
-        PhantomKind::SpherePlane,
-        PhantomKind::MarschnerLobb,
-    ];
-
-    pub const fn name(self) -> &'static str {
-        match self {
-            PhantomKind::Heart => "heart",
-            PhantomKind::Shell => "shell",
-            PhantomKind::SpherePlane => "sphere-plane",
-            PhantomKind::MarschnerLobb => "marschner-lobb",
-        }
-    }
-}
-
-impl fmt::Display for PhantomKind {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(self.name())
-    }
-}
-
-/// A phantom name that is not one of [`PhantomKind::ALL`].
-#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("unknown phantom {0:?}: expected heart, shell, sphere-plane or marschner-lobb")]
-pub struct UnknownPhantom(pub String);
-
-impl FromStr for PhantomKind {
-    type Err = UnknownPhantom;
-    fn from_str(s: &str) -> Result<Self, Self::Err> {
-        PhantomKind::ALL
-            .into_iter()
-            .find(|k| k.name().eq_ignore_ascii_case(s.trim()))
-            .ok_or_else(|| UnknownPhantom(s.to_string()))
-    }
-}
+protocol::named_enum!(PhantomKind, "phantom" {
+    Heart => "heart",
+    Shell => "shell",
+    SpherePlane => "sphere-plane",
+    MarschnerLobb => "marschner-lobb",
+});
 
 /// Echogenicity (reflectivity, 1 = the brightest reflector) of the heart's materials.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -54,7 +54,7 @@ const MAX_VIEWS: u32 = 100;
 /// `--backend`: a renderer backend, or `None` for `auto` ([`Renderer::new_auto`]'s choice).
 type BackendOrAuto = Option<BackendKind>;
 
-fn parse_backend(s: &str) -> Result<BackendOrAuto, String> {
+fn parse_backend(s: &str) -> Result<BackendOrAuto, protocol::UnknownName> {
     if s == "auto" {
         Ok(None)
     } else {

@@ -15,8 +15,6 @@ use crate::noise::{hash3, unit_f64};
 use protocol::native;
 use protocol::{WireFormat, igtl};
 use std::collections::BTreeMap;
-use std::fmt;
-use std::str::FromStr;
 
 /// Length claimed by an oversized header: 1 TiB, far over any sane limit.
 pub const OVERSIZED_CLAIM: u64 = 1 << 40;
@@ -35,43 +33,13 @@ pub enum Fault {
     DisconnectMidFrame,
 }
 
-impl Fault {
-    pub const ALL: [Fault; 5] = [
-        Fault::WrongCrc,
-        Fault::Truncated,
-        Fault::OversizedHeader,
-        Fault::Garbage,
-        Fault::DisconnectMidFrame,
-    ];
-
-    pub const fn name(self) -> &'static str {
-        match self {
-            Fault::WrongCrc => "wrong-crc",
-            Fault::Truncated => "truncated",
-            Fault::OversizedHeader => "oversized-header",
-            Fault::Garbage => "garbage",
-            Fault::DisconnectMidFrame => "disconnect-mid-frame",
-        }
-    }
-}
-
-impl fmt::Display for Fault {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(self.name())
-    }
-}
-
-impl FromStr for Fault {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        Fault::ALL
-            .into_iter()
-            .find(|k| k.name() == s.trim())
-            .ok_or_else(|| {
-                format!("unknown fault {s:?}: expected wrong-crc, truncated, oversized-header, garbage or disconnect-mid-frame")
-            })
-    }
-}
+protocol::named_enum!(Fault, "fault" {
+    WrongCrc => "wrong-crc",
+    Truncated => "truncated",
+    OversizedHeader => "oversized-header",
+    Garbage => "garbage",
+    DisconnectMidFrame => "disconnect-mid-frame",
+});
 
 /// Which frames to break and how.
 #[derive(Debug, Clone, Default, PartialEq)]
