@@ -1055,15 +1055,9 @@ impl Decoder for IgtlCodec {
         if let Some(e) = &self.poisoned {
             return Err(CodecError::Fatal(e.clone()));
         }
+        crate::wire::discard(&mut self.discard, src);
         if self.discard > 0 {
-            let n = usize::try_from(self.discard)
-                .unwrap_or(usize::MAX)
-                .min(src.len());
-            src.advance(n);
-            self.discard -= n as u64;
-            if self.discard > 0 {
-                return Ok(None);
-            }
+            return Ok(None);
         }
         let mut header = match peek_header(src, &self.limits) {
             Ok(Some(h)) => h,

@@ -882,16 +882,9 @@ impl Decoder for NativeCodec {
             return Err(CodecError::Fatal(e.clone()));
         }
         loop {
+            self.counters.bytes += crate::wire::discard(&mut self.discard, src);
             if self.discard > 0 {
-                let n = usize::try_from(self.discard)
-                    .unwrap_or(usize::MAX)
-                    .min(src.len());
-                src.advance(n);
-                self.discard -= n as u64;
-                self.counters.bytes += n as u64;
-                if self.discard > 0 {
-                    return Ok(None);
-                }
+                return Ok(None);
             }
             if src.is_empty() {
                 return Ok(None);

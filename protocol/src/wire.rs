@@ -53,6 +53,17 @@ impl<'a> Reader<'a> {
     }
 }
 
+/// Skips what is at hand of the `pending` bytes still to be dropped (the rest of a body the
+/// codec refused or does not know); returns how many it skipped. `pending` is 0 when all are.
+pub(crate) fn discard(pending: &mut u64, src: &mut bytes::BytesMut) -> u64 {
+    let n = usize::try_from(*pending)
+        .unwrap_or(usize::MAX)
+        .min(src.len());
+    bytes::Buf::advance(src, n);
+    *pending -= n as u64;
+    n as u64
+}
+
 /// A fixed-size number as the wire carries it, in either byte order.
 pub(crate) trait Number: Sized {
     const SIZE: usize;
