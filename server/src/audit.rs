@@ -149,21 +149,14 @@ impl AuditArgs {
         if self.no_audit {
             cfg.enabled = false;
         }
-        if let Some(v) = self.audit_duty_cycle {
-            cfg.duty_cycle = v;
-        }
-        if let Some(v) = self.audit_slack_fraction {
-            cfg.slack_fraction = v;
-        }
-        if let Some(v) = self.audit_reference_d {
-            cfg.reference_slice_distance = Some(v);
-        }
-        if let Some(v) = self.audit_records_kept {
-            cfg.records_kept = v;
-        }
-        if let Some(v) = self.audit_max_age {
-            cfg.max_age_s = v;
-        }
+        crate::set_given!(cfg.duty_cycle, self.audit_duty_cycle);
+        crate::set_given!(cfg.slack_fraction, self.audit_slack_fraction);
+        crate::set_given!(
+            cfg.reference_slice_distance,
+            self.audit_reference_d.map(Some)
+        );
+        crate::set_given!(cfg.records_kept, self.audit_records_kept);
+        crate::set_given!(cfg.max_age_s, self.audit_max_age);
     }
 }
 

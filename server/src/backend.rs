@@ -4,7 +4,7 @@ use protocol::Volume;
 use renderer::{Frame, Renderer, Scene};
 
 use crate::config::BackendChoice;
-use crate::render::{FrameRenderer, RenderFailure, StepJob, SyntheticRenderer};
+use crate::render::{FrameRenderer, RenderFailure, StepJob, Stepped, SyntheticRenderer};
 use crate::render_loop::RendererFactory;
 
 /// Cost model of the synthetic renderer when chosen from the command line.
@@ -25,15 +25,7 @@ impl FrameRenderer for Renderer {
             .map_err(|e| RenderFailure::Render(e.to_string()))
     }
 
-    fn render_steps(
-        &mut self,
-        job: &mut StepJob,
-        volume: &Volume,
-        max_steps: u32,
-    ) -> Result<Option<Frame>, RenderFailure> {
-        if max_steps == 0 || job.is_done() {
-            return Ok(None);
-        }
+    fn steps(&mut self, job: &mut StepJob, volume: &Volume, max_steps: u32) -> Stepped {
         let Some(frame) = job.frame_mut() else {
             return Err(RenderFailure::Render(
                 "a stepped frame begun by another renderer".into(),

@@ -217,12 +217,8 @@ pub struct MemoryArgs {
 impl MemoryArgs {
     /// Puts the flags that were given over the config file's values.
     pub fn apply(&self, c: &mut MemoryConfig) {
-        if let Some(b) = self.memory_budget {
-            c.budget = b;
-        }
-        if let Some(w) = self.memory_wait {
-            c.wait_s = w;
-        }
+        crate::set_given!(c.budget, self.memory_budget);
+        crate::set_given!(c.wait_s, self.memory_wait);
     }
 }
 

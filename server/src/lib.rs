@@ -9,6 +9,17 @@
 //! [`handle::ServerHandle`] is the Rust API over all of it (statistics, scene changes,
 //! snapshots, frame subscription); [`state::Shared`] is what the stages share.
 
+/// `field = flag` when the command-line flag was given (`Some`): a flag over the config file's
+/// value. `flag` is cloned, so a borrowed flag struct is enough.
+#[macro_export]
+macro_rules! set_given {
+    ($field:expr, $flag:expr) => {
+        if let Some(v) = $flag.clone() {
+            $field = v;
+        }
+    };
+}
+
 pub mod access;
 pub mod audit;
 pub mod backend;

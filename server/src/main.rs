@@ -272,13 +272,7 @@ impl Knobs {
             Some(p) => ServerConfig::load(p).with_context(|| format!("config {}", p.display()))?,
             None => ServerConfig::default(),
         };
-        macro_rules! set {
-            ($field:expr, $flag:expr) => {
-                if let Some(v) = $flag.clone() {
-                    $field = v;
-                }
-            };
-        }
+        use server::set_given as set;
         set!(c.listen, self.listen);
         set!(c.http_listen, self.http_listen);
         set!(c.max_connections, self.max_connections);

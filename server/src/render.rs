@@ -39,21 +39,26 @@ pub trait FrameRenderer {
     }
 
     /// Renders at most `max_steps` more steps of `job` and returns the frame when its last
-    /// step is done. This default renders the whole frame in the first call.
-    fn render_steps(
-        &mut self,
-        job: &mut StepJob,
-        volume: &Volume,
-        max_steps: u32,
-    ) -> Result<Option<Frame>, RenderFailure> {
+    /// step is done; nothing when no step is asked for or the job is done.
+    fn render_steps(&mut self, job: &mut StepJob, volume: &Volume, max_steps: u32) -> Stepped {
         if max_steps == 0 || job.is_done() {
             return Ok(None);
         }
+        self.steps(job, volume, max_steps)
+    }
+
+    /// [`FrameRenderer::render_steps`] with at least one step to do. This default renders the
+    /// whole frame in the first call.
+    fn steps(&mut self, job: &mut StepJob, volume: &Volume, max_steps: u32) -> Stepped {
+        let _ = max_steps;
         let f = self.render(volume, &job.scene)?;
         job.done = job.steps;
         Ok(Some(f))
     }
 }
+
+/// What a call of [`FrameRenderer::render_steps`] gives: the frame once its last step is done.
+pub type Stepped = Result<Option<Frame>, RenderFailure>;
 
 /// A frame rendered a few steps at a time between other frames ([`FrameRenderer::begin_steps`]).
 /// A step is a slice of the frame on the renderer's CPU path; `granular: false` means the
@@ -223,12 +228,7 @@ impl FrameRenderer for SyntheticRenderer {
         Ok(StepJob::counted(scene, Self::slices(volume, scene) as u32))
     }
 
-    fn render_steps(
-        &mut self,
-        job: &mut StepJob,
-        volume: &Volume,
-        max_steps: u32,
-    ) -> Result<Option<Frame>, RenderFailure> {
+    fn steps(&mut self, job: &mut StepJob, volume: &Volume, max_steps: u32) -> Stepped {
         let t0 = Instant::now();
         let k = job.advance(max_steps);
         let share = f64::from(k) / f64::from(job.steps());

@@ -126,18 +126,10 @@ pub struct TlsArgs {
 impl TlsArgs {
     /// Puts the flags that were given over the config file's values.
     pub fn apply(&self, c: &mut TlsConfig) {
-        if let Some(p) = &self.tls_cert {
-            c.cert = Some(p.clone());
-        }
-        if let Some(p) = &self.tls_key {
-            c.key = Some(p.clone());
-        }
-        if let Some(s) = self.tls_reload_poll {
-            c.reload_poll_s = s;
-        }
-        if let Some(s) = self.tls_handshake_timeout {
-            c.handshake_timeout_s = s;
-        }
+        crate::set_given!(c.cert, self.tls_cert.clone().map(Some));
+        crate::set_given!(c.key, self.tls_key.clone().map(Some));
+        crate::set_given!(c.reload_poll_s, self.tls_reload_poll);
+        crate::set_given!(c.handshake_timeout_s, self.tls_handshake_timeout);
     }
 }
 

@@ -97,15 +97,9 @@ pub struct ReviewArgs {
 impl ReviewArgs {
     /// Writes the flags that are set into `c`.
     pub fn apply(&self, c: &mut ReviewConfig) {
-        if let Some(v) = self.review_ring_mib {
-            c.ring_mib = v;
-        }
-        if let Some(v) = self.review_ring_s {
-            c.ring_s = v;
-        }
-        if let Some(v) = self.mpr_axes {
-            c.mpr_axes = v;
-        }
+        crate::set_given!(c.ring_mib, self.review_ring_mib);
+        crate::set_given!(c.ring_s, self.review_ring_s);
+        crate::set_given!(c.mpr_axes, self.mpr_axes);
     }
 }
 
