@@ -116,6 +116,11 @@ impl MetaHeader {
         self.fields.get(i).map(|(_, v)| v.as_str())
     }
 
+    /// The value of a field the header must have; `why` says why, in the error.
+    fn require(&self, field: &'static str, why: &str) -> Result<&str, FileErrorKind> {
+        self.get(field).ok_or_else(|| missing(field, why))
+    }
+
     /// The first of `keys` (aliases) present, with the alias found.
     fn any(&self, keys: &[&'static str]) -> Option<(&'static str, &str)> {
         keys.iter().find_map(|k| self.get(k).map(|v| (*k, v)))
@@ -127,13 +132,9 @@ impl MetaHeader {
         {
             return Err(field("ObjectType", format!("{t:?}: allowed Image")));
         }
-        let nd_s = self
-            .get("NDims")
-            .ok_or_else(|| missing("NDims", "a MetaImage header gives its number of dimensions"))?;
+        let nd_s = self.require("NDims", "a MetaImage header gives its number of dimensions")?;
         let nd = dimension("NDims", nd_s)?;
-        let size_s = self
-            .get("DimSize")
-            .ok_or_else(|| missing("DimSize", "a MetaImage header gives the size of each axis"))?;
+        let size_s = self.require("DimSize", "a MetaImage header gives the size of each axis")?;
         let sizes = axis_sizes("DimSize", size_s, nd, "NDims")?;
         let mut dims = [0u32; 3];
         for a in 0..3 {
@@ -146,9 +147,7 @@ impl MetaHeader {
         let frames = if nd == 4 { sizes[3] } else { 1 };
         // Before the per-frame times are looked up.
         limits.check_frames(frames)?;
-        let et = self
-            .get("ElementType")
-            .ok_or_else(|| missing("ElementType", "a MetaImage header names its voxel type"))?;
+        let et = self.require("ElementType", "a MetaImage header names its voxel type")?;
         let sample = match et.to_ascii_uppercase().as_str() {
             "MET_CHAR" => SampleType::I8,
             "MET_UCHAR" => SampleType::U8,
@@ -254,9 +253,10 @@ impl MetaHeader {
             }
         }
         // Data files.
-        let df = self
-            .get("ElementDataFile")
-            .ok_or_else(|| missing("ElementDataFile", "the last field of a MetaImage header says where the data is (LOCAL or a file name)"))?;
+        let df = self.require(
+            "ElementDataFile",
+            "the last field of a MetaImage header says where the data is (LOCAL or a file name)",
+        )?;
         let data_files = if df.eq_ignore_ascii_case("LOCAL") {
             Vec::new()
         } else if df.eq_ignore_ascii_case("LIST") || df.to_ascii_uppercase().starts_with("LIST ") {

@@ -302,6 +302,11 @@ impl NrrdHeader {
             .map(|(_, v)| v.as_str())
     }
 
+    /// The value of a field the header must have; `why` says why, in the error.
+    fn require(&self, field: &'static str, why: &str) -> Result<&str, FileErrorKind> {
+        self.get(field).ok_or_else(|| missing(field, why))
+    }
+
     /// The value of key `k`.
     pub fn key(&self, k: &str) -> Option<&str> {
         self.keys
@@ -314,17 +319,10 @@ impl NrrdHeader {
     /// The header's layout: geometry, frames, data location, checked for consistency (the
     /// sizes against the limits are checked when the data is read).
     pub(crate) fn layout(&self, limits: &FileLimits) -> Result<Layout, FileErrorKind> {
-        let sample = parse_type(
-            self.get("type")
-                .ok_or_else(|| missing("type", "every NRRD header names its scalar type"))?,
-        )?;
-        let dim_s = self
-            .get("dimension")
-            .ok_or_else(|| missing("dimension", "every NRRD header gives its dimension"))?;
+        let sample = parse_type(self.require("type", "every NRRD header names its scalar type")?)?;
+        let dim_s = self.require("dimension", "every NRRD header gives its dimension")?;
         let dim = dimension("dimension", dim_s)?;
-        let sizes_s = self
-            .get("sizes")
-            .ok_or_else(|| missing("sizes", "every NRRD header gives the size of each axis"))?;
+        let sizes_s = self.require("sizes", "every NRRD header gives the size of each axis")?;
         let sizes = axis_sizes("sizes", sizes_s, dim, "dimension")?;
         let per_axis = |name: &str, n: usize| -> Result<(), FileErrorKind> {
             if n == dim {
