@@ -172,26 +172,34 @@ pub(super) fn light_attenuate<T: Voxel>(
             let cells = &mut data[off..off + lc.nx];
             let t = &mut scratch.light[0];
             let table = cls.tables.light_table(lc.table);
-            for_runs(&sp[..=n], |i, c0, len| {
-                cls.light(table, lines[i], c0, len, t);
-                let run = &mut cells[c0 as usize..c0 as usize + len];
-                for (c, &tr) in run.iter_mut().zip(t.iter()) {
-                    *c *= tr;
+            for i in 0..=n {
+                let (s, e) = sp[i];
+                for c0 in (s..e).step_by(CHUNK) {
+                    let len = (e - c0).min(CHUNK as u32) as usize;
+                    cls.light(table, lines[i], c0, len, t);
+                    let run = &mut cells[c0 as usize..c0 as usize + len];
+                    for (c, &tr) in run.iter_mut().zip(t.iter()) {
+                        *c *= tr;
+                    }
                 }
-            });
+            }
         }
         None => {
             let t = &mut scratch.light;
             let table = cls.tables.light_table_rgb(lc.table);
-            for_runs(&sp[..=n], |i, c0, len| {
-                cls.light_rgb(table, lines[i], c0, len, t);
-                for (c, tc) in t.iter().enumerate() {
-                    let start = c * plane + off + c0 as usize;
-                    for (v, &tr) in data[start..start + len].iter_mut().zip(tc.iter()) {
-                        *v *= tr;
+            for i in 0..=n {
+                let (s, e) = sp[i];
+                for c0 in (s..e).step_by(CHUNK) {
+                    let len = (e - c0).min(CHUNK as u32) as usize;
+                    cls.light_rgb(table, lines[i], c0, len, t);
+                    for (c, tc) in t.iter().enumerate() {
+                        let start = c * plane + off + c0 as usize;
+                        for (v, &tr) in data[start..start + len].iter_mut().zip(tc.iter()) {
+                            *v *= tr;
+                        }
                     }
                 }
-            });
+            }
         }
         Some(pt) => {
             let (to_pi, ps) = (ctx.to_pi, lc.path_scale);
@@ -248,17 +256,6 @@ pub(super) fn light_attenuate<T: Voxel>(
                     }
                 }
             }
-        }
-    }
-}
-
-/// Each sample line's span of cells (`spans[i]`, first and end) in runs of at most [`CHUNK`]:
-/// `f(i, first, len)`, lines in order.
-#[inline(always)]
-fn for_runs(spans: &[(u32, u32)], mut f: impl FnMut(usize, u32, usize)) {
-    for (i, &(s, e)) in spans.iter().enumerate() {
-        for c0 in (s..e).step_by(CHUNK) {
-            f(i, c0, (e - c0).min(CHUNK as u32) as usize);
         }
     }
 }
