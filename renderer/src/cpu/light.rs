@@ -11,6 +11,22 @@ use super::{BandOut, Ctx, LightCtx, MAX_LATTICE, RowBuf, Scratch, Slab};
 use crate::plan::Step;
 use multiversion::multiversion;
 
+/// `$body` for each sample line `i` of `$lines` over its span of cells (`$spans[i]`, first and
+/// end) in runs of at most [`CHUNK`], with `$i` the line, `$c0` the run's first cell and `$len` its
+/// length. A macro, not a closure: the loops are the ones written out, which a closure taking
+/// the light buffers by reference measured 7–11 % slower on SCS.
+macro_rules! for_runs {
+    ($spans:ident[$lines:expr], |$i:ident, $c0:ident, $len:ident| $body:block) => {
+        for $i in $lines {
+            let (s, e) = $spans[$i];
+            for $c0 in (s..e).step_by(CHUNK) {
+                let $len = (e - $c0).min(CHUNK as u32) as usize;
+                $body
+            }
+        }
+    };
+}
+
 /// `L_q[m] = Σ_j w_j · L'[m + offset + o_j]` of light `li` for grid rows `rows` (inclusive;
 /// rows outside the grid are ones) into `lq`: a pass along x into `tmp`, then along y, per
 /// channel plane. The outgoing light `L'` of the previous step is read from the bands' rows
@@ -172,34 +188,26 @@ pub(super) fn light_attenuate<T: Voxel>(
             let cells = &mut data[off..off + lc.nx];
             let t = &mut scratch.light[0];
             let table = cls.tables.light_table(lc.table);
-            for i in 0..=n {
-                let (s, e) = sp[i];
-                for c0 in (s..e).step_by(CHUNK) {
-                    let len = (e - c0).min(CHUNK as u32) as usize;
-                    cls.light(table, lines[i], c0, len, t);
-                    let run = &mut cells[c0 as usize..c0 as usize + len];
-                    for (c, &tr) in run.iter_mut().zip(t.iter()) {
-                        *c *= tr;
-                    }
+            for_runs!(sp[0..=n], |i, c0, len| {
+                cls.light(table, lines[i], c0, len, t);
+                let run = &mut cells[c0 as usize..c0 as usize + len];
+                for (c, &tr) in run.iter_mut().zip(t.iter()) {
+                    *c *= tr;
                 }
-            }
+            });
         }
         None => {
             let t = &mut scratch.light;
             let table = cls.tables.light_table_rgb(lc.table);
-            for i in 0..=n {
-                let (s, e) = sp[i];
-                for c0 in (s..e).step_by(CHUNK) {
-                    let len = (e - c0).min(CHUNK as u32) as usize;
-                    cls.light_rgb(table, lines[i], c0, len, t);
-                    for (c, tc) in t.iter().enumerate() {
-                        let start = c * plane + off + c0 as usize;
-                        for (v, &tr) in data[start..start + len].iter_mut().zip(tc.iter()) {
-                            *v *= tr;
-                        }
+            for_runs!(sp[0..=n], |i, c0, len| {
+                cls.light_rgb(table, lines[i], c0, len, t);
+                for (c, tc) in t.iter().enumerate() {
+                    let start = c * plane + off + c0 as usize;
+                    for (v, &tr) in data[start..start + len].iter_mut().zip(tc.iter()) {
+                        *v *= tr;
                     }
                 }
-            }
+            });
         }
         Some(pt) => {
             let (to_pi, ps) = (ctx.to_pi, lc.path_scale);

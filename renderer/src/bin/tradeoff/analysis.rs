@@ -10,7 +10,7 @@ use renderer::{Fidelity, Method};
 /// ([`renderer::metrics::ERROR_METRIC`], mean over the viewpoints): what the threshold, the
 /// Pareto fronts and the frontier file are taken on.
 pub fn error(m: &Measurement) -> f64 {
-    m.err_conv.mean_abs_covered
+    m.outcome.err_conv.mean_abs_covered
 }
 
 /// [`error`] in words, for axes and captions.
@@ -163,7 +163,7 @@ pub fn geomean(v: &[f64]) -> f64 {
 #[cfg(test)]
 pub mod tests {
     use super::*;
-    use crate::measure::FrameError;
+    use crate::measure::{FrameError, Outcome};
 
     /// A synthetic measurement with a given time and error.
     pub fn synth(
@@ -193,12 +193,14 @@ pub mod tests {
             time_max_s: t * 1.2,
             slices: 100.0 / f64::from(d),
             slices_skipped: 0.0,
-            preint_build_s: 0.0,
-            non_finite: 0,
-            min: 0.0,
-            max: 1.0,
-            err_conv: err,
-            err_paper: err,
+            outcome: Outcome {
+                preint_build_s: 0.0,
+                non_finite: 0,
+                min: 0.0,
+                max: 1.0,
+                err_conv: err,
+                err_paper: err,
+            },
         }
     }
 

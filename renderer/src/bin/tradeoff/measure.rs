@@ -74,12 +74,37 @@ pub struct FrameRecord {
     pub frame_s: f64,
     pub slices: u32,
     pub slices_skipped: u32,
+    pub outcome: Outcome,
+}
+
+/// What a frame came out as, besides its time: the pre-integration build it paid, its values
+/// (how many are not finite, the range of the others) and its errors against the converged
+/// and the paper-mode references.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Outcome {
     pub preint_build_s: f64,
     pub non_finite: u64,
     pub min: f32,
     pub max: f32,
     pub err_conv: FrameError,
     pub err_paper: FrameError,
+}
+
+impl Outcome {
+    /// Over several frames: the longest build, every non-finite value, the widest range and
+    /// the errors aggregated ([`FrameError::aggregate`]).
+    pub fn aggregate(of: &[Outcome]) -> Outcome {
+        let conv: Vec<FrameError> = of.iter().map(|o| o.err_conv).collect();
+        let paper: Vec<FrameError> = of.iter().map(|o| o.err_paper).collect();
+        Outcome {
+            preint_build_s: of.iter().map(|o| o.preint_build_s).fold(0.0, f64::max),
+            non_finite: of.iter().map(|o| o.non_finite).sum(),
+            min: of.iter().map(|o| o.min).fold(f32::INFINITY, f32::min),
+            max: of.iter().map(|o| o.max).fold(f32::NEG_INFINITY, f32::max),
+            err_conv: FrameError::aggregate(&conv),
+            err_paper: FrameError::aggregate(&paper),
+        }
+    }
 }
 
 /// One setting of one scene over all viewpoints.
@@ -95,12 +120,8 @@ pub struct Measurement {
     pub time_max_s: f64,
     pub slices: f64,
     pub slices_skipped: f64,
-    pub preint_build_s: f64,
-    pub non_finite: u64,
-    pub min: f32,
-    pub max: f32,
-    pub err_conv: FrameError,
-    pub err_paper: FrameError,
+    /// Over the views ([`Outcome::aggregate`]).
+    pub outcome: Outcome,
 }
 
 /// Linear-interpolated quantile `q ∈ [0, 1]` of `values` (NaN-free; 0 for an empty slice).
@@ -122,8 +143,7 @@ impl Measurement {
         let times: Vec<f64> = frames.iter().map(|f| f.frame_s).collect();
         let slices: Vec<f64> = frames.iter().map(|f| f64::from(f.slices)).collect();
         let skipped: Vec<f64> = frames.iter().map(|f| f64::from(f.slices_skipped)).collect();
-        let conv: Vec<FrameError> = frames.iter().map(|f| f.err_conv).collect();
-        let paper: Vec<FrameError> = frames.iter().map(|f| f.err_paper).collect();
+        let outcomes: Vec<Outcome> = frames.iter().map(|f| f.outcome).collect();
         Some(Measurement {
             scene: first.scene.clone(),
             setting: first.setting,
@@ -135,15 +155,7 @@ impl Measurement {
             time_max_s: quantile(&times, 1.0),
             slices: quantile(&slices, 0.5),
             slices_skipped: quantile(&skipped, 0.5),
-            preint_build_s: frames.iter().map(|f| f.preint_build_s).fold(0.0, f64::max),
-            non_finite: frames.iter().map(|f| f.non_finite).sum(),
-            min: frames.iter().map(|f| f.min).fold(f32::INFINITY, f32::min),
-            max: frames
-                .iter()
-                .map(|f| f.max)
-                .fold(f32::NEG_INFINITY, f32::max),
-            err_conv: FrameError::aggregate(&conv),
-            err_paper: FrameError::aggregate(&paper),
+            outcome: Outcome::aggregate(&outcomes),
         })
     }
 
@@ -170,6 +182,27 @@ fn err_vals(e: &FrameError) -> String {
     )
 }
 
+/// The columns of an [`Outcome`].
+fn outcome_cols() -> String {
+    format!(
+        "preint_build_s,non_finite,min,max,{},{}",
+        err_cols("conv"),
+        err_cols("paper")
+    )
+}
+
+fn outcome_vals(o: &Outcome) -> String {
+    format!(
+        "{:.6},{},{:.6},{:.6},{},{}",
+        o.preint_build_s,
+        o.non_finite,
+        o.min,
+        o.max,
+        err_vals(&o.err_conv),
+        err_vals(&o.err_paper)
+    )
+}
+
 fn setting_vals(s: &Setting) -> String {
     format!(
         "{},{},{},{},{}",
@@ -184,15 +217,14 @@ fn setting_vals(s: &Setting) -> String {
 /// Header of `measurements.csv` (one row per scene and setting).
 pub fn measurement_header() -> String {
     format!(
-        "scene,method,d,n,fidelity,tissue_step,views,time_median_s,time_p25_s,time_p75_s,time_min_s,time_max_s,slices,slices_skipped,preint_build_s,non_finite,min,max,{},{}",
-        err_cols("conv"),
-        err_cols("paper")
+        "scene,method,d,n,fidelity,tissue_step,views,time_median_s,time_p25_s,time_p75_s,time_min_s,time_max_s,slices,slices_skipped,{}",
+        outcome_cols()
     )
 }
 
 pub fn measurement_row(m: &Measurement) -> String {
     format!(
-        "{},{},{},{:.6},{:.6},{:.6},{:.6},{:.6},{},{},{:.6},{},{:.6},{:.6},{},{}",
+        "{},{},{},{:.6},{:.6},{:.6},{:.6},{:.6},{},{},{}",
         m.scene,
         setting_vals(&m.setting),
         m.views,
@@ -203,39 +235,28 @@ pub fn measurement_row(m: &Measurement) -> String {
         m.time_max_s,
         m.slices,
         m.slices_skipped,
-        m.preint_build_s,
-        m.non_finite,
-        m.min,
-        m.max,
-        err_vals(&m.err_conv),
-        err_vals(&m.err_paper)
+        outcome_vals(&m.outcome)
     )
 }
 
 /// Header of `frames.csv` (one row per rendered frame).
 pub fn frame_header() -> String {
     format!(
-        "scene,method,d,n,fidelity,tissue_step,view,frame_s,slices,slices_skipped,preint_build_s,non_finite,min,max,{},{}",
-        err_cols("conv"),
-        err_cols("paper")
+        "scene,method,d,n,fidelity,tissue_step,view,frame_s,slices,slices_skipped,{}",
+        outcome_cols()
     )
 }
 
 pub fn frame_row(f: &FrameRecord) -> String {
     format!(
-        "{},{},{},{:.6},{},{},{:.6},{},{:.6},{:.6},{},{}",
+        "{},{},{},{:.6},{},{},{}",
         f.scene,
         setting_vals(&f.setting),
         f.view,
         f.frame_s,
         f.slices,
         f.slices_skipped,
-        f.preint_build_s,
-        f.non_finite,
-        f.min,
-        f.max,
-        err_vals(&f.err_conv),
-        err_vals(&f.err_paper)
+        outcome_vals(&f.outcome)
     )
 }
 
@@ -262,16 +283,18 @@ mod tests {
             frame_s: t,
             slices: 100,
             slices_skipped: 10,
-            preint_build_s: 0.0,
-            non_finite: 0,
-            min: 0.0,
-            max: 0.5,
-            err_conv: FrameError {
-                mean_abs: mad,
-                max_abs: 2.0 * mad,
-                ..FrameError::ZERO
+            outcome: Outcome {
+                preint_build_s: 0.0,
+                non_finite: 0,
+                min: 0.0,
+                max: 0.5,
+                err_conv: FrameError {
+                    mean_abs: mad,
+                    max_abs: 2.0 * mad,
+                    ..FrameError::ZERO
+                },
+                err_paper: FrameError::ZERO,
             },
-            err_paper: FrameError::ZERO,
         }
     }
 
@@ -290,9 +313,9 @@ mod tests {
         assert_eq!(m.views, 3);
         assert_eq!(m.time_median_s, 0.2);
         assert_eq!((m.time_min_s, m.time_max_s), (0.1, 0.3));
-        assert!((m.err_conv.mean_abs - 0.02).abs() < 1e-12);
-        assert!((m.err_conv.max_abs - 0.06).abs() < 1e-12);
-        assert!(m.err_paper.psnr.is_infinite());
+        assert!((m.outcome.err_conv.mean_abs - 0.02).abs() < 1e-12);
+        assert!((m.outcome.err_conv.max_abs - 0.06).abs() < 1e-12);
+        assert!(m.outcome.err_paper.psnr.is_infinite());
         assert!(Measurement::from_frames(&[]).is_none());
         let row = measurement_row(&m);
         assert_eq!(

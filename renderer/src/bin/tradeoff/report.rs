@@ -379,18 +379,18 @@ pub fn render(inp: &ReportInput<'_>) -> String {
             "Error vs the paper's reference, `paper` mode (the paper's Table 1):\n"
         );
         table_dn(&mut o, ms, s, Method::Scs, Fidelity::Paper, &|m| {
-            format!("{:.4}", m.err_paper.mean_abs)
+            format!("{:.4}", m.outcome.err_paper.mean_abs)
         });
         let _ = writeln!(o, "Error vs the converged reference, default mode:\n");
         table_dn(&mut o, ms, s, Method::Scs, Fidelity::Default, &|m| {
-            format!("{:.4}", m.err_conv.mean_abs)
+            format!("{:.4}", m.outcome.err_conv.mean_abs)
         });
         let _ = writeln!(
             o,
             "PI-SCS error vs the converged reference, default mode (n = 0: PI-ICS):\n"
         );
         table_dn(&mut o, ms, s, Method::PiScs, Fidelity::Default, &|m| {
-            format!("{:.4}", m.err_conv.mean_abs)
+            format!("{:.4}", m.outcome.err_conv.mean_abs)
         });
     }
 
@@ -447,9 +447,9 @@ pub fn render(inp: &ReportInput<'_>) -> String {
                         x.setting.n,
                         ms_fmt(x.time_median_s),
                         error(x),
-                        x.err_conv.psnr,
-                        x.err_conv.ssim,
-                        x.err_conv.max_abs,
+                        x.outcome.err_conv.psnr,
+                        x.outcome.err_conv.ssim,
+                        x.outcome.err_conv.max_abs,
                         if m.is_slice_based() {
                             pct(sp)
                         } else {
@@ -514,13 +514,13 @@ pub fn render(inp: &ReportInput<'_>) -> String {
                 "d = {} passes ({:.4}, max {:.3})",
                 p.setting.d,
                 error(p),
-                p.err_conv.max_abs
+                p.outcome.err_conv.max_abs
             )),
             fail.map_or("no coarser d measured (grid limit)".into(), |f| format!(
                 "d = {} fails ({:.4}, max {:.3})",
                 f.setting.d,
                 error(f),
-                f.err_conv.max_abs
+                f.outcome.err_conv.max_abs
             ))
         );
     }

@@ -3,7 +3,7 @@
 //! and with the paper's reference.
 
 use crate::grid::{Setting, paper_reference};
-use crate::measure::{FrameError, FrameRecord, Measurement};
+use crate::measure::{FrameError, FrameRecord, Measurement, Outcome};
 use crate::scenes::StudyScene;
 use anyhow::{Context, Result};
 use indicatif::ProgressBar;
@@ -136,12 +136,14 @@ fn record(
         frame_s,
         slices: f.stats.slices,
         slices_skipped: f.stats.slices_skipped,
-        preint_build_s: f.stats.preintegration_build_s,
-        non_finite,
-        min,
-        max,
-        err_conv: frame_error(f, conv)?,
-        err_paper: frame_error(f, paper)?,
+        outcome: Outcome {
+            preint_build_s: f.stats.preintegration_build_s,
+            non_finite,
+            min,
+            max,
+            err_conv: frame_error(f, conv)?,
+            err_paper: frame_error(f, paper)?,
+        },
     })
 }
 
