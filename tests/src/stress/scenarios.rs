@@ -328,6 +328,11 @@ fn plan(s: Scenario, cfg: &StressConfig, cal: &Calibration) -> Plan {
     let r = cal.sustained_hz;
     let load = cfg.load;
     let steady = |name: &str, fmt, k: f64| SenderSpec::steady(name, fmt, k * r, load);
+    // The subject stream on a schedule of its own.
+    let scheduled = |segments: Vec<Segment>, repeat: bool| SenderSpec {
+        schedule: Schedule { segments, repeat },
+        ..steady("subject", WireFormat::Native, 1.0)
+    };
     let mut p = Plan {
         subjects: Vec::new(),
         scalar: ScalarType::U8,
@@ -346,40 +351,32 @@ fn plan(s: Scenario, cfg: &StressConfig, cal: &Calibration) -> Plan {
             p.subjects.push(steady("subject", WireFormat::Native, k));
         }
         Scenario::Ramp => {
-            let mut spec = steady("subject", WireFormat::Native, 1.0);
-            spec.schedule = Schedule {
-                segments: vec![
-                    Segment::Ramp {
-                        from_hz: 0.5 * r,
-                        to_hz: 4.0 * r,
-                        duration_s: secs / 2.0,
-                    },
-                    Segment::Ramp {
-                        from_hz: 4.0 * r,
-                        to_hz: 0.5 * r,
-                        duration_s: secs / 2.0,
-                    },
-                ],
-                repeat: false,
-            };
-            p.subjects.push(spec);
+            let up_and_down = vec![
+                Segment::Ramp {
+                    from_hz: 0.5 * r,
+                    to_hz: 4.0 * r,
+                    duration_s: secs / 2.0,
+                },
+                Segment::Ramp {
+                    from_hz: 4.0 * r,
+                    to_hz: 0.5 * r,
+                    duration_s: secs / 2.0,
+                },
+            ];
+            p.subjects.push(scheduled(up_and_down, false));
         }
         Scenario::Bursts => {
-            let mut spec = steady("subject", WireFormat::Native, 0.5);
-            spec.schedule = Schedule {
-                segments: vec![
-                    Segment::Steady {
-                        rate_hz: 0.5 * r,
-                        duration_s: Some(0.5),
-                    },
-                    Segment::Burst {
-                        count: 10,
-                        rate_hz: 10.0 * r,
-                    },
-                ],
-                repeat: true,
-            };
-            p.subjects.push(spec);
+            let trickle_then_burst = vec![
+                Segment::Steady {
+                    rate_hz: 0.5 * r,
+                    duration_s: Some(0.5),
+                },
+                Segment::Burst {
+                    count: 10,
+                    rate_hz: 10.0 * r,
+                },
+            ];
+            p.subjects.push(scheduled(trickle_then_burst, true));
         }
         Scenario::Jitter => {
             let mut spec = steady("subject", WireFormat::Native, 1.0);
@@ -387,24 +384,15 @@ fn plan(s: Scenario, cfg: &StressConfig, cal: &Calibration) -> Plan {
             p.subjects.push(spec);
         }
         Scenario::PauseResume => {
-            let mut spec = steady("subject", WireFormat::Native, 1.0);
-            spec.schedule = Schedule {
-                segments: vec![
-                    Segment::Steady {
-                        rate_hz: r,
-                        duration_s: Some(secs / 3.0),
-                    },
-                    Segment::Pause {
-                        duration_s: pause_s(cfg),
-                    },
-                    Segment::Steady {
-                        rate_hz: r,
-                        duration_s: Some(secs / 3.0),
-                    },
-                ],
-                repeat: false,
+            let third = Segment::Steady {
+                rate_hz: r,
+                duration_s: Some(secs / 3.0),
             };
-            p.subjects.push(spec);
+            let pause = Segment::Pause {
+                duration_s: pause_s(cfg),
+            };
+            p.subjects
+                .push(scheduled(vec![third.clone(), pause, third], false));
         }
         Scenario::EightStreams => {
             for i in 0..8 {
