@@ -94,7 +94,7 @@ impl CodecError {
     }
 }
 
-/// A name that is not one of an enum's ([`named_enum!`](crate::named_enum)).
+/// A name that is not one of a set's ([`parse_name`], [`named_enum!`](crate::named_enum)).
 #[derive(Debug, Clone, PartialEq, Eq, Error)]
 #[error("unknown {what} {given:?}; allowed: {}", allowed.join(", "))]
 pub struct UnknownName {
@@ -102,7 +102,27 @@ pub struct UnknownName {
     pub what: &'static str,
     pub given: String,
     /// The names allowed, in order.
-    pub allowed: &'static [&'static str],
+    pub allowed: Vec<&'static str>,
+}
+
+/// The one of `all` named `given`, surrounding white space and ASCII case ignored: how every
+/// value named on a command line or in a config file is read ([`named_enum!`](crate::named_enum)
+/// writes it for an enum; a set with more than an enum's variants calls it directly).
+pub fn parse_name<T: Copy>(
+    what: &'static str,
+    all: &[T],
+    name: fn(T) -> &'static str,
+    given: &str,
+) -> Result<T, UnknownName> {
+    let wanted = given.trim();
+    all.iter()
+        .copied()
+        .find(|&v| name(v).eq_ignore_ascii_case(wanted))
+        .ok_or_else(|| UnknownName {
+            what,
+            given: given.to_owned(),
+            allowed: all.iter().map(|&v| name(v)).collect(),
+        })
 }
 
 /// A codec's `Encoder` impls, for a message and for a reference to one, over the format's
@@ -125,3 +145,22 @@ macro_rules! encoders {
     };
 }
 pub(crate) use encoders;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_name_is_read_whatever_its_case_and_spaces() {
+        let all = [1u8, 2];
+        let name = |v: u8| if v == 1 { "one" } else { "two-words" };
+        assert_eq!(parse_name("number", &all, name, " TWO-Words "), Ok(2));
+        assert_eq!(parse_name("number", &all, name, "one"), Ok(1));
+        let e = parse_name("number", &all, name, "two words").unwrap_err();
+        assert_eq!(e.allowed, ["one", "two-words"]);
+        assert_eq!(
+            e.to_string(),
+            r#"unknown number "two words"; allowed: one, two-words"#
+        );
+    }
+}

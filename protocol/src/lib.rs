@@ -49,14 +49,7 @@ macro_rules! named_enum {
         impl std::str::FromStr for $ty {
             type Err = $crate::UnknownName;
             fn from_str(s: &str) -> Result<Self, $crate::UnknownName> {
-                $ty::ALL
-                    .into_iter()
-                    .find(|v| v.name().eq_ignore_ascii_case(s.trim()))
-                    .ok_or_else(|| $crate::UnknownName {
-                        what: $what,
-                        given: s.to_owned(),
-                        allowed: &[$($name),+],
-                    })
+                $crate::parse_name($what, &$ty::ALL, $ty::name, s)
             }
         }
     };
@@ -74,7 +67,7 @@ pub mod volume;
 mod wire;
 
 pub use announce::Announced;
-pub use error::{CodecError, DecodeError, EncodeError, UnknownName};
+pub use error::{CodecError, DecodeError, EncodeError, UnknownName, parse_name};
 pub use igtl::IgtlCodec;
 pub use limits::*;
 pub use native::{NativeCodec, NativeMessage};

@@ -84,17 +84,10 @@ impl BackendChoice {
 }
 
 impl FromStr for BackendChoice {
-    type Err = String;
-    /// The server's own choices, else one of the renderer's backends by its name.
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "auto" => Ok(BackendChoice::Auto),
-            "synthetic" => Ok(BackendChoice::Synthetic),
-            kind => kind.parse().map(BackendChoice::Renderer).map_err(|_| {
-                let names: Vec<&str> = BackendChoice::ALL.iter().map(|c| c.name()).collect();
-                format!("unknown backend {s:?}; allowed: {}", names.join(", "))
-            }),
-        }
+    type Err = protocol::UnknownName;
+    /// The server's own choices and the renderer's backends, read as every named value is.
+    fn from_str(s: &str) -> Result<Self, protocol::UnknownName> {
+        protocol::parse_name("backend", &BackendChoice::ALL, BackendChoice::name, s)
     }
 }
 
@@ -465,6 +458,14 @@ mod tests {
                 .validate()
                 .is_ok()
             );
+        }
+        // The server's own choices are read like the renderer's: case and spaces aside.
+        for (given, want) in [
+            ("AUTO", BackendChoice::Auto),
+            (" Synthetic", BackendChoice::Synthetic),
+            ("CPU", BackendChoice::Renderer(BackendKind::Cpu)),
+        ] {
+            assert_eq!(given.parse::<BackendChoice>(), Ok(want), "{given:?}");
         }
         let e = ServerConfig::from_toml_str("backend = \"lavapipe\"").unwrap_err();
         assert!(

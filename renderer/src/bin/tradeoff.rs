@@ -55,11 +55,18 @@ const MAX_VIEWS: u32 = 100;
 type BackendOrAuto = Option<BackendKind>;
 
 fn parse_backend(s: &str) -> Result<BackendOrAuto, protocol::UnknownName> {
-    if s == "auto" {
-        Ok(None)
-    } else {
-        s.parse().map(Some)
-    }
+    const CHOICES: [BackendOrAuto; 4] = [
+        None,
+        Some(BackendKind::Gpu),
+        Some(BackendKind::Cpu),
+        Some(BackendKind::Reference),
+    ];
+    protocol::parse_name(
+        "backend",
+        &CHOICES,
+        |c| c.map_or("auto", BackendKind::name),
+        s,
+    )
 }
 
 #[derive(Debug, Parser)]
@@ -583,4 +590,22 @@ fn main() -> Result<()> {
         Path::new(&out).join("tradeoff.md").display()
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod cli_tests {
+    use super::*;
+
+    #[test]
+    fn backend_is_auto_or_a_renderer_backend() {
+        assert_eq!(parse_backend("auto"), Ok(None));
+        assert_eq!(parse_backend("Auto"), Ok(None));
+        assert_eq!(parse_backend("cpu"), Ok(Some(BackendKind::Cpu)));
+        let e = parse_backend("vulkan").unwrap_err();
+        assert!(
+            e.to_string()
+                .ends_with("allowed: auto, gpu, cpu, reference"),
+            "{e}"
+        );
+    }
 }
