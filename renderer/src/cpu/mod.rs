@@ -519,6 +519,19 @@ impl CpuBackend {
         cursor: &mut Cursor,
         max_units: u32,
     ) -> Result<Option<CpuFrame>, RenderError> {
+        // The units run on the pool's threads, the calling thread waits once: called from
+        // outside the pool, every parallel step would otherwise be handed to the pool and
+        // waited for on its own (two thread switches a slice).
+        rayon::scope(|_| self.render_units_here(inputs, light_readback, cursor, max_units))
+    }
+
+    fn render_units_here(
+        &mut self,
+        inputs: &FrameInputs<'_>,
+        light_readback: bool,
+        cursor: &mut Cursor,
+        max_units: u32,
+    ) -> Result<Option<CpuFrame>, RenderError> {
         let (plan, volume, tf) = (inputs.plan, inputs.volume, inputs.tf);
         let (tf_version, pi) = (inputs.tf_version, inputs.pi);
         let delta = if plan.method.is_slice_based() {
