@@ -7,7 +7,8 @@
 //! 256²), the peer rows (VTK's shadowed GPU ray caster and its CPU fixed-point ray caster, when
 //! `vtk` is installed for python3: `benches/vtk_peer.py`), what each part of the pipeline a scene
 //! needs costs (skipping, light propagation, scalar vs RGB light buffers, each extra light, a
-//! second pass for a light from behind, early termination), and the pre-integration rebuild.
+//! second pass for a light from behind, early termination), what light cells of several pixels
+//! save and change at 512², and the pre-integration rebuild.
 //!
 //! `cargo bench -p renderer --bench render -- [--quick] [--sizes 128,256] [--viewports 256,512]
 //!  [--methods ics,scs] [--backends cpu,reference,gpu] [--slow 128x256] [--frames N] [--d 1.0]
@@ -259,6 +260,7 @@ fn main() {
     kernels(cpu, a.frames);
     peers(cpu, a.frames);
     savings(cpu, &vol, n, a.viewports[0], a.d, a.frames);
+    light_cells(cpu, &vol, n, a.frames);
     let tf = renderer::tf_table::TfTable::new(&heart(Method::Ics, 1.0, 8).transfer_function);
     let t0 = Instant::now();
     let reps = 5;
@@ -320,6 +322,47 @@ fn subsample_cost(r: &mut Renderer, vol: &Volume, n: u32, frames: u32) {
             .collect::<Vec<_>>()
             .join(", ")
     );
+}
+
+/// What light cells of several pixels save and change where a pixel is under half a voxel:
+/// the default frame against the same frame with a light cell per pixel (`pixel_light_cells`),
+/// and both against a converged frame (d = 1/16, a cell per pixel), on 8-bit sRGB values.
+fn light_cells(r: &mut Renderer, vol: &Volume, n: u32, frames: u32) {
+    let w = 512;
+    println!(
+        "\nlight cells ({n}³ heart, {w}², CPU path; image differences on 8-bit sRGB, mean over the covered pixels / max)\n"
+    );
+    println!("| setting | pipeline | light cells | ms | vs a cell per pixel | vs converged |");
+    println!("|---|---|---|---|---|---|");
+    let mut converged = heart(Method::Ics, 1.0 / 16.0, w);
+    converged.pixel_light_cells = true;
+    let truth = r.render(vol, &converged).expect("render");
+    let diff = |a: &renderer::Frame, b: &renderer::Frame| {
+        let d = renderer::metrics::compare(a.width, a.height, &a.rgba, &b.rgba).expect("compare");
+        format!(
+            "{:.2} / {:.0}",
+            d.mean_abs_covered * 255.0,
+            d.max_abs * 255.0
+        )
+    };
+    for (m, d) in [(Method::Ics, 0.5), (Method::Ics, 1.0), (Method::Scs, 1.0)] {
+        let mut per_pixel = heart(m, d, w);
+        per_pixel.pixel_light_cells = true;
+        let fine = r.render(vol, &per_pixel).expect("render");
+        let cells = heart(m, d, w);
+        for (label, s) in [("default", &cells), ("a cell per pixel", &per_pixel)] {
+            let t = time(r, vol, s, frames);
+            let f = r.render(vol, s).expect("render");
+            println!(
+                "| {m} d = {d}, {label} | {} | {} | {:.1} | {} | {} |",
+                t.stats.pipeline,
+                t.stats.light_cells,
+                t.render_s * 1e3,
+                diff(&f, &fine),
+                diff(&f, &truth)
+            );
+        }
+    }
 }
 
 /// The live target: the demo's 128³ heart at 256², ICS d = 1 and the controller's range.

@@ -7,8 +7,8 @@
 struct LightU {
     dir: vec4<f32>,       // xyz view-space direction to the light, w = path scale (1/|l_z| or 1)
     radiance: vec4<f32>,  // rgb light colour × intensity × phase, w unused
-    delta: vec4<f32>,     // xy = light shift per slab (plane pixels), zw unused
-    grid: vec4<i32>,      // light grid origin x0, y0 (plane pixels), size nx, ny
+    delta: vec4<f32>,     // xy = light shift per slab (cells), zw = plane-pixel corner of cell (0, 0)
+    grid: vec4<i32>,      // x = plane pixels per cell, y unused, zw = light grid size nx, ny
 }
 
 // Keep in sync with `FrameGpu` in renderer/src/gpu.rs (16 × vec4 + 4 lights = 512 bytes).

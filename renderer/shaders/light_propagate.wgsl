@@ -46,8 +46,13 @@ fn light_read(l: u32, base: u32, g: vec2<f32>) -> vec3<f32> {
 
 // Continuous cell coordinate of plane-pixel point pp on light l's plane with fractional shear `frac`.
 fn grid_coord(l: u32, pp: vec2<f32>, frac: vec2<f32>) -> vec2<f32> {
-    let g = fr.lights[l].grid;
-    return pp - vec2<f32>(f32(g.x), f32(g.y)) - vec2<f32>(0.5) + frac;
+    let lu = fr.lights[l];
+    return (pp - lu.delta.zw) / f32(lu.grid.x) - vec2<f32>(0.5) + frac;
+}
+
+// Plane-pixel position of cell coordinate c of light lu (reference: LightPlan::cell_pp).
+fn cell_pp(lu: LightU, c: vec2<f32>) -> vec2<f32> {
+    return lu.delta.zw + f32(lu.grid.x) * c;
 }
 
 // Binomial weight C(2p, j)/4^p for p ≤ 2 (exact dyadic values: a transparent scene keeps L = 1).
@@ -101,7 +106,7 @@ fn light_depth(s: ptr<function, array<f32, MAX_LATTICE>>, i: u32) -> vec3<f32> {
 // along the light path, per channel.
 fn light_attenuate(m: vec2<i32>) -> vec3<f32> {
     let lu = fr.lights[st.buf.w];
-    let cell = vec2<f32>(f32(lu.grid.x + m.x), f32(lu.grid.y + m.y)) + vec2<f32>(0.5) - st.frac.xy;
+    let cell = vec2<f32>(f32(m.x), f32(m.y)) + vec2<f32>(0.5) - st.frac.xy;
     let n1 = f32(N_SUB + 1u);
     var s: array<f32, MAX_LATTICE>;
     var count = N_SUB + 1u;
@@ -110,7 +115,7 @@ fn light_attenuate(m: vec2<i32>) -> vec3<f32> {
     }
     for (var i = 0u; i < count; i++) {
         let u = f32(i) / n1;
-        let pp = cell - lu.delta.xy * u;
+        let pp = cell_pp(lu, cell - lu.delta.xy * u);
         let z = st.z.x + fr.shade.w * fr.lattice.y * f32(i);
         s[i] = sample_scalar(index_pos(pp, z));
     }

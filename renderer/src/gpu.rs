@@ -68,9 +68,9 @@ pub struct LightGpu {
     /// xyz direction to the light (view space), w = path scale.
     pub dir: [f32; 4],
     pub radiance: [f32; 4],
-    /// xy = shift per slab (plane pixels).
+    /// xy = shift per slab (cells), zw = plane-pixel position of the corner of cell (0, 0).
     pub delta: [f32; 4],
-    /// x0, y0, nx, ny of the light's grid.
+    /// x = plane pixels per cell, y unused, zw = nx, ny of the light's grid.
     pub grid: [i32; 4],
 }
 const _: () = assert!(std::mem::size_of::<LightGpu>() == 64);
@@ -1060,8 +1060,8 @@ pub fn frame_uniforms(plan: &FramePlan, p: usize, tf_entries: u32) -> FrameGpu {
         *o = LightGpu {
             dir: v3(l.dir, l.path_scale),
             radiance: v3(l.radiance, 0.0),
-            delta: [f(l.delta[0]), f(l.delta[1]), 0.0, 0.0],
-            grid: [l.grid.x0, l.grid.y0, l.grid.nx as i32, l.grid.ny as i32],
+            delta: [f(l.delta[0]), f(l.delta[1]), f(l.origin[0]), f(l.origin[1])],
+            grid: [l.cell as i32, 0, l.grid.nx as i32, l.grid.ny as i32],
         };
     }
     let pixels = plan.view.width * plan.view.height;

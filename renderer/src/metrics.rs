@@ -37,13 +37,15 @@ pub fn reference_method(m: Method) -> Method {
 
 /// The converged reference of `scene`: the same picture (volume mapping, camera, light, TF,
 /// crop, viewport), the family's [`reference_method`] at slice distance `reference_d`, default
-/// fidelity, no sub-samples.
+/// fidelity, no sub-samples, and a light cell per pixel (so that the error of coarser light
+/// cells is measured too).
 pub fn reference_scene(scene: &Scene, reference_d: f32) -> Scene {
     Scene {
         method: reference_method(scene.method),
         slice_distance: reference_d,
         subsamples: 0,
         fidelity: Fidelity::Default,
+        pixel_light_cells: true,
         ..scene.clone()
     }
 }
@@ -295,6 +297,7 @@ mod tests {
         );
         assert_eq!(r.camera, scene.camera);
         assert_eq!(r.lights, scene.lights);
+        assert!(r.pixel_light_cells && !scene.pixel_light_cells);
         assert_eq!(reference_method(Method::RaycastPhong), Method::RaycastPhong);
         assert_eq!(reference_method(Method::Scs), Method::Ics);
     }

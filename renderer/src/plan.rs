@@ -25,6 +25,8 @@ use serde::{Deserialize, Serialize};
 pub const BRICK: u32 = 8;
 /// Largest light grid (cells) a frame may allocate.
 pub const MAX_LIGHT_GRID_CELLS: u64 = 1 << 26;
+/// Most plane pixels a light cell spans per axis ([`light_cell`]).
+pub const MAX_LIGHT_CELL_PX: u32 = 4;
 /// Largest number of light slices a frame may walk.
 pub const MAX_SLICES: u32 = 1 << 17;
 /// Per-axis variance of one 1-2-1 binomial pass (px²).
@@ -45,12 +47,17 @@ pub struct LightPlan {
     pub angle_deg: f64,
     /// Light colour × intensity × phase factor.
     pub radiance: [f64; 3],
-    /// Shift per slab in plane pixels (`d·(l_x, −l_y)/|l_z|/pixel`).
+    /// Shift per slab in light cells (`d·(l_x, −l_y)/|l_z|/(pixel·cell)`).
     pub delta: [f64; 2],
     /// Multiplier of the slab path length for light attenuation: `1/|l_z|` (default) or 1 (paper).
     pub path_scale: f64,
-    /// Kernel variance per slab (px², per axis): `d·σ₁²`.
+    /// Kernel variance per slab (cells², per axis): `d·σ₁²`, `σ₁` in cells.
     pub var_per_slab: f64,
+    /// Plane pixels a light cell spans per axis ([`light_cell`]; the same for every light).
+    pub cell: f64,
+    /// Plane-pixel position (the plan's region) of the corner of this light's cell (0, 0):
+    /// cell `m` of travel plane `q` has its centre at `origin + cell·(m + ½ − frac(q))`.
+    pub origin: [f64; 2],
     /// This light's buffer grid (its margin follows its own shear and blur).
     pub grid: Grid,
 }
@@ -76,6 +83,22 @@ impl LightPlan {
     pub fn passes(&self, q: u32) -> u32 {
         (f64::from(q) * self.var_per_slab / PASS_VARIANCE + 0.5).floor() as u32
     }
+    /// Plane-pixel position of cell coordinate `c` (cell `m`'s centre on travel plane `q` is
+    /// at `c = m + ½ − frac(q)`).
+    pub fn cell_pp(&self, c: [f64; 2]) -> [f64; 2] {
+        [
+            self.origin[0] + self.cell * c[0],
+            self.origin[1] + self.cell * c[1],
+        ]
+    }
+    /// Continuous cell coordinate (cell centres at integers) of plane-pixel point `pp` on a
+    /// light plane of fractional shear `f`: the inverse of [`LightPlan::cell_pp`].
+    pub fn grid_coord(&self, pp: [f64; 2], f: [f64; 2]) -> [f64; 2] {
+        [
+            (pp[0] - self.origin[0]) / self.cell - 0.5 + f[0],
+            (pp[1] - self.origin[1]) / self.cell - 0.5 + f[1],
+        ]
+    }
     /// The gather from the outgoing light after travel plane `prev` to `L_q`.
     pub fn gather(&self, prev: u32, q: u32) -> Gather {
         let (a, b) = (self.shift(q), self.shift(prev));
@@ -86,11 +109,9 @@ impl LightPlan {
     }
 }
 
-/// The light buffer grid in plane pixel space: cell `m` has centre `x0 + m + ½ − frac_q`.
+/// The size of a light buffer grid in cells (where its cells lie: [`LightPlan::cell_pp`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Grid {
-    pub x0: i32,
-    pub y0: i32,
     pub nx: u32,
     pub ny: u32,
 }
@@ -288,6 +309,9 @@ pub struct Pipeline {
     pub crop: bool,
     /// The pre-integration table (PI methods only).
     pub preintegration: bool,
+    /// Plane pixels a light cell spans per axis ([`light_cell`]; 0 without light buffers).
+    #[serde(default)]
+    pub light_cell: u32,
 }
 
 impl std::fmt::Display for Pipeline {
@@ -302,6 +326,9 @@ impl std::fmt::Display for Pipeline {
             LightBuffer::None => {}
             LightBuffer::Scalar => f.write_str(", scalar buffer")?,
             LightBuffer::Rgb => f.write_str(", RGB buffer")?,
+        }
+        if self.light_cell > 1 {
+            write!(f, ", light cells of {0}×{0} px", self.light_cell)?;
         }
         if self.passes > 1 {
             write!(f, ", {} passes", self.passes)?;
@@ -498,6 +525,7 @@ impl FramePlan {
             by = [by[0].min(py), by[1].max(py)];
         }
         let propagates = method.is_slice_based();
+        let cell = f64::from(light_cell(pixel, paper || scene.pixel_light_cells));
         let mut lights: Vec<LightPlan> = Vec::with_capacity(scene.lights.len());
         for l in scene.lights.iter().filter(|_| method != Method::Raycast) {
             let dir = normalize(l.direction.map(f64::from));
@@ -526,18 +554,21 @@ impl FramePlan {
                 continue;
             }
             let sigma1 = (f64::from(l.softness_deg).to_radians()).tan() * 0.5 / pixel;
+            // In plane pixels here; the plan keeps the shift and the variance in cells.
             let delta = [d * dir[0] / lz / pixel, -d * dir[1] / lz / pixel];
             let var_per_slab = d * sigma1 * sigma1;
             // The grid: the eye region, extended along the accumulated shear and by the blur
-            // tail, clipped to the box's projection.
-            let grid = if propagates {
+            // tail, clipped to the box's projection, on the viewport's lattice of cells.
+            let (origin, grid) = if propagates {
                 let depth = f64::from(n_slabs);
                 let blur = 3.0 * (depth * var_per_slab).sqrt() + 3.0;
                 let (sx, sy) = (depth * delta[0], depth * delta[1]);
-                let x_lo = (ex[0] + sx.min(0.0) - blur).max(bx[0] - blur).floor();
-                let x_hi = (ex[1] + sx.max(0.0) + blur).min(bx[1] + blur).ceil();
-                let y_lo = (ey[0] + sy.min(0.0) - blur).max(by[0] - blur).floor();
-                let y_hi = (ey[1] + sy.max(0.0) + blur).min(by[1] + blur).ceil();
+                let x_lo = (ex[0] + sx.min(0.0) - blur).max(bx[0] - blur) + rx;
+                let x_hi = (ex[1] + sx.max(0.0) + blur).min(bx[1] + blur) + rx;
+                let y_lo = (ey[0] + sy.min(0.0) - blur).max(by[0] - blur) + ry;
+                let y_hi = (ey[1] + sy.max(0.0) + blur).min(by[1] + blur) + ry;
+                let (x_lo, x_hi) = ((x_lo / cell).floor(), (x_hi / cell).ceil());
+                let (y_lo, y_hi) = ((y_lo / cell).floor(), (y_hi / cell).ceil());
                 let nx = (x_hi - x_lo).max(1.0);
                 let ny = (y_hi - y_lo).max(1.0);
                 if nx * ny > MAX_LIGHT_GRID_CELLS as f64 {
@@ -547,23 +578,24 @@ impl FramePlan {
                         limit: MAX_LIGHT_GRID_CELLS,
                     });
                 }
-                Grid {
-                    x0: x_lo as i32,
-                    y0: y_lo as i32,
+                let grid = Grid {
                     nx: nx as u32,
                     ny: ny as u32,
-                }
+                };
+                ([x_lo * cell - rx, y_lo * cell - ry], grid)
             } else {
-                NO_GRID
+                ([0.0; 2], NO_GRID)
             };
             lights.push(LightPlan {
                 dir,
                 clamped,
                 angle_deg: lz.acos().to_degrees(),
                 radiance,
-                delta,
+                delta: delta.map(|v| v / cell),
                 path_scale: if paper { 1.0 } else { 1.0 / lz },
-                var_per_slab,
+                var_per_slab: var_per_slab / (cell * cell),
+                cell,
+                origin,
                 grid,
             });
         }
@@ -653,6 +685,11 @@ impl FramePlan {
             empty_space_skipping: skipping,
             crop,
             preintegration: method.is_preintegrated(),
+            light_cell: if propagates && n_lights > 0 {
+                cell as u32
+            } else {
+                0
+            },
         };
 
         Ok(FramePlan {
@@ -688,12 +725,18 @@ impl FramePlan {
 }
 
 /// The grid of a light that is not propagated (ray-casting Phong).
-const NO_GRID: Grid = Grid {
-    x0: 0,
-    y0: 0,
-    nx: 1,
-    ny: 1,
-};
+/// Plane pixels a light cell spans per axis: as many as fit in a voxel (`pixel` is a plane
+/// pixel's edge in voxels), from 1 to [`MAX_LIGHT_CELL_PX`], so that the light is not resolved
+/// finer than the data it is attenuated by; 1 with `per_pixel` (paper mode, whose buffer is
+/// the viewport's, or [`Scene::pixel_light_cells`]).
+pub fn light_cell(pixel: f64, per_pixel: bool) -> u32 {
+    if per_pixel || pixel.is_nan() || pixel <= 0.0 {
+        return 1;
+    }
+    ((1.0 / pixel).floor() as u32).clamp(1, MAX_LIGHT_CELL_PX)
+}
+
+const NO_GRID: Grid = Grid { nx: 1, ny: 1 };
 
 /// What a pass is, besides its lights.
 struct PassShape {
@@ -1026,6 +1069,77 @@ fn occupancy(
 mod tests {
     use super::*;
     use crate::scene::{CropBox, Light, TransferFunction};
+
+    #[test]
+    fn a_light_cell_spans_the_pixels_that_fit_in_a_voxel() {
+        assert_eq!(light_cell(1.5, false), 1);
+        assert_eq!(light_cell(0.51, false), 1);
+        assert_eq!(light_cell(0.5, false), 2);
+        assert_eq!(light_cell(0.34, false), 2);
+        assert_eq!(light_cell(0.25, false), 4);
+        assert_eq!(light_cell(0.01, false), MAX_LIGHT_CELL_PX);
+        assert_eq!(light_cell(0.1, true), 1);
+        for bad in [0.0, -1.0, f64::NAN] {
+            assert_eq!(light_cell(bad, false), 1);
+        }
+        // In a plan: paper mode and `pixel_light_cells` keep a cell per pixel; the pipeline
+        // says what the frame uses.
+        let vol = ball();
+        let mut s = Scene::builtin("sphere-plane").unwrap();
+        s.viewport.width = 64;
+        s.viewport.height = 64;
+        // A pixel of 2·34.6/(64·3) = 0.36 voxel.
+        s.camera.zoom = 3.0;
+        let tf = TfTable::new(&s.transfer_function);
+        let cell = |s: &Scene| FramePlan::new(&vol, s, &tf).unwrap().pipeline.light_cell;
+        assert_eq!(cell(&s), 2);
+        let mut p = s.clone();
+        p.fidelity = Fidelity::Paper;
+        assert_eq!(cell(&p), 1);
+        let mut p = s.clone();
+        p.pixel_light_cells = true;
+        assert_eq!(cell(&p), 1);
+        s.camera.zoom = 1.0;
+        assert_eq!(cell(&s), 1);
+        s.lights.clear();
+        assert_eq!(cell(&s), 0);
+    }
+
+    #[test]
+    fn cells_lie_on_the_viewports_lattice_in_a_region_too() {
+        let vol = ball();
+        let mut s = Scene::builtin("sphere-plane").unwrap();
+        s.viewport.width = 64;
+        s.viewport.height = 64;
+        s.camera.zoom = 3.0;
+        let tf = TfTable::new(&s.transfer_function);
+        let whole = FramePlan::new(&vol, &s, &tf).unwrap();
+        let region = Region {
+            x: 7,
+            y: 13,
+            width: 20,
+            height: 16,
+        };
+        let part = FramePlan::new_region(&vol, &s, &tf, Some(region)).unwrap();
+        for (a, b) in whole.lights().zip(part.lights()) {
+            assert_eq!(a.cell, 2.0);
+            assert_eq!(a.delta, b.delta);
+            // Whole-frame cell (i, j) is some region cell, at the same viewport position.
+            let o = [
+                b.origin[0] + 7.0 - a.origin[0],
+                b.origin[1] + 13.0 - a.origin[1],
+            ];
+            assert_eq!(o.map(|v| v.rem_euclid(a.cell)), [0.0, 0.0], "{o:?}");
+            // cell_pp and grid_coord invert each other.
+            let f = a.frac(17);
+            let c = [3.0 + 0.5 - f[0], 5.0 + 0.5 - f[1]];
+            let g = a.grid_coord(a.cell_pp(c), f);
+            assert!(
+                (g[0] - 3.0).abs() < 1e-12 && (g[1] - 5.0).abs() < 1e-12,
+                "{g:?}"
+            );
+        }
+    }
 
     /// A ball of tissue (radius 10) in a 40³ volume: empty bricks in the corners.
     fn ball() -> Volume {

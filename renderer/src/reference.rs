@@ -78,11 +78,7 @@ fn light_read(grid: &Grid, ch: usize, buf: &[f64], gx: f64, gy: f64) -> [f64; 3]
 /// Continuous cell coordinate of plane-pixel point `pp` on light plane `q` of light `l`.
 #[inline]
 fn grid_coord(l: &LightPlan, q: u32, pp: [f64; 2]) -> [f64; 2] {
-    let f = l.frac(q);
-    [
-        pp[0] - f64::from(l.grid.x0) - 0.5 + f[0],
-        pp[1] - f64::from(l.grid.y0) - 0.5 + f[1],
-    ]
+    l.grid_coord(pp, l.frac(q))
 }
 
 /// Binomial weights of `p` 1-2-1 passes: `C(2p, j)/4^p` (dyadic, exact in f32 for p ≤ 11).
@@ -254,8 +250,7 @@ fn light_attenuate(
         .for_each(|(my, row)| {
             let mut s = [None; 20];
             for (mx, o) in row.chunks_mut(ch).enumerate() {
-                let cx = f64::from(g.x0) + mx as f64 + 0.5 - f[0];
-                let cy = f64::from(g.y0) + my as f64 + 0.5 - f[1];
+                let (cx, cy) = (mx as f64 + 0.5 - f[0], my as f64 + 0.5 - f[1]);
                 slab_scalars(
                     plan,
                     pass,
@@ -264,7 +259,7 @@ fn light_attenuate(
                     count,
                     |i, _| {
                         let u = i as f64 / n1;
-                        [cx - l.delta[0] * u, cy - l.delta[1] * u]
+                        l.cell_pp([cx - l.delta[0] * u, cy - l.delta[1] * u])
                     },
                     &mut s,
                 );

@@ -629,6 +629,10 @@ pub struct Scene {
     /// Keep RGB light buffers even where the scalar buffer is exact (achromatic absorption):
     /// the image is the same, only to measure what the scalar buffer saves.
     pub rgb_light_buffer: bool,
+    /// Keep a light cell per plane pixel where a pixel is under half a voxel (by default a
+    /// light cell spans the pixels that fit in a voxel, [`crate::plan::light_cell`]): the
+    /// light finer than the data, only to measure what the coarser cells save and change.
+    pub pixel_light_cells: bool,
 }
 
 /// `lights` as an array of tables, or one table (the `[light]` of older scene files).
@@ -667,6 +671,7 @@ impl Default for Scene {
             phong: Phong::default(),
             empty_space_skipping: true,
             rgb_light_buffer: false,
+            pixel_light_cells: false,
         }
     }
 }

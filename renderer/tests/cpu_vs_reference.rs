@@ -333,3 +333,56 @@ fn scalar_kernels_and_switching_kernel_sets() {
         }
     }
 }
+
+/// Zoomed in until a plane pixel is under half a voxel, a light cell spans several pixels
+/// (two at zoom 3, three at zoom 5): the eye reads the coarser light buffer between its cells,
+/// orthographic (the vectorised row reads) and perspective (the per-pixel reads).
+#[test]
+fn light_cells_of_several_pixels() {
+    let (mut c, mut r) = (cpu(), reference());
+    let vol = sphere_plane(40);
+    for (zoom, cell) in [(3.0, 2), (5.0, 3)] {
+        for method in [Method::Ics, Method::Scs, Method::PiIcs, Method::PiScs] {
+            for perspective in [false, true] {
+                for back in [false, true] {
+                    let mut s = scene(method, if back { "soft" } else { "sharp" }, 48);
+                    s.camera.zoom = zoom;
+                    if perspective {
+                        s.camera.projection = Projection::Perspective;
+                        s.camera.distance = 2.5;
+                    }
+                    s.slice_distance = 1.0;
+                    s.subsamples = 2;
+                    let plan = renderer::plan::FramePlan::new(
+                        &vol,
+                        &s,
+                        &renderer::tf_table::TfTable::new(&s.transfer_function),
+                    )
+                    .unwrap();
+                    let side = light_side(&mut s, back);
+                    if !perspective {
+                        assert!(
+                            plan.lights().all(|l| l.cell == f64::from(cell)),
+                            "zoom {zoom}: cells of {cell} pixels expected"
+                        );
+                    }
+                    let name = format!("{method}-zoom{zoom}-persp{perspective}-{side}");
+                    assert_agree(&mut c, &mut r, &vol, &s, &name, 0.1);
+                }
+            }
+        }
+    }
+    // Two lights through chromatic tissue (an RGB buffer, the general shading) on cells of two.
+    let mut s = scene(Method::Ics, "sharp", 48);
+    s.camera.zoom = 3.0;
+    s.slice_distance = 0.5;
+    two_lights_chromatic(&mut s);
+    assert_agree(
+        &mut c,
+        &mut r,
+        &vol,
+        &s,
+        "ics-zoom3-two-lights-chromatic",
+        0.1,
+    );
+}

@@ -124,3 +124,21 @@ fn several_lights_and_chromatic_extinction() {
         );
     }
 }
+#[test]
+fn light_cells_of_several_pixels() {
+    let Some(mut g) = gpu() else { return };
+    let mut r = reference();
+    let vol = sphere_plane(40);
+    for (method, back) in [
+        (Method::Ics, false),
+        (Method::Scs, true),
+        (Method::PiIcs, false),
+    ] {
+        let mut s = scene(method, if back { "soft" } else { "sharp" }, 48);
+        s.camera.zoom = 3.0;
+        s.slice_distance = 1.0;
+        s.subsamples = 2;
+        let name = format!("gpu-{method}-zoom3-{}", light_side(&mut s, back));
+        assert_agree(&mut g, &mut r, &vol, &s, &name, 0.1);
+    }
+}

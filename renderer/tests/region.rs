@@ -46,6 +46,11 @@ fn scenes(method: Method) -> Vec<(String, Scene)> {
             common::sharp_lit(method, 48, 40, dir),
         ));
     }
+    // Zoomed in until a light cell spans two pixels (a pixel of 69.3/(40·4) = 0.43 voxel): a
+    // band starting on an odd row still reads the whole frame's cells.
+    let mut s = common::sharp_lit(method, 48, 40, [0.95, 0.2, 0.25]);
+    s.camera.zoom = 4.0;
+    out.push((format!("{method}-side-light-cells-of-two"), s));
     // Two lights from opposite sides through chromatic tissue: each light's grid and the RGB
     // buffer follow the band.
     let mut s = common::scene(method, "sharp", 48);

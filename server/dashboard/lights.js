@@ -91,6 +91,7 @@
     const parts = [];
     parts.push(p.lights === 0 ? 'no light' : p.lights + (p.lights === 1 ? ' light' : ' lights'));
     if (p.light_buffer !== 'none') parts.push(p.light_buffer + ' buffer');
+    if (p.light_cell > 1) parts.push('light cells of ' + p.light_cell + '×' + p.light_cell + ' px');
     if (p.passes > 1) parts.push(p.passes + ' passes');
     if (p.early_termination) parts.push('early termination');
     if (p.empty_space_skipping) parts.push('skipping');

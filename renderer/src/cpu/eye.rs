@@ -23,12 +23,13 @@ pub(super) fn eye_rows<T>(
 ) -> (i32, i32) {
     let plan = ctx.plan;
     let hh = f64::from(plan.view.height) * 0.5;
-    let y0 = f64::from(ctx.pass.lights[li].grid.y0);
+    let l = &ctx.pass.lights[li];
     let ny = ctx.lights[li].ny as f64;
     let (mut lo, mut hi) = (i32::MAX, i32::MIN);
     for i in 0..=plan.n_sub as usize {
         for py in [p0, p1.saturating_sub(1).max(p0)] {
-            let gy = hh + (f64::from(py) + 0.5 - hh) * sl.s[i] - y0 - 0.5 + frac_y;
+            let ppy = hh + (f64::from(py) + 0.5 - hh) * sl.s[i];
+            let gy = l.grid_coord([0.0, ppy], [0.0, frac_y])[1];
             let r = gy.clamp(-1.0, ny).floor() as i32;
             lo = lo.min(r);
             hi = hi.max(r + 1);
@@ -165,23 +166,25 @@ fn row<T: Voxel, const PI: bool, const FTB: bool, const PERSP: bool>(
         gx0n: [0.0; MAX_LATTICE],
         gyn: [0.0; MAX_LATTICE],
     }; MAX_LIGHTS];
+    // Cells per pixel along the row (every light's cells span the same pixels).
+    let per_cell = ctx.pass.lights.first().map_or(1, |l| l.cell as usize);
+    let per_px = 1.0 / per_cell as f64;
     let mut gs = [0f32; MAX_LATTICE];
     for (g, &s) in gs.iter_mut().zip(&sl.s[..=n]) {
-        *g = s as f32;
+        *g = (s * per_px) as f32;
     }
     for (li, rl) in at.iter_mut().enumerate().take(n_lights) {
         let l = &ctx.pass.lights[li];
-        let x0 = f64::from(l.grid.x0);
-        let y0 = f64::from(l.grid.y0);
         let frac_next = l.frac(sl.q + 1);
         for i in 0..=n {
             let s = sl.s[i];
-            let gxb = hw + (0.5 - hw) * s - x0 - 0.5;
-            let gyb = hh + (f64::from(py) + 0.5 - hh) * s - y0 - 0.5;
-            rl.gx0[i] = (gxb + sl.frac[li][0]) as f32;
-            rl.gy[i] = (gyb + sl.frac[li][1]) as f32;
-            rl.gx0n[i] = (gxb + frac_next[0]) as f32;
-            rl.gyn[i] = (gyb + frac_next[1]) as f32;
+            let pp = [hw + (0.5 - hw) * s, hh + (f64::from(py) + 0.5 - hh) * s];
+            let g = l.grid_coord(pp, sl.frac[li]);
+            let gn = l.grid_coord(pp, frac_next);
+            rl.gx0[i] = g[0] as f32;
+            rl.gy[i] = g[1] as f32;
+            rl.gx0n[i] = gn[0] as f32;
+            rl.gyn[i] = gn[1] as f32;
         }
     }
     let within = |i: usize, px: u32| px >= sp[i].0 && px < sp[i].1;
@@ -246,7 +249,8 @@ fn row<T: Voxel, const PI: bool, const FTB: bool, const PERSP: bool>(
                 for (li, a) in at.iter().enumerate().take(n_lights) {
                     let rad = ctx.lights[li].rad;
                     for p in 0..channels {
-                        ls.front[li].read_run(p, a.gx0[0] + c0 as f32, a.gy[0], &mut lk_run[..len]);
+                        let gx = a.gx0[0] + c0 as f32 * gs[0];
+                        ls.front[li].read_pixels(p, gx, a.gy[0], per_cell, &mut lk_run[..len]);
                         let chans = if channels == 1 { 0..3 } else { p..p + 1 };
                         for c in chans {
                             for (e, &l) in radiance[c][..len].iter_mut().zip(lk_run.iter()) {
@@ -259,7 +263,8 @@ fn row<T: Voxel, const PI: bool, const FTB: bool, const PERSP: bool>(
                 continue;
             }
             if let (Some(lb), true) = (light, shade != Shade::Ambient) {
-                lb.read_run(0, at[0].gx0[0] + c0 as f32, at[0].gy[0], &mut lk_run[..len]);
+                let gx = at[0].gx0[0] + c0 as f32 * gs[0];
+                lb.read_pixels(0, gx, at[0].gy[0], per_cell, &mut lk_run[..len]);
             }
             composite(
                 FTB,
@@ -345,7 +350,7 @@ fn row<T: Voxel, const PI: bool, const FTB: bool, const PERSP: bool>(
                             lb.read(0, at[0].gx0[i] + pxf * gs[i], at[0].gy[i])
                         } else {
                             if lk_ortho.is_nan() {
-                                lk_ortho = lb.read(0, at[0].gx0[0] + pxf, at[0].gy[0]);
+                                lk_ortho = lb.read(0, at[0].gx0[0] + pxf * gs[0], at[0].gy[0]);
                             }
                             lk_ortho
                         };

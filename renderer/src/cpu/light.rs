@@ -152,10 +152,11 @@ pub(super) fn light_attenuate<T: Voxel>(
     let n1 = f64::from(plan.n_sub + 1);
     let count = ctx.count;
     let nx = lc.nx as u32;
-    let (x0, y0) = (f64::from(l.grid.x0), f64::from(l.grid.y0));
     let f = sl.frac[li];
-    let cy = y0 + f64::from(my) + 0.5 - f[1];
-    let b32 = plan.view.idx_ax.map(|v| v as f32);
+    let cy = f64::from(my) + 0.5 - f[1];
+    // One cell along the row: `cell` plane pixels.
+    let b = plan.view.idx_ax.map(|v| v * l.cell);
+    let b32 = b.map(|v| v as f32);
     let mut lines = [Line {
         a: [0.0; 3],
         b: b32,
@@ -166,10 +167,13 @@ pub(super) fn light_attenuate<T: Voxel>(
         let u = i as f64 / n1;
         let z = sl.z[i];
         let (dx, dy) = (l.delta[0] * u, l.delta[1] * u);
-        let a = plan.view.index_pos(x0 + 0.5 - f[0] - dx, cy - dy, z);
-        sp[i] = span(a, plan.view.idx_ax, &plan.box_lo, &plan.box_hi, nx, |mx| {
-            let cx = x0 + f64::from(mx) + 0.5 - f[0];
-            plan.inside(plan.view.index_pos(cx - dx, cy - dy, z))
+        let at = |cx: f64| {
+            let pp = l.cell_pp([cx - dx, cy - dy]);
+            plan.view.index_pos(pp[0], pp[1], z)
+        };
+        let a = at(0.5 - f[0]);
+        sp[i] = span(a, b, &plan.box_lo, &plan.box_hi, nx, |mx| {
+            plan.inside(at(f64::from(mx) + 0.5 - f[0]))
         });
         lines[i].a = a.map(|v| v as f32);
         if i <= n && sp[i].0 < sp[i].1 {

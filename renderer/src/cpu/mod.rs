@@ -100,6 +100,54 @@ impl RowBuf {
         top + fy * (bot - top)
     }
 
+    /// [`RowBuf::read`] of plane `p` at `(gx0 + j/per_cell, gy)` for `j < out.len() ≤ CHUNK`
+    /// (a light cell spans `per_cell` pixels): per residue of `j` a run of cells one apart.
+    fn read_pixels(&self, p: usize, gx0: f32, gy: f32, per_cell: usize, out: &mut [f32]) {
+        if per_cell <= 1 {
+            return self.read_run(p, gx0, gy, out);
+        }
+        let n = out.len();
+        if per_cell == 2 && self.read_halves(p, gx0, gy, out) {
+            return;
+        }
+        let step = 1.0 / per_cell as f32;
+        let mut run = [0f32; CHUNK];
+        for r in 0..per_cell.min(n) {
+            let m = (n - r).div_ceil(per_cell);
+            self.read_run(p, gx0 + r as f32 * step, gy, &mut run[..m]);
+            for (o, &v) in out[r..].iter_mut().step_by(per_cell).zip(&run[..m]) {
+                *o = v;
+            }
+        }
+    }
+
+    /// [`RowBuf::read_pixels`] of cells two pixels wide in one pass over one row pair, when
+    /// no read is clamped (else `false`, nothing written).
+    fn read_halves(&self, p: usize, gx0: f32, gy: f32, out: &mut [f32]) -> bool {
+        let n = out.len();
+        let y = gy.max(-1.0).min(self.ny as f32);
+        let yi = (y + 1.0) as i32 - 1;
+        let row = yi - self.r0;
+        let last = gx0 + (n as f32 - 1.0) * 0.5;
+        if n < 2 || gx0 < -1.0 || last >= self.nx as f32 || row < 0 || row as usize + 2 > self.rows
+        {
+            return false;
+        }
+        let fy = y - yi as f32;
+        let xi = (gx0 + 1.0) as i32 - 1;
+        let x1 = gx0 + 0.5;
+        let xi1 = (x1 + 1.0) as i32 - 1;
+        let fx = [gx0 - xi as f32, x1 - xi1 as f32];
+        let col = (xi + 1) as usize;
+        let (w, m) = (self.width, n.div_ceil(2));
+        let r = p * self.plane + row as usize * w;
+        // The odd pixels' cells start `xi1 − xi` (0 or 1) cells further on.
+        let a = &self.data[r + col..r + col + m + 2];
+        let b = &self.data[r + w + col..r + w + col + m + 2];
+        bilinear_halves(a, b, fx, (xi1 - xi) as usize, fy, out);
+        true
+    }
+
     /// [`RowBuf::read`] of plane `p` at `(gx0 + j, gy)` for `j < out.len()`: one row pair and
     /// one set of weights when no read is clamped (contiguous, vectorisable), else read by read.
     fn read_run(&self, p: usize, gx0: f32, gy: f32, out: &mut [f32]) {
@@ -136,6 +184,33 @@ fn bilinear_run(a: &[f32], b: &[f32], fx: f32, fy: f32, out: &mut [f32]) {
         let top = a0[j] + fx * (a1[j] - a0[j]);
         let bot = b0[j] + fx * (b1[j] - b0[j]);
         out[j] = top + fy * (bot - top);
+    }
+}
+
+/// `out[2i]` = bilinear of rows `a`, `b` at `(i + fx[0], fy)`, `out[2i + 1]` at
+/// `(i + s + fx[1], fy)` (rows `out.len()/2 + 2` long, `s ≤ 1`, `out.len() ≤ CHUNK`): the rows
+/// blended first, then each half of the pixels from the blend, then the halves interleaved,
+/// each a contiguous loop.
+#[multiversion(targets("x86_64+avx2+fma"))]
+fn bilinear_halves(a: &[f32], b: &[f32], fx: [f32; 2], s: usize, fy: f32, out: &mut [f32]) {
+    const HALF: usize = CHUNK / 2 + 2;
+    let m = out.len().div_ceil(2);
+    let mut v = [0f32; HALF];
+    for ((v, &a), &b) in v[..m + 2].iter_mut().zip(&a[..m + 2]).zip(&b[..m + 2]) {
+        *v = a + fy * (b - a);
+    }
+    let (mut even, mut odd) = ([0f32; HALF], [0f32; HALF]);
+    let (v0, v1, w0, w1) = (&v[..m], &v[1..m + 1], &v[s..s + m], &v[s + 1..s + 1 + m]);
+    for i in 0..m {
+        even[i] = v0[i] + fx[0] * (v1[i] - v0[i]);
+        odd[i] = w0[i] + fx[1] * (w1[i] - w0[i]);
+    }
+    for ((o, &e), &d) in out.chunks_exact_mut(2).zip(&even[..m]).zip(&odd[..m]) {
+        o[0] = e;
+        o[1] = d;
+    }
+    if out.len() % 2 == 1 {
+        out[2 * m - 2] = even[m - 1];
     }
 }
 
@@ -942,7 +1017,7 @@ impl CpuBackend {
                 let z = pass.plane_z(plan.n_slabs / 2);
                 let s = plan.view.scale(z);
                 let hh = f64::from(h) * 0.5;
-                let gy = hh + (f64::from(py) + 0.5 - hh) * s - f64::from(l.grid.y0) - 0.5;
+                let gy = l.grid_coord([0.0, hh + (f64::from(py) + 0.5 - hh) * s], [0.0; 2])[1];
                 gy.floor().clamp(0.0, ny as f64) as u32
             };
             let row_loc = &mut self.row_loc[li];
@@ -1143,5 +1218,56 @@ fn run_step<T: Voxel>(
         band.times.gather += t1.duration_since(t0).as_secs_f64();
         band.times.eye += t2.duration_since(t1).as_secs_f64();
         band.times.attenuate += t2.elapsed().as_secs_f64();
+    }
+}
+
+#[cfg(test)]
+mod row_reads {
+    use super::*;
+    use crate::plan::MAX_LIGHT_CELL_PX;
+
+    /// Rows `r0 ..` of a light buffer `nx` cells wide with values that differ per cell, the
+    /// outer columns held at 1 as the band's rows hold them.
+    fn rows(nx: usize, ny: usize, r0: i32, n_rows: usize) -> RowBuf {
+        let width = nx + 3;
+        let mut data = vec![1.0f32; n_rows * width];
+        for r in 0..n_rows {
+            for x in 0..nx {
+                data[r * width + x + 1] = 0.5 + 0.4 * ((x * 7 + r * 3) as f32 * 0.37).sin();
+            }
+        }
+        RowBuf {
+            data,
+            r0,
+            rows: n_rows,
+            width,
+            nx,
+            ny,
+            plane: n_rows * width,
+        }
+    }
+
+    #[test]
+    fn pixel_reads_of_wide_cells_equal_single_reads() {
+        let buf = rows(40, 30, 4, 12);
+        let mut out = [0f32; CHUNK];
+        for per_cell in 1..=MAX_LIGHT_CELL_PX as usize {
+            for n in [1, 2, 3, 17, 63, CHUNK] {
+                for gx0 in [-3.0f32, -1.0, -0.75, 0.0, 0.3, 0.5, 1.49, 7.25, 30.9] {
+                    for gy in [3.2f32, 4.0, 6.6, 14.0] {
+                        let out = &mut out[..n];
+                        buf.read_pixels(0, gx0, gy, per_cell, out);
+                        let step = 1.0 / per_cell as f32;
+                        for (j, &v) in out.iter().enumerate() {
+                            let want = buf.read(0, gx0 + j as f32 * step, gy);
+                            assert!(
+                                (v - want).abs() <= 1e-5,
+                                "cells of {per_cell}, n {n}, gx0 {gx0}, gy {gy}, j {j}: {v} vs {want}"
+                            );
+                        }
+                    }
+                }
+            }
+        }
     }
 }
