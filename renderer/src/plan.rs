@@ -1085,11 +1085,7 @@ mod tests {
         // In a plan: paper mode and `pixel_light_cells` keep a cell per pixel; the pipeline
         // says what the frame uses.
         let vol = ball();
-        let mut s = Scene::builtin("sphere-plane").unwrap();
-        s.viewport.width = 64;
-        s.viewport.height = 64;
-        // A pixel of 2·34.6/(64·3) = 0.36 voxel.
-        s.camera.zoom = 3.0;
+        let mut s = zoomed_in();
         let tf = TfTable::new(&s.transfer_function);
         let cell = |s: &Scene| FramePlan::new(&vol, s, &tf).unwrap().pipeline.light_cell;
         assert_eq!(cell(&s), 2);
@@ -1105,13 +1101,20 @@ mod tests {
         assert_eq!(cell(&s), 0);
     }
 
-    #[test]
-    fn cells_lie_on_the_viewports_lattice_in_a_region_too() {
-        let vol = ball();
+    /// The sphere-plane scene at 64², zoomed in to a pixel of 2·34.6/(64·3) = 0.36 voxel of
+    /// [`ball`]: light cells of two pixels.
+    fn zoomed_in() -> Scene {
         let mut s = Scene::builtin("sphere-plane").unwrap();
         s.viewport.width = 64;
         s.viewport.height = 64;
         s.camera.zoom = 3.0;
+        s
+    }
+
+    #[test]
+    fn cells_lie_on_the_viewports_lattice_in_a_region_too() {
+        let vol = ball();
+        let s = zoomed_in();
         let tf = TfTable::new(&s.transfer_function);
         let whole = FramePlan::new(&vol, &s, &tf).unwrap();
         let region = Region {

@@ -124,21 +124,31 @@ fn several_lights_and_chromatic_extinction() {
         );
     }
 }
+/// Zoomed in until a light cell spans two pixels: the shaders place and read the cells as the
+/// reference does, orthographic and perspective.
 #[test]
 fn light_cells_of_several_pixels() {
     let Some(mut g) = gpu() else { return };
     let mut r = reference();
     let vol = sphere_plane(40);
-    for (method, back) in [
-        (Method::Ics, false),
-        (Method::Scs, true),
-        (Method::PiIcs, false),
+    for (method, back, perspective) in [
+        (Method::Ics, false, false),
+        (Method::Scs, true, false),
+        (Method::PiIcs, false, false),
+        (Method::Ics, true, true),
     ] {
         let mut s = scene(method, if back { "soft" } else { "sharp" }, 48);
         s.camera.zoom = 3.0;
+        if perspective {
+            s.camera.projection = renderer::Projection::Perspective;
+            s.camera.distance = 2.5;
+        }
         s.slice_distance = 1.0;
         s.subsamples = 2;
-        let name = format!("gpu-{method}-zoom3-{}", light_side(&mut s, back));
+        let name = format!(
+            "gpu-{method}-zoom3-persp{perspective}-{}",
+            light_side(&mut s, back)
+        );
         assert_agree(&mut g, &mut r, &vol, &s, &name, 0.1);
     }
 }
