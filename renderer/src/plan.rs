@@ -724,7 +724,6 @@ impl FramePlan {
     }
 }
 
-/// The grid of a light that is not propagated (ray-casting Phong).
 /// Plane pixels a light cell spans per axis: as many as fit in a voxel (`pixel` is a plane
 /// pixel's edge in voxels), from 1 to [`MAX_LIGHT_CELL_PX`], so that the light is not resolved
 /// finer than the data it is attenuated by; 1 with `per_pixel` (paper mode, whose buffer is
@@ -736,6 +735,7 @@ pub fn light_cell(pixel: f64, per_pixel: bool) -> u32 {
     ((1.0 / pixel).floor() as u32).clamp(1, MAX_LIGHT_CELL_PX)
 }
 
+/// The grid of a light that is not propagated (ray-casting Phong).
 const NO_GRID: Grid = Grid { nx: 1, ny: 1 };
 
 /// What a pass is, besides its lights.
@@ -1240,6 +1240,7 @@ mod tests {
         let p = plan(&vol, &s);
         assert_eq!((p.pipeline.lights, p.passes.len()), (2, 1));
         assert_eq!(p.pipeline.light_buffer, LightBuffer::None);
+        assert_eq!(p.pipeline.light_cell, 0);
         assert!(!p.has_light());
         // Pre-integration and crop are reported.
         let s = Scene {
@@ -1252,9 +1253,11 @@ mod tests {
         };
         let p = plan(&vol, &s);
         assert!(p.pipeline.preintegration && p.pipeline.crop);
+        // 40³ at 256²: a pixel of 2·34.6/256 = 0.27 voxel, light cells of three pixels.
         assert_eq!(
             p.pipeline.to_string(),
-            "1 light, scalar buffer, early termination, skipping, crop, pre-integration"
+            "1 light, scalar buffer, light cells of 3×3 px, early termination, skipping, crop, \
+             pre-integration"
         );
     }
 

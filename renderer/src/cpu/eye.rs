@@ -166,7 +166,8 @@ fn row<T: Voxel, const PI: bool, const FTB: bool, const PERSP: bool>(
         gx0n: [0.0; MAX_LATTICE],
         gyn: [0.0; MAX_LATTICE],
     }; MAX_LIGHTS];
-    // Cells per pixel along the row (every light's cells span the same pixels).
+    // Pixels per light cell, and cells per pixel along the row (every light's cells span the
+    // same pixels).
     let per_cell = ctx.pass.lights.first().map_or(1, |l| l.cell as usize);
     let per_px = 1.0 / per_cell as f64;
     let mut gs = [0f32; MAX_LATTICE];
