@@ -8,7 +8,7 @@ use crate::scenes::StudyScene;
 use anyhow::{Context, Result};
 use indicatif::ProgressBar;
 use protocol::Volume;
-use renderer::metrics::compare;
+use renderer::metrics::{compare, reference_scene};
 use renderer::{Camera, Fidelity, Frame, Method, Renderer, Scene, Viewport};
 use std::time::Instant;
 
@@ -231,7 +231,12 @@ pub fn render_references(
         pb.set_message(format!("{} reference {}", scene.name, k.method()));
         let (mut frames, mut times) = (Vec::new(), Vec::new());
         for cam in cams {
-            let (f, t) = render_timed(r, vol, &frame_scene(&scene.scene, &s, cam, cfg.viewport))?;
+            // The converged reference as the server's audit has it (a light cell per pixel).
+            let sc = reference_scene(
+                &frame_scene(&scene.scene, &s, cam, cfg.viewport),
+                cfg.reference_d,
+            );
+            let (f, t) = render_timed(r, vol, &sc)?;
             frames.push(f);
             times.push(t);
             pb.inc(cost_units(&s));
