@@ -125,53 +125,73 @@ impl RowBuf {
     /// no read is clamped (else `false`, nothing written).
     fn read_halves(&self, p: usize, gx0: f32, gy: f32, out: &mut [f32]) -> bool {
         let n = out.len();
+        let last = gx0 + (n as f32 - 1.0) * 0.5;
+        let Some(rows) = self.row_pair(p, gx0, last, gy).filter(|_| n >= 2) else {
+            return false;
+        };
+        let x1 = gx0 + 0.5;
+        let xi1 = (x1 + 1.0) as i32 - 1;
+        let m = n.div_ceil(2);
+        let (a, b) = rows.cells(&self.data, self.width, m + 2);
+        // The odd pixels' cells start `xi1 − xi` (0 or 1) cells further on.
+        let fx = [rows.fx, x1 - xi1 as f32];
+        bilinear_halves(a, b, fx, (xi1 - rows.xi) as usize, rows.fy, out);
+        true
+    }
+
+    /// Where reads of plane `p` at `x ∈ [gx0, last]`, `gy` lie when none is clamped: the row
+    /// pair, the first cell and the weights (`None` where some read would be clamped).
+    fn row_pair(&self, p: usize, gx0: f32, last: f32, gy: f32) -> Option<RowPair> {
         let y = gy.max(-1.0).min(self.ny as f32);
         let yi = (y + 1.0) as i32 - 1;
         let row = yi - self.r0;
-        let last = gx0 + (n as f32 - 1.0) * 0.5;
-        if n < 2 || gx0 < -1.0 || last >= self.nx as f32 || row < 0 || row as usize + 2 > self.rows
-        {
-            return false;
+        if gx0 < -1.0 || last >= self.nx as f32 || row < 0 || row as usize + 2 > self.rows {
+            return None;
         }
-        let fy = y - yi as f32;
         let xi = (gx0 + 1.0) as i32 - 1;
-        let x1 = gx0 + 0.5;
-        let xi1 = (x1 + 1.0) as i32 - 1;
-        let fx = [gx0 - xi as f32, x1 - xi1 as f32];
-        let col = (xi + 1) as usize;
-        let (w, m) = (self.width, n.div_ceil(2));
-        let r = p * self.plane + row as usize * w;
-        // The odd pixels' cells start `xi1 − xi` (0 or 1) cells further on.
-        let a = &self.data[r + col..r + col + m + 2];
-        let b = &self.data[r + w + col..r + w + col + m + 2];
-        bilinear_halves(a, b, fx, (xi1 - xi) as usize, fy, out);
-        true
+        Some(RowPair {
+            at: p * self.plane + row as usize * self.width + (xi + 1) as usize,
+            xi,
+            fx: gx0 - xi as f32,
+            fy: y - yi as f32,
+        })
     }
 
     /// [`RowBuf::read`] of plane `p` at `(gx0 + j, gy)` for `j < out.len()`: one row pair and
     /// one set of weights when no read is clamped (contiguous, vectorisable), else read by read.
     fn read_run(&self, p: usize, gx0: f32, gy: f32, out: &mut [f32]) {
         let n = out.len();
-        let y = gy.max(-1.0).min(self.ny as f32);
-        let yi = (y + 1.0) as i32 - 1;
-        let row = yi - self.r0;
         let last = gx0 + n as f32 - 1.0;
-        if n == 0 || gx0 < -1.0 || last >= self.nx as f32 || row < 0 || row as usize + 2 > self.rows
-        {
-            for (j, o) in out.iter_mut().enumerate() {
-                *o = self.read(p, gx0 + j as f32, gy);
+        match self.row_pair(p, gx0, last, gy).filter(|_| n > 0) {
+            Some(rows) => {
+                let (a, b) = rows.cells(&self.data, self.width, n + 1);
+                bilinear_run(a, b, rows.fx, rows.fy, out);
             }
-            return;
+            None => {
+                for (j, o) in out.iter_mut().enumerate() {
+                    *o = self.read(p, gx0 + j as f32, gy);
+                }
+            }
         }
-        let fy = y - yi as f32;
-        let xi = (gx0 + 1.0) as i32 - 1;
-        let fx = gx0 - xi as f32;
-        let col = (xi + 1) as usize;
-        let w = self.width;
-        let r = p * self.plane + row as usize * w;
-        let a = &self.data[r + col..r + col + n + 1];
-        let b = &self.data[r + w + col..r + w + col + n + 1];
-        bilinear_run(a, b, fx, fy, out);
+    }
+}
+
+/// Unclamped reads along a light row ([`RowBuf::row_pair`]): the index of the first cell in
+/// the upper row, that cell's column `xi`, and the bilinear weights of the first read.
+struct RowPair {
+    at: usize,
+    xi: i32,
+    fx: f32,
+    fy: f32,
+}
+
+impl RowPair {
+    /// `len` cells of the upper and of the lower row from the first cell.
+    fn cells<'a>(&self, data: &'a [f32], width: usize, len: usize) -> (&'a [f32], &'a [f32]) {
+        (
+            &data[self.at..self.at + len],
+            &data[self.at + width..self.at + width + len],
+        )
     }
 }
 
