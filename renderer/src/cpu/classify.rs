@@ -13,6 +13,8 @@
 //! both to (and what other CPUs run). When no brick is empty the frame has no skipping and the
 //! SIMD kernels leave the brick test out (a second instance of each kernel).
 
+use super::Shade;
+use super::composite::{Lighting, RowAcc};
 use super::sampler::{Sampler, Voxel};
 use super::tables::{SEGMENT_TABLE_SIZE, SegmentTables};
 
@@ -66,6 +68,23 @@ impl EyeChunk {
         }
         self.a[range].fill(0.0);
     }
+}
+
+/// One chunk of a pixel row at one slab for [`Classifier::eye_composite`]: lattice point `i`
+/// (in slab order) has its samples at `lines[i]` over the row's pixels `spans[i]`, of which only
+/// `c0 .. c0 + len` are taken.
+pub(super) struct EyeRun<'a> {
+    pub lines: &'a [Line],
+    pub spans: &'a [(u32, u32)],
+    pub c0: u32,
+    /// At most [`CHUNK`].
+    pub len: usize,
+    /// The light `L_q` at each pixel of the chunk (not read with [`Shade::Ambient`]).
+    pub lk: &'a [f32; CHUNK],
+    /// Any but [`Shade::Lerp`].
+    pub shade: Shade,
+    pub ftb: bool,
+    pub lighting: Lighting,
 }
 
 /// The instruction set the kernels run with, found once per renderer (ordered by width).
@@ -189,6 +208,36 @@ impl<T: Voxel> Classifier<'_, T> {
             out.c[1][off + j] = e[1];
             out.c[2][off + j] = e[2];
             out.a[off + j] = e[3];
+        }
+    }
+
+    /// Whether [`Classifier::eye_composite`] runs here: the SIMD kernels, on a volume they suit.
+    #[inline]
+    pub fn fuses(&self) -> bool {
+        cfg!(target_arch = "x86_64") && self.isa.simd() && self.vol.simd_ready()
+    }
+
+    /// The eye samples of every lattice point of a chunk classified and composited straight
+    /// into the pixels' accumulators `acc` (`len` entries from pixel `c0`), without chunk
+    /// arrays between the two: bit for bit what [`Classifier::eye`] of each lattice point's
+    /// span and then `composite::composite` with the run's shading do. Only where
+    /// [`Classifier::fuses`]; the scalar kernels take those two steps.
+    #[inline]
+    pub(super) fn eye_composite(&self, run: &EyeRun<'_>, acc: &mut RowAcc<'_>) {
+        assert!(self.fuses(), "eye_composite needs the SIMD kernels");
+        assert!(
+            run.shade != Shade::Lerp,
+            "a lerp-shaded slab is composited per pixel"
+        );
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: as in `simd_or_scalar!`: the ISA was detected, and every read and write
+        // lies in the run's slices (the kernel asserts their lengths).
+        #[allow(unsafe_code)]
+        unsafe {
+            match self.isa {
+                Isa::Avx512 => avx512::eye_composite(self, run, acc),
+                _ => avx2::eye_composite(self, run, acc),
+            }
         }
     }
 
@@ -497,5 +546,175 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// The fused eye run equals classifying each lattice point's span into chunks and then
+    /// compositing them, bit for bit: every SIMD width the CPU has, u8 (with and without row
+    /// pairs), u16 and f32 volumes, with and without the brick test, both orders, every
+    /// shading, one to three lattice points with spans that start and end inside vectors, and
+    /// pixels that terminated before the slab.
+    #[test]
+    fn the_fused_eye_run_equals_classify_then_composite() {
+        use crate::cpu::Shade;
+        use crate::cpu::composite::{Lighting, RowAcc, composite};
+        let isas: Vec<Isa> = [Isa::Avx2, Isa::Avx512]
+            .into_iter()
+            .filter(|i| i.supported())
+            .collect();
+        if isas.is_empty() {
+            eprintln!("SKIPPED: this CPU has no AVX2 + FMA; the scalar kernels do not fuse");
+            return;
+        }
+        let tf = TfTable::new(&TransferFunction::preset("sharp").unwrap());
+        let lights = LightTables {
+            path_scales: [1.3].into_iter(),
+            channels: 1,
+            own_extinction: false,
+        };
+        let tables = SegmentTables::build_for(&tf, 1, 0.8, lights);
+        let dims = [23u32, 19, 21];
+        let n = (dims[0] * dims[1] * dims[2]) as usize;
+        let bricks = dims.map(|d| d.div_ceil(BRICK));
+        let nb: usize = bricks.iter().map(|&b| b as usize).product();
+        let some_empty: Vec<i32> = (0..nb).map(|i| if i % 3 == 1 { 0 } else { -1 }).collect();
+        let u8s: Vec<u8> = (0..n).map(|i| ((i * 7919) % 256) as u8).collect();
+        let u16s: Vec<u16> = (0..n).map(|i| ((i * 104_729) % 65_536) as u16).collect();
+        let f32s: Vec<f32> = (0..n).map(|i| ((i * 31) % 97) as f32 / 96.0).collect();
+        let mut pairs = Vec::new();
+        crate::cpu::row_pairs(dims, &u8s, &mut pairs);
+
+        fn check<T: Voxel>(s: Sampler<'_, T>, tables: &SegmentTables, vmax: f32, isas: &[Isa]) {
+            let eps = 1.0 / 512.0;
+            for (&isa, case) in isas.iter().flat_map(|i| std::iter::repeat(i).zip(0..96u32)) {
+                let c = Classifier {
+                    vol: s,
+                    tables,
+                    to_table: (SEGMENT_TABLE_SIZE - 1) as f32 / vmax,
+                    isa,
+                    skip: case % 2 == 0,
+                };
+                let t = case as f32;
+                let count = 1 + (case as usize / 2) % 3;
+                let lines: Vec<Line> = (0..count)
+                    .map(|i| Line {
+                        a: [
+                            (t * 0.7).sin() * 12.0 - 3.0,
+                            (t * 1.3).cos() * 8.0 + 9.0,
+                            t * 0.2 + i as f32 * 0.4,
+                        ],
+                        b: [(t * 0.3).cos() * 0.5, (t * 0.9).sin() * 0.3, 0.05],
+                    })
+                    .collect();
+                let c0 = case % 7;
+                let len = 1 + (case as usize * 37) % CHUNK;
+                let spans: Vec<(u32, u32)> = (0..count as u32)
+                    .map(|i| {
+                        let s = c0 + (case * 5 + i * 11) % 23;
+                        (s, s + (case * 13 + i * 7) % 70)
+                    })
+                    .collect();
+                let shade = [Shade::Ambient, Shade::Front, Shade::Local][case as usize / 6 % 3];
+                let ftb = case % 4 < 2;
+                let lighting = Lighting {
+                    ka: 0.3,
+                    kd: 0.7,
+                    rad: [1.0, 0.8, 0.6],
+                    eps: if ftb { eps } else { f32::NEG_INFINITY },
+                };
+                let lk: [f32; CHUNK] =
+                    std::array::from_fn(|j| ((j * 17 + case as usize) % 29) as f32 / 28.0);
+                // Accumulators, some pixels terminated before the slab.
+                let init = |k: usize| -> Vec<f32> {
+                    (0..len)
+                        .map(|j| ((j * 7 + k * 3 + case as usize) % 11) as f32 / 10.0 * 0.5 + 0.01)
+                        .collect()
+                };
+                let (mut c1, mut t1) = ([init(0), init(1), init(2)], init(3));
+                for (j, t) in t1.iter_mut().enumerate() {
+                    if j % 5 == 2 {
+                        *t = eps * 0.5;
+                    }
+                }
+                let (mut c2, mut t2) = (c1.clone(), t1.clone());
+                // Classify, then composite.
+                let mut chunks = vec![EyeChunk::default(); count];
+                for ((ch, line), &(s, e)) in chunks.iter_mut().zip(&lines).zip(&spans) {
+                    let end = c0 + len as u32;
+                    let (s, e) = (s.clamp(c0, end), e.clamp(c0, end));
+                    let (s_off, e_off) = ((s - c0) as usize, (e - c0) as usize);
+                    if s < e {
+                        c.eye(*line, s, e_off - s_off, s_off, ch);
+                    }
+                    ch.clear(0..s_off);
+                    ch.clear(e_off..len);
+                }
+                let [r, g, b] = &mut c1;
+                composite(
+                    ftb,
+                    shade,
+                    count - 1,
+                    &chunks,
+                    &lk,
+                    lighting,
+                    RowAcc {
+                        c: [r, g, b],
+                        t: &mut t1,
+                    },
+                );
+                let run = EyeRun {
+                    lines: &lines,
+                    spans: &spans,
+                    c0,
+                    len,
+                    lk: &lk,
+                    shade,
+                    ftb,
+                    lighting,
+                };
+                let [r, g, b] = &mut c2;
+                c.eye_composite(
+                    &run,
+                    &mut RowAcc {
+                        c: [r, g, b],
+                        t: &mut t2,
+                    },
+                );
+                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                for k in 0..3 {
+                    assert_eq!(
+                        bits(&c1[k]),
+                        bits(&c2[k]),
+                        "{} case {case}: colour {k}",
+                        isa.name()
+                    );
+                }
+                assert_eq!(
+                    bits(&t1),
+                    bits(&t2),
+                    "{} case {case}: transmittance",
+                    isa.name()
+                );
+            }
+        }
+        check(
+            Sampler::new(dims, &u8s, bricks, &some_empty),
+            &tables,
+            255.0,
+            &isas,
+        );
+        let paired = Sampler::new(dims, &u8s, bricks, &some_empty).with_row_pairs(&pairs);
+        check(paired, &tables, 255.0, &isas);
+        check(
+            Sampler::new(dims, &u16s, bricks, &some_empty),
+            &tables,
+            65535.0,
+            &isas,
+        );
+        check(
+            Sampler::new(dims, &f32s, bricks, &some_empty),
+            &tables,
+            1.0,
+            &isas,
+        );
     }
 }

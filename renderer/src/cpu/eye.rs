@@ -3,7 +3,7 @@
 //! One scalar light is read and shaded as it always was; several lights or an RGB buffer are
 //! summed per channel first (`Σ_l I_l,c · L_l,c`), then shaded the same way.
 
-use super::classify::{CHUNK, Line};
+use super::classify::{CHUNK, EyeRun, Line};
 use super::composite::{Lighting, RowAcc, composite, composite_lights};
 use super::sampler::{Voxel, span};
 use super::tables::{exp_neg, preintegrated};
@@ -214,9 +214,40 @@ fn row<T: Voxel, const PI: bool, const FTB: bool, const PERSP: bool>(
     let general = ctx.general && lights.is_some() && shade != Shade::Ambient;
     let channels = ctx.channels;
 
+    // One scalar light (or none), orthographic: the SIMD kernels classify and composite in
+    // one pass.
+    let fused = vector && !general && cls.fuses();
     for c0 in (lo..hi).step_by(CHUNK) {
         let c1 = (c0 + CHUNK as u32).min(hi);
         let len = (c1 - c0) as usize;
+        if fused {
+            let shade = if light.is_some() {
+                shade
+            } else {
+                Shade::Ambient
+            };
+            if let (Some(lb), true) = (light, shade != Shade::Ambient) {
+                let gx = at[0].gx0[0] + c0 as f32 * gs[0];
+                lb.read_pixels(0, gx, at[0].gy[0], per_cell, &mut lk_run[..len]);
+            }
+            let (a, b) = (c0 as usize, c1 as usize);
+            let run = EyeRun {
+                lines: &lines[..=n],
+                spans: &sp[..=n],
+                c0,
+                len,
+                lk: lk_run,
+                shade,
+                ftb: FTB,
+                lighting,
+            };
+            let mut row_acc = RowAcc {
+                c: [&mut c0p[a..b], &mut c1p[a..b], &mut c2p[a..b]],
+                t: &mut tt[a..b],
+            };
+            cls.eye_composite(&run, &mut row_acc);
+            continue;
+        }
         // Classify every lattice point's run over this chunk; outside its span a lattice point
         // is transparent (eye) or absent (PI).
         for i in 0..count {

@@ -264,6 +264,42 @@ mod w8 {
         _mm256_blendv_ps(unset, set, m)
     }
 
+    /// Lanes `lo..hi` (`lo ≤ W`, `hi ≤ W`).
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    pub fn lanes_in(lo: usize, hi: usize) -> M {
+        _mm256_andnot_ps(valid(0, lo), valid(0, hi))
+    }
+
+    /// The lanes where `a ≥ b` (not where either is NaN).
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    pub fn ge(a: F, b: F) -> M {
+        _mm256_cmp_ps::<_CMP_GE_OQ>(a, b)
+    }
+
+    /// The lanes of `m` from `p`, 0 in the others, which are not read.
+    ///
+    /// # Safety
+    /// The lanes of `m` lie in one array from `p`.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn load_m(p: *const f32, m: M) -> F {
+        // SAFETY: the caller's contract; a masked load reads no other lane.
+        unsafe { _mm256_maskload_ps(p, _mm256_castps_si256(m)) }
+    }
+
+    /// Stores the lanes of `m` at `p`; no other lane is touched.
+    ///
+    /// # Safety
+    /// The lanes of `m` lie in one array from `p`.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn store_m(p: *mut f32, a: F, m: M) {
+        // SAFETY: the caller's contract; a masked store touches no other lane.
+        unsafe { _mm256_maskstore_ps(p, _mm256_castps_si256(m), a) }
+    }
+
     /// Stores all 8 lanes at `p` (the runs' arrays are padded for the lanes past a run's end,
     /// [`super::super::CHUNK_PAD`]); `valid` is not needed.
     ///
@@ -428,6 +464,41 @@ mod w16 {
         _mm512_mask_blend_ps(m, unset, set)
     }
 
+    /// Lanes `lo..hi` (`lo ≤ W`, `hi ≤ W`).
+    #[inline]
+    pub fn lanes_in(lo: usize, hi: usize) -> M {
+        valid(0, hi) & !valid(0, lo)
+    }
+
+    /// The lanes where `a ≥ b` (not where either is NaN).
+    #[inline]
+    #[target_feature(enable = "avx512f,avx2,fma")]
+    pub fn ge(a: F, b: F) -> M {
+        _mm512_cmp_ps_mask::<_CMP_GE_OQ>(a, b)
+    }
+
+    /// The lanes of `m` from `p`, 0 in the others, which are not read.
+    ///
+    /// # Safety
+    /// The lanes of `m` lie in one array from `p`.
+    #[inline]
+    #[target_feature(enable = "avx512f,avx2,fma")]
+    pub unsafe fn load_m(p: *const f32, m: M) -> F {
+        // SAFETY: the caller's contract; a masked load reads no other lane.
+        unsafe { _mm512_maskz_loadu_ps(m, p) }
+    }
+
+    /// Stores the lanes of `m` at `p`; no other lane is touched.
+    ///
+    /// # Safety
+    /// The lanes of `m` lie in one array from `p`.
+    #[inline]
+    #[target_feature(enable = "avx512f,avx2,fma")]
+    pub unsafe fn store_m(p: *mut f32, a: F, m: M) {
+        // SAFETY: the caller's contract.
+        unsafe { _mm512_mask_storeu_ps(p, m, a) }
+    }
+
     /// Stores the lanes of `valid` at `p`; no other lane is touched.
     ///
     /// # Safety
@@ -521,7 +592,9 @@ macro_rules! kernels {
     ($name:ident, $ops:ident, $feat:literal) => {
         pub(super) mod $name {
             use super::$ops::*;
-            use crate::cpu::classify::{CHUNK_LEN, Classifier, EyeChunk, Line};
+            use crate::cpu::Shade;
+            use crate::cpu::classify::{CHUNK, CHUNK_LEN, Classifier, EyeChunk, EyeRun, Line};
+            use crate::cpu::composite::RowAcc;
             use crate::cpu::sampler::{Voxel, VoxelKind};
             use crate::cpu::tables::SEGMENT_TABLE_SIZE;
 
@@ -861,6 +934,139 @@ macro_rules! kernels {
                         unsafe { store(o.as_mut_ptr().add(j), tc, v) };
                     }
                 });
+            }
+
+            /// [`Classifier::eye_composite`] with the brick test (`SKIP`), front to back
+            /// (`FTB`) and shading `S` (0 [`Shade::Ambient`], 1 [`Shade::Front`], 2
+            /// [`Shade::Local`]): per vector of pixels, the accumulators
+            /// loaded once, then every lattice point in slab order classified as `eye` does
+            /// and composited as `composite::composite` does, the same operations in the same
+            /// order per pixel; a lattice point no lane of the vector takes is skipped, which
+            /// is exact (its samples have α = 0 and c·α = 0).
+            #[target_feature(enable = $feat)]
+            fn eye_composite_<T: Voxel, const SKIP: bool, const FTB: bool, const S: u8>(
+                c: &Classifier<'_, T>,
+                run: &EyeRun<'_>,
+                acc: &mut RowAcc<'_>,
+            ) {
+                let len = run.len;
+                let RowAcc { c: [cr, cg, cb], t } = acc;
+                assert!(len <= CHUNK && run.lines.len() == run.spans.len());
+                assert!(cr.len() >= len && cg.len() >= len && cb.len() >= len && t.len() >= len);
+                let (one, half) = (splat(1.0), splat(0.5));
+                let (ka, kd, eps) = (
+                    splat(run.lighting.ka),
+                    splat(run.lighting.kd),
+                    splat(run.lighting.eps),
+                );
+                let rad = run.lighting.rad.map(|r| splat(r));
+                let table = c.tables.eye_table();
+                let mut o = 0;
+                while o < len {
+                    let v = valid(o, len);
+                    let px0 = run.c0 + o as u32;
+                    // SAFETY: the lanes of `v` are `o .. len`, inside each accumulator and
+                    // inside `lk` (CHUNK ≥ len).
+                    let (mut ar, mut ag, mut ab, mut at, lk) = unsafe {
+                        (
+                            load_m(cr.as_ptr().add(o), v),
+                            load_m(cg.as_ptr().add(o), v),
+                            load_m(cb.as_ptr().add(o), v),
+                            load_m(t.as_ptr().add(o), v),
+                            load_m(run.lk.as_ptr().add(o), v),
+                        )
+                    };
+                    // Terminated before the slab: no sample (front to back only).
+                    let live = if FTB { keep(ge(at, eps), one) } else { one };
+                    let mut tl = one;
+                    for (line, &(s, e)) in run.lines.iter().zip(run.spans) {
+                        let lo = (s.saturating_sub(px0) as usize).min(W);
+                        let hi = (e.saturating_sub(px0) as usize).min(W);
+                        if lo >= hi {
+                            continue;
+                        }
+                        let (l, brick) = positions(c, *line, px0, 0);
+                        let mut m = and_m(lanes_in(lo, hi), v);
+                        if SKIP {
+                            m = and_m(m, occupied(c, brick));
+                        }
+                        if none(m) {
+                            continue;
+                        }
+                        let [er, eg, eb, od] = rows4(table, table_coord(c, trilinear(c, &l)));
+                        let alpha = keep(m, sub(one, exp_neg(od)));
+                        // The chunk's entries as `eye` stores them, then `composite`'s steps.
+                        let a = mul(alpha, live);
+                        let sh = if S == 0 {
+                            [ka; 3]
+                        } else {
+                            let lseg = if S == 2 {
+                                mul(mul(lk, tl), sub(one, mul(half, a)))
+                            } else {
+                                lk
+                            };
+                            rad.map(|r| add(ka, mul(mul(kd, lseg), r)))
+                        };
+                        let p = [er, eg, eb].map(|x| mul(mul(x, alpha), live));
+                        let oma = sub(one, a);
+                        for (acc, (p, sh)) in [&mut ar, &mut ag, &mut ab]
+                            .into_iter()
+                            .zip(p.into_iter().zip(sh))
+                        {
+                            *acc = if FTB {
+                                add(*acc, mul(mul(at, p), sh))
+                            } else {
+                                add(mul(p, sh), mul(oma, *acc))
+                            };
+                        }
+                        at = mul(at, oma);
+                        tl = mul(tl, oma);
+                    }
+                    // SAFETY: as the loads.
+                    unsafe {
+                        store_m(cr.as_mut_ptr().add(o), ar, v);
+                        store_m(cg.as_mut_ptr().add(o), ag, v);
+                        store_m(cb.as_mut_ptr().add(o), ab, v);
+                        store_m(t.as_mut_ptr().add(o), at, v);
+                    }
+                    o += W;
+                }
+            }
+
+            /// [`Classifier::eye_composite`] in the instance for the run's brick test, order
+            /// and shading.
+            #[target_feature(enable = $feat)]
+            pub(in crate::cpu::classify) fn eye_composite<T: Voxel>(
+                c: &Classifier<'_, T>,
+                run: &EyeRun<'_>,
+                acc: &mut RowAcc<'_>,
+            ) {
+                macro_rules! go {
+                    ($skip:literal) => {
+                        match (run.ftb, run.shade) {
+                            (true, Shade::Ambient) => {
+                                eye_composite_::<T, $skip, true, 0>(c, run, acc)
+                            }
+                            (true, Shade::Front) => {
+                                eye_composite_::<T, $skip, true, 1>(c, run, acc)
+                            }
+                            (true, Shade::Local) => {
+                                eye_composite_::<T, $skip, true, 2>(c, run, acc)
+                            }
+                            (false, Shade::Ambient) => {
+                                eye_composite_::<T, $skip, false, 0>(c, run, acc)
+                            }
+                            (false, Shade::Front) => {
+                                eye_composite_::<T, $skip, false, 1>(c, run, acc)
+                            }
+                            (false, Shade::Local) => {
+                                eye_composite_::<T, $skip, false, 2>(c, run, acc)
+                            }
+                            (_, Shade::Lerp) => unreachable!("an eye run is never lerp-shaded"),
+                        }
+                    };
+                }
+                if c.skip { go!(true) } else { go!(false) }
             }
 
             /// Raw values; with `SKIP`, NaN in the bricks the sampler's mask marks.
