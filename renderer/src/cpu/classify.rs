@@ -79,12 +79,24 @@ pub(super) struct EyeRun<'a> {
     pub c0: u32,
     /// At most [`CHUNK`].
     pub len: usize,
-    /// The light `L_q` at each pixel of the chunk (not read with [`Shade::Ambient`]).
-    pub lk: &'a [f32; CHUNK],
-    /// Any but [`Shade::Lerp`].
+    pub light: RunLight<'a>,
+    /// Any but [`Shade::Lerp`]; [`Shade::Ambient`] exactly where `light` is
+    /// [`RunLight::None`].
     pub shade: Shade,
     pub ftb: bool,
     pub lighting: Lighting,
+}
+
+/// The light an [`EyeRun`]'s pixels receive at the slab front.
+#[derive(Clone, Copy)]
+pub(super) enum RunLight<'a> {
+    /// None (ambient shading).
+    None,
+    /// One scalar light buffer: `L_q` per pixel, times the light's radiance.
+    Scalar(&'a [f32; CHUNK]),
+    /// Several lights or an RGB buffer: their summed radiance `Σ_l I_l,c·L_l,c` per channel
+    /// and pixel.
+    Summed(&'a [[f32; CHUNK]; 3]),
 }
 
 /// The instruction set the kernels run with, found once per renderer (ordered by width).
@@ -220,7 +232,8 @@ impl<T: Voxel> Classifier<'_, T> {
     /// The eye samples of every lattice point of a chunk classified and composited straight
     /// into the pixels' accumulators `acc` (`len` entries from pixel `c0`), without chunk
     /// arrays between the two: bit for bit what [`Classifier::eye`] of each lattice point's
-    /// span and then `composite::composite` with the run's shading do. Only where
+    /// span and then `composite::composite` (one scalar light or none) or
+    /// `composite::composite_lights` (summed radiance) with the run's shading do. Only where
     /// [`Classifier::fuses`]; the scalar kernels take those two steps.
     #[inline]
     pub(super) fn eye_composite(&self, run: &EyeRun<'_>, acc: &mut RowAcc<'_>) {
@@ -228,6 +241,11 @@ impl<T: Voxel> Classifier<'_, T> {
         assert!(
             run.shade != Shade::Lerp,
             "a lerp-shaded slab is composited per pixel"
+        );
+        assert_eq!(
+            run.shade == Shade::Ambient,
+            matches!(run.light, RunLight::None),
+            "ambient shading exactly without light"
         );
         #[cfg(target_arch = "x86_64")]
         // SAFETY: as in `simd_or_scalar!`: the ISA was detected, and every read and write
@@ -551,12 +569,13 @@ mod tests {
     /// The fused eye run equals classifying each lattice point's span into chunks and then
     /// compositing them, bit for bit: every SIMD width the CPU has, u8 (with and without row
     /// pairs), u16 and f32 volumes, with and without the brick test, both orders, every
-    /// shading, one to three lattice points with spans that start and end inside vectors, and
-    /// pixels that terminated before the slab.
+    /// shading with one scalar light and with summed radiance, one to three lattice points
+    /// with spans that start and end inside vectors, and pixels that terminated before the
+    /// slab.
     #[test]
     fn the_fused_eye_run_equals_classify_then_composite() {
         use crate::cpu::Shade;
-        use crate::cpu::composite::{Lighting, RowAcc, composite};
+        use crate::cpu::composite::{Lighting, RowAcc, composite, composite_lights};
         let isas: Vec<Isa> = [Isa::Avx2, Isa::Avx512]
             .into_iter()
             .filter(|i| i.supported())
@@ -613,7 +632,9 @@ mod tests {
                         (s, s + (case * 13 + i * 7) % 70)
                     })
                     .collect();
-                let shade = [Shade::Ambient, Shade::Front, Shade::Local][case as usize / 6 % 3];
+                // Ambient; one scalar light, front or local; summed radiance, front or local.
+                let kind = case as usize / 6 % 5;
+                let shade = [Shade::Ambient, Shade::Front, Shade::Local][kind.div_ceil(2)];
                 let ftb = case % 4 < 2;
                 let lighting = Lighting {
                     ka: 0.3,
@@ -623,6 +644,14 @@ mod tests {
                 };
                 let lk: [f32; CHUNK] =
                     std::array::from_fn(|j| ((j * 17 + case as usize) % 29) as f32 / 28.0);
+                let summed: [[f32; CHUNK]; 3] = std::array::from_fn(|c| {
+                    std::array::from_fn(|j| ((j * 13 + c * 5 + case as usize) % 31) as f32 / 17.0)
+                });
+                let light = match kind {
+                    0 => RunLight::None,
+                    1 | 2 => RunLight::Scalar(&lk),
+                    _ => RunLight::Summed(&summed),
+                };
                 // Accumulators, some pixels terminated before the slab.
                 let init = |k: usize| -> Vec<f32> {
                     (0..len)
@@ -649,24 +678,21 @@ mod tests {
                     ch.clear(e_off..len);
                 }
                 let [r, g, b] = &mut c1;
-                composite(
-                    ftb,
-                    shade,
-                    count - 1,
-                    &chunks,
-                    &lk,
-                    lighting,
-                    RowAcc {
-                        c: [r, g, b],
-                        t: &mut t1,
-                    },
-                );
+                let acc1 = RowAcc {
+                    c: [r, g, b],
+                    t: &mut t1,
+                };
+                if kind < 3 {
+                    composite(ftb, shade, count - 1, &chunks, &lk, lighting, acc1);
+                } else {
+                    composite_lights(ftb, shade, count - 1, &chunks, &summed, lighting, acc1);
+                }
                 let run = EyeRun {
                     lines: &lines,
                     spans: &spans,
                     c0,
                     len,
-                    lk: &lk,
+                    light,
                     shade,
                     ftb,
                     lighting,

@@ -3,7 +3,7 @@
 //! One scalar light is read and shaded as it always was; several lights or an RGB buffer are
 //! summed per channel first (`Σ_l I_l,c · L_l,c`), then shaded the same way.
 
-use super::classify::{CHUNK, EyeRun, Line};
+use super::classify::{CHUNK, EyeRun, Line, RunLight};
 use super::composite::{Lighting, RowAcc, composite, composite_lights};
 use super::sampler::{Voxel, span};
 use super::tables::{exp_neg, preintegrated};
@@ -214,29 +214,54 @@ fn row<T: Voxel, const PI: bool, const FTB: bool, const PERSP: bool>(
     let general = ctx.general && lights.is_some() && shade != Shade::Ambient;
     let channels = ctx.channels;
 
-    // One scalar light (or none), orthographic: the SIMD kernels classify and composite in
-    // one pass.
-    let fused = vector && !general && cls.fuses();
+    // Orthographic: the SIMD kernels classify and composite in one pass.
+    let fused = vector && cls.fuses();
+    // Σ_l I_l,c · L_l,c over a chunk of `len` pixels from `c0` (several lights or RGB).
+    let sum_radiance = |ls: &EyeLights<'_>,
+                        c0: u32,
+                        len: usize,
+                        lk_run: &mut [f32; CHUNK],
+                        radiance: &mut [[f32; CHUNK]; 3]| {
+        for e in radiance.iter_mut() {
+            e[..len].fill(0.0);
+        }
+        for (li, a) in at.iter().enumerate().take(n_lights) {
+            let rad = ctx.lights[li].rad;
+            for p in 0..channels {
+                let gx = a.gx0[0] + c0 as f32 * gs[0];
+                ls.front[li].read_pixels(p, gx, a.gy[0], per_cell, &mut lk_run[..len]);
+                let chans = if channels == 1 { 0..3 } else { p..p + 1 };
+                for c in chans {
+                    for (e, &l) in radiance[c][..len].iter_mut().zip(lk_run.iter()) {
+                        *e += rad[c] * l;
+                    }
+                }
+            }
+        }
+    };
     for c0 in (lo..hi).step_by(CHUNK) {
         let c1 = (c0 + CHUNK as u32).min(hi);
         let len = (c1 - c0) as usize;
         if fused {
-            let shade = if light.is_some() {
-                shade
-            } else {
-                Shade::Ambient
+            let (light_in, shade) = match (general, lights, light) {
+                (true, Some(ls), _) => {
+                    sum_radiance(ls, c0, len, lk_run, radiance);
+                    (RunLight::Summed(radiance), shade)
+                }
+                (_, _, Some(lb)) if shade != Shade::Ambient => {
+                    let gx = at[0].gx0[0] + c0 as f32 * gs[0];
+                    lb.read_pixels(0, gx, at[0].gy[0], per_cell, &mut lk_run[..len]);
+                    (RunLight::Scalar(lk_run), shade)
+                }
+                _ => (RunLight::None, Shade::Ambient),
             };
-            if let (Some(lb), true) = (light, shade != Shade::Ambient) {
-                let gx = at[0].gx0[0] + c0 as f32 * gs[0];
-                lb.read_pixels(0, gx, at[0].gy[0], per_cell, &mut lk_run[..len]);
-            }
             let (a, b) = (c0 as usize, c1 as usize);
             let run = EyeRun {
                 lines: &lines[..=n],
                 spans: &sp[..=n],
                 c0,
                 len,
-                lk: lk_run,
+                light: light_in,
                 shade,
                 ftb: FTB,
                 lighting,
@@ -274,23 +299,7 @@ fn row<T: Voxel, const PI: bool, const FTB: bool, const PERSP: bool>(
                 t: &mut tt[a..b],
             };
             if let (true, Some(ls)) = (general, lights) {
-                // Σ_l I_l,c · L_l,c over the chunk.
-                for e in radiance.iter_mut() {
-                    e[..len].fill(0.0);
-                }
-                for (li, a) in at.iter().enumerate().take(n_lights) {
-                    let rad = ctx.lights[li].rad;
-                    for p in 0..channels {
-                        let gx = a.gx0[0] + c0 as f32 * gs[0];
-                        ls.front[li].read_pixels(p, gx, a.gy[0], per_cell, &mut lk_run[..len]);
-                        let chans = if channels == 1 { 0..3 } else { p..p + 1 };
-                        for c in chans {
-                            for (e, &l) in radiance[c][..len].iter_mut().zip(lk_run.iter()) {
-                                *e += rad[c] * l;
-                            }
-                        }
-                    }
-                }
+                sum_radiance(ls, c0, len, lk_run, radiance);
                 composite_lights(FTB, shade, n, chunks, radiance, lighting, row_acc);
                 continue;
             }

@@ -593,7 +593,9 @@ macro_rules! kernels {
         pub(super) mod $name {
             use super::$ops::*;
             use crate::cpu::Shade;
-            use crate::cpu::classify::{CHUNK, CHUNK_LEN, Classifier, EyeChunk, EyeRun, Line};
+            use crate::cpu::classify::{
+                CHUNK, CHUNK_LEN, Classifier, EyeChunk, EyeRun, Line, RunLight,
+            };
             use crate::cpu::composite::RowAcc;
             use crate::cpu::sampler::{Voxel, VoxelKind};
             use crate::cpu::tables::SEGMENT_TABLE_SIZE;
@@ -937,12 +939,13 @@ macro_rules! kernels {
             }
 
             /// [`Classifier::eye_composite`] with the brick test (`SKIP`), front to back
-            /// (`FTB`) and shading `S` (0 [`Shade::Ambient`], 1 [`Shade::Front`], 2
-            /// [`Shade::Local`]): per vector of pixels, the accumulators
-            /// loaded once, then every lattice point in slab order classified as `eye` does
-            /// and composited as `composite::composite` does, the same operations in the same
-            /// order per pixel; a lattice point no lane of the vector takes is skipped, which
-            /// is exact (its samples have α = 0 and c·α = 0).
+            /// (`FTB`) and shading `S`: 0 [`Shade::Ambient`]; 1 [`Shade::Front`] and 2
+            /// [`Shade::Local`] with [`RunLight::Scalar`]; 3 front and 4 local with
+            /// [`RunLight::Summed`]. Per vector of pixels, the accumulators and the light are
+            /// loaded once, then every lattice point in slab order is classified as `eye`
+            /// does and composited as `composite`'s kernel does, the same operations in the
+            /// same order per pixel; a lattice point no lane of the vector takes is skipped,
+            /// which is exact (its samples have α = 0 and c·α = 0).
             #[target_feature(enable = $feat)]
             fn eye_composite_<T: Voxel, const SKIP: bool, const FTB: bool, const S: u8>(
                 c: &Classifier<'_, T>,
@@ -953,6 +956,12 @@ macro_rules! kernels {
                 let RowAcc { c: [cr, cg, cb], t } = acc;
                 assert!(len <= CHUNK && run.lines.len() == run.spans.len());
                 assert!(cr.len() >= len && cg.len() >= len && cb.len() >= len && t.len() >= len);
+                let zeros = [0.0f32; CHUNK];
+                let (lk, e) = match run.light {
+                    RunLight::Scalar(lk) => (lk, [&zeros; 3]),
+                    RunLight::Summed(e) => (&zeros, [&e[0], &e[1], &e[2]]),
+                    RunLight::None => (&zeros, [&zeros; 3]),
+                };
                 let (one, half) = (splat(1.0), splat(0.5));
                 let (ka, kd, eps) = (
                     splat(run.lighting.ka),
@@ -966,22 +975,33 @@ macro_rules! kernels {
                     let v = valid(o, len);
                     let px0 = run.c0 + o as u32;
                     // SAFETY: the lanes of `v` are `o .. len`, inside each accumulator and
-                    // inside `lk` (CHUNK ≥ len).
-                    let (mut ar, mut ag, mut ab, mut at, lk) = unsafe {
+                    // inside the light's arrays (CHUNK ≥ len).
+                    let (mut ar, mut ag, mut ab, mut at) = unsafe {
                         (
                             load_m(cr.as_ptr().add(o), v),
                             load_m(cg.as_ptr().add(o), v),
                             load_m(cb.as_ptr().add(o), v),
                             load_m(t.as_ptr().add(o), v),
-                            load_m(run.lk.as_ptr().add(o), v),
                         )
+                    };
+                    let lk = if S == 1 || S == 2 {
+                        // SAFETY: as above.
+                        unsafe { load_m(lk.as_ptr().add(o), v) }
+                    } else {
+                        zero()
+                    };
+                    let e = if S >= 3 {
+                        // SAFETY: as above.
+                        e.map(|e| unsafe { load_m(e.as_ptr().add(o), v) })
+                    } else {
+                        [zero(); 3]
                     };
                     // Terminated before the slab: no sample (front to back only).
                     let live = if FTB { keep(ge(at, eps), one) } else { one };
                     let mut tl = one;
-                    for (line, &(s, e)) in run.lines.iter().zip(run.spans) {
-                        let lo = (s.saturating_sub(px0) as usize).min(W);
-                        let hi = (e.saturating_sub(px0) as usize).min(W);
+                    for (line, &(s0, s1)) in run.lines.iter().zip(run.spans) {
+                        let lo = (s0.saturating_sub(px0) as usize).min(W);
+                        let hi = (s1.saturating_sub(px0) as usize).min(W);
                         if lo >= hi {
                             continue;
                         }
@@ -995,24 +1015,31 @@ macro_rules! kernels {
                         }
                         let [er, eg, eb, od] = rows4(table, table_coord(c, trilinear(c, &l)));
                         let alpha = keep(m, sub(one, exp_neg(od)));
-                        // The chunk's entries as `eye` stores them, then `composite`'s steps.
+                        // The chunk's entries as `eye` stores them, then the kernel's steps.
                         let a = mul(alpha, live);
-                        let sh = if S == 0 {
-                            [ka; 3]
-                        } else {
-                            let lseg = if S == 2 {
-                                mul(mul(lk, tl), sub(one, mul(half, a)))
-                            } else {
-                                lk
-                            };
-                            rad.map(|r| add(ka, mul(mul(kd, lseg), r)))
+                        let sh = match S {
+                            0 => [ka; 3],
+                            1 | 2 => {
+                                let lseg = if S == 2 {
+                                    mul(mul(lk, tl), sub(one, mul(half, a)))
+                                } else {
+                                    lk
+                                };
+                                rad.map(|r| add(ka, mul(mul(kd, lseg), r)))
+                            }
+                            _ => {
+                                let f = if S == 4 {
+                                    mul(mul(kd, tl), sub(one, mul(half, a)))
+                                } else {
+                                    kd
+                                };
+                                e.map(|e| add(ka, mul(f, e)))
+                            }
                         };
                         let p = [er, eg, eb].map(|x| mul(mul(x, alpha), live));
                         let oma = sub(one, a);
-                        for (acc, (p, sh)) in [&mut ar, &mut ag, &mut ab]
-                            .into_iter()
-                            .zip(p.into_iter().zip(sh))
-                        {
+                        let accs = [&mut ar, &mut ag, &mut ab];
+                        for (acc, (p, sh)) in accs.into_iter().zip(p.into_iter().zip(sh)) {
                             *acc = if FTB {
                                 add(*acc, mul(mul(at, p), sh))
                             } else {
@@ -1033,40 +1060,38 @@ macro_rules! kernels {
                 }
             }
 
-            /// [`Classifier::eye_composite`] in the instance for the run's brick test, order
-            /// and shading.
+            /// [`Classifier::eye_composite`] in the instance for the run's brick test, order,
+            /// light and shading.
             #[target_feature(enable = $feat)]
             pub(in crate::cpu::classify) fn eye_composite<T: Voxel>(
                 c: &Classifier<'_, T>,
                 run: &EyeRun<'_>,
                 acc: &mut RowAcc<'_>,
             ) {
+                let s = match (run.light, run.shade) {
+                    (RunLight::None, _) => 0,
+                    (RunLight::Scalar(_), Shade::Front) => 1,
+                    (RunLight::Scalar(_), _) => 2,
+                    (RunLight::Summed(_), Shade::Front) => 3,
+                    (RunLight::Summed(_), _) => 4,
+                };
                 macro_rules! go {
-                    ($skip:literal) => {
-                        match (run.ftb, run.shade) {
-                            (true, Shade::Ambient) => {
-                                eye_composite_::<T, $skip, true, 0>(c, run, acc)
-                            }
-                            (true, Shade::Front) => {
-                                eye_composite_::<T, $skip, true, 1>(c, run, acc)
-                            }
-                            (true, Shade::Local) => {
-                                eye_composite_::<T, $skip, true, 2>(c, run, acc)
-                            }
-                            (false, Shade::Ambient) => {
-                                eye_composite_::<T, $skip, false, 0>(c, run, acc)
-                            }
-                            (false, Shade::Front) => {
-                                eye_composite_::<T, $skip, false, 1>(c, run, acc)
-                            }
-                            (false, Shade::Local) => {
-                                eye_composite_::<T, $skip, false, 2>(c, run, acc)
-                            }
-                            (_, Shade::Lerp) => unreachable!("an eye run is never lerp-shaded"),
+                    ($skip:literal, $ftb:literal) => {
+                        match s {
+                            0 => eye_composite_::<T, $skip, $ftb, 0>(c, run, acc),
+                            1 => eye_composite_::<T, $skip, $ftb, 1>(c, run, acc),
+                            2 => eye_composite_::<T, $skip, $ftb, 2>(c, run, acc),
+                            3 => eye_composite_::<T, $skip, $ftb, 3>(c, run, acc),
+                            _ => eye_composite_::<T, $skip, $ftb, 4>(c, run, acc),
                         }
                     };
                 }
-                if c.skip { go!(true) } else { go!(false) }
+                match (c.skip, run.ftb) {
+                    (true, true) => go!(true, true),
+                    (true, false) => go!(true, false),
+                    (false, true) => go!(false, true),
+                    (false, false) => go!(false, false),
+                }
             }
 
             /// Raw values; with `SKIP`, NaN in the bricks the sampler's mask marks.
