@@ -348,6 +348,14 @@ mod tests {
     use crate::scene::TransferFunction;
     use crate::tf_table::TfTable;
 
+    /// The SIMD instruction sets this CPU has.
+    fn simd_isas() -> Vec<Isa> {
+        [Isa::Avx2, Isa::Avx512]
+            .into_iter()
+            .filter(|i| i.supported())
+            .collect()
+    }
+
     /// The SIMD kernels (each the CPU has) equal the scalar twin on odd shapes, lines leaving
     /// the volume, empty bricks (and, without skipping, every brick occupied) and every voxel
     /// type: within 1e-4 in opacity, colour and transmittance (scalar and per channel) and 2e-6
@@ -355,10 +363,7 @@ mod tests {
     /// write nothing past the run.
     #[test]
     fn simd_kernels_equal_the_scalar_twin() {
-        let isas: Vec<Isa> = [Isa::Avx2, Isa::Avx512]
-            .into_iter()
-            .filter(|i| i.supported())
-            .collect();
+        let isas = simd_isas();
         if !isas.contains(&Isa::Avx512) {
             eprintln!("SKIPPED for AVX-512: this CPU has no AVX-512F");
         }
@@ -576,10 +581,7 @@ mod tests {
     fn the_fused_eye_run_equals_classify_then_composite() {
         use crate::cpu::Shade;
         use crate::cpu::composite::{Lighting, RowAcc, composite, composite_lights};
-        let isas: Vec<Isa> = [Isa::Avx2, Isa::Avx512]
-            .into_iter()
-            .filter(|i| i.supported())
-            .collect();
+        let isas = simd_isas();
         if isas.is_empty() {
             eprintln!("SKIPPED: this CPU has no AVX2 + FMA; the scalar kernels do not fuse");
             return;
