@@ -328,17 +328,25 @@ mod w8 {
             _mm256_storeu_ps(fr.as_mut_ptr(), f);
         }
         let p = tab.as_ptr() as *const f32;
-        let lane = |k: usize| {
-            // SAFETY: `table_coord` clamps i to K − 1, so rows i and i + 1 ≤ K lie in the K + 1
-            // rows of every segment table.
-            let (lo, hi) = unsafe {
-                let r = p.add(4 * idx[k] as usize);
-                (_mm_loadu_ps(r), _mm_loadu_ps(r.add(4)))
-            };
-            _mm_fmadd_ps(_mm_set1_ps(fr[k]), _mm_sub_ps(hi, lo), lo)
-        };
+        // A macro, not a closure, so that it is inlined into every kernel (as in `w16`).
+        macro_rules! lane {
+            ($k:expr) => {{
+                // SAFETY: `table_coord` clamps i to K − 1, so rows i and i + 1 ≤ K lie in the
+                // K + 1 rows of every segment table.
+                let (lo, hi) = unsafe {
+                    let r = p.add(4 * idx[$k] as usize);
+                    (_mm_loadu_ps(r), _mm_loadu_ps(r.add(4)))
+                };
+                _mm_fmadd_ps(_mm_set1_ps(fr[$k]), _mm_sub_ps(hi, lo), lo)
+            }};
+        }
         // y_k = [lane k | lane k + 4], each [c0 c1 c2 c3]; then a 4 × 4 transpose per half.
-        let y: [__m256; 4] = std::array::from_fn(|k| _mm256_set_m128(lane(k + 4), lane(k)));
+        let y: [__m256; 4] = [
+            _mm256_set_m128(lane!(4), lane!(0)),
+            _mm256_set_m128(lane!(5), lane!(1)),
+            _mm256_set_m128(lane!(6), lane!(2)),
+            _mm256_set_m128(lane!(7), lane!(3)),
+        ];
         let t0 = _mm256_unpacklo_ps(y[0], y[1]);
         let t1 = _mm256_unpackhi_ps(y[0], y[1]);
         let t2 = _mm256_unpacklo_ps(y[2], y[3]);
@@ -525,22 +533,29 @@ mod w16 {
             _mm512_storeu_ps(fr.as_mut_ptr(), f);
         }
         let p = tab.as_ptr() as *const f32;
-        let lane = |k: usize| {
-            // SAFETY: `table_coord` clamps i to K − 1, so rows i and i + 1 ≤ K lie in the K + 1
-            // rows of every segment table.
-            let (lo, hi) = unsafe {
-                let r = p.add(4 * idx[k] as usize);
-                (_mm_loadu_ps(r), _mm_loadu_ps(r.add(4)))
-            };
-            _mm_fmadd_ps(_mm_set1_ps(fr[k]), _mm_sub_ps(hi, lo), lo)
-        };
+        // A macro, not a closure: with the kernels that call this, LLVM stopped inlining a
+        // closure here (the unshaded ray cast 1.10–1.15× slower).
+        macro_rules! lane {
+            ($k:expr) => {{
+                // SAFETY: `table_coord` clamps i to K − 1, so rows i and i + 1 ≤ K lie in the
+                // K + 1 rows of every segment table.
+                let (lo, hi) = unsafe {
+                    let r = p.add(4 * idx[$k] as usize);
+                    (_mm_loadu_ps(r), _mm_loadu_ps(r.add(4)))
+                };
+                _mm_fmadd_ps(_mm_set1_ps(fr[$k]), _mm_sub_ps(hi, lo), lo)
+            }};
+        }
         // y_k = [lane k | k + 4 | k + 8 | k + 12], each [c0 c1 c2 c3].
-        let y: [__m512; 4] = std::array::from_fn(|k| {
-            let z = _mm512_castps128_ps512(lane(k));
-            let z = _mm512_insertf32x4::<1>(z, lane(k + 4));
-            let z = _mm512_insertf32x4::<2>(z, lane(k + 8));
-            _mm512_insertf32x4::<3>(z, lane(k + 12))
-        });
+        macro_rules! quad {
+            ($k:expr) => {{
+                let z = _mm512_castps128_ps512(lane!($k));
+                let z = _mm512_insertf32x4::<1>(z, lane!($k + 4));
+                let z = _mm512_insertf32x4::<2>(z, lane!($k + 8));
+                _mm512_insertf32x4::<3>(z, lane!($k + 12))
+            }};
+        }
+        let y: [__m512; 4] = [quad!(0), quad!(1), quad!(2), quad!(3)];
         let t0 = _mm512_unpacklo_ps(y[0], y[1]);
         let t1 = _mm512_unpackhi_ps(y[0], y[1]);
         let t2 = _mm512_unpacklo_ps(y[2], y[3]);
