@@ -2,9 +2,9 @@
 //! across pixels, so that the compiler vectorises it (8 lanes in the AVX2 clone chosen at run
 //! time, 4 with SSE2). Used for orthographic slabs without pre-integration, every shading but
 //! paper SCS's lerp, where the SIMD kernels do not classify and composite in one pass
-//! (`Classifier::eye_composite`, which takes one scalar light or none and is held bit for bit
-//! to this module): several lights or an RGB buffer, or the scalar kernels. The general
-//! per-pixel loop in `eye.rs` takes the rest.
+//! (`Classifier::eye_composite`, held bit for bit to this module): with the scalar kernels, or
+//! a volume the SIMD kernels do not suit. The general per-pixel loop in `eye.rs` takes the
+//! rest.
 //!
 //! Exact against the per-pixel loop (and so the reference): a pixel that terminated before the
 //! slab, or a sample with α = 0, takes the sample with α = 0 and c·α = 0, which leaves `C`, `T`
