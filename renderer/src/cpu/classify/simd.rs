@@ -10,6 +10,22 @@
 //! shifted out; table indices are clamped to `K − 1` of a `K + 1` table; brick indices come
 //! from clamped voxels.
 
+/// Segment-table row `i` of `[f32; 4]` rows at `p` interpolated towards row `i + 1` by `f`, all
+/// four channels in one 128-bit operation: the per-lane step of both widths' `rows4`. A macro,
+/// not a closure: with the one-pass eye kernels calling `rows4` too, LLVM stopped inlining a
+/// closure here (the unshaded ray cast then spent 8 % of its frame in the call).
+macro_rules! table_row {
+    ($p:expr, $i:expr, $f:expr) => {{
+        // SAFETY: `table_coord` clamps i to K − 1, so rows i and i + 1 ≤ K lie in the K + 1
+        // rows of every segment table.
+        let (lo, hi) = unsafe {
+            let r = $p.add(4 * $i as usize);
+            (_mm_loadu_ps(r), _mm_loadu_ps(r.add(4)))
+        };
+        _mm_fmadd_ps(_mm_set1_ps($f), _mm_sub_ps(hi, lo), lo)
+    }};
+}
+
 /// The operations of one vector width, under the names the kernels use.
 macro_rules! width_ops {
     (
@@ -328,17 +344,10 @@ mod w8 {
             _mm256_storeu_ps(fr.as_mut_ptr(), f);
         }
         let p = tab.as_ptr() as *const f32;
-        // A macro, not a closure, so that it is inlined into every kernel (as in `w16`).
         macro_rules! lane {
-            ($k:expr) => {{
-                // SAFETY: `table_coord` clamps i to K − 1, so rows i and i + 1 ≤ K lie in the
-                // K + 1 rows of every segment table.
-                let (lo, hi) = unsafe {
-                    let r = p.add(4 * idx[$k] as usize);
-                    (_mm_loadu_ps(r), _mm_loadu_ps(r.add(4)))
-                };
-                _mm_fmadd_ps(_mm_set1_ps(fr[$k]), _mm_sub_ps(hi, lo), lo)
-            }};
+            ($k:expr) => {
+                table_row!(p, idx[$k], fr[$k])
+            };
         }
         // y_k = [lane k | lane k + 4], each [c0 c1 c2 c3]; then a 4 × 4 transpose per half.
         let y: [__m256; 4] = [
@@ -533,18 +542,10 @@ mod w16 {
             _mm512_storeu_ps(fr.as_mut_ptr(), f);
         }
         let p = tab.as_ptr() as *const f32;
-        // A macro, not a closure: with the kernels that call this, LLVM stopped inlining a
-        // closure here (the unshaded ray cast 1.10–1.15× slower).
         macro_rules! lane {
-            ($k:expr) => {{
-                // SAFETY: `table_coord` clamps i to K − 1, so rows i and i + 1 ≤ K lie in the
-                // K + 1 rows of every segment table.
-                let (lo, hi) = unsafe {
-                    let r = p.add(4 * idx[$k] as usize);
-                    (_mm_loadu_ps(r), _mm_loadu_ps(r.add(4)))
-                };
-                _mm_fmadd_ps(_mm_set1_ps(fr[$k]), _mm_sub_ps(hi, lo), lo)
-            }};
+            ($k:expr) => {
+                table_row!(p, idx[$k], fr[$k])
+            };
         }
         // y_k = [lane k | k + 4 | k + 8 | k + 12], each [c0 c1 c2 c3].
         macro_rules! quad {
