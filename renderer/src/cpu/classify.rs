@@ -13,7 +13,6 @@
 //! both to (and what other CPUs run). When no brick is empty the frame has no skipping and the
 //! SIMD kernels leave the brick test out (a second instance of each kernel).
 
-use super::Shade;
 use super::composite::{Lighting, RowAcc};
 use super::sampler::{Sampler, Voxel};
 use super::tables::{SEGMENT_TABLE_SIZE, SegmentTables};
@@ -79,10 +78,11 @@ pub(super) struct EyeRun<'a> {
     pub c0: u32,
     /// At most [`CHUNK`].
     pub len: usize,
+    /// The light at the slab front; [`RunLight::None`] shades with the ambient term alone.
     pub light: RunLight<'a>,
-    /// Any but [`Shade::Lerp`]; [`Shade::Ambient`] exactly where `light` is
-    /// [`RunLight::None`].
-    pub shade: Shade,
+    /// Whether a sample receives the light attenuated in the slab in front of it
+    /// (`Shade::Local`) rather than the slab-front light (`Shade::Front`).
+    pub local: bool,
     pub ftb: bool,
     pub lighting: Lighting,
 }
@@ -238,15 +238,6 @@ impl<T: Voxel> Classifier<'_, T> {
     #[inline]
     pub(super) fn eye_composite(&self, run: &EyeRun<'_>, acc: &mut RowAcc<'_>) {
         assert!(self.fuses(), "eye_composite needs the SIMD kernels");
-        assert!(
-            run.shade != Shade::Lerp,
-            "a lerp-shaded slab is composited per pixel"
-        );
-        assert_eq!(
-            run.shade == Shade::Ambient,
-            matches!(run.light, RunLight::None),
-            "ambient shading exactly without light"
-        );
         #[cfg(target_arch = "x86_64")]
         // SAFETY: as in `simd_or_scalar!`: the ISA was detected, and every read and write
         // lies in the run's slices (the kernel asserts their lengths).
@@ -695,7 +686,7 @@ mod tests {
                     c0,
                     len,
                     light,
-                    shade,
+                    local: shade == Shade::Local,
                     ftb,
                     lighting,
                 };

@@ -239,21 +239,25 @@ fn row<T: Voxel, const PI: bool, const FTB: bool, const PERSP: bool>(
             }
         }
     };
+    // `L_q` of the one scalar light over a chunk of `len` pixels from `c0`.
+    let read_light = |lb: &RowBuf, c0: u32, len: usize, lk_run: &mut [f32; CHUNK]| {
+        let gx = at[0].gx0[0] + c0 as f32 * gs[0];
+        lb.read_pixels(0, gx, at[0].gy[0], per_cell, &mut lk_run[..len]);
+    };
     for c0 in (lo..hi).step_by(CHUNK) {
         let c1 = (c0 + CHUNK as u32).min(hi);
         let len = (c1 - c0) as usize;
         if fused {
-            let (light_in, shade) = match (general, lights, light) {
+            let light_in = match (general, lights, light) {
                 (true, Some(ls), _) => {
                     sum_radiance(ls, c0, len, lk_run, radiance);
-                    (RunLight::Summed(radiance), shade)
+                    RunLight::Summed(radiance)
                 }
                 (_, _, Some(lb)) if shade != Shade::Ambient => {
-                    let gx = at[0].gx0[0] + c0 as f32 * gs[0];
-                    lb.read_pixels(0, gx, at[0].gy[0], per_cell, &mut lk_run[..len]);
-                    (RunLight::Scalar(lk_run), shade)
+                    read_light(lb, c0, len, lk_run);
+                    RunLight::Scalar(lk_run)
                 }
-                _ => (RunLight::None, Shade::Ambient),
+                _ => RunLight::None,
             };
             let (a, b) = (c0 as usize, c1 as usize);
             let run = EyeRun {
@@ -262,7 +266,7 @@ fn row<T: Voxel, const PI: bool, const FTB: bool, const PERSP: bool>(
                 c0,
                 len,
                 light: light_in,
-                shade,
+                local: shade == Shade::Local,
                 ftb: FTB,
                 lighting,
             };
@@ -304,8 +308,7 @@ fn row<T: Voxel, const PI: bool, const FTB: bool, const PERSP: bool>(
                 continue;
             }
             if let (Some(lb), true) = (light, shade != Shade::Ambient) {
-                let gx = at[0].gx0[0] + c0 as f32 * gs[0];
-                lb.read_pixels(0, gx, at[0].gy[0], per_cell, &mut lk_run[..len]);
+                read_light(lb, c0, len, lk_run);
             }
             composite(
                 FTB,

@@ -608,7 +608,6 @@ macro_rules! kernels {
     ($name:ident, $ops:ident, $feat:literal) => {
         pub(super) mod $name {
             use super::$ops::*;
-            use crate::cpu::Shade;
             use crate::cpu::classify::{
                 CHUNK, CHUNK_LEN, Classifier, EyeChunk, EyeRun, Line, RunLight,
             };
@@ -884,6 +883,16 @@ macro_rules! kernels {
                 }
             }
 
+            /// An eye sample's premultiplied colour and opacity `[c·α, α]` from its trilinear
+            /// value `v` (0 outside `m`).
+            #[inline]
+            #[target_feature(enable = $feat)]
+            fn eye_rgba<T: Voxel>(c: &Classifier<'_, T>, v: F, m: M) -> [F; 4] {
+                let [cr, cg, cb, od] = rows4(c.tables.eye_table(), table_coord(c, v));
+                let alpha = keep(m, sub(splat(1.0), exp_neg(od)));
+                [mul(cr, alpha), mul(cg, alpha), mul(cb, alpha), alpha]
+            }
+
             #[target_feature(enable = $feat)]
             pub(in crate::cpu::classify) fn eye<T: Voxel, const SKIP: bool>(
                 c: &Classifier<'_, T>,
@@ -893,11 +902,7 @@ macro_rules! kernels {
                 off: usize,
                 out: &mut EyeChunk,
             ) {
-                let rgba = |v: F, m: M| {
-                    let [cr, cg, cb, od] = rows4(c.tables.eye_table(), table_coord(c, v));
-                    let alpha = keep(m, sub(splat(1.0), exp_neg(od)));
-                    [mul(cr, alpha), mul(cg, alpha), mul(cb, alpha), alpha]
-                };
+                let rgba = |v: F, m: M| eye_rgba(c, v, m);
                 chunks::<T, SKIP, _>(c, line, k0, n, [zero(); 4], rgba, |j, e, v| {
                     // SAFETY: off + j + W ≤ off + n + W − 1 < CHUNK + CHUNK_PAD (the caller
                     // asserted off + n ≤ CHUNK; `store` writes at most the valid lanes past
@@ -955,9 +960,9 @@ macro_rules! kernels {
             }
 
             /// [`Classifier::eye_composite`] with the brick test (`SKIP`), front to back
-            /// (`FTB`) and shading `S`: 0 [`Shade::Ambient`]; 1 [`Shade::Front`] and 2
-            /// [`Shade::Local`] with [`RunLight::Scalar`]; 3 front and 4 local with
-            /// [`RunLight::Summed`]. Per vector of pixels, the accumulators and the light are
+            /// (`FTB`) and shading `S`: 0 ambient ([`RunLight::None`]); 1 the slab-front light
+            /// and 2 the locally attenuated one ([`EyeRun::local`]) with [`RunLight::Scalar`];
+            /// 3 and 4 the same with [`RunLight::Summed`]. Per vector of pixels, the accumulators and the light are
             /// loaded once, then every lattice point in slab order is classified as `eye`
             /// does and composited as `composite`'s kernel does, the same operations in the
             /// same order per pixel; a lattice point no lane of the vector takes is skipped,
@@ -972,11 +977,10 @@ macro_rules! kernels {
                 let RowAcc { c: [cr, cg, cb], t } = acc;
                 assert!(len <= CHUNK && run.lines.len() == run.spans.len());
                 assert!(cr.len() >= len && cg.len() >= len && cb.len() >= len && t.len() >= len);
-                let zeros = [0.0f32; CHUNK];
                 let (lk, e) = match run.light {
-                    RunLight::Scalar(lk) => (lk, [&zeros; 3]),
-                    RunLight::Summed(e) => (&zeros, [&e[0], &e[1], &e[2]]),
-                    RunLight::None => (&zeros, [&zeros; 3]),
+                    RunLight::Scalar(lk) => (Some(lk), None),
+                    RunLight::Summed(e) => (None, Some(e)),
+                    RunLight::None => (None, None),
                 };
                 let (one, half) = (splat(1.0), splat(0.5));
                 let (ka, kd, eps) = (
@@ -985,7 +989,6 @@ macro_rules! kernels {
                     splat(run.lighting.eps),
                 );
                 let rad = run.lighting.rad.map(|r| splat(r));
-                let table = c.tables.eye_table();
                 let mut o = 0;
                 while o < len {
                     let v = valid(o, len);
@@ -1000,17 +1003,16 @@ macro_rules! kernels {
                             load_m(t.as_ptr().add(o), v),
                         )
                     };
-                    let lk = if S == 1 || S == 2 {
-                        // SAFETY: as above.
-                        unsafe { load_m(lk.as_ptr().add(o), v) }
-                    } else {
-                        zero()
+                    // SAFETY (both): as above.
+                    let lk = match lk {
+                        Some(lk) if S == 1 || S == 2 => unsafe { load_m(lk.as_ptr().add(o), v) },
+                        _ => zero(),
                     };
-                    let e = if S >= 3 {
-                        // SAFETY: as above.
-                        e.map(|e| unsafe { load_m(e.as_ptr().add(o), v) })
-                    } else {
-                        [zero(); 3]
+                    let e = match e {
+                        Some(e) if S >= 3 => e
+                            .each_ref()
+                            .map(|e| unsafe { load_m(e.as_ptr().add(o), v) }),
+                        _ => [zero(); 3],
                     };
                     // Terminated before the slab: no sample (front to back only).
                     let live = if FTB { keep(ge(at, eps), one) } else { one };
@@ -1029,9 +1031,8 @@ macro_rules! kernels {
                         if none(m) {
                             continue;
                         }
-                        let [er, eg, eb, od] = rows4(table, table_coord(c, trilinear(c, &l)));
-                        let alpha = keep(m, sub(one, exp_neg(od)));
                         // The chunk's entries as `eye` stores them, then the kernel's steps.
+                        let [sr, sg, sb, alpha] = eye_rgba(c, trilinear(c, &l), m);
                         let a = mul(alpha, live);
                         let sh = match S {
                             0 => [ka; 3],
@@ -1052,7 +1053,7 @@ macro_rules! kernels {
                                 e.map(|e| add(ka, mul(f, e)))
                             }
                         };
-                        let p = [er, eg, eb].map(|x| mul(mul(x, alpha), live));
+                        let p = [sr, sg, sb].map(|x| mul(x, live));
                         let oma = sub(one, a);
                         let accs = [&mut ar, &mut ag, &mut ab];
                         for (acc, (p, sh)) in accs.into_iter().zip(p.into_iter().zip(sh)) {
@@ -1084,12 +1085,12 @@ macro_rules! kernels {
                 run: &EyeRun<'_>,
                 acc: &mut RowAcc<'_>,
             ) {
-                let s = match (run.light, run.shade) {
+                let s = match (run.light, run.local) {
                     (RunLight::None, _) => 0,
-                    (RunLight::Scalar(_), Shade::Front) => 1,
-                    (RunLight::Scalar(_), _) => 2,
-                    (RunLight::Summed(_), Shade::Front) => 3,
-                    (RunLight::Summed(_), _) => 4,
+                    (RunLight::Scalar(_), false) => 1,
+                    (RunLight::Scalar(_), true) => 2,
+                    (RunLight::Summed(_), false) => 3,
+                    (RunLight::Summed(_), true) => 4,
                 };
                 macro_rules! go {
                     ($skip:literal, $ftb:literal) => {
