@@ -489,7 +489,18 @@ impl Controller {
                         }
                         _ => {
                             self.probe_streak = 0;
-                            (c, hold(c))
+                            // Say what keeps the next more accurate point out: that it is the
+                            // question the dashboard's reader asks of a hold.
+                            let why_not = match next {
+                                Some(u) => format!(
+                                    "; the next more accurate, {}, predicted {} > {} (budget less margin)",
+                                    self.points[u].settings(),
+                                    ms(pred(u)),
+                                    ms(upgrade_budget)
+                                ),
+                                None => "; the most accurate point allowed".to_owned(),
+                            };
+                            (c, hold(c) + &why_not)
                         }
                     }
                 }
@@ -884,6 +895,44 @@ mod tests {
         let last = last.unwrap();
         assert_eq!(last.chosen.slice_distance, 0.25);
         assert_eq!(last.chosen.method, Method::Ics);
+    }
+
+    /// A hold says what keeps the next more accurate point out, with the numbers that decide
+    /// it; at the most accurate point it says there is nothing finer to take.
+    #[test]
+    fn a_hold_names_the_point_it_does_not_take() {
+        let mut ctl = controller(informed());
+        let req = request(0.04, 1.0, MethodChoice::Auto);
+        for _ in 0..60 {
+            one_frame(&mut ctl, &req, 1.0, |cost, _| cost);
+        }
+        let d = ctl.decide(&req);
+        assert!(d.reason.starts_with("hold: "), "{}", d.reason);
+        let pos = ctl.points().iter().position(|p| p.settings() == d.chosen);
+        let finer = ctl.points()[pos.unwrap() - 1].settings();
+        let upgrade_budget = d.budget_s * (1.0 - ctl.config().upgrade_margin);
+        let predicted = ctl.predict(&finer, &req);
+        assert!(predicted > upgrade_budget, "{finer} fits: {predicted}");
+        let said = format!(
+            "the next more accurate, {finer}, predicted {} > {} (budget less margin)",
+            ms(predicted),
+            ms(upgrade_budget)
+        );
+        assert!(
+            d.reason.ends_with(&said),
+            "{} does not end with {said}",
+            d.reason
+        );
+
+        let mut easy = controller(informed());
+        let slow = request(10.0, 1.0, MethodChoice::Auto);
+        let top = (0..10).map(|_| easy.decide(&slow)).last().unwrap();
+        assert_eq!(top.chosen, easy.points()[0].settings());
+        assert!(
+            top.reason.ends_with("; the most accurate point allowed"),
+            "{}",
+            top.reason
+        );
     }
 
     #[test]
