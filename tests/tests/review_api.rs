@@ -320,31 +320,44 @@ async fn freeze_scrub_play_refine_export_and_live() {
             "frame {i}"
         );
     }
-    // Two frames half a heart cycle apart (the feed cycles through 12 phases).
+    // Two frames as far apart in the heart cycle (the feed cycles through 12 phases) as the
+    // ring holds, at least a quarter cycle: on a loaded machine latest-wins skips volumes, so
+    // the ring's sequence numbers need not be consecutive.
     let seq: Vec<u64> = frames
         .iter()
         .map(|f| f["sequence"].as_u64().unwrap())
         .collect();
-    let opposite = |i: usize| {
-        (0..count)
-            .find(|&k| seq[k].abs_diff(seq[i]) % 12 == 6)
-            .expect("a ring of 20 frames spans half a cycle")
+    let phase_gap = |a: u64, b: u64| {
+        let d = a.abs_diff(b) % 12;
+        d.min(12 - d)
     };
+    let (near, far) = (0..count)
+        .flat_map(|i| (0..count).map(move |k| (i, k)))
+        .max_by_key(|&(i, k)| phase_gap(seq[i], seq[k]))
+        .unwrap();
+    assert!(
+        phase_gap(seq[near], seq[far]) >= 3,
+        "no two frames of the ring a quarter cycle apart: {seq:?}"
+    );
 
     // Scrubbing shows another frame: another image.
-    let other = get(
-        a,
-        &format!("/api/review/frame?stream=heart&index={}", opposite(3)),
-    )
-    .await;
+    let other = get(a, &format!("/api/review/frame?stream=heart&index={far}")).await;
     assert_eq!(other.status, 200);
     assert_eq!(other.header("content-type"), Some("image/jpeg"));
-    let st = json_ok(put_json(a, "/api/review/cursor?stream=heart", r#"{"index":3}"#, None).await);
-    assert_eq!(st["index"], 3);
-    let third = get(a, "/api/review/frame?stream=heart").await;
+    let st = json_ok(
+        put_json(
+            a,
+            "/api/review/cursor?stream=heart",
+            &format!(r#"{{"index":{near}}}"#),
+            None,
+        )
+        .await,
+    );
+    assert_eq!(st["index"], near);
+    let shown = get(a, "/api/review/frame?stream=heart").await;
     assert_ne!(
-        third.body, other.body,
-        "frames half a cycle apart look alike"
+        shown.body, other.body,
+        "frames a quarter cycle or more apart look alike"
     );
     // Bad seeks: clear errors, the cursor stays.
     for (body, needle) in [
@@ -365,7 +378,7 @@ async fn freeze_scrub_play_refine_export_and_live() {
     ] {
         let r = put_json(a, "/api/review/cursor?stream=heart", &body, None).await;
         refused(&r, 422, &needle);
-        assert_eq!(review(a).await["index"], 3, "{body}");
+        assert_eq!(review(a).await["index"], near, "{body}");
     }
     refused(
         &get(
@@ -419,14 +432,13 @@ async fn freeze_scrub_play_refine_export_and_live() {
 
     // Planes of a frozen frame, at any point.
     json_ok(put_json(a, "/api/mpr?stream=heart", r#"{"point":[20,20,20]}"#, None).await);
-    let p = json_ok(get(a, "/api/review/planes?stream=heart&index=0").await);
-    assert_eq!(p["frame"], frames[0]["frame"]);
+    let p = json_ok(get(a, &format!("/api/review/planes?stream=heart&index={near}")).await);
+    assert_eq!(p["frame"], frames[near]["frame"]);
     assert_eq!(p["point"], serde_json::json!([20.0, 20.0, 20.0]));
-    let far = opposite(0);
     let p2 = json_ok(get(a, &format!("/api/review/planes?stream=heart&index={far}")).await);
     assert_ne!(
         p["png_base64"], p2["png_base64"],
-        "the heart did not move in half a cycle"
+        "the heart did not move in a quarter cycle or more"
     );
 
     // Exports of the frame under the cursor and of the ring.
