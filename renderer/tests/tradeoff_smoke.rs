@@ -125,26 +125,26 @@ fn tiny_study_end_to_end() {
     // The front is the Pareto set of the measured settings (costs from this run's frame times,
     // so which settings it holds depends on the machine; the rule does not): each point is a
     // measurement, and a measured setting is on it exactly when no other dominates it. The CSV
-    // holds times to the microsecond, so costs here are good to 0.2 %, and a setting whose
-    // cost is that close to another's is not judged.
+    // holds times to the microsecond and the frontier costs to four decimals, so a cost from
+    // the CSV is good to `slack` (a frame of a few hundred microseconds makes that about
+    // 0.3 %), and a setting whose cost is that close to another's is not judged.
     let t1 = num(find("ics", 1.0, "default"), t);
-    let measured: Vec<(f64, f64, f64)> = [2.0, 1.0, 0.5]
+    let measured: Vec<(f64, f64, f64, f64)> = [2.0, 1.0, 0.5]
         .iter()
         .map(|&dd| {
             let r = find("ics", dd, "default");
-            (dd, num(r, t) / t1, num(r, conv))
+            let (tr, cost) = (num(r, t), num(r, t) / t1);
+            let slack = cost * 0.5e-6 * (1.0 / tr + 1.0 / t1) + 5e-5;
+            (dd, cost, num(r, conv), slack)
         })
         .collect();
-    let close = |a: f64, b: f64| (a - b).abs() <= 2e-3 * a.max(b);
-    for &(dd, cost, err) in &measured {
+    for &(dd, cost, err, slack) in &measured {
         let on_front = pts
             .iter()
             .find(|p| p["slice_distance"].as_f64() == Some(dd));
         if let Some(p) = on_front {
-            assert!(
-                close(p["relative_cost"].as_f64().unwrap(), cost),
-                "{p} vs {cost}"
-            );
+            let written = p["relative_cost"].as_f64().unwrap();
+            assert!((written - cost).abs() <= slack, "{p} vs {cost} (± {slack})");
             assert!(
                 (p["error_mad_covered"].as_f64().unwrap() - err).abs() < 1e-6,
                 "{p}"
@@ -152,13 +152,13 @@ fn tiny_study_end_to_end() {
         }
         if measured
             .iter()
-            .any(|&(other, c, _)| other != dd && close(c, cost))
+            .any(|&(other, c, _, s)| other != dd && (c - cost).abs() <= slack + s)
         {
             continue;
         }
         let dominated = measured
             .iter()
-            .any(|&(_, c, e)| c <= cost && e <= err && (c < cost || e < err));
+            .any(|&(_, c, e, _)| c <= cost && e <= err && (c < cost || e < err));
         assert_eq!(
             on_front.is_some(),
             !dominated,
