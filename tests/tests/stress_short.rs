@@ -31,9 +31,10 @@ async fn calibration_matches_the_cost_model() {
     let modelled = SyntheticRenderer::new(cfg.cost).modelled_time(&v, &scene);
     let expected_hz = 1.0 / modelled;
     println!(
-        "sustained {:.1}/s (frame {:.1} ms), cost model says {:.1}/s",
+        "sustained {:.1}/s (frame {:.1} ms; host stalls {:.0} ms left out), cost model says {:.1}/s",
         cal.sustained_hz,
         cal.frame_time_s * 1e3,
+        cal.host_stalled_s * 1e3,
         expected_hz
     );
     // Rendering takes the modelled time plus encoding and hand-off: a little slower, never faster.

@@ -117,12 +117,22 @@ the accuracy bound set to the most accurate frontier point).
   (a panic hook counts every panic, also ones caught by the render thread); every volume
   accounted for (`received = rendered + skipped stale + rejected` per stream after draining, and
   from the senders' side: clean streams received exactly what was sent, faulted streams never
-  more than was sent intact); the control stream is unaffected (0 rejects, all received, ≥ 90 %
-  rendered, p99 latency ≤ 500 ms); resident memory grows by less than the bound above. Plus each
-  scenario's own (deadlines ≥ 90 % met under adaptable load; every fault counted and recovered
-  from; slowloris cut by the message timeout and idle connections by the read timeout; the storm
-  bounded with every connection served or refused; NaN/Inf replaced and counted, frames finite;
-  subscribers and dashboard WebSocket clients never slow the render loop).";
+  more than was sent intact); the control stream is intact (0 rejects, all received) and
+  unaffected (≥ 90 % rendered, p99 latency ≤ 500 ms); resident memory grows by less than the
+  bound above. Plus each scenario's own (deadlines ≥ 90 % met under adaptable load; every fault
+  counted and recovered from; slowloris cut by the message timeout and idle connections by the
+  read timeout; the storm bounded with every connection served or refused; NaN/Inf replaced and
+  counted, frames finite; subscribers and dashboard WebSocket clients never slow the render
+  loop).
+- *host stalls*: a thread of the harness (under `SCHED_FIFO` where it may, so that the process's
+  own threads cannot delay it) sleeps 2 ms at a time and records every wake-up 5 ms or more late
+  and every jump of a CPU's steal time in `/proc/stat`: the time the virtual machine's host did
+  not give the machine. The timing checks (deadlines met, the control stream's rendered share and
+  latency, the bursts' latency) judge only the frames and control volumes no stall touched (from
+  the start of the render or the volume's arrival to the frame, and one inter-arrival period
+  after) and say how many they set aside; with fewer than 20 frames (8 control volumes) left a
+  check is *inconclusive*, neither passed nor failed, and the CI tests run that scenario again
+  (3 attempts at most). The calibration's rate leaves stalled time out.";
 
 fn markdown(
     cfg: &StressConfig,

@@ -25,7 +25,7 @@ use tokio::io::AsyncWriteExt;
 use tokio::net::TcpStream;
 
 use super::StressError;
-use super::report::Check;
+use super::report::{Check, Verdict};
 use crate::TestServer;
 
 /// Offset and length of the device name in an OpenIGTLink header.
@@ -136,13 +136,13 @@ pub struct MemoryStressReport {
 
 impl MemoryStressReport {
     pub fn passed(&self) -> bool {
-        self.checks.iter().all(|c| c.passed)
+        self.checks.iter().all(Check::passed)
     }
 
     fn check(&mut self, name: &'static str, passed: bool, detail: String) {
         self.checks.push(Check {
             name,
-            passed,
+            verdict: Verdict::of(passed),
             detail,
         });
     }
@@ -185,7 +185,7 @@ impl MemoryStressReport {
         for c in &self.checks {
             s.push_str(&format!(
                 "   [{}] {}: {}\n",
-                if c.passed { "ok" } else { "FAIL" },
+                c.verdict.tag(),
                 c.name,
                 c.detail
             ));

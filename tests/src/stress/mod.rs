@@ -5,8 +5,9 @@
 //!
 //! This module owns the harness configuration ([`StressConfig`], `short` for CI and `long` for
 //! the measured run) and its errors; [`sender`] is the paced, fault-injecting volume sender,
-//! [`observe`] the frame log and the memory sampler, [`attacks`] the misbehaving connections
-//! (slowloris, reconnect storms, crafted headers), [`scenarios`] the scenarios themselves and
+//! [`observe`] the frame log and the memory sampler, [`host`] the watch of the test machine's
+//! own stalls, [`attacks`] the misbehaving connections (slowloris, reconnect storms, crafted
+//! headers), [`scenarios`] the scenarios themselves and
 //! [`report`] the per-scenario report and its checks; [`memory`] is the memory-budget stress
 //! (many large senders against the server's memory budget); [`short`] runs the short scenarios
 //! as the integration tests do.
@@ -14,6 +15,7 @@
 //! Everything binds `127.0.0.1` only, and every loop is bounded in count and time.
 
 pub mod attacks;
+pub mod host;
 pub mod memory;
 pub mod observe;
 pub mod report;
@@ -28,7 +30,7 @@ use server::ServerConfig;
 use server::config::BackendChoice;
 use thiserror::Error;
 
-pub use report::{Check, ScenarioReport};
+pub use report::{Check, ScenarioReport, Verdict};
 pub use scenarios::{Calibration, Scenario, calibrate, run_scenario};
 
 /// Why a scenario could not be run at all (a failed check is not an error: it is in the

@@ -5,13 +5,48 @@
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 
+/// What a check found.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Verdict {
+    Passed,
+    Failed,
+    /// A timing check with too little left to judge once the host's stalls were set aside
+    /// (see [`super::host`]): neither passed nor failed; the short tests run the scenario again.
+    Inconclusive,
+}
+
+impl Verdict {
+    pub fn of(passed: bool) -> Verdict {
+        if passed {
+            Verdict::Passed
+        } else {
+            Verdict::Failed
+        }
+    }
+
+    /// The tag a report prints before the check.
+    pub fn tag(self) -> &'static str {
+        match self {
+            Verdict::Passed => "ok",
+            Verdict::Failed => "FAILED",
+            Verdict::Inconclusive => "inconclusive",
+        }
+    }
+}
+
 /// One assertion on a scenario's figures.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Check {
     pub name: &'static str,
-    pub passed: bool,
+    pub verdict: Verdict,
     /// The figures the verdict was taken on, in words.
     pub detail: String,
+}
+
+impl Check {
+    pub fn passed(&self) -> bool {
+        self.verdict == Verdict::Passed
+    }
 }
 
 /// Everything measured in one scenario.
@@ -64,20 +99,31 @@ pub struct ScenarioReport {
 }
 
 impl ScenarioReport {
+    /// Every check passed.
     pub fn passed(&self) -> bool {
-        self.checks.iter().all(|c| c.passed)
+        self.checks.iter().all(Check::passed)
+    }
+
+    /// Some check failed (an inconclusive one is not a failure).
+    pub fn failed(&self) -> bool {
+        self.checks.iter().any(|c| c.verdict == Verdict::Failed)
     }
 
     pub fn check(&mut self, name: &'static str, passed: bool, detail: impl Into<String>) {
+        self.judge(name, Verdict::of(passed), detail);
+    }
+
+    pub fn judge(&mut self, name: &'static str, verdict: Verdict, detail: impl Into<String>) {
         self.checks.push(Check {
             name,
-            passed,
+            verdict,
             detail: detail.into(),
         });
     }
 
+    /// The checks that did not pass (failed or inconclusive).
     pub fn failures(&self) -> Vec<&Check> {
-        self.checks.iter().filter(|c| !c.passed).collect()
+        self.checks.iter().filter(|c| !c.passed()).collect()
     }
 
     /// Human-readable block for the terminal.
@@ -88,7 +134,13 @@ impl ScenarioReport {
             "== {} — {} [{}]",
             self.scenario,
             self.description,
-            if self.passed() { "PASS" } else { "FAIL" }
+            if self.passed() {
+                "PASS"
+            } else if self.failed() {
+                "FAIL"
+            } else {
+                "INCONCLUSIVE"
+            }
         );
         let _ = writeln!(
             s,
@@ -143,13 +195,7 @@ impl ScenarioReport {
             let _ = writeln!(s, "   {n}");
         }
         for c in &self.checks {
-            let _ = writeln!(
-                s,
-                "   [{}] {}: {}",
-                if c.passed { "ok" } else { "FAILED" },
-                c.name,
-                c.detail
-            );
+            let _ = writeln!(s, "   [{}] {}: {}", c.verdict.tag(), c.name, c.detail);
         }
         let _ = writeln!(s, "   ({:.1} s)", self.wall_s);
         s
@@ -184,8 +230,12 @@ impl ScenarioReport {
             if self.passed() {
                 format!("{} ok", self.checks.len())
             } else {
-                let f: Vec<&str> = self.failures().iter().map(|c| c.name).collect();
-                format!("FAILED: {}", f.join(", "))
+                let f: Vec<String> = self
+                    .failures()
+                    .iter()
+                    .map(|c| format!("{} ({})", c.name, c.verdict.tag()))
+                    .collect();
+                format!("not passed: {}", f.join(", "))
             }
         )
     }

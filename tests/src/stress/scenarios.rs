@@ -21,10 +21,11 @@ use simulator::stream::{Producer, Schedule, Segment};
 use tokio_util::sync::CancellationToken;
 
 use super::attacks::{self, Cut, StormReport};
+use super::host::{HostStalls, HostWatch};
 use super::observe::{
     FrameLog, FrameRecord, MemorySampler, SubscriberTally, Subscribers, percentile,
 };
-use super::report::ScenarioReport;
+use super::report::{ScenarioReport, Verdict};
 use super::sender::{self, SendLog, SenderSpec};
 use super::ws::{self, WsTally};
 use super::{StressConfig, StressError};
@@ -46,6 +47,18 @@ pub const MAX_BURST_LATENCY_S: f64 = 0.5;
 /// Time beyond the configured timeout within which the server must cut an idle or trickling
 /// connection (the timer, the task wake-up and the close).
 pub const CUT_SLACK: Duration = Duration::from_millis(500);
+/// Frames a timing check must have left once the host's stalls are set aside (see
+/// [`super::host`]); with fewer the check is inconclusive and the short tests run the scenario
+/// again.
+pub const MIN_JUDGED_FRAMES: usize = 20;
+/// Control volumes the control stream's timing check must have left, likewise.
+pub const MIN_JUDGED_CONTROL: usize = 8;
+/// Time before a frame's render in which a host stall still touches it (the decision before
+/// the render clock starts, the hand-off to the frame log after it).
+pub const STALL_PAD: Duration = Duration::from_millis(10);
+/// Time after a stall in which the control stream's volumes still count as touched by it:
+/// the render thread works off what the stall held up, oldest first, within a few frames.
+pub const CONTROL_STALL_AFTERMATH: Duration = Duration::from_millis(100);
 /// Volumes the probe stream sends after a scenario.
 pub const PROBE_VOLUMES: u64 = 5;
 /// How long the probe stream may take to get a frame rendered.
@@ -195,6 +208,8 @@ pub struct Calibration {
     /// The most accurate frontier point's error (mad-covered).
     pub full_accuracy_error: f64,
     pub frames: usize,
+    /// Host stalls within the measured frames (seconds), left out of the rate.
+    pub host_stalled_s: f64,
 }
 
 /// The most accurate point of the built-in frontier for the default stream preset.
@@ -232,20 +247,28 @@ pub async fn calibrate(cfg: &StressConfig) -> Result<Calibration, StressError> {
     let srv = TestServer::start(sc, cfg.synthetic_cost()).await?;
     let producer = build_producer(cfg, ScalarType::U8).await?;
     let log = FrameLog::start(&srv.handle);
+    let watch = HostWatch::start();
     // Far above what full accuracy renders: the slot always holds a fresh volume.
     let flood = SenderSpec::steady("calibrate", WireFormat::Native, 400.0, cfg.calibrate);
     let cancel = CancellationToken::new();
     let sent = sender::send(flood, producer, srv.addr, cancel).await?;
     let _ = crate::drain(&srv.handle, Duration::from_millis(100), cfg.drain_timeout).await;
     let (frames, _) = log.finish().await;
+    let host = watch.finish();
     srv.stop().await;
     let skip = frames.len() / 4;
     let tail = &frames[skip.min(frames.len())..];
-    let rate = match (tail.first(), tail.last()) {
+    // The rate of the time the host gave the machine: its stalls are not the server's.
+    let (rate, stalled) = match (tail.first(), tail.last()) {
         (Some(a), Some(b)) if tail.len() > 2 && b.at > a.at => {
-            (tail.len() - 1) as f64 / (b.at - a.at).as_secs_f64()
+            let stalled = host.within(a.at, b.at);
+            let given = (b.at - a.at)
+                .saturating_sub(stalled)
+                .as_secs_f64()
+                .max(1e-3);
+            ((tail.len() - 1) as f64 / given, stalled)
         }
-        _ => 0.0,
+        _ => (0.0, Duration::ZERO),
     };
     let mut ft: Vec<f64> = tail.iter().map(|f| f.frame_time_s).collect();
     if rate <= 0.0 {
@@ -260,6 +283,7 @@ pub async fn calibrate(cfg: &StressConfig) -> Result<Calibration, StressError> {
         frame_time_s: percentile(&mut ft, 0.5),
         full_accuracy_error: err,
         frames: frames.len(),
+        host_stalled_s: stalled.as_secs_f64(),
     })
 }
 
@@ -309,6 +333,8 @@ struct Outcome {
     finite_frames: BTreeMap<String, bool>,
     settle_at: Option<Instant>,
     load_s: f64,
+    /// What the host-stall watch saw from the start of the load to the end of the run.
+    host: HostStalls,
 }
 
 fn fault_sequences(rate_hz: f64, load: Duration) -> BTreeSet<u64> {
@@ -497,6 +523,7 @@ async fn execute(cfg: &StressConfig, plan: &Plan) -> Result<Outcome, StressError
         ..Outcome::default()
     };
     let sampler = MemorySampler::start();
+    let host = HostWatch::start();
     let srv = TestServer::start(cfg.server_config(), cfg.synthetic_cost()).await?;
     let h = srv.handle.clone();
     let producer = build_producer(cfg, plan.scalar).await?;
@@ -671,6 +698,7 @@ async fn execute(cfg: &StressConfig, plan: &Plan) -> Result<Outcome, StressError
     out.log_lagged = lagged;
     out.stopped_cleanly = running && srv.stop().await;
     out.rss_peak = sampler.finish();
+    out.host = host.finish();
     out.panics = crate::panics() - panics0;
     Ok(out)
 }
@@ -734,6 +762,25 @@ pub async fn run_scenario(
         .iter()
         .filter(|f| is_subject(&f.stream) && f.at >= settle_at)
         .collect();
+    // What the host's stalls touched (see `super::host`): a frame from the start of its
+    // render, or of its volume's wait when `span_s` is the latency, to its arrival at the log,
+    // and for one inter-arrival period after a stall (the volume it held up arrives late, the
+    // next one on time: that gap is short).
+    let period_of = |stream: &str| {
+        out.logs
+            .iter()
+            .find(|l| l.stream == stream)
+            .map(SendLog::rate_hz)
+            .filter(|r| *r > 0.0)
+            .map_or(0.0, |r| 1.0 / r)
+    };
+    let touched = |f: &FrameRecord, span_s: f64| {
+        let span = Duration::from_secs_f64(span_s.clamp(0.0, 3600.0)) + STALL_PAD;
+        let aftermath = Duration::from_secs_f64(period_of(&f.stream));
+        out.host
+            .touches(f.at.checked_sub(span).unwrap_or(f.at), f.at, aftermath)
+    };
+    r.notes.push(out.host.summary());
     let mut lat: Vec<f64> = after.iter().map(|f| f.latency_s).collect();
     r.latency_p50_s = percentile(&mut lat, 0.5);
     r.latency_p99_s = percentile(&mut lat, 0.99);
@@ -885,20 +932,69 @@ pub async fn run_scenario(
             .collect();
         r.control_latency_p99_s = percentile(&mut cl, 0.99);
         r.control = Some([c.frames(), rec, ren, rej]);
-        let ok = rej == 0
-            && rec == c.clean
-            && ren as f64 >= CONTROL_MIN_RENDERED * rec as f64
-            && r.control_latency_p99_s <= CONTROL_MAX_LATENCY_S;
         r.check(
-            "control stream unaffected",
-            ok,
+            "control stream intact",
+            rej == 0 && rec == c.clean,
             format!(
-                "sent {} at {:.1}/s, received {rec}, rendered {ren} (≥ {:.0} % needed), rejected {rej}, latency p99 {:.1} ms (≤ {:.0} ms)",
+                "sent {} at {:.1}/s, received {rec}, rejected {rej}",
                 c.clean,
-                c.rate_hz(),
+                c.rate_hz()
+            ),
+        );
+        // Timing: each control volume from its writing until it is rendered (its latency) or
+        // replaced by the next one (the latency bound for the last), unless a host stall
+        // touched that.
+        let rendered: BTreeMap<u64, f64> = out
+            .frames
+            .iter()
+            .filter(|f| f.stream == "control")
+            .map(|f| (f.sequence, f.latency_s))
+            .collect();
+        let judged: Vec<Option<f64>> = c
+            .sent
+            .iter()
+            .enumerate()
+            .filter_map(|(i, v)| {
+                let latency = rendered.get(&v.sequence).copied();
+                let until = match (latency, c.sent.get(i + 1)) {
+                    (Some(l), _) => v.at + Duration::from_secs_f64(l.clamp(0.0, 3600.0)),
+                    (None, Some(next)) => next.at,
+                    (None, None) => v.at + Duration::from_secs_f64(CONTROL_MAX_LATENCY_S),
+                };
+                let touched = out.host.touches(
+                    v.at.checked_sub(STALL_PAD).unwrap_or(v.at),
+                    until + STALL_PAD,
+                    CONTROL_STALL_AFTERMATH,
+                );
+                (!touched).then_some(latency)
+            })
+            .collect();
+        let judged_rendered = judged.iter().flatten().count();
+        let mut jl: Vec<f64> = judged.iter().flatten().copied().collect();
+        let judged_p99 = percentile(&mut jl, 0.99);
+        let set_aside = c.sent.len() - judged.len();
+        let verdict = if judged.len() < MIN_JUDGED_CONTROL {
+            Verdict::Inconclusive
+        } else {
+            Verdict::of(
+                judged_rendered as f64 >= CONTROL_MIN_RENDERED * judged.len() as f64
+                    && judged_p99 <= CONTROL_MAX_LATENCY_S,
+            )
+        };
+        r.judge(
+            "control stream unaffected",
+            verdict,
+            format!(
+                "{judged_rendered} of {} control volumes rendered (≥ {:.0} % needed), latency p99 {:.1} ms (≤ {:.0} ms); {set_aside} set aside, touched by host stalls{}",
+                judged.len(),
                 CONTROL_MIN_RENDERED * 100.0,
-                r.control_latency_p99_s * 1e3,
-                CONTROL_MAX_LATENCY_S * 1e3
+                judged_p99 * 1e3,
+                CONTROL_MAX_LATENCY_S * 1e3,
+                if verdict == Verdict::Inconclusive {
+                    format!(" (at least {MIN_JUDGED_CONTROL} untouched needed to judge)")
+                } else {
+                    String::new()
+                }
             ),
         );
     } else {
@@ -921,7 +1017,22 @@ pub async fn run_scenario(
     );
 
     // The scenario's own checks.
-    let met = r.deadline_met.unwrap_or(0.0);
+    // Deadlines, judged on the frames after settling that no host stall touched.
+    let judged: Vec<&FrameRecord> = after
+        .iter()
+        .copied()
+        .filter(|f| !touched(f, f.frame_time_s))
+        .collect();
+    let judged_met = judged
+        .iter()
+        .filter(|f| f.frame_time_s <= f.deadline_s)
+        .count();
+    let set_aside = after.len() - judged.len();
+    let set_aside_missed = after
+        .iter()
+        .filter(|f| f.frame_time_s > f.deadline_s)
+        .count()
+        - (judged.len() - judged_met);
     // Recovery waits for the next volume at least: the bound is the configured time plus
     // RECOVERY_PERIODS inter-arrival periods of the slowest faulted stream.
     let slowest_period = out
@@ -942,14 +1053,26 @@ pub async fn run_scenario(
         | Scenario::EightStreams
         | Scenario::SlowSubscribers
         | Scenario::ManySubscribers => {
-            r.check(
+            let met = judged_met as f64 / judged.len().max(1) as f64;
+            let verdict = if judged.len() < MIN_JUDGED_FRAMES {
+                Verdict::Inconclusive
+            } else {
+                Verdict::of(met >= MIN_DEADLINE_MET)
+            };
+            r.judge(
                 "deadlines met after settling",
-                met >= MIN_DEADLINE_MET,
+                verdict,
                 format!(
-                    "{:.1} % of {d_rendered} frames after {:.1} s met their deadline (≥ {:.0} % needed)",
+                    "{:.1} % of {} frames after {:.1} s met their deadline (≥ {:.0} % needed); {set_aside} set aside, touched by host stalls ({set_aside_missed} of them missed){}",
                     met * 100.0,
+                    judged.len(),
                     cfg.settle.as_secs_f64(),
-                    MIN_DEADLINE_MET * 100.0
+                    MIN_DEADLINE_MET * 100.0,
+                    if verdict == Verdict::Inconclusive {
+                        format!(" (at least {MIN_JUDGED_FRAMES} untouched needed to judge)")
+                    } else {
+                        String::new()
+                    }
                 ),
             );
             let rejected: u64 = r.rejected + r.unattributed_rejects;
@@ -969,14 +1092,30 @@ pub async fn run_scenario(
             ));
         }
         Scenario::Bursts => {
-            r.check(
+            // Latency, judged on the frames whose volume's wait no host stall touched.
+            let mut lat: Vec<f64> = after
+                .iter()
+                .filter(|f| !touched(f, f.latency_s))
+                .map(|f| f.latency_s)
+                .collect();
+            let n = lat.len();
+            let p99 = percentile(&mut lat, 0.99);
+            let verdict = if r.skipped_stale == 0 {
+                Verdict::Failed
+            } else if n < MIN_JUDGED_FRAMES {
+                Verdict::Inconclusive
+            } else {
+                Verdict::of(p99 <= MAX_BURST_LATENCY_S)
+            };
+            r.judge(
                 "bursts are skipped, not queued",
-                r.skipped_stale > 0 && r.latency_p99_s <= MAX_BURST_LATENCY_S,
+                verdict,
                 format!(
-                    "{} stale volumes skipped, latency p99 {:.1} ms (≤ {:.0} ms)",
+                    "{} stale volumes skipped, latency p99 {:.1} ms (≤ {:.0} ms) over {n} frames; {} set aside, touched by host stalls",
                     r.skipped_stale,
-                    r.latency_p99_s * 1e3,
-                    MAX_BURST_LATENCY_S * 1e3
+                    p99 * 1e3,
+                    MAX_BURST_LATENCY_S * 1e3,
+                    after.len() - n
                 ),
             );
         }

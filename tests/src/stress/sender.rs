@@ -101,6 +101,17 @@ pub struct FaultEnd {
     pub at: Instant,
 }
 
+/// One intact volume written completely.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Sent {
+    pub sequence: u64,
+    /// When its last byte was written.
+    pub at: Instant,
+}
+
+/// Intact volumes a [`SendLog`] lists one by one (a bound on its memory); the counts go on.
+pub const MAX_SENT_RECORDS: usize = 100_000;
+
 /// What a sender did.
 #[derive(Debug, Clone, Default)]
 pub struct SendLog {
@@ -123,6 +134,8 @@ pub struct SendLog {
     /// Connections found closed by the server before a write (and replaced).
     pub peer_closes: u32,
     pub fault_ends: Vec<FaultEnd>,
+    /// The first [`MAX_SENT_RECORDS`] intact volumes written, in order.
+    pub sent: Vec<Sent>,
     /// Non-finite voxels sent.
     pub non_finite_voxels: u64,
 }
@@ -327,7 +340,8 @@ pub async fn send(
                 continue;
             }
         }
-        log.last = Some(Instant::now());
+        let written = Instant::now();
+        log.last = Some(written);
         log.bytes += wire.bytes.len() as u64;
         log.non_finite_voxels += non_finite;
         if wire.disconnect
@@ -345,7 +359,15 @@ pub async fn send(
                     at: Instant::now(),
                 });
             }
-            None => log.clean += 1,
+            None => {
+                log.clean += 1;
+                if log.sent.len() < MAX_SENT_RECORDS {
+                    log.sent.push(Sent {
+                        sequence: seq,
+                        at: written,
+                    });
+                }
+            }
         }
     }
     if let Some(mut w) = conn.take() {

@@ -25,12 +25,29 @@ pub async fn calibration() -> &'static Calibration {
         .await
 }
 
+/// Attempts a short scenario gets when host stalls leave a timing check too little to judge.
+pub const MAX_ATTEMPTS: usize = 3;
+
 /// Runs `s` in the short configuration, alone, prints its report and asserts its checks pass.
+/// A failed check fails at once; a scenario whose timing checks were inconclusive (host stalls
+/// touched too much of it, see [`super::host`]) runs again, up to [`MAX_ATTEMPTS`] times.
 pub async fn run(s: Scenario) {
     let _one = one_at_a_time().await;
     let cfg = StressConfig::short();
     let cal = calibration().await;
-    let r = run_scenario(s, &cfg, cal).await.expect("scenario ran");
-    println!("{}", r.text());
-    assert!(r.passed(), "{} failed:\n{}", s.name(), r.text());
+    let mut reports = Vec::new();
+    for attempt in 1..=MAX_ATTEMPTS {
+        let r = run_scenario(s, &cfg, cal).await.expect("scenario ran");
+        println!("attempt {attempt} of {MAX_ATTEMPTS}:\n{}", r.text());
+        assert!(!r.failed(), "{} failed:\n{}", s.name(), r.text());
+        if r.passed() {
+            return;
+        }
+        reports.push(r.text());
+    }
+    panic!(
+        "{}: host stalls left its timing checks inconclusive in all {MAX_ATTEMPTS} attempts:\n{}",
+        s.name(),
+        reports.join("\n")
+    );
 }
