@@ -744,18 +744,16 @@ mod tests {
         log.iter().filter(|f| f.measured <= f.deadline).count() as f64 / log.len() as f64
     }
 
-    /// After a slow spell (another process took the machine) the model predicts the finer
-    /// points too slow; held at a coarse one it learns little about them. The probe measures
-    /// the next finer point instead of waiting for the model, and the controller ends where an
-    /// informed one settles, with few misses on the way.
+    /// After a slow spell (another process took the machine, every slice costing a
+    /// millisecond more) the controller sits at the cheapest point. The spell's frames at the
+    /// finer points it left are remembered, but what the cheapest point measures once the
+    /// spell is over corrects the slope they share: it climbs back one point at a time and
+    /// ends where an informed controller settles, within a few dozen frames, with no misses.
     #[test]
-    fn after_a_slow_spell_probes_climb_back_to_the_points_that_fit() {
+    fn after_a_slow_spell_the_controller_climbs_back_to_the_points_that_fit() {
         let mut ctl = controller(informed());
         let deadline = 0.040;
         let req = request(deadline, 1.0, MethodChoice::Auto);
-        // The spell costs per slice (a competing process slows every pass), so the model's
-        // slope is what it learns wrong; at the cheapest point (few slices) the intercept
-        // absorbs the correction and the slope stays high.
         let run = |ctl: &mut Controller, frames: usize, per_slice_s: f64| {
             let mut log = Vec::new();
             for _ in 0..frames {
@@ -768,26 +766,52 @@ mod tests {
         let slow = run(&mut ctl, 40, 1e-3);
         let cheapest = slow.last().unwrap().0.chosen;
         let log = run(&mut ctl, 600, 0.0);
-        let last = log.last().unwrap().0.clone();
-        assert_ne!(last.chosen, cheapest, "still at the cheapest point");
-        assert!(
-            log.iter().any(|(d, _)| d.reason.starts_with("probe:")),
-            "no probe"
-        );
         // It ends where an informed controller settles: the most accurate point that fits.
         let mut fresh = controller(informed());
         let settled = (0..50).map(|_| fresh.decide(&req)).last().unwrap();
-        assert!(
-            last.error_mad_covered <= settled.error_mad_covered * 1.5,
-            "ends at {} ({}), an informed controller at {} ({})",
-            last.chosen,
-            last.error_mad_covered,
-            settled.chosen,
-            settled.error_mad_covered
-        );
-        // Probes that do not fit are undone and become rarer: few misses in all.
+        let near = |d: &Decision| d.error_mad_covered <= settled.error_mad_covered * 1.5;
+        let back = log
+            .iter()
+            .position(|(d, _)| near(d))
+            .unwrap_or_else(|| panic!("never near {}", settled.chosen));
+        assert!(back <= 60, "near {} after {back} frames", settled.chosen);
+        assert!(log[back..].iter().all(|(d, _)| near(d)));
+        assert_ne!(settled.chosen, cheapest);
         let misses = log.iter().filter(|(_, t)| *t > deadline).count();
-        assert!(misses <= 10, "{misses} misses in 600 frames");
+        assert_eq!(misses, 0, "{misses} misses in 600 frames");
+    }
+
+    /// Where the machine's cost is not of the model's form (here it grows with the square root
+    /// of the slices, as when a cache starts to hold a frame's working set), what the model
+    /// learns at a coarse point (the cheapest, after a slow spell) over-predicts the finer
+    /// ones. Held there while its frames take under half the budget, the controller probes the
+    /// next finer point to measure it, and climbs to points the model alone would not take.
+    #[test]
+    fn a_probe_measures_the_points_the_model_over_predicts() {
+        let mut ctl = controller(informed());
+        let deadline = 0.040;
+        let req = request(deadline, 1.0, MethodChoice::Fixed(Method::Ics));
+        // A slow spell first, so that it starts at the cheapest point.
+        for _ in 0..40 {
+            one_frame(&mut ctl, &req, 1.0, |cost, n| cost + 1e-3 * f64::from(n));
+        }
+        let took = |_: f64, n: u32| 0.002 + 0.0012 * f64::from(n).sqrt();
+        let log: Vec<(Decision, f64)> = (0..600)
+            .map(|_| one_frame(&mut ctl, &req, 1.0, took))
+            .collect();
+        let probes: Vec<&Decision> = log
+            .iter()
+            .map(|(d, _)| d)
+            .filter(|d| d.reason.starts_with("probe:"))
+            .collect();
+        assert!(!probes.is_empty(), "no probe");
+        // Measured, the probed point corrects the model, which then climbs on its own, to
+        // d = 0.35 (23 ms; d = 0.25 takes 27 ms, over the upgrade budget as predicted).
+        let last = &log.last().unwrap().0;
+        assert_eq!(last.chosen.slice_distance, 0.35, "{}", last.reason);
+        assert!(probes.len() <= 3, "{} probes", probes.len());
+        let misses = log.iter().filter(|(_, t)| *t > deadline).count();
+        assert_eq!(misses, 0);
     }
 
     #[test]

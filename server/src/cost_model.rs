@@ -14,12 +14,16 @@ use crate::scene::Settings;
 /// Typical frame-time noise (scheduling, caches) the cost model assumes: 1 ms.
 pub const COST_NOISE_S: f64 = 1e-3;
 
-/// Cost-model prior `[a, b, c]`, from the renderer's CPU path on the 2-core CI VM (`cargo bench
-/// -p renderer --bench render`, 128³ heart at 256², 123 slices, 8.1 M slice-pixels): the unshaded
-/// ray caster took 10.8 ms (b ≈ 1.3 ms per million slice-pixels), ICS at d = 1 40 ms and SCS with
-/// n = 2 93 ms (c ≈ 3.7 ms per million light samples). The model re-fits itself within a few
-/// frames, so another machine only changes the first frames.
-pub const DEFAULT_COST_PRIOR: [f64; 3] = [0.001, 0.0013, 0.0037];
+/// Cost-model prior `[a, b, c]`: the least-squares fit (relative errors) of the renderer's CPU
+/// path on the 2-core CI VM, 2026-12-18: `tradeoff --scenes heart-sharp,heart-soft --methods
+/// raycast,ics,scs --d-values 0.5,0.75,1,1.5,2,3,4 --n-values 0,1,2 --viewport 256 --volume 128
+/// --viewpoints 4 --backend cpu`, 62 settings, with the slices each frame rendered. It predicts
+/// those frames within 8.6 % (median; 20 % at the 90th percentile), where the prior before it
+/// (from an older renderer) was 74 % off. Per million slice-pixels: 0.68 ms per slice,
+/// 1.5 ms per light sample. The model re-fits itself within a few frames, so another machine
+/// only changes the first frames; but what it says of the points a stream has not rendered
+/// lately keeps this prior's shape (see [`CostModel`]).
+pub const DEFAULT_COST_PRIOR: [f64; 3] = [0.006, 0.00068, 0.0015];
 
 /// Light-sample work factor of a method per slice and pixel (see the module comment).
 fn light_factor(s: &Settings) -> f64 {
@@ -53,36 +57,112 @@ pub fn cost_features(s: &Settings, slices: f64, pixels: u64) -> [f64; 3] {
     [1.0, sp, sp * light_factor(s)]
 }
 
-/// Online linear cost model fitted by recursive least squares with exponential forgetting.
+/// Online linear cost model fitted by recursive least squares with directional forgetting.
 ///
-/// The covariance is capped at its prior size so that a long run at one operating point (no
-/// excitation in the other directions) cannot wind it up.
+/// Exponential forgetting discounts everything the model knows at every frame, also what the
+/// frames it sees say nothing about: held at one point, those directions of `[a, b, c]` are
+/// free to wander with the noise, and the predictions for the other points with them (in a slow
+/// spell a held point's time went into `a` alone, and 4× the slices came out cheaper). Here a
+/// frame forgets only the information along its own regressors, where it brings new
+/// information: what the earlier points and the prior said about the rest is kept until a
+/// frame there says otherwise (Kulhavý's directional forgetting, in information form: 3×3).
+/// And more work is never cheaper: `a, b, c` are kept non-negative.
 #[derive(Debug, Clone, Serialize)]
 pub struct CostModel {
-    /// `[a (s), b (s per million slice-pixels), c (s per million light samples)]`. Not
-    /// constrained to be positive (that would bias the least-squares fit); predictions are.
+    /// `[a (s), b (s per million slice-pixels), c (s per million light samples)]`, each ≥ 0.
     pub theta: [f64; 3],
-    p: [[f64; 3]; 3],
-    p_trace_cap: f64,
+    /// Information matrix (inverse covariance) of `theta`.
+    info: [[f64; 3]; 3],
     lambda: f64,
     pub updates: u64,
 }
 
+/// Inverse of a symmetric positive-definite 3×3 matrix (adjugate over determinant); `None`
+/// when it is singular.
+fn inverse3(m: &[[f64; 3]; 3]) -> Option<[[f64; 3]; 3]> {
+    let c = |r: usize, k: usize| {
+        let (r1, r2) = ((r + 1) % 3, (r + 2) % 3);
+        let (k1, k2) = ((k + 1) % 3, (k + 2) % 3);
+        m[r1][k1] * m[r2][k2] - m[r1][k2] * m[r2][k1]
+    };
+    let det = m[0][0] * c(0, 0) + m[0][1] * c(0, 1) + m[0][2] * c(0, 2);
+    if !(det.is_finite() && det.abs() > f64::MIN_POSITIVE) {
+        return None;
+    }
+    // The inverse is the transposed cofactor matrix over the determinant.
+    Some(std::array::from_fn(|i| {
+        std::array::from_fn(|j| c(j, i) / det)
+    }))
+}
+
+/// The non-negative `θ` nearest to `free` in the metric of the information `info`: the
+/// estimate the frames and the prior support best among those where more work never costs less.
+/// Eight active sets of three bounds, each an equality-constrained least-squares step.
+fn project_non_negative(free: [f64; 3], info: &[[f64; 3]; 3]) -> [f64; 3] {
+    if free.iter().all(|&v| v >= 0.0) {
+        return free;
+    }
+    let mut best: Option<(f64, [f64; 3])> = None;
+    for mask in 1u8..8 {
+        // Bounds in `mask` are active (held at 0); the others move to make up for them:
+        // d_F = −R_FF⁻¹·R_FA·d_A with d = θ − free.
+        let active = |i: usize| mask & (1 << i) != 0;
+        let fixed: Vec<usize> = (0..3).filter(|&i| active(i)).collect();
+        let moving: Vec<usize> = (0..3).filter(|&i| !active(i)).collect();
+        let mut d = [0.0; 3];
+        for &i in &fixed {
+            d[i] = -free[i];
+        }
+        let rhs: Vec<f64> = moving
+            .iter()
+            .map(|&i| -fixed.iter().map(|&j| info[i][j] * d[j]).sum::<f64>())
+            .collect();
+        match moving.len() {
+            0 => {}
+            1 => {
+                let i = moving[0];
+                if info[i][i] <= 0.0 {
+                    continue;
+                }
+                d[i] = rhs[0] / info[i][i];
+            }
+            _ => {
+                let (i, j) = (moving[0], moving[1]);
+                let det = info[i][i] * info[j][j] - info[i][j] * info[j][i];
+                if det.abs() <= f64::MIN_POSITIVE {
+                    continue;
+                }
+                d[i] = (info[j][j] * rhs[0] - info[i][j] * rhs[1]) / det;
+                d[j] = (info[i][i] * rhs[1] - info[j][i] * rhs[0]) / det;
+            }
+        }
+        let theta: [f64; 3] = std::array::from_fn(|i| if active(i) { 0.0 } else { free[i] + d[i] });
+        if theta.iter().any(|&v| v < 0.0 || !v.is_finite()) {
+            continue;
+        }
+        let cost: f64 = (0..3)
+            .map(|i| (0..3).map(|j| d[i] * info[i][j] * d[j]).sum::<f64>())
+            .sum();
+        if best.is_none_or(|(c, _)| cost < c) {
+            best = Some((cost, theta));
+        }
+    }
+    best.map_or(free.map(|v| v.max(0.0)), |(_, t)| t)
+}
+
 impl CostModel {
     /// `prior` is the starting guess; its standard deviation is twice its own size, in units
-    /// of [`COST_NOISE_S`] (RLS's covariance is relative to the measurement noise), so a few
+    /// of [`COST_NOISE_S`] (the information is relative to the measurement noise), so a few
     /// frames outweigh it.
     pub fn new(prior: [f64; 3], forgetting: f64) -> Self {
-        let mut p = [[0.0; 3]; 3];
-        for (i, row) in p.iter_mut().enumerate() {
+        let mut info = [[0.0; 3]; 3];
+        for (i, row) in info.iter_mut().enumerate() {
             let s = (2.0 * prior[i]).abs().max(1e-4) / COST_NOISE_S;
-            row[i] = s * s;
+            row[i] = 1.0 / (s * s);
         }
-        let p_trace_cap = p[0][0] + p[1][1] + p[2][2];
         CostModel {
-            theta: prior,
-            p,
-            p_trace_cap,
+            theta: prior.map(|v| v.max(0.0)),
+            info,
             lambda: forgetting.clamp(0.5, 1.0),
             updates: 0,
         }
@@ -94,33 +174,41 @@ impl CostModel {
         t.max(1e-6)
     }
 
-    /// One RLS step with the measured frame time `y` (seconds).
+    /// One update with the measured frame time `y` (seconds).
     pub fn update(&mut self, phi: &[f64; 3], y: f64) {
-        if !(y.is_finite() && y >= 0.0) {
+        if !(y.is_finite() && y >= 0.0 && phi.iter().all(|v| v.is_finite())) {
             return;
         }
-        let p_phi: [f64; 3] = std::array::from_fn(|i| (0..3).map(|j| self.p[i][j] * phi[j]).sum());
-        let denom = self.lambda + (0..3).map(|i| phi[i] * p_phi[i]).sum::<f64>();
-        if !(denom.is_finite() && denom > 0.0) {
-            return;
-        }
-        let k: [f64; 3] = std::array::from_fn(|i| p_phi[i] / denom);
-        let err = y - (0..3).map(|i| self.theta[i] * phi[i]).sum::<f64>();
-        for (t, ki) in self.theta.iter_mut().zip(&k) {
-            *t += ki * err;
-        }
-        // P = (P − k·(Pφ)ᵀ) / λ   (P symmetric, so φᵀP = (Pφ)ᵀ)
-        for (row, ki) in self.p.iter_mut().zip(&k) {
-            for (pij, pj) in row.iter_mut().zip(&p_phi) {
-                *pij = (*pij - ki * pj) / self.lambda;
+        let r_phi: [f64; 3] =
+            std::array::from_fn(|i| (0..3).map(|j| self.info[i][j] * phi[j]).sum());
+        let s: f64 = (0..3).map(|i| phi[i] * r_phi[i]).sum();
+        let mut info = self.info;
+        if s.is_finite() && s > 0.0 {
+            // Forget only along φ: vᵀ·R·v is kept for every v with vᵀ·R·φ = 0.
+            let f = (1.0 - self.lambda) / s;
+            for (i, row) in info.iter_mut().enumerate() {
+                for (j, v) in row.iter_mut().enumerate() {
+                    *v -= f * r_phi[i] * r_phi[j];
+                }
             }
         }
-        let tr = self.p[0][0] + self.p[1][1] + self.p[2][2];
-        if tr > self.p_trace_cap {
-            let s = self.p_trace_cap / tr;
-            self.p.iter_mut().flatten().for_each(|v| *v *= s);
+        for (i, row) in info.iter_mut().enumerate() {
+            for (j, v) in row.iter_mut().enumerate() {
+                *v += phi[i] * phi[j];
+            }
         }
-        self.updates += 1;
+        let Some(cov) = inverse3(&info) else {
+            return;
+        };
+        let err = y - (0..3).map(|i| self.theta[i] * phi[i]).sum::<f64>();
+        let gain: [f64; 3] = std::array::from_fn(|i| (0..3).map(|j| cov[i][j] * phi[j]).sum());
+        let free: [f64; 3] = std::array::from_fn(|i| self.theta[i] + gain[i] * err);
+        let theta = project_non_negative(free, &info);
+        if theta.iter().all(|v| v.is_finite()) {
+            self.theta = theta;
+            self.info = info;
+            self.updates += 1;
+        }
     }
 }
 
@@ -168,6 +256,38 @@ mod tests {
     }
 
     #[test]
+    fn projection_keeps_what_the_information_is_sure_of() {
+        // Sure of a + b (the frames' direction), unsure of each alone: a negative b is made
+        // up for by a, keeping a + b.
+        let info = [[100.0, 99.0, 0.0], [99.0, 100.0, 0.0], [0.0, 0.0, 1.0]];
+        let t = project_non_negative([3.0, -1.0, 0.5], &info);
+        assert_eq!(t[1], 0.0);
+        assert!((t[0] + t[1] - 2.0).abs() < 0.05, "{t:?}");
+        assert_eq!(t[2], 0.5);
+        // Already non-negative: unchanged.
+        assert_eq!(
+            project_non_negative([1.0, 0.0, 2.0], &info),
+            [1.0, 0.0, 2.0]
+        );
+        // Everything negative: all bounds active.
+        assert_eq!(project_non_negative([-1.0, -1.0, -1.0], &info), [0.0; 3]);
+    }
+
+    #[test]
+    fn inverse3_inverts_and_refuses_singular_matrices() {
+        let m = [[4.0, 1.0, 0.5], [1.0, 3.0, 0.25], [0.5, 0.25, 2.0]];
+        let inv = inverse3(&m).unwrap();
+        for (i, row) in m.iter().enumerate() {
+            for j in 0..3 {
+                let v: f64 = row.iter().zip(&inv).map(|(a, r)| a * r[j]).sum();
+                let want = if i == j { 1.0 } else { 0.0 };
+                assert!((v - want).abs() < 1e-12, "{i},{j}: {v}");
+            }
+        }
+        assert!(inverse3(&[[1.0, 2.0, 3.0], [2.0, 4.0, 6.0], [1.0, 0.0, 1.0]]).is_none());
+    }
+
+    #[test]
     fn light_factor_counts_tissue_samples_per_slab() {
         let s = |method, subsamples| Settings {
             method,
@@ -180,5 +300,70 @@ mod tests {
         assert_eq!(k(s(Method::Scs, 2)), 3.0);
         assert_eq!(k(s(Method::PiScs, 2)), 3.25);
         assert_eq!(diagonal_slices([3, 4, 12], 1.0), 13.0);
+    }
+
+    /// A long run that moves between four points, each held 150 frames (where the model sees
+    /// one direction of its three only), from a prior whose split of the time is wrong, through
+    /// a slow spell that slows every frame by a third and back, with ±5 % noise. What it
+    /// predicts for other points stays sensible: never cheaper with more slices or more light
+    /// samples, and within a third of the truth for 4× the slices. (Exponential forgetting put
+    /// the whole spell into `a` and predicted 4× the slices cheaper.)
+    #[test]
+    fn held_at_few_points_the_model_stays_sensible_elsewhere() {
+        let truth = [0.006, 0.0007, 0.0015];
+        let at = |slices: f64, k: f64| {
+            let sp = slices * 65536.0 * 1e-6;
+            [1.0, sp, sp * k]
+        };
+        let true_t = |phi: &[f64; 3]| (0..3).map(|i| truth[i] * phi[i]).sum::<f64>();
+        let mut m = CostModel::new([0.001, 0.0013, 0.0037], 0.85);
+        let mut x = 11u64;
+        for frame in 0..3000 {
+            x = x
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            let noise = ((x >> 33) as f64 / (1u64 << 31) as f64 - 1.0) * 0.05;
+            let spell = if (1000..1400).contains(&frame) {
+                1.33
+            } else {
+                1.0
+            };
+            // The controller moves between four points, 150 frames at each.
+            let held = match (frame / 150) % 4 {
+                0 => at(200.0, 1.0),
+                1 => at(100.0, 2.0),
+                2 => at(150.0, 1.0),
+                _ => at(50.0, 3.0),
+            };
+            m.update(&held, true_t(&held) * spell * (1.0 + noise));
+            if frame % 50 == 49 {
+                // More slices, more light samples: never predicted cheaper.
+                for (s0, k0, s1, k1) in [
+                    (150.0, 1.0, 600.0, 1.0),
+                    (75.0, 1.0, 75.0, 3.0),
+                    (38.0, 1.0, 150.0, 1.0),
+                    (75.0, 3.0, 150.0, 3.0),
+                    (75.0, 0.0, 75.0, 1.0),
+                ] {
+                    let (p0, p1) = (m.predict(&at(s0, k0)), m.predict(&at(s1, k1)));
+                    assert!(
+                        p1 >= p0,
+                        "frame {frame}: {s1} slices × {k1} predicted {p1} < {s0} × {k0} {p0}; θ {:?}",
+                        m.theta
+                    );
+                }
+            }
+        }
+        for (slices, k) in [(600.0, 1.0), (75.0, 3.0), (38.0, 1.0)] {
+            let phi = at(slices, k);
+            let e = (m.predict(&phi) - true_t(&phi)).abs() / true_t(&phi);
+            assert!(
+                e < 0.33,
+                "{slices} slices × {k}: predicted {:.1} ms, truth {:.1} ms; θ {:?}",
+                m.predict(&phi) * 1e3,
+                true_t(&phi) * 1e3,
+                m.theta
+            );
+        }
     }
 }
