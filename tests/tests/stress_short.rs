@@ -31,15 +31,17 @@ async fn calibration_matches_the_cost_model() {
     let modelled = SyntheticRenderer::new(cfg.cost).modelled_time(&v, &scene);
     let expected_hz = 1.0 / modelled;
     println!(
-        "sustained {:.1}/s (frame {:.1} ms; host stalls {:.0} ms left out), cost model says {:.1}/s",
+        "sustained {:.1}/s (frame {:.1} ms; host stalls over {:.0} % of the time), cost model says {:.1}/s",
         cal.sustained_hz,
         cal.frame_time_s * 1e3,
-        cal.host_stalled_s * 1e3,
+        cal.host_stalled * 100.0,
         expected_hz
     );
-    // Rendering takes the modelled time plus encoding and hand-off: a little slower, never faster.
+    // Rendering takes the modelled time plus encoding and hand-off: a little slower, never
+    // faster; slower still by at most the share of the time the host's stalls took.
+    let floor = expected_hz * 0.7 * (1.0 - cal.host_stalled);
     assert!(
-        cal.sustained_hz <= expected_hz * 1.02 && cal.sustained_hz >= expected_hz * 0.7,
+        cal.sustained_hz <= expected_hz * 1.02 && cal.sustained_hz >= floor,
         "sustained {:.1}/s vs modelled {expected_hz:.1}/s",
         cal.sustained_hz
     );

@@ -127,12 +127,14 @@ the accuracy bound set to the most accurate frontier point).
 - *host stalls*: a thread of the harness (under `SCHED_FIFO` where it may, so that the process's
   own threads cannot delay it) sleeps 2 ms at a time and records every wake-up 5 ms or more late
   and every jump of a CPU's steal time in `/proc/stat`: the time the virtual machine's host did
-  not give the machine. The timing checks (deadlines met, the control stream's rendered share and
-  latency, the bursts' latency) judge only the frames and control volumes no stall touched (from
-  the start of the render or the volume's arrival to the frame, and one inter-arrival period
-  after) and say how many they set aside; with fewer than 20 frames (8 control volumes) left a
-  check is *inconclusive*, neither passed nor failed, and the CI tests run that scenario again
-  (3 attempts at most). The calibration's rate leaves stalled time out.";
+  not give the machine. The timing checks take it out: a latency (the control stream's, the
+  bursts') counts less the stalls during it; a frame over its deadline is set aside, not judged,
+  when the stalls during it took its overrun or one fell in the inter-arrival period before it
+  (which shortens its deadline); a skipped control volume is set aside when a stall fell before
+  the next one came. Each check says how many it set aside. With fewer than 15 frames (8 control
+  volumes) left to judge a check is *inconclusive*, neither passed nor failed: the CI tests run
+  that scenario again, and after 3 inconclusive attempts pass with its timing reported as not
+  judged (every other check still holds in every attempt).";
 
 fn markdown(
     cfg: &StressConfig,

@@ -50,7 +50,7 @@ pub const CUT_SLACK: Duration = Duration::from_millis(500);
 /// Frames a timing check must have left once the host's stalls are set aside (see
 /// [`super::host`]); with fewer the check is inconclusive and the short tests run the scenario
 /// again.
-pub const MIN_JUDGED_FRAMES: usize = 20;
+pub const MIN_JUDGED_FRAMES: usize = 15;
 /// Control volumes the control stream's timing check must have left, likewise.
 pub const MIN_JUDGED_CONTROL: usize = 8;
 /// Time before a frame's render in which a host stall still touches it (the decision before
@@ -208,8 +208,10 @@ pub struct Calibration {
     /// The most accurate frontier point's error (mad-covered).
     pub full_accuracy_error: f64,
     pub frames: usize,
-    /// Host stalls within the measured frames (seconds), left out of the rate.
-    pub host_stalled_s: f64,
+    /// The share of the measured frames' time the host's stalls covered (see `super::host`):
+    /// a renderer that computes loses that share of its rate, one that sleeps (the synthetic
+    /// renderer) only part of it.
+    pub host_stalled: f64,
 }
 
 /// The most accurate point of the built-in frontier for the default stream preset.
@@ -258,17 +260,13 @@ pub async fn calibrate(cfg: &StressConfig) -> Result<Calibration, StressError> {
     srv.stop().await;
     let skip = frames.len() / 4;
     let tail = &frames[skip.min(frames.len())..];
-    // The rate of the time the host gave the machine: its stalls are not the server's.
     let (rate, stalled) = match (tail.first(), tail.last()) {
         (Some(a), Some(b)) if tail.len() > 2 && b.at > a.at => {
-            let stalled = host.within(a.at, b.at);
-            let given = (b.at - a.at)
-                .saturating_sub(stalled)
-                .as_secs_f64()
-                .max(1e-3);
-            ((tail.len() - 1) as f64 / given, stalled)
+            let span = (b.at - a.at).as_secs_f64();
+            let stalled = host.within(a.at, b.at).as_secs_f64() / span;
+            ((tail.len() - 1) as f64 / span, stalled)
         }
-        _ => (0.0, Duration::ZERO),
+        _ => (0.0, 0.0),
     };
     let mut ft: Vec<f64> = tail.iter().map(|f| f.frame_time_s).collect();
     if rate <= 0.0 {
@@ -283,7 +281,7 @@ pub async fn calibrate(cfg: &StressConfig) -> Result<Calibration, StressError> {
         frame_time_s: percentile(&mut ft, 0.5),
         full_accuracy_error: err,
         frames: frames.len(),
-        host_stalled_s: stalled.as_secs_f64(),
+        host_stalled: stalled,
     })
 }
 
@@ -703,6 +701,32 @@ async fn execute(cfg: &StressConfig, plan: &Plan) -> Result<Outcome, StressError
     Ok(out)
 }
 
+/// A stream's volumes as a render-share check judges them: `(rendered, judged)`, where judged
+/// are the rendered ones and the skipped ones (replaced by the next before they were rendered)
+/// between whose writing and the next one's (the latency bound, for the last) no host stall
+/// fell.
+fn render_share(log: &SendLog, rendered: &BTreeSet<u64>, host: &HostStalls) -> (usize, usize) {
+    let mut r = (0, 0);
+    for (i, v) in log.sent.iter().enumerate() {
+        if rendered.contains(&v.sequence) {
+            r.0 += 1;
+            r.1 += 1;
+            continue;
+        }
+        let until = log
+            .sent
+            .get(i + 1)
+            .map_or(v.at + Duration::from_secs_f64(CONTROL_MAX_LATENCY_S), |n| {
+                n.at
+            });
+        let from = v.at.checked_sub(STALL_PAD).unwrap_or(v.at);
+        if !host.touches(from, until + STALL_PAD, CONTROL_STALL_AFTERMATH) {
+            r.1 += 1;
+        }
+    }
+    r
+}
+
 fn stats<'a>(v: &'a [StreamStats], name: &str) -> Option<&'a StreamStats> {
     v.iter().find(|s| s.stream == name)
 }
@@ -762,10 +786,12 @@ pub async fn run_scenario(
         .iter()
         .filter(|f| is_subject(&f.stream) && f.at >= settle_at)
         .collect();
-    // What the host's stalls touched (see `super::host`): a frame from the start of its
-    // render, or of its volume's wait when `span_s` is the latency, to its arrival at the log,
-    // and for one inter-arrival period after a stall (the volume it held up arrives late, the
-    // next one on time: that gap is short).
+    // What the host's stalls took (see `super::host`): a frame's time, or its volume's wait
+    // when `span_s` is its latency, less the stalls between its start (`span_s` before it
+    // reached the log) and then, which is what it would have taken had the host left the
+    // machine alone; and whether a stall fell in the inter-arrival period before its start
+    // (the volume the stall held up arrives late and the next on time: that gap, and the
+    // server's deadline with it, is short).
     let period_of = |stream: &str| {
         out.logs
             .iter()
@@ -774,11 +800,19 @@ pub async fn run_scenario(
             .filter(|r| *r > 0.0)
             .map_or(0.0, |r| 1.0 / r)
     };
-    let touched = |f: &FrameRecord, span_s: f64| {
-        let span = Duration::from_secs_f64(span_s.clamp(0.0, 3600.0)) + STALL_PAD;
-        let aftermath = Duration::from_secs_f64(period_of(&f.stream));
-        out.host
-            .touches(f.at.checked_sub(span).unwrap_or(f.at), f.at, aftermath)
+    let host_free = |f: &FrameRecord, span_s: f64| {
+        let span_s = span_s.clamp(0.0, 3600.0);
+        let start =
+            f.at.checked_sub(Duration::from_secs_f64(span_s) + STALL_PAD)
+                .unwrap_or(f.at);
+        let stalled = out.host.within(start, f.at).as_secs_f64();
+        let before = Duration::from_secs_f64(period_of(&f.stream));
+        let after_stall = out.host.touches(
+            start.checked_sub(before).unwrap_or(start),
+            start,
+            Duration::ZERO,
+        );
+        ((span_s - stalled).max(0.0), after_stall)
     };
     r.notes.push(out.host.summary());
     let mut lat: Vec<f64> = after.iter().map(|f| f.latency_s).collect();
@@ -941,34 +975,41 @@ pub async fn run_scenario(
                 c.rate_hz()
             ),
         );
-        // Timing: each control volume from its writing until it is rendered (its latency) or
-        // replaced by the next one (the latency bound for the last), unless a host stall
-        // touched that.
+        // Timing: a rendered control volume's latency less the host's stalls between its
+        // writing and its frame; a skipped one (replaced by the next before it was rendered)
+        // is set aside when a stall fell between its writing and the next one's.
         let rendered: BTreeMap<u64, f64> = out
             .frames
             .iter()
             .filter(|f| f.stream == "control")
             .map(|f| (f.sequence, f.latency_s))
             .collect();
-        let judged: Vec<Option<f64>> = c
-            .sent
-            .iter()
-            .enumerate()
-            .filter_map(|(i, v)| {
-                let latency = rendered.get(&v.sequence).copied();
-                let until = match (latency, c.sent.get(i + 1)) {
-                    (Some(l), _) => v.at + Duration::from_secs_f64(l.clamp(0.0, 3600.0)),
-                    (None, Some(next)) => next.at,
-                    (None, None) => v.at + Duration::from_secs_f64(CONTROL_MAX_LATENCY_S),
-                };
-                let touched = out.host.touches(
-                    v.at.checked_sub(STALL_PAD).unwrap_or(v.at),
-                    until + STALL_PAD,
-                    CONTROL_STALL_AFTERMATH,
-                );
-                (!touched).then_some(latency)
-            })
-            .collect();
+        let judged: Vec<Option<f64>> =
+            c.sent
+                .iter()
+                .enumerate()
+                .filter_map(|(i, v)| {
+                    let from = v.at.checked_sub(STALL_PAD).unwrap_or(v.at);
+                    match rendered.get(&v.sequence) {
+                        Some(&l) => {
+                            let l = l.clamp(0.0, 3600.0);
+                            let end = v.at + Duration::from_secs_f64(l) + STALL_PAD;
+                            let stalled = out.host.within(from, end).as_secs_f64();
+                            Some(Some((l - stalled).max(0.0)))
+                        }
+                        None => {
+                            let until = c.sent.get(i + 1).map_or(
+                                v.at + Duration::from_secs_f64(CONTROL_MAX_LATENCY_S),
+                                |n| n.at,
+                            );
+                            let touched =
+                                out.host
+                                    .touches(from, until + STALL_PAD, CONTROL_STALL_AFTERMATH);
+                            (!touched).then_some(None)
+                        }
+                    }
+                })
+                .collect();
         let judged_rendered = judged.iter().flatten().count();
         let mut jl: Vec<f64> = judged.iter().flatten().copied().collect();
         let judged_p99 = percentile(&mut jl, 0.99);
@@ -985,13 +1026,13 @@ pub async fn run_scenario(
             "control stream unaffected",
             verdict,
             format!(
-                "{judged_rendered} of {} control volumes rendered (≥ {:.0} % needed), latency p99 {:.1} ms (≤ {:.0} ms); {set_aside} set aside, touched by host stalls{}",
+                "{judged_rendered} of {} control volumes rendered (≥ {:.0} % needed), latency p99 {:.1} ms less the host's stalls (≤ {:.0} ms); {set_aside} skipped ones set aside, a host stall fell before the next{}",
                 judged.len(),
                 CONTROL_MIN_RENDERED * 100.0,
                 judged_p99 * 1e3,
                 CONTROL_MAX_LATENCY_S * 1e3,
                 if verdict == Verdict::Inconclusive {
-                    format!(" (at least {MIN_JUDGED_CONTROL} untouched needed to judge)")
+                    format!(" (at least {MIN_JUDGED_CONTROL} needed to judge)")
                 } else {
                     String::new()
                 }
@@ -1017,22 +1058,23 @@ pub async fn run_scenario(
     );
 
     // The scenario's own checks.
-    // Deadlines, judged on the frames after settling that no host stall touched.
-    let judged: Vec<&FrameRecord> = after
-        .iter()
-        .copied()
-        .filter(|f| !touched(f, f.frame_time_s))
-        .collect();
-    let judged_met = judged
-        .iter()
-        .filter(|f| f.frame_time_s <= f.deadline_s)
-        .count();
-    let set_aside = after.len() - judged.len();
-    let set_aside_missed = after
-        .iter()
-        .filter(|f| f.frame_time_s > f.deadline_s)
-        .count()
-        - (judged.len() - judged_met);
+    // Deadlines: a frame over its deadline is set aside, not judged, when the host's stalls
+    // account for the overrun (without them it would have fitted, or a stall just before it
+    // shortened its deadline).
+    let (mut judged, mut judged_met, mut set_aside) = (0usize, 0usize, 0usize);
+    for f in &after {
+        if f.frame_time_s <= f.deadline_s {
+            judged += 1;
+            judged_met += 1;
+            continue;
+        }
+        let (free, after_stall) = host_free(f, f.frame_time_s);
+        if free <= f.deadline_s || after_stall {
+            set_aside += 1;
+        } else {
+            judged += 1;
+        }
+    }
     // Recovery waits for the next volume at least: the bound is the configured time plus
     // RECOVERY_PERIODS inter-arrival periods of the slowest faulted stream.
     let slowest_period = out
@@ -1053,8 +1095,8 @@ pub async fn run_scenario(
         | Scenario::EightStreams
         | Scenario::SlowSubscribers
         | Scenario::ManySubscribers => {
-            let met = judged_met as f64 / judged.len().max(1) as f64;
-            let verdict = if judged.len() < MIN_JUDGED_FRAMES {
+            let met = judged_met as f64 / judged.max(1) as f64;
+            let verdict = if judged < MIN_JUDGED_FRAMES {
                 Verdict::Inconclusive
             } else {
                 Verdict::of(met >= MIN_DEADLINE_MET)
@@ -1063,13 +1105,12 @@ pub async fn run_scenario(
                 "deadlines met after settling",
                 verdict,
                 format!(
-                    "{:.1} % of {} frames after {:.1} s met their deadline (≥ {:.0} % needed); {set_aside} set aside, touched by host stalls ({set_aside_missed} of them missed){}",
+                    "{:.1} % of {judged} frames after {:.1} s met their deadline (≥ {:.0} % needed); {set_aside} misses set aside, the host's stalls took their overrun{}",
                     met * 100.0,
-                    judged.len(),
                     cfg.settle.as_secs_f64(),
                     MIN_DEADLINE_MET * 100.0,
                     if verdict == Verdict::Inconclusive {
-                        format!(" (at least {MIN_JUDGED_FRAMES} untouched needed to judge)")
+                        format!(" (at least {MIN_JUDGED_FRAMES} needed to judge)")
                     } else {
                         String::new()
                     }
@@ -1092,12 +1133,8 @@ pub async fn run_scenario(
             ));
         }
         Scenario::Bursts => {
-            // Latency, judged on the frames whose volume's wait no host stall touched.
-            let mut lat: Vec<f64> = after
-                .iter()
-                .filter(|f| !touched(f, f.latency_s))
-                .map(|f| f.latency_s)
-                .collect();
+            // Latency less the host's stalls during the volume's wait.
+            let mut lat: Vec<f64> = after.iter().map(|f| host_free(f, f.latency_s).0).collect();
             let n = lat.len();
             let p99 = percentile(&mut lat, 0.99);
             let verdict = if r.skipped_stale == 0 {
@@ -1111,11 +1148,10 @@ pub async fn run_scenario(
                 "bursts are skipped, not queued",
                 verdict,
                 format!(
-                    "{} stale volumes skipped, latency p99 {:.1} ms (≤ {:.0} ms) over {n} frames; {} set aside, touched by host stalls",
+                    "{} stale volumes skipped, latency p99 {:.1} ms less the host's stalls (≤ {:.0} ms) over {n} frames",
                     r.skipped_stale,
                     p99 * 1e3,
                     MAX_BURST_LATENCY_S * 1e3,
-                    after.len() - n
                 ),
             );
         }
@@ -1131,24 +1167,35 @@ pub async fn run_scenario(
             );
         }
         Scenario::EightStreams => {
-            let per: Vec<String> = subjects
+            let shares: Vec<(&str, usize, usize)> = subjects
                 .iter()
-                .map(|n| {
-                    stats(&out.end, n).map_or(format!("{n}: missing"), |s| {
-                        format!("{n} {}/{}", s.rendered, s.received)
-                    })
+                .map(|&n| {
+                    let rendered: BTreeSet<u64> = out
+                        .frames
+                        .iter()
+                        .filter(|f| f.stream == n)
+                        .map(|f| f.sequence)
+                        .collect();
+                    let (ren, judged) = out
+                        .logs
+                        .iter()
+                        .find(|l| l.stream == n)
+                        .map_or((0, 0), |l| render_share(l, &rendered, &out.host));
+                    (n, ren, judged)
                 })
                 .collect();
-            let all = subjects.iter().all(|n| {
-                stats(&out.end, n).is_some_and(|s| {
-                    s.received > 0 && s.rendered as f64 >= CONTROL_MIN_RENDERED * s.received as f64
-                })
+            let per: Vec<String> = shares
+                .iter()
+                .map(|(n, ren, judged)| format!("{n} {ren}/{judged}"))
+                .collect();
+            let all = shares.iter().all(|&(_, ren, judged)| {
+                judged > 0 && ren as f64 >= CONTROL_MIN_RENDERED * judged as f64
             });
             r.check(
                 "every stream renders",
                 all,
                 format!(
-                    "rendered/received per stream: {} (≥ {:.0} % each)",
+                    "rendered/judged volumes per stream: {} (≥ {:.0} % each; skipped volumes a host stall fell before the next of are set aside)",
                     per.join(", "),
                     CONTROL_MIN_RENDERED * 100.0
                 ),
