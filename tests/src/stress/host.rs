@@ -99,18 +99,14 @@ impl HostStalls {
     fn covered(&self, spans: impl Iterator<Item = (Instant, Instant)>) -> Duration {
         let mut total = Duration::ZERO;
         let mut cover: Option<(Instant, Instant)> = None;
-        for s in spans.map(|(start, end)| Stall {
-            start,
-            end,
-            source: StallSource::Wakeup,
-        }) {
+        for (start, end) in spans {
             cover = match cover {
-                Some((a, b)) if s.start <= b => Some((a, b.max(s.end))),
+                Some((a, b)) if start <= b => Some((a, b.max(end))),
                 Some((a, b)) => {
                     total += b - a;
-                    Some((s.start, s.end))
+                    Some((start, end))
                 }
-                None => Some((s.start, s.end)),
+                None => Some((start, end)),
             };
         }
         if let Some((a, b)) = cover {

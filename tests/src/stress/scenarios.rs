@@ -701,30 +701,49 @@ async fn execute(cfg: &StressConfig, plan: &Plan) -> Result<Outcome, StressError
     Ok(out)
 }
 
-/// A stream's volumes as a render-share check judges them: `(rendered, judged)`, where judged
-/// are the rendered ones and the skipped ones (replaced by the next before they were rendered)
-/// between whose writing and the next one's (the latency bound, for the last) no host stall
-/// fell.
-fn render_share(log: &SendLog, rendered: &BTreeSet<u64>, host: &HostStalls) -> (usize, usize) {
-    let mut r = (0, 0);
-    for (i, v) in log.sent.iter().enumerate() {
-        if rendered.contains(&v.sequence) {
-            r.0 += 1;
-            r.1 += 1;
-            continue;
-        }
-        let until = log
-            .sent
-            .get(i + 1)
-            .map_or(v.at + Duration::from_secs_f64(CONTROL_MAX_LATENCY_S), |n| {
-                n.at
-            });
-        let from = v.at.checked_sub(STALL_PAD).unwrap_or(v.at);
-        if !host.touches(from, until + STALL_PAD, CONTROL_STALL_AFTERMATH) {
-            r.1 += 1;
-        }
-    }
-    r
+/// A stream's intact volumes as its timing checks judge them, given the latency of each one
+/// rendered (by sequence): a rendered volume with its latency less the host's stalls between
+/// its writing and its frame (`Some`), a skipped one (replaced by the next before it was
+/// rendered) as `None` — unless a host stall fell between its writing and the next one's
+/// (the latency bound, for the last), which sets it aside.
+fn judged_volumes(
+    log: &SendLog,
+    rendered: &BTreeMap<u64, f64>,
+    host: &HostStalls,
+) -> Vec<Option<f64>> {
+    log.sent
+        .iter()
+        .enumerate()
+        .filter_map(|(i, v)| {
+            let from = v.at.checked_sub(STALL_PAD).unwrap_or(v.at);
+            match rendered.get(&v.sequence) {
+                Some(&l) => {
+                    let l = l.clamp(0.0, 3600.0);
+                    let end = v.at + Duration::from_secs_f64(l) + STALL_PAD;
+                    Some(Some((l - host.within(from, end).as_secs_f64()).max(0.0)))
+                }
+                None => {
+                    let until = log
+                        .sent
+                        .get(i + 1)
+                        .map_or(v.at + Duration::from_secs_f64(CONTROL_MAX_LATENCY_S), |n| {
+                            n.at
+                        });
+                    let touched = host.touches(from, until + STALL_PAD, CONTROL_STALL_AFTERMATH);
+                    (!touched).then_some(None)
+                }
+            }
+        })
+        .collect()
+}
+
+/// The latency of each frame of `stream` in the frame log, by sequence.
+fn latencies(frames: &[FrameRecord], stream: &str) -> BTreeMap<u64, f64> {
+    frames
+        .iter()
+        .filter(|f| f.stream == stream)
+        .map(|f| (f.sequence, f.latency_s))
+        .collect()
 }
 
 fn stats<'a>(v: &'a [StreamStats], name: &str) -> Option<&'a StreamStats> {
@@ -975,41 +994,8 @@ pub async fn run_scenario(
                 c.rate_hz()
             ),
         );
-        // Timing: a rendered control volume's latency less the host's stalls between its
-        // writing and its frame; a skipped one (replaced by the next before it was rendered)
-        // is set aside when a stall fell between its writing and the next one's.
-        let rendered: BTreeMap<u64, f64> = out
-            .frames
-            .iter()
-            .filter(|f| f.stream == "control")
-            .map(|f| (f.sequence, f.latency_s))
-            .collect();
-        let judged: Vec<Option<f64>> =
-            c.sent
-                .iter()
-                .enumerate()
-                .filter_map(|(i, v)| {
-                    let from = v.at.checked_sub(STALL_PAD).unwrap_or(v.at);
-                    match rendered.get(&v.sequence) {
-                        Some(&l) => {
-                            let l = l.clamp(0.0, 3600.0);
-                            let end = v.at + Duration::from_secs_f64(l) + STALL_PAD;
-                            let stalled = out.host.within(from, end).as_secs_f64();
-                            Some(Some((l - stalled).max(0.0)))
-                        }
-                        None => {
-                            let until = c.sent.get(i + 1).map_or(
-                                v.at + Duration::from_secs_f64(CONTROL_MAX_LATENCY_S),
-                                |n| n.at,
-                            );
-                            let touched =
-                                out.host
-                                    .touches(from, until + STALL_PAD, CONTROL_STALL_AFTERMATH);
-                            (!touched).then_some(None)
-                        }
-                    }
-                })
-                .collect();
+        // Timing, with the host's stalls taken out (see `judged_volumes`).
+        let judged = judged_volumes(c, &latencies(&out.frames, "control"), &out.host);
         let judged_rendered = judged.iter().flatten().count();
         let mut jl: Vec<f64> = judged.iter().flatten().copied().collect();
         let judged_p99 = percentile(&mut jl, 0.99);
@@ -1170,18 +1156,14 @@ pub async fn run_scenario(
             let shares: Vec<(&str, usize, usize)> = subjects
                 .iter()
                 .map(|&n| {
-                    let rendered: BTreeSet<u64> = out
-                        .frames
-                        .iter()
-                        .filter(|f| f.stream == n)
-                        .map(|f| f.sequence)
-                        .collect();
-                    let (ren, judged) = out
+                    let judged = out
                         .logs
                         .iter()
                         .find(|l| l.stream == n)
-                        .map_or((0, 0), |l| render_share(l, &rendered, &out.host));
-                    (n, ren, judged)
+                        .map_or_else(Vec::new, |l| {
+                            judged_volumes(l, &latencies(&out.frames, n), &out.host)
+                        });
+                    (n, judged.iter().flatten().count(), judged.len())
                 })
                 .collect();
             let per: Vec<String> = shares
