@@ -192,7 +192,6 @@ fn row<T: Voxel, const PI: bool, const FTB: bool, const PERSP: bool>(
     let inv_n1 = 1.0 / (n + 1) as f32;
     let (ka, kd) = (ctx.ka, ctx.kd);
     let rad = ctx.lights[0].rad;
-    let to_pi = ctx.to_pi;
     let cls = &ctx.cls;
     let Scratch {
         eye: chunks,
@@ -347,19 +346,10 @@ fn row<T: Voxel, const PI: bool, const FTB: bool, const PERSP: bool>(
                     };
                     let b = nxt.unwrap_or(a);
                     cur = nxt;
-                    // A segment with an end in a segment-free brick (NaN), or whose scalar
-                    // range is transparent under the TF, integrates to 0.
-                    if a.is_nan()
-                        || b.is_nan()
-                        || !ctx.tf.any_opaque(
-                            f64::from(a.min(b) * ctx.to_unit),
-                            f64::from(a.max(b) * ctx.to_unit),
-                        )
-                    {
+                    let Some((xf, xb)) = ctx.pi_segment(a, b) else {
                         continue;
-                    }
-                    let (sf, sb) = if FTB { (a, b) } else { (b, a) };
-                    let e = preintegrated(pt, sf * to_pi, sb * to_pi);
+                    };
+                    let e = preintegrated(pt, xf, xb);
                     ([e[0], e[1], e[2]], 1.0 - exp_neg(e[3]))
                 } else {
                     let ch = &chunks[i];

@@ -4,6 +4,7 @@
 //! pass runs them on its own buffers; an RGB buffer runs the gather per channel plane and the
 //! attenuation with the light's extinction per channel.
 
+use super::classify::CHUNK_LEN;
 use super::classify::{CHUNK, Line};
 use super::sampler::{Voxel, span};
 use super::tables::{exp_neg, preintegrated, preintegrated_light};
@@ -214,60 +215,74 @@ pub(super) fn light_attenuate<T: Voxel>(
             });
         }
         Some(pt) => {
-            let (to_pi, ps) = (ctx.to_pi, lc.path_scale);
+            let ps = lc.path_scale;
             let own = plan.light_extinction;
-            let within = |i: usize, mx: u32| mx >= sp[i].0 && mx < sp[i].1;
-            let values = &mut scratch.values;
+            let Scratch {
+                values, light: od, ..
+            } = scratch;
             for c0 in (lo..hi).step_by(CHUNK) {
                 let c1 = (c0 + CHUNK as u32).min(hi);
-                for i in 0..count {
-                    let (s, e) = (sp[i].0.clamp(c0, c1), sp[i].1.clamp(c0, c1));
+                let len = (c1 - c0) as usize;
+                let rs = chunk_spans(&sp[..count], c0, c1);
+                for (i, &(s, e)) in rs.iter().enumerate().take(count) {
                     if s < e {
-                        ctx.seg.segment_values(
-                            lines[i],
-                            s,
-                            (e - s) as usize,
-                            (s - c0) as usize,
-                            &mut values[i],
-                        );
+                        let cell = c0 + s as u32;
+                        ctx.seg
+                            .segment_values(lines[i], cell, e - s, s, &mut values[i]);
                     }
                 }
-                for mx in c0..c1 {
-                    let j = (mx - c0) as usize;
-                    let mut od = [0.0f32; 3];
-                    let mut cur = within(0, mx).then(|| values[0][j]);
-                    for i in 0..=n {
-                        let nxt = within(i + 1, mx).then(|| values[i + 1][j]);
-                        if let Some(a) = cur {
-                            let b = nxt.unwrap_or(a);
-                            let (lo, hi) = (a.min(b) * ctx.to_unit, a.max(b) * ctx.to_unit);
-                            // An end in a segment-free brick (NaN) or a transparent scalar
-                            // range: the segment's optical depth is 0.
-                            if !a.is_nan()
-                                && !b.is_nan()
-                                && ctx.tf.any_opaque(f64::from(lo), f64::from(hi))
-                            {
-                                let (sf, sb) = if ctx.ftb { (a, b) } else { (b, a) };
-                                if own {
-                                    let e = preintegrated_light(pt, sf * to_pi, sb * to_pi);
-                                    for c in 0..3 {
-                                        od[c] += e[c];
-                                    }
-                                } else {
-                                    od[0] += preintegrated(pt, sf * to_pi, sb * to_pi)[3];
-                                }
+                // The segments' optical depth, segment by segment over the chunk's cells.
+                let planes = if own { 3 } else { 1 };
+                for o in od.iter_mut().take(planes) {
+                    o[..len].fill(0.0);
+                }
+                for (i, &(s, e)) in rs.iter().enumerate().take(n + 1) {
+                    for j in s..e {
+                        let a = values[i][j];
+                        let b = segment_far(&rs, values, i, j, a);
+                        let Some((xf, xb)) = ctx.pi_segment(a, b) else {
+                            continue;
+                        };
+                        if own {
+                            let e = preintegrated_light(pt, xf, xb);
+                            for c in 0..3 {
+                                od[c][j] += e[c];
                             }
+                        } else {
+                            od[0][j] += preintegrated(pt, xf, xb)[3];
                         }
-                        cur = nxt;
                     }
-                    if !own {
-                        od = [od[0]; 3];
-                    }
-                    for c in 0..ctx.channels {
-                        data[c * plane + off + mx as usize] *= exp_neg(od[c] * ps);
+                }
+                for c in 0..ctx.channels {
+                    let start = c * plane + off + c0 as usize;
+                    let o = &od[if own { c } else { 0 }][..len];
+                    for (v, &d) in data[start..start + len].iter_mut().zip(o) {
+                        *v *= exp_neg(d * ps);
                     }
                 }
             }
         }
     }
+}
+
+/// Per lattice point, the part `[start, end)` of its span `sp[i]` inside the chunk of cells
+/// `[c0, c1)`, relative to `c0` (empty where the span misses the chunk).
+type ChunkSpans = [(usize, usize); MAX_LATTICE];
+
+fn chunk_spans(sp: &[(u32, u32)], c0: u32, c1: u32) -> ChunkSpans {
+    let mut rs = [(0usize, 0usize); MAX_LATTICE];
+    for (r, &(s, e)) in rs.iter_mut().zip(sp) {
+        let (s, e) = (s.clamp(c0, c1) - c0, e.clamp(c0, c1) - c0);
+        *r = (s as usize, e.max(s) as usize);
+    }
+    rs
+}
+
+/// The far end of segment `i` at entry `j` of a chunk: lattice point `i + 1`'s value where its
+/// span holds `j`, else the near end's `a` (the segment leaves the box there and is taken as
+/// constant, as the reference takes it).
+#[inline(always)]
+fn segment_far(rs: &ChunkSpans, values: &[[f32; CHUNK_LEN]], i: usize, j: usize, a: f32) -> f32 {
+    let (s, e) = rs[i + 1];
+    if j >= s && j < e { values[i + 1][j] } else { a }
 }

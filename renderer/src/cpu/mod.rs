@@ -516,6 +516,26 @@ struct Ctx<'a, T> {
     timing: bool,
 }
 
+impl<T> Ctx<'_, T> {
+    /// The pre-integration table coordinates `(front, back)` of the segment from raw value `a`
+    /// to raw value `b` (in slab order), or `None` when it integrates to 0: an end in a
+    /// segment-free brick (NaN), or a scalar range the TF leaves transparent.
+    #[inline(always)]
+    fn pi_segment(&self, a: f32, b: f32) -> Option<(f32, f32)> {
+        if a.is_nan()
+            || b.is_nan()
+            || !self.tf.any_opaque(
+                f64::from(a.min(b) * self.to_unit),
+                f64::from(a.max(b) * self.to_unit),
+            )
+        {
+            return None;
+        }
+        let (sf, sb) = if self.ftb { (a, b) } else { (b, a) };
+        Some((sf * self.to_pi, sb * self.to_pi))
+    }
+}
+
 impl Default for CpuBackend {
     fn default() -> Self {
         CpuBackend {
