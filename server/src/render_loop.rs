@@ -502,6 +502,19 @@ impl RenderThread<'_> {
             reason: decision.reason.clone(),
             planes_s: planes.as_ref().map_or(0.0, |p| p.compute_s),
         };
+        tracing::debug!(
+            stream = %meta.stream,
+            frame = meta.frame,
+            settings = %meta.settings,
+            slices = meta.slices,
+            predicted_ms = meta.predicted_s * 1e3,
+            frame_ms = frame_s * 1e3,
+            upload_ms = meta.upload_s * 1e3,
+            render_ms = meta.render_s * 1e3,
+            latency_ms = latency_s * 1e3,
+            deadline_ms = meta.deadline_s * 1e3,
+            "frame"
+        );
         let published = Arc::new(PublishedFrame {
             meta,
             image: Bytes::from(image),
