@@ -123,6 +123,9 @@ pub struct PreintegrationTable {
     pub delta: f64,
     pub tf_version: u64,
     pub data: Vec<[f32; 4]>,
+    /// `∫τ` alone per entry (the last channel of `data`): what a light without an extinction
+    /// of its own reads, from a quarter of the memory.
+    pub optical_depth: Vec<f32>,
     /// `[∫τ_r, ∫τ_g, ∫τ_b, 0]` per entry (same layout as `data`), only when the TF's light
     /// extinction differs from τ ([`TfTable::light`]).
     pub light: Option<Vec<[f32; 4]>>,
@@ -200,6 +203,7 @@ impl PreintegrationTable {
             size: k,
             delta,
             tf_version,
+            optical_depth: data.iter().map(|e| e[3]).collect(),
             data,
             light: light_plane(tf, delta),
         }

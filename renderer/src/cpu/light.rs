@@ -7,7 +7,7 @@
 use super::classify::CHUNK_LEN;
 use super::classify::{CHUNK, Line};
 use super::sampler::{Voxel, span};
-use super::tables::{exp_neg, preintegrated, preintegrated_light};
+use super::tables::{exp_neg, preintegrated_depth, preintegrated_light};
 use super::{BandOut, Ctx, LightCtx, MAX_LATTICE, RowBuf, Scratch, Slab};
 use crate::plan::Step;
 use multiversion::multiversion;
@@ -249,7 +249,7 @@ pub(super) fn light_attenuate<T: Voxel>(
                                 od[c][j] += e[c];
                             }
                         } else {
-                            od[0][j] += preintegrated(pt, xf, xb)[3];
+                            od[0][j] += preintegrated_depth(pt, xf, xb);
                         }
                     }
                 }

@@ -208,6 +208,21 @@ pub fn preintegrated(t: &PreintegrationTable, xf: f32, xb: f32) -> [f32; 4] {
     bilinear(&t.data, t.size, xf, xb)
 }
 
+/// `∫τ` alone at `(x_f, x_b)`: [`preintegrated`]`(..)[3]` from the table's optical-depth plane.
+#[inline(always)]
+pub fn preintegrated_depth(t: &PreintegrationTable, xf: f32, xb: f32) -> f32 {
+    let k = t.size;
+    let (i, j, fx, fy) = bilinear_at(k, xf, xb);
+    let d = &t.optical_depth;
+    let (r0, r1) = (
+        &d[j * k + i..j * k + i + 2],
+        &d[(j + 1) * k + i..(j + 1) * k + i + 2],
+    );
+    let top = r0[0] + fx * (r0[1] - r0[0]);
+    let bot = r1[0] + fx * (r1[1] - r1[0]);
+    top + fy * (bot - top)
+}
+
 /// The light's optical depth per channel from the table's light plane (`[∫τ_r, ∫τ_g, ∫τ_b]`),
 /// as [`PreintegrationTable::lookup_light`]; `∫τ` in every channel without one.
 #[inline(always)]
@@ -217,17 +232,24 @@ pub fn preintegrated_light(t: &PreintegrationTable, xf: f32, xb: f32) -> [f32; 3
             let e = bilinear(plane, t.size, xf, xb);
             [e[0], e[1], e[2]]
         }
-        None => [preintegrated(t, xf, xb)[3]; 3],
+        None => [preintegrated_depth(t, xf, xb); 3],
     }
 }
 
+/// The lower corner `(i, j)` of table coordinates `(x_f, x_b)` (clamped to the table) and the
+/// fractions towards the upper one.
 #[inline(always)]
-fn bilinear(data: &[[f32; 4]], k: usize, xf: f32, xb: f32) -> [f32; 4] {
+fn bilinear_at(k: usize, xf: f32, xb: f32) -> (usize, usize, f32, f32) {
     let top = (k - 1) as f32;
     let (x, y) = (xf.max(0.0).min(top), xb.max(0.0).min(top));
     let i = (x as usize).min(k - 2);
     let j = (y as usize).min(k - 2);
-    let (fx, fy) = (x - i as f32, y - j as f32);
+    (i, j, x - i as f32, y - j as f32)
+}
+
+#[inline(always)]
+fn bilinear(data: &[[f32; 4]], k: usize, xf: f32, xb: f32) -> [f32; 4] {
+    let (i, j, fx, fy) = bilinear_at(k, xf, xb);
     let r0 = &data[j * k + i..j * k + i + 2];
     let r1 = &data[(j + 1) * k + i..(j + 1) * k + i + 2];
     // Written out rather than `array::from_fn`, whose closure the compiler left out of line
@@ -263,6 +285,26 @@ mod tests {
         assert_eq!(exp_neg(0.0), 1.0);
         assert!(exp_neg(1e4) < 1e-37);
         assert!(exp_neg(f32::INFINITY) < 1e-37);
+    }
+
+    #[test]
+    fn the_optical_depth_plane_reads_as_the_full_table() {
+        let tf = TfTable::new(&TransferFunction::preset("myocardium").unwrap());
+        let t = PreintegrationTable::build(&tf, 1, 0.7);
+        let top = (t.size - 1) as f32;
+        // Inside, on the edges and clamped from outside the table.
+        for i in 0..=600 {
+            for j in 0..=60 {
+                let xf = -3.0 + i as f32 * (top + 6.0) / 600.0;
+                let xb = xf + (j as f32 - 30.0) * 0.37;
+                let want = preintegrated(&t, xf, xb)[3];
+                assert_eq!(
+                    preintegrated_depth(&t, xf, xb).to_bits(),
+                    want.to_bits(),
+                    "{xf} {xb}"
+                );
+            }
+        }
     }
 
     #[test]
