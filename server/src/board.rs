@@ -149,6 +149,7 @@ mod tests {
             predicted_s: 0.01,
             deadline_s: 0.04,
             budget_s: 0.03,
+            headroom: 0.15,
             error_mad_covered: 0.01,
             frontier_error_mad_covered: 0.01,
             error_scale: 1.0,

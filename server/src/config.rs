@@ -380,6 +380,14 @@ impl ServerConfig {
             ),
             in_range("record_segment_mib", self.record_segment_mib, 1, 1 << 20),
             fraction("controller.headroom", c.headroom),
+            in_range("controller.miss_target", c.miss_target, 1e-4, 1.0),
+            fraction("controller.max_headroom", c.max_headroom),
+            in_range(
+                "controller.spread_window",
+                c.spread_window,
+                crate::controller::MIN_SPREAD_FRAMES,
+                100_000,
+            ),
             fraction("controller.upgrade_margin", c.upgrade_margin),
             patience,
             in_range("controller.forgetting", c.forgetting, 0.5, 1.0),
@@ -493,12 +501,18 @@ mod tests {
         assert_eq!(c.max_connections, 3);
         assert_eq!(c.controller.headroom, 0.3);
         assert_eq!(c.read_timeout_s, 10.0);
+        // A headroom above `max_headroom` is the least the controller keeps, not an error.
+        assert!(ServerConfig::from_toml_str("[controller]\nheadroom = 0.5\n").is_ok());
         for bad in [
             "max_connections = 0",
             "read_timeout_s = -1.0",
             "jpeg_quality = 101",
             "[controller]\nheadroom = 0.95",
             "[controller]\nforgetting = 0.1",
+            "[controller]\nmiss_target = 0.0",
+            "[controller]\nmiss_target = 1.5",
+            "[controller]\nmax_headroom = 0.95",
+            "[controller]\nspread_window = 5",
             "unknown_key = 1",
             "[default_scene]\nviewport = [0, 10]",
             "record_segment_frames = 0",

@@ -16,8 +16,12 @@
 //! 2. The cost model predicts each candidate's frame time. Its slice count is the depth the
 //!    stream's frames really rendered (slices × d of the frames so far; the volume diagonal
 //!    before the first) over the candidate's `d`.
-//! 3. The budget is `D · (1 − headroom) · share`, `D = min(inter-arrival period, latency budget)`
-//!    and `share` the stream's fair share of the render thread.
+//! 3. The budget is `D · (1 − h) · share`, `D = min(inter-arrival period, latency budget)`
+//!    and `share` the stream's fair share of the render thread. The headroom `h` is at least
+//!    `headroom`, and grows with the measured spread of the frame times
+//!    ([`FrameSpread`]): over the last frames held at one point, the `1 − miss_target` quantile
+//!    `q` of measured / predicted time gives `h = 1 − 1/q` (at most `max_headroom`), so that a
+//!    frame predicted to fit the budget misses its deadline in `miss_target` of frames.
 //! 4. Hysteresis: the current point is kept while it is predicted to fit; a cheaper point is
 //!    taken at once when it does not (or after two measured misses in a row); a more accurate
 //!    point only after it has been predicted to fit with an extra margin for `upgrade_patience`
@@ -40,8 +44,15 @@ const DEPTH_WEIGHT: f64 = 0.5;
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ControllerConfig {
-    /// Fraction of the deadline kept free for what the model does not predict.
+    /// Fraction of the deadline kept free for what the model does not predict, at least.
     pub headroom: f64,
+    /// Fraction of frames allowed to miss their deadline: the headroom grows beyond `headroom`
+    /// until the measured spread of frame times predicts no more misses than this (1: never).
+    pub miss_target: f64,
+    /// The largest headroom the frame-time spread may ask for (`headroom` where that is more).
+    pub max_headroom: f64,
+    /// Frames whose measured / predicted times make the spread.
+    pub spread_window: usize,
     /// Extra fraction a more accurate point must fit by before the controller moves up.
     pub upgrade_margin: f64,
     /// Consecutive frames a more accurate point must fit before the controller moves up.
@@ -66,6 +77,9 @@ impl Default for ControllerConfig {
     fn default() -> Self {
         ControllerConfig {
             headroom: 0.15,
+            miss_target: 0.01,
+            max_headroom: 0.35,
+            spread_window: 100,
             upgrade_margin: 0.10,
             upgrade_patience: 3,
             max_upgrade_patience: 48,
@@ -133,6 +147,9 @@ pub struct Decision {
     pub predicted_s: f64,
     pub deadline_s: f64,
     pub budget_s: f64,
+    /// The fraction of the deadline kept free: `headroom`, or more for the frame-time spread.
+    #[serde(default)]
+    pub headroom: f64,
     /// The estimated error of the chosen point ([`renderer::metrics::ERROR_METRIC`]): the
     /// frontier's, times `error_scale`.
     pub error_mad_covered: f64,
@@ -146,6 +163,55 @@ pub struct Decision {
     /// Whether the settings differ from the previous frame's.
     pub changed: bool,
     pub reason: String,
+}
+
+/// Frames held at one point before their times count in the spread (the cost model's
+/// prediction for a point it has just moved to is still an extrapolation).
+pub const SPREAD_SETTLE_FRAMES: u32 = 2;
+/// Frames the spread needs before it may raise the headroom.
+pub const MIN_SPREAD_FRAMES: usize = 20;
+
+/// The spread of a stream's frame times around the cost model's predictions: the ratios
+/// measured / predicted of the last frames held at one point. What the model cannot predict
+/// (the machine's jitter, a competing process, the host's stalls) shows here; the headroom
+/// keeps room for it.
+#[derive(Debug, Clone, Default)]
+pub struct FrameSpread {
+    ratios: std::collections::VecDeque<f64>,
+}
+
+impl FrameSpread {
+    fn push(&mut self, ratio: f64, window: usize) {
+        if !ratio.is_finite() || ratio <= 0.0 {
+            return;
+        }
+        while self.ratios.len() >= window.max(1) {
+            self.ratios.pop_front();
+        }
+        self.ratios.push_back(ratio);
+    }
+
+    pub fn len(&self) -> usize {
+        self.ratios.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.ratios.is_empty()
+    }
+
+    /// The `p` quantile of measured / predicted (linear between order statistics); `None`
+    /// under [`MIN_SPREAD_FRAMES`] frames.
+    pub fn quantile(&self, p: f64) -> Option<f64> {
+        if self.ratios.len() < MIN_SPREAD_FRAMES {
+            return None;
+        }
+        let mut v: Vec<f64> = self.ratios.iter().copied().collect();
+        v.sort_by(f64::total_cmp);
+        let x = p.clamp(0.0, 1.0) * (v.len() - 1) as f64;
+        let (i, f) = (x.floor() as usize, x.fract());
+        let hi = v[(i + 1).min(v.len() - 1)];
+        Some(v[i] + f * (hi - v[i]))
+    }
 }
 
 /// The per-stream controller.
@@ -171,6 +237,11 @@ pub struct Controller {
     calibration: Calibration,
     /// An applied audit not yet reported by a decision: its frame and what it measured.
     audit_note: Option<(u64, String)>,
+    spread: FrameSpread,
+    /// The last decision's settings and predicted time, for the spread.
+    decided: Option<(Settings, f64)>,
+    /// Frames in a row decided at the current settings.
+    held_frames: u32,
 }
 
 /// A held point whose frames take at most this share of the upgrade budget, while the cost
@@ -206,6 +277,9 @@ impl Controller {
             consecutive_misses: 0,
             calibration: Calibration::new(cfg.calibration.clone()),
             audit_note: None,
+            spread: FrameSpread::default(),
+            decided: None,
+            held_frames: 0,
             cfg,
         }
     }
@@ -238,6 +312,28 @@ impl Controller {
 
     pub fn config(&self) -> &ControllerConfig {
         &self.cfg
+    }
+
+    /// The stream's frame-time spread.
+    pub fn spread(&self) -> &FrameSpread {
+        &self.spread
+    }
+
+    /// The headroom the next decision keeps, and the spread quantile that asked for more than
+    /// `headroom` (if it did).
+    pub fn headroom(&self) -> (f64, Option<f64>) {
+        let min = self.cfg.headroom.clamp(0.0, 0.9);
+        let max = self.cfg.max_headroom.clamp(min, 0.9);
+        if self.cfg.miss_target >= 1.0 {
+            return (min, None);
+        }
+        match self
+            .spread
+            .quantile(1.0 - self.cfg.miss_target.clamp(0.0, 1.0))
+        {
+            Some(q) if q > 1.0 && 1.0 - 1.0 / q > min => ((1.0 - 1.0 / q).min(max), Some(q)),
+            _ => (min, None),
+        }
     }
 
     /// The Pareto points in use, most accurate first.
@@ -309,7 +405,8 @@ impl Controller {
         } else {
             1.0
         };
-        let budget = deadline * (1.0 - self.cfg.headroom.clamp(0.0, 0.9)) * share;
+        let (headroom, spread_q) = self.headroom();
+        let budget = deadline * (1.0 - headroom) * share;
         let upgrade_budget = budget * (1.0 - self.cfg.upgrade_margin.clamp(0.0, 0.9));
 
         let mut allowed: Vec<usize> = (0..self.points.len())
@@ -529,9 +626,17 @@ impl Controller {
         self.current = Some(choice);
         let p = self.points[choice];
         let audit = self.audit_note.take();
+        let spread_note = spread_q.map_or(String::new(), |q| {
+            format!(
+                "; headroom {:.0} % for the frame-time spread (measured up to {q:.2}× predicted in {:.0} % of the last {} frames)",
+                headroom * 100.0,
+                (1.0 - self.cfg.miss_target) * 100.0,
+                self.spread.len()
+            )
+        });
         let reason = match &audit {
-            Some((_, what)) => format!("{what}; {reason}{note}"),
-            None => reason + &note,
+            Some((_, what)) => format!("{what}; {reason}{note}{spread_note}"),
+            None => reason + &note + &spread_note,
         };
         let decision = Decision {
             frame: self.frame,
@@ -539,6 +644,7 @@ impl Controller {
             predicted_s: pred(choice),
             deadline_s: deadline,
             budget_s: budget,
+            headroom,
             error_mad_covered: self.estimate(&p),
             frontier_error_mad_covered: p.error_mad_covered,
             error_scale: self.calibration.scale(&p.settings()),
@@ -546,6 +652,12 @@ impl Controller {
             changed,
             reason,
         };
+        self.held_frames = if changed || prev.is_none() {
+            0
+        } else {
+            self.held_frames.saturating_add(1)
+        };
+        self.decided = Some((decision.chosen, decision.predicted_s));
         if changed || prev.is_none() {
             tracing::debug!(frame = self.frame, reason = %decision.reason, "controller");
         }
@@ -565,6 +677,15 @@ impl Controller {
     /// Feeds what a frame really took back: its time into the cost model, with the slices the
     /// renderer processed, and those slices into the stream's rendered depth.
     pub fn observe(&mut self, o: &Observation) {
+        // The spread compares with what was predicted before the model learns from the frame.
+        if let Some((settings, predicted)) = self.decided.take()
+            && settings == o.settings
+            && self.held_frames >= SPREAD_SETTLE_FRAMES
+            && predicted > 0.0
+        {
+            self.spread
+                .push(o.measured_s / predicted, self.cfg.spread_window);
+        }
         let slices = f64::from(o.slices.max(1));
         self.model
             .update(&cost_features(&o.settings, slices, o.pixels), o.measured_s);
@@ -1004,5 +1125,142 @@ mod tests {
             PIXELS,
         ));
         assert_eq!(ctl.predict(&s, &other), expected);
+    }
+
+    #[test]
+    fn the_spread_quantile_interpolates_and_waits_for_enough_frames() {
+        let mut sp = FrameSpread::default();
+        for i in 0..(MIN_SPREAD_FRAMES - 1) {
+            sp.push(1.0 + i as f64 * 0.01, 100);
+        }
+        assert_eq!(sp.quantile(0.99), None, "too few frames");
+        sp.push(f64::NAN, 100);
+        sp.push(-1.0, 100);
+        assert_eq!(
+            sp.len(),
+            MIN_SPREAD_FRAMES - 1,
+            "non-finite and negative ratios ignored"
+        );
+        // 1.00, 1.01, …, 1.99 in a window of 100.
+        for i in (MIN_SPREAD_FRAMES - 1)..100 {
+            sp.push(1.0 + i as f64 * 0.01, 100);
+        }
+        assert!((sp.quantile(0.5).unwrap() - 1.495).abs() < 1e-9);
+        assert!((sp.quantile(1.0).unwrap() - 1.99).abs() < 1e-9);
+        // The window keeps the newest: pushing 100 ones forgets the ramp.
+        for _ in 0..100 {
+            sp.push(1.0, 100);
+        }
+        assert_eq!(sp.quantile(1.0), Some(1.0));
+    }
+
+    /// 1000 frames at a fixed `deadline_s` on a machine whose frame times scatter around the
+    /// truth by ± `jitter` (uniform) and, in a `spike` share of frames, take `factor` times
+    /// as long. The misses and the decisions.
+    fn jittery_run(
+        cfg: ControllerConfig,
+        deadline_s: f64,
+        jitter: f64,
+        spike: f64,
+        factor: f64,
+    ) -> (usize, Vec<Decision>) {
+        let mut ctl = controller(cfg);
+        let mut noise = Noise(11);
+        let req = request(deadline_s, 1.0, MethodChoice::Auto);
+        let mut misses = 0;
+        let mut decisions = Vec::new();
+        for _ in 0..1000 {
+            let (d, t) = one_frame(&mut ctl, &req, 1.0, |cost, _| {
+                let spiked = (noise.next() + 1.0) / 2.0 < spike;
+                cost * (1.0 + jitter * noise.next()) * if spiked { factor } else { 1.0 }
+            });
+            misses += usize::from(t > req.deadline_s);
+            decisions.push(d);
+        }
+        (misses, decisions)
+    }
+
+    /// On a machine whose frames scatter (±10 %, and 3 % of them half as long again: another
+    /// process, the host) or scatter widely (±30 %), a fixed 15 % headroom misses 2 % of the
+    /// deadlines where the most accurate point that fits sits near the budget; the headroom
+    /// taken from the measured spread keeps room for the scatter and meets the 1 % target, at
+    /// the price of a coarser point.
+    #[test]
+    fn the_headroom_grows_with_the_frame_time_spread_to_meet_the_miss_target() {
+        let fixed = ControllerConfig {
+            miss_target: 1.0,
+            ..informed()
+        };
+        for (deadline, jitter, spike) in [(0.035, 0.1, 0.03), (0.045, 0.3, 0.0)] {
+            let (fixed_misses, fixed_d) = jittery_run(fixed.clone(), deadline, jitter, spike, 1.5);
+            let (misses, d) = jittery_run(informed(), deadline, jitter, spike, 1.5);
+            let case = format!("D {deadline}, ±{jitter}, spikes {spike}");
+            assert!(
+                fixed_misses >= 20,
+                "{case}: fixed headroom missed only {fixed_misses}"
+            );
+            assert!(
+                misses <= 10,
+                "{case}: spread headroom missed {misses} of 1000"
+            );
+            assert!(fixed_d.iter().all(|d| d.headroom == 0.15));
+            let last = d.last().unwrap();
+            assert!(
+                last.headroom > 0.2 && last.headroom <= 0.5,
+                "{case}: headroom {}",
+                last.headroom
+            );
+            assert!(
+                last.reason.contains("for the frame-time spread"),
+                "{}",
+                last.reason
+            );
+            let mean_error = |v: &[Decision]| {
+                v[200..].iter().map(|d| d.error_mad_covered).sum::<f64>() / (v.len() - 200) as f64
+            };
+            assert!(
+                mean_error(&d) >= mean_error(&fixed_d),
+                "{case}: the spread headroom is not coarser"
+            );
+        }
+    }
+
+    /// The spread raises the headroom up to `max_headroom`, and a configured `headroom` above
+    /// that is kept as it is.
+    #[test]
+    fn the_spread_headroom_is_bounded_by_max_headroom() {
+        let mut ctl = controller(informed());
+        assert_eq!(ctl.headroom(), (0.15, None), "no spread yet");
+        for _ in 0..100 {
+            ctl.spread.push(3.0, 100);
+        }
+        let (h, q) = ctl.headroom();
+        assert_eq!((h, q), (0.35, Some(3.0)));
+        let mut high = controller(ControllerConfig {
+            headroom: 0.5,
+            ..informed()
+        });
+        for _ in 0..100 {
+            high.spread.push(1.2, 100);
+        }
+        assert_eq!(high.headroom(), (0.5, None));
+    }
+
+    /// Where frame times are as predicted (±3 %), the spread asks for less than `headroom`:
+    /// every decision is the one a fixed headroom makes.
+    #[test]
+    fn a_quiet_machine_keeps_the_configured_headroom() {
+        let fixed = ControllerConfig {
+            miss_target: 1.0,
+            ..informed()
+        };
+        let (fm, fd) = jittery_run(fixed, 0.033, 0.03, 0.0, 1.0);
+        let (m, d) = jittery_run(informed(), 0.033, 0.03, 0.0, 1.0);
+        assert_eq!((fm, m), (0, 0));
+        for (a, b) in fd.iter().zip(&d) {
+            assert_eq!((a.chosen, a.budget_s), (b.chosen, b.budget_s));
+            assert_eq!(b.headroom, 0.15);
+            assert!(!b.reason.contains("spread"), "{}", b.reason);
+        }
     }
 }

@@ -197,6 +197,16 @@ struct Knobs {
     /// Controller: fraction of the deadline kept free [default: 0.15].
     #[arg(long)]
     headroom: Option<f64>,
+    /// Controller: fraction of frames allowed over the deadline; the headroom grows with the
+    /// measured frame-time spread until it predicts no more (1: fixed headroom) [default: 0.01].
+    #[arg(long)]
+    miss_target: Option<f64>,
+    /// Controller: the largest headroom the frame-time spread may ask for [default: 0.35].
+    #[arg(long)]
+    max_headroom: Option<f64>,
+    /// Controller: frames whose measured/predicted times make the spread [default: 100].
+    #[arg(long)]
+    spread_window: Option<usize>,
     /// Controller: extra fraction a better point must fit by before moving up [default: 0.1].
     #[arg(long)]
     upgrade_margin: Option<f64>,
@@ -316,6 +326,9 @@ impl Knobs {
         set!(c.record_queue, self.record_queue);
         set!(c.frontier, self.frontier.clone().map(Some));
         set!(c.controller.headroom, self.headroom);
+        set!(c.controller.miss_target, self.miss_target);
+        set!(c.controller.max_headroom, self.max_headroom);
+        set!(c.controller.spread_window, self.spread_window);
         set!(c.controller.upgrade_margin, self.upgrade_margin);
         set!(c.controller.upgrade_patience, self.upgrade_patience);
         set!(c.controller.forgetting, self.forgetting);
