@@ -129,16 +129,24 @@ pub struct StressConfig {
     pub drain_timeout: Duration,
 }
 
+/// The review's cine ring per stream in the scenarios (`review.ring_mib`, MiB): the least the
+/// server takes. At its default (256 MiB) the ring keeps every volume of a 20 s scenario, which
+/// is the ring doing its job, not the growth the memory check looks for; its own bound is
+/// tested with the review (`server/src/review/ring.rs`).
+pub const STRESS_RING_MIB: u64 = 1;
+
 /// Why the memory bound is what it is (printed in the report).
 pub fn memory_bound_reason(c: &StressConfig) -> String {
     format!(
         "the server holds at most 2 volumes per stream (latest-wins slot + the one rendering), one \
-         message per connection ({} connections) and {} frames per subscriber; with {}³ volumes \
-         that is a few MiB. {} MiB over the start of the scenario leaves room for allocator slack, \
-         thread stacks and the senders' cine loops, and fails at once if a 1 TiB header claim \
-         or a queue of volumes were honoured",
+         message per connection ({} connections), {} frames per subscriber and a cine ring of \
+         {} MiB per stream (`review.ring_mib`); with {}³ volumes that is a few MiB. {} MiB over \
+         the start of the scenario leaves room for allocator slack, thread stacks and the \
+         senders' cine loops, and fails at once if a 1 TiB header claim or a queue of volumes \
+         were honoured",
         c.max_connections,
         ServerConfig::default().broadcast_capacity,
+        STRESS_RING_MIB,
         c.dims[0],
         c.max_rss_growth >> 20
     )
@@ -212,6 +220,7 @@ impl StressConfig {
         c.message_timeout_s = self.message_timeout_s;
         c.max_connections = self.max_connections;
         c.shutdown_grace_s = 2.0;
+        c.review.ring_mib = STRESS_RING_MIB;
         if let Some(b) = self.backend {
             c.backend = b;
         }

@@ -1036,7 +1036,7 @@ pub async fn run_scenario(
         "memory under bound",
         growth <= cfg.max_rss_growth,
         format!(
-            "peak RSS {:.1} MiB, {:.1} MiB over the start; bound +{} MiB (StressConfig::max_rss_growth: at most 2 volumes per stream, one message per connection, bounded subscriber queues)",
+            "peak RSS {:.1} MiB, {:.1} MiB over the start; bound +{} MiB (StressConfig::max_rss_growth: at most 2 volumes per stream, one message per connection, bounded subscriber queues, a cine ring of STRESS_RING_MIB per stream)",
             out.rss_peak as f64 / 1048576.0,
             growth as f64 / 1048576.0,
             cfg.max_rss_growth >> 20,
