@@ -19,7 +19,7 @@
 //! 3. The budget is `D · (1 − h) · share`, `D = min(inter-arrival period, latency budget)`
 //!    and `share` the stream's fair share of the render thread. The headroom `h` is at least
 //!    `headroom`, and grows with the measured spread of the frame times
-//!    ([`FrameSpread`]): over the last frames held at one point, the `1 − miss_target` quantile
+//!    (`Controller::spread`): over the last frames held at one point, the `1 − miss_target` quantile
 //!    `q` of measured / predicted time gives `h = 1 − 1/q` (at most `max_headroom`), so that a
 //!    frame predicted to fit the budget misses its deadline in `miss_target` of frames.
 //! 4. Hysteresis: the current point is kept while it is predicted to fit; a cheaper point is
@@ -36,6 +36,7 @@ use crate::calibration::{Applied, AuditOutcome, Calibration, CalibrationConfig};
 use crate::cost_model::{CostModel, DEFAULT_COST_PRIOR, cost_features, diagonal_slices};
 use crate::frontier::FrontierPoint;
 use crate::scene::{MethodChoice, Settings};
+use crate::stats::Window;
 
 /// Weight of the newest frame in the stream's rendered depth (slices × d).
 const DEPTH_WEIGHT: f64 = 0.5;
@@ -171,49 +172,6 @@ pub const SPREAD_SETTLE_FRAMES: u32 = 2;
 /// Frames the spread needs before it may raise the headroom.
 pub const MIN_SPREAD_FRAMES: usize = 20;
 
-/// The spread of a stream's frame times around the cost model's predictions: the ratios
-/// measured / predicted of the last frames held at one point. What the model cannot predict
-/// (the machine's jitter, a competing process, the host's stalls) shows here; the headroom
-/// keeps room for it.
-#[derive(Debug, Clone, Default)]
-pub struct FrameSpread {
-    ratios: std::collections::VecDeque<f64>,
-}
-
-impl FrameSpread {
-    fn push(&mut self, ratio: f64, window: usize) {
-        if !ratio.is_finite() || ratio <= 0.0 {
-            return;
-        }
-        while self.ratios.len() >= window.max(1) {
-            self.ratios.pop_front();
-        }
-        self.ratios.push_back(ratio);
-    }
-
-    pub fn len(&self) -> usize {
-        self.ratios.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.ratios.is_empty()
-    }
-
-    /// The `p` quantile of measured / predicted (linear between order statistics); `None`
-    /// under [`MIN_SPREAD_FRAMES`] frames.
-    pub fn quantile(&self, p: f64) -> Option<f64> {
-        if self.ratios.len() < MIN_SPREAD_FRAMES {
-            return None;
-        }
-        let mut v: Vec<f64> = self.ratios.iter().copied().collect();
-        v.sort_by(f64::total_cmp);
-        let x = p.clamp(0.0, 1.0) * (v.len() - 1) as f64;
-        let (i, f) = (x.floor() as usize, x.fract());
-        let hi = v[(i + 1).min(v.len() - 1)];
-        Some(v[i] + f * (hi - v[i]))
-    }
-}
-
 /// The per-stream controller.
 #[derive(Debug, Clone)]
 pub struct Controller {
@@ -237,7 +195,11 @@ pub struct Controller {
     calibration: Calibration,
     /// An applied audit not yet reported by a decision: its frame and what it measured.
     audit_note: Option<(u64, String)>,
-    spread: FrameSpread,
+    /// The spread of the frame times around the cost model's predictions: measured /
+    /// predicted of the last frames held at one point. What the model cannot predict (the
+    /// machine's jitter, a competing process, the host's stalls) shows here; the headroom keeps
+    /// room for it.
+    spread: Window,
     /// The last decision's settings and predicted time, for the spread.
     decided: Option<(Settings, f64)>,
     /// Frames in a row decided at the current settings.
@@ -277,7 +239,7 @@ impl Controller {
             consecutive_misses: 0,
             calibration: Calibration::new(cfg.calibration.clone()),
             audit_note: None,
-            spread: FrameSpread::default(),
+            spread: Window::new(cfg.spread_window),
             decided: None,
             held_frames: 0,
             cfg,
@@ -314,11 +276,6 @@ impl Controller {
         &self.cfg
     }
 
-    /// The stream's frame-time spread.
-    pub fn spread(&self) -> &FrameSpread {
-        &self.spread
-    }
-
     /// The headroom the next decision keeps, and the spread quantile that asked for more than
     /// `headroom` (if it did).
     pub fn headroom(&self) -> (f64, Option<f64>) {
@@ -327,10 +284,13 @@ impl Controller {
         if self.cfg.miss_target >= 1.0 {
             return (min, None);
         }
-        match self
-            .spread
-            .quantile(1.0 - self.cfg.miss_target.clamp(0.0, 1.0))
-        {
+        let q = (self.spread.len() >= MIN_SPREAD_FRAMES)
+            .then(|| {
+                self.spread
+                    .quantile(1.0 - self.cfg.miss_target.clamp(0.0, 1.0))
+            })
+            .flatten();
+        match q {
             Some(q) if q > 1.0 && 1.0 - 1.0 / q > min => ((1.0 - 1.0 / q).min(max), Some(q)),
             _ => (min, None),
         }
@@ -682,9 +642,9 @@ impl Controller {
             && settings == o.settings
             && self.held_frames >= SPREAD_SETTLE_FRAMES
             && predicted > 0.0
+            && o.measured_s > 0.0
         {
-            self.spread
-                .push(o.measured_s / predicted, self.cfg.spread_window);
+            self.spread.push(o.measured_s / predicted);
         }
         let slices = f64::from(o.slices.max(1));
         self.model
@@ -1127,31 +1087,24 @@ mod tests {
         assert_eq!(ctl.predict(&s, &other), expected);
     }
 
+    /// The spread raises the headroom only from [`MIN_SPREAD_FRAMES`] frames on, and only
+    /// for its own window's frames.
     #[test]
-    fn the_spread_quantile_interpolates_and_waits_for_enough_frames() {
-        let mut sp = FrameSpread::default();
-        for i in 0..(MIN_SPREAD_FRAMES - 1) {
-            sp.push(1.0 + i as f64 * 0.01, 100);
+    fn the_spread_waits_for_enough_frames_and_keeps_the_newest() {
+        let mut ctl = controller(informed());
+        for _ in 0..(MIN_SPREAD_FRAMES - 1) {
+            ctl.spread.push(1.3);
         }
-        assert_eq!(sp.quantile(0.99), None, "too few frames");
-        sp.push(f64::NAN, 100);
-        sp.push(-1.0, 100);
-        assert_eq!(
-            sp.len(),
-            MIN_SPREAD_FRAMES - 1,
-            "non-finite and negative ratios ignored"
-        );
-        // 1.00, 1.01, …, 1.99 in a window of 100.
-        for i in (MIN_SPREAD_FRAMES - 1)..100 {
-            sp.push(1.0 + i as f64 * 0.01, 100);
-        }
-        assert!((sp.quantile(0.5).unwrap() - 1.495).abs() < 1e-9);
-        assert!((sp.quantile(1.0).unwrap() - 1.99).abs() < 1e-9);
-        // The window keeps the newest: pushing 100 ones forgets the ramp.
+        assert_eq!(ctl.headroom(), (0.15, None), "too few frames");
+        ctl.spread.push(1.3);
+        let (h, q) = ctl.headroom();
+        assert_eq!(q, Some(1.3));
+        assert!((h - (1.0 - 1.0 / 1.3)).abs() < 1e-12, "{h}");
+        // The window (100) keeps the newest: 100 frames as predicted forget the slow ones.
         for _ in 0..100 {
-            sp.push(1.0, 100);
+            ctl.spread.push(1.0);
         }
-        assert_eq!(sp.quantile(1.0), Some(1.0));
+        assert_eq!(ctl.headroom(), (0.15, None));
     }
 
     /// 1000 frames at a fixed `deadline_s` on a machine whose frame times scatter around the
@@ -1232,7 +1185,7 @@ mod tests {
         let mut ctl = controller(informed());
         assert_eq!(ctl.headroom(), (0.15, None), "no spread yet");
         for _ in 0..100 {
-            ctl.spread.push(3.0, 100);
+            ctl.spread.push(3.0);
         }
         let (h, q) = ctl.headroom();
         assert_eq!((h, q), (0.35, Some(3.0)));
@@ -1241,7 +1194,7 @@ mod tests {
             ..informed()
         });
         for _ in 0..100 {
-            high.spread.push(1.2, 100);
+            high.spread.push(1.2);
         }
         assert_eq!(high.headroom(), (0.5, None));
     }

@@ -86,25 +86,37 @@ impl Window {
         self.buf.is_empty()
     }
 
+    fn sorted(&self) -> Vec<f64> {
+        let mut v: Vec<f64> = self.buf.iter().copied().collect();
+        v.sort_by(f64::total_cmp);
+        v
+    }
+
     /// Nearest-rank percentiles.
     pub fn percentiles(&self) -> Percentiles {
         if self.buf.is_empty() {
             return Percentiles::default();
         }
-        let mut v: Vec<f64> = self.buf.iter().copied().collect();
-        v.sort_by(f64::total_cmp);
-        let rank = |q: f64| {
-            let r = (q * v.len() as f64).ceil() as usize;
-            v[r.clamp(1, v.len()) - 1]
-        };
+        let v = self.sorted();
         Percentiles {
             count: v.len(),
-            p50: rank(0.50),
-            p95: rank(0.95),
-            p99: rank(0.99),
+            p50: nearest_rank(&v, 0.50),
+            p95: nearest_rank(&v, 0.95),
+            p99: nearest_rank(&v, 0.99),
             max: v[v.len() - 1],
         }
     }
+
+    /// The nearest-rank `q` quantile (`None` while empty).
+    pub fn quantile(&self, q: f64) -> Option<f64> {
+        (!self.buf.is_empty()).then(|| nearest_rank(&self.sorted(), q))
+    }
+}
+
+/// The nearest-rank `q` quantile of sorted, non-empty `v`.
+fn nearest_rank(v: &[f64], q: f64) -> f64 {
+    let r = (q.clamp(0.0, 1.0) * v.len() as f64).ceil() as usize;
+    v[r.clamp(1, v.len()) - 1]
 }
 
 /// Inter-arrival tracking of one stream.
@@ -470,6 +482,12 @@ mod tests {
         w.push(f64::NAN);
         assert_eq!(w.len(), 100);
         assert_eq!(Window::new(0).percentiles(), Percentiles::default());
+        // Any quantile by the same rank; none of an empty window.
+        assert_eq!(w.quantile(0.5), Some(100.0));
+        assert_eq!(w.quantile(0.99), Some(w.percentiles().p99));
+        assert_eq!(w.quantile(0.0), Some(51.0));
+        assert_eq!(w.quantile(7.0), Some(150.0));
+        assert_eq!(Window::new(10).quantile(0.5), None);
     }
 
     #[test]
