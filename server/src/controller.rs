@@ -185,6 +185,7 @@ pub struct Controller {
     patience: u32,
     frame: u64,
     last_upgrade_frame: Option<u64>,
+    /// The frame the current settings were chosen at (the spread counts frames from it).
     stable_since: u64,
     consecutive_misses: u32,
     /// The last frame's measured time (what a probe compares with the budget).
@@ -202,8 +203,6 @@ pub struct Controller {
     spread: Window,
     /// The last decision's settings and predicted time, for the spread.
     decided: Option<(Settings, f64)>,
-    /// Frames in a row decided at the current settings.
-    held_frames: u32,
 }
 
 /// A held point whose frames take at most this share of the upgrade budget, while the cost
@@ -241,7 +240,6 @@ impl Controller {
             audit_note: None,
             spread: Window::new(cfg.spread_window),
             decided: None,
-            held_frames: 0,
             cfg,
         }
     }
@@ -612,11 +610,9 @@ impl Controller {
             changed,
             reason,
         };
-        self.held_frames = if changed || prev.is_none() {
-            0
-        } else {
-            self.held_frames.saturating_add(1)
-        };
+        if prev.is_none() {
+            self.stable_since = self.frame;
+        }
         self.decided = Some((decision.chosen, decision.predicted_s));
         if changed || prev.is_none() {
             tracing::debug!(frame = self.frame, reason = %decision.reason, "controller");
@@ -640,7 +636,7 @@ impl Controller {
         // The spread compares with what was predicted before the model learns from the frame.
         if let Some((settings, predicted)) = self.decided.take()
             && settings == o.settings
-            && self.held_frames >= SPREAD_SETTLE_FRAMES
+            && self.frame - self.stable_since >= u64::from(SPREAD_SETTLE_FRAMES)
             && predicted > 0.0
             && o.measured_s > 0.0
         {
