@@ -405,7 +405,7 @@ async fn freeze_scrub_play_refine_export_and_live() {
         "{i}"
     );
 
-    // Play at the acquisition's speed: after ~0.3 s the cursor has moved on ~6 frames.
+    // Play at the acquisition's speed until the cursor has moved on, then pause there.
     json_ok(
         put_json(
             a,
@@ -415,7 +415,14 @@ async fn freeze_scrub_play_refine_export_and_live() {
         )
         .await,
     );
-    tokio::time::sleep(Duration::from_millis(300)).await;
+    let t0 = Instant::now();
+    while review(a).await["index"].as_u64() == Some(0) {
+        assert!(
+            t0.elapsed() < support::WAIT,
+            "the cursor did not move while playing"
+        );
+        tokio::time::sleep(Duration::from_millis(25)).await;
+    }
     let st = json_ok(
         put_json(
             a,
@@ -427,7 +434,7 @@ async fn freeze_scrub_play_refine_export_and_live() {
     );
     // (The timing itself is the review's unit test; here only that it moves.)
     let moved = st["index"].as_u64().unwrap();
-    assert!(moved > 0, "the cursor did not move in 0.3 s of play");
+    assert!(moved > 0, "paused back at the first frame");
     assert_eq!(st["playing"], false);
 
     // Planes of a frozen frame, at any point.
