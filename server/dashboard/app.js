@@ -279,7 +279,12 @@
     sel.options[0].textContent = '(first stream' + (shown && !st.stream ? ': ' + shown : '') + ')';
   }
 
+  // The decisions come with every stats message; the table is rebuilt only when they changed.
+  let decisionsKey = '';
   function renderDecisions(ds) {
+    const key = JSON.stringify(ds);
+    if (key === decisionsKey) return;
+    decisionsKey = key;
     const body = $('decisions');
     const rows = [];
     for (let i = ds.length - 1; i >= 0; i--) {

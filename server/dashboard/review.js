@@ -31,6 +31,7 @@
     planes: null,        // the planes JSON drawn
     atlas: null,         // its decoded image
     planesSeq: 0,        // latest planes request (older answers are dropped)
+    atlasSeq: 0,         // latest planes image being decoded (older ones are not drawn)
     cursorTimer: null,
     status: null,
     down: null,
@@ -61,9 +62,20 @@
   }
 
   // ---------- planes ----------
+  // A canvas's size is set only when it changes: setting it reallocates and clears the
+  // canvas, which at the frame rate is most of what drawing the planes costs.
+  function sizeCanvas(c, w, h) {
+    if (c.width !== w) c.width = w;
+    if (c.height !== h) c.height = h;
+  }
+
   function setPlanes(p) {
+    // Planes arrive with every frame; an image still decoding when a newer one arrives is
+    // not drawn.
+    const seq = ++rv.atlasSeq;
     const img = new Image();
     img.onload = () => {
+      if (seq !== rv.atlasSeq) return;
       rv.planes = p;
       rv.atlas = img;
       drawPlanes();
@@ -89,8 +101,7 @@
       // allows (and no taller than PLANE_MAX_PX).
       const room = Math.max(60, c.parentElement.clientWidth || PLANE_MAX_PX);
       const fit = Math.min(room / sw, PLANE_MAX_PX / sh);
-      c.width = Math.max(1, Math.round(sw * fit));
-      c.height = Math.max(1, Math.round(sh * fit));
+      sizeCanvas(c, Math.max(1, Math.round(sw * fit)), Math.max(1, Math.round(sh * fit)));
       const g = c.getContext('2d');
       g.imageSmoothingEnabled = true;
       g.fillStyle = '#000';
@@ -116,22 +127,31 @@
       g.textAlign = 'center';
       g.textBaseline = 'top'; g.fillText(pl.top, c.width / 2, 4);
       g.textBaseline = 'bottom'; g.fillText(pl.bottom, c.width / 2, c.height - 3);
-      $('plane-' + k + '-name').textContent = pl.name + ' · ' + pl.pixel_mm.toFixed(2) + ' mm/px';
+      const name = $('plane-' + k + '-name');
+      const label = pl.name + ' · ' + pl.pixel_mm.toFixed(2) + ' mm/px';
+      if (name.textContent !== label) name.textContent = label;
     });
   }
 
   // Where the planes cut the 3D view, over the image.
+  // Drawn again only when what it shows changed: the outlines stay put while the view and the
+  // point do, and a canvas drawn again is composited again.
+  let overlayKey = '';
   function drawOverlay() {
     const c = $('mpr-overlay');
     const img = $('frame');
     const wrap = $('image-wrap');
-    c.width = wrap.clientWidth;
-    c.height = wrap.clientHeight;
+    const p = rv.planes;
+    const show = !!p && $('mpr-show').checked;
+    const box = imageBox(img, wrap);
+    const key = JSON.stringify([wrap.clientWidth, wrap.clientHeight, box, show && p.view,
+      show && p.planes.map((pl) => pl.outline)]);
+    if (key === overlayKey) return;
+    overlayKey = key;
+    sizeCanvas(c, wrap.clientWidth, wrap.clientHeight);
     const g = c.getContext('2d');
     g.clearRect(0, 0, c.width, c.height);
-    const p = rv.planes;
-    if (!p || !$('mpr-show').checked) return;
-    const box = imageBox(img, wrap);
+    if (!show) return;
     const fx = box.w / p.view[0];
     const fy = box.h / p.view[1];
     p.planes.forEach((pl, k) => {
