@@ -62,8 +62,8 @@
   }
 
   // ---------- planes ----------
-  // A canvas's size is set only when it changes: setting it reallocates and clears the
-  // canvas, which at the frame rate is most of what drawing the planes costs.
+  // A canvas's size is set only when it changes: setting it, even to the same value,
+  // reallocates and clears the canvas, and with every frame that adds up.
   function sizeCanvas(c, w, h) {
     if (c.width !== w) c.width = w;
     if (c.height !== h) c.height = h;
