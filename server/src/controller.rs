@@ -123,6 +123,9 @@ pub struct Observation {
     pub pixels: u64,
     /// Render-thread time of the frame (seconds).
     pub measured_s: f64,
+    /// What the decision predicted for it ([`Decision::predicted_s`]): their ratio is the
+    /// frame-time spread.
+    pub predicted_s: f64,
     /// The deadline the frame had; a measured time over it counts as a miss.
     pub deadline_s: f64,
 }
@@ -201,8 +204,6 @@ pub struct Controller {
     /// machine's jitter, a competing process, the host's stalls) shows here; the headroom keeps
     /// room for it.
     spread: Window,
-    /// The last decision's settings and predicted time, for the spread.
-    decided: Option<(Settings, f64)>,
 }
 
 /// A held point whose frames take at most this share of the upgrade budget, while the cost
@@ -239,7 +240,6 @@ impl Controller {
             calibration: Calibration::new(cfg.calibration.clone()),
             audit_note: None,
             spread: Window::new(cfg.spread_window),
-            decided: None,
             cfg,
         }
     }
@@ -613,7 +613,6 @@ impl Controller {
         if prev.is_none() {
             self.stable_since = self.frame;
         }
-        self.decided = Some((decision.chosen, decision.predicted_s));
         if changed || prev.is_none() {
             tracing::debug!(frame = self.frame, reason = %decision.reason, "controller");
         }
@@ -634,13 +633,11 @@ impl Controller {
     /// renderer processed, and those slices into the stream's rendered depth.
     pub fn observe(&mut self, o: &Observation) {
         // The spread compares with what was predicted before the model learns from the frame.
-        if let Some((settings, predicted)) = self.decided.take()
-            && settings == o.settings
-            && self.frame - self.stable_since >= u64::from(SPREAD_SETTLE_FRAMES)
-            && predicted > 0.0
+        if self.frame - self.stable_since >= u64::from(SPREAD_SETTLE_FRAMES)
+            && o.predicted_s > 0.0
             && o.measured_s > 0.0
         {
-            self.spread.push(o.measured_s / predicted);
+            self.spread.push(o.measured_s / o.predicted_s);
         }
         let slices = f64::from(o.slices.max(1));
         self.model
@@ -750,6 +747,7 @@ mod tests {
             slices: n,
             pixels: PIXELS,
             measured_s: t,
+            predicted_s: d.predicted_s,
             deadline_s: req.deadline_s,
         });
         (d, t)

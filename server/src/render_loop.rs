@@ -179,6 +179,7 @@ impl RenderThread<'_> {
             slices: frame.stats.slices,
             pixels,
             measured_s: frame_s,
+            predicted_s: decision.predicted_s,
             deadline_s: decision.deadline_s,
         });
         let current = control.controller.current();

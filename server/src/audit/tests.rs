@@ -111,6 +111,7 @@ fn simulate(
                 slices: frame.stats.slices,
                 pixels,
                 measured_s: cost,
+                predicted_s: d.predicted_s,
                 deadline_s: deadline,
             });
             let start = now;
