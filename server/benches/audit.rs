@@ -140,13 +140,16 @@ async fn run(
     }
     let s = h.stream("s").expect("stream");
     let a = &s.audit;
-    let cur = s.current.map_or_else(|| "-".into(), |c| c.to_string());
+    let cur = s
+        .render
+        .current
+        .map_or_else(|| "-".into(), |c| c.to_string());
     let first = a.recent.first();
     let later: Vec<&AuditRecord> = a
         .recent
         .iter()
         .skip(1)
-        .filter(|r| Some(r.settings) == s.current)
+        .filter(|r| Some(r.settings) == s.render.current)
         .collect();
     let mean = |v: &[&AuditRecord]| {
         (!v.is_empty())
@@ -157,10 +160,10 @@ async fn run(
     println!(
         "| {} | {cur} | {} | {} ({}) | {} | {} ({} audits) | {} | {} | {:.3} | {:.1} | {} of {} |",
         case.name,
-        f4(s.frontier_error_mad_covered),
+        f4(s.render.frontier_error_mad_covered),
         f4(first.map(|r| r.measured_error_mad_covered)),
         first.map_or_else(|| "–".into(), |r| r.settings.to_string()),
-        f4(s.estimated_error_mad_covered),
+        f4(s.render.estimated_error_mad_covered),
         f4(mean(&later)),
         later.len(),
         a.audited,
@@ -174,7 +177,7 @@ async fn run(
         },
         totals.measured_duty_cycle,
         s.rendered as f64 / seconds,
-        s.deadline_misses,
+        s.render.deadline_misses,
         s.rendered,
     );
     for r in &a.recent {

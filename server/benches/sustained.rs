@@ -110,7 +110,7 @@ async fn run(size: u32, rate: f64, viewport: u32, seconds: f64, backend: Backend
     let changes = measured.iter().filter(|d| d.changed).count();
     let rendered = s1.rendered - s0.rendered;
     let received = s1.received - s0.received;
-    let misses = s1.deadline_misses - s0.deadline_misses;
+    let misses = s1.render.deadline_misses - s0.render.deadline_misses;
     println!(
         "{size}³ u8 ({:.1} MB/volume, {PHASES} phases generated in {gen_s:.1} s) on {backend_desc}:",
         phases[0].byte_len() as f64 * 1e-6
@@ -124,10 +124,10 @@ async fn run(size: u32, rate: f64, viewport: u32, seconds: f64, backend: Backend
     );
     println!(
         "  frame time p50 {:.1} ms p99 {:.1} ms; latency p50 {:.1} ms p99 {:.1} ms; deadline {:.1} ms; misses {misses}/{rendered}; setting changes {changes}",
-        s1.frame_time_s.p50 * 1e3,
-        s1.frame_time_s.p99 * 1e3,
-        s1.latency_s.p50 * 1e3,
-        s1.latency_s.p99 * 1e3,
+        s1.render.frame_time_s.p50 * 1e3,
+        s1.render.frame_time_s.p99 * 1e3,
+        s1.render.latency_s.p50 * 1e3,
+        s1.render.latency_s.p99 * 1e3,
         s1.deadline_s * 1e3,
     );
     println!("  settled on {settled}");
@@ -136,7 +136,7 @@ async fn run(size: u32, rate: f64, viewport: u32, seconds: f64, backend: Backend
     }
     let model = h
         .decisions("heart")
-        .and_then(|d| d.last().map(|d| (d.predicted_s, s1.measured_s)));
+        .and_then(|d| d.last().map(|d| (d.predicted_s, s1.render.measured_s)));
     if let Some((p, m)) = model {
         println!(
             "  predicted {:.1} ms vs measured {:.1} ms",

@@ -9,7 +9,7 @@ use renderer::Frame;
 
 use crate::controller::Decision;
 use crate::publish::PublishedFrame;
-use crate::stats::{StreamStats, Window};
+use crate::stats::{RenderStats, StreamStats, Window};
 
 /// The last frame of a stream, kept for snapshots.
 #[derive(Debug, Clone)]
@@ -118,18 +118,20 @@ impl Board {
         let g = self.lock();
         let Some(b) = g.get(stream) else { return };
         let last = b.decisions.back();
-        stats.frame_time_s = b.frame_time.percentiles();
-        stats.latency_s = b.latency.percentiles();
-        stats.deadline_misses = b.misses;
-        stats.current = last.map(|d| d.chosen);
-        stats.predicted_s = last.map(|d| d.predicted_s);
-        stats.measured_s = b.measured_last;
-        stats.estimated_error_mad_covered = last.map(|d| d.error_mad_covered);
-        stats.frontier_error_mad_covered = last.map(|d| d.frontier_error_mad_covered);
-        stats.error_scale = last.map(|d| d.error_scale);
-        stats.settings_changes = b.changes;
-        stats.last_decision = last.cloned();
-        stats.pipeline = b.latest.as_ref().map(|l| l.rendered.stats.pipeline);
+        stats.render = RenderStats {
+            deadline_misses: b.misses,
+            frame_time_s: b.frame_time.percentiles(),
+            latency_s: b.latency.percentiles(),
+            current: last.map(|d| d.chosen),
+            predicted_s: last.map(|d| d.predicted_s),
+            measured_s: b.measured_last,
+            estimated_error_mad_covered: last.map(|d| d.error_mad_covered),
+            frontier_error_mad_covered: last.map(|d| d.frontier_error_mad_covered),
+            error_scale: last.map(|d| d.error_scale),
+            settings_changes: b.changes,
+            last_decision: last.cloned(),
+            pipeline: b.latest.as_ref().map(|l| l.rendered.stats.pipeline),
+        };
     }
 }
 
@@ -170,8 +172,8 @@ mod tests {
         assert_eq!(d.last().map(|d| d.frame), Some(100));
         let mut stats = StreamStats::default();
         board.fill("s", &mut stats);
-        assert_eq!(stats.settings_changes, 10);
-        assert_eq!(stats.last_decision.map(|d| d.frame), Some(100));
+        assert_eq!(stats.render.settings_changes, 10);
+        assert_eq!(stats.render.last_decision.map(|d| d.frame), Some(100));
         assert!(board.decisions("other").is_empty());
     }
 }

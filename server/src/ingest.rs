@@ -180,11 +180,7 @@ impl Recorders {
     /// recorded and why the recording stopped.
     pub fn fill(&self, stream: &str, stats: &mut StreamStats) {
         if let Some(r) = self.lock().get(stream) {
-            stats.recording = true;
-            stats.recorded = r.written();
-            stats.record_dropped = r.dropped();
-            stats.record_errors = r.write_errors();
-            stats.record_stopped = r.stopped();
+            stats.recording = r.stats();
         }
     }
 

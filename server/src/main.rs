@@ -582,7 +582,10 @@ async fn side_tasks(
 
 fn report(handle: &ServerHandle) {
     for s in handle.streams() {
-        let cur = s.current.map_or_else(|| "-".to_owned(), |c| c.to_string());
+        let cur = s
+            .render
+            .current
+            .map_or_else(|| "-".to_owned(), |c| c.to_string());
         println!(
             "{}: {:.1} vol/s {:.1} MB/s | recv {} rend {} stale {} rej {} | frame p50 {:.1} ms p99 {:.1} ms | latency p50 {:.1} ms | D {:.1} ms misses {} | {} est. error {} | audits {}{}",
             s.stream,
@@ -592,13 +595,14 @@ fn report(handle: &ServerHandle) {
             s.rendered,
             s.skipped_stale,
             s.rejected,
-            s.frame_time_s.p50 * 1e3,
-            s.frame_time_s.p99 * 1e3,
-            s.latency_s.p50 * 1e3,
+            s.render.frame_time_s.p50 * 1e3,
+            s.render.frame_time_s.p99 * 1e3,
+            s.render.latency_s.p50 * 1e3,
             s.deadline_s * 1e3,
-            s.deadline_misses,
+            s.render.deadline_misses,
             cur,
-            s.estimated_error_mad_covered
+            s.render
+                .estimated_error_mad_covered
                 .map_or_else(|| "–".to_owned(), |e| format!("{e:.4}")),
             s.audit.audited,
             s.audit.last.as_ref().map_or_else(String::new, |a| format!(

@@ -27,6 +27,7 @@ use std::thread::JoinHandle;
 use protocol::Volume;
 
 use crate::budget::{Charge, MemoryBudget, Use};
+use crate::stats::RecordingStats;
 use protocol::file::FileLimits;
 use protocol::file::nrrd::{SequenceAppender, trim_data_file};
 
@@ -235,6 +236,17 @@ impl Recorder {
             .lock()
             .unwrap_or_else(std::sync::PoisonError::into_inner)
             .clone()
+    }
+
+    /// The recording's counters, as the stream's statistics show them.
+    pub fn stats(&self) -> RecordingStats {
+        RecordingStats {
+            recording: true,
+            recorded: self.written(),
+            record_dropped: self.dropped(),
+            record_errors: self.write_errors(),
+            record_stopped: self.stopped(),
+        }
     }
 
     /// Closes the queue and waits until every queued volume is on disk.

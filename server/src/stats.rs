@@ -232,15 +232,9 @@ pub struct StreamStats {
     pub bytes: u64,
     /// Non-finite f32 voxels replaced by 0 at ingest.
     pub non_finite_voxels: u64,
-    pub recording: bool,
-    pub recorded: u64,
-    /// Volumes the recorder did not write: its queue was full, the volume bound was reached, or
-    /// the recording had stopped.
-    pub record_dropped: u64,
-    /// Recorder write errors (a full disk, a failing folder); the first one stops the recording.
-    pub record_errors: u64,
-    /// Why the recording stopped, when a write error stopped it.
-    pub record_stopped: Option<String>,
+    /// The recorder's part (`recording`, `recorded`, `record_*`).
+    #[serde(flatten)]
+    pub recording: RecordingStats,
     pub last_sequence: Option<u64>,
     pub dims: Option<[u32; 3]>,
     pub scalar_type: Option<String>,
@@ -252,6 +246,18 @@ pub struct StreamStats {
     pub inter_arrival_ewma_s: Option<f64>,
     pub jitter_s: f64,
     pub deadline_s: f64,
+    /// The render thread's part: its frame times, misses and decisions.
+    #[serde(flatten)]
+    pub render: RenderStats,
+    /// What the audit measured of this stream's frames.
+    pub audit: crate::audit::AuditStats,
+    pub scene: SceneRequest,
+}
+
+/// What the render thread measured and decided for a stream (flattened into [`StreamStats`];
+/// written by [`crate::board::Board::fill`]).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct RenderStats {
     pub deadline_misses: u64,
     /// Render-thread time per frame (upload, render, encode).
     pub frame_time_s: Percentiles,
@@ -267,15 +273,28 @@ pub struct StreamStats {
     pub frontier_error_mad_covered: Option<f64>,
     /// The audits' correction of the frontier's error for the current settings.
     pub error_scale: Option<f64>,
-    /// What the audit measured of this stream's frames.
-    pub audit: crate::audit::AuditStats,
     pub settings_changes: u64,
     pub last_decision: Option<Decision>,
     /// What the renderer modelled for the last frame (lights, light buffer, passes, early
     /// termination, skipping, crop, pre-integration); `None` before the first frame.
     #[serde(default)]
     pub pipeline: Option<renderer::Pipeline>,
-    pub scene: SceneRequest,
+}
+
+/// A stream's recording (flattened into [`StreamStats`]; written by
+/// [`crate::record::Recorder::stats`]). All zero while the stream is not recorded.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct RecordingStats {
+    pub recording: bool,
+    /// Volumes on disk.
+    pub recorded: u64,
+    /// Volumes the recorder did not write: its queue was full, the volume bound was reached, or
+    /// the recording had stopped.
+    pub record_dropped: u64,
+    /// Recorder write errors (a full disk, a failing folder); the first one stops the recording.
+    pub record_errors: u64,
+    /// Why the recording stopped, when a write error stopped it.
+    pub record_stopped: Option<String>,
 }
 
 /// Why an ingest connection ended.

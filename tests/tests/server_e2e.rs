@@ -131,7 +131,7 @@ async fn stream_end_to_end(format: WireFormat, stream: &str) {
     assert_eq!(s.received, count);
     assert_eq!(s.rejected, 0, "{s:?}");
     assert!(s.rendered >= 1);
-    assert!(s.current.is_some() && s.estimated_error_mad_covered.is_some());
+    assert!(s.render.current.is_some() && s.render.estimated_error_mad_covered.is_some());
     assert!(!h.decisions(stream).unwrap().is_empty());
     assert_eq!(
         s.format,

@@ -13,21 +13,21 @@ pub(crate) fn render(o: &mut Out, status: &ServerStatus, streams: &[StreamStats]
         "gauge",
         "Estimated error of the chosen settings (mean abs. difference over covered pixels to \
          the converged reference, 8-bit sRGB in [0, 1]): the frontier's times the audits' scale.",
-        |s| s.estimated_error_mad_covered,
+        |s| s.render.estimated_error_mad_covered,
     );
     o.per_stream(
         streams,
         "echo4d_frontier_error_mad_covered",
         "gauge",
         "The frontier's (trade study's) error of the chosen settings.",
-        |s| s.frontier_error_mad_covered,
+        |s| s.render.frontier_error_mad_covered,
     );
     o.per_stream(
         streams,
         "echo4d_error_scale",
         "gauge",
         "The audits' correction of the frontier's error for the chosen settings (1: none).",
-        |s| s.error_scale,
+        |s| s.render.error_scale,
     );
     o.per_stream(
         streams,

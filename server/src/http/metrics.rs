@@ -376,33 +376,33 @@ pub fn render(status: &ServerStatus, streams: &[StreamStats], http: &HttpStatus)
         "echo4d_deadline_misses_total",
         "counter",
         "Frames whose frame time exceeded the deadline.",
-        |s| n(s.deadline_misses),
+        |s| n(s.render.deadline_misses),
     );
     o.quantiles(
         streams,
         "echo4d_frame_time_seconds",
         "Render-thread time per frame over the statistics window (quantile 1 = max).",
-        |s| s.frame_time_s,
+        |s| s.render.frame_time_s,
     );
     o.quantiles(
         streams,
         "echo4d_latency_seconds",
         "Arrival to frame ready over the statistics window (quantile 1 = max).",
-        |s| s.latency_s,
+        |s| s.render.latency_s,
     );
     o.per_stream(
         streams,
         "echo4d_slice_distance_voxels",
         "gauge",
         "Slice distance d chosen for the last frame.",
-        |s| s.current.map(|c| f64::from(c.slice_distance)),
+        |s| s.render.current.map(|c| f64::from(c.slice_distance)),
     );
     o.per_stream(
         streams,
         "echo4d_subsamples",
         "gauge",
         "SCS sub-samples n chosen for the last frame.",
-        |s| s.current.map(|c| f64::from(c.subsamples)),
+        |s| s.render.current.map(|c| f64::from(c.subsamples)),
     );
     o.family(
         "echo4d_method",
@@ -410,7 +410,7 @@ pub fn render(status: &ServerStatus, streams: &[StreamStats], http: &HttpStatus)
         "Method of the last frame (value 1 on its label).",
     );
     for s in streams {
-        if let Some(c) = s.current {
+        if let Some(c) = s.render.current {
             o.sample(
                 "echo4d_method",
                 &[
@@ -426,14 +426,14 @@ pub fn render(status: &ServerStatus, streams: &[StreamStats], http: &HttpStatus)
         "echo4d_predicted_frame_seconds",
         "gauge",
         "The controller's predicted frame time for the last frame.",
-        |s| s.predicted_s,
+        |s| s.render.predicted_s,
     );
     o.per_stream(
         streams,
         "echo4d_measured_frame_seconds",
         "gauge",
         "The measured frame time of the last frame.",
-        |s| s.measured_s,
+        |s| s.render.measured_s,
     );
     crate::audit::metrics::render(&mut o, status, streams);
     o.per_stream(
@@ -441,28 +441,28 @@ pub fn render(status: &ServerStatus, streams: &[StreamStats], http: &HttpStatus)
         "echo4d_settings_changes_total",
         "counter",
         "Times the controller changed the settings.",
-        |s| n(s.settings_changes),
+        |s| n(s.render.settings_changes),
     );
     o.per_stream(
         streams,
         "echo4d_volumes_recorded_total",
         "counter",
         "Volumes written to the recording.",
-        |s| n(s.recorded),
+        |s| n(s.recording.recorded),
     );
     o.per_stream(
         streams,
         "echo4d_volumes_not_recorded_total",
         "counter",
         "Volumes the recorder did not write (queue full, volume bound reached, or stopped).",
-        |s| n(s.record_dropped),
+        |s| n(s.recording.record_dropped),
     );
     o.per_stream(
         streams,
         "echo4d_record_write_errors_total",
         "counter",
         "Recorder write errors (a full disk, a failing folder); the first stops the recording.",
-        |s| n(s.record_errors),
+        |s| n(s.recording.record_errors),
     );
 
     let h = http;

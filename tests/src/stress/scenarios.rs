@@ -787,10 +787,10 @@ pub async fn run_scenario(
             for (k, v) in &e.rejected_by_reason {
                 *r.rejected_by_reason.entry(k.clone()).or_default() += v;
             }
-            let (r0, m0) =
-                stats(&out.settled, name).map_or((0, 0), |s| (s.rendered, s.deadline_misses));
+            let (r0, m0) = stats(&out.settled, name)
+                .map_or((0, 0), |s| (s.rendered, s.render.deadline_misses));
             d_rendered += e.rendered.saturating_sub(r0);
-            d_misses += e.deadline_misses.saturating_sub(m0);
+            d_misses += e.render.deadline_misses.saturating_sub(m0);
         }
     }
     r.rendered_hz = r.rendered as f64 / out.load_s;
