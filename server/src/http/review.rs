@@ -18,10 +18,10 @@ use super::error::ApiError;
 use super::routes::{blocking, bytes, is_json, json, resolve};
 use super::state::AppState;
 use crate::config::ImageFormat;
-use crate::handle::ServerHandle;
 use crate::review::config::{MAX_RING_MIB, MAX_RING_S};
 use crate::review::{
-    CursorUpdate, FrameExport, MprUpdate, PickRequest, PublishedPlanes, ReviewError, RingUpdate,
+    CursorUpdate, FrameExport, MprUpdate, PickRequest, PublishedPlanes, RangeExport, ReviewError,
+    RingUpdate,
 };
 use std::sync::Arc;
 
@@ -322,33 +322,22 @@ async fn export_exr(r: OnStream<FrameQuery>) -> ApiResult<Response> {
 }
 
 /// A ring export of the frames `[from, to]` of a stream, as one file's bytes.
-type RangeExport =
-    fn(&ServerHandle, &str, Option<usize>, Option<usize>) -> Result<Vec<u8>, ReviewError>;
-
-/// A range of the ring as one file: `export` makes its bytes off the async workers.
-async fn export_range(
-    r: OnStream<RangeQuery>,
-    export: RangeExport,
-    ctype: &'static str,
-    what: &str,
-) -> ApiResult<Response> {
+/// A range of the ring as one file, made off the async workers.
+async fn export_range(r: OnStream<RangeQuery>, format: RangeExport) -> ApiResult<Response> {
     let (handle, stream, q) = (r.state.handle, r.stream, r.q);
     let name = stream.clone();
-    let data = off_workers(move || export(&handle, &name, q.from, q.to)).await?;
+    let data = off_workers(move || handle.export_range(&name, q.from, q.to, format)).await?;
+    let (ctype, what) = match format {
+        RangeExport::SeqNrrd => ("application/octet-stream", "ring.seq.nrrd"),
+        RangeExport::PngTar => ("application/x-tar", "ring.tar"),
+    };
     Ok(bytes(data, ctype, Some(attachment(&stream, what))))
 }
 
 async fn export_seq(r: OnStream<RangeQuery>) -> ApiResult<Response> {
-    let seq = ServerHandle::export_sequence;
-    export_range(r, seq, "application/octet-stream", "ring.seq.nrrd").await
+    export_range(r, RangeExport::SeqNrrd).await
 }
 
 async fn export_tar(r: OnStream<RangeQuery>) -> ApiResult<Response> {
-    export_range(
-        r,
-        ServerHandle::export_pngs,
-        "application/x-tar",
-        "ring.tar",
-    )
-    .await
+    export_range(r, RangeExport::PngTar).await
 }

@@ -283,34 +283,18 @@ impl ServerHandle {
         }
     }
 
-    /// Frames `from..=to` (default: the whole ring) as a `.seq.nrrd` of their volumes.
-    pub fn export_sequence(
+    /// Frames `from..=to` (default: the whole ring) as one file, one export at a time.
+    pub fn export_range(
         &self,
         stream: &str,
         from: Option<usize>,
         to: Option<usize>,
+        format: RangeExport,
     ) -> Result<Vec<u8>, ReviewError> {
-        self.export_range(stream, from, to, export::sequence)
-    }
-
-    /// Frames `from..=to` (default: the whole ring) as a tar of PNGs with `index.json`.
-    pub fn export_pngs(
-        &self,
-        stream: &str,
-        from: Option<usize>,
-        to: Option<usize>,
-    ) -> Result<Vec<u8>, ReviewError> {
-        self.export_range(stream, from, to, export::png_tar)
-    }
-
-    /// `encode(frames, first index)` of frames `from..=to` of `stream`, one export at a time.
-    fn export_range(
-        &self,
-        stream: &str,
-        from: Option<usize>,
-        to: Option<usize>,
-        encode: impl FnOnce(&[CineFrame], usize) -> Result<Vec<u8>, ReviewError>,
-    ) -> Result<Vec<u8>, ReviewError> {
+        let encode = match format {
+            RangeExport::SeqNrrd => export::sequence,
+            RangeExport::PngTar => export::png_tar,
+        };
         self.known(stream)?;
         let review = &self.shared.review;
         review.exclusive(|| {
@@ -337,4 +321,13 @@ impl ServerHandle {
 pub enum FrameExport {
     Png,
     Exr,
+}
+
+/// The formats a range of the ring exports as.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RangeExport {
+    /// A `.seq.nrrd` of the frames' volumes.
+    SeqNrrd,
+    /// A tar of the frames' PNGs with `index.json`.
+    PngTar,
 }

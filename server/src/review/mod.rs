@@ -40,7 +40,7 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 pub use config::{ReviewArgs, ReviewConfig};
-pub use handle::{FrameExport, PickOn, PickRequest, PlaneSubscription, ReviewImage};
+pub use handle::{FrameExport, PickOn, PickRequest, PlaneSubscription, RangeExport, ReviewImage};
 pub use planes::{MprSettings, MprUpdate, PublishedPlanes};
 pub use ring::{CineFrame, CineRing, Held};
 
