@@ -9,7 +9,7 @@ mod common;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use common::{Scratch, frame, volume};
+use common::{Scratch, frames, volume};
 use protocol::file::{
     self, Encoding, Intensity, ReadOptions, SampleType, WindowSource, WriteOptions, nrrd,
 };
@@ -246,9 +246,7 @@ fn pynrrd_reads_what_we_write() {
     assert_eq!(floats(&j["origin"]), vec![10.5, -3.25, 7.0]);
     assert_eq!(floats(&j["dirs"][1]), vec![-0.75, 0.0, 0.0]);
     // 4D .seq.nrrd raw f32, and the same detached (.nhdr).
-    let frames: Vec<_> = (0..3)
-        .map(|k| frame([4, 3, 2], ScalarType::F32, k))
-        .collect();
+    let frames = frames([4, 3, 2], ScalarType::F32, 3);
     for name in ["s.seq.nrrd", "s.nhdr"] {
         let p = dir.path(name);
         file::write_sequence(&p, &frames, &WriteOptions::default()).unwrap();
@@ -340,9 +338,7 @@ fn simpleitk_reads_what_we_write() {
         }
     }
     // 4D.
-    let frames: Vec<_> = (0..3)
-        .map(|k| frame([4, 3, 2], ScalarType::U8, k))
-        .collect();
+    let frames = frames([4, 3, 2], ScalarType::U8, 3);
     let p = dir.path("s.mha");
     file::write_sequence(&p, &frames, &WriteOptions::default()).unwrap();
     let j = run_python(py, SITK, &p);

@@ -3,7 +3,7 @@
 
 mod common;
 
-use common::{Scratch, frame, volume};
+use common::{Scratch, frames, volume};
 use protocol::file::{
     self, Encoding, FileErrorKind, FileFormat, FileLimits, ReadOptions, SampleType, WriteOptions,
 };
@@ -70,9 +70,7 @@ fn round_trips_keep_voxels_and_world_geometry() {
 #[test]
 fn four_d_round_trip_with_frame_times() {
     let dir = Scratch::new("mha-4d");
-    let frames: Vec<_> = (0..4)
-        .map(|k| frame([5, 4, 3], ScalarType::U16, k))
-        .collect();
+    let frames = frames([5, 4, 3], ScalarType::U16, 4);
     for enc in [Encoding::Raw, Encoding::Gzip] {
         let p = dir.path("s.mha");
         file::write_sequence(&p, &frames, &WriteOptions { encoding: enc }).unwrap();

@@ -5,7 +5,7 @@
 
 mod common;
 
-use common::{Scratch, frame, nrrd_header, volume};
+use common::{Scratch, frame, frames, nrrd_header, volume};
 use protocol::file::{
     self, Encoding, FileErrorKind, FileFormat, FileLimits, FrameSelect, Intensity, ReadOptions,
     SampleType, Window, WindowSource, WriteOptions, nrrd,
@@ -68,9 +68,7 @@ fn volume_round_trip_keeps_voxels_geometry_and_metadata() {
 #[test]
 fn sequence_round_trip_in_slicer_seq_nrrd_convention() {
     let dir = Scratch::new("nrrd-seq");
-    let frames: Vec<_> = (0..5)
-        .map(|k| frame([16, 12, 8], ScalarType::U8, k))
-        .collect();
+    let frames = frames([16, 12, 8], ScalarType::U8, 5);
     for enc in [Encoding::Raw, Encoding::Gzip] {
         let p = dir.path("cycle.seq.nrrd");
         file::write_sequence(&p, &frames, &WriteOptions { encoding: enc }).unwrap();
@@ -563,9 +561,7 @@ fn bad_files_are_clear_errors_before_any_allocation() {
 #[test]
 fn appender_is_readable_after_every_frame_and_trims_a_torn_tail() {
     let dir = Scratch::new("nrrd-append");
-    let frames: Vec<_> = (0..4)
-        .map(|k| frame([6, 5, 4], ScalarType::U16, k))
-        .collect();
+    let frames = frames([6, 5, 4], ScalarType::U16, 4);
     let hp = dir.path("s_000000.seq.nrrd");
     let mut a = nrrd::SequenceAppender::create(&hp, &frames[0], true).unwrap();
     assert_eq!(a.data_path(), dir.path("s_000000.seq.raw"));

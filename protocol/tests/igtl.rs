@@ -585,10 +585,7 @@ fn malformed_image_contents() {
         ..RawImage::small()
     };
     let e = one(&wrong_len.v1()).unwrap_err();
-    assert!(
-        matches!(&e, DecodeError::Invalid(m) if m.contains("needs 6")),
-        "{e}"
-    );
+    common::assert_invalid_naming(&e, "needs 6");
     for (what, raw, kind) in [
         (
             "vector",
@@ -703,10 +700,7 @@ fn metadata_sizes_pointing_past_the_body() {
     let mut body = good.clone();
     body[4..8].copy_from_slice(&60_000u32.to_be_bytes());
     let e = one(&message(2, b"IMAGE", b"P", 0, &body)).unwrap_err();
-    assert!(
-        matches!(&e, DecodeError::Invalid(m) if m.contains("past")),
-        "{e}"
-    );
+    common::assert_invalid_naming(&e, "past");
     let assert_invalid = |what: &str, corrupt: &dyn Fn(&mut [u8])| {
         let mut body = good.clone();
         corrupt(&mut body);

@@ -347,10 +347,7 @@ fn payload_length_not_dims_times_scalar_size() {
         ..Raw::small()
     };
     let e = one(&raw.bytes()).unwrap_err();
-    assert!(
-        matches!(&e, DecodeError::Invalid(m) if m.contains("need 6 bytes")),
-        "{e}"
-    );
+    common::assert_invalid_naming(&e, "need 6 bytes");
 }
 
 #[test]

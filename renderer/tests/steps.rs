@@ -61,14 +61,7 @@ fn scenes(method: Method) -> Vec<(String, Scene)> {
 #[test]
 fn steps_equal_the_whole_frame_on_the_cpu_path() {
     let vol = sphere_plane(32);
-    for method in [
-        Method::Ics,
-        Method::Scs,
-        Method::PiIcs,
-        Method::PiScs,
-        Method::Raycast,
-        Method::RaycastPhong,
-    ] {
+    for method in Method::ALL {
         for (name, scene) in scenes(method) {
             let mut r = cpu();
             let whole = r.render(&vol, &scene).unwrap();

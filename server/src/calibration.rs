@@ -317,20 +317,14 @@ mod tests {
     #[test]
     fn config_ranges() {
         CalibrationConfig::default().validate().unwrap();
-        for bad in [
-            CalibrationConfig {
-                max_error_scale: 0.5,
-                ..Default::default()
-            },
-            CalibrationConfig {
-                audit_weight: 0.0,
-                ..Default::default()
-            },
-            CalibrationConfig {
-                scene_change_decay: 1.5,
-                ..Default::default()
-            },
-        ] {
+        let bad: [fn(&mut CalibrationConfig); 3] = [
+            |c| c.max_error_scale = 0.5,
+            |c| c.audit_weight = 0.0,
+            |c| c.scene_change_decay = 1.5,
+        ];
+        for set in bad {
+            let mut bad = CalibrationConfig::default();
+            set(&mut bad);
             assert!(bad.validate().is_err(), "{bad:?}");
         }
     }

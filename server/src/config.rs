@@ -433,11 +433,9 @@ mod tests {
     fn config_file_takes_the_renderers_method_names_and_the_old_ones() {
         use crate::scene::MethodChoice;
         use renderer::Method;
-        for (name, want) in [
-            ("pi-ics", Method::PiIcs),
-            ("raycast-phong", Method::RaycastPhong),
-            ("pi_scs", Method::PiScs),
-        ] {
+        let names =
+            Method::ALL.map(|m| [(m.name().to_owned(), m), (m.name().replace('-', "_"), m)]);
+        for (name, want) in names.into_iter().flatten() {
             let c = ServerConfig::from_toml_str(&format!(
                 "[default_scene.method]\nmode = \"fixed\"\nmethod = \"{name}\"\n"
             ))

@@ -628,13 +628,10 @@ mod tests {
 
     #[test]
     fn method_flag_takes_the_renderers_names_and_the_old_ones() {
-        for (arg, want) in [
-            ("pi-ics", Method::PiIcs),
-            ("raycast-phong", Method::RaycastPhong),
-            ("pi_scs", Method::PiScs),
-            ("raycast_phong", Method::RaycastPhong),
-        ] {
-            let got = method_of(&["server", "serve", "--method", arg]).unwrap();
+        let names =
+            Method::ALL.map(|m| [(m.name().to_owned(), m), (m.name().replace('-', "_"), m)]);
+        for (arg, want) in names.into_iter().flatten() {
+            let got = method_of(&["server", "serve", "--method", &arg]).unwrap();
             assert_eq!(got, MethodChoice::Fixed(want), "{arg}");
         }
         assert_eq!(

@@ -6,7 +6,15 @@
 use std::path::PathBuf;
 
 use proptest::prelude::*;
-use protocol::{CoordinateFrame, ScalarType, Volume, Voxels};
+use protocol::{CoordinateFrame, DecodeError, ScalarType, Volume, Voxels};
+
+/// Asserts that `e` is a [`DecodeError::Invalid`] whose message names `needle`.
+pub fn assert_invalid_naming(e: &DecodeError, needle: &str) {
+    assert!(
+        matches!(e, DecodeError::Invalid(m) if m.contains(needle)),
+        "{e}"
+    );
+}
 
 /// `n` voxels of a random scalar type (u8, u16 or f32 in [-1, 2)).
 pub fn arb_voxels(n: usize) -> BoxedStrategy<Voxels> {
@@ -86,6 +94,11 @@ pub fn frame(dims: [u32; 3], scalar: ScalarType, k: u64) -> Volume {
     v.sequence = 100 + k;
     v.timestamp_us = 1_700_000_000_000_000 + k * 40_000;
     v
+}
+
+/// `n` frames of a sequence ([`frame`] `0..n`).
+pub fn frames(dims: [u32; 3], scalar: ScalarType, n: u64) -> Vec<Volume> {
+    (0..n).map(|k| frame(dims, scalar, k)).collect()
 }
 
 /// A fresh folder under the system temp dir, removed when dropped.

@@ -368,26 +368,14 @@ mod tests {
             p.extinction = Some([0.3, 0.9, 2.0]);
         }
         let tf = TfTable::new(&tf);
-        let tables = SegmentTables::build_for(
-            &tf,
-            1,
-            0.7,
-            LightTables {
+        let [tables, rgb] = [(1, false), (3, true)].map(|(channels, own_extinction)| {
+            let lights = LightTables {
                 path_scales: [1.2, 1.7].into_iter(),
-                channels: 1,
-                own_extinction: false,
-            },
-        );
-        let rgb = SegmentTables::build_for(
-            &tf,
-            1,
-            0.7,
-            LightTables {
-                path_scales: [1.2, 1.7].into_iter(),
-                channels: 3,
-                own_extinction: true,
-            },
-        );
+                channels,
+                own_extinction,
+            };
+            SegmentTables::build_for(&tf, 1, 0.7, lights)
+        });
         for dims in [
             [1u32, 1, 1],
             [2, 1, 3],

@@ -297,21 +297,14 @@ mod tests {
 
     #[test]
     fn limits_are_range_checked() {
-        let bad = [
-            HttpConfig {
-                body_limit_bytes: 10,
-                ..HttpConfig::default()
-            },
-            HttpConfig {
-                max_ws_clients: 0,
-                ..HttpConfig::default()
-            },
-            HttpConfig {
-                ws_stats_interval: Duration::from_millis(1),
-                ..HttpConfig::default()
-            },
+        let bad: [fn(&mut HttpConfig); 3] = [
+            |c| c.body_limit_bytes = 10,
+            |c| c.max_ws_clients = 0,
+            |c| c.ws_stats_interval = Duration::from_millis(1),
         ];
-        for c in &bad {
+        for set in bad {
+            let mut c = HttpConfig::default();
+            set(&mut c);
             assert!(c.validate().is_err(), "{c:?}");
         }
         HttpConfig::default().validate().unwrap();

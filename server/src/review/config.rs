@@ -111,43 +111,17 @@ mod tests {
     fn defaults_validate_and_bounds_name_the_key() {
         ReviewConfig::default().validate().unwrap();
         assert_eq!(ReviewConfig::default().ring_bytes(), 256 << 20);
-        for (c, key) in [
-            (
-                ReviewConfig {
-                    ring_mib: MAX_RING_MIB + 1,
-                    ..ReviewConfig::default()
-                },
-                "review.ring_mib",
-            ),
-            (
-                ReviewConfig {
-                    ring_mib: 0,
-                    ..ReviewConfig::default()
-                },
-                "review.ring_mib",
-            ),
-            (
-                ReviewConfig {
-                    ring_s: 0.0,
-                    ..ReviewConfig::default()
-                },
-                "review.ring_s",
-            ),
-            (
-                ReviewConfig {
-                    ring_s: MAX_RING_S * 2.0,
-                    ..ReviewConfig::default()
-                },
-                "review.ring_s",
-            ),
-            (
-                ReviewConfig {
-                    plane_interest_s: f64::NAN,
-                    ..ReviewConfig::default()
-                },
-                "review.plane_interest_s",
-            ),
-        ] {
+        type Change = fn(&mut ReviewConfig);
+        let bad: [(Change, &str); 5] = [
+            (|c| c.ring_mib = MAX_RING_MIB + 1, "review.ring_mib"),
+            (|c| c.ring_mib = 0, "review.ring_mib"),
+            (|c| c.ring_s = 0.0, "review.ring_s"),
+            (|c| c.ring_s = MAX_RING_S * 2.0, "review.ring_s"),
+            (|c| c.plane_interest_s = f64::NAN, "review.plane_interest_s"),
+        ];
+        for (set, key) in bad {
+            let mut c = ReviewConfig::default();
+            set(&mut c);
             let e = c.validate().unwrap_err();
             assert!(e.starts_with(key), "{e}");
         }
