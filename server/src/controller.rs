@@ -214,6 +214,39 @@ pub const PROBE_IDLE: f64 = 0.5;
 /// Frames of such holding before a probe, in units of the upgrade patience.
 pub const PROBE_PATIENCE: u32 = 4;
 
+/// What one decision weighs: the points it may choose (indices into the frontier, most
+/// accurate first), every point's predicted frame time, and the budgets (seconds).
+struct Weighing {
+    allowed: Vec<usize>,
+    predicted: Vec<f64>,
+    budget: f64,
+    /// The budget less the upgrade margin: what a more accurate point must fit.
+    upgrade_budget: f64,
+}
+
+impl Weighing {
+    fn pred(&self, i: usize) -> f64 {
+        self.predicted[i]
+    }
+
+    /// The most accurate allowed point predicted within `budget`.
+    fn within(&self, budget: f64) -> Option<usize> {
+        self.allowed
+            .iter()
+            .copied()
+            .find(|&i| self.pred(i) <= budget)
+    }
+
+    fn cheapest(&self) -> usize {
+        *self.allowed.last().unwrap_or(&0)
+    }
+
+    /// Where `c` stands in the allowed points (0 when it is not among them).
+    fn position(&self, c: usize) -> usize {
+        self.allowed.iter().position(|&i| i == c).unwrap_or(0)
+    }
+}
+
 fn ms(s: f64) -> String {
     format!("{:.1} ms", s * 1e3)
 }
@@ -349,7 +382,9 @@ impl Controller {
         }
     }
 
-    /// Chooses the settings of the next frame.
+    /// Chooses the settings of the next frame: which points are allowed and what each is
+    /// predicted to take, then the move from the current point (initial, leave a point no
+    /// longer allowed, downgrade, upgrade, probe or hold), then the streaks that pace upgrades.
     pub fn decide(&mut self, req: &FrameRequest) -> Decision {
         self.frame += 1;
         self.calibration.picture(req.picture);
@@ -365,203 +400,270 @@ impl Controller {
         };
         let (headroom, spread_q) = self.headroom();
         let budget = deadline * (1.0 - headroom) * share;
-        let upgrade_budget = budget * (1.0 - self.cfg.upgrade_margin.clamp(0.0, 0.9));
-
-        let mut allowed: Vec<usize> = (0..self.points.len())
-            .filter(|&i| self.allowed(req, &self.points[i]))
-            .collect();
-        let mut note = String::new();
-        if allowed.is_empty() {
-            // The constraints exclude everything (e.g. a fixed method with no point as accurate
-            // as asked): keep the method constraint, drop the accuracy bound, say so.
-            let relaxed = FrameRequest {
-                max_error_mad_covered: None,
-                ..*req
-            };
-            allowed = (0..self.points.len())
-                .filter(|&i| self.allowed(&relaxed, &self.points[i]))
-                .collect();
-            note = "; no point meets the minimum accuracy with this method, bound ignored".into();
-        }
-        if allowed.is_empty() {
-            allowed = (0..self.points.len()).collect();
-            note = "; no frontier point for this method, using all methods".into();
-        }
-        let predicted: Vec<f64> = self
-            .points
-            .iter()
-            .map(|p| self.predict(&p.settings(), req))
-            .collect();
-        let pred = |i: usize| predicted[i];
-        // `allowed` is most accurate first; the first that fits is the best choice.
-        let best_fit = allowed.iter().copied().find(|&i| pred(i) <= budget);
-        let best_upgrade = allowed.iter().copied().find(|&i| pred(i) <= upgrade_budget);
-        let cheapest = *allowed.last().unwrap_or(&0);
-
-        // What a hold at point `c` says first.
-        let hold = |c: usize| {
-            format!(
-                "hold: {} predicted {} ≤ budget {}",
-                self.points[c].settings(),
-                ms(pred(c)),
-                ms(budget)
-            )
+        let (allowed, note) = self.allowed_points(req);
+        let w = Weighing {
+            allowed,
+            predicted: self
+                .points
+                .iter()
+                .map(|p| self.predict(&p.settings(), req))
+                .collect(),
+            budget,
+            upgrade_budget: budget * (1.0 - self.cfg.upgrade_margin.clamp(0.0, 0.9)),
         };
 
         let prev = self.current;
-        let (choice, reason) = match self.current {
-            None => match best_fit {
-                Some(i) => (
-                    i,
-                    format!(
-                        "initial: most accurate point predicted to fit ({} ≤ budget {})",
-                        ms(pred(i)),
-                        ms(budget)
-                    ),
+        let (choice, reason) = match prev {
+            None => self.initial(&w),
+            Some(c) if !w.allowed.contains(&c) => {
+                let i = w.within(w.budget).unwrap_or(w.cheapest());
+                let why = self.why_not_allowed(req, &self.points[c]);
+                let then = format!("{} predicted {}", self.points[i].settings(), ms(w.pred(i)));
+                (i, format!("{why}; {then}"))
+            }
+            Some(c) if w.pred(c) > w.budget || self.consecutive_misses >= 2 => {
+                self.downgrade(&w, c)
+            }
+            Some(c) => match w.within(w.upgrade_budget) {
+                Some(u) if u < c => self.upgrade_or_hold(&w, c, u),
+                _ => self.hold_or_probe(&w, c),
+            },
+        };
+        let changed = self.settle(prev, choice);
+
+        let p = self.points[choice];
+        let audit = self.audit_note.take();
+        let spread_note = spread_q.map_or(String::new(), |q| {
+            format!(
+                "; headroom {:.0} % for the frame-time spread (measured up to {q:.2}× predicted in {:.0} % of the last {} frames)",
+                headroom * 100.0,
+                (1.0 - self.cfg.miss_target) * 100.0,
+                self.spread.len()
+            )
+        });
+        let reason = match &audit {
+            Some((_, what)) => format!("{what}; {reason}{note}{spread_note}"),
+            None => reason + note + &spread_note,
+        };
+        let decision = Decision {
+            frame: self.frame,
+            chosen: p.settings(),
+            predicted_s: w.pred(choice),
+            deadline_s: deadline,
+            budget_s: budget,
+            headroom,
+            error_mad_covered: self.estimate(&p),
+            frontier_error_mad_covered: p.error_mad_covered,
+            error_scale: self.calibration.scale(&p.settings()),
+            audit_frame: audit.map(|(f, _)| f),
+            changed,
+            reason,
+        };
+        if changed || prev.is_none() {
+            tracing::debug!(frame = self.frame, reason = %decision.reason, "controller");
+        }
+        if self.depth.is_some_and(|d| d.dims != req.dims) {
+            // Another volume size: what the old one rendered says nothing about this one.
+            self.depth = None;
+        }
+        if self.depth.is_none() {
+            self.depth = Some(RenderedDepth {
+                dims: req.dims,
+                voxels: diagonal_slices(req.dims, 1.0),
+            });
+        }
+        decision
+    }
+
+    /// The points `req` allows, most accurate first, and what was relaxed to have any.
+    fn allowed_points(&self, req: &FrameRequest) -> (Vec<usize>, &'static str) {
+        let allowed = |req: &FrameRequest| -> Vec<usize> {
+            (0..self.points.len())
+                .filter(|&i| self.allowed(req, &self.points[i]))
+                .collect()
+        };
+        let strict = allowed(req);
+        if !strict.is_empty() {
+            return (strict, "");
+        }
+        // The constraints exclude everything (e.g. a fixed method with no point as accurate as
+        // asked): keep the method constraint, drop the accuracy bound, say so.
+        let relaxed = allowed(&FrameRequest {
+            max_error_mad_covered: None,
+            ..*req
+        });
+        if !relaxed.is_empty() {
+            return (
+                relaxed,
+                "; no point meets the minimum accuracy with this method, bound ignored",
+            );
+        }
+        (
+            (0..self.points.len()).collect(),
+            "; no frontier point for this method, using all methods",
+        )
+    }
+
+    /// The first decision of a stream: the most accurate point that fits, else the cheapest.
+    fn initial(&self, w: &Weighing) -> (usize, String) {
+        match w.within(w.budget) {
+            Some(i) => (
+                i,
+                format!(
+                    "initial: most accurate point predicted to fit ({} ≤ budget {})",
+                    ms(w.pred(i)),
+                    ms(w.budget)
                 ),
-                None => (
+            ),
+            None => {
+                let cheapest = w.cheapest();
+                (
                     cheapest,
                     format!(
                         "initial: nothing fits, cheapest allowed point predicted {} > budget {}",
-                        ms(pred(cheapest)),
-                        ms(budget)
-                    ),
-                ),
-            },
-            Some(c) if !allowed.contains(&c) => {
-                let i = best_fit.unwrap_or(cheapest);
-                (
-                    i,
-                    format!(
-                        "{}; {} predicted {}",
-                        self.why_not_allowed(req, &self.points[c]),
-                        self.points[i].settings(),
-                        ms(pred(i))
+                        ms(w.pred(cheapest)),
+                        ms(w.budget)
                     ),
                 )
             }
-            Some(c) if pred(c) > budget || self.consecutive_misses >= 2 => {
-                let why = if pred(c) > budget {
-                    format!("predicted {} > budget {}", ms(pred(c)), ms(budget))
-                } else {
-                    format!("{} measured misses in a row", self.consecutive_misses)
-                };
-                // Must go down: the most accurate cheaper point that fits, else the cheapest.
-                let pos = allowed.iter().position(|&i| i == c).unwrap_or(0);
-                let cheaper = &allowed[(pos + 1).min(allowed.len())..];
-                match cheaper.iter().copied().find(|&i| pred(i) <= budget) {
-                    Some(i) => (
-                        i,
-                        format!(
-                            "downgrade: {why}; {} predicted {} is the most accurate that fits",
-                            self.points[i].settings(),
-                            ms(pred(i))
-                        ),
-                    ),
-                    None if c != cheapest => (
-                        cheapest,
-                        format!(
-                            "downgrade: {why}; nothing fits, cheapest allowed point predicted {}",
-                            ms(pred(cheapest))
-                        ),
-                    ),
-                    None => (
-                        c,
-                        format!(
-                            "hold at cheapest allowed point: {why}; the deadline cannot be met within the minimum accuracy"
-                        ),
-                    ),
-                }
-            }
-            Some(c) => match best_upgrade {
-                Some(u) if u < c => {
-                    self.upgrade_streak += 1;
-                    if self.upgrade_streak >= self.patience {
-                        (
-                            u,
-                            format!(
-                                "upgrade after {} frames: {} predicted {} ≤ {} (budget {} less margin)",
-                                self.upgrade_streak,
-                                self.points[u].settings(),
-                                ms(pred(u)),
-                                ms(upgrade_budget),
-                                ms(budget)
-                            ),
-                        )
-                    } else {
-                        (
-                            c,
-                            format!(
-                                "{}; a more accurate point fits ({}/{} frames)",
-                                hold(c),
-                                self.upgrade_streak,
-                                self.patience
-                            ),
-                        )
-                    }
-                }
-                _ => {
-                    self.upgrade_streak = 0;
-                    // The cost model learns only from the settings it sees: held at one point,
-                    // it cannot correct what it predicts for the others (after a slow spell,
-                    // say). When the frames take far less than the budget and yet no upgrade is
-                    // predicted to fit, try the next more accurate point to measure it; if it
-                    // does not hold, the patience doubles as after any undone upgrade.
-                    let pos = allowed.iter().position(|&i| i == c).unwrap_or(0);
-                    let next = pos.checked_sub(1).map(|k| allowed[k]);
-                    let idle = self
-                        .last_measured_s
-                        .filter(|&m| m <= PROBE_IDLE * upgrade_budget);
-                    match (next, idle) {
-                        (Some(u), Some(m)) => {
-                            self.probe_streak += 1;
-                            if self.probe_streak >= PROBE_PATIENCE * self.patience {
-                                self.probe_streak = 0;
-                                (
-                                    u,
-                                    format!(
-                                        "probe: {} measured {} ≤ {:.0} % of the upgrade budget {}, yet {} is predicted {}; trying it to measure it",
-                                        self.points[c].settings(),
-                                        ms(m),
-                                        PROBE_IDLE * 100.0,
-                                        ms(upgrade_budget),
-                                        self.points[u].settings(),
-                                        ms(pred(u))
-                                    ),
-                                )
-                            } else {
-                                (
-                                    c,
-                                    format!(
-                                        "{}; measured {}, a probe of {} in {} frames",
-                                        hold(c),
-                                        ms(m),
-                                        self.points[u].settings(),
-                                        PROBE_PATIENCE * self.patience - self.probe_streak
-                                    ),
-                                )
-                            }
-                        }
-                        _ => {
-                            self.probe_streak = 0;
-                            // Say what keeps the next more accurate point out: that it is the
-                            // question the dashboard's reader asks of a hold.
-                            let why_not = match next {
-                                Some(u) => format!(
-                                    "; the next more accurate, {}, predicted {} > {} (budget less margin)",
-                                    self.points[u].settings(),
-                                    ms(pred(u)),
-                                    ms(upgrade_budget)
-                                ),
-                                None => "; the most accurate point allowed".to_owned(),
-                            };
-                            (c, hold(c) + &why_not)
-                        }
-                    }
-                }
-            },
-        };
+        }
+    }
 
+    /// The current point `c` is predicted over the budget, or missed twice in a row: the most
+    /// accurate cheaper point that fits, else the cheapest (or a hold there).
+    fn downgrade(&self, w: &Weighing, c: usize) -> (usize, String) {
+        let why = if w.pred(c) > w.budget {
+            format!("predicted {} > budget {}", ms(w.pred(c)), ms(w.budget))
+        } else {
+            format!("{} measured misses in a row", self.consecutive_misses)
+        };
+        let pos = w.position(c);
+        let cheaper = &w.allowed[(pos + 1).min(w.allowed.len())..];
+        let cheapest = w.cheapest();
+        match cheaper.iter().copied().find(|&i| w.pred(i) <= w.budget) {
+            Some(i) => (
+                i,
+                format!(
+                    "downgrade: {why}; {} predicted {} is the most accurate that fits",
+                    self.points[i].settings(),
+                    ms(w.pred(i))
+                ),
+            ),
+            None if c != cheapest => (
+                cheapest,
+                format!(
+                    "downgrade: {why}; nothing fits, cheapest allowed point predicted {}",
+                    ms(w.pred(cheapest))
+                ),
+            ),
+            None => (
+                c,
+                format!(
+                    "hold at cheapest allowed point: {why}; the deadline cannot be met within the minimum accuracy"
+                ),
+            ),
+        }
+    }
+
+    /// A more accurate point `u` fits the upgrade budget: take it once it has for `patience`
+    /// frames in a row.
+    fn upgrade_or_hold(&mut self, w: &Weighing, c: usize, u: usize) -> (usize, String) {
+        self.upgrade_streak += 1;
+        if self.upgrade_streak >= self.patience {
+            (
+                u,
+                format!(
+                    "upgrade after {} frames: {} predicted {} ≤ {} (budget {} less margin)",
+                    self.upgrade_streak,
+                    self.points[u].settings(),
+                    ms(w.pred(u)),
+                    ms(w.upgrade_budget),
+                    ms(w.budget)
+                ),
+            )
+        } else {
+            (
+                c,
+                format!(
+                    "{}; a more accurate point fits ({}/{} frames)",
+                    self.hold(w, c),
+                    self.upgrade_streak,
+                    self.patience
+                ),
+            )
+        }
+    }
+
+    /// Nothing more accurate is predicted to fit: hold, or probe the next more accurate point.
+    ///
+    /// The cost model learns only from the settings it sees: held at one point, it cannot
+    /// correct what it predicts for the others (after a slow spell, say). When the frames take
+    /// far less than the budget and yet no upgrade is predicted to fit, try the next more
+    /// accurate point to measure it; if it does not hold, the patience doubles as after any
+    /// undone upgrade.
+    fn hold_or_probe(&mut self, w: &Weighing, c: usize) -> (usize, String) {
+        self.upgrade_streak = 0;
+        let next = w.position(c).checked_sub(1).map(|k| w.allowed[k]);
+        let idle = self
+            .last_measured_s
+            .filter(|&m| m <= PROBE_IDLE * w.upgrade_budget);
+        if let (Some(u), Some(m)) = (next, idle) {
+            self.probe_streak += 1;
+            if self.probe_streak >= PROBE_PATIENCE * self.patience {
+                self.probe_streak = 0;
+                return (
+                    u,
+                    format!(
+                        "probe: {} measured {} ≤ {:.0} % of the upgrade budget {}, yet {} is predicted {}; trying it to measure it",
+                        self.points[c].settings(),
+                        ms(m),
+                        PROBE_IDLE * 100.0,
+                        ms(w.upgrade_budget),
+                        self.points[u].settings(),
+                        ms(w.pred(u))
+                    ),
+                );
+            }
+            return (
+                c,
+                format!(
+                    "{}; measured {}, a probe of {} in {} frames",
+                    self.hold(w, c),
+                    ms(m),
+                    self.points[u].settings(),
+                    PROBE_PATIENCE * self.patience - self.probe_streak
+                ),
+            );
+        }
+        self.probe_streak = 0;
+        // Say what keeps the next more accurate point out: that it is the question the
+        // dashboard's reader asks of a hold.
+        let why_not = match next {
+            Some(u) => format!(
+                "; the next more accurate, {}, predicted {} > {} (budget less margin)",
+                self.points[u].settings(),
+                ms(w.pred(u)),
+                ms(w.upgrade_budget)
+            ),
+            None => "; the most accurate point allowed".to_owned(),
+        };
+        (c, self.hold(w, c) + &why_not)
+    }
+
+    /// What a hold at point `c` says first.
+    fn hold(&self, w: &Weighing, c: usize) -> String {
+        format!(
+            "hold: {} predicted {} ≤ budget {}",
+            self.points[c].settings(),
+            ms(w.pred(c)),
+            ms(w.budget)
+        )
+    }
+
+    /// Takes `choice` as the current point after `prev`: resets the streaks on a change, and
+    /// doubles the upgrade patience when an upgrade is undone within 20 frames (restored after
+    /// 200 stable ones). Whether the settings changed.
+    fn settle(&mut self, prev: Option<usize>, choice: usize) -> bool {
         let changed = prev.is_some_and(|p| p != choice);
         if changed {
             self.upgrade_streak = 0;
@@ -581,52 +683,11 @@ impl Controller {
         } else if self.frame - self.stable_since > 200 {
             self.patience = self.cfg.upgrade_patience.max(1);
         }
-        self.current = Some(choice);
-        let p = self.points[choice];
-        let audit = self.audit_note.take();
-        let spread_note = spread_q.map_or(String::new(), |q| {
-            format!(
-                "; headroom {:.0} % for the frame-time spread (measured up to {q:.2}× predicted in {:.0} % of the last {} frames)",
-                headroom * 100.0,
-                (1.0 - self.cfg.miss_target) * 100.0,
-                self.spread.len()
-            )
-        });
-        let reason = match &audit {
-            Some((_, what)) => format!("{what}; {reason}{note}{spread_note}"),
-            None => reason + &note + &spread_note,
-        };
-        let decision = Decision {
-            frame: self.frame,
-            chosen: p.settings(),
-            predicted_s: pred(choice),
-            deadline_s: deadline,
-            budget_s: budget,
-            headroom,
-            error_mad_covered: self.estimate(&p),
-            frontier_error_mad_covered: p.error_mad_covered,
-            error_scale: self.calibration.scale(&p.settings()),
-            audit_frame: audit.map(|(f, _)| f),
-            changed,
-            reason,
-        };
         if prev.is_none() {
             self.stable_since = self.frame;
         }
-        if changed || prev.is_none() {
-            tracing::debug!(frame = self.frame, reason = %decision.reason, "controller");
-        }
-        if self.depth.is_some_and(|d| d.dims != req.dims) {
-            // Another volume size: what the old one rendered says nothing about this one.
-            self.depth = None;
-        }
-        if self.depth.is_none() {
-            self.depth = Some(RenderedDepth {
-                dims: req.dims,
-                voxels: diagonal_slices(req.dims, 1.0),
-            });
-        }
-        decision
+        self.current = Some(choice);
+        changed
     }
 
     /// Feeds what a frame really took back: its time into the cost model, with the slices the
