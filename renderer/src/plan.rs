@@ -13,7 +13,7 @@
 //!   on the focal plane, `y` down; on another plane a perspective ray is at `W/2 + (pp − W/2)·scale(z)`.
 
 use crate::RenderError;
-use crate::scene::{Fidelity, MAX_LIGHTS, Method, Scene};
+use crate::scene::{Fidelity, Light, MAX_LIGHTS, Method, Scene};
 use crate::tf_table::TfTable;
 use crate::view::{View, dot, normalize};
 use multiversion::multiversion;
@@ -442,8 +442,9 @@ impl FramePlan {
     /// slices, light and lattice as the whole frame, only the pixels of the region. Its light
     /// grid covers the region plus the same margin as a whole frame's, so the region's pixels
     /// equal the whole frame's there (tested: max ≤ 1/255 on 8-bit sRGB, measured 0 on every
-    /// method and light side; only the kernel tail beyond the margin could differ). A region smaller than the viewport needs an orthographic camera (a
-    /// perspective frame's rays fan out from the viewport's centre).
+    /// method and light side; only the kernel tail beyond the margin could differ). A region
+    /// smaller than the viewport needs an orthographic camera (a perspective frame's rays fan
+    /// out from the viewport's centre).
     pub fn new_region(
         volume: &Volume,
         scene: &Scene,
@@ -526,83 +527,27 @@ impl FramePlan {
         }
         let propagates = method.is_slice_based();
         let cell = f64::from(light_cell(pixel, paper || scene.pixel_light_cells));
+        let at = LightGeometry {
+            d,
+            n_slabs,
+            pixel,
+            cell,
+            paper,
+            propagates,
+            eye: [ex, ey],
+            box_px: [bx, by],
+            offset: [rx, ry],
+        };
         let mut lights: Vec<LightPlan> = Vec::with_capacity(scene.lights.len());
         for l in scene.lights.iter().filter(|_| method != Method::Raycast) {
-            let dir = normalize(l.direction.map(f64::from));
-            let cos_max = f64::from(l.max_angle_deg).to_radians().cos();
-            let (mut dir, mut clamped) = (dir, false);
-            if dir[2].abs() < cos_max {
-                clamped = true;
-                let sign = if dir[2] < 0.0 { -1.0 } else { 1.0 };
-                let lxy = (dir[0] * dir[0] + dir[1] * dir[1]).sqrt();
-                let s = (1.0 - cos_max * cos_max).sqrt();
-                dir = if lxy > 0.0 {
-                    [dir[0] / lxy * s, dir[1] / lxy * s, sign * cos_max]
-                } else {
-                    [0.0, 0.0, sign]
-                };
+            if let Some(plan) = at.light_plan(l)? {
+                lights.push(plan);
             }
-            let lz = dir[2].abs();
-            let g = f64::from(l.phase_g);
-            // Henyey–Greenstein normalised so that g = 0 gives 1; scattering from −l to v.
-            let cos_t = -dir[2];
-            let phase = (1.0 - g * g) / (1.0 + g * g - 2.0 * g * cos_t).powf(1.5);
-            let radiance = l
-                .color
-                .map(|c| f64::from(c) * f64::from(l.intensity) * phase);
-            if radiance.iter().all(|&r| r <= 0.0) {
-                continue;
-            }
-            let sigma1 = (f64::from(l.softness_deg).to_radians()).tan() * 0.5 / pixel;
-            // In plane pixels here; the plan keeps the shift and the variance in cells.
-            let delta = [d * dir[0] / lz / pixel, -d * dir[1] / lz / pixel];
-            let var_per_slab = d * sigma1 * sigma1;
-            // The grid: the eye region, extended along the accumulated shear and by the blur
-            // tail, clipped to the box's projection, on the viewport's lattice of cells.
-            let (origin, grid) = if propagates {
-                let depth = f64::from(n_slabs);
-                let blur = 3.0 * (depth * var_per_slab).sqrt() + 3.0;
-                let (sx, sy) = (depth * delta[0], depth * delta[1]);
-                let x_lo = (ex[0] + sx.min(0.0) - blur).max(bx[0] - blur) + rx;
-                let x_hi = (ex[1] + sx.max(0.0) + blur).min(bx[1] + blur) + rx;
-                let y_lo = (ey[0] + sy.min(0.0) - blur).max(by[0] - blur) + ry;
-                let y_hi = (ey[1] + sy.max(0.0) + blur).min(by[1] + blur) + ry;
-                let (x_lo, x_hi) = ((x_lo / cell).floor(), (x_hi / cell).ceil());
-                let (y_lo, y_hi) = ((y_lo / cell).floor(), (y_hi / cell).ceil());
-                let nx = (x_hi - x_lo).max(1.0);
-                let ny = (y_hi - y_lo).max(1.0);
-                if nx * ny > MAX_LIGHT_GRID_CELLS as f64 {
-                    return Err(RenderError::DeviceLimit {
-                        what: "light grid cells".into(),
-                        value: (nx * ny) as u64,
-                        limit: MAX_LIGHT_GRID_CELLS,
-                    });
-                }
-                let grid = Grid {
-                    nx: nx as u32,
-                    ny: ny as u32,
-                };
-                ([x_lo * cell - rx, y_lo * cell - ry], grid)
-            } else {
-                ([0.0; 2], NO_GRID)
-            };
-            lights.push(LightPlan {
-                dir,
-                clamped,
-                angle_deg: lz.acos().to_degrees(),
-                radiance,
-                delta: delta.map(|v| v / cell),
-                path_scale: if paper { 1.0 } else { 1.0 / lz },
-                var_per_slab: var_per_slab / (cell * cell),
-                cell,
-                origin,
-                grid,
-            });
         }
 
         // Occupancy: bricks with τ > 0 somewhere → occupied depth intervals. Skipping is part
         // of the frame only where some brick is empty under the TF.
-        let (mut occ, mut intervals) =
+        let (mut occ, intervals) =
             occupancy(volume, tf, method.is_preintegrated(), box_lo, box_hi, |p| {
                 dot(idx_to_world(p), v)
             });
@@ -611,16 +556,7 @@ impl FramePlan {
             occ.occupied.fill(true);
             occ.segment_free.fill(false);
         }
-        intervals.sort_by(|a, b| a.0.total_cmp(&b.0));
-        let mut occupied = vec![!scene.empty_space_skipping; n_slabs as usize];
-        for (a, b) in intervals {
-            // slab k spans [z_front − (k+1)d, z_front − k d]
-            let k0 = ((z_front - b) / d - 1e-9).floor().max(0.0) as i64;
-            let k1 = (((z_front - a) / d + 1e-9).floor() as i64).min(i64::from(n_slabs) - 1);
-            for k in k0.max(0)..=k1 {
-                occupied[k as usize] = true;
-            }
-        }
+        let occupied = occupied_slabs(&intervals, z_front, d, n_slabs, !scene.empty_space_skipping);
 
         // Passes: lights on the viewer's side travel front to back with the eye; lights from
         // behind back to front. The first pass carries the ambient term.
@@ -722,6 +658,129 @@ impl FramePlan {
             pipeline,
         })
     }
+}
+
+/// What every light's plan is placed against: the slab spacing and count, the plane pixel and
+/// the light cell, and in the region's plane pixels the eye's extent on the back plane, the
+/// box's projection (tissue outside it casts nothing) and the region's offset in the viewport.
+struct LightGeometry {
+    d: f64,
+    n_slabs: u32,
+    pixel: f64,
+    cell: f64,
+    paper: bool,
+    /// A slice-based method: the light propagates through a grid of cells.
+    propagates: bool,
+    eye: [[f64; 2]; 2],
+    box_px: [[f64; 2]; 2],
+    offset: [f64; 2],
+}
+
+impl LightGeometry {
+    /// The plan of light `l`: clamped to θ_max, its radiance with the phase factor, its shift
+    /// and blur per slab in cells, and its grid; `None` for a light that sends nothing (it
+    /// would change no pixel).
+    fn light_plan(&self, l: &Light) -> Result<Option<LightPlan>, RenderError> {
+        let (d, pixel, cell) = (self.d, self.pixel, self.cell);
+        let dir = normalize(l.direction.map(f64::from));
+        let cos_max = f64::from(l.max_angle_deg).to_radians().cos();
+        let (mut dir, mut clamped) = (dir, false);
+        if dir[2].abs() < cos_max {
+            clamped = true;
+            let sign = if dir[2] < 0.0 { -1.0 } else { 1.0 };
+            let lxy = (dir[0] * dir[0] + dir[1] * dir[1]).sqrt();
+            let s = (1.0 - cos_max * cos_max).sqrt();
+            dir = if lxy > 0.0 {
+                [dir[0] / lxy * s, dir[1] / lxy * s, sign * cos_max]
+            } else {
+                [0.0, 0.0, sign]
+            };
+        }
+        let lz = dir[2].abs();
+        let g = f64::from(l.phase_g);
+        // Henyey–Greenstein normalised so that g = 0 gives 1; scattering from −l to v.
+        let cos_t = -dir[2];
+        let phase = (1.0 - g * g) / (1.0 + g * g - 2.0 * g * cos_t).powf(1.5);
+        let radiance = l
+            .color
+            .map(|c| f64::from(c) * f64::from(l.intensity) * phase);
+        if radiance.iter().all(|&r| r <= 0.0) {
+            return Ok(None);
+        }
+        let sigma1 = (f64::from(l.softness_deg).to_radians()).tan() * 0.5 / pixel;
+        // In plane pixels here; the plan keeps the shift and the variance in cells.
+        let delta = [d * dir[0] / lz / pixel, -d * dir[1] / lz / pixel];
+        let var_per_slab = d * sigma1 * sigma1;
+        let (origin, grid) = if self.propagates {
+            self.grid(delta, var_per_slab)?
+        } else {
+            ([0.0; 2], NO_GRID)
+        };
+        Ok(Some(LightPlan {
+            dir,
+            clamped,
+            angle_deg: lz.acos().to_degrees(),
+            radiance,
+            delta: delta.map(|v| v / cell),
+            path_scale: if self.paper { 1.0 } else { 1.0 / lz },
+            var_per_slab: var_per_slab / (cell * cell),
+            cell,
+            origin,
+            grid,
+        }))
+    }
+
+    /// A light's grid for a shift `delta` per slab (plane pixels) and a kernel variance
+    /// `var_per_slab` (pixels²): the eye region, extended along the accumulated shear and by
+    /// the blur tail, clipped to the box's projection, on the viewport's lattice of cells. The
+    /// corner of cell (0, 0) in the region's plane pixels, and the grid.
+    fn grid(&self, delta: [f64; 2], var_per_slab: f64) -> Result<([f64; 2], Grid), RenderError> {
+        let ([ex, ey], [bx, by], [rx, ry]) = (self.eye, self.box_px, self.offset);
+        let cell = self.cell;
+        let depth = f64::from(self.n_slabs);
+        let blur = 3.0 * (depth * var_per_slab).sqrt() + 3.0;
+        let (sx, sy) = (depth * delta[0], depth * delta[1]);
+        let x_lo = (ex[0] + sx.min(0.0) - blur).max(bx[0] - blur) + rx;
+        let x_hi = (ex[1] + sx.max(0.0) + blur).min(bx[1] + blur) + rx;
+        let y_lo = (ey[0] + sy.min(0.0) - blur).max(by[0] - blur) + ry;
+        let y_hi = (ey[1] + sy.max(0.0) + blur).min(by[1] + blur) + ry;
+        let (x_lo, x_hi) = ((x_lo / cell).floor(), (x_hi / cell).ceil());
+        let (y_lo, y_hi) = ((y_lo / cell).floor(), (y_hi / cell).ceil());
+        let nx = (x_hi - x_lo).max(1.0);
+        let ny = (y_hi - y_lo).max(1.0);
+        if nx * ny > MAX_LIGHT_GRID_CELLS as f64 {
+            return Err(RenderError::DeviceLimit {
+                what: "light grid cells".into(),
+                value: (nx * ny) as u64,
+                limit: MAX_LIGHT_GRID_CELLS,
+            });
+        }
+        let grid = Grid {
+            nx: nx as u32,
+            ny: ny as u32,
+        };
+        Ok(([x_lo * cell - rx, y_lo * cell - ry], grid))
+    }
+}
+
+/// Which of `n_slabs` slabs (slab `k` spans `[z_front − (k+1)d, z_front − k d]`) hold a depth
+/// interval of occupied bricks; `all` marks every slab (skipping off).
+fn occupied_slabs(
+    intervals: &[(f64, f64)],
+    z_front: f64,
+    d: f64,
+    n_slabs: u32,
+    all: bool,
+) -> Vec<bool> {
+    let mut occupied = vec![all; n_slabs as usize];
+    for &(a, b) in intervals {
+        let k0 = ((z_front - b) / d - 1e-9).floor().max(0.0) as i64;
+        let k1 = (((z_front - a) / d + 1e-9).floor() as i64).min(i64::from(n_slabs) - 1);
+        for k in k0.max(0)..=k1 {
+            occupied[k as usize] = true;
+        }
+    }
+    occupied
 }
 
 /// Plane pixels a light cell spans per axis: as many as fit in a voxel (`pixel` is a plane
