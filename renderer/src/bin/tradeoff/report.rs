@@ -180,13 +180,50 @@ fn table_dn(
 }
 
 /// Renders the whole report.
+/// The slice-based families the headline and the mode comparison weigh.
+const FAMILIES: [Method; 4] = [Method::Ics, Method::Scs, Method::PiIcs, Method::PiScs];
+
+/// What the headline found, for the closing comparison with the paper.
+struct Headline {
+    /// Geometric mean of `t_ICS / t_SCS` at equal error (not finite when not measurable).
+    scs_over_ics: f64,
+    /// Per scene: the cheapest setting under the threshold, and the cheapest ICS setting.
+    best: Vec<(String, Option<Measurement>, Option<Measurement>)>,
+}
+
+/// The settings that are the converged reference itself (left out of every comparison).
+fn excluded(inp: &ReportInput<'_>) -> impl Fn(&Setting) -> bool {
+    let d_ref = inp.reference_d;
+    move |s: &Setting| crate::grid::is_reference(s, d_ref)
+}
+
+fn scene_names<'a>(inp: &'a ReportInput<'_>) -> Vec<&'a str> {
+    inp.scenes.iter().map(|s| s.0.as_str()).collect()
+}
+
+/// The report, section by section.
 pub fn render(inp: &ReportInput<'_>) -> String {
     let mut o = String::new();
-    let ms = inp.ms;
+    header(&mut o, inp);
+    scenes(&mut o, inp);
+    let headline = headline(&mut o, inp);
+    references(&mut o, inp);
+    table_1(&mut o, inp);
+    figure_5(&mut o, inp);
+    strips(&mut o, inp);
+    let (scs_cost, pi_scs_cost) = figure_6(&mut o, inp);
+    pareto(&mut o, inp);
+    default_against_paper(&mut o, inp);
+    savings(&mut o, inp);
+    light_costs(&mut o, inp);
+    stability(&mut o, inp);
+    agreement(&mut o, inp, &headline, &scs_cost, &pi_scs_cost);
+    o
+}
+
+/// The run: command, machine, sizes, references, threshold, backend timings.
+fn header(o: &mut String, inp: &ReportInput<'_>) {
     let th = inp.threshold;
-    let d_ref = inp.reference_d;
-    let excl = &move |s: &Setting| crate::grid::is_reference(s, d_ref);
-    let scene_names: Vec<&str> = inp.scenes.iter().map(|s| s.0.as_str()).collect();
 
     let _ = writeln!(o, "# Speed–accuracy trade study\n");
     let _ = writeln!(
@@ -245,20 +282,27 @@ pub fn render(inp: &ReportInput<'_>) -> String {
         }
         let _ = writeln!(o);
     }
+}
 
-    // Scenes.
+/// The scenes and their server classes.
+fn scenes(o: &mut String, inp: &ReportInput<'_>) {
     let _ = writeln!(o, "## Scenes\n");
     let _ = writeln!(o, "| scene | server class | what |\n|---|---|---|");
     for (n, c, d) in &inp.scenes {
         let _ = writeln!(o, "| {n} | {c} | {d} |");
     }
     let _ = writeln!(o);
+}
 
-    // Headline.
+/// SCS over ICS at equal error and the best method per scene.
+fn headline(o: &mut String, inp: &ReportInput<'_>) -> Headline {
+    let ms = inp.ms;
+    let th = inp.threshold;
+    let excl = &excluded(inp);
+    let scene_names = scene_names(inp);
     let _ = writeln!(o, "## Headline\n");
     let mut scs_sp = Vec::new();
     let mut best_rows = Vec::new();
-    let fams = [Method::Ics, Method::Scs, Method::PiIcs, Method::PiScs];
     for s in &scene_names {
         let sm: Vec<Measurement> = ms.iter().filter(|m| m.scene == *s).cloned().collect();
         let pick = |m: Method| cheapest_under(&sm, m, Fidelity::Default, th, excl);
@@ -266,7 +310,7 @@ pub fn render(inp: &ReportInput<'_>) -> String {
         if let (Some(i), Some(x)) = (ics, pick(Method::Scs)) {
             scs_sp.push(i.time_median_s / x.time_median_s);
         }
-        let best = fams
+        let best = FAMILIES
             .iter()
             .filter_map(|&m| pick(m))
             .min_by(|a, b| a.time_median_s.total_cmp(&b.time_median_s));
@@ -326,8 +370,14 @@ pub fn render(inp: &ReportInput<'_>) -> String {
         }
     }
     let _ = writeln!(o);
+    Headline {
+        scs_over_ics: g,
+        best: best_rows,
+    }
+}
 
-    // References.
+/// The converged references checked against finer ones.
+fn references(o: &mut String, inp: &ReportInput<'_>) {
     if !inp.ref_checks.is_empty() {
         let _ = writeln!(o, "## The references themselves\n");
         let _ = writeln!(
@@ -347,8 +397,12 @@ pub fn render(inp: &ReportInput<'_>) -> String {
         }
         let _ = writeln!(o);
     }
+}
 
-    // Table 1.
+/// The paper's Table 1: SCS over slice distance × subsamples.
+fn table_1(o: &mut String, inp: &ReportInput<'_>) {
+    let ms = inp.ms;
+    let scene_names = scene_names(inp);
     let _ = writeln!(
         o,
         "## Table 1 analogue: SCS over slice distance × subsamples\n"
@@ -367,7 +421,7 @@ pub fn render(inp: &ReportInput<'_>) -> String {
             o,
             "Frame time, default mode (median; ± half the interquartile range):\n"
         );
-        table_dn(&mut o, ms, s, Method::Scs, Fidelity::Default, &|m| {
+        table_dn(o, ms, s, Method::Scs, Fidelity::Default, &|m| {
             format!(
                 "{} ±{:.0}%",
                 ms_fmt(m.time_median_s),
@@ -378,23 +432,30 @@ pub fn render(inp: &ReportInput<'_>) -> String {
             o,
             "Error vs the paper's reference, `paper` mode (the paper's Table 1):\n"
         );
-        table_dn(&mut o, ms, s, Method::Scs, Fidelity::Paper, &|m| {
+        table_dn(o, ms, s, Method::Scs, Fidelity::Paper, &|m| {
             format!("{:.4}", m.outcome.err_paper.mean_abs)
         });
         let _ = writeln!(o, "Error vs the converged reference, default mode:\n");
-        table_dn(&mut o, ms, s, Method::Scs, Fidelity::Default, &|m| {
+        table_dn(o, ms, s, Method::Scs, Fidelity::Default, &|m| {
             format!("{:.4}", m.outcome.err_conv.mean_abs)
         });
         let _ = writeln!(
             o,
             "PI-SCS error vs the converged reference, default mode (n = 0: PI-ICS):\n"
         );
-        table_dn(&mut o, ms, s, Method::PiScs, Fidelity::Default, &|m| {
+        table_dn(o, ms, s, Method::PiScs, Fidelity::Default, &|m| {
             format!("{:.4}", m.outcome.err_conv.mean_abs)
         });
     }
+}
 
-    // Figure 5.
+/// The paper's Figure 5: each method at its aliasing-free setting, and where the threshold
+/// sits.
+fn figure_5(o: &mut String, inp: &ReportInput<'_>) {
+    let ms = inp.ms;
+    let th = inp.threshold;
+    let excl = &excluded(inp);
+    let scene_names = scene_names(inp);
     let _ = writeln!(
         o,
         "## Figure 5 analogue: each method at its aliasing-free setting\n"
@@ -525,8 +586,10 @@ pub fn render(inp: &ReportInput<'_>) -> String {
         );
     }
     let _ = writeln!(o);
+}
 
-    // Strips.
+/// The image strips behind the threshold.
+fn strips(o: &mut String, inp: &ReportInput<'_>) {
     if !inp.strips.is_empty() {
         let _ = writeln!(o, "### Images behind the threshold\n");
         let _ = writeln!(
@@ -542,8 +605,11 @@ pub fn render(inp: &ReportInput<'_>) -> String {
             );
         }
     }
+}
 
-    // Figure 6.
+/// The paper's Figure 6: the frame time with n subsamples relative to n = 0 (SCS, PI-SCS).
+fn figure_6(o: &mut String, inp: &ReportInput<'_>) -> (Vec<Option<f64>>, Vec<Option<f64>>) {
+    let ms = inp.ms;
     let _ = writeln!(o, "## Figure 6 analogue: cost of each extra subsample\n");
     let _ = writeln!(
         o,
@@ -573,8 +639,13 @@ pub fn render(inp: &ReportInput<'_>) -> String {
         pct(per_subsample(&sc)),
         pct(per_subsample(&pc))
     );
+    (sc, pc)
+}
 
-    // Pareto.
+/// Error against time with the Pareto fronts, and what the frontier file holds.
+fn pareto(o: &mut String, inp: &ReportInput<'_>) {
+    let ms = inp.ms;
+    let excl = &excluded(inp);
     let _ = writeln!(o, "## Error against time, with the Pareto front\n");
     for (s, file) in inp.plots {
         let _ = writeln!(o, "![{s}](tradeoff/{file})\n");
@@ -628,8 +699,13 @@ pub fn render(inp: &ReportInput<'_>) -> String {
                 .join(", ")
         );
     }
+}
 
-    // Default vs paper.
+/// Default mode against `paper` mode at equal cost.
+fn default_against_paper(o: &mut String, inp: &ReportInput<'_>) {
+    let ms = inp.ms;
+    let excl = &excluded(inp);
+    let scene_names = scene_names(inp);
     let _ = writeln!(o, "## Default mode against `paper` mode at equal cost\n");
     let _ = writeln!(
         o,
@@ -648,7 +724,7 @@ pub fn render(inp: &ReportInput<'_>) -> String {
             .filter(|m| m.scene == *s && !excl(&m.setting))
             .cloned()
             .collect();
-        for m in fams {
+        for m in FAMILIES {
             let g = default_gain_at_equal_cost(&sm, m);
             if g.is_empty() {
                 continue;
@@ -667,8 +743,10 @@ pub fn render(inp: &ReportInput<'_>) -> String {
         }
     }
     let _ = writeln!(o);
+}
 
-    // Savings.
+/// What modelling only what a scene requires saves.
+fn savings(o: &mut String, inp: &ReportInput<'_>) {
     if !inp.savings.is_empty() {
         let _ = writeln!(o, "## What \"model only what a scene requires\" saves\n");
         let _ = writeln!(
@@ -690,8 +768,10 @@ pub fn render(inp: &ReportInput<'_>) -> String {
         }
         let _ = writeln!(o);
     }
+}
 
-    // Lights and light buffers.
+/// What lights and RGB light buffers cost.
+fn light_costs(o: &mut String, inp: &ReportInput<'_>) {
     if !inp.light_costs.is_empty() {
         let _ = writeln!(o, "## What lights and RGB light buffers cost\n");
         let _ = writeln!(
@@ -746,8 +826,10 @@ pub fn render(inp: &ReportInput<'_>) -> String {
         }
         let _ = writeln!(o);
     }
+}
 
-    // Stability.
+/// Stability at the extremes.
+fn stability(o: &mut String, inp: &ReportInput<'_>) {
     if !inp.stability.is_empty() {
         let _ = writeln!(o, "## Stability at the extremes\n");
         let _ = writeln!(
@@ -784,8 +866,18 @@ pub fn render(inp: &ReportInput<'_>) -> String {
         }
         let _ = writeln!(o);
     }
+}
 
-    // Agreement with the paper.
+/// Where the run agrees with the paper and where not, and why the figures differ.
+fn agreement(
+    o: &mut String,
+    inp: &ReportInput<'_>,
+    headline: &Headline,
+    sc: &[Option<f64>],
+    pc: &[Option<f64>],
+) {
+    let ms = inp.ms;
+    let (g, best_rows) = (headline.scs_over_ics, &headline.best);
     let _ = writeln!(o, "## Where we agree with the paper and where not\n");
     let mut agree = Vec::new();
     let mut differ = Vec::new();
@@ -880,5 +972,4 @@ pub fn render(inp: &ReportInput<'_>) -> String {
             .collect::<Vec<_>>()
             .join(", ")
     );
-    o
 }
