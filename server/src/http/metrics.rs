@@ -66,6 +66,12 @@ impl Out {
         let _ = writeln!(self.text, " {}", format_value(v));
     }
 
+    /// A family with one unlabelled sample.
+    pub(crate) fn single(&mut self, name: &str, kind: &str, help: &str, v: f64) {
+        self.family(name, kind, help);
+        self.sample(name, &[], v);
+    }
+
     /// A family with one sample per stream.
     pub(crate) fn per_stream(
         &mut self,
@@ -110,12 +116,12 @@ impl Out {
 
 /// The memory budget's families.
 fn memory(o: &mut Out, m: &MemoryStatus) {
-    o.family(
+    o.single(
         "echo4d_memory_budget_bytes",
         "gauge",
         "The memory budget over message bodies being received and volumes held.",
+        m.budget_bytes as f64,
     );
-    o.sample("echo4d_memory_budget_bytes", &[], m.budget_bytes as f64);
     o.family(
         "echo4d_memory_used_bytes",
         "gauge",
@@ -130,26 +136,22 @@ fn memory(o: &mut Out, m: &MemoryStatus) {
     ] {
         o.sample("echo4d_memory_used_bytes", &[("use", what)], v as f64);
     }
-    o.family(
+    o.single(
         "echo4d_memory_peak_bytes",
         "gauge",
         "The most the memory budget granted at once.",
+        m.peak_bytes as f64,
     );
-    o.sample("echo4d_memory_peak_bytes", &[], m.peak_bytes as f64);
-    o.family(
+    o.single(
         "echo4d_memory_waits_total",
         "counter",
         "Requests for memory that had to wait for other messages or volumes to release theirs.",
+        m.waits_total as f64,
     );
-    o.sample("echo4d_memory_waits_total", &[], m.waits_total as f64);
-    o.family(
+    o.single(
         "echo4d_memory_wait_seconds_total",
         "counter",
         "Seconds spent waiting for memory, all requests.",
-    );
-    o.sample(
-        "echo4d_memory_wait_seconds_total",
-        &[],
         m.waited_seconds_total,
     );
     o.family(
@@ -182,40 +184,28 @@ pub fn render(status: &ServerStatus, streams: &[StreamStats], http: &HttpStatus)
         &[("version", &status.version), ("backend", &status.backend)],
         1.0,
     );
-    o.family(
+    o.single(
         "echo4d_uptime_seconds",
         "gauge",
         "Seconds since the server started.",
+        status.uptime_s,
     );
-    o.sample("echo4d_uptime_seconds", &[], status.uptime_s);
-    o.family(
+    o.single(
         "echo4d_connections_open",
         "gauge",
         "Ingest connections open now.",
-    );
-    o.sample(
-        "echo4d_connections_open",
-        &[],
         status.connections_open as f64,
     );
-    o.family(
+    o.single(
         "echo4d_connections_total",
         "counter",
         "Ingest connections accepted.",
-    );
-    o.sample(
-        "echo4d_connections_total",
-        &[],
         status.connections_total as f64,
     );
-    o.family(
+    o.single(
         "echo4d_connections_refused_total",
         "counter",
         "Ingest connections refused at the connection limit.",
-    );
-    o.sample(
-        "echo4d_connections_refused_total",
-        &[],
         status.connections_refused as f64,
     );
     o.family(
@@ -230,26 +220,22 @@ pub fn render(status: &ServerStatus, streams: &[StreamStats], http: &HttpStatus)
             v as f64,
         );
     }
-    o.family(
+    o.single(
         "echo4d_connection_task_panics_total",
         "counter",
         "Connection tasks that panicked (a bug; each is logged).",
-    );
-    o.sample(
-        "echo4d_connection_task_panics_total",
-        &[],
         status.connection_task_panics as f64,
     );
-    o.family("echo4d_streams", "gauge", "Streams known to the server.");
-    o.sample("echo4d_streams", &[], status.streams as f64);
-    o.family(
+    o.single(
+        "echo4d_streams",
+        "gauge",
+        "Streams known to the server.",
+        status.streams as f64,
+    );
+    o.single(
         "echo4d_frames_published_total",
         "counter",
         "Frames rendered and published, all streams.",
-    );
-    o.sample(
-        "echo4d_frames_published_total",
-        &[],
         status.frames_published as f64,
     );
     o.family(
