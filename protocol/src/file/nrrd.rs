@@ -253,6 +253,82 @@ fn parse_directions(s: &str) -> Result<Vec<Option<[f64; 3]>>, FileErrorKind> {
     Ok(out)
 }
 
+/// Where a header puts its voxels: the patient frame, the spacing (mm) and the index-to-world
+/// transform.
+struct Placement {
+    frame: CoordinateFrame,
+    spacing: [f32; 3],
+    transform: [[f32; 4]; 4],
+}
+
+/// `n` entries of a per-axis field `name` for a header of dimension `dim`.
+fn entries_per_axis(name: &str, n: usize, dim: usize) -> Result<(), FileErrorKind> {
+    if n == dim {
+        Ok(())
+    } else {
+        Err(field(name, format!("{n} entries for dimension {dim}")))
+    }
+}
+
+/// The frame axis of a 4D file (`None` for 3D): the one axis whose kind is not spatial, else
+/// the one without a direction, else the last; only the first or the last may be it.
+fn frame_axis(
+    dim: usize,
+    kinds: &[String],
+    directions: &[Option<[f64; 3]>],
+    sizes: &[u64],
+) -> Result<Option<usize>, FileErrorKind> {
+    let spatial_kind = |k: &str| matches!(k, "domain" | "space" | "???" | "none");
+    if dim == 3 {
+        return Ok(None);
+    }
+    let by_kind: Vec<usize> = (0..4)
+        .filter(|&i| kinds.get(i).is_some_and(|k| !spatial_kind(k)))
+        .collect();
+    let by_dir: Vec<usize> = (0..4)
+        .filter(|&i| directions.get(i).is_some_and(Option::is_none))
+        .collect();
+    let axis = if !kinds.is_empty() {
+        match by_kind.as_slice() {
+            [a] => *a,
+            [] if by_dir.len() == 1 => by_dir[0],
+            [] => 3,
+            _ => {
+                return Err(field(
+                    "kinds",
+                    format!(
+                        "{:?}: a 4D file has three spatial axes (domain, space) and one frame axis",
+                        kinds.join(" ")
+                    ),
+                ));
+            }
+        }
+    } else if by_dir.len() == 1 {
+        by_dir[0]
+    } else {
+        3
+    };
+    if axis != 0 && axis != 3 {
+        return Err(field(
+            "kinds",
+            format!("the frame axis is axis {axis}: allowed the first (0) or the last (3)"),
+        ));
+    }
+    if let Some(k) = kinds.get(axis) {
+        let frames_kind = matches!(k.as_str(), "list" | "time" | "point" | "stub" | "scalar");
+        if !frames_kind && sizes[axis] > 1 {
+            return Err(field(
+                "kinds",
+                format!(
+                    "axis {axis} is {k:?} of size {}: voxels with several components are not read; allowed: one scalar per voxel, the 4th axis a list or time of frames",
+                    sizes[axis]
+                ),
+            ));
+        }
+    }
+    Ok(Some(axis))
+}
+
 /// Per-axis quoted strings (`labels`, `units`): `"a" "b c" ""`.
 fn parse_quoted(name: &str, s: &str) -> Result<Vec<String>, FileErrorKind> {
     let mut out = Vec::new();
@@ -324,13 +400,7 @@ impl NrrdHeader {
         let dim = dimension("dimension", dim_s)?;
         let sizes_s = self.require("sizes", "every NRRD header gives the size of each axis")?;
         let sizes = axis_sizes("sizes", sizes_s, dim, "dimension")?;
-        let per_axis = |name: &str, n: usize| -> Result<(), FileErrorKind> {
-            if n == dim {
-                Ok(())
-            } else {
-                Err(field(name, format!("{n} entries for dimension {dim}")))
-            }
-        };
+        let per_axis = |name: &str, n: usize| entries_per_axis(name, n, dim);
         let kinds: Vec<String> = match self.get("kinds") {
             Some(k) => {
                 let k: Vec<String> = k.split_whitespace().map(str::to_ascii_lowercase).collect();
@@ -347,58 +417,7 @@ impl NrrdHeader {
             }
             None => Vec::new(),
         };
-        // The frame axis of a 4D file.
-        let spatial_kind = |k: &str| matches!(k, "domain" | "space" | "???" | "none");
-        let frame_axis = if dim == 3 {
-            None
-        } else {
-            let by_kind: Vec<usize> = (0..4)
-                .filter(|&i| kinds.get(i).is_some_and(|k| !spatial_kind(k)))
-                .collect();
-            let by_dir: Vec<usize> = (0..4)
-                .filter(|&i| directions.get(i).is_some_and(Option::is_none))
-                .collect();
-            let axis = if !kinds.is_empty() {
-                match by_kind.as_slice() {
-                    [a] => *a,
-                    [] if by_dir.len() == 1 => by_dir[0],
-                    [] => 3,
-                    _ => {
-                        return Err(field(
-                            "kinds",
-                            format!(
-                                "{:?}: a 4D file has three spatial axes (domain, space) and one frame axis",
-                                kinds.join(" ")
-                            ),
-                        ));
-                    }
-                }
-            } else if by_dir.len() == 1 {
-                by_dir[0]
-            } else {
-                3
-            };
-            if axis != 0 && axis != 3 {
-                return Err(field(
-                    "kinds",
-                    format!("the frame axis is axis {axis}: allowed the first (0) or the last (3)"),
-                ));
-            }
-            if let Some(k) = kinds.get(axis) {
-                let frames_kind =
-                    matches!(k.as_str(), "list" | "time" | "point" | "stub" | "scalar");
-                if !frames_kind && sizes[axis] > 1 {
-                    return Err(field(
-                        "kinds",
-                        format!(
-                            "axis {axis} is {k:?} of size {}: voxels with several components are not read; allowed: one scalar per voxel, the 4th axis a list or time of frames",
-                            sizes[axis]
-                        ),
-                    ));
-                }
-            }
-            Some(axis)
-        };
+        let frame_axis = frame_axis(dim, &kinds, &directions, &sizes)?;
         let spatial: [usize; 3] = match frame_axis {
             Some(0) => [1, 2, 3],
             _ => [0, 1, 2],
@@ -415,34 +434,8 @@ impl NrrdHeader {
         let frames = frame_axis.map_or(1, |a| sizes[a]);
         // Before the per-frame times are built.
         limits.check_frames(frames)?;
-        let big_endian = match self.get("endian") {
-            Some("little") => false,
-            Some("big") => true,
-            Some(e) => return Err(field("endian", format!("{e:?}: allowed little, big"))),
-            None => false,
-        };
-        let encoding = match self.get("encoding") {
-            None => {
-                return Err(missing(
-                    "encoding",
-                    "every NRRD header names its data encoding",
-                ));
-            }
-            Some(e) => match e.to_ascii_lowercase().as_str() {
-                "raw" => DataEncoding::Raw,
-                "gz" | "gzip" => DataEncoding::Gzip,
-                "txt" | "text" | "ascii" => DataEncoding::Ascii,
-                "hex" => DataEncoding::Hex,
-                _ => {
-                    return Err(field(
-                        "encoding",
-                        format!(
-                            "{e:?}: allowed raw, gzip (gz), ascii (txt, text), hex (bzip2 and zrl are not read)"
-                        ),
-                    ));
-                }
-            },
-        };
+        let big_endian = self.big_endian()?;
+        let encoding = self.encoding()?;
         if sample.size() > 1
             && self.get("endian").is_none()
             && matches!(
@@ -473,7 +466,92 @@ impl NrrdHeader {
         }
         let byte_skip = int("byte skip", "byteskip")?;
         let data_files = self.data_files(limits)?;
-        // Geometry.
+        let Placement {
+            frame,
+            spacing,
+            transform,
+        } = self.geometry(&directions, spatial, frame_axis, dim)?;
+        // Frames: times and our keys.
+        let times_s = match frame_axis {
+            Some(a) => self.frame_times(a, &kinds, frames)?,
+            None => None,
+        };
+        let sequences = self.per_frame("echo4d sequence")?;
+        let timestamps_us = self.per_frame("echo4d timestamp_us")?;
+        let acoustic = self.acoustic()?;
+        let file_window = self.window()?;
+        Ok(Layout {
+            format: FileFormat::Nrrd,
+            sample,
+            dims,
+            frames,
+            is_sequence: dim == 4,
+            interleaved: frame_axis == Some(0),
+            big_endian,
+            encoding,
+            data_files,
+            line_skip: line_skip as u64,
+            byte_skip,
+            spacing,
+            transform,
+            frame,
+            times_s,
+            timestamps_us,
+            sequences,
+            stream: self.key("echo4d stream").unwrap_or("").to_owned(),
+            acoustic,
+            file_window,
+        })
+    }
+
+    /// `endian`: big-endian samples (little when the header does not say).
+    fn big_endian(&self) -> Result<bool, FileErrorKind> {
+        Ok(match self.get("endian") {
+            Some("little") => false,
+            Some("big") => true,
+            Some(e) => return Err(field("endian", format!("{e:?}: allowed little, big"))),
+            None => false,
+        })
+    }
+
+    /// `encoding`, which every header must name.
+    fn encoding(&self) -> Result<DataEncoding, FileErrorKind> {
+        Ok(match self.get("encoding") {
+            None => {
+                return Err(missing(
+                    "encoding",
+                    "every NRRD header names its data encoding",
+                ));
+            }
+            Some(e) => match e.to_ascii_lowercase().as_str() {
+                "raw" => DataEncoding::Raw,
+                "gz" | "gzip" => DataEncoding::Gzip,
+                "txt" | "text" | "ascii" => DataEncoding::Ascii,
+                "hex" => DataEncoding::Hex,
+                _ => {
+                    return Err(field(
+                        "encoding",
+                        format!(
+                            "{e:?}: allowed raw, gzip (gz), ascii (txt, text), hex (bzip2 and zrl are not read)"
+                        ),
+                    ));
+                }
+            },
+        })
+    }
+
+    /// Orientation and position: the frame of the `space`, the spacing (the lengths of the
+    /// spatial axes' `space directions`, else `spacings`) and the index-to-world transform
+    /// (the directions' rotation and the `space origin`, else `axis mins`), in the frame's
+    /// own axes.
+    fn geometry(
+        &self,
+        directions: &[Option<[f64; 3]>],
+        spatial: [usize; 3],
+        frame_axis: Option<usize>,
+        dim: usize,
+    ) -> Result<Placement, FileErrorKind> {
+        let per_axis = |name: &str, n: usize| entries_per_axis(name, n, dim);
         let (frame, sign) = match self.get("space") {
             Some(s) => parse_space(s)?,
             None => {
@@ -552,24 +630,28 @@ impl NrrdHeader {
                 "the origin does not fit 32-bit floats",
             ));
         }
-        // Frames: times and our keys.
-        let times_s = match frame_axis {
-            Some(a) => self.frame_times(a, &kinds, frames)?,
-            None => None,
-        };
-        let list = |k: &str| -> Result<Option<Vec<u64>>, FileErrorKind> {
-            self.key(k)
-                .map(|s| {
-                    s.split_whitespace()
-                        .map(|x| x.parse::<u64>())
-                        .collect::<Result<Vec<u64>, _>>()
-                        .map_err(|_| field(k, "whole numbers ≥ 0, one per frame"))
-                })
-                .transpose()
-        };
-        let sequences = list("echo4d sequence")?;
-        let timestamps_us = list("echo4d timestamp_us")?;
-        let acoustic = match self.key("echo4d acoustic") {
+        Ok(Placement {
+            frame,
+            spacing,
+            transform,
+        })
+    }
+
+    /// Key `k` of our own: one whole number per frame.
+    fn per_frame(&self, k: &str) -> Result<Option<Vec<u64>>, FileErrorKind> {
+        self.key(k)
+            .map(|s| {
+                s.split_whitespace()
+                    .map(|x| x.parse::<u64>())
+                    .collect::<Result<Vec<u64>, _>>()
+                    .map_err(|_| field(k, "whole numbers ≥ 0, one per frame"))
+            })
+            .transpose()
+    }
+
+    /// Our key `echo4d acoustic`: the sector the volume was scanned in.
+    fn acoustic(&self) -> Result<Option<AcousticGeometry>, FileErrorKind> {
+        Ok(match self.key("echo4d acoustic") {
             Some(s) => {
                 let v = numbers("echo4d acoustic", s)?;
                 match v.as_slice() {
@@ -585,8 +667,12 @@ impl NrrdHeader {
                 }
             }
             None => None,
-        };
-        let file_window = match (self.get("min"), self.get("max")) {
+        })
+    }
+
+    /// `min` and `max`: the sample window the file declares (both, or none).
+    fn window(&self) -> Result<Option<Window>, FileErrorKind> {
+        Ok(match (self.get("min"), self.get("max")) {
             (Some(lo), Some(hi)) => {
                 let p = |n: &str, v: &str| {
                     v.parse::<f64>()
@@ -595,28 +681,6 @@ impl NrrdHeader {
                 Window::new(p("min", lo)?, p("max", hi)?).ok()
             }
             _ => None,
-        };
-        Ok(Layout {
-            format: FileFormat::Nrrd,
-            sample,
-            dims,
-            frames,
-            is_sequence: dim == 4,
-            interleaved: frame_axis == Some(0),
-            big_endian,
-            encoding,
-            data_files,
-            line_skip: line_skip as u64,
-            byte_skip,
-            spacing,
-            transform,
-            frame,
-            times_s,
-            timestamps_us,
-            sequences,
-            stream: self.key("echo4d stream").unwrap_or("").to_owned(),
-            acoustic,
-            file_window,
         })
     }
 
