@@ -770,601 +770,705 @@ pub async fn run_scenario(
         panics: out.panics,
         ..ScenarioReport::default()
     };
-    let subjects: Vec<&str> = plan.subjects.iter().map(|s| s.stream.as_str()).collect();
-    let is_subject = |name: &str| subjects.contains(&name);
+    let judge = Judge {
+        s,
+        cfg,
+        cal,
+        plan: &plan,
+        out: &out,
+        subjects: plan.subjects.iter().map(|s| s.stream.as_str()).collect(),
+        settle_at: out.settle_at.unwrap_or(wall),
+    };
+    judge.figures(&mut r);
+    let unrecovered = judge.recovery(&mut r);
+    judge.common_checks(&mut r);
+    judge.own_checks(&mut r, unrecovered);
+    r.wall_s = wall.elapsed().as_secs_f64();
+    Ok(r)
+}
 
-    // Figures.
-    r.sent = out.logs.iter().map(SendLog::frames).sum();
-    r.offered_hz = r.sent as f64 / out.load_s;
-    r.load_factor = r.offered_hz / cal.sustained_hz;
-    let (mut d_rendered, mut d_misses) = (0u64, 0u64);
-    for name in &subjects {
-        if let Some(e) = stats(&out.end, name) {
-            r.received += e.received;
-            r.rendered += e.rendered;
-            r.skipped_stale += e.skipped_stale;
-            r.rejected += e.rejected;
-            for (k, v) in &e.rejected_by_reason {
-                *r.rejected_by_reason.entry(k.clone()).or_default() += v;
-            }
-            let (r0, m0) = stats(&out.settled, name)
-                .map_or((0, 0), |s| (s.rendered, s.render.deadline_misses));
-            d_rendered += e.rendered.saturating_sub(r0);
-            d_misses += e.render.deadline_misses.saturating_sub(m0);
-        }
+/// What a scenario's report is made from: the scenario, its configuration and plan, and what
+/// the run recorded.
+struct Judge<'a> {
+    s: Scenario,
+    cfg: &'a StressConfig,
+    cal: &'a Calibration,
+    plan: &'a Plan,
+    out: &'a Outcome,
+    /// The streams the scenario is about (not the control or probe streams).
+    subjects: Vec<&'a str>,
+    /// Frames from here on are judged: the server has settled.
+    settle_at: Instant,
+}
+
+impl Judge<'_> {
+    fn is_subject(&self, name: &str) -> bool {
+        self.subjects.contains(&name)
     }
-    r.rendered_hz = r.rendered as f64 / out.load_s;
-    r.unattributed_rejects = out
-        .status
-        .as_ref()
-        .map_or(0, |st| st.unattributed_rejects.values().sum());
-    r.deadline_met = (d_rendered > 0).then(|| 1.0 - d_misses as f64 / d_rendered as f64);
-    let settle_at = out.settle_at.unwrap_or(wall);
-    let after: Vec<&FrameRecord> = out
-        .frames
-        .iter()
-        .filter(|f| is_subject(&f.stream) && f.at >= settle_at)
-        .collect();
-    // What the host's stalls took (see `super::host`): a frame's time, or its volume's wait
-    // when `span_s` is its latency, less the stalls between its start (`span_s` before it
-    // reached the log) and then, which is what it would have taken had the host left the
-    // machine alone; and whether a stall fell in the inter-arrival period before its start
-    // (the volume the stall held up arrives late and the next on time: that gap, and the
-    // server's deadline with it, is short).
-    let period_of = |stream: &str| {
-        out.logs
+
+    /// The subjects' frames after settling.
+    fn after(&self) -> Vec<&FrameRecord> {
+        self.out
+            .frames
+            .iter()
+            .filter(|f| self.is_subject(&f.stream) && f.at >= self.settle_at)
+            .collect()
+    }
+
+    /// The sending period of `stream` (seconds; 0 when it sent at no rate).
+    fn period_of(&self, stream: &str) -> f64 {
+        self.out
+            .logs
             .iter()
             .find(|l| l.stream == stream)
             .map(SendLog::rate_hz)
             .filter(|r| *r > 0.0)
             .map_or(0.0, |r| 1.0 / r)
-    };
-    let host_free = |f: &FrameRecord, span_s: f64| {
+    }
+
+    /// What the host's stalls took (see `super::host`): a frame's time, or its volume's wait
+    /// when `span_s` is its latency, less the stalls between its start (`span_s` before it
+    /// reached the log) and then, which is what it would have taken had the host left the
+    /// machine alone; and whether a stall fell in the inter-arrival period before its start
+    /// (the volume the stall held up arrives late and the next on time: that gap, and the
+    /// server's deadline with it, is short).
+    fn host_free(&self, f: &FrameRecord, span_s: f64) -> (f64, bool) {
         let span_s = span_s.clamp(0.0, 3600.0);
         let start =
             f.at.checked_sub(Duration::from_secs_f64(span_s) + STALL_PAD)
                 .unwrap_or(f.at);
-        let stalled = out.host.within(start, f.at).as_secs_f64();
-        let before = Duration::from_secs_f64(period_of(&f.stream));
-        let after_stall = out.host.touches(
+        let stalled = self.out.host.within(start, f.at).as_secs_f64();
+        let before = Duration::from_secs_f64(self.period_of(&f.stream));
+        let after_stall = self.out.host.touches(
             start.checked_sub(before).unwrap_or(start),
             start,
             Duration::ZERO,
         );
         ((span_s - stalled).max(0.0), after_stall)
-    };
-    r.notes.push(out.host.summary());
-    let mut lat: Vec<f64> = after.iter().map(|f| f.latency_s).collect();
-    r.latency_p50_s = percentile(&mut lat, 0.5);
-    r.latency_p99_s = percentile(&mut lat, 0.99);
-    if !after.is_empty() {
-        r.mean_error_mad_covered =
-            after.iter().map(|f| f.error_mad_covered).sum::<f64>() / after.len() as f64;
     }
 
-    // Recovery: each fault's end to the next frame of a later volume of the same stream.
-    let mut recoveries = Vec::new();
-    let mut unrecovered = 0u64;
-    for log in &out.logs {
-        for fe in &log.fault_ends {
-            r.faults += 1;
-            let next = out.frames.iter().find(|f| {
-                f.stream == log.stream && f.timestamp_us > fe.timestamp_us + 500 && f.at > fe.at
-            });
-            match next {
-                Some(f) => recoveries.push((f.at - fe.at).as_secs_f64()),
-                None => unrecovered += 1,
+    /// The figures: what was sent, received, rendered and rejected, the deadline share met
+    /// after settling, the latency and the error.
+    fn figures(&self, r: &mut ScenarioReport) {
+        let (out, cal, subjects) = (self.out, self.cal, &self.subjects[..]);
+        r.sent = out.logs.iter().map(SendLog::frames).sum();
+        r.offered_hz = r.sent as f64 / out.load_s;
+        r.load_factor = r.offered_hz / cal.sustained_hz;
+        let (mut d_rendered, mut d_misses) = (0u64, 0u64);
+        for name in subjects {
+            if let Some(e) = stats(&out.end, name) {
+                r.received += e.received;
+                r.rendered += e.rendered;
+                r.skipped_stale += e.skipped_stale;
+                r.rejected += e.rejected;
+                for (k, v) in &e.rejected_by_reason {
+                    *r.rejected_by_reason.entry(k.clone()).or_default() += v;
+                }
+                let (r0, m0) = stats(&out.settled, name)
+                    .map_or((0, 0), |s| (s.rendered, s.render.deadline_misses));
+                d_rendered += e.rendered.saturating_sub(r0);
+                d_misses += e.render.deadline_misses.saturating_sub(m0);
             }
         }
-    }
-    if s == Scenario::PauseResume {
-        // The pause is the fault: the first frame after the longest gap, arrival to frame.
-        let subj: Vec<&FrameRecord> = out
-            .frames
-            .iter()
-            .filter(|f| is_subject(&f.stream))
-            .collect();
-        if let Some(i) = (1..subj.len())
-            .max_by(|&a, &b| (subj[a].at - subj[a - 1].at).cmp(&(subj[b].at - subj[b - 1].at)))
-        {
-            r.faults = 1;
-            recoveries.push(subj[i].latency_s);
-            r.notes.push(format!(
-                "pause seen by the frame log: {:.0} ms without a frame",
-                (subj[i].at - subj[i - 1].at).as_secs_f64() * 1e3
-            ));
+        r.rendered_hz = r.rendered as f64 / out.load_s;
+        r.unattributed_rejects = out
+            .status
+            .as_ref()
+            .map_or(0, |st| st.unattributed_rejects.values().sum());
+        r.deadline_met = (d_rendered > 0).then(|| 1.0 - d_misses as f64 / d_rendered as f64);
+        let after = self.after();
+        r.notes.push(out.host.summary());
+        let mut lat: Vec<f64> = after.iter().map(|f| f.latency_s).collect();
+        r.latency_p50_s = percentile(&mut lat, 0.5);
+        r.latency_p99_s = percentile(&mut lat, 0.99);
+        if !after.is_empty() {
+            r.mean_error_mad_covered =
+                after.iter().map(|f| f.error_mad_covered).sum::<f64>() / after.len() as f64;
         }
-    }
-    if !recoveries.is_empty() {
-        r.recovery_max_s = Some(recoveries.iter().copied().fold(0.0, f64::max));
-        r.recovery_mean_s = Some(recoveries.iter().sum::<f64>() / recoveries.len() as f64);
     }
 
-    // Common checks.
-    r.check(
-        "server stays up",
-        out.probe_rendered && out.stopped_cleanly,
-        format!(
-            "probe stream rendered: {}; server ran to the end and shut down cleanly: {}",
-            out.probe_rendered, out.stopped_cleanly
-        ),
-    );
-    r.check(
-        "nothing panics",
-        out.panics == 0,
-        format!("{} panic(s) counted by the hook", out.panics),
-    );
-    let unbalanced: Vec<String> = out
-        .end
-        .iter()
-        .filter(|s| !crate::fully_accounted(s))
-        .map(|s| {
-            format!(
-                "{}: received {} ≠ rendered {} + skipped {} + rejected {} (pending {}, in flight {})",
-                s.stream, s.received, s.rendered, s.skipped_stale, s.rejected, s.pending, s.in_flight
-            )
-        })
-        .collect();
-    r.check(
-        "every volume accounted for (server)",
-        out.drained && unbalanced.is_empty(),
-        if unbalanced.is_empty() {
-            format!(
-                "received = rendered + skipped stale + rejected for all {} streams after draining",
-                out.end.len()
-            )
-        } else {
-            unbalanced.join("; ")
-        },
-    );
-    // Sender side: nothing accepted that was not sent; clean streams lose nothing.
-    let mut sender_issues = Vec::new();
-    let clean_logs = out
-        .control
-        .iter()
-        .chain(out.probe.iter())
-        .chain(out.logs.iter().filter(|l| l.faults() == 0));
-    for l in clean_logs {
-        match stats(&out.end, &l.stream) {
-            // A write that failed (the server refused the connection at its cap, or closed
-            // it) may or may not have delivered its frame.
-            Some(st)
-                if st.received >= l.clean
-                    && st.received <= l.clean + l.uncertain
-                    && st.rejected == 0 => {}
-            Some(st) => sender_issues.push(format!(
-                "{}: sent {} clean, server received {} rejected {} (uncertain writes {})",
-                l.stream, l.clean, st.received, st.rejected, l.uncertain
-            )),
-            None if l.clean == 0 => {}
-            None => sender_issues.push(format!("{}: server never saw it", l.stream)),
+    /// Each fault's recovery (its end to the next frame of a later volume of the same stream;
+    /// for a pause, the first frame after it); returns the faults never recovered from.
+    fn recovery(&self, r: &mut ScenarioReport) -> u64 {
+        let (s, out) = (self.s, self.out);
+        let is_subject = |name: &str| self.is_subject(name);
+        let mut recoveries = Vec::new();
+        let mut unrecovered = 0u64;
+        for log in &out.logs {
+            for fe in &log.fault_ends {
+                r.faults += 1;
+                let next = out.frames.iter().find(|f| {
+                    f.stream == log.stream && f.timestamp_us > fe.timestamp_us + 500 && f.at > fe.at
+                });
+                match next {
+                    Some(f) => recoveries.push((f.at - fe.at).as_secs_f64()),
+                    None => unrecovered += 1,
+                }
+            }
         }
-    }
-    for l in out.logs.iter().filter(|l| l.faults() > 0) {
-        if let Some(st) = stats(&out.end, &l.stream) {
-            let accepted = st.received - st.rejected;
-            if accepted > l.intact() + l.uncertain {
-                sender_issues.push(format!(
-                    "{}: server accepted {accepted} volumes, only {} intact were sent",
-                    l.stream,
-                    l.intact()
+        if s == Scenario::PauseResume {
+            // The pause is the fault: the first frame after the longest gap, arrival to frame.
+            let subj: Vec<&FrameRecord> = out
+                .frames
+                .iter()
+                .filter(|f| is_subject(&f.stream))
+                .collect();
+            if let Some(i) = (1..subj.len())
+                .max_by(|&a, &b| (subj[a].at - subj[a - 1].at).cmp(&(subj[b].at - subj[b - 1].at)))
+            {
+                r.faults = 1;
+                recoveries.push(subj[i].latency_s);
+                r.notes.push(format!(
+                    "pause seen by the frame log: {:.0} ms without a frame",
+                    (subj[i].at - subj[i - 1].at).as_secs_f64() * 1e3
                 ));
             }
-            r.notes.push(format!(
-                "{}: sent {} intact + {} faulted ({} uncertain, {} unsent, {} connections), server accepted {} rejected {} {:?}",
-                l.stream,
-                l.clean,
-                l.faults(),
-                l.uncertain,
-                l.unsent,
-                l.connections,
-                accepted,
-                st.rejected,
-                st.rejected_by_reason
-            ));
         }
+        if !recoveries.is_empty() {
+            r.recovery_max_s = Some(recoveries.iter().copied().fold(0.0, f64::max));
+            r.recovery_mean_s = Some(recoveries.iter().sum::<f64>() / recoveries.len() as f64);
+        }
+        unrecovered
     }
-    r.check(
-        "every volume accounted for (senders)",
-        sender_issues.is_empty(),
-        if sender_issues.is_empty() {
-            "clean streams: received = sent, 0 rejected; faulted streams: accepted ≤ intact sent"
-                .to_owned()
-        } else {
-            sender_issues.join("; ")
-        },
-    );
-    if let Some(c) = &out.control {
-        let st = stats(&out.end, "control");
-        let (rec, ren, rej) = st.map_or((0, 0, 0), |s| (s.received, s.rendered, s.rejected));
-        let mut cl: Vec<f64> = out
-            .frames
-            .iter()
-            .filter(|f| f.stream == "control")
-            .map(|f| f.latency_s)
-            .collect();
-        r.control_latency_p99_s = percentile(&mut cl, 0.99);
-        r.control = Some([c.frames(), rec, ren, rej]);
-        r.check(
-            "control stream intact",
-            rej == 0 && rec == c.clean,
-            format!(
-                "sent {} at {:.1}/s, received {rec}, rejected {rej}",
-                c.clean,
-                c.rate_hz()
-            ),
-        );
-        // Timing, with the host's stalls taken out (see `judged_volumes`).
-        let judged = judged_volumes(c, &latencies(&out.frames, "control"), &out.host);
-        let judged_rendered = judged.iter().flatten().count();
-        let mut jl: Vec<f64> = judged.iter().flatten().copied().collect();
-        let judged_p99 = percentile(&mut jl, 0.99);
-        let set_aside = c.sent.len() - judged.len();
-        let verdict = if judged.len() < MIN_JUDGED_CONTROL {
-            Verdict::Inconclusive
-        } else {
-            Verdict::of(
-                judged_rendered as f64 >= CONTROL_MIN_RENDERED * judged.len() as f64
-                    && judged_p99 <= CONTROL_MAX_LATENCY_S,
-            )
-        };
-        r.judge(
-            "control stream unaffected",
-            verdict,
-            format!(
-                "{judged_rendered} of {} control volumes rendered (≥ {:.0} % needed), latency p99 {:.1} ms less the host's stalls (≤ {:.0} ms); {set_aside} skipped ones set aside, a host stall fell before the next{}",
-                judged.len(),
-                CONTROL_MIN_RENDERED * 100.0,
-                judged_p99 * 1e3,
-                CONTROL_MAX_LATENCY_S * 1e3,
-                if verdict == Verdict::Inconclusive {
-                    format!(" (at least {MIN_JUDGED_CONTROL} needed to judge)")
-                } else {
-                    String::new()
-                }
-            ),
-        );
-    } else {
-        r.check(
-            "control stream unaffected",
-            false,
-            "the control sender did not finish",
-        );
-    }
-    let growth = out.rss_peak.saturating_sub(out.rss_start);
-    r.check(
-        "memory under bound",
-        growth <= cfg.max_rss_growth,
-        format!(
-            "peak RSS {:.1} MiB, {:.1} MiB over the start; bound +{} MiB (StressConfig::max_rss_growth: at most 2 volumes per stream, one message per connection, bounded subscriber queues, a cine ring of STRESS_RING_MIB per stream)",
-            out.rss_peak as f64 / 1048576.0,
-            growth as f64 / 1048576.0,
-            cfg.max_rss_growth >> 20,
-        ),
-    );
 
-    // The scenario's own checks.
-    // Deadlines: a frame over its deadline is set aside, not judged, when the host's stalls
-    // account for the overrun (without them it would have fitted, or a stall just before it
-    // shortened its deadline).
-    let (mut judged, mut judged_met, mut set_aside) = (0usize, 0usize, 0usize);
-    for f in &after {
-        if f.frame_time_s <= f.deadline_s {
-            judged += 1;
-            judged_met += 1;
-            continue;
+    /// The checks every scenario passes: the server stays up, nothing panics, every volume is
+    /// accounted for on both sides, the control stream is unaffected, memory stays bounded.
+    fn common_checks(&self, r: &mut ScenarioReport) {
+        let (cfg, out) = (self.cfg, self.out);
+        // Common checks.
+        r.check(
+            "server stays up",
+            out.probe_rendered && out.stopped_cleanly,
+            format!(
+                "probe stream rendered: {}; server ran to the end and shut down cleanly: {}",
+                out.probe_rendered, out.stopped_cleanly
+            ),
+        );
+        r.check(
+            "nothing panics",
+            out.panics == 0,
+            format!("{} panic(s) counted by the hook", out.panics),
+        );
+        let unbalanced: Vec<String> = out
+            .end
+            .iter()
+            .filter(|s| !crate::fully_accounted(s))
+            .map(|s| {
+                format!(
+                    "{}: received {} ≠ rendered {} + skipped {} + rejected {} (pending {}, in flight {})",
+                    s.stream, s.received, s.rendered, s.skipped_stale, s.rejected, s.pending, s.in_flight
+                )
+            })
+            .collect();
+        r.check(
+            "every volume accounted for (server)",
+            out.drained && unbalanced.is_empty(),
+            if unbalanced.is_empty() {
+                format!(
+                    "received = rendered + skipped stale + rejected for all {} streams after draining",
+                    out.end.len()
+                )
+            } else {
+                unbalanced.join("; ")
+            },
+        );
+        // Sender side: nothing accepted that was not sent; clean streams lose nothing.
+        let mut sender_issues = Vec::new();
+        let clean_logs = out
+            .control
+            .iter()
+            .chain(out.probe.iter())
+            .chain(out.logs.iter().filter(|l| l.faults() == 0));
+        for l in clean_logs {
+            match stats(&out.end, &l.stream) {
+                // A write that failed (the server refused the connection at its cap, or closed
+                // it) may or may not have delivered its frame.
+                Some(st)
+                    if st.received >= l.clean
+                        && st.received <= l.clean + l.uncertain
+                        && st.rejected == 0 => {}
+                Some(st) => sender_issues.push(format!(
+                    "{}: sent {} clean, server received {} rejected {} (uncertain writes {})",
+                    l.stream, l.clean, st.received, st.rejected, l.uncertain
+                )),
+                None if l.clean == 0 => {}
+                None => sender_issues.push(format!("{}: server never saw it", l.stream)),
+            }
         }
-        let (free, after_stall) = host_free(f, f.frame_time_s);
-        if free <= f.deadline_s || after_stall {
-            set_aside += 1;
-        } else {
-            judged += 1;
+        for l in out.logs.iter().filter(|l| l.faults() > 0) {
+            if let Some(st) = stats(&out.end, &l.stream) {
+                let accepted = st.received - st.rejected;
+                if accepted > l.intact() + l.uncertain {
+                    sender_issues.push(format!(
+                        "{}: server accepted {accepted} volumes, only {} intact were sent",
+                        l.stream,
+                        l.intact()
+                    ));
+                }
+                r.notes.push(format!(
+                    "{}: sent {} intact + {} faulted ({} uncertain, {} unsent, {} connections), server accepted {} rejected {} {:?}",
+                    l.stream,
+                    l.clean,
+                    l.faults(),
+                    l.uncertain,
+                    l.unsent,
+                    l.connections,
+                    accepted,
+                    st.rejected,
+                    st.rejected_by_reason
+                ));
+            }
         }
-    }
-    // Recovery waits for the next volume at least: the bound is the configured time plus
-    // RECOVERY_PERIODS inter-arrival periods of the slowest faulted stream.
-    let slowest_period = out
-        .logs
-        .iter()
-        .map(|l| l.rate_hz())
-        .filter(|r| *r > 0.0)
-        .map(|r| 1.0 / r)
-        .fold(0.0, f64::max);
-    let recovery_bound = cfg.max_recovery.as_secs_f64() + RECOVERY_PERIODS * slowest_period;
-    match s {
-        Scenario::Steady1x
-        | Scenario::Steady2x
-        | Scenario::Steady4x
-        | Scenario::Ramp
-        | Scenario::Jitter
-        | Scenario::PauseResume
-        | Scenario::EightStreams
-        | Scenario::SlowSubscribers
-        | Scenario::ManySubscribers => {
-            let met = judged_met as f64 / judged.max(1) as f64;
-            let verdict = if judged < MIN_JUDGED_FRAMES {
+        r.check(
+            "every volume accounted for (senders)",
+            sender_issues.is_empty(),
+            if sender_issues.is_empty() {
+                "clean streams: received = sent, 0 rejected; faulted streams: accepted ≤ intact sent"
+                    .to_owned()
+            } else {
+                sender_issues.join("; ")
+            },
+        );
+        if let Some(c) = &out.control {
+            let st = stats(&out.end, "control");
+            let (rec, ren, rej) = st.map_or((0, 0, 0), |s| (s.received, s.rendered, s.rejected));
+            let mut cl: Vec<f64> = out
+                .frames
+                .iter()
+                .filter(|f| f.stream == "control")
+                .map(|f| f.latency_s)
+                .collect();
+            r.control_latency_p99_s = percentile(&mut cl, 0.99);
+            r.control = Some([c.frames(), rec, ren, rej]);
+            r.check(
+                "control stream intact",
+                rej == 0 && rec == c.clean,
+                format!(
+                    "sent {} at {:.1}/s, received {rec}, rejected {rej}",
+                    c.clean,
+                    c.rate_hz()
+                ),
+            );
+            // Timing, with the host's stalls taken out (see `judged_volumes`).
+            let judged = judged_volumes(c, &latencies(&out.frames, "control"), &out.host);
+            let judged_rendered = judged.iter().flatten().count();
+            let mut jl: Vec<f64> = judged.iter().flatten().copied().collect();
+            let judged_p99 = percentile(&mut jl, 0.99);
+            let set_aside = c.sent.len() - judged.len();
+            let verdict = if judged.len() < MIN_JUDGED_CONTROL {
                 Verdict::Inconclusive
             } else {
-                Verdict::of(met >= MIN_DEADLINE_MET)
+                Verdict::of(
+                    judged_rendered as f64 >= CONTROL_MIN_RENDERED * judged.len() as f64
+                        && judged_p99 <= CONTROL_MAX_LATENCY_S,
+                )
             };
             r.judge(
-                "deadlines met after settling",
+                "control stream unaffected",
                 verdict,
                 format!(
-                    "{:.1} % of {judged} frames after {:.1} s met their deadline (≥ {:.0} % needed); {set_aside} misses set aside, the host's stalls took their overrun{}",
-                    met * 100.0,
-                    cfg.settle.as_secs_f64(),
-                    MIN_DEADLINE_MET * 100.0,
+                    "{judged_rendered} of {} control volumes rendered (≥ {:.0} % needed), latency p99 {:.1} ms less the host's stalls (≤ {:.0} ms); {set_aside} skipped ones set aside, a host stall fell before the next{}",
+                    judged.len(),
+                    CONTROL_MIN_RENDERED * 100.0,
+                    judged_p99 * 1e3,
+                    CONTROL_MAX_LATENCY_S * 1e3,
                     if verdict == Verdict::Inconclusive {
-                        format!(" (at least {MIN_JUDGED_FRAMES} needed to judge)")
+                        format!(" (at least {MIN_JUDGED_CONTROL} needed to judge)")
                     } else {
                         String::new()
                     }
                 ),
             );
-            let rejected: u64 = r.rejected + r.unattributed_rejects;
+        } else {
             r.check(
-                "no rejects on clean streams",
-                rejected == 0,
-                format!("{rejected} rejected"),
+                "control stream unaffected",
+                false,
+                "the control sender did not finish",
             );
         }
-        _ => {}
+        let growth = out.rss_peak.saturating_sub(out.rss_start);
+        r.check(
+            "memory under bound",
+            growth <= cfg.max_rss_growth,
+            format!(
+                "peak RSS {:.1} MiB, {:.1} MiB over the start; bound +{} MiB (StressConfig::max_rss_growth: at most 2 volumes per stream, one message per connection, bounded subscriber queues, a cine ring of STRESS_RING_MIB per stream)",
+                out.rss_peak as f64 / 1048576.0,
+                growth as f64 / 1048576.0,
+                cfg.max_rss_growth >> 20,
+            ),
+        );
     }
-    match s {
-        Scenario::Steady4x | Scenario::Steady2x => {
-            r.notes.push(format!(
-                "controller settled on mean error {:.4} (full accuracy {:.4})",
-                r.mean_error_mad_covered, cal.full_accuracy_error
-            ));
+
+    /// The scenario's own checks: deadlines (for the load scenarios), then what the scenario
+    /// is about.
+    fn own_checks(&self, r: &mut ScenarioReport, unrecovered: u64) {
+        let (s, cal) = (self.s, self.cal);
+        if matches!(
+            s,
+            Scenario::Steady1x
+                | Scenario::Steady2x
+                | Scenario::Steady4x
+                | Scenario::Ramp
+                | Scenario::Jitter
+                | Scenario::PauseResume
+                | Scenario::EightStreams
+                | Scenario::SlowSubscribers
+                | Scenario::ManySubscribers
+        ) {
+            self.deadlines(r);
         }
-        Scenario::Bursts => {
-            // Latency less the host's stalls during the volume's wait.
-            let mut lat: Vec<f64> = after.iter().map(|f| host_free(f, f.latency_s).0).collect();
-            let n = lat.len();
-            let p99 = percentile(&mut lat, 0.99);
-            let verdict = if r.skipped_stale == 0 {
-                Verdict::Failed
-            } else if n < MIN_JUDGED_FRAMES {
-                Verdict::Inconclusive
-            } else {
-                Verdict::of(p99 <= MAX_BURST_LATENCY_S)
-            };
-            r.judge(
-                "bursts are skipped, not queued",
-                verdict,
-                format!(
-                    "{} stale volumes skipped, latency p99 {:.1} ms less the host's stalls (≤ {:.0} ms) over {n} frames",
-                    r.skipped_stale,
-                    p99 * 1e3,
-                    MAX_BURST_LATENCY_S * 1e3,
-                ),
-            );
+        match s {
+            Scenario::Steady4x | Scenario::Steady2x => {
+                r.notes.push(format!(
+                    "controller settled on mean error {:.4} (full accuracy {:.4})",
+                    r.mean_error_mad_covered, cal.full_accuracy_error
+                ));
+            }
+            Scenario::Bursts => self.bursts(r),
+            Scenario::PauseResume => {
+                r.check(
+                    "rendering resumes after the pause",
+                    r.recovery_max_s.is_some_and(|x| x <= self.recovery_bound()),
+                    format!(
+                        "first frame after the pause {} ms after its volume arrived",
+                        r.recovery_max_s
+                            .map_or("—".into(), |x| format!("{:.0}", x * 1e3))
+                    ),
+                );
+            }
+            Scenario::EightStreams => self.every_stream_renders(r),
+            Scenario::SlowSubscribers | Scenario::ManySubscribers => self.subscribers(r),
+            Scenario::WrongCrc
+            | Scenario::Truncated
+            | Scenario::Garbage
+            | Scenario::OversizedHeader
+            | Scenario::OversizedDims
+            | Scenario::DisconnectMidFrame => self.faults_recover(r, unrecovered),
+            Scenario::Slowloris => self.slowloris(r),
+            Scenario::ReconnectStorm => self.reconnect_storm(r),
+            Scenario::NanInf => self.non_finite(r),
+            _ => {}
         }
-        Scenario::PauseResume => {
-            r.check(
-                "rendering resumes after the pause",
-                r.recovery_max_s.is_some_and(|x| x <= recovery_bound),
-                format!(
-                    "first frame after the pause {} ms after its volume arrived",
-                    r.recovery_max_s
-                        .map_or("—".into(), |x| format!("{:.0}", x * 1e3))
-                ),
-            );
-        }
-        Scenario::EightStreams => {
-            let shares: Vec<(&str, usize, usize)> = subjects
-                .iter()
-                .map(|&n| {
-                    let judged = out
-                        .logs
-                        .iter()
-                        .find(|l| l.stream == n)
-                        .map_or_else(Vec::new, |l| {
-                            judged_volumes(l, &latencies(&out.frames, n), &out.host)
-                        });
-                    (n, judged.iter().flatten().count(), judged.len())
-                })
-                .collect();
-            let per: Vec<String> = shares
-                .iter()
-                .map(|(n, ren, judged)| format!("{n} {ren}/{judged}"))
-                .collect();
-            let all = shares.iter().all(|&(_, ren, judged)| {
-                judged > 0 && ren as f64 >= CONTROL_MIN_RENDERED * judged as f64
-            });
-            r.check(
-                "every stream renders",
-                all,
-                format!(
-                    "rendered/judged volumes per stream: {} (≥ {:.0} % each; skipped volumes a host stall fell before the next of are set aside)",
-                    per.join(", "),
-                    CONTROL_MIN_RENDERED * 100.0
-                ),
-            );
-        }
-        Scenario::SlowSubscribers | Scenario::ManySubscribers => {
-            let t = &out.subscribers;
-            let fastest = t.received.iter().copied().max().unwrap_or(0);
-            let slowest = t.received.iter().copied().min().unwrap_or(0);
-            let lagged: u64 = t.lagged.iter().sum();
-            let published = out.status.as_ref().map_or(0, |s| s.frames_published);
-            r.notes.push(format!(
-                "{} subscribers: frames received min {slowest} max {fastest}, skipped by lagging {lagged}; frames published {published}; the frame log missed {}",
-                t.subscribers, out.log_lagged
-            ));
-            let complete = t.received.len() == t.subscribers;
-            let ok = if s == Scenario::SlowSubscribers {
-                // Slow ones fall behind and skip; the render loop does not wait for them.
-                complete && lagged > 0 && out.log_lagged == 0
-            } else {
-                // Fast ones get (nearly) every frame.
-                complete && slowest as f64 >= 0.9 * out.frames.len() as f64
-            };
-            let subject_frames = out.frames.iter().filter(|f| f.stream == "subject").count() as u64;
-            let (want, stall) = plan.ws_clients.unwrap_or((0, false));
-            let upgraded = out.ws.iter().filter(|w| w.upgraded).count();
-            let ws_min = out.ws.iter().map(|w| w.frames).min().unwrap_or(0);
-            let ws_max = out.ws.iter().map(|w| w.frames).max().unwrap_or(0);
-            r.notes.push(format!(
-                "{upgraded} of {want} dashboard WebSocket clients upgraded ({}), frames received min {ws_min} max {ws_max} of {subject_frames} rendered for the stream",
-                if stall { "stalled: never reading" } else { "reading everything" }
-            ));
-            let ws_ok = out.ws_started
-                && upgraded == want
-                && (stall || ws_min as f64 >= 0.9 * subject_frames as f64);
-            r.check(
-                "dashboard WebSocket clients served",
-                ws_ok,
-                format!(
-                    "{upgraded} of {want} upgraded; {} (≥ 90 % of {subject_frames} frames needed for reading clients)",
-                    if stall { "stalled clients are not read from".to_owned() } else { format!("each got ≥ {ws_min}") }
-                ),
-            );
-            r.check(
-                "subscribers never slow the render loop",
-                ok,
-                format!(
-                    "{} of {} subscribers reported; the frame log got {} frames and missed {}",
-                    t.received.len(),
-                    t.subscribers,
-                    out.frames.len(),
-                    out.log_lagged
-                ),
-            );
-        }
-        Scenario::WrongCrc
-        | Scenario::Truncated
-        | Scenario::Garbage
-        | Scenario::OversizedHeader
-        | Scenario::OversizedDims
-        | Scenario::DisconnectMidFrame => {
-            let rejects = r.rejected + r.unattributed_rejects;
-            r.check(
-                "every fault is rejected and counted",
-                r.faults > 0 && rejects >= r.faults,
-                format!(
-                    "{} faults sent, {rejects} rejects counted {:?}",
-                    r.faults, r.rejected_by_reason
-                ),
-            );
-            r.check(
-                "faulted streams recover",
-                unrecovered == 0 && r.recovery_max_s.is_some_and(|x| x <= recovery_bound),
-                format!(
-                    "{} of {} faults followed by a good frame; recovery max {} ms (≤ {} ms)",
-                    r.faults - unrecovered,
-                    r.faults,
-                    r.recovery_max_s
-                        .map_or("—".into(), |x| format!("{:.0}", x * 1e3)),
-                    (recovery_bound * 1e3) as u64
-                ),
-            );
-        }
-        Scenario::Slowloris => {
-            let mt = Duration::from_secs_f64(cfg.message_timeout_s) + CUT_SLACK;
-            let rt = Duration::from_secs_f64(cfg.read_timeout_s) + CUT_SLACK;
-            let worst = out.cuts.iter().map(|c| c.after).max().flatten();
-            let all_cut = out.cuts.len() == cfg.slowloris_connections
-                && out.cuts.iter().all(|c| c.after.is_some_and(|a| a <= mt));
-            let sent: u64 = out.cuts.iter().map(|c| c.bytes_sent).sum();
-            r.check(
-                "trickling senders are cut by the message timeout",
-                all_cut,
-                format!(
-                    "{} of {} cut, the last after {} ms (≤ {} ms), {sent} bytes trickled in all",
-                    out.cuts.iter().filter(|c| c.after.is_some()).count(),
-                    cfg.slowloris_connections,
-                    worst.map_or("—".into(), |d| d.as_millis().to_string()),
-                    mt.as_millis()
-                ),
-            );
-            let idle = out.idle_cut.and_then(|c| c.after);
-            r.check(
-                "an idle connection is cut by the read timeout",
-                idle.is_some_and(|a| a <= rt && a.as_secs_f64() >= 0.5 * cfg.read_timeout_s),
-                format!(
-                    "cut after {} ms (read timeout {} ms)",
-                    idle.map_or("—".into(), |d| d.as_millis().to_string()),
-                    (cfg.read_timeout_s * 1e3) as u64
-                ),
-            );
-            r.check(
-                "connection slots come back",
-                out.connections_settled,
-                format!(
-                    "open connections at the end: {}",
-                    out.status.as_ref().map_or(0, |s| s.connections_open)
-                ),
-            );
-        }
-        Scenario::ReconnectStorm => {
-            let storm = out.storm.unwrap_or_default();
-            let st = out.status.as_ref();
-            let seen = st.map_or(0, |s| s.connections_total + s.connections_refused);
-            let ours: u64 = out
-                .logs
-                .iter()
-                .chain(out.control.iter())
-                .chain(out.probe.iter())
-                .map(|l| u64::from(l.connections))
-                .sum::<u64>()
-                + storm.connected;
-            r.notes.push(format!(
-                "storm: {} attempts, {} connected, {} failed, {:.2} s; server: {} served, {} refused at the cap",
-                storm.attempts,
-                storm.connected,
-                storm.connect_failures,
-                storm.elapsed.as_secs_f64(),
-                st.map_or(0, |s| s.connections_total),
-                st.map_or(0, |s| s.connections_refused)
-            ));
-            r.check(
-                "storm is bounded and every connection accounted for",
-                storm.attempts == cfg.storm_connections as u64
-                    && storm.finished == storm.attempts
-                    && seen == ours,
-                format!(
-                    "{} of {} attempts finished; server saw {seen} connections (served + refused), the harness made {ours}",
-                    storm.finished, cfg.storm_connections
-                ),
-            );
-            r.check(
-                "connection slots come back",
-                out.connections_settled,
-                format!(
-                    "open connections at the end: {}",
-                    st.map_or(0, |s| s.connections_open)
-                ),
-            );
-        }
-        Scenario::NanInf => {
-            let sent: u64 = out.logs.iter().map(|l| l.non_finite_voxels).sum();
-            let counted: u64 = subjects
-                .iter()
-                .filter_map(|n| stats(&out.end, n))
-                .map(|s| s.non_finite_voxels)
-                .sum();
-            let finite = !out.finite_frames.is_empty() && out.finite_frames.values().all(|&f| f);
-            r.check(
-                "non-finite voxels are replaced and counted",
-                sent > 0 && counted == sent && r.rejected == 0,
-                format!(
-                    "{sent} non-finite voxels sent, {counted} counted by the server, {} rejected",
-                    r.rejected
-                ),
-            );
-            r.check(
-                "frames stay finite",
-                finite && r.rendered > 0,
-                format!(
-                    "latest frames all finite: {:?}; {} rendered",
-                    out.finite_frames, r.rendered
-                ),
-            );
-        }
-        _ => {}
     }
-    r.wall_s = wall.elapsed().as_secs_f64();
-    Ok(r)
+
+    /// The load scenarios: the deadlines met after settling, no rejects on clean streams.
+    ///
+    /// A frame over its deadline is set aside, not judged, when the host's stalls account for
+    /// the overrun (without them it would have fitted, or a stall just before it shortened its
+    /// deadline).
+    fn deadlines(&self, r: &mut ScenarioReport) {
+        let cfg = self.cfg;
+        let after = self.after();
+        let (mut judged, mut judged_met, mut set_aside) = (0usize, 0usize, 0usize);
+        for f in &after {
+            if f.frame_time_s <= f.deadline_s {
+                judged += 1;
+                judged_met += 1;
+                continue;
+            }
+            let (free, after_stall) = self.host_free(f, f.frame_time_s);
+            if free <= f.deadline_s || after_stall {
+                set_aside += 1;
+            } else {
+                judged += 1;
+            }
+        }
+        let met = judged_met as f64 / judged.max(1) as f64;
+        let verdict = if judged < MIN_JUDGED_FRAMES {
+            Verdict::Inconclusive
+        } else {
+            Verdict::of(met >= MIN_DEADLINE_MET)
+        };
+        r.judge(
+            "deadlines met after settling",
+            verdict,
+            format!(
+                "{:.1} % of {judged} frames after {:.1} s met their deadline (≥ {:.0} % needed); {set_aside} misses set aside, the host's stalls took their overrun{}",
+                met * 100.0,
+                cfg.settle.as_secs_f64(),
+                MIN_DEADLINE_MET * 100.0,
+                if verdict == Verdict::Inconclusive {
+                    format!(" (at least {MIN_JUDGED_FRAMES} needed to judge)")
+                } else {
+                    String::new()
+                }
+            ),
+        );
+        let rejected: u64 = r.rejected + r.unattributed_rejects;
+        r.check(
+            "no rejects on clean streams",
+            rejected == 0,
+            format!("{rejected} rejected"),
+        );
+    }
+
+    /// How long a recovery may take: the configured time plus [`RECOVERY_PERIODS`]
+    /// inter-arrival periods of the slowest faulted stream (recovery waits for the next volume
+    /// at least).
+    fn recovery_bound(&self) -> f64 {
+        let slowest_period = self
+            .out
+            .logs
+            .iter()
+            .map(|l| l.rate_hz())
+            .filter(|r| *r > 0.0)
+            .map(|r| 1.0 / r)
+            .fold(0.0, f64::max);
+        self.cfg.max_recovery.as_secs_f64() + RECOVERY_PERIODS * slowest_period
+    }
+
+    /// Bursts: stale volumes are skipped, not queued, and the latency stays bounded.
+    fn bursts(&self, r: &mut ScenarioReport) {
+        let after = self.after();
+        let host_free = |f: &FrameRecord, span_s: f64| self.host_free(f, span_s);
+        // Latency less the host's stalls during the volume's wait.
+        let mut lat: Vec<f64> = after.iter().map(|f| host_free(f, f.latency_s).0).collect();
+        let n = lat.len();
+        let p99 = percentile(&mut lat, 0.99);
+        let verdict = if r.skipped_stale == 0 {
+            Verdict::Failed
+        } else if n < MIN_JUDGED_FRAMES {
+            Verdict::Inconclusive
+        } else {
+            Verdict::of(p99 <= MAX_BURST_LATENCY_S)
+        };
+        r.judge(
+            "bursts are skipped, not queued",
+            verdict,
+            format!(
+                "{} stale volumes skipped, latency p99 {:.1} ms less the host's stalls (≤ {:.0} ms) over {n} frames",
+                r.skipped_stale,
+                p99 * 1e3,
+                MAX_BURST_LATENCY_S * 1e3,
+            ),
+        );
+    }
+
+    /// Eight streams: every stream gets its share of the render thread.
+    fn every_stream_renders(&self, r: &mut ScenarioReport) {
+        let out = self.out;
+        let subjects = &self.subjects[..];
+        let shares: Vec<(&str, usize, usize)> = subjects
+            .iter()
+            .map(|&n| {
+                let judged = out
+                    .logs
+                    .iter()
+                    .find(|l| l.stream == n)
+                    .map_or_else(Vec::new, |l| {
+                        judged_volumes(l, &latencies(&out.frames, n), &out.host)
+                    });
+                (n, judged.iter().flatten().count(), judged.len())
+            })
+            .collect();
+        let per: Vec<String> = shares
+            .iter()
+            .map(|(n, ren, judged)| format!("{n} {ren}/{judged}"))
+            .collect();
+        let all = shares.iter().all(|&(_, ren, judged)| {
+            judged > 0 && ren as f64 >= CONTROL_MIN_RENDERED * judged as f64
+        });
+        r.check(
+            "every stream renders",
+            all,
+            format!(
+                "rendered/judged volumes per stream: {} (≥ {:.0} % each; skipped volumes a host stall fell before the next of are set aside)",
+                per.join(", "),
+                CONTROL_MIN_RENDERED * 100.0
+            ),
+        );
+    }
+
+    /// Slow or many subscribers (frame subscribers and dashboard WebSocket clients): they are
+    /// served, and they never slow the render loop.
+    fn subscribers(&self, r: &mut ScenarioReport) {
+        let (s, plan, out) = (self.s, self.plan, self.out);
+        let t = &out.subscribers;
+        let fastest = t.received.iter().copied().max().unwrap_or(0);
+        let slowest = t.received.iter().copied().min().unwrap_or(0);
+        let lagged: u64 = t.lagged.iter().sum();
+        let published = out.status.as_ref().map_or(0, |s| s.frames_published);
+        r.notes.push(format!(
+            "{} subscribers: frames received min {slowest} max {fastest}, skipped by lagging {lagged}; frames published {published}; the frame log missed {}",
+            t.subscribers, out.log_lagged
+        ));
+        let complete = t.received.len() == t.subscribers;
+        let ok = if s == Scenario::SlowSubscribers {
+            // Slow ones fall behind and skip; the render loop does not wait for them.
+            complete && lagged > 0 && out.log_lagged == 0
+        } else {
+            // Fast ones get (nearly) every frame.
+            complete && slowest as f64 >= 0.9 * out.frames.len() as f64
+        };
+        let subject_frames = out.frames.iter().filter(|f| f.stream == "subject").count() as u64;
+        let (want, stall) = plan.ws_clients.unwrap_or((0, false));
+        let upgraded = out.ws.iter().filter(|w| w.upgraded).count();
+        let ws_min = out.ws.iter().map(|w| w.frames).min().unwrap_or(0);
+        let ws_max = out.ws.iter().map(|w| w.frames).max().unwrap_or(0);
+        r.notes.push(format!(
+            "{upgraded} of {want} dashboard WebSocket clients upgraded ({}), frames received min {ws_min} max {ws_max} of {subject_frames} rendered for the stream",
+            if stall { "stalled: never reading" } else { "reading everything" }
+        ));
+        let ws_ok = out.ws_started
+            && upgraded == want
+            && (stall || ws_min as f64 >= 0.9 * subject_frames as f64);
+        r.check(
+            "dashboard WebSocket clients served",
+            ws_ok,
+            format!(
+                "{upgraded} of {want} upgraded; {} (≥ 90 % of {subject_frames} frames needed for reading clients)",
+                if stall { "stalled clients are not read from".to_owned() } else { format!("each got ≥ {ws_min}") }
+            ),
+        );
+        r.check(
+            "subscribers never slow the render loop",
+            ok,
+            format!(
+                "{} of {} subscribers reported; the frame log got {} frames and missed {}",
+                t.received.len(),
+                t.subscribers,
+                out.frames.len(),
+                out.log_lagged
+            ),
+        );
+    }
+
+    /// Faulted messages: every fault is rejected and counted, and the stream recovers.
+    fn faults_recover(&self, r: &mut ScenarioReport, unrecovered: u64) {
+        let recovery_bound = self.recovery_bound();
+        let rejects = r.rejected + r.unattributed_rejects;
+        r.check(
+            "every fault is rejected and counted",
+            r.faults > 0 && rejects >= r.faults,
+            format!(
+                "{} faults sent, {rejects} rejects counted {:?}",
+                r.faults, r.rejected_by_reason
+            ),
+        );
+        r.check(
+            "faulted streams recover",
+            unrecovered == 0 && r.recovery_max_s.is_some_and(|x| x <= recovery_bound),
+            format!(
+                "{} of {} faults followed by a good frame; recovery max {} ms (≤ {} ms)",
+                r.faults - unrecovered,
+                r.faults,
+                r.recovery_max_s
+                    .map_or("—".into(), |x| format!("{:.0}", x * 1e3)),
+                (recovery_bound * 1e3) as u64
+            ),
+        );
+    }
+
+    /// Trickling and idle connections are cut by their timeouts, and their slots come back.
+    fn slowloris(&self, r: &mut ScenarioReport) {
+        let (cfg, out) = (self.cfg, self.out);
+        let mt = Duration::from_secs_f64(cfg.message_timeout_s) + CUT_SLACK;
+        let rt = Duration::from_secs_f64(cfg.read_timeout_s) + CUT_SLACK;
+        let worst = out.cuts.iter().map(|c| c.after).max().flatten();
+        let all_cut = out.cuts.len() == cfg.slowloris_connections
+            && out.cuts.iter().all(|c| c.after.is_some_and(|a| a <= mt));
+        let sent: u64 = out.cuts.iter().map(|c| c.bytes_sent).sum();
+        r.check(
+            "trickling senders are cut by the message timeout",
+            all_cut,
+            format!(
+                "{} of {} cut, the last after {} ms (≤ {} ms), {sent} bytes trickled in all",
+                out.cuts.iter().filter(|c| c.after.is_some()).count(),
+                cfg.slowloris_connections,
+                worst.map_or("—".into(), |d| d.as_millis().to_string()),
+                mt.as_millis()
+            ),
+        );
+        let idle = out.idle_cut.and_then(|c| c.after);
+        r.check(
+            "an idle connection is cut by the read timeout",
+            idle.is_some_and(|a| a <= rt && a.as_secs_f64() >= 0.5 * cfg.read_timeout_s),
+            format!(
+                "cut after {} ms (read timeout {} ms)",
+                idle.map_or("—".into(), |d| d.as_millis().to_string()),
+                (cfg.read_timeout_s * 1e3) as u64
+            ),
+        );
+        r.check(
+            "connection slots come back",
+            out.connections_settled,
+            format!(
+                "open connections at the end: {}",
+                out.status.as_ref().map_or(0, |s| s.connections_open)
+            ),
+        );
+    }
+
+    /// A storm of connections stays bounded, every connection is accounted for, and the slots
+    /// come back.
+    fn reconnect_storm(&self, r: &mut ScenarioReport) {
+        let (cfg, out) = (self.cfg, self.out);
+        let storm = out.storm.unwrap_or_default();
+        let st = out.status.as_ref();
+        let seen = st.map_or(0, |s| s.connections_total + s.connections_refused);
+        let ours: u64 = out
+            .logs
+            .iter()
+            .chain(out.control.iter())
+            .chain(out.probe.iter())
+            .map(|l| u64::from(l.connections))
+            .sum::<u64>()
+            + storm.connected;
+        r.notes.push(format!(
+            "storm: {} attempts, {} connected, {} failed, {:.2} s; server: {} served, {} refused at the cap",
+            storm.attempts,
+            storm.connected,
+            storm.connect_failures,
+            storm.elapsed.as_secs_f64(),
+            st.map_or(0, |s| s.connections_total),
+            st.map_or(0, |s| s.connections_refused)
+        ));
+        r.check(
+            "storm is bounded and every connection accounted for",
+            storm.attempts == cfg.storm_connections as u64
+                && storm.finished == storm.attempts
+                && seen == ours,
+            format!(
+                "{} of {} attempts finished; server saw {seen} connections (served + refused), the harness made {ours}",
+                storm.finished, cfg.storm_connections
+            ),
+        );
+        r.check(
+            "connection slots come back",
+            out.connections_settled,
+            format!(
+                "open connections at the end: {}",
+                st.map_or(0, |s| s.connections_open)
+            ),
+        );
+    }
+
+    /// NaN and infinite voxels are replaced and counted, and the frames stay finite.
+    fn non_finite(&self, r: &mut ScenarioReport) {
+        let out = self.out;
+        let subjects = &self.subjects[..];
+        let sent: u64 = out.logs.iter().map(|l| l.non_finite_voxels).sum();
+        let counted: u64 = subjects
+            .iter()
+            .filter_map(|n| stats(&out.end, n))
+            .map(|s| s.non_finite_voxels)
+            .sum();
+        let finite = !out.finite_frames.is_empty() && out.finite_frames.values().all(|&f| f);
+        r.check(
+            "non-finite voxels are replaced and counted",
+            sent > 0 && counted == sent && r.rejected == 0,
+            format!(
+                "{sent} non-finite voxels sent, {counted} counted by the server, {} rejected",
+                r.rejected
+            ),
+        );
+        r.check(
+            "frames stay finite",
+            finite && r.rendered > 0,
+            format!(
+                "latest frames all finite: {:?}; {} rendered",
+                out.finite_frames, r.rendered
+            ),
+        );
+    }
 }
