@@ -147,34 +147,7 @@ impl MetaHeader {
         let frames = if nd == 4 { sizes[3] } else { 1 };
         // Before the per-frame times are looked up.
         limits.check_frames(frames)?;
-        let et = self.require("ElementType", "a MetaImage header names its voxel type")?;
-        let sample = match et.to_ascii_uppercase().as_str() {
-            "MET_CHAR" => SampleType::I8,
-            "MET_UCHAR" => SampleType::U8,
-            "MET_SHORT" => SampleType::I16,
-            "MET_USHORT" => SampleType::U16,
-            "MET_INT" | "MET_LONG" => SampleType::I32,
-            "MET_UINT" | "MET_ULONG" => SampleType::U32,
-            "MET_LONG_LONG" => SampleType::I64,
-            "MET_ULONG_LONG" => SampleType::U64,
-            "MET_FLOAT" => SampleType::F32,
-            "MET_DOUBLE" => SampleType::F64,
-            other if other.ends_with("_ARRAY") => {
-                return Err(field(
-                    "ElementType",
-                    format!("{et:?}: vector voxels are not read; allowed: {TYPES}"),
-                ));
-            }
-            _ => return Err(field("ElementType", format!("{et:?}: allowed {TYPES}"))),
-        };
-        if let Some(c) = self.get("ElementNumberOfChannels")
-            && c.trim() != "1"
-        {
-            return Err(field(
-                "ElementNumberOfChannels",
-                format!("{c}: allowed 1 (one scalar per voxel)"),
-            ));
-        }
+        let sample = self.element_type()?;
         let binary = match self.get("BinaryData") {
             Some(b) => boolean("BinaryData", b)?,
             None => true,
@@ -252,54 +225,13 @@ impl MetaHeader {
                 t[..3].copy_from_slice(&r);
             }
         }
-        // Data files.
-        let df = self.require(
-            "ElementDataFile",
-            "the last field of a MetaImage header says where the data is (LOCAL or a file name)",
-        )?;
-        let data_files = if df.eq_ignore_ascii_case("LOCAL") {
-            Vec::new()
-        } else if df.eq_ignore_ascii_case("LIST") || df.to_ascii_uppercase().starts_with("LIST ") {
-            if self.data_file_list.is_empty() {
-                return Err(field(
-                    "ElementDataFile",
-                    "LIST is followed by no file names",
-                ));
-            }
-            self.data_file_list.clone()
-        } else {
-            let parts: Vec<&str> = df.split_whitespace().collect();
-            if parts.len() >= 4 && parts[0].contains('%') {
-                pattern_files(&parts, limits)?
-            } else {
-                vec![df.to_owned()]
-            }
-        };
+        let data_files = self.data_files(limits)?;
         let times_s = if nd == 4 {
-            let plus: Option<Vec<f64>> = (0..frames)
-                .map(|k| {
-                    self.get(&format!("Seq_Frame{k:04}_Timestamp"))
-                        .and_then(|t| t.trim().parse::<f64>().ok())
-                        .filter(|t| t.is_finite())
-                })
-                .collect();
-            match (plus, time_step) {
-                (Some(t), _) => Some(t),
-                (None, Some(dt)) if dt > 0.0 => {
-                    Some((0..frames).map(|k| t0 + k as f64 * dt).collect())
-                }
-                _ => None,
-            }
+            self.frame_times(frames, time_step, t0)
         } else {
             None
         };
-        let file_window = match (self.get("ElementMin"), self.get("ElementMax")) {
-            (Some(lo), Some(hi)) => match (lo.parse::<f64>(), hi.parse::<f64>()) {
-                (Ok(lo), Ok(hi)) => Window::new(lo, hi).ok(),
-                _ => return Err(field("ElementMin", "ElementMin and ElementMax are numbers")),
-            },
-            _ => None,
-        };
+        let file_window = self.window()?;
         Ok(Layout {
             format: FileFormat::MetaImage,
             sample,
@@ -321,6 +253,95 @@ impl MetaHeader {
             stream: String::new(),
             acoustic: None,
             file_window,
+        })
+    }
+
+    /// `ElementType`: one scalar per voxel (`ElementNumberOfChannels` 1).
+    fn element_type(&self) -> Result<SampleType, FileErrorKind> {
+        let et = self.require("ElementType", "a MetaImage header names its voxel type")?;
+        let sample = match et.to_ascii_uppercase().as_str() {
+            "MET_CHAR" => SampleType::I8,
+            "MET_UCHAR" => SampleType::U8,
+            "MET_SHORT" => SampleType::I16,
+            "MET_USHORT" => SampleType::U16,
+            "MET_INT" | "MET_LONG" => SampleType::I32,
+            "MET_UINT" | "MET_ULONG" => SampleType::U32,
+            "MET_LONG_LONG" => SampleType::I64,
+            "MET_ULONG_LONG" => SampleType::U64,
+            "MET_FLOAT" => SampleType::F32,
+            "MET_DOUBLE" => SampleType::F64,
+            other if other.ends_with("_ARRAY") => {
+                return Err(field(
+                    "ElementType",
+                    format!("{et:?}: vector voxels are not read; allowed: {TYPES}"),
+                ));
+            }
+            _ => return Err(field("ElementType", format!("{et:?}: allowed {TYPES}"))),
+        };
+        if let Some(c) = self.get("ElementNumberOfChannels")
+            && c.trim() != "1"
+        {
+            return Err(field(
+                "ElementNumberOfChannels",
+                format!("{c}: allowed 1 (one scalar per voxel)"),
+            ));
+        }
+        Ok(sample)
+    }
+
+    /// `ElementDataFile`: none for `LOCAL` (the data follows the header), the list after
+    /// `LIST`, a numbered pattern, or one file.
+    fn data_files(&self, limits: &FileLimits) -> Result<Vec<String>, FileErrorKind> {
+        let df = self.require(
+            "ElementDataFile",
+            "the last field of a MetaImage header says where the data is (LOCAL or a file name)",
+        )?;
+        let files = if df.eq_ignore_ascii_case("LOCAL") {
+            Vec::new()
+        } else if df.eq_ignore_ascii_case("LIST") || df.to_ascii_uppercase().starts_with("LIST ") {
+            if self.data_file_list.is_empty() {
+                return Err(field(
+                    "ElementDataFile",
+                    "LIST is followed by no file names",
+                ));
+            }
+            self.data_file_list.clone()
+        } else {
+            let parts: Vec<&str> = df.split_whitespace().collect();
+            if parts.len() >= 4 && parts[0].contains('%') {
+                pattern_files(&parts, limits)?
+            } else {
+                vec![df.to_owned()]
+            }
+        };
+        Ok(files)
+    }
+
+    /// The times of a 4D file's frames: PLUS's per-frame timestamps, else the 4th spacing from
+    /// the 4th offset.
+    fn frame_times(&self, frames: u64, time_step: Option<f64>, t0: f64) -> Option<Vec<f64>> {
+        let plus: Option<Vec<f64>> = (0..frames)
+            .map(|k| {
+                self.get(&format!("Seq_Frame{k:04}_Timestamp"))
+                    .and_then(|t| t.trim().parse::<f64>().ok())
+                    .filter(|t| t.is_finite())
+            })
+            .collect();
+        match (plus, time_step) {
+            (Some(t), _) => Some(t),
+            (None, Some(dt)) if dt > 0.0 => Some((0..frames).map(|k| t0 + k as f64 * dt).collect()),
+            _ => None,
+        }
+    }
+
+    /// `ElementMin` and `ElementMax`: the sample window the file declares (both, or none).
+    fn window(&self) -> Result<Option<Window>, FileErrorKind> {
+        Ok(match (self.get("ElementMin"), self.get("ElementMax")) {
+            (Some(lo), Some(hi)) => match (lo.parse::<f64>(), hi.parse::<f64>()) {
+                (Ok(lo), Ok(hi)) => Window::new(lo, hi).ok(),
+                _ => return Err(field("ElementMin", "ElementMin and ElementMax are numbers")),
+            },
+            _ => None,
         })
     }
 }
