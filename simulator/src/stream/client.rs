@@ -29,9 +29,10 @@ use tokio::sync::mpsc;
 use tokio::time::Instant;
 
 /// Why a stream ended.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum StopReason {
     /// The schedule, count or duration ran out.
+    #[default]
     Finished,
     /// The shutdown future completed.
     Shutdown,
@@ -51,7 +52,7 @@ pub struct SendRecord {
 }
 
 /// What a stream did.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Default)]
 pub struct StreamReport {
     /// Frames written (faulted ones included), less the last frame of each connection whose
     /// receiver did not confirm the end of stream (see `unconfirmed`).
@@ -81,6 +82,30 @@ pub struct StreamReport {
 }
 
 impl StreamReport {
+    /// Counts a frame written `sent_at` after the stream's start: its bytes, its fault, how
+    /// late it went, its record (the first [`MAX_RECORDED_SENDS`]).
+    fn count_sent(&mut self, out: &Outbound, sent_at: Duration) {
+        self.frames += 1;
+        self.bytes += out.wire.bytes.len() as u64;
+        if let Some(f) = out.fault {
+            *self.faults.entry(f).or_default() += 1;
+        }
+        let late = sent_at.saturating_sub(out.scheduled);
+        self.max_lateness = self.max_lateness.max(late);
+        if late > LATE_THRESHOLD {
+            self.late_frames += 1;
+        }
+        if self.sends.len() < MAX_RECORDED_SENDS {
+            self.sends.push(SendRecord {
+                sequence: out.sequence,
+                scheduled: out.scheduled,
+                sent: sent_at,
+                fault: out.fault,
+            });
+        }
+        self.elapsed = sent_at;
+    }
+
     /// Mean rate over the recorded sends (frames − 1 intervals between first and last).
     pub fn mean_rate_hz(&self) -> f64 {
         match (self.sends.first(), self.sends.last()) {
@@ -359,22 +384,7 @@ where
 {
     config.validate()?;
     let native_hello = config.format == WireFormat::Native && config.hello;
-    let mut report = StreamReport {
-        frames: 0,
-        bytes: 0,
-        connections: 0,
-        disconnects: 0,
-        peer_closes: 0,
-        unconfirmed: 0,
-        received_bytes: 0,
-        faults: BTreeMap::new(),
-        late_frames: 0,
-        max_lateness: Duration::ZERO,
-        cine: None,
-        elapsed: Duration::ZERO,
-        sends: Vec::new(),
-        stopped: StopReason::Finished,
-    };
+    let mut report = StreamReport::default();
     tokio::pin!(shutdown);
     let mut rx = spawn_producer(&config);
     // Wait for the generator (and a cine loop) before connecting and starting the clock.
@@ -470,26 +480,8 @@ where
             }
             Ok(Ok(())) => {}
         }
-        report.frames += 1;
+        report.count_sent(&out, sent_at);
         counted_on_conn = true;
-        report.bytes += out.wire.bytes.len() as u64;
-        if let Some(f) = out.fault {
-            *report.faults.entry(f).or_default() += 1;
-        }
-        let late = sent_at.saturating_sub(out.scheduled);
-        report.max_lateness = report.max_lateness.max(late);
-        if late > LATE_THRESHOLD {
-            report.late_frames += 1;
-        }
-        if report.sends.len() < MAX_RECORDED_SENDS {
-            report.sends.push(SendRecord {
-                sequence: out.sequence,
-                scheduled: out.scheduled,
-                sent: sent_at,
-                fault: out.fault,
-            });
-        }
-        report.elapsed = sent_at;
         if out.wire.disconnect {
             if let Some(mut w) = conn.take() {
                 let _ = w.flush().await;
