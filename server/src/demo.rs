@@ -14,6 +14,15 @@ use tokio_util::sync::CancellationToken;
 /// Stream (device) name of the demo heart.
 pub const DEMO_STREAM: &str = "heart";
 
+/// Fastest demo rate (volumes/s): past a live echo's 20–30 by far, still a schedule the
+/// simulator keeps.
+pub const MAX_DEMO_RATE: f64 = 1000.0;
+/// Smallest demo volume edge (voxels): the heart needs a few voxels across its wall.
+pub const MIN_DEMO_SIZE: u32 = 8;
+/// Largest demo volume edge (voxels): 512³ u8 is 128 MiB a volume, and the cine loop holds a
+/// heart cycle of them.
+pub const MAX_DEMO_SIZE: u32 = 512;
+
 /// What the demo sends.
 #[derive(Debug, Clone)]
 pub struct DemoSource {

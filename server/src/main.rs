@@ -13,6 +13,7 @@ use clap::{Args, Parser, Subcommand};
 use renderer::Method;
 use server::config::{BackendChoice, ImageFormat, ServerConfig};
 use server::connect::{ConnectOptions, RequestMode};
+use server::demo::{MAX_DEMO_RATE, MAX_DEMO_SIZE, MIN_DEMO_SIZE};
 use server::scene::MethodChoice;
 use server::{Server, ServerHandle};
 use tokio::net::TcpListener;
@@ -70,27 +71,8 @@ enum Command {
     },
     /// Serve and stream a simulated beating heart into it (the main job: no GPU or config needed).
     Demo {
-        /// Volumes per second the simulator sends (live 4D echo: 20–30).
-        #[arg(long, default_value_t = 20.0)]
-        rate: f64,
-        /// Volume edge length in voxels.
-        #[arg(long, default_value_t = 128)]
-        size: u32,
-        /// Send over OpenIGTLink instead of the native format.
-        #[arg(long)]
-        igtl: bool,
-        /// Stop after this many seconds (default: run until Ctrl-C).
-        #[arg(long, value_name = "SECONDS")]
-        duration: Option<f64>,
-        /// Write a PNG snapshot of the live frame into this folder every `--snapshot-every` s.
-        #[arg(long)]
-        snapshot_dir: Option<PathBuf>,
-        /// Snapshot period (seconds, at least 0.5).
-        #[arg(long, default_value_t = 5.0)]
-        snapshot_every: f64,
-        /// Print the stream statistics every this many seconds (0: never).
-        #[arg(long, default_value_t = 5.0)]
-        report_every: f64,
+        #[command(flatten)]
+        demo: DemoArgs,
         #[command(flatten)]
         knobs: Knobs,
     },
@@ -260,6 +242,59 @@ struct Knobs {
     /// The live audit of the accuracy claim.
     #[command(flatten)]
     audit: server::audit::AuditArgs,
+}
+
+/// What the demo sends and what it does beside serving.
+#[derive(Debug, Clone, Args)]
+struct DemoArgs {
+    /// Volumes per second the simulator sends (live 4D echo: 20–30; at most 1000).
+    #[arg(long, default_value_t = 20.0)]
+    rate: f64,
+    /// Volume edge length in voxels (8–512).
+    #[arg(long, default_value_t = 128)]
+    size: u32,
+    /// Send over OpenIGTLink instead of the native format.
+    #[arg(long)]
+    igtl: bool,
+    /// Stop after this many seconds (default: run until Ctrl-C).
+    #[arg(long, value_name = "SECONDS")]
+    duration: Option<f64>,
+    /// Write a PNG snapshot of the live frame into this folder every `--snapshot-every` s.
+    #[arg(long)]
+    snapshot_dir: Option<PathBuf>,
+    /// Snapshot period (seconds, at least 0.5).
+    #[arg(long, default_value_t = 5.0)]
+    snapshot_every: f64,
+    /// Print the stream statistics every this many seconds (0: never).
+    #[arg(long, default_value_t = 5.0)]
+    report_every: f64,
+}
+
+impl DemoArgs {
+    /// Refuses values out of range, naming the flag.
+    fn check(&self) -> Result<()> {
+        let (rate, size) = (self.rate, self.size);
+        if !(rate.is_finite() && rate > 0.0 && rate <= MAX_DEMO_RATE) {
+            bail!("--rate = {rate} must be in (0, {MAX_DEMO_RATE}] volumes/s");
+        }
+        if !(MIN_DEMO_SIZE..=MAX_DEMO_SIZE).contains(&size) {
+            bail!("--size = {size} must be in [{MIN_DEMO_SIZE}, {MAX_DEMO_SIZE}]");
+        }
+        if let Some(d) = self.duration
+            && !(d.is_finite() && d > 0.0)
+        {
+            bail!("--duration = {d} must be a positive number of seconds");
+        }
+        let every = self.snapshot_every;
+        if !(every.is_finite() && every >= MIN_SNAPSHOT_EVERY_S) {
+            bail!("--snapshot-every = {every} must be at least {MIN_SNAPSHOT_EVERY_S} s");
+        }
+        let report = self.report_every;
+        if !(report.is_finite() && report >= 0.0) {
+            bail!("--report-every = {report} must be 0 (never) or a positive number of seconds");
+        }
+        Ok(())
+    }
 }
 
 /// How long the demo waits at its end for the simulator to finish its stream.
@@ -438,109 +473,99 @@ async fn run(command: Command) -> Result<()> {
                 backoff_max_s: backoff_max,
                 ..ConnectOptions::default()
             };
-            if let Err(e) = server::connect::validate(&opts) {
-                bail!("{e}");
-            }
-            let cfg = knobs.resolve()?;
-            let server = tokio::task::spawn_blocking(move || Server::start(cfg))
-                .await
-                .context("start-up task")??;
-            let handle = server.handle();
-            server::http::start(handle.clone(), &knobs.http)
-                .await
-                .context("dashboard HTTP server")?;
-            let client = tokio::spawn(server::connect::run_client(
-                handle.clone(),
-                opts,
-                handle.shutdown_token(),
-            ));
-            if also_listen {
-                let a = handle.config().listen;
-                let l = TcpListener::bind(a)
-                    .await
-                    .with_context(|| format!("cannot listen on {a}"))?;
-                server.run(l, shutdown_signal()).await?;
-            } else {
-                server.run_without_listener(shutdown_signal()).await?;
-            }
-            let _ = client.await;
-            Ok(())
+            run_connect(opts, also_listen, &knobs).await
         }
-        Command::Demo {
-            rate,
-            size,
-            igtl,
-            duration,
-            snapshot_dir,
-            snapshot_every,
-            report_every,
-            knobs,
-        } => {
-            if !(rate.is_finite() && rate > 0.0 && rate <= 1000.0) {
-                bail!("--rate must be in (0, 1000] volumes/s");
-            }
-            if !(8..=512).contains(&size) {
-                bail!("--size must be in [8, 512]");
-            }
-            if let Some(d) = duration
-                && !(d.is_finite() && d > 0.0)
-            {
-                bail!("--duration = {d} must be a positive number of seconds");
-            }
-            if !(snapshot_every.is_finite() && snapshot_every >= MIN_SNAPSHOT_EVERY_S) {
-                bail!(
-                    "--snapshot-every = {snapshot_every} must be at least {MIN_SNAPSHOT_EVERY_S} s"
-                );
-            }
-            if !(report_every.is_finite() && report_every >= 0.0) {
-                bail!(
-                    "--report-every = {report_every} must be 0 (never) or a positive number of seconds"
-                );
-            }
-            let (server, listener) = start(&knobs).await?;
-            let handle = server.handle();
-            let addr = listener.local_addr()?;
-            let stop = CancellationToken::new();
-            let demo = server::demo::DemoSource {
-                rate,
-                size,
-                igtl,
-                addr,
-            };
-            println!(
-                "demo: {size}³ heart at {rate} volumes/s over {} to {addr}; backend: {}",
-                if igtl { "OpenIGTLink" } else { "native" },
-                handle.status().backend
-            );
-            let feeder = tokio::spawn(demo.run(stop.clone()));
-            let side = tokio::spawn(side_tasks(
-                handle.clone(),
-                snapshot_dir,
-                snapshot_every,
-                report_every,
-            ));
-            let h2 = handle.clone();
-            let end = async move {
-                match duration {
-                    Some(d) => {
-                        tokio::select! {
-                            _ = tokio::time::sleep(Duration::from_secs_f64(d)) => {}
-                            _ = shutdown_signal() => {}
-                        }
-                    }
-                    None => shutdown_signal().await,
-                }
-                stop.cancel();
-                // The simulator says goodbye while the server still listens, so that its last
-                // frame is confirmed rather than cut off by the shutdown.
-                let _ = tokio::time::timeout(DEMO_GOODBYE, feeder).await;
-            };
-            server.run(listener, end).await?;
-            side.abort();
-            report(&h2);
-            Ok(())
-        }
+        Command::Demo { demo, knobs } => run_demo(demo, &knobs).await,
     }
+}
+
+/// `server connect`: the server fed by an OpenIGTLink client (and, with `--also-listen`, by
+/// pushed volumes too).
+async fn run_connect(opts: ConnectOptions, also_listen: bool, knobs: &Knobs) -> Result<()> {
+    if let Err(e) = server::connect::validate(&opts) {
+        bail!("{e}");
+    }
+    let cfg = knobs.resolve()?;
+    let server = tokio::task::spawn_blocking(move || Server::start(cfg))
+        .await
+        .context("start-up task")??;
+    let handle = server.handle();
+    server::http::start(handle.clone(), &knobs.http)
+        .await
+        .context("dashboard HTTP server")?;
+    let client = tokio::spawn(server::connect::run_client(
+        handle.clone(),
+        opts,
+        handle.shutdown_token(),
+    ));
+    if also_listen {
+        let a = handle.config().listen;
+        let l = TcpListener::bind(a)
+            .await
+            .with_context(|| format!("cannot listen on {a}"))?;
+        server.run(l, shutdown_signal()).await?;
+    } else {
+        server.run_without_listener(shutdown_signal()).await?;
+    }
+    let _ = client.await;
+    Ok(())
+}
+
+/// `server demo`: the server fed by the simulator's heart over loopback, with periodic
+/// snapshots and statistics lines.
+async fn run_demo(demo: DemoArgs, knobs: &Knobs) -> Result<()> {
+    demo.check()?;
+    let DemoArgs {
+        rate,
+        size,
+        igtl,
+        duration,
+        snapshot_dir,
+        snapshot_every,
+        report_every,
+    } = demo;
+    let (server, listener) = start(knobs).await?;
+    let handle = server.handle();
+    let addr = listener.local_addr()?;
+    let stop = CancellationToken::new();
+    let demo = server::demo::DemoSource {
+        rate,
+        size,
+        igtl,
+        addr,
+    };
+    println!(
+        "demo: {size}³ heart at {rate} volumes/s over {} to {addr}; backend: {}",
+        if igtl { "OpenIGTLink" } else { "native" },
+        handle.status().backend
+    );
+    let feeder = tokio::spawn(demo.run(stop.clone()));
+    let side = tokio::spawn(side_tasks(
+        handle.clone(),
+        snapshot_dir,
+        snapshot_every,
+        report_every,
+    ));
+    let h2 = handle.clone();
+    let end = async move {
+        match duration {
+            Some(d) => {
+                tokio::select! {
+                    _ = tokio::time::sleep(Duration::from_secs_f64(d)) => {}
+                    _ = shutdown_signal() => {}
+                }
+            }
+            None => shutdown_signal().await,
+        }
+        stop.cancel();
+        // The simulator says goodbye while the server still listens, so that its last
+        // frame is confirmed rather than cut off by the shutdown.
+        let _ = tokio::time::timeout(DEMO_GOODBYE, feeder).await;
+    };
+    server.run(listener, end).await?;
+    side.abort();
+    report(&h2);
+    Ok(())
 }
 
 /// Periodic snapshots and statistics lines of the demo.
@@ -624,6 +649,32 @@ mod tests {
             anyhow::bail!("not serve");
         };
         Ok(knobs.resolve()?.default_scene.method)
+    }
+
+    #[test]
+    fn demo_flags_out_of_range_are_refused_by_name() {
+        let check = |args: &[&str]| -> Result<()> {
+            let cli = Cli::try_parse_from([&["server", "demo"][..], args].concat())?;
+            let Command::Demo { demo, .. } = cli.command else {
+                anyhow::bail!("not demo");
+            };
+            demo.check()
+        };
+        check(&[]).unwrap();
+        check(&["--rate", "1000", "--size", "512", "--snapshot-every", "0.5"]).unwrap();
+        for (args, flag) in [
+            (&["--rate", "0"][..], "--rate"),
+            (&["--rate", "1001"], "--rate"),
+            (&["--rate", "NaN"], "--rate"),
+            (&["--size", "7"], "--size"),
+            (&["--size", "513"], "--size"),
+            (&["--duration", "0"], "--duration"),
+            (&["--snapshot-every", "0.1"], "--snapshot-every"),
+            (&["--report-every=-1"], "--report-every"),
+        ] {
+            let e = check(args).unwrap_err().to_string();
+            assert!(e.starts_with(flag), "{args:?}: {e}");
+        }
     }
 
     #[test]
