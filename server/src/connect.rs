@@ -26,6 +26,12 @@ pub enum RequestMode {
     Poll { interval_s: f64 },
 }
 
+/// Longest reconnect delay, connect timeout or poll interval (seconds): an hour.
+pub const MAX_WAIT_S: f64 = 3600.0;
+
+/// Shortest poll interval (seconds): a GET_IMAGE a millisecond.
+pub const MIN_POLL_INTERVAL_S: f64 = 0.001;
+
 /// Options of `server connect`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ConnectOptions {
@@ -73,18 +79,22 @@ pub fn validate(opts: &ConnectOptions) -> Result<(), String> {
             igtl::DEVICE_LEN
         ));
     }
-    let ok = |v: f64| v.is_finite() && v > 0.0 && v <= 3600.0;
+    let ok = |v: f64| v.is_finite() && v > 0.0 && v <= MAX_WAIT_S;
     if !ok(opts.backoff_min_s) || !ok(opts.backoff_max_s) || opts.backoff_min_s > opts.backoff_max_s
     {
-        return Err("backoff must satisfy 0 < min ≤ max ≤ 3600 s".into());
+        return Err(format!(
+            "backoff must satisfy 0 < min ≤ max ≤ {MAX_WAIT_S} s"
+        ));
     }
     if !ok(opts.connect_timeout_s) {
-        return Err("connect timeout must be in (0, 3600] s".into());
+        return Err(format!("connect timeout must be in (0, {MAX_WAIT_S}] s"));
     }
     if let RequestMode::Poll { interval_s } = opts.mode
-        && !(interval_s.is_finite() && (0.001..=3600.0).contains(&interval_s))
+        && !(interval_s.is_finite() && (MIN_POLL_INTERVAL_S..=MAX_WAIT_S).contains(&interval_s))
     {
-        return Err("poll interval must be in [0.001, 3600] s".into());
+        return Err(format!(
+            "poll interval must be in [{MIN_POLL_INTERVAL_S}, {MAX_WAIT_S}] s"
+        ));
     }
     Ok(())
 }
@@ -211,6 +221,50 @@ async fn read_loop(
                 }
                 return Ok(st.images);
             }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn options_out_of_range_are_refused_and_the_limits_accepted() {
+        validate(&ConnectOptions::default()).unwrap();
+        let at_limits = ConnectOptions {
+            backoff_min_s: MAX_WAIT_S,
+            backoff_max_s: MAX_WAIT_S,
+            connect_timeout_s: MAX_WAIT_S,
+            mode: RequestMode::Poll {
+                interval_s: MIN_POLL_INTERVAL_S,
+            },
+            device: "d".repeat(igtl::DEVICE_LEN),
+            ..ConnectOptions::default()
+        };
+        validate(&at_limits).unwrap();
+        let bad: [fn(&mut ConnectOptions); 8] = [
+            |o| o.backoff_min_s = 0.0,
+            |o| o.backoff_max_s = MAX_WAIT_S * 2.0,
+            |o| (o.backoff_min_s, o.backoff_max_s) = (5.0, 1.0),
+            |o| o.connect_timeout_s = f64::NAN,
+            |o| o.connect_timeout_s = MAX_WAIT_S + 1.0,
+            |o| {
+                o.mode = RequestMode::Poll {
+                    interval_s: MIN_POLL_INTERVAL_S / 2.0,
+                }
+            },
+            |o| {
+                o.mode = RequestMode::Poll {
+                    interval_s: MAX_WAIT_S + 1.0,
+                }
+            },
+            |o| o.device = "d".repeat(igtl::DEVICE_LEN + 1),
+        ];
+        for change in bad {
+            let mut o = ConnectOptions::default();
+            change(&mut o);
+            assert!(validate(&o).is_err(), "{o:?}");
         }
     }
 }

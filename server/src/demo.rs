@@ -19,9 +19,8 @@ pub const DEMO_STREAM: &str = "heart";
 pub const MAX_DEMO_RATE: f64 = 1000.0;
 /// Smallest demo volume edge (voxels): the heart needs a few voxels across its wall.
 pub const MIN_DEMO_SIZE: u32 = 8;
-/// Largest demo volume edge (voxels): 512³ u8 is 128 MiB a volume, and the cine loop holds a
-/// heart cycle of them.
-pub const MAX_DEMO_SIZE: u32 = 512;
+/// Largest demo volume edge (voxels): the simulator's largest phantom.
+pub const MAX_DEMO_SIZE: u32 = simulator::phantom::MAX_DIM;
 
 /// What the demo sends.
 #[derive(Debug, Clone)]

@@ -54,13 +54,13 @@ enum Command {
         /// Device name to request (PLUS selects the channel by it); empty asks for any.
         #[arg(long, default_value = "")]
         device: String,
-        /// Poll with GET_IMAGE every this many seconds instead of STT_IMAGE streaming.
+        /// Poll with GET_IMAGE every this many seconds (0.001–3600) instead of STT_IMAGE streaming.
         #[arg(long, value_name = "SECONDS")]
         poll_interval: Option<f64>,
-        /// First reconnect delay (seconds); doubled per failure.
+        /// First reconnect delay (seconds, up to 3600); doubled per failure.
         #[arg(long, default_value_t = 0.5)]
         backoff_min: f64,
-        /// Longest reconnect delay (seconds).
+        /// Longest reconnect delay (seconds, up to 3600).
         #[arg(long, default_value_t = 10.0)]
         backoff_max: f64,
         /// Also listen for pushed volumes as `serve` does.

@@ -6,7 +6,7 @@ use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use protocol::file::{Encoding, FileLimits, Window, WriteOptions};
 use protocol::{ScalarType, WireFormat};
-use simulator::phantom::{Generator, PhantomKind, PhantomSpec};
+use simulator::phantom::{Generator, MAX_DIM, MIN_DIM, PhantomKind, PhantomSpec};
 use simulator::stream::replay::DEFAULT_MAX_REPLAY_BYTES;
 use simulator::stream::{
     CineLimits, CineMode, Fault, FaultPlan, Replay, ReplayOptions, Schedule, Segment, StreamConfig,
@@ -463,8 +463,8 @@ impl PhantomArgs {
             Some(d) => [d[0], d[1], d[2]],
             None => [self.size; 3],
         };
-        if let Some(bad) = dims.iter().find(|&&d| !(2..=512).contains(&d)) {
-            bail!("dimension {bad} out of range 2–512");
+        if let Some(bad) = dims.iter().find(|&&d| !(MIN_DIM..=MAX_DIM).contains(&d)) {
+            bail!("dimension {bad} out of range {MIN_DIM}–{MAX_DIM}");
         }
         let mut spec = if self.clean {
             PhantomSpec::clean(self.phantom, dims)
