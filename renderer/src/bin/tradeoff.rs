@@ -39,9 +39,14 @@ use clap::Parser;
 use grid::{GridPreset, GridSpec, Setting};
 use indicatif::{ProgressBar, ProgressStyle};
 use measure::{Measurement, csv, frame_header, frame_row, measurement_header, measurement_row};
-use renderer::{BackendKind, Fidelity, Frame, Method, Renderer};
+use protocol::Volume;
+use renderer::{BackendKind, Camera, Fidelity, Frame, Method, Renderer};
 use report::{RefCheck, ReportInput, Strip};
-use run::{RefKind, RunConfig, Views, cost_units, frame_error, frame_scene, render_timed};
+use run::{
+    RefKind, References, RunConfig, Views, cost_units, frame_error, frame_scene, render_timed,
+};
+use scenes::StudyScene;
+use stability::StabilityRow;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -149,186 +154,93 @@ struct Args {
     quiet: bool,
 }
 
-fn parse_list<T: std::str::FromStr>(v: &[String]) -> Result<Vec<T>>
-where
-    T::Err: std::fmt::Display,
-{
-    v.iter()
-        .map(|s| s.parse::<T>().map_err(|e| anyhow::anyhow!("{e}")))
-        .collect()
-}
-
-fn machine() -> String {
-    let cpu = std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|t| {
-            t.lines()
-                .find(|l| l.starts_with("model name"))
-                .and_then(|l| l.split(':').nth(1))
-                .map(|s| s.trim().to_string())
-        })
-        .unwrap_or_else(|| "unknown CPU".into());
-    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let os = std::fs::read_to_string("/etc/os-release")
-        .ok()
-        .and_then(|t| {
-            t.lines().find(|l| l.starts_with("PRETTY_NAME=")).map(|l| {
-                l.trim_start_matches("PRETTY_NAME=")
-                    .trim_matches('"')
-                    .to_string()
-            })
-        })
-        .unwrap_or_default();
-    format!("{cores}-core {os} VM ({cpu}), no GPU")
-}
-
-/// `YYYY-MM-DD HH:MM UTC` of now.
-fn utc_now() -> String {
-    let secs = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0, |d| d.as_secs()) as i64;
-    let (days, rem) = (secs.div_euclid(86400), secs.rem_euclid(86400));
-    // Civil from days (Howard Hinnant's algorithm).
-    let z = days + 719_468;
-    let era = z.div_euclid(146_097);
-    let doe = z - era * 146_097;
-    let yoe = (doe - doe / 1460 + doe / 36524 - doe / 146_096) / 365;
-    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
-    let mp = (5 * doy + 2) / 153;
-    let d = doy - (153 * mp + 2) / 5 + 1;
-    let m = if mp < 10 { mp + 3 } else { mp - 9 };
-    let y = yoe + era * 400 + i64::from(m <= 2);
-    format!(
-        "{y:04}-{m:02}-{d:02} {:02}:{:02} UTC",
-        rem / 3600,
-        (rem % 3600) / 60
-    )
-}
-
-/// The first three fields of `/proc/loadavg`.
-fn loadavg() -> String {
-    std::fs::read_to_string("/proc/loadavg")
-        .map(|t| t.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
-        .unwrap_or_else(|_| "unknown".into())
-}
-
-fn main() -> Result<()> {
-    let mut args = Args::parse();
-    let load_start = loadavg();
-    let started = utc_now();
-    let t_start = Instant::now();
-    let command = std::iter::once("tradeoff".to_string())
-        .chain(std::env::args().skip(1))
-        .collect::<Vec<_>>()
-        .join(" ");
-    if args.tiny {
-        if args.scenes.is_empty() {
-            args.scenes = vec!["sphere-plane".into()];
+impl Args {
+    /// `--tiny`: the CI configuration (one scene, three settings, two viewpoints, small sizes).
+    fn apply_tiny(&mut self) {
+        if !self.tiny {
+            return;
         }
-        args.grid = GridPreset::Tiny;
-        args.viewpoints = 2;
-        args.viewport = 32;
-        args.volume = 24;
-        args.reference_d = 0.25;
-        args.stability_volume = 8;
-        args.stability_viewport = 16;
-        if args.backend.is_none() {
-            args.backend = Some(BackendKind::Cpu);
+        if self.scenes.is_empty() {
+            self.scenes = vec!["sphere-plane".into()];
+        }
+        self.grid = GridPreset::Tiny;
+        self.viewpoints = 2;
+        self.viewport = 32;
+        self.volume = 24;
+        self.reference_d = 0.25;
+        self.stability_volume = 8;
+        self.stability_viewport = 16;
+        if self.backend.is_none() {
+            self.backend = Some(BackendKind::Cpu);
         }
     }
-    if !(2..=MAX_VOLUME).contains(&args.volume) {
-        bail!("--volume must be in [2, {MAX_VOLUME}], got {}", args.volume);
-    }
-    let max_viewport = renderer::scene::MAX_VIEWPORT;
-    if !(1..=max_viewport).contains(&args.viewport) {
-        bail!(
-            "--viewport must be in [1, {max_viewport}], got {}",
-            args.viewport
-        );
-    }
-    if !(1..=MAX_VIEWS).contains(&args.viewpoints) {
-        bail!(
-            "--viewpoints must be in [1, {MAX_VIEWS}], got {}",
-            args.viewpoints
-        );
-    }
-    let mut spec: GridSpec = args.grid.spec();
-    if !args.methods.is_empty() {
-        spec.methods = parse_list::<Method>(&args.methods)?;
-    }
-    if !args.d_values.is_empty() {
-        spec.d_values = args.d_values.clone();
-    }
-    if !args.n_values.is_empty() {
-        spec.n_values = args.n_values.clone();
-    }
-    if !args.fidelity.is_empty() {
-        spec.fidelities = parse_list::<Fidelity>(&args.fidelity)?;
-    }
-    let reference_d = args.reference_d;
-    let settings: Vec<Setting> = spec
-        .settings()
-        .into_iter()
-        .filter(|s| {
-            !((s.d - reference_d).abs() < 1e-6 && s.n == 0 && s.fidelity == Fidelity::Default)
-        })
-        .collect();
-    let scenes = scenes::load_scenes(&args.scene_dir, &args.scenes)?;
-    if args.describe_volumes {
-        for sc in &scenes {
-            let vol = sc.volume(args.volume)?;
-            let (v, _) = renderer::normalized_voxels(&vol);
-            let mut h = [0usize; 20];
-            for x in &v {
-                h[((x * 20.0) as usize).min(19)] += 1;
-            }
-            println!("{} ({}³, {:?}):", sc.name, args.volume, vol.scalar_type());
-            for (i, c) in h.iter().enumerate() {
-                println!(
-                    "  [{:.2}, {:.2}) {:>8} {:.4}",
-                    i as f32 / 20.0,
-                    (i + 1) as f32 / 20.0,
-                    c,
-                    *c as f64 / v.len() as f64
-                );
-            }
-        }
-        return Ok(());
-    }
-    let mut renderer = match args.backend {
-        Some(kind) => Renderer::new(kind)?,
-        None => Renderer::new_auto()?,
-    };
-    let backend = renderer.backend_description();
-    let cfg = RunConfig {
-        viewport: args.viewport,
-        reference_d,
-    };
-    let kinds: Vec<RefKind> = {
-        let mut k = Vec::new();
-        for s in &settings {
-            let rk = RefKind::of(s.method);
-            if !k.contains(&rk) {
-                k.push(rk);
-            }
-        }
-        k
-    };
-    let excluded = move |s: &Setting| grid::is_reference(s, reference_d);
 
-    let out = args.out.clone();
-    let sub = out.join("tradeoff");
-    std::fs::create_dir_all(&sub).with_context(|| format!("create {}", sub.display()))?;
+    /// Refuses sizes out of range, naming the flag.
+    fn check(&self) -> Result<()> {
+        if !(2..=MAX_VOLUME).contains(&self.volume) {
+            bail!("--volume must be in [2, {MAX_VOLUME}], got {}", self.volume);
+        }
+        let max_viewport = renderer::scene::MAX_VIEWPORT;
+        if !(1..=max_viewport).contains(&self.viewport) {
+            bail!(
+                "--viewport must be in [1, {max_viewport}], got {}",
+                self.viewport
+            );
+        }
+        if !(1..=MAX_VIEWS).contains(&self.viewpoints) {
+            bail!(
+                "--viewpoints must be in [1, {MAX_VIEWS}], got {}",
+                self.viewpoints
+            );
+        }
+        Ok(())
+    }
 
-    // Progress in relative work units, so the ETA accounts for cheap and expensive settings.
-    let per_view: u64 = settings.iter().map(cost_units).sum::<u64>()
-        + run::reference_settings(&cfg, &kinds)
-            .iter()
-            .map(cost_units)
-            .sum::<u64>()
-        + cost_units(&grid::paper_reference());
-    let total = per_view * u64::from(args.viewpoints) * scenes.len() as u64;
-    let pb = if args.quiet {
+    /// The grid preset with the axes the flags replace.
+    fn grid_spec(&self) -> Result<GridSpec> {
+        let mut spec: GridSpec = self.grid.spec();
+        if !self.methods.is_empty() {
+            spec.methods = parse_list::<Method>(&self.methods)?;
+        }
+        if !self.d_values.is_empty() {
+            spec.d_values = self.d_values.clone();
+        }
+        if !self.n_values.is_empty() {
+            spec.n_values = self.n_values.clone();
+        }
+        if !self.fidelity.is_empty() {
+            spec.fidelities = parse_list::<Fidelity>(&self.fidelity)?;
+        }
+        Ok(spec)
+    }
+}
+
+/// `--describe-volumes`: a 20-bin histogram of each scene's normalised voxel values.
+fn describe_volumes(scenes: &[StudyScene], edge: u32) -> Result<()> {
+    for sc in scenes {
+        let vol = sc.volume(edge)?;
+        let (v, _) = renderer::normalized_voxels(&vol);
+        let mut h = [0usize; 20];
+        for x in &v {
+            h[((x * 20.0) as usize).min(19)] += 1;
+        }
+        println!("{} ({}³, {:?}):", sc.name, edge, vol.scalar_type());
+        for (i, c) in h.iter().enumerate() {
+            println!(
+                "  [{:.2}, {:.2}) {:>8} {:.4}",
+                i as f32 / 20.0,
+                (i + 1) as f32 / 20.0,
+                c,
+                *c as f64 / v.len() as f64
+            );
+        }
+    }
+    Ok(())
+}
+
+/// The progress bar over `total` relative work units (hidden with `--quiet`).
+fn progress_bar(quiet: bool, total: u64) -> ProgressBar {
+    let pb = if quiet {
         ProgressBar::hidden()
     } else {
         ProgressBar::new(total)
@@ -340,66 +252,68 @@ fn main() -> Result<()> {
         .unwrap_or_else(|_| ProgressStyle::default_bar())
         .progress_chars("=> "),
     );
+    pb
+}
 
-    let mut all: Vec<Measurement> = Vec::new();
-    let mut frames_csv: Vec<String> = Vec::new();
-    let mut ref_checks: Vec<RefCheck> = Vec::new();
-    let mut strips: Vec<Strip> = Vec::new();
-    // Per scene: name, view-0 frames (in measurement order), view-0 references, first index.
-    type View0 = (String, Vec<Frame>, Vec<(RefKind, Frame)>, usize);
-    let mut view0_by_scene: Vec<View0> = Vec::new();
-    let mut volumes = Vec::new();
-    for sc in &scenes {
-        let vol = sc.volume(args.volume)?;
-        let cams = grid::viewpoints(&sc.scene.camera, args.viewpoints);
-        let refs = run::render_references(&mut renderer, sc, &vol, &cams, &cfg, &kinds, &pb)?;
-        // The references' own error (view 0).
-        if let Some(conv) = refs.conv(RefKind::Illuminated) {
-            let r0 = &conv[0];
-            // View 0 of the scene at another setting.
-            let mut view0 = |s: Setting| -> Result<Frame> {
-                let scene = frame_scene(&sc.scene, &s, &cams[0], cfg.viewport);
-                Ok(render_timed(&mut renderer, &vol, &scene)?.0)
-            };
+/// The references' own error on view 0: the paper's reference against the converged one,
+/// PI-ICS against ICS at the reference distance, and (`--check-reference-d`) the converged
+/// reference against a finer one.
+fn reference_checks(
+    renderer: &mut Renderer,
+    sc: &StudyScene,
+    vol: &Volume,
+    cams: &[Camera],
+    cfg: &RunConfig,
+    refs: &References,
+    check_d: Option<f32>,
+) -> Result<Vec<RefCheck>> {
+    let reference_d = cfg.reference_d;
+    let mut ref_checks = Vec::new();
+    if let Some(conv) = refs.conv(RefKind::Illuminated) {
+        let r0 = &conv[0];
+        // View 0 of the scene at another setting.
+        let mut view0 = |s: Setting| -> Result<Frame> {
+            let scene = frame_scene(&sc.scene, &s, &cams[0], cfg.viewport);
+            Ok(render_timed(renderer, vol, &scene)?.0)
+        };
+        ref_checks.push(RefCheck::new(
+            &sc.name,
+            format!("paper's reference (ICS d = 0.25, paper) vs converged (d = {reference_d})"),
+            &frame_error(&refs.paper[0], r0)?,
+        ));
+        let pi_ics = Setting::new(Method::PiIcs, reference_d, 0, Fidelity::Default);
+        let pi = view0(pi_ics)?;
+        ref_checks.push(RefCheck::new(
+            &sc.name,
+            format!("PI-ICS vs ICS, both at d = {reference_d} (shared reference)"),
+            &frame_error(&pi, r0)?,
+        ));
+        if let Some(dc) = check_d {
+            let fine = view0(Setting::new(Method::Ics, dc, 0, Fidelity::Default))?;
             ref_checks.push(RefCheck::new(
                 &sc.name,
-                format!("paper's reference (ICS d = 0.25, paper) vs converged (d = {reference_d})"),
-                &frame_error(&refs.paper[0], r0)?,
+                format!("converged reference (ICS d = {reference_d}) vs ICS d = {dc}"),
+                &frame_error(r0, &fine)?,
             ));
-            let pi_ics = Setting::new(Method::PiIcs, reference_d, 0, Fidelity::Default);
-            let pi = view0(pi_ics)?;
-            ref_checks.push(RefCheck::new(
-                &sc.name,
-                format!("PI-ICS vs ICS, both at d = {reference_d} (shared reference)"),
-                &frame_error(&pi, r0)?,
-            ));
-            if let Some(dc) = args.check_reference_d {
-                let fine = view0(Setting::new(Method::Ics, dc, 0, Fidelity::Default))?;
-                ref_checks.push(RefCheck::new(
-                    &sc.name,
-                    format!("converged reference (ICS d = {reference_d}) vs ICS d = {dc}"),
-                    &frame_error(r0, &fine)?,
-                ));
-            }
         }
-        let res = run::run_scene(&mut renderer, sc, &vol, &cams, &cfg, &settings, &refs, &pb)?;
-        frames_csv.extend(res.frames.iter().map(frame_row));
-        let start = all.len();
-        all.extend(res.measurements);
-        view0_by_scene.push((sc.name.clone(), res.view0, res.view0_refs, start));
-        volumes.push(vol);
     }
-    pb.finish_and_clear();
+    Ok(ref_checks)
+}
 
-    // CSVs.
-    std::fs::write(
-        sub.join("measurements.csv"),
-        csv(&measurement_header(), all.iter().map(measurement_row)),
-    )?;
-    std::fs::write(sub.join("frames.csv"), csv(&frame_header(), frames_csv))?;
+/// Per scene: name, view-0 frames (in measurement order), view-0 references, first index.
+type View0 = (String, Vec<Frame>, Vec<(RefKind, Frame)>, usize);
 
-    // Image strips: an ICS d sweep, and each method at its aliasing-free setting.
-    for (name, view0, refs0, start) in &view0_by_scene {
+/// The image strips of every scene: an ICS d sweep, and each method at its aliasing-free
+/// setting, beside the converged reference.
+fn write_strips(
+    sub: &Path,
+    view0_by_scene: &[View0],
+    all: &[Measurement],
+    threshold: f64,
+    excluded: &dyn Fn(&Setting) -> bool,
+) -> Result<Vec<Strip>> {
+    let mut strips = Vec::new();
+    for (name, view0, refs0, start) in view0_by_scene {
         let Some((_, reference)) = refs0.iter().find(|(k, _)| *k == RefKind::Illuminated) else {
             continue;
         };
@@ -445,7 +359,7 @@ fn main() -> Result<()> {
         )?;
         let chosen: Vec<&Measurement> = [Method::Ics, Method::Scs, Method::PiIcs, Method::PiScs]
             .iter()
-            .filter_map(|&m| cheapest_under(mine, m, Fidelity::Default, args.threshold, &excluded))
+            .filter_map(|&m| cheapest_under(mine, m, Fidelity::Default, threshold, excluded))
             .collect();
         strip(
             "chosen",
@@ -466,6 +380,193 @@ fn main() -> Result<()> {
             ),
         )?;
     }
+    Ok(strips)
+}
+
+/// `--compare-backends`: ICS d = 1 on the first scene on every backend there is.
+fn compare_backends(
+    scenes: &[StudyScene],
+    volumes: &[Volume],
+    args: &Args,
+    ics1: Setting,
+) -> Result<Vec<(String, f64)>> {
+    let mut backend_timings = Vec::new();
+    if let (Some(sc), Some(vol)) = (scenes.first(), volumes.first()) {
+        let views = Views::new(sc, vol, args.viewpoints, args.viewport, ics1);
+        for kind in [BackendKind::Cpu, BackendKind::Gpu] {
+            match Renderer::new(kind) {
+                Ok(mut r) => {
+                    let (t, _) = views.median_frames(&mut r, &sc.scene, &|_| {})?;
+                    backend_timings.push((r.backend_description(), t));
+                }
+                Err(e) => eprintln!("backend {kind:?} unavailable: {e}"),
+            }
+        }
+    }
+    Ok(backend_timings)
+}
+
+/// The stability runs (sphere over plane, at the extremes of every parameter).
+fn stability_rows(renderer: &mut Renderer, args: &Args) -> Result<Vec<StabilityRow>> {
+    let sp = scenes::StudyScene::from_toml_str(
+        "name = \"stability\"\nscene_class = \"sphere-plane\"\nphantom = \"sphere-plane\"\n[scene]\n",
+    )?;
+    let vol = sp.volume(args.stability_volume)?;
+    let scfg = stability::StabilityConfig {
+        volume: args.stability_volume,
+        viewport: args.stability_viewport,
+        reference_d: args.reference_d.max(0.0625),
+    };
+    stability::run(renderer, &vol, &scfg)
+}
+
+fn parse_list<T: std::str::FromStr>(v: &[String]) -> Result<Vec<T>>
+where
+    T::Err: std::fmt::Display,
+{
+    v.iter()
+        .map(|s| s.parse::<T>().map_err(|e| anyhow::anyhow!("{e}")))
+        .collect()
+}
+
+fn machine() -> String {
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|t| {
+            t.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split(':').nth(1))
+                .map(|s| s.trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown CPU".into());
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let os = std::fs::read_to_string("/etc/os-release")
+        .ok()
+        .and_then(|t| {
+            t.lines().find(|l| l.starts_with("PRETTY_NAME=")).map(|l| {
+                l.trim_start_matches("PRETTY_NAME=")
+                    .trim_matches('"')
+                    .to_string()
+            })
+        })
+        .unwrap_or_default();
+    format!("{cores}-core {os} VM ({cpu}), no GPU")
+}
+
+/// `YYYY-MM-DD HH:MM UTC` of now.
+fn utc_now() -> String {
+    let t = time::OffsetDateTime::now_utc();
+    format!(
+        "{:04}-{:02}-{:02} {:02}:{:02} UTC",
+        t.year(),
+        u8::from(t.month()),
+        t.day(),
+        t.hour(),
+        t.minute()
+    )
+}
+
+/// The first three fields of `/proc/loadavg`.
+fn loadavg() -> String {
+    std::fs::read_to_string("/proc/loadavg")
+        .map(|t| t.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
+        .unwrap_or_else(|_| "unknown".into())
+}
+
+fn main() -> Result<()> {
+    let mut args = Args::parse();
+    let load_start = loadavg();
+    let started = utc_now();
+    let t_start = Instant::now();
+    let command = std::iter::once("tradeoff".to_string())
+        .chain(std::env::args().skip(1))
+        .collect::<Vec<_>>()
+        .join(" ");
+    args.apply_tiny();
+    args.check()?;
+    let spec = args.grid_spec()?;
+    let reference_d = args.reference_d;
+    let settings: Vec<Setting> = spec
+        .settings()
+        .into_iter()
+        .filter(|s| {
+            !((s.d - reference_d).abs() < 1e-6 && s.n == 0 && s.fidelity == Fidelity::Default)
+        })
+        .collect();
+    let scenes = scenes::load_scenes(&args.scene_dir, &args.scenes)?;
+    if args.describe_volumes {
+        return describe_volumes(&scenes, args.volume);
+    }
+    let mut renderer = match args.backend {
+        Some(kind) => Renderer::new(kind)?,
+        None => Renderer::new_auto()?,
+    };
+    let backend = renderer.backend_description();
+    let cfg = RunConfig {
+        viewport: args.viewport,
+        reference_d,
+    };
+    let kinds: Vec<RefKind> = {
+        let mut k = Vec::new();
+        for s in &settings {
+            let rk = RefKind::of(s.method);
+            if !k.contains(&rk) {
+                k.push(rk);
+            }
+        }
+        k
+    };
+    let excluded = move |s: &Setting| grid::is_reference(s, reference_d);
+
+    let out = args.out.clone();
+    let sub = out.join("tradeoff");
+    std::fs::create_dir_all(&sub).with_context(|| format!("create {}", sub.display()))?;
+
+    // Progress in relative work units, so the ETA accounts for cheap and expensive settings.
+    let per_view: u64 = settings.iter().map(cost_units).sum::<u64>()
+        + run::reference_settings(&cfg, &kinds)
+            .iter()
+            .map(cost_units)
+            .sum::<u64>()
+        + cost_units(&grid::paper_reference());
+    let total = per_view * u64::from(args.viewpoints) * scenes.len() as u64;
+    let pb = progress_bar(args.quiet, total);
+
+    let mut all: Vec<Measurement> = Vec::new();
+    let mut frames_csv: Vec<String> = Vec::new();
+    let mut ref_checks: Vec<RefCheck> = Vec::new();
+    let mut view0_by_scene: Vec<View0> = Vec::new();
+    let mut volumes = Vec::new();
+    for sc in &scenes {
+        let vol = sc.volume(args.volume)?;
+        let cams = grid::viewpoints(&sc.scene.camera, args.viewpoints);
+        let refs = run::render_references(&mut renderer, sc, &vol, &cams, &cfg, &kinds, &pb)?;
+        ref_checks.extend(reference_checks(
+            &mut renderer,
+            sc,
+            &vol,
+            &cams,
+            &cfg,
+            &refs,
+            args.check_reference_d,
+        )?);
+        let res = run::run_scene(&mut renderer, sc, &vol, &cams, &cfg, &settings, &refs, &pb)?;
+        frames_csv.extend(res.frames.iter().map(frame_row));
+        let start = all.len();
+        all.extend(res.measurements);
+        view0_by_scene.push((sc.name.clone(), res.view0, res.view0_refs, start));
+        volumes.push(vol);
+    }
+    pb.finish_and_clear();
+
+    // CSVs.
+    std::fs::write(
+        sub.join("measurements.csv"),
+        csv(&measurement_header(), all.iter().map(measurement_row)),
+    )?;
+    std::fs::write(sub.join("frames.csv"), csv(&frame_header(), frames_csv))?;
+
+    let strips = write_strips(&sub, &view0_by_scene, &all, args.threshold, &excluded)?;
 
     // Plots.
     let mut plot_files = Vec::new();
@@ -499,37 +600,17 @@ fn main() -> Result<()> {
         }
     }
 
-    // Backend comparison.
-    let mut backend_timings = Vec::new();
-    if args.compare_backends
-        && let (Some(sc), Some(vol)) = (scenes.first(), volumes.first())
-    {
-        let views = Views::new(sc, vol, args.viewpoints, cfg.viewport, ics1);
-        for kind in [BackendKind::Cpu, BackendKind::Gpu] {
-            match Renderer::new(kind) {
-                Ok(mut r) => {
-                    let (t, _) = views.median_frames(&mut r, &sc.scene, &|_| {})?;
-                    backend_timings.push((r.backend_description(), t));
-                }
-                Err(e) => eprintln!("backend {kind:?} unavailable: {e}"),
-            }
-        }
-    }
+    let backend_timings = if args.compare_backends {
+        compare_backends(&scenes, &volumes, &args, ics1)?
+    } else {
+        Vec::new()
+    };
 
-    // Stability.
-    let mut stability_rows = Vec::new();
-    if !args.no_stability {
-        let sp = scenes::StudyScene::from_toml_str(
-            "name = \"stability\"\nscene_class = \"sphere-plane\"\nphantom = \"sphere-plane\"\n[scene]\n",
-        )?;
-        let vol = sp.volume(args.stability_volume)?;
-        let scfg = stability::StabilityConfig {
-            volume: args.stability_volume,
-            viewport: args.stability_viewport,
-            reference_d: reference_d.max(0.0625),
-        };
-        stability_rows = stability::run(&mut renderer, &vol, &scfg)?;
-    }
+    let stability_rows = if args.no_stability {
+        Vec::new()
+    } else {
+        stability_rows(&mut renderer, &args)?
+    };
 
     // Frontier.
     let classes: Vec<(String, String)> = scenes
