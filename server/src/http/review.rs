@@ -321,7 +321,6 @@ async fn export_exr(r: OnStream<FrameQuery>) -> ApiResult<Response> {
     export_frame(r, FrameExport::Exr).await
 }
 
-/// A ring export of the frames `[from, to]` of a stream, as one file's bytes.
 /// A range of the ring as one file, made off the async workers.
 async fn export_range(r: OnStream<RangeQuery>, format: RangeExport) -> ApiResult<Response> {
     let (handle, stream, q) = (r.state.handle, r.stream, r.q);
