@@ -31,7 +31,7 @@ fn main() {
         let spec = simulator::PhantomSpec::new(simulator::PhantomKind::Heart, [n; 3]);
         let volume = simulator::Generator::new(&spec, 7).generate(0.1);
         let centre = volume.dims.map(|d| 0.5 * (f64::from(d) - 1.0));
-        let planes = Planes::new(&volume, centre, PlaneAxes::Volume).expect("planes");
+        let planes = Planes::new(&volume, centre.into(), PlaneAxes::Volume).expect("planes");
         let pixels: usize = planes.planes.iter().map(|p| p.pixels()).sum();
         let mut out = Vec::new();
         let fast = time(reps, || {

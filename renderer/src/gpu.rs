@@ -19,6 +19,7 @@ use crate::scene::{Fidelity, Method};
 use crate::tf_table::TfTable;
 use crate::{FrameInputs, FrameStats, RenderError};
 use bytemuck::{Pod, Zeroable};
+use glam::DVec3;
 use protocol::{Volume, Voxels};
 use std::collections::HashMap;
 use std::time::Instant;
@@ -1054,12 +1055,12 @@ impl LightLayout {
 pub fn frame_uniforms(plan: &FramePlan, p: usize, tf_entries: u32) -> FrameGpu {
     let pass = &plan.passes[p];
     let f = |v: f64| v as f32;
-    let v3 = |a: [f64; 3], w: f64| [f(a[0]), f(a[1]), f(a[2]), f(w)];
+    let v3 = |a: DVec3, w: f64| a.extend(w).as_vec4().to_array();
     let mut lights = [LightGpu::zeroed(); MAX_LIGHTS];
     for (o, l) in lights.iter_mut().zip(&pass.lights) {
         *o = LightGpu {
             dir: v3(l.dir, l.path_scale),
-            radiance: v3(l.radiance, 0.0),
+            radiance: v3(l.radiance.into(), 0.0),
             delta: [f(l.delta[0]), f(l.delta[1]), f(l.origin[0]), f(l.origin[1])],
             grid: [l.cell as i32, 0, l.grid.nx as i32, l.grid.ny as i32],
         };
@@ -1089,7 +1090,7 @@ pub fn frame_uniforms(plan: &FramePlan, p: usize, tf_entries: u32) -> FrameGpu {
             f(f64::from(plan.view.width) * 0.5),
             f(f64::from(plan.view.height) * 0.5),
         ],
-        phong: v3(plan.phong, 0.0),
+        phong: v3(plan.phong.into(), 0.0),
         dims: [
             plan.view.dims[0],
             plan.view.dims[1],

@@ -28,7 +28,8 @@ use crate::cpu::{Sampler, Voxel, span};
 use crate::reference::CpuVolume;
 use crate::scene::Scene;
 use crate::tf_table::TfTable;
-use crate::view::{View, cross, dot, normalize};
+use crate::view::{View, box_corners};
+use glam::DVec3;
 
 /// Largest edge of a plane image (pixels): a 1024-voxel axis at isotropic spacing fits twice.
 /// Beyond it the pixel grows (the image keeps its true shape at a coarser resolution).
@@ -103,31 +104,29 @@ pub struct Plane {
     /// Pixel edge (millimetres).
     pub pixel_mm: f64,
     /// World position (mm, the volume's frame) of the centre of pixel `(0, 0)`.
-    pub origin_world: [f64; 3],
+    pub origin_world: DVec3,
     /// World directions (unit) of the image's +x (right) and +y (down).
-    pub right: [f64; 3],
-    pub down: [f64; 3],
+    pub right: DVec3,
+    pub down: DVec3,
     /// The same in index space: the centre of pixel `(0, 0)` and the steps per pixel.
-    pub origin: [f64; 3],
-    pub step_x: [f64; 3],
-    pub step_y: [f64; 3],
+    pub origin: DVec3,
+    pub step_x: DVec3,
+    pub step_y: DVec3,
 }
 
 impl Plane {
     /// Index-space position of image position `(x, y)` (pixel units, pixel `(i, j)` centred
     /// at `(i + ½, j + ½)`).
-    pub fn index_at(&self, x: f64, y: f64) -> [f64; 3] {
-        std::array::from_fn(|a| {
-            self.origin[a] + (x - 0.5) * self.step_x[a] + (y - 0.5) * self.step_y[a]
-        })
+    pub fn index_at(&self, x: f64, y: f64) -> DVec3 {
+        self.origin + (x - 0.5) * self.step_x + (y - 0.5) * self.step_y
     }
 
     /// Image position (pixel units) of the world position `w` projected onto the plane.
-    pub fn position_of_world(&self, w: [f64; 3]) -> [f64; 2] {
-        let d: [f64; 3] = std::array::from_fn(|a| w[a] - self.origin_world[a]);
+    pub fn position_of_world(&self, w: DVec3) -> [f64; 2] {
+        let d = w - self.origin_world;
         [
-            dot(d, self.right) / self.pixel_mm + 0.5,
-            dot(d, self.down) / self.pixel_mm + 0.5,
+            d.dot(self.right) / self.pixel_mm + 0.5,
+            d.dot(self.down) / self.pixel_mm + 0.5,
         ]
     }
 
@@ -142,71 +141,73 @@ impl Plane {
 pub struct Planes {
     pub axes: PlaneAxes,
     /// The point (continuous voxel index).
-    pub point: [f64; 3],
+    pub point: DVec3,
     /// Its world position (mm, the volume's frame).
-    pub point_world: [f64; 3],
+    pub point_world: DVec3,
     pub planes: [Plane; 3],
 }
 
 /// Anatomical unit directions of a patient frame: right, anterior, superior.
-fn anatomy(frame: CoordinateFrame) -> ([f64; 3], [f64; 3], [f64; 3]) {
+fn anatomy(frame: CoordinateFrame) -> (DVec3, DVec3, DVec3) {
     match frame {
-        CoordinateFrame::Ras => ([1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]),
-        CoordinateFrame::Lps => ([-1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, 1.0]),
+        CoordinateFrame::Ras => (DVec3::X, DVec3::Y, DVec3::Z),
+        CoordinateFrame::Lps => (DVec3::NEG_X, DVec3::NEG_Y, DVec3::Z),
     }
-}
-
-/// The eight corners of the volume's box in index space.
-fn box_corners(lo: [f64; 3], hi: [f64; 3]) -> [[f64; 3]; 8] {
-    std::array::from_fn(|c| {
-        [
-            if c & 1 == 0 { lo[0] } else { hi[0] },
-            if c & 2 == 0 { lo[1] } else { hi[1] },
-            if c & 4 == 0 { lo[2] } else { hi[2] },
-        ]
-    })
 }
 
 /// Whether index-space `p` lies in the volume's box `[−0.5, n − 0.5]`.
-pub fn inside_volume(dims: [u32; 3], p: [f64; 3]) -> bool {
+pub fn inside_volume(dims: [u32; 3], p: DVec3) -> bool {
     let (lo, hi) = volume_box(dims);
-    inside_box(p, &lo, &hi)
+    inside_box(p, lo, hi)
 }
 
 /// Checks a point (continuous voxel index) against the volume's box.
-pub fn check_point(dims: [u32; 3], p: [f64; 3]) -> Result<(), MprError> {
-    if !p.iter().all(|v| v.is_finite()) {
-        return Err(MprError::NotFinite(p));
+pub fn check_point(dims: [u32; 3], p: DVec3) -> Result<(), MprError> {
+    if !p.is_finite() {
+        return Err(MprError::NotFinite(p.to_array()));
     }
     if !inside_volume(dims, p) {
-        return Err(MprError::OutsideVolume { point: p, dims });
+        return Err(MprError::OutsideVolume {
+            point: p.to_array(),
+            dims,
+        });
     }
     Ok(())
 }
 
+/// World position (mm, the volume's frame) of index-space `p`.
+fn to_world(volume: &Volume, p: DVec3) -> DVec3 {
+    volume.index_to_world(p.to_array()).into()
+}
+
+/// Index-space position of world position `w`; `None` where the transform is singular.
+fn to_index(volume: &Volume, w: DVec3) -> Result<DVec3, MprError> {
+    volume
+        .world_to_index(w.to_array())
+        .map(DVec3::from)
+        .ok_or(MprError::SingularTransform)
+}
+
 impl Planes {
     /// The three planes of `axes` through `point` (continuous voxel index, inside the volume).
-    pub fn new(volume: &Volume, point: [f64; 3], axes: PlaneAxes) -> Result<Planes, MprError> {
+    pub fn new(volume: &Volume, point: DVec3, axes: PlaneAxes) -> Result<Planes, MprError> {
         check_point(volume.dims, point)?;
-        let dirs: [([f64; 3], [f64; 3]); 3] = match axes {
+        let dirs: [(DVec3, DVec3); 3] = match axes {
             PlaneAxes::Volume => {
-                let [i, j, k] = [0, 1, 2].map(|a| volume.axis_world(a));
+                let [i, j, k] = [0, 1, 2].map(|a| DVec3::from(volume.axis_world(a)));
                 [(i, k), (j, k), (i, j)]
             }
             PlaneAxes::World => {
                 let (r, a, s) = anatomy(volume.frame);
-                let neg = |v: [f64; 3]| v.map(|c| -c);
                 // The patient's right on the image's left; anterior, superior up.
-                [(neg(r), neg(a)), (neg(r), neg(s)), (neg(a), neg(s))]
+                [(-r, -a), (-r, -s), (-a, -s)]
             }
         };
         let names = axes.plane_names();
-        let point_world = volume.index_to_world(point);
-        let n = volume.dims.map(f64::from);
-        let corners = box_corners([-0.5; 3], n.map(|v| v - 0.5)).map(|c| {
-            let w = volume.index_to_world(c);
-            std::array::from_fn::<f64, 3, _>(|a| w[a] - point_world[a])
-        });
+        let point_world = to_world(volume, point);
+        let n = DVec3::from_array(volume.dims.map(f64::from));
+        let corners =
+            box_corners(DVec3::splat(-0.5), n - 0.5).map(|c| to_world(volume, c) - point_world);
         // The rectangle of each plane that covers the volume's projection onto it.
         let extents: [([f64; 2], [f64; 2]); 3] = dirs.map(|(right, down)| {
             let (mut x, mut y) = (
@@ -214,7 +215,7 @@ impl Planes {
                 [f64::INFINITY, f64::NEG_INFINITY],
             );
             for c in &corners {
-                let (a, b) = (dot(*c, right), dot(*c, down));
+                let (a, b) = (c.dot(right), c.dot(down));
                 x = [x[0].min(a), x[1].max(a)];
                 y = [y[0].min(b), y[1].max(b)];
             }
@@ -238,14 +239,10 @@ impl Planes {
             // Centre the pixel grid on the covered rectangle.
             let x0 = 0.5 * (xs[0] + xs[1]) - 0.5 * (f64::from(width) - 1.0) * pixel_mm;
             let y0 = 0.5 * (ys[0] + ys[1]) - 0.5 * (f64::from(height) - 1.0) * pixel_mm;
-            let origin_world: [f64; 3] =
-                std::array::from_fn(|a| point_world[a] + x0 * right[a] + y0 * down[a]);
-            let to_idx = |w: [f64; 3]| volume.world_to_index(w).ok_or(MprError::SingularTransform);
-            let origin = to_idx(origin_world)?;
-            let along = |dir: [f64; 3]| -> Result<[f64; 3], MprError> {
-                let w: [f64; 3] = std::array::from_fn(|a| origin_world[a] + pixel_mm * dir[a]);
-                let q = to_idx(w)?;
-                Ok(std::array::from_fn(|a| q[a] - origin[a]))
+            let origin_world = point_world + x0 * right + y0 * down;
+            let origin = to_index(volume, origin_world)?;
+            let along = |dir: DVec3| -> Result<DVec3, MprError> {
+                Ok(to_index(volume, origin_world + pixel_mm * dir)? - origin)
             };
             planes.push(Plane {
                 name: names[p],
@@ -282,7 +279,7 @@ impl Planes {
         plane: usize,
         x: f64,
         y: f64,
-    ) -> Result<[f64; 3], MprError> {
+    ) -> Result<DVec3, MprError> {
         let pl = &self.planes[plane.min(2)];
         let (w, h) = (f64::from(pl.width), f64::from(pl.height));
         if plane > 2 || !(x.is_finite() && y.is_finite()) || x < 0.0 || y < 0.0 || x > w || y > h {
@@ -331,11 +328,12 @@ fn resample_typed<T: Voxel>(
     let (lo, hi) = volume_box(dims);
     let w = plane.width as usize;
     let row = |(y, dst): (usize, &mut [f32])| {
-        let a: [f64; 3] = std::array::from_fn(|c| plane.origin[c] + y as f64 * plane.step_y[c]);
+        let a = plane.origin + y as f64 * plane.step_y;
         let b = plane.step_x;
-        let at = |k: u32| -> [f64; 3] { std::array::from_fn(|c| a[c] + f64::from(k) * b[c]) };
-        let (k0, k1) = span(a, b, &lo, &hi, plane.width, |k| inside_box(at(k), &lo, &hi));
-        let (af, bf) = (a.map(|v| v as f32), b.map(|v| v as f32));
+        let (k0, k1) = span(a, b, lo, hi, plane.width, |k| {
+            inside_box(a + f64::from(k) * b, lo, hi)
+        });
+        let (af, bf) = (a.as_vec3().to_array(), b.as_vec3().to_array());
         for k in k0..k1 {
             let kf = k as f32;
             let p = [af[0] + kf * bf[0], af[1] + kf * bf[1], af[2] + kf * bf[2]];
@@ -356,15 +354,15 @@ fn resample_typed<T: Voxel>(
 }
 
 /// The volume's box `[−0.5, n − 0.5]` in index space, widened by [`EDGE_TOLERANCE`].
-fn volume_box(dims: [u32; 3]) -> ([f64; 3], [f64; 3]) {
+fn volume_box(dims: [u32; 3]) -> (DVec3, DVec3) {
     (
-        [-0.5 - EDGE_TOLERANCE; 3],
-        dims.map(|n| f64::from(n) - 0.5 + EDGE_TOLERANCE),
+        DVec3::splat(-0.5 - EDGE_TOLERANCE),
+        DVec3::from_array(dims.map(|n| f64::from(n) - 0.5 + EDGE_TOLERANCE)),
     )
 }
 
-fn inside_box(p: [f64; 3], lo: &[f64; 3], hi: &[f64; 3]) -> bool {
-    (0..3).all(|a| p[a] >= lo[a] && p[a] <= hi[a])
+fn inside_box(p: DVec3, lo: DVec3, hi: DVec3) -> bool {
+    p.cmpge(lo).all() && p.cmple(hi).all()
 }
 
 /// [`resample`] evaluated directly, for the tests and the benchmark: each pixel's world
@@ -380,13 +378,11 @@ pub fn resample_direct(volume: &Volume, plane: &Plane) -> Vec<f64> {
     let mut out = Vec::with_capacity(plane.pixels());
     for y in 0..plane.height {
         for x in 0..plane.width {
-            let w: [f64; 3] = std::array::from_fn(|a| {
-                plane.origin_world[a]
-                    + f64::from(x) * plane.pixel_mm * plane.right[a]
-                    + f64::from(y) * plane.pixel_mm * plane.down[a]
-            });
-            out.push(match volume.world_to_index(w) {
-                Some(p) if inside_box(p, &lo, &hi) => vol.trilinear(p),
+            let w = plane.origin_world
+                + f64::from(x) * plane.pixel_mm * plane.right
+                + f64::from(y) * plane.pixel_mm * plane.down;
+            out.push(match to_index(volume, w) {
+                Ok(p) if inside_box(p, lo, hi) => vol.trilinear(p),
                 _ => f64::NAN,
             });
         }
@@ -458,11 +454,14 @@ pub fn outline(view: &View, scene: &Scene, planes: &Planes, plane: usize) -> Vec
     };
     let (lo, hi) = view.crop_box(&scene.crop);
     let p0 = planes.point;
-    let (ex, ey) = (normalize(pl.step_x), normalize(pl.step_y));
-    let normal = cross(ex, ey);
-    let side = |c: [f64; 3]| dot(normal, std::array::from_fn(|a| c[a] - p0[a]));
+    let (ex, ey) = (
+        pl.step_x / pl.step_x.length(),
+        pl.step_y / pl.step_y.length(),
+    );
+    let normal = ex.cross(ey);
+    let side = |c: DVec3| normal.dot(c - p0);
     let corners = box_corners(lo, hi);
-    let mut pts: Vec<[f64; 3]> = Vec::new();
+    let mut pts: Vec<DVec3> = Vec::new();
     for a in 0..8usize {
         for bit in [1usize, 2, 4] {
             let b = a | bit;
@@ -476,11 +475,10 @@ pub fn outline(view: &View, scene: &Scene, planes: &Planes, plane: usize) -> Vec
                 } else {
                     0.0
                 };
-                let p =
-                    std::array::from_fn(|k| corners[a][k] + t * (corners[b][k] - corners[a][k]));
+                let p = corners[a] + t * (corners[b] - corners[a]);
                 if !pts
                     .iter()
-                    .any(|q: &[f64; 3]| (0..3).all(|k| (q[k] - p[k]).abs() < 1e-9))
+                    .any(|q| (*q - p).abs().cmplt(DVec3::splat(1e-9)).all())
                 {
                     pts.push(p);
                 }
@@ -491,10 +489,10 @@ pub fn outline(view: &View, scene: &Scene, planes: &Planes, plane: usize) -> Vec
         return Vec::new();
     }
     let n = pts.len() as f64;
-    let c: [f64; 3] = std::array::from_fn(|k| pts.iter().map(|p| p[k]).sum::<f64>() / n);
-    let angle = |p: &[f64; 3]| {
-        let d: [f64; 3] = std::array::from_fn(|k| p[k] - c[k]);
-        dot(d, ey).atan2(dot(d, ex))
+    let c = pts.iter().fold(DVec3::ZERO, |s, p| s + *p) / n;
+    let angle = |p: &DVec3| {
+        let d = *p - c;
+        d.dot(ey).atan2(d.dot(ex))
     };
     pts.sort_by(|a, b| angle(a).total_cmp(&angle(b)));
     pts.into_iter().map(|p| view.project(p)).collect()
@@ -504,7 +502,7 @@ pub fn outline(view: &View, scene: &Scene, planes: &Planes, plane: usize) -> Vec
 /// (pixel units, as [`View::project`]): where the ray's opacity under the scene's transfer
 /// function, inside its cropped box, first reaches [`PICK_OPACITY`]. `None` where the ray
 /// meets no such tissue.
-pub fn pick(volume: &Volume, scene: &Scene, x: f64, y: f64) -> Option<[f64; 3]> {
+pub fn pick(volume: &Volume, scene: &Scene, x: f64, y: f64) -> Option<DVec3> {
     if !(x.is_finite() && y.is_finite()) || volume.validate().is_err() || scene.validate().is_err()
     {
         return None;
@@ -520,17 +518,14 @@ pub fn pick(volume: &Volume, scene: &Scene, x: f64, y: f64) -> Option<[f64; 3]> 
     };
     let target = -(1.0 - PICK_OPACITY).ln();
     let mut od = 0.0;
-    let mut prev: Option<[f64; 3]> = None;
+    let mut prev: Option<DVec3> = None;
     let steps = ((front - back) / PICK_STEP).ceil().max(0.0) as u64;
     for s in 0..=steps {
         let z = front - s as f64 * PICK_STEP;
         let p = view.ray(x, y, z);
-        let seg = prev.map_or(0.0, |q| {
-            let d: [f64; 3] = std::array::from_fn(|a| (p[a] - q[a]) * view.world_per_idx[a]);
-            dot(d, d).sqrt()
-        });
+        let seg = prev.map_or(0.0, |q| ((p - q) * view.world_per_idx).length());
         prev = Some(p);
-        if !inside_box(p, &lo, &hi) {
+        if !inside_box(p, lo, hi) {
             continue;
         }
         od += tf.sample(vol.trilinear(p))[3] * seg;
@@ -625,7 +620,7 @@ mod tests {
                 for point in [[10.3f64, 7.9, 5.2], [0.0, 0.0, 0.0], [-0.5, 19.5, 15.5]] {
                     let point: [f64; 3] =
                         std::array::from_fn(|a| point[a].min(f64::from(dims[a]) - 0.5));
-                    let planes = Planes::new(&v, point, axes).unwrap();
+                    let planes = Planes::new(&v, point.into(), axes).unwrap();
                     let [inside, all] = assert_matches_direct(&v, &planes);
                     counts = [counts[0] + inside, counts[1] + all];
                 }
@@ -647,7 +642,7 @@ mod tests {
                 voxels,
                 ..base.clone()
             };
-            let planes = Planes::new(&v, [5.5, 4.0, 3.2], PlaneAxes::World).unwrap();
+            let planes = Planes::new(&v, [5.5, 4.0, 3.2].into(), PlaneAxes::World).unwrap();
             assert!(assert_matches_direct(&v, &planes)[0] > 0);
         }
     }
@@ -655,7 +650,7 @@ mod tests {
     #[test]
     fn volume_planes_sit_on_the_voxel_grid_at_its_own_resolution() {
         let v = smooth([24, 20, 16], [1.0, 1.0, 1.0], rotation_z(0.0, [0.0; 3]));
-        let planes = Planes::new(&v, [3.0, 4.0, 5.0], PlaneAxes::Volume).unwrap();
+        let planes = Planes::new(&v, [3.0, 4.0, 5.0].into(), PlaneAxes::Volume).unwrap();
         let [a, b, c] = &planes.planes;
         assert_eq!(
             (a.width, a.height, b.width, b.height, c.width, c.height),
@@ -698,11 +693,11 @@ mod tests {
         }
         v.voxels = Voxels::U8(data);
         for axes in PlaneAxes::ALL {
-            let planes = Planes::new(&v, centre_idx, axes).unwrap();
+            let planes = Planes::new(&v, centre_idx.into(), axes).unwrap();
             let mut out = Vec::new();
             for pl in &planes.planes {
                 resample(&v, pl, &mut out);
-                let c = pl.position_of_world(centre);
+                let c = pl.position_of_world(centre.into());
                 let (cx, cy) = (c[0] as usize, c[1] as usize);
                 let w = pl.width as usize;
                 let run = |samples: Vec<f32>| samples.iter().filter(|&&s| s > 0.5).count() as f64;
@@ -726,13 +721,13 @@ mod tests {
     #[test]
     fn bad_points_are_refused_with_the_reason() {
         let v = smooth([8, 8, 8], [1.0; 3], rotation_z(0.0, [0.0; 3]));
-        let e = Planes::new(&v, [8.2, 1.0, 1.0], PlaneAxes::Volume).unwrap_err();
+        let e = Planes::new(&v, [8.2, 1.0, 1.0].into(), PlaneAxes::Volume).unwrap_err();
         assert!(e.to_string().contains("outside the volume"), "{e}");
         assert!(matches!(
-            Planes::new(&v, [f64::NAN, 1.0, 1.0], PlaneAxes::Volume),
+            Planes::new(&v, [f64::NAN, 1.0, 1.0].into(), PlaneAxes::Volume),
             Err(MprError::NotFinite(_))
         ));
-        let planes = Planes::new(&v, [4.0; 3], PlaneAxes::Volume).unwrap();
+        let planes = Planes::new(&v, [4.0; 3].into(), PlaneAxes::Volume).unwrap();
         assert!(matches!(
             planes.point_at(v.dims, 0, 9.0, 1.0),
             Err(MprError::OutsidePlane { .. })
@@ -744,7 +739,7 @@ mod tests {
         // A click in A moves i and k, keeps j.
         assert_eq!(
             planes.point_at(v.dims, 0, 2.5, 6.5).unwrap(),
-            [2.0, 4.0, 6.0]
+            DVec3::new(2.0, 4.0, 6.0)
         );
     }
 
@@ -797,7 +792,7 @@ mod tests {
         scene.camera.azimuth_deg = 0.0;
         scene.camera.elevation_deg = 0.0;
         let view = View::new(dims, v.spacing, &scene);
-        let centre = view.project([9.5, 9.5, 9.5]);
+        let centre = view.project([9.5, 9.5, 9.5].into());
         let p = pick(&v, &scene, centre[0], centre[1]).unwrap();
         assert!(
             (p[0] - 9.5).abs() < 0.01 && (p[1] - 9.5).abs() < 0.01,
@@ -810,11 +805,11 @@ mod tests {
         scene.crop.max[2] = 1.0;
         // The C plane (constant z) seen face-on covers the whole box's projection; the A plane
         // (constant j) is seen edge-on: a line through the point.
-        let planes = Planes::new(&v, [9.5, 9.5, 9.5], PlaneAxes::Volume).unwrap();
+        let planes = Planes::new(&v, [9.5, 9.5, 9.5].into(), PlaneAxes::Volume).unwrap();
         let c = outline(&view, &scene, &planes, 2);
         assert_eq!(c.len(), 4);
-        let lo = view.project([-0.5, 19.5, 9.5]);
-        let hi = view.project([19.5, -0.5, 9.5]);
+        let lo = view.project([-0.5, 19.5, 9.5].into());
+        let hi = view.project([19.5, -0.5, 9.5].into());
         for q in &c {
             assert!(
                 (q[0] - lo[0]).abs().min((q[0] - hi[0]).abs()) < 1e-6

@@ -15,7 +15,8 @@
 use crate::RenderError;
 use crate::scene::{Fidelity, Light, MAX_LIGHTS, Method, Scene};
 use crate::tf_table::TfTable;
-use crate::view::{View, dot, normalize};
+use crate::view::{View, box_corners};
+use glam::DVec3;
 use multiversion::multiversion;
 use protocol::{Volume, Voxels};
 use rayon::prelude::*;
@@ -41,7 +42,7 @@ pub const BOX_TOLERANCE: f64 = 1e-3;
 #[derive(Debug, Clone, PartialEq)]
 pub struct LightPlan {
     /// Unit direction towards the light in view space after the θ_max clamp.
-    pub dir: [f64; 3],
+    pub dir: DVec3,
     pub clamped: bool,
     /// Angle between the light and the view axis after the clamp (degrees).
     pub angle_deg: f64,
@@ -358,8 +359,8 @@ pub struct FramePlan {
     pub view: View,
     /// Cropped box in index space, widened by [`BOX_TOLERANCE`]: a sample at `p` is inside
     /// when `box_lo ≤ p ≤ box_hi` on every axis ([`FramePlan::inside`]).
-    pub box_lo: [f64; 3],
-    pub box_hi: [f64; 3],
+    pub box_lo: DVec3,
+    pub box_hi: DVec3,
     pub z_front: f64,
     pub d: f64,
     /// Light slabs over the whole cropped box.
@@ -405,8 +406,8 @@ impl FramePlan {
     }
     /// Whether a sample at index-space `p` is inside the cropped box (opacity 0 outside).
     #[inline]
-    pub fn inside(&self, p: [f64; 3]) -> bool {
-        (0..3).all(|a| p[a] >= self.box_lo[a] && p[a] <= self.box_hi[a])
+    pub fn inside(&self, p: DVec3) -> bool {
+        p.cmpge(self.box_lo).all() && p.cmple(self.box_hi).all()
     }
     /// The first pass: its order is the frame's order, its transmittance the frame's.
     pub fn first_pass(&self) -> &Pass {
@@ -466,20 +467,10 @@ impl FramePlan {
         region.check(wd, ht, perspective)?;
         // The region's pixel (0, 0) is the viewport's (region.x, region.y).
         let (rx, ry) = (f64::from(region.x), f64::from(region.y));
-        let idx_o: [f64; 3] = std::array::from_fn(|a| view.idx_o[a] + rx * ax[a] + ry * ay[a]);
+        let idx_o = view.idx_o + rx * ax + ry * ay;
 
         let (box_lo, box_hi) = view.crop_box(&scene.crop);
-        let idx_to_world = |p: [f64; 3]| view.idx_to_world(p);
-        let corners = |lo: [f64; 3], hi: [f64; 3]| -> [[f64; 3]; 8] {
-            std::array::from_fn(|c| {
-                idx_to_world([
-                    if c & 1 == 0 { lo[0] } else { hi[0] },
-                    if c & 2 == 0 { lo[1] } else { hi[1] },
-                    if c & 4 == 0 { lo[2] } else { hi[2] },
-                ])
-            })
-        };
-        let box_c = corners(box_lo, box_hi);
+        let box_c = box_corners(box_lo, box_hi).map(|c| view.idx_to_world(c));
         let (z_front, z_back) = view.depth_range(box_lo, box_hi);
         let d = f64::from(scene.slice_distance);
         let n_slabs_f = ((z_front - z_back) / d).ceil().max(1.0);
@@ -520,8 +511,8 @@ impl FramePlan {
             [f64::INFINITY, f64::NEG_INFINITY],
         );
         for c in &box_c {
-            let px = dot(*c, u) / pixel + hw - rx;
-            let py = hh - dot(*c, w) / pixel - ry;
+            let px = c.dot(u) / pixel + hw - rx;
+            let py = hh - c.dot(w) / pixel - ry;
             bx = [bx[0].min(px), bx[1].max(px)];
             by = [by[0].min(py), by[1].max(py)];
         }
@@ -549,7 +540,7 @@ impl FramePlan {
         // of the frame only where some brick is empty under the TF.
         let (mut occ, intervals) =
             occupancy(volume, tf, method.is_preintegrated(), box_lo, box_hi, |p| {
-                dot(idx_to_world(p), v)
+                view.idx_to_world(p).dot(v)
             });
         let skipping = scene.empty_space_skipping && occ.occupied.iter().any(|&o| !o);
         if !skipping {
@@ -561,7 +552,7 @@ impl FramePlan {
         // Passes: lights on the viewer's side travel front to back with the eye; lights from
         // behind back to front. The first pass carries the ambient term.
         let (front, back): (Vec<LightPlan>, Vec<LightPlan>) = if propagates {
-            lights.into_iter().partition(|l| l.dir[2] >= 0.0)
+            lights.into_iter().partition(|l| l.dir.z >= 0.0)
         } else {
             (lights, Vec::new())
         };
@@ -637,8 +628,8 @@ impl FramePlan {
                 idx_o,
                 ..view
             },
-            box_lo: box_lo.map(|v| v - BOX_TOLERANCE),
-            box_hi: box_hi.map(|v| v + BOX_TOLERANCE),
+            box_lo: box_lo - BOX_TOLERANCE,
+            box_hi: box_hi + BOX_TOLERANCE,
             z_front,
             d,
             n_slabs,
@@ -682,24 +673,25 @@ impl LightGeometry {
     /// would change no pixel).
     fn light_plan(&self, l: &Light) -> Result<Option<LightPlan>, RenderError> {
         let (d, pixel, cell) = (self.d, self.pixel, self.cell);
-        let dir = normalize(l.direction.map(f64::from));
+        let dir = DVec3::from_array(l.direction.map(f64::from));
+        let dir = dir / dir.length();
         let cos_max = f64::from(l.max_angle_deg).to_radians().cos();
         let (mut dir, mut clamped) = (dir, false);
-        if dir[2].abs() < cos_max {
+        if dir.z.abs() < cos_max {
             clamped = true;
-            let sign = if dir[2] < 0.0 { -1.0 } else { 1.0 };
-            let lxy = (dir[0] * dir[0] + dir[1] * dir[1]).sqrt();
+            let sign = if dir.z < 0.0 { -1.0 } else { 1.0 };
+            let lxy = dir.truncate().length();
             let s = (1.0 - cos_max * cos_max).sqrt();
             dir = if lxy > 0.0 {
-                [dir[0] / lxy * s, dir[1] / lxy * s, sign * cos_max]
+                (dir.truncate() / lxy * s).extend(sign * cos_max)
             } else {
-                [0.0, 0.0, sign]
+                DVec3::new(0.0, 0.0, sign)
             };
         }
-        let lz = dir[2].abs();
+        let lz = dir.z.abs();
         let g = f64::from(l.phase_g);
         // Henyey–Greenstein normalised so that g = 0 gives 1; scattering from −l to v.
-        let cos_t = -dir[2];
+        let cos_t = -dir.z;
         let phase = (1.0 - g * g) / (1.0 + g * g - 2.0 * g * cos_t).powf(1.5);
         let radiance = l
             .color
@@ -709,7 +701,7 @@ impl LightGeometry {
         }
         let sigma1 = (f64::from(l.softness_deg).to_radians()).tan() * 0.5 / pixel;
         // In plane pixels here; the plan keeps the shift and the variance in cells.
-        let delta = [d * dir[0] / lz / pixel, -d * dir[1] / lz / pixel];
+        let delta = [d * dir.x / lz / pixel, -d * dir.y / lz / pixel];
         let var_per_slab = d * sigma1 * sigma1;
         let (origin, grid) = if self.propagates {
             self.grid(delta, var_per_slab)?
@@ -1053,9 +1045,9 @@ fn occupancy(
     volume: &Volume,
     tf: &TfTable,
     segments: bool,
-    box_lo: [f64; 3],
-    box_hi: [f64; 3],
-    depth: impl Fn([f64; 3]) -> f64,
+    box_lo: DVec3,
+    box_hi: DVec3,
+    depth: impl Fn(DVec3) -> f64,
 ) -> (Occupancy, Vec<(f64, f64)>) {
     let dims = volume.dims;
     let (nb, ranges) = brick_ranges(volume);
@@ -1080,37 +1072,29 @@ fn occupancy(
                 if !occupied[i] {
                     continue;
                 }
-                let lo: [f64; 3] = std::array::from_fn(|a| {
+                let lo = DVec3::from_array(std::array::from_fn(|a| {
                     if b[a] == 0 {
                         -0.5
                     } else {
                         f64::from(b[a] * BRICK)
                     }
-                });
-                let hi: [f64; 3] = std::array::from_fn(|a| {
+                }));
+                let hi = DVec3::from_array(std::array::from_fn(|a| {
                     if b[a] + 1 == nb[a] {
                         f64::from(dims[a]) - 0.5
                     } else {
                         f64::from((b[a] + 1) * BRICK)
                     }
-                });
-                let clo: [f64; 3] = std::array::from_fn(|a| lo[a].max(box_lo[a]));
-                let chi: [f64; 3] = std::array::from_fn(|a| hi[a].min(box_hi[a]));
-                if (0..3).any(|a| clo[a] > chi[a]) {
+                }));
+                let (clo, chi) = (lo.max(box_lo), hi.min(box_hi));
+                if clo.cmpgt(chi).any() {
                     continue;
                 }
-                let (mut zmin, mut zmax) = (f64::INFINITY, f64::NEG_INFINITY);
-                for c in 0..8 {
-                    let p = [
-                        if c & 1 == 0 { clo[0] } else { chi[0] },
-                        if c & 2 == 0 { clo[1] } else { chi[1] },
-                        if c & 4 == 0 { clo[2] } else { chi[2] },
-                    ];
-                    let z = depth(p);
-                    zmin = zmin.min(z);
-                    zmax = zmax.max(z);
-                }
-                out.push((zmin, zmax));
+                let z = box_corners(clo, chi).map(&depth);
+                out.push((
+                    z.into_iter().fold(f64::INFINITY, f64::min),
+                    z.into_iter().fold(f64::NEG_INFINITY, f64::max),
+                ));
             }
         }
     }
@@ -1416,7 +1400,14 @@ mod tests {
         }
         let vol = Volume::new(dims, Voxels::U8(data)).unwrap();
         let tf = TfTable::new(&TransferFunction::preset("sharp").unwrap());
-        let (occ, _) = occupancy(&vol, &tf, true, [0.0; 3], [39.0, 23.0, 23.0], |p| p[2]);
+        let (occ, _) = occupancy(
+            &vol,
+            &tf,
+            true,
+            DVec3::ZERO,
+            DVec3::new(39.0, 23.0, 23.0),
+            |p| p.z,
+        );
         let (nb, ranges) = brick_ranges(&vol);
         let at =
             |b: [i64; 3]| (b[0] + i64::from(nb[0]) * (b[1] + i64::from(nb[1]) * b[2])) as usize;

@@ -12,6 +12,7 @@ use crate::plan::{FramePlan, Gather, Grid, LightPlan, Pass};
 use crate::preintegration::PreintegrationTable;
 use crate::scene::{Fidelity, Method};
 use crate::tf_table::{TfTable, opacity};
+use glam::DVec3;
 use rayon::prelude::*;
 
 /// The normalised volume as the CPU path samples it.
@@ -36,8 +37,8 @@ impl CpuVolume<'_> {
     /// Cell-centred trilinear sample at index-space `p`, clamped to the edge
     /// (the same as a texture with coordinate `(p + 0.5)/n`).
     #[inline]
-    pub fn trilinear(&self, p: [f64; 3]) -> f64 {
-        let f0 = p.map(f64::floor);
+    pub fn trilinear(&self, p: DVec3) -> f64 {
+        let f0 = p.floor();
         let (x, y, z) = (f0[0] as i64, f0[1] as i64, f0[2] as i64);
         let (fx, fy, fz) = (p[0] - f0[0], p[1] - f0[1], p[2] - f0[2]);
         let lerp = |a: f64, b: f64, t: f64| a + t * (b - a);
@@ -51,7 +52,7 @@ impl CpuVolume<'_> {
 
 /// Scalar at index-space `p`, or `None` outside the cropped box (opacity 0 there).
 #[inline]
-fn sample(plan: &FramePlan, vol: &CpuVolume<'_>, p: [f64; 3]) -> Option<f64> {
+fn sample(plan: &FramePlan, vol: &CpuVolume<'_>, p: DVec3) -> Option<f64> {
     plan.inside(p).then(|| vol.trilinear(p))
 }
 
@@ -394,29 +395,26 @@ pub fn raycast(plan: &FramePlan, vol: &CpuVolume<'_>, tf: &TfTable, acc: &mut [[
                         col = col.map(|c| c * ka);
                     } else {
                         // Central differences in index space → world gradient → view space.
-                        let gi: [f64; 3] = std::array::from_fn(|ax| {
+                        let gi = DVec3::from_array(std::array::from_fn(|ax| {
                             let (mut hi, mut lo) = (p, p);
                             hi[ax] += 1.0;
                             lo[ax] -= 1.0;
                             0.5 * (vol.trilinear(hi) - vol.trilinear(lo))
                                 * plan.view.idx_per_world[ax]
-                        });
-                        let dot3 =
-                            |x: [f64; 3], y: [f64; 3]| x[0] * y[0] + x[1] * y[1] + x[2] * y[2];
-                        let gv = [dot3(gi, u), dot3(gi, wv), dot3(gi, v)];
-                        let gl = dot3(gv, gv).sqrt();
+                        }));
+                        let gv = DVec3::new(gi.dot(u), gi.dot(wv), gi.dot(v));
+                        let gl = gv.length();
                         let mut diffuse = [0.0f64; 3];
                         let mut specular = [0.0f64; 3];
                         for l in &pass.lights {
                             let (diff, spec) = if gl < 1e-6 {
                                 (1.0, 0.0)
                             } else {
-                                let nrm = gv.map(|c| -c / gl);
-                                let ld = l.dir;
-                                let h = [ld[0], ld[1], ld[2] + 1.0];
-                                let hl = dot3(h, h).sqrt().max(1e-12);
-                                let ndh = (dot3(nrm, h) / hl).abs();
-                                (dot3(nrm, ld).abs(), ks * ndh.powf(shin))
+                                let nrm = -gv / gl;
+                                let h = l.dir + DVec3::Z;
+                                let hl = h.length().max(1e-12);
+                                let ndh = (nrm.dot(h) / hl).abs();
+                                (nrm.dot(l.dir).abs(), ks * ndh.powf(shin))
                             };
                             for c in 0..3 {
                                 diffuse[c] += diff * l.radiance[c];

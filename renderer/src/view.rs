@@ -15,26 +15,7 @@
 //!   `W/2 + (pp − W/2)·scale(z)`.
 
 use crate::scene::{CropBox, Projection, Scene};
-
-/// `a · b`.
-pub fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
-    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-}
-
-/// `a × b`.
-pub fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [
-        a[1] * b[2] - a[2] * b[1],
-        a[2] * b[0] - a[0] * b[2],
-        a[0] * b[1] - a[1] * b[0],
-    ]
-}
-
-/// `a / |a|`.
-pub fn normalize(a: [f64; 3]) -> [f64; 3] {
-    let l = dot(a, a).sqrt();
-    [a[0] / l, a[1] / l, a[2] / l]
-}
+use glam::DVec3;
 
 /// The camera and viewport of a scene over a volume grid.
 #[derive(Debug, Clone, PartialEq)]
@@ -48,15 +29,15 @@ pub struct View {
     /// Pixel size on the focal plane (voxel units).
     pub pixel: f64,
     /// Index-space position `o + ppx·ax + ppy·ay + z·az` of a focal-plane point.
-    pub idx_o: [f64; 3],
-    pub idx_ax: [f64; 3],
-    pub idx_ay: [f64; 3],
-    pub idx_az: [f64; 3],
+    pub idx_o: DVec3,
+    pub idx_ax: DVec3,
+    pub idx_ay: DVec3,
+    pub idx_az: DVec3,
     /// World units per index step and index steps per world unit, per axis.
-    pub world_per_idx: [f64; 3],
-    pub idx_per_world: [f64; 3],
+    pub world_per_idx: DVec3,
+    pub idx_per_world: DVec3,
     /// World-space view basis (right, up, towards viewer).
-    pub basis: [[f64; 3]; 3],
+    pub basis: [DVec3; 3],
     /// Radius of the volume's bounding sphere (world units).
     pub radius: f64,
 }
@@ -65,23 +46,23 @@ impl View {
     /// The view of `scene` over a grid of `dims` voxels with `spacing` (any unit; only the
     /// ratios matter). The scene is taken as valid ([`Scene::validate`]).
     pub fn new(dims: [u32; 3], spacing: [f32; 3], scene: &Scene) -> View {
-        let sp = spacing.map(f64::from);
-        let smin = sp[0].min(sp[1]).min(sp[2]);
-        let n = dims.map(f64::from);
+        let sp = DVec3::from_array(spacing.map(f64::from));
+        let smin = sp.min_element();
+        let n = DVec3::from_array(dims.map(f64::from));
         // world = (idx − (n−1)/2)·s/smin
-        let world_per_idx: [f64; 3] = std::array::from_fn(|a| sp[a] / smin);
-        let idx_per_world: [f64; 3] = std::array::from_fn(|a| smin / sp[a]);
-        let half: [f64; 3] = std::array::from_fn(|a| 0.5 * n[a] * world_per_idx[a]);
-        let radius = dot(half, half).sqrt();
+        let world_per_idx = sp / smin;
+        let idx_per_world = smin / sp;
+        let radius = (0.5 * n * world_per_idx).length();
 
         let cam = &scene.camera;
         let (az, el) = (
             f64::from(cam.azimuth_deg).to_radians(),
             f64::from(cam.elevation_deg).to_radians(),
         );
-        let v = [az.sin() * el.cos(), el.sin(), az.cos() * el.cos()];
-        let u = normalize(cross([0.0, 1.0, 0.0], v));
-        let w = cross(v, u);
+        let v = DVec3::new(az.sin() * el.cos(), el.sin(), az.cos() * el.cos());
+        let right = DVec3::Y.cross(v);
+        let u = right / right.length();
+        let w = v.cross(u);
         let (wd, ht) = (scene.viewport.width, scene.viewport.height);
         let short = f64::from(wd.min(ht));
         let perspective = cam.projection == Projection::Perspective;
@@ -94,13 +75,10 @@ impl View {
         };
         // Focal-plane point (ppx, ppy) → world: ((ppx − W/2)·u − (ppy − H/2)·w)·pixel + z·v.
         let (hw, hh) = (f64::from(wd) * 0.5, f64::from(ht) * 0.5);
-        let to_idx =
-            |world: [f64; 3]| -> [f64; 3] { std::array::from_fn(|a| world[a] * idx_per_world[a]) };
-        let idx_ax = to_idx(u.map(|c| c * pixel));
-        let idx_ay = to_idx(w.map(|c| -c * pixel));
-        let idx_az = to_idx(v);
-        let o0 = to_idx(std::array::from_fn(|a| (-hw * u[a] + hh * w[a]) * pixel));
-        let idx_o: [f64; 3] = std::array::from_fn(|a| o0[a] + 0.5 * (n[a] - 1.0));
+        let idx_ax = u * pixel * idx_per_world;
+        let idx_ay = -w * pixel * idx_per_world;
+        let idx_az = v * idx_per_world;
+        let idx_o = (-hw * u + hh * w) * pixel * idx_per_world + 0.5 * (n - 1.0);
         View {
             dims,
             width: wd,
@@ -120,23 +98,25 @@ impl View {
     }
 
     /// The cropped box in index space, `[lo, hi]` per axis (no tolerance).
-    pub fn crop_box(&self, crop: &CropBox) -> ([f64; 3], [f64; 3]) {
-        let n = self.dims.map(f64::from);
-        (
-            std::array::from_fn(|a| -0.5 + f64::from(crop.min[a]) * n[a]),
-            std::array::from_fn(|a| -0.5 + f64::from(crop.max[a]) * n[a]),
-        )
+    pub fn crop_box(&self, crop: &CropBox) -> (DVec3, DVec3) {
+        let n = self.grid();
+        let at = |f: [f32; 3]| -0.5 + DVec3::from_array(f.map(f64::from)) * n;
+        (at(crop.min), at(crop.max))
+    }
+
+    /// The voxel counts along x, y, z.
+    pub fn grid(&self) -> DVec3 {
+        DVec3::from_array(self.dims.map(f64::from))
     }
 
     /// World position of index-space `p`.
-    pub fn idx_to_world(&self, p: [f64; 3]) -> [f64; 3] {
-        let n = self.dims.map(f64::from);
-        std::array::from_fn(|a| (p[a] - 0.5 * (n[a] - 1.0)) * self.world_per_idx[a])
+    pub fn idx_to_world(&self, p: DVec3) -> DVec3 {
+        (p - 0.5 * (self.grid() - 1.0)) * self.world_per_idx
     }
 
     /// View depth `z` of index-space `p` (larger is nearer the viewer).
-    pub fn depth(&self, p: [f64; 3]) -> f64 {
-        dot(self.idx_to_world(p), self.basis[2])
+    pub fn depth(&self, p: DVec3) -> f64 {
+        self.idx_to_world(p).dot(self.basis[2])
     }
 
     /// Perspective scale of plane pixel coordinates at depth `z` (1 orthographic).
@@ -150,28 +130,26 @@ impl View {
 
     /// Index-space position of plane-pixel point `(ppx, ppy)` on plane `z`.
     #[inline]
-    pub fn index_pos(&self, ppx: f64, ppy: f64, z: f64) -> [f64; 3] {
-        std::array::from_fn(|a| {
-            self.idx_o[a] + ppx * self.idx_ax[a] + ppy * self.idx_ay[a] + z * self.idx_az[a]
-        })
+    pub fn index_pos(&self, ppx: f64, ppy: f64, z: f64) -> DVec3 {
+        self.idx_o + ppx * self.idx_ax + ppy * self.idx_ay + z * self.idx_az
     }
 
     /// The image position (pixel units, `(0, 0)` the top-left corner, pixel `(i, j)` centred
     /// at `(i + ½, j + ½)`) where index-space `p` is drawn.
-    pub fn project(&self, p: [f64; 3]) -> [f64; 2] {
+    pub fn project(&self, p: DVec3) -> [f64; 2] {
         let world = self.idx_to_world(p);
         let [u, w, v] = self.basis;
         let (hw, hh) = (f64::from(self.width) * 0.5, f64::from(self.height) * 0.5);
-        let s = self.scale(dot(world, v));
+        let s = self.scale(world.dot(v));
         [
-            hw + dot(world, u) / self.pixel / s,
-            hh - dot(world, w) / self.pixel / s,
+            hw + world.dot(u) / self.pixel / s,
+            hh - world.dot(w) / self.pixel / s,
         ]
     }
 
     /// The ray through image position `(x, y)` (pixel units, as [`View::project`]): the index
     /// position at view depth `z`.
-    pub fn ray(&self, x: f64, y: f64, z: f64) -> [f64; 3] {
+    pub fn ray(&self, x: f64, y: f64, z: f64) -> DVec3 {
         let [px, py] = self.plane_point(x, y, z);
         self.index_pos(px, py, z)
     }
@@ -185,19 +163,21 @@ impl View {
     }
 
     /// Nearest and farthest view depth of the box `[lo, hi]` (index space): `(front, back)`.
-    pub fn depth_range(&self, lo: [f64; 3], hi: [f64; 3]) -> (f64, f64) {
-        let zs: [f64; 8] = std::array::from_fn(|c| {
-            self.depth([
-                if c & 1 == 0 { lo[0] } else { hi[0] },
-                if c & 2 == 0 { lo[1] } else { hi[1] },
-                if c & 4 == 0 { lo[2] } else { hi[2] },
-            ])
-        });
+    pub fn depth_range(&self, lo: DVec3, hi: DVec3) -> (f64, f64) {
+        let zs = box_corners(lo, hi).map(|c| self.depth(c));
         (
-            zs.iter().cloned().fold(f64::NEG_INFINITY, f64::max),
-            zs.iter().cloned().fold(f64::INFINITY, f64::min),
+            zs.into_iter().fold(f64::NEG_INFINITY, f64::max),
+            zs.into_iter().fold(f64::INFINITY, f64::min),
         )
     }
+}
+
+/// The eight corners of the box `[lo, hi]`: corner `c` takes `hi` on axis `a` where bit `a` of
+/// `c` is set.
+pub fn box_corners(lo: DVec3, hi: DVec3) -> [DVec3; 8] {
+    std::array::from_fn(|c| {
+        DVec3::select(glam::BVec3::new(c & 1 != 0, c & 2 != 0, c & 4 != 0), hi, lo)
+    })
 }
 
 #[cfg(test)]
@@ -231,15 +211,27 @@ mod tests {
     }
 
     #[test]
+    fn box_corners_are_the_eight_combinations_of_the_ends() {
+        let (lo, hi) = (DVec3::new(-1.0, -2.0, -3.0), DVec3::new(1.0, 2.0, 3.0));
+        let c = box_corners(lo, hi);
+        assert_eq!((c[0], c[7]), (lo, hi));
+        assert_eq!(c[1], DVec3::new(1.0, -2.0, -3.0));
+        assert_eq!(c[6], DVec3::new(-1.0, 2.0, 3.0));
+        for (i, a) in c.iter().enumerate() {
+            assert!(c[i + 1..].iter().all(|b| b != a), "corner {i} twice");
+        }
+    }
+
+    #[test]
     fn the_volume_centre_is_drawn_at_the_image_centre() {
         let view = View::new([33, 17, 9], [0.7, 0.7, 2.1], &Scene::default());
-        let c = view.project([16.0, 8.0, 4.0]);
+        let c = view.project(DVec3::new(16.0, 8.0, 4.0));
         assert!(
             (c[0] - 128.0).abs() < 1e-9 && (c[1] - 128.0).abs() < 1e-9,
             "{c:?}"
         );
         let (lo, hi) = view.crop_box(&CropBox::default());
-        assert_eq!((lo, hi), ([-0.5; 3], [32.5, 16.5, 8.5]));
+        assert_eq!((lo, hi), (DVec3::splat(-0.5), DVec3::new(32.5, 16.5, 8.5)));
         let (front, back) = view.depth_range(lo, hi);
         assert!(front > 0.0 && back < 0.0 && (front + back).abs() < 1e-9);
     }

@@ -79,7 +79,11 @@ return true;
 }
 
 fn point(demo: &support::Demo) -> Option<[f64; 3]> {
-    demo.handle.mpr(&demo.stream).ok()?.point
+    demo.handle
+        .mpr(&demo.stream)
+        .ok()?
+        .point
+        .map(|p| p.to_array())
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -138,14 +138,14 @@ fn row<T: Voxel, const PI: bool, const FTB: bool, const PERSP: bool>(
         let a = plan
             .view
             .index_pos(hw + (0.5 - hw) * s, hh + (f64::from(py) + 0.5 - hh) * s, z);
-        let b = plan.view.idx_ax.map(|v| v * s);
-        sp[i] = span(a, b, &plan.box_lo, &plan.box_hi, w, |px| {
+        let b = plan.view.idx_ax * s;
+        sp[i] = span(a, b, plan.box_lo, plan.box_hi, w, |px| {
             let pp = plan.ray_pp(px, py, z);
             plan.inside(plan.view.index_pos(pp[0], pp[1], z))
         });
         lines[i] = Line {
-            a: a.map(|v| v as f32),
-            b: b.map(|v| v as f32),
+            a: a.as_vec3().to_array(),
+            b: b.as_vec3().to_array(),
         };
         if i <= n && sp[i].0 < sp[i].1 {
             lo = lo.min(sp[i].0);

@@ -156,8 +156,8 @@ pub(super) fn light_attenuate<T: Voxel>(
     let f = sl.frac[li];
     let cy = f64::from(my) + 0.5 - f[1];
     // One cell along the row: `cell` plane pixels.
-    let b = plan.view.idx_ax.map(|v| v * l.cell);
-    let b32 = b.map(|v| v as f32);
+    let b = plan.view.idx_ax * l.cell;
+    let b32 = b.as_vec3().to_array();
     let mut lines = [Line {
         a: [0.0; 3],
         b: b32,
@@ -173,10 +173,10 @@ pub(super) fn light_attenuate<T: Voxel>(
             plan.view.index_pos(pp[0], pp[1], z)
         };
         let a = at(0.5 - f[0]);
-        sp[i] = span(a, b, &plan.box_lo, &plan.box_hi, nx, |mx| {
+        sp[i] = span(a, b, plan.box_lo, plan.box_hi, nx, |mx| {
             plan.inside(at(f64::from(mx) + 0.5 - f[0]))
         });
-        lines[i].a = a.map(|v| v as f32);
+        lines[i].a = a.as_vec3().to_array();
         if i <= n && sp[i].0 < sp[i].1 {
             lo = lo.min(sp[i].0);
             hi = hi.max(sp[i].1);

@@ -26,8 +26,8 @@ pub(super) fn raycast<T: Voxel>(ctx: &Ctx<'_, T>, band: &mut Band) {
     let w = plan.view.width as usize;
     let phong = plan.method == Method::RaycastPhong;
     let [kd, ks, shin] = plan.phong.map(|v| v as f32);
-    let [u, wv, v] = plan.view.basis.map(|b| b.map(|c| c as f32));
-    let ipw = plan.view.idx_per_world.map(|c| c as f32);
+    let [u, wv, v] = plan.view.basis.map(|b| b.as_vec3().to_array());
+    let ipw = plan.view.idx_per_world.as_vec3().to_array();
     let (ka, eps) = (ctx.ka, ctx.eps);
     let pos = |px: u32, py: u32, k: u32| {
         let z = pass.plane_z(k);
@@ -37,7 +37,7 @@ pub(super) fn raycast<T: Voxel>(ctx: &Ctx<'_, T>, band: &mut Band) {
     // Every light of the scene shades (none are propagated).
     let mut lights = [([0f32; 3], [0f32; 3]); crate::scene::MAX_LIGHTS];
     for (o, l) in lights.iter_mut().zip(&pass.lights) {
-        *o = (l.dir.map(|c| c as f32), l.radiance.map(|c| c as f32));
+        *o = (l.dir.as_vec3().to_array(), l.radiance.map(|c| c as f32));
     }
     let lights = &lights[..pass.lights.len()];
     let cls = &ctx.cls;
@@ -50,11 +50,8 @@ pub(super) fn raycast<T: Voxel>(ctx: &Ctx<'_, T>, band: &mut Band) {
         for px in 0..plan.view.width {
             // The ray is affine in k (orthographic and perspective alike).
             let a = pos(px, py, k0);
-            let b = {
-                let a1 = pos(px, py, k0 + 1);
-                [a1[0] - a[0], a1[1] - a[1], a1[2] - a[2]]
-            };
-            let (s, e) = span(a, b, &plan.box_lo, &plan.box_hi, n_k, |j| {
+            let b = pos(px, py, k0 + 1) - a;
+            let (s, e) = span(a, b, plan.box_lo, plan.box_hi, n_k, |j| {
                 plan.inside(pos(px, py, k0 + j))
             });
             if s >= e {
@@ -64,8 +61,8 @@ pub(super) fn raycast<T: Voxel>(ctx: &Ctx<'_, T>, band: &mut Band) {
             let mut c = [acc.c[0][i], acc.c[1][i], acc.c[2][i]];
             let mut t = acc.t[i];
             let line = Line {
-                a: a.map(|x| x as f32),
-                b: b.map(|x| x as f32),
+                a: a.as_vec3().to_array(),
+                b: b.as_vec3().to_array(),
             };
             let mut j0 = s;
             'ray: while j0 < e && t >= eps {

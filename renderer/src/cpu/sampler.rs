@@ -2,6 +2,7 @@
 //! exact span of a row of samples that lies inside the cropped box.
 
 use crate::plan::{BRICK, Occupancy};
+use glam::DVec3;
 
 /// The occupancy as the mask [`Sampler`] reads (−1 visible, 0 transparent), into `out`.
 pub fn occupancy_mask(occ: &Occupancy, out: &mut Vec<i32>) {
@@ -255,10 +256,10 @@ pub fn lerp(a: f32, b: f32, t: f32) -> f32 {
 /// the reference evaluates), so that sample is in or out exactly as it is there. The box is
 /// convex and the positions affine in `k`, so the samples inside form one run.
 pub fn span(
-    a: [f64; 3],
-    b: [f64; 3],
-    lo: &[f64; 3],
-    hi: &[f64; 3],
+    a: DVec3,
+    b: DVec3,
+    lo: DVec3,
+    hi: DVec3,
     n: u32,
     inside: impl Fn(u32) -> bool,
 ) -> (u32, u32) {
@@ -426,20 +427,20 @@ mod tests {
 
     #[test]
     fn span_matches_the_per_sample_test() {
-        let lo = [-0.5, -0.5, -0.5];
-        let hi = [31.5, 15.5, 63.5];
+        let lo = DVec3::splat(-0.5);
+        let hi = DVec3::new(31.5, 15.5, 63.5);
         for case in 0..500u32 {
             let t = f64::from(case);
-            let a = [
+            let a = DVec3::new(
                 (t * 0.37).sin() * 50.0,
                 (t * 0.71).cos() * 30.0,
                 20.0 + t.sin() * 40.0,
-            ];
-            let b = [
+            );
+            let b = DVec3::new(
                 (t * 0.13).cos() * 0.7,
                 (t * 0.29).sin() * 0.3,
                 if case % 7 == 0 { 0.0 } else { 0.2 },
-            ];
+            );
             let inside = |k: u32| {
                 let k = f64::from(k);
                 (0..3).all(|ax| {
@@ -448,7 +449,7 @@ mod tests {
                 })
             };
             let n = 200;
-            let (s, e) = span(a, b, &lo, &hi, n, inside);
+            let (s, e) = span(a, b, lo, hi, n, inside);
             for k in 0..n {
                 assert_eq!(
                     inside(k),

@@ -33,6 +33,7 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
 use bytes::Bytes;
+use glam::DVec3;
 use protocol::Volume;
 use renderer::mpr::MprError;
 use renderer::{Frame, Scene};
@@ -696,11 +697,11 @@ impl Review {
     fn set_point(
         &self,
         stream: &str,
-        p: [f64; 3],
+        p: DVec3,
         dims: [u32; 3],
     ) -> Result<MprSettings, ReviewError> {
         let u = MprUpdate {
-            point: Some(p),
+            point: Some(p.to_array()),
             ..MprUpdate::default()
         };
         self.with(stream, |s| {

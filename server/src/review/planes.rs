@@ -6,10 +6,11 @@
 use std::time::Instant;
 
 use base64::Engine;
+use glam::DVec3;
 use protocol::{CoordinateFrame, Volume};
 use renderer::Scene;
 use renderer::mpr::{self, PlaneAxes, Planes, WindowLevel};
-use renderer::view::{View, cross, dot};
+use renderer::view::View;
 use serde::{Deserialize, Serialize};
 
 use super::ReviewError;
@@ -21,7 +22,7 @@ pub struct MprSettings {
     #[serde(flatten)]
     pub window_level: WindowLevel,
     /// The point (continuous voxel index); `None`: the volume's centre.
-    pub point: Option<[f64; 3]>,
+    pub point: Option<DVec3>,
     /// The grid the point was set on: a volume of another grid starts at its centre again.
     #[serde(skip)]
     pub dims: Option<[u32; 3]>,
@@ -38,7 +39,7 @@ impl MprSettings {
     }
 
     /// The point for a volume of `dims`: the one set on that grid, else the centre.
-    pub fn point_for(&self, dims: [u32; 3]) -> [f64; 3] {
+    pub fn point_for(&self, dims: [u32; 3]) -> DVec3 {
         match (self.point, self.dims) {
             (Some(p), Some(d)) if d == dims => p,
             _ => centre(dims),
@@ -47,8 +48,8 @@ impl MprSettings {
 }
 
 /// The centre of a grid (continuous voxel index).
-pub fn centre(dims: [u32; 3]) -> [f64; 3] {
-    dims.map(|n| 0.5 * (f64::from(n) - 1.0))
+pub fn centre(dims: [u32; 3]) -> DVec3 {
+    DVec3::from_array(dims.map(|n| 0.5 * (f64::from(n) - 1.0)))
 }
 
 /// A partial change of [`MprSettings`] (`PUT /api/mpr`); every field optional.
@@ -72,7 +73,7 @@ impl MprSettings {
         if u.centre {
             next.point = None;
         }
-        if let Some(p) = u.point {
+        if let Some(p) = u.point.map(DVec3::from) {
             mpr::check_point(dims, p)?;
             next.point = Some(p);
             next.dims = Some(dims);
@@ -93,11 +94,11 @@ impl MprSettings {
 
 /// Orientation letters of a world direction (the patient's R/L, A/P, S/I), the dominant axis
 /// first and a second one where the direction is oblique.
-pub fn orientation_label(dir: [f64; 3], frame: CoordinateFrame) -> String {
+pub fn orientation_label(dir: DVec3, frame: CoordinateFrame) -> String {
     // To RAS.
     let ras = match frame {
         CoordinateFrame::Ras => dir,
-        CoordinateFrame::Lps => [-dir[0], -dir[1], dir[2]],
+        CoordinateFrame::Lps => DVec3::new(-dir.x, -dir.y, dir.z),
     };
     let letters = [("R", "L"), ("A", "P"), ("S", "I")];
     let mut order = [0usize, 1, 2];
@@ -148,9 +149,9 @@ pub struct PublishedPlanes {
     pub axes: PlaneAxes,
     /// The point (continuous voxel index), its position in the volume (mm) and in the
     /// patient frame (`frame_of_reference`, mm).
-    pub point: [f64; 3],
-    pub point_mm: [f64; 3],
-    pub point_world: [f64; 3],
+    pub point: DVec3,
+    pub point_mm: DVec3,
+    pub point_world: DVec3,
     pub frame_of_reference: &'static str,
     pub dims: [u32; 3],
     pub window: f32,
@@ -215,12 +216,12 @@ pub fn compute(
             let dst = (y * width as usize + x0 as usize) * 2;
             atlas[dst..dst + row].copy_from_slice(&grey[y * row..(y + 1) * row]);
         }
-        let label = |d: [f64; 3]| orientation_label(d, volume.frame);
+        let label = |d: DVec3| orientation_label(d, volume.frame);
         // The other plane whose normal runs along this one's x cuts it in a vertical line.
         let others = [(k + 1) % 3, (k + 2) % 3];
         let along_x = |m: usize| {
             let o = &planes.planes[m];
-            dot(cross(o.right, o.down), pl.right).abs()
+            o.right.cross(o.down).dot(pl.right).abs()
         };
         let (vertical, horizontal) = if along_x(others[0]) >= along_x(others[1]) {
             (others[0], others[1])
@@ -234,9 +235,9 @@ pub fn compute(
             point: positions[k],
             vertical,
             horizontal,
-            left: label(pl.right.map(|c| -c)),
+            left: label(-pl.right),
             right: label(pl.right),
-            top: label(pl.down.map(|c| -c)),
+            top: label(-pl.down),
             bottom: label(pl.down),
             outline: mpr::outline(&view, scene, &planes, k),
         });
@@ -249,7 +250,7 @@ pub fn compute(
         frame,
         axes: settings.axes,
         point,
-        point_mm: std::array::from_fn(|a| point[a] * f64::from(volume.spacing[a])),
+        point_mm: point * DVec3::from_array(volume.spacing.map(f64::from)),
         point_world: planes.point_world,
         frame_of_reference: frame_name(volume.frame),
         dims: volume.dims,
@@ -285,19 +286,19 @@ mod tests {
     #[test]
     fn labels_name_the_dominant_directions() {
         let ras = CoordinateFrame::Ras;
-        assert_eq!(orientation_label([1.0, 0.0, 0.0], ras), "R");
-        assert_eq!(orientation_label([0.0, -1.0, 0.0], ras), "P");
+        assert_eq!(orientation_label(DVec3::from([1.0, 0.0, 0.0]), ras), "R");
+        assert_eq!(orientation_label(DVec3::from([0.0, -1.0, 0.0]), ras), "P");
         assert_eq!(
-            orientation_label([0.0, 0.0, -1.0], CoordinateFrame::Lps),
+            orientation_label(DVec3::from([0.0, 0.0, -1.0]), CoordinateFrame::Lps),
             "I"
         );
         assert_eq!(
-            orientation_label([1.0, 0.0, 0.0], CoordinateFrame::Lps),
+            orientation_label(DVec3::from([1.0, 0.0, 0.0]), CoordinateFrame::Lps),
             "L"
         );
         let c = 30f64.to_radians().cos();
         let s = 30f64.to_radians().sin();
-        assert_eq!(orientation_label([-c, s, 0.0], ras), "LA");
+        assert_eq!(orientation_label(DVec3::from([-c, s, 0.0]), ras), "LA");
     }
 
     #[test]
@@ -334,8 +335,8 @@ mod tests {
                 dims,
             )
             .unwrap();
-        assert_eq!(s2.point_for(dims), [3.0, 2.0, 1.0]);
-        assert_eq!(s2.point_for([20, 10, 10]), [9.5, 4.5, 4.5]);
+        assert_eq!(s2.point_for(dims), DVec3::from([3.0, 2.0, 1.0]));
+        assert_eq!(s2.point_for([20, 10, 10]), DVec3::from([9.5, 4.5, 4.5]));
         assert_eq!(s2.axes, PlaneAxes::World);
     }
 
