@@ -8,6 +8,7 @@
 //! GPU pipelines and buffers) and is what the server and the CLI use.
 
 pub mod cpu;
+pub mod frontier;
 pub mod gpu;
 pub mod metrics;
 pub mod mpr;
@@ -22,7 +23,7 @@ pub mod view;
 pub use plan::{LightBuffer, Pipeline};
 pub use scene::{
     Camera, ControlPoint, CropBox, Fidelity, Light, Method, Phong, Projection, Scene, SceneError,
-    TransferFunction, Viewport,
+    Settings, TransferFunction, Viewport,
 };
 
 use plan::FramePlan;

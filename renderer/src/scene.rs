@@ -99,6 +99,19 @@ impl Method {
         }
     }
 
+    /// The snake_case spelling (`pi_ics`): the server's JSON API, `/metrics`, its config file
+    /// and the frontier file write methods so ([`snake_case_method`]).
+    pub fn snake_name(self) -> &'static str {
+        match self {
+            Method::Raycast => "raycast",
+            Method::RaycastPhong => "raycast_phong",
+            Method::Ics => "ics",
+            Method::Scs => "scs",
+            Method::PiIcs => "pi_ics",
+            Method::PiScs => "pi_scs",
+        }
+    }
+
     /// Whether the method propagates light through slices (the ICS family).
     pub fn is_slice_based(self) -> bool {
         !matches!(self, Method::Raycast | Method::RaycastPhong)
@@ -128,7 +141,7 @@ impl FromStr for Method {
     fn from_str(s: &str) -> Result<Self, Self::Err> {
         Method::ALL
             .into_iter()
-            .find(|m| m.name() == s || m.name().replace('-', "_") == s)
+            .find(|m| m.name() == s || m.snake_name() == s)
             .ok_or_else(|| {
                 SceneError::invalid(
                     "method",
@@ -137,6 +150,64 @@ impl FromStr for Method {
                     ),
                 )
             })
+    }
+}
+
+/// Serde adapter for a [`Method`] field written in snake_case ([`Method::snake_name`]) and read
+/// in either spelling: `#[serde(with = "renderer::scene::snake_case_method")]`.
+pub mod snake_case_method {
+    use super::Method;
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(m: &Method, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(m.snake_name())
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Method, D::Error> {
+        Method::deserialize(d)
+    }
+}
+
+/// The quality knobs of one frame, the ones the speed/accuracy trade is measured over and the
+/// server's controller turns: method, slice distance and sub-samples.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Settings {
+    #[serde(with = "snake_case_method")]
+    pub method: Method,
+    /// [`Scene::slice_distance`] (voxels).
+    pub slice_distance: f32,
+    /// [`Scene::subsamples`], `n` (0 for the methods that ignore it).
+    pub subsamples: u32,
+}
+
+impl Settings {
+    /// The settings a scene carries.
+    pub fn of(scene: &Scene) -> Settings {
+        Settings {
+            method: scene.method,
+            slice_distance: scene.slice_distance,
+            subsamples: scene.method.effective_subsamples(scene.subsamples),
+        }
+    }
+
+    /// Writes the settings into a scene.
+    pub fn apply(&self, scene: &mut Scene) {
+        scene.method = self.method;
+        scene.slice_distance = self.slice_distance;
+        scene.subsamples = self.subsamples;
+    }
+}
+
+impl std::fmt::Display for Settings {
+    /// `pi_scs d=1.500 n=2`.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{} d={:.3} n={}",
+            self.method.snake_name(),
+            self.slice_distance,
+            self.subsamples
+        )
     }
 }
 
@@ -936,6 +1007,7 @@ mod tests {
     fn methods_read_in_both_spellings() {
         for m in Method::ALL {
             let snake = m.name().replace('-', "_");
+            assert_eq!(m.snake_name(), snake);
             for s in [m.name(), snake.as_str()] {
                 assert_eq!(s.parse::<Method>().unwrap(), m, "{s}");
                 let toml = format!("method = \"{s}\"");

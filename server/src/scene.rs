@@ -8,13 +8,17 @@
 //! are checked here. [`Scenes`] holds the request of every stream.
 //!
 //! Methods are the renderer's [`Method`]. The JSON API, `/metrics` and the config file spell them
-//! in snake_case (`pi_ics`, [`method_json_name`]) as they always have; every reader accepts the
+//! in snake_case (`pi_ics`, [`Method::snake_name`]) as they always have; every reader accepts the
 //! renderer's kebab-case too.
 
 use std::collections::BTreeMap;
 use std::sync::Mutex;
 
+use renderer::scene::snake_case_method;
 use renderer::{Light, Method, Scene, TransferFunction, Viewport};
+
+/// The quality knobs of one frame: what the controller decides (the renderer's).
+pub use renderer::Settings;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
@@ -25,67 +29,6 @@ pub const MAX_LATENCY_BUDGET_S: f64 = 10.0;
 /// scaled to [0, 1]).
 pub const MAX_ERROR_MAD_COVERED: f64 = 1.0;
 
-/// The server's JSON spelling of a method: the renderer's name with `_` for `-` (`pi_ics`).
-pub fn method_json_name(m: Method) -> String {
-    m.name().replace('-', "_")
-}
-
-/// Serde adapter for a [`Method`] field of the server's JSON: written as [`method_json_name`],
-/// read in either spelling.
-pub mod method_json {
-    use renderer::Method;
-    use serde::{Deserialize, Deserializer, Serializer};
-
-    pub fn serialize<S: Serializer>(m: &Method, s: S) -> Result<S::Ok, S::Error> {
-        s.serialize_str(&super::method_json_name(*m))
-    }
-
-    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Method, D::Error> {
-        Method::deserialize(d)
-    }
-}
-
-/// The quality knobs of one frame: what the controller decides.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct Settings {
-    #[serde(with = "method_json")]
-    pub method: Method,
-    /// The renderer's `Scene::slice_distance` (voxels).
-    pub slice_distance: f32,
-    /// The renderer's `Scene::subsamples`, `n` (0 for the methods that ignore it).
-    pub subsamples: u32,
-}
-
-impl Settings {
-    /// The settings a renderer scene carries.
-    pub fn of(scene: &Scene) -> Settings {
-        Settings {
-            method: scene.method,
-            slice_distance: scene.slice_distance,
-            subsamples: scene.method.effective_subsamples(scene.subsamples),
-        }
-    }
-
-    /// Writes the settings into a renderer scene.
-    pub fn apply(&self, scene: &mut Scene) {
-        scene.method = self.method;
-        scene.slice_distance = self.slice_distance;
-        scene.subsamples = self.subsamples;
-    }
-}
-
-impl std::fmt::Display for Settings {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(
-            f,
-            "{} d={:.3} n={}",
-            method_json_name(self.method),
-            self.slice_distance,
-            self.subsamples
-        )
-    }
-}
-
 /// Whether the controller may pick the method or the user fixed it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "snake_case", tag = "mode", content = "method")]
@@ -94,7 +37,7 @@ pub enum MethodChoice {
     #[default]
     Auto,
     /// Only points of this method are candidates; the controller still picks `d` and `n`.
-    Fixed(#[serde(with = "method_json")] Method),
+    Fixed(#[serde(with = "snake_case_method")] Method),
 }
 
 /// What the operator asks of one stream. Every field has a sensible default so a stream that
@@ -413,9 +356,9 @@ mod tests {
                 subsamples: 0,
             };
             let json = serde_json::to_value(s).unwrap();
-            assert_eq!(json["method"], method_json_name(m));
+            assert_eq!(json["method"], m.snake_name());
             assert!(!json["method"].as_str().unwrap().contains('-'));
-            for spelling in [m.name().to_owned(), method_json_name(m)] {
+            for spelling in [m.name(), m.snake_name()] {
                 let back: MethodChoice = serde_json::from_value(
                     serde_json::json!({"mode": "fixed", "method": spelling}),
                 )

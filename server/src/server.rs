@@ -20,7 +20,7 @@ use tokio_util::sync::CancellationToken;
 use crate::access::IngestAllow;
 use crate::budget::format_bytes;
 use crate::config::{ConfigError, ServerConfig};
-use crate::frontier::{FrontierError, Frontiers};
+use crate::frontier::{FrontierLoadError, Frontiers};
 use crate::handle::ServerHandle;
 use crate::ingest;
 use crate::render::RenderFailure;
@@ -34,7 +34,7 @@ pub enum ServerError {
     #[error(transparent)]
     Config(#[from] ConfigError),
     #[error(transparent)]
-    Frontier(#[from] FrontierError),
+    Frontier(#[from] FrontierLoadError),
     #[error("renderer: {0}")]
     Renderer(#[from] RenderFailure),
     #[error("I/O: {0}")]

@@ -253,8 +253,7 @@ async fn scene_updates_and_bad_input_change_nothing() {
         .meta
         .settings
         .method;
-    let running = server::scene::method_json_name(running);
-    let running = running.as_str();
+    let running = running.snake_name();
     let frontier = get(a, "/api/frontier?stream=heart").await.json();
     let fixed = frontier
         .as_array()
@@ -289,7 +288,7 @@ async fn scene_updates_and_bad_input_change_nothing() {
     wait_for("a frame rendered with the fixed method", || {
         demo.handle
             .latest_frame("heart")
-            .filter(|f| server::scene::method_json_name(f.meta.settings.method) == fixed)
+            .filter(|f| f.meta.settings.method.snake_name() == fixed)
     })
     .await;
     // Back to automatic and no accuracy bound.

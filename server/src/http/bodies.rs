@@ -8,7 +8,7 @@ use renderer::scene::{
 use serde::{Deserialize, Serialize};
 
 use super::state::{AppState, HttpStatus};
-use crate::scene::{MAX_ERROR_MAD_COVERED, MAX_LATENCY_BUDGET_S, method_json_name};
+use crate::scene::{MAX_ERROR_MAD_COVERED, MAX_LATENCY_BUDGET_S};
 use crate::stats::ServerStatus;
 
 /// `?stream=NAME`; absent means the first stream.
@@ -91,7 +91,10 @@ pub fn options_value(state: &AppState) -> Options {
                 ))
             })
             .collect(),
-        methods: Method::ALL.into_iter().map(method_json_name).collect(),
+        methods: Method::ALL
+            .into_iter()
+            .map(|m| m.snake_name().to_owned())
+            .collect(),
         max_latency_budget_s: MAX_LATENCY_BUDGET_S,
         max_viewport_side: MAX_VIEWPORT,
         max_camera_elevation_deg: MAX_ELEVATION_DEG,

@@ -8,7 +8,6 @@ use std::fmt::Write;
 
 use super::state::HttpStatus;
 use crate::budget::MemoryStatus;
-use crate::scene::method_json_name;
 use crate::stats::{Percentiles, ServerStatus, StreamStats};
 
 pub const CONTENT_TYPE: &str = "text/plain; version=0.0.4; charset=utf-8";
@@ -399,10 +398,7 @@ pub fn render(status: &ServerStatus, streams: &[StreamStats], http: &HttpStatus)
         if let Some(c) = s.render.current {
             o.sample(
                 "echo4d_method",
-                &[
-                    ("stream", &s.stream),
-                    ("method", &method_json_name(c.method)),
-                ],
+                &[("stream", &s.stream), ("method", c.method.snake_name())],
                 1.0,
             );
         }

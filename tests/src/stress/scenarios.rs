@@ -216,7 +216,7 @@ pub struct Calibration {
 
 /// The most accurate point of the built-in frontier for the default stream preset.
 pub fn full_accuracy_point() -> Option<FrontierPoint> {
-    let all = Frontier::builtin();
+    let all = server::frontier::builtin();
     let preset = server::scene::SceneRequest::default().preset;
     Frontier::select(&all, &preset)?
         .pareto()

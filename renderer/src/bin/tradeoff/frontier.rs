@@ -1,16 +1,10 @@
-//! The frontier file the server's controller loads (`docs/frontier.json`).
-//!
-//! The schema is the server's (`server::frontier`, schema version 3): a JSON array with one
-//! object per scene class, each naming its error measure and reference and holding the
-//! Pareto-optimal `(method, slice_distance, subsamples)` points, their `relative_cost` and
-//! measured `error_mad_covered`, in the renderer's vocabulary. The renderer crate cannot depend
-//! on the server (the server depends on the renderer), so the two structs are written here
-//! again; the server's tests load what this module writes.
+//! The frontier file the server's controller loads (`docs/frontier.json`), in the schema of
+//! [`renderer::frontier`] (version [`FRONTIER_SCHEMA_VERSION`]): what the study measured, reduced
+//! to the Pareto-optimal settings of each scene class.
 //!
 //! - `error_metric`: [`renderer::metrics::ERROR_METRIC`], the product's one error measure.
 //! - `reference_slice_distance`: the `d` of the converged reference the errors are against (the
 //!   server's audit renders its references at this `d`).
-//! - `method`: the renderer's [`Method`] (kebab-case, `pi-scs`).
 //! - `subsamples`: the renderer's `Scene::subsamples`, `n` (0 for the methods that ignore it).
 //! - `relative_cost`: median frame time over the viewpoints divided by that of ICS at `d = 1`,
 //!   default mode, same scene.
@@ -24,36 +18,11 @@
 use crate::analysis::{error, pareto_front};
 use crate::grid::Setting;
 use crate::measure::Measurement;
+pub use renderer::frontier::{FRONTIER_SCHEMA_VERSION, Frontier, FrontierPoint};
 use renderer::{Fidelity, Method};
-use serde::{Deserialize, Serialize};
-
-/// The server's frontier schema version this study writes.
-pub const FRONTIER_SCHEMA_VERSION: u32 = 3;
 
 /// The reference configuration of `relative_cost`: ICS at this d, default mode.
 pub const COST_REFERENCE_D: f32 = 1.0;
-
-/// One measured point.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct FrontierPoint {
-    pub method: Method,
-    pub slice_distance: f32,
-    pub subsamples: u32,
-    pub relative_cost: f64,
-    pub error_mad_covered: f64,
-}
-
-/// The points of one scene class.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Frontier {
-    pub schema_version: u32,
-    pub scene_class: String,
-    pub source: String,
-    pub error_metric: String,
-    pub reference_slice_distance: f32,
-    pub points: Vec<FrontierPoint>,
-}
 
 /// Builds the frontier of each scene class. `classes` maps scene name → class; `excluded`
 /// drops settings (the converged references, whose zero error is by construction).
@@ -147,7 +116,7 @@ mod tests {
     use crate::analysis::tests::synth;
 
     #[test]
-    fn frontier_is_pareto_in_server_schema() {
+    fn frontier_is_pareto_and_round_trips() {
         let d = Fidelity::Default;
         let ms = vec![
             synth("hs", Method::Ics, 1.0, 0, d, 1.0, 0.02),
@@ -187,7 +156,7 @@ mod tests {
         assert_eq!(f0.reference_slice_distance, 0.0625);
         // The error is the product's, covered pixels: SCS d=1 n=1 had 0.004 and 0.008 (×3).
         assert!((f0.points[0].error_mad_covered - 0.024).abs() < 1e-9);
-        // Round trip through JSON with the server's field names.
+        // Round trip through JSON, read back as the server reads it.
         let json = serde_json::to_string_pretty(&f).unwrap();
         for key in [
             "schema_version",
@@ -206,5 +175,6 @@ mod tests {
         }
         let back: Vec<Frontier> = serde_json::from_str(&json).unwrap();
         assert_eq!(back, f);
+        assert_eq!(Frontier::parse_all(&json).unwrap(), f);
     }
 }
