@@ -111,6 +111,23 @@ pub enum FrontierError {
 }
 
 impl Frontier {
+    /// A frontier of the current schema and the product's error measure.
+    pub fn new(
+        scene_class: &str,
+        source: &str,
+        reference_slice_distance: f32,
+        points: Vec<FrontierPoint>,
+    ) -> Frontier {
+        Frontier {
+            schema_version: FRONTIER_SCHEMA_VERSION,
+            scene_class: scene_class.to_owned(),
+            source: source.to_owned(),
+            error_metric: ERROR_METRIC.to_owned(),
+            reference_slice_distance,
+            points,
+        }
+    }
+
     /// Parses a frontier file: one frontier object, or an array of them (one per scene class).
     /// The schema version is read first, so that an old file is refused for what it is rather
     /// than for its field names.
@@ -236,18 +253,6 @@ impl Frontier {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    /// A heart-class frontier of `points` (reference d = 0.125).
-    fn heart(points: Vec<FrontierPoint>) -> Frontier {
-        Frontier {
-            schema_version: FRONTIER_SCHEMA_VERSION,
-            scene_class: "heart".into(),
-            source: "test".into(),
-            error_metric: ERROR_METRIC.into(),
-            reference_slice_distance: 0.125,
-            points,
-        }
-    }
 
     /// A schema-3 file of one class with the given points (JSON objects).
     fn file(class: &str, points: &[&str]) -> String {
@@ -378,7 +383,7 @@ mod tests {
             relative_cost: 100.0,
             error_mad_covered: 0.5,
         });
-        let f = heart(points);
+        let f = Frontier::new("heart", "test", 0.125, points);
         let p = f.pareto();
         // Every kept point is strictly cheaper and strictly less accurate than the one before.
         for w in p.windows(2) {

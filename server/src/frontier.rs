@@ -109,14 +109,7 @@ pub(crate) fn test_frontier() -> Vec<FrontierPoint> {
 /// A heart-class frontier of `points` (reference d = 0.125), for tests.
 #[cfg(test)]
 pub(crate) fn test_heart(points: Vec<FrontierPoint>) -> Frontier {
-    Frontier {
-        schema_version: FRONTIER_SCHEMA_VERSION,
-        scene_class: "heart".into(),
-        source: "test".into(),
-        error_metric: ERROR_METRIC.into(),
-        reference_slice_distance: 0.125,
-        points,
-    }
+    Frontier::new("heart", "test", 0.125, points)
 }
 
 #[cfg(test)]

@@ -98,14 +98,12 @@ pub fn build(
         if points.is_empty() {
             continue;
         }
-        out.push(Frontier {
-            schema_version: FRONTIER_SCHEMA_VERSION,
-            scene_class: class.to_string(),
-            source: format!("{source}; scenes: {}", scenes.join(", ")),
-            error_metric: renderer::metrics::ERROR_METRIC.to_owned(),
-            reference_slice_distance: reference_d,
+        out.push(Frontier::new(
+            class,
+            &format!("{source}; scenes: {}", scenes.join(", ")),
+            reference_d,
             points,
-        });
+        ));
     }
     out
 }
