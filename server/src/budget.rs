@@ -222,22 +222,24 @@ impl MemoryArgs {
     }
 }
 
+/// The value of the `/proc` field `name` (`MemTotal:` in `/proc/meminfo`, `VmRSS:` in
+/// `/proc/self/status`: a line `Name:   123 kB`), in KiB.
+pub fn proc_kib_field(text: &str, name: &str) -> Option<u64> {
+    text.lines()
+        .find_map(|l| l.strip_prefix(name))?
+        .trim()
+        .trim_end_matches("kB")
+        .trim()
+        .parse()
+        .ok()
+}
+
 /// The machine's memory, bytes, and where the figure came from: the lower of `MemTotal` and the
 /// process's cgroup limit (v2 `memory.max`, v1 `memory.limit_in_bytes`). `None` off Linux.
 pub fn machine_memory() -> Option<(u64, &'static str)> {
     let total = std::fs::read_to_string("/proc/meminfo")
         .ok()
-        .and_then(|t| {
-            let line = t.lines().find(|l| l.starts_with("MemTotal:"))?;
-            let kib: u64 = line
-                .trim_start_matches("MemTotal:")
-                .trim()
-                .trim_end_matches("kB")
-                .trim()
-                .parse()
-                .ok()?;
-            kib.checked_mul(1024)
-        })?;
+        .and_then(|t| proc_kib_field(&t, "MemTotal:")?.checked_mul(1024))?;
     let cgroup = [
         "/sys/fs/cgroup/memory.max",
         "/sys/fs/cgroup/memory/memory.limit_in_bytes",
@@ -375,8 +377,13 @@ impl MemoryBudget {
 
     /// Grants `bytes` if they fit now.
     fn take(self: &Arc<Self>, bytes: u64, what: Use) -> Option<Charge> {
+        self.take_within(bytes, what, self.limit)
+    }
+
+    /// Grants `bytes` if everything granted then stays within `cap`.
+    fn take_within(self: &Arc<Self>, bytes: u64, what: Use, cap: u64) -> Option<Charge> {
         let mut t = self.lock();
-        if t.used().checked_add(bytes)? > self.limit {
+        if t.used().checked_add(bytes)? > cap {
             return None;
         }
         *t.slot(what) += bytes;
@@ -399,18 +406,7 @@ impl MemoryBudget {
     /// frame's images without its volume, and counts that itself).
     pub fn try_charge_review(self: &Arc<Self>, bytes: u64) -> Option<Charge> {
         let cap = (self.limit as f64 * REVIEW_SHARE) as u64;
-        let mut t = self.lock();
-        if t.used().checked_add(bytes)? > cap {
-            return None;
-        }
-        t.review += bytes;
-        t.peak = t.peak.max(t.used());
-        t.granted += 1;
-        Some(Charge {
-            budget: self.clone(),
-            bytes,
-            what: Use::Review,
-        })
+        self.take_within(bytes, Use::Review, cap)
     }
 
     /// Grants `bytes` now or refuses ([`Refusal::NoRoom`]), counted.
@@ -532,6 +528,15 @@ impl Drop for Charge {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn proc_fields_are_read_in_kib() {
+        let meminfo = "MemTotal:       24587532 kB\nMemFree:         1234 kB\n";
+        assert_eq!(proc_kib_field(meminfo, "MemTotal:"), Some(24_587_532));
+        assert_eq!(proc_kib_field(meminfo, "MemFree:"), Some(1234));
+        assert_eq!(proc_kib_field(meminfo, "MemAvailable:"), None);
+        assert_eq!(proc_kib_field("VmRSS:\tgarbage kB\n", "VmRSS:"), None);
+    }
 
     #[test]
     fn settings_parse_and_print() {

@@ -167,17 +167,7 @@ pub struct Memory {
 /// Reads `VmRSS` and `VmHWM`; `None` where `/proc` is not available (not Linux).
 pub fn memory() -> Option<Memory> {
     let text = std::fs::read_to_string("/proc/self/status").ok()?;
-    let field = |name: &str| -> Option<u64> {
-        let line = text.lines().find(|l| l.starts_with(name))?;
-        let kb: u64 = line
-            .trim_start_matches(name)
-            .trim()
-            .trim_end_matches("kB")
-            .trim()
-            .parse()
-            .ok()?;
-        Some(kb * 1024)
-    };
+    let field = |name: &str| Some(server::budget::proc_kib_field(&text, name)? * 1024);
     Some(Memory {
         rss: field("VmRSS:")?,
         hwm: field("VmHWM:")?,

@@ -280,13 +280,18 @@ impl Acc {
                 }
             }
         }
+        self.start_pass(pixels);
+        self.live.fill((0, width));
+    }
+
+    /// `[C = 0, T = 1]` for `pixels` pixels.
+    fn start_pass(&mut self, pixels: usize) {
         for c in &mut self.c {
             c.clear();
             c.resize(pixels, 0.0);
         }
         self.t.clear();
         self.t.resize(pixels, 1.0);
-        self.live.fill((0, width));
     }
 }
 
@@ -1030,12 +1035,7 @@ impl CpuBackend {
             band.p1 = h * (bi32 + 1) / nb;
             let pixels = (band.p1 - band.p0) as usize * w as usize;
             let acc = &mut band.acc;
-            for c in &mut acc.c {
-                c.clear();
-                c.resize(pixels, 0.0);
-            }
-            acc.t.clear();
-            acc.t.resize(pixels, 1.0);
+            acc.start_pass(pixels);
             acc.live.clear();
             acc.live.resize((band.p1 - band.p0) as usize, (0, w));
             for c in &mut acc.carry {
