@@ -12,6 +12,7 @@
 //!   declared [`CoordinateFrame`]); it is a rigid transform (rotation and translation, no scale:
 //!   the scale lives in [`Volume::spacing`]). Row-major, last row `[0, 0, 0, 1]`.
 
+use glam::{DMat3, DVec3};
 use thiserror::Error;
 
 /// The identity volume-to-world transform.
@@ -351,46 +352,42 @@ impl Volume {
         }
     }
 
+    /// The 3×3 part of [`Volume::transform`] (its columns: the world directions of the axes)
+    /// and its translation (mm).
+    fn rotation_translation(&self) -> (DMat3, DVec3) {
+        let t = &self.transform;
+        let col = |c: usize| DVec3::new(t[0][c].into(), t[1][c].into(), t[2][c].into());
+        (DMat3::from_cols(col(0), col(1), col(2)), col(3))
+    }
+
+    /// Voxel spacing (mm) as a vector.
+    fn spacing_mm(&self) -> DVec3 {
+        DVec3::from_array(self.spacing.map(f64::from))
+    }
+
     /// World position (millimetres, in [`Volume::frame`]) of the continuous voxel index `idx`
     /// (voxel `(i, j, k)` at integer `idx`): `transform · (idx · spacing)`.
-    pub fn index_to_world(&self, idx: [f64; 3]) -> [f64; 3] {
-        let t = &self.transform;
-        let mm: [f64; 3] = std::array::from_fn(|a| idx[a] * f64::from(self.spacing[a]));
-        std::array::from_fn(|r| {
-            (0..3).map(|c| f64::from(t[r][c]) * mm[c]).sum::<f64>() + f64::from(t[r][3])
-        })
+    pub fn index_to_world(&self, idx: DVec3) -> DVec3 {
+        let (m, t) = self.rotation_translation();
+        m * (idx * self.spacing_mm()) + t
     }
 
     /// World direction (unit length) of the volume's axis `axis` (0 = i, 1 = j, 2 = k).
-    pub fn axis_world(&self, axis: usize) -> [f64; 3] {
-        let col: [f64; 3] = std::array::from_fn(|r| f64::from(self.transform[r][axis]));
-        let n = col.iter().map(|v| v * v).sum::<f64>().sqrt();
-        if n > 0.0 { col.map(|v| v / n) } else { col }
+    pub fn axis_world(&self, axis: usize) -> DVec3 {
+        let col = self.rotation_translation().0.col(axis);
+        col.try_normalize().unwrap_or(col)
     }
 
     /// The continuous voxel index of world position `w` (the inverse of
     /// [`Volume::index_to_world`]); `None` when the transform's 3×3 part is singular (a valid
     /// volume's is a rotation).
-    pub fn world_to_index(&self, w: [f64; 3]) -> Option<[f64; 3]> {
-        let t = &self.transform;
-        let m: [[f64; 3]; 3] = std::array::from_fn(|r| std::array::from_fn(|c| f64::from(t[r][c])));
-        let det = m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
-            - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
-            + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0]);
+    pub fn world_to_index(&self, w: DVec3) -> Option<DVec3> {
+        let (m, t) = self.rotation_translation();
+        let det = m.determinant();
         if !det.is_finite() || det.abs() < 1e-12 {
             return None;
         }
-        // Inverse by the adjugate: m⁻¹[i][j] = cofactor(j, i) / det.
-        let cof = |r: usize, c: usize| {
-            let (r0, r1) = ((r + 1) % 3, (r + 2) % 3);
-            let (c0, c1) = ((c + 1) % 3, (c + 2) % 3);
-            m[r0][c0] * m[r1][c1] - m[r0][c1] * m[r1][c0]
-        };
-        let d: [f64; 3] = std::array::from_fn(|r| w[r] - f64::from(t[r][3]));
-        Some(std::array::from_fn(|a| {
-            let mm = (0..3).map(|k| cof(k, a) * d[k]).sum::<f64>() / det;
-            mm / f64::from(self.spacing[a])
-        }))
+        Some(m.inverse() * (w - t) / self.spacing_mm())
     }
 
     /// Physical extent in millimetres (voxel centre to voxel centre) along each axis.
@@ -470,21 +467,15 @@ mod tests {
             [0.0, 0.0, 1.0, 2.5],
             [0.0, 0.0, 0.0, 1.0],
         ];
-        let w = v.index_to_world([2.0, 0.0, 1.0]);
+        let idx = DVec3::new(2.0, 0.0, 1.0);
+        let w = v.index_to_world(idx);
         let (c, s) = (f64::from(c), f64::from(s));
-        let want = [10.0 + c * 1.0, -4.0 + s * 1.0, 2.5 + 2.0];
-        assert!(
-            w.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-9),
-            "{w:?}"
-        );
+        let want = DVec3::new(10.0 + c * 1.0, -4.0 + s * 1.0, 2.5 + 2.0);
+        assert!(w.abs_diff_eq(want, 1e-9), "{w:?}");
         let back = v.world_to_index(w).unwrap();
-        assert!(
-            back.iter()
-                .zip([2.0, 0.0, 1.0])
-                .all(|(a, b)| (a - b).abs() < 1e-9)
-        );
+        assert!(back.abs_diff_eq(idx, 1e-9), "{back:?}");
         let x = v.axis_world(0);
-        assert!((x[0] - c).abs() < 1e-6 && (x[1] - s).abs() < 1e-6 && x[2] == 0.0);
+        assert!((x.x - c).abs() < 1e-6 && (x.y - s).abs() < 1e-6 && x.z == 0.0);
         v.transform[0] = [0.0; 4];
         assert_eq!(v.world_to_index(w), None);
     }

@@ -175,17 +175,10 @@ pub fn check_point(dims: [u32; 3], p: DVec3) -> Result<(), MprError> {
     Ok(())
 }
 
-/// World position (mm, the volume's frame) of index-space `p`.
-fn to_world(volume: &Volume, p: DVec3) -> DVec3 {
-    volume.index_to_world(p.to_array()).into()
-}
-
-/// Index-space position of world position `w`; `None` where the transform is singular.
+/// Index-space position of world position `w`; [`MprError::SingularTransform`] where the
+/// volume's transform cannot be inverted.
 fn to_index(volume: &Volume, w: DVec3) -> Result<DVec3, MprError> {
-    volume
-        .world_to_index(w.to_array())
-        .map(DVec3::from)
-        .ok_or(MprError::SingularTransform)
+    volume.world_to_index(w).ok_or(MprError::SingularTransform)
 }
 
 impl Planes {
@@ -194,7 +187,7 @@ impl Planes {
         check_point(volume.dims, point)?;
         let dirs: [(DVec3, DVec3); 3] = match axes {
             PlaneAxes::Volume => {
-                let [i, j, k] = [0, 1, 2].map(|a| DVec3::from(volume.axis_world(a)));
+                let [i, j, k] = [0, 1, 2].map(|a| volume.axis_world(a));
                 [(i, k), (j, k), (i, j)]
             }
             PlaneAxes::World => {
@@ -204,10 +197,10 @@ impl Planes {
             }
         };
         let names = axes.plane_names();
-        let point_world = to_world(volume, point);
+        let point_world = volume.index_to_world(point);
         let n = DVec3::from_array(volume.dims.map(f64::from));
-        let corners =
-            box_corners(DVec3::splat(-0.5), n - 0.5).map(|c| to_world(volume, c) - point_world);
+        let corners = box_corners(DVec3::splat(-0.5), n - 0.5)
+            .map(|c| volume.index_to_world(c) - point_world);
         // The rectangle of each plane that covers the volume's projection onto it.
         let extents: [([f64; 2], [f64; 2]); 3] = dirs.map(|(right, down)| {
             let (mut x, mut y) = (
@@ -554,7 +547,7 @@ mod tests {
         for z in 0..dims[2] {
             for y in 0..dims[1] {
                 for x in 0..dims[0] {
-                    let w = v.index_to_world([f64::from(x), f64::from(y), f64::from(z)]);
+                    let w = v.index_to_world(DVec3::new(f64::from(x), f64::from(y), f64::from(z)));
                     let s = 0.5 + 0.25 * (w[0] * 0.3).sin() + 0.2 * (w[1] * 0.2 + w[2] * 0.1).cos();
                     data[v.index(x, y, z)] = (s.clamp(0.0, 1.0) * 255.0).round() as u8;
                 }
@@ -676,28 +669,25 @@ mod tests {
         // disc 12 mm across in both directions.
         let dims = [40, 40, 16];
         let mut v = smooth(dims, [1.0, 1.0, 2.5], rotation_z(35.0, [7.0, -3.0, 4.0]));
-        let centre_idx = [19.5, 19.5, 7.5];
+        let centre_idx = DVec3::new(19.5, 19.5, 7.5);
         let centre = v.index_to_world(centre_idx);
         let mut data = vec![0u8; v.voxels.len()];
         for z in 0..dims[2] {
             for y in 0..dims[1] {
                 for x in 0..dims[0] {
-                    let w = v.index_to_world([f64::from(x), f64::from(y), f64::from(z)]);
-                    let r = (0..3)
-                        .map(|a| (w[a] - centre[a]).powi(2))
-                        .sum::<f64>()
-                        .sqrt();
+                    let w = v.index_to_world(DVec3::new(f64::from(x), f64::from(y), f64::from(z)));
+                    let r = w.distance(centre);
                     data[v.index(x, y, z)] = if r <= 6.0 { 255 } else { 0 };
                 }
             }
         }
         v.voxels = Voxels::U8(data);
         for axes in PlaneAxes::ALL {
-            let planes = Planes::new(&v, centre_idx.into(), axes).unwrap();
+            let planes = Planes::new(&v, centre_idx, axes).unwrap();
             let mut out = Vec::new();
             for pl in &planes.planes {
                 resample(&v, pl, &mut out);
-                let c = pl.position_of_world(centre.into());
+                let c = pl.position_of_world(centre);
                 let (cx, cy) = (c[0] as usize, c[1] as usize);
                 let w = pl.width as usize;
                 let run = |samples: Vec<f32>| samples.iter().filter(|&&s| s > 0.5).count() as f64;
