@@ -222,17 +222,36 @@ pub enum Fidelity {
     Paper,
 }
 
+impl Fidelity {
+    pub const ALL: [Fidelity; 2] = [Fidelity::Default, Fidelity::Paper];
+
+    /// The name in scene files, on command lines and in the trade study's tables.
+    pub fn name(self) -> &'static str {
+        match self {
+            Fidelity::Default => "default",
+            Fidelity::Paper => "paper",
+        }
+    }
+}
+
+impl std::fmt::Display for Fidelity {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
 impl FromStr for Fidelity {
     type Err = SceneError;
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        match s {
-            "default" => Ok(Fidelity::Default),
-            "paper" => Ok(Fidelity::Paper),
-            _ => Err(SceneError::invalid(
-                "fidelity",
-                format!("unknown fidelity {s:?}; allowed: default, paper"),
-            )),
-        }
+        Fidelity::ALL
+            .into_iter()
+            .find(|f| f.name() == s)
+            .ok_or_else(|| {
+                SceneError::invalid(
+                    "fidelity",
+                    format!("unknown fidelity {s:?}; allowed: default, paper"),
+                )
+            })
     }
 }
 
@@ -1001,6 +1020,17 @@ mod tests {
         assert!(e.to_string().contains("tissue"), "{e}");
         let e = "bogus".parse::<Method>().unwrap_err();
         assert!(e.to_string().contains("pi-scs"));
+    }
+
+    #[test]
+    fn fidelities_read_and_write_by_name() {
+        for f in Fidelity::ALL {
+            assert_eq!(f.name().parse::<Fidelity>().unwrap(), f);
+            assert_eq!(f.to_string(), f.name());
+            let toml = format!("fidelity = \"{}\"", f.name());
+            assert_eq!(Scene::from_toml_str(&toml).unwrap().fidelity, f);
+        }
+        assert!("Paper".parse::<Fidelity>().is_err());
     }
 
     #[test]

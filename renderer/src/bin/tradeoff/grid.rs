@@ -47,13 +47,6 @@ impl Setting {
     }
 }
 
-pub fn fidelity_name(f: Fidelity) -> &'static str {
-    match f {
-        Fidelity::Default => "default",
-        Fidelity::Paper => "paper",
-    }
-}
-
 /// The paper's reference: ICS at d = 0.25 (the paper used 0.33), `paper` mode.
 pub const PAPER_REFERENCE_D: f32 = 0.25;
 

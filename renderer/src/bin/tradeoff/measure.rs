@@ -1,7 +1,7 @@
 //! Measurements: one frame ([`FrameRecord`]), one setting aggregated over the viewpoints
 //! ([`Measurement`]), their CSV rows, and the statistics (median, quartiles) used for them.
 
-use crate::grid::{Setting, fidelity_name};
+use crate::grid::Setting;
 use renderer::metrics::ImageDiff;
 use std::fmt::Write as _;
 
@@ -209,7 +209,7 @@ fn setting_vals(s: &Setting) -> String {
         s.method.name(),
         s.d,
         s.n,
-        fidelity_name(s.fidelity),
+        s.fidelity.name(),
         s.tissue_step()
     )
 }

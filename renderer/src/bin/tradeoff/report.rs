@@ -9,7 +9,7 @@ use crate::analysis::{
     ERROR_LABEL, base_method, cheapest_under, default_gain_at_equal_cost, error, geomean,
     pareto_front, slope, speedup, subsample_cost,
 };
-use crate::grid::{Setting, fidelity_name};
+use crate::grid::Setting;
 use crate::light_costs::{LightCostRow, per_extra_light};
 use crate::measure::{FrameError, Measurement};
 use crate::savings::SavingRow;
@@ -968,7 +968,7 @@ fn agreement(
         [Fidelity::Default, Fidelity::Paper]
             .iter()
             .filter(|f| ms.iter().any(|m| m.setting.fidelity == **f))
-            .map(|f| fidelity_name(*f))
+            .map(|f| f.name())
             .collect::<Vec<_>>()
             .join(", ")
     );

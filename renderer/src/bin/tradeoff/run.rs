@@ -290,7 +290,7 @@ pub fn run_scene(
             "{} {} {} d={} n={}",
             scene.name,
             s.method,
-            crate::grid::fidelity_name(s.fidelity),
+            s.fidelity.name(),
             s.d,
             s.n
         ));
