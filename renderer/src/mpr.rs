@@ -28,7 +28,7 @@ use crate::cpu::{Sampler, Voxel, span};
 use crate::reference::CpuVolume;
 use crate::scene::Scene;
 use crate::tf_table::TfTable;
-use crate::view::{View, box_corners};
+use crate::view::{View, box_corners, inside_box};
 use glam::DVec3;
 
 /// Largest edge of a plane image (pixels): a 1024-voxel axis at isotropic spacing fits twice.
@@ -352,10 +352,6 @@ fn volume_box(dims: [u32; 3]) -> (DVec3, DVec3) {
         DVec3::splat(-0.5 - EDGE_TOLERANCE),
         DVec3::from_array(dims.map(|n| f64::from(n) - 0.5 + EDGE_TOLERANCE)),
     )
-}
-
-fn inside_box(p: DVec3, lo: DVec3, hi: DVec3) -> bool {
-    p.cmpge(lo).all() && p.cmple(hi).all()
 }
 
 /// [`resample`] evaluated directly, for the tests and the benchmark: each pixel's world

@@ -15,7 +15,7 @@
 use crate::RenderError;
 use crate::scene::{Fidelity, Light, MAX_LIGHTS, Method, Scene};
 use crate::tf_table::TfTable;
-use crate::view::{View, box_corners};
+use crate::view::{View, box_corners, inside_box};
 use glam::DVec3;
 use multiversion::multiversion;
 use protocol::{Volume, Voxels};
@@ -407,7 +407,7 @@ impl FramePlan {
     /// Whether a sample at index-space `p` is inside the cropped box (opacity 0 outside).
     #[inline]
     pub fn inside(&self, p: DVec3) -> bool {
-        p.cmpge(self.box_lo).all() && p.cmple(self.box_hi).all()
+        inside_box(p, self.box_lo, self.box_hi)
     }
     /// The first pass: its order is the frame's order, its transmittance the frame's.
     pub fn first_pass(&self) -> &Pass {

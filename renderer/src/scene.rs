@@ -145,9 +145,7 @@ impl FromStr for Method {
             .ok_or_else(|| {
                 SceneError::invalid(
                     "method",
-                    format!(
-                        "unknown method {s:?}; allowed: raycast, raycast-phong, ics, scs, pi-ics, pi-scs"
-                    ),
+                    format!("unknown method {s:?}; allowed: {}", names(Method::ALL)),
                 )
             })
     }
@@ -211,6 +209,14 @@ impl std::fmt::Display for Settings {
     }
 }
 
+/// `a, b, c`: the names of `all`, for the messages that list what is allowed.
+fn names<T: std::fmt::Display>(all: impl IntoIterator<Item = T>) -> String {
+    all.into_iter()
+        .map(|x| x.to_string())
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
 /// Fidelity mode: the model of ILLUMINATION.md, or the paper's exact formulas.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
 #[serde(rename_all = "kebab-case")]
@@ -249,7 +255,7 @@ impl FromStr for Fidelity {
             .ok_or_else(|| {
                 SceneError::invalid(
                     "fidelity",
-                    format!("unknown fidelity {s:?}; allowed: default, paper"),
+                    format!("unknown fidelity {s:?}; allowed: {}", names(Fidelity::ALL)),
                 )
             })
     }

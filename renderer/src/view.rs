@@ -172,6 +172,12 @@ impl View {
     }
 }
 
+/// Whether `p` lies in the box `[lo, hi]` on every axis (false for NaN).
+#[inline]
+pub fn inside_box(p: DVec3, lo: DVec3, hi: DVec3) -> bool {
+    p.cmpge(lo).all() && p.cmple(hi).all()
+}
+
 /// The eight corners of the box `[lo, hi]`: corner `c` takes `hi` on axis `a` where bit `a` of
 /// `c` is set.
 pub fn box_corners(lo: DVec3, hi: DVec3) -> [DVec3; 8] {
