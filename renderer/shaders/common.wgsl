@@ -158,6 +158,15 @@ fn ray_pp(px: u32, py: u32, z: f32) -> vec2<f32> {
     return h + (vec2<f32>(f32(px), f32(py)) + vec2<f32>(0.5) - h) * s;
 }
 
+// Lattice scalars a slab samples: its N_SUB + 1 segments' front ends, and with pre-integration
+// the last segment's back end as well.
+fn lattice_count() -> u32 {
+    if (USE_PI) {
+        return N_SUB + 2u;
+    }
+    return N_SUB + 1u;
+}
+
 // The scalars of segment i as the tables take them: (s_f, s_b), s_f the end nearer the viewer
 // (s_b = s_f without pre-integration); x < 0 outside the box.
 fn segment_ends(s: ptr<function, array<f32, MAX_LATTICE>>, i: u32) -> vec2<f32> {

@@ -12,11 +12,7 @@ fn eye_composite(px: u32, py: u32) {
     let z0 = st.z.y;
     let dz = fr.shade.w * fr.lattice.y;
     var s: array<f32, MAX_LATTICE>;
-    var count = N_SUB + 1u;
-    if (USE_PI) {
-        count = N_SUB + 2u;
-    }
-    for (var i = 0u; i < count; i++) {
+    for (var i = 0u; i < lattice_count(); i++) {
         let z = z0 + dz * f32(i);
         s[i] = sample_scalar(index_pos(ray_pp(px, py, z), z));
     }

@@ -109,11 +109,7 @@ fn light_attenuate(m: vec2<i32>) -> vec3<f32> {
     let cell = vec2<f32>(f32(m.x), f32(m.y)) + vec2<f32>(0.5) - st.frac.xy;
     let n1 = f32(N_SUB + 1u);
     var s: array<f32, MAX_LATTICE>;
-    var count = N_SUB + 1u;
-    if (USE_PI) {
-        count = N_SUB + 2u;
-    }
-    for (var i = 0u; i < count; i++) {
+    for (var i = 0u; i < lattice_count(); i++) {
         let u = f32(i) / n1;
         let pp = cell_pp(lu, cell - lu.delta.xy * u);
         let z = st.z.x + fr.shade.w * fr.lattice.y * f32(i);

@@ -1,5 +1,6 @@
-//! Every `.wgsl` file parses and validates with naga as part of the pipeline it belongs to, and
-//! the WGSL uniform structs have the sizes of their Rust twins (keep in sync both sides).
+//! Every `.wgsl` file parses and validates with naga as part of the pipeline it belongs to, the
+//! WGSL uniform structs have the sizes of their Rust twins, and the shaders' lattice bound is
+//! the renderer's (keep in sync both sides).
 
 use renderer::gpu::{self, FrameGpu, StepGpu};
 
@@ -60,4 +61,21 @@ fn uniform_struct_sizes_match_rust() {
     };
     assert_eq!(size_of("FrameU"), std::mem::size_of::<FrameGpu>());
     assert_eq!(size_of("StepU"), std::mem::size_of::<StepGpu>());
+}
+
+/// The shaders' per-slab sample arrays hold the lattice of the most subsamples a scene may ask
+/// for: `MAX_SUBSAMPLES + 1` segment fronts and, pre-integrated, one back end more.
+#[test]
+fn lattice_bound_matches_max_subsamples() {
+    let (module, _) = validate("common.wgsl", gpu::COMMON_WGSL);
+    let (_, c) = module
+        .constants
+        .iter()
+        .find(|(_, c)| c.name.as_deref() == Some("MAX_LATTICE"))
+        .expect("MAX_LATTICE in common.wgsl");
+    let value = match module.global_expressions[c.init] {
+        naga::Expression::Literal(naga::Literal::U32(v)) => v,
+        ref e => panic!("MAX_LATTICE is not a u32 literal: {e:?}"),
+    };
+    assert_eq!(value, renderer::scene::MAX_SUBSAMPLES + 2);
 }
