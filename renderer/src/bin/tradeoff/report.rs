@@ -108,6 +108,58 @@ fn faster(x: f64) -> String {
     }
 }
 
+/// How a column of a [`Table`] aligns: words left, figures right.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Align {
+    Left,
+    Right,
+}
+use Align::{Left, Right};
+
+/// A Markdown table being written: its heading and alignment rows at once, then one row a call,
+/// each with as many cells as the heading has columns.
+struct Table<'o> {
+    o: &'o mut String,
+    columns: usize,
+}
+
+impl<'o> Table<'o> {
+    fn new<S: AsRef<str>>(o: &'o mut String, columns: &[(S, Align)]) -> Table<'o> {
+        let _ = write!(o, "|");
+        for (name, _) in columns {
+            let _ = write!(o, " {} |", name.as_ref());
+        }
+        let _ = write!(o, "\n|");
+        for (_, align) in columns {
+            let _ = write!(o, "{}", if *align == Right { "---:|" } else { "---|" });
+        }
+        let _ = writeln!(o);
+        Table {
+            o,
+            columns: columns.len(),
+        }
+    }
+
+    /// One row; an empty cell is written as `| |`.
+    fn row(&mut self, cells: &[&dyn std::fmt::Display]) {
+        assert_eq!(
+            cells.len(),
+            self.columns,
+            "a report table row must fill every column"
+        );
+        let _ = write!(self.o, "|");
+        for cell in cells {
+            let text = cell.to_string();
+            if text.is_empty() {
+                let _ = write!(self.o, " |");
+            } else {
+                let _ = write!(self.o, " {text} |");
+            }
+        }
+        let _ = writeln!(self.o);
+    }
+}
+
 fn find<'a>(
     ms: &'a [Measurement],
     scene: &str,
@@ -158,23 +210,22 @@ fn table_dn(
 ) {
     let base = base_method(family);
     let (ds, ns) = scs_axes(ms, scene, family);
-    let _ = write!(out, "| d \\ n |");
-    for n in &ns {
-        let _ = write!(out, " {n} |");
-    }
-    let _ = writeln!(out);
-    let _ = writeln!(out, "|---|{}", "---:|".repeat(ns.len()));
+    let columns: Vec<(String, Align)> = std::iter::once(("d \\ n".to_string(), Left))
+        .chain(ns.iter().map(|n| (n.to_string(), Right)))
+        .collect();
+    let mut t = Table::new(out, &columns);
     for d in ds {
-        let _ = write!(out, "| {d} |");
-        for &n in &ns {
-            let m = if n == 0 {
-                find(ms, scene, base, fid, d, 0)
-            } else {
-                find(ms, scene, family, fid, d, n)
-            };
-            let _ = write!(out, " {} |", m.map_or("—".to_string(), cell));
-        }
-        let _ = writeln!(out);
+        let cells: Vec<String> = std::iter::once(d.to_string())
+            .chain(ns.iter().map(|&n| {
+                let m = if n == 0 {
+                    find(ms, scene, base, fid, d, 0)
+                } else {
+                    find(ms, scene, family, fid, d, n)
+                };
+                m.map_or("—".to_string(), cell)
+            }))
+            .collect();
+        t.row(&cells.iter().map(|c| c as _).collect::<Vec<_>>());
     }
     let _ = writeln!(out);
 }
@@ -276,9 +327,9 @@ fn header(o: &mut String, inp: &ReportInput<'_>) {
             o,
             "Backend choice (same frame, ICS d = 1, median of the views):\n"
         );
-        let _ = writeln!(o, "| backend | frame time |\n|---|---:|");
-        for (b, t) in inp.backend_timings {
-            let _ = writeln!(o, "| {b} | {} |", ms_fmt(*t));
+        let mut t = Table::new(o, &[("backend", Left), ("frame time", Right)]);
+        for (b, s) in inp.backend_timings {
+            t.row(&[b, &ms_fmt(*s)]);
         }
         let _ = writeln!(o);
     }
@@ -287,9 +338,12 @@ fn header(o: &mut String, inp: &ReportInput<'_>) {
 /// The scenes and their server classes.
 fn scenes(o: &mut String, inp: &ReportInput<'_>) {
     let _ = writeln!(o, "## Scenes\n");
-    let _ = writeln!(o, "| scene | server class | what |\n|---|---|---|");
+    let mut t = Table::new(
+        o,
+        &[("scene", Left), ("server class", Left), ("what", Left)],
+    );
     for (n, c, d) in &inp.scenes {
-        let _ = writeln!(o, "| {n} | {c} | {d} |");
+        t.row(&[n, c, d]);
     }
     let _ = writeln!(o);
 }
@@ -384,16 +438,24 @@ fn references(o: &mut String, inp: &ReportInput<'_>) {
             o,
             "Measured on view 0 of each scene (mean abs. difference all pixels / covered / max):\n"
         );
-        let _ = writeln!(
+        let mut t = Table::new(
             o,
-            "| scene | comparison | MAD | MAD covered | max |\n|---|---|---:|---:|---:|"
+            &[
+                ("scene", Left),
+                ("comparison", Left),
+                ("MAD", Right),
+                ("MAD covered", Right),
+                ("max", Right),
+            ],
         );
         for r in inp.ref_checks {
-            let _ = writeln!(
-                o,
-                "| {} | {} | {:.5} | {:.5} | {:.4} |",
-                r.scene, r.what, r.mad, r.mad_covered, r.max
-            );
+            t.row(&[
+                &r.scene,
+                &r.what,
+                &format!("{:.5}", r.mad),
+                &format!("{:.5}", r.mad_covered),
+                &format!("{:.4}", r.max),
+            ]);
         }
         let _ = writeln!(o);
     }
@@ -468,11 +530,21 @@ fn figure_5(o: &mut String, inp: &ReportInput<'_>) {
          (t_ICS / t − 1, the paper's \"137 % faster\").\n",
         ERROR_LABEL
     );
-    let _ = writeln!(
+    let mut t = Table::new(
         o,
-        "| scene | method | d | n | frame time | error | PSNR (dB) | SSIM | max | vs ICS |"
+        &[
+            ("scene", Left),
+            ("method", Left),
+            ("d", Right),
+            ("n", Right),
+            ("frame time", Right),
+            ("error", Right),
+            ("PSNR (dB)", Right),
+            ("SSIM", Right),
+            ("max", Right),
+            ("vs ICS", Right),
+        ],
     );
-    let _ = writeln!(o, "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|");
     let mut per_method_sp: Vec<(Method, Vec<f64>)> = [Method::Scs, Method::PiIcs, Method::PiScs]
         .iter()
         .map(|&m| (m, Vec::new()))
@@ -501,25 +573,27 @@ fn figure_5(o: &mut String, inp: &ReportInput<'_>) {
                     {
                         v.1.push(sp + 1.0);
                     }
-                    let _ = writeln!(
-                        o,
-                        "| {s} | {m} | {}{limit} | {} | {} | {:.4} | {:.1} | {:.4} | {:.3} | {} |",
-                        x.setting.d,
-                        x.setting.n,
-                        ms_fmt(x.time_median_s),
-                        error(x),
-                        x.outcome.err_conv.psnr,
-                        x.outcome.err_conv.ssim,
-                        x.outcome.err_conv.max_abs,
-                        if m.is_slice_based() {
+                    let e = &x.outcome.err_conv;
+                    t.row(&[
+                        s,
+                        &m,
+                        &format!("{}{limit}", x.setting.d),
+                        &x.setting.n,
+                        &ms_fmt(x.time_median_s),
+                        &format!("{:.4}", error(x)),
+                        &format!("{:.1}", e.psnr),
+                        &format!("{:.4}", e.ssim),
+                        &format!("{:.3}", e.max_abs),
+                        &if m.is_slice_based() {
                             pct(sp)
                         } else {
                             "(own ref.)".into()
-                        }
-                    );
+                        },
+                    ]);
                 }
                 None => {
-                    let _ = writeln!(o, "| {s} | {m} | — | — | none under {th} | | | | | |");
+                    let none = format!("none under {th}");
+                    t.row(&[s, &m, &"—", &"—", &none, &"", &"", &"", &"", &""]);
                 }
             }
         }
@@ -529,9 +603,14 @@ fn figure_5(o: &mut String, inp: &ReportInput<'_>) {
         o,
         "Speed-up over ICS at the threshold, geometric mean over the scenes where both reach it:\n"
     );
-    let _ = writeln!(
+    let mut t = Table::new(
         o,
-        "| method | speed-up over ICS | scenes | paper |\n|---|---:|---:|---|"
+        &[
+            ("method", Left),
+            ("speed-up over ICS", Right),
+            ("scenes", Right),
+            ("paper", Left),
+        ],
     );
     for (m, v) in &per_method_sp {
         let paper = match m {
@@ -539,12 +618,7 @@ fn figure_5(o: &mut String, inp: &ReportInput<'_>) {
             Method::PiIcs => "\"slightly lower\" than SCS",
             _ => "best in most scenes",
         };
-        let _ = writeln!(
-            o,
-            "| {m} | {} | {} | {paper} |",
-            pct(geomean(v) - 1.0),
-            v.len()
-        );
+        t.row(&[m, &pct(geomean(v) - 1.0), &v.len(), &paper]);
     }
     let _ = writeln!(o);
 
@@ -619,10 +693,10 @@ fn figure_6(o: &mut String, inp: &ReportInput<'_>) -> (Vec<Option<f64>>, Vec<Opt
     );
     let sc = subsample_cost(ms, Method::Scs, Fidelity::Default, 5);
     let pc = subsample_cost(ms, Method::PiScs, Fidelity::Default, 5);
-    let _ = writeln!(o, "| n | SCS | PI-SCS |\n|---:|---:|---:|");
+    let mut t = Table::new(o, &[("n", Right), ("SCS", Right), ("PI-SCS", Right)]);
     for n in 0..=5usize {
         let f = |v: &Option<f64>| v.map_or("—".to_string(), |x| format!("{x:.2}×"));
-        let _ = writeln!(o, "| {n} | {} | {} |", f(&sc[n]), f(&pc[n]));
+        t.row(&[&n, &f(&sc[n]), &f(&pc[n])]);
     }
     // Least-squares slope of the relative frame time over n, on the measured n only.
     let per_subsample = |v: &[Option<f64>]| -> f64 {
@@ -714,9 +788,15 @@ fn default_against_paper(o: &mut String, inp: &ReportInput<'_>) {
          time (+5 % timing tolerance). Ratio = paper-mode error / default-mode error \
          (> 1: the default mode is more accurate at the same cost).\n"
     );
-    let _ = writeln!(
+    let mut t = Table::new(
         o,
-        "| scene | method | front points | error ratio (geo. mean) | range |\n|---|---|---:|---:|---|"
+        &[
+            ("scene", Left),
+            ("method", Left),
+            ("front points", Right),
+            ("error ratio (geo. mean)", Right),
+            ("range", Left),
+        ],
     );
     for s in &scene_names {
         let sm: Vec<Measurement> = ms
@@ -732,14 +812,13 @@ fn default_against_paper(o: &mut String, inp: &ReportInput<'_>) {
             let ratios: Vec<f64> = g.iter().filter(|x| x.2 > 0.0).map(|x| x.1 / x.2).collect();
             let lo = ratios.iter().copied().fold(f64::INFINITY, f64::min);
             let hi = ratios.iter().copied().fold(0.0, f64::max);
-            let _ = writeln!(
-                o,
-                "| {s} | {m} | {} | {:.2}× | {:.2}–{:.2} |",
-                g.len(),
-                geomean(&ratios),
-                lo,
-                hi
-            );
+            t.row(&[
+                s,
+                &m,
+                &g.len(),
+                &format!("{:.2}×", geomean(&ratios)),
+                &format!("{lo:.2}–{hi:.2}"),
+            ]);
         }
     }
     let _ = writeln!(o);
@@ -749,22 +828,28 @@ fn default_against_paper(o: &mut String, inp: &ReportInput<'_>) {
 fn savings(o: &mut String, inp: &ReportInput<'_>) {
     if !inp.savings.is_empty() {
         let _ = writeln!(o, "## What \"model only what a scene requires\" saves\n");
-        let _ = writeln!(
+        let mut t = Table::new(
             o,
-            "| scene | choice | with | without | saved | image difference | note |\n|---|---|---:|---:|---:|---:|---|"
+            &[
+                ("scene", Left),
+                ("choice", Left),
+                ("with", Right),
+                ("without", Right),
+                ("saved", Right),
+                ("image difference", Right),
+                ("note", Left),
+            ],
         );
         for r in inp.savings {
-            let _ = writeln!(
-                o,
-                "| {} | {} | {} | {} | {} | {:.5} | {} |",
-                r.scene,
-                r.choice,
-                ms_fmt(r.with_s),
-                ms_fmt(r.without_s),
-                pct(r.saved()),
-                r.image_diff,
-                r.note
-            );
+            t.row(&[
+                &r.scene,
+                &r.choice,
+                &ms_fmt(r.with_s),
+                &ms_fmt(r.without_s),
+                &pct(r.saved()),
+                &format!("{:.5}", r.image_diff),
+                &r.note,
+            ]);
         }
         let _ = writeln!(o);
     }
@@ -780,9 +865,18 @@ fn light_costs(o: &mut String, inp: &ReportInput<'_>) {
              white light and a scalar light buffer. \"lights\", \"buffer\" and \"passes\" are \
              what the renderer modelled (its frame statistics).\n"
         );
-        let _ = writeln!(
+        let mut t = Table::new(
             o,
-            "| scene | variant | lights | buffer | passes | time | × one light | image difference |\n|---|---|---:|---|---:|---:|---:|---:|"
+            &[
+                ("scene", Left),
+                ("variant", Left),
+                ("lights", Right),
+                ("buffer", Left),
+                ("passes", Right),
+                ("time", Right),
+                ("× one light", Right),
+                ("image difference", Right),
+            ],
         );
         for r in inp.light_costs {
             let buffer = match r.buffer {
@@ -790,17 +884,16 @@ fn light_costs(o: &mut String, inp: &ReportInput<'_>) {
                 renderer::LightBuffer::Scalar => "scalar",
                 renderer::LightBuffer::Rgb => "RGB",
             };
-            let _ = writeln!(
-                o,
-                "| {} | {} | {} | {buffer} | {} | {} | {:.2}× | {} |",
-                r.scene,
-                r.variant,
-                r.lights,
-                r.passes,
-                ms_fmt(r.time_s),
-                r.relative(),
-                r.image_diff.map_or("—".into(), |d| format!("{d:.6}")),
-            );
+            t.row(&[
+                &r.scene,
+                &r.variant,
+                &r.lights,
+                &buffer,
+                &r.passes,
+                &ms_fmt(r.time_s),
+                &format!("{:.2}×", r.relative()),
+                &r.image_diff.map_or("—".into(), |d| format!("{d:.6}")),
+            ]);
         }
         let _ = writeln!(o);
         let mut scenes: Vec<&str> = inp.light_costs.iter().map(|r| r.scene.as_str()).collect();
@@ -837,32 +930,34 @@ fn stability(o: &mut String, inp: &ReportInput<'_>) {
             "Sphere over plane, sharp TF, ICS unless stated. \"ok\": no NaN/Inf and every \
              channel in [0, 1] (or a clear refusal where one is required).\n"
         );
-        let _ = writeln!(
+        let mut t = Table::new(
             o,
-            "| parameter | value | NaN/Inf | min | max | error vs reference | reference | ok | note |\n|---|---|---:|---:|---:|---:|---|---|---|"
+            &[
+                ("parameter", Left),
+                ("value", Left),
+                ("NaN/Inf", Right),
+                ("min", Right),
+                ("max", Right),
+                ("error vs reference", Right),
+                ("reference", Left),
+                ("ok", Left),
+                ("note", Left),
+            ],
         );
         for r in inp.stability {
-            let _ = writeln!(
-                o,
-                "| {} | {} | {} | {} | {} | {} | {} | {} | {} |",
-                r.parameter,
-                r.value,
-                r.non_finite.map_or("—".into(), |x| x.to_string()),
-                if r.non_finite.is_some() {
-                    format!("{:.4}", r.min)
-                } else {
-                    "—".into()
-                },
-                if r.non_finite.is_some() {
-                    format!("{:.4}", r.max)
-                } else {
-                    "—".into()
-                },
-                r.error.map_or("—".into(), |e| format!("{e:.5}")),
-                r.reference,
-                if r.ok { "yes" } else { "**no**" },
-                r.note
-            );
+            // Min and max mean something only where the frame was rendered.
+            let range = |x: f32| r.non_finite.map_or("—".to_string(), |_| format!("{x:.4}"));
+            t.row(&[
+                &r.parameter,
+                &r.value,
+                &r.non_finite.map_or("—".into(), |x| x.to_string()),
+                &range(r.min),
+                &range(r.max),
+                &r.error.map_or("—".into(), |e| format!("{e:.5}")),
+                &r.reference,
+                &if r.ok { "yes" } else { "**no**" },
+                &r.note,
+            ]);
         }
         let _ = writeln!(o);
     }
@@ -972,4 +1067,28 @@ fn agreement(
             .collect::<Vec<_>>()
             .join(", ")
     );
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn table_writes_heading_alignment_and_rows() {
+        let mut o = String::new();
+        let mut t = Table::new(&mut o, &[("scene", Left), ("time", Right), ("note", Left)]);
+        t.row(&[&"heart", &format!("{:.1} ms", 12.34), &""]);
+        t.row(&[&"plate", &7, &"grid limit"]);
+        assert_eq!(
+            o,
+            "| scene | time | note |\n|---|---:|---|\n| heart | 12.3 ms | |\n| plate | 7 | grid limit |\n"
+        );
+    }
+
+    #[test]
+    #[should_panic(expected = "must fill every column")]
+    fn a_short_row_is_refused() {
+        let mut o = String::new();
+        Table::new(&mut o, &[("a", Left), ("b", Right)]).row(&[&1]);
+    }
 }
