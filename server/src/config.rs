@@ -232,7 +232,7 @@ impl Default for ServerConfig {
 
 /// Why a file the server reads at start-up (config, frontier) could not be read.
 #[derive(Debug, Error)]
-pub enum FileError {
+pub enum TextFileError {
     #[error("cannot read {path}: {source}")]
     Io {
         path: String,
@@ -243,14 +243,14 @@ pub enum FileError {
 }
 
 /// Reads a text file of at most `max` bytes; a larger one is refused before it is read.
-pub fn read_bounded(path: &Path, max: u64) -> Result<String, FileError> {
-    let io = |source| FileError::Io {
+pub fn read_bounded(path: &Path, max: u64) -> Result<String, TextFileError> {
+    let io = |source| TextFileError::Io {
         path: path.display().to_string(),
         source,
     };
     let len = std::fs::metadata(path).map_err(io)?.len();
     if len > max {
-        return Err(FileError::TooLarge {
+        return Err(TextFileError::TooLarge {
             path: path.display().to_string(),
             len,
             max,
@@ -263,7 +263,7 @@ pub fn read_bounded(path: &Path, max: u64) -> Result<String, FileError> {
 #[derive(Debug, Error)]
 pub enum ConfigError {
     #[error("config file: {0}")]
-    File(#[from] FileError),
+    File(#[from] TextFileError),
     #[error("config file is not valid TOML for this server: {0}")]
     Toml(#[from] toml::de::Error),
     #[error("config value out of range: {0}")]

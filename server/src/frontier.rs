@@ -6,7 +6,7 @@ use std::path::Path;
 
 use thiserror::Error;
 
-use crate::config::{FileError, read_bounded};
+use crate::config::{TextFileError, read_bounded};
 #[cfg(test)]
 use renderer::{Method, metrics::ERROR_METRIC};
 
@@ -19,7 +19,7 @@ pub const MAX_FRONTIER_FILE_BYTES: u64 = 1 << 20;
 #[derive(Debug, Error)]
 pub enum FrontierLoadError {
     #[error("frontier file: {0}")]
-    File(#[from] FileError),
+    File(#[from] TextFileError),
     #[error(transparent)]
     Invalid(#[from] FrontierError),
 }
